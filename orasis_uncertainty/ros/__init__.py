@@ -1,0 +1,1 @@
+"""Thin ROS 2 layer: message conversions and nodes. Only this subpackage imports rclpy."""
