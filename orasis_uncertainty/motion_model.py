@@ -1,0 +1,342 @@
+"""Motion and range-bearing observation noise models for planar robots (pure numpy).
+
+Conventions: poses are SE(2) (x, y, theta) in metres and radians; uncertainty is the
+package's canonical right perturbation, T = mean . Exp(xi), xi ~ N(0, cov), tangent order
+(x, y, theta) (see CONVENTIONS.md). ``parent_cov`` converts to the ROS / Smith-Cheeseman
+convention C_parent = B C_right B^T, B = diag(R, 1).
+
+Motion model
+------------
+A velocity command (v, omega) held for dt moves the robot along the exact arc
+U = Exp((v dt, 0, omega dt)). Each step's error is a right perturbation of U with a
+diagonal covariance that grows with distance and rotation, like the odometry model of
+Thrun, Burgard and Fox, "Probabilistic Robotics" (2005), section 5.4, but written per unit of
+path so that it does not depend on the sampling rate:
+
+    var_x     = k_along   |d|          + q_time dt      (along-track, m^2)
+    var_y     = k_lateral |d|          + q_time dt      (cross-track, m^2)
+    var_theta = k_turn |dtheta| + k_drift |d| + q_time dt  (rad^2)
+
+with d = v dt and dtheta = omega dt. ``q_time`` is a small floor that keeps a standing
+robot's increment from being exactly certain. The errors add up as a random walk in the
+tangent space; the cumulative covariance is propagated to first order (exactly, for the
+linearized model) by a cumulative sum in the left (world) frame, vectorized over the steps.
+
+The default constants are estimated from MRCLAM dataset 6 (Leung et al., IJRR 2011): the
+commands of all five robots were integrated over non-overlapping 3 s windows and compared
+with the Vicon ground truth; the constants are the least-squares fit of the squared
+window residuals (method of moments; ``fit_motion_noise`` does it, the numbers are in
+/work/coord/notes/replay.md). They were fitted once on the residuals, not adjusted to any
+result of the estimator.
+
+Observation model
+-----------------
+A range-bearing reading (r, b) of a point landmark is p = (r cos b, r sin b) in the robot
+frame, with covariance J diag(sigma_r^2, sigma_b^2) J^T, J = d p / d (r, b) (first order;
+the neglected second-order terms are of relative size sigma_b^2, below 1e-3 here; the
+Monte Carlo test states the check). sigma_r grows linearly with range. Defaults, again the
+robust (1.4826 MAD) fit of the dataset-6 residuals against ground truth: sigma_r = 0.03 +
+0.031 r [m] (bins from 1 m to 8 m gave 0.06 to 0.20 m), sigma_b = 0.010 rad (pooled 0.0083,
+bins 0.007 to 0.013). About 2 % of the ranges are off by more than 0.5 m: those outliers
+are not modelled here; the estimator's chi-square gate rejects them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "MotionNoise",
+    "OdometryTrack",
+    "RangeBearingNoise",
+    "fit_motion_noise",
+    "integrate_commands",
+    "parent_cov",
+    "range_bearing_to_point",
+    "right_cov_from_left",
+]
+
+
+@dataclass(frozen=True)
+class MotionNoise:
+    """Per-unit-path noise of velocity-command integration (see the module docstring)."""
+
+    k_along: float = 0.0038  # m^2 per m travelled
+    k_lateral: float = 0.0009  # m^2 per m travelled
+    k_turn: float = 0.0127  # rad^2 per rad turned
+    k_drift: float = 0.0024  # rad^2 per m travelled
+    q_time: float = 1e-6  # m^2/s and rad^2/s floor
+
+    def __post_init__(self) -> None:
+        for name in ("k_along", "k_lateral", "k_turn", "k_drift", "q_time"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value < 0.0:
+                raise ValueError(f"MotionNoise.{name} must be finite and >= 0, got {value}")
+
+    def step_variances(self, distance: np.ndarray, rotation: np.ndarray, dt: np.ndarray):
+        """(n, 3) diagonal variances of the step errors for |d|, |dtheta| and dt of each step."""
+        d = np.abs(distance)
+        r = np.abs(rotation)
+        return np.stack(
+            [
+                self.k_along * d + self.q_time * dt,
+                self.k_lateral * d + self.q_time * dt,
+                self.k_turn * r + self.k_drift * d + self.q_time * dt,
+            ],
+            axis=-1,
+        )
+
+
+@dataclass(frozen=True)
+class RangeBearingNoise:
+    """Range-bearing sensor noise: sigma_r = range_sigma0 + range_sigma_slope * r."""
+
+    range_sigma0: float = 0.03  # m
+    range_sigma_slope: float = 0.031  # m per m of range
+    bearing_sigma: float = 0.010  # rad
+
+    def __post_init__(self) -> None:
+        for name in ("range_sigma0", "range_sigma_slope", "bearing_sigma"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value < 0.0:
+                raise ValueError(f"RangeBearingNoise.{name} must be finite and >= 0, got {value}")
+        if self.range_sigma0 == 0.0 and self.range_sigma_slope == 0.0:
+            raise ValueError("RangeBearingNoise: range noise must not be zero")
+        if self.bearing_sigma == 0.0:
+            raise ValueError("RangeBearingNoise: bearing_sigma must be > 0")
+
+    def range_sigma(self, r: np.ndarray) -> np.ndarray:
+        return self.range_sigma0 + self.range_sigma_slope * np.asarray(r, dtype=float)
+
+
+# --- small vectorized SE(2) helpers on (..., 3) arrays ------------------------------------
+
+
+def _wrap(angle: np.ndarray) -> np.ndarray:
+    return (angle + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def _arc(v_dt: np.ndarray, w_dt: np.ndarray) -> np.ndarray:
+    """Exp((v dt, 0, w dt)): the exact constant-velocity arc, (n, 3)."""
+    small = np.abs(w_dt) < 1e-6
+    safe = np.where(small, 1.0, w_dt)
+    sin_term = np.where(small, 1.0 - w_dt**2 / 6.0, np.sin(w_dt) / safe)
+    cos_term = np.where(small, 0.5 * w_dt - w_dt**3 / 24.0, (1.0 - np.cos(w_dt)) / safe)
+    return np.stack([v_dt * sin_term, v_dt * cos_term, w_dt], axis=-1)
+
+
+def _adjoint(pose: np.ndarray) -> np.ndarray:
+    """Ad(T) for (..., 3) poses: [[R, (y, -x)^T], [0, 0, 1]], tangent order (x, y, theta)."""
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+    ad = np.zeros((*pose.shape[:-1], 3, 3))
+    ad[..., 0, 0] = c
+    ad[..., 0, 1] = -s
+    ad[..., 1, 0] = s
+    ad[..., 1, 1] = c
+    ad[..., 0, 2] = pose[..., 1]
+    ad[..., 1, 2] = -pose[..., 0]
+    ad[..., 2, 2] = 1.0
+    return ad
+
+
+def _inverse(pose: np.ndarray) -> np.ndarray:
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+    x, y = pose[..., 0], pose[..., 1]
+    return np.stack([-c * x - s * y, s * x - c * y, -pose[..., 2]], axis=-1)
+
+
+def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    return np.stack(
+        [
+            a[..., 0] + c * b[..., 0] - s * b[..., 1],
+            a[..., 1] + s * b[..., 0] + c * b[..., 1],
+            _wrap(a[..., 2] + b[..., 2]),
+        ],
+        axis=-1,
+    )
+
+
+def right_cov_from_left(pose: np.ndarray, left_cov: np.ndarray) -> np.ndarray:
+    """Right-perturbation covariance Ad(T^-1) C_left Ad(T^-1)^T of (..., 3) poses."""
+    ad_inv = _adjoint(_inverse(pose))
+    return ad_inv @ left_cov @ np.swapaxes(ad_inv, -1, -2)
+
+
+def parent_cov(pose: np.ndarray, right_cov: np.ndarray) -> np.ndarray:
+    """ROS / Smith-Cheeseman covariance B C_right B^T, B = diag(R, 1), of (..., 3) poses."""
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+    b = np.zeros((*pose.shape[:-1], 3, 3))
+    b[..., 0, 0] = c
+    b[..., 0, 1] = -s
+    b[..., 1, 0] = s
+    b[..., 1, 1] = c
+    b[..., 2, 2] = 1.0
+    return b @ right_cov @ np.swapaxes(b, -1, -2)
+
+
+@dataclass(frozen=True)
+class OdometryTrack:
+    """Integrated commands at the command stamps.
+
+    ``pose[k]`` is the robot's pose at ``t[k]`` in the frame of its pose at ``t[0]``;
+    ``left_cov[k]`` is the covariance of the left (world-frame) perturbation of pose[k].
+    """
+
+    t: np.ndarray  # (N,)
+    pose: np.ndarray  # (N, 3)
+    left_cov: np.ndarray  # (N, 3, 3)
+    distance: np.ndarray  # (N,) path length so far, m
+
+    def right_cov(self, index: np.ndarray | slice | None = None) -> np.ndarray:
+        """Right-perturbation covariance of the poses at ``index`` (all if None)."""
+        sel = slice(None) if index is None else index
+        return right_cov_from_left(self.pose[sel], self.left_cov[sel])
+
+    def index_at(self, stamps: np.ndarray) -> np.ndarray:
+        """Index of the last command stamp <= each of ``stamps`` (clamped to [0, N-1])."""
+        idx = np.searchsorted(self.t, np.asarray(stamps, dtype=float), side="right") - 1
+        return np.clip(idx, 0, self.t.size - 1)
+
+    def increment(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Mean (3,) and right covariance (3, 3) of D_ij = pose_i^-1 pose_j, i <= j.
+
+        Only the noise of steps i..j-1 enters (first order): the left covariance
+        difference seen from pose i, C = Ad(T_i^-1) (C_j - C_i) Ad(T_i^-1)^T, then mapped to
+        the right perturbation of D_ij.
+        """
+        if not 0 <= i <= j < self.t.size:
+            raise ValueError(f"increment indices must satisfy 0 <= i <= j < {self.t.size}")
+        inv_i = _inverse(self.pose[i])
+        rel = _compose(inv_i, self.pose[j])
+        ad = _adjoint(inv_i)
+        left = ad @ (self.left_cov[j] - self.left_cov[i]) @ ad.T
+        right = right_cov_from_left(rel, left)
+        return rel, 0.5 * (right + right.T)
+
+
+def integrate_commands(
+    t: np.ndarray,
+    v: np.ndarray,
+    omega: np.ndarray,
+    noise: MotionNoise | None = None,
+    initial_left_cov: np.ndarray | None = None,
+) -> OdometryTrack:
+    """Integrate velocity commands (command k held on [t_k, t_k+1)) into poses + covariance.
+
+    Vectorized: poses by a cumulative product of arcs (computed as cumulative sums of the
+    heading and of rotated arc chords), the covariance as a cumulative sum of
+    Ad(T_k+1) Q_k Ad(T_k+1)^T (left perturbations injected after each step).
+    """
+    noise = noise or MotionNoise()
+    t = np.asarray(t, dtype=float)
+    v = np.asarray(v, dtype=float)
+    omega = np.asarray(omega, dtype=float)
+    if t.ndim != 1 or t.shape != v.shape or t.shape != omega.shape:
+        raise ValueError("integrate_commands: t, v and omega must be 1-D arrays of one length")
+    if t.size < 1:
+        raise ValueError("integrate_commands: no commands")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(v)) and np.all(np.isfinite(omega))):
+        raise ValueError("integrate_commands: non-finite command or stamp")
+    dt = np.diff(t)
+    if np.any(dt < 0.0):
+        raise ValueError("integrate_commands: stamps go backwards")
+    d = v[:-1] * dt
+    dth = omega[:-1] * dt
+    steps = _arc(d, dth)
+    heading = np.concatenate([[0.0], np.cumsum(dth)])
+    c, s = np.cos(heading[:-1]), np.sin(heading[:-1])
+    dx = c * steps[:, 0] - s * steps[:, 1]
+    dy = s * steps[:, 0] + c * steps[:, 1]
+    pose = np.stack(
+        [
+            np.concatenate([[0.0], np.cumsum(dx)]),
+            np.concatenate([[0.0], np.cumsum(dy)]),
+            _wrap(heading),
+        ],
+        axis=-1,
+    )
+    q = noise.step_variances(d, dth, dt)  # (n, 3) diagonal, right perturbation of step k
+    ad = _adjoint(pose[1:])  # perturbation after step k lives at pose k+1
+    injected = np.einsum("nij,nj,nkj->nik", ad, q, ad)
+    left = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(injected, axis=0)], axis=0)
+    if initial_left_cov is not None:
+        left = left + np.asarray(initial_left_cov, dtype=float)[None]
+    distance = np.concatenate([[0.0], np.cumsum(np.abs(d))])
+    return OdometryTrack(t=t, pose=pose, left_cov=left, distance=distance)
+
+
+def range_bearing_to_point(
+    r: np.ndarray, bearing: np.ndarray, noise: RangeBearingNoise | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Point (..., 2) in the sensor frame and its covariance (..., 2, 2), first order."""
+    noise = noise or RangeBearingNoise()
+    r = np.asarray(r, dtype=float)
+    bearing = np.asarray(bearing, dtype=float)
+    if r.shape != bearing.shape:
+        raise ValueError("range_bearing_to_point: range and bearing shapes differ")
+    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(bearing))):
+        raise ValueError("range_bearing_to_point: non-finite range or bearing")
+    if np.any(r < 0.0):
+        raise ValueError("range_bearing_to_point: negative range")
+    c, s = np.cos(bearing), np.sin(bearing)
+    point = np.stack([r * c, r * s], axis=-1)
+    sr2 = noise.range_sigma(r) ** 2
+    sb2 = noise.bearing_sigma**2
+    cov = np.empty((*r.shape, 2, 2))
+    # J = [[c, -r s], [s, r c]]; J diag(sr2, sb2) J^T
+    cov[..., 0, 0] = c * c * sr2 + r * r * s * s * sb2
+    cov[..., 1, 1] = s * s * sr2 + r * r * c * c * sb2
+    cov[..., 0, 1] = cov[..., 1, 0] = c * s * (sr2 - r * r * sb2)
+    return point, cov
+
+
+def fit_motion_noise(
+    track: OdometryTrack,
+    truth_pose: np.ndarray,
+    window: float = 3.0,
+) -> dict[str, float]:
+    """Method-of-moments fit of the MotionNoise constants against ground truth.
+
+    ``truth_pose`` (N, 3) is the true pose at each command stamp of ``track``. The run is cut
+    into non-overlapping windows of ``window`` seconds; for each, the error of the integrated
+    relative motion against the true one (in the window's start frame) is computed, and the
+    squared errors are regressed on path length and rotation of the window (least squares,
+    constants clipped at 0). Lateral error is taken from the short-window residual directly.
+    Returns the fitted constants and the number of windows.
+    """
+    t = track.t
+    starts = np.arange(t[0], t[-1] - window, window)
+    i0 = track.index_at(starts)
+    i1 = track.index_at(starts + window)
+    keep = i1 > i0
+    i0, i1 = i0[keep], i1[keep]
+
+    def relative(p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+        rel = _compose(_inverse(p0), p1)
+        return rel
+
+    est = relative(track.pose[i0], track.pose[i1])
+    tru = relative(truth_pose[i0], truth_pose[i1])
+    err = tru - est
+    err[:, 2] = _wrap(err[:, 2])
+    dist = track.distance[i1] - track.distance[i0]
+    rot = np.abs(np.diff(np.unwrap(track.pose[:, 2])))
+    rot_cum = np.concatenate([[0.0], np.cumsum(rot)])
+    turn = rot_cum[i1] - rot_cum[i0]
+    # heading: var = k_turn * turn + k_drift * dist
+    design = np.stack([turn, dist], axis=1)
+    k_heading = np.linalg.lstsq(design, err[:, 2] ** 2, rcond=None)[0]
+    k_along = float(np.sum(err[:, 0] ** 2) / max(np.sum(dist), 1e-12))
+    # lateral: subtract the part explained by the heading error (about dist^2 var_th / 3)
+    lateral_heading = dist**2 * (k_heading[0] * turn + k_heading[1] * dist) / 3.0
+    k_lateral = float(max(np.sum(err[:, 1] ** 2 - lateral_heading), 0.0) / max(np.sum(dist), 1e-12))
+    return {
+        "k_along": k_along,
+        "k_lateral": k_lateral,
+        "k_turn": float(max(k_heading[0], 0.0)),
+        "k_drift": float(max(k_heading[1], 0.0)),
+        "windows": int(i0.size),
+    }
