@@ -1,0 +1,162 @@
+"""Accuracy and consistency metrics of beacon maps against ground truth (pure numpy).
+
+Frames: the estimator's beacon estimates live in its anchor frame (for a replay, the odometry
+frame = the robot's pose at its first odometry stamp). ``anchor_pose`` is that frame's true
+pose (x, y, theta) in the world frame of the ground truth; estimates are carried into the
+world frame with it (an SE(2) alignment fixed by the first ground-truth pose, never fitted to
+the estimates). Beacon covariances are 2x2 position covariances in the anchor frame's axes
+(the ROS / parent convention); they are rotated with the anchor.
+
+NEES of a position-only landmark: e^T P^-1 e with 2 degrees of freedom; for n consistent
+landmarks the mean NEES lies in ``statistics.nees_band(2, n)`` with probability 0.95.
+Inter-landmark distances need no alignment at all.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .statistics import nees_band
+
+__all__ = [
+    "BeaconError",
+    "align_points",
+    "beacon_errors",
+    "interlandmark_errors",
+    "nees_summary",
+    "position_rmse",
+    "rmse",
+    "three_sigma_bound",
+]
+
+
+@dataclass(frozen=True)
+class BeaconError:
+    """Error of one beacon estimate against its truth, in the world frame."""
+
+    name: str
+    estimate: np.ndarray  # (2,) world frame
+    truth: np.ndarray  # (2,)
+    cov: np.ndarray  # (2, 2) world frame
+    error: np.ndarray  # (2,) estimate - truth
+
+    @property
+    def distance(self) -> float:
+        return float(np.hypot(self.error[0], self.error[1]))
+
+    @property
+    def nees(self) -> float:
+        return float(self.error @ np.linalg.solve(self.cov, self.error))
+
+    @property
+    def bound_3sigma(self) -> float:
+        return three_sigma_bound(self.cov)
+
+
+def three_sigma_bound(cov: np.ndarray) -> float:
+    """3 sqrt(largest eigenvalue): the semi-major axis of the 3-sigma ellipse, metres."""
+    cov = np.asarray(cov, dtype=float)
+    return 3.0 * math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (cov + cov.T))[-1]), 0.0))
+
+
+def _check_pose(pose: np.ndarray) -> np.ndarray:
+    pose = np.asarray(pose, dtype=float)
+    if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+        raise ValueError(f"anchor_pose must be a finite (x, y, theta), got {pose!r}")
+    return pose
+
+
+def align_points(anchor_pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """World coordinates R p + t of (..., 2) anchor-frame points for anchor_pose (x, y, th)."""
+    anchor_pose = _check_pose(anchor_pose)
+    c, s = math.cos(anchor_pose[2]), math.sin(anchor_pose[2])
+    rot = np.array([[c, -s], [s, c]])
+    return np.asarray(points, dtype=float) @ rot.T + anchor_pose[:2]
+
+
+def beacon_errors(
+    estimates: dict[str, tuple[np.ndarray, np.ndarray]],
+    truth: dict[str, np.ndarray],
+    anchor_pose: np.ndarray,
+) -> list[BeaconError]:
+    """Per-beacon errors for every estimated beacon that has a truth, sorted by name.
+
+    ``estimates`` maps a name to (mean (2,), cov (2, 2)) in the anchor frame; ``truth`` maps
+    a name to its world position (2,). A covariance that is not symmetric positive definite
+    raises ValueError naming the beacon.
+    """
+    anchor_pose = _check_pose(anchor_pose)
+    c, s = math.cos(anchor_pose[2]), math.sin(anchor_pose[2])
+    rot = np.array([[c, -s], [s, c]])
+    out = []
+    for name in sorted(estimates):
+        if name not in truth:
+            continue
+        mean, cov = estimates[name]
+        mean = np.asarray(mean, dtype=float).reshape(2)
+        cov = np.asarray(cov, dtype=float).reshape(2, 2)
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+            raise ValueError(f"beacon {name}: non-finite estimate")
+        if not np.allclose(cov, cov.T, atol=1e-9 * max(1.0, float(np.abs(cov).max()))):
+            raise ValueError(f"beacon {name}: covariance is not symmetric")
+        if np.linalg.eigvalsh(cov)[0] <= 0.0:
+            raise ValueError(f"beacon {name}: covariance is not positive definite")
+        world = rot @ mean + anchor_pose[:2]
+        world_cov = rot @ cov @ rot.T
+        true = np.asarray(truth[name], dtype=float).reshape(2)
+        out.append(BeaconError(name, world, true, world_cov, world - true))
+    return out
+
+
+def interlandmark_errors(
+    estimates: dict[str, np.ndarray], truth: dict[str, np.ndarray]
+) -> np.ndarray:
+    """Estimated minus true distance for every pair of estimated beacons with a truth."""
+    names = sorted(n for n in estimates if n in truth)
+    errors = []
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            est = np.linalg.norm(np.asarray(estimates[a])[:2] - np.asarray(estimates[b])[:2])
+            true = np.linalg.norm(np.asarray(truth[a])[:2] - np.asarray(truth[b])[:2])
+            errors.append(est - true)
+    return np.asarray(errors, dtype=float)
+
+
+def rmse(values: np.ndarray) -> float:
+    """Root mean square of the values (NaN for an empty array)."""
+    values = np.asarray(values, dtype=float)
+    return float(np.sqrt(np.mean(values**2))) if values.size else math.nan
+
+
+def position_rmse(estimated_xy: np.ndarray, true_xy: np.ndarray) -> float:
+    """RMS of the Euclidean position error of matched (N, 2) arrays."""
+    estimated_xy = np.asarray(estimated_xy, dtype=float)
+    true_xy = np.asarray(true_xy, dtype=float)
+    if estimated_xy.shape != true_xy.shape or estimated_xy.shape[-1] != 2:
+        raise ValueError("position_rmse: arrays must both be (N, 2)")
+    return rmse(np.linalg.norm(estimated_xy - true_xy, axis=-1))
+
+
+def nees_summary(nees: np.ndarray, dof: int = 2, confidence: float = 0.95) -> dict[str, object]:
+    """Mean NEES, its chi-square band for len(nees) trials and whether the mean lies inside."""
+    nees = np.asarray(nees, dtype=float)
+    if nees.size == 0:
+        return {
+            "mean_nees": math.nan,
+            "nees_dof": dof,
+            "nees_band": [math.nan, math.nan],
+            "nees_consistent": False,
+            "nees_trials": 0,
+        }
+    low, high = nees_band(dof, int(nees.size), confidence)
+    mean = float(nees.mean())
+    return {
+        "mean_nees": mean,
+        "nees_dof": dof,
+        "nees_band": [low, high],
+        "nees_consistent": bool(low <= mean <= high),
+        "nees_trials": int(nees.size),
+    }
