@@ -1,0 +1,657 @@
+"""SE(2): planar rigid transforms, as single poses (:class:`SE2`), batches (:class:`SE2Batch`)
+and vectorized module-level functions on raw arrays.
+
+Conventions (CONVENTIONS.md; Sola, Deray, Atchuthan 2018, "A micro Lie theory for state
+estimation in robotics", arXiv:1812.01537, Sec. 4 and App. C):
+
+- A pose is ``(x, y, theta)``: the child frame's origin and heading in the parent frame,
+  ``T = [[R(theta), t], [0, 1]]``; ``theta`` is kept in (-pi, pi].
+  Raw arrays hold poses as ``(..., 3)`` ``[x, y, theta]`` (any leading batch shape).
+- Tangent vectors are ``xi = (x, y, theta)`` = ``(rho_x, rho_y, omega)``, translation first,
+  ``Exp(xi) = expm([[omega^, rho], [0, 0]])``.
+- Perturbations are on the right: ``T (+) xi = T Exp(xi)``; uncertainty is
+  ``T = mean Exp(xi), xi ~ N(0, cov)``.
+- Jacobians (right, Sola eqs. 41-44, 163): ``d(X Y)/dX = Ad(Y^-1)``, ``d(X Y)/dY = I``,
+  ``d(X^-1)/dX = -Ad(X)``, ``Exp(xi + d) ~= Exp(xi) Exp(Jr(xi) d)``,
+  ``Exp(xi + d) ~= Exp(Jl(xi) d) Exp(xi)``.
+- ``Ad(T) = [[R, (y, -x)^T], [0, 1]]`` so that ``T Exp(xi) = Exp(Ad(T) xi) T``.
+- ``ad(xi)`` (the "curly wedge") ``= [[omega^, (rho_y, -rho_x)^T], [0, 0]]``,
+  ``ad(xi1) xi2 = vee([xi1^, xi2^])``.
+
+Small angles use Taylor series (no 0/0).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+
+from .validation import check_finite, check_rotation, check_shape
+
+__all__ = [
+    "DOF",
+    "SE2",
+    "SE2Batch",
+    "wrap_angle",
+    "compose",
+    "inverse",
+    "between",
+    "exp",
+    "log",
+    "adjoint",
+    "ad",
+    "hat",
+    "vee",
+    "right_jacobian",
+    "left_jacobian",
+    "inverse_right_jacobian",
+    "inverse_left_jacobian",
+    "to_matrix",
+    "from_matrix",
+    "transform_points",
+]
+
+DOF = 3
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+_SERIES_T = 0.1  # below this |theta|, series replace cancelling closed forms
+
+
+# --------------------------------------------------------------------------------------
+# vectorized functions on raw arrays, poses (..., 3) = [x, y, theta]
+# --------------------------------------------------------------------------------------
+
+
+def wrap_angle(a: Any) -> Any:
+    """Wrap angle(s) to (-pi, pi]. Works on floats and arrays."""
+    if isinstance(a, float):
+        return _PI - (_PI - a) % _TWO_PI
+    return _PI - np.mod(_PI - np.asarray(a, dtype=np.float64), _TWO_PI)
+
+
+def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Composition ``a b`` of poses (..., 3) (broadcasting), theta wrapped to (-pi, pi]."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    ax, ay, at = a[..., 0], a[..., 1], a[..., 2]
+    bx, by = b[..., 0], b[..., 1]
+    c, s = np.cos(at), np.sin(at)
+    shape = np.broadcast_shapes(a.shape, b.shape)
+    out = np.empty(shape)
+    out[..., 0] = ax + c * bx - s * by
+    out[..., 1] = ay + s * bx + c * by
+    out[..., 2] = wrap_angle(at + b[..., 2])
+    return out
+
+
+def inverse(a: np.ndarray) -> np.ndarray:
+    """Inverse of poses (..., 3): ``(-R^T t, -theta)``.
+
+    In components: ``(-x cos th - y sin th, x sin th - y cos th, -th)`` (the seed's plane
+    formula has a sign typo in the second component; this is the correct one).
+    """
+    a = np.asarray(a, dtype=np.float64)
+    x, y, t = a[..., 0], a[..., 1], a[..., 2]
+    c, s = np.cos(t), np.sin(t)
+    out = np.empty(a.shape)
+    out[..., 0] = -c * x - s * y
+    out[..., 1] = s * x - c * y
+    out[..., 2] = wrap_angle(-t)
+    return out
+
+
+def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Relative pose ``a^-1 b`` of poses (..., 3)."""
+    return compose(inverse(a), b)
+
+
+def _coeffs(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """a = sin t/t, b = (1 - cos t)/t, c = (1 - cos t)/t^2, d = (t - sin t)/t^2, series-safe."""
+    t2 = t * t
+    small = np.abs(t) < _SERIES_T
+    ts = np.where(small, 1.0, t)
+    s = np.sin(ts)
+    h = np.sin(0.5 * ts)
+    omc = 2.0 * h * h  # 1 - cos, without cancellation
+    a = np.where(small, 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0)), s / ts)
+    c = np.where(small, 0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0)), omc / (ts * ts))
+    b = c * t
+    d = np.where(
+        small,
+        t / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0))),
+        (ts - s) / (ts * ts),
+    )
+    return a, b, c, d
+
+
+def exp(xi: np.ndarray) -> np.ndarray:
+    """Exponential map, tangent (..., 3) ``(rho_x, rho_y, omega)`` -> poses (..., 3).
+
+    ``t = V(omega) rho`` with ``V = [[a, -b], [b, a]]``, ``a = sin w / w``,
+    ``b = (1 - cos w) / w`` (Sola 2018, eq. 156); theta = omega wrapped to (-pi, pi].
+    """
+    xi = np.asarray(xi, dtype=np.float64)
+    px, py, w = xi[..., 0], xi[..., 1], xi[..., 2]
+    a, b, _, _ = _coeffs(w)
+    out = np.empty(xi.shape)
+    out[..., 0] = a * px - b * py
+    out[..., 1] = b * px + a * py
+    out[..., 2] = wrap_angle(w)
+    return out
+
+
+def log(p: np.ndarray) -> np.ndarray:
+    """Logarithm, poses (..., 3) -> tangent (..., 3) with omega = theta in (-pi, pi].
+
+    ``rho = V^-1 t``, ``V^-1 = [[al, w/2], [-w/2, al]]``, ``al = (w/2) cot(w/2)``.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    x, y = p[..., 0], p[..., 1]
+    w = wrap_angle(p[..., 2])
+    half = 0.5 * w
+    small = np.abs(w) < _SERIES_T
+    hs = np.where(small, 1.0, half)
+    w2 = w * w
+    al = np.where(small, 1.0 - w2 / 12.0 * (1.0 + w2 / 60.0), hs * np.cos(hs) / np.sin(hs))
+    out = np.empty(p.shape)
+    out[..., 0] = al * x + half * y
+    out[..., 1] = -half * x + al * y
+    out[..., 2] = w
+    return out
+
+
+def adjoint(p: np.ndarray) -> np.ndarray:
+    """Adjoint (..., 3, 3) of poses (..., 3): ``[[R, (y, -x)^T], [0, 1]]`` (tangent x, y, theta)."""
+    p = np.asarray(p, dtype=np.float64)
+    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
+    out = np.zeros(p.shape[:-1] + (3, 3))
+    out[..., 0, 0] = c
+    out[..., 0, 1] = -s
+    out[..., 1, 0] = s
+    out[..., 1, 1] = c
+    out[..., 0, 2] = p[..., 1]
+    out[..., 1, 2] = -p[..., 0]
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def ad(xi: np.ndarray) -> np.ndarray:
+    """Curly wedge (..., 3, 3) of tangents (..., 3): ``[[0, -w, rho_y], [w, 0, -rho_x], [0, 0, 0]]``."""
+    xi = np.asarray(xi, dtype=np.float64)
+    out = np.zeros(xi.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -xi[..., 2]
+    out[..., 1, 0] = xi[..., 2]
+    out[..., 0, 2] = xi[..., 1]
+    out[..., 1, 2] = -xi[..., 0]
+    return out
+
+
+def hat(xi: np.ndarray) -> np.ndarray:
+    """Wedge (..., 3) -> Lie algebra matrices (..., 3, 3) ``[[0, -w, rho_x], [w, 0, rho_y], [0, 0, 0]]``."""
+    xi = np.asarray(xi, dtype=np.float64)
+    out = np.zeros(xi.shape[:-1] + (3, 3))
+    out[..., 0, 1] = -xi[..., 2]
+    out[..., 1, 0] = xi[..., 2]
+    out[..., 0, 2] = xi[..., 0]
+    out[..., 1, 2] = xi[..., 1]
+    return out
+
+
+def vee(X: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`hat`: (..., 3, 3) -> (..., 3)."""
+    X = np.asarray(X, dtype=np.float64)
+    return np.stack([X[..., 0, 2], X[..., 1, 2], 0.5 * (X[..., 1, 0] - X[..., 0, 1])], axis=-1)
+
+
+def right_jacobian(xi: np.ndarray) -> np.ndarray:
+    """Right Jacobian of Exp (Sola 2018, eq. 163), tangents (..., 3) -> (..., 3, 3).
+
+    ``Jr = [[a, b, d rho_x - c rho_y], [-b, a, c rho_x + d rho_y], [0, 0, 1]]`` with
+    ``a = sin w/w, b = (1 - cos w)/w, c = (1 - cos w)/w^2, d = (w - sin w)/w^2``.
+    """
+    xi = np.asarray(xi, dtype=np.float64)
+    px, py, w = xi[..., 0], xi[..., 1], xi[..., 2]
+    a, b, c, d = _coeffs(w)
+    out = np.zeros(xi.shape[:-1] + (3, 3))
+    out[..., 0, 0] = a
+    out[..., 0, 1] = b
+    out[..., 1, 0] = -b
+    out[..., 1, 1] = a
+    out[..., 0, 2] = d * px - c * py
+    out[..., 1, 2] = c * px + d * py
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def left_jacobian(xi: np.ndarray) -> np.ndarray:
+    """Left Jacobian of Exp (Sola 2018, eq. 164), ``Jl(xi) = Jr(-xi)``, (..., 3, 3)."""
+    xi = np.asarray(xi, dtype=np.float64)
+    px, py, w = xi[..., 0], xi[..., 1], xi[..., 2]
+    a, b, c, d = _coeffs(w)
+    out = np.zeros(xi.shape[:-1] + (3, 3))
+    out[..., 0, 0] = a
+    out[..., 0, 1] = -b
+    out[..., 1, 0] = b
+    out[..., 1, 1] = a
+    out[..., 0, 2] = d * px + c * py
+    out[..., 1, 2] = -c * px + d * py
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def _inverse_jac(J: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Invert ``[[M, m], [0, 1]]`` with ``M = a I + b J`` (rotation-scaling), in place."""
+    a, b = J[..., 0, 0], J[..., 0, 1]
+    den = a * a + b * b  # = 2 c > 0 for |w| < 2 pi
+    ia, ib = a / den, -b / den
+    m0, m1 = J[..., 0, 2].copy(), J[..., 1, 2].copy()
+    J[..., 0, 0] = ia
+    J[..., 1, 1] = ia
+    J[..., 0, 1] = ib
+    J[..., 1, 0] = -ib
+    J[..., 0, 2] = -(ia * m0 + ib * m1)
+    J[..., 1, 2] = -(-ib * m0 + ia * m1)
+    return J
+
+
+def inverse_right_jacobian(xi: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`right_jacobian` in closed form, (..., 3, 3), valid for ``|w| < 2 pi``."""
+    xi = np.asarray(xi, dtype=np.float64)
+    return _inverse_jac(right_jacobian(xi), xi[..., 2])
+
+
+def inverse_left_jacobian(xi: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`left_jacobian` in closed form, (..., 3, 3), valid for ``|w| < 2 pi``."""
+    xi = np.asarray(xi, dtype=np.float64)
+    return _inverse_jac(left_jacobian(xi), xi[..., 2])
+
+
+def to_matrix(p: np.ndarray) -> np.ndarray:
+    """Poses (..., 3) -> homogeneous matrices (..., 3, 3)."""
+    p = np.asarray(p, dtype=np.float64)
+    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
+    out = np.zeros(p.shape[:-1] + (3, 3))
+    out[..., 0, 0] = c
+    out[..., 0, 1] = -s
+    out[..., 1, 0] = s
+    out[..., 1, 1] = c
+    out[..., 0, 2] = p[..., 0]
+    out[..., 1, 2] = p[..., 1]
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def from_matrix(M: np.ndarray) -> np.ndarray:
+    """Homogeneous matrices (..., 3, 3) -> poses (..., 3) (no validation; see SE2.from_matrix)."""
+    M = np.asarray(M, dtype=np.float64)
+    return np.stack([M[..., 0, 2], M[..., 1, 2], np.arctan2(M[..., 1, 0], M[..., 0, 0])], axis=-1)
+
+
+def transform_points(p: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Apply poses (..., 3) to points (..., 2): ``R pts + t`` (broadcasting)."""
+    p = np.asarray(p, dtype=np.float64)
+    pts = np.asarray(pts, dtype=np.float64)
+    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
+    px, py = pts[..., 0], pts[..., 1]
+    return np.stack([p[..., 0] + c * px - s * py, p[..., 1] + s * px + c * py], axis=-1)
+
+
+# --------------------------------------------------------------------------------------
+# single pose
+# --------------------------------------------------------------------------------------
+
+
+class SE2:
+    """A planar rigid transform ``(x, y, theta)``, theta in (-pi, pi] (see module docstring).
+
+    ``SE2(x, y, theta)`` validates (finite numbers) and wraps theta. Results of operations
+    are built with the unchecked :meth:`_make`, so single-pose arithmetic stays cheap.
+    Right perturbation: ``T Exp(xi)``; tangent order (x, y, theta).
+    """
+
+    __slots__ = ("_x", "_y", "_t")
+    dof = DOF
+
+    def __init__(self, x: float, y: float, theta: float) -> None:
+        try:
+            xf, yf, tf = float(x), float(y), float(theta)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"SE2: x, y, theta must be real numbers ({exc})") from None
+        for name, v in (("x", xf), ("y", yf), ("theta", tf)):
+            if not math.isfinite(v):
+                raise ValueError(f"SE2: {name} is not finite ({v})")
+        self._x = xf
+        self._y = yf
+        self._t = _PI - (_PI - tf) % _TWO_PI
+
+    @classmethod
+    def _make(cls, x: float, y: float, theta: float) -> SE2:
+        """Unchecked constructor for internal results (theta must already be in (-pi, pi])."""
+        obj = object.__new__(cls)
+        obj._x = x
+        obj._y = y
+        obj._t = theta
+        return obj
+
+    # -- constructors -------------------------------------------------------------------
+    @classmethod
+    def identity(cls) -> SE2:
+        """The identity transform."""
+        return cls._make(0.0, 0.0, 0.0)
+
+    @classmethod
+    def from_matrix(cls, M: Any) -> SE2:
+        """From a 3x3 homogeneous matrix; the rotation block must be orthonormal (1e-6)."""
+        M = check_finite("M", check_shape("M", M, (3, 3)))
+        check_rotation("M[:2, :2]", M[:2, :2])
+        if abs(M[2, 0]) > 1e-9 or abs(M[2, 1]) > 1e-9 or abs(M[2, 2] - 1.0) > 1e-9:
+            raise ValueError(f"M: last row must be (0, 0, 1), got {M[2].tolist()}")
+        return cls._make(float(M[0, 2]), float(M[1, 2]), math.atan2(M[1, 0], M[0, 0]))
+
+    @classmethod
+    def from_array(cls, p: Any) -> SE2:
+        """From a length-3 sequence ``(x, y, theta)`` (validated)."""
+        p = check_finite("pose", check_shape("pose", p, (3,)))
+        return cls(p[0], p[1], p[2])
+
+    @classmethod
+    def exp(cls, xi: Any) -> SE2:
+        """``Exp(xi)`` of a tangent ``(x, y, theta)`` (validated: shape (3,), finite)."""
+        xi = check_finite("xi", check_shape("xi", xi, (3,)))
+        px, py, w = float(xi[0]), float(xi[1]), float(xi[2])
+        if abs(w) < 1e-4:
+            w2 = w * w
+            a = 1.0 - w2 / 6.0
+            b = w * (0.5 - w2 / 24.0)
+        else:
+            h = math.sin(0.5 * w)
+            a = math.sin(w) / w
+            b = 2.0 * h * h / w
+        return cls._make(a * px - b * py, b * px + a * py, _PI - (_PI - w) % _TWO_PI)
+
+    # -- properties ---------------------------------------------------------------------
+    @property
+    def x(self) -> float:
+        return self._x
+
+    @property
+    def y(self) -> float:
+        return self._y
+
+    @property
+    def theta(self) -> float:
+        return self._t
+
+    @property
+    def translation(self) -> np.ndarray:
+        """(2,) array ``(x, y)``."""
+        return np.array([self._x, self._y])
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """(2, 2) rotation matrix ``R(theta)``."""
+        c, s = math.cos(self._t), math.sin(self._t)
+        return np.array([[c, -s], [s, c]])
+
+    def to_array(self) -> np.ndarray:
+        """(3,) array ``(x, y, theta)``."""
+        return np.array([self._x, self._y, self._t])
+
+    def matrix(self) -> np.ndarray:
+        """3x3 homogeneous matrix."""
+        c, s = math.cos(self._t), math.sin(self._t)
+        return np.array([[c, -s, self._x], [s, c, self._y], [0.0, 0.0, 1.0]])
+
+    # -- group operations ---------------------------------------------------------------
+    def compose(self, other: SE2) -> SE2:
+        """``self other`` (also ``self @ other``)."""
+        t = self._t
+        c, s = math.cos(t), math.sin(t)
+        ox, oy = other._x, other._y
+        th = t + other._t
+        if th > _PI or th <= -_PI:
+            th = _PI - (_PI - th) % _TWO_PI
+        return SE2._make(self._x + c * ox - s * oy, self._y + s * ox + c * oy, th)
+
+    def __matmul__(self, other: Any) -> Any:
+        """``SE2 @ SE2`` -> SE2; ``SE2 @ SE2Batch`` -> SE2Batch; ``SE2 @ point`` for points (..., 2)."""
+        if type(other) is SE2:
+            return self.compose(other)
+        if isinstance(other, SE2Batch):
+            return SE2Batch._make(compose(self.to_array(), other._p))
+        if isinstance(other, SE2):
+            return self.compose(other)
+        if isinstance(other, np.ndarray | list | tuple):
+            pts = check_finite("point", other)
+            if pts.ndim == 0 or pts.shape[-1] != 2:
+                raise ValueError(f"point: expected shape (..., 2), got {pts.shape}")
+            return transform_points(self.to_array(), pts)
+        return NotImplemented
+
+    def inverse(self) -> SE2:
+        """``self^-1 = (-R^T t, -theta)``."""
+        t = self._t
+        c, s = math.cos(t), math.sin(t)
+        x, y = self._x, self._y
+        return SE2._make(-c * x - s * y, s * x - c * y, _PI if t == _PI else -t)
+
+    def between(self, other: SE2) -> SE2:
+        """``self^-1 other``: ``other`` expressed in the frame of ``self``."""
+        return self.inverse().compose(other)
+
+    def log(self) -> np.ndarray:
+        """Tangent ``(x, y, theta)`` with ``Exp(log(T)) = T``."""
+        w = self._t
+        half = 0.5 * w
+        if abs(w) < 1e-4:
+            al = 1.0 - w * w / 12.0
+        else:
+            al = half * math.cos(half) / math.sin(half)
+        x, y = self._x, self._y
+        return np.array([al * x + half * y, -half * x + al * y, w])
+
+    def adjoint(self) -> np.ndarray:
+        """3x3 adjoint ``[[R, (y, -x)^T], [0, 1]]`` in tangent order (x, y, theta)."""
+        c, s = math.cos(self._t), math.sin(self._t)
+        return np.array([[c, -s, self._y], [s, c, -self._x], [0.0, 0.0, 1.0]])
+
+    def is_close(self, other: SE2, atol: float = 1e-9) -> bool:
+        """Whether translations and headings agree within ``atol`` (heading modulo 2 pi)."""
+        dth = abs(_PI - (_PI - (self._t - other._t)) % _TWO_PI)
+        return abs(self._x - other._x) <= atol and abs(self._y - other._y) <= atol and dth <= atol
+
+    def __repr__(self) -> str:
+        return f"SE2(x={self._x:.6g}, y={self._y:.6g}, theta={self._t:.6g})"
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, SE2):
+            return NotImplemented
+        return self._x == other._x and self._y == other._y and self._t == other._t
+
+    def __hash__(self) -> int:
+        return hash((self._x, self._y, self._t))
+
+    def __reduce__(self) -> tuple:
+        return (SE2, (self._x, self._y, self._t))
+
+
+# --------------------------------------------------------------------------------------
+# batch
+# --------------------------------------------------------------------------------------
+
+
+class SE2Batch:
+    """N planar poses held in one (N, 3) array ``[x, y, theta]``; all operations vectorized.
+
+    Same conventions as :class:`SE2`. ``batch[i]`` gives an :class:`SE2`, ``batch[a:b]`` or
+    ``batch[mask]`` an :class:`SE2Batch`. Composition broadcasts an :class:`SE2` against a
+    batch.
+    """
+
+    __slots__ = ("_p",)
+    dof = DOF
+
+    def __init__(self, x: Any, y: Any, theta: Any) -> None:
+        x = check_finite("x", x)
+        y = check_finite("y", y)
+        theta = check_finite("theta", theta)
+        if x.ndim != 1 or x.shape != y.shape or x.shape != theta.shape:
+            raise ValueError(
+                f"SE2Batch: x, y, theta must be 1-D of equal length, got {x.shape}, {y.shape}, "
+                f"{theta.shape}"
+            )
+        p = np.empty((x.shape[0], 3))
+        p[:, 0] = x
+        p[:, 1] = y
+        p[:, 2] = wrap_angle(theta)
+        self._p = p
+
+    @classmethod
+    def _make(cls, p: np.ndarray) -> SE2Batch:
+        """Unchecked constructor from an (N, 3) array (theta already wrapped); no copy."""
+        obj = object.__new__(cls)
+        obj._p = p
+        return obj
+
+    @classmethod
+    def from_array(cls, p: Any) -> SE2Batch:
+        """From an (N, 3) array ``[x, y, theta]`` (validated, copied, theta wrapped)."""
+        p = check_finite("poses", check_shape("poses", p, (None, 3))).copy()
+        p[:, 2] = wrap_angle(p[:, 2])
+        return cls._make(p)
+
+    @classmethod
+    def from_list(cls, poses: Iterable[SE2]) -> SE2Batch:
+        """Stack single :class:`SE2` poses."""
+        rows = []
+        for i, p in enumerate(poses):
+            if not isinstance(p, SE2):
+                raise ValueError(f"poses[{i}]: expected SE2, got {type(p).__name__}")
+            rows.append((p._x, p._y, p._t))
+        return cls._make(np.array(rows, dtype=np.float64).reshape(-1, 3))
+
+    @classmethod
+    def stack(cls, items: Sequence[SE2 | SE2Batch]) -> SE2Batch:
+        """Concatenate singles and batches in order."""
+        parts = []
+        for i, it in enumerate(items):
+            if isinstance(it, SE2Batch):
+                parts.append(it._p)
+            elif isinstance(it, SE2):
+                parts.append(it.to_array()[None, :])
+            else:
+                raise ValueError(f"items[{i}]: expected SE2 or SE2Batch, got {type(it).__name__}")
+        if not parts:
+            return cls._make(np.empty((0, 3)))
+        return cls._make(np.concatenate(parts, axis=0))
+
+    @classmethod
+    def identity(cls, n: int) -> SE2Batch:
+        """``n`` identity poses."""
+        return cls._make(np.zeros((int(n), 3)))
+
+    @classmethod
+    def exp(cls, xi: Any) -> SE2Batch:
+        """``Exp`` of (N, 3) tangents (validated)."""
+        xi = check_finite("xi", check_shape("xi", xi, (None, 3)))
+        return cls._make(exp(xi))
+
+    @classmethod
+    def from_matrix(cls, M: Any) -> SE2Batch:
+        """From (N, 3, 3) homogeneous matrices (rotation blocks validated)."""
+        M = check_finite("M", check_shape("M", M, (None, 3, 3)))
+        check_rotation("M[:, :2, :2]", M[:, :2, :2])
+        return cls._make(from_matrix(M))
+
+    # -- access -------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return self._p.shape[0]
+
+    def __getitem__(self, idx: Any) -> SE2 | SE2Batch:
+        if isinstance(idx, int | np.integer):
+            r = self._p[idx]
+            return SE2._make(float(r[0]), float(r[1]), float(r[2]))
+        return SE2Batch._make(self._p[idx].reshape(-1, 3))
+
+    def __iter__(self):
+        for r in self._p.tolist():
+            yield SE2._make(r[0], r[1], r[2])
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._p[:, 0]
+
+    @property
+    def y(self) -> np.ndarray:
+        return self._p[:, 1]
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self._p[:, 2]
+
+    @property
+    def translation(self) -> np.ndarray:
+        """(N, 2) view."""
+        return self._p[:, :2]
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """(N, 2, 2) rotation matrices."""
+        return to_matrix(self._p)[:, :2, :2]
+
+    def to_array(self) -> np.ndarray:
+        """(N, 3) array ``[x, y, theta]`` (a view; do not modify)."""
+        return self._p
+
+    def matrix(self) -> np.ndarray:
+        """(N, 3, 3) homogeneous matrices."""
+        return to_matrix(self._p)
+
+    # -- operations ---------------------------------------------------------------------
+    def compose(self, other: SE2 | SE2Batch) -> SE2Batch:
+        """Element-wise ``self[i] other[i]`` (an SE2 ``other`` broadcasts)."""
+        if isinstance(other, SE2Batch):
+            if len(other) != len(self):
+                raise ValueError(f"other: batch length {len(other)} != {len(self)}")
+            return SE2Batch._make(compose(self._p, other._p))
+        return SE2Batch._make(compose(self._p, other.to_array()))
+
+    def __matmul__(self, other: Any) -> Any:
+        if isinstance(other, SE2 | SE2Batch):
+            return self.compose(other)
+        return NotImplemented
+
+    def __rmatmul__(self, other: Any) -> Any:
+        if isinstance(other, SE2):
+            return SE2Batch._make(compose(other.to_array(), self._p))
+        return NotImplemented
+
+    def inverse(self) -> SE2Batch:
+        return SE2Batch._make(inverse(self._p))
+
+    def between(self, other: SE2 | SE2Batch) -> SE2Batch:
+        """Element-wise ``self[i]^-1 other[i]``."""
+        o = other._p if isinstance(other, SE2Batch) else other.to_array()
+        return SE2Batch._make(between(self._p, o))
+
+    def log(self) -> np.ndarray:
+        """(N, 3) tangents."""
+        return log(self._p)
+
+    def adjoint(self) -> np.ndarray:
+        """(N, 3, 3) adjoints."""
+        return adjoint(self._p)
+
+    def is_close(self, other: SE2Batch, atol: float = 1e-9) -> bool:
+        """All poses agree within ``atol`` (heading modulo 2 pi)."""
+        if len(other) != len(self):
+            return False
+        d = self._p - other._p
+        d[:, 2] = wrap_angle(d[:, 2])
+        return bool(np.all(np.abs(d) <= atol))
+
+    def __repr__(self) -> str:
+        return f"SE2Batch(n={len(self)})"

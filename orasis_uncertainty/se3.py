@@ -1,0 +1,614 @@
+"""SE(3): rigid transforms in space, as single poses (:class:`SE3`), batches (:class:`SE3Batch`)
+and vectorized module-level functions on raw arrays.
+
+Conventions (CONVENTIONS.md; Sola, Deray, Atchuthan 2018, "A micro Lie theory for state
+estimation in robotics", arXiv:1812.01537, Sec. 4 and App. D; Barfoot & Furgale, IEEE T-RO
+30(3) 2014):
+
+- A pose is a rotation ``R`` (3x3) and a translation ``t`` (3,): the child frame's
+  orientation and origin in the parent frame, ``T = [[R, t], [0, 1]]``. Raw functions take
+  and return the pair ``(R, t)`` with shapes ``(..., 3, 3)`` and ``(..., 3)``.
+- Tangent vectors are ``xi = (rho, phi) = (x, y, z, rx, ry, rz)``, translation first (the
+  ROS covariance order); ``Exp(xi) = (exp(phi), Jl(phi) rho)``. GTSAM orders Pose3 tangents
+  (phi, rho); mrob and Barfoot-Furgale's paper order them (rho, phi) too but perturb on the
+  left.
+- Perturbations are on the right: ``T (+) xi = T Exp(xi)``; uncertainty is
+  ``T = mean Exp(xi), xi ~ N(0, cov)``.
+- Jacobians (right, Sola eqs. 41-44, 179-180): ``d(X Y)/dX = Ad(Y^-1)``, ``d(X Y)/dY = I``,
+  ``d(X^-1)/dX = -Ad(X)``, ``Exp(xi + d) ~= Exp(xi) Exp(Jr(xi) d)``.
+- ``Ad(T) = [[R, [t]x R], [0, R]]`` so that ``T Exp(xi) = Exp(Ad(T) xi) T``.
+- ``ad(xi) = [[[phi]x, [rho]x], [0, [phi]x]]`` (the "curly wedge" of Barfoot-Furgale, in
+  this translation-first order), ``ad(xi1) xi2 = vee([xi1^, xi2^])``.
+
+Small angles use Taylor series (no 0/0); ``log`` is accurate up to and at pi.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+
+from . import so3
+from .validation import check_finite, check_quaternion, check_rotation, check_shape
+
+__all__ = [
+    "DOF",
+    "SE3",
+    "SE3Batch",
+    "compose",
+    "inverse",
+    "between",
+    "exp",
+    "log",
+    "adjoint",
+    "ad",
+    "hat",
+    "vee",
+    "right_jacobian",
+    "left_jacobian",
+    "inverse_right_jacobian",
+    "inverse_left_jacobian",
+    "to_matrix",
+    "from_matrix",
+    "transform_points",
+]
+
+DOF = 6
+_SERIES_T = 0.2
+_EYE3 = np.eye(3)
+
+
+# --------------------------------------------------------------------------------------
+# vectorized functions on raw arrays: R (..., 3, 3), t (..., 3), xi (..., 6)
+# --------------------------------------------------------------------------------------
+
+
+def compose(
+    R1: np.ndarray, t1: np.ndarray, R2: np.ndarray, t2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``T1 T2``: returns ``(R1 R2, R1 t2 + t1)`` (broadcasting over batch dims)."""
+    R = np.matmul(R1, R2)
+    t = np.einsum("...ij,...j->...i", R1, t2) + t1
+    return R, t
+
+
+def inverse(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``T^-1``: returns ``(R^T, -R^T t)``."""
+    Rt = np.swapaxes(R, -1, -2)
+    return Rt, -np.einsum("...ij,...j->...i", Rt, t)
+
+
+def between(
+    R1: np.ndarray, t1: np.ndarray, R2: np.ndarray, t2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``T1^-1 T2``: returns ``(R1^T R2, R1^T (t2 - t1))``."""
+    R1t = np.swapaxes(R1, -1, -2)
+    return np.matmul(R1t, R2), np.einsum("...ij,...j->...i", R1t, t2 - t1)
+
+
+def exp(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exponential map of tangents (..., 6) ``(rho, phi)`` -> ``(R, t)``.
+
+    ``R = exp(phi)``, ``t = Jl(phi) rho = rho + B phi x rho + C phi x (phi x rho)``.
+    """
+    xi = np.asarray(xi, dtype=np.float64)
+    rho, phi = xi[..., :3], xi[..., 3:]
+    t2 = np.einsum("...i,...i->...", phi, phi)
+    A, B, C = so3._coeffs(t2, np.sqrt(t2))
+    K = so3.hat(phi)
+    R = _EYE3 + A[..., None, None] * K + B[..., None, None] * (K @ K)
+    pr = np.cross(phi, rho)
+    ppr = np.cross(phi, pr)
+    t = rho + B[..., None] * pr + C[..., None] * ppr
+    return R, t
+
+
+def log(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Logarithm ``(R, t)`` -> tangents (..., 6) ``(rho, phi)``, ``|phi| <= pi``.
+
+    ``phi = so3.log(R)``, ``rho = Jl(phi)^-1 t = t - phi x t / 2 + D phi x (phi x t)``.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    phi = so3.log(R)
+    t2 = np.einsum("...i,...i->...", phi, phi)
+    D = so3._inv_coeff(t2, np.sqrt(t2))
+    pt = np.cross(phi, t)
+    rho = t - 0.5 * pt + D[..., None] * np.cross(phi, pt)
+    return np.concatenate([rho, phi], axis=-1)
+
+
+def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Adjoint (..., 6, 6) ``[[R, [t]x R], [0, R]]`` in tangent order (rho, phi)."""
+    R = np.asarray(R, dtype=np.float64)
+    out = np.zeros(R.shape[:-2] + (6, 6))
+    out[..., :3, :3] = R
+    out[..., 3:, 3:] = R
+    out[..., :3, 3:] = so3.hat(t) @ R
+    return out
+
+
+def ad(xi: np.ndarray) -> np.ndarray:
+    """Curly wedge (..., 6, 6) ``[[[phi]x, [rho]x], [0, [phi]x]]`` of tangents (..., 6)."""
+    xi = np.asarray(xi, dtype=np.float64)
+    out = np.zeros(xi.shape[:-1] + (6, 6))
+    P = so3.hat(xi[..., 3:])
+    out[..., :3, :3] = P
+    out[..., 3:, 3:] = P
+    out[..., :3, 3:] = so3.hat(xi[..., :3])
+    return out
+
+
+def hat(xi: np.ndarray) -> np.ndarray:
+    """Wedge: tangents (..., 6) -> Lie algebra matrices (..., 4, 4) ``[[[phi]x, rho], [0, 0]]``."""
+    xi = np.asarray(xi, dtype=np.float64)
+    out = np.zeros(xi.shape[:-1] + (4, 4))
+    out[..., :3, :3] = so3.hat(xi[..., 3:])
+    out[..., :3, 3] = xi[..., :3]
+    return out
+
+
+def vee(X: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`hat`: (..., 4, 4) -> (..., 6)."""
+    X = np.asarray(X, dtype=np.float64)
+    return np.concatenate([X[..., :3, 3], so3.vee(X[..., :3, :3])], axis=-1)
+
+
+def _q_coeffs(t2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Coefficients of Barfoot's Q: c1 = (t - sin t)/t^3, c2 = (t^2 + 2 cos t - 2)/(2 t^4),
+    c3 = (2 t - 3 sin t + t cos t)/(2 t^5); Taylor series below |t| = 0.2."""
+    t = np.sqrt(t2)
+    small = t < _SERIES_T
+    ts = np.where(small, 1.0, t)
+    s, c = np.sin(ts), np.cos(ts)
+    ts2 = ts * ts
+    c1 = np.where(
+        small,
+        1.0 / 6.0 - t2 / 120.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0)),
+        (ts - s) / (ts2 * ts),
+    )
+    c2 = np.where(
+        small,
+        1.0 / 24.0 - t2 / 720.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0)),
+        (ts2 + 2.0 * c - 2.0) / (2.0 * ts2 * ts2),
+    )
+    c3 = np.where(
+        small,
+        1.0 / 120.0 - t2 / 2520.0 * (1.0 - t2 / 48.0 * (1.0 - t2 / 82.5)),
+        (2.0 * ts - 3.0 * s + ts * c) / (2.0 * ts2 * ts2 * ts),
+    )
+    return c1, c2, c3
+
+
+def _q_matrix(rho: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Barfoot's Q(rho, phi) (T-RO 2014 eq. 102; Sola 2018 eq. 180), (..., 3, 3)."""
+    t2 = np.einsum("...i,...i->...", phi, phi)
+    c1, c2, c3 = _q_coeffs(t2)
+    P = so3.hat(rho)
+    F = so3.hat(phi)
+    FP = F @ P
+    PF = P @ F
+    FPF = FP @ F
+    FFP = F @ FP
+    PFF = PF @ F
+    FPFF = FPF @ F
+    FFPF = F @ FPF
+    e = (...,) + (None, None)
+    return (
+        0.5 * P + c1[e] * (FP + PF + FPF) + c2[e] * (FFP + PFF - 3.0 * FPF) + c3[e] * (FPFF + FFPF)
+    )
+
+
+def left_jacobian(xi: np.ndarray) -> np.ndarray:
+    """Left Jacobian (..., 6, 6) ``[[Jl(phi), Q(rho, phi)], [0, Jl(phi)]]``."""
+    xi = np.asarray(xi, dtype=np.float64)
+    rho, phi = xi[..., :3], xi[..., 3:]
+    out = np.zeros(xi.shape[:-1] + (6, 6))
+    J = so3.left_jacobian(phi)
+    out[..., :3, :3] = J
+    out[..., 3:, 3:] = J
+    out[..., :3, 3:] = _q_matrix(rho, phi)
+    return out
+
+
+def right_jacobian(xi: np.ndarray) -> np.ndarray:
+    """Right Jacobian (..., 6, 6) ``[[Jr(phi), Q(-rho, -phi)], [0, Jr(phi)]] = Jl(-xi)``."""
+    xi = np.asarray(xi, dtype=np.float64)
+    return left_jacobian(-xi)
+
+
+def _inverse_block(J: np.ndarray) -> np.ndarray:
+    """Inverse of ``[[A, Q], [0, A]]`` given ``A^-1`` in both diagonal blocks and Q top right."""
+    Ai = J[..., :3, :3]
+    J[..., :3, 3:] = -Ai @ J[..., :3, 3:] @ Ai
+    return J
+
+
+def inverse_left_jacobian(xi: np.ndarray) -> np.ndarray:
+    """``Jl(xi)^-1 = [[Jl^-1, -Jl^-1 Q Jl^-1], [0, Jl^-1]]`` (valid for ``|phi| < 2 pi``)."""
+    xi = np.asarray(xi, dtype=np.float64)
+    rho, phi = xi[..., :3], xi[..., 3:]
+    out = np.zeros(xi.shape[:-1] + (6, 6))
+    Ji = so3.inverse_left_jacobian(phi)
+    out[..., :3, :3] = Ji
+    out[..., 3:, 3:] = Ji
+    out[..., :3, 3:] = _q_matrix(rho, phi)
+    return _inverse_block(out)
+
+
+def inverse_right_jacobian(xi: np.ndarray) -> np.ndarray:
+    """``Jr(xi)^-1 = Jl(-xi)^-1`` (valid for ``|phi| < 2 pi``)."""
+    xi = np.asarray(xi, dtype=np.float64)
+    return inverse_left_jacobian(-xi)
+
+
+def to_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``(R, t)`` -> homogeneous (..., 4, 4)."""
+    R = np.asarray(R, dtype=np.float64)
+    out = np.zeros(R.shape[:-2] + (4, 4))
+    out[..., :3, :3] = R
+    out[..., :3, 3] = t
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def from_matrix(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Homogeneous (..., 4, 4) -> ``(R, t)`` copies (no validation; see SE3.from_matrix)."""
+    M = np.asarray(M, dtype=np.float64)
+    return M[..., :3, :3].copy(), M[..., :3, 3].copy()
+
+
+def transform_points(R: np.ndarray, t: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Apply poses to points (..., 3): ``R p + t`` (broadcasting)."""
+    return np.einsum("...ij,...j->...i", R, np.asarray(pts, dtype=np.float64)) + t
+
+
+# --------------------------------------------------------------------------------------
+# single pose
+# --------------------------------------------------------------------------------------
+
+
+def _check_translation(name: str, t: Any) -> np.ndarray:
+    return check_finite(name, check_shape(name, t, (3,))).copy()
+
+
+class SE3:
+    """A rigid transform in space: rotation ``R`` (3x3) and translation ``t`` (3,).
+
+    ``SE3(rotation=None, translation=None)`` validates (orthonormal rotation within 1e-6,
+    det +1, finite translation); missing parts are identity / zero. Results of operations
+    use the unchecked :meth:`_make`. Right perturbation ``T Exp(xi)``, tangent
+    ``(x, y, z, rx, ry, rz)``. Quaternions are (x, y, z, w) as in ROS.
+    """
+
+    __slots__ = ("_R", "_t")
+    dof = DOF
+
+    def __init__(self, rotation: Any = None, translation: Any = None) -> None:
+        if rotation is None:
+            R = np.eye(3)
+        else:
+            R = check_rotation("rotation", check_shape("rotation", rotation, (3, 3))).copy()
+        t = np.zeros(3) if translation is None else _check_translation("translation", translation)
+        self._R = R
+        self._t = t
+
+    @classmethod
+    def _make(cls, R: np.ndarray, t: np.ndarray) -> SE3:
+        """Unchecked constructor for internal results; takes ownership of the arrays."""
+        obj = object.__new__(cls)
+        obj._R = R
+        obj._t = t
+        return obj
+
+    # -- constructors -------------------------------------------------------------------
+    @classmethod
+    def identity(cls) -> SE3:
+        return cls._make(np.eye(3), np.zeros(3))
+
+    @classmethod
+    def from_rotation_translation(cls, R: Any, t: Any) -> SE3:
+        """From a 3x3 rotation (validated) and a translation (3,)."""
+        return cls(R, t)
+
+    @classmethod
+    def from_matrix(cls, M: Any) -> SE3:
+        """From a 4x4 homogeneous matrix (rotation block validated, last row (0, 0, 0, 1))."""
+        M = check_finite("M", check_shape("M", M, (4, 4)))
+        if np.abs(M[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 1e-9:
+            raise ValueError(f"M: last row must be (0, 0, 0, 1), got {M[3].tolist()}")
+        R = check_rotation("M[:3, :3]", M[:3, :3]).copy()
+        return cls._make(R, M[:3, 3].copy())
+
+    @classmethod
+    def from_xyz_rpy(
+        cls, x: float, y: float, z: float, roll: float, pitch: float, yaw: float
+    ) -> SE3:
+        """From a position and fixed-axis angles (ROS): ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
+        v = check_finite("xyz_rpy", [x, y, z, roll, pitch, yaw])
+        return cls._make(so3.from_rpy(v[3], v[4], v[5]), v[:3].copy())
+
+    @classmethod
+    def from_quaternion(cls, translation: Any, quaternion: Any) -> SE3:
+        """From a translation (3,) and a unit quaternion (x, y, z, w) (ROS order).
+
+        The quaternion must satisfy ``| |q| - 1 | <= 1e-3``; it is then renormalized
+        (to build an exactly orthonormal matrix), never accepted if further off.
+        """
+        t = _check_translation("translation", translation)
+        q = check_quaternion("quaternion", check_shape("quaternion", quaternion, (4,)))
+        q = q / np.sqrt(q @ q)
+        return cls._make(so3.from_quaternion(q), t)
+
+    @classmethod
+    def exp(cls, xi: Any) -> SE3:
+        """``Exp(xi)`` of a tangent (6,) ``(x, y, z, rx, ry, rz)`` (validated)."""
+        xi = check_finite("xi", check_shape("xi", xi, (6,)))
+        R, t = exp(xi)
+        return cls._make(R, t)
+
+    # -- properties ---------------------------------------------------------------------
+    @property
+    def rotation(self) -> np.ndarray:
+        """(3, 3) rotation (a read-only view)."""
+        v = self._R.view()
+        v.flags.writeable = False
+        return v
+
+    @property
+    def translation(self) -> np.ndarray:
+        """(3,) translation (a read-only view)."""
+        v = self._t.view()
+        v.flags.writeable = False
+        return v
+
+    def quaternion(self) -> np.ndarray:
+        """Unit quaternion (x, y, z, w) with ``w >= 0``."""
+        return so3.to_quaternion(self._R)
+
+    def rpy(self) -> np.ndarray:
+        """Fixed-axis (roll, pitch, yaw), ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
+        return so3.to_rpy(self._R)
+
+    def matrix(self) -> np.ndarray:
+        """4x4 homogeneous matrix."""
+        M = np.eye(4)
+        M[:3, :3] = self._R
+        M[:3, 3] = self._t
+        return M
+
+    # -- group operations ---------------------------------------------------------------
+    def compose(self, other: SE3) -> SE3:
+        """``self other`` (also ``self @ other``)."""
+        R = self._R
+        return SE3._make(R @ other._R, R @ other._t + self._t)
+
+    def __matmul__(self, other: Any) -> Any:
+        """``SE3 @ SE3`` -> SE3; ``SE3 @ SE3Batch`` -> SE3Batch; ``SE3 @ points`` for (..., 3)."""
+        if isinstance(other, SE3):
+            return self.compose(other)
+        if isinstance(other, SE3Batch):
+            R, t = compose(self._R, self._t, other._R, other._t)
+            return SE3Batch._make(R, t)
+        if isinstance(other, np.ndarray | list | tuple):
+            pts = check_finite("point", other)
+            if pts.ndim == 0 or pts.shape[-1] != 3:
+                raise ValueError(f"point: expected shape (..., 3), got {pts.shape}")
+            return transform_points(self._R, self._t, pts)
+        return NotImplemented
+
+    def inverse(self) -> SE3:
+        Rt = self._R.T.copy()
+        return SE3._make(Rt, -(Rt @ self._t))
+
+    def between(self, other: SE3) -> SE3:
+        """``self^-1 other``."""
+        Rt = self._R.T
+        return SE3._make(Rt @ other._R, Rt @ (other._t - self._t))
+
+    def log(self) -> np.ndarray:
+        """Tangent (6,) ``(x, y, z, rx, ry, rz)`` with ``Exp(log(T)) = T``."""
+        return log(self._R, self._t)
+
+    def adjoint(self) -> np.ndarray:
+        """6x6 adjoint ``[[R, [t]x R], [0, R]]`` in tangent order (rho, phi)."""
+        return adjoint(self._R, self._t)
+
+    def is_close(self, other: SE3, atol: float = 1e-9) -> bool:
+        """Whether rotations and translations agree element-wise within ``atol``."""
+        return bool(
+            np.abs(self._R - other._R).max() <= atol and np.abs(self._t - other._t).max() <= atol
+        )
+
+    def __repr__(self) -> str:
+        t = self._t
+        r = self.rpy()
+        return (
+            f"SE3(xyz=({t[0]:.6g}, {t[1]:.6g}, {t[2]:.6g}), "
+            f"rpy=({r[0]:.6g}, {r[1]:.6g}, {r[2]:.6g}))"
+        )
+
+    def __reduce__(self) -> tuple:
+        return (SE3._make, (self._R.copy(), self._t.copy()))
+
+
+# --------------------------------------------------------------------------------------
+# batch
+# --------------------------------------------------------------------------------------
+
+
+class SE3Batch:
+    """N poses held as rotations (N, 3, 3) and translations (N, 3); operations vectorized.
+
+    Same conventions as :class:`SE3`. ``batch[i]`` gives an :class:`SE3`, slices and masks
+    an :class:`SE3Batch`. An :class:`SE3` broadcasts against a batch in composition.
+    """
+
+    __slots__ = ("_R", "_t")
+    dof = DOF
+
+    def __init__(self, rotation: Any, translation: Any) -> None:
+        R = check_rotation("rotation", check_shape("rotation", rotation, (None, 3, 3))).copy()
+        t = check_finite("translation", check_shape("translation", translation, (None, 3))).copy()
+        if R.shape[0] != t.shape[0]:
+            raise ValueError(f"translation: length {t.shape[0]} != rotation length {R.shape[0]}")
+        self._R = R
+        self._t = t
+
+    @classmethod
+    def _make(cls, R: np.ndarray, t: np.ndarray) -> SE3Batch:
+        """Unchecked constructor (takes ownership)."""
+        obj = object.__new__(cls)
+        obj._R = R
+        obj._t = t
+        return obj
+
+    @classmethod
+    def identity(cls, n: int) -> SE3Batch:
+        n = int(n)
+        return cls._make(np.broadcast_to(np.eye(3), (n, 3, 3)).copy(), np.zeros((n, 3)))
+
+    @classmethod
+    def exp(cls, xi: Any) -> SE3Batch:
+        """``Exp`` of (N, 6) tangents (validated)."""
+        xi = check_finite("xi", check_shape("xi", xi, (None, 6)))
+        R, t = exp(xi)
+        return cls._make(R, t)
+
+    @classmethod
+    def from_matrix(cls, M: Any) -> SE3Batch:
+        """From (N, 4, 4) homogeneous matrices (validated)."""
+        M = check_finite("M", check_shape("M", M, (None, 4, 4)))
+        if M.shape[0] and np.abs(M[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 1e-9:
+            raise ValueError("M: last rows must be (0, 0, 0, 1)")
+        R = check_rotation("M[:, :3, :3]", M[:, :3, :3]).copy()
+        return cls._make(R, M[:, :3, 3].copy())
+
+    @classmethod
+    def from_quaternion(cls, translation: Any, quaternion: Any) -> SE3Batch:
+        """From translations (N, 3) and unit quaternions (N, 4) (x, y, z, w), validated."""
+        t = check_finite("translation", check_shape("translation", translation, (None, 3))).copy()
+        q = check_quaternion("quaternion", check_shape("quaternion", quaternion, (None, 4)))
+        if q.shape[0] != t.shape[0]:
+            raise ValueError(f"quaternion: length {q.shape[0]} != translation length {t.shape[0]}")
+        q = q / np.sqrt(np.einsum("ni,ni->n", q, q))[:, None]
+        return cls._make(so3.from_quaternion(q), t)
+
+    @classmethod
+    def from_xyz_rpy(cls, xyz_rpy: Any) -> SE3Batch:
+        """From an (N, 6) array of rows (x, y, z, roll, pitch, yaw) (fixed axes, ROS)."""
+        v = check_finite("xyz_rpy", check_shape("xyz_rpy", xyz_rpy, (None, 6)))
+        return cls._make(so3.from_rpy(v[:, 3], v[:, 4], v[:, 5]), v[:, :3].copy())
+
+    @classmethod
+    def from_list(cls, poses: Iterable[SE3]) -> SE3Batch:
+        Rs, ts = [], []
+        for i, p in enumerate(poses):
+            if not isinstance(p, SE3):
+                raise ValueError(f"poses[{i}]: expected SE3, got {type(p).__name__}")
+            Rs.append(p._R)
+            ts.append(p._t)
+        if not Rs:
+            return cls._make(np.empty((0, 3, 3)), np.empty((0, 3)))
+        return cls._make(np.stack(Rs), np.stack(ts))
+
+    @classmethod
+    def stack(cls, items: Sequence[SE3 | SE3Batch]) -> SE3Batch:
+        """Concatenate singles and batches in order."""
+        Rs, ts = [], []
+        for i, it in enumerate(items):
+            if isinstance(it, SE3Batch):
+                Rs.append(it._R)
+                ts.append(it._t)
+            elif isinstance(it, SE3):
+                Rs.append(it._R[None])
+                ts.append(it._t[None])
+            else:
+                raise ValueError(f"items[{i}]: expected SE3 or SE3Batch, got {type(it).__name__}")
+        if not Rs:
+            return cls._make(np.empty((0, 3, 3)), np.empty((0, 3)))
+        return cls._make(np.concatenate(Rs), np.concatenate(ts))
+
+    # -- access -------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return self._t.shape[0]
+
+    def __getitem__(self, idx: Any) -> SE3 | SE3Batch:
+        if isinstance(idx, int | np.integer):
+            return SE3._make(self._R[idx].copy(), self._t[idx].copy())
+        return SE3Batch._make(self._R[idx].reshape(-1, 3, 3), self._t[idx].reshape(-1, 3))
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield SE3._make(self._R[i].copy(), self._t[i].copy())
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """(N, 3, 3) rotations (do not modify)."""
+        return self._R
+
+    @property
+    def translation(self) -> np.ndarray:
+        """(N, 3) translations (do not modify)."""
+        return self._t
+
+    def quaternion(self) -> np.ndarray:
+        """(N, 4) unit quaternions (x, y, z, w), ``w >= 0``."""
+        return so3.to_quaternion(self._R)
+
+    def rpy(self) -> np.ndarray:
+        """(N, 3) fixed-axis (roll, pitch, yaw)."""
+        return so3.to_rpy(self._R)
+
+    def matrix(self) -> np.ndarray:
+        """(N, 4, 4) homogeneous matrices."""
+        return to_matrix(self._R, self._t)
+
+    # -- operations ---------------------------------------------------------------------
+    def compose(self, other: SE3 | SE3Batch) -> SE3Batch:
+        """Element-wise ``self[i] other[i]`` (an SE3 ``other`` broadcasts)."""
+        if isinstance(other, SE3Batch) and len(other) != len(self):
+            raise ValueError(f"other: batch length {len(other)} != {len(self)}")
+        R, t = compose(self._R, self._t, other._R, other._t)
+        return SE3Batch._make(R, t)
+
+    def __matmul__(self, other: Any) -> Any:
+        if isinstance(other, SE3 | SE3Batch):
+            return self.compose(other)
+        return NotImplemented
+
+    def __rmatmul__(self, other: Any) -> Any:
+        if isinstance(other, SE3):
+            R, t = compose(other._R, other._t, self._R, self._t)
+            return SE3Batch._make(R, t)
+        return NotImplemented
+
+    def inverse(self) -> SE3Batch:
+        R, t = inverse(self._R, self._t)
+        return SE3Batch._make(np.ascontiguousarray(R), t)
+
+    def between(self, other: SE3 | SE3Batch) -> SE3Batch:
+        R, t = between(self._R, self._t, other._R, other._t)
+        return SE3Batch._make(R, t)
+
+    def log(self) -> np.ndarray:
+        """(N, 6) tangents."""
+        return log(self._R, self._t)
+
+    def adjoint(self) -> np.ndarray:
+        """(N, 6, 6) adjoints."""
+        return adjoint(self._R, self._t)
+
+    def is_close(self, other: SE3Batch, atol: float = 1e-9) -> bool:
+        if len(other) != len(self):
+            return False
+        if len(self) == 0:
+            return True
+        return bool(
+            np.abs(self._R - other._R).max() <= atol and np.abs(self._t - other._t).max() <= atol
+        )
+
+    def __repr__(self) -> str:
+        return f"SE3Batch(n={len(self)})"

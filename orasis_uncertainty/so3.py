@@ -1,0 +1,304 @@
+"""Vectorized SO(3) helpers on stacked numpy arrays.
+
+Every function accepts any leading batch shape: a rotation vector is ``(..., 3)``, a matrix
+``(..., 3, 3)``, a quaternion ``(..., 4)`` in the order (x, y, z, w) (the ROS order).
+No Python loop over the batch. These raw functions do not validate their input (they
+are the hot path); the public classes in :mod:`orasis_uncertainty.se3` do, through
+:mod:`orasis_uncertainty.validation`.
+
+Conventions (Sola, Deray, Atchuthan 2018, "A micro Lie theory for state estimation in
+robotics", arXiv:1812.01537, Sec. 4 and App. B):
+
+- ``exp(phi) = I + sin(t)/t [phi]x + (1 - cos t)/t^2 [phi]x^2``, ``t = |phi|``;
+  ``log`` returns the rotation vector with ``|phi| <= pi``.
+- Right Jacobian: ``exp(phi + d) ~= exp(phi) exp(Jr(phi) d)``;
+  left Jacobian: ``exp(phi + d) ~= exp(Jl(phi) d) exp(phi)``; ``Jl(phi) = Jr(-phi)``.
+- Roll-pitch-yaw are fixed-axis angles (ROS, REP 103): ``R = Rz(yaw) Ry(pitch) Rx(roll)``.
+
+Small angles use Taylor series (no 0/0); ``log`` near pi takes the axis from the
+symmetric part of R, so it stays accurate where ``sin(t)`` vanishes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "hat",
+    "vee",
+    "exp",
+    "log",
+    "right_jacobian",
+    "left_jacobian",
+    "inverse_right_jacobian",
+    "inverse_left_jacobian",
+    "from_quaternion",
+    "to_quaternion",
+    "from_rpy",
+    "to_rpy",
+    "rotx",
+    "roty",
+    "rotz",
+]
+
+# Below this angle the Taylor series replace the closed forms that cancel (t - sin t, ...).
+_SERIES_T = 0.1
+
+
+def hat(w: np.ndarray) -> np.ndarray:
+    """Skew matrix ``[w]x`` of ``w`` (..., 3) -> (..., 3, 3), with ``[w]x v = w x v``."""
+    w = np.asarray(w, dtype=np.float64)
+    out = np.zeros(w.shape[:-1] + (3, 3))
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    out[..., 0, 1] = -z
+    out[..., 0, 2] = y
+    out[..., 1, 0] = z
+    out[..., 1, 2] = -x
+    out[..., 2, 0] = -y
+    out[..., 2, 1] = x
+    return out
+
+
+def vee(W: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`hat`: (..., 3, 3) -> (..., 3). Uses the antisymmetric part."""
+    W = np.asarray(W, dtype=np.float64)
+    return 0.5 * np.stack(
+        [W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0], W[..., 1, 0] - W[..., 0, 1]],
+        axis=-1,
+    )
+
+
+def _angle(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (t^2, t) of rotation vectors (..., 3)."""
+    t2 = np.einsum("...i,...i->...", w, w)
+    return t2, np.sqrt(t2)
+
+
+def _coeffs(t2: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3, all series-safe."""
+    small = t < _SERIES_T
+    ts = np.where(small, 1.0, t)  # avoid 0/0 in the unused branch
+    s = np.sin(ts)
+    half = np.sin(0.5 * ts)
+    A = np.where(small, 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0)), s / ts)
+    B = np.where(
+        small,
+        0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0)),
+        2.0 * half * half / (ts * ts),
+    )
+    C = np.where(
+        small,
+        1.0 / 6.0 - t2 / 120.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0)),
+        (ts - s) / (ts * ts * ts),
+    )
+    return A, B, C
+
+
+def exp(w: np.ndarray) -> np.ndarray:
+    """Exponential map (Rodrigues): rotation vectors (..., 3) -> rotation matrices (..., 3, 3)."""
+    w = np.asarray(w, dtype=np.float64)
+    t2, t = _angle(w)
+    A, B, _ = _coeffs(t2, t)
+    K = hat(w)
+    KK = K @ K
+    return np.eye(3) + A[..., None, None] * K + B[..., None, None] * KK
+
+
+def log(R: np.ndarray) -> np.ndarray:
+    """Logarithm: rotation matrices (..., 3, 3) -> rotation vectors (..., 3), ``|w| <= pi``.
+
+    The angle is ``atan2(|a|, (tr R - 1)/2)`` with ``a = vee(R - R^T)/2 = sin(t) n``, which is
+    accurate over the whole range. Away from pi, ``w = a t / sin t`` (series for small t).
+    Near pi (cos t < -0.9), the axis comes from the symmetric part
+    ``(R + R^T)/2 - cos(t) I = (1 - cos t) n n^T`` (its largest column), its sign from ``a``.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    a = vee(R)
+    s = np.sqrt(np.einsum("...i,...i->...", a, a))
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    t = np.arctan2(s, c)
+    # regular branch: w = a * t / sin t
+    small = s < 1e-6
+    ratio = np.where(small, 1.0 + s * s / 6.0, t / np.where(small, 1.0, s))
+    w = a * ratio[..., None]
+    near_pi = c < -0.9
+    if np.any(near_pi):
+        S = 0.5 * (R + np.swapaxes(R, -1, -2)) - c[..., None, None] * np.eye(3)
+        d = np.stack([S[..., 0, 0], S[..., 1, 1], S[..., 2, 2]], axis=-1)
+        k = np.argmax(d, axis=-1)
+        col = np.take_along_axis(S, k[..., None, None], axis=-1)[..., 0]  # (..., 3)
+        n = col / np.sqrt(np.einsum("...i,...i->...", col, col))[..., None]
+        sign = np.where(np.einsum("...i,...i->...", n, a) < 0.0, -1.0, 1.0)
+        w_pi = n * (sign * t)[..., None]
+        w = np.where(near_pi[..., None], w_pi, w)
+    return w
+
+
+def right_jacobian(w: np.ndarray) -> np.ndarray:
+    """Right Jacobian ``Jr(w) = I - B [w]x + C [w]x^2`` (Sola 2018, eq. 143), (..., 3, 3)."""
+    w = np.asarray(w, dtype=np.float64)
+    t2, t = _angle(w)
+    _, B, C = _coeffs(t2, t)
+    K = hat(w)
+    return np.eye(3) - B[..., None, None] * K + C[..., None, None] * (K @ K)
+
+
+def left_jacobian(w: np.ndarray) -> np.ndarray:
+    """Left Jacobian ``Jl(w) = I + B [w]x + C [w]x^2 = Jr(-w)`` (Sola 2018, eq. 145)."""
+    w = np.asarray(w, dtype=np.float64)
+    t2, t = _angle(w)
+    _, B, C = _coeffs(t2, t)
+    K = hat(w)
+    return np.eye(3) + B[..., None, None] * K + C[..., None, None] * (K @ K)
+
+
+def _inv_coeff(t2: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """D = 1/t^2 - (1 + cos t) / (2 t sin t), series for small t (singular at t = 2 pi)."""
+    small = t < _SERIES_T
+    ts = np.where(small, 1.0, t)
+    series = 1.0 / 12.0 + t2 * (1.0 / 720.0 + t2 * (1.0 / 30240.0 + t2 / 1209600.0))
+    direct = 1.0 / (ts * ts) - (1.0 + np.cos(ts)) / (2.0 * ts * np.sin(ts))
+    return np.where(small, series, direct)
+
+
+def inverse_right_jacobian(w: np.ndarray) -> np.ndarray:
+    """``Jr(w)^-1 = I + [w]x / 2 + D [w]x^2`` (Sola 2018, eq. 144), valid for ``|w| < 2 pi``."""
+    w = np.asarray(w, dtype=np.float64)
+    t2, t = _angle(w)
+    D = _inv_coeff(t2, t)
+    K = hat(w)
+    return np.eye(3) + 0.5 * K + D[..., None, None] * (K @ K)
+
+
+def inverse_left_jacobian(w: np.ndarray) -> np.ndarray:
+    """``Jl(w)^-1 = I - [w]x / 2 + D [w]x^2`` (Sola 2018, eq. 146), valid for ``|w| < 2 pi``."""
+    w = np.asarray(w, dtype=np.float64)
+    t2, t = _angle(w)
+    D = _inv_coeff(t2, t)
+    K = hat(w)
+    return np.eye(3) - 0.5 * K + D[..., None, None] * (K @ K)
+
+
+def from_quaternion(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4) in (x, y, z, w) order -> rotation matrices (..., 3, 3).
+
+    Assumes ``|q| = 1`` (check it first with ``validation.check_quaternion``; it is not
+    normalized here). ``q`` and ``-q`` give the same matrix.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    out = np.empty(q.shape[:-1] + (3, 3))
+    out[..., 0, 0] = 1.0 - 2.0 * (yy + zz)
+    out[..., 0, 1] = 2.0 * (xy - wz)
+    out[..., 0, 2] = 2.0 * (xz + wy)
+    out[..., 1, 0] = 2.0 * (xy + wz)
+    out[..., 1, 1] = 1.0 - 2.0 * (xx + zz)
+    out[..., 1, 2] = 2.0 * (yz - wx)
+    out[..., 2, 0] = 2.0 * (xz - wy)
+    out[..., 2, 1] = 2.0 * (yz + wx)
+    out[..., 2, 2] = 1.0 - 2.0 * (xx + yy)
+    return out
+
+
+def to_quaternion(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4) (x, y, z, w) with ``w >= 0``.
+
+    Shepperd's method: of the four equivalent formulas, each element uses the one whose
+    pivot (4 w^2, 4 x^2, 4 y^2 or 4 z^2) is largest, so no division by a small number.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    r00, r11, r22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    tr = r00 + r11 + r22
+    piv = np.stack([tr, r00, r11, r22], axis=-1)
+    k = np.argmax(piv, axis=-1)
+    d21 = R[..., 2, 1] - R[..., 1, 2]
+    d02 = R[..., 0, 2] - R[..., 2, 0]
+    d10 = R[..., 1, 0] - R[..., 0, 1]
+    s01 = R[..., 0, 1] + R[..., 1, 0]
+    s02 = R[..., 0, 2] + R[..., 2, 0]
+    s12 = R[..., 1, 2] + R[..., 2, 1]
+    # candidate unnormalized quaternions (x, y, z, w), each scaled by 4 * its pivot element
+    cw = np.stack([d21, d02, d10, 1.0 + tr], axis=-1)
+    cx = np.stack([1.0 + 2.0 * r00 - tr, s01, s02, d21], axis=-1)
+    cy = np.stack([s01, 1.0 + 2.0 * r11 - tr, s12, d02], axis=-1)
+    cz = np.stack([s02, s12, 1.0 + 2.0 * r22 - tr, d10], axis=-1)
+    cand = np.stack([cw, cx, cy, cz], axis=-2)  # (..., 4, 4)
+    q = np.take_along_axis(cand, k[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.sqrt(np.einsum("...i,...i->...", q, q))[..., None]
+    return np.where(q[..., 3:4] < 0.0, -q, q)
+
+
+def rotx(a: np.ndarray) -> np.ndarray:
+    """Rotation about x by angle(s) ``a`` (...,) -> (..., 3, 3)."""
+    a = np.asarray(a, dtype=np.float64)
+    c, s = np.cos(a), np.sin(a)
+    out = np.zeros(a.shape + (3, 3))
+    out[..., 0, 0] = 1.0
+    out[..., 1, 1], out[..., 1, 2], out[..., 2, 1], out[..., 2, 2] = c, -s, s, c
+    return out
+
+
+def roty(a: np.ndarray) -> np.ndarray:
+    """Rotation about y by angle(s) ``a`` (...,) -> (..., 3, 3)."""
+    a = np.asarray(a, dtype=np.float64)
+    c, s = np.cos(a), np.sin(a)
+    out = np.zeros(a.shape + (3, 3))
+    out[..., 1, 1] = 1.0
+    out[..., 0, 0], out[..., 0, 2], out[..., 2, 0], out[..., 2, 2] = c, s, -s, c
+    return out
+
+
+def rotz(a: np.ndarray) -> np.ndarray:
+    """Rotation about z by angle(s) ``a`` (...,) -> (..., 3, 3)."""
+    a = np.asarray(a, dtype=np.float64)
+    c, s = np.cos(a), np.sin(a)
+    out = np.zeros(a.shape + (3, 3))
+    out[..., 2, 2] = 1.0
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = c, -s, s, c
+    return out
+
+
+def from_rpy(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Fixed-axis roll, pitch, yaw (ROS) -> ``R = Rz(yaw) Ry(pitch) Rx(roll)``, (..., 3, 3).
+
+    The three angle arrays broadcast against each other.
+    """
+    roll, pitch, yaw = np.broadcast_arrays(
+        np.asarray(roll, dtype=np.float64),
+        np.asarray(pitch, dtype=np.float64),
+        np.asarray(yaw, dtype=np.float64),
+    )
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    out = np.empty(roll.shape + (3, 3))
+    out[..., 0, 0] = cy * cp
+    out[..., 0, 1] = cy * sp * sr - sy * cr
+    out[..., 0, 2] = cy * sp * cr + sy * sr
+    out[..., 1, 0] = sy * cp
+    out[..., 1, 1] = sy * sp * sr + cy * cr
+    out[..., 1, 2] = sy * sp * cr - cy * sr
+    out[..., 2, 0] = -sp
+    out[..., 2, 1] = cp * sr
+    out[..., 2, 2] = cp * cr
+    return out
+
+
+def to_rpy(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) -> (..., 3) fixed-axis (roll, pitch, yaw).
+
+    ``pitch`` is in [-pi/2, pi/2], roll and yaw in (-pi, pi]. At gimbal lock
+    (``|cos pitch| < 1e-9``) only roll -+ yaw is defined; roll is set to 0 there.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    cp = np.hypot(R[..., 0, 0], R[..., 1, 0])
+    pitch = np.arctan2(-R[..., 2, 0], cp)
+    lock = cp < 1e-9
+    yaw = np.where(
+        lock, np.arctan2(-R[..., 0, 1], R[..., 1, 1]), np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    )
+    roll = np.where(lock, 0.0, np.arctan2(R[..., 2, 1], R[..., 2, 2]))
+    return np.stack([roll, pitch, yaw], axis=-1)

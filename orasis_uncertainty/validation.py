@@ -1,0 +1,172 @@
+"""Input validation shared by the public constructors.
+
+Every check raises ``ValueError`` whose message starts with the argument's name and says
+what is wrong (non-finite entries, wrong shape, asymmetry, a negative eigenvalue, a
+non-orthonormal rotation, an unnormalized quaternion). Nothing is repaired silently: an
+unnormalized quaternion or a slightly non-symmetric covariance is rejected, not fixed.
+
+All checks accept stacked inputs (any leading batch shape) and report the first offending
+batch index, so they double as the vectorized variants for batches.  Internal hot paths
+(results of group operations) skip validation; only data coming from users is checked.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+__all__ = [
+    "check_finite",
+    "check_shape",
+    "check_covariance",
+    "check_rotation",
+    "check_quaternion",
+    "as_float_array",
+]
+
+#: Orthonormality tolerance of :func:`check_rotation` (max |R^T R - I|).
+ROTATION_TOL = 1e-6
+#: Tolerance on | |q| - 1 | of :func:`check_quaternion`.
+QUATERNION_TOL = 1e-3
+
+
+def _where(bad: np.ndarray) -> str:
+    """Describe the first offending batch index of a boolean array (empty for scalars)."""
+    if bad.ndim == 0:
+        return ""
+    idx = np.argwhere(bad)[0]
+    return f" (first at batch index {tuple(int(i) for i in idx)}, {int(bad.sum())} in all)"
+
+
+def as_float_array(name: str, value: object) -> np.ndarray:
+    """Convert ``value`` to a float64 ndarray, raising ValueError naming ``name`` if impossible."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: cannot be converted to a float array ({exc})") from None
+    return arr
+
+
+def check_finite(name: str, array: object) -> np.ndarray:
+    """Return ``array`` as float64; raise ValueError if any entry is NaN or infinite."""
+    arr = as_float_array(name, array)
+    if not np.isfinite(arr).all():
+        n_bad = int(arr.size - np.isfinite(arr).sum())
+        raise ValueError(f"{name}: contains {n_bad} non-finite value(s) (NaN or inf)")
+    return arr
+
+
+def check_shape(name: str, array: object, shape: Sequence[int | None]) -> np.ndarray:
+    """Return ``array`` as float64; raise ValueError unless its shape matches ``shape``.
+
+    ``None`` in ``shape`` matches any length; a leading ``...`` (Ellipsis) matches any
+    number of leading batch dimensions, e.g. ``(..., 3, 3)``.
+    """
+    arr = as_float_array(name, array)
+    spec = tuple(shape)
+    if spec and spec[0] is Ellipsis:
+        tail = spec[1:]
+        ok = arr.ndim >= len(tail) and all(
+            s is None or s == d for s, d in zip(tail, arr.shape[arr.ndim - len(tail) :])
+        )
+    else:
+        ok = arr.ndim == len(spec) and all(s is None or s == d for s, d in zip(spec, arr.shape))
+    if not ok:
+        want = "(" + ", ".join(
+            "..." if s is Ellipsis else ("N" if s is None else str(s)) for s in spec
+        )
+        want += ",)" if len(spec) == 1 else ")"
+        raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
+    return arr
+
+
+def check_covariance(
+    name: str,
+    cov: object,
+    dim: int,
+    *,
+    sym_rtol: float = 1e-9,
+    psd_rtol: float = 1e-9,
+    atol: float = 1e-12,
+) -> np.ndarray:
+    """Validate a covariance (or a stack of them, shape ``(..., dim, dim)``) and return it.
+
+    Requirements: finite; symmetric, ``|C - C^T| <= sym_rtol * max|C| + atol``; positive
+    semi-definite, smallest eigenvalue (``eigvalsh``) ``>= -(psd_rtol * max|eig| + atol)``.
+    The matrix is returned unchanged (not symmetrized, not clipped).
+    """
+    arr = check_shape(name, cov, (..., dim, dim))
+    if not np.isfinite(arr).all():
+        bad = ~np.isfinite(arr).all(axis=(-2, -1))
+        raise ValueError(f"{name}: covariance contains non-finite values{_where(bad)}")
+    scale = np.abs(arr).max(axis=(-2, -1))
+    asym = np.abs(arr - np.swapaxes(arr, -1, -2)).max(axis=(-2, -1))
+    bad = asym > sym_rtol * scale + atol
+    if bad.any():
+        worst = float(np.max(asym))
+        raise ValueError(
+            f"{name}: covariance is not symmetric (max |C - C^T| = {worst:.3g}){_where(bad)}"
+        )
+    eig = np.linalg.eigvalsh(arr)
+    lo = eig[..., 0]
+    bad = lo < -(psd_rtol * np.abs(eig).max(axis=-1) + atol)
+    if bad.any():
+        raise ValueError(
+            f"{name}: covariance is not positive semi-definite "
+            f"(smallest eigenvalue {float(np.min(lo)):.3g}){_where(bad)}"
+        )
+    return arr
+
+
+def check_rotation(name: str, R: object, *, tol: float = ROTATION_TOL) -> np.ndarray:
+    """Validate a rotation matrix (2x2 or 3x3, or a stack ``(..., n, n)``) and return it.
+
+    Requirements: finite, ``max |R^T R - I| <= tol`` (default 1e-6) and ``det R = +1``
+    (within ``tol``); a reflection is rejected.
+    """
+    arr = as_float_array(name, R)
+    if arr.ndim < 2 or arr.shape[-1] != arr.shape[-2] or arr.shape[-1] not in (2, 3):
+        raise ValueError(f"{name}: expected a (..., 3, 3) or (..., 2, 2) rotation, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        bad = ~np.isfinite(arr).all(axis=(-2, -1))
+        raise ValueError(f"{name}: rotation contains non-finite values{_where(bad)}")
+    n = arr.shape[-1]
+    err = np.abs(np.swapaxes(arr, -1, -2) @ arr - np.eye(n)).max(axis=(-2, -1))
+    bad = err > tol
+    if bad.any():
+        raise ValueError(
+            f"{name}: rotation is not orthonormal (max |R^T R - I| = {float(np.max(err)):.3g}, "
+            f"tolerance {tol:g}){_where(bad)}"
+        )
+    det = np.linalg.det(arr)
+    bad = np.abs(det - 1.0) > tol
+    if bad.any():
+        raise ValueError(
+            f"{name}: rotation has det {float(det.flat[np.argmax(bad.ravel())]):.6g}, "
+            f"expected +1 (a reflection){_where(bad)}"
+        )
+    return arr
+
+
+def check_quaternion(name: str, q: object, *, tol: float = QUATERNION_TOL) -> np.ndarray:
+    """Validate a quaternion (x, y, z, w) or a stack ``(..., 4)`` and return it unchanged.
+
+    Requirements: finite, nonzero, and ``| |q| - 1 | <= tol`` (default 1e-3). An
+    unnormalized quaternion raises; it is never normalized silently.
+    """
+    arr = check_shape(name, q, (..., 4))
+    if not np.isfinite(arr).all():
+        bad = ~np.isfinite(arr).all(axis=-1)
+        raise ValueError(f"{name}: quaternion contains non-finite values{_where(bad)}")
+    norm = np.sqrt(np.sum(arr * arr, axis=-1))
+    bad = norm == 0.0
+    if bad.any():
+        raise ValueError(f"{name}: quaternion is zero{_where(bad)}")
+    bad = np.abs(norm - 1.0) > tol
+    if bad.any():
+        worst = float(norm[bad].flat[0]) if norm.ndim else float(norm)
+        raise ValueError(
+            f"{name}: quaternion is not normalized (|q| = {worst:.6g}, tolerance {tol:g}){_where(bad)}"
+        )
+    return arr
