@@ -35,23 +35,23 @@ __all__ = [
     "DOF",
     "SE2",
     "SE2Batch",
-    "wrap_angle",
-    "compose",
-    "inverse",
-    "between",
-    "exp",
-    "log",
-    "adjoint",
     "ad",
-    "hat",
-    "vee",
-    "right_jacobian",
-    "left_jacobian",
-    "inverse_right_jacobian",
-    "inverse_left_jacobian",
-    "to_matrix",
+    "adjoint",
+    "between",
+    "compose",
+    "exp",
     "from_matrix",
+    "hat",
+    "inverse",
+    "inverse_left_jacobian",
+    "inverse_right_jacobian",
+    "left_jacobian",
+    "log",
+    "right_jacobian",
+    "to_matrix",
     "transform_points",
+    "vee",
+    "wrap_angle",
 ]
 
 DOF = 3
@@ -167,7 +167,7 @@ def adjoint(p: np.ndarray) -> np.ndarray:
     """Adjoint (..., 3, 3) of poses (..., 3): ``[[R, (y, -x)^T], [0, 1]]`` (tangent x, y, theta)."""
     p = np.asarray(p, dtype=np.float64)
     c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
-    out = np.zeros(p.shape[:-1] + (3, 3))
+    out = np.zeros((*p.shape[:-1], 3, 3))
     out[..., 0, 0] = c
     out[..., 0, 1] = -s
     out[..., 1, 0] = s
@@ -179,9 +179,12 @@ def adjoint(p: np.ndarray) -> np.ndarray:
 
 
 def ad(xi: np.ndarray) -> np.ndarray:
-    """Curly wedge (..., 3, 3) of tangents (..., 3): ``[[0, -w, rho_y], [w, 0, -rho_x], [0, 0, 0]]``."""
+    """Curly wedge (..., 3, 3) of tangents (..., 3).
+
+    ``ad(xi) = [[0, -w, rho_y], [w, 0, -rho_x], [0, 0, 0]]``.
+    """
     xi = np.asarray(xi, dtype=np.float64)
-    out = np.zeros(xi.shape[:-1] + (3, 3))
+    out = np.zeros((*xi.shape[:-1], 3, 3))
     out[..., 0, 1] = -xi[..., 2]
     out[..., 1, 0] = xi[..., 2]
     out[..., 0, 2] = xi[..., 1]
@@ -190,9 +193,12 @@ def ad(xi: np.ndarray) -> np.ndarray:
 
 
 def hat(xi: np.ndarray) -> np.ndarray:
-    """Wedge (..., 3) -> Lie algebra matrices (..., 3, 3) ``[[0, -w, rho_x], [w, 0, rho_y], [0, 0, 0]]``."""
+    """Wedge: tangents (..., 3) -> Lie algebra matrices (..., 3, 3).
+
+    ``hat(xi) = [[0, -w, rho_x], [w, 0, rho_y], [0, 0, 0]]``.
+    """
     xi = np.asarray(xi, dtype=np.float64)
-    out = np.zeros(xi.shape[:-1] + (3, 3))
+    out = np.zeros((*xi.shape[:-1], 3, 3))
     out[..., 0, 1] = -xi[..., 2]
     out[..., 1, 0] = xi[..., 2]
     out[..., 0, 2] = xi[..., 0]
@@ -215,7 +221,7 @@ def right_jacobian(xi: np.ndarray) -> np.ndarray:
     xi = np.asarray(xi, dtype=np.float64)
     px, py, w = xi[..., 0], xi[..., 1], xi[..., 2]
     a, b, c, d = _coeffs(w)
-    out = np.zeros(xi.shape[:-1] + (3, 3))
+    out = np.zeros((*xi.shape[:-1], 3, 3))
     out[..., 0, 0] = a
     out[..., 0, 1] = b
     out[..., 1, 0] = -b
@@ -231,7 +237,7 @@ def left_jacobian(xi: np.ndarray) -> np.ndarray:
     xi = np.asarray(xi, dtype=np.float64)
     px, py, w = xi[..., 0], xi[..., 1], xi[..., 2]
     a, b, c, d = _coeffs(w)
-    out = np.zeros(xi.shape[:-1] + (3, 3))
+    out = np.zeros((*xi.shape[:-1], 3, 3))
     out[..., 0, 0] = a
     out[..., 0, 1] = -b
     out[..., 1, 0] = b
@@ -273,7 +279,7 @@ def to_matrix(p: np.ndarray) -> np.ndarray:
     """Poses (..., 3) -> homogeneous matrices (..., 3, 3)."""
     p = np.asarray(p, dtype=np.float64)
     c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
-    out = np.zeros(p.shape[:-1] + (3, 3))
+    out = np.zeros((*p.shape[:-1], 3, 3))
     out[..., 0, 0] = c
     out[..., 0, 1] = -s
     out[..., 1, 0] = s
@@ -312,7 +318,7 @@ class SE2:
     Right perturbation: ``T Exp(xi)``; tangent order (x, y, theta).
     """
 
-    __slots__ = ("_x", "_y", "_t")
+    __slots__ = ("_t", "_x", "_y")
     dof = DOF
 
     def __init__(self, x: float, y: float, theta: float) -> None:
@@ -417,7 +423,7 @@ class SE2:
         return SE2._make(self._x + c * ox - s * oy, self._y + s * ox + c * oy, th)
 
     def __matmul__(self, other: Any) -> Any:
-        """``SE2 @ SE2`` -> SE2; ``SE2 @ SE2Batch`` -> SE2Batch; ``SE2 @ point`` for points (..., 2)."""
+        """``SE2 @ SE2`` -> SE2; ``SE2 @ SE2Batch`` -> SE2Batch; ``SE2 @ points`` (..., 2)."""
         if type(other) is SE2:
             return self.compose(other)
         if isinstance(other, SE2Batch):
@@ -446,10 +452,7 @@ class SE2:
         """Tangent ``(x, y, theta)`` with ``Exp(log(T)) = T``."""
         w = self._t
         half = 0.5 * w
-        if abs(w) < 1e-4:
-            al = 1.0 - w * w / 12.0
-        else:
-            al = half * math.cos(half) / math.sin(half)
+        al = 1.0 - w * w / 12.0 if abs(w) < 0.0001 else half * math.cos(half) / math.sin(half)
         x, y = self._x, self._y
         return np.array([al * x + half * y, -half * x + al * y, w])
 

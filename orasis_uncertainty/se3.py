@@ -37,22 +37,22 @@ __all__ = [
     "DOF",
     "SE3",
     "SE3Batch",
-    "compose",
-    "inverse",
-    "between",
-    "exp",
-    "log",
-    "adjoint",
     "ad",
-    "hat",
-    "vee",
-    "right_jacobian",
-    "left_jacobian",
-    "inverse_right_jacobian",
-    "inverse_left_jacobian",
-    "to_matrix",
+    "adjoint",
+    "between",
+    "compose",
+    "exp",
     "from_matrix",
+    "hat",
+    "inverse",
+    "inverse_left_jacobian",
+    "inverse_right_jacobian",
+    "left_jacobian",
+    "log",
+    "right_jacobian",
+    "to_matrix",
     "transform_points",
+    "vee",
 ]
 
 DOF = 6
@@ -123,7 +123,7 @@ def log(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Adjoint (..., 6, 6) ``[[R, [t]x R], [0, R]]`` in tangent order (rho, phi)."""
     R = np.asarray(R, dtype=np.float64)
-    out = np.zeros(R.shape[:-2] + (6, 6))
+    out = np.zeros((*R.shape[:-2], 6, 6))
     out[..., :3, :3] = R
     out[..., 3:, 3:] = R
     out[..., :3, 3:] = so3.hat(t) @ R
@@ -133,7 +133,7 @@ def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 def ad(xi: np.ndarray) -> np.ndarray:
     """Curly wedge (..., 6, 6) ``[[[phi]x, [rho]x], [0, [phi]x]]`` of tangents (..., 6)."""
     xi = np.asarray(xi, dtype=np.float64)
-    out = np.zeros(xi.shape[:-1] + (6, 6))
+    out = np.zeros((*xi.shape[:-1], 6, 6))
     P = so3.hat(xi[..., 3:])
     out[..., :3, :3] = P
     out[..., 3:, 3:] = P
@@ -144,7 +144,7 @@ def ad(xi: np.ndarray) -> np.ndarray:
 def hat(xi: np.ndarray) -> np.ndarray:
     """Wedge: tangents (..., 6) -> Lie algebra matrices (..., 4, 4) ``[[[phi]x, rho], [0, 0]]``."""
     xi = np.asarray(xi, dtype=np.float64)
-    out = np.zeros(xi.shape[:-1] + (4, 4))
+    out = np.zeros((*xi.shape[:-1], 4, 4))
     out[..., :3, :3] = so3.hat(xi[..., 3:])
     out[..., :3, 3] = xi[..., :3]
     return out
@@ -195,7 +195,7 @@ def _q_matrix(rho: np.ndarray, phi: np.ndarray) -> np.ndarray:
     PFF = PF @ F
     FPFF = FPF @ F
     FFPF = F @ FPF
-    e = (...,) + (None, None)
+    e = (..., None, None)
     return (
         0.5 * P + c1[e] * (FP + PF + FPF) + c2[e] * (FFP + PFF - 3.0 * FPF) + c3[e] * (FPFF + FFPF)
     )
@@ -205,7 +205,7 @@ def left_jacobian(xi: np.ndarray) -> np.ndarray:
     """Left Jacobian (..., 6, 6) ``[[Jl(phi), Q(rho, phi)], [0, Jl(phi)]]``."""
     xi = np.asarray(xi, dtype=np.float64)
     rho, phi = xi[..., :3], xi[..., 3:]
-    out = np.zeros(xi.shape[:-1] + (6, 6))
+    out = np.zeros((*xi.shape[:-1], 6, 6))
     J = so3.left_jacobian(phi)
     out[..., :3, :3] = J
     out[..., 3:, 3:] = J
@@ -230,7 +230,7 @@ def inverse_left_jacobian(xi: np.ndarray) -> np.ndarray:
     """``Jl(xi)^-1 = [[Jl^-1, -Jl^-1 Q Jl^-1], [0, Jl^-1]]`` (valid for ``|phi| < 2 pi``)."""
     xi = np.asarray(xi, dtype=np.float64)
     rho, phi = xi[..., :3], xi[..., 3:]
-    out = np.zeros(xi.shape[:-1] + (6, 6))
+    out = np.zeros((*xi.shape[:-1], 6, 6))
     Ji = so3.inverse_left_jacobian(phi)
     out[..., :3, :3] = Ji
     out[..., 3:, 3:] = Ji
@@ -247,7 +247,7 @@ def inverse_right_jacobian(xi: np.ndarray) -> np.ndarray:
 def to_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """``(R, t)`` -> homogeneous (..., 4, 4)."""
     R = np.asarray(R, dtype=np.float64)
-    out = np.zeros(R.shape[:-2] + (4, 4))
+    out = np.zeros((*R.shape[:-2], 4, 4))
     out[..., :3, :3] = R
     out[..., :3, 3] = t
     out[..., 3, 3] = 1.0

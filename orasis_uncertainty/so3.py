@@ -24,21 +24,21 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "hat",
-    "vee",
     "exp",
+    "from_quaternion",
+    "from_rpy",
+    "hat",
+    "inverse_left_jacobian",
+    "inverse_right_jacobian",
+    "left_jacobian",
     "log",
     "right_jacobian",
-    "left_jacobian",
-    "inverse_right_jacobian",
-    "inverse_left_jacobian",
-    "from_quaternion",
-    "to_quaternion",
-    "from_rpy",
-    "to_rpy",
     "rotx",
     "roty",
     "rotz",
+    "to_quaternion",
+    "to_rpy",
+    "vee",
 ]
 
 # Below this angle the Taylor series replace the closed forms that cancel (t - sin t, ...).
@@ -48,7 +48,7 @@ _SERIES_T = 0.1
 def hat(w: np.ndarray) -> np.ndarray:
     """Skew matrix ``[w]x`` of ``w`` (..., 3) -> (..., 3, 3), with ``[w]x v = w x v``."""
     w = np.asarray(w, dtype=np.float64)
-    out = np.zeros(w.shape[:-1] + (3, 3))
+    out = np.zeros((*w.shape[:-1], 3, 3))
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
     out[..., 0, 1] = -z
     out[..., 0, 2] = y
@@ -190,7 +190,7 @@ def from_quaternion(q: np.ndarray) -> np.ndarray:
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z
     wx, wy, wz = w * x, w * y, w * z
-    out = np.empty(q.shape[:-1] + (3, 3))
+    out = np.empty((*q.shape[:-1], 3, 3))
     out[..., 0, 0] = 1.0 - 2.0 * (yy + zz)
     out[..., 0, 1] = 2.0 * (xy - wz)
     out[..., 0, 2] = 2.0 * (xz + wy)
@@ -235,7 +235,7 @@ def rotx(a: np.ndarray) -> np.ndarray:
     """Rotation about x by angle(s) ``a`` (...,) -> (..., 3, 3)."""
     a = np.asarray(a, dtype=np.float64)
     c, s = np.cos(a), np.sin(a)
-    out = np.zeros(a.shape + (3, 3))
+    out = np.zeros((*a.shape, 3, 3))
     out[..., 0, 0] = 1.0
     out[..., 1, 1], out[..., 1, 2], out[..., 2, 1], out[..., 2, 2] = c, -s, s, c
     return out
@@ -245,7 +245,7 @@ def roty(a: np.ndarray) -> np.ndarray:
     """Rotation about y by angle(s) ``a`` (...,) -> (..., 3, 3)."""
     a = np.asarray(a, dtype=np.float64)
     c, s = np.cos(a), np.sin(a)
-    out = np.zeros(a.shape + (3, 3))
+    out = np.zeros((*a.shape, 3, 3))
     out[..., 1, 1] = 1.0
     out[..., 0, 0], out[..., 0, 2], out[..., 2, 0], out[..., 2, 2] = c, s, -s, c
     return out
@@ -255,7 +255,7 @@ def rotz(a: np.ndarray) -> np.ndarray:
     """Rotation about z by angle(s) ``a`` (...,) -> (..., 3, 3)."""
     a = np.asarray(a, dtype=np.float64)
     c, s = np.cos(a), np.sin(a)
-    out = np.zeros(a.shape + (3, 3))
+    out = np.zeros((*a.shape, 3, 3))
     out[..., 2, 2] = 1.0
     out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = c, -s, s, c
     return out
@@ -274,7 +274,7 @@ def from_rpy(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray
     cr, sr = np.cos(roll), np.sin(roll)
     cp, sp = np.cos(pitch), np.sin(pitch)
     cy, sy = np.cos(yaw), np.sin(yaw)
-    out = np.empty(roll.shape + (3, 3))
+    out = np.empty((*roll.shape, 3, 3))
     out[..., 0, 0] = cy * cp
     out[..., 0, 1] = cy * sp * sr - sy * cr
     out[..., 0, 2] = cy * sp * cr + sy * sr

@@ -17,12 +17,12 @@ from collections.abc import Sequence
 import numpy as np
 
 __all__ = [
-    "check_finite",
-    "check_shape",
-    "check_covariance",
-    "check_rotation",
-    "check_quaternion",
     "as_float_array",
+    "check_covariance",
+    "check_finite",
+    "check_quaternion",
+    "check_rotation",
+    "check_shape",
 ]
 
 #: Orthonormality tolerance of :func:`check_rotation` (max |R^T R - I|).
@@ -68,10 +68,13 @@ def check_shape(name: str, array: object, shape: Sequence[int | None]) -> np.nda
     if spec and spec[0] is Ellipsis:
         tail = spec[1:]
         ok = arr.ndim >= len(tail) and all(
-            s is None or s == d for s, d in zip(tail, arr.shape[arr.ndim - len(tail) :])
+            s is None or s == d
+            for s, d in zip(tail, arr.shape[arr.ndim - len(tail) :], strict=False)
         )
     else:
-        ok = arr.ndim == len(spec) and all(s is None or s == d for s, d in zip(spec, arr.shape))
+        ok = arr.ndim == len(spec) and all(
+            s is None or s == d for s, d in zip(spec, arr.shape, strict=False)
+        )
     if not ok:
         want = "(" + ", ".join(
             "..." if s is Ellipsis else ("N" if s is None else str(s)) for s in spec
@@ -167,6 +170,7 @@ def check_quaternion(name: str, q: object, *, tol: float = QUATERNION_TOL) -> np
     if bad.any():
         worst = float(norm[bad].flat[0]) if norm.ndim else float(norm)
         raise ValueError(
-            f"{name}: quaternion is not normalized (|q| = {worst:.6g}, tolerance {tol:g}){_where(bad)}"
+            f"{name}: quaternion is not normalized (|q| = {worst:.6g}, tolerance {tol:g})"
+            f"{_where(bad)}"
         )
     return arr
