@@ -116,12 +116,18 @@ def _coeffs(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarr
     s = np.sin(ts)
     h = np.sin(0.5 * ts)
     omc = 2.0 * h * h  # 1 - cos, without cancellation
-    a = np.where(small, 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0)), s / ts)
-    c = np.where(small, 0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0)), omc / (ts * ts))
+    a = np.where(
+        small, 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0))), s / ts
+    )
+    c = np.where(
+        small,
+        0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0))),
+        omc / (ts * ts),
+    )
     b = c * t
     d = np.where(
         small,
-        t / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0))),
+        t / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0)))),
         (ts - s) / (ts * ts),
     )
     return a, b, c, d
@@ -155,7 +161,8 @@ def log(p: np.ndarray) -> np.ndarray:
     small = np.abs(w) < _SERIES_T
     hs = np.where(small, 1.0, half)
     w2 = w * w
-    al = np.where(small, 1.0 - w2 / 12.0 * (1.0 + w2 / 60.0), hs * np.cos(hs) / np.sin(hs))
+    series = 1.0 - w2 / 12.0 * (1.0 + w2 / 60.0 * (1.0 + w2 / 42.0 * (1.0 + w2 / 40.0)))
+    al = np.where(small, series, hs * np.cos(hs) / np.sin(hs))
     out = np.empty(p.shape)
     out[..., 0] = al * x + half * y
     out[..., 1] = -half * x + al * y

@@ -80,15 +80,17 @@ def _coeffs(t2: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
     ts = np.where(small, 1.0, t)  # avoid 0/0 in the unused branch
     s = np.sin(ts)
     half = np.sin(0.5 * ts)
-    A = np.where(small, 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0)), s / ts)
+    A = np.where(
+        small, 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0))), s / ts
+    )
     B = np.where(
         small,
-        0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0)),
+        0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0))),
         2.0 * half * half / (ts * ts),
     )
     C = np.where(
         small,
-        1.0 / 6.0 - t2 / 120.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0)),
+        1.0 / 6.0 - t2 / 120.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0))),
         (ts - s) / (ts * ts * ts),
     )
     return A, B, C
