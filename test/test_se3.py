@@ -1,0 +1,307 @@
+"""SE(3) geometry: reference values, Jacobians against central differences, exp/log round
+trips (tiny angles, near pi), batch/single agreement, constructors and input validation.
+
+Tangent order here is (x, y, z, rx, ry, rz) (translation first, CONVENTIONS.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from orasis_uncertainty import se3, so3
+from orasis_uncertainty.se3 import SE3, SE3Batch
+
+PI = math.pi
+
+
+def assert_close(actual, desired, atol: float = 1e-12) -> None:
+    np.testing.assert_allclose(actual, desired, rtol=0, atol=atol)
+
+
+def numeric_jacobian(f, x0: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    x0 = np.asarray(x0, dtype=float)
+    cols = []
+    for i in range(x0.size):
+        e = np.zeros_like(x0)
+        e[i] = eps
+        cols.append((np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+def expm(m: np.ndarray) -> np.ndarray:
+    term, acc = np.eye(m.shape[0]), np.eye(m.shape[0])
+    for k in range(1, 60):
+        term = term @ m / k
+        acc = acc + term
+    return acc
+
+
+def right_minus(a: SE3, b: SE3) -> np.ndarray:
+    """a (-) b = Log(b^-1 a)."""
+    return b.between(a).log()
+
+
+# --------------------------------------------------------------------------------------
+# reference values
+# --------------------------------------------------------------------------------------
+
+
+def test_exp_reference_value():
+    # REFERENCE_VALUES.md SE(3): Exp(rho = (0.3, 0, 1), phi = (0, 0, 0.3)) has R = Rz(0.3),
+    # t = (0.29552, 0.0446635, 1) (GTSAM testPose3.cpp Expmap, reordered to [rho; phi]).
+    T = SE3.exp([0.3, 0.0, 1.0, 0.0, 0.0, 0.3])
+    assert_close(T.rotation, so3.rotz(0.3), atol=1e-15)
+    assert_close(T.translation, [0.29552, 0.0446635, 1.0], atol=5e-7)
+    assert_close(T.log(), [0.3, 0.0, 1.0, 0.0, 0.0, 0.3], atol=1e-14)
+
+
+def test_adjoint_sandwich_heading_seen_from_20m():
+    # REFERENCE_VALUES.md item 11 lifted to SE(3) (GTSAM TransformCovariance test):
+    # a yaw variance 0.01 seen from 20 m along x gives y variance 4.0
+    ad = SE3.from_xyz_rpy(20, 0, 0, 0, 0, 0).adjoint()
+    c = np.diag([0, 0, 0, 0, 0, 0.01])
+    assert_close(np.diag(ad @ c @ ad.T), [0, 4.0, 0, 0, 0, 0.01], atol=1e-12)
+
+
+def test_ad_translation_first_matches_mrob_case_structure():
+    # Barfoot-Furgale use ad(xi) = [[phi^, rho^], [0, phi^]] in (rho, phi) order; for the
+    # mrob case of REFERENCE_VALUES.md (pure translation (1, 0, 0)) ad has only rho^.
+    a = se3.ad([1.0, 0, 0, 0, 0, 0])
+    expected = np.zeros((6, 6))
+    expected[:3, 3:] = so3.hat([1.0, 0, 0])
+    assert_close(a, expected, atol=0)
+
+
+# --------------------------------------------------------------------------------------
+# structure: exp, ad, Ad
+# --------------------------------------------------------------------------------------
+
+XIS = [
+    np.array([0.3, 0.0, 1.0, 0.0, 0.0, 0.3]),
+    np.array([1.0, -2.0, 0.5, 1e-9, -2e-9, 1e-9]),
+    np.array([0.2, 0.1, -0.4, 0.05, 0.1, -0.08]),
+    np.array([0.2, 0.1, -0.4, 0.12, 0.1, -0.08]),
+    np.array([-1.0, 0.4, 2.0, 0.9, -1.3, 0.6]),
+    np.array([0.5, 0.5, 0.5, 0.0, 0.0, 3.1]),
+]
+
+
+@pytest.mark.parametrize("xi", XIS)
+def test_exp_equals_matrix_exponential(xi):
+    assert_close(SE3.exp(xi).matrix(), expm(se3.hat(xi)), atol=1e-12)
+    assert_close(se3.vee(se3.hat(xi)), xi, atol=0)
+
+
+def test_ad_is_lie_bracket_and_generates_adjoint():
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=6), rng.normal(size=6)
+    ha, hb = se3.hat(a), se3.hat(b)
+    assert_close(se3.ad(a) @ b, se3.vee(ha @ hb - hb @ ha), atol=1e-14)
+    assert_close(SE3.exp(a).adjoint(), expm(se3.ad(a)), atol=1e-11)
+
+
+@pytest.mark.parametrize("xi", XIS)
+def test_adjoint_moves_perturbation_across(xi):
+    T = SE3.from_xyz_rpy(0.7, -1.2, 0.4, 0.3, -0.5, 2.2)
+    d = xi * 0.3
+    assert (T @ SE3.exp(d)).is_close(SE3.exp(T.adjoint() @ d) @ T, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------
+# Jacobians against central differences (right perturbation, Sola 2018)
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("xi", XIS)
+def test_right_and_left_jacobians_match_central_differences(xi):
+    X = SE3.exp(xi)
+    jr = numeric_jacobian(lambda d: right_minus(SE3.exp(xi + d), X), np.zeros(6))
+    jl = numeric_jacobian(lambda d: (SE3.exp(xi + d) @ X.inverse()).log(), np.zeros(6))
+    assert_close(se3.right_jacobian(xi), jr, atol=2e-8)
+    assert_close(se3.left_jacobian(xi), jl, atol=2e-8)
+    assert_close(se3.inverse_right_jacobian(xi) @ se3.right_jacobian(xi), np.eye(6), atol=1e-12)
+    assert_close(se3.inverse_left_jacobian(xi) @ se3.left_jacobian(xi), np.eye(6), atol=1e-12)
+
+
+@pytest.mark.parametrize("xi", XIS)
+def test_composition_and_inverse_jacobians(xi):
+    # Sola 2018 eqs. 171-172, 176: d(XY)/dX = Ad(Y^-1), d(XY)/dY = I, d(X^-1)/dX = -Ad(X)
+    X = SE3.exp(xi)
+    Y = SE3.from_xyz_rpy(0.3, 1.0, -0.2, 0.4, 0.1, -1.0)
+    XY = X @ Y
+    j1 = numeric_jacobian(lambda d: right_minus(X @ SE3.exp(d) @ Y, XY), np.zeros(6))
+    j2 = numeric_jacobian(lambda d: right_minus(X @ (Y @ SE3.exp(d)), XY), np.zeros(6))
+    ji = numeric_jacobian(
+        lambda d: right_minus((X @ SE3.exp(d)).inverse(), X.inverse()), np.zeros(6)
+    )
+    assert_close(j1, Y.inverse().adjoint(), atol=2e-8)
+    assert_close(j2, np.eye(6), atol=2e-8)
+    assert_close(ji, -X.adjoint(), atol=2e-8)
+
+
+def test_jacobian_series_continuous_at_threshold():
+    for t0 in (0.1, 0.2):
+        t = np.array([t0 - 1e-12, t0 + 1e-12])
+        phi = np.outer(t, [0.6, 0.0, 0.8])
+        xi = np.concatenate([np.tile([0.4, -1.0, 2.0], (2, 1)), phi], axis=1)
+        for f in (se3.right_jacobian, se3.inverse_right_jacobian, se3.left_jacobian):
+            m = f(xi)
+            assert_close(m[0], m[1], atol=1e-10)
+
+
+# --------------------------------------------------------------------------------------
+# round trips
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-12, 1e-7, 0.1, 0.2, 1.0, 2.5, PI - 1e-3])
+def test_exp_log_round_trip(angle):
+    rng = np.random.default_rng(8)
+    axes = rng.normal(size=(30, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    xi = np.concatenate([rng.normal(size=(30, 3)), axes * angle], axis=1)
+    R, t = se3.exp(xi)
+    assert_close(se3.log(R, t), xi, atol=5e-13)
+    for i in (0, 7):
+        assert_close(SE3.exp(xi[i]).log(), xi[i], atol=5e-13)
+
+
+@pytest.mark.parametrize("gap", [1e-6, 1e-10, 0.0])
+def test_log_near_pi_reconstructs_the_pose(gap):
+    rng = np.random.default_rng(9)
+    axes = rng.normal(size=(30, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    xi = np.concatenate([rng.normal(size=(30, 3)), axes * (PI - gap)], axis=1)
+    R, t = se3.exp(xi)
+    R2, t2 = se3.exp(se3.log(R, t))
+    assert_close(R2, R, atol=1e-12)
+    assert_close(t2, t, atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------
+# constructors and accessors
+# --------------------------------------------------------------------------------------
+
+
+def test_constructors_agree():
+    x, y, z, r, p, yw = 1.0, -2.0, 0.5, 0.3, -0.2, 2.0
+    a = SE3.from_xyz_rpy(x, y, z, r, p, yw)
+    b = SE3.from_quaternion([x, y, z], a.quaternion())
+    c = SE3.from_rotation_translation(so3.from_rpy(r, p, yw), [x, y, z])
+    d = SE3.from_matrix(a.matrix())
+    for o in (b, c, d):
+        assert o.is_close(a, atol=1e-14)
+    assert_close(a.rpy(), [r, p, yw], atol=1e-14)
+    assert_close(a.translation, [x, y, z], atol=0)
+    assert SE3.identity().is_close(SE3(), atol=0)
+
+
+def test_inverse_and_point_action():
+    T = SE3.from_xyz_rpy(1.0, -2.0, 0.5, 0.3, -0.2, 2.0)
+    assert_close(T.inverse().matrix(), np.linalg.inv(T.matrix()), atol=1e-14)
+    assert (T @ T.inverse()).is_close(SE3.identity(), atol=1e-14)
+    pt = np.array([0.3, -0.1, 2.0])
+    assert_close(T @ pt, T.rotation @ pt + T.translation, atol=1e-15)
+
+
+def test_accessors_are_read_only():
+    T = SE3.from_xyz_rpy(1, 2, 3, 0, 0, 0)
+    with pytest.raises(ValueError):
+        T.translation[0] = 5.0
+
+
+# --------------------------------------------------------------------------------------
+# batches equal single operations
+# --------------------------------------------------------------------------------------
+
+
+def _random_batch(n: int, seed: int) -> SE3Batch:
+    rng = np.random.default_rng(seed)
+    xi = np.concatenate([rng.normal(size=(n, 3)) * 2, rng.normal(size=(n, 3))], axis=1)
+    return SE3Batch.exp(xi)
+
+
+def test_batch_operations_equal_single_operations():
+    a, b = _random_batch(30, 0), _random_batch(30, 1)
+    ab, ainv, alog, aad, betw = a @ b, a.inverse(), a.log(), a.adjoint(), a.between(b)
+    q, rpy = a.quaternion(), a.rpy()
+    jr = se3.right_jacobian(alog)
+    for i in range(len(a)):
+        ai, bi = a[i], b[i]
+        assert ab[i].is_close(ai @ bi, atol=1e-13)
+        assert ainv[i].is_close(ai.inverse(), atol=1e-13)
+        assert betw[i].is_close(ai.between(bi), atol=1e-13)
+        assert_close(alog[i], ai.log(), atol=1e-13)
+        assert_close(aad[i], ai.adjoint(), atol=1e-13)
+        assert_close(q[i], ai.quaternion(), atol=1e-14)
+        assert_close(rpy[i], ai.rpy(), atol=1e-14)
+        assert_close(jr[i], se3.right_jacobian(ai.log()), atol=1e-13)
+    s = SE3.from_xyz_rpy(0.2, 0.1, -1.0, 0.1, 0.2, 0.3)
+    assert (s @ a)[4].is_close(s @ a[4], atol=1e-13)
+    assert (a @ s)[4].is_close(a[4] @ s, atol=1e-13)
+
+
+def test_batch_container_behaviour():
+    a = _random_batch(6, 2)
+    singles = list(a)
+    assert len(a) == 6
+    assert SE3Batch.from_list(singles).is_close(a, atol=0)
+    st = SE3Batch.stack([a, singles[1], a[2:4]])
+    assert len(st) == 9
+    assert st[6].is_close(singles[1], atol=0)
+    assert SE3Batch.from_matrix(a.matrix()).is_close(a, atol=0)
+    assert SE3Batch.from_quaternion(a.translation, a.quaternion()).is_close(a, atol=1e-14)
+    xyz_rpy = np.concatenate([a.translation, a.rpy()], axis=1)
+    assert SE3Batch.from_xyz_rpy(xyz_rpy).is_close(a, atol=1e-13)
+    assert (a @ a.inverse()).is_close(SE3Batch.identity(6), atol=1e-13)
+
+
+def test_raw_functions_accept_any_leading_shape():
+    rng = np.random.default_rng(5)
+    xi = rng.normal(size=(3, 4, 6))
+    R, t = se3.exp(xi)
+    assert R.shape == (3, 4, 3, 3)
+    assert se3.right_jacobian(xi).shape == (3, 4, 6, 6)
+    assert_close(se3.log(R, t)[2, 1], se3.log(R[2, 1], t[2, 1]), atol=1e-15)
+
+
+# --------------------------------------------------------------------------------------
+# bad input
+# --------------------------------------------------------------------------------------
+
+
+def test_unnormalized_or_zero_quaternion_raises():
+    with pytest.raises(ValueError, match="quaternion: quaternion is not normalized"):
+        SE3.from_quaternion([0, 0, 0], [0, 0, 0, 1.01])
+    with pytest.raises(ValueError, match="quaternion: quaternion is zero"):
+        SE3.from_quaternion([0, 0, 0], [0, 0, 0, 0])
+    with pytest.raises(ValueError, match=r"quaternion: .*non-finite"):
+        SE3.from_quaternion([0, 0, 0], [0, 0, np.nan, 1])
+    with pytest.raises(ValueError, match=r"quaternion: expected shape \(4,\)"):
+        SE3.from_quaternion([0, 0, 0], [0, 0, 1])
+    with pytest.raises(ValueError, match="batch index"):
+        SE3Batch.from_quaternion(np.zeros((2, 3)), [[0, 0, 0, 1], [0, 0, 0, 2]])
+
+
+def test_bad_rotation_or_translation_raises():
+    with pytest.raises(ValueError, match="rotation: rotation is not orthonormal"):
+        SE3(np.diag([1.0, 1.0, 1.01]))
+    with pytest.raises(ValueError, match="det"):
+        SE3(np.diag([1.0, 1.0, -1.0]))
+    with pytest.raises(ValueError, match="translation: contains 1 non-finite"):
+        SE3(None, [0.0, np.inf, 0.0])
+    with pytest.raises(ValueError, match=r"translation: expected shape \(3,\)"):
+        SE3(None, [0.0, 0.0])
+    m = np.eye(4)
+    m[3, 0] = 1.0
+    with pytest.raises(ValueError, match="last row"):
+        SE3.from_matrix(m)
+    with pytest.raises(ValueError, match="xyz_rpy"):
+        SE3.from_xyz_rpy(0, 0, 0, np.nan, 0, 0)
+    with pytest.raises(ValueError, match=r"xi: expected shape \(6,\)"):
+        SE3.exp([0.0] * 5)
+    with pytest.raises(ValueError, match="batch length"):
+        _random_batch(2, 0) @ _random_batch(3, 0)
