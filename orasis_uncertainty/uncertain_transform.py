@@ -1,0 +1,523 @@
+"""Uncertain relative transforms on SE(2) and SE(3).
+
+An :class:`UncertainTransform` is a mean pose and a Gaussian on its tangent space, in the
+canonical convention of this package:
+
+==========================  ===============================================================
+quantity                    convention
+==========================  ===============================================================
+group, mean                 :class:`~orasis_uncertainty.se2.SE2` ``(x, y, theta)`` or
+                            :class:`~orasis_uncertainty.se3.SE3`; the child frame in the
+                            parent frame
+perturbation (``cov``)      right: ``T = mean Exp(xi)``, ``xi ~ N(0, cov)``; ``xi`` is
+                            expressed in the *child* frame (manif; GTSAM too)
+tangent order               SE(2) ``(x, y, theta)``; SE(3) ``(x, y, z, rx, ry, rz)``,
+                            translation first (ROS order; GTSAM Pose3 is rotation first)
+information                 ``information = cov^-1`` in the same convention; may be singular
+                            (axes with no information, e.g. a position-only beacon)
+parent (``parent_cov``)     Smith-Cheeseman / ROS: position ``t = t_mean + dp`` (additive,
+                            parent frame); rotation ``R = Exp(dphi) R_mean`` (a rotation about
+                            the parent's fixed axes); ``(dp, dphi) ~ N(0, parent_cov)``.
+                            SE(2): ``theta = theta_mean + dtheta``
+conversion                  ``parent_cov = B cov B^T``, ``B = diag(R, 1)`` (SE(2)) or
+                            ``diag(R, R)`` (SE(3)), ``R`` the mean's rotation; exact for the
+                            rotation block, first order in the position (``Exp``'s ``V``)
+==========================  ===============================================================
+
+In SE(2) a heading error is the same angle in both frames; in SE(3) a rotation error about
+the child's axes ``xi_phi`` equals ``R^T dphi``, so the rotation block is rotated too.
+
+Operations (``method`` is one of :data:`~orasis_uncertainty.propagation.METHODS`, default
+:data:`~orasis_uncertainty.propagation.DEFAULT_METHOD`, see :mod:`.propagation`):
+``a.compound(b)`` / ``a @ b`` (``D_ik = D_ij o D_jk``, ``a`` and ``b`` independent),
+``a.inverse()`` (exact for every method), ``a.merge(b)`` (two independent estimates of the
+same relation, iterated Gauss-Newton on the manifold), ``sample``, ``mahalanobis``.
+
+Partial information: :meth:`UncertainTransform.from_information` accepts a singular
+information matrix; such a transform :attr:`is_partial`, has no ``cov`` (it raises), and
+:attr:`unknown_basis` spans the axes with no information. It can be merged (the merge works
+in information form), inverted (exact), and compounded to first order: the unknown axes are
+carried through ``Ad``, so anything that depends on them becomes unknown. Higher-order
+methods and sampling need a proper distribution and raise ``ValueError`` for it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from . import propagation as _prop
+from . import se2 as _se2
+from . import se3 as _se3
+from .se2 import SE2, SE2Batch
+from .se3 import SE3, SE3Batch
+from .validation import check_covariance
+
+__all__ = ["UncertainTransform"]
+
+# Relative threshold (on the largest eigenvalue) below which an information eigenvalue
+# counts as "no information" and a covariance eigenvalue as "perfectly known".
+RANK_RTOL = 1e-12
+
+_MERGE_MAX_ITERS = 50
+_MERGE_TOL = 1e-12
+
+
+def _group(mean: Any) -> _prop.Group:
+    return _prop.SE2_GROUP if type(mean) is SE2 else _prop.SE3_GROUP
+
+
+def _check_mean(mean: Any) -> None:
+    if not isinstance(mean, SE2 | SE3):
+        raise ValueError(f"mean: expected an SE2 or SE3 pose, got {type(mean).__name__}")
+
+
+def _rt(mean: SE2 | SE3) -> tuple[np.ndarray, np.ndarray]:
+    return mean.rotation, mean.translation
+
+
+def _exp(mean: SE2 | SE3, xi: np.ndarray) -> SE2 | SE3:
+    """Pose ``Exp(xi)`` of the same group as ``mean`` (no validation)."""
+    if type(mean) is SE2:
+        p = _se2.exp(xi)
+        return SE2._make(float(p[0]), float(p[1]), float(p[2]))
+    return SE3._make(*_se3.exp(xi))
+
+
+def _jr_inv(mean: SE2 | SE3, xi: np.ndarray) -> np.ndarray:
+    return (_se2 if type(mean) is SE2 else _se3).inverse_right_jacobian(xi)
+
+
+def _jr(mean: SE2 | SE3, xi: np.ndarray) -> np.ndarray:
+    return (_se2 if type(mean) is SE2 else _se3).right_jacobian(xi)
+
+
+def _parent_b(mean: SE2 | SE3) -> np.ndarray:
+    """``B`` with ``parent = B right`` (orthogonal): diag(R, 1) or diag(R, R)."""
+    R = mean.rotation
+    if type(mean) is SE2:
+        B = np.eye(3)
+        B[:2, :2] = R
+        return B
+    B = np.zeros((6, 6))
+    B[:3, :3] = R
+    B[3:, 3:] = R
+    return B
+
+
+def _eigh_sym(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return np.linalg.eigh(0.5 * (M + M.T))
+
+
+def _split_rank(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eigen-split of a PSD matrix: (eigenvalues above the rank threshold, their vectors,
+    the vectors of the numerically null eigenvalues)."""
+    w, U = _eigh_sym(M)
+    top = max(float(w[-1]), 0.0)
+    keep = w > RANK_RTOL * top if top > 0.0 else np.zeros(w.shape, dtype=bool)
+    return w[keep], U[:, keep], U[:, ~keep]
+
+
+def _inv_checked(name: str, M: np.ndarray, what: str) -> np.ndarray:
+    """Inverse of a symmetric PSD matrix, refusing a (numerically) singular one."""
+    w, U, N = _split_rank(M)
+    if N.shape[1]:
+        raise ValueError(f"{name}: {what} is singular (rank {w.size} of {M.shape[0]})")
+    return (U / w) @ U.T
+
+
+class UncertainTransform:
+    """A relation ``T = mean Exp(xi)``, ``xi ~ N(0, cov)`` (right perturbation, translation
+    first); see the module docstring for the table of conventions.
+
+    ``UncertainTransform(mean, cov)``: ``mean`` an SE2 or SE3, ``cov`` a symmetric PSD
+    (dof, dof) array (validated; a ValueError names the defect). Zero variances (perfectly
+    known axes) are allowed; for axes with *no* information use :meth:`from_information`.
+    Instances are immutable; ``cov`` and ``information`` are read-only arrays.
+    """
+
+    __slots__ = ("_cov", "_info", "_mean")
+
+    def __init__(self, mean: SE2 | SE3, cov: Any) -> None:
+        _check_mean(mean)
+        C = check_covariance("cov", cov, mean.dof).copy()
+        C.flags.writeable = False
+        self._mean = mean
+        self._cov = C
+        self._info = None
+
+    @classmethod
+    def _make(cls, mean: SE2 | SE3, cov: np.ndarray | None, info: np.ndarray | None = None):
+        """Unchecked constructor for internal results (takes ownership of the arrays)."""
+        obj = object.__new__(cls)
+        obj._mean = mean
+        obj._cov = cov
+        obj._info = info
+        return obj
+
+    # -- constructors -------------------------------------------------------------------
+    @classmethod
+    def from_information(cls, mean: SE2 | SE3, info: Any) -> UncertainTransform:
+        """From an information matrix (right perturbation); it may be singular.
+
+        A full-rank ``info`` gives an ordinary transform (``cov = info^-1``); a singular one
+        a partial transform with :attr:`unknown_basis` = its null space.
+        """
+        _check_mean(mean)
+        L = check_covariance("info", info, mean.dof).copy()
+        w, U, N = _split_rank(L)
+        L.flags.writeable = False
+        if N.shape[1] == 0:
+            C = (U / w) @ U.T
+            C = 0.5 * (C + C.T)
+            C.flags.writeable = False
+            return cls._make(mean, C, L)
+        return cls._make(mean, None, L)
+
+    @classmethod
+    def from_parent_cov(cls, mean: SE2 | SE3, cov: Any) -> UncertainTransform:
+        """From a covariance in the Smith-Cheeseman / ROS parent convention (module table):
+        ``cov_right = B^T cov B`` with ``B = diag(R, 1)`` / ``diag(R, R)``."""
+        _check_mean(mean)
+        Cp = check_covariance("cov", cov, mean.dof)
+        B = _parent_b(mean)
+        C = B.T @ Cp @ B
+        C = 0.5 * (C + C.T)
+        C.flags.writeable = False
+        return cls._make(mean, C)
+
+    @classmethod
+    def from_parent_information(cls, mean: SE2 | SE3, info: Any) -> UncertainTransform:
+        """From an information matrix in the parent convention (may be singular, e.g. zero
+        on the axes a ROS message marks as not measured): ``info_right = B^T info B``."""
+        _check_mean(mean)
+        Lp = check_covariance("info", info, mean.dof)
+        B = _parent_b(mean)
+        return cls.from_information(mean, 0.5 * (B.T @ Lp @ B + (B.T @ Lp @ B).T))
+
+    # -- properties ---------------------------------------------------------------------
+    @property
+    def mean(self) -> SE2 | SE3:
+        return self._mean
+
+    @property
+    def dof(self) -> int:
+        return self._mean.dof
+
+    @property
+    def is_partial(self) -> bool:
+        """True if some axes carry no information (then there is no ``cov``)."""
+        return self._cov is None
+
+    @property
+    def cov(self) -> np.ndarray:
+        """Covariance (dof, dof), right perturbation; raises for a partial transform."""
+        if self._cov is None:
+            raise ValueError(
+                "cov: this transform has no information along "
+                f"{self.unknown_basis.shape[1]} axis/axes (partial); use .information"
+            )
+        return self._cov
+
+    @property
+    def information(self) -> np.ndarray:
+        """Information matrix (dof, dof), right perturbation; raises if ``cov`` is singular
+        (a perfectly known axis has infinite information)."""
+        if self._info is None:
+            L = _inv_checked("information", self._cov, "the covariance")
+            L = 0.5 * (L + L.T)
+            L.flags.writeable = False
+            self._info = L
+        return self._info
+
+    @property
+    def unknown_basis(self) -> np.ndarray:
+        """Orthonormal basis (dof, k) of the tangent directions with no information
+        (k = 0 for an ordinary transform)."""
+        if self._cov is not None:
+            return np.zeros((self.dof, 0))
+        return _split_rank(self._info)[2]
+
+    def parent_cov(self) -> np.ndarray:
+        """Covariance in the parent (Smith-Cheeseman / ROS) convention: ``B cov B^T``."""
+        B = _parent_b(self._mean)
+        C = B @ self.cov @ B.T
+        return 0.5 * (C + C.T)
+
+    def parent_information(self) -> np.ndarray:
+        """Information in the parent convention: ``B information B^T`` (B is orthogonal)."""
+        B = _parent_b(self._mean)
+        L = B @ self.information @ B.T
+        return 0.5 * (L + L.T)
+
+    # -- internal pieces ----------------------------------------------------------------
+    def _known_part(self) -> tuple[np.ndarray, np.ndarray]:
+        """(covariance restricted to the informative axes, basis of the unknown axes)."""
+        if self._cov is not None:
+            return self._cov, np.zeros((self.dof, 0))
+        w, U, N = _split_rank(self._info)
+        return (U / w) @ U.T, N
+
+    def _check_other(self, other: Any) -> None:
+        if not isinstance(other, UncertainTransform):
+            raise ValueError(f"other: expected an UncertainTransform, got {type(other).__name__}")
+        if type(other._mean) is not type(self._mean):
+            raise ValueError(
+                f"other: group mismatch ({type(self._mean).__name__} vs "
+                f"{type(other._mean).__name__})"
+            )
+
+    # -- operations ---------------------------------------------------------------------
+    def compound(
+        self, other: UncertainTransform, method: str | None = None, **options: Any
+    ) -> UncertainTransform:
+        """``self o other`` (``D_ik = D_ij o D_jk``) for independent ``self`` and ``other``.
+
+        ``method``: one of ``propagation.METHODS`` (default ``propagation.DEFAULT_METHOD``;
+        for partial inputs the default is ``first_order``, the only method defined for
+        them). ``options``: ``n_samples``, ``seed`` for ``monte_carlo``.
+        """
+        if method == "first_order" and type(other) is UncertainTransform:
+            m1 = self._mean
+            m2 = other._mean
+            C1 = self._cov
+            C2 = other._cov
+            if type(m1) is SE2 and type(m2) is SE2 and C1 is not None and C2 is not None:
+                # hot path: SE(2) first order, Ad(M2^-1) written out
+                th = m2._t
+                c = math.cos(th)
+                s = math.sin(th)
+                x2 = m2._x
+                y2 = m2._y
+                A = np.array([[c, s, s * x2 - c * y2], [-s, c, c * x2 + s * y2], [0.0, 0.0, 1.0]])
+                C = A @ C1 @ A.T
+                C += C2
+                return UncertainTransform._make(m1.compose(m2), C)
+        self._check_other(other)
+        if method is None:
+            method = (
+                "first_order" if self._cov is None or other._cov is None else _prop.DEFAULT_METHOD
+            )
+        else:
+            _prop.check_method(method)
+        m1, m2 = self._mean, other._mean
+        mean = m1 @ m2
+        A = m2.inverse().adjoint()
+        if self._cov is None or other._cov is None:
+            if method != "first_order":
+                raise ValueError(
+                    f"method: {method!r} needs proper distributions; a partial transform "
+                    "(unknown axes) compounds only with method='first_order'"
+                )
+            return self._compound_partial(other, mean, A)
+        Ca = A @ self._cov @ A.T
+        Ca = 0.5 * (Ca + Ca.T)
+        g = _group(m1)
+        mu, C = _prop.exp_product_moments(g, Ca, other._cov, method, **options)
+        if np.any(mu != 0.0):
+            mean = mean @ _exp(mean, mu)
+        return UncertainTransform._make(mean, C)
+
+    def _compound_partial(
+        self, other: UncertainTransform, mean: SE2 | SE3, A: np.ndarray
+    ) -> UncertainTransform:
+        """First-order compounding with unknown axes: ``xi = A xi1 + xi2`` with ``xi1``,
+        ``xi2`` of infinite variance along their unknown bases; the result has infinite
+        variance along ``span(A N1, N2)`` and, on the complement ``W``, information
+        ``W (W^T C W)^-1 W^T`` (the limit of ``(C + s N N^T)^-1`` as ``s -> inf``)."""
+        C1, N1 = self._known_part()
+        C2, N2 = other._known_part()
+        C = A @ C1 @ A.T + C2
+        N = np.concatenate([A @ N1, N2], axis=1)
+        d = C.shape[0]
+        # orthonormal basis of span(N) and of its complement
+        U, s, _ = np.linalg.svd(N, full_matrices=True)
+        r = int(np.sum(s > 1e-9 * max(float(s.max(initial=0.0)), 1.0)))
+        W = U[:, r:]
+        if W.shape[1] == 0:
+            return UncertainTransform._make(mean, None, np.zeros((d, d)))
+        Cww = W.T @ C @ W
+        Lww = _inv_checked("compound", Cww, "the covariance of the informative axes of the result")
+        L = W @ Lww @ W.T
+        L = 0.5 * (L + L.T)
+        L.flags.writeable = False
+        return UncertainTransform._make(mean, None, L)
+
+    def __matmul__(self, other: Any) -> UncertainTransform:
+        if not isinstance(other, UncertainTransform):
+            return NotImplemented
+        return self.compound(other)
+
+    def inverse(self, method: str | None = None, **options: Any) -> UncertainTransform:
+        """``self^-1``. Exact for every method: ``(M Exp(xi))^-1 = M^-1 Exp(-Ad(M) xi)``,
+        so the covariance is ``Ad(M) cov Ad(M)^T`` (information ``Ad(M^-1)^T info
+        Ad(M^-1)``). ``method`` is validated; ``monte_carlo`` samples the inverse and
+        returns the sample moments (``n_samples``, ``seed``)."""
+        if method is not None:
+            _prop.check_method(method)
+        M = self._mean
+        Minv = M.inverse()
+        if self._cov is None:
+            if method not in (None, "first_order"):
+                raise ValueError(
+                    f"method: {method!r} needs a proper distribution; invert a partial "
+                    "transform with the default or 'first_order' (it is exact)"
+                )
+            Ai = Minv.adjoint()  # Ad(M)^-1
+            L = Ai.T @ self._info @ Ai
+            L = 0.5 * (L + L.T)
+            L.flags.writeable = False
+            return UncertainTransform._make(Minv, None, L)
+        if method == "monte_carlo":
+            return self._inverse_monte_carlo(**options)
+        Ad = M.adjoint()
+        C = Ad @ self._cov @ Ad.T
+        C = 0.5 * (C + C.T)
+        C.flags.writeable = False
+        return UncertainTransform._make(Minv, C)
+
+    def _inverse_monte_carlo(self, n_samples: int = 100_000, seed: Any = 0) -> UncertainTransform:
+        g = _group(self._mean)
+        n = int(n_samples)
+        if n < 2:
+            raise ValueError(f"n_samples: need at least 2 Monte Carlo samples, got {n_samples}")
+        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        xi = rng.standard_normal((n, g.dof)) @ _prop._sqrt_psd(self._cov).T
+        # samples of Log(M Exp(-xi) M^-1) ... i.e. of the inverse's right perturbation
+        Minv = self._mean.inverse()
+        R0, t0 = _rt(Minv)
+        Ri, ti = g.inverse(R0, t0)  # = M
+        Rs, ts = g.compose(*g.exp(-xi), R0, t0)  # T^-1 = Exp(-xi) M^-1
+        f = g.log(*g.compose(Ri, ti, Rs, ts))  # Log(M T^-1), tangent at M^-1
+        mu, C, _ = _prop.tangent_moments(g, f)
+        mean = Minv @ _exp(Minv, mu)
+        C.flags.writeable = False
+        return UncertainTransform._make(mean, C)
+
+    def between(self, other: UncertainTransform, method: str | None = None, **options: Any):
+        """``self^-1 o other`` for independent ``self`` and ``other``."""
+        return self.inverse().compound(other, method, **options)
+
+    def merge(self, other: UncertainTransform) -> UncertainTransform:
+        """Fuse two independent estimates of the same relation (the seed's ``n``).
+
+        Minimizes ``|Log(M1^-1 X)|^2_{L1} + |Log(M2^-1 X)|^2_{L2}`` over ``X`` by Gauss-Newton
+        on the tangent at ``M1`` with the exact right Jacobians, and returns ``X`` with the
+        inverse Hessian (information) re-expressed at ``X``. In the linear (small-error)
+        limit this is the Kalman update ``K = C1 (C1 + C2)^-1``, ``C = C1 - K C1``; the
+        iteration keeps it right for large differences. With two covariances it works in
+        covariance form (an iterated Kalman update, zero variances allowed); if either is
+        partial, in information form.
+        """
+        self._check_other(other)
+        if self._cov is not None and other._cov is not None:
+            return self._merge_cov(other)
+        return self._merge_info(other)
+
+    def _merge_cov(self, other: UncertainTransform) -> UncertainTransform:
+        M1, M2 = self._mean, other._mean
+        C1, C2 = self._cov, other._cov
+        d = C1.shape[0]
+        D = M2.inverse() @ M1  # r2(delta) = Log(D Exp(delta))
+        delta = np.zeros(d)
+        for _ in range(_MERGE_MAX_ITERS):
+            r2 = (D @ _exp(M1, delta)).log()
+            H = _jr_inv(M1, r2) @ _jr(M1, delta)
+            S = H @ C1 @ H.T + C2
+            S = 0.5 * (S + S.T)
+            Sinv = _inv_checked("merge", S, "the innovation covariance (both estimates exact?)")
+            K = C1 @ H.T @ Sinv
+            new = K @ (H @ delta - r2)
+            step = new - delta
+            delta = new
+            if float(np.max(np.abs(step))) < _MERGE_TOL:
+                break
+        r2 = (D @ _exp(M1, delta)).log()
+        H = _jr_inv(M1, r2) @ _jr(M1, delta)
+        S = H @ C1 @ H.T + C2
+        K = C1 @ H.T @ _inv_checked("merge", 0.5 * (S + S.T), "the innovation covariance")
+        IKH = np.eye(d) - K @ H
+        P = IKH @ C1 @ IKH.T + K @ C2 @ K.T  # Joseph form
+        J = _jr(M1, delta)
+        C = J @ P @ J.T
+        C = 0.5 * (C + C.T)
+        C.flags.writeable = False
+        return UncertainTransform._make(M1 @ _exp(M1, delta), C)
+
+    def _merge_info(self, other: UncertainTransform) -> UncertainTransform:
+        M1, M2 = self._mean, other._mean
+        L1 = self.information if self._cov is None else None
+        L2 = other.information if other._cov is None else None
+        if L1 is None:
+            L1 = _inv_checked("merge", self._cov, "self.cov (needed as information)")
+        if L2 is None:
+            L2 = _inv_checked("merge", other._cov, "other.cov (needed as information)")
+        d = L1.shape[0]
+        D = M2.inverse() @ M1
+        delta = np.zeros(d)
+        for _ in range(_MERGE_MAX_ITERS):
+            r2 = (D @ _exp(M1, delta)).log()
+            J2 = _jr_inv(M1, r2) @ _jr(M1, delta)
+            H = L1 + J2.T @ L2 @ J2
+            g = L1 @ delta + J2.T @ L2 @ r2
+            w, U, _ = _split_rank(H)
+            step = -(U @ ((U.T @ g) / w))  # no move along directions without information
+            delta = delta + step
+            if float(np.max(np.abs(step))) < _MERGE_TOL:
+                break
+        r2 = (D @ _exp(M1, delta)).log()
+        J2 = _jr_inv(M1, r2) @ _jr(M1, delta)
+        H = L1 + J2.T @ L2 @ J2
+        Ji = _jr_inv(M1, delta)
+        L = Ji.T @ H @ Ji
+        L = 0.5 * (L + L.T)
+        return UncertainTransform.from_information(M1 @ _exp(M1, delta), L)
+
+    # -- statistics ---------------------------------------------------------------------
+    def sample(self, n: int, rng: Any = None) -> SE2Batch | SE3Batch:
+        """``n`` poses ``mean Exp(xi_k)``, ``xi_k ~ N(0, cov)`` as an SE2Batch / SE3Batch.
+
+        ``rng``: a ``numpy.random.Generator``, an int seed, or None (fresh entropy).
+        """
+        n = int(n)
+        if n < 0:
+            raise ValueError(f"n: number of samples must be >= 0, got {n}")
+        if self._cov is None:
+            raise ValueError("sample: a partial transform (unknown axes) cannot be sampled")
+        rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        xi = rng.standard_normal((n, self.dof)) @ _prop._sqrt_psd(self._cov).T
+        m = self._mean
+        if type(m) is SE2:
+            return SE2Batch._make(_se2.compose(m.to_array(), _se2.exp(xi)))
+        R, t = _se3.exp(xi)
+        return SE3Batch._make(*_se3.compose(m._R, m._t, R, t))
+
+    def mahalanobis(self, pose: SE2 | SE3, squared: bool = False) -> float:
+        """Mahalanobis distance of ``pose`` from this distribution, ``r = Log(mean^-1 pose)``,
+        ``d^2 = r^T information r`` (``squared=True`` returns ``d^2``). For a partial
+        transform the unknown axes do not count; along a perfectly known axis (zero
+        variance) any offset gives ``inf``."""
+        if type(pose) is not type(self._mean):
+            raise ValueError(
+                f"pose: expected {type(self._mean).__name__}, got {type(pose).__name__}"
+            )
+        r = self._mean.between(pose).log()
+        if self._cov is None:
+            d2 = float(r @ self._info @ r)
+        else:
+            w, U, N = _split_rank(self._cov)
+            y = U.T @ r
+            d2 = float(np.sum(y * y / w))
+            if N.shape[1] and float(np.max(np.abs(N.T @ r))) > 1e-12 * (1.0 + np.abs(r).max()):
+                d2 = math.inf
+        d2 = max(d2, 0.0)
+        return d2 if squared else math.sqrt(d2)
+
+    def __repr__(self) -> str:
+        if self._cov is None:
+            k = self.unknown_basis.shape[1]
+            return f"UncertainTransform({self._mean!r}, partial: {k} unknown axis/axes)"
+        sd = np.sqrt(np.clip(np.diag(self._cov), 0.0, None))
+        return f"UncertainTransform({self._mean!r}, std={np.array2string(sd, precision=4)})"
