@@ -1,0 +1,441 @@
+"""ROS message <-> core conversions: the only module that knows message layouts.
+
+Conventions (see shared CONVENTIONS.md):
+
+- ``PoseWithCovariance.covariance`` is a row-major 6x6 float64[36] in the order
+  (x, y, z, rot X, rot Y, rot Z) about the *parent's fixed axes*: the Smith-Cheeseman
+  ("parent-frame") convention. The core's covariance is the right perturbation
+  ``T = mean . Exp(xi)``; the map between the two is :meth:`UncertainTransform.from_parent_cov`
+  and :meth:`UncertainTransform.parent_cov` (never re-derived here).
+- In 2D only the (x, y, yaw) block is read: flat indices 0, 1, 5, 6, 7, 11, 30, 31, 35. The
+  z, roll and pitch rows are ignored and written as 0; the 6x6 is never inverted whole.
+- Classification of a covariance (:func:`parse_covariance`):
+  invalid (non-finite anywhere in the 36 values, non-symmetric or non-PSD measured block) ->
+  :class:`InvalidMessage` with a machine reason; all zeros -> ``"unknown"`` (a configured
+  default applies, the caller warns); a diagonal entry >= :data:`NOT_MEASURED_VARIANCE`, or
+  -1, marks that axis as "not measured" -> ``"partial"`` (information form in the core, zero
+  information on those axes); otherwise ``"full"``.
+- A quaternion is (x, y, z, w); |q| must be within 1e-3 of 1 and q != 0 (reason
+  ``"bad_quaternion"``); it is not renormalized beyond the tolerance the core accepts.
+- nav_msgs/Odometry is "the uncertain relation header.frame_id -> child_frame_id" (its pose
+  is child_frame_id expressed in header.frame_id); the twist is ignored.
+
+Per-message paths avoid numpy re-validation beyond one finiteness check, one symmetry check
+and one eigen-decomposition of the measured block; index arrays are built at import.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from orasis_uncertainty import so3
+from orasis_uncertainty.se2 import SE2
+from orasis_uncertainty.se3 import SE3
+from orasis_uncertainty.statistics import chi2_quantile
+from orasis_uncertainty.uncertain_transform import UncertainTransform
+
+__all__ = [
+    "NOT_MEASURED_VARIANCE",
+    "InvalidMessage",
+    "MessageRelation",
+    "ParsedCovariance",
+    "beacon_markers",
+    "fill_odometry",
+    "fill_pose",
+    "odometry_to_relation",
+    "parse_covariance",
+    "parse_pose",
+    "pose_stamped_to_relation",
+    "pose_with_covariance_to_transform",
+    "position_ellipse",
+    "seconds_to_stamp",
+    "stamp_to_seconds",
+    "transform_to_covariance",
+]
+
+#: A diagonal variance at or above this value (or exactly -1) marks a "not measured" axis.
+NOT_MEASURED_VARIANCE = 1.0e6
+
+#: Rows/columns of (x, y, yaw) inside the ROS 6x6.
+IDX_2D = np.array([0, 1, 5], dtype=np.intp)
+#: Flat indices of the (x, y, yaw) block in the row-major 36-vector: 0, 1, 5, 6, 7, 11, 30, 31, 35.
+FLAT_2D = (IDX_2D[:, None] * 6 + IDX_2D[None, :]).ravel()
+_DIAG_2D = np.array([0, 7, 35], dtype=np.intp)
+_DIAG_3D = np.arange(6, dtype=np.intp) * 7
+
+_SYM_RTOL = 1e-9
+_PSD_RTOL = 1e-9
+_ATOL = 1e-12
+_QUAT_TOL = 1e-3
+
+#: Machine reasons an input can be refused for (also the diagnostics keys).
+REASONS = (
+    "non_finite",
+    "bad_covariance",
+    "bad_quaternion",
+    "empty_frame",
+    "zero_stamp",
+    "no_information",
+)
+
+
+class InvalidMessage(ValueError):
+    """A message that cannot be turned into an uncertain relation.
+
+    ``reason`` is a short machine key (one of :data:`REASONS`) for diagnostics counting;
+    the message text names the field and the defect.
+    """
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass(frozen=True, slots=True)
+class ParsedCovariance:
+    """A validated covariance block in the parent (ROS) convention.
+
+    ``kind`` is ``"full"``, ``"partial"`` or ``"unknown"`` (all zeros). ``block`` is the
+    (3, 3) or (6, 6) parent-frame covariance; for ``"partial"`` the rows/columns of the
+    not-measured axes are zeroed and ``measured`` (bool, per axis) says which ones are used.
+    """
+
+    kind: str
+    block: np.ndarray
+    measured: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class MessageRelation:
+    """An uncertain relation D_parent,child read from a message (stamp in float seconds)."""
+
+    parent: str
+    child: str
+    stamp: float
+    transform: UncertainTransform
+    covariance_kind: str  # "full" | "partial" | "unknown" (the default was applied)
+
+
+# --------------------------------------------------------------------------------------------
+# messages -> core
+
+
+def stamp_to_seconds(stamp) -> float:
+    """builtin_interfaces/Time -> float seconds."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def seconds_to_stamp(t: float, stamp) -> None:
+    """Write float seconds ``t`` (>= 0) into a builtin_interfaces/Time in place."""
+    sec = math.floor(t)
+    nsec = round((t - sec) * 1e9)
+    if nsec >= 1_000_000_000:
+        sec += 1
+        nsec -= 1_000_000_000
+    stamp.sec = int(sec)
+    stamp.nanosec = nsec
+
+
+def parse_covariance(values, dim: int) -> ParsedCovariance:
+    """Classify and extract the covariance of a ROS message (36 values, row-major).
+
+    ``dim`` is 2 (the (x, y, yaw) block) or 3 (the whole 6x6). Raises
+    :class:`InvalidMessage` with reason ``"non_finite"`` or ``"bad_covariance"``.
+    """
+    flat = np.asarray(values, dtype=np.float64)
+    if flat.shape != (36,):
+        raise InvalidMessage("bad_covariance", f"expected 36 values, got shape {flat.shape}")
+    if not np.isfinite(flat).all():
+        raise InvalidMessage("non_finite", "covariance contains NaN or inf")
+    block = flat[FLAT_2D].reshape(3, 3) if dim == 2 else flat.reshape(6, 6)
+    diag = block.diagonal()
+    if not block.any():
+        return ParsedCovariance("unknown", block, np.ones(block.shape[0], dtype=bool))
+    not_measured = (diag >= NOT_MEASURED_VARIANCE) | (diag == -1.0)
+    if not_measured.any():
+        measured = ~not_measured
+        if not measured.any():
+            raise InvalidMessage("no_information", "every axis is marked 'not measured'")
+        block = block.copy()
+        block[not_measured, :] = 0.0
+        block[:, not_measured] = 0.0
+        kind = "partial"
+    else:
+        measured = np.ones(block.shape[0], dtype=bool)
+        kind = "full"
+    scale = float(np.abs(block).max())
+    if float(np.abs(block - block.T).max()) > _SYM_RTOL * scale + _ATOL:
+        raise InvalidMessage("bad_covariance", "covariance is not symmetric")
+    sub = block[np.ix_(measured, measured)] if kind == "partial" else block
+    eig = np.linalg.eigvalsh(sub)
+    if eig[0] < -(_PSD_RTOL * abs(eig[-1]) + _ATOL):
+        raise InvalidMessage(
+            "bad_covariance", f"covariance is not positive semi-definite (eigenvalue {eig[0]:.3g})"
+        )
+    if kind == "partial" and eig[0] <= _PSD_RTOL * abs(eig[-1]) + _ATOL:
+        # The information form needs the inverse of the measured block.
+        raise InvalidMessage("bad_covariance", "measured block of a partial covariance is singular")
+    return ParsedCovariance(kind, block, measured)
+
+
+def parse_pose(pose, dim: int) -> SE2 | SE3:
+    """geometry_msgs/Pose -> SE2 (yaw of the quaternion) or SE3.
+
+    Raises :class:`InvalidMessage` (``"non_finite"``, ``"bad_quaternion"``).
+    """
+    p = pose.position
+    o = pose.orientation
+    x, y, z = p.x, p.y, p.z
+    qx, qy, qz, qw = o.x, o.y, o.z, o.w
+    if not all(map(math.isfinite, (x, y, z, qx, qy, qz, qw))):
+        raise InvalidMessage("non_finite", "pose contains NaN or inf")
+    n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    if n == 0.0:
+        raise InvalidMessage("bad_quaternion", "quaternion is zero")
+    if abs(n - 1.0) > _QUAT_TOL:
+        raise InvalidMessage("bad_quaternion", f"quaternion is not normalized (|q| = {n:.6g})")
+    if dim == 2:
+        # yaw of R = Rz(yaw) Ry(pitch) Rx(roll) (REP 103), from the quaternion directly
+        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        return SE2(x, y, yaw)
+    # Already validated above: the unchecked constructor avoids a second validation pass.
+    R = so3.from_quaternion(np.array([qx / n, qy / n, qz / n, qw / n]))
+    return SE3._make(R, np.array([x, y, z]))
+
+
+def pose_with_covariance_to_transform(
+    pwc, dim: int, default_cov: np.ndarray | None = None
+) -> tuple[UncertainTransform, str]:
+    """geometry_msgs/PoseWithCovariance -> (UncertainTransform, covariance kind).
+
+    ``default_cov`` (parent convention, (3, 3) or (6, 6)) replaces an all-zero covariance;
+    without it an all-zero covariance raises ``InvalidMessage("unknown_covariance")``.
+    A partial covariance becomes an information-form transform whose parent-frame information
+    is zero on the not-measured axes (:meth:`UncertainTransform.from_parent_information`).
+    """
+    mean = parse_pose(pwc.pose, dim)
+    parsed = parse_covariance(pwc.covariance, dim)
+    if parsed.kind == "full":
+        return UncertainTransform.from_parent_cov(mean, parsed.block), "full"
+    if parsed.kind == "unknown":
+        if default_cov is None:
+            raise InvalidMessage("unknown_covariance", "all-zero covariance and no default")
+        return UncertainTransform.from_parent_cov(mean, default_cov), "unknown"
+    m = parsed.measured
+    info_parent = np.zeros_like(parsed.block)
+    sub = np.linalg.inv(parsed.block[np.ix_(m, m)])  # non-singular: checked by parse_covariance
+    info_parent[np.ix_(m, m)] = 0.5 * (sub + sub.T)
+    return UncertainTransform.from_parent_information(mean, info_parent), "partial"
+
+
+def _check_frame(name: str, what: str) -> str:
+    if not name:
+        raise InvalidMessage("empty_frame", f"{what} is empty")
+    return name
+
+
+def _check_stamp(stamp) -> float:
+    t = stamp_to_seconds(stamp)
+    if t == 0.0:
+        raise InvalidMessage("zero_stamp", "header.stamp is zero (not set)")
+    return t
+
+
+def odometry_to_relation(msg, dim: int, default_cov: np.ndarray | None = None) -> MessageRelation:
+    """nav_msgs/Odometry -> the relation header.frame_id -> child_frame_id (twist ignored)."""
+    parent = _check_frame(msg.header.frame_id, "header.frame_id")
+    child = _check_frame(msg.child_frame_id, "child_frame_id")
+    stamp = _check_stamp(msg.header.stamp)
+    ut, kind = pose_with_covariance_to_transform(msg.pose, dim, default_cov)
+    return MessageRelation(parent, child, stamp, ut, kind)
+
+
+def pose_stamped_to_relation(
+    msg, child: str, dim: int, default_cov: np.ndarray | None = None
+) -> MessageRelation:
+    """geometry_msgs/PoseWithCovarianceStamped -> header.frame_id -> ``child`` (it has no child)."""
+    parent = _check_frame(msg.header.frame_id, "header.frame_id")
+    stamp = _check_stamp(msg.header.stamp)
+    ut, kind = pose_with_covariance_to_transform(msg.pose, dim, default_cov)
+    return MessageRelation(parent, child, stamp, ut, kind)
+
+
+# --------------------------------------------------------------------------------------------
+# core -> messages
+
+
+def _partial_parent_cov(Lp: np.ndarray) -> np.ndarray:
+    """Parent-frame covariance to publish for a singular parent information ``Lp``.
+
+    Unknown *axes* (zero row and column of ``Lp``, e.g. the orientation of a position-only
+    beacon) get :data:`NOT_MEASURED_VARIANCE` on the diagonal and zeros elsewhere; the others
+    the inverse of their (regular) block. If the unknown directions are not axes, the
+    eigen-directions without information get NOT_MEASURED_VARIANCE instead.
+    """
+    n = Lp.shape[0]
+    scale = float(np.abs(Lp).max())
+    tol = 1e-12 * max(scale, 1e-300)
+    unknown = np.abs(Lp).max(axis=1) <= tol
+    cov = np.zeros((n, n))
+    if unknown.any():
+        known = ~unknown
+        sub = Lp[np.ix_(known, known)]
+        w = np.linalg.eigvalsh(sub)
+        if w[0] > 1e-12 * w[-1]:
+            inv = np.linalg.inv(sub)
+            cov[np.ix_(known, known)] = 0.5 * (inv + inv.T)
+            cov[unknown, unknown] = NOT_MEASURED_VARIANCE
+            return cov
+    w, V = np.linalg.eigh(Lp)
+    none = w <= 1e-12 * max(float(w[-1]), 1e-300)
+    inv = np.where(none, NOT_MEASURED_VARIANCE, 1.0 / np.where(none, 1.0, w))
+    cov = (V * inv) @ V.T
+    return 0.5 * (cov + cov.T)
+
+
+def transform_to_covariance(ut: UncertainTransform) -> np.ndarray:
+    """The ROS 36-vector (parent convention) of ``ut``.
+
+    A partial transform (information form) is written with :data:`NOT_MEASURED_VARIANCE` along
+    the directions without information (for unknown *axes*, e.g. a position-only beacon: 1e6
+    on their diagonal, zeros in their rows and columns) and the covariance of the informative
+    part elsewhere.
+    """
+    out = np.zeros(36)
+    dof = 3 if isinstance(ut.mean, SE2) else 6
+    cov = _partial_parent_cov(ut.parent_information()) if ut.is_partial else ut.parent_cov()
+    if dof == 3:
+        out[FLAT_2D] = cov.ravel()
+    else:
+        out[:] = cov.ravel()
+    return out
+
+
+def fill_pose(mean: SE2 | SE3, pose) -> None:
+    """Write an SE2 / SE3 mean into a geometry_msgs/Pose in place (2D: z = 0, yaw only)."""
+    if isinstance(mean, SE2):
+        pose.position.x = float(mean.x)
+        pose.position.y = float(mean.y)
+        pose.position.z = 0.0
+        half = 0.5 * float(mean.theta)
+        pose.orientation.x = 0.0
+        pose.orientation.y = 0.0
+        pose.orientation.z = math.sin(half)
+        pose.orientation.w = math.cos(half)
+        return
+    t = mean.translation
+    q = mean.quaternion()
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in t)
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (
+        float(v) for v in q
+    )
+
+
+def fill_odometry(msg, parent: str, child: str, stamp: float, ut: UncertainTransform) -> None:
+    """Write the relation D_parent,child = ``ut`` into a nav_msgs/Odometry in place."""
+    msg.header.frame_id = parent
+    seconds_to_stamp(stamp, msg.header.stamp)
+    msg.child_frame_id = child
+    fill_pose(ut.mean, msg.pose.pose)
+    msg.pose.covariance = transform_to_covariance(ut)
+
+
+# --------------------------------------------------------------------------------------------
+# markers
+
+
+_K95 = {2: chi2_quantile(0.95, 2), 3: chi2_quantile(0.95, 3)}
+
+
+def position_ellipse(cov: np.ndarray, probability: float = 0.95):
+    """Semi-axes and axes of the ``probability`` region of a 2x2 or 3x3 position covariance.
+
+    Returns (semi_axes (n,), rotation (n, n) with det +1 whose columns are the axes).
+    """
+    n = cov.shape[0]
+    k = _K95[n] if probability == 0.95 else chi2_quantile(probability, n)
+    w, V = np.linalg.eigh(0.5 * (cov + cov.T))
+    w = np.clip(w, 0.0, None)
+    if np.linalg.det(V) < 0:
+        V[:, 0] = -V[:, 0]
+    return np.sqrt(k * w), V
+
+
+def beacon_markers(
+    frame: str,
+    stamp: float,
+    beacons: list[tuple[str, UncertainTransform]],
+    marker_array_cls,
+    marker_cls,
+    namespace: str = "beacons",
+):
+    """A visualization_msgs/MarkerArray: per beacon a mean (small sphere), its 95 % position
+    ellipse (2D: flat cylinder) or ellipsoid (3D: sphere) and a text marker with its name.
+
+    Positions and the ellipse come from the parent-convention covariance (position block
+    expressed in ``frame``). Message classes are passed in so this module imports no rclpy.
+    A beacon whose position is not measured gets no ellipse.
+    """
+    arr = marker_array_cls()
+    markers = []
+    clear = marker_cls()
+    clear.action = marker_cls.DELETEALL
+    markers.append(clear)
+    for i, (name, ut) in enumerate(beacons):
+        dof = 3 if isinstance(ut.mean, SE2) else 6
+        npos = 2 if dof == 3 else 3
+        cov36 = transform_to_covariance(ut)
+        cov = cov36.reshape(6, 6)[:npos, :npos] if npos == 3 else cov36[[0, 1, 6, 7]].reshape(2, 2)
+        if isinstance(ut.mean, SE2):
+            pos = (float(ut.mean.x), float(ut.mean.y), 0.0)
+        else:
+            pos = tuple(float(v) for v in ut.mean.translation)
+        for j, kind in enumerate(("mean", "ellipse", "name")):
+            m = marker_cls()
+            m.header.frame_id = frame
+            seconds_to_stamp(stamp, m.header.stamp)
+            m.ns = namespace
+            m.id = 3 * i + j
+            m.action = marker_cls.ADD
+            m.pose.position.x, m.pose.position.y, m.pose.position.z = pos
+            m.pose.orientation.w = 1.0
+            m.color.a = 1.0
+            if kind == "mean":
+                m.type = marker_cls.SPHERE
+                m.scale.x = m.scale.y = m.scale.z = 0.05
+                m.color.r, m.color.g, m.color.b = 1.0, 0.2, 0.2
+            elif kind == "ellipse":
+                if (np.diag(cov) >= NOT_MEASURED_VARIANCE).any():
+                    continue
+                semi, V = position_ellipse(cov)
+                if npos == 2:
+                    m.type = marker_cls.CYLINDER
+                    m.scale.x, m.scale.y = 2.0 * float(semi[0]), 2.0 * float(semi[1])
+                    m.scale.z = 0.01
+                    ang = math.atan2(V[1, 0], V[0, 0])
+                    m.pose.orientation.z = math.sin(0.5 * ang)
+                    m.pose.orientation.w = math.cos(0.5 * ang)
+                else:
+                    m.type = marker_cls.SPHERE
+                    m.scale.x, m.scale.y, m.scale.z = (2.0 * float(s) for s in semi)
+                    q = so3.to_quaternion(V)
+                    (
+                        m.pose.orientation.x,
+                        m.pose.orientation.y,
+                        m.pose.orientation.z,
+                        m.pose.orientation.w,
+                    ) = (float(v) for v in q)
+                m.color.r, m.color.g, m.color.b, m.color.a = 0.2, 0.4, 1.0, 0.4
+            else:
+                m.type = marker_cls.TEXT_VIEW_FACING
+                m.text = name
+                m.scale.z = 0.15
+                m.pose.position.z = pos[2] + 0.15
+                m.color.r = m.color.g = m.color.b = 1.0
+            markers.append(m)
+    arr.markers = markers
+    return arr
