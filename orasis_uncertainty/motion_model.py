@@ -47,6 +47,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import se2
+
 __all__ = [
     "MotionNoise",
     "OdometryTrack",
@@ -63,10 +65,10 @@ __all__ = [
 class MotionNoise:
     """Per-unit-path noise of velocity-command integration (see the module docstring)."""
 
-    k_along: float = 0.0038  # m^2 per m travelled
+    k_along: float = 0.0037  # m^2 per m travelled
     k_lateral: float = 0.0009  # m^2 per m travelled
-    k_turn: float = 0.0127  # rad^2 per rad turned
-    k_drift: float = 0.0024  # rad^2 per m travelled
+    k_turn: float = 0.0068  # rad^2 per rad turned
+    k_drift: float = 0.0022  # rad^2 per m travelled
     q_time: float = 1e-6  # m^2/s and rad^2/s floor
 
     def __post_init__(self) -> None:
@@ -111,52 +113,10 @@ class RangeBearingNoise:
         return self.range_sigma0 + self.range_sigma_slope * np.asarray(r, dtype=float)
 
 
-# --- small vectorized SE(2) helpers on (..., 3) arrays ------------------------------------
-
-
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    return (angle + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def _arc(v_dt: np.ndarray, w_dt: np.ndarray) -> np.ndarray:
-    """Exp((v dt, 0, w dt)): the exact constant-velocity arc, (n, 3)."""
-    small = np.abs(w_dt) < 1e-6
-    safe = np.where(small, 1.0, w_dt)
-    sin_term = np.where(small, 1.0 - w_dt**2 / 6.0, np.sin(w_dt) / safe)
-    cos_term = np.where(small, 0.5 * w_dt - w_dt**3 / 24.0, (1.0 - np.cos(w_dt)) / safe)
-    return np.stack([v_dt * sin_term, v_dt * cos_term, w_dt], axis=-1)
-
-
-def _adjoint(pose: np.ndarray) -> np.ndarray:
-    """Ad(T) for (..., 3) poses: [[R, (y, -x)^T], [0, 0, 1]], tangent order (x, y, theta)."""
-    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
-    ad = np.zeros((*pose.shape[:-1], 3, 3))
-    ad[..., 0, 0] = c
-    ad[..., 0, 1] = -s
-    ad[..., 1, 0] = s
-    ad[..., 1, 1] = c
-    ad[..., 0, 2] = pose[..., 1]
-    ad[..., 1, 2] = -pose[..., 0]
-    ad[..., 2, 2] = 1.0
-    return ad
-
-
-def _inverse(pose: np.ndarray) -> np.ndarray:
-    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
-    x, y = pose[..., 0], pose[..., 1]
-    return np.stack([-c * x - s * y, s * x - c * y, -pose[..., 2]], axis=-1)
-
-
-def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    return np.stack(
-        [
-            a[..., 0] + c * b[..., 0] - s * b[..., 1],
-            a[..., 1] + s * b[..., 0] + c * b[..., 1],
-            _wrap(a[..., 2] + b[..., 2]),
-        ],
-        axis=-1,
-    )
+_wrap = se2.wrap_angle
+_adjoint = se2.adjoint
+_inverse = se2.inverse
+_compose = se2.compose
 
 
 def right_cov_from_left(pose: np.ndarray, left_cov: np.ndarray) -> np.ndarray:
@@ -245,7 +205,7 @@ def integrate_commands(
         raise ValueError("integrate_commands: stamps go backwards")
     d = v[:-1] * dt
     dth = omega[:-1] * dt
-    steps = _arc(d, dth)
+    steps = se2.exp(np.stack([d, np.zeros_like(d), dth], axis=-1))  # exact arcs
     heading = np.concatenate([[0.0], np.cumsum(dth)])
     c, s = np.cos(heading[:-1]), np.sin(heading[:-1])
     dx = c * steps[:, 0] - s * steps[:, 1]
@@ -293,6 +253,25 @@ def range_bearing_to_point(
     return point, cov
 
 
+def _nonnegative_least_squares(design: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """min |A k - y| over k >= 0, two columns (unconstrained, else the best single column)."""
+    k = np.linalg.lstsq(design, target, rcond=None)[0]
+    if np.all(k >= 0.0):
+        return k
+    best, best_cost = np.zeros(2), float(np.sum(target**2))
+    for col in range(2):
+        a = design[:, col]
+        denom = float(a @ a)
+        if denom <= 0.0:
+            continue
+        trial = np.zeros(2)
+        trial[col] = max(float(a @ target) / denom, 0.0)
+        cost = float(np.sum((design @ trial - target) ** 2))
+        if cost < best_cost:
+            best, best_cost = trial, cost
+    return best
+
+
 def fit_motion_noise(
     track: OdometryTrack,
     truth_pose: np.ndarray,
@@ -303,8 +282,8 @@ def fit_motion_noise(
     ``truth_pose`` (N, 3) is the true pose at each command stamp of ``track``. The run is cut
     into non-overlapping windows of ``window`` seconds; for each, the error of the integrated
     relative motion against the true one (in the window's start frame) is computed, and the
-    squared errors are regressed on path length and rotation of the window (least squares,
-    constants clipped at 0). Lateral error is taken from the short-window residual directly.
+    squared errors are regressed on path length and rotation of the window (least squares
+    with non-negative constants). Lateral error is taken from the short-window residual directly.
     Returns the fitted constants and the number of windows.
     """
     t = track.t
@@ -327,8 +306,7 @@ def fit_motion_noise(
     rot_cum = np.concatenate([[0.0], np.cumsum(rot)])
     turn = rot_cum[i1] - rot_cum[i0]
     # heading: var = k_turn * turn + k_drift * dist
-    design = np.stack([turn, dist], axis=1)
-    k_heading = np.linalg.lstsq(design, err[:, 2] ** 2, rcond=None)[0]
+    k_heading = _nonnegative_least_squares(np.stack([turn, dist], axis=1), err[:, 2] ** 2)
     k_along = float(np.sum(err[:, 0] ** 2) / max(np.sum(dist), 1e-12))
     # lateral: subtract the part explained by the heading error (about dist^2 var_th / 3)
     lateral_heading = dist**2 * (k_heading[0] * turn + k_heading[1] * dist) / 3.0
@@ -336,7 +314,7 @@ def fit_motion_noise(
     return {
         "k_along": k_along,
         "k_lateral": k_lateral,
-        "k_turn": float(max(k_heading[0], 0.0)),
-        "k_drift": float(max(k_heading[1], 0.0)),
+        "k_turn": float(k_heading[0]),
+        "k_drift": float(k_heading[1]),
         "windows": int(i0.size),
     }

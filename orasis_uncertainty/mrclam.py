@@ -14,25 +14,32 @@ dataset", IJRR 30(8), 2011. A dataset folder holds, with ``#`` comment headers:
 Subjects listed in Landmark_Groundtruth.dat are landmarks; every other subject of
 Barcodes.dat is a robot. A measurement is classified as a landmark, another robot
 (rejected, counted as ``other_robot``) or an unknown barcode (rejected, counted as
-``unknown_barcode``). Malformed files raise ValueError naming the file and the problem.
+``unknown_barcode``). A landmark reading whose range and bearing repeat the previous reading
+of the same landmark exactly is a stale frame of the camera pipeline, not a new measurement
+(the robot moves between frames): it is rejected as ``repeated_reading`` (1-2 % of the
+landmark readings of dataset 6). Malformed files raise ValueError naming the file and the problem.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 __all__ = [
+    "DEFAULT_COMMAND_DELAY",
     "EVENT_MEASUREMENT",
     "EVENT_ODOMETRY",
     "REJECT_OTHER_ROBOT",
+    "REJECT_REPEATED",
     "REJECT_UNKNOWN_BARCODE",
     "Measurements",
     "MrclamDataset",
     "RobotRun",
+    "estimate_command_delay",
     "load_dataset",
     "merged_event_order",
     "read_table",
@@ -40,6 +47,12 @@ __all__ = [
 
 REJECT_OTHER_ROBOT = "other_robot"
 REJECT_UNKNOWN_BARCODE = "unknown_barcode"
+REJECT_REPEATED = "repeated_reading"
+#: The robots execute a velocity command about 0.2 s after its stamp: the cross-correlation of
+#: the commanded yaw rate with the Vicon yaw rate peaks at 0.2 s for all five robots of
+#: dataset 6 (``estimate_command_delay``), while the measurements line up with the Vicon
+#: clock at 0.0 s. The replay shifts the command stamps by this delay.
+DEFAULT_COMMAND_DELAY = 0.2
 EVENT_ODOMETRY = 0
 EVENT_MEASUREMENT = 1
 
@@ -53,6 +66,16 @@ def read_table(path: str | Path, columns: int) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"MRCLAM file not found: {path}")
+    try:  # fast path; on any defect the line-by-line parser below names it
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "input contained no data" for empty tables
+            table = np.loadtxt(path, comments="#", dtype=float, ndmin=2)
+    except ValueError:
+        table = None
+    if table is not None and table.size == 0:
+        return np.zeros((0, columns))
+    if table is not None and table.shape[1] == columns and np.all(np.isfinite(table)):
+        return table
     rows: list[list[float]] = []
     with path.open("r", encoding="ascii", errors="replace") as handle:
         for line_number, line in enumerate(handle, start=1):
@@ -193,9 +216,18 @@ class MrclamDataset:
         is_unknown = subjects < 0
         is_robot = np.isin(subjects, np.asarray(self.robot_subjects, dtype=int))
         is_landmark = ~is_unknown & ~is_robot
+        is_repeat = np.zeros(len(measurement), dtype=bool)
+        previous: dict[int, tuple[float, float]] = {}
+        for k in np.flatnonzero(is_landmark):
+            reading = (float(measurement[k, 2]), float(measurement[k, 3]))
+            if previous.get(int(subjects[k])) == reading:
+                is_repeat[k] = True
+            previous[int(subjects[k])] = reading
+        is_landmark &= ~is_repeat
         rejected = {
             REJECT_OTHER_ROBOT: int(np.count_nonzero(is_robot)),
             REJECT_UNKNOWN_BARCODE: int(np.count_nonzero(is_unknown)),
+            REJECT_REPEATED: int(np.count_nonzero(is_repeat)),
         }
         kept = measurement[is_landmark]
         return (
@@ -255,3 +287,35 @@ def merged_event_order(odometry_t: np.ndarray, measurement_t: np.ndarray) -> np.
     index = np.concatenate([np.arange(odometry_t.size), np.arange(measurement_t.size)])
     order = np.lexsort((index, kinds, times))
     return np.stack([kinds[order], index[order]], axis=1)
+
+
+def estimate_command_delay(
+    run: RobotRun, delays: np.ndarray | None = None, smoothing: float = 0.5
+) -> tuple[float, dict[float, float]]:
+    """Delay [s] between the command stamps and the motion, from the yaw rates.
+
+    The commanded yaw rate (box-smoothed over ``smoothing`` s) shifted by each candidate delay
+    is compared with the Vicon yaw rate (central difference over ``smoothing`` s) on a 20 Hz
+    grid; returns the delay of least mean squared difference and the whole table.
+    """
+    if delays is None:
+        delays = np.round(np.arange(-0.5, 1.0001, 0.1), 3)
+    odo, gt = run.odometry, run.groundtruth
+    t0 = max(odo[0, 0], gt[0, 0]) + 5.0
+    t1 = min(odo[-1, 0], gt[-1, 0]) - 5.0
+    if t1 <= t0:
+        raise ValueError("estimate_command_delay: odometry and ground truth barely overlap")
+    grid = np.arange(t0, t1, 0.05)
+    heading = np.unwrap(gt[:, 3])
+    half = 0.5 * smoothing
+    true_rate = (
+        np.interp(grid + half, gt[:, 0], heading) - np.interp(grid - half, gt[:, 0], heading)
+    ) / smoothing
+    width = max(1, round(smoothing / 0.05))
+    table = {}
+    for delay in delays:
+        idx = np.clip(np.searchsorted(odo[:, 0], grid - delay, side="right") - 1, 0, len(odo) - 1)
+        commanded = np.convolve(odo[idx, 2], np.ones(width) / width, mode="same")
+        table[float(delay)] = float(np.mean((commanded - true_rate) ** 2))
+    best = min(table, key=table.get)
+    return best, table
