@@ -27,14 +27,21 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import se2, se3
 from .validation import check_covariance, check_finite, check_shape
 
 __all__ = [
     "ChainMoments",
+    "MardiaStatistics",
     "chain_first_order",
     "chain_moments",
     "eigenvalue_ratio",
+    "isotropic_rotation_mean",
+    "mardia",
+    "se3_chain_moments",
+    "se3_theta_limit",
     "simulate_chains",
+    "simulate_se3_chains",
     "theta_limit",
 ]
 
@@ -288,3 +295,242 @@ def simulate_chains(
                 head[j, start : start + nb] = Th
                 j += 1
     return pos, head
+
+
+# --------------------------------------------------------------------------------------
+# compounding chains of uncertain relations (canonical convention: right perturbation)
+# --------------------------------------------------------------------------------------
+
+
+def _hs_scan(elems: tuple[np.ndarray, ...], combine) -> tuple[np.ndarray, ...]:
+    """Inclusive Hillis-Steele prefix scan along axis 0: log2(n) batched ``combine`` calls.
+
+    ``combine(earlier, later)`` must be associative; at every level it joins disjoint
+    segments of the chain.
+    """
+    n = elems[0].shape[0]
+    d = 1
+    while d < n:
+        joined = combine(tuple(e[:-d] for e in elems), tuple(e[d:] for e in elems))
+        elems = tuple(
+            np.concatenate([e[:d], j], axis=0) for e, j in zip(elems, joined, strict=True)
+        )
+        d *= 2
+    return elems
+
+
+def _tree_reduce(elems: tuple[np.ndarray, ...], combine) -> tuple[np.ndarray, ...]:
+    """Pairwise reduction along axis 0 (depth log2(n), n - 1 combines in all)."""
+    while elems[0].shape[0] > 1:
+        m = elems[0].shape[0]
+        joined = combine(tuple(e[0 : m - 1 : 2] for e in elems), tuple(e[1::2] for e in elems))
+        if m % 2:
+            joined = tuple(
+                np.concatenate([j, e[-1:]], axis=0) for j, e in zip(joined, elems, strict=True)
+            )
+        elems = joined
+    return tuple(e[0] for e in elems)
+
+
+def _combine_cov_maps(a, b):
+    """Compose covariance maps X -> A X A^T + B, ``a`` applied first, then ``b``."""
+    A1, B1 = a
+    A2, B2 = b
+    A2t = np.swapaxes(A2, -1, -2)
+    return A2 @ A1, A2 @ B1 @ A2t + B2
+
+
+def _combine_se3(a, b):
+    return se3.compose(a[0], a[1], b[0], b[1])
+
+
+def _first_order_raw(group: str, means, covs, prefixes: bool):
+    """First-order chain on raw arrays with the chain on axis 0 (batch dims after it).
+
+    SE(2): ``means`` (n, ..., 3); SE(3): ``means = (R (n, ..., 3, 3), t (n, ..., 3))``.
+    Covariances (n, ..., d, d), canonical right convention. For increment k the map
+    ``X -> Ad(M_k^-1) X Ad(M_k^-1)^T + Sigma_k`` takes the right covariance of D_1,k-1 to
+    that of D_1k (first order, Sola et al. 2018: d(XY)/dX = Ad(Y^-1), d(XY)/dY = I).
+    """
+    if group == "SE2":
+        Ad_inv = se2.adjoint(se2.inverse(means))
+        if prefixes:
+            th = np.cumsum(means[..., 2], axis=0)
+            prev = np.concatenate([np.zeros_like(th[:1]), th[:-1]], axis=0)
+            c, s = np.cos(prev), np.sin(prev)
+            x, y = means[..., 0], means[..., 1]
+            out = np.empty(means.shape)
+            out[..., 0] = np.cumsum(c * x - s * y, axis=0)
+            out[..., 1] = np.cumsum(s * x + c * y, axis=0)
+            out[..., 2] = se2.wrap_angle(th)
+            mean_out = out
+        else:
+            mean_out = _tree_reduce((means,), lambda a, b: (se2.compose(a[0], b[0]),))[0]
+    else:
+        R, t = means
+        Ad_inv = se3.adjoint(*se3.inverse(R, t))
+        mean_out = (_hs_scan if prefixes else _tree_reduce)((R, t), _combine_se3)
+    cov_out = (_hs_scan if prefixes else _tree_reduce)((Ad_inv, covs), _combine_cov_maps)[1]
+    return mean_out, 0.5 * (cov_out + np.swapaxes(cov_out, -1, -2))
+
+
+# --------------------------------------------------------------------------------------
+# the limit theorem: normality statistic and SE(3) chains (Monte Carlo)
+# --------------------------------------------------------------------------------------
+
+
+class MardiaStatistics(NamedTuple):
+    """Mardia's (Biometrika 57, 1970) multivariate skewness and kurtosis of a sample.
+
+    Under normality ``skewness`` -> 0 with ``N skewness / 6 ~ chi2(d (d+1) (d+2) / 6)``,
+    and ``kurtosis`` -> d (d + 2) with standard error ``sqrt(8 d (d + 2) / N)``.
+    ``kurtosis_z`` is ``(kurtosis - d (d + 2)) / sqrt(8 d (d + 2) / N)``.
+    """
+
+    skewness: float
+    kurtosis: float
+    kurtosis_z: float
+    skewness_statistic: float
+    skewness_dof: int
+
+
+def mardia(samples: object, *, max_pairs: int = 20_000) -> MardiaStatistics:
+    """Mardia's multivariate skewness b1 and kurtosis b2 of (N, d) samples (numpy only).
+
+    ``b1 = mean_ij (y_i^T S^-1 y_j)^3``, ``b2 = mean_i (y_i^T S^-1 y_i)^2`` with ``y`` the
+    centred samples and ``S`` their (biased) covariance. b1 is an O(N^2) double sum; it
+    is evaluated exactly through third-order moment tensors in O(N d^3).
+    """
+    X = check_finite("samples", check_shape("samples", samples, (None, None)))
+    N, d = X.shape
+    if d >= N:
+        raise ValueError(f"samples: need more samples than dimensions, got {X.shape}")
+    Y = X - X.mean(axis=0)
+    S = Y.T @ Y / N
+    L = np.linalg.cholesky(S)
+    Z = np.linalg.solve(L, Y.T).T  # whitened: y_i^T S^-1 y_j = z_i . z_j
+    # sum_ij (z_i . z_j)^3 = N^2 * || mean_i z_i (x) z_i (x) z_i ||_F^2
+    T3 = np.einsum("ni,nj,nk->ijk", Z, Z, Z) / N
+    b1 = float(np.sum(T3 * T3))
+    b2 = float(np.mean(np.sum(Z * Z, axis=1) ** 2))
+    e2 = d * (d + 2)
+    dof = d * (d + 1) * (d + 2) // 6
+    return MardiaStatistics(
+        skewness=b1,
+        kurtosis=b2,
+        kurtosis_z=(b2 - e2) / np.sqrt(8.0 * e2 / N),
+        skewness_statistic=N * b1 / 6.0,
+        skewness_dof=dof,
+    )
+
+
+def simulate_se3_chains(
+    R_mean: object,
+    t_mean: object,
+    cov: object,
+    checkpoints: object,
+    n_chains: int,
+    rng: np.random.Generator,
+    *,
+    block: int = 20_000,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Monte Carlo SE(3) chains of i.i.d. increments ``T = M Exp(xi)``, ``xi ~ N(0, cov)``.
+
+    Canonical convention (right perturbation, tangent (x, y, z, rx, ry, rz)). Returns
+    translations (len(checkpoints), n_chains, 3) and rotations (len(checkpoints),
+    n_chains, 3, 3) of ``D_1n`` at the sorted chain lengths ``checkpoints``.
+    """
+    Rm = np.asarray(R_mean, dtype=np.float64)
+    tm = check_finite("t_mean", check_shape("t_mean", t_mean, (3,)))
+    C = check_covariance("cov", cov, 6)
+    cps = np.sort(_check_n(checkpoints).ravel())
+    ev, U = np.linalg.eigh(C)
+    L = U * np.sqrt(np.clip(ev, 0.0, None))
+    ts = np.empty((cps.size, n_chains, 3))
+    Rs = np.empty((cps.size, n_chains, 3, 3))
+    for start in range(0, n_chains, block):
+        nb = min(block, n_chains - start)
+        R = np.broadcast_to(np.eye(3), (nb, 3, 3)).copy()
+        t = np.zeros((nb, 3))
+        j = 0
+        for step in range(1, int(cps[-1]) + 1):
+            dR, dt = se3.exp(rng.standard_normal((nb, 6)) @ L.T)
+            iR, it = se3.compose(Rm, tm, dR, dt)
+            R, t = se3.compose(R, t, iR, it)
+            while j < cps.size and cps[j] == step:
+                ts[j, start : start + nb] = t
+                Rs[j, start : start + nb] = R
+                j += 1
+    return ts, Rs
+
+
+def se3_theta_limit(increment_t: object, increment_R: object) -> tuple[float, np.ndarray]:
+    """The SE(3) limit constant from samples (or cubature nodes) of ONE increment.
+
+    Splitting off the first increment, ``S_{n+1} = t_1 + R_1 S'_n``, so the trace of
+    ``Cov(S_n)`` grows per step by ``E|t - E t + (R - E R) p_n|^2`` with
+    ``p_n = E S_n -> p_inf = (I - E R)^-1 E t``; with the Haar limit of the rotation the
+    covariance becomes isotropic, ``Cov(S_n) / n -> theta Id`` with
+    ``theta = E|t - E t + (R - E R) p_inf|^2 / 3``. The expectations are sample means
+    over the given single-increment draws (t (N, 3), R (N, 3, 3)); returns
+    ``(theta, p_inf)``. Exact in the number of draws' limit; no chain is simulated.
+    """
+    t = check_finite("increment_t", check_shape("increment_t", increment_t, (None, 3)))
+    R = check_finite("increment_R", check_shape("increment_R", increment_R, (None, 3, 3)))
+    Et, ER = t.mean(axis=0), R.mean(axis=0)
+    p_inf = np.linalg.solve(np.eye(3) - ER, Et)
+    dev = (t - Et) + np.einsum("nij,j->ni", R - ER, p_inf)
+    return float(np.mean(np.sum(dev * dev, axis=1)) / 3.0), p_inf
+
+
+def isotropic_rotation_mean(sigma: float) -> float:
+    """``a`` with ``E[Exp(phi)] = a I`` for ``phi ~ N(0, sigma^2 I_3)`` (closed form).
+
+    ``Exp(phi) = I + sin|phi| K + (1 - cos|phi|) K^2`` with ``E[K] = 0``,
+    ``E[K^2] = -2/3 I`` by isotropy, and ``E cos|phi| = (1 - sigma^2) exp(-sigma^2 / 2)``
+    (|phi| / sigma is chi with 3 degrees of freedom), so
+    ``a = (1 + 2 (1 - sigma^2) exp(-sigma^2 / 2)) / 3``. For i.i.d. increments
+    ``E[R_1 ... R_n] = (E R)^n``, hence ``||E R_n||_F = sqrt(3) |a|^n`` -> 0 (Haar).
+    """
+    s2 = float(sigma) ** 2
+    return (1.0 + 2.0 * (1.0 - s2) * np.exp(-0.5 * s2)) / 3.0
+
+
+def se3_chain_moments(
+    increment_t: object, increment_R: object, n: object, weights: object | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of the translation of an SE(3) chain from ONE increment's law.
+
+    The law of one increment is given by draws (or cubature nodes with ``weights``)
+    ``t`` (N, 3), ``R`` (N, 3, 3). With ``S_{n+1} = t_1 + R_1 S'_n`` the pair
+    ``(E S_n, E S_n S_n^T)`` obeys an exact linear recursion whose coefficients are the
+    single-increment moments ``E t``, ``E R``, ``E t t^T``, ``E[t_i R_jk]`` and
+    ``E[R_ik R_jl]``; it is solved by binary powering (O(log n)). The only error is that
+    of the single-increment moments (no chain is simulated). Returns means (..., 3) and
+    covariances (..., 3, 3) stacked over ``n``'s shape.
+    """
+    t = check_finite("increment_t", check_shape("increment_t", increment_t, (None, 3)))
+    R = check_finite("increment_R", check_shape("increment_R", increment_R, (None, 3, 3)))
+    if weights is None:
+        w = np.full(t.shape[0], 1.0 / t.shape[0])
+    else:
+        w = check_finite("weights", check_shape("weights", weights, (t.shape[0],)))
+    n_arr = _check_n(n)
+    Et = w @ t
+    ER = np.einsum("n,nij->ij", w, R)
+    T2 = np.einsum("n,ni,nj->ij", w, t, t)
+    TR = np.einsum("n,ni,njk->ijk", w, t, R)
+    RR = np.einsum("n,nik,njl->ikjl", w, R, R)
+    A = np.zeros((13, 13))
+    A[0, 0] = 1.0
+    A[1:4, 0], A[1:4, 1:4] = Et, ER
+    # M' = T2 + TR.p + (TR.p)^T + E[R M R^T], M flattened row-major at 4 + 3 i + j
+    A[4:, 0] = T2.ravel()
+    A[4:, 1:4] = (TR + np.swapaxes(TR, 0, 1)).reshape(9, 3)
+    A[4:, 4:] = np.transpose(RR, (0, 2, 1, 3)).reshape(9, 9)
+    v = _power_first_column(A.astype(np.complex128), n_arr.ravel()).real
+    p = v[:, 1:4]
+    M = v[:, 4:].reshape(-1, 3, 3)
+    cov = M - np.einsum("ni,nj->nij", p, p)
+    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    return p.reshape(*n_arr.shape, 3), cov.reshape(*n_arr.shape, 3, 3)

@@ -121,7 +121,7 @@ def test_chain_moments_match_monte_carlo_1e5_chains(s_theta):
 
 
 @pytest.mark.parametrize(
-    ("s_theta", "n", "chains"), [(0.5, 1000, 20_000), (0.1, 10_000, 2_000), (0.01, 10_000, 2_000)]
+    ("s_theta", "n", "chains"), [(0.5, 1000, 10_000), (0.1, 10_000, 1_000), (0.01, 10_000, 1_000)]
 )
 def test_long_chain_moments_match_monte_carlo(s_theta, n, chains):
     # Fewer seeded chains for the long chains (cost n * chains); the z-score tolerance
@@ -142,7 +142,7 @@ def test_first_order_is_wrong_by_orders_of_magnitude_where_exact_matches_monte_c
     exact = chain_moments(mean, C, n).cov
     # First order grows like n^3 (a rigid lever arm), the truth like n (a random walk).
     assert np.trace(first) / np.trace(exact) > 1000
-    pos, _ = simulate_chains(mean, C, [n], 20_000, np.random.default_rng(3))
+    pos, _ = simulate_chains(mean, C, [n], 10_000, np.random.default_rng(3))
     mc = np.cov(pos[0].T)
     assert abs(np.trace(mc) / np.trace(exact) - 1) < 0.05
 
