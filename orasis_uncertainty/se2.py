@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from . import so3
 from .validation import check_finite, check_rotation, check_shape
 
 __all__ = [
@@ -108,29 +109,30 @@ def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return compose(inverse(a), b)
 
 
-def _coeffs(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """a = sin t/t, b = (1 - cos t)/t, c = (1 - cos t)/t^2, d = (t - sin t)/t^2, series-safe."""
+def _coeffs(t: Any) -> tuple[Any, Any, Any, Any]:
+    """a = sin t/t, b = (1 - cos t)/t, c = (1 - cos t)/t^2, d = (t - sin t)/t^2, series-safe.
+
+    0-d input takes a scalar path (math module) and returns numpy float64 scalars.
+    """
+    if np.ndim(t) == 0:
+        tf = float(t)
+        t2 = tf * tf
+        if abs(tf) < _SERIES_T:
+            a, c, d = so3._series_a(t2), so3._series_b(t2), tf * so3._series_c(t2)
+        else:
+            s = math.sin(tf)
+            h = math.sin(0.5 * tf)
+            a, c, d = s / tf, 2.0 * h * h / t2, (tf - s) / t2
+        return np.float64(a), np.float64(c * tf), np.float64(c), np.float64(d)
     t2 = t * t
     small = np.abs(t) < _SERIES_T
     ts = np.where(small, 1.0, t)
     s = np.sin(ts)
     h = np.sin(0.5 * ts)
-    omc = 2.0 * h * h  # 1 - cos, without cancellation
-    a = np.where(
-        small, 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0))), s / ts
-    )
-    c = np.where(
-        small,
-        0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0))),
-        omc / (ts * ts),
-    )
-    b = c * t
-    d = np.where(
-        small,
-        t / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0)))),
-        (ts - s) / (ts * ts),
-    )
-    return a, b, c, d
+    a = np.where(small, so3._series_a(t2), s / ts)
+    c = np.where(small, so3._series_b(t2), 2.0 * h * h / (ts * ts))
+    d = np.where(small, t * so3._series_c(t2), (ts - s) / (ts * ts))
+    return a, c * t, c, d
 
 
 def exp(xi: np.ndarray) -> np.ndarray:

@@ -25,6 +25,7 @@ Small angles use Taylor series (no 0/0); ``log`` is accurate up to and at pi.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from typing import Any
 
@@ -65,6 +66,13 @@ _EYE3 = np.eye(3)
 # --------------------------------------------------------------------------------------
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis (broadcasting); cheaper than np.cross on small input."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def compose(
     R1: np.ndarray, t1: np.ndarray, R2: np.ndarray, t2: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -88,19 +96,47 @@ def between(
     return np.matmul(R1t, R2), np.einsum("...ij,...j->...i", R1t, t2 - t1)
 
 
+def _cross3(a: tuple, b: tuple) -> tuple[float, float, float]:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _exp_single(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Scalar-code :func:`exp` of one tangent (6,)."""
+    x, y, z, wx, wy, wz = xi.tolist()
+    _, B, C = so3._coeffs_float(wx * wx + wy * wy + wz * wz)
+    phi, rho = (wx, wy, wz), (x, y, z)
+    pr = _cross3(phi, rho)
+    ppr = _cross3(phi, pr)
+    R = np.array(so3._exp_rows(wx, wy, wz))
+    t = np.array([rho[i] + B * pr[i] + C * ppr[i] for i in range(3)])
+    return R, t
+
+
+def _log_single(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Scalar-code :func:`log` of one pose."""
+    phi = tuple(so3._log_single(R).tolist())
+    D = so3._inv_coeff_float(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+    tt = tuple(t.tolist())
+    pt = _cross3(phi, tt)
+    ppt = _cross3(phi, pt)
+    return np.array([tt[i] - 0.5 * pt[i] + D * ppt[i] for i in range(3)] + list(phi))
+
+
 def exp(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exponential map of tangents (..., 6) ``(rho, phi)`` -> ``(R, t)``.
 
     ``R = exp(phi)``, ``t = Jl(phi) rho = rho + B phi x rho + C phi x (phi x rho)``.
     """
     xi = np.asarray(xi, dtype=np.float64)
+    if xi.ndim == 1:
+        return _exp_single(xi)
     rho, phi = xi[..., :3], xi[..., 3:]
     t2 = np.einsum("...i,...i->...", phi, phi)
     A, B, C = so3._coeffs(t2, np.sqrt(t2))
     K = so3.hat(phi)
     R = _EYE3 + A[..., None, None] * K + B[..., None, None] * (K @ K)
-    pr = np.cross(phi, rho)
-    ppr = np.cross(phi, pr)
+    pr = _cross(phi, rho)
+    ppr = _cross(phi, pr)
     t = rho + B[..., None] * pr + C[..., None] * ppr
     return R, t
 
@@ -112,11 +148,13 @@ def log(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
+    if R.ndim == 2 and t.ndim == 1:
+        return _log_single(R, t)
     phi = so3.log(R)
     t2 = np.einsum("...i,...i->...", phi, phi)
     D = so3._inv_coeff(t2, np.sqrt(t2))
-    pt = np.cross(phi, t)
-    rho = t - 0.5 * pt + D[..., None] * np.cross(phi, pt)
+    pt = _cross(phi, t)
+    rho = t - 0.5 * pt + D[..., None] * _cross(phi, pt)
     return np.concatenate([rho, phi], axis=-1)
 
 
@@ -126,7 +164,11 @@ def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     out = np.zeros((*R.shape[:-2], 6, 6))
     out[..., :3, :3] = R
     out[..., 3:, 3:] = R
-    out[..., :3, 3:] = so3.hat(t) @ R
+    if R.ndim == 2:
+        tx, ty, tz = np.asarray(t, dtype=np.float64).tolist()
+        out[:3, 3:] = np.array([[0.0, -tz, ty], [tz, 0.0, -tx], [-ty, tx, 0.0]]) @ R
+    else:
+        out[..., :3, 3:] = so3.hat(t) @ R
     return out
 
 
@@ -156,29 +198,38 @@ def vee(X: np.ndarray) -> np.ndarray:
     return np.concatenate([X[..., :3, 3], so3.vee(X[..., :3, :3])], axis=-1)
 
 
-def _q_coeffs(t2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _series_q2(t2: Any) -> Any:
+    """(t^2 + 2 cos t - 2) / (2 t^4) by its Taylor series."""
+    return 1.0 / 24.0 - t2 / 720.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0 * (1.0 - t2 / 132.0)))
+
+
+def _series_q3(t2: Any) -> Any:
+    """(2 t - 3 sin t + t cos t) / (2 t^5) by its Taylor series."""
+    return 1.0 / 120.0 - t2 / 2520.0 * (1.0 - t2 / 48.0 * (1.0 - t2 / 82.5 * (1.0 - t2 / 124.8)))
+
+
+def _q_coeffs(t2: Any) -> tuple[Any, Any, Any]:
     """Coefficients of Barfoot's Q: c1 = (t - sin t)/t^3, c2 = (t^2 + 2 cos t - 2)/(2 t^4),
     c3 = (2 t - 3 sin t + t cos t)/(2 t^5); Taylor series below |t| = 0.2."""
+    if np.ndim(t2) == 0:
+        t2 = float(t2)
+        t = math.sqrt(t2)
+        if t < _SERIES_T:
+            c1, c2, c3 = so3._series_c(t2), _series_q2(t2), _series_q3(t2)
+        else:
+            s, c = math.sin(t), math.cos(t)
+            c1 = (t - s) / (t2 * t)
+            c2 = (t2 + 2.0 * c - 2.0) / (2.0 * t2 * t2)
+            c3 = (2.0 * t - 3.0 * s + t * c) / (2.0 * t2 * t2 * t)
+        return np.float64(c1), np.float64(c2), np.float64(c3)
     t = np.sqrt(t2)
     small = t < _SERIES_T
     ts = np.where(small, 1.0, t)
     s, c = np.sin(ts), np.cos(ts)
     ts2 = ts * ts
-    c1 = np.where(
-        small,
-        1.0 / 6.0 - t2 / 120.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0))),
-        (ts - s) / (ts2 * ts),
-    )
-    c2 = np.where(
-        small,
-        1.0 / 24.0 - t2 / 720.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0 * (1.0 - t2 / 132.0))),
-        (ts2 + 2.0 * c - 2.0) / (2.0 * ts2 * ts2),
-    )
-    c3 = np.where(
-        small,
-        1.0 / 120.0 - t2 / 2520.0 * (1.0 - t2 / 48.0 * (1.0 - t2 / 82.5 * (1.0 - t2 / 124.8))),
-        (2.0 * ts - 3.0 * s + ts * c) / (2.0 * ts2 * ts2 * ts),
-    )
+    c1 = np.where(small, so3._series_c(t2), (ts - s) / (ts2 * ts))
+    c2 = np.where(small, _series_q2(t2), (ts2 + 2.0 * c - 2.0) / (2.0 * ts2 * ts2))
+    c3 = np.where(small, _series_q3(t2), (2.0 * ts - 3.0 * s + ts * c) / (2.0 * ts2 * ts2 * ts))
     return c1, c2, c3
 
 

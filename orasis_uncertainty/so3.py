@@ -21,6 +21,9 @@ symmetric part of R, so it stays accurate where ``sin(t)`` vanishes.
 
 from __future__ import annotations
 
+import math
+from typing import Any
+
 import numpy as np
 
 __all__ = [
@@ -74,31 +77,80 @@ def _angle(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t2, np.sqrt(t2)
 
 
-def _coeffs(t2: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3, all series-safe."""
+def _series_a(t2: Any) -> Any:
+    """sin t / t by its Taylor series in t^2 (floats or arrays)."""
+    return 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0)))
+
+
+def _series_b(t2: Any) -> Any:
+    """(1 - cos t) / t^2 by its Taylor series."""
+    return 0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0)))
+
+
+def _series_c(t2: Any) -> Any:
+    """(t - sin t) / t^3 by its Taylor series."""
+    return 1.0 / 6.0 - t2 / 120.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0)))
+
+
+def _series_d(t2: Any) -> Any:
+    """1/t^2 - (1 + cos t) / (2 t sin t) by its Taylor series."""
+    return 1.0 / 12.0 + t2 * (1.0 / 720.0 + t2 * (1.0 / 30240.0 + t2 / 1209600.0))
+
+
+def _coeffs_float(t2: float) -> tuple[float, float, float]:
+    """Python-float version of :func:`_coeffs` from t^2 (scalar hot paths)."""
+    t = math.sqrt(t2)
+    if t < _SERIES_T:
+        return _series_a(t2), _series_b(t2), _series_c(t2)
+    s = math.sin(t)
+    h = math.sin(0.5 * t)
+    return s / t, 2.0 * h * h / t2, (t - s) / (t2 * t)
+
+
+def _inv_coeff_float(t2: float) -> float:
+    """Python-float version of :func:`_inv_coeff` from t^2."""
+    t = math.sqrt(t2)
+    if t < _SERIES_T:
+        return _series_d(t2)
+    return 1.0 / t2 - (1.0 + math.cos(t)) / (2.0 * t * math.sin(t))
+
+
+def _coeffs(t2: Any, t: Any) -> tuple[Any, Any, Any]:
+    """A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3, all series-safe.
+
+    0-d inputs take a scalar path (math module) and return numpy float64 scalars.
+    """
+    if np.ndim(t) == 0:
+        A, B, C = _coeffs_float(float(t2))
+        return np.float64(A), np.float64(B), np.float64(C)
     small = t < _SERIES_T
     ts = np.where(small, 1.0, t)  # avoid 0/0 in the unused branch
     s = np.sin(ts)
     half = np.sin(0.5 * ts)
-    A = np.where(
-        small, 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0))), s / ts
-    )
-    B = np.where(
-        small,
-        0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0))),
-        2.0 * half * half / (ts * ts),
-    )
-    C = np.where(
-        small,
-        1.0 / 6.0 - t2 / 120.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0))),
-        (ts - s) / (ts * ts * ts),
-    )
+    A = np.where(small, _series_a(t2), s / ts)
+    B = np.where(small, _series_b(t2), 2.0 * half * half / (ts * ts))
+    C = np.where(small, _series_c(t2), (ts - s) / (ts * ts * ts))
     return A, B, C
+
+
+def _exp_rows(wx: float, wy: float, wz: float) -> list[list[float]]:
+    """Rodrigues' formula in scalar code: rows of exp(w) for one rotation vector."""
+    xx, yy, zz = wx * wx, wy * wy, wz * wz
+    A, B, _ = _coeffs_float(xx + yy + zz)
+    bxy, bxz, byz = B * wx * wy, B * wx * wz, B * wy * wz
+    ax, ay, az = A * wx, A * wy, A * wz
+    return [
+        [1.0 - B * (yy + zz), bxy - az, bxz + ay],
+        [bxy + az, 1.0 - B * (xx + zz), byz - ax],
+        [bxz - ay, byz + ax, 1.0 - B * (xx + yy)],
+    ]
 
 
 def exp(w: np.ndarray) -> np.ndarray:
     """Exponential map (Rodrigues): rotation vectors (..., 3) -> rotation matrices (..., 3, 3)."""
     w = np.asarray(w, dtype=np.float64)
+    if w.ndim == 1:
+        return np.array(_exp_rows(*w.tolist()))
     t2, t = _angle(w)
     A, B, _ = _coeffs(t2, t)
     K = hat(w)
@@ -115,6 +167,8 @@ def log(R: np.ndarray) -> np.ndarray:
     ``(R + R^T)/2 - cos(t) I = (1 - cos t) n n^T`` (its largest column), its sign from ``a``.
     """
     R = np.asarray(R, dtype=np.float64)
+    if R.ndim == 2:
+        return _log_single(R)
     a = vee(R)
     s = np.sqrt(np.einsum("...i,...i->...", a, a))
     c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
@@ -136,6 +190,30 @@ def log(R: np.ndarray) -> np.ndarray:
     return w
 
 
+def _log_single(R: np.ndarray) -> np.ndarray:
+    """Scalar-code version of :func:`log` for one (3, 3) matrix (same algorithm)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    ax, ay, az = 0.5 * (r21 - r12), 0.5 * (r02 - r20), 0.5 * (r10 - r01)
+    s = math.sqrt(ax * ax + ay * ay + az * az)
+    c = 0.5 * (r00 + r11 + r22 - 1.0)
+    t = math.atan2(s, c)
+    if c >= -0.9:
+        ratio = 1.0 + s * s / 6.0 if s < 1e-6 else t / s
+        return np.array([ax * ratio, ay * ratio, az * ratio])
+    # near pi: axis from the symmetric part (1 - cos t) n n^T
+    d = (r00 - c, r11 - c, r22 - c)
+    k = max(range(3), key=d.__getitem__)
+    S = (
+        (r00 - c, 0.5 * (r01 + r10), 0.5 * (r02 + r20)),
+        (0.5 * (r01 + r10), r11 - c, 0.5 * (r12 + r21)),
+        (0.5 * (r02 + r20), 0.5 * (r12 + r21), r22 - c),
+    )
+    nx, ny, nz = S[k]
+    norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+    f = (-t if nx * ax + ny * ay + nz * az < 0.0 else t) / norm
+    return np.array([nx * f, ny * f, nz * f])
+
+
 def right_jacobian(w: np.ndarray) -> np.ndarray:
     """Right Jacobian ``Jr(w) = I - B [w]x + C [w]x^2`` (Sola 2018, eq. 143), (..., 3, 3)."""
     w = np.asarray(w, dtype=np.float64)
@@ -154,13 +232,14 @@ def left_jacobian(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + B[..., None, None] * K + C[..., None, None] * (K @ K)
 
 
-def _inv_coeff(t2: np.ndarray, t: np.ndarray) -> np.ndarray:
+def _inv_coeff(t2: Any, t: Any) -> Any:
     """D = 1/t^2 - (1 + cos t) / (2 t sin t), series for small t (singular at t = 2 pi)."""
+    if np.ndim(t) == 0:
+        return np.float64(_inv_coeff_float(float(t2)))
     small = t < _SERIES_T
     ts = np.where(small, 1.0, t)
-    series = 1.0 / 12.0 + t2 * (1.0 / 720.0 + t2 * (1.0 / 30240.0 + t2 / 1209600.0))
     direct = 1.0 / (ts * ts) - (1.0 + np.cos(ts)) / (2.0 * ts * np.sin(ts))
-    return np.where(small, series, direct)
+    return np.where(small, _series_d(t2), direct)
 
 
 def inverse_right_jacobian(w: np.ndarray) -> np.ndarray:
@@ -205,6 +284,26 @@ def from_quaternion(q: np.ndarray) -> np.ndarray:
     return out
 
 
+def _to_quaternion_single(R: np.ndarray) -> np.ndarray:
+    """Scalar-code :func:`to_quaternion` for one matrix (same pivot rule)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    tr = r00 + r11 + r22
+    piv = (tr, r00, r11, r22)
+    k = max(range(4), key=piv.__getitem__)
+    if k == 0:
+        q = (r21 - r12, r02 - r20, r10 - r01, 1.0 + tr)
+    elif k == 1:
+        q = (1.0 + 2.0 * r00 - tr, r01 + r10, r02 + r20, r21 - r12)
+    elif k == 2:
+        q = (r01 + r10, 1.0 + 2.0 * r11 - tr, r12 + r21, r02 - r20)
+    else:
+        q = (r02 + r20, r12 + r21, 1.0 + 2.0 * r22 - tr, r10 - r01)
+    f = 1.0 / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if q[3] < 0.0:
+        f = -f
+    return np.array([q[0] * f, q[1] * f, q[2] * f, q[3] * f])
+
+
 def to_quaternion(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) -> unit quaternions (..., 4) (x, y, z, w) with ``w >= 0``.
 
@@ -212,6 +311,8 @@ def to_quaternion(R: np.ndarray) -> np.ndarray:
     pivot (4 w^2, 4 x^2, 4 y^2 or 4 z^2) is largest, so no division by a small number.
     """
     R = np.asarray(R, dtype=np.float64)
+    if R.ndim == 2:
+        return _to_quaternion_single(R)
     r00, r11, r22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
     tr = r00 + r11 + r22
     piv = np.stack([tr, r00, r11, r22], axis=-1)
@@ -268,6 +369,17 @@ def from_rpy(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray
 
     The three angle arrays broadcast against each other.
     """
+    if np.ndim(roll) == 0 and np.ndim(pitch) == 0 and np.ndim(yaw) == 0:
+        cr, sr = math.cos(roll), math.sin(roll)
+        cp, sp = math.cos(pitch), math.sin(pitch)
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        return np.array(
+            [
+                [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                [-sp, cp * sr, cp * cr],
+            ]
+        )
     roll, pitch, yaw = np.broadcast_arrays(
         np.asarray(roll, dtype=np.float64),
         np.asarray(pitch, dtype=np.float64),
@@ -296,6 +408,13 @@ def to_rpy(R: np.ndarray) -> np.ndarray:
     (``|cos pitch| < 1e-9``) only roll -+ yaw is defined; roll is set to 0 there.
     """
     R = np.asarray(R, dtype=np.float64)
+    if R.ndim == 2:
+        (r00, r01, _), (r10, r11, _), (r20, r21, r22) = R.tolist()
+        cp = math.hypot(r00, r10)
+        pitch = math.atan2(-r20, cp)
+        if cp < 1e-9:
+            return np.array([0.0, pitch, math.atan2(-r01, r11)])
+        return np.array([math.atan2(r21, r22), pitch, math.atan2(r10, r00)])
     cp = np.hypot(R[..., 0, 0], R[..., 1, 0])
     pitch = np.arctan2(-R[..., 2, 0], cp)
     lock = cp < 1e-9

@@ -407,3 +407,12 @@ def test_bad_batch_input_raises():
         SE2Batch.from_list([SE2(0, 0, 0), (0, 0, 0)])
     with pytest.raises(ValueError, match="point"):
         SE2(0, 0, 0) @ np.array([1.0, 2.0, 3.0])
+
+
+@pytest.mark.parametrize("w", [0.0, 1e-9, -0.05, 0.1 - 1e-13, 0.1 + 1e-13, -2.0, 3.1])
+def test_single_input_scalar_path_equals_vectorized_path(w):
+    xi = np.array([[0.4, -1.3, w], [2.0, 0.1, -w]])
+    for f in (se2.exp, se2.log, se2.right_jacobian, se2.left_jacobian, se2.inverse_right_jacobian):
+        batch = f(xi)
+        for i in range(2):
+            assert_close(f(xi[i]), batch[i], atol=1e-15)

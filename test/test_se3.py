@@ -305,3 +305,20 @@ def test_bad_rotation_or_translation_raises():
         SE3.exp([0.0] * 5)
     with pytest.raises(ValueError, match="batch length"):
         _random_batch(2, 0) @ _random_batch(3, 0)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-8, 0.1, 0.2 - 1e-13, 0.2 + 1e-13, 1.5, 3.0])
+def test_single_input_scalar_path_equals_vectorized_path(angle):
+    rng = np.random.default_rng(12)
+    axes = rng.normal(size=(6, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    xi = np.concatenate([rng.normal(size=(6, 3)), axes * angle], axis=1)
+    for f in (se3.right_jacobian, se3.left_jacobian, se3.inverse_right_jacobian):
+        batch = f(xi)
+        for i in range(len(xi)):
+            assert_close(f(xi[i]), batch[i], atol=1e-14)
+    R, t = se3.exp(xi)
+    for i in range(len(xi)):
+        Ri, ti = se3.exp(xi[i])
+        assert_close(Ri, R[i], atol=1e-15)
+        assert_close(ti, t[i], atol=1e-15)

@@ -73,6 +73,11 @@ def test_log_near_and_at_pi(gap):
     assert_close(so3.exp(v), R, atol=1e-13)
     if gap >= 1e-6:  # away from pi itself the vector is unique
         assert_close(v, w, atol=1e-9)
+    for i in range(10):  # the single-matrix (scalar) path agrees
+        vi = so3.log(R[i])
+        assert_close(so3.exp(vi), R[i], atol=1e-13)
+        if gap >= 1e-6:
+            assert_close(vi, v[i], atol=1e-12)
 
 
 def test_log_of_exact_half_turns():
@@ -167,3 +172,39 @@ def test_rpy_round_trip_batch_and_gimbal_lock():
         back = so3.to_rpy(R)
         assert back[0] == 0.0
         assert_close(so3.from_rpy(*back), R, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "angle", [0.0, 1e-8, 0.05, 0.1 - 1e-13, 0.1, 0.1 + 1e-13, 0.2, 1.5, 2.7, 3.0]
+)
+def test_single_input_scalar_path_equals_vectorized_path(angle):
+    w = _axes(8, 11) * angle
+    for f in (
+        so3.exp,
+        so3.right_jacobian,
+        so3.left_jacobian,
+        so3.inverse_right_jacobian,
+        so3.inverse_left_jacobian,
+    ):
+        batch = f(w)
+        for i in range(len(w)):
+            assert_close(f(w[i]), batch[i], atol=1e-15)
+    R = so3.exp(w)
+    logs = so3.log(R)
+    for i in range(len(w)):
+        assert_close(so3.log(R[i]), logs[i], atol=1e-14)
+
+
+def test_single_matrix_conversions_equal_vectorized():
+    rng = np.random.default_rng(13)
+    q = rng.normal(size=(40, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[:4] = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]  # every pivot
+    R = so3.from_quaternion(q)
+    qb, rb = so3.to_quaternion(R), so3.to_rpy(R)
+    for i in range(len(q)):
+        assert_close(so3.to_quaternion(R[i]), qb[i], atol=1e-15)
+        assert_close(so3.to_rpy(R[i]), rb[i], atol=1e-15)
+        assert_close(so3.from_rpy(*rb[i]), so3.from_rpy(*rb[i : i + 1].T)[0], atol=1e-15)
+    lock = so3.from_rpy(0.7, PI / 2, -0.2)
+    assert_close(so3.to_rpy(lock), so3.to_rpy(lock[None])[0], atol=1e-15)
