@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -229,6 +230,9 @@ class EstimatorNode(Node):
         return SetParametersResult(successful=True)
 
 
+_STOP_REQUESTED = threading.Event()
+
+
 def _install_signal_handlers() -> None:
     """SIGINT and SIGTERM both end in a clean shutdown with exit code 0.
 
@@ -239,6 +243,7 @@ def _install_signal_handlers() -> None:
     """
 
     def _handler(signum: int, frame: Any) -> None:
+        _STOP_REQUESTED.set()  # also covers a signal that lands before rclpy.init
         rclpy.try_shutdown()
 
     signal.signal(signal.SIGINT, _handler)
@@ -253,21 +258,24 @@ def main(args: Sequence[str] | None = None) -> int:
     executor: SingleThreadedExecutor | None = None
     code = 0
     try:
-        node = EstimatorNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
+        if not _STOP_REQUESTED.is_set():
+            node = EstimatorNode()
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ValueError as exc:  # bad parameters: say which and exit non-zero
-        print(f"estimator: {exc}", file=sys.stderr)
-        code = 2
-    except Exception as exc:  # an override rclpy refused at declaration (type or range)
-        name = type(exc).__name__
-        if "Parameter" not in name:
+    except Exception as exc:
+        if not rclpy.ok():
+            # A signal shut the context down while the node was being built (rcl then refuses
+            # to create its services): that is a requested shutdown, not a failure.
+            pass
+        elif isinstance(exc, ValueError) or "Parameter" in type(exc).__name__:
+            # Bad parameters (ours, or a type/range rclpy refused at declaration): say which.
+            print(f"estimator: {type(exc).__name__}: {exc}", file=sys.stderr)
+            code = 2
+        else:
             raise
-        print(f"estimator: {name}: {exc}", file=sys.stderr)
-        code = 2
     finally:
         if executor is not None:
             executor.shutdown(timeout_sec=1.0)
