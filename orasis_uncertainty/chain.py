@@ -28,13 +28,16 @@ from typing import NamedTuple
 import numpy as np
 
 from . import se2, se3
-from .validation import check_covariance, check_finite, check_shape
+from .validation import check_covariance, check_finite, check_rotation, check_shape
 
 __all__ = [
     "ChainMoments",
+    "ChainPrefixes",
     "MardiaStatistics",
     "chain_first_order",
     "chain_moments",
+    "compound_chain",
+    "compound_prefixes",
     "eigenvalue_ratio",
     "isotropic_rotation_mean",
     "mardia",
@@ -534,3 +537,249 @@ def se3_chain_moments(
     cov = M - np.einsum("ni,nj->nij", p, p)
     cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
     return p.reshape(*n_arr.shape, 3), cov.reshape(*n_arr.shape, 3, 3)
+
+
+class ChainPrefixes(NamedTuple):
+    """All prefixes ``D_11, D_12, ..., D_1n`` of a chain, held as one batch.
+
+    ``mean`` is an :class:`~orasis_uncertainty.se2.SE2Batch` or
+    :class:`~orasis_uncertainty.se3.SE3Batch` of length n, ``cov`` an (n, d, d) array in the
+    canonical right convention; ``prefixes[k]`` is the UncertainTransform ``D_1,k+1``.
+    """
+
+    mean: object
+    cov: np.ndarray
+
+    def __len__(self) -> int:  # type: ignore[override]
+        return self.cov.shape[0]
+
+    def transform(self, k: int):
+        """The prefix ``D_1,k+1`` (0-based ``k``) as an UncertainTransform."""
+        from .uncertain_transform import UncertainTransform
+
+        C = np.array(self.cov[k])
+        C.flags.writeable = False
+        return UncertainTransform._make(self.mean[k], C)
+
+    def to_list(self) -> list:
+        """Every prefix as an UncertainTransform."""
+        return [self.transform(k) for k in range(len(self))]
+
+
+def _raw_from_relations(relations):
+    """Split the accepted inputs into (group, means on axis 0, covs on axis 0, kind).
+
+    kind: "list" (sequence of UncertainTransform), "batch" (SE2Batch / SE3Batch with an
+    (n, d, d) array) or "array" (raw arrays with optional leading batch dims).
+    """
+    from .uncertain_transform import UncertainTransform
+
+    if (
+        isinstance(relations, tuple)
+        and len(relations) == 2
+        and not isinstance(relations[0], UncertainTransform)
+    ):
+        means, covs = relations
+        if isinstance(means, se2.SE2Batch | se3.SE3Batch):
+            group = "SE2" if isinstance(means, se2.SE2Batch) else "SE3"
+            d = 3 if group == "SE2" else 6
+            C = check_covariance("covs", check_shape("covs", covs, (None, d, d)), d)
+            if C.shape[0] != len(means):
+                raise ValueError(f"covs: {C.shape[0]} covariances for {len(means)} means")
+            if len(means) == 0:
+                raise ValueError("relations: empty chain")
+            m = means.to_array() if group == "SE2" else (means.rotation, means.translation)
+            return group, m, C, "batch"
+        M = check_finite("means", means)
+        if M.ndim >= 2 and M.shape[-1] == 3:
+            group, d, chain_axis = "SE2", 3, M.ndim - 2
+        elif M.ndim >= 3 and M.shape[-2:] == (4, 4):
+            group, d, chain_axis = "SE3", 6, M.ndim - 3
+        else:
+            raise ValueError(
+                f"means: expected (..., n, 3) SE(2) poses or (..., n, 4, 4) SE(3) matrices, "
+                f"got {M.shape}"
+            )
+        C = check_covariance("covs", check_shape("covs", covs, (..., d, d)), d)
+        if C.shape[:-2] != M.shape[: chain_axis + 1]:
+            raise ValueError(
+                f"covs: batch shape {C.shape[:-2]} does not match means {M.shape[: chain_axis + 1]}"
+            )
+        if M.shape[chain_axis] == 0:
+            raise ValueError("relations: empty chain")
+        C = np.moveaxis(C, -3, 0)
+        if group == "SE2":
+            return group, np.moveaxis(M, -2, 0), C, "array"
+        if np.abs(M[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 1e-9:
+            raise ValueError("means: last rows of the SE(3) matrices must be (0, 0, 0, 1)")
+        R = check_rotation("means[..., :3, :3]", M[..., :3, :3])
+        return group, (np.moveaxis(R, -3, 0), np.moveaxis(M[..., :3, 3], -2, 0)), C, "array"
+    rel = list(relations)
+    if not rel:
+        raise ValueError("relations: empty chain")
+    for i, r in enumerate(rel):
+        if not isinstance(r, UncertainTransform):
+            raise ValueError(f"relations[{i}]: expected UncertainTransform, got {type(r).__name__}")
+    kinds = {type(r.mean) for r in rel}
+    if len(kinds) != 1:
+        raise ValueError("relations: mixes SE(2) and SE(3) relations")
+    return ("SE2" if kinds == {se2.SE2} else "SE3"), rel, None, "list"
+
+
+def _sequential(rel: list, method: str, options: dict, prefixes: bool):
+    out = [rel[0]]
+    for r in rel[1:]:
+        out.append(out[-1].compound(r, method=method, **options))
+    return out if prefixes else out[-1]
+
+
+def _pairwise(rel: list, method: str, options: dict):
+    """Tree reduction: each compound joins two disjoint (hence independent) sub-chains."""
+    while len(rel) > 1:
+        nxt = [
+            a.compound(b, method=method, **options)
+            for a, b in zip(rel[0::2], rel[1::2], strict=False)
+        ]
+        if len(rel) % 2:
+            nxt.append(rel[-1])
+        rel = nxt
+    return rel[0]
+
+
+def _to_transforms(group: str, means, covs) -> list:
+    """Raw (axis-0) means and covariances of one chain as UncertainTransforms."""
+    from .uncertain_transform import UncertainTransform
+
+    if group == "SE2":
+        return [UncertainTransform._make(se2.SE2(*p), c) for p, c in zip(means, covs, strict=True)]
+    return [
+        UncertainTransform._make(se3.SE3.from_rotation_translation(R, t), c)
+        for R, t, c in zip(means[0], means[1], covs, strict=True)
+    ]
+
+
+def _from_transforms(group: str, rel: list):
+    """A list of full-covariance UncertainTransforms as raw (axis-0) means and covariances."""
+    if group == "SE2":
+        means = np.array([r.mean.to_array() for r in rel])
+    else:
+        means = (
+            np.array([r.mean.rotation for r in rel]),
+            np.array([r.mean.translation for r in rel]),
+        )
+    return means, np.array([r.cov for r in rel])
+
+
+def _compound(relations, method: str | None, options: dict, prefixes: bool):
+    from . import propagation
+    from .uncertain_transform import UncertainTransform
+
+    group, means, covs, kind = _raw_from_relations(relations)
+    if method is None:
+        method = propagation.DEFAULT_METHOD
+    propagation.check_method(method)
+    if kind == "list":
+        rel = means
+        if method == "first_order" and not any(r.is_partial for r in rel):
+            means, covs = _from_transforms(group, rel)
+            kind = "batch"
+    elif method != "first_order":
+        lead = (means[1] if group == "SE3" else means).ndim - 2
+        if lead > 0:
+            raise ValueError(
+                f"method: {method!r} supports one chain at a time; batches of chains are "
+                "vectorized with method='first_order'"
+            )
+        rel = _to_transforms(group, means, covs)
+
+    if kind == "list" or method != "first_order":
+        # general path: UncertainTransform.compound (any method, partial relations)
+        if prefixes:
+            out = _sequential(rel, method, options, True)
+            res_m, res_c = [r.mean for r in out], _stack_cov(out)
+            if kind == "array":
+                return _array_of(res_m, group), res_c
+            return ChainPrefixes(_batch_of(res_m, group), res_c)
+        if any(r.is_partial for r in rel):
+            res = _sequential(rel, method, options, False)
+        else:
+            res = _pairwise(rel, method, options)
+        if kind == "array":
+            return _array_of([res.mean], group)[0], np.array(res.cov)
+        return res
+
+    mean_out, cov_out = _first_order_raw(group, means, covs, prefixes)
+    if kind == "array":
+        if group == "SE3":
+            mean_out = _homogeneous(*mean_out)
+        if prefixes:
+            return np.moveaxis(mean_out, 0, -3 if group == "SE3" else -2), np.moveaxis(
+                cov_out, 0, -3
+            )
+        return mean_out, cov_out
+    if prefixes:
+        if group == "SE2":
+            mb = se2.SE2Batch._make(np.ascontiguousarray(mean_out))
+        else:
+            mb = se3.SE3Batch._make(mean_out[0], mean_out[1])
+        return ChainPrefixes(mb, cov_out)
+    m = se2.SE2(*mean_out) if group == "SE2" else se3.SE3.from_rotation_translation(*mean_out)
+    C = np.array(cov_out)
+    C.flags.writeable = False
+    return UncertainTransform._make(m, C)
+
+
+def _homogeneous(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    out = np.zeros((*R.shape[:-2], 4, 4))
+    out[..., :3, :3] = R
+    out[..., :3, 3] = t
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _batch_of(poses: list, group: str):
+    return se2.SE2Batch.from_list(poses) if group == "SE2" else se3.SE3Batch.from_list(poses)
+
+
+def _array_of(poses: list, group: str) -> np.ndarray:
+    if group == "SE2":
+        return np.array([p.to_array() for p in poses])
+    return np.array([_homogeneous(p.rotation, p.translation) for p in poses])
+
+
+def _stack_cov(rel: list) -> np.ndarray:
+    return np.array([r.cov for r in rel])
+
+
+def compound_chain(relations, method: str | None = None, **options):
+    """``D_1n = D_12 o D_23 o ... o D_n,n+1`` of independent relations.
+
+    ``relations``: a sequence of :class:`UncertainTransform` (SE(2) or SE(3)); or a pair
+    ``(means, covs)`` with ``means`` an SE2Batch / SE3Batch and ``covs`` (n, d, d); or raw
+    arrays ``means`` (..., n, 3) (SE(2) ``x, y, theta``) or (..., n, 4, 4) (SE(3)) with
+    ``covs`` (..., n, d, d), leading dims being independent chains. Covariances in the
+    canonical right convention. Returns an UncertainTransform for the first two forms,
+    ``(mean, cov)`` arrays (chain axis removed) for raw arrays.
+
+    ``method`` (default ``propagation.DEFAULT_METHOD``, as for ``a @ b``):
+    ``first_order`` is vectorized (a pairwise tree of batched compose and covariance maps,
+    no Python loop over n); the other methods compound pairwise in a tree (each step joins
+    two disjoint, hence independent, sub-chains) with ``UncertainTransform.compound``.
+    Partial relations (unknown axes) are compounded sequentially to first order.
+    """
+    return _compound(relations, method, options, prefixes=False)
+
+
+def compound_prefixes(relations, method: str | None = None, **options):
+    """All prefixes ``D_11, D_12, ..., D_1n`` at once (same inputs as :func:`compound_chain`).
+
+    ``first_order``: means by cumulative sums (SE(2)) or a log-depth Hillis-Steele scan of
+    batched compose (SE(3)); covariances by a log-depth scan of the maps
+    ``X -> Ad(M_k^-1) X Ad(M_k^-1)^T + Sigma_k`` (equivalently the global cumulative sum
+    ``sum_j Ad(M_1j) Sigma_j Ad(M_1j)^T`` brought to the right convention with
+    ``Ad(M_1k^-1)``; the scan avoids that form's cancellation far from the origin).
+    Other methods: sequential ``UncertainTransform.compound``. Returns a
+    :class:`ChainPrefixes` for UncertainTransform / batch inputs, ``(means, covs)`` arrays
+    with the chain axis kept for raw arrays.
+    """
+    return _compound(relations, method, options, prefixes=True)
