@@ -1,0 +1,293 @@
+"""Benchmark of the relative-transform store (issue 4).
+
+Prints:
+1. relation(a, b) query time in a store of 1,000 frames and 3,000 relations (2D, after the
+   batch solve), goal <= 1 ms;
+2. odometry update time (``advance``) with 100 beacons tracked, goal <= 2 ms, and a table of
+   how advance / a beacon observation / a beacon query scale with the number of beacons
+   (10, 30, 100, 300), in 2D and 3D;
+3. the same pose graph solved by GTSAM (if ``import gtsam`` works; install with
+   ``.venv/bin/pip install gtsam==4.3.0``): the largest difference of relation answers
+   (mean and covariance, GTSAM's Pose3 tangent reordered to translation first) and the
+   time ratio of the two batch solves.
+
+Run: ``PYTHONPATH=. .venv/bin/python bench/bench_store.py [--frames 1000] [--quick]``
+Timings are wall-clock on a shared machine; the ratios in one run are what to compare.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from orasis_uncertainty import se2, se3
+from orasis_uncertainty.pose_graph import Group
+from orasis_uncertainty.store import TransformStore
+from orasis_uncertainty.uncertain_transform import UncertainTransform
+
+try:  # optional peer
+    import gtsam
+except ImportError:  # pragma: no cover - depends on the benchmark setup
+    gtsam = None
+
+
+def _ut(dim: int, T: np.ndarray, cov: np.ndarray) -> UncertainTransform:
+    mean = se2.SE2.from_matrix(T) if dim == 2 else se3.SE3.from_matrix(T)
+    return UncertainTransform(mean, cov)
+
+
+def _noise_cov(dim: int) -> np.ndarray:
+    if dim == 2:
+        return np.diag([0.05**2, 0.05**2, 0.02**2])
+    return np.diag([0.05**2] * 3 + [0.02**2] * 3)
+
+
+def random_graph(dim: int, n_frames: int, n_relations: int, seed: int = 1):
+    """A trajectory (odometry chain) plus loop closures to frames within 3 m, with exact
+    ground truth and noisy measurements Z = D_true Exp(-nu), nu ~ N(0, C)."""
+    g = Group(dim)
+    rng = np.random.default_rng(seed)
+    D = g.dof
+    C = _noise_cov(dim)
+    Lc = np.linalg.cholesky(C)
+    truth = [np.eye(g.n)]
+    for _ in range(n_frames - 1):
+        step = np.zeros(D)
+        step[0] = 0.5
+        step[dim:] = rng.normal(0, 0.3, g.rot_dof)
+        step[1:dim] = rng.normal(0, 0.1, dim - 1)
+        truth.append(truth[-1] @ g.exp(step))
+    truth = np.array(truth)
+    edges = [(i, i + 1) for i in range(n_frames - 1)]
+    pos = truth[:, :dim, dim]
+    seen = set(edges)
+    tries = 0
+    while len(edges) < n_relations and tries < 100 * n_relations:
+        tries += 1
+        b = int(rng.integers(1, n_frames))
+        a = int(rng.integers(0, b))
+        if (a, b) in seen or np.linalg.norm(pos[a] - pos[b]) > 3.0:
+            continue
+        seen.add((a, b))
+        edges.append((a, b))
+    meas = []
+    for a, b in edges:
+        nu = Lc @ rng.normal(size=D)
+        meas.append(g.inv(truth[a]) @ truth[b] @ g.exp(-nu))
+    return truth, edges, meas, C
+
+
+def build_store(dim, edges, meas, C, auto_solve=True) -> TransformStore:
+    store = TransformStore(dim, auto_solve=auto_solve)
+    for (a, b), Z in zip(edges, meas, strict=True):
+        store.add_relation(f"x{a}", f"x{b}", _ut(dim, Z, C), gate=False)
+    return store
+
+
+def bench_queries(dim: int, n_frames: int, n_relations: int) -> TransformStore:
+    truth, edges, meas, C = random_graph(dim, n_frames, n_relations)
+    t0 = time.perf_counter()
+    store = build_store(dim, edges, meas, C)
+    t_build = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    (rep,) = store.solve()
+    t_solve = time.perf_counter() - t0
+    rng = np.random.default_rng(7)
+    pairs = rng.integers(0, n_frames, size=(2000, 2))
+    pairs = [(f"x{a}", f"x{b}") for a, b in pairs if a != b]
+    t0 = time.perf_counter()
+    for a, b in pairs:
+        store.relation(a, b)
+    t_q = (time.perf_counter() - t0) / len(pairs)
+    print(
+        f"SE({dim}) store: {n_frames} frames, {len(edges)} relations: build {t_build:.2f} s "
+        f"(EKF), batch solve {t_solve:.2f} s ({rep.iterations} GN iterations, converged "
+        f"{rep.converged}), relation(a, b) {t_q * 1e3:.3f} ms per query (goal <= 1 ms)"
+    )
+    return store, truth, edges, meas, C
+
+
+def robot_store(dim: int, n_beacons: int, seed: int = 3):
+    """odom (anchor) -> base_link, beacons observed once each (2D: position-only)."""
+    g = Group(dim)
+    rng = np.random.default_rng(seed)
+    store = TransformStore(dim, auto_solve=False)
+    D = g.dof
+    Codo = np.diag([0.01**2] * dim + [0.005**2] * g.rot_dof)
+    store.add_relation("odom", "base_link", _ut(dim, np.eye(g.n), Codo))
+    for i in range(n_beacons):
+        store.add_relation("base_link", f"b{i}", beacon_obs(dim, rng))
+    motion = np.zeros(D)
+    motion[0] = 0.01
+    motion[dim] = 0.002
+    return store, _ut(dim, g.exp(motion), Codo), rng
+
+
+def beacon_obs(dim: int, rng) -> UncertainTransform:
+    g = Group(dim)
+    T = np.eye(g.n)
+    T[:dim, dim] = rng.uniform(-5, 5, dim)
+    info = np.zeros((g.dof, g.dof))
+    info[:dim, :dim] = np.eye(dim) / 0.1**2
+    mean = se2.SE2.from_matrix(T) if dim == 2 else se3.SE3.from_matrix(T)
+    return UncertainTransform.from_information(mean, info)
+
+
+def bench_robot(dim: int, n_beacons: int, reps: int = 300) -> tuple[float, float, float]:
+    store, motion, _rng = robot_store(dim, n_beacons)
+    for _ in range(20):  # warm-up
+        store.advance("base_link", motion)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        store.advance("base_link", motion)
+    t_adv = (time.perf_counter() - t0) / reps
+    # re-observations of beacons (EKF update, gated): consistent with the map by construction
+    obs = []
+    for i in range(reps):
+        b = f"b{i % n_beacons}"
+        rel = store.relation("base_link", b)
+        T = rel.mean.matrix()
+        info = np.zeros((Group(dim).dof,) * 2)
+        info[:dim, :dim] = np.eye(dim) / 0.1**2
+        mean = se2.SE2.from_matrix(T) if dim == 2 else se3.SE3.from_matrix(T)
+        obs.append((b, UncertainTransform.from_information(mean, info)))
+    t0 = time.perf_counter()
+    for b, o in obs:
+        store.add_relation("base_link", b, o)
+    t_obs = (time.perf_counter() - t0) / reps
+    t0 = time.perf_counter()
+    for i in range(reps):
+        store.relation("base_link", f"b{i % n_beacons}")
+    t_q = (time.perf_counter() - t0) / reps
+    return t_adv, t_obs, t_q
+
+
+def gtsam_compare(dim, store, truth, edges, meas, C, n_pairs=200):
+    if gtsam is None:
+        print("GTSAM not importable: skipped (install with .venv/bin/pip install gtsam==4.3.0)")
+        return
+    g = Group(dim)
+    D = g.dof
+    if dim == 3:  # GTSAM Pose3 tangent is (phi, rho)
+        perm = np.r_[3:6, 0:3]
+        Cg = C[np.ix_(perm, perm)]
+    else:
+        Cg = C
+    noise = gtsam.noiseModel.Gaussian.Covariance(Cg)
+    graph = gtsam.NonlinearFactorGraph()
+    Between = gtsam.BetweenFactorPose2 if dim == 2 else gtsam.BetweenFactorPose3
+    Prior = gtsam.PriorFactorPose2 if dim == 2 else gtsam.PriorFactorPose3
+
+    def to_pose(T):
+        if dim == 2:
+            p = se2.from_matrix(T)
+            return gtsam.Pose2(p[0], p[1], p[2])
+        return gtsam.Pose3(T)
+
+    def from_pose(p):
+        return np.asarray(p.matrix())
+
+    for (a, b), Z in zip(edges, meas, strict=True):
+        graph.add(Between(a, b, to_pose(Z), noise))
+    graph.add(Prior(0, to_pose(np.eye(g.n)), gtsam.noiseModel.Isotropic.Sigma(D, 1.0)))
+    init = gtsam.Values()
+    T = np.eye(g.n)  # dead reckoning along the odometry chain
+    init.insert(0, to_pose(T))
+    odo = {(a, b): Z for (a, b), Z in zip(edges, meas, strict=True)}
+    for i in range(1, len(truth)):
+        T = T @ odo[(i - 1, i)]
+        init.insert(i, to_pose(T))
+    # Gauss-Newton, keeping the iterate of least error: on SE(2) GTSAM's steps do not shrink
+    # below ~1e-6 (the error oscillates at the 1e-9 level near the optimum), so its last
+    # iterate is not its best one.
+    t0 = time.perf_counter()
+    opt = gtsam.GaussNewtonOptimizer(graph, init, gtsam.GaussNewtonParams())
+    result, best = init, graph.error(init)
+    for _ in range(40):
+        opt.iterate()
+        if opt.error() < best:
+            result, best = gtsam.Values(opt.values()), opt.error()
+    marg = gtsam.Marginals(graph, result)
+    t_gtsam_solve = time.perf_counter() - t0
+    # same graph in the store, solved from its own EKF initialization
+    s2 = build_store(dim, edges, meas, C)
+    t0 = time.perf_counter()
+    s2.solve()
+    t_store_solve = time.perf_counter() - t0
+    store_values = gtsam.Values()
+    comp = s2._node_comp[s2._names["x0"]]
+    for i in range(len(truth)):
+        store_values.insert(i, to_pose(comp.T[comp.slot[s2._names[f"x{i}"]]]))
+    print(
+        f"  GTSAM graph error: at GTSAM's optimum {graph.error(result):.12f}, "
+        f"at the store's optimum {graph.error(store_values):.12f}"
+    )
+    rng = np.random.default_rng(11)
+    worst_mean = worst_cov = 0.0
+    t_gq = t_sq = 0.0
+    for _ in range(n_pairs):
+        a, b = (int(x) for x in rng.choice(len(truth), 2, replace=False))
+        t0 = time.perf_counter()
+        Ta, Tb = from_pose(result.atPose2(a) if dim == 2 else result.atPose3(a)), None
+        Tb = from_pose(result.atPose2(b) if dim == 2 else result.atPose3(b))
+        kv = gtsam.KeyVector()
+        kv.append(a)
+        kv.append(b)
+        jm = marg.jointMarginalCovariance(kv)
+        S = np.block([[jm.at(a, a), jm.at(a, b)], [jm.at(b, a), jm.at(b, b)]])
+        if dim == 3:
+            P6 = np.zeros((12, 12))
+            idx = np.r_[perm, perm + 6]
+            P6 = S[np.ix_(idx, idx)]
+            S = P6
+        Tab = g.inv(Ta) @ Tb
+        J = np.hstack([-g.adjoint(g.inv(Tab)), np.eye(D)])
+        Cg_ab = J @ S @ J.T
+        t_gq += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        rel = s2.relation(f"x{a}", f"x{b}")
+        t_sq += time.perf_counter() - t0
+        worst_mean = max(worst_mean, float(np.abs(rel.mean.matrix() - Tab).max()))
+        worst_cov = max(worst_cov, float(np.abs(rel.cov - Cg_ab).max()))
+    print(
+        f"GTSAM 4.3 SE({dim}), {len(truth)} frames / {len(edges)} relations: "
+        f"max |mean diff| {worst_mean:.2e}, max |cov diff| {worst_cov:.2e} over {n_pairs} "
+        f"pairs (goal <= 1e-6)"
+    )
+    print(
+        f"  batch solve: store {t_store_solve:.3f} s, GTSAM (40 GN iterations + Marginals) "
+        f"{t_gtsam_solve:.3f} s, ratio store/GTSAM {t_store_solve / t_gtsam_solve:.2f}; "
+        f"relation query: store {t_sq / n_pairs * 1e3:.3f} ms, GTSAM joint marginal "
+        f"{t_gq / n_pairs * 1e3:.3f} ms, ratio {t_sq / t_gq:.3f}"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=1000)
+    ap.add_argument("--quick", action="store_true", help="smaller sizes (smoke run)")
+    args = ap.parse_args()
+    n = 200 if args.quick else args.frames
+    store, truth, edges, meas, C = bench_queries(2, n, 3 * n)
+    gtsam_compare(2, store, truth, edges, meas, C)
+    n3 = 100 if args.quick else 300
+    store3, truth3, edges3, meas3, C3 = bench_queries(3, n3, 3 * n3)
+    gtsam_compare(3, store3, truth3, edges3, meas3, C3)
+    print()
+    print("Moving robot (auto_solve=False): per-call times in ms")
+    print(
+        "| dim | beacons | advance (odometry) | beacon observation (gated EKF) "
+        "| relation(base, beacon) |"
+    )
+    print("|---|---|---|---|---|")
+    for dim in (2, 3):
+        for nb in (10, 30, 100, 300):
+            t_adv, t_obs, t_q = bench_robot(dim, nb, reps=100 if args.quick else 300)
+            print(f"| {dim}D | {nb} | {t_adv * 1e3:.3f} | {t_obs * 1e3:.3f} | {t_q * 1e3:.3f} |")
+    print("goal: advance with 100 beacons <= 2 ms")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,601 @@
+"""Numerical core of the relative-transform store: a stochastic map kept consistent with a
+pose graph.
+
+Conventions (CONVENTIONS.md): poses are homogeneous matrices (3x3 in SE(2), 4x4 in SE(3)),
+relative to the anchor frame of their connected component; uncertainty is a right
+perturbation, ``T = mean . Exp(delta)``, tangent translation first. The state of a component
+is the joint Gaussian over all its frames (Smith, Self & Cheeseman 1990, "Estimating
+uncertain spatial relationships in robotics": the stochastic map): mean poses ``T`` and one
+dense covariance ``P`` over the stacked perturbations (the anchor's block is zero: it fixes
+the gauge).
+
+A relation factor between frames a and b with measurement ``Z`` is the residual
+``r = Log(Z^-1 T_a^-1 T_b)`` (GTSAM's BetweenFactor), with Jacobians
+``dr/d delta_a = -Jr^-1(r) Ad(T_ab^-1)`` and ``dr/d delta_b = Jr^-1(r)`` (Sola et al. 2018,
+"A micro Lie theory", eqs. 41-44 and 163). A position-only factor (a beacon without
+orientation) is ``r = R_Z^T (t_ab - t_Z)``: the translation of ``Z^-1 T_a^-1 T_b``, which
+does not depend on the child's orientation (the Log would mix the unknown rotation into the
+translation). Factors are whitened: ``y = W r`` with ``W^T W`` the factor information, so a
+partial (rank-deficient) information is handled by the same code.
+
+Operations and their cost in the number n of frames of the component:
+
+- a frame observed for the first time is appended (``augment``), O(n);
+- a relation between two frames already in the component is an iterated EKF update on the
+  manifold (``iekf_update``), O(n^2), with the innovation's Mahalanobis distance for gating;
+- a relation between two components joins them (``join``), O(n^2);
+- moving a frame by an uncertain increment and marginalizing its old pose (``advance``) is
+  O(n) (O(n^2) when the moving frame is the anchor: the gauge moves with it);
+- marginalizing a frame drops its rows and columns (``remove_slot``), O(n) (plus O(n^2) for
+  a change of gauge when it is the anchor);
+- ``batch_solve`` re-runs Gauss-Newton on the manifold over the factors kept since the last
+  marginalization (and the marginal prior that marginalization left), and replaces ``T`` and
+  ``P`` by the optimum and the inverse information matrix there: the exact pose-graph
+  marginals (what GTSAM's Marginals returns for the same graph), O(n^3), dense.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import se2, so3
+
+__all__ = ["Component", "Factor", "Group", "SolveReport", "whitening"]
+
+
+class Group:
+    """Vectorized SE(2) / SE(3) operations on homogeneous matrices (..., n, n)."""
+
+    def __init__(self, dim: int) -> None:
+        if dim not in (2, 3):
+            raise ValueError(f"dim: must be 2 or 3, got {dim!r}")
+        self.dim = dim
+        self.dof = 3 if dim == 2 else 6
+        self.rot_dof = 1 if dim == 2 else 3
+        self.n = dim + 1
+        if dim == 3:
+            from . import se3
+
+            self._se3 = se3
+
+    # -- group --------------------------------------------------------------------------
+    def inv(self, M: np.ndarray) -> np.ndarray:
+        d = self.dim
+        out = np.zeros_like(M)
+        Rt = np.swapaxes(M[..., :d, :d], -1, -2)
+        out[..., :d, :d] = Rt
+        out[..., :d, d] = -np.einsum("...ij,...j->...i", Rt, M[..., :d, d])
+        out[..., d, d] = 1.0
+        return out
+
+    def exp(self, xi: np.ndarray) -> np.ndarray:
+        if self.dim == 2:
+            return se2.to_matrix(se2.exp(xi))
+        return self._se3.to_matrix(*self._se3.exp(xi))
+
+    def log(self, M: np.ndarray) -> np.ndarray:
+        if self.dim == 2:
+            return se2.log(se2.from_matrix(M))
+        return self._se3.log(M[..., :3, :3], M[..., :3, 3])
+
+    def adjoint(self, M: np.ndarray) -> np.ndarray:
+        if self.dim == 2:
+            return se2.adjoint(se2.from_matrix(M))
+        return self._se3.adjoint(M[..., :3, :3], M[..., :3, 3])
+
+    def jr(self, xi: np.ndarray) -> np.ndarray:
+        if self.dim == 2:
+            return se2.right_jacobian(xi)
+        return self._se3.right_jacobian(xi)
+
+    def jr_inv(self, xi: np.ndarray) -> np.ndarray:
+        if self.dim == 2:
+            return se2.inverse_right_jacobian(xi)
+        return self._se3.inverse_right_jacobian(xi)
+
+    def rot_derivative(self, t: np.ndarray) -> np.ndarray:
+        """d/dphi of Exp(-phi) t at phi = 0, (..., d) -> (..., d, rot_dof)."""
+        if self.dim == 2:
+            out = np.empty((*t.shape[:-1], 2, 1))
+            out[..., 0, 0] = t[..., 1]
+            out[..., 1, 0] = -t[..., 0]
+            return out
+        return so3.hat(t)
+
+    def normalize(self, M: np.ndarray) -> np.ndarray:
+        """Re-orthonormalize the rotation blocks (removes round-off drift), in a copy."""
+        if self.dim == 2:
+            return se2.to_matrix(se2.from_matrix(M))
+        out = M.copy()
+        u, _, vt = np.linalg.svd(M[..., :3, :3])
+        out[..., :3, :3] = u @ vt
+        return out
+
+
+def whitening(info: np.ndarray, rank_rtol: float = 1e-12) -> np.ndarray:
+    """A (k, m) matrix W with W^T W = info (PSD), k = numerical rank of info."""
+    m = info.shape[0]
+    try:
+        return np.linalg.cholesky(info).T
+    except np.linalg.LinAlgError:
+        pass
+    w, U = np.linalg.eigh(0.5 * (info + info.T))
+    keep = w > rank_rtol * max(float(w.max()), 0.0)
+    if not keep.any():
+        return np.zeros((0, m))
+    return np.sqrt(w[keep])[:, None] * U[:, keep].T
+
+
+@dataclass
+class Factor:
+    """One relation measurement between nodes ``parent`` and ``child``.
+
+    ``kind``: "full" (Log residual, full-rank information), "partial" (Log residual,
+    rank-deficient information) or "point" (translation residual, information d x d).
+    ``info`` is the information of the residual, ``W`` its whitening (W^T W = info).
+    """
+
+    fid: int
+    parent: int
+    child: int
+    kind: str
+    Z: np.ndarray
+    info: np.ndarray
+    source: str | None = None
+    stamp: float | None = None
+    W: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.W = whitening(self.info)
+
+    @property
+    def rank(self) -> int:
+        return int(self.W.shape[0])
+
+
+@dataclass
+class SolveReport:
+    iterations: int
+    cost: float
+    converged: bool
+    max_step: float
+
+
+def _residuals(g: Group, kind: str, Z: np.ndarray, Ta: np.ndarray, Tb: np.ndarray):
+    """Residuals and Jacobians of stacked factors of one kind: r (K, m), Ja, Jb (K, m, D)."""
+    d, D = g.dim, g.dof
+    Tab = g.inv(Ta) @ Tb
+    if kind == "point":
+        RZt = np.swapaxes(Z[..., :d, :d], -1, -2)
+        t = Tab[..., :d, d]
+        r = np.einsum("...ij,...j->...i", RZt, t - Z[..., :d, d])
+        K = r.shape[:-1]
+        Ja = np.zeros((*K, d, D))
+        Ja[..., :, :d] = -RZt
+        Ja[..., :, d:] = RZt @ g.rot_derivative(t)
+        Jb = np.zeros((*K, d, D))
+        Jb[..., :, :d] = RZt @ Tab[..., :d, :d]
+        return r, Ja, Jb
+    E = g.inv(Z) @ Tab
+    r = g.log(E)
+    Jri = g.jr_inv(r)
+    Ja = -Jri @ g.adjoint(g.inv(Tab))
+    return r, Ja, Jri
+
+
+class Component:
+    """The joint Gaussian (stochastic map) over one connected group of frames."""
+
+    def __init__(self, g: Group, capacity: int = 8) -> None:
+        self.g = g
+        D, n = g.dof, g.n
+        self.nodes: list[int] = []  # slot -> node id
+        self.slot: dict[int, int] = {}  # node id -> slot
+        self.point = np.zeros(capacity, dtype=bool)  # slot -> position-only frame
+        self.T = np.zeros((capacity, n, n))
+        self.P = np.zeros((capacity * D, capacity * D))
+        self.anchor = 0  # slot of the gauge frame (zero covariance)
+        # batch history: factors since the last marginalization, and the marginal prior
+        # it left: "none" (factors are the whole history), "map" (the current map is the
+        # prior, no factors since), "snapshot" (prior_* hold the map as it was then)
+        self.prior_mode = "none"
+        self.prior_nodes: list[int] = []
+        self.prior_T: np.ndarray | None = None
+        self.prior_P: np.ndarray | None = None
+        self.factors: list[int] = []
+        self.dirty = False  # factors merged by EKF since the last batch solve
+        self.updates_since_normalize = 0
+
+    # -- bookkeeping --------------------------------------------------------------------
+    @property
+    def size(self) -> int:
+        return len(self.nodes)
+
+    def active_cov(self) -> np.ndarray:
+        m = self.size * self.g.dof
+        return self.P[:m, :m]
+
+    def dims(self, s: int) -> slice:
+        D = self.g.dof
+        return slice(s * D, (s + 1) * D)
+
+    def frozen_mask(self) -> np.ndarray:
+        """Boolean mask over the active dims: True for the rotation dims of point frames."""
+        D, d = self.g.dof, self.g.dim
+        mask = np.zeros((self.size, D), dtype=bool)
+        mask[:, d:] = self.point[: self.size, None]
+        return mask.reshape(-1)
+
+    def _grow(self, need: int) -> None:
+        cap = self.T.shape[0]
+        if need <= cap:
+            return
+        new = max(need, 2 * cap)
+        D = self.g.dof
+        T = np.zeros((new, *self.T.shape[1:]))
+        T[:cap] = self.T
+        P = np.zeros((new * D, new * D))
+        m = self.size * D
+        P[:m, :m] = self.P[:m, :m]
+        point = np.zeros(new, dtype=bool)
+        point[:cap] = self.point
+        self.T, self.P, self.point = T, P, point
+
+    def add_slot(self, node: int, T: np.ndarray, point: bool, cross: np.ndarray, block: np.ndarray):
+        """Append a frame with mean T, covariance ``block`` (D, D) and ``cross`` (D, m) to
+        the existing active dims. Returns the slot."""
+        s = self.size
+        self._grow(s + 1)
+        D = self.g.dof
+        m = s * D
+        self.T[s] = T
+        self.point[s] = point
+        self.P[m : m + D, :m] = cross
+        self.P[:m, m : m + D] = cross.T
+        self.P[m : m + D, m : m + D] = 0.5 * (block + block.T)
+        self.nodes.append(node)
+        self.slot[node] = s
+        return s
+
+    def remove_slot(self, s: int) -> None:
+        """Drop a frame (marginalization of a Gaussian: delete its rows and columns).
+
+        The last slot moves into the hole. The anchor must not be removed (re-anchor first).
+        """
+        if s == self.anchor:
+            raise RuntimeError("remove_slot: re-anchor before removing the anchor")
+        last = self.size - 1
+        D = self.g.dof
+        node = self.nodes[s]
+        if s != last:
+            ds, dl = self.dims(s), self.dims(last)
+            m = self.size * D
+            self.P[ds, :m] = self.P[dl, :m]
+            self.P[:m, ds] = self.P[:m, dl]
+            self.P[ds, ds] = self.P[dl, dl]
+            self.T[s] = self.T[last]
+            self.point[s] = self.point[last]
+            moved = self.nodes[last]
+            self.nodes[s] = moved
+            self.slot[moved] = s
+            if self.anchor == last:
+                self.anchor = s
+        dl = self.dims(last)
+        self.P[dl, :] = 0.0
+        self.P[:, dl] = 0.0
+        self.point[last] = False
+        self.nodes.pop()
+        del self.slot[node]
+
+    def _zero_frozen(self) -> None:
+        mask = self.frozen_mask()
+        if mask.any():
+            m = mask.size
+            self.P[:m, :m][mask, :] = 0.0
+            self.P[:m, :m][:, mask] = 0.0
+
+    def reanchor(self, k: int) -> None:
+        """Make slot k the gauge frame: T_i <- T_k^-1 T_i, delta_i <- delta_i - A_i delta_k
+        with A_i = Ad((T_k^-1 T_i)^-1). O(n^2)."""
+        g = self.g
+        n, D = self.size, g.dof
+        Tk_inv = g.inv(self.T[k])
+        Tn = Tk_inv @ self.T[:n]
+        A = g.adjoint(g.inv(Tn)).reshape(n * D, D)  # stacked (n D, D)
+        P = self.active_cov()
+        dk = self.dims(k)
+        Pk = P[dk, :].copy()  # (D, nD)
+        Pkk = P[dk, dk].copy()
+        AP = A @ Pk  # (nD, nD)
+        P -= AP
+        P -= AP.T
+        P += A @ Pkk @ A.T
+        self.T[:n] = Tn
+        self.T[k] = np.eye(g.n)
+        self.anchor = k
+        self._zero_frozen()
+        P[dk, :] = 0.0
+        P[:, dk] = 0.0
+        self._symmetrize()
+
+    def _symmetrize(self) -> None:
+        P = self.active_cov()
+        P += P.T
+        P *= 0.5
+
+    # -- queries ------------------------------------------------------------------------
+    def relative(self, sa: int, sb: int) -> tuple[np.ndarray, np.ndarray]:
+        """Mean T_a^-1 T_b and covariance J [S_aa S_ab; S_ba S_bb] J^T, J = [-Ad(T_ab^-1), I]."""
+        g = self.g
+        Tab = g.inv(self.T[sa]) @ self.T[sb]
+        A = g.adjoint(g.inv(Tab))
+        da, db = self.dims(sa), self.dims(sb)
+        P = self.P
+        APab = A @ P[da, db]
+        C = A @ P[da, da] @ A.T - APab - APab.T + P[db, db]
+        return Tab, 0.5 * (C + C.T)
+
+    # -- measurement updates ------------------------------------------------------------
+    def factor_terms(self, f: Factor, Ta: np.ndarray, Tb: np.ndarray):
+        r, Ja, Jb = _residuals(self.g, f.kind, f.Z, Ta, Tb)
+        return f.W @ r, f.W @ Ja, f.W @ Jb
+
+    def innovation(self, f: Factor, sa: int, sb: int) -> tuple[float, int]:
+        """Mahalanobis d^2 of the factor's innovation against the map, and its dof."""
+        y, Ha, Hb = self.factor_terms(f, self.T[sa], self.T[sb])
+        H = np.hstack([Ha, Hb])
+        idx = np.r_[self.dims(sa), self.dims(sb)]
+        Pab = self.P[np.ix_(idx, idx)]
+        S = H @ Pab @ H.T + np.eye(f.rank)
+        return float(y @ np.linalg.solve(S, y)), f.rank
+
+    def iekf_update(self, f: Factor, sa: int, sb: int, max_iter: int = 10, tol: float = 1e-12):
+        """Iterated EKF update with factor f between slots sa and sb, O(n^2).
+
+        The iteration (Bell & Cathey 1993, on the manifold: the iterate is T (+) delta and
+        the Jacobian includes Jr(delta)) only involves the 2D x 2D joint of (a, b); the gain
+        then spreads the correction to every frame of the component.
+        """
+        g = self.g
+        idx = np.r_[self.dims(sa), self.dims(sb)]
+        D = g.dof
+        Pab = self.P[np.ix_(idx, idx)]
+        delta = np.zeros(2 * D)
+        Ta0, Tb0 = self.T[sa], self.T[sb]
+        for _ in range(max_iter):
+            Ta = Ta0 @ g.exp(delta[:D])
+            Tb = Tb0 @ g.exp(delta[D:])
+            y, Ha, Hb = self.factor_terms(f, Ta, Tb)
+            H = np.hstack([Ha @ g.jr(delta[:D]), Hb @ g.jr(delta[D:])])
+            S = H @ Pab @ H.T + np.eye(f.rank)
+            v = H @ delta - y
+            Sinv_v = np.linalg.solve(S, v)
+            new = Pab @ (H.T @ Sinv_v)
+            step = float(np.max(np.abs(new - delta)))
+            delta = new
+            if step < tol:
+                break
+        # final gain with the last linearization, applied to the whole component
+        P = self.active_cov()
+        PH = P[:, idx] @ H.T  # (m, k)
+        S = H @ Pab @ H.T + np.eye(f.rank)
+        Sinv = np.linalg.inv(S)
+        full_delta = PH @ (Sinv @ v)
+        P -= PH @ Sinv @ PH.T
+        n = self.size
+        self.T[:n] = self.T[:n] @ g.exp(full_delta.reshape(n, D))
+        self.T[self.anchor] = np.eye(g.n)
+        self.updates_since_normalize += 1
+        if self.updates_since_normalize >= 64:  # round-off housekeeping
+            self.T[:n] = g.normalize(self.T[:n])
+            self._symmetrize()
+            self.updates_since_normalize = 0
+
+    def advance(self, s: int, M: np.ndarray, Q: np.ndarray) -> None:
+        """Frame at slot s moves by M (right-perturbed covariance Q); the old pose is
+        marginalized: delta_s <- Ad(M^-1) delta_s + xi. O(n), O(n^2) for the anchor."""
+        g = self.g
+        ds = self.dims(s)
+        if s == self.anchor:
+            self.T[s] = M.copy()
+            self.P[ds, ds] = Q
+            self.reanchor(s)
+            return
+        A = g.adjoint(g.inv(M))
+        m = self.size * g.dof
+        row = A @ self.P[ds, :m]
+        self.P[ds, :m] = row
+        self.P[:m, ds] = row.T
+        blk = row[:, ds] @ A.T + Q
+        self.P[ds, ds] = 0.5 * (blk + blk.T)
+        self.T[s] = g.normalize(self.T[s] @ M)
+
+    # -- batch solve --------------------------------------------------------------------
+    def snapshot_prior(self) -> None:
+        """Freeze the current map as the marginal prior of later batch solves."""
+        n, D = self.size, self.g.dof
+        self.prior_mode = "snapshot"
+        self.prior_nodes = list(self.nodes)
+        self.prior_T = self.T[:n].copy()
+        self.prior_P = self.P[: n * D, : n * D].copy()
+        self.factors = []
+
+    def collapse(self) -> None:
+        """Forget the batch history: the current map becomes the prior (after a
+        marginalization or a change of gauge, the old factors no longer apply)."""
+        self.prior_mode = "map"
+        self.prior_nodes = []
+        self.prior_T = None
+        self.prior_P = None
+        self.factors = []
+        self.dirty = False
+
+    def batch_solve(
+        self, factors: list[Factor], max_iter: int = 100, tol: float = 1e-11
+    ) -> SolveReport:
+        """Gauss-Newton on the manifold over the component's factors and prior, then
+        P = H^-1 at the optimum. Dense; O(n^3)."""
+        g = self.g
+        n, D = self.size, g.dof
+        free = ~self.frozen_mask()
+        free[self.dims(self.anchor)] = False
+        free_idx = np.flatnonzero(free)
+        prior = self._prior_setup()
+        T = self.T[:n].copy()
+        groups = self._group_factors(factors)
+
+        def assemble(T: np.ndarray, want_h: bool):
+            H = np.zeros((n * D, n * D)) if want_h else None
+            gvec = np.zeros(n * D)
+            cost = 0.0
+            ar = np.arange(D)
+            for (kind, _k), (ia, ib, Z, W) in groups.items():
+                r, Ja, Jb = _residuals(g, kind, Z, T[ia], T[ib])
+                y = np.einsum("kij,kj->ki", W, r)
+                cost += 0.5 * float(np.sum(y * y))
+                if not want_h:
+                    continue
+                Ha = W @ Ja
+                Hb = W @ Jb
+                ra = ia[:, None] * D + ar
+                rb = ib[:, None] * D + ar
+                np.add.at(gvec, ra, np.einsum("kji,kj->ki", Ha, y))
+                np.add.at(gvec, rb, np.einsum("kji,kj->ki", Hb, y))
+                Haa = np.einsum("kji,kjl->kil", Ha, Ha)
+                Hab = np.einsum("kji,kjl->kil", Ha, Hb)
+                Hbb = np.einsum("kji,kjl->kil", Hb, Hb)
+                np.add.at(H, (ra[:, :, None], ra[:, None, :]), Haa)
+                np.add.at(H, (ra[:, :, None], rb[:, None, :]), Hab)
+                np.add.at(H, (rb[:, :, None], ra[:, None, :]), np.swapaxes(Hab, 1, 2))
+                np.add.at(H, (rb[:, :, None], rb[:, None, :]), Hbb)
+            if prior is not None:
+                ps, pidx, Lam, T0inv, ppoint = prior
+                E = T0inv @ T[ps]
+                r = g.log(E)
+                J = g.jr_inv(r)
+                if ppoint.any():  # points: translation residual, identity Jacobian
+                    d = g.dim
+                    r[ppoint] = 0.0
+                    r[ppoint, :d] = (
+                        np.einsum("kij,kj->ki", T0inv[ppoint][:, :d, :d], T[ps][ppoint][:, :d, d])
+                        + T0inv[ppoint][:, :d, d]
+                    )
+                    J[ppoint] = np.eye(D)
+                sel = pidx[1]
+                rv = r.reshape(-1)[sel]
+                Jfull = np.zeros((len(ps) * D, len(ps) * D))
+                for i in range(len(ps)):
+                    Jfull[i * D : (i + 1) * D, i * D : (i + 1) * D] = J[i]
+                Jv = Jfull[np.ix_(sel, sel)]
+                LJ = Lam @ Jv
+                cost += 0.5 * float(rv @ Lam @ rv)
+                if want_h:
+                    rows = pidx[0]
+                    gvec[rows] += Jv.T @ (Lam @ rv)
+                    H[np.ix_(rows, rows)] += Jv.T @ LJ
+            return H, gvec, cost
+
+        converged = False
+        it = 0
+        max_step = np.inf
+        H, gvec, cost = assemble(T, True)
+        for _ in range(max_iter):
+            it += 1
+            Hf = H[np.ix_(free_idx, free_idx)]
+            step = np.zeros(n * D)
+            step[free_idx] = -_spd_solve(Hf, gvec[free_idx])
+            alpha = 1.0
+            for _ in range(12):
+                Tn = T @ g.exp((alpha * step).reshape(n, D))
+                _, _, c_new = assemble(Tn, False)
+                if c_new <= cost * (1.0 + 1e-12) + 1e-300:
+                    break
+                alpha *= 0.5
+            T = Tn
+            max_step = float(np.max(np.abs(alpha * step))) if step.size else 0.0
+            H, gvec, cost = assemble(T, True)
+            if max_step < tol:
+                converged = True
+                break
+        Hf = H[np.ix_(free_idx, free_idx)]
+        cov = _spd_inverse(Hf)
+        P = np.zeros((n * D, n * D))
+        P[np.ix_(free_idx, free_idx)] = cov
+        self.T[:n] = g.normalize(T)
+        self.T[self.anchor] = np.eye(g.n)
+        self.P[: n * D, : n * D] = 0.5 * (P + P.T)
+        self.dirty = False
+        return SolveReport(iterations=it, cost=cost, converged=converged, max_step=max_step)
+
+    def _prior_setup(self):
+        if self.prior_mode != "snapshot":
+            return None
+        g = self.g
+        D = g.dof
+        ps = np.array([self.slot[nd] for nd in self.prior_nodes], dtype=int)
+        p = len(ps)
+        # prior dims: frozen rotations of points and the anchor's dims excluded
+        mask = np.zeros((p, D), dtype=bool)
+        mask[:, g.dim :] = self.point[ps, None]
+        anchor_node = self.nodes[self.anchor]
+        for i, nd in enumerate(self.prior_nodes):
+            if nd == anchor_node:
+                mask[i, :] = True
+        keep = np.flatnonzero(~mask.reshape(-1))
+        P0 = self.prior_P[np.ix_(keep, keep)]
+        Lam = _spd_inverse(P0)
+        rows = (ps[:, None] * D + np.arange(D)).reshape(-1)[keep]
+        T0inv = g.inv(self.prior_T)
+        return ps, (rows, keep), Lam, T0inv, self.point[ps].copy()
+
+    def _group_factors(self, factors: list[Factor]):
+        groups: dict[tuple[str, int], list] = {}
+        for f in factors:
+            if f.rank == 0:
+                continue
+            key = (f.kind, f.rank)
+            groups.setdefault(key, []).append(f)
+        out = {}
+        for key, fs in groups.items():
+            ia = np.array([self.slot[f.parent] for f in fs], dtype=int)
+            ib = np.array([self.slot[f.child] for f in fs], dtype=int)
+            Z = np.stack([f.Z for f in fs])
+            W = np.stack([f.W for f in fs])
+            out[key] = (ia, ib, Z, W)
+        return out
+
+
+def _singular() -> ValueError:
+    return ValueError(
+        "the information matrix of the pose graph is singular: some frame is not fully "
+        "determined by the relations"
+    )
+
+
+def _spd_solve(H: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve H x = b for the SPD information matrix H (one LU, 2/3 n^3)."""
+    if H.size == 0:
+        return np.zeros(0)
+    try:
+        x = np.linalg.solve(H, b)
+    except np.linalg.LinAlgError:
+        raise _singular() from None
+    if not np.isfinite(x).all():
+        raise _singular()
+    return x
+
+
+def _spd_inverse(H: np.ndarray) -> np.ndarray:
+    """Inverse of the SPD information matrix H, symmetrized; ValueError if not SPD."""
+    if H.size == 0:
+        return np.zeros((0, 0))
+    try:
+        np.linalg.cholesky(H)  # SPD check (cheap next to the inverse)
+        C = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        raise _singular() from None
+    C += C.T
+    C *= 0.5
+    return C

@@ -1,0 +1,690 @@
+"""The relative-transform store: uncertain relations between any two named frames.
+
+``TransformStore`` keeps independent measurements ``D_parent,child`` (each an
+:class:`~orasis_uncertainty.uncertain_transform.UncertainTransform`, full or partial) and
+answers ``relation(a, b)``: the best estimate of ``D_ab`` from everything in the store, with
+the correlations right. Conventions: right perturbation ``D = mean . Exp(xi)``, tangent
+translation first ((x, y, theta) in 2D, (x, y, z, rx, ry, rz) in 3D); a store is one
+dimension (the first relation or the ``dim`` argument fixes it).
+
+Design (and why)
+----------------
+Compounding each path and merging the results as if independent counts shared information
+twice; it is overconfident as soon as two paths share a relation, and for graphs that are not
+series-parallel (a robot chain O1 -> O2 -> O3 seeing beacons B1, B2 from every pose) there
+is no closed form at all. The two exact references are the stochastic map of Smith, Self &
+Cheeseman (1990), a joint Gaussian over all frames, and the marginals of a pose graph
+(GTSAM's ``Marginals``). This store is both at once (see ``pose_graph``):
+
+- State: per connected component, an anchor frame (the gauge), the mean pose of every frame
+  relative to it and one dense joint covariance (right perturbations). ``relation(a, b)`` is
+  an O(1) read of the joint block of (a, b) and the first-order relative covariance
+  ``J [S_aa S_ab; S_ba S_bb] J^T``, ``J = [-Ad(D_ab^-1), I]``: exact correlations, whatever
+  the graph's shape, and independent of the gauge.
+- ``add_relation``: a frame seen for the first time is appended (exact); a relation between
+  two known frames is an iterated EKF update on the manifold, O(n^2), gated on the
+  innovation's Mahalanobis distance; a relation between two components joins them.
+- Every relation is also kept as a pose-graph factor (residual ``Log(Z^-1 T_a^-1 T_b)``, as
+  GTSAM's BetweenFactor; position-only factors use the translation of ``Z^-1 T_a^-1 T_b``).
+  ``solve()`` runs Gauss-Newton on the manifold over them to convergence and replaces the
+  map by the optimum and the inverse information matrix there: the exact pose-graph
+  marginals. With ``auto_solve=True`` (default) queries run it lazily when an EKF update
+  happened since the last solve (a dirty flag), so answers are the batch optimum; with
+  ``auto_solve=False`` (the estimator node) everything stays O(n^2) per update, O(1) per
+  query, and ``solve()`` is called when wanted.
+- A moving robot: ``advance(frame, motion)`` moves a frame (its new pose = old pose o motion)
+  and marginalizes the old pose: in covariance form this is a rewrite of one block row,
+  O(n) (O(n^2) if the frame is the anchor: the gauge moves). The state stays bounded by the
+  number of frames alive, not by the trajectory length. Marginalization turns the factors so
+  far into a dense Gaussian prior on the remaining frames (the map at that moment), so later
+  batch solves stay exact for the factors added after it (a sliding window of length 0).
+- Partial relations: a relation whose information is zero on the rotation block
+  (a position-only beacon) makes its new child a *point* frame: only its position is in the
+  state; ``relation(x, point)`` is then partial (zero information on rotation), and a point
+  cannot be the parent of a relation or the first frame of a query. Other rank-deficient
+  relations are accepted between frames already connected (an EKF update of the measured
+  subspace).
+- Series-parallel closed forms are not special-cased: with the covariance form, a query is
+  O(1) on any graph, so they would only add a second code path to keep consistent.
+
+Gating: a relation between two frames already in one component is checked before it is
+merged: the innovation's squared Mahalanobis distance ``d2`` (in the measured subspace, dof =
+its rank) against ``chi2_quantile(gate_probability, dof)``. An inconsistent relation is not
+merged; ``add_relation`` returns a :class:`RelationResult` with ``accepted=False``,
+``reason="gate"`` and the distance (it does not raise: a rejection is an outcome, not bad
+input). Bad input raises ``ValueError`` naming the problem, and the store is unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import pose_graph as pg
+from .statistics import chi2_quantile
+
+__all__ = ["RelationResult", "TransformStore"]
+
+#: Rotation information at or below this (relative to the translation block) is "absent":
+#: the relation is position-only.
+_ZERO_INFO_RTOL = 1e-12
+
+
+@dataclass(frozen=True)
+class RelationResult:
+    """Outcome of :meth:`TransformStore.add_relation`.
+
+    ``kind``: "new_component" (both frames new), "new_frame" (one frame new), "joined" (the
+    relation connected two components), "update" (an EKF update between known frames) or
+    "rejected". ``distance2`` is the squared Mahalanobis distance of the innovation (NaN
+    when no innovation exists: new frames, joins), ``dof`` its degrees of freedom and
+    ``threshold2`` the chi-square quantile it was held against (NaN when not gated).
+    """
+
+    accepted: bool
+    kind: str
+    reason: str | None = None
+    distance2: float = math.nan
+    dof: int = 0
+    threshold2: float = math.nan
+    parent: str = ""
+    child: str = ""
+
+    @property
+    def distance(self) -> float:
+        return math.sqrt(self.distance2) if self.distance2 == self.distance2 else math.nan
+
+
+def _check_name(what: str, name: Any) -> str:
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{what}: frame names must be non-empty strings, got {name!r}")
+    return name
+
+
+def _check_stamp(stamp: Any) -> float | None:
+    if stamp is None:
+        return None
+    try:
+        value = float(stamp)
+    except (TypeError, ValueError):
+        raise ValueError(f"stamp: must be a number or None, got {stamp!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"stamp: must be finite, got {stamp!r}")
+    return value
+
+
+class TransformStore:
+    """Uncertain relative transforms between named frames (see the module docstring).
+
+    Parameters: ``dim`` 2 (SE(2)) or 3 (SE(3)), or None to take it from the first relation;
+    ``gate_probability`` the chi-square probability of the gate (a relation whose innovation
+    is beyond that quantile is rejected); ``auto_solve`` re-solve the pose graph lazily
+    before queries and marginalizations; ``max_iterations``/``tolerance`` of Gauss-Newton.
+    """
+
+    def __init__(
+        self,
+        dim: int | None = None,
+        *,
+        gate_probability: float = 0.997,
+        auto_solve: bool = True,
+        max_iterations: int = 100,
+        tolerance: float = 1e-11,
+    ) -> None:
+        if dim is not None and dim not in (2, 3):
+            raise ValueError(f"dim: must be 2, 3 or None, got {dim!r}")
+        if not (isinstance(gate_probability, float | int) and 0.0 < gate_probability < 1.0):
+            raise ValueError(f"gate_probability: must lie in (0, 1), got {gate_probability!r}")
+        if not isinstance(max_iterations, int) or max_iterations < 1:
+            raise ValueError(f"max_iterations: must be a positive int, got {max_iterations!r}")
+        if not (isinstance(tolerance, float | int) and tolerance > 0):
+            raise ValueError(f"tolerance: must be positive, got {tolerance!r}")
+        self._fixed_dim = dim
+        self.gate_probability = float(gate_probability)
+        self.auto_solve = bool(auto_solve)
+        self.max_iterations = int(max_iterations)
+        self.tolerance = float(tolerance)
+        self.reset()
+
+    # ------------------------------------------------------------------ basic state
+    def reset(self) -> None:
+        """Remove every frame and relation (the dimension given to the constructor stays)."""
+        self._dim: int | None = self._fixed_dim
+        self._g: pg.Group | None = pg.Group(self._dim) if self._dim else None
+        self._names: dict[str, int] = {}
+        self._node_name: dict[int, str] = {}
+        self._node_comp: dict[int, pg.Component] = {}
+        self._factors: dict[int, pg.Factor] = {}
+        self._next_node = 0
+        self._next_factor = 0
+
+    clear = reset
+
+    @property
+    def dim(self) -> int | None:
+        """2 or 3 (None while the store is empty and no dimension was given)."""
+        return self._dim
+
+    def frames(self) -> list[str]:
+        """Names of the frames in the store, in insertion order."""
+        return list(self._names)
+
+    def has_frame(self, frame: str) -> bool:
+        return isinstance(frame, str) and frame in self._names
+
+    def is_point(self, frame: str) -> bool:
+        """True if the frame is position-only (no orientation in the state)."""
+        node = self._node(frame, "frame")
+        comp = self._node_comp[node]
+        return bool(comp.point[comp.slot[node]])
+
+    def connected(self, a: str, b: str) -> bool:
+        """True if a relation (direct or through other frames) links a and b."""
+        na, nb = self._node(a, "a"), self._node(b, "b")
+        return self._node_comp[na] is self._node_comp[nb]
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+    def __contains__(self, frame: object) -> bool:
+        return isinstance(frame, str) and frame in self._names
+
+    def _node(self, frame: Any, what: str) -> int:
+        _check_name(what, frame)
+        node = self._names.get(frame)
+        if node is None:
+            raise ValueError(f"{what}: unknown frame {frame!r}")
+        return node
+
+    def _components(self) -> list[pg.Component]:
+        seen: dict[int, pg.Component] = {}
+        for comp in self._node_comp.values():
+            seen.setdefault(id(comp), comp)
+        return list(seen.values())
+
+    # ------------------------------------------------------------------ conversions
+    def _parse_relation(self, relation: Any, what: str):
+        """(dim, Z matrix, kind, residual information) of an UncertainTransform."""
+        from .uncertain_transform import UncertainTransform
+
+        if not isinstance(relation, UncertainTransform):
+            raise ValueError(
+                f"{what}: expected an UncertainTransform, got {type(relation).__name__}"
+            )
+        dim, Z, info = _ut_parts(relation)
+        if self._dim is not None and dim != self._dim:
+            raise ValueError(
+                f"{what}: an SE({dim}) relation cannot enter an SE({self._dim}) store "
+                "(mismatched dimensions)"
+            )
+        if not np.isfinite(Z).all():
+            raise ValueError(f"{what}: the mean contains non-finite values")
+        if not np.isfinite(info).all():
+            raise ValueError(f"{what}: the covariance/information contains non-finite values")
+        D = 3 if dim == 2 else 6
+        scale = float(np.abs(info).max())
+        if scale == 0.0:
+            raise ValueError(f"{what}: the relation carries no information (zero information)")
+        rot = info[dim:, :].copy()
+        if float(np.abs(rot).max()) <= _ZERO_INFO_RTOL * scale:
+            tt = info[:dim, :dim]
+            w = np.linalg.eigvalsh(tt)
+            if w[0] <= _ZERO_INFO_RTOL * scale:
+                raise ValueError(
+                    f"{what}: position information of rank < {dim} without rotation "
+                    "information is not supported"
+                )
+            return dim, Z, "point", tt.copy()
+        w = np.linalg.eigvalsh(info)
+        kind = "full" if w[0] > _ZERO_INFO_RTOL * float(w[-1]) else "partial"
+        del D
+        return dim, Z, kind, info.copy()
+
+    def _make_ut(self, T: np.ndarray, cov: np.ndarray):
+        return _ut_from(self._dim, T, cov=cov)
+
+    # ------------------------------------------------------------------ adding
+    def add_relation(
+        self,
+        parent: str,
+        child: str,
+        relation: Any,
+        source: str | None = None,
+        stamp: float | None = None,
+        gate: bool | float | None = None,
+    ) -> RelationResult:
+        """Add one independent measurement of D_parent,child (see the module docstring).
+
+        ``gate``: None uses ``gate_probability``, False disables gating, a float in (0, 1)
+        is the probability for this call. Returns a :class:`RelationResult`; a gating
+        rejection returns ``accepted=False`` and leaves the store unchanged.
+        """
+        _check_name("parent", parent)
+        _check_name("child", child)
+        if parent == child:
+            raise ValueError(f"child: a relation of frame {parent!r} to itself is not allowed")
+        if source is not None and not isinstance(source, str):
+            raise ValueError(f"source: must be a string or None, got {source!r}")
+        stamp_v = _check_stamp(stamp)
+        prob = self._gate_probability(gate)
+        dim, Z, kind, info = self._parse_relation(relation, "relation")
+        return self._add(parent, child, dim, Z, kind, info, source, stamp_v, prob)
+
+    def _gate_probability(self, gate: Any) -> float | None:
+        if gate is None or gate is True:
+            return self.gate_probability
+        if gate is False:
+            return None
+        if isinstance(gate, float | int) and 0.0 < float(gate) < 1.0:
+            return float(gate)
+        raise ValueError(
+            f"gate: must be None, True, False or a probability in (0, 1), got {gate!r}"
+        )
+
+    def _add(self, parent, child, dim, Z, kind, info, source, stamp, prob) -> RelationResult:
+        npar = self._names.get(parent)
+        nchi = self._names.get(child)
+        g = self._g if self._g is not None else pg.Group(dim)
+        # -- validate the combination before touching anything --
+        if npar is not None and self._is_point_node(npar):
+            raise ValueError(
+                f"parent: frame {parent!r} is position-only (no orientation); it cannot be "
+                "the parent of a relation"
+            )
+        if nchi is not None and self._is_point_node(nchi) and kind != "point":
+            raise ValueError(
+                f"child: frame {child!r} is position-only; only position-only relations to it "
+                "are supported"
+            )
+        if kind == "point" and npar is None:
+            raise ValueError(
+                f"parent: a position-only relation cannot introduce its parent frame {parent!r}"
+                " (its orientation would be unknown)"
+            )
+        same = npar is not None and nchi is not None
+        if kind == "partial" and not (same and self._node_comp[npar] is self._node_comp[nchi]):
+            raise ValueError(
+                "relation: a partial relation (rank-deficient information) must link two frames "
+                "that are already connected"
+            )
+        if kind == "point" and same and self._node_comp[npar] is not self._node_comp[nchi]:
+            raise ValueError(
+                "relation: a position-only relation cannot join two unconnected groups of frames"
+            )
+        factor = pg.Factor(
+            fid=self._next_factor, parent=-1, child=-1, kind=kind, Z=Z, info=info,
+            source=source, stamp=stamp,
+        )  # fmt: skip
+        if factor.rank == 0:
+            raise ValueError("relation: the information matrix is zero")
+        # -- the four cases --
+        if npar is None and nchi is None:
+            result = self._new_component(g, parent, child, factor)
+        elif npar is None or nchi is None:
+            result = self._new_frame(g, parent, child, npar, nchi, factor)
+        elif self._node_comp[npar] is not self._node_comp[nchi]:
+            result = self._join(parent, child, npar, nchi, factor)
+        else:
+            result = self._update(parent, child, npar, nchi, factor, prob)
+        if result.accepted:
+            if self._g is None:
+                self._dim, self._g = dim, g
+            if factor.fid in self._node_comp[factor.parent].factors:
+                self._factors[factor.fid] = factor
+            self._next_factor += 1
+        return result
+
+    def _is_point_node(self, node: int) -> bool:
+        comp = self._node_comp[node]
+        return bool(comp.point[comp.slot[node]])
+
+    def _register(self, name: str, comp: pg.Component) -> int:
+        node = self._next_node
+        self._next_node += 1
+        self._names[name] = node
+        self._node_name[node] = name
+        self._node_comp[node] = comp
+        return node
+
+    def _augment_terms(self, g: pg.Group, factor: pg.Factor, new_is_child: bool):
+        """(G, N, T_rel): the new frame's perturbation is G delta_known + noise(N) and its
+        mean is T_known @ T_rel (linearized where the factor's residual is zero)."""
+        D, d = g.dof, g.dim
+        Z = factor.Z
+        if factor.kind == "point":
+            # child new, rotation frozen at R_parent R_Z: rho_b = nu + R_Z^T (rho_a - S(t_Z) phi_a)
+            RZt = Z[:d, :d].T
+            G = np.zeros((D, D))
+            G[:d, :d] = RZt
+            G[:d, d:] = -RZt @ g.rot_derivative(Z[:d, d])
+            N = np.zeros((D, D))
+            N[:d, :d] = np.linalg.inv(factor.info)
+            return G, N, Z
+        Sigma = np.linalg.inv(factor.info)
+        if new_is_child:
+            return g.adjoint(g.inv(Z)), Sigma, Z
+        AdZ = g.adjoint(Z)
+        return AdZ, AdZ @ Sigma @ AdZ.T, g.inv(Z)
+
+    def _new_component(self, g, parent, child, factor) -> RelationResult:
+        comp = pg.Component(g)
+        _G, N, Trel = self._augment_terms(g, factor, True)
+        D = g.dof
+        npar = self._register(parent, comp)
+        comp.add_slot(npar, np.eye(g.n), False, np.zeros((D, 0)), np.zeros((D, D)))
+        comp.anchor = 0
+        nchi = self._register(child, comp)
+        comp.add_slot(nchi, Trel.copy(), factor.kind == "point", np.zeros((D, D)), N)
+        factor.parent, factor.child = npar, nchi
+        comp.factors.append(factor.fid)
+        return RelationResult(True, "new_component", parent=parent, child=child)
+
+    def _new_frame(self, g, parent, child, npar, nchi, factor) -> RelationResult:
+        new_is_child = nchi is None
+        known = npar if new_is_child else nchi
+        comp = self._node_comp[known]
+        if comp.prior_mode == "map":
+            comp.snapshot_prior()
+        G, N, Trel = self._augment_terms(g, factor, new_is_child)
+        sk = comp.slot[known]
+        P = comp.active_cov()
+        dk = comp.dims(sk)
+        cross = G @ P[dk, :]
+        block = G @ P[dk, dk] @ G.T + N
+        name = child if new_is_child else parent
+        node = self._register(name, comp)
+        comp.add_slot(node, comp.T[sk] @ Trel, factor.kind == "point", cross, block)
+        if new_is_child:
+            factor.parent, factor.child = known, node
+        else:
+            factor.parent, factor.child = node, known
+        comp.factors.append(factor.fid)
+        return RelationResult(True, "new_frame", parent=parent, child=child)
+
+    def _join(self, parent, child, npar, nchi, factor) -> RelationResult:
+        """Join the child's component into the parent's one through a full relation."""
+        c1, c2 = self._node_comp[npar], self._node_comp[nchi]
+        if self.auto_solve:
+            self._solve_component(c1)
+            self._solve_component(c2)
+        g = c1.g
+        D = g.dof
+        # pivot x = child (in c2), known k = parent (in c1)
+        G, N, Trel = self._augment_terms(g, factor, True)
+        sk, sx = c1.slot[npar], c2.slot[nchi]
+        n1, n2 = c1.size, c2.size
+        P1, P2 = c1.active_cov(), c2.active_cov()
+        dk, dx = c1.dims(sk), c2.dims(sx)
+        Tx_new = c1.T[sk] @ Trel
+        Txj = g.inv(c2.T[sx]) @ c2.T[:n2]  # (n2, n, n)
+        B = g.adjoint(g.inv(Txj)).reshape(n2 * D, D)
+        BP = B @ P2[dx, :]
+        cov22 = P2 - BP - BP.T + B @ P2[dx, dx] @ B.T
+        cov22 += B @ (G @ P1[dk, dk] @ G.T + N) @ B.T
+        cross = B @ G @ P1[dk, :]  # (n2 D, n1 D)
+        # build the merged map in c1
+        new_T = Tx_new @ Txj
+        history_ok = c1.prior_mode == "none" and c2.prior_mode == "none"
+        c1._grow(n1 + n2)
+        m1 = n1 * D
+        c1.P[m1 : m1 + n2 * D, :m1] = cross
+        c1.P[:m1, m1 : m1 + n2 * D] = cross.T
+        c1.P[m1 : m1 + n2 * D, m1 : m1 + n2 * D] = cov22
+        for j, node in enumerate(c2.nodes):
+            s = n1 + j
+            c1.T[s] = new_T[j]
+            c1.point[s] = c2.point[j]
+            c1.nodes.append(node)
+            c1.slot[node] = s
+            self._node_comp[node] = c1
+        c1._zero_frozen()
+        c1._symmetrize()
+        factor.parent, factor.child = npar, nchi
+        if history_ok:
+            c1.factors = c1.factors + c2.factors + [factor.fid]
+            c1.dirty = c1.dirty or c2.dirty
+        else:
+            c1.collapse()
+            self._forget_factors_not_in_use()
+        return RelationResult(True, "joined", parent=parent, child=child)
+
+    def _update(self, parent, child, npar, nchi, factor, prob) -> RelationResult:
+        comp = self._node_comp[npar]
+        sa, sb = comp.slot[npar], comp.slot[nchi]
+        d2, dof = comp.innovation(factor, sa, sb)
+        thr = math.nan
+        if prob is not None:
+            thr = chi2_quantile(prob, dof)
+            if not d2 <= thr:
+                return RelationResult(
+                    False, "rejected", "gate", d2, dof, thr, parent=parent, child=child
+                )
+        if comp.prior_mode == "map":
+            comp.snapshot_prior()
+        factor.parent, factor.child = npar, nchi
+        if not self.auto_solve:  # filter mode: merge now, O(n^2)
+            comp.iekf_update(factor, sa, sb)
+        comp.factors.append(factor.fid)
+        comp.dirty = True
+        return RelationResult(True, "update", None, d2, dof, thr, parent=parent, child=child)
+
+    def _forget_factors_not_in_use(self) -> None:
+        used = set()
+        for comp in self._components():
+            used.update(comp.factors)
+        for fid in list(self._factors):
+            if fid not in used:
+                del self._factors[fid]
+
+    def mahalanobis(self, parent: str, child: str, relation: Any) -> tuple[float, int]:
+        """Squared Mahalanobis distance of a relation's innovation against the store, and its
+        dof, without adding it (both frames must be connected)."""
+        npar, nchi = self._node(parent, "parent"), self._node(child, "child")
+        if npar == nchi:
+            raise ValueError(f"child: a relation of frame {parent!r} to itself is not allowed")
+        comp = self._node_comp[npar]
+        if comp is not self._node_comp[nchi]:
+            raise ValueError(f"frames {parent!r} and {child!r} are not connected")
+        _dim, Z, kind, info = self._parse_relation(relation, "relation")
+        if self._is_point_node(npar) or (self._is_point_node(nchi) and kind != "point"):
+            raise ValueError("relation: incompatible with a position-only frame")
+        factor = pg.Factor(fid=-1, parent=npar, child=nchi, kind=kind, Z=Z, info=info)
+        return comp.innovation(factor, comp.slot[npar], comp.slot[nchi])
+
+    # ------------------------------------------------------------------ queries
+    def relation(self, a: str, b: str):
+        """Best UncertainTransform of D_ab from everything in the store.
+
+        Full covariance when b has an orientation; if b is position-only, a partial
+        transform with the rotation set to identity and zero rotation information.
+        """
+        na, nb = self._node(a, "a"), self._node(b, "b")
+        if na == nb:
+            D = self._g.dof
+            return self._make_ut(np.eye(self._g.n), np.zeros((D, D)))
+        comp = self._node_comp[na]
+        if comp is not self._node_comp[nb]:
+            raise ValueError(f"frames {a!r} and {b!r} are not connected (no relation links them)")
+        if comp.point[comp.slot[na]]:
+            raise ValueError(
+                f"a: frame {a!r} is position-only (no orientation): relations from it are undefined"
+            )
+        if self.auto_solve and comp.dirty:
+            self._solve_component(comp)
+        Tab, C = comp.relative(comp.slot[na], comp.slot[nb])
+        if not comp.point[comp.slot[nb]]:
+            return self._make_ut(Tab, C)
+        g = self._g
+        d = g.dim
+        R = Tab[:d, :d]
+        Ct = R @ C[:d, :d] @ R.T
+        info = np.zeros((g.dof, g.dof))
+        info[:d, :d] = np.linalg.inv(Ct)
+        info[:d, :d] = 0.5 * (info[:d, :d] + info[:d, :d].T)
+        T = np.eye(g.n)
+        T[:d, d] = Tab[:d, d]
+        return _ut_from(self._dim, T, info=info)
+
+    def passable_probability(
+        self, a: str, b: str, breadth: float, samples: int = 200_000, seed: int = 0
+    ) -> float:
+        """Probability that the distance between the origins of a and b exceeds ``breadth``,
+        from the relative relation D_ab (not from two absolute ones).
+
+        Monte Carlo on the exact right-perturbation model (``samples`` draws, seeded; the
+        standard error is below 0.5 / sqrt(samples)).
+        """
+        try:
+            breadth = float(breadth)
+        except (TypeError, ValueError):
+            raise ValueError(f"breadth: must be a number, got {breadth!r}") from None
+        if not math.isfinite(breadth) or breadth < 0:
+            raise ValueError(f"breadth: must be finite and >= 0, got {breadth!r}")
+        if not isinstance(samples, int) or samples < 100:
+            raise ValueError(f"samples: must be an int >= 100, got {samples!r}")
+        rel = self.relation(a, b)
+        g = self._g
+        d = g.dim
+        _, T, info = _ut_parts(rel)
+        rng = np.random.default_rng(seed)
+        if np.abs(info[d:, :]).max(initial=0.0) == 0.0 and np.abs(info[:d, :d]).max() > 0:
+            cov_t = np.linalg.inv(info[:d, :d])
+            t = T[:d, d] + rng.multivariate_normal(np.zeros(d), cov_t, size=samples) @ T[:d, :d].T
+        else:
+            cov = _ut_cov(rel)
+            xi = rng.multivariate_normal(np.zeros(g.dof), cov, size=samples)
+            t = (T @ g.exp(xi))[:, :d, d]
+        return float(np.mean(np.linalg.norm(t, axis=1) > breadth))
+
+    # ------------------------------------------------------------------ solving
+    def solve(self) -> list[pg.SolveReport]:
+        """Batch Gauss-Newton on every component changed since its last solve; returns one
+        report per component solved."""
+        return [r for c in self._components() if (r := self._solve_component(c)) is not None]
+
+    def _solve_component(self, comp: pg.Component) -> pg.SolveReport | None:
+        if not comp.dirty:
+            return None
+        factors = [self._factors[f] for f in comp.factors]
+        return comp.batch_solve(factors, self.max_iterations, self.tolerance)
+
+    # ------------------------------------------------------------------ moving, removing
+    def advance(
+        self,
+        frame: str,
+        motion: Any,
+        stamp: float | None = None,
+        keep_as: str | None = None,
+    ) -> None:
+        """The frame moves: its new pose is old pose o motion (motion = D_old,new, a full
+        UncertainTransform). The old pose is marginalized, or kept as frame ``keep_as``."""
+        node = self._node(frame, "frame")
+        _check_stamp(stamp)
+        if self._is_point_node(node):
+            raise ValueError(f"frame: {frame!r} is position-only; it cannot move")
+        _dim, M, kind, info = self._parse_relation(motion, "motion")
+        if kind != "full":
+            raise ValueError("motion: must have a full-rank covariance")
+        if keep_as is not None:
+            _check_name("keep_as", keep_as)
+            if keep_as in self._names:
+                raise ValueError(f"keep_as: frame {keep_as!r} already exists")
+            del self._names[frame]
+            self._names[keep_as] = node
+            self._node_name[node] = keep_as
+            try:
+                self.add_relation(keep_as, frame, motion, source="advance", stamp=stamp, gate=False)
+            except Exception:
+                del self._names[keep_as]
+                self._names[frame] = node
+                self._node_name[node] = frame
+                raise
+            return
+        comp = self._node_comp[node]
+        if self.auto_solve:
+            self._solve_component(comp)
+        Q = np.linalg.inv(info)
+        Q = 0.5 * (Q + Q.T)
+        comp.advance(comp.slot[node], M, Q)
+        comp.collapse()
+        self._forget_factors_not_in_use()
+
+    def marginalize(self, frame: str) -> None:
+        """Remove a frame, keeping what it told about the others (their joint covariance)."""
+        node = self._node(frame, "frame")
+        comp = self._node_comp[node]
+        if self.auto_solve:
+            self._solve_component(comp)
+        s = comp.slot[node]
+        if comp.size == 1:
+            pass
+        elif s == comp.anchor:
+            others = [i for i in range(comp.size) if i != s]
+            poses = [i for i in others if not comp.point[i]]
+            comp.reanchor((poses or others)[0])
+        if comp.size > 1:
+            comp.remove_slot(s)
+            comp.collapse()
+        del self._names[frame]
+        del self._node_name[node]
+        del self._node_comp[node]
+        self._forget_factors_not_in_use()
+
+    def remove_frame(self, frame: str) -> None:
+        """Same as :meth:`marginalize` (a stochastic map cannot un-learn what a frame told)."""
+        self.marginalize(frame)
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str) -> None:
+        """Write the store to an SQLite file (atomic: a crash leaves the old file intact)."""
+        from .persistence import save_store
+
+        save_store(self, path)
+
+    @classmethod
+    def load(cls, path: str) -> TransformStore:
+        """Read a store written by :meth:`save` (exact round trip)."""
+        from .persistence import load_store
+
+        return load_store(path)
+
+
+# ---------------------------------------------------------------------- UT adapters
+def _ut_parts(ut: Any) -> tuple[int, np.ndarray, np.ndarray]:
+    """(dim, homogeneous mean, right-perturbation information) of an UncertainTransform."""
+    mean = ut.mean
+    M = np.asarray(mean.matrix(), dtype=np.float64)
+    dim = M.shape[0] - 1
+    info = _ut_info(ut)
+    return dim, M, info
+
+
+def _ut_info(ut: Any) -> np.ndarray:
+    if getattr(ut, "is_partial", False):
+        return np.array(ut.information, dtype=np.float64)
+    cov = np.asarray(ut.cov, dtype=np.float64)
+    try:
+        L = np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        raise ValueError(
+            "relation: the covariance is singular; give partial relations in information form"
+        ) from None
+    Linv = np.linalg.inv(L)
+    return Linv.T @ Linv
+
+
+def _ut_cov(ut: Any) -> np.ndarray:
+    return np.asarray(ut.cov, dtype=np.float64)
+
+
+def _ut_from(dim: int, T: np.ndarray, cov: np.ndarray | None = None, info=None):
+    from . import se2, se3
+    from .uncertain_transform import UncertainTransform
+
+    mean = se2.SE2.from_matrix(T) if dim == 2 else se3.SE3.from_matrix(T)
+    if info is not None:
+        return UncertainTransform.from_information(mean, info)
+    return UncertainTransform(mean, cov)
