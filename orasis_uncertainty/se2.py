@@ -59,6 +59,9 @@ DOF = 3
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 _SERIES_T = 0.1  # below this |theta|, series replace cancelling closed forms
+_cos = math.cos
+_sin = math.sin
+_new = object.__new__
 
 
 # --------------------------------------------------------------------------------------
@@ -67,24 +70,62 @@ _SERIES_T = 0.1  # below this |theta|, series replace cancelling closed forms
 
 
 def wrap_angle(a: Any) -> Any:
-    """Wrap angle(s) to (-pi, pi]. Works on floats and arrays."""
+    """Wrap angle(s) to (-pi, pi]. Works on floats and arrays (returns a new array)."""
     if isinstance(a, float):
         return _PI - (_PI - a) % _TWO_PI
-    return _PI - np.mod(_PI - np.asarray(a, dtype=np.float64), _TWO_PI)
+    out = np.array(a, dtype=np.float64)
+    _wrap_inplace(out)
+    return out[()] if out.ndim == 0 else out
+
+
+def _wrap_inplace(th: np.ndarray) -> None:
+    """Wrap an array of angles to (-pi, pi] in place (angles already inside are untouched).
+
+    ``th - 2 pi ceil((th - pi) / (2 pi))`` in a temporary, then a fix-up of the rare
+    boundary cases that rounding pushes to exactly -pi or just past pi.
+    """
+    if th.ndim == 0:
+        th[()] = wrap_angle(float(th))
+        return
+    k = th - _PI
+    k *= 1.0 / _TWO_PI
+    np.ceil(k, out=k)
+    if not k.any():
+        return
+    k *= _TWO_PI
+    th -= k
+    low = th <= -_PI
+    if low.any():
+        th[low] += _TWO_PI
+    high = th > _PI
+    if high.any():
+        th[high] -= _TWO_PI
 
 
 def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Composition ``a b`` of poses (..., 3) (broadcasting), theta wrapped to (-pi, pi]."""
+    """Composition ``a b`` of poses (..., 3) (broadcasting), theta wrapped to (-pi, pi].
+
+    Written with in-place operations: besides the result, only cos and sin of a's heading
+    are allocated (peak memory about 1.7x the result for large batches).
+    """
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    ax, ay, at = a[..., 0], a[..., 1], a[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    at = a[..., 2]
+    c = np.cos(at)
+    s = np.sin(at)
     bx, by = b[..., 0], b[..., 1]
-    c, s = np.cos(at), np.sin(at)
-    shape = np.broadcast_shapes(a.shape, b.shape)
-    out = np.empty(shape)
-    out[..., 0] = ax + c * bx - s * by
-    out[..., 1] = ay + s * bx + c * by
-    out[..., 2] = wrap_angle(at + b[..., 2])
+    x, y, th = out[..., 0], out[..., 1], out[..., 2]
+    np.multiply(c, bx, out=x)
+    np.multiply(s, bx, out=y)
+    c *= by  # c := cos * by
+    s *= by  # s := sin * by
+    x -= s
+    y += c
+    x += a[..., 0]
+    y += a[..., 1]
+    np.add(at, b[..., 2], out=th)
+    _wrap_inplace(th)
     return out
 
 
@@ -96,11 +137,19 @@ def inverse(a: np.ndarray) -> np.ndarray:
     """
     a = np.asarray(a, dtype=np.float64)
     x, y, t = a[..., 0], a[..., 1], a[..., 2]
-    c, s = np.cos(t), np.sin(t)
+    c = np.cos(t)
+    s = np.sin(t)
     out = np.empty(a.shape)
-    out[..., 0] = -c * x - s * y
-    out[..., 1] = s * x - c * y
-    out[..., 2] = wrap_angle(-t)
+    ox, oy, oth = out[..., 0], out[..., 1], out[..., 2]
+    np.multiply(c, x, out=ox)
+    np.multiply(s, x, out=oy)
+    s *= y
+    c *= y
+    ox += s
+    np.negative(ox, out=ox)
+    oy -= c
+    np.negative(t, out=oth)
+    _wrap_inplace(oth)
     return out
 
 
@@ -424,17 +473,35 @@ class SE2:
     def compose(self, other: SE2) -> SE2:
         """``self other`` (also ``self @ other``)."""
         t = self._t
-        c, s = math.cos(t), math.sin(t)
-        ox, oy = other._x, other._y
+        c = _cos(t)
+        s = _sin(t)
+        ox = other._x
+        oy = other._y
         th = t + other._t
         if th > _PI or th <= -_PI:
             th = _PI - (_PI - th) % _TWO_PI
-        return SE2._make(self._x + c * ox - s * oy, self._y + s * ox + c * oy, th)
+        obj = _new(SE2)
+        obj._x = self._x + c * ox - s * oy
+        obj._y = self._y + s * ox + c * oy
+        obj._t = th
+        return obj
 
     def __matmul__(self, other: Any) -> Any:
         """``SE2 @ SE2`` -> SE2; ``SE2 @ SE2Batch`` -> SE2Batch; ``SE2 @ points`` (..., 2)."""
-        if type(other) is SE2:
-            return self.compose(other)
+        if type(other) is SE2:  # hot path, same code as compose()
+            t = self._t
+            c = _cos(t)
+            s = _sin(t)
+            ox = other._x
+            oy = other._y
+            th = t + other._t
+            if th > _PI or th <= -_PI:
+                th = _PI - (_PI - th) % _TWO_PI
+            obj = _new(SE2)
+            obj._x = self._x + c * ox - s * oy
+            obj._y = self._y + s * ox + c * oy
+            obj._t = th
+            return obj
         if isinstance(other, SE2Batch):
             return SE2Batch._make(compose(self.to_array(), other._p))
         if isinstance(other, SE2):
@@ -449,9 +516,15 @@ class SE2:
     def inverse(self) -> SE2:
         """``self^-1 = (-R^T t, -theta)``."""
         t = self._t
-        c, s = math.cos(t), math.sin(t)
-        x, y = self._x, self._y
-        return SE2._make(-c * x - s * y, s * x - c * y, _PI if t == _PI else -t)
+        c = _cos(t)
+        s = _sin(t)
+        x = self._x
+        y = self._y
+        obj = _new(SE2)
+        obj._x = -c * x - s * y
+        obj._y = s * x - c * y
+        obj._t = _PI if t == _PI else -t
+        return obj
 
     def between(self, other: SE2) -> SE2:
         """``self^-1 other``: ``other`` expressed in the frame of ``self``."""
