@@ -38,8 +38,13 @@ _orasis_find_python() {
 
 _orasis_pip() {
     # pip, minus the harmless per-package warnings about this machine's missing local indexes.
-    "$VIRTUAL_ENV_PIP" -m pip "$@" 2>&1 | grep -v "^WARNING: Location 'file:.*is ignored" >&2
-    return "${PIPESTATUS[0]}"
+    # Safe under `set -e` in the caller: no failing pipeline, pip's own status is returned.
+    local out rc=0
+    out="$("$VIRTUAL_ENV_PIP" -m pip "$@" 2>&1)" || rc=$?
+    if [ -n "$out" ]; then
+        printf '%s\n' "$out" | grep -v "^WARNING: Location 'file:.*is ignored" >&2 || true
+    fi
+    return "$rc"
 }
 
 _orasis_hash() {
