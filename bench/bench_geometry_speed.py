@@ -73,16 +73,16 @@ def main(argv: list[str] | None = None) -> None:
     b3 = SE3.from_xyz_rpy(0.5, -0.2, 0.1, -0.3, 0.2, 0.1)
 
     def se2_with_jac() -> tuple:
-        return a2 @ b2, b2.inverse().adjoint()
+        return a2 @ b2, b2.inverse_adjoint()
 
     def se3_with_jac() -> tuple:
-        return a3 @ b3, b3.inverse().adjoint()
+        return a3 @ b3, b3.inverse_adjoint()
 
     rows: list[tuple[str, str, int, float]] = []  # (group, label, ops, seconds)
     rows.append(("SE2", "orasis SE2 @ SE2 (per call)", calls, 0.0))
-    rows.append(("SE2", "orasis SE2 @ SE2 + Ad(b^-1) (per call)", calls, 0.0))
+    rows.append(("SE2", "orasis SE2 @ SE2 + b.inverse_adjoint() (per call)", calls, 0.0))
     rows.append(("SE3", "orasis SE3 @ SE3 (per call)", calls, 0.0))
-    rows.append(("SE3", "orasis SE3 @ SE3 + Ad(b^-1) (per call)", calls, 0.0))
+    rows.append(("SE3", "orasis SE3 @ SE3 + b.inverse_adjoint() (per call)", calls, 0.0))
     fns: list[Callable[[], None]] = [
         per_call(lambda: a2 @ b2, calls),
         per_call(se2_with_jac, calls),
@@ -125,10 +125,10 @@ def main(argv: list[str] | None = None) -> None:
     batch_rows = [
         ("SE2", f"orasis se2.compose raw (N={n:.0e})", lambda: se2.compose(pa, pb)),
         ("SE2", f"orasis SE2Batch @ SE2Batch (N={n:.0e})", lambda: ba @ bb),
-        ("SE2", "orasis SE2Batch @ + adjoint(b^-1) (N)", lambda: (ba @ bb, bb.inverse().adjoint())),
+        ("SE2", "orasis SE2Batch @ + inverse_adjoint (N)", lambda: (ba @ bb, bb.inverse_adjoint())),
         ("SE3", f"orasis se3.compose raw (N={n:.0e})", lambda: se3.compose(Ra, ta, Rb, tb)),
         ("SE3", f"orasis SE3Batch @ SE3Batch (N={n:.0e})", lambda: Ba @ Bb),
-        ("SE3", "orasis SE3Batch @ + adjoint(b^-1) (N)", lambda: (Ba @ Bb, Bb.inverse().adjoint())),
+        ("SE3", "orasis SE3Batch @ + inverse_adjoint (N)", lambda: (Ba @ Bb, Bb.inverse_adjoint())),
     ]
 
     # interleave: every repeat runs every function once, so load spikes hit both sides

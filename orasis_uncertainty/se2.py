@@ -44,6 +44,7 @@ __all__ = [
     "from_matrix",
     "hat",
     "inverse",
+    "inverse_adjoint",
     "inverse_left_jacobian",
     "inverse_right_jacobian",
     "left_jacobian",
@@ -224,14 +225,39 @@ def log(p: np.ndarray) -> np.ndarray:
 def adjoint(p: np.ndarray) -> np.ndarray:
     """Adjoint (..., 3, 3) of poses (..., 3): ``[[R, (y, -x)^T], [0, 1]]`` (tangent x, y, theta)."""
     p = np.asarray(p, dtype=np.float64)
-    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
-    out = np.zeros((*p.shape[:-1], 3, 3))
-    out[..., 0, 0] = c
-    out[..., 0, 1] = -s
-    out[..., 1, 0] = s
-    out[..., 1, 1] = c
+    th = p[..., 2]
+    out = np.empty((*p.shape[:-1], 3, 3))
+    np.cos(th, out=out[..., 0, 0])
+    np.sin(th, out=out[..., 1, 0])
+    out[..., 1, 1] = out[..., 0, 0]
+    np.negative(out[..., 1, 0], out=out[..., 0, 1])
     out[..., 0, 2] = p[..., 1]
-    out[..., 1, 2] = -p[..., 0]
+    np.negative(p[..., 0], out=out[..., 1, 2])
+    out[..., 2, :2] = 0.0
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def inverse_adjoint(p: np.ndarray) -> np.ndarray:
+    """``Ad(p^-1) = Ad(p)^-1`` (..., 3, 3) without forming the inverse pose.
+
+    ``[[c, s, s x - c y], [-s, c, c x + s y], [0, 0, 1]]``; this is the right Jacobian
+    ``d(X p)/dX`` of a composition (Sola 2018, eq. 171).
+    """
+    p = np.asarray(p, dtype=np.float64)
+    x, y, th = p[..., 0], p[..., 1], p[..., 2]
+    out = np.empty((*p.shape[:-1], 3, 3))
+    c = np.cos(th, out=out[..., 0, 0])
+    s = np.sin(th, out=out[..., 0, 1])
+    out[..., 1, 1] = c
+    np.negative(s, out=out[..., 1, 0])
+    e02 = out[..., 0, 2]
+    e12 = out[..., 1, 2]
+    np.multiply(s, x, out=e02)
+    e02 -= c * y
+    np.multiply(c, x, out=e12)
+    e12 += s * y
+    out[..., 2, :2] = 0.0
     out[..., 2, 2] = 1.0
     return out
 
@@ -543,6 +569,12 @@ class SE2:
         c, s = math.cos(self._t), math.sin(self._t)
         return np.array([[c, -s, self._y], [s, c, -self._x], [0.0, 0.0, 1.0]])
 
+    def inverse_adjoint(self) -> np.ndarray:
+        """``Ad(self^-1)``: the Jacobian ``d(X self)/dX`` of a composition."""
+        c, s = _cos(self._t), _sin(self._t)
+        x, y = self._x, self._y
+        return np.array([[c, s, s * x - c * y], [-s, c, c * x + s * y], [0.0, 0.0, 1.0]])
+
     def is_close(self, other: SE2, atol: float = 1e-9) -> bool:
         """Whether translations and headings agree within ``atol`` (heading modulo 2 pi)."""
         dth = abs(_PI - (_PI - (self._t - other._t)) % _TWO_PI)
@@ -729,6 +761,10 @@ class SE2Batch:
     def adjoint(self) -> np.ndarray:
         """(N, 3, 3) adjoints."""
         return adjoint(self._p)
+
+    def inverse_adjoint(self) -> np.ndarray:
+        """(N, 3, 3) ``Ad(self[i]^-1)``."""
+        return inverse_adjoint(self._p)
 
     def is_close(self, other: SE2Batch, atol: float = 1e-9) -> bool:
         """All poses agree within ``atol`` (heading modulo 2 pi)."""

@@ -46,6 +46,7 @@ __all__ = [
     "from_matrix",
     "hat",
     "inverse",
+    "inverse_adjoint",
     "inverse_left_jacobian",
     "inverse_right_jacobian",
     "left_jacobian",
@@ -169,6 +170,24 @@ def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
         out[:3, 3:] = np.array([[0.0, -tz, ty], [tz, 0.0, -tx], [-ty, tx, 0.0]]) @ R
     else:
         out[..., :3, 3:] = so3.hat(t) @ R
+    return out
+
+
+def inverse_adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``Ad(T^-1) = Ad(T)^-1 = [[R^T, -R^T [t]x], [0, R^T]]`` (..., 6, 6).
+
+    This is the right Jacobian ``d(X T)/dX`` of a composition (Sola 2018, eq. 171).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    Rt = np.swapaxes(R, -1, -2)
+    out = np.zeros((*R.shape[:-2], 6, 6))
+    out[..., :3, :3] = Rt
+    out[..., 3:, 3:] = Rt
+    if R.ndim == 2:
+        tx, ty, tz = np.asarray(t, dtype=np.float64).tolist()
+        out[:3, 3:] = Rt @ np.array([[0.0, tz, -ty], [-tz, 0.0, tx], [ty, -tx, 0.0]])
+    else:
+        out[..., :3, 3:] = -(Rt @ so3.hat(t))
     return out
 
 
@@ -467,6 +486,10 @@ class SE3:
         """6x6 adjoint ``[[R, [t]x R], [0, R]]`` in tangent order (rho, phi)."""
         return adjoint(self._R, self._t)
 
+    def inverse_adjoint(self) -> np.ndarray:
+        """``Ad(self^-1)``: the Jacobian ``d(X self)/dX`` of a composition."""
+        return inverse_adjoint(self._R, self._t)
+
     def is_close(self, other: SE3, atol: float = 1e-9) -> bool:
         """Whether rotations and translations agree element-wise within ``atol``."""
         return bool(
@@ -651,6 +674,10 @@ class SE3Batch:
     def adjoint(self) -> np.ndarray:
         """(N, 6, 6) adjoints."""
         return adjoint(self._R, self._t)
+
+    def inverse_adjoint(self) -> np.ndarray:
+        """(N, 6, 6) ``Ad(self[i]^-1)``."""
+        return inverse_adjoint(self._R, self._t)
 
     def is_close(self, other: SE3Batch, atol: float = 1e-9) -> bool:
         if len(other) != len(self):

@@ -416,3 +416,15 @@ def test_single_input_scalar_path_equals_vectorized_path(w):
         batch = f(xi)
         for i in range(2):
             assert_close(f(xi[i]), batch[i], atol=1e-15)
+
+
+def test_inverse_adjoint_equals_adjoint_of_inverse():
+    b = _random_batch(20, 7)
+    ref = b.inverse().adjoint()
+    assert_close(b.inverse_adjoint(), ref, atol=1e-13)
+    assert_close(se2.inverse_adjoint(b.to_array()), ref, atol=1e-13)
+    for i in (0, 5):
+        assert_close(b[i].inverse_adjoint(), ref[i], atol=1e-13)
+        assert_close(b[i].inverse_adjoint() @ b[i].adjoint(), np.eye(3), atol=1e-13)
+        assert_close(se2.inverse_adjoint(b[i].to_array()), ref[i], atol=1e-13)
+        assert_close(se2.adjoint(b[i].to_array()), b[i].adjoint(), atol=0)

@@ -322,3 +322,12 @@ def test_single_input_scalar_path_equals_vectorized_path(angle):
         Ri, ti = se3.exp(xi[i])
         assert_close(Ri, R[i], atol=1e-15)
         assert_close(ti, t[i], atol=1e-15)
+
+
+def test_inverse_adjoint_equals_adjoint_of_inverse():
+    b = _random_batch(10, 7)
+    ref = b.inverse().adjoint()
+    assert_close(b.inverse_adjoint(), ref, atol=1e-13)
+    for i in (0, 5):
+        assert_close(b[i].inverse_adjoint(), ref[i], atol=1e-13)
+        assert_close(b[i].inverse_adjoint() @ b[i].adjoint(), np.eye(6), atol=1e-12)
