@@ -322,6 +322,46 @@ def _hs_scan(elems: tuple[np.ndarray, ...], combine) -> tuple[np.ndarray, ...]:
     return elems
 
 
+def _identity_like(e: np.ndarray) -> np.ndarray:
+    """Identity padding: I for (..., d, d) rotation / adjoint blocks, else 0."""
+    return np.eye(e.shape[-1]) if e.ndim >= 3 and e.shape[-1] == e.shape[-2] else 0.0
+
+
+def _blocked_scan(elems: tuple[np.ndarray, ...], combine, identity) -> tuple[np.ndarray, ...]:
+    """Inclusive prefix scan along axis 0 in O(n) work: blocks of b ~ sqrt(n) elements.
+
+    Scans all blocks at once position by position (b vectorized steps), scans the block
+    totals with :func:`_hs_scan`, then joins each block with the total of the blocks before
+    it (one vectorized step). ``identity(e)`` gives the padding value for array ``e``;
+    covariance maps use the adjoint's identity (``X -> I X I + 0``).
+    """
+    n = elems[0].shape[0]
+    if n < 64:
+        return _hs_scan(elems, combine)
+    b = int(np.ceil(np.sqrt(n)))
+    nb = -(-n // b)
+    pad = nb * b - n
+    blocks = []
+    for e in elems:
+        if pad:
+            fill = np.broadcast_to(identity(e), (pad, *e.shape[1:]))
+            e = np.concatenate([e, fill], axis=0)
+        # (b, nb, ...): position in block first, so each vectorized step is contiguous
+        blocks.append(np.ascontiguousarray(np.swapaxes(e.reshape(nb, b, *e.shape[1:]), 0, 1)))
+    for i in range(1, b):
+        joined = combine(tuple(e[i - 1] for e in blocks), tuple(e[i] for e in blocks))
+        for e, j in zip(blocks, joined, strict=True):
+            e[i] = j
+    totals = _hs_scan(tuple(e[-1] for e in blocks), combine)
+    before = tuple(
+        np.broadcast_to(t[None, :-1], e[:, 1:].shape) for t, e in zip(totals, blocks, strict=True)
+    )
+    joined = combine(before, tuple(e[:, 1:] for e in blocks))
+    for e, j in zip(blocks, joined, strict=True):
+        e[:, 1:] = j
+    return tuple(np.swapaxes(e, 0, 1).reshape(nb * b, *e.shape[2:])[:n] for e in blocks)
+
+
 def _tree_reduce(elems: tuple[np.ndarray, ...], combine) -> tuple[np.ndarray, ...]:
     """Pairwise reduction along axis 0 (depth log2(n), n - 1 combines in all)."""
     while elems[0].shape[0] > 1:
@@ -356,25 +396,63 @@ def _first_order_raw(group: str, means, covs, prefixes: bool):
     that of D_1k (first order, Sola et al. 2018: d(XY)/dX = Ad(Y^-1), d(XY)/dY = I).
     """
     if group == "SE2":
-        Ad_inv = se2.adjoint(se2.inverse(means))
+        # Elementwise SE(2) scan: a segment is (its mean pose, its right covariance), stored
+        # as 9 component arrays; Ad(M^-1) = [[c, s, s x - c y], [-s, c, c x + s y], [0, 0, 1]].
+        elems = (
+            means[..., 0],
+            means[..., 1],
+            means[..., 2],
+            *(covs[..., i, j] for i, j in _UPPER3),
+        )
         if prefixes:
-            th = np.cumsum(means[..., 2], axis=0)
-            prev = np.concatenate([np.zeros_like(th[:1]), th[:-1]], axis=0)
-            c, s = np.cos(prev), np.sin(prev)
-            x, y = means[..., 0], means[..., 1]
-            out = np.empty(means.shape)
-            out[..., 0] = np.cumsum(c * x - s * y, axis=0)
-            out[..., 1] = np.cumsum(s * x + c * y, axis=0)
-            out[..., 2] = se2.wrap_angle(th)
-            mean_out = out
+            res = _blocked_scan(elems, _combine_se2_segments, lambda e: 0.0)
         else:
-            mean_out = _tree_reduce((means,), lambda a, b: (se2.compose(a[0], b[0]),))[0]
+            res = _tree_reduce(elems, _combine_se2_segments)
+        mean_out = np.stack(res[:3], axis=-1)
+        mean_out[..., 2] = se2.wrap_angle(mean_out[..., 2])
+        cov_out = np.empty((*res[0].shape, 3, 3))
+        for (i, j), b in zip(_UPPER3, res[3:], strict=True):
+            cov_out[..., i, j] = cov_out[..., j, i] = b
+        return mean_out, cov_out
+    R, t = means
+    Ad_inv = se3.adjoint(*se3.inverse(R, t))
+    if prefixes:
+        mean_out = _blocked_scan((R, t), _combine_se3, _identity_like)
+        cov_out = _blocked_scan((Ad_inv, covs), _combine_cov_maps, _identity_like)[1]
     else:
-        R, t = means
-        Ad_inv = se3.adjoint(*se3.inverse(R, t))
-        mean_out = (_hs_scan if prefixes else _tree_reduce)((R, t), _combine_se3)
-    cov_out = (_hs_scan if prefixes else _tree_reduce)((Ad_inv, covs), _combine_cov_maps)[1]
+        mean_out = _tree_reduce((R, t), _combine_se3)
+        cov_out = _tree_reduce((Ad_inv, covs), _combine_cov_maps)[1]
     return mean_out, 0.5 * (cov_out + np.swapaxes(cov_out, -1, -2))
+
+
+_UPPER3 = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def _combine_se2_segments(a, b):
+    """Join SE(2) segments (earlier ``a``, later ``b``), first order, elementwise."""
+    x1, y1, t1, *B1 = a
+    x2, y2, t2, *B2 = b
+    c1, s1 = np.cos(t1), np.sin(t1)
+    c, s = np.cos(t2), np.sin(t2)
+    A = ((c, s, s * x2 - c * y2), (-s, c, c * x2 + s * y2))  # rows 0, 1 of Ad(M2^-1)
+    full = {}
+    for (i, j), v in zip(_UPPER3, B1, strict=True):
+        full[i, j] = full[j, i] = v
+    # AB rows 0, 1 (row 2 of A is (0, 0, 1), so row 2 of AB is row 2 of B1)
+    AB = [
+        [A[r][0] * full[0, k] + A[r][1] * full[1, k] + A[r][2] * full[2, k] for k in range(3)]
+        for r in range(2)
+    ]
+    AB.append([full[2, 0], full[2, 1], full[2, 2]])
+    Arows = (A[0], A[1], (0.0, 0.0, 1.0))
+    out = []
+    for (i, j), b2 in zip(_UPPER3, B2, strict=True):
+        if j == 2:
+            v = AB[i][2]
+        else:
+            v = AB[i][0] * Arows[j][0] + AB[i][1] * Arows[j][1] + AB[i][2] * Arows[j][2]
+        out.append(v + b2)
+    return (x1 + c1 * x2 - s1 * y2, y1 + s1 * x2 + c1 * y2, t1 + t2, *out)
 
 
 # --------------------------------------------------------------------------------------

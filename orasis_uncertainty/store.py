@@ -200,8 +200,9 @@ class TransformStore:
         return node
 
     def _components(self) -> list[pg.Component]:
-        seen: dict[int, pg.Component] = {}
-        for comp in self._node_comp.values():
+        seen: dict[int, pg.Component] = {}  # in frame insertion order (deterministic)
+        for node in self._names.values():
+            comp = self._node_comp[node]
             seen.setdefault(id(comp), comp)
         return list(seen.values())
 
