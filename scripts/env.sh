@@ -93,6 +93,13 @@ _orasis_setup() {
             return 1
         fi
         echo "orasis env: creating $venv with $py" >&2
+        if ! "$py" -c 'import ensurepip' >/dev/null 2>&1 && [ "$(id -u)" = 0 ] &&
+            command -v apt-get >/dev/null 2>&1; then
+            # Fresh Debian/Ubuntu: python3.11 is there, its venv module is a separate package.
+            echo "orasis env: apt-get install -y python3.11-venv (ensurepip is missing)" >&2
+            apt-get install -y -q python3.11-venv >&2 ||
+                { apt-get update -q >&2 && apt-get install -y -q python3.11-venv >&2; }
+        fi
         if ! "$py" -m venv "$venv"; then
             rm -rf "$venv"
             _orasis_fail "'$py -m venv' failed (Debian/Ubuntu: apt-get install python3.11-venv)"

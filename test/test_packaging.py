@@ -192,6 +192,16 @@ def test_parameter_table_rows_have_description_unit_and_range():
         assert desc.description.startswith(spec.description)
 
 
+def test_parameters_markdown_lists_every_parameter_once():
+    from orasis_uncertainty.ros.estimator_node import PARAMETERS, parameters_markdown
+
+    lines = parameters_markdown().splitlines()
+    assert len(lines) == 2 + len(PARAMETERS)
+    for spec, line in zip(PARAMETERS, lines[2:], strict=True):
+        assert line.startswith(f"| `{spec.name}` | {spec.ros_type} |")
+        assert spec.description in line
+
+
 def _core_modules() -> list[str]:
     pkg = REPO_ROOT / PACKAGE
     names = sorted(p.stem for p in pkg.glob("*.py") if p.stem != "__init__")

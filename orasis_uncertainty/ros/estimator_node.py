@@ -13,6 +13,7 @@ destroyed before ``rclpy.try_shutdown()``).
 
 from __future__ import annotations
 
+import json
 import math
 import signal
 import sys
@@ -176,6 +177,23 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
 )
 
 _SPECS = {spec.name: spec for spec in PARAMETERS}
+
+
+def parameters_markdown(specs: Sequence[ParameterSpec] = PARAMETERS) -> str:
+    """The parameter table as Markdown (name, type, default, unit, range, description), for the
+    README; a test can compare the README's table with this text."""
+    rows = [
+        "| parameter | type | default | unit | range | description |",
+        "|---|---|---|---|---|---|",
+    ]
+    for spec in specs:
+        rng = f"[{spec.value_range[0]}, {spec.value_range[1]}]" if spec.value_range else ""
+        default = f"`{json.dumps(spec.default)}`"
+        rows.append(
+            f"| `{spec.name}` | {spec.ros_type} | {default} | {spec.unit} | {rng} "
+            f"| {spec.description} |"
+        )
+    return "\n".join(rows) + "\n"
 
 
 def _check_value(spec: ParameterSpec, value: Any) -> str | None:
