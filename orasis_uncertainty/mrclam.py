@@ -132,7 +132,8 @@ class RobotRun:
     odometry: np.ndarray  # (N, 3): t, v, omega
     groundtruth: np.ndarray  # (K, 4): t, x, y, theta (world frame)
     measurements: Measurements  # landmark measurements only
-    rejected: dict[str, int] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)  # counts by reason
+    rejected_t: dict[str, np.ndarray] = field(default_factory=dict)  # stamps by reason
     raw_measurement_count: int = 0
 
     @property
@@ -196,18 +197,22 @@ class MrclamDataset:
         _check_times(files["Groundtruth"].name, groundtruth[:, 0])
         if np.any(measurement[:, 2] < 0.0):
             raise ValueError(f"{files['Measurement'].name}: negative range")
-        measurements, rejected = self.classify(measurement)
+        measurements, rejected_t = self.classify(measurement)
         return RobotRun(
             robot=int(robot),
             odometry=odometry,
             groundtruth=groundtruth,
             measurements=measurements,
-            rejected=rejected,
+            rejected={reason: int(t.size) for reason, t in rejected_t.items()},
+            rejected_t=rejected_t,
             raw_measurement_count=len(measurement),
         )
 
-    def classify(self, measurement: np.ndarray) -> tuple[Measurements, dict[str, int]]:
-        """Split raw (t, barcode, range, bearing) rows into landmark measurements and rejects."""
+    def classify(self, measurement: np.ndarray) -> tuple[Measurements, dict[str, np.ndarray]]:
+        """Split raw (t, barcode, range, bearing) rows into landmark measurements and rejects.
+
+        Returns the landmark measurements and, per rejection reason, the stamps rejected.
+        """
         barcodes = measurement[:, 1]
         if np.any(barcodes != np.round(barcodes)):
             raise ValueError("measurement barcode column holds a non-integer value")
@@ -224,15 +229,15 @@ class MrclamDataset:
                 is_repeat[k] = True
             previous[int(subjects[k])] = reading
         is_landmark &= ~is_repeat
-        rejected = {
-            REJECT_OTHER_ROBOT: int(np.count_nonzero(is_robot)),
-            REJECT_UNKNOWN_BARCODE: int(np.count_nonzero(is_unknown)),
-            REJECT_REPEATED: int(np.count_nonzero(is_repeat)),
+        rejected_t = {
+            REJECT_OTHER_ROBOT: measurement[is_robot, 0],
+            REJECT_UNKNOWN_BARCODE: measurement[is_unknown, 0],
+            REJECT_REPEATED: measurement[is_repeat, 0],
         }
         kept = measurement[is_landmark]
         return (
             Measurements(kept[:, 0], subjects[is_landmark], kept[:, 2], kept[:, 3]),
-            rejected,
+            rejected_t,
         )
 
 

@@ -1,0 +1,752 @@
+"""``replay``: MRCLAM real-data replay through the estimator, offline or over ROS topics.
+
+``replay DATASET_DIR --robot N [--offline] [--rate R] [--json PATH] [--figure PATH]``
+
+Both modes build one message stream from the dataset (:func:`build_stream`):
+
+- ``relations_in``: at the first stamp, the anchor D_odom,base = identity (variances 1e-9):
+  the odometry frame is the robot's pose at the start of the replay, so beacon estimates
+  can be asked for in ``odom``;
+- ``odometry`` (geometry_msgs/PoseWithCovarianceStamped, pose of base in odom): the
+  velocity commands, delayed by ``--command-delay`` (see ``mrclam.DEFAULT_COMMAND_DELAY``),
+  integrated exactly along arcs with the covariance of ``motion_model.MotionNoise``
+  (ROS / parent convention), at every measurement stamp and every ``--odom-period`` s;
+- ``observations`` (nav_msgs/Odometry, header.frame_id = base, child = ``landmark_<subject>``):
+  range-bearing readings as a position with the covariance of
+  ``motion_model.RangeBearingNoise``, yaw variance "not measured" (1e6).
+
+``--offline`` turns each message into the same core types with the same conversion functions
+the node uses (``ros/conversions.py``, on plain stand-in objects) and calls the pure
+``Estimator`` directly: no rclpy is imported on that path. The online mode publishes the
+real messages into a running ``estimator`` node (started with ``output_frame: odom``),
+``--rate`` times faster than real time, waiting for the node's answer on ``beacons`` after
+each observation (or a short timeout for a refused one) so that the node sees the stream in
+the same order, and collects the published beacons.
+
+Evaluation (``orasis_uncertainty.evaluation``): beacon errors in the world frame after the
+SE(2) alignment given by the robot's ground-truth pose at the first replayed stamp (the
+odometry frame's origin), inter-landmark distance errors (no alignment), 2-dof NEES against
+the chi-square 95 % band, and the dead-reckoning position RMSE over the same span.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from .. import evaluation as ev
+from .. import motion_model as mm
+from .. import mrclam
+from ..estimator import Estimator, EstimatorConfig
+from ..se2 import SE2
+from . import conversions as conv
+
+__all__ = [
+    "ReplayOptions",
+    "ReplayResult",
+    "ReplayStream",
+    "build_stream",
+    "evaluate",
+    "main",
+    "run_offline",
+    "run_online",
+]
+
+ANCHOR_VARIANCE = 1e-9
+#: Errors of successive readings of one landmark are strongly correlated in time. Measured on
+#: dataset 6 (all robots, residuals against ground truth normalized by the range sigma,
+#: |z| < 4): correlation 0.97 / 0.87 / 0.77 / 0.59 / 0.39 / 0.28 at 0.25 / 1 / 2 / 4 / 8 /
+#: 16 s lag (bearing: 0.98 / 0.94 / 0.56 / 0.50 / 0.42 / 0.31), close to exp(-lag / 7.4 s) up
+#: to 8 s. Treating each reading as independent would count the same error dozens of times.
+#: The replay therefore keeps at most one reading per landmark every
+#: ``observation_interval`` seconds and inflates its covariance by the AR(1) factor
+#: (1 + rho) / (1 - rho), rho = exp(-interval / correlation_time): n such readings then carry
+#: the information of the whole correlated sequence. 5 s gives a factor 3.1 (sigma x 1.8), so
+#: the estimator's gate still sees 0.5 m outliers. ``observation_interval = 0`` replays every
+#: reading as independent (factor 1): the naive model, for comparison.
+DEFAULT_CORRELATION_TIME = 7.4
+DEFAULT_OBSERVATION_INTERVAL = 5.0
+OBSERVATION_YAW_VARIANCE = conv.NOT_MEASURED_VARIANCE
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """What to replay and how (defaults: the dataset-6 calibration, see motion_model)."""
+
+    dataset: Path
+    robot: int
+    start: float = 0.0  # s after the first (delayed) command
+    duration: float | None = None  # s; None = to the end of the commands
+    odom_period: float = 0.1  # s between odometry messages (plus every measurement stamp)
+    command_delay: float = mrclam.DEFAULT_COMMAND_DELAY
+    motion_noise: mm.MotionNoise = field(default_factory=mm.MotionNoise)
+    sensor_noise: mm.RangeBearingNoise = field(default_factory=mm.RangeBearingNoise)
+    gate_probability: float = 0.997
+    observation_interval: float = DEFAULT_OBSERVATION_INTERVAL  # s per landmark; 0 = all
+    correlation_time: float = DEFAULT_CORRELATION_TIME  # s, AR(1) time of the reading errors
+    odom_frame: str = "odom"
+    base_frame: str = "base_link"
+    checkpoint_period: float = 5.0  # s of data between snapshots of the estimates
+
+    def __post_init__(self) -> None:
+        for name in ("odom_period", "checkpoint_period"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not self.start >= 0.0:
+            raise ValueError(f"start must be >= 0, got {self.start}")
+        if self.duration is not None and not self.duration > 0.0:
+            raise ValueError(f"duration must be > 0, got {self.duration}")
+        if not self.gate_probability > 0.0:
+            raise ValueError(f"gate_probability must be > 0, got {self.gate_probability}")
+
+
+@dataclass
+class ReplayStream:
+    """The message stream of one replay, plus what the evaluation needs."""
+
+    options: ReplayOptions
+    stamps: np.ndarray  # (K,) odometry stamps [s], strictly increasing
+    poses: np.ndarray  # (K, 3) base in odom
+    parent_covs: np.ndarray  # (K, 3, 3) ROS convention
+    obs_after: np.ndarray  # (M,) index into stamps of the odometry each observation follows
+    obs_stamp: np.ndarray  # (M,)
+    obs_name: list[str]
+    obs_point: np.ndarray  # (M, 2) in base
+    obs_cov: np.ndarray  # (M, 2, 2)
+    rejected: dict[str, int]  # by the reader, inside the replayed span
+    anchor_pose: np.ndarray  # true pose (x, y, theta) of odom in the world
+    truth: dict[str, np.ndarray]  # landmark name -> world (x, y)
+    track_t: np.ndarray  # dead reckoning on the fine command grid
+    track_pose: np.ndarray
+    groundtruth: np.ndarray  # (G, 4) ground truth rows inside the span
+    raw_counts: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def inflation(self) -> float:
+        """The covariance factor (1 + rho) / (1 - rho) applied to every observation."""
+        return correlation_inflation(
+            self.options.observation_interval, self.options.correlation_time
+        )
+
+    @property
+    def t0(self) -> float:
+        return float(self.stamps[0])
+
+    def messages(self):
+        """Yield ('relation'|'odometry'|'observation', stamp, index) in publishing order."""
+        yield ("relation", self.t0, 0)
+        j = 0
+        m = self.obs_stamp.size
+        for k in range(self.stamps.size):
+            yield ("odometry", float(self.stamps[k]), k)
+            while j < m and self.obs_after[j] == k:
+                yield ("observation", float(self.obs_stamp[j]), j)
+                j += 1
+
+
+def correlation_inflation(interval: float, correlation_time: float) -> float:
+    """(1 + rho) / (1 - rho) with rho = exp(-interval / correlation_time); 1 for interval 0."""
+    if interval <= 0.0:
+        return 1.0
+    rho = math.exp(-interval / correlation_time)
+    return (1.0 + rho) / (1.0 - rho)
+
+
+def decimate(t: np.ndarray, subject: np.ndarray, interval: float) -> np.ndarray:
+    """Mask keeping a reading when its landmark's last kept reading is >= interval s older."""
+    keep = np.zeros(t.size, dtype=bool)
+    last: dict[int, float] = {}
+    for k in range(t.size):
+        s = int(subject[k])
+        if interval <= 0.0 or t[k] - last.get(s, -math.inf) >= interval:
+            keep[k] = True
+            last[s] = float(t[k])
+    return keep
+
+
+def landmark_name(subject: int) -> str:
+    return f"landmark_{int(subject)}"
+
+
+def build_stream(options: ReplayOptions) -> ReplayStream:
+    """Read the dataset and build the replay's odometry and observation streams."""
+    data = mrclam.load_dataset(options.dataset)
+    run = data.load_robot(options.robot)
+    cmd = run.odometry.copy()
+    cmd[:, 0] += options.command_delay
+    t_begin = float(cmd[0, 0]) + options.start
+    t_last = float(cmd[-1, 0])
+    if t_begin >= t_last:
+        raise ValueError(f"start {options.start} s is beyond the end of the commands")
+    t_end = t_last if options.duration is None else min(t_last, t_begin + options.duration)
+
+    def inside(t: np.ndarray) -> np.ndarray:
+        return (t >= t_begin) & (t <= t_end)
+
+    meas = run.measurements
+    keep = inside(meas.t)
+    outside = int(np.count_nonzero(~keep))
+    in_span = np.flatnonzero(keep)
+    thinned = decimate(meas.t[in_span], meas.subject[in_span], options.observation_interval)
+    keep[in_span[~thinned]] = False
+    rejected = {reason: int(np.count_nonzero(inside(t))) for reason, t in run.rejected_t.items()}
+    if options.start == 0.0 and options.duration is None:
+        # a full replay also counts the landmark readings outside the commands' span
+        rejected["outside_odometry"] = outside
+    m_t = meas.t[keep]
+    grid = np.arange(t_begin, t_end + 1e-9, options.odom_period)
+    stamps = np.unique(np.concatenate([[t_begin], grid, m_t]))
+    stamps = stamps[(stamps >= t_begin) & (stamps <= t_end)]
+    # fine timeline: every command stamp inside the span plus every output stamp
+    cmd_t = cmd[:, 0]
+    fine = np.unique(np.concatenate([cmd_t[inside(cmd_t)], stamps]))
+    idx = np.clip(np.searchsorted(cmd_t, fine, side="right") - 1, 0, len(cmd) - 1)
+    track = mm.integrate_commands(
+        fine,
+        cmd[idx, 1],
+        cmd[idx, 2],
+        options.motion_noise,
+        initial_left_cov=np.eye(3) * ANCHOR_VARIANCE,
+    )
+    at = np.searchsorted(fine, stamps)
+    poses = track.pose[at]
+    parent = mm.parent_cov(poses, track.right_cov(at))
+    parent = 0.5 * (parent + np.swapaxes(parent, 1, 2))
+    points, covs = mm.range_bearing_to_point(
+        meas.range[keep], meas.bearing[keep], options.sensor_noise
+    )
+    covs = covs * correlation_inflation(options.observation_interval, options.correlation_time)
+    obs_after = np.searchsorted(stamps, m_t)  # stamps contains every m_t exactly
+    anchor = run.groundtruth_pose(t_begin)
+    gt = run.groundtruth
+    gt = gt[(gt[:, 0] >= t_begin) & (gt[:, 0] <= t_end)]
+    truth = {landmark_name(s): v[:2].copy() for s, v in data.landmarks.items()}
+    return ReplayStream(
+        options=options,
+        stamps=stamps,
+        poses=poses,
+        parent_covs=parent,
+        obs_after=obs_after,
+        obs_stamp=m_t,
+        obs_name=[landmark_name(s) for s in meas.subject[keep]],
+        obs_point=points,
+        obs_cov=covs,
+        rejected=rejected,
+        anchor_pose=anchor,
+        truth=truth,
+        track_t=fine,
+        track_pose=track.pose,
+        groundtruth=gt,
+        raw_counts={
+            "odometry_commands": int(np.count_nonzero(inside(cmd_t))),
+            "odometry_messages": int(stamps.size),
+            "observations": int(m_t.size),
+            "readings_thinned": int(np.count_nonzero(~thinned)),
+        },
+    )
+
+
+# ------------------------------------------------------------------ message fields
+def _covariance36(block: np.ndarray) -> list[float]:
+    out = np.zeros(36)
+    out[conv.FLAT_2D] = np.asarray(block, dtype=float).ravel()
+    return out.tolist()
+
+
+def _observation_block(cov2: np.ndarray) -> np.ndarray:
+    block = np.zeros((3, 3))
+    block[:2, :2] = cov2
+    block[2, 2] = OBSERVATION_YAW_VARIANCE
+    return block
+
+
+def _anchor_block() -> np.ndarray:
+    return np.eye(3) * ANCHOR_VARIANCE
+
+
+def _fill_header(msg: Any, frame: str, stamp: float) -> None:
+    msg.header.frame_id = frame
+    conv.seconds_to_stamp(stamp, msg.header.stamp)
+
+
+def fill_message(stream: ReplayStream, kind: str, index: int, msg: Any) -> Any:
+    """Fill a PoseWithCovarianceStamped ('odometry') or Odometry (the others) in place."""
+    o = stream.options
+    if kind == "odometry":
+        _fill_header(msg, o.odom_frame, float(stream.stamps[index]))
+        x, y, th = stream.poses[index]
+        conv.fill_pose(SE2(float(x), float(y), float(th)), msg.pose.pose)
+        msg.pose.covariance = _covariance36(stream.parent_covs[index])
+    elif kind == "observation":
+        _fill_header(msg, o.base_frame, float(stream.obs_stamp[index]))
+        msg.child_frame_id = stream.obs_name[index]
+        px, py = stream.obs_point[index]
+        conv.fill_pose(SE2(float(px), float(py), 0.0), msg.pose.pose)
+        msg.pose.covariance = _covariance36(_observation_block(stream.obs_cov[index]))
+    elif kind == "relation":
+        _fill_header(msg, o.odom_frame, stream.t0)
+        msg.child_frame_id = o.base_frame
+        conv.fill_pose(SE2(0.0, 0.0, 0.0), msg.pose.pose)
+        msg.pose.covariance = _covariance36(_anchor_block())
+    else:
+        raise ValueError(f"unknown message kind {kind!r}")
+    return msg
+
+
+def _stand_in() -> SimpleNamespace:
+    """A plain object with the fields of PoseWithCovarianceStamped / Odometry (no rclpy)."""
+
+    def vec():
+        return SimpleNamespace(x=0.0, y=0.0, z=0.0)
+
+    return SimpleNamespace(
+        header=SimpleNamespace(frame_id="", stamp=SimpleNamespace(sec=0, nanosec=0)),
+        child_frame_id="",
+        pose=SimpleNamespace(
+            pose=SimpleNamespace(
+                position=vec(), orientation=SimpleNamespace(x=0.0, y=0.0, z=0.0, w=1.0)
+            ),
+            covariance=[0.0] * 36,
+        ),
+    )
+
+
+# ------------------------------------------------------------------ results
+@dataclass
+class ReplayResult:
+    """Estimates at the end and along the way, and the counts of the run."""
+
+    stream: ReplayStream
+    mode: str
+    beacons: dict[str, tuple[np.ndarray, np.ndarray]]  # name -> (mean (2,), parent cov) in odom
+    history: list[tuple[float, dict[str, tuple[np.ndarray, np.ndarray]]]]
+    trajectory: np.ndarray  # (n, 4): stamp, x, y, theta of the estimated base in odom
+    rejected: dict[str, int]
+    accepted: dict[str, int]
+    run_time: float
+
+
+def _beacon_from_transform(ut) -> tuple[np.ndarray, np.ndarray]:
+    cov36 = np.asarray(conv.transform_to_covariance(ut))
+    cov = cov36[[0, 1, 6, 7]].reshape(2, 2)
+    return np.array([float(ut.mean.x), float(ut.mean.y)]), cov
+
+
+def _estimator_config(options: ReplayOptions) -> EstimatorConfig:
+    return EstimatorConfig(
+        dim=2,
+        base_frame=options.base_frame,
+        odom_frame=options.odom_frame,
+        output_frame=options.odom_frame,
+        gate_probability=options.gate_probability,
+    )
+
+
+def _progress(done: int, total: int, started: float, last: list[float], label: str) -> None:
+    now = time.monotonic()
+    if now - last[0] < 2.0 and done < total:
+        return
+    last[0] = now
+    print(
+        f"[replay {label}] {done}/{total} messages ({100.0 * done / max(total, 1):.0f} %), "
+        f"{now - started:.1f} s",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
+def run_offline(stream: ReplayStream, progress: bool = True) -> ReplayResult:
+    """Feed the stream to the pure Estimator through the node's conversion functions."""
+    o = stream.options
+    est = Estimator(_estimator_config(o))
+    history: list = []
+    trajectory: list = []
+    rejected: dict[str, int] = dict(stream.rejected)
+    total = 1 + stream.stamps.size + stream.obs_stamp.size
+    started = time.monotonic()
+    last = [started]
+    next_checkpoint = stream.t0 + o.checkpoint_period
+    for done, (kind, stamp, index) in enumerate(stream.messages(), start=1):
+        msg = fill_message(stream, kind, index, _stand_in())
+        if kind == "odometry":
+            if stamp >= next_checkpoint:
+                history.append((stamp, _snapshot(est, o)))
+                next_checkpoint += o.checkpoint_period
+            rel = conv.pose_stamped_to_relation(msg, o.base_frame, 2)
+            est.odometry(rel.transform, rel.stamp)
+            trajectory.append(_robot_pose(est, o, rel.stamp))
+        elif kind == "observation":
+            rel = conv.odometry_to_relation(msg, 2)
+            est.observe(rel.parent, rel.child, rel.transform, rel.stamp)
+        else:
+            rel = conv.odometry_to_relation(msg, 2)
+            est.add_relation(rel.parent, rel.child, rel.transform, rel.stamp)
+        if progress:
+            _progress(done, total, started, last, "offline")
+    final = _snapshot(est, o)
+    history.append((float(stream.stamps[-1]), final))
+    for reason, count in est.rejected.items():
+        rejected[reason] = rejected.get(reason, 0) + int(count)
+    traj = np.array([p for p in trajectory if p is not None]) if trajectory else np.zeros((0, 4))
+    return ReplayResult(
+        stream,
+        "offline",
+        final,
+        history,
+        traj.reshape(-1, 4),
+        rejected,
+        dict(est.accepted),
+        time.monotonic() - started,
+    )
+
+
+def _snapshot(est: Estimator, o: ReplayOptions) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    out = {}
+    for name in est.beacons:
+        try:
+            out[name] = _beacon_from_transform(est.relation(o.odom_frame, name))
+        except ValueError:
+            continue
+    return out
+
+
+def _robot_pose(est: Estimator, o: ReplayOptions, stamp: float):
+    try:
+        ut = est.relation(o.odom_frame, o.base_frame)
+    except ValueError:
+        return None
+    return (stamp, float(ut.mean.x), float(ut.mean.y), float(ut.mean.theta))
+
+
+# ------------------------------------------------------------------ online
+def run_online(
+    stream: ReplayStream,
+    rate: float = 20.0,
+    estimator_params: dict[str, Any] | None = None,
+    start_estimator: bool = True,
+    echo_timeout: float = 0.3,
+    progress: bool = True,
+) -> ReplayResult:
+    """Publish the stream into an ``estimator`` node and collect its ``beacons``.
+
+    With ``start_estimator`` the installed ``estimator`` executable is started as a
+    subprocess in this process's ROS domain (``output_frame`` = odom) and stopped at the end.
+    """
+    import subprocess
+    import tempfile
+
+    import rclpy
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    if not rate > 0.0:
+        raise ValueError(f"rate must be > 0, got {rate}")
+    o = stream.options
+    proc = None
+    params_file = None
+    if start_estimator:
+        params = {
+            "base_frame": o.base_frame,
+            "odom_frame": o.odom_frame,
+            "output_frame": o.odom_frame,
+            "gate_probability": o.gate_probability,
+            "publish_rate": 1.0,
+        }
+        params.update(estimator_params or {})
+        fd, params_name = tempfile.mkstemp(suffix=".yaml", prefix="orasis-replay-")
+        with open(fd, "w") as handle:
+            handle.write("estimator:\n  ros__parameters:\n")
+            for key, value in params.items():
+                handle.write(f"    {key}: {json.dumps(value)}\n")
+        params_file = Path(params_name)
+        proc = subprocess.Popen(
+            ["estimator", "--ros-args", "--params-file", str(params_file)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("orasis_replay", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    reliable = QoSProfile(
+        depth=1000,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+        history=HistoryPolicy.KEEP_LAST,
+    )
+    latched = QoSProfile(
+        depth=10,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        history=HistoryPolicy.KEEP_LAST,
+    )
+    pub_odom = node.create_publisher(PoseWithCovarianceStamped, "odometry", reliable)
+    pub_obs = node.create_publisher(Odometry, "observations", reliable)
+    pub_rel = node.create_publisher(Odometry, "relations_in", latched)
+    received: dict[str, tuple[float, np.ndarray, np.ndarray]] = {}
+    echoes: set[tuple[str, int]] = set()
+
+    def on_beacon(msg: Odometry) -> None:
+        try:
+            rel = conv.odometry_to_relation(msg, 2)
+        except conv.InvalidMessage:
+            return
+        received[rel.child] = (rel.stamp, *_beacon_from_transform(rel.transform))
+        ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        echoes.add((rel.child, ns))
+
+    node.create_subscription(Odometry, "beacons", on_beacon, reliable)
+    started = time.monotonic()
+    history: list = []
+    try:
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and (
+            pub_odom.get_subscription_count() == 0
+            or pub_obs.get_subscription_count() == 0
+            or pub_rel.get_subscription_count() == 0
+        ):
+            if proc is not None and proc.poll() is not None:
+                raise RuntimeError(f"estimator exited early: {proc.stderr.read()[-2000:]}")
+            executor.spin_once(timeout_sec=0.05)
+        if pub_odom.get_subscription_count() == 0:
+            raise RuntimeError("no estimator subscribed to odometry within 30 s")
+        total = 1 + stream.stamps.size + stream.obs_stamp.size
+        last = [started]
+        data_start = stream.t0
+        wall_start = time.monotonic()
+        next_checkpoint = stream.t0 + o.checkpoint_period
+        for done, (kind, stamp, index) in enumerate(stream.messages(), start=1):
+            target = wall_start + (stamp - data_start) / rate
+            while time.monotonic() < target:
+                executor.spin_once(timeout_sec=max(0.0, min(0.01, target - time.monotonic())))
+            if kind == "odometry":
+                if stamp >= next_checkpoint:
+                    history.append((stamp, {k: (v[1], v[2]) for k, v in received.items()}))
+                    next_checkpoint += o.checkpoint_period
+                pub_odom.publish(fill_message(stream, kind, index, PoseWithCovarianceStamped()))
+            elif kind == "observation":
+                msg = fill_message(stream, kind, index, Odometry())
+                pub_obs.publish(msg)
+                key = (
+                    msg.child_frame_id,
+                    msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec,
+                )
+                wait_until = time.monotonic() + echo_timeout
+                while key not in echoes and time.monotonic() < wait_until:
+                    executor.spin_once(timeout_sec=0.005)
+            else:
+                pub_rel.publish(fill_message(stream, kind, index, Odometry()))
+                # the anchor must be in the store before the first odometry message
+                wait_until = time.monotonic() + 1.0
+                while time.monotonic() < wait_until:
+                    executor.spin_once(timeout_sec=0.02)
+            if progress:
+                _progress(done, total, started, last, f"online x{rate:g}")
+        # let the last answers arrive
+        wait_until = time.monotonic() + 1.0
+        while time.monotonic() < wait_until:
+            executor.spin_once(timeout_sec=0.02)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        if proc is not None:
+            proc.send_signal(2)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        if params_file is not None:
+            params_file.unlink(missing_ok=True)
+    final = {k: (v[1], v[2]) for k, v in received.items()}
+    history.append((float(stream.stamps[-1]), final))
+    return ReplayResult(
+        stream,
+        f"online x{rate:g}",
+        final,
+        history,
+        np.zeros((0, 4)),
+        dict(stream.rejected),
+        {},
+        time.monotonic() - started,
+    )
+
+
+# ------------------------------------------------------------------ evaluation
+def evaluate(result: ReplayResult) -> dict[str, Any]:
+    """The summary: landmark, inter-landmark, NEES and dead-reckoning figures."""
+    s = result.stream
+    errors = ev.beacon_errors(result.beacons, s.truth, s.anchor_pose)
+    nees = np.array([e.nees for e in errors])
+    world = {e.name: e.estimate for e in errors}
+    inter = ev.interlandmark_errors(world, s.truth)
+    summary: dict[str, Any] = {
+        "dataset": str(s.options.dataset),
+        "robot": s.options.robot,
+        "mode": result.mode,
+        "span_s": float(s.stamps[-1] - s.stamps[0]),
+        "landmarks_seen": len(errors),
+        "landmark_rmse_m": ev.rmse([e.distance for e in errors]),
+        "landmark_max_error_m": max((e.distance for e in errors), default=math.nan),
+        "interlandmark_rmse_m": ev.rmse(inter),
+        "interlandmark_pairs": int(inter.size),
+    }
+    summary.update(ev.nees_summary(nees, dof=2))
+    summary["dead_reckoning_rmse_m"] = _trajectory_rmse(s, s.track_t, s.track_pose)
+    if result.trajectory.size:
+        summary["estimator_trajectory_rmse_m"] = _trajectory_rmse(
+            s, result.trajectory[:, 0], result.trajectory[:, 1:]
+        )
+    summary["rejected"] = {k: int(v) for k, v in sorted(result.rejected.items())}
+    summary["accepted"] = {k: int(v) for k, v in sorted(result.accepted.items())}
+    summary["counts"] = dict(s.raw_counts)
+    summary["run_time_s"] = result.run_time
+    summary["landmarks"] = [
+        {
+            "name": e.name,
+            "error_m": e.distance,
+            "bound_3sigma_m": e.bound_3sigma,
+            "nees": e.nees,
+            "estimate": e.estimate.tolist(),
+            "truth": e.truth.tolist(),
+        }
+        for e in errors
+    ]
+    o = s.options
+    summary["model"] = {
+        "command_delay_s": o.command_delay,
+        "odom_period_s": o.odom_period,
+        "motion_noise": dataclasses.asdict(o.motion_noise),
+        "sensor_noise": dataclasses.asdict(o.sensor_noise),
+        "gate_probability": o.gate_probability,
+        "observation_interval_s": o.observation_interval,
+        "correlation_time_s": o.correlation_time,
+        "observation_inflation": s.inflation,
+    }
+    return summary
+
+
+def _trajectory_rmse(s: ReplayStream, t: np.ndarray, pose: np.ndarray) -> float:
+    """Position RMSE of an odom-frame trajectory against ground truth, on the GT stamps."""
+    gt = s.groundtruth
+    if gt.shape[0] == 0 or t.size == 0:
+        return math.nan
+    gt = gt[(gt[:, 0] >= t[0]) & (gt[:, 0] <= t[-1])]
+    if gt.shape[0] == 0:
+        return math.nan
+    x = np.interp(gt[:, 0], t, pose[:, 0])
+    y = np.interp(gt[:, 0], t, pose[:, 1])
+    world = ev.align_points(s.anchor_pose, np.stack([x, y], axis=1))
+    return ev.position_rmse(world, gt[:, 1:3])
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """A human-readable table of the summary."""
+    lines = [
+        f"MRCLAM replay: robot {summary['robot']} ({summary['mode']}), "
+        f"{summary['span_s']:.0f} s of data, {summary['run_time_s']:.1f} s",
+        f"{'landmark':<14}{'error [m]':>10}{'3-sigma [m]':>13}{'NEES':>9}",
+    ]
+    for row in summary["landmarks"]:
+        lines.append(
+            f"{row['name']:<14}{row['error_m']:>10.3f}{row['bound_3sigma_m']:>13.3f}"
+            f"{row['nees']:>9.2f}"
+        )
+    band = summary["nees_band"]
+    lines += [
+        f"landmarks seen        {summary['landmarks_seen']}",
+        f"landmark RMSE         {summary['landmark_rmse_m']:.3f} m",
+        f"inter-landmark RMSE   {summary['interlandmark_rmse_m']:.3f} m "
+        f"({summary['interlandmark_pairs']} pairs)",
+        f"mean NEES (2 dof)     {summary['mean_nees']:.2f}  95 % band "
+        f"[{band[0]:.2f}, {band[1]:.2f}]  {'inside' if summary['nees_consistent'] else 'OUTSIDE'}",
+        f"dead reckoning RMSE   {summary['dead_reckoning_rmse_m']:.3f} m",
+    ]
+    if "estimator_trajectory_rmse_m" in summary:
+        lines.append(f"estimator traj. RMSE  {summary['estimator_trajectory_rmse_m']:.3f} m")
+    lines.append(
+        "rejected              " + ", ".join(f"{k} {v}" for k, v in summary["rejected"].items())
+    )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="replay", description=__doc__.split("\n\n")[0])
+    parser.add_argument("dataset", type=Path, help="MRCLAM dataset folder")
+    parser.add_argument("--robot", type=int, required=True, help="robot number (1-5)")
+    parser.add_argument("--offline", action="store_true", help="no ROS graph: pure Estimator")
+    parser.add_argument("--rate", type=float, default=20.0, help="online: x real time")
+    parser.add_argument("--json", type=Path, help="write the summary here")
+    parser.add_argument("--figure", type=Path, help="write a PNG figure here (matplotlib)")
+    parser.add_argument("--start", type=float, default=0.0, help="s after the first command")
+    parser.add_argument("--duration", type=float, default=None, help="s of data to replay")
+    parser.add_argument("--odom-period", type=float, default=0.1)
+    parser.add_argument("--command-delay", type=float, default=mrclam.DEFAULT_COMMAND_DELAY)
+    parser.add_argument("--gate-probability", type=float, default=0.997)
+    parser.add_argument(
+        "--observation-interval",
+        type=float,
+        default=DEFAULT_OBSERVATION_INTERVAL,
+        help="s between used readings of one landmark (0: all, as independent)",
+    )
+    parser.add_argument("--correlation-time", type=float, default=DEFAULT_CORRELATION_TIME)
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    args = parser.parse_args(argv)
+    try:
+        options = ReplayOptions(
+            dataset=args.dataset,
+            robot=args.robot,
+            start=args.start,
+            duration=args.duration,
+            odom_period=args.odom_period,
+            command_delay=args.command_delay,
+            gate_probability=args.gate_probability,
+            observation_interval=args.observation_interval,
+            correlation_time=args.correlation_time,
+        )
+        stream = build_stream(options)
+    except ValueError as exc:
+        print(f"replay: {exc}", file=sys.stderr)
+        return 2
+    if args.offline:
+        result = run_offline(stream, progress=not args.quiet)
+    else:
+        result = run_online(stream, rate=args.rate, progress=not args.quiet)
+    summary = evaluate(result)
+    print(format_summary(summary))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
+    if args.figure:
+        from .. import plotting
+
+        plotting.replay_figure(result, summary, args.figure)
+        print(f"figure: {args.figure}")
+    return 0
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serializable: {type(value)}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
