@@ -484,7 +484,7 @@ class SE2:
     def rotation(self) -> np.ndarray:
         """(2, 2) rotation matrix ``R(theta)``."""
         c, s = math.cos(self._t), math.sin(self._t)
-        return np.array([[c, -s], [s, c]])
+        return np.array([c, -s, s, c]).reshape(2, 2)
 
     def to_array(self) -> np.ndarray:
         """(3,) array ``(x, y, theta)``."""
@@ -493,7 +493,7 @@ class SE2:
     def matrix(self) -> np.ndarray:
         """3x3 homogeneous matrix."""
         c, s = math.cos(self._t), math.sin(self._t)
-        return np.array([[c, -s, self._x], [s, c, self._y], [0.0, 0.0, 1.0]])
+        return np.array([c, -s, self._x, s, c, self._y, 0.0, 0.0, 1.0]).reshape(3, 3)
 
     # -- group operations ---------------------------------------------------------------
     def compose(self, other: SE2) -> SE2:
@@ -567,13 +567,13 @@ class SE2:
     def adjoint(self) -> np.ndarray:
         """3x3 adjoint ``[[R, (y, -x)^T], [0, 1]]`` in tangent order (x, y, theta)."""
         c, s = math.cos(self._t), math.sin(self._t)
-        return np.array([[c, -s, self._y], [s, c, -self._x], [0.0, 0.0, 1.0]])
+        return np.array([c, -s, self._y, s, c, -self._x, 0.0, 0.0, 1.0]).reshape(3, 3)
 
     def inverse_adjoint(self) -> np.ndarray:
         """``Ad(self^-1)``: the Jacobian ``d(X self)/dX`` of a composition."""
         c, s = _cos(self._t), _sin(self._t)
         x, y = self._x, self._y
-        return np.array([[c, s, s * x - c * y], [-s, c, c * x + s * y], [0.0, 0.0, 1.0]])
+        return np.array([c, s, s * x - c * y, -s, c, c * x + s * y, 0.0, 0.0, 1.0]).reshape(3, 3)
 
     def is_close(self, other: SE2, atol: float = 1e-9) -> bool:
         """Whether translations and headings agree within ``atol`` (heading modulo 2 pi)."""

@@ -167,7 +167,7 @@ def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     out[..., 3:, 3:] = R
     if R.ndim == 2:
         tx, ty, tz = np.asarray(t, dtype=np.float64).tolist()
-        out[:3, 3:] = np.array([[0.0, -tz, ty], [tz, 0.0, -tx], [-ty, tx, 0.0]]) @ R
+        out[:3, 3:] = np.array([0.0, -tz, ty, tz, 0.0, -tx, -ty, tx, 0.0]).reshape(3, 3) @ R
     else:
         out[..., :3, 3:] = so3.hat(t) @ R
     return out
@@ -185,9 +185,9 @@ def inverse_adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     out[..., 3:, 3:] = Rt
     if R.ndim == 2:
         tx, ty, tz = np.asarray(t, dtype=np.float64).tolist()
-        out[:3, 3:] = Rt @ np.array([[0.0, tz, -ty], [-tz, 0.0, tx], [ty, -tx, 0.0]])
+        out[:3, 3:] = Rt @ np.array([0.0, tz, -ty, -tz, 0.0, tx, ty, -tx, 0.0]).reshape(3, 3)
     else:
-        out[..., :3, 3:] = -(Rt @ so3.hat(t))
+        out[..., :3, 3:] = np.swapaxes(so3.hat(t) @ R, -1, -2)  # ([t]x R)^T = -R^T [t]x
     return out
 
 
