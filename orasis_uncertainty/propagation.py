@@ -34,16 +34,24 @@ Methods (``METHODS``):
 ``monte_carlo``
     ``n_samples`` seeded samples (``seed``), chunked; mean on the manifold (Gauss-Newton
     iterations of the sample mean of ``Log``) and the covariance about it.
-``cubature`` (the default) and ``precise``
+``cubature`` and ``precise``
     Rao-Blackwellized Gauss-Hermite cubature, exact in the translations. Given the two
     rotation perturbations, ``Exp(a) Exp(b)`` has translation ``V_a rho_a + R_a V_b rho_b``,
     which is linear in the translation noise ``(rho_a, rho_b)``; conditioned on the
     rotations that noise is Gaussian, so the translation part of the moments is integrated
     in closed form, and only the rotation part (2 dims on SE(2), 6 on SE(3)) is integrated
-    numerically with a tensor Gauss-Hermite rule. The mean is corrected: it is moved by
-    Gauss-Newton steps to the point where the expected ``Log`` vanishes, and the
-    covariance is taken about it. ``cubature`` uses a smaller rule and 2 evaluations (about
-    1 ms on SE(3)), ``precise`` a larger rule and 3 evaluations.
+    numerically with a tensor Gauss-Hermite rule (positive weights). The mean is corrected
+    (moved to the point where the expected ``Log`` vanishes) and the covariance is taken
+    about it. Rules (``_RULES``): SE(2) 12 x 12 nodes (cubature) and 32 x 32 nodes with a
+    second evaluation about the corrected mean (precise); SE(3) 3^6 = 729 nodes (cubature)
+    and 4^6 pruned to the 2688 nodes of weight >= 1e-3 of the largest (precise), one
+    evaluation with the chart moved to the corrected mean to first order.
+``default``
+    What ``a @ b`` uses: :data:`DEFAULTS`, the most accurate method that costs at most
+    about 1 ms per compound. SE(2): ``cubature`` (about 0.3-1 ms; it matches Monte Carlo to
+    its noise floor in the cases of the accuracy benchmark, and corrects the mean). SE(3):
+    ``fourth_order`` (about 0.3 ms; it does not move the mean): the cubature rules that beat
+    it at large angles cost 1.5-3 ms on SE(3), and the 729-node rule is no better than it.
 
 Inversion is exact for every method in this convention: ``(M Exp(xi))^-1 = M^-1
 Exp(-Ad(M) xi)``, so the covariance of the inverse is ``Ad(M) C Ad(M)^T`` with no
@@ -72,6 +80,7 @@ __all__ = [
 ]
 
 METHODS = (
+    "default",
     "first_order",
     "second_order",
     "fourth_order",
@@ -80,14 +89,18 @@ METHODS = (
     "cubature",
     "precise",
 )
-DEFAULT_METHOD = "cubature"
+#: The name ``a @ b`` uses; it resolves per group through :data:`DEFAULTS`.
+DEFAULT_METHOD = "default"
+#: The most accurate method that costs at most about 1 ms per compound, per group (see
+#: the module docstring and bench/bench_propagation_accuracy.py for the measurements).
+DEFAULTS = {"SE2": "cubature", "SE3": "fourth_order"}
 
 # Gauss-Hermite nodes per rotation axis, pruning threshold, and number of evaluations
-# (the first at the nominal mean, the next ones re-centred at the corrected mean).
+# (1: one evaluation at the nominal mean, the chart moved to the corrected mean to first
+# order; k > 1: re-evaluated about the corrected mean k - 1 times).
 _RULES = {
-    # group dof -> method -> (nodes per axis, prune, evaluations)
-    3: {"cubature": (10, 0.0, 2), "precise": (24, 0.0, 3)},
-    6: {"cubature": (3, 0.0, 2), "precise": (5, 1e-7, 3)},
+    3: {"cubature": (12, 0.0, 1), "precise": (32, 0.0, 2)},
+    6: {"cubature": (3, 0.0, 1), "precise": (4, 1e-3, 1)},
 }
 
 _MC_CHUNK = 200_000
@@ -195,6 +208,100 @@ SE2_GROUP = Group("SE2", 3, 2, 1, se2.ad(np.eye(3)))
 SE3_GROUP = Group("SE3", 6, 3, 3, se3.ad(np.eye(6)))
 
 
+# --------------------------------------------------------------------------------------
+# fast element-wise kernels for Monte Carlo (unit quaternion + translation on SE(3);
+# the raw (x, y, theta) functions of se2 on SE(2)); no (N, 3, 3) matrix products
+# --------------------------------------------------------------------------------------
+
+
+def _cross(a: tuple, b: tuple) -> tuple:
+    ax, ay, az = a
+    bx, by, bz = b
+    return (ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx)
+
+
+def _q_exp(xi: np.ndarray) -> tuple:
+    """SE(3) ``Exp`` of tangents (N, 6) as (qx, qy, qz, qw, tx, ty, tz) component arrays."""
+    rho = (xi[:, 0], xi[:, 1], xi[:, 2])
+    phi = (xi[:, 3], xi[:, 4], xi[:, 5])
+    t2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
+    t = np.sqrt(t2)
+    small = t < 1e-3
+    ts = np.where(small, 1.0, t)
+    sh = np.where(small, 0.5 - t2 / 48.0, np.sin(0.5 * ts) / ts)
+    qw = np.cos(0.5 * t)
+    B = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(ts)) / (ts * ts))
+    C = np.where(small, 1.0 / 6.0 - t2 / 120.0, (ts - np.sin(ts)) / (ts * ts * ts))
+    pr = _cross(phi, rho)
+    ppr = _cross(phi, pr)
+    tr = tuple(rho[i] + B * pr[i] + C * ppr[i] for i in range(3))
+    return (sh * phi[0], sh * phi[1], sh * phi[2], qw, *tr)
+
+
+def _q_compose(a: tuple, b: tuple) -> tuple:
+    """Product of two SE(3) element arrays (quaternion, translation components)."""
+    ax, ay, az, aw = a[:4]
+    bx, by, bz, bw = b[:4]
+    qx = aw * bx + ax * bw + ay * bz - az * by
+    qy = aw * by - ax * bz + ay * bw + az * bx
+    qz = aw * bz + ax * by - ay * bx + az * bw
+    qw = aw * bw - ax * bx - ay * by - az * bz
+    v = (ax, ay, az)
+    tb = b[4:]
+    c1 = _cross(v, tb)
+    c2 = _cross(v, c1)
+    t = tuple(a[4 + i] + tb[i] + 2.0 * (aw * c1[i] + c2[i]) for i in range(3))
+    return (qx, qy, qz, qw, *t)
+
+
+def _q_log(p: tuple) -> np.ndarray:
+    """SE(3) ``Log`` of element arrays -> tangents (N, 6), ``|phi| <= pi``."""
+    qx, qy, qz, qw = p[:4]
+    sgn = np.where(qw < 0.0, -1.0, 1.0)
+    qx, qy, qz, qw = qx * sgn, qy * sgn, qz * sgn, qw * sgn
+    n = np.sqrt(qx * qx + qy * qy + qz * qz)
+    th = 2.0 * np.arctan2(n, qw)
+    small = n < 1e-8
+    ratio = np.where(small, 2.0 / np.where(small, qw, 1.0), th / np.where(small, 1.0, n))
+    phi = (qx * ratio, qy * ratio, qz * ratio)
+    t2 = th * th
+    smallt = th < 1e-3
+    ths = np.where(smallt, 1.0, th)
+    half = 0.5 * ths
+    D = np.where(
+        smallt,
+        1.0 / 12.0 + t2 / 720.0,
+        1.0 / (ths * ths) - np.cos(half) / (2.0 * ths * np.sin(half)),
+    )
+    t = p[4:]
+    pt = _cross(phi, t)
+    ppt = _cross(phi, pt)
+    out = np.empty((qx.shape[0], 6))
+    for i in range(3):
+        out[:, i] = t[i] - 0.5 * pt[i] + D * ppt[i]
+        out[:, 3 + i] = phi[i]
+    return out
+
+
+def _product_log(g: Group, x: np.ndarray, y: np.ndarray | None, left: np.ndarray | None):
+    """``Log(Exp(left) Exp(x) Exp(y))`` for tangent batches ``x``, ``y`` (N, dof) and a
+    single tangent ``left`` (or None), with the element-wise kernels."""
+    if g.dof == 3:
+        p = se2.exp(x)
+        if y is not None:
+            p = se2.compose(p, se2.exp(y))
+        if left is not None:
+            p = se2.compose(se2.exp(left), p)
+        return se2.log(p)
+    p = _q_exp(x)
+    if y is not None:
+        p = _q_compose(p, _q_exp(y))
+    if left is not None:
+        lq = _q_exp(left[None, :])
+        p = _q_compose(lq, p)
+    return _q_log(p)
+
+
 def inverse_cov(Ad_M: np.ndarray, C: np.ndarray) -> np.ndarray:
     """Exact covariance of ``T^-1`` for ``T = M Exp(xi)``: ``Ad(M) C Ad(M)^T``."""
     return Ad_M @ C @ np.swapaxes(Ad_M, -1, -2)
@@ -280,26 +387,27 @@ def _sigma_point(g: Group, Ca: np.ndarray, Cb: np.ndarray) -> tuple[np.ndarray, 
 def monte_carlo_samples(
     g: Group, Ca: np.ndarray, Cb: np.ndarray, n_samples: int, rng: np.random.Generator
 ) -> np.ndarray:
-    """Tangent samples ``Log(Exp(a) Exp(b))`` (n, dof), drawn in chunks."""
+    """Tangent samples ``Log(Exp(a) Exp(b))`` (n, dof), ``a ~ N(0, Ca)``, ``b ~ N(0, Cb)``,
+    drawn in chunks from ``rng``."""
     out = np.empty((n_samples, g.dof))
     La, Lb = _sqrt_psd(Ca), _sqrt_psd(Cb)
     for s in range(0, n_samples, _MC_CHUNK):
         m = min(_MC_CHUNK, n_samples - s)
         a = rng.standard_normal((m, g.dof)) @ La.T
         b = rng.standard_normal((m, g.dof)) @ Lb.T
-        out[s : s + m] = g.log(*g.compose(*g.exp(a), *g.exp(b)))
+        out[s : s + m] = _product_log(g, a, b, None)
     return out
 
 
 def tangent_moments(
-    g: Group, f: np.ndarray, iters: int = 3
+    g: Group, f: np.ndarray, iters: int = 2
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Moments of equally weighted tangent samples ``f`` (n, dof) taken about the identity.
 
     Returns ``(mu, C, S0)``: the manifold mean ``Exp(mu)`` (Gauss-Newton on the sample mean
-    of ``Log``), the covariance about it, and the raw second moment ``E[f f^T]`` about the
-    identity (what a method that does not move the mean should be compared with).
-    Chunked, so ``f`` may hold millions of samples.
+    of ``Log(Exp(mu)^-1 Exp(f))``), the covariance about it, and the raw second moment
+    ``E[f f^T]`` about the identity (what a method that keeps the mean should be compared
+    with). Chunked, so ``f`` may hold millions of samples.
     """
     n = f.shape[0]
     S0 = np.zeros((g.dof, g.dof))
@@ -309,18 +417,17 @@ def tangent_moments(
     S0 /= n
     mu = f.mean(axis=0)
     for it in range(iters + 1):
-        Ri, ti = g.inverse(*g.exp(mu))
         tot = np.zeros(g.dof)
         S = np.zeros((g.dof, g.dof))
         for s in range(0, n, _MC_CHUNK):
-            e = g.log(*g.compose(Ri, ti, *g.exp(f[s : s + _MC_CHUNK])))
+            e = _product_log(g, f[s : s + _MC_CHUNK], None, -mu)
             tot += e.sum(axis=0)
             S += e.T @ e
         delta = tot / n
         if it == iters or not np.any(np.abs(delta) > 1e-12):
             C = S / n - np.outer(delta, delta)
             break
-        mu = g.log(*g.compose(*g.exp(mu), *g.exp(delta)))
+        mu = _product_log(g, mu[None, :], delta[None, :], None)[0]
     return mu, _sym(C), _sym(S0)
 
 
@@ -344,7 +451,7 @@ def _monte_carlo(
 class _RBParts:
     """Per-input pieces of the conditional Gaussian of the translation given the rotation."""
 
-    __slots__ = ("F", "G", "P")
+    __slots__ = ("F", "G", "L", "P")
 
     def __init__(self, g: Group, C: np.ndarray) -> None:
         k = g.tdim
@@ -352,6 +459,7 @@ class _RBParts:
         self.F = _sqrt_psd(Cpp)  # phi = F u, u ~ N(0, I)
         self.G = Crp @ _pinv_psd(Cpp)  # E[rho | phi] = G phi
         self.P = _sym(Crr - self.G @ Crp.T)  # Cov[rho | phi]
+        self.L = _sqrt_psd(self.P)
 
 
 def _rb_eval(
@@ -391,25 +499,184 @@ def _rb_eval(
     return mean, S
 
 
+def _cols(M: np.ndarray) -> list[tuple]:
+    """Columns of a constant (k, c) matrix as tuples of floats (for the vector kernels)."""
+    return [tuple(float(x) for x in M[:, j]) for j in range(M.shape[1])]
+
+
+def _matvec(M: np.ndarray, v: tuple) -> tuple:
+    """Constant (k, k) matrix times a vector of component arrays."""
+    k = M.shape[0]
+    return tuple(sum(M[i, j] * v[j] for j in range(k)) for i in range(k))
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product along axis 0 of stacked vectors (3, ...) (broadcasting)."""
+    return np.stack(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+def _rb_eval3(pa: _RBParts, pb: _RBParts, u: np.ndarray, w: np.ndarray, left: np.ndarray):
+    """SE(3) Rao-Blackwellized evaluation, element-wise on stacked (3, K, m) vectors.
+
+    For ``e = Log(Exp(left) Exp(a) Exp(b))`` with rotations ``phi_a = F_a u_a``,
+    ``phi_b = F_b u_b`` from the rule, the translation part is ``Vi (t_c + R_c (V_a rho_a +
+    R_a V_b rho_b))`` with ``rho ~ N(G phi, L L^T)`` given the rotation; its conditional mean
+    and the columns ``Vi R_c V_a L_a``, ``Vi R_c R_a V_b L_b`` go through one pipeline.
+    Returns the weighted first moment (6,) and second moment (6, 6) of ``e``.
+    """
+    m = u.shape[0]
+    phia = pa.F @ u[:, :3].T  # (3, m)
+    phib = pb.F @ u[:, 3:].T
+    t2a = np.einsum("im,im->m", phia, phia)
+    t2b = np.einsum("im,im->m", phib, phib)
+    _, Ba, Ca = so3._coeffs(t2a, np.sqrt(t2a))
+    _, Bb, Cb = so3._coeffs(t2b, np.sqrt(t2b))
+    # V_a [G_a phi_a, L_a]   and   V_b [G_b phi_b, L_b]
+    Xa = np.empty((3, 4, m))
+    Xa[:, 0] = pa.G @ phia
+    Xa[:, 1:] = pa.L[:, :, None]
+    Xb = np.empty((3, 4, m))
+    Xb[:, 0] = pb.G @ phib
+    Xb[:, 1:] = pb.L[:, :, None]
+    pa1, pb1 = phia[:, None, :], phib[:, None, :]
+    c = _cross3(pa1, Xa)
+    Za = Xa + Ba * c + Ca * _cross3(pa1, c)
+    c = _cross3(pb1, Xb)
+    Zb = Xb + Bb * c + Cb * _cross3(pb1, c)
+    # quaternions of the rotations; R_a applied to Zb
+    ta, tb = np.sqrt(t2a), np.sqrt(t2b)
+    sa = np.where(ta < 1e-3, 0.5 - t2a / 48.0, np.sin(0.5 * ta) / np.where(ta < 1e-3, 1.0, ta))
+    sb = np.where(tb < 1e-3, 0.5 - t2b / 48.0, np.sin(0.5 * tb) / np.where(tb < 1e-3, 1.0, tb))
+    qav, qaw = phia * sa, np.cos(0.5 * ta)
+    qbv, qbw = phib * sb, np.cos(0.5 * tb)
+    qa1 = qav[:, None, :]
+    c = _cross3(qa1, Zb)
+    Zb = Zb + 2.0 * (qaw * c + _cross3(qa1, c))
+    # stack: [conditional mean, V_a L_a columns, R_a V_b L_b columns], then R_c and t_c
+    Z = np.empty((3, 7, m))
+    Z[:, 0] = Za[:, 0] + Zb[:, 0]
+    Z[:, 1:4] = Za[:, 1:]
+    Z[:, 4:] = Zb[:, 1:]
+    Rc, tc = se3.exp(left)
+    Z = np.tensordot(Rc, Z, axes=(1, 0))
+    Z[:, 0] += tc[:, None]
+    # rotation: q = q_c q_a q_b, e_phi = log
+    lq = _q_exp(left[None, :])
+    cx, cy, cz, cw = (float(v[0]) for v in lq[:4])
+    ax, ay, az = qav
+    bx, by, bz = qbv
+    # q_c q_a
+    dx = cw * ax + cx * qaw + cy * az - cz * ay
+    dy = cw * ay - cx * az + cy * qaw + cz * ax
+    dz = cw * az + cx * ay - cy * ax + cz * qaw
+    dw = cw * qaw - cx * ax - cy * ay - cz * az
+    # (q_c q_a) q_b
+    qx = dw * bx + dx * qbw + dy * bz - dz * by
+    qy = dw * by - dx * bz + dy * qbw + dz * bx
+    qz = dw * bz + dx * by - dy * bx + dz * qbw
+    qw = dw * qbw - dx * bx - dy * by - dz * bz
+    sgn = np.where(qw < 0.0, -1.0, 1.0)
+    qv = np.stack([qx, qy, qz]) * sgn
+    qw = qw * sgn
+    nv = np.sqrt(np.einsum("im,im->m", qv, qv))
+    th = 2.0 * np.arctan2(nv, qw)
+    small = nv < 1e-8
+    ratio = np.where(small, 2.0 / np.where(small, qw, 1.0), th / np.where(small, 1.0, nv))
+    ephi = qv * ratio
+    D = so3._inv_coeff(th * th, th)
+    e1 = ephi[:, None, :]
+    c = _cross3(e1, Z)
+    Z = Z - 0.5 * c + D * _cross3(e1, c)
+    E = np.empty((6, m))
+    E[:3] = Z[:, 0]
+    E[3:] = ephi
+    Y = (Z[:, 1:] * np.sqrt(w)).reshape(3, 6 * m)
+    mean = E @ w
+    S = (E * w) @ E.T
+    S[:3, :3] += Y @ Y.T
+    return mean, S
+
+
+def _rb_eval2(pa: _RBParts, pb: _RBParts, u: np.ndarray, w: np.ndarray, left: np.ndarray):
+    """SE(2) :func:`_rb_eval`, element-wise (planar rotations commute: theta adds)."""
+    tha = u[:, 0] * pa.F[0, 0]
+    thb = u[:, 1] * pb.F[0, 0]
+    lc = se2.exp(left)
+    cc, sc = np.cos(lc[2]), np.sin(lc[2])
+    eth = se2.wrap_angle(lc[2] + tha + thb)
+    h = 0.5 * eth
+    small = np.abs(eth) < 1e-4
+    hs = np.where(small, 1.0, h)
+    al = np.where(small, 1.0 - eth * eth / 12.0, hs * np.cos(hs) / np.sin(hs))
+
+    def vcoef(th: np.ndarray):
+        a, b, _, _ = se2._coeffs(th)
+        return a, b
+
+    aa, ba = vcoef(tha)
+    ab, bb = vcoef(thb)
+    ca, sa = np.cos(tha), np.sin(tha)
+
+    def va(v):  # V(theta_a) v
+        return aa * v[0] - ba * v[1], ba * v[0] + aa * v[1]
+
+    def vbr(v):  # R(theta_a) V(theta_b) v
+        x, y = ab * v[0] - bb * v[1], bb * v[0] + ab * v[1]
+        return ca * x - sa * y, sa * x + ca * y
+
+    def tail(v):  # V(e)^-1 R_c v
+        x, y = cc * v[0] - sc * v[1], sc * v[0] + cc * v[1]
+        return x, y
+
+    def vinv(v):
+        return al * v[0] + h * v[1], -h * v[0] + al * v[1]
+
+    ma = (pa.G[0, 0] * tha, pa.G[1, 0] * tha)
+    mb = (pb.G[0, 0] * thb, pb.G[1, 0] * thb)
+    x1, y1 = va(ma)
+    x2, y2 = vbr(mb)
+    rx, ry = tail((x1 + x2, y1 + y2))
+    m = vinv((lc[0] + rx, lc[1] + ry))
+    n = u.shape[0]
+    Y = np.empty((n, 2, 4))
+    for j, c in enumerate(_cols(pa.L)):
+        Y[:, 0, j], Y[:, 1, j] = vinv(tail(va(c)))
+    for j, c in enumerate(_cols(pb.L)):
+        Y[:, 0, 2 + j], Y[:, 1, 2 + j] = vinv(tail(vbr(c)))
+    Yw = Y * np.sqrt(w)[:, None, None]
+    EP = np.tensordot(Yw, Yw, axes=([0, 2], [0, 2]))
+    E = np.empty((n, 3))
+    E[:, 0], E[:, 1], E[:, 2] = m[0], m[1], eth
+    mean = w @ E
+    S = (E * w[:, None]).T @ E
+    S[:2, :2] += EP
+    return mean, S
+
+
 def _rb_cubature(
     g: Group, Ca: np.ndarray, Cb: np.ndarray, nodes: int, prune: float, evals: int
 ) -> tuple[np.ndarray, np.ndarray]:
+    """Rao-Blackwellized cubature (module docstring): ``evals`` evaluations, the first
+    about the nominal mean, each next one about the mean corrected by the previous."""
     u, w = gauss_hermite(2 * g.rdim, nodes, prune)
     pa, pb = _RBParts(g, Ca), _RBParts(g, Cb)
-    k = g.tdim
-    Rc = np.eye(k)
-    tc = np.zeros(k)
+    ev = _rb_eval3 if g.rdim == 3 else _rb_eval2
     mu = np.zeros(g.dof)
     for it in range(evals):
-        mean, S = _rb_eval(g, pa, pb, u, w, Rc, tc)
+        mean, S = ev(pa, pb, u, w, -mu)
         if it == evals - 1:
             break
-        # move the centre to Exp(mu) Exp(mean) and re-evaluate about it
-        mu = g.log(*g.compose(*g.exp(mu), *g.exp(mean)))
-        Rc, tc = g.inverse(*g.exp(mu))
+        mu = _product_log(g, mu[None, :], mean[None, :], None)[0]
     C = S - np.outer(mean, mean)
     if np.any(np.abs(mean) > 1e-14):
-        mu = g.log(*g.compose(*g.exp(mu), *g.exp(mean)))
+        mu = _product_log(g, mu[None, :], mean[None, :], None)[0]
+        if evals == 1:
+            # one evaluation: move the chart to the corrected mean to first order,
+            # Exp(mu + d) ~= Exp(mu) Exp(Jr(mu) d)
+            J = (se3 if g.rdim == 3 else se2).right_jacobian(mu)
+            C = J @ C @ J.T
     return mu, _sym(C)
 
 
@@ -434,6 +701,8 @@ def exp_product_moments(
     ``mu`` is zero for the methods that do not correct the mean. ``n_samples`` and
     ``seed`` (an int or a ``numpy.random.Generator``) apply to ``monte_carlo`` only.
     """
+    if method == "default":
+        method = DEFAULTS[g.name]
     if method == "first_order" or method == "second_order":
         return np.zeros(g.dof), Ca + Cb
     if method == "fourth_order":

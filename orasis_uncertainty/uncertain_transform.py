@@ -275,9 +275,10 @@ class UncertainTransform:
     ) -> UncertainTransform:
         """``self o other`` (``D_ik = D_ij o D_jk``) for independent ``self`` and ``other``.
 
-        ``method``: one of ``propagation.METHODS`` (default ``propagation.DEFAULT_METHOD``;
-        for partial inputs the default is ``first_order``, the only method defined for
-        them). ``options``: ``n_samples``, ``seed`` for ``monte_carlo``.
+        ``method``: one of ``propagation.METHODS``; None or ``"default"`` means
+        ``propagation.DEFAULTS[group]`` (``cubature`` on SE(2), ``fourth_order`` on SE(3)),
+        and ``first_order`` for partial inputs, the only method defined for them.
+        ``options``: ``n_samples``, ``seed`` for ``monte_carlo``.
         """
         if method == "first_order" and type(other) is UncertainTransform:
             m1 = self._mean
@@ -296,10 +297,9 @@ class UncertainTransform:
                 C += C2
                 return UncertainTransform._make(m1.compose(m2), C)
         self._check_other(other)
-        if method is None:
-            method = (
-                "first_order" if self._cov is None or other._cov is None else _prop.DEFAULT_METHOD
-            )
+        if method is None or method == "default":
+            partial = self._cov is None or other._cov is None
+            method = "first_order" if partial else _prop.DEFAULTS[_group(self._mean).name]
         else:
             _prop.check_method(method)
         m1, m2 = self._mean, other._mean
