@@ -4,13 +4,12 @@
 
 Both modes build one message stream from the dataset (:func:`build_stream`):
 
-- ``relations_in``: at the first stamp, the anchor D_odom,base = identity (variances 1e-9):
-  the odometry frame is the robot's pose at the start of the replay, so beacon estimates
-  can be asked for in ``odom``;
 - ``odometry`` (geometry_msgs/PoseWithCovarianceStamped, pose of base in odom): the
   velocity commands, delayed by ``--command-delay`` (see ``mrclam.DEFAULT_COMMAND_DELAY``),
   integrated exactly along arcs with the covariance of ``motion_model.MotionNoise``
-  (ROS / parent convention), at every measurement stamp and every ``--odom-period`` s;
+  (ROS / parent convention), at every measurement stamp and every ``--odom-period`` s; the
+  estimator anchors ``odom`` at the first one, so the odometry frame is the robot's pose at
+  the start of the replay and beacon estimates can be asked for in ``odom``;
 - ``observations`` (nav_msgs/Odometry, header.frame_id = base, child = ``landmark_<subject>``):
   range-bearing readings as a position with the covariance of
   ``motion_model.RangeBearingNoise``, yaw variance "not measured" (1e6).
@@ -62,6 +61,7 @@ __all__ = [
     "run_online",
 ]
 
+#: Variance of the odometry at its first stamp (the odom origin), m^2 and rad^2.
 ANCHOR_VARIANCE = 1e-9
 #: Errors of successive readings of one landmark are strongly correlated in time. Measured on
 #: dataset 6 (all robots, residuals against ground truth normalized by the range sigma,
@@ -143,8 +143,7 @@ class ReplayStream:
         return float(self.stamps[0])
 
     def messages(self):
-        """Yield ('relation'|'odometry'|'observation', stamp, index) in publishing order."""
-        yield ("relation", self.t0, 0)
+        """Yield ('odometry'|'observation', stamp, index) in publishing order."""
         j = 0
         m = self.obs_stamp.size
         for k in range(self.stamps.size):
@@ -270,17 +269,13 @@ def _observation_block(cov2: np.ndarray) -> np.ndarray:
     return block
 
 
-def _anchor_block() -> np.ndarray:
-    return np.eye(3) * ANCHOR_VARIANCE
-
-
 def _fill_header(msg: Any, frame: str, stamp: float) -> None:
     msg.header.frame_id = frame
     conv.seconds_to_stamp(stamp, msg.header.stamp)
 
 
 def fill_message(stream: ReplayStream, kind: str, index: int, msg: Any) -> Any:
-    """Fill a PoseWithCovarianceStamped ('odometry') or Odometry (the others) in place."""
+    """Fill a PoseWithCovarianceStamped ('odometry') or Odometry ('observation') in place."""
     o = stream.options
     if kind == "odometry":
         _fill_header(msg, o.odom_frame, float(stream.stamps[index]))
@@ -293,14 +288,13 @@ def fill_message(stream: ReplayStream, kind: str, index: int, msg: Any) -> Any:
         px, py = stream.obs_point[index]
         conv.fill_pose(SE2(float(px), float(py), 0.0), msg.pose.pose)
         msg.pose.covariance = _covariance36(_observation_block(stream.obs_cov[index]))
-    elif kind == "relation":
-        _fill_header(msg, o.odom_frame, stream.t0)
-        msg.child_frame_id = o.base_frame
-        conv.fill_pose(SE2(0.0, 0.0, 0.0), msg.pose.pose)
-        msg.pose.covariance = _covariance36(_anchor_block())
     else:
         raise ValueError(f"unknown message kind {kind!r}")
     return msg
+
+
+def _stamp_ns(stamp: Any) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def _stand_in() -> SimpleNamespace:
@@ -372,7 +366,7 @@ def run_offline(stream: ReplayStream, progress: bool = True) -> ReplayResult:
     history: list = []
     trajectory: list = []
     rejected: dict[str, int] = dict(stream.rejected)
-    total = 1 + stream.stamps.size + stream.obs_stamp.size
+    total = stream.stamps.size + stream.obs_stamp.size
     started = time.monotonic()
     last = [started]
     next_checkpoint = stream.t0 + o.checkpoint_period
@@ -385,12 +379,9 @@ def run_offline(stream: ReplayStream, progress: bool = True) -> ReplayResult:
             rel = conv.pose_stamped_to_relation(msg, o.base_frame, 2)
             est.odometry(rel.transform, rel.stamp)
             trajectory.append(_robot_pose(est, o, rel.stamp))
-        elif kind == "observation":
-            rel = conv.odometry_to_relation(msg, 2)
-            est.observe(rel.parent, rel.child, rel.transform, rel.stamp)
         else:
             rel = conv.odometry_to_relation(msg, 2)
-            est.add_relation(rel.parent, rel.child, rel.transform, rel.stamp)
+            est.observe(rel.parent, rel.child, rel.transform, rel.stamp)
         if progress:
             _progress(done, total, started, last, "offline")
     final = _snapshot(est, o)
@@ -488,15 +479,8 @@ def run_online(
         durability=DurabilityPolicy.VOLATILE,
         history=HistoryPolicy.KEEP_LAST,
     )
-    latched = QoSProfile(
-        depth=10,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL,
-        history=HistoryPolicy.KEEP_LAST,
-    )
     pub_odom = node.create_publisher(PoseWithCovarianceStamped, "odometry", reliable)
     pub_obs = node.create_publisher(Odometry, "observations", reliable)
-    pub_rel = node.create_publisher(Odometry, "relations_in", latched)
     received: dict[str, tuple[float, np.ndarray, np.ndarray]] = {}
     echoes: set[tuple[str, int]] = set()
 
@@ -515,16 +499,14 @@ def run_online(
     try:
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline and (
-            pub_odom.get_subscription_count() == 0
-            or pub_obs.get_subscription_count() == 0
-            or pub_rel.get_subscription_count() == 0
+            pub_odom.get_subscription_count() == 0 or pub_obs.get_subscription_count() == 0
         ):
             if proc is not None and proc.poll() is not None:
                 raise RuntimeError(f"estimator exited early: {proc.stderr.read()[-2000:]}")
             executor.spin_once(timeout_sec=0.05)
         if pub_odom.get_subscription_count() == 0:
             raise RuntimeError("no estimator subscribed to odometry within 30 s")
-        total = 1 + stream.stamps.size + stream.obs_stamp.size
+        total = stream.stamps.size + stream.obs_stamp.size
         last = [started]
         data_start = stream.t0
         wall_start = time.monotonic()
@@ -538,22 +520,13 @@ def run_online(
                     history.append((stamp, {k: (v[1], v[2]) for k, v in received.items()}))
                     next_checkpoint += o.checkpoint_period
                 pub_odom.publish(fill_message(stream, kind, index, PoseWithCovarianceStamped()))
-            elif kind == "observation":
+            else:
                 msg = fill_message(stream, kind, index, Odometry())
                 pub_obs.publish(msg)
-                key = (
-                    msg.child_frame_id,
-                    msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec,
-                )
+                key = (msg.child_frame_id, _stamp_ns(msg.header.stamp))
                 wait_until = time.monotonic() + echo_timeout
                 while key not in echoes and time.monotonic() < wait_until:
                     executor.spin_once(timeout_sec=0.005)
-            else:
-                pub_rel.publish(fill_message(stream, kind, index, Odometry()))
-                # the anchor must be in the store before the first odometry message
-                wait_until = time.monotonic() + 1.0
-                while time.monotonic() < wait_until:
-                    executor.spin_once(timeout_sec=0.02)
             if progress:
                 _progress(done, total, started, last, f"online x{rate:g}")
         # let the last answers arrive
