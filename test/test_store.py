@@ -98,8 +98,9 @@ def test_example2_with_a_moving_robot_frame_gives_the_same_answer():
 
 
 def test_example2_inconsistent_measurements_match_the_seed_formula_to_second_order():
-    # With a loop residual e (here |e| ~ 0.06) the batch optimum linearizes at the optimum,
-    # the seed's formula at the measurements: they differ by O(|e|^2 * sigma) terms.
+    # With a loop residual e (here |e| ~ 0.07) the batch optimum linearizes at the optimum,
+    # the seed's formula at the measurements: they differ by second-order terms,
+    # O(|e|^2 sigma) ~ 5e-4 at most here (measured: 2e-5 on the mean, 1e-5 on the cov).
     d_o1b, d_o1o2, d_o2b, via_o1 = _example2_inputs(consistent=False)
     expected = d_o2b.merge(via_o1)
     store = TransformStore(2)
@@ -107,8 +108,8 @@ def test_example2_inconsistent_measurements_match_the_seed_formula_to_second_ord
     store.add_relation("O1", "O2", d_o1o2)
     store.add_relation("O2", "B", d_o2b)
     got = store.relation("O2", "B")
-    np.testing.assert_allclose(got.mean.matrix(), expected.mean.matrix(), atol=3e-3)
-    np.testing.assert_allclose(got.cov, expected.cov, atol=3e-4)
+    np.testing.assert_allclose(got.mean.matrix(), expected.mean.matrix(), atol=5e-4)
+    np.testing.assert_allclose(got.cov, expected.cov, atol=5e-4)
 
 
 # ---------------------------------------------------------------------------- two walls
@@ -167,7 +168,8 @@ def test_position_only_beacon_is_a_point_frame_with_partial_relations():
     store.add_relation("O1", "O2", d12)
     z1 = np.array([3.0, 1.0])
     store.add_relation("O1", "B", pos_only2(*z1, var=0.01))
-    assert store.is_point("B") and not store.is_point("O2")
+    assert store.is_point("B")
+    assert not store.is_point("O2")
     # consistent second observation from O2
     t12, R12 = d12.mean.translation, d12.mean.rotation
     z2 = R12.T @ (z1 - t12)
@@ -175,7 +177,8 @@ def test_position_only_beacon_is_a_point_frame_with_partial_relations():
     rel = store.relation("O2", "B")
     assert rel.is_partial
     assert rel.unknown_basis.shape[1] == 1
-    assert np.allclose(rel.information[2, :], 0) and np.allclose(rel.information[:, 2], 0)
+    assert np.allclose(rel.information[2, :], 0)
+    assert np.allclose(rel.information[:, 2], 0)
     np.testing.assert_allclose(rel.mean.translation, z2, atol=1e-12)
     # hand fusion: via O1, p = R12^T (z1 - t12); with D_12 = M Exp(rho, phi),
     # p' = Exp(-phi) (p - rho) ~= p - rho + (p_y, -p_x) phi, and z1's noise rotated by R12^T
@@ -201,7 +204,8 @@ def test_position_only_frame_cannot_be_a_parent_or_get_orientation():
     assert states_equal(before, store_state(store))
     # a position-only relation between two oriented frames is fine
     r = store.add_relation("O", "A", pos_only2(1.0, 0.01))
-    assert r.accepted and r.dof == 2
+    assert r.accepted
+    assert r.dof == 2
 
 
 def test_partial_relation_updates_only_the_measured_axes():
@@ -226,13 +230,15 @@ def test_position_only_beacons_in_3d():
         "O1", "B", UncertainTransform.from_information(SE3.from_xyz_rpy(*z, 0, 0, 0), info)
     )
     rel = store.relation("O2", "B")
-    assert rel.is_partial and rel.unknown_basis.shape[1] == 3
+    assert rel.is_partial
+    assert rel.unknown_basis.shape[1] == 3
     expected = SE3.from_xyz_rpy(1.0, 0.2, 0.1, 0.05, -0.02, 0.3).inverse() @ SE3.from_xyz_rpy(
         *z, 0, 0, 0
     )
     np.testing.assert_allclose(rel.mean.translation, expected.translation, atol=1e-12)
     r = store.add_relation("O2", "B", UncertainTransform.from_information(expected, info))
-    assert r.accepted and r.distance2 == pytest.approx(0.0, abs=1e-18)
+    assert r.accepted
+    assert r.distance2 == pytest.approx(0.0, abs=1e-18)
 
 
 # ---------------------------------------------------------------------------- gating
@@ -244,15 +250,20 @@ def test_gating_rejects_inconsistent_relation_with_its_distance_and_changes_noth
     bad = ut2(5.0, 3.0, 1.0)  # far from O->B = (2, 0, 0)
     d2, dof = store.mahalanobis("O", "B", bad)
     res = store.add_relation("O", "B", bad)
-    assert not res.accepted and res.reason == "gate" and res.kind == "rejected"
+    assert not res.accepted
+    assert res.reason == "gate"
+    assert res.kind == "rejected"
     assert res.dof == dof == 3
     assert res.distance2 == pytest.approx(d2, rel=1e-12)
     assert res.threshold2 == pytest.approx(chi2_quantile(0.99, 3))
-    assert res.distance2 > res.threshold2 and res.distance == pytest.approx(math.sqrt(d2))
+    assert res.distance2 > res.threshold2
+    assert res.distance == pytest.approx(math.sqrt(d2))
     assert states_equal(before, store_state(store))
     # consistent one is merged; a per-call gate can be switched off
     ok = store.add_relation("O", "B", ut2(2.05, 0.02, 0.01))
-    assert ok.accepted and ok.kind == "update" and ok.distance2 < ok.threshold2
+    assert ok.accepted
+    assert ok.kind == "update"
+    assert ok.distance2 < ok.threshold2
     forced = store.add_relation("O", "B", bad, gate=False)
     assert forced.accepted
 
@@ -263,7 +274,7 @@ def test_gate_distance_is_the_innovation_mahalanobis_distance():
     store = TransformStore(2)
     store.add_relation("O", "A", ut2(1.0, 0.0, 0.0))
     z = ut2(1.0 + 1e-4, -1e-4, 2e-5)
-    d2, dof = store.mahalanobis("O", "A", z)
+    d2, _dof = store.mahalanobis("O", "A", z)
     r = (z.mean.inverse() @ SE2(1.0, 0.0, 0.0)).log()
     assert d2 == pytest.approx(r @ np.linalg.solve(2 * C2, r), rel=1e-3)
 
@@ -406,6 +417,7 @@ def test_store_dimension_is_fixed_by_the_first_relation():
     with pytest.raises(ValueError, match="mismatched"):
         store.add_relation("b", "c", ut2(1, 0, 0))
     store.reset()
-    assert store.frames() == [] and store.dim is None
+    assert store.frames() == []
+    assert store.dim is None
     store.add_relation("a", "b", ut2(1, 0, 0))
     assert store.dim == 2
