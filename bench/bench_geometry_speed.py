@@ -166,6 +166,64 @@ def main(argv: list[str] | None = None) -> None:
         del out
         print(f"{label:40s} {inputs / 2 / 1e6:13.1f} {peak / 1e6:17.1f}")
     print("numbers = one operand's arrays; peak = result plus temporaries of the call")
+    if gtsam is not None:
+        cross_check_gtsam(rng)
+
+
+def cross_check_gtsam(rng: np.random.Generator, n: int = 200) -> None:
+    """Max |difference| to GTSAM on random tangents (GTSAM Pose3 orders (phi, rho)).
+
+    SE(2) headings are kept at |theta| >= 0.05: below that GTSAM 4.3.0's Pose2
+    ExpmapDerivative / LogmapDerivative closed forms lose digits to cancellation (at
+    theta = 3e-4 they differ from a long-double evaluation by 2e-9 and 1.5e-6), while orasis
+    switches to Taylor series there (test_se2.py checks them against central differences).
+    """
+    perm = [3, 4, 5, 0, 1, 2]
+    P = np.zeros((6, 6))
+    P[:3, 3:] = np.eye(3)
+    P[3:, :3] = np.eye(3)
+    worst = dict.fromkeys(
+        [
+            "Pose2 Expmap",
+            "Pose2 ExpmapDerivative",
+            "Pose2 LogmapDerivative",
+            "Pose2 AdjointMap",
+            "Pose3 Expmap",
+            "Pose3 Logmap",
+            "Pose3 ExpmapDerivative",
+            "Pose3 AdjointMap",
+        ],
+        0.0,
+    )
+    for _ in range(n):
+        x2 = rng.normal(size=3) * np.array([2.0, 2.0, 1.0])
+        if abs(x2[2]) < 0.05:  # GTSAM's Pose2 closed forms cancel there (see docstring)
+            x2[2] = 0.05 if x2[2] >= 0 else -0.05
+        g2 = gtsam.Pose2.Expmap(x2)
+        o2 = se2.exp(x2)
+        d = [g2.x() - o2[0], g2.y() - o2[1], np.angle(np.exp(1j * (g2.theta() - o2[2])))]
+        worst["Pose2 Expmap"] = max(worst["Pose2 Expmap"], np.abs(d).max())
+        jr = np.abs(gtsam.Pose2.ExpmapDerivative(x2) - se2.right_jacobian(x2)).max()
+        worst["Pose2 ExpmapDerivative"] = max(worst["Pose2 ExpmapDerivative"], jr)
+        jri = np.abs(gtsam.Pose2.LogmapDerivative(g2) - se2.inverse_right_jacobian(se2.log(o2)))
+        worst["Pose2 LogmapDerivative"] = max(worst["Pose2 LogmapDerivative"], jri.max())
+        ad2 = np.abs(g2.AdjointMap() - se2.adjoint(o2)).max()
+        worst["Pose2 AdjointMap"] = max(worst["Pose2 AdjointMap"], ad2)
+        xi = rng.normal(size=6)
+        g3 = gtsam.Pose3.Expmap(xi[perm])
+        R, t = se3.exp(xi)
+        e3 = max(np.abs(g3.rotation().matrix() - R).max(), np.abs(g3.translation() - t).max())
+        worst["Pose3 Expmap"] = max(worst["Pose3 Expmap"], e3)
+        lg = np.abs(gtsam.Pose3.Logmap(g3)[perm] - se3.log(R, t)).max()
+        worst["Pose3 Logmap"] = max(worst["Pose3 Logmap"], lg)
+        j3 = np.abs(P @ gtsam.Pose3.ExpmapDerivative(xi[perm]) @ P - se3.right_jacobian(xi))
+        worst["Pose3 ExpmapDerivative"] = max(worst["Pose3 ExpmapDerivative"], j3.max())
+        a3 = np.abs(P @ g3.AdjointMap() @ P - se3.adjoint(R, t)).max()
+        worst["Pose3 AdjointMap"] = max(worst["Pose3 AdjointMap"], a3)
+    print()
+    print(f"cross-check against gtsam on {n} random tangents (max |difference|)")
+    for k, v in worst.items():
+        print(f"  {k:28s} {v:.2e}")
 
 
 if __name__ == "__main__":
