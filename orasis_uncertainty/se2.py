@@ -79,7 +79,7 @@ def wrap_angle(a: Any) -> Any:
     return out[()] if out.ndim == 0 else out
 
 
-def _wrap_inplace(th: np.ndarray) -> None:
+def _wrap_inplace(th: np.ndarray, scratch: np.ndarray | None = None) -> None:
     """Wrap an array of angles to (-pi, pi] in place (angles already inside are untouched).
 
     ``th - 2 pi ceil((th - pi) / (2 pi))`` in a temporary, then a fix-up of the rare
@@ -88,7 +88,10 @@ def _wrap_inplace(th: np.ndarray) -> None:
     if th.ndim == 0:
         th[()] = wrap_angle(float(th))
         return
-    k = th - _PI
+    if scratch is None or scratch.shape != th.shape:
+        k = th - _PI
+    else:  # reuse a free buffer of the caller (saves one allocation in big batches)
+        k = np.subtract(th, _PI, out=scratch)
     k *= 1.0 / _TWO_PI
     np.ceil(k, out=k)
     if not k.any():
@@ -126,7 +129,7 @@ def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     x += a[..., 0]
     y += a[..., 1]
     np.add(at, b[..., 2], out=th)
-    _wrap_inplace(th)
+    _wrap_inplace(th, c)
     return out
 
 
