@@ -408,7 +408,6 @@ def test_reset_empties_the_store_and_keeps_counters():
 
 
 def test_save_and_load_continue_with_the_same_beacons(tmp_path):
-    pytest.importorskip("orasis_uncertainty.persistence")  # the store's SQLite layer
     est = make()
     est.odometry(ut2(0, 0, 0, np.eye(3) * 1e-6), 1.0)
     est.observe("base_link", "B1", ut2(1, 1, 0), 1.0)
