@@ -73,7 +73,7 @@ _new = object.__new__
 def wrap_angle(a: Any) -> Any:
     """Wrap angle(s) to (-pi, pi]. Works on floats and arrays (returns a new array)."""
     if isinstance(a, float):
-        return _PI - (_PI - a) % _TWO_PI
+        return a if -_PI < a <= _PI else _PI - (_PI - a) % _TWO_PI
     out = np.array(a, dtype=np.float64)
     _wrap_inplace(out)
     return out[()] if out.ndim == 0 else out
@@ -380,7 +380,9 @@ def to_matrix(p: np.ndarray) -> np.ndarray:
 def from_matrix(M: np.ndarray) -> np.ndarray:
     """Homogeneous matrices (..., 3, 3) -> poses (..., 3) (no validation; see SE2.from_matrix)."""
     M = np.asarray(M, dtype=np.float64)
-    return np.stack([M[..., 0, 2], M[..., 1, 2], np.arctan2(M[..., 1, 0], M[..., 0, 0])], axis=-1)
+    th = np.arctan2(M[..., 1, 0], M[..., 0, 0])
+    th = np.where(th == -_PI, _PI, th)  # atan2 can return -pi; keep (-pi, pi]
+    return np.stack([M[..., 0, 2], M[..., 1, 2], th], axis=-1)
 
 
 def transform_points(p: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -418,7 +420,7 @@ class SE2:
                 raise ValueError(f"SE2: {name} is not finite ({v})")
         self._x = xf
         self._y = yf
-        self._t = _PI - (_PI - tf) % _TWO_PI
+        self._t = tf if -_PI < tf <= _PI else _PI - (_PI - tf) % _TWO_PI
 
     @classmethod
     def _make(cls, x: float, y: float, theta: float) -> SE2:
@@ -442,7 +444,8 @@ class SE2:
         check_rotation("M[:2, :2]", M[:2, :2])
         if abs(M[2, 0]) > 1e-9 or abs(M[2, 1]) > 1e-9 or abs(M[2, 2] - 1.0) > 1e-9:
             raise ValueError(f"M: last row must be (0, 0, 1), got {M[2].tolist()}")
-        return cls._make(float(M[0, 2]), float(M[1, 2]), math.atan2(M[1, 0], M[0, 0]))
+        th = math.atan2(M[1, 0], M[0, 0])
+        return cls._make(float(M[0, 2]), float(M[1, 2]), _PI if th == -_PI else th)
 
     @classmethod
     def from_array(cls, p: Any) -> SE2:
@@ -463,7 +466,7 @@ class SE2:
             h = math.sin(0.5 * w)
             a = math.sin(w) / w
             b = 2.0 * h * h / w
-        return cls._make(a * px - b * py, b * px + a * py, _PI - (_PI - w) % _TWO_PI)
+        return cls._make(a * px - b * py, b * px + a * py, wrap_angle(w))
 
     # -- properties ---------------------------------------------------------------------
     @property

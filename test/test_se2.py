@@ -428,3 +428,13 @@ def test_inverse_adjoint_equals_adjoint_of_inverse():
         assert_close(b[i].inverse_adjoint() @ b[i].adjoint(), np.eye(3), atol=1e-13)
         assert_close(se2.inverse_adjoint(b[i].to_array()), ref[i], atol=1e-13)
         assert_close(se2.adjoint(b[i].to_array()), b[i].adjoint(), atol=0)
+
+
+def test_angles_inside_the_interval_are_kept_bit_exact():
+    for t in np.linspace(-3.1, 3.1, 101):
+        assert SE2(0.0, 0.0, float(t)).theta == float(t)
+        assert SE2.exp([0.0, 0.0, float(t)]).theta == float(t)
+    m = np.array([[-1.0, -0.0, 0.0], [-0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])  # atan2 gives -pi
+    assert SE2.from_matrix(m).theta == PI
+    assert se2.from_matrix(m[None])[0, 2] == PI
+    assert se2.from_matrix(m)[2] == PI
