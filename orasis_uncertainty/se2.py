@@ -11,7 +11,7 @@ estimation in robotics", arXiv:1812.01537, Sec. 4 and App. C):
   ``Exp(xi) = expm([[omega^, rho], [0, 0]])``.
 - Perturbations are on the right: ``T (+) xi = T Exp(xi)``; uncertainty is
   ``T = mean Exp(xi), xi ~ N(0, cov)``.
-- Jacobians (right, Sola eqs. 41-44, 163): ``d(X Y)/dX = Ad(Y^-1)``, ``d(X Y)/dY = I``,
+- Jacobians (right, Sola 2018 Sec. IV and App. C): ``d(X Y)/dX = Ad(Y^-1)``, ``d(X Y)/dY = I``,
   ``d(X^-1)/dX = -Ad(X)``, ``Exp(xi + d) ~= Exp(xi) Exp(Jr(xi) d)``,
   ``Exp(xi + d) ~= Exp(Jl(xi) d) Exp(xi)``.
 - ``Ad(T) = [[R, (y, -x)^T], [0, 1]]`` so that ``T Exp(xi) = Exp(Ad(T) xi) T``.
@@ -192,7 +192,7 @@ def exp(xi: np.ndarray) -> np.ndarray:
     """Exponential map, tangent (..., 3) ``(rho_x, rho_y, omega)`` -> poses (..., 3).
 
     ``t = V(omega) rho`` with ``V = [[a, -b], [b, a]]``, ``a = sin w / w``,
-    ``b = (1 - cos w) / w`` (Sola 2018, eq. 156); theta = omega wrapped to (-pi, pi].
+    ``b = (1 - cos w) / w`` (Sola 2018, App. C); theta = omega wrapped to (-pi, pi].
     """
     xi = np.asarray(xi, dtype=np.float64)
     px, py, w = xi[..., 0], xi[..., 1], xi[..., 2]
@@ -245,7 +245,7 @@ def inverse_adjoint(p: np.ndarray) -> np.ndarray:
     """``Ad(p^-1) = Ad(p)^-1`` (..., 3, 3) without forming the inverse pose.
 
     ``[[c, s, s x - c y], [-s, c, c x + s y], [0, 0, 1]]``; this is the right Jacobian
-    ``d(X p)/dX`` of a composition (Sola 2018, eq. 171).
+    ``d(X p)/dX`` of a composition (Sola 2018, Sec. IV).
     """
     p = np.asarray(p, dtype=np.float64)
     x, y, th = p[..., 0], p[..., 1], p[..., 2]
@@ -300,7 +300,7 @@ def vee(X: np.ndarray) -> np.ndarray:
 
 
 def right_jacobian(xi: np.ndarray) -> np.ndarray:
-    """Right Jacobian of Exp (Sola 2018, eq. 163), tangents (..., 3) -> (..., 3, 3).
+    """Right Jacobian of Exp (Sola 2018, App. C), tangents (..., 3) -> (..., 3, 3).
 
     ``Jr = [[a, b, d rho_x - c rho_y], [-b, a, c rho_x + d rho_y], [0, 0, 1]]`` with
     ``a = sin w/w, b = (1 - cos w)/w, c = (1 - cos w)/w^2, d = (w - sin w)/w^2``.
@@ -320,7 +320,7 @@ def right_jacobian(xi: np.ndarray) -> np.ndarray:
 
 
 def left_jacobian(xi: np.ndarray) -> np.ndarray:
-    """Left Jacobian of Exp (Sola 2018, eq. 164), ``Jl(xi) = Jr(-xi)``, (..., 3, 3)."""
+    """Left Jacobian of Exp (Sola 2018, App. C), ``Jl(xi) = Jr(-xi)``, (..., 3, 3)."""
     xi = np.asarray(xi, dtype=np.float64)
     px, py, w = xi[..., 0], xi[..., 1], xi[..., 2]
     a, b, c, d = _coeffs(w)

@@ -14,7 +14,7 @@ estimation in robotics", arXiv:1812.01537, Sec. 4 and App. D; Barfoot & Furgale,
   left.
 - Perturbations are on the right: ``T (+) xi = T Exp(xi)``; uncertainty is
   ``T = mean Exp(xi), xi ~ N(0, cov)``.
-- Jacobians (right, Sola eqs. 41-44, 179-180): ``d(X Y)/dX = Ad(Y^-1)``, ``d(X Y)/dY = I``,
+- Jacobians (right, Sola 2018 Sec. IV and App. D): ``d(X Y)/dX = Ad(Y^-1)``, ``d(X Y)/dY = I``,
   ``d(X^-1)/dX = -Ad(X)``, ``Exp(xi + d) ~= Exp(xi) Exp(Jr(xi) d)``.
 - ``Ad(T) = [[R, [t]x R], [0, R]]`` so that ``T Exp(xi) = Exp(Ad(T) xi) T``.
 - ``ad(xi) = [[[phi]x, [rho]x], [0, [phi]x]]`` (the "curly wedge" of Barfoot-Furgale, in
@@ -176,7 +176,7 @@ def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 def inverse_adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """``Ad(T^-1) = Ad(T)^-1 = [[R^T, -R^T [t]x], [0, R^T]]`` (..., 6, 6).
 
-    This is the right Jacobian ``d(X T)/dX`` of a composition (Sola 2018, eq. 171).
+    This is the right Jacobian ``d(X T)/dX`` of a composition (Sola 2018, Sec. IV).
     """
     R = np.asarray(R, dtype=np.float64)
     Rt = np.swapaxes(R, -1, -2)
@@ -253,7 +253,7 @@ def _q_coeffs(t2: Any) -> tuple[Any, Any, Any]:
 
 
 def _q_matrix(rho: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    """Barfoot's Q(rho, phi) (T-RO 2014 eq. 102; Sola 2018 eq. 180), (..., 3, 3)."""
+    """Barfoot's Q(rho, phi) (Barfoot & Furgale, T-RO 2014; Sola 2018 App. D), (..., 3, 3)."""
     t2 = np.einsum("...i,...i->...", phi, phi)
     c1, c2, c3 = _q_coeffs(t2)
     P = so3.hat(rho)

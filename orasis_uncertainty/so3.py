@@ -215,7 +215,7 @@ def _log_single(R: np.ndarray) -> np.ndarray:
 
 
 def right_jacobian(w: np.ndarray) -> np.ndarray:
-    """Right Jacobian ``Jr(w) = I - B [w]x + C [w]x^2`` (Sola 2018, eq. 143), (..., 3, 3)."""
+    """Right Jacobian ``Jr(w) = I - B [w]x + C [w]x^2`` (Sola 2018, App. B), (..., 3, 3)."""
     w = np.asarray(w, dtype=np.float64)
     t2, t = _angle(w)
     _, B, C = _coeffs(t2, t)
@@ -224,7 +224,7 @@ def right_jacobian(w: np.ndarray) -> np.ndarray:
 
 
 def left_jacobian(w: np.ndarray) -> np.ndarray:
-    """Left Jacobian ``Jl(w) = I + B [w]x + C [w]x^2 = Jr(-w)`` (Sola 2018, eq. 145)."""
+    """Left Jacobian ``Jl(w) = I + B [w]x + C [w]x^2 = Jr(-w)`` (Sola 2018, App. B)."""
     w = np.asarray(w, dtype=np.float64)
     t2, t = _angle(w)
     _, B, C = _coeffs(t2, t)
@@ -243,7 +243,7 @@ def _inv_coeff(t2: Any, t: Any) -> Any:
 
 
 def inverse_right_jacobian(w: np.ndarray) -> np.ndarray:
-    """``Jr(w)^-1 = I + [w]x / 2 + D [w]x^2`` (Sola 2018, eq. 144), valid for ``|w| < 2 pi``."""
+    """``Jr(w)^-1 = I + [w]x / 2 + D [w]x^2`` (Sola 2018, App. B), valid for ``|w| < 2 pi``."""
     w = np.asarray(w, dtype=np.float64)
     t2, t = _angle(w)
     D = _inv_coeff(t2, t)
@@ -252,7 +252,7 @@ def inverse_right_jacobian(w: np.ndarray) -> np.ndarray:
 
 
 def inverse_left_jacobian(w: np.ndarray) -> np.ndarray:
-    """``Jl(w)^-1 = I - [w]x / 2 + D [w]x^2`` (Sola 2018, eq. 146), valid for ``|w| < 2 pi``."""
+    """``Jl(w)^-1 = I - [w]x / 2 + D [w]x^2`` (Sola 2018, App. B), valid for ``|w| < 2 pi``."""
     w = np.asarray(w, dtype=np.float64)
     t2, t = _angle(w)
     D = _inv_coeff(t2, t)

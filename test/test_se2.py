@@ -85,7 +85,7 @@ def test_compose_value_and_jacobians_item5():
     b = SE2(0, 2, PI / 2)
     ab = a @ b
     assert_pose(ab, -math.sqrt(0.5), 3 * math.sqrt(0.5), 3 * PI / 4, 1e-12)
-    # d(ab)/da = Ad(b^-1), d(ab)/db = I (Sola 2018 eqs. 171-172)
+    # d(ab)/da = Ad(b^-1), d(ab)/db = I (Sola 2018, Sec. IV: Jacobians of composition)
     assert_close(b.inverse().adjoint(), [[0, 1, 0], [-1, 0, 2], [0, 0, 1]], atol=1e-12)
     j1 = numeric_jacobian(lambda d: right_minus((a @ SE2.exp(d)) @ b, ab), np.zeros(3))
     j2 = numeric_jacobian(lambda d: right_minus(a @ (b @ SE2.exp(d)), ab), np.zeros(3))
@@ -135,7 +135,7 @@ def test_compose_to_pi_and_between_item9():
 
 
 def test_right_jacobian_value_item10():
-    # REFERENCE_VALUES.md item 10 (manif gtest_se2.cpp / Sola 2018 eq. 163)
+    # REFERENCE_VALUES.md item 10 (manif gtest_se2.cpp; Sola 2018 App. C)
     expected = [
         [0.985067, -0.148878, -0.138968],
         [0.148878, 0.985067, 0.036187],
@@ -216,7 +216,7 @@ def test_right_and_left_jacobians_match_central_differences(xi):
 
 @pytest.mark.parametrize("xi", TANGENTS)
 def test_inverse_jacobian_is_minus_adjoint(xi):
-    # Sola 2018 eq. 176: d(X^-1)/dX = -Ad(X)
+    # Sola 2018, Sec. IV (Jacobian of the inverse): d(X^-1)/dX = -Ad(X)
     x = SE2.exp(xi)
     j = numeric_jacobian(
         lambda d: right_minus((x @ SE2.exp(d)).inverse(), x.inverse()), np.zeros(3)

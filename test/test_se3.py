@@ -128,7 +128,7 @@ def test_right_and_left_jacobians_match_central_differences(xi):
 
 @pytest.mark.parametrize("xi", XIS)
 def test_composition_and_inverse_jacobians(xi):
-    # Sola 2018 eqs. 171-172, 176: d(XY)/dX = Ad(Y^-1), d(XY)/dY = I, d(X^-1)/dX = -Ad(X)
+    # Sola 2018, Sec. IV: d(XY)/dX = Ad(Y^-1), d(XY)/dY = I, d(X^-1)/dX = -Ad(X)
     X = SE3.exp(xi)
     Y = SE3.from_xyz_rpy(0.3, 1.0, -0.2, 0.4, 0.1, -1.0)
     XY = X @ Y
