@@ -51,7 +51,7 @@ def right_minus(a: SE3, b: SE3) -> np.ndarray:
 
 def test_exp_reference_value():
     # REFERENCE_VALUES.md SE(3): Exp(rho = (0.3, 0, 1), phi = (0, 0, 0.3)) has R = Rz(0.3),
-    # t = (0.29552, 0.0446635, 1) (GTSAM testPose3.cpp Expmap, reordered to [rho; phi]).
+    # t = (0.29552, 0.0446635, 1); bench_geometry_speed.py also cross-checks Pose3.Expmap of gtsam.
     T = SE3.exp([0.3, 0.0, 1.0, 0.0, 0.0, 0.3])
     assert_close(T.rotation, so3.rotz(0.3), atol=1e-15)
     assert_close(T.translation, [0.29552, 0.0446635, 1.0], atol=5e-7)
