@@ -19,6 +19,7 @@ _EXPORTS = {
     "SE3": "se3",
     "SE3Batch": "se3",
     "UncertainTransform": "uncertain_transform",
+    "UncertainTransformBatch": "uncertain_transform",
     "compound_chain": "chain",
     "compound_prefixes": "chain",
     "chain_moments": "chain",

@@ -76,6 +76,8 @@ __all__ = [
     "Group",
     "check_method",
     "exp_product_moments",
+    "first_order_batch_se2",
+    "first_order_batch_se3",
     "inverse_cov",
 ]
 
@@ -678,6 +680,109 @@ def _rb_cubature(
             J = (se3 if g.rdim == 3 else se2).right_jacobian(mu)
             C = J @ C @ J.T
     return mu, _sym(C)
+
+
+# --------------------------------------------------------------------------------------
+# vectorized first-order compounding of batches (chunked so temporaries stay in cache)
+# --------------------------------------------------------------------------------------
+
+_BATCH_CHUNK = 4096
+
+
+def first_order_batch_se2(
+    p1: np.ndarray, C1: np.ndarray, p2: np.ndarray, C2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """First-order compounding of N SE(2) pairs: poses (N, 3), covariances (N, 3, 3).
+
+    ``C = A C1 A^T + C2`` with ``A = Ad(p2^-1) = [[c, s, s x2 - c y2], [-s, c, c x2 + s y2],
+    [0, 0, 1]]`` written out element-wise on contiguous (component, chunk) copies (no
+    small-matrix products); ``C1``, ``C2`` are read as symmetric (upper triangle). Returns
+    the composed poses and the covariances (new arrays).
+    """
+    n = p1.shape[0]
+    P = np.empty((n, 3))
+    C = np.empty((n, 3, 3))
+    for s0 in range(0, n, _BATCH_CHUNK):
+        sl = slice(s0, min(n, s0 + _BATCH_CHUNK))
+        k = sl.stop - s0
+        P[sl] = se2.compose(p1[sl], p2[sl])
+        q = p2[sl].T.copy()
+        A1 = C1[sl].reshape(k, 9).T.copy()
+        A2 = C2[sl].reshape(k, 9).T
+        x2, y2, th = q
+        c, s = np.cos(th), np.sin(th)
+        u = s * x2
+        u -= c * y2
+        v = c * x2
+        v += s * y2
+        a00, a01, a02, _, a11, a12, _, _, a22 = A1
+        out = np.empty((9, k))
+        # rows of A C1 (the third is C1's third row)
+        p00 = c * a00 + s * a01 + u * a02
+        p01 = c * a01 + s * a11 + u * a12
+        p02 = c * a02 + s * a12 + u * a22
+        p10 = c * a01 - s * a00 + v * a02
+        p11 = c * a11 - s * a01 + v * a12
+        p12 = c * a12 - s * a02 + v * a22
+        np.add(c * p00 + s * p01 + u * p02, A2[0], out=out[0])
+        np.add(c * p01 - s * p00 + v * p02, A2[1], out=out[1])
+        np.add(p02, A2[2], out=out[2])
+        np.add(c * p11 - s * p10 + v * p12, A2[4], out=out[4])
+        np.add(p12, A2[5], out=out[5])
+        np.add(a22, A2[8], out=out[8])
+        out[3] = out[1]
+        out[6] = out[2]
+        out[7] = out[5]
+        C[sl].reshape(k, 9)[:] = out.T
+    return P, C
+
+
+def first_order_batch_se3(
+    R1: np.ndarray,
+    t1: np.ndarray,
+    C1: np.ndarray,
+    R2: np.ndarray,
+    t2: np.ndarray,
+    C2: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """First-order compounding of N SE(3) pairs: ``C = A C1 A^T + C2``,
+    ``A = Ad(T2^-1) = [[R2^T, -R2^T [t2]x], [0, R2^T]]``, applied chunk by chunk. ``A^T =
+    [[R2, 0], [[t2]x R2, R2]]`` is filled from contiguous copies, then ``M = C1 A^T`` and
+    ``C = A M`` (two batched 6x6 products per pair). Returns the composed rotations
+    (N, 3, 3), translations (N, 3) and the covariances (N, 6, 6)."""
+    n = R1.shape[0]
+    R = np.empty((n, 3, 3))
+    t = np.empty((n, 3))
+    C = np.empty((n, 6, 6))
+    K = min(n, _BATCH_CHUNK)
+    At = np.zeros((K, 6, 6))
+    A = np.empty((K, 6, 6))
+    M = np.empty((K, 6, 6))
+    for s0 in range(0, n, K):
+        e0 = min(n, s0 + K)
+        k = e0 - s0
+        sl = slice(s0, e0)
+        r2, q = R2[sl], t2[sl]
+        np.matmul(R1[sl], r2, out=R[sl])
+        np.einsum("kij,kj->ki", R1[sl], q, out=t[sl])
+        t[sl] += t1[sl]
+        Atk = At[:k]
+        Atk[:, :3, :3] = r2
+        Atk[:, 3:, 3:] = r2
+        # [t]x R2, row by row: ([t]x R2)_i = t_{i+1} R2_{i+2} - t_{i+2} R2_{i+1}
+        tx, ty, tz = q[:, 0:1], q[:, 1:2], q[:, 2:3]
+        r0, r1, r2r = r2[:, 0], r2[:, 1], r2[:, 2]
+        np.subtract(ty * r2r, tz * r1, out=Atk[:, 3, :3])
+        np.subtract(tz * r0, tx * r2r, out=Atk[:, 4, :3])
+        np.subtract(tx * r1, ty * r0, out=Atk[:, 5, :3])
+        Ak = A[:k]
+        Ak[:] = np.swapaxes(Atk, 1, 2)
+        Mk = M[:k]
+        np.matmul(C1[sl], Atk, out=Mk)
+        Ck = C[sl]
+        np.matmul(Ak, Mk, out=Ck)
+        Ck += C2[sl]
+    return R, t, C
 
 
 # --------------------------------------------------------------------------------------

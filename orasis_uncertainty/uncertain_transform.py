@@ -55,7 +55,7 @@ from .se2 import SE2, SE2Batch
 from .se3 import SE3, SE3Batch
 from .validation import check_covariance
 
-__all__ = ["UncertainTransform"]
+__all__ = ["UncertainTransform", "UncertainTransformBatch"]
 
 # Relative threshold (on the largest eigenvalue) below which an information eigenvalue
 # counts as "no information" and a covariance eigenvalue as "perfectly known".
@@ -521,3 +521,150 @@ class UncertainTransform:
             return f"UncertainTransform({self._mean!r}, partial: {k} unknown axis/axes)"
         sd = np.sqrt(np.clip(np.diag(self._cov), 0.0, None))
         return f"UncertainTransform({self._mean!r}, std={np.array2string(sd, precision=4)})"
+
+
+_VALIDATE_CHUNK = 65536
+
+
+def _check_covs_chunked(name: str, covs: np.ndarray, dim: int) -> None:
+    """check_covariance on (N, dim, dim) in chunks (bounded temporary memory)."""
+    n = covs.shape[0]
+    for s in range(0, n, _VALIDATE_CHUNK):
+        try:
+            check_covariance(name, covs[s : s + _VALIDATE_CHUNK], dim)
+        except ValueError as exc:
+            raise ValueError(f"{exc} [batch rows {s} and after]") from None
+
+
+class UncertainTransformBatch:
+    """N independent uncertain transforms: means as an SE2Batch / SE3Batch, covariances
+    (N, dof, dof), same convention as :class:`UncertainTransform` (right perturbation,
+    translation first). Full covariances only (no partial information).
+
+    ``UncertainTransformBatch(means, covs)`` validates ``covs`` (in chunks, so the
+    temporary memory stays small) and keeps a reference to a float64 C-contiguous ``covs``
+    without copying it: do not modify the array afterwards. Compounding is vectorized to
+    first order (no Python loop over N); :meth:`inverse` is exact.
+    """
+
+    __slots__ = ("_covs", "_means")
+
+    def __init__(self, means: SE2Batch | SE3Batch, covs: Any) -> None:
+        if not isinstance(means, SE2Batch | SE3Batch):
+            raise ValueError(f"means: expected an SE2Batch or SE3Batch, got {type(means).__name__}")
+        d = means.dof
+        C = np.asarray(covs, dtype=np.float64)
+        if C.ndim != 3 or C.shape[1:] != (d, d) or C.shape[0] != len(means):
+            raise ValueError(f"covs: expected shape ({len(means)}, {d}, {d}), got {C.shape}")
+        C = np.ascontiguousarray(C)
+        _check_covs_chunked("covs", C, d)
+        self._means = means
+        self._covs = C
+
+    @classmethod
+    def _make(cls, means: SE2Batch | SE3Batch, covs: np.ndarray) -> UncertainTransformBatch:
+        obj = object.__new__(cls)
+        obj._means = means
+        obj._covs = covs
+        return obj
+
+    @classmethod
+    def from_list(cls, items: list[UncertainTransform]) -> UncertainTransformBatch:
+        """Stack full-covariance UncertainTransforms of one group."""
+        if not items:
+            raise ValueError("items: need at least one UncertainTransform")
+        for i, it in enumerate(items):
+            if not isinstance(it, UncertainTransform) or it.is_partial:
+                raise ValueError(f"items[{i}]: expected a full-covariance UncertainTransform")
+            if type(it.mean) is not type(items[0].mean):
+                raise ValueError(f"items[{i}]: group mismatch")
+        B = SE2Batch if type(items[0].mean) is SE2 else SE3Batch
+        means = B.from_list([it.mean for it in items])
+        return cls._make(means, np.array([it.cov for it in items]))
+
+    # -- access -------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self._means)
+
+    @property
+    def dof(self) -> int:
+        return self._means.dof
+
+    @property
+    def means(self) -> SE2Batch | SE3Batch:
+        return self._means
+
+    @property
+    def covs(self) -> np.ndarray:
+        """(N, dof, dof) covariances (the stored array; do not modify)."""
+        return self._covs
+
+    def __getitem__(self, idx: Any) -> UncertainTransform | UncertainTransformBatch:
+        if isinstance(idx, int | np.integer):
+            C = self._covs[idx].copy()
+            C.flags.writeable = False
+            return UncertainTransform._make(self._means[idx], C)
+        m = self._means[idx]
+        return UncertainTransformBatch._make(m, self._covs[idx].reshape(len(m), self.dof, -1))
+
+    def to_list(self) -> list[UncertainTransform]:
+        return [self[i] for i in range(len(self))]
+
+    # -- operations ---------------------------------------------------------------------
+    def _pair(self, other: Any):
+        if isinstance(other, UncertainTransform):
+            if other.is_partial:
+                raise ValueError("other: batch compounding needs full covariances")
+            if type(other.mean) is not (SE2 if isinstance(self._means, SE2Batch) else SE3):
+                raise ValueError("other: group mismatch")
+            n = len(self)
+            if isinstance(self._means, SE2Batch):
+                mp = np.broadcast_to(other.mean.to_array(), (n, 3))
+                return mp, np.broadcast_to(other.cov, (n, 3, 3))
+            Rm = np.broadcast_to(other.mean.rotation, (n, 3, 3))
+            tm = np.broadcast_to(other.mean.translation, (n, 3))
+            return (Rm, tm), np.broadcast_to(other.cov, (n, 6, 6))
+        if not isinstance(other, UncertainTransformBatch):
+            raise ValueError(
+                f"other: expected an UncertainTransformBatch or UncertainTransform, "
+                f"got {type(other).__name__}"
+            )
+        if type(other._means) is not type(self._means):
+            raise ValueError("other: group mismatch")
+        if len(other) != len(self):
+            raise ValueError(f"other: batch length {len(other)} != {len(self)}")
+        if isinstance(self._means, SE2Batch):
+            return other._means.to_array(), other._covs
+        return (other._means.rotation, other._means.translation), other._covs
+
+    def compound(self, other: Any, method: str = "first_order") -> UncertainTransformBatch:
+        """Element-wise ``self[i] o other[i]`` (an UncertainTransform broadcasts), to first
+        order: ``C = Ad(M2^-1) C1 Ad(M2^-1)^T + C2``. Other methods: compound single
+        transforms (``UncertainTransform.compound``)."""
+        if method != "first_order":
+            _prop.check_method(method)
+            raise ValueError(
+                f"method: batches compound with 'first_order' only (got {method!r}); use "
+                "UncertainTransform.compound for the other methods"
+            )
+        m2, C2 = self._pair(other)
+        if isinstance(self._means, SE2Batch):
+            P, C = _prop.first_order_batch_se2(self._means.to_array(), self._covs, m2, C2)
+            return UncertainTransformBatch._make(SE2Batch._make(P), C)
+        R1, t1 = self._means.rotation, self._means.translation
+        R, t, C = _prop.first_order_batch_se3(R1, t1, self._covs, m2[0], m2[1], C2)
+        return UncertainTransformBatch._make(SE3Batch._make(R, t), C)
+
+    def __matmul__(self, other: Any) -> UncertainTransformBatch:
+        if not isinstance(other, UncertainTransform | UncertainTransformBatch):
+            return NotImplemented
+        return self.compound(other)
+
+    def inverse(self) -> UncertainTransformBatch:
+        """Exact element-wise inverse: covariances ``Ad(M) C Ad(M)^T``."""
+        Ad = self._means.adjoint()
+        C = np.matmul(np.matmul(Ad, self._covs), np.swapaxes(Ad, 1, 2))
+        return UncertainTransformBatch._make(self._means.inverse(), C)
+
+    def __repr__(self) -> str:
+        return f"UncertainTransformBatch({type(self._means).__name__}, n={len(self)})"

@@ -316,3 +316,41 @@ def test_bad_mean_and_mismatched_groups_raise():
         a.merge(b)
     with pytest.raises(ValueError, match="method"):
         a.compound(a, method="third_order")
+
+
+def test_batch_first_order_compound_matches_single_se2_and_se3():
+    from orasis_uncertainty.uncertain_transform import UncertainTransformBatch
+
+    rng = np.random.default_rng(12)
+    n = 50
+    a = [UT(SE2(*rng.standard_normal(3)), _random_cov(rng, 3, 0.2)) for _ in range(n)]
+    b = [UT(SE2(*rng.standard_normal(3)), _random_cov(rng, 3, 0.2)) for _ in range(n)]
+    ba, bb = UncertainTransformBatch.from_list(a), UncertainTransformBatch.from_list(b)
+    c = ba @ bb
+    for i in (0, 17, n - 1):
+        ref = a[i].compound(b[i], method="first_order")
+        assert c[i].mean.is_close(ref.mean, 1e-12)
+        np.testing.assert_allclose(c[i].cov, ref.cov, atol=1e-13)
+    # a single transform broadcasts
+    c1 = ba.compound(b[3])
+    np.testing.assert_allclose(c1[5].cov, a[5].compound(b[3], "first_order").cov, atol=1e-13)
+    a3 = [UT(_pose3(rng), _random_cov(rng, 6, 0.2)) for _ in range(n)]
+    b3 = [UT(_pose3(rng), _random_cov(rng, 6, 0.2)) for _ in range(n)]
+    c3 = UncertainTransformBatch.from_list(a3) @ UncertainTransformBatch.from_list(b3)
+    for i in (0, 9, n - 1):
+        ref = a3[i].compound(b3[i], method="first_order")
+        assert c3[i].mean.is_close(ref.mean, 1e-12)
+        np.testing.assert_allclose(c3[i].cov, ref.cov, atol=1e-12)
+    inv = UncertainTransformBatch.from_list(a3).inverse()
+    np.testing.assert_allclose(inv[4].cov, a3[4].inverse().cov, atol=1e-12)
+
+
+def test_batch_rejects_bad_covariances_naming_the_row():
+    from orasis_uncertainty.uncertain_transform import UncertainTransformBatch
+
+    covs = np.tile(np.eye(3), (10, 1, 1))
+    covs[7, 0, 1] = 0.5
+    with pytest.raises(ValueError, match="symmetric"):
+        UncertainTransformBatch(SE2Batch.identity(10), covs)
+    with pytest.raises(ValueError, match="shape"):
+        UncertainTransformBatch(SE2Batch.identity(9), np.tile(np.eye(3), (10, 1, 1)))
