@@ -220,48 +220,62 @@ def gtsam_compare(dim, store, truth, edges, meas, C, n_pairs=200):
     comp = s2._node_comp[s2._names["x0"]]
     for i in range(len(truth)):
         store_values.insert(i, to_pose(comp.T[comp.slot[s2._names[f"x{i}"]]]))
+    print(f"GTSAM 4.3 vs store, SE({dim}), {len(truth)} frames / {len(edges)} relations:")
     print(
         f"  GTSAM graph error: at GTSAM's optimum {graph.error(result):.12f}, "
         f"at the store's optimum {graph.error(store_values):.12f}"
     )
-    rng = np.random.default_rng(11)
-    worst_mean = worst_cov = 0.0
-    t_gq = t_sq = 0.0
-    for _ in range(n_pairs):
-        a, b = (int(x) for x in rng.choice(len(truth), 2, replace=False))
-        t0 = time.perf_counter()
-        Ta, Tb = from_pose(result.atPose2(a) if dim == 2 else result.atPose3(a)), None
-        Tb = from_pose(result.atPose2(b) if dim == 2 else result.atPose3(b))
-        kv = gtsam.KeyVector()
-        kv.append(a)
-        kv.append(b)
-        jm = marg.jointMarginalCovariance(kv)
-        S = np.block([[jm.at(a, a), jm.at(a, b)], [jm.at(b, a), jm.at(b, b)]])
-        if dim == 3:
-            P6 = np.zeros((12, 12))
-            idx = np.r_[perm, perm + 6]
-            P6 = S[np.ix_(idx, idx)]
-            S = P6
-        Tab = g.inv(Ta) @ Tb
-        J = np.hstack([-g.adjoint(g.inv(Tab)), np.eye(D)])
-        Cg_ab = J @ S @ J.T
-        t_gq += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        rel = s2.relation(f"x{a}", f"x{b}")
-        t_sq += time.perf_counter() - t0
-        worst_mean = max(worst_mean, float(np.abs(rel.mean.matrix() - Tab).max()))
-        worst_cov = max(worst_cov, float(np.abs(rel.cov - Cg_ab).max()))
-    print(
-        f"GTSAM 4.3 SE({dim}), {len(truth)} frames / {len(edges)} relations: "
-        f"max |mean diff| {worst_mean:.2e}, max |cov diff| {worst_cov:.2e} over {n_pairs} "
-        f"pairs (goal <= 1e-6)"
-    )
+    t_store_q = []
+    for label, values, mg in (
+        ("GTSAM's own optimum", result, marg),
+        ("the store's optimum (GTSAM Marginals there)", store_values, None),
+    ):
+        if mg is None:
+            mg = gtsam.Marginals(graph, values)
+        worst_mean, worst_cov, t_gq, t_sq = _compare(g, dim, s2, values, mg, n_pairs, from_pose)
+        t_store_q.append(t_sq)
+        print(
+            f"  at {label}: max |mean diff| {worst_mean:.2e}, max |cov diff| {worst_cov:.2e} "
+            f"over {n_pairs} pairs (goal <= 1e-6)"
+        )
     print(
         f"  batch solve: store {t_store_solve:.3f} s, GTSAM (40 GN iterations + Marginals) "
         f"{t_gtsam_solve:.3f} s, ratio store/GTSAM {t_store_solve / t_gtsam_solve:.2f}; "
         f"relation query: store {t_sq / n_pairs * 1e3:.3f} ms, GTSAM joint marginal "
         f"{t_gq / n_pairs * 1e3:.3f} ms, ratio {t_sq / t_gq:.3f}"
     )
+
+
+def _compare(g, dim, store, values, marg, n_pairs, from_pose):
+    D = g.dof
+    perm = np.r_[3:6, 0:3]
+    rng = np.random.default_rng(11)
+    n = values.size()
+    worst_mean = worst_cov = 0.0
+    t_gq = t_sq = 0.0
+    for _ in range(n_pairs):
+        a, b = (int(x) for x in rng.choice(n, 2, replace=False))
+        t0 = time.perf_counter()
+        Ta = from_pose(values.atPose2(a) if dim == 2 else values.atPose3(a))
+        Tb = from_pose(values.atPose2(b) if dim == 2 else values.atPose3(b))
+        kv = gtsam.KeyVector()
+        kv.append(a)
+        kv.append(b)
+        jm = marg.jointMarginalCovariance(kv)
+        S = np.block([[jm.at(a, a), jm.at(a, b)], [jm.at(b, a), jm.at(b, b)]])
+        if dim == 3:  # GTSAM Pose3 tangent (phi, rho) -> (rho, phi)
+            idx = np.r_[perm, perm + 6]
+            S = S[np.ix_(idx, idx)]
+        Tab = g.inv(Ta) @ Tb
+        J = np.hstack([-g.adjoint(g.inv(Tab)), np.eye(D)])
+        Cg_ab = J @ S @ J.T
+        t_gq += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        rel = store.relation(f"x{a}", f"x{b}")
+        t_sq += time.perf_counter() - t0
+        worst_mean = max(worst_mean, float(np.abs(rel.mean.matrix() - Tab).max()))
+        worst_cov = max(worst_cov, float(np.abs(rel.cov - Cg_ab).max()))
+    return worst_mean, worst_cov, t_gq, t_sq
 
 
 def main() -> None:

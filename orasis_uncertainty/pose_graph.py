@@ -308,10 +308,10 @@ class Component:
         dk = self.dims(k)
         Pk = P[dk, :].copy()  # (D, nD)
         Pkk = P[dk, dk].copy()
-        AP = A @ Pk  # (nD, nD)
+        AP = _outer(A, Pk)  # (nD, nD)
         P -= AP
         P -= AP.T
-        P += A @ Pkk @ A.T
+        P += _outer(A @ Pkk, A.T)
         self.T[:n] = Tn
         self.T[k] = np.eye(g.n)
         self.anchor = k
@@ -383,7 +383,7 @@ class Component:
         S = H @ Pab @ H.T + np.eye(f.rank)
         Sinv = np.linalg.inv(S)
         full_delta = PH @ (Sinv @ v)
-        P -= PH @ Sinv @ PH.T
+        P -= _outer(PH @ Sinv, PH.T)
         n = self.size
         self.T[:n] = self.T[:n] @ g.exp(full_delta.reshape(n, D))
         self.T[self.anchor] = np.eye(g.n)
@@ -395,17 +395,23 @@ class Component:
 
     def advance(self, s: int, M: np.ndarray, Q: np.ndarray) -> None:
         """Frame at slot s moves by M (right-perturbed covariance Q); the old pose is
-        marginalized: delta_s <- Ad(M^-1) delta_s + xi. O(n), O(n^2) for the anchor."""
+        marginalized: delta_s <- Ad(M^-1) delta_s + xi. O(n); if s is the anchor, the gauge
+        first moves to another oriented frame, O(n^2) once."""
         g = self.g
         ds = self.dims(s)
         if s == self.anchor:
+            # hand the gauge to a frame that stays (O(n^2) once; later advances are O(n))
+            others = [i for i in range(self.size) if i != s and not self.point[i]]
+            if others:
+                self.reanchor(others[0])
+        if s == self.anchor:  # nothing else has an orientation: the gauge moves each time
             self.T[s] = M.copy()
             self.P[ds, ds] = Q
             self.reanchor(s)
             return
         A = g.adjoint(g.inv(M))
         m = self.size * g.dof
-        row = A @ self.P[ds, :m]
+        row = _outer(A, self.P[ds, :m])
         self.P[ds, :m] = row
         self.P[:m, ds] = row.T
         blk = row[:, ds] @ A.T + Q
@@ -565,6 +571,12 @@ class Component:
             W = np.stack([f.W for f in fs])
             out[key] = (ia, ib, Z, W)
         return out
+
+
+def _outer(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """X @ Y for a thin inner dimension ((m, k) @ (k, n), k <= 12) without BLAS: on a
+    shared machine multi-threaded BLAS is 5-10x slower than this loop at these shapes."""
+    return np.einsum("ij,jk->ik", X, Y)
 
 
 def _singular() -> ValueError:

@@ -21,17 +21,27 @@ Cheeseman (1990), a joint Gaussian over all frames, and the marginals of a pose 
   an O(1) read of the joint block of (a, b) and the first-order relative covariance
   ``J [S_aa S_ab; S_ba S_bb] J^T``, ``J = [-Ad(D_ab^-1), I]``: exact correlations, whatever
   the graph's shape, and independent of the gauge.
-- ``add_relation``: a frame seen for the first time is appended (exact); a relation between
-  two known frames is an iterated EKF update on the manifold, O(n^2), gated on the
-  innovation's Mahalanobis distance; a relation between two components joins them.
+- ``add_relation``: a frame seen for the first time is appended to the map (exact: its
+  only relation is satisfied), O(n); a relation between two components joins them, O(n^2);
+  a relation between two frames already connected is gated against the map and then
+  (filter mode) merged by an iterated EKF update on the manifold, O(n^2), or (batch mode)
+  kept for the next batch solve, O(1).
 - Every relation is also kept as a pose-graph factor (residual ``Log(Z^-1 T_a^-1 T_b)``, as
   GTSAM's BetweenFactor; position-only factors use the translation of ``Z^-1 T_a^-1 T_b``).
   ``solve()`` runs Gauss-Newton on the manifold over them to convergence and replaces the
   map by the optimum and the inverse information matrix there: the exact pose-graph
-  marginals. With ``auto_solve=True`` (default) queries run it lazily when an EKF update
-  happened since the last solve (a dirty flag), so answers are the batch optimum; with
-  ``auto_solve=False`` (the estimator node) everything stays O(n^2) per update, O(1) per
-  query, and ``solve()`` is called when wanted.
+  marginals (bench/bench_store.py checks them against GTSAM 4.3). Two modes:
+
+  * ``auto_solve=True`` (default, "batch mode"): loop-closing relations only mark the
+    component dirty; ``relation``, ``passable_probability``, ``advance`` and
+    ``marginalize`` first re-solve a dirty component (lazy dirty flag, O(n^3) dense, once
+    per batch of additions). Answers are the batch optimum. The gate of a relation sees the
+    map as of the last solve (it is lenient for a second inconsistent relation added before
+    any query, never stricter).
+  * ``auto_solve=False`` ("filter mode", for the estimator node): every relation is merged
+    at once by the iterated EKF, O(n^2), queries are O(1), and ``solve()`` brings the map to
+    the batch optimum whenever the caller wants (the EKF linearizes each relation once, at
+    the map of that moment; the Monte Carlo tests show it consistent at robot noise levels).
 - A moving robot: ``advance(frame, motion)`` moves a frame (its new pose = old pose o motion)
   and marginalizes the old pose: in covariance form this is a rewrite of one block row,
   O(n) (O(n^2) if the frame is the anchor: the gauge moves). The state stays bounded by the
@@ -422,10 +432,10 @@ class TransformStore:
         Tx_new = c1.T[sk] @ Trel
         Txj = g.inv(c2.T[sx]) @ c2.T[:n2]  # (n2, n, n)
         B = g.adjoint(g.inv(Txj)).reshape(n2 * D, D)
-        BP = B @ P2[dx, :]
-        cov22 = P2 - BP - BP.T + B @ P2[dx, dx] @ B.T
-        cov22 += B @ (G @ P1[dk, dk] @ G.T + N) @ B.T
-        cross = B @ G @ P1[dk, :]  # (n2 D, n1 D)
+        BP = pg._outer(B, P2[dx, :])
+        cov22 = P2 - BP - BP.T + pg._outer(B @ P2[dx, dx], B.T)
+        cov22 += pg._outer(B @ (G @ P1[dk, dk] @ G.T + N), B.T)
+        cross = pg._outer(B @ G, P1[dk, :])  # (n2 D, n1 D)
         # build the merged map in c1
         new_T = Tx_new @ Txj
         history_ok = c1.prior_mode == "none" and c2.prior_mode == "none"
