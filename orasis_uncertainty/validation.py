@@ -12,6 +12,7 @@ batch index, so they double as the vectorized variants for batches.  Internal ho
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -29,6 +30,7 @@ __all__ = [
 ROTATION_TOL = 1e-6
 #: Tolerance on | |q| - 1 | of :func:`check_quaternion`.
 QUATERNION_TOL = 1e-3
+_EYE = {2: np.eye(2), 3: np.eye(3)}
 
 
 def _where(bad: np.ndarray) -> str:
@@ -84,6 +86,26 @@ def check_shape(name: str, array: object, shape: Sequence[int | None]) -> np.nda
     return arr
 
 
+def _check_one_covariance(
+    name: str, arr: np.ndarray, sym_rtol: float, psd_rtol: float, atol: float
+) -> np.ndarray:
+    """Single-matrix version of :func:`check_covariance` (same rules, fewer numpy calls)."""
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name}: covariance contains non-finite values")
+    scale = float(np.abs(arr).max()) if arr.size else 0.0
+    asym = float(np.abs(arr - arr.T).max()) if arr.size else 0.0
+    if asym > sym_rtol * scale + atol:
+        raise ValueError(f"{name}: covariance is not symmetric (max |C - C^T| = {asym:.3g})")
+    if arr.size:
+        eig = np.linalg.eigvalsh(arr)
+        lo, hi = float(eig[0]), float(eig[-1])
+        if lo < -(psd_rtol * max(-lo, hi) + atol):
+            raise ValueError(
+                f"{name}: covariance is not positive semi-definite (smallest eigenvalue {lo:.3g})"
+            )
+    return arr
+
+
 def check_covariance(
     name: str,
     cov: object,
@@ -100,6 +122,8 @@ def check_covariance(
     The matrix is returned unchanged (not symmetrized, not clipped).
     """
     arr = check_shape(name, cov, (..., dim, dim))
+    if arr.ndim == 2:
+        return _check_one_covariance(name, arr, sym_rtol, psd_rtol, atol)
     if not np.isfinite(arr).all():
         bad = ~np.isfinite(arr).all(axis=(-2, -1))
         raise ValueError(f"{name}: covariance contains non-finite values{_where(bad)}")
@@ -135,6 +159,22 @@ def check_rotation(name: str, R: object, *, tol: float = ROTATION_TOL) -> np.nda
         bad = ~np.isfinite(arr).all(axis=(-2, -1))
         raise ValueError(f"{name}: rotation contains non-finite values{_where(bad)}")
     n = arr.shape[-1]
+    if arr.ndim == 2:
+        err1 = float(np.abs(arr.T @ arr - _EYE[n]).max())
+        if err1 > tol:
+            raise ValueError(
+                f"{name}: rotation is not orthonormal (max |R^T R - I| = {err1:.3g}, "
+                f"tolerance {tol:g})"
+            )
+        if n == 3:
+            (a, b, c), (d, e, f), (g, h, i) = arr.tolist()
+            det1 = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+        else:
+            (a, b), (c, d) = arr.tolist()
+            det1 = a * d - b * c
+        if abs(det1 - 1.0) > tol:
+            raise ValueError(f"{name}: rotation has det {det1:.6g}, expected +1 (a reflection)")
+        return arr
     err = np.abs(np.swapaxes(arr, -1, -2) @ arr - np.eye(n)).max(axis=(-2, -1))
     bad = err > tol
     if bad.any():
@@ -159,6 +199,18 @@ def check_quaternion(name: str, q: object, *, tol: float = QUATERNION_TOL) -> np
     unnormalized quaternion raises; it is never normalized silently.
     """
     arr = check_shape(name, q, (..., 4))
+    if arr.ndim == 1:
+        x, y, z, w = arr.tolist()
+        if not all(math.isfinite(v) for v in (x, y, z, w)):
+            raise ValueError(f"{name}: quaternion contains non-finite values")
+        n1 = math.sqrt(x * x + y * y + z * z + w * w)
+        if n1 == 0.0:
+            raise ValueError(f"{name}: quaternion is zero")
+        if abs(n1 - 1.0) > tol:
+            raise ValueError(
+                f"{name}: quaternion is not normalized (|q| = {n1:.6g}, tolerance {tol:g})"
+            )
+        return arr
     if not np.isfinite(arr).all():
         bad = ~np.isfinite(arr).all(axis=-1)
         raise ValueError(f"{name}: quaternion contains non-finite values{_where(bad)}")

@@ -115,3 +115,53 @@ def test_check_quaternion_never_normalizes():
     qs[1, 3] = 0.5
     with pytest.raises(ValueError, match=r"\|q\| = 0.5.*batch index \(1,\)"):
         check_quaternion("qs", qs)
+
+
+def test_single_and_stacked_checks_agree_on_the_same_defects():
+    # single matrices take a scalar-code path; the rules must be the same as for stacks
+    cases = [
+        np.diag([1.0, 2.0, 3.0]),
+        np.diag([1.0, -1e-3, 3.0]),
+        np.array([[1.0, 1e-6, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]),
+        np.outer([1.0, 2.0, 3.0], [1.0, 2.0, 3.0]) - 1e-15 * np.eye(3),
+        np.zeros((3, 3)),
+    ]
+    for c in cases:
+        single = stacked = None
+        try:
+            check_covariance("c", c, 3)
+        except ValueError as e:
+            single = str(e).split("(")[0].strip()
+        try:
+            check_covariance("c", c[None], 3)
+        except ValueError as e:
+            stacked = str(e).split("(")[0].strip()
+        assert single == stacked, (c, single, stacked)
+    rots = [
+        np.eye(3),
+        np.diag([1.0, 1.0, -1.0]),
+        np.eye(3) * 1.01,
+        np.array([[0.0, -1.0], [1.0, 0.0]]),
+    ]
+    for r in rots:
+        single = stacked = None
+        try:
+            check_rotation("R", r)
+        except ValueError as e:
+            single = str(e).split("(")[0].strip()
+        try:
+            check_rotation("R", r[None])
+        except ValueError as e:
+            stacked = str(e).split("(")[0].strip()
+        assert single == stacked, (r, single, stacked)
+    for q in ([0, 0, 0, 1.0], [0, 0, 0, 1.01], [0, 0, 0, 0.0], [np.nan, 0, 0, 1.0]):
+        single = stacked = None
+        try:
+            check_quaternion("q", q)
+        except ValueError as e:
+            single = str(e).split("(")[0].strip()
+        try:
+            check_quaternion("q", [q])
+        except ValueError as e:
+            stacked = str(e).split("(")[0].strip()
+        assert single == stacked, (q, single, stacked)
