@@ -204,6 +204,7 @@ def run_demo(
             "seed": int(seed),
             "num_beacons": int(num_beacons),
             "full_pose_fraction": float(full_pose_fraction),
+            "wait_for_subscribers": 2,  # the estimator and this node
         }
         params.update(sim_params or {})
         cmd = [_executable("simulator"), "--ros-args"]

@@ -29,7 +29,9 @@ Topics (relative names, remappable):
 
 Stamps are simulated time: ``start_stamp`` + steps / ``rate``; the node publishes
 ``time_scale`` times faster than real time and, with ``duration`` > 0, shuts down cleanly
-(exit code 0) once that much simulated time has been published. SIGINT / SIGTERM exit 0.
+(exit code 0) once that much simulated time has been published. With
+``wait_for_subscribers`` = n it starts driving only once n subscribers listen to
+``odometry``. SIGINT / SIGTERM exit 0.
 """
 
 from __future__ import annotations
@@ -75,6 +77,7 @@ class SimConfig:
     duration: float = 0.0  # s of simulated time, 0 = forever
     time_scale: float = 1.0  # x real time
     start_stamp: float = 1000.0  # s
+    wait_for_subscribers: int = 0  # start once this many subscribe to odometry
     odom_frame: str = "odom"
     base_frame: str = "base_link"
     world_frame: str = "world"
@@ -124,6 +127,8 @@ class SimConfig:
         names = {self.odom_frame, self.base_frame, self.world_frame}
         if len(names) != 3 or "" in names:
             raise ValueError("odom_frame, base_frame and world_frame must be distinct, non-empty")
+        if self.wait_for_subscribers < 0:
+            raise ValueError("wait_for_subscribers: must be >= 0")
         if not self.beacon_prefix:
             raise ValueError("beacon_prefix: must not be empty")
 
@@ -164,6 +169,22 @@ class Step:
     odometry_parent_cov: np.ndarray  # (3, 3)
     truth: np.ndarray  # (3,) base in world
     observations: list[Observation] = field(default_factory=list)
+
+
+def _exp(vx: float, vy: float, w: float) -> np.ndarray:
+    """SE(2) Exp of one tangent vector (scalar math: the simulator's hot path)."""
+    if abs(w) < 1e-9:
+        a, b = 1.0 - w * w / 6.0, 0.5 * w
+    else:
+        a, b = math.sin(w) / w, (1.0 - math.cos(w)) / w
+    return np.array([a * vx - b * vy, b * vx + a * vy, w])
+
+
+def _compose(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    c, s = math.cos(p[2]), math.sin(p[2])
+    th = p[2] + q[2]
+    th = math.atan2(math.sin(th), math.cos(th))
+    return np.array([p[0] + c * q[0] - s * q[1], p[1] + s * q[0] + c * q[1], th])
 
 
 class Simulation:
@@ -223,13 +244,13 @@ class Simulation:
         c = self.config
         dt = 1.0 / c.rate
         v, w = self.commands(self.steps * dt)
-        arc = se2.exp(np.array([v * dt, 0.0, w * dt]))
+        arc = _exp(v * dt, 0.0, w * dt)
         q = c.motion_noise.step_variances(np.array(v * dt), np.array(w * dt), np.array(dt))
         xi = self.rng.standard_normal(3) * np.sqrt(q)
-        self.true_odom = se2.compose(self.true_odom, se2.compose(arc, se2.exp(xi)))
-        self.odom = se2.compose(self.odom, arc)
+        self.true_odom = _compose(self.true_odom, _compose(arc, _exp(*xi)))
+        self.odom = _compose(self.odom, arc)
         ad = se2.adjoint(self.odom)
-        self.left_cov = self.left_cov + ad @ np.diag(q) @ ad.T
+        self.left_cov = self.left_cov + (ad * q) @ ad.T
         self.steps += 1
         right = mm.right_cov_from_left(self.odom, self.left_cov)
         parent = mm.parent_cov(self.odom, right)
@@ -294,6 +315,7 @@ _DESCRIPTIONS = {
     "duration": "simulated seconds to run, 0 = forever",
     "time_scale": "speed-up over real time",
     "start_stamp": "stamp of the first step [s]",
+    "wait_for_subscribers": "start driving once this many subscribers listen to odometry",
     "odom_frame": "odometry frame",
     "base_frame": "robot frame",
     "world_frame": "ground-truth frame",
@@ -365,6 +387,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def tick() -> None:
         if done["flag"]:
+            return
+        if sim.steps == 0 and pub_odom.get_subscription_count() < c.wait_for_subscribers:
             return
         step = sim.step()
         odom = PoseWithCovarianceStamped()
