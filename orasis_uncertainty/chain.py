@@ -42,6 +42,7 @@ __all__ = [
     "isotropic_rotation_mean",
     "mardia",
     "se3_chain_moments",
+    "se3_increment_nodes",
     "se3_theta_limit",
     "simulate_chains",
     "simulate_se3_chains",
@@ -545,7 +546,33 @@ def simulate_se3_chains(
     return ts, Rs
 
 
-def se3_theta_limit(increment_t: object, increment_R: object) -> tuple[float, np.ndarray]:
+def se3_increment_nodes(
+    R_mean: object, t_mean: object, cov: object, nodes_per_axis: int = 7
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Hermite nodes of ONE increment ``T = M Exp(xi)``, ``xi ~ N(0, cov)``.
+
+    Tensor product rule over the whitened 6-D noise (``nodes_per_axis ** 6`` nodes,
+    exact for polynomials of degree ``2 nodes_per_axis - 1`` in each coordinate; the
+    integrands here are entire functions of ``xi``, so the rule converges fast for
+    moderate rotation noise). Returns ``(t (m, 3), R (m, 3, 3), weights (m,))`` for
+    :func:`se3_chain_moments` and :func:`se3_theta_limit`.
+    """
+    from .cubature import gauss_hermite
+
+    Rm = check_rotation("R_mean", check_shape("R_mean", R_mean, (3, 3)))
+    tm = check_finite("t_mean", check_shape("t_mean", t_mean, (3,)))
+    C = check_covariance("cov", cov, 6)
+    ev, U = np.linalg.eigh(C)
+    L = U * np.sqrt(np.clip(ev, 0.0, None))
+    z, w = gauss_hermite(6, int(nodes_per_axis))
+    dR, dt = se3.exp(z @ L.T)
+    R, t = se3.compose(Rm, tm, dR, dt)
+    return t, R, w
+
+
+def se3_theta_limit(
+    increment_t: object, increment_R: object, weights: object | None = None
+) -> tuple[float, np.ndarray]:
     """The SE(3) limit constant from samples (or cubature nodes) of ONE increment.
 
     Splitting off the first increment, ``S_{n+1} = t_1 + R_1 S'_n``, so the trace of
@@ -553,15 +580,20 @@ def se3_theta_limit(increment_t: object, increment_R: object) -> tuple[float, np
     ``p_n = E S_n -> p_inf = (I - E R)^-1 E t``; with the Haar limit of the rotation the
     covariance becomes isotropic, ``Cov(S_n) / n -> theta Id`` with
     ``theta = E|t - E t + (R - E R) p_inf|^2 / 3``. The expectations are sample means
-    over the given single-increment draws (t (N, 3), R (N, 3, 3)); returns
-    ``(theta, p_inf)``. Exact in the number of draws' limit; no chain is simulated.
+    over the given single-increment draws (t (N, 3), R (N, 3, 3)), or weighted sums with
+    cubature ``weights`` (:func:`se3_increment_nodes`); returns ``(theta, p_inf)``. No
+    chain is simulated.
     """
     t = check_finite("increment_t", check_shape("increment_t", increment_t, (None, 3)))
     R = check_finite("increment_R", check_shape("increment_R", increment_R, (None, 3, 3)))
-    Et, ER = t.mean(axis=0), R.mean(axis=0)
+    if weights is None:
+        w = np.full(t.shape[0], 1.0 / t.shape[0])
+    else:
+        w = check_finite("weights", check_shape("weights", weights, (t.shape[0],)))
+    Et, ER = w @ t, np.einsum("n,nij->ij", w, R)
     p_inf = np.linalg.solve(np.eye(3) - ER, Et)
     dev = (t - Et) + np.einsum("nij,j->ni", R - ER, p_inf)
-    return float(np.mean(np.sum(dev * dev, axis=1)) / 3.0), p_inf
+    return float(w @ np.sum(dev * dev, axis=1) / 3.0), p_inf
 
 
 def isotropic_rotation_mean(sigma: float) -> float:

@@ -15,6 +15,7 @@ from orasis_uncertainty.chain import (
     isotropic_rotation_mean,
     mardia,
     se3_chain_moments,
+    se3_increment_nodes,
     se3_theta_limit,
     simulate_chains,
     simulate_se3_chains,
@@ -85,12 +86,35 @@ def _se3_increments(rng, n_draws):
     return R_mean, t_mean, cov, R, t
 
 
-def test_se3_chain_moments_match_monte_carlo_chains():
-    # One-increment moments from 1e6 seeded draws; 10 000 seeded chains to n = 100.
+def test_se3_increment_nodes_reproduce_the_closed_form_rotation_mean():
+    R_mean, t_mean, cov, _, _ = _se3_increments(np.random.default_rng(2), 10)
+    t, R, w = se3_increment_nodes(R_mean, t_mean, cov, 7)
+    ER = np.einsum("n,nij->ij", w, R)
+    np.testing.assert_allclose(ER, isotropic_rotation_mean(0.2) * R_mean, atol=1e-12)
+    np.testing.assert_allclose(w @ t, t_mean, atol=1e-12)  # E[V(phi) rho] = 0
+
+
+SE3_NS = [1, 10, 100]
+
+
+@pytest.fixture(scope="module")
+def se3_mc_chains():
+    # 10 000 seeded chains to n = 100, shared by the two sources below.
+    R_mean, t_mean, cov, _, _ = _se3_increments(np.random.default_rng(2), 10)
+    ts, _ = simulate_se3_chains(R_mean, t_mean, cov, SE3_NS, 10_000, np.random.default_rng(3))
+    return ts
+
+
+@pytest.mark.parametrize("source", ["draws", "cubature"])
+def test_se3_chain_moments_match_monte_carlo_chains(source, se3_mc_chains):
+    # One-increment moments from 1e6 seeded draws or from a 7^6 Gauss-Hermite rule.
     R_mean, t_mean, cov, R1, t1 = _se3_increments(np.random.default_rng(2), 1_000_000)
-    ns = [1, 10, 100]
-    ts, _ = simulate_se3_chains(R_mean, t_mean, cov, ns, 10_000, np.random.default_rng(3))
-    p, C = se3_chain_moments(t1, R1, ns)
+    w1 = None
+    if source == "cubature":
+        t1, R1, w1 = se3_increment_nodes(R_mean, t_mean, cov, 7)
+    ns = SE3_NS
+    ts = se3_mc_chains
+    p, C = se3_chain_moments(t1, R1, ns, w1)
     for i in range(len(ns)):
         X = ts[i]
         N = len(X)
@@ -120,9 +144,10 @@ def test_se3_rotation_mean_tends_to_haar_zero_at_the_closed_form_rate():
 
 
 def test_se3_covariance_over_n_tends_to_theta_identity():
-    *_, R1, t1 = _se3_increments(np.random.default_rng(6), 400_000)
-    theta, _ = se3_theta_limit(t1, R1)
-    _, C = se3_chain_moments(t1, R1, [10**2, 10**6])
+    R_mean, t_mean, cov, _, _ = _se3_increments(np.random.default_rng(6), 10)
+    t1, R1, w1 = se3_increment_nodes(R_mean, t_mean, cov, 5)
+    theta, _ = se3_theta_limit(t1, R1, w1)
+    _, C = se3_chain_moments(t1, R1, [10**2, 10**6], w1)
     assert np.abs(C[1] / 1e6 - theta * np.eye(3)).max() < 1e-4 * theta
     ev = np.linalg.eigvalsh(C)
     assert ev[1, -1] / ev[1, 0] < 1 + 1e-4
