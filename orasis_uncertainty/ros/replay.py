@@ -427,12 +427,15 @@ def run_online(
     start_estimator: bool = True,
     echo_timeout: float = 0.3,
     progress: bool = True,
+    domain_id: int | None = None,
 ) -> ReplayResult:
     """Publish the stream into an ``estimator`` node and collect its ``beacons``.
 
     With ``start_estimator`` the installed ``estimator`` executable is started as a
-    subprocess in this process's ROS domain (``output_frame`` = odom) and stopped at the end.
+    subprocess in the same ROS domain (``domain_id``, default $ROS_DOMAIN_ID; discovery
+    LOCALHOST) with ``output_frame`` = odom, and stopped at the end.
     """
+    import os
     import subprocess
     import tempfile
 
@@ -445,6 +448,16 @@ def run_online(
     if not rate > 0.0:
         raise ValueError(f"rate must be > 0, got {rate}")
     o = stream.options
+    if domain_id is None:
+        domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0"))
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
+    # this process joins the graph too: never beyond this machine (CONVENTIONS.md)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ.pop("ROS_LOCALHOST_ONLY", None)
     proc = None
     params_file = None
     if start_estimator:
@@ -462,14 +475,21 @@ def run_online(
             for key, value in params.items():
                 handle.write(f"    {key}: {json.dumps(value)}\n")
         params_file = Path(params_name)
+        exe = Path(sys.executable).parent / "estimator"
         proc = subprocess.Popen(
-            ["estimator", "--ros-args", "--params-file", str(params_file)],
+            [
+                str(exe) if exe.exists() else "estimator",
+                "--ros-args",
+                "--params-file",
+                str(params_file),
+            ],
+            env=env,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
         )
     context = rclpy.Context()
-    rclpy.init(context=context)
+    rclpy.init(context=context, domain_id=domain_id)
     node = rclpy.create_node("orasis_replay", context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
