@@ -218,9 +218,18 @@ def pose_with_covariance_to_transform(
     is zero on the not-measured axes (:meth:`UncertainTransform.from_parent_information`).
     """
     mean = parse_pose(pwc.pose, dim)
-    parsed = parse_covariance(pwc.covariance, dim)
-    if parsed.kind == "full":
-        return UncertainTransform.from_parent_cov(mean, parsed.block), "full"
+    flat = np.asarray(pwc.covariance, dtype=np.float64)
+    if flat.shape == (36,) and math.isfinite(flat.sum()):
+        # Fast path for the common case (finite, no zero block, no "not measured" axis): the
+        # symmetry and PSD checks are the core's own (same tolerances), mapped to our reason.
+        block = flat[FLAT_2D].reshape(3, 3) if dim == 2 else flat.reshape(6, 6)
+        diag = block.diagonal()
+        if block.any() and not ((diag >= NOT_MEASURED_VARIANCE) | (diag == -1.0)).any():
+            try:
+                return UncertainTransform.from_parent_cov(mean, block), "full"
+            except ValueError as exc:
+                raise InvalidMessage("bad_covariance", str(exc)) from None
+    parsed = parse_covariance(flat, dim)  # raises, or "unknown" / "partial" (full: above)
     if parsed.kind == "unknown":
         if default_cov is None:
             raise InvalidMessage("unknown_covariance", "all-zero covariance and no default")
