@@ -421,3 +421,90 @@ def test_store_dimension_is_fixed_by_the_first_relation():
     assert store.dim is None
     store.add_relation("a", "b", ut2(1, 0, 0))
     assert store.dim == 2
+
+
+def test_new_parent_frame_is_the_reversed_relation():
+    store = TransformStore(2)
+    store.add_relation("A", "B", ut2(1.0, 0.5, 0.3))
+    store.add_relation("C", "A", ut2(-0.5, 2.0, -0.7))  # C is new and the parent
+    exp = ut2(-0.5, 2.0, -0.7).compound(ut2(1.0, 0.5, 0.3), method="first_order")
+    assert_ut_close(store.relation("C", "B"), exp, atol=1e-12)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_batch_solve_after_marginalization_uses_the_marginal_prior(dim):
+    # odometry + beacons (position-only and full), advance (marginalizes), re-observe: the
+    # batch solve (prior from the marginalization + new factors) and the iterated EKF
+    # minimize the same cost; their answers agree up to the second-order covariance terms
+    rng = np.random.default_rng(2)
+    D = 3 if dim == 2 else 6
+
+    def full(xyz, ang, s=0.05):
+        C = np.diag([s**2] * dim + [(s / 3) ** 2] * (D - dim))
+        return ut2(*xyz[:2], ang[0], C) if dim == 2 else ut3(xyz, ang, C)
+
+    def point(xyz, var=0.01):
+        info = np.zeros((D, D))
+        info[:dim, :dim] = np.eye(dim) / var
+        mean = SE2(xyz[0], xyz[1], 0.0) if dim == 2 else SE3.from_xyz_rpy(*xyz, 0, 0, 0)
+        return UncertainTransform.from_information(mean, info)
+
+    stores = [TransformStore(dim), TransformStore(dim, auto_solve=False)]
+    motion = full((0.5, 0.1, 0.05), (0.1, 0.02, -0.03), s=0.02)
+    for s in stores:
+        s.add_relation("odom", "base", full((0, 0, 0), (0, 0, 0), s=0.01))
+        s.add_relation("base", "p", point((3.0, 1.0, 0.5)))
+        s.add_relation("base", "f", full((-1.0, 2.0, 0.3), (0.4, 0.1, 0.2)))
+        s.advance("base", motion)
+    offset = rng.normal(0, 0.03, dim)
+    for s in stores:
+        seen = s.relation("base", "p").mean.translation + offset
+        s.add_relation("base", "p", point(tuple(seen)))
+        s.add_relation("base", "f", full((-1.45, 1.85, 0.25), (0.35, 0.1, 0.25)))
+    (batch, filt) = stores
+    pairs = (("base", "p"), ("odom", "f"), ("f", "p"), ("base", "f"))
+
+    def parts(r):
+        return r.mean.matrix(), (r.information if r.is_partial else r.cov)
+
+    # EKF vs batch: the EKF keeps the covariance in the tangent at the pre-update mean, the
+    # batch re-expresses it at the optimum (Jr^-1 of the prior residual, |delta| ~ 0.03):
+    # they differ by O(|delta|) relatively
+    for a, b in pairs:
+        (mb, cb), (mf, cf) = parts(batch.relation(a, b)), parts(filt.relation(a, b))
+        np.testing.assert_allclose(mb, mf, atol=1e-3)
+        assert np.abs(cb - cf).max() <= 5e-2 * np.abs(cf).max()
+    # solving the filter-mode store runs the same batch problem (same prior snapshot)
+    filt.solve()
+    for a, b in pairs:
+        (mb, cb), (mf, cf) = parts(batch.relation(a, b)), parts(filt.relation(a, b))
+        np.testing.assert_allclose(mb, mf, atol=1e-10)
+        assert np.abs(cb - cf).max() <= 1e-8 * np.abs(cf).max()
+    assert batch._node_comp[batch._names["base"]].prior_mode == "snapshot"
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_marginal_prior_matches_keeping_the_old_pose(dim):
+    # smoothing (old pose kept, every factor relinearized) vs marginalization (old pose
+    # folded into a prior linearized once): equal for linear problems, here within the
+    # linearization change of the marginalized pose (measured: 2e-4 on the means, 0.6 % on
+    # the covariances)
+    D = 3 if dim == 2 else 6
+    C = np.diag([0.05**2] * dim + [0.02**2] * (D - dim))
+
+    def rel(xyz, ang):
+        return ut2(*xyz[:2], ang[0], C) if dim == 2 else ut3(xyz, ang, C)
+
+    results = []
+    for keep in ("old", None):
+        s = TransformStore(dim)
+        s.add_relation("base", "f", rel((2.0, 1.0, 0.2), (0.3, 0.1, -0.2)))
+        s.add_relation("base", "g", rel((-1.0, 2.0, 0.3), (0.4, 0.1, 0.2)))
+        s.add_relation("f", "g", rel((-2.9, 1.2, 0.1), (0.1, 0.0, 0.4)))
+        s.advance("base", rel((0.5, 0.1, 0.05), (0.1, 0.02, -0.03)), keep_as=keep)
+        s.add_relation("base", "f", rel((1.55, 0.95, 0.1), (0.2, 0.1, -0.2)))
+        s.add_relation("base", "g", rel((-1.5, 1.9, 0.3), (0.3, 0.1, 0.2)))
+        results.append([s.relation("base", "f"), s.relation("f", "g")])
+    for kept, marg in zip(*results, strict=True):
+        np.testing.assert_allclose(kept.mean.matrix(), marg.mean.matrix(), atol=1e-3)
+        assert np.abs(kept.cov - marg.cov).max() <= 1e-2 * np.abs(kept.cov).max()
