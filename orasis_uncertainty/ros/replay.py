@@ -108,6 +108,12 @@ class ReplayOptions:
             raise ValueError(f"duration must be > 0, got {self.duration}")
         if not self.gate_probability > 0.0:
             raise ValueError(f"gate_probability must be > 0, got {self.gate_probability}")
+        if not self.observation_interval >= 0.0:
+            raise ValueError(f"observation_interval must be >= 0, got {self.observation_interval}")
+        if not self.correlation_time > 0.0:
+            raise ValueError(f"correlation_time must be > 0, got {self.correlation_time}")
+        if not self.command_delay >= 0.0:
+            raise ValueError(f"command_delay must be >= 0, got {self.command_delay}")
 
 
 @dataclass

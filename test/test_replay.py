@@ -1,0 +1,141 @@
+"""MRCLAM replay: the stream it builds, an offline replay of a short slice (metrics and JSON),
+and the online mode over ROS giving the same numbers on a short slice."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from test_mrclam import dataset6_path
+
+from orasis_uncertainty.ros import replay
+
+SLICE = {"robot": 2, "start": 120.0, "duration": 40.0}
+JSON_KEYS = (
+    "landmark_rmse_m",
+    "interlandmark_rmse_m",
+    "mean_nees",
+    "nees_dof",
+    "dead_reckoning_rmse_m",
+    "landmarks_seen",
+    "rejected",
+)
+
+
+@pytest.fixture(scope="module")
+def stream() -> replay.ReplayStream:
+    return replay.build_stream(replay.ReplayOptions(dataset=dataset6_path(), **SLICE))
+
+
+def test_stream_starts_at_the_odom_origin_and_orders_its_messages(stream):
+    assert np.all(np.diff(stream.stamps) > 0)
+    np.testing.assert_allclose(stream.poses[0], 0.0, atol=1e-12)
+    assert stream.stamps[-1] - stream.stamps[0] == pytest.approx(40.0, abs=0.11)
+    # every observation follows the odometry message of its own stamp
+    np.testing.assert_array_equal(stream.stamps[stream.obs_after], stream.obs_stamp)
+    kinds = [k for k, _, _ in stream.messages()]
+    assert kinds[0] == "odometry"
+    assert kinds.count("observation") == stream.obs_stamp.size
+    # growing, symmetric positive definite odometry covariance (ROS convention)
+    assert np.all(np.linalg.eigvalsh(stream.parent_covs)[:, 0] > 0)
+    assert np.trace(stream.parent_covs[-1]) > np.trace(stream.parent_covs[1])
+
+
+def test_readings_are_thinned_per_landmark_and_inflated(stream):
+    for name in set(stream.obs_name):
+        t = stream.obs_stamp[[n == name for n in stream.obs_name]]
+        assert np.all(np.diff(t) >= stream.options.observation_interval - 1e-9)
+    rho = math.exp(-5.0 / 7.4)
+    assert stream.inflation == pytest.approx((1 + rho) / (1 - rho))
+    assert stream.raw_counts["readings_thinned"] > stream.obs_stamp.size
+    assert replay.correlation_inflation(0.0, 7.4) == 1.0
+    assert replay.decimate(np.array([0.0, 1.0, 2.0]), np.array([6, 6, 6]), 0.0).all()
+
+
+def test_odometry_messages_carry_the_motion_model_increments(stream):
+    # what the estimator derives from two consecutive messages ("difference" covariance) is the
+    # motion model's own increment covariance
+    from orasis_uncertainty import motion_model as mm
+    from orasis_uncertainty.se2 import SE2
+    from orasis_uncertainty.uncertain_transform import UncertainTransform
+
+    k = 50
+    a = UncertainTransform.from_parent_cov(SE2(*stream.poses[k]), stream.parent_covs[k])
+    b = UncertainTransform.from_parent_cov(SE2(*stream.poses[k + 1]), stream.parent_covs[k + 1])
+    d = a.mean.inverse() @ b.mean
+    ad = d.inverse().adjoint()
+    derived = b.cov - ad @ a.cov @ ad.T
+    i = np.searchsorted(stream.track_t, stream.stamps[k])
+    j = np.searchsorted(stream.track_t, stream.stamps[k + 1])
+    track = mm.integrate_commands(
+        stream.track_t,
+        *_commands(stream),
+        stream.options.motion_noise,
+        initial_left_cov=np.eye(3) * replay.ANCHOR_VARIANCE,
+    )
+    _, expected = track.increment(int(i), int(j))
+    np.testing.assert_allclose(derived, expected, rtol=1e-5, atol=1e-12)
+
+
+def _commands(stream):
+    from orasis_uncertainty import mrclam
+
+    run = mrclam.load_dataset(stream.options.dataset).load_robot(stream.options.robot)
+    cmd = run.odometry.copy()
+    cmd[:, 0] += stream.options.command_delay
+    idx = np.clip(np.searchsorted(cmd[:, 0], stream.track_t, side="right") - 1, 0, len(cmd) - 1)
+    return cmd[idx, 1], cmd[idx, 2]
+
+
+def test_offline_slice_writes_the_summary_without_importing_rclpy(tmp_path):
+    out = tmp_path / "summary.json"
+    code = (
+        "import sys\n"
+        "from orasis_uncertainty.ros import replay\n"
+        f"rc = replay.main([{str(dataset6_path())!r}, '--robot', '2', '--offline', '--quiet',\n"
+        f"    '--start', '120', '--duration', '40', '--json', {str(out)!r}])\n"
+        "assert 'rclpy' not in sys.modules, 'rclpy imported on the offline path'\n"
+        "sys.exit(rc)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "landmark RMSE" in done.stdout
+    summary = json.loads(out.read_text())
+    for key in JSON_KEYS:
+        assert key in summary
+    assert summary["nees_dof"] == 2
+    assert summary["landmarks_seen"] >= 3
+    assert math.isfinite(summary["landmark_rmse_m"]) and summary["landmark_rmse_m"] < 5.0
+    assert math.isfinite(summary["dead_reckoning_rmse_m"])
+    assert summary["rejected"]["other_robot"] > 0
+    assert set(summary["rejected"]) >= {"other_robot", "unknown_barcode", "repeated_reading"}
+    assert len(summary["landmarks"]) == summary["landmarks_seen"]
+
+
+def test_bad_arguments_are_refused(tmp_path):
+    assert replay.main([str(tmp_path), "--robot", "1", "--offline"]) == 2
+    assert replay.main([str(dataset6_path()), "--robot", "9", "--offline"]) == 2
+    with pytest.raises(ValueError, match="observation_interval"):
+        replay.ReplayOptions(dataset=dataset6_path(), robot=1, observation_interval=-1.0)
+
+
+def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
+    # 15 s of robot 2 (about 150 odometry messages and a dozen observations) published into
+    # the installed estimator at 5x real time; the beacons it publishes must be the offline
+    # estimates (same core code, same message conversions, same order).
+    options = replay.ReplayOptions(dataset=dataset6_path(), robot=2, start=120.0, duration=15.0)
+    stream = replay.build_stream(options)
+    offline = replay.run_offline(stream, progress=False)
+    online = replay.run_online(stream, rate=5.0, progress=False, domain_id=ros_domain.domain_id)
+    assert set(online.beacons) == set(offline.beacons)
+    assert offline.beacons
+    for name, (mean, cov) in offline.beacons.items():
+        np.testing.assert_allclose(online.beacons[name][0], mean, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(online.beacons[name][1], cov, rtol=1e-7, atol=1e-12)
+    a, b = replay.evaluate(offline), replay.evaluate(online)
+    for key in ("landmark_rmse_m", "interlandmark_rmse_m", "mean_nees", "landmarks_seen"):
+        assert a[key] == pytest.approx(b[key], rel=1e-7)
