@@ -24,6 +24,7 @@ _EXPORTS = {
     "compound_prefixes": "chain",
     "chain_moments": "chain",
     "TransformStore": "store",
+    "RelationResult": "store",
 }
 
 __all__ = sorted(_EXPORTS)
