@@ -606,6 +606,12 @@ class SE2:
 # --------------------------------------------------------------------------------------
 
 
+def _readonly(a: np.ndarray) -> np.ndarray:
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
 class SE2Batch:
     """N planar poses held in one (N, 3) array ``[x, y, theta]``; all operations vectorized.
 
@@ -705,20 +711,23 @@ class SE2Batch:
 
     @property
     def x(self) -> np.ndarray:
-        return self._p[:, 0]
+        """(N,) read-only view."""
+        return _readonly(self._p[:, 0])
 
     @property
     def y(self) -> np.ndarray:
-        return self._p[:, 1]
+        """(N,) read-only view."""
+        return _readonly(self._p[:, 1])
 
     @property
     def theta(self) -> np.ndarray:
-        return self._p[:, 2]
+        """(N,) read-only view, in (-pi, pi]."""
+        return _readonly(self._p[:, 2])
 
     @property
     def translation(self) -> np.ndarray:
-        """(N, 2) view."""
-        return self._p[:, :2]
+        """(N, 2) read-only view."""
+        return _readonly(self._p[:, :2])
 
     @property
     def rotation(self) -> np.ndarray:
@@ -726,8 +735,8 @@ class SE2Batch:
         return to_matrix(self._p)[:, :2, :2]
 
     def to_array(self) -> np.ndarray:
-        """(N, 3) array ``[x, y, theta]`` (a view; do not modify)."""
-        return self._p
+        """(N, 3) array ``[x, y, theta]`` (a read-only view, no copy)."""
+        return _readonly(self._p)
 
     def matrix(self) -> np.ndarray:
         """(N, 3, 3) homogeneous matrices."""

@@ -620,13 +620,17 @@ class SE3Batch:
 
     @property
     def rotation(self) -> np.ndarray:
-        """(N, 3, 3) rotations (do not modify)."""
-        return self._R
+        """(N, 3, 3) rotations (a read-only view)."""
+        v = self._R.view()
+        v.flags.writeable = False
+        return v
 
     @property
     def translation(self) -> np.ndarray:
-        """(N, 3) translations (do not modify)."""
-        return self._t
+        """(N, 3) translations (a read-only view)."""
+        v = self._t.view()
+        v.flags.writeable = False
+        return v
 
     def quaternion(self) -> np.ndarray:
         """(N, 4) unit quaternions (x, y, z, w), ``w >= 0``."""

@@ -438,3 +438,10 @@ def test_angles_inside_the_interval_are_kept_bit_exact():
     assert SE2.from_matrix(m).theta == PI
     assert se2.from_matrix(m[None])[0, 2] == PI
     assert se2.from_matrix(m)[2] == PI
+
+
+def test_batch_views_are_read_only():
+    a = _random_batch(3, 0)
+    for view in (a.x, a.y, a.theta, a.translation, a.to_array()):
+        with pytest.raises(ValueError):
+            view[0] = 1.0

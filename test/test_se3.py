@@ -211,6 +211,13 @@ def test_accessors_are_read_only():
     T = SE3.from_xyz_rpy(1, 2, 3, 0, 0, 0)
     with pytest.raises(ValueError):
         T.translation[0] = 5.0
+    with pytest.raises(ValueError):
+        T.rotation[0, 0] = 5.0
+    b = SE3Batch.identity(2)
+    with pytest.raises(ValueError):
+        b.translation[0, 0] = 5.0
+    with pytest.raises(ValueError):
+        b.rotation[0, 0, 0] = 5.0
 
 
 # --------------------------------------------------------------------------------------
