@@ -255,6 +255,9 @@ class Estimator:
         self._buckets: dict[tuple, _Bucket] = {}
         self._newest: float | None = None
         self.last_update: float | None = None
+        #: Incremented by every change of the store (accepted input, reset, load, set_config).
+        self.version = getattr(self, "version", 0) + 1
+        self._estimates_cache: tuple[int, list] | None = None
 
     def _reserved(self) -> set[str]:
         return {self.config.base_frame, self.config.odom_frame, *self.config.sensor_mounts}
@@ -276,6 +279,7 @@ class Estimator:
                 raise ValueError(f"{name}: cannot change at run time (reset the estimator)")
         self.config = new
         self._buckets.clear()
+        self.version += 1
 
     @property
     def stamp(self) -> float | None:
@@ -331,6 +335,7 @@ class Estimator:
         return Outcome(True, "time_jump" if reset else None, reset=reset)
 
     def _commit_time(self, key: tuple, stamp: float) -> None:
+        self.version += 1
         self._buckets[key].take(stamp)
         self._stream_stamps[key] = stamp
         if self._newest is None or stamp > self._newest:
@@ -539,14 +544,22 @@ class Estimator:
         return self.store.relation(self.config.publish_frame, beacon)
 
     def estimates(self) -> list[tuple[str, UncertainTransform]]:
-        """(beacon, D_output,beacon) for every beacon the store can relate to the output frame."""
+        """(beacon, D_output,beacon) for every beacon the store can relate to the output frame.
+
+        Cached until the store changes (:attr:`version`), so periodic publishing of an idle
+        estimator costs no store queries.
+        """
+        cache = self._estimates_cache
+        if cache is not None and cache[0] == self.version:
+            return list(cache[1])
         out = []
         for b in self._beacons:
             try:
                 out.append((b, self.estimate(b)))
             except ValueError:
                 continue
-        return out
+        self._estimates_cache = (self.version, out)
+        return list(out)
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str) -> None:

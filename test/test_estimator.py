@@ -438,3 +438,17 @@ def test_3d_odometry_and_observation():
     got = est.relation("odom", "B")
     assert got.mean.is_close(P2 @ obs.mean, 1e-9)
     assert est.estimate("B").mean.is_close(obs.mean, 1e-9)
+
+
+def test_estimates_are_cached_until_the_store_changes():
+    est = make()
+    est.observe("base_link", "B", ut2(1, 1, 0), 1.0)
+    v = est.version
+    first = est.estimates()
+    assert est.estimates()[0][1] is first[0][1]  # no new query
+    assert est.version == v
+    est.reject("non_finite")  # a refusal does not change the store
+    assert est.version == v
+    est.observe("base_link", "B", ut2(1, 1, 0), 1.1)
+    assert est.version == v + 1
+    np.testing.assert_allclose(est.estimates()[0][1].cov, C_OBS / 2, atol=1e-12)
