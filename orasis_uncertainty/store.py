@@ -310,10 +310,10 @@ class TransformStore:
                 f"child: frame {child!r} is position-only; only position-only relations to it "
                 "are supported"
             )
-        if kind == "point" and npar is None:
+        if kind == "point" and npar is None and nchi is not None:
             raise ValueError(
                 f"parent: a position-only relation cannot introduce its parent frame {parent!r}"
-                " (its orientation would be unknown)"
+                f" to a known frame {child!r} (its orientation would be unknown)"
             )
         same = npar is not None and nchi is not None
         if kind == "partial" and not (same and self._node_comp[npar] is self._node_comp[nchi]):

@@ -508,3 +508,29 @@ def test_marginal_prior_matches_keeping_the_old_pose(dim):
     for kept, marg in zip(*results, strict=True):
         np.testing.assert_allclose(kept.mean.matrix(), marg.mean.matrix(), atol=1e-3)
         assert np.abs(kept.cov - marg.cov).max() <= 1e-2 * np.abs(kept.cov).max()
+
+
+def test_joining_a_component_that_holds_a_point_frame():
+    store = TransformStore(2)
+    store.add_relation("A", "B", ut2(1.0, 0.0, 0.2))
+    store.add_relation("C", "P", pos_only2(2.0, 1.0, 0.01))
+    store.add_relation("B", "C", ut2(2.0, 0.5, 0.1))
+    via = ut2(1.0, 0.0, 0.2).compound(ut2(2.0, 0.5, 0.1), method="first_order")
+    rel = store.relation("A", "P")
+    # position of P seen from A: t = t_AC + R_AC z, covariance J C_AC J^T + R_AC C_z R_AC^T
+    R, t = via.mean.rotation, via.mean.translation
+    z = np.array([2.0, 1.0])
+    np.testing.assert_allclose(rel.mean.translation, t + R @ z, atol=1e-12)
+    J = np.hstack([R, R @ np.array([[-z[1]], [z[0]]])])  # d/d(rho, theta) of t + R Exp(theta) z
+    cov = J @ via.cov @ J.T + R @ (0.01 * np.eye(2)) @ R.T
+    np.testing.assert_allclose(rel.information[:2, :2], np.linalg.inv(cov), rtol=1e-9)
+
+
+def test_marginalizing_the_only_oriented_frame_keeps_the_points():
+    store = TransformStore(2)
+    store.add_relation("O", "p1", pos_only2(1.0, 0.0))
+    store.add_relation("O", "p2", pos_only2(0.0, 2.0))
+    store.marginalize("O")
+    assert store.frames() == ["p1", "p2"] and store.connected("p1", "p2")
+    with pytest.raises(ValueError, match="position-only"):
+        store.relation("p1", "p2")
