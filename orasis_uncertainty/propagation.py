@@ -519,7 +519,13 @@ def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
-def _rb_eval3(pa: _RBParts, pb: _RBParts, u: np.ndarray, w: np.ndarray, left: np.ndarray):
+def _rb_eval3(
+    pa: _RBParts,
+    pb: _RBParts,
+    u: np.ndarray,
+    w: np.ndarray,
+    left: np.ndarray,
+):
     """SE(3) Rao-Blackwellized evaluation, element-wise on stacked (3, K, m) vectors.
 
     For ``e = Log(Exp(left) Exp(a) Exp(b))`` with rotations ``phi_a = F_a u_a``,
@@ -589,15 +595,21 @@ def _rb_eval3(pa: _RBParts, pb: _RBParts, u: np.ndarray, w: np.ndarray, left: np
     ephi = qv * ratio
     D = so3._inv_coeff(th * th, th)
     e1 = ephi[:, None, :]
-    c = _cross3(e1, Z)
-    Z = Z - 0.5 * c + D * _cross3(e1, c)
-    E = np.empty((6, m))
-    E[:3] = Z[:, 0]
-    E[3:] = ephi
-    Y = (Z[:, 1:] * np.sqrt(w)).reshape(3, 6 * m)
+    c1 = _cross3(e1, Z)
+    c2 = _cross3(e1, c1)
+    return _rb_moments(Z - 0.5 * c1 + D * c2, ephi, w)
+
+
+def _rb_moments(Z: np.ndarray, ephi: np.ndarray, w: np.ndarray):
+    """First and second moments from the stacked translation pipeline ``Z`` (3, 7, m)
+    (conditional mean, then the conditional-covariance factor columns) and the rotation
+    parts ``ephi`` (r, m)."""
+    k = Z.shape[0]
+    E = np.concatenate([Z[:, 0], ephi], axis=0)
+    Y = (Z[:, 1:] * np.sqrt(w)).reshape(k, -1)
     mean = E @ w
     S = (E * w) @ E.T
-    S[:3, :3] += Y @ Y.T
+    S[:k, :k] += Y @ Y.T
     return mean, S
 
 
