@@ -23,11 +23,18 @@ tangent space; the cumulative covariance is propagated to first order (exactly, 
 linearized model) by a cumulative sum in the left (world) frame, vectorized over the steps.
 
 The default constants are estimated from MRCLAM dataset 6 (Leung et al., IJRR 2011): the
-commands of all five robots were integrated over non-overlapping 3 s windows and compared
-with the Vicon ground truth; the constants are the least-squares fit of the squared
-window residuals (method of moments; ``fit_motion_noise`` does it, the numbers are in
-/work/coord/notes/replay.md). They were fitted once on the residuals, not adjusted to any
-result of the estimator.
+commands of all five robots (delayed by 0.2 s, see ``mrclam.DEFAULT_COMMAND_DELAY``) were
+integrated over half-overlapping windows and compared with the Vicon ground truth; the
+constants are the least-squares fit of the squared window residuals (method of moments,
+``fit_motion_noise``). The command errors are not white: a fit on 3 s windows is
+overconfident at 30-60 s (mean NEES 7 instead of 3), and the robots often drive 10-78 s
+without seeing a landmark. The defaults are therefore the fit on 30 s windows (k_along 0.0137,
+k_turn 0.0128, k_drift 0.0102; the lateral term vanishes at 30 s behind the heading term, so
+k_lateral is the 1 s fit, 0.00012). With them the mean NEES of the dead-reckoned increment
+against the truth is 2.1 / 2.2 / 2.5 / 2.7 (3 dof) over 3 / 10 / 30 / 60 s windows: slightly
+conservative; over 1 s windows the mean is 4.4 (median 0.9): heavy tails that no Gaussian
+random walk captures. They were fitted on the odometry residuals alone, not adjusted to any
+result of the estimator. Numbers and commands: /work/coord/notes/replay.md.
 
 Observation model
 -----------------
@@ -65,10 +72,10 @@ __all__ = [
 class MotionNoise:
     """Per-unit-path noise of velocity-command integration (see the module docstring)."""
 
-    k_along: float = 0.0037  # m^2 per m travelled
-    k_lateral: float = 0.0009  # m^2 per m travelled
-    k_turn: float = 0.0068  # rad^2 per rad turned
-    k_drift: float = 0.0022  # rad^2 per m travelled
+    k_along: float = 0.0137  # m^2 per m travelled
+    k_lateral: float = 0.00012  # m^2 per m travelled
+    k_turn: float = 0.0128  # rad^2 per rad turned
+    k_drift: float = 0.0102  # rad^2 per m travelled
     q_time: float = 1e-6  # m^2/s and rad^2/s floor
 
     def __post_init__(self) -> None:
