@@ -101,6 +101,7 @@ def store_state(store: Any) -> dict:
         "fixed_dim": store._fixed_dim,
         "gate_probability": store.gate_probability,
         "auto_solve": store.auto_solve,
+        "history": store.history,
         "max_iterations": store.max_iterations,
         "tolerance": store.tolerance,
         "next_node": store._next_node,
@@ -245,6 +246,7 @@ def load_store(path: str | os.PathLike):
             meta["fixed_dim"],
             gate_probability=meta["gate_probability"],
             auto_solve=meta["auto_solve"],
+            history=meta["history"],
             max_iterations=meta["max_iterations"],
             tolerance=meta["tolerance"],
         )

@@ -132,7 +132,11 @@ class TransformStore:
     Parameters: ``dim`` 2 (SE(2)) or 3 (SE(3)), or None to take it from the first relation;
     ``gate_probability`` the chi-square probability of the gate (a relation whose innovation
     is beyond that quantile is rejected); ``auto_solve`` re-solve the pose graph lazily
-    before queries and marginalizations; ``max_iterations``/``tolerance`` of Gauss-Newton.
+    before queries and marginalizations; ``max_iterations``/``tolerance`` of Gauss-Newton;
+    ``history`` (default: ``auto_solve``) keeps the factors added after a marginalization
+    for later solves, which costs one O(n^2) copy of the map at the first relation after
+    each marginalization; without it, a filter-mode store's ``solve()`` only covers what
+    was added before the first marginalization (the map itself is the same).
     """
 
     def __init__(
@@ -143,6 +147,7 @@ class TransformStore:
         auto_solve: bool = True,
         max_iterations: int = 100,
         tolerance: float = 1e-11,
+        history: bool | None = None,
     ) -> None:
         if dim is not None and dim not in (2, 3):
             raise ValueError(f"dim: must be 2, 3 or None, got {dim!r}")
@@ -155,6 +160,11 @@ class TransformStore:
         self._fixed_dim = dim
         self.gate_probability = float(gate_probability)
         self.auto_solve = bool(auto_solve)
+        if history is None:
+            history = self.auto_solve
+        if self.auto_solve and not history:
+            raise ValueError("history: batch mode (auto_solve=True) needs the history")
+        self.history = bool(history)
         self.max_iterations = int(max_iterations)
         self.tolerance = float(tolerance)
         self.reset()
@@ -343,7 +353,8 @@ class TransformStore:
         if result.accepted:
             if self._g is None:
                 self._dim, self._g = dim, g
-            if factor.fid in self._node_comp[factor.parent].factors:
+            recorded = self._node_comp[factor.parent].factors
+            if recorded and recorded[-1] == factor.fid:
                 self._factors[factor.fid] = factor
             self._next_factor += 1
         return result
@@ -397,8 +408,7 @@ class TransformStore:
         new_is_child = nchi is None
         known = npar if new_is_child else nchi
         comp = self._node_comp[known]
-        if comp.prior_mode == "map":
-            comp.snapshot_prior()
+        keep = self._history_ready(comp)
         G, N, Trel = self._augment_terms(g, factor, new_is_child)
         sk = comp.slot[known]
         P = comp.active_cov()
@@ -412,7 +422,8 @@ class TransformStore:
             factor.parent, factor.child = known, node
         else:
             factor.parent, factor.child = node, known
-        comp.factors.append(factor.fid)
+        if keep:
+            comp.factors.append(factor.fid)
         return RelationResult(True, "new_frame", parent=parent, child=child)
 
     def _join(self, parent, child, npar, nchi, factor) -> RelationResult:
@@ -473,14 +484,24 @@ class TransformStore:
                 return RelationResult(
                     False, "rejected", "gate", d2, dof, thr, parent=parent, child=child
                 )
-        if comp.prior_mode == "map":
-            comp.snapshot_prior()
+        keep = self._history_ready(comp)
         factor.parent, factor.child = npar, nchi
         if not self.auto_solve:  # filter mode: merge now, O(n^2)
             comp.iekf_update(factor, sa, sb)
-        comp.factors.append(factor.fid)
-        comp.dirty = True
+        if keep:
+            comp.factors.append(factor.fid)
+            comp.dirty = True
         return RelationResult(True, "update", None, d2, dof, thr, parent=parent, child=child)
+
+    def _history_ready(self, comp: pg.Component) -> bool:
+        """Prepare the component to record one more factor; False if history is off and
+        the component's history was already collapsed (nothing to record it against)."""
+        if comp.prior_mode != "map":
+            return True
+        if not self.history:
+            return False
+        comp.snapshot_prior()  # the map as it is now becomes the prior of later solves
+        return True
 
     def _forget_factors_not_in_use(self) -> None:
         used = set()

@@ -449,7 +449,7 @@ def test_batch_solve_after_marginalization_uses_the_marginal_prior(dim):
         mean = SE2(xyz[0], xyz[1], 0.0) if dim == 2 else SE3.from_xyz_rpy(*xyz, 0, 0, 0)
         return UncertainTransform.from_information(mean, info)
 
-    stores = [TransformStore(dim), TransformStore(dim, auto_solve=False)]
+    stores = [TransformStore(dim), TransformStore(dim, auto_solve=False, history=True)]
     motion = full((0.5, 0.1, 0.05), (0.1, 0.02, -0.03), s=0.02)
     for s in stores:
         s.add_relation("odom", "base", full((0, 0, 0), (0, 0, 0), s=0.01))
@@ -534,3 +534,18 @@ def test_marginalizing_the_only_oriented_frame_keeps_the_points():
     assert store.frames() == ["p1", "p2"] and store.connected("p1", "p2")
     with pytest.raises(ValueError, match="position-only"):
         store.relation("p1", "p2")
+
+
+def test_filter_mode_without_history_skips_the_prior_snapshot():
+    store = TransformStore(2, auto_solve=False)
+    assert not store.history
+    store.add_relation("odom", "base", ut2(0.0, 0.0, 0.0))
+    store.add_relation("base", "b", ut2(2.0, 1.0, 0.3))
+    store.advance("base", ut2(0.2, 0.0, 0.0, C2 * 0.1))
+    r = store.add_relation("base", "b", store.relation("base", "b"))
+    assert r.accepted
+    comp = store._node_comp[store._names["base"]]
+    assert comp.prior_mode == "map" and comp.prior_P is None and not comp.factors
+    assert store.solve() == []  # nothing recorded to re-solve; the map is the EKF's
+    with pytest.raises(ValueError, match="history"):
+        TransformStore(2, auto_solve=True, history=False)
