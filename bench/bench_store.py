@@ -102,9 +102,10 @@ def bench_queries(dim: int, n_frames: int, n_relations: int) -> TransformStore:
         store.relation(a, b)
     t_q = (time.perf_counter() - t0) / len(pairs)
     print(
-        f"SE({dim}) store: {n_frames} frames, {len(edges)} relations: build {t_build:.2f} s "
-        f"(EKF), batch solve {t_solve:.2f} s ({rep.iterations} GN iterations, converged "
-        f"{rep.converged}), relation(a, b) {t_q * 1e3:.3f} ms per query (goal <= 1 ms)"
+        f"SE({dim}) store: {n_frames} frames, {len(edges)} relations: adding them "
+        f"{t_build:.2f} s (batch mode: loop closures deferred), batch solve {t_solve:.2f} s "
+        f"({rep.iterations} GN iterations, converged {rep.converged}), relation(a, b) "
+        f"{t_q * 1e3:.3f} ms per query (goal <= 1 ms)"
     )
     return store, truth, edges, meas, C
 
