@@ -24,17 +24,18 @@ linearized model) by a cumulative sum in the left (world) frame, vectorized over
 
 The default constants are estimated from MRCLAM dataset 6 (Leung et al., IJRR 2011): the
 commands of all five robots (delayed by 0.2 s, see ``mrclam.DEFAULT_COMMAND_DELAY``) were
-integrated over half-overlapping windows and compared with the Vicon ground truth; the
+integrated over non-overlapping windows and compared with the Vicon ground truth; the
 constants are the least-squares fit of the squared window residuals (method of moments,
-``fit_motion_noise``). The command errors are not white: a fit on 3 s windows is
-overconfident at 30-60 s (mean NEES 7 instead of 3), and the robots often drive 10-78 s
-without seeing a landmark. The defaults are therefore the fit on 30 s windows (k_along 0.0137,
-k_turn 0.0128, k_drift 0.0102; the lateral term vanishes at 30 s behind the heading term, so
-k_lateral is the 1 s fit, 0.00012). With them the mean NEES of the dead-reckoned increment
-against the truth is 2.1 / 2.2 / 2.5 / 2.7 (3 dof) over 3 / 10 / 30 / 60 s windows: slightly
-conservative; over 1 s windows the mean is 4.4 (median 0.9): heavy tails that no Gaussian
-random walk captures. They were fitted on the odometry residuals alone, not adjusted to any
-result of the estimator. Numbers and commands: /work/coord/notes/replay.md.
+``fit_motion_noise``; ``replay DATASET --calibrate`` reruns it and prints the checks below).
+The command errors are not white: a fit on 3 s windows is overconfident at 30-60 s (mean NEES
+7 instead of 3), and the robots often drive 10-78 s without seeing a landmark. The defaults
+are therefore the fit on 30 s windows (k_along 0.0137, k_turn 0.0128, k_drift 0.0102; the
+lateral term vanishes at 30 s behind the heading term, so k_lateral is the 1 s fit, 0.00012).
+With them the mean NEES of the dead-reckoned increment against the truth is 2.1 / 2.2 / 2.5 /
+2.7 (3 dof) over half-overlapping 3 / 10 / 30 / 60 s windows: slightly conservative; over 1 s
+windows the mean is 4.4 (median 0.9): heavy tails that no Gaussian random walk captures. They
+were fitted on the odometry residuals alone, not adjusted to any result of the estimator.
+Numbers and commands: /work/coord/notes/replay.md.
 
 Observation model
 -----------------

@@ -684,10 +684,69 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def calibrate(
+    dataset: Path,
+    robots: list[int] | None = None,
+    windows: tuple[float, ...] = (1.0, 3.0, 10.0, 30.0),
+    horizons: tuple[float, ...] = (1.0, 3.0, 10.0, 30.0, 60.0),
+    command_delay: float = mrclam.DEFAULT_COMMAND_DELAY,
+) -> str:
+    """Refit the motion noise on each window length (pooled over the robots) and report the
+    mean / median NEES of dead-reckoned increments against the truth for each horizon."""
+    from .. import se2 as _se2
+
+    data = mrclam.load_dataset(dataset)
+    robots = robots or [int(s) for s in data.robot_subjects]
+    runs = []
+    lines = []
+    for robot in robots:
+        run = data.load_robot(robot)
+        delay, _ = mrclam.estimate_command_delay(run)
+        lines.append(f"robot {robot}: command delay estimate {delay:.1f} s")
+        cmd = run.odometry.copy()
+        cmd[:, 0] += command_delay
+        gt = run.groundtruth
+        cmd = cmd[(cmd[:, 0] >= gt[0, 0]) & (cmd[:, 0] <= gt[-1, 0])]
+        runs.append((cmd, run.groundtruth_pose(cmd[:, 0])))
+    keys = ("k_along", "k_lateral", "k_turn", "k_drift")
+    for window in windows:
+        fits = [
+            mm.fit_motion_noise(mm.integrate_commands(c[:, 0], c[:, 1], c[:, 2]), g, window)
+            for c, g in runs
+        ]
+        n = sum(f["windows"] for f in fits)
+        pooled = {k: sum(f[k] * f["windows"] for f in fits) / n for k in keys}
+        noise = mm.MotionNoise(**pooled)
+        row = []
+        for horizon in horizons:
+            nees = []
+            for c, g in runs:
+                track = mm.integrate_commands(c[:, 0], c[:, 1], c[:, 2], noise)
+                starts = np.arange(track.t[0], track.t[-1] - horizon, 0.5 * horizon)
+                for a, b in zip(
+                    track.index_at(starts), track.index_at(starts + horizon), strict=True
+                ):
+                    if b <= a:
+                        continue
+                    rel, cov = track.increment(int(a), int(b))
+                    err = _se2.log(_se2.compose(_se2.inverse(rel), _se2.between(g[a], g[b])))
+                    nees.append(float(err @ np.linalg.solve(cov, err)))
+            row.append(f"{horizon:g}s {np.mean(nees):.2f}/{np.median(nees):.2f}")
+        fitted = ", ".join(f"{k} {pooled[k]:.5f}" for k in keys)
+        lines.append(f"fit on {window:g} s windows ({n}): {fitted}")
+        lines.append("    mean/median NEES (3 dof) by horizon: " + "  ".join(row))
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="replay", description=__doc__.split("\n\n")[0])
     parser.add_argument("dataset", type=Path, help="MRCLAM dataset folder")
-    parser.add_argument("--robot", type=int, required=True, help="robot number (1-5)")
+    parser.add_argument("--robot", type=int, help="robot number (1-5)")
+    parser.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="refit the motion-noise model against ground truth and print the checks",
+    )
     parser.add_argument("--offline", action="store_true", help="no ROS graph: pure Estimator")
     parser.add_argument("--rate", type=float, default=20.0, help="online: x real time")
     parser.add_argument("--json", type=Path, help="write the summary here")
@@ -706,6 +765,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--correlation-time", type=float, default=DEFAULT_CORRELATION_TIME)
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     args = parser.parse_args(argv)
+    if args.calibrate:
+        try:
+            print(calibrate(args.dataset, [args.robot] if args.robot else None))
+        except ValueError as exc:
+            print(f"replay: {exc}", file=sys.stderr)
+            return 2
+        return 0
+    if args.robot is None:
+        parser.error("--robot is required")
     try:
         options = ReplayOptions(
             dataset=args.dataset,
