@@ -25,6 +25,7 @@ __all__ = [
     "BeaconError",
     "align_points",
     "beacon_errors",
+    "best_fit_alignment",
     "interlandmark_errors",
     "nees_summary",
     "position_rmse",
@@ -109,6 +110,27 @@ def beacon_errors(
         true = np.asarray(truth[name], dtype=float).reshape(2)
         out.append(BeaconError(name, world, true, world_cov, world - true))
     return out
+
+
+def best_fit_alignment(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """The SE(2) pose (x, y, theta) minimizing sum |R e_i + t - g_i|^2 (2-D Kabsch, no scale).
+
+    A diagnostic of the map's shape only (it uses the truth to align): the metrics of the
+    replay align with the first ground-truth pose instead.
+    """
+    e = np.asarray(estimated, dtype=float).reshape(-1, 2)
+    g = np.asarray(truth, dtype=float).reshape(-1, 2)
+    if e.shape != g.shape or e.shape[0] < 2:
+        raise ValueError("best_fit_alignment: need two matching (N >= 2, 2) point arrays")
+    ce, cg = e.mean(axis=0), g.mean(axis=0)
+    de, dg = e - ce, g - cg
+    theta = math.atan2(
+        float(np.sum(de[:, 0] * dg[:, 1] - de[:, 1] * dg[:, 0])),
+        float(np.sum(de[:, 0] * dg[:, 0] + de[:, 1] * dg[:, 1])),
+    )
+    c, s = math.cos(theta), math.sin(theta)
+    t = cg - np.array([[c, -s], [s, c]]) @ ce
+    return np.array([t[0], t[1], theta])
 
 
 def interlandmark_errors(

@@ -139,3 +139,15 @@ def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
     a, b = replay.evaluate(offline), replay.evaluate(online)
     for key in ("landmark_rmse_m", "interlandmark_rmse_m", "mean_nees", "landmarks_seen"):
         assert a[key] == pytest.approx(b[key], rel=1e-7)
+
+
+def test_best_fit_alignment_recovers_a_rigid_motion():
+    from orasis_uncertainty import evaluation as ev
+
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(-5, 5, size=(8, 2))
+    pose = np.array([1.5, -0.7, 0.4])
+    moved = ev.align_points(pose, pts)
+    np.testing.assert_allclose(ev.best_fit_alignment(pts, moved), pose, atol=1e-12)
+    with pytest.raises(ValueError):
+        ev.best_fit_alignment(pts[:1], moved[:1])

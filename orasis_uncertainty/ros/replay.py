@@ -605,6 +605,14 @@ def evaluate(result: ReplayResult) -> dict[str, Any]:
         "interlandmark_rmse_m": ev.rmse(inter),
         "interlandmark_pairs": int(inter.size),
     }
+    if len(errors) >= 2:
+        # diagnostic only: the map's shape after the least-squares rigid fit to the truth
+        est_xy = np.array([e.estimate for e in errors])
+        true_xy = np.array([e.truth for e in errors])
+        fit = ev.best_fit_alignment(est_xy, true_xy)
+        moved = ev.align_points(fit, est_xy)
+        summary["landmark_rmse_best_fit_m"] = ev.position_rmse(moved, true_xy)
+        summary["best_fit_rotation_rad"] = float(fit[2])
     summary.update(ev.nees_summary(nees, dof=2))
     summary["dead_reckoning_rmse_m"] = _trajectory_rmse(s, s.track_t, s.track_pose)
     if result.trajectory.size:
@@ -672,6 +680,8 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"landmark RMSE         {summary['landmark_rmse_m']:.3f} m",
         f"inter-landmark RMSE   {summary['interlandmark_rmse_m']:.3f} m "
         f"({summary['interlandmark_pairs']} pairs)",
+        f"after best rigid fit  {summary.get('landmark_rmse_best_fit_m', math.nan):.3f} m "
+        f"(diagnostic; rotation {summary.get('best_fit_rotation_rad', math.nan):+.3f} rad)",
         f"mean NEES (2 dof)     {summary['mean_nees']:.2f}  95 % band "
         f"[{band[0]:.2f}, {band[1]:.2f}]  {'inside' if summary['nees_consistent'] else 'OUTSIDE'}",
         f"dead reckoning RMSE   {summary['dead_reckoning_rmse_m']:.3f} m",
