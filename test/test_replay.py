@@ -151,3 +151,37 @@ def test_best_fit_alignment_recovers_a_rigid_motion():
     np.testing.assert_allclose(ev.best_fit_alignment(pts, moved), pose, atol=1e-12)
     with pytest.raises(ValueError):
         ev.best_fit_alignment(pts[:1], moved[:1])
+
+
+def test_beacon_errors_align_with_the_anchor_pose_and_rotate_covariances():
+    from orasis_uncertainty import evaluation as ev
+
+    anchor = np.array([2.0, 1.0, np.pi / 2])
+    truth = {"a": np.array([2.0, 4.0]), "b": np.array([0.0, 1.0])}
+    # in the anchor frame, a is 3 m ahead and b 2 m to the left; estimates off by 0.1 m in x
+    est = {
+        "a": (np.array([3.1, 0.0]), np.diag([0.01, 0.04])),
+        "b": (np.array([0.1, 2.0]), np.diag([0.01, 0.04])),
+        "c": (np.zeros(2), np.eye(2)),  # no truth: ignored
+    }
+    errs = ev.beacon_errors(est, truth, anchor)
+    assert [e.name for e in errs] == ["a", "b"]
+    np.testing.assert_allclose(errs[0].error, [0.0, 0.1], atol=1e-12)  # anchor x = world y
+    np.testing.assert_allclose(errs[0].cov, np.diag([0.04, 0.01]), atol=1e-15)
+    assert errs[0].nees == pytest.approx(1.0)  # 0.1^2 / 0.01
+    assert errs[0].bound_3sigma == pytest.approx(0.6)
+    inter = ev.interlandmark_errors({e.name: e.estimate for e in errs}, truth)
+    assert inter.shape == (1,)
+    with pytest.raises(ValueError, match="positive definite"):
+        ev.beacon_errors({"a": (np.zeros(2), np.zeros((2, 2)))}, truth, anchor)
+
+
+def test_nees_summary_uses_the_chi_square_band_of_the_trials():
+    from orasis_uncertainty import evaluation as ev
+    from orasis_uncertainty.statistics import nees_band
+
+    s = ev.nees_summary(np.array([1.0, 2.0, 3.0]), dof=2)
+    assert s["mean_nees"] == pytest.approx(2.0)
+    assert s["nees_band"] == pytest.approx(list(nees_band(2, 3)))
+    assert s["nees_consistent"] is True
+    assert ev.nees_summary(np.array([50.0]), dof=2)["nees_consistent"] is False
