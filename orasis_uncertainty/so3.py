@@ -112,7 +112,8 @@ def _inv_coeff_float(t2: float) -> float:
     t = math.sqrt(t2)
     if t < _SERIES_T:
         return _series_d(t2)
-    return 1.0 / t2 - (1.0 + math.cos(t)) / (2.0 * t * math.sin(t))
+    h = 0.5 * t  # (1 + cos t) / sin t = cot(t/2), accurate up to t = pi
+    return 1.0 / t2 - math.cos(h) / (2.0 * t * math.sin(h))
 
 
 def _coeffs(t2: Any, t: Any) -> tuple[Any, Any, Any]:
@@ -233,12 +234,14 @@ def left_jacobian(w: np.ndarray) -> np.ndarray:
 
 
 def _inv_coeff(t2: Any, t: Any) -> Any:
-    """D = 1/t^2 - (1 + cos t) / (2 t sin t), series for small t (singular at t = 2 pi)."""
+    """D = 1/t^2 - (1 + cos t) / (2 t sin t) = 1/t^2 - cot(t/2) / (2 t), series for small t
+    (singular at t = 2 pi)."""
     if np.ndim(t) == 0:
         return np.float64(_inv_coeff_float(float(t2)))
     small = t < _SERIES_T
     ts = np.where(small, 1.0, t)
-    direct = 1.0 / (ts * ts) - (1.0 + np.cos(ts)) / (2.0 * ts * np.sin(ts))
+    h = 0.5 * ts  # (1 + cos t) / sin t = cot(t/2), accurate up to t = pi
+    direct = 1.0 / (ts * ts) - np.cos(h) / (2.0 * ts * np.sin(h))
     return np.where(small, _series_d(t2), direct)
 
 

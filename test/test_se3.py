@@ -178,7 +178,11 @@ def test_log_near_pi_reconstructs_the_pose(gap):
     R, t = se3.exp(xi)
     R2, t2 = se3.exp(se3.log(R, t))
     assert_close(R2, R, atol=1e-12)
-    assert_close(t2, t, atol=1e-9)
+    assert_close(t2, t, atol=1e-12)
+    for i in range(5):  # single-pose path
+        Ri, ti = se3.exp(se3.log(R[i], t[i]))
+        assert_close(Ri, R[i], atol=1e-12)
+        assert_close(ti, t[i], atol=1e-12)
 
 
 # --------------------------------------------------------------------------------------
