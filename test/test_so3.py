@@ -71,13 +71,13 @@ def test_log_near_and_at_pi(gap):
     v = so3.log(R)
     assert np.all(np.linalg.norm(v, axis=1) <= PI + 1e-12)
     assert_close(so3.exp(v), R, atol=1e-13)
-    if gap >= 1e-6:  # away from pi itself the vector is unique
-        assert_close(v, w, atol=1e-9)
+    if gap > 0:  # away from pi itself the vector is unique
+        assert_close(v, w, atol=1e-13)
     for i in range(10):  # the single-matrix (scalar) path agrees
         vi = so3.log(R[i])
         assert_close(so3.exp(vi), R[i], atol=1e-13)
-        if gap >= 1e-6:
-            assert_close(vi, v[i], atol=1e-12)
+        if gap > 0:
+            assert_close(vi, v[i], atol=1e-13)
 
 
 def test_log_of_exact_half_turns():
