@@ -246,7 +246,7 @@ def load_store(path: str | os.PathLike):
             meta["fixed_dim"],
             gate_probability=meta["gate_probability"],
             auto_solve=meta["auto_solve"],
-            history=meta["history"],
+            history=meta.get("history"),
             max_iterations=meta["max_iterations"],
             tolerance=meta["tolerance"],
         )
