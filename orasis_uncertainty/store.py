@@ -245,7 +245,6 @@ class TransformStore:
             raise ValueError(f"{what}: the mean contains non-finite values")
         if not np.isfinite(info).all():
             raise ValueError(f"{what}: the covariance/information contains non-finite values")
-        D = 3 if dim == 2 else 6
         scale = float(np.abs(info).max())
         if scale == 0.0:
             raise ValueError(f"{what}: the relation carries no information (zero information)")
@@ -261,7 +260,6 @@ class TransformStore:
             return dim, Z, "point", tt.copy()
         w = np.linalg.eigvalsh(info)
         kind = "full" if w[0] > _ZERO_INFO_RTOL * float(w[-1]) else "partial"
-        del D
         return dim, Z, kind, info.copy()
 
     def _make_ut(self, T: np.ndarray, cov: np.ndarray):

@@ -326,7 +326,7 @@ def test_marginalize_keeps_relations_between_remaining_frames():
     store.add_relation("B", "C", ut2(1.0, -0.3, 0.4))
     store.add_relation("A", "C", ut2(1.9, 0.1, 0.52))
     store.add_relation("C", "D", ut2(0.5, 0.5, 0.0))
-    ac, cd, bd = store.relation("A", "C"), store.relation("C", "D"), store.relation("B", "D")
+    ac, cd = store.relation("A", "C"), store.relation("C", "D")
     store.marginalize("B")
     assert_ut_close(store.relation("A", "C"), ac, atol=1e-12)
     store.remove_frame("A")  # the anchor
@@ -334,7 +334,6 @@ def test_marginalize_keeps_relations_between_remaining_frames():
     assert store.frames() == ["C", "D"]
     with pytest.raises(ValueError, match="unknown frame"):
         store.relation("B", "D")
-    del bd
 
 
 def test_filter_mode_then_solve_equals_batch_mode():
