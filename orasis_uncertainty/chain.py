@@ -36,11 +36,13 @@ __all__ = [
     "MardiaStatistics",
     "chain_first_order",
     "chain_moments",
+    "chain_moments_from_increments",
     "compound_chain",
     "compound_prefixes",
     "eigenvalue_ratio",
     "isotropic_rotation_mean",
     "mardia",
+    "se2_increment_nodes",
     "se3_chain_moments",
     "se3_increment_nodes",
     "se3_theta_limit",
@@ -174,6 +176,27 @@ def _power_first_column(A: np.ndarray, n: np.ndarray) -> np.ndarray:
         P = P @ P
 
 
+def _moments_from_coefficients(k: dict, n_arr: np.ndarray, heading: np.ndarray) -> ChainMoments:
+    shape = n_arr.shape
+    flat = n_arr.ravel()
+    v = _power_first_column(_transition(k), flat)
+    p, V, W, Cph = v[:, 1], v[:, 5].real, v[:, 6], v[:, 7]
+    cov_out = np.empty((flat.size, 2, 2))
+    cov_out[:, 0, 0] = 0.5 * (V + W.real)
+    cov_out[:, 1, 1] = 0.5 * (V - W.real)
+    cov_out[:, 0, 1] = cov_out[:, 1, 0] = 0.5 * W.imag
+    nf = flat.astype(np.float64)
+    return ChainMoments(
+        n=n_arr,
+        mean=np.stack([p.real, p.imag], axis=-1).reshape(*shape, 2),
+        cov=cov_out.reshape(*shape, 2, 2),
+        heading_moment=heading.reshape(shape),
+        heading_mean=(nf * k["mt"]).reshape(shape),
+        heading_var=(nf * k["s2"]).reshape(shape),
+        position_heading_cov=np.stack([Cph.real, Cph.imag], axis=-1).reshape(*shape, 2),
+    )
+
+
 def chain_moments(mean: object, cov: object, n: object) -> ChainMoments:
     """Exact mean and covariance of the position of ``n`` compounded i.i.d. increments.
 
@@ -184,26 +207,78 @@ def chain_moments(mean: object, cov: object, n: object) -> ChainMoments:
     """
     m, C = _check_increment(mean, cov)
     n_arr = _check_n(n)
-    shape = n_arr.shape
-    flat = n_arr.ravel()
     k = _increment_coefficients(m, C)
-    v = _power_first_column(_transition(k), flat)
-    p, V, W, Cph = v[:, 1], v[:, 5].real, v[:, 6], v[:, 7]
-    cov_out = np.empty((flat.size, 2, 2))
-    cov_out[:, 0, 0] = 0.5 * (V + W.real)
-    cov_out[:, 1, 1] = 0.5 * (V - W.real)
-    cov_out[:, 0, 1] = cov_out[:, 1, 0] = 0.5 * W.imag
-    nf = flat.astype(np.float64)
+    nf = n_arr.ravel().astype(np.float64)
     heading = np.exp(nf * complex(-0.5 * k["s2"], k["mt"]))
-    return ChainMoments(
-        n=n_arr,
-        mean=np.stack([p.real, p.imag], axis=-1).reshape(*shape, 2),
-        cov=cov_out.reshape(*shape, 2, 2),
-        heading_moment=heading.reshape(shape),
-        heading_mean=(nf * k["mt"]).reshape(shape),
-        heading_var=(nf * k["s2"]).reshape(shape),
-        position_heading_cov=np.stack([Cph.real, Cph.imag], axis=-1).reshape(*shape, 2),
-    )
+    return _moments_from_coefficients(k, n_arr, heading)
+
+
+def chain_moments_from_increments(
+    xy: object, theta: object, n: object, weights: object | None = None
+) -> ChainMoments:
+    """The same exact recursion as :func:`chain_moments` for ANY increment law on SE(2).
+
+    The law of one increment is given by draws or cubature nodes: positions ``xy`` (m, 2)
+    (the move, in the frame before the turn) and unwrapped turn angles ``theta`` (m,), with
+    optional ``weights`` (m,) summing to 1 (default: equal). The recursion's coefficients are
+    the weighted one-increment moments (each formed as a weighted sum of centred products,
+    without cancellation); its only error is that of the given rule. For the canonical
+    right-perturbation law use :func:`se2_increment_nodes`.
+    """
+    P = check_finite("xy", check_shape("xy", xy, (None, 2)))
+    th = check_finite("theta", check_shape("theta", theta, (P.shape[0],)))
+    if weights is None:
+        w = np.full(P.shape[0], 1.0 / P.shape[0])
+    else:
+        w = check_finite("weights", check_shape("weights", weights, (P.shape[0],)))
+        if abs(w.sum() - 1.0) > 1e-9 or (w < 0).any():
+            raise ValueError("weights: must be non-negative and sum to 1")
+    n_arr = _check_n(n)
+    z = P[:, 0] + 1j * P[:, 1]
+    u = np.exp(1j * th)
+    mu, c, c2 = w @ z, w @ u, w @ (u * u)
+    mt = float(w @ th)
+    dz, du, dth = z - mu, u - c, th - mt
+    k = {
+        "mu": complex(mu),
+        "c": complex(c),
+        "c2": complex(c2),
+        "r": float(abs(c) ** 2),
+        "kappa": float(w @ (du * np.conj(du)).real),
+        "lam": complex(w @ (du * du)),
+        "tau": float(w @ (dz * np.conj(dz)).real),
+        "omega": complex(w @ (dz * dz)),
+        "alpha": complex(w @ (dz * u)),
+        "beta": complex(w @ (dz * np.conj(u))),
+        "gamma": complex(w @ (dz * dth)),
+        "u_dtheta": complex(w @ (u * dth)),
+        "s2": float(w @ (dth * dth)),
+        "mt": mt,
+    }
+    heading = np.power(complex(c), n_arr.ravel().astype(np.float64))
+    return _moments_from_coefficients(k, n_arr, heading)
+
+
+def se2_increment_nodes(
+    mean: object, cov: object, nodes_per_axis: int = 12
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Hermite nodes of one SE(2) increment in the canonical convention.
+
+    ``T = M Exp(xi)``, ``xi ~ N(0, cov)`` (right perturbation, tangent (x, y, theta)),
+    ``mean`` = M as (x, y, theta). Returns ``(xy (m, 2), theta (m,), weights (m,))`` for
+    :func:`chain_moments_from_increments`; ``theta = theta_M + xi_theta`` is kept unwrapped.
+    Tensor rule with ``nodes_per_axis ** 3`` nodes.
+    """
+    from .cubature import gauss_hermite
+
+    m = check_finite("mean", check_shape("mean", mean, (3,)))
+    C = check_covariance("cov", cov, 3)
+    ev, U = np.linalg.eigh(C)
+    L = U * np.sqrt(np.clip(ev, 0.0, None))
+    z, w = gauss_hermite(3, int(nodes_per_axis))
+    xi = z @ L.T
+    d = se2.compose(m, se2.exp(xi))
+    return d[:, :2], m[2] + xi[:, 2], w
 
 
 def theta_limit(mean: object, cov: object) -> float:
@@ -270,34 +345,54 @@ def simulate_chains(
     rng: np.random.Generator,
     *,
     block: int = 20_000,
+    law: str = "smith_cheeseman",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Monte Carlo reference: sample ``n_chains`` chains of i.i.d. Gaussian increments.
 
-    Same law as :func:`chain_moments`. Returns ``(positions, headings)`` of shapes
+    ``law="smith_cheeseman"`` (default): the law of :func:`chain_moments`,
+    ``(x, y, theta) ~ N(mean, cov)``. ``law="right"``: the canonical convention,
+    increment ``M Exp(xi)``, ``xi ~ N(0, cov)``, ``M = mean`` (the law of
+    :func:`se2_increment_nodes`). Returns ``(positions, headings)`` of shapes
     (len(checkpoints), n_chains, 2) and (len(checkpoints), n_chains) (unwrapped heading)
-    at the sorted chain lengths ``checkpoints``. Vectorized over chains, one numpy step per
-    increment, chains processed in blocks of ``block`` to bound memory.
+    at the sorted chain lengths ``checkpoints``. Vectorized over chains and over chunks of
+    steps (cumulative sums within a chunk); chains processed in blocks of ``block``.
     """
     m, C = _check_increment(mean, cov)
     cps = np.sort(_check_n(checkpoints).ravel())
+    if law not in ("smith_cheeseman", "right"):
+        raise ValueError(f"law: expected 'smith_cheeseman' or 'right', got {law!r}")
+    right = law == "right"
     ev, U = np.linalg.eigh(C)
     L = U * np.sqrt(np.clip(ev, 0.0, None))  # works for singular (e.g. heading-only) cov
     pos = np.empty((cps.size, n_chains, 2))
     head = np.empty((cps.size, n_chains))
+    n_max = int(cps[-1])
     for start in range(0, n_chains, block):
         nb = min(block, n_chains - start)
         S = np.zeros(nb, dtype=np.complex128)
         Th = np.zeros(nb)
         j = 0
-        for step in range(1, int(cps[-1]) + 1):
-            d = m + rng.standard_normal((nb, 3)) @ L.T
-            S += np.exp(1j * Th) * (d[:, 0] + 1j * d[:, 1])
-            Th += d[:, 2]
-            while j < cps.size and cps[j] == step:
-                pos[j, start : start + nb, 0] = S.real
-                pos[j, start : start + nb, 1] = S.imag
-                head[j, start : start + nb] = Th
+        k_chunk = max(1, min(n_max, 100_000 // nb))  # steps drawn at once
+        done = 0
+        while done < n_max:
+            K = min(k_chunk, n_max - done)
+            e = rng.standard_normal((K, nb, 3)) @ L.T
+            if right:
+                d = se2.compose(m, se2.exp(e))
+                d[..., 2] = m[2] + e[..., 2]  # unwrapped turn
+            else:
+                d = m + e
+            th_after = Th + np.cumsum(d[..., 2], axis=0)  # heading after each step
+            th_before = np.concatenate([Th[None], th_after[:-1]], axis=0)
+            S_after = S + np.cumsum(np.exp(1j * th_before) * (d[..., 0] + 1j * d[..., 1]), axis=0)
+            while j < cps.size and cps[j] <= done + K:
+                i = int(cps[j]) - done - 1
+                pos[j, start : start + nb, 0] = S_after[i].real
+                pos[j, start : start + nb, 1] = S_after[i].imag
+                head[j, start : start + nb] = th_after[i]
                 j += 1
+            S, Th = S_after[-1], th_after[-1]
+            done += K
     return pos, head
 
 

@@ -29,10 +29,12 @@ from . import se2, so3
 from .chain import (
     chain_first_order,
     chain_moments,
+    chain_moments_from_increments,
     compound_chain,
     eigenvalue_ratio,
     isotropic_rotation_mean,
     mardia,
+    se2_increment_nodes,
     se3_chain_moments,
     se3_increment_nodes,
     se3_theta_limit,
@@ -685,6 +687,44 @@ def section_large_angles(rep: Report, st: Settings, figdir: Path, plt) -> None:
         "chains only the moments (and, by section 2, the Gaussian limit) are meaningful.",
         "",
     )
+    # The core's canonical law with position noise too: exact moments from the same
+    # recursion fed with Gauss-Hermite nodes of one increment (chain_moments_from_increments).
+    rep.add(
+        "### Chains in the core's canonical law, with position noise",
+        "",
+        "Increments M Exp(xi), M = (1, 0, 0), xi ~ N(0, diag(0.01, 0.01, s^2)) (right",
+        "perturbation). *exact*: `chain_moments_from_increments` with a 12^3-node",
+        "Gauss-Hermite rule of one increment (`se2_increment_nodes`; converged to 1e-9);",
+        "*MC*: seeded chains of this law; the core's methods as above (position covariance of",
+        f"their Gaussian from {n_mc} samples; relative Frobenius error against exact).",
+        "",
+        "| s | n | exact tr C | MC tr C (chains) | " + " | ".join(chain_methods) + " |",
+        "|---|---|---|---|" + "---|" * len(chain_methods),
+    )
+    combos_r = [(0.3, 5), (0.7, 5)] if st.quick else [(0.3, 5), (0.3, 20), (0.7, 5), (0.7, 20)]
+    for s, n in combos_r:
+        C = np.diag([0.01, 0.01, s * s])
+        xy, th, w = se2_increment_nodes(STEP_MEAN, C, 12)
+        ex = chain_moments_from_increments(xy, th, n, w).cov
+        chains = 20_000 if st.quick else 100_000
+        pos, _ = simulate_chains(STEP_MEAN, C, [n], chains, rng, law="right")
+        mc = np.cov(pos[0].T)
+        inc = UncertainTransform(SE2(1.0, 0.0, 0.0), C)
+        cells = []
+        for m in chain_methods:
+            res = compound_chain([inc] * n, method=m)
+            smp = res.sample(n_mc, np.random.default_rng(st.seed + 6)).translation
+            cm = np.cov(smp.T)
+            cells.append(f"{np.trace(cm):.4g} ({np.linalg.norm(cm - ex) / np.linalg.norm(ex):.2f})")
+        rep.numbers[f"right_chain_mc_err[{s},{n}]"] = float(
+            np.linalg.norm(mc - ex) / np.linalg.norm(ex)
+        )
+        rep.add(
+            f"| {s} | {n} | {np.trace(ex):.4g} | {np.trace(mc):.4g} ({chains}) | "
+            + " | ".join(cells)
+            + " |"
+        )
+    rep.add("")
     if banana is not None:
         pos0, smp, res = banana
         m = chain_moments(STEP_MEAN, np.diag([0.0, 0.0, 0.49]), 5)

@@ -12,7 +12,9 @@ import pytest
 from orasis_uncertainty.chain import (
     chain_first_order,
     chain_moments,
+    chain_moments_from_increments,
     eigenvalue_ratio,
+    se2_increment_nodes,
     simulate_chains,
     theta_limit,
 )
@@ -227,3 +229,40 @@ def test_batched_n_gives_stacked_results_equal_to_single_calls():
 def test_bad_input_raises_value_error_naming_it(mean, cov, n, match):
     with pytest.raises(ValueError, match=match):
         chain_moments(mean, cov, n)
+
+
+@pytest.mark.parametrize("s_theta", [0.05, 0.5, 1.2])
+def test_node_based_recursion_equals_closed_form_for_the_smith_cheeseman_law(s_theta):
+    # Gauss-Hermite nodes of the Smith-Cheeseman Gaussian (20^3 nodes) in the general
+    # recursion reproduce the closed-form coefficients.
+    from orasis_uncertainty.cubature import gauss_hermite
+
+    C = _cov(s_theta)
+    z, w = gauss_hermite(3, 20)
+    d = MEAN + z @ np.linalg.cholesky(C).T
+    ns = [1, 7, 300]
+    got = chain_moments_from_increments(d[:, :2], d[:, 2], ns, w)
+    want = chain_moments(MEAN, C, ns)
+    np.testing.assert_allclose(got.mean, want.mean, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got.cov, want.cov, rtol=1e-8, atol=1e-10 * want.cov.max())
+    np.testing.assert_allclose(got.heading_moment, want.heading_moment, atol=1e-12)
+    np.testing.assert_allclose(got.position_heading_cov, want.position_heading_cov, atol=1e-9)
+
+
+def test_canonical_right_perturbation_chain_moments_match_monte_carlo():
+    # The core's law T = M Exp(xi) with position and large heading noise; 1e5 seeded chains.
+    mean = np.array([1.0, 0.1, 0.2])
+    C = np.diag([0.01, 0.02, 0.36])
+    C[0, 2] = C[2, 0] = 0.02
+    ns = [1, 5, 50]
+    xy, th, w = se2_increment_nodes(mean, C, 12)
+    r = chain_moments_from_increments(xy, th, ns, w)
+    pos, head = simulate_chains(mean, C, ns, 100_000, np.random.default_rng(21), law="right")
+    for i in range(len(ns)):
+        z = _zscores(r, i, pos, head)
+        assert np.abs(z).max() < Z_MAX, (ns[i], z)
+    # The check has the power to tell the laws apart: Smith-Cheeseman moments with the
+    # same numbers are rejected by the same Monte Carlo.
+    sc = chain_moments(mean, C, ns)
+    z_sc = np.concatenate([_zscores(sc, i, pos, head) for i in range(len(ns))])
+    assert np.abs(z_sc).max() > 2 * Z_MAX

@@ -63,6 +63,7 @@ def test_quick_report_key_numbers_are_sane(quick_report):
     assert num["two_rel_err_first[1.0]"] > 5 * num["two_rel_err_precise[1.0]"]
     assert num["chain_lin_err[1.0,10]"] > 5
     assert num["chain_mc_err[1.0,10]"] < 0.05
+    assert num["right_chain_mc_err[0.7,5]"] < 0.05  # node recursion vs the core's law in MC
 
 
 def test_hilare_area_ratio_is_sqrt_of_eigenvalue_ratio():
