@@ -282,12 +282,29 @@ def _compare(g, dim, store, values, marg, n_pairs, from_pose):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=1000)
+    ap.add_argument("--frames3", type=int, default=300, help="frames of the solved SE(3) graph")
     ap.add_argument("--quick", action="store_true", help="smaller sizes (smoke run)")
     args = ap.parse_args()
     n = 200 if args.quick else args.frames
     store, truth, edges, meas, C = bench_queries(2, n, 3 * n)
     gtsam_compare(2, store, truth, edges, meas, C)
-    n3 = 100 if args.quick else 300
+    # the read behind relation(a, b) does not depend on whether the map was re-solved, so
+    # time it in a 1,000-frame SE(3) store without the (minutes-long, 6000-dim dense) solve
+    n3q = 200 if args.quick else 1000
+    _, edges_q, meas_q, C_q = random_graph(3, n3q, 3 * n3q)
+    store_q = build_store(3, edges_q, meas_q, C_q)
+    store_q.auto_solve = False  # read the map as built (spanning tree + deferred closures)
+    rng = np.random.default_rng(7)
+    pairs = [(f"x{a}", f"x{b}") for a, b in rng.integers(0, n3q, size=(2000, 2)) if a != b]
+    t0 = time.perf_counter()
+    for a, b in pairs:
+        store_q.relation(a, b)
+    t_q3 = (time.perf_counter() - t0) / len(pairs)
+    print(
+        f"SE(3) store: {n3q} frames, {len(edges_q)} relations (not re-solved): relation(a, b) "
+        f"{t_q3 * 1e3:.3f} ms per query (goal <= 1 ms)"
+    )
+    n3 = 100 if args.quick else args.frames3
     store3, truth3, edges3, meas3, C3 = bench_queries(3, n3, 3 * n3)
     gtsam_compare(3, store3, truth3, edges3, meas3, C3)
     print()
