@@ -19,6 +19,11 @@ solved by binary powering of its 8x8 transition matrix (O(log n), exact up to ro
 no special case when the heading's ratio ``E[u]`` equals 1), and every coefficient is
 formed without cancellation (``1 - |E u|^2 = -expm1(-s^2)`` etc.), so the covariance is
 accurate even when it is tiny compared with the mean.
+
+Also here: :func:`theta_limit` (the seed's constant in closed form), the same recursion for
+any increment law (:func:`chain_moments_from_increments`) and for SE(3)
+(:func:`se3_chain_moments`), Monte Carlo references, Mardia's normality statistics, and
+:func:`compound_chain` / :func:`compound_prefixes` for chains of UncertainTransforms.
 """
 
 from __future__ import annotations
@@ -53,9 +58,11 @@ __all__ = [
 
 
 class ChainMoments(NamedTuple):
-    """Exact moments of the chain ``D_1n`` of ``n`` i.i.d. Smith-Cheeseman increments.
+    """Exact moments of the chain ``D_1n`` of ``n`` i.i.d. planar increments.
 
-    Leading dimensions equal the shape of the ``n`` passed to :func:`chain_moments`.
+    Returned by :func:`chain_moments` (Smith-Cheeseman Gaussian increments) and
+    :func:`chain_moments_from_increments` (any increment law). Leading dimensions equal the
+    shape of the ``n`` passed in.
     Frame: the chain's first frame (the frame in which the first increment is expressed).
     """
 
