@@ -3,11 +3,16 @@
 Run: ``PYTHONPATH=. .venv/bin/python bench/bench_chain.py`` (or ``python bench/bench_chain.py``
 after ``pip install -e .``). Prints one table; times are the median of repeated runs.
 The issue's target: chain_moments for n = 1e6 in at most 1 ms.
+
+``--long-mc`` additionally runs the heavy validation the tests cannot afford: 1e5 seeded
+chains to n = 1e4 (about 1e9 sampled steps per heading std; minutes), printing the
+z-score of every position moment of Monte Carlo against chain_moments.
 """
 
 from __future__ import annotations
 
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -30,6 +35,32 @@ def _median_time(fn, repeats: int) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def long_mc(chains: int = 100_000, n: int = 10_000) -> None:
+    """Monte Carlo of ``chains`` chains to length n against chain_moments (z-scores)."""
+    print(f"\nlong Monte Carlo check: {chains} seeded chains, checkpoints up to n = {n}")
+    print(
+        f"{'s':>5} {'n':>6} {'tr C exact':>12} {'tr C MC':>12} {'max |z| (5 moments)':>20} {'s':>6}"
+    )
+    for i, s in enumerate((0.01, 0.1, 0.5)):
+        C = np.diag([0.02**2, 0.02**2, s * s])
+        m = np.array([1.0, 0.0, 0.0])
+        cps = [1000, n]
+        t0 = time.perf_counter()
+        pos, _ = simulate_chains(m, C, cps, chains, np.random.default_rng(100 + i))
+        ex = chain_moments(m, C, cps)
+        for j, k in enumerate(cps):
+            P = pos[j]
+            D = P - P.mean(axis=0)
+            z = list((P.mean(axis=0) - ex.mean[j]) / (P.std(axis=0) / np.sqrt(chains)))
+            for a, b in ((0, 0), (1, 1), (0, 1)):
+                q = D[:, a] * D[:, b]
+                z.append((q.mean() - ex.cov[j][a, b]) / (q.std() / np.sqrt(chains)))
+            print(
+                f"{s:>5} {k:>6} {np.trace(ex.cov[j]):>12.5g} {np.trace(D.T @ D) / chains:>12.5g} "
+                f"{np.max(np.abs(z)):>20.2f} {time.perf_counter() - t0:>6.0f}"
+            )
 
 
 def main() -> None:
@@ -62,3 +93,5 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+    if "--long-mc" in sys.argv[1:]:
+        long_mc()
