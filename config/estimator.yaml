@@ -1,14 +1,42 @@
 # Parameters of the `estimator` node (orasis_uncertainty/ros/estimator_node.py declares each one
-# with a description, unit and range; README section 5 lists them).
-# Floats are written with a decimal point (10.0, not 10): ROS parameters are typed.
+# with a description, unit and range; README section 5 lists them with their meaning).
+# Floats are written with a decimal point (10.0, not 10; 1.0e-09, not 1e-9): ROS parameters
+# are typed. Parameters marked (fixed) are read-only at run time.
 estimator:
   ros__parameters:
-    base_frame: "base_link"
-    odom_frame: "odom"
-    output_frame: ""          # empty: publish in base_frame
-    publish_rate: 10.0        # Hz
-    gate_probability: 0.997   # chi-square gate on the Mahalanobis distance
-    map_file: ""              # empty: start with an empty store
-    # Known relations, string array. An empty YAML list has no type in ROS parameters, so the
-    # node declares `relations` with dynamic typing and reads [] (or an unset value) as "none".
+    # -- frames (fixed, except output_frame) ------------------------------------------------
+    base_frame: "base_link"   # robot body frame: odometry child, observing frame
+    odom_frame: "odom"        # odometry parent frame
+    output_frame: ""          # frame of the published beacons; empty: base_frame
+    dimension: 2              # 2: SE(2) (x, y, yaw block of covariances), 3: SE(3) (fixed)
+    # -- outputs ------------------------------------------------------------------------------
+    publish_rate: 10.0        # Hz: all beacons, relations, markers
+    # "A:B" pairs published on `relations` (D_AB). An empty YAML list has no type in ROS
+    # parameters, so the node declares it with dynamic typing and reads [] as "none".
     relations: []
+    diagnostics_period: 1.0   # s, /diagnostics
+    log_throttle_period: 5.0  # s, at most one log line per refusal reason
+    # -- store --------------------------------------------------------------------------------
+    map_file: ""              # SQLite store: loaded at start, saved on ~/save and shutdown (fixed)
+    gate_probability: 0.997   # chi-square gate on the squared Mahalanobis distance
+    # -- odometry -----------------------------------------------------------------------------
+    use_odom_topic: false     # also subscribe nav_msgs/Odometry on `odom` (fixed)
+    odometry_covariance: "difference"   # or "motion_model"
+    motion_noise: [0.01, 0.001, 0.001, 0.01]  # a1 m^2/m, a2 m^2/rad, a3 rad^2/m, a4 rad^2/rad
+    motion_noise_floor: 1.0e-09               # m^2 or rad^2 added to every axis of a step
+    # -- observations -------------------------------------------------------------------------
+    # applied (with a warning) to an all-zero covariance: variances of x, y, z, roll, pitch,
+    # yaw (2D uses x, y, yaw), or 36 values (row-major 6x6); parent-frame (ROS) convention
+    default_observation_covariance: [0.25, 0.25, 0.25, 0.1, 0.1, 0.1]
+    # sensor frames besides base_frame, their mounts on base_frame (x, y, z, roll, pitch, yaw
+    # per sensor, m and rad) and the mounts' variances (6 per sensor, or [] for exact) (fixed)
+    sensor_frames: []
+    sensor_mount_poses: []
+    sensor_mount_variances: []
+    # -- robustness ---------------------------------------------------------------------------
+    max_odometry_rate: 500.0      # Hz, flood limit (token bucket on the stamps)
+    max_observation_rate: 100.0   # Hz per beacon
+    max_relation_rate: 100.0      # Hz per relations_in pair
+    rate_burst: 0.5               # s worth of messages above the limits (at least 2)
+    time_jump_threshold: 1.0      # s back in time -> reset (bag loop); less -> out of order
+    max_observation_delay: 0.5    # s behind the newest odometry -> refused as stale

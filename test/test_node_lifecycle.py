@@ -86,7 +86,7 @@ def test_estimator_accepts_valid_parameter_values(ros, estimator_process):
     ros.wait_for_service("/estimator/set_parameters", timeout=15.0)
     assert _set_one(ros, "publish_rate", 25.0) == (True, "")
     assert _set_one(ros, "output_frame", "map")[0]
-    assert _set_one(ros, "relations", ["odom base_link"])[0]
+    assert _set_one(ros, "relations", ["odom:base_link"])[0]
     empty = Parameter("relations", Parameter.Type.STRING_ARRAY, [])
     assert _set_one(ros, "relations", empty)[0]
     got = ros.get_parameters("estimator", ["publish_rate", "output_frame", "relations"])
@@ -94,9 +94,9 @@ def test_estimator_accepts_valid_parameter_values(ros, estimator_process):
 
 
 def test_estimator_reads_params_file_overrides(ros, estimator_process):
-    estimator_process(params={"publish_rate": 20.0, "relations": ["a", "b"]})
+    estimator_process(params={"publish_rate": 20.0, "relations": ["a:b", "c:d"]})
     got = ros.get_parameters("estimator", ["publish_rate", "relations", "base_frame"], 15.0)
-    assert got == {"publish_rate": 20.0, "relations": ["a", "b"], "base_frame": "base_link"}
+    assert got == {"publish_rate": 20.0, "relations": ["a:b", "c:d"], "base_frame": "base_link"}
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,171 @@
+"""Helpers for the estimator node's integration tests (test/test_node_*.py).
+
+:class:`EstimatorClient` wraps a running ``estimator`` subprocess and the test's own rclpy
+node: publishers for its inputs, collectors for its outputs, and waits (with deadlines) on
+its /diagnostics key/values. Messages are built with orasis_uncertainty.ros.conversions.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from orasis_uncertainty.ros import conversions as cv
+from orasis_uncertainty.se2 import SE2
+from orasis_uncertainty.uncertain_transform import UncertainTransform
+from ros_harness import NodeProcess, RosTestContext, wait_until
+
+
+def cov36_2d(C3: np.ndarray) -> np.ndarray:
+    """A (3, 3) (x, y, yaw) parent-frame covariance as the ROS 36-vector."""
+    out = np.zeros(36)
+    out[cv.FLAT_2D] = np.asarray(C3, dtype=float).ravel()
+    return out
+
+
+def odometry_msg(parent: str, child: str, stamp: float, mean, cov36) -> Any:
+    from nav_msgs.msg import Odometry
+
+    msg = Odometry()
+    msg.header.frame_id = parent
+    msg.child_frame_id = child
+    cv.seconds_to_stamp(stamp, msg.header.stamp)
+    cv.fill_pose(mean, msg.pose.pose)
+    msg.pose.covariance = np.asarray(cov36, dtype=float)
+    return msg
+
+
+def relation_msg(parent: str, child: str, stamp: float, ut: UncertainTransform) -> Any:
+    from nav_msgs.msg import Odometry
+
+    msg = Odometry()
+    cv.fill_odometry(msg, parent, child, stamp, ut)
+    return msg
+
+
+def pose_stamped_msg(frame: str, stamp: float, mean, cov36) -> Any:
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    msg = PoseWithCovarianceStamped()
+    msg.header.frame_id = frame
+    cv.seconds_to_stamp(stamp, msg.header.stamp)
+    cv.fill_pose(mean, msg.pose.pose)
+    msg.pose.covariance = np.asarray(cov36, dtype=float)
+    return msg
+
+
+def msg_pose2(msg) -> SE2:
+    p, o = msg.pose.pose.position, msg.pose.pose.orientation
+    return SE2(p.x, p.y, 2.0 * math.atan2(o.z, o.w))
+
+
+def msg_cov2(msg) -> np.ndarray:
+    return np.asarray(msg.pose.covariance)[cv.FLAT_2D].reshape(3, 3)
+
+
+def reliable(depth: int = 1000):
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+class EstimatorClient:
+    """The test side of one running estimator: inputs, outputs, diagnostics."""
+
+    def __init__(self, ros: RosTestContext, proc: NodeProcess, timeout: float = 20.0) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+        from nav_msgs.msg import Odometry
+
+        self.ros = ros
+        self.proc = proc
+        self.pub_odometry = ros.publisher(PoseWithCovarianceStamped, "odometry", reliable(100))
+        self.pub_obs = ros.publisher(Odometry, "observations", reliable(100))
+        self.pub_rel = ros.publisher(Odometry, "relations_in", reliable(100))
+        self.beacons = ros.collector(Odometry, "beacons", reliable())
+        self.relations = ros.collector(Odometry, "relations", reliable())
+        self.diag = ros.collector(DiagnosticArray, "/diagnostics", reliable(100))
+        for pub in (self.pub_odometry, self.pub_obs, self.pub_rel):
+            ros.wait_for_subscribers(pub, 1, timeout)
+        self.diag.wait_for_count(1, timeout)
+        # The publisher may see the subscription before the (best-effort) subscription has
+        # matched the publisher; until then messages are lost. Prime every input topic with a
+        # message the node refuses (stamp zero: reason "zero_stamp") until it is counted.
+        for pub, key, msg in (
+            (
+                self.pub_odometry,
+                "odometry_received",
+                pose_stamped_msg("odom", 0.0, SE2(0, 0, 0), np.zeros(36)),
+            ),
+            (
+                self.pub_obs,
+                "observations_received",
+                odometry_msg("base_link", "x", 0.0, SE2(0, 0, 0), np.zeros(36)),
+            ),
+            (
+                self.pub_rel,
+                "relations_in_received",
+                odometry_msg("a", "b", 0.0, SE2(0, 0, 0), np.zeros(36)),
+            ),
+        ):
+            ros.publish_until(pub, msg, lambda key=key: self.count(key) > 0, timeout, 0.05, key)
+
+    # -- diagnostics -------------------------------------------------------------------------
+    def values(self) -> dict[str, str]:
+        """Key/values of the newest /diagnostics status of the estimator ({} if none)."""
+        msgs = self.diag.messages
+        for arr in reversed(msgs):
+            for st in arr.status:
+                if st.name.endswith(": estimator"):
+                    return {kv.key: kv.value for kv in st.values}
+        return {}
+
+    def count(self, key: str) -> int:
+        return int(self.values().get(key, "0") or 0)
+
+    def wait_values(
+        self, pred: Callable[[dict[str, str]], bool], timeout: float = 10.0, what: str = ""
+    ) -> dict[str, str]:
+        try:
+            return wait_until(
+                lambda: (v := self.values()) and pred(v) and v,
+                timeout,
+                what or "a diagnostics status satisfying the condition",
+            )
+        except TimeoutError as exc:
+            raise TimeoutError(f"{exc}; last diagnostics: {self.values()}") from None
+
+    def wait_count(self, key: str, at_least: int, timeout: float = 10.0) -> dict[str, str]:
+        return self.wait_values(
+            lambda v: int(v.get(key, "0") or 0) >= at_least,
+            timeout,
+            f"diagnostics {key} >= {at_least} (now {self.count(key)})",
+        )
+
+    # -- outputs -----------------------------------------------------------------------------
+    def beacon_after(self, name: str, index: int, timeout: float = 10.0):
+        """The first `beacons` message for ``name`` received after message number ``index``."""
+
+        def find():
+            msgs = self.beacons.messages
+            for m in msgs[index:]:
+                if m.child_frame_id == name:
+                    return (m,)
+            return None
+
+        return wait_until(find, timeout, f"a beacons message for {name!r}")[0]
+
+    def next_beacon(self, name: str, timeout: float = 10.0):
+        """The next `beacons` message for ``name`` (received from now on)."""
+        return self.beacon_after(name, len(self.beacons), timeout)
+
+    def log_lines(self, needle: str) -> list[str]:
+        return [ln for ln in self.proc.stderr.splitlines() if needle in ln]
