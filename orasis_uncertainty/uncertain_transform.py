@@ -128,6 +128,44 @@ def _inv_checked(name: str, M: np.ndarray, what: str) -> np.ndarray:
     return (U / w) @ U.T
 
 
+def _first_order_se2(m1: SE2, C1: np.ndarray, m2: SE2, C2: np.ndarray) -> UncertainTransform:
+    """Hot path: SE(2) first-order compound, ``C = A C1 A^T + C2`` with ``A = Ad(m2^-1) =
+    [[c, s, s x2 - c y2], [-s, c, c x2 + s y2], [0, 0, 1]]`` in float arithmetic (covariances
+    read as symmetric, from their upper triangles; no validation, no temporaries)."""
+    th = m2._t
+    c = math.cos(th)
+    s = math.sin(th)
+    x2 = m2._x
+    y2 = m2._y
+    u = s * x2 - c * y2
+    v = c * x2 + s * y2
+    a00, a01, a02, _, a11, a12, _, _, a22 = C1.ravel().tolist()
+    b00, b01, b02, _, b11, b12, _, _, b22 = C2.ravel().tolist()
+    p00 = c * a00 + s * a01 + u * a02
+    p01 = c * a01 + s * a11 + u * a12
+    p02 = c * a02 + s * a12 + u * a22
+    p10 = c * a01 - s * a00 + v * a02
+    p11 = c * a11 - s * a01 + v * a12
+    p12 = c * a12 - s * a02 + v * a22
+    r01 = c * p01 - s * p00 + v * p02 + b01
+    r02 = p02 + b02
+    r12 = p12 + b12
+    C = np.array(
+        [
+            c * p00 + s * p01 + u * p02 + b00,
+            r01,
+            r02,
+            r01,
+            c * p11 - s * p10 + v * p12 + b11,
+            r12,
+            r02,
+            r12,
+            a22 + b22,
+        ]
+    ).reshape(3, 3)
+    return UncertainTransform._make(m1.compose(m2), C)
+
+
 class UncertainTransform:
     """A relation ``T = mean Exp(xi)``, ``xi ~ N(0, cov)`` (right perturbation, translation
     first); see the module docstring for the table of conventions.
@@ -285,14 +323,11 @@ class UncertainTransform:
             m2 = other._mean
             C1 = self._cov
             C2 = other._cov
-            if type(m1) is SE2 and type(m2) is SE2 and C1 is not None and C2 is not None:
-                # hot path: SE(2) first order, Ad(M2^-1) written out
-                th = m2._t
-                c = math.cos(th)
-                s = math.sin(th)
-                x2 = m2._x
-                y2 = m2._y
-                A = np.array([[c, s, s * x2 - c * y2], [-s, c, c * x2 + s * y2], [0.0, 0.0, 1.0]])
+            t1 = type(m1)
+            if t1 is type(m2) and C1 is not None and C2 is not None:
+                if t1 is SE2:
+                    return _first_order_se2(m1, C1, m2, C2)
+                A = m2.inverse_adjoint()
                 C = A @ C1 @ A.T
                 C += C2
                 return UncertainTransform._make(m1.compose(m2), C)
