@@ -124,10 +124,10 @@ def test_bad_arguments_are_refused(tmp_path):
 
 
 def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
-    # 15 s of robot 2 (about 150 odometry messages and a dozen observations) published into
+    # 15 s of robot 2 (167 odometry messages, 19 observations of 8 landmarks) published into
     # the installed estimator at 5x real time; the beacons it publishes must be the offline
     # estimates (same core code, same message conversions, same order).
-    options = replay.ReplayOptions(dataset=dataset6_path(), robot=2, start=120.0, duration=15.0)
+    options = replay.ReplayOptions(dataset=dataset6_path(), robot=2, start=60.0, duration=15.0)
     stream = replay.build_stream(options)
     offline = replay.run_offline(stream, progress=False)
     online = replay.run_online(stream, rate=5.0, progress=False, domain_id=ros_domain.domain_id)

@@ -17,10 +17,13 @@ Both modes build one message stream from the dataset (:func:`build_stream`):
 ``--offline`` turns each message into the same core types with the same conversion functions
 the node uses (``ros/conversions.py``, on plain stand-in objects) and calls the pure
 ``Estimator`` directly: no rclpy is imported on that path. The online mode publishes the
-real messages into a running ``estimator`` node (started with ``output_frame: odom``),
-``--rate`` times faster than real time, waiting for the node's answer on ``beacons`` after
-each observation (or a short timeout for a refused one) so that the node sees the stream in
-the same order, and collects the published beacons.
+real messages into a running ``estimator`` node (started with ``output_frame: odom`` and
+``relations: [odom:base_link]`` at 50 Hz) at most ``--rate`` times faster than real time, in
+lock step so that the node sees exactly the offline sequence over its best-effort
+subscriptions: after each odometry message it waits until the node's relation odom -> base
+carries that stamp (resending a dropped message; a repeated stamp is refused, harmlessly),
+after each observation for the ``beacons`` answer with its stamp (a short timeout for a gated
+one). At the end it waits for the node's periodic round of every beacon at the last stamp.
 
 Evaluation (``orasis_uncertainty.evaluation``): beacon errors in the world frame after the
 SE(2) alignment given by the robot's ground-truth pose at the first replayed stamp (the
@@ -299,6 +302,12 @@ def fill_message(stream: ReplayStream, kind: str, index: int, msg: Any) -> Any:
     return msg
 
 
+def _executable(name: str) -> str:
+    """The package executable next to this interpreter (a venv), else from PATH."""
+    here = Path(sys.executable).parent / name
+    return str(here) if here.exists() else name
+
+
 def _stamp_ns(stamp: Any) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
@@ -434,6 +443,8 @@ def run_online(
     echo_timeout: float = 0.3,
     progress: bool = True,
     domain_id: int | None = None,
+    final_wait: float = 5.0,
+    resend_attempts: int = 5,
 ) -> ReplayResult:
     """Publish the stream into an ``estimator`` node and collect its ``beacons``.
 
@@ -472,7 +483,8 @@ def run_online(
             "odom_frame": o.odom_frame,
             "output_frame": o.odom_frame,
             "gate_probability": o.gate_probability,
-            "publish_rate": 1.0,
+            "publish_rate": 50.0,
+            "relations": [f"{o.odom_frame}:{o.base_frame}"],
         }
         params.update(estimator_params or {})
         fd, params_name = tempfile.mkstemp(suffix=".yaml", prefix="orasis-replay-")
@@ -481,10 +493,9 @@ def run_online(
             for key, value in params.items():
                 handle.write(f"    {key}: {json.dumps(value)}\n")
         params_file = Path(params_name)
-        exe = Path(sys.executable).parent / "estimator"
         proc = subprocess.Popen(
             [
-                str(exe) if exe.exists() else "estimator",
+                _executable("estimator"),
                 "--ros-args",
                 "--params-file",
                 str(params_file),
@@ -508,20 +519,36 @@ def run_online(
     pub_odom = node.create_publisher(PoseWithCovarianceStamped, "odometry", reliable)
     pub_obs = node.create_publisher(Odometry, "observations", reliable)
     received: dict[str, tuple[float, np.ndarray, np.ndarray]] = {}
-    echoes: set[tuple[str, int]] = set()
+    echoes: dict[tuple[str, int], float] = {}  # (beacon, stamp) -> smallest covariance trace
+    latest_ns: dict[str, int] = {}
 
     def on_beacon(msg: Odometry) -> None:
         try:
             rel = conv.odometry_to_relation(msg, 2)
         except conv.InvalidMessage:
             return
-        received[rel.child] = (rel.stamp, *_beacon_from_transform(rel.transform))
-        ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        echoes.add((rel.child, ns))
+        ns = _stamp_ns(msg.header.stamp)
+        mean, cov = _beacon_from_transform(rel.transform)
+        if ns >= latest_ns.get(rel.child, -1):
+            received[rel.child] = (rel.stamp, mean, cov)
+            latest_ns[rel.child] = ns
+        trace = float(np.trace(cov))
+        key = (rel.child, ns)
+        echoes[key] = min(echoes.get(key, math.inf), trace)
+
+    anchored_flag: list[bool] = []
+    relation_ns = [-1]
+
+    def on_relation(msg: Odometry) -> None:
+        if msg.header.frame_id == o.odom_frame and msg.child_frame_id == o.base_frame:
+            anchored_flag.append(True)
+            relation_ns[0] = max(relation_ns[0], _stamp_ns(msg.header.stamp))
 
     node.create_subscription(Odometry, "beacons", on_beacon, reliable)
+    node.create_subscription(Odometry, "relations", on_relation, reliable)
     started = time.monotonic()
     history: list = []
+    unconfirmed = 0
     try:
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline and (
@@ -532,12 +559,27 @@ def run_online(
             executor.spin_once(timeout_sec=0.05)
         if pub_odom.get_subscription_count() == 0:
             raise RuntimeError("no estimator subscribed to odometry within 30 s")
+        # handshake: the first odometry message anchors odom, so it must not be lost to a
+        # subscription still matching. Resend it (a repeated stamp is refused as out of order)
+        # until the node publishes the relation odom -> base it creates.
+        first = fill_message(stream, "odometry", 0, PoseWithCovarianceStamped())
+        deadline = time.monotonic() + 30.0
+        next_send = 0.0
+        while not anchored_flag and time.monotonic() < deadline:
+            if time.monotonic() >= next_send:
+                pub_odom.publish(first)
+                next_send = time.monotonic() + 0.2
+            executor.spin_once(timeout_sec=0.02)
+        if not anchored_flag:
+            raise RuntimeError("the estimator did not anchor odom on the first odometry in 30 s")
         total = stream.stamps.size + stream.obs_stamp.size
         last = [started]
         data_start = stream.t0
         wall_start = time.monotonic()
         next_checkpoint = stream.t0 + o.checkpoint_period
         for done, (kind, stamp, index) in enumerate(stream.messages(), start=1):
+            if done == 1:
+                continue  # the first odometry message went out in the handshake
             target = wall_start + (stamp - data_start) / rate
             while time.monotonic() < target:
                 executor.spin_once(timeout_sec=max(0.0, min(0.01, target - time.monotonic())))
@@ -545,19 +587,43 @@ def run_online(
                 if stamp >= next_checkpoint:
                     history.append((stamp, {k: (v[1], v[2]) for k, v in received.items()}))
                     next_checkpoint += o.checkpoint_period
-                pub_odom.publish(fill_message(stream, kind, index, PoseWithCovarianceStamped()))
+                msg = fill_message(stream, kind, index, PoseWithCovarianceStamped())
+                stamp_ns = _stamp_ns(msg.header.stamp)
+                for _attempt in range(resend_attempts):
+                    pub_odom.publish(msg)
+                    # lock step: the node's relation odom -> base reaches this stamp
+                    wait_until = time.monotonic() + echo_timeout
+                    while relation_ns[0] < stamp_ns and time.monotonic() < wait_until:
+                        executor.spin_once(timeout_sec=0.002)
+                    if relation_ns[0] >= stamp_ns:
+                        break
+                else:
+                    unconfirmed += 1
             else:
                 msg = fill_message(stream, kind, index, Odometry())
+                # the answer to an accepted observation: the beacon at this stamp with a
+                # smaller covariance than the node's periodic round published before it
+                beacon = msg.child_frame_id
+                key = (beacon, _stamp_ns(msg.header.stamp))
+                before = float(np.trace(received[beacon][2])) if beacon in received else math.inf
+                before = min(before, echoes.get(key, math.inf))
                 pub_obs.publish(msg)
-                key = (msg.child_frame_id, _stamp_ns(msg.header.stamp))
                 wait_until = time.monotonic() + echo_timeout
-                while key not in echoes and time.monotonic() < wait_until:
-                    executor.spin_once(timeout_sec=0.005)
+                while echoes.get(key, math.inf) >= before and time.monotonic() < wait_until:
+                    executor.spin_once(timeout_sec=0.002)
+                    if before == math.inf and key in echoes:
+                        break
             if progress:
                 _progress(done, total, started, last, f"online x{rate:g}")
-        # let the last answers arrive
-        wait_until = time.monotonic() + 1.0
-        while time.monotonic() < wait_until:
+        # the final state: the node publishes every beacon at publish_rate, stamped with its
+        # newest input (the last odometry); wait for that round for every beacon seen
+        final_ns = _stamp_ns(
+            fill_message(stream, "odometry", stream.stamps.size - 1, _stand_in()).header.stamp
+        )
+        wait_until = time.monotonic() + final_wait
+        while time.monotonic() < wait_until and not (
+            received and all(ns >= final_ns for ns in latest_ns.values())
+        ):
             executor.spin_once(timeout_sec=0.02)
     finally:
         executor.shutdown()
@@ -574,13 +640,16 @@ def run_online(
             params_file.unlink(missing_ok=True)
     final = {k: (v[1], v[2]) for k, v in received.items()}
     history.append((float(stream.stamps[-1]), final))
+    rejected = dict(stream.rejected)
+    if unconfirmed:
+        rejected["online_unconfirmed_odometry"] = unconfirmed
     return ReplayResult(
         stream,
         f"online x{rate:g}",
         final,
         history,
         np.zeros((0, 4)),
-        dict(stream.rejected),
+        rejected,
         {},
         time.monotonic() - started,
     )
