@@ -180,14 +180,15 @@ def log(R: np.ndarray) -> np.ndarray:
     w = a * ratio[..., None]
     near_pi = c < -0.9
     if np.any(near_pi):
-        S = 0.5 * (R + np.swapaxes(R, -1, -2)) - c[..., None, None] * np.eye(3)
-        d = np.stack([S[..., 0, 0], S[..., 1, 1], S[..., 2, 2]], axis=-1)
+        # only the near-pi elements (no 0/0 on the others, e.g. the identity)
+        Rn, cn, an, tn = R[near_pi], c[near_pi], a[near_pi], t[near_pi]
+        S = 0.5 * (Rn + np.swapaxes(Rn, -1, -2)) - cn[:, None, None] * np.eye(3)
+        d = np.stack([S[:, 0, 0], S[:, 1, 1], S[:, 2, 2]], axis=-1)
         k = np.argmax(d, axis=-1)
-        col = np.take_along_axis(S, k[..., None, None], axis=-1)[..., 0]  # (..., 3)
-        n = col / np.sqrt(np.einsum("...i,...i->...", col, col))[..., None]
-        sign = np.where(np.einsum("...i,...i->...", n, a) < 0.0, -1.0, 1.0)
-        w_pi = n * (sign * t)[..., None]
-        w = np.where(near_pi[..., None], w_pi, w)
+        col = np.take_along_axis(S, k[:, None, None], axis=-1)[..., 0]  # (K, 3)
+        n = col / np.sqrt(np.einsum("ki,ki->k", col, col))[:, None]
+        sign = np.where(np.einsum("ki,ki->k", n, an) < 0.0, -1.0, 1.0)
+        w[near_pi] = n * (sign * tn)[:, None]
     return w
 
 

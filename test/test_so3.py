@@ -208,3 +208,23 @@ def test_single_matrix_conversions_equal_vectorized():
         assert_close(so3.from_rpy(*rb[i]), so3.from_rpy(*rb[i : i + 1].T)[0], atol=1e-15)
     lock = so3.from_rpy(0.7, PI / 2, -0.2)
     assert_close(so3.to_rpy(lock), so3.to_rpy(lock[None])[0], atol=1e-15)
+
+
+def test_log_of_a_mixed_batch_emits_no_warnings():
+    # identity (symmetric part zero), exact half turn, near pi and generic, 2-D batch shape
+    import warnings
+
+    R = np.stack(
+        [
+            np.eye(3),
+            so3.exp([0.0, 0.0, PI]),
+            so3.exp([PI - 1e-9, 0.0, 0.0]),
+            so3.exp([0.3, 0.2, 0.1]),
+        ]
+    ).reshape(2, 2, 3, 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        v = so3.log(R)
+    assert v.shape == (2, 2, 3)
+    assert_close(v[0, 0], np.zeros(3), atol=0)
+    assert_close(so3.exp(v), R, atol=1e-14)
