@@ -399,7 +399,7 @@ def _figure(result: DemoResult, path: Path) -> Path | None:
         plotting.MapFigure(
             title="orasis demo: simulator + estimator over ROS",
             beacons=beacons,
-            truth_path=to_world(result.truth_path),
+            truth_path=np.array(sorted(result.truth_path))[:, 1:3] if result.truth_path else None,
             dead_reckoning_path=to_world(result.odometry_path),
             estimate_path=to_world(result.estimate_path),
             nees_t=hist[:, 0] - t0,
