@@ -40,9 +40,8 @@ def _median_time(fn, repeats: int) -> float:
 def long_mc(chains: int = 100_000, n: int = 10_000) -> None:
     """Monte Carlo of ``chains`` chains to length n against chain_moments (z-scores)."""
     print(f"\nlong Monte Carlo check: {chains} seeded chains, checkpoints up to n = {n}")
-    print(
-        f"{'s':>5} {'n':>6} {'tr C exact':>12} {'tr C MC':>12} {'max |z| (5 moments)':>20} {'s':>6}"
-    )
+    head = f"{'s':>5} {'n':>6} {'tr C exact':>12} {'tr C MC':>12}"
+    print(f"{head} {'max |z| of 5 moments':>20} {'sec':>4}")
     for i, s in enumerate((0.01, 0.1, 0.5)):
         C = np.diag([0.02**2, 0.02**2, s * s])
         m = np.array([1.0, 0.0, 0.0])
@@ -59,7 +58,7 @@ def long_mc(chains: int = 100_000, n: int = 10_000) -> None:
                 z.append((q.mean() - ex.cov[j][a, b]) / (q.std() / np.sqrt(chains)))
             print(
                 f"{s:>5} {k:>6} {np.trace(ex.cov[j]):>12.5g} {np.trace(D.T @ D) / chains:>12.5g} "
-                f"{np.max(np.abs(z)):>20.2f} {time.perf_counter() - t0:>6.0f}"
+                f"{np.max(np.abs(z)):>20.2f} {time.perf_counter() - t0:>4.0f}"
             )
 
 
