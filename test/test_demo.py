@@ -1,0 +1,72 @@
+"""orasis-demo end to end: simulator + estimator over ROS, a per-beacon table and a PNG."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from ros_harness import find_executable, ros_environment
+
+
+def _has_matplotlib() -> bool:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def test_short_demo_prints_the_beacon_table_and_writes_a_png(ros_domain, tmp_path: Path):
+    figure = tmp_path / "demo.png"
+    summary = tmp_path / "demo.json"
+    cmd = [
+        str(find_executable("orasis-demo")),
+        "--duration", "16", "--time-scale", "4", "--seed", "3", "--beacons", "5",
+        "--domain-id", str(ros_domain.domain_id),
+        "--figure", str(figure), "--json", str(summary), "--quiet",
+    ]  # fmt: skip
+    done = subprocess.run(
+        cmd,
+        env=ros_environment(ros_domain.domain_id),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    out = done.stdout
+    assert "beacon" in out and "3-sigma" in out and "NEES" in out
+    assert "mean NEES" in out
+    if _has_matplotlib():  # the plot extra (requirements/plot.txt); scripts/demo installs it
+        assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    data = json.loads(summary.read_text())
+    rows = data["beacons"]
+    assert rows, "no beacon estimates"
+    for row in rows:
+        assert row["error_m"] >= 0.0 and row["bound_3sigma_m"] > 0.0 and row["nees"] >= 0.0
+    assert data["summary"]["beacons_seen"] == len(rows)
+    assert data["summary"]["nees_dof"] == 2
+
+
+def test_map_figure_draws_ellipses_and_nees_band(tmp_path: Path):
+    pytest.importorskip("matplotlib")
+    import numpy as np
+
+    from orasis_uncertainty import plotting
+
+    ring = plotting.ellipse_points(np.zeros(2), np.diag([4.0, 1.0]), 0.95, n=360)
+    # the 95 % contour of N(0, diag(4, 1)): semi-axes 2 sqrt(5.991) and sqrt(5.991)
+    assert np.abs(ring[:, 0]).max() == pytest.approx(2 * 5.991**0.5, rel=1e-3)
+    assert np.abs(ring[:, 1]).max() == pytest.approx(5.991**0.5, rel=1e-3)
+    fig = plotting.MapFigure(
+        title="test",
+        beacons=[plotting.BeaconPlot("beacon_0", np.array([1.0, 2.0]), np.eye(2) * 0.01, None)],
+        truth_path=np.array([[0.0, 0.0], [1.0, 1.0]]),
+        nees_t=np.array([0.0, 1.0]),
+        nees_mean=np.array([2.0, 2.5]),
+        nees_count=np.array([1, 1]),
+    )
+    out = plotting.map_figure(fig, tmp_path / "f.png")
+    assert out.read_bytes()[:4] == b"\x89PNG"
