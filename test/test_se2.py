@@ -445,3 +445,22 @@ def test_batch_views_are_read_only():
     for view in (a.x, a.y, a.theta, a.translation, a.to_array()):
         with pytest.raises(ValueError):
             view[0] = 1.0
+
+
+def test_cos_sin_half_angle_form_matches_numpy():
+    rng = np.random.default_rng(21)
+    th = np.concatenate(
+        [
+            rng.uniform(-PI, PI, 5000),
+            [PI, -PI, np.nextafter(PI, 0), PI / 2, -PI / 2, 0.0, -0.0, 1e-300],
+            rng.uniform(-50, 50, 1000),
+        ]
+    )
+    c, s = se2.cos_sin(th)
+    assert_close(c, np.cos(th), atol=4e-16 * 50)
+    assert_close(s, np.sin(th), atol=4e-16 * 50)
+    assert_close(c[:5000], np.cos(th[:5000]), atol=4.5e-16)
+    assert_close(s[:5000], np.sin(th[:5000]), atol=4.5e-16)
+    c1, s1 = se2.cos_sin(th[:10])  # small input: numpy's own cos/sin
+    assert_close(c1, np.cos(th[:10]), atol=0)
+    assert_close(s1, np.sin(th[:10]), atol=0)
