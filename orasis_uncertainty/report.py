@@ -229,6 +229,8 @@ def section_table(rep: Report, st: Settings, figdir: Path, plt) -> None:
         "n^3 s^2 / 3, while the true chain forgets its heading (|E exp(i Theta_n)| =",
         "exp(-n s^2 / 2)) and its covariance grows like 2 theta n. The first-order mean (n, 0)",
         "is wrong the same way: the true mean stays bounded, E S_n -> mu / (1 - E exp(i theta)).",
+        "The chain counts for n >= 1e3 are reduced to keep this report under a minute; the",
+        "full check with 1e5 chains to n = 1e4 is `python bench/bench_chain.py --long-mc`.",
         "",
     )
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
