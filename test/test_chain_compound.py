@@ -179,3 +179,14 @@ def test_long_prefix_scan_is_vectorized_and_accurate():
 def test_bad_chains_raise_value_error_naming_the_problem(relations, method, match):
     with pytest.raises(ValueError, match=match):
         compound_chain(relations, method=method)
+
+
+@pytest.mark.parametrize("make", [_se2_chain, _se3_chain], ids=["SE2", "SE3"])
+@pytest.mark.parametrize("n", [64, 150])
+def test_blocked_prefix_scan_with_padding_equals_sequential_compound(make, n):
+    # n >= 64 takes the O(n)-work blocked scan; 150 is not a multiple of its block size.
+    rel = make(np.random.default_rng(100 + n), n)
+    seq = _sequential(rel)
+    pre = compound_prefixes(rel, method="first_order")
+    for k in (0, 1, 11, 12, 13, n // 2, n - 2, n - 1):
+        _close(pre.transform(k), seq[k], rtol=1e-9)
