@@ -61,6 +61,7 @@ approximation (:func:`inverse_cov`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -101,11 +102,12 @@ DEFAULTS = {"SE2": "cubature", "SE3": "fourth_order"}
 # (1: one evaluation at the nominal mean, the chart moved to the corrected mean to first
 # order; k > 1: re-evaluated about the corrected mean k - 1 times).
 _RULES = {
-    3: {"cubature": (12, 0.0, 1), "precise": (32, 0.0, 2)},
-    6: {"cubature": (3, 0.0, 1), "precise": (4, 1e-3, 1)},
+    3: {"cubature": ((1.0, 4, 8), 2), "precise": ((0.5, 6, 12), 6)},
+    6: {"cubature": ((3, 0.0), 1), "precise": ((4, 1e-3), 1)},
 }
 
 _MC_CHUNK = 200_000
+_MEAN_TOL = 1e-4
 
 
 def check_method(method: str) -> str:
@@ -402,7 +404,7 @@ def monte_carlo_samples(
 
 
 def tangent_moments(
-    g: Group, f: np.ndarray, iters: int = 2
+    g: Group, f: np.ndarray, iters: int = 10
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Moments of equally weighted tangent samples ``f`` (n, dof) taken about the identity.
 
@@ -426,7 +428,7 @@ def tangent_moments(
             tot += e.sum(axis=0)
             S += e.T @ e
         delta = tot / n
-        if it == iters or not np.any(np.abs(delta) > 1e-12):
+        if it == iters or not np.any(np.abs(delta) > 1e-9):
             C = S / n - np.outer(delta, delta)
             break
         mu = _product_log(g, mu[None, :], delta[None, :], None)[0]
@@ -458,47 +460,15 @@ class _RBParts:
     def __init__(self, g: Group, C: np.ndarray) -> None:
         k = g.tdim
         Cpp, Crp, Crr = C[k:, k:], C[:k, k:], C[:k, :k]
-        self.F = _sqrt_psd(Cpp)  # phi = F u, u ~ N(0, I)
-        self.G = Crp @ _pinv_psd(Cpp)  # E[rho | phi] = G phi
+        if g.rdim == 1:  # SE(2): a scalar heading variance
+            v = float(Cpp[0, 0])
+            self.F = np.array([[np.sqrt(max(v, 0.0))]])
+            self.G = Crp / v if v > 0.0 else np.zeros_like(Crp)
+        else:
+            self.F = _sqrt_psd(Cpp)  # phi = F u, u ~ N(0, I)
+            self.G = Crp @ _pinv_psd(Cpp)  # E[rho | phi] = G phi
         self.P = _sym(Crr - self.G @ Crp.T)  # Cov[rho | phi]
         self.L = _sqrt_psd(self.P)
-
-
-def _rb_eval(
-    g: Group,
-    pa: _RBParts,
-    pb: _RBParts,
-    u: np.ndarray,
-    w: np.ndarray,
-    Rc: np.ndarray,
-    tc: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """First and second moments of ``e = Log(C Exp(a) Exp(b))`` for the fixed pose
-    ``C = (Rc, tc)``: rotations from the rule ``(u, w)``, translations in closed form."""
-    r = g.rdim
-    phia = u[:, :r] @ pa.F.T
-    phib = u[:, r:] @ pb.F.T
-    Ra, Rb = g.rexp(phia), g.rexp(phib)
-    Va, Vb = g.vmat(phia), g.vmat(phib)
-    RcRa = Rc @ Ra
-    ephi = g.rlog(RcRa @ Rb)
-    Vi = g.vmat_inv(ephi)
-    Ba = Vi @ (Rc @ Va)  # d rho / d rho_a
-    Bb = Vi @ (RcRa @ Vb)  # d rho / d rho_b
-    ma = phia @ pa.G.T
-    mb = phib @ pb.G.T
-    m = np.einsum("kij,j->ki", Vi, tc)
-    m += np.einsum("kij,kj->ki", Ba, ma)
-    m += np.einsum("kij,kj->ki", Bb, mb)
-    # E[P] = sum_k w_k (Ba Pa Ba^T + Bb Pb Bb^T)
-    EP = np.einsum("k,kij,jl,kml->im", w, Ba, pa.P, Ba)
-    EP += np.einsum("k,kij,jl,kml->im", w, Bb, pb.P, Bb)
-    e = np.concatenate([m, ephi], axis=1)
-    mean = w @ e
-    S = np.einsum("k,ki,kj->ij", w, e, e)
-    k = g.tdim
-    S[:k, :k] += EP
-    return mean, S
 
 
 def _cols(M: np.ndarray) -> list[tuple]:
@@ -613,84 +583,122 @@ def _rb_moments(Z: np.ndarray, ephi: np.ndarray, w: np.ndarray):
     return mean, S
 
 
-def _rb_eval2(pa: _RBParts, pb: _RBParts, u: np.ndarray, w: np.ndarray, left: np.ndarray):
-    """SE(2) :func:`_rb_eval`, element-wise (planar rotations commute: theta adds)."""
-    tha = u[:, 0] * pa.F[0, 0]
-    thb = u[:, 1] * pb.F[0, 0]
+def _rb_eval2(
+    pa: _RBParts,
+    pb: _RBParts,
+    tha: np.ndarray,
+    thb: np.ndarray,
+    w: np.ndarray,
+    left: np.ndarray,
+):
+    """SE(2) Rao-Blackwellized evaluation at heading perturbations ``tha``, ``thb`` (m,)
+    with weights ``w``, element-wise on stacked (2, K, m) vectors (planar rotations
+    commute: the headings add). Same quantities as :func:`_rb_eval3`."""
+    m = tha.shape[0]
     lc = se2.exp(left)
-    cc, sc = np.cos(lc[2]), np.sin(lc[2])
+    cc, sc = float(np.cos(lc[2])), float(np.sin(lc[2]))
     eth = se2.wrap_angle(lc[2] + tha + thb)
     h = 0.5 * eth
     small = np.abs(eth) < 1e-4
     hs = np.where(small, 1.0, h)
-    al = np.where(small, 1.0 - eth * eth / 12.0, hs * np.cos(hs) / np.sin(hs))
-
-    def vcoef(th: np.ndarray):
-        a, b, _, _ = se2._coeffs(th)
-        return a, b
-
-    aa, ba = vcoef(tha)
-    ab, bb = vcoef(thb)
+    al = np.where(small, 1.0 - eth * eth / 12.0, hs / np.tan(hs))
+    aa, ba, _, _ = se2._coeffs(tha)
+    ab, bb, _, _ = se2._coeffs(thb)
     ca, sa = np.cos(tha), np.sin(tha)
+    # [G_a tha, L_a] and [G_b thb, L_b] as (2, 3, m)
+    Xa = np.empty((2, 3, m))
+    Xa[:, 0] = pa.G[:, :1] * tha
+    Xa[:, 1:] = pa.L[:, :, None]
+    Xb = np.empty((2, 3, m))
+    Xb[:, 0] = pb.G[:, :1] * thb
+    Xb[:, 1:] = pb.L[:, :, None]
+    # V(tha) Xa ; R(tha) V(thb) Xb
+    Za = np.stack([aa * Xa[0] - ba * Xa[1], ba * Xa[0] + aa * Xa[1]])
+    y0, y1 = ab * Xb[0] - bb * Xb[1], bb * Xb[0] + ab * Xb[1]
+    Zb = np.stack([ca * y0 - sa * y1, sa * y0 + ca * y1])
+    Z = np.empty((2, 5, m))
+    Z[:, 0] = Za[:, 0] + Zb[:, 0]
+    Z[:, 1:3] = Za[:, 1:]
+    Z[:, 3:] = Zb[:, 1:]
+    # R_c, + t_c on the mean, then V(e)^-1 = [[al, h], [-h, al]]
+    z0 = cc * Z[0] - sc * Z[1]
+    z1 = sc * Z[0] + cc * Z[1]
+    z0[0] += lc[0]
+    z1[0] += lc[1]
+    Z = np.stack([al * z0 + h * z1, al * z1 - h * z0])
+    return _rb_moments(Z, eth[None, :], w)
 
-    def va(v):  # V(theta_a) v
-        return aa * v[0] - ba * v[1], ba * v[0] + aa * v[1]
 
-    def vbr(v):  # R(theta_a) V(theta_b) v
-        x, y = ab * v[0] - bb * v[1], bb * v[0] + ab * v[1]
-        return ca * x - sa * y, sa * x + ca * y
+@lru_cache(maxsize=8)
+def _gauss_legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.polynomial.legendre.leggauss(n)
 
-    def tail(v):  # V(e)^-1 R_c v
-        x, y = cc * v[0] - sc * v[1], sc * v[0] + cc * v[1]
-        return x, y
 
-    def vinv(v):
-        return al * v[0] + h * v[1], -h * v[0] + al * v[1]
+def _se2_heading_rule(
+    sa: float, sb: float, theta_c: float, panel: float, gl: int, zn: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integration rule for independent headings ``tha ~ N(0, sa^2)``, ``thb ~ N(0, sb^2)``
+    that respects the wrap-around of ``theta_c + tha + thb`` at +-pi.
 
-    ma = (pa.G[0, 0] * tha, pa.G[1, 0] * tha)
-    mb = (pb.G[0, 0] * thb, pb.G[1, 0] * thb)
-    x1, y1 = va(ma)
-    x2, y2 = vbr(mb)
-    rx, ry = tail((x1 + x2, y1 + y2))
-    m = vinv((lc[0] + rx, lc[1] + ry))
-    n = u.shape[0]
-    Y = np.empty((n, 2, 4))
-    for j, c in enumerate(_cols(pa.L)):
-        Y[:, 0, j], Y[:, 1, j] = vinv(tail(va(c)))
-    for j, c in enumerate(_cols(pb.L)):
-        Y[:, 0, 2 + j], Y[:, 1, 2 + j] = vinv(tail(vbr(c)))
-    Yw = Y * np.sqrt(w)[:, None, None]
-    EP = np.tensordot(Yw, Yw, axes=([0, 2], [0, 2]))
-    E = np.empty((n, 3))
-    E[:, 0], E[:, 1], E[:, 2] = m[0], m[1], eth
-    mean = w @ E
-    S = (E * w[:, None]).T @ E
-    S[:2, :2] += EP
-    return mean, S
+    The sum ``s = tha + thb ~ N(0, ss^2)`` carries the discontinuity: it is integrated by
+    composite Gauss-Legendre (``gl`` nodes per panel of width about ``panel * ss`` over
+    +-8 ss, panels split at every ``s = +-pi - theta_c + 2 pi k``) against the normal density;
+    ``tha`` given ``s`` is normal, ``tha = (sa^2 / ss^2) s + (sa sb / ss) z``, and ``z`` is
+    integrated by ``zn``-node Gauss-Hermite. Returns ``(tha, thb, weights)``.
+    """
+    ss2 = sa * sa + sb * sb
+    if ss2 == 0.0:
+        return np.zeros(1), np.zeros(1), np.ones(1)
+    ss = float(np.sqrt(ss2))
+    lo, hi = -8.0 * ss, 8.0 * ss
+    k0 = int(np.floor((lo + np.pi + theta_c) / (2 * np.pi)))
+    k1 = int(np.ceil((hi + np.pi + theta_c) / (2 * np.pi)))
+    cuts = -np.pi - theta_c + 2 * np.pi * np.arange(k0, k1 + 1)
+    grid = np.linspace(lo, hi, int(np.ceil(16.0 / panel)) + 1)
+    edges = np.unique(np.concatenate([grid, cuts[(cuts > lo) & (cuts < hi)]]))
+    x, wx = _gauss_legendre(gl)
+    mid, half = 0.5 * (edges[1:] + edges[:-1]), 0.5 * (edges[1:] - edges[:-1])
+    pts = [(mid[:, None] + half[:, None] * x[None, :]).ravel()]
+    wts = [(half[:, None] * wx[None, :]).ravel()]
+    sv = np.concatenate(pts)
+    ws = np.concatenate(wts) * np.exp(-0.5 * sv * sv / ss2)
+    ws /= ws.sum()
+    zu, zw = gauss_hermite(1, zn)
+    z = zu[:, 0]
+    tha = (sa * sa / ss2) * sv[:, None] + (sa * sb / ss) * z[None, :]
+    thb = sv[:, None] - tha
+    return tha.ravel(), thb.ravel(), (ws[:, None] * zw[None, :]).ravel()
 
 
 def _rb_cubature(
-    g: Group, Ca: np.ndarray, Cb: np.ndarray, nodes: int, prune: float, evals: int
+    g: Group, Ca: np.ndarray, Cb: np.ndarray, rule: tuple, evals: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rao-Blackwellized cubature (module docstring): ``evals`` evaluations, the first
-    about the nominal mean, each next one about the mean corrected by the previous."""
-    u, w = gauss_hermite(2 * g.rdim, nodes, prune)
+    about the nominal mean, each next one about the mean corrected by the previous; with
+    one evaluation the chart is moved to the corrected mean to first order. ``rule``:
+    SE(3) ``(nodes, prune)`` of the tensor Gauss-Hermite rule; SE(2) ``(panel, gl, zn)``
+    of :func:`_se2_heading_rule`. ``evals`` is a maximum: the iteration stops once the
+    mean shift found is below ``_MEAN_TOL``."""
     pa, pb = _RBParts(g, Ca), _RBParts(g, Cb)
-    ev = _rb_eval3 if g.rdim == 3 else _rb_eval2
     mu = np.zeros(g.dof)
+    if g.rdim == 3:
+        u, w = gauss_hermite(6, *rule)
     for it in range(evals):
-        mean, S = ev(pa, pb, u, w, -mu)
-        if it == evals - 1:
+        if g.rdim == 3:
+            mean, S = _rb_eval3(pa, pb, u, w, -mu)
+        else:
+            tha, thb, w2 = _se2_heading_rule(pa.F[0, 0], pb.F[0, 0], -float(mu[2]), *rule)
+            mean, S = _rb_eval2(pa, pb, tha, thb, w2, -mu)
+        if it == evals - 1 or float(np.max(np.abs(mean))) < _MEAN_TOL:
             break
         mu = _product_log(g, mu[None, :], mean[None, :], None)[0]
     C = S - np.outer(mean, mean)
     if np.any(np.abs(mean) > 1e-14):
         mu = _product_log(g, mu[None, :], mean[None, :], None)[0]
-        if evals == 1:
-            # one evaluation: move the chart to the corrected mean to first order,
-            # Exp(mu + d) ~= Exp(mu) Exp(Jr(mu) d)
-            J = (se3 if g.rdim == 3 else se2).right_jacobian(mu)
-            C = J @ C @ J.T
+        # the residual shift: move the chart to the corrected mean to first order,
+        # Exp(mean + d) ~= Exp(mean) Exp(Jr(mean) d)
+        J = (se3 if g.rdim == 3 else se2).right_jacobian(mean)
+        C = J @ C @ J.T
     return mu, _sym(C)
 
 
@@ -825,8 +833,8 @@ def exp_product_moments(
     if method == "fourth_order":
         return np.zeros(g.dof), _fourth_order_cov(g, Ca, Cb)
     if method == "cubature" or method == "precise":
-        nodes, prune, evals = _RULES[g.dof][method]
-        return _rb_cubature(g, Ca, Cb, nodes, prune, evals)
+        rule, evals = _RULES[g.dof][method]
+        return _rb_cubature(g, Ca, Cb, rule, evals)
     if method == "sigma_point":
         return _sigma_point(g, Ca, Cb)
     if method == "monte_carlo":
