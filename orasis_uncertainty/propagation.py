@@ -707,6 +707,7 @@ def _rb_cubature(
 # --------------------------------------------------------------------------------------
 
 _BATCH_CHUNK = 4096
+_BATCH_CHUNK_SE3 = 1024
 
 
 def first_order_batch_se2(
@@ -768,15 +769,14 @@ def first_order_batch_se3(
     """First-order compounding of N SE(3) pairs: ``C = A C1 A^T + C2``,
     ``A = Ad(T2^-1) = [[R2^T, -R2^T [t2]x], [0, R2^T]]``, applied chunk by chunk. ``A^T =
     [[R2, 0], [[t2]x R2, R2]]`` is filled from contiguous copies, then ``M = C1 A^T`` and
-    ``C = A M`` (two batched 6x6 products per pair). Returns the composed rotations
+    ``C = (A^T)^T M`` (two batched 6x6 products per pair). Returns the composed rotations
     (N, 3, 3), translations (N, 3) and the covariances (N, 6, 6)."""
     n = R1.shape[0]
     R = np.empty((n, 3, 3))
     t = np.empty((n, 3))
     C = np.empty((n, 6, 6))
-    K = min(n, _BATCH_CHUNK)
+    K = min(n, _BATCH_CHUNK_SE3)
     At = np.zeros((K, 6, 6))
-    A = np.empty((K, 6, 6))
     M = np.empty((K, 6, 6))
     for s0 in range(0, n, K):
         e0 = min(n, s0 + K)
@@ -789,18 +789,11 @@ def first_order_batch_se3(
         Atk = At[:k]
         Atk[:, :3, :3] = r2
         Atk[:, 3:, 3:] = r2
-        # [t]x R2, row by row: ([t]x R2)_i = t_{i+1} R2_{i+2} - t_{i+2} R2_{i+1}
-        tx, ty, tz = q[:, 0:1], q[:, 1:2], q[:, 2:3]
-        r0, r1, r2r = r2[:, 0], r2[:, 1], r2[:, 2]
-        np.subtract(ty * r2r, tz * r1, out=Atk[:, 3, :3])
-        np.subtract(tz * r0, tx * r2r, out=Atk[:, 4, :3])
-        np.subtract(tx * r1, ty * r0, out=Atk[:, 5, :3])
-        Ak = A[:k]
-        Ak[:] = np.swapaxes(Atk, 1, 2)
+        np.matmul(so3.hat(q), r2, out=Atk[:, 3:, :3])  # [t2]x R2
         Mk = M[:k]
         np.matmul(C1[sl], Atk, out=Mk)
         Ck = C[sl]
-        np.matmul(Ak, Mk, out=Ck)
+        np.matmul(np.swapaxes(Atk, 1, 2), Mk, out=Ck)
         Ck += C2[sl]
     return R, t, C
 
