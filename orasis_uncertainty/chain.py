@@ -37,7 +37,6 @@ from .validation import check_covariance, check_finite, check_rotation, check_sh
 
 __all__ = [
     "ChainMoments",
-    "ChainPrefixes",
     "MardiaStatistics",
     "chain_first_order",
     "chain_moments",
@@ -751,41 +750,22 @@ def se3_chain_moments(
     return p.reshape(*n_arr.shape, 3), cov.reshape(*n_arr.shape, 3, 3)
 
 
-class ChainPrefixes(NamedTuple):
-    """All prefixes ``D_11, D_12, ..., D_1n`` of a chain, held as one batch.
-
-    ``mean`` is an :class:`~orasis_uncertainty.se2.SE2Batch` or
-    :class:`~orasis_uncertainty.se3.SE3Batch` of length n, ``cov`` an (n, d, d) array in the
-    canonical right convention; ``prefixes[k]`` is the UncertainTransform ``D_1,k+1``.
-    """
-
-    mean: object
-    cov: np.ndarray
-
-    def __len__(self) -> int:  # type: ignore[override]
-        return self.cov.shape[0]
-
-    def transform(self, k: int):
-        """The prefix ``D_1,k+1`` (0-based ``k``) as an UncertainTransform."""
-        from .uncertain_transform import UncertainTransform
-
-        C = np.array(self.cov[k])
-        C.flags.writeable = False
-        return UncertainTransform._make(self.mean[k], C)
-
-    def to_list(self) -> list:
-        """Every prefix as an UncertainTransform."""
-        return [self.transform(k) for k in range(len(self))]
-
-
 def _raw_from_relations(relations):
     """Split the accepted inputs into (group, means on axis 0, covs on axis 0, kind).
 
-    kind: "list" (sequence of UncertainTransform), "batch" (SE2Batch / SE3Batch with an
-    (n, d, d) array) or "array" (raw arrays with optional leading batch dims).
+    kind: "list" (sequence of UncertainTransform), "batch" (UncertainTransformBatch, or
+    SE2Batch / SE3Batch with an (n, d, d) array) or "array" (raw arrays with optional
+    leading batch dims).
     """
-    from .uncertain_transform import UncertainTransform
+    from .uncertain_transform import UncertainTransform, UncertainTransformBatch
 
+    if isinstance(relations, UncertainTransformBatch):  # validated on construction
+        if len(relations) == 0:
+            raise ValueError("relations: empty chain")
+        mb = relations.means
+        if isinstance(mb, se2.SE2Batch):
+            return "SE2", mb.to_array(), relations.covs, "batch"
+        return "SE3", (mb.rotation, mb.translation), relations.covs, "batch"
     if (
         isinstance(relations, tuple)
         and len(relations) == 2
@@ -884,7 +864,7 @@ def _from_transforms(group: str, rel: list):
 
 def _compound(relations, method: str | None, options: dict, prefixes: bool):
     from . import propagation
-    from .uncertain_transform import UncertainTransform
+    from .uncertain_transform import UncertainTransform, UncertainTransformBatch
 
     group, means, covs, kind = _raw_from_relations(relations)
     if method is None:
@@ -911,7 +891,9 @@ def _compound(relations, method: str | None, options: dict, prefixes: bool):
             res_m, res_c = [r.mean for r in out], _stack_cov(out)
             if kind == "array":
                 return _array_of(res_m, group), res_c
-            return ChainPrefixes(_batch_of(res_m, group), res_c)
+            if any(r.is_partial for r in out):
+                return out  # partial prefixes have no covariance to stack
+            return UncertainTransformBatch._make(_batch_of(res_m, group), res_c)
         if any(r.is_partial for r in rel):
             res = _sequential(rel, method, options, False)
         else:
@@ -934,7 +916,7 @@ def _compound(relations, method: str | None, options: dict, prefixes: bool):
             mb = se2.SE2Batch._make(np.ascontiguousarray(mean_out))
         else:
             mb = se3.SE3Batch._make(mean_out[0], mean_out[1])
-        return ChainPrefixes(mb, cov_out)
+        return UncertainTransformBatch._make(mb, np.ascontiguousarray(cov_out))
     m = se2.SE2(*mean_out) if group == "SE2" else se3.SE3.from_rotation_translation(*mean_out)
     C = np.array(cov_out)
     C.flags.writeable = False
@@ -959,21 +941,24 @@ def _array_of(poses: list, group: str) -> np.ndarray:
     return np.array([_homogeneous(p.rotation, p.translation) for p in poses])
 
 
-def _stack_cov(rel: list) -> np.ndarray:
+def _stack_cov(rel: list) -> np.ndarray | None:
+    if any(r.is_partial for r in rel):
+        return None
     return np.array([r.cov for r in rel])
 
 
 def compound_chain(relations, method: str | None = None, **options):
     """``D_1n = D_12 o D_23 o ... o D_n,n+1`` of independent relations.
 
-    ``relations``: a sequence of :class:`UncertainTransform` (SE(2) or SE(3)); or a pair
-    ``(means, covs)`` with ``means`` an SE2Batch / SE3Batch and ``covs`` (n, d, d); or raw
-    arrays ``means`` (..., n, 3) (SE(2) ``x, y, theta``) or (..., n, 4, 4) (SE(3)) with
-    ``covs`` (..., n, d, d), leading dims being independent chains. Covariances in the
-    canonical right convention. Returns an UncertainTransform for the first two forms,
-    ``(mean, cov)`` arrays (chain axis removed) for raw arrays.
+    ``relations``: a sequence of :class:`UncertainTransform` (SE(2) or SE(3)); an
+    :class:`UncertainTransformBatch` of the n relations; a pair ``(means, covs)`` with
+    ``means`` an SE2Batch / SE3Batch and ``covs`` (n, d, d); or raw arrays ``means``
+    (..., n, 3) (SE(2) ``x, y, theta``) or (..., n, 4, 4) (SE(3)) with ``covs``
+    (..., n, d, d), leading dims being independent chains. Covariances in the canonical
+    right convention. Returns an UncertainTransform, except ``(mean, cov)`` arrays (chain
+    axis removed) for raw arrays.
 
-    ``method`` (default ``propagation.DEFAULT_METHOD``, as for ``a @ b``):
+    ``method``: default ``propagation.DEFAULT_METHOD`` (the per-group default of ``a @ b``);
     ``first_order`` is vectorized (a pairwise tree of batched compose and covariance maps,
     no Python loop over n); the other methods compound pairwise in a tree (each step joins
     two disjoint, hence independent, sub-chains) with ``UncertainTransform.compound``.
@@ -985,13 +970,15 @@ def compound_chain(relations, method: str | None = None, **options):
 def compound_prefixes(relations, method: str | None = None, **options):
     """All prefixes ``D_11, D_12, ..., D_1n`` at once (same inputs as :func:`compound_chain`).
 
-    ``first_order``: means by cumulative sums (SE(2)) or a log-depth Hillis-Steele scan of
-    batched compose (SE(3)); covariances by a log-depth scan of the maps
-    ``X -> Ad(M_k^-1) X Ad(M_k^-1)^T + Sigma_k`` (equivalently the global cumulative sum
+    ``first_order``: a prefix scan with O(n) work and log depth (blocks of ~sqrt(n)
+    scanned position by position, vectorized across blocks, then a Hillis-Steele scan of
+    the block totals), no Python loop over n. Means: batched compose (SE(2) elementwise);
+    covariances: the maps ``X -> Ad(M_k^-1) X Ad(M_k^-1)^T + Sigma_k`` composed
+    associatively (equivalent to the global cumulative sum
     ``sum_j Ad(M_1j) Sigma_j Ad(M_1j)^T`` brought to the right convention with
-    ``Ad(M_1k^-1)``; the scan avoids that form's cancellation far from the origin).
-    Other methods: sequential ``UncertainTransform.compound``. Returns a
-    :class:`ChainPrefixes` for UncertainTransform / batch inputs, ``(means, covs)`` arrays
-    with the chain axis kept for raw arrays.
+    ``Ad(M_1k^-1)``, without that form's cancellation far from the origin). Other methods:
+    sequential ``UncertainTransform.compound``. Returns an :class:`UncertainTransformBatch`
+    of the n prefixes (a list of UncertainTransforms if some prefix is partial), or
+    ``(means, covs)`` arrays with the chain axis kept for raw arrays.
     """
     return _compound(relations, method, options, prefixes=True)

@@ -10,14 +10,13 @@ import pytest
 
 from orasis_uncertainty import so3
 from orasis_uncertainty.chain import (
-    ChainPrefixes,
     chain_first_order,
     compound_chain,
     compound_prefixes,
 )
 from orasis_uncertainty.se2 import SE2, SE2Batch
 from orasis_uncertainty.se3 import SE3, SE3Batch
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.uncertain_transform import UncertainTransform, UncertainTransformBatch
 
 
 def _random_cov(rng, d, scale):
@@ -66,10 +65,10 @@ def test_first_order_chain_and_prefixes_equal_sequential_compound(make, n):
     seq = _sequential(rel)
     _close(compound_chain(rel, method="first_order"), seq[-1])
     pre = compound_prefixes(rel, method="first_order")
-    assert isinstance(pre, ChainPrefixes)
+    assert isinstance(pre, UncertainTransformBatch)
     assert len(pre) == n
     for k in range(n):
-        _close(pre.transform(k), seq[k])
+        _close(pre[k], seq[k])
 
 
 def test_batch_inputs_and_raw_arrays_with_leading_chain_dims():
@@ -90,6 +89,9 @@ def test_batch_inputs_and_raw_arrays_with_leading_chain_dims():
         np.testing.assert_allclose(c_end[b], seq[-1].cov, rtol=1e-10, atol=1e-12)
         batch = compound_chain((SE2Batch.from_list([r.mean for r in c]), covs[b]), "first_order")
         _close(batch, seq[-1])
+        utb = UncertainTransformBatch.from_list(c)
+        _close(compound_chain(utb, method="first_order"), seq[-1])
+        _close(compound_prefixes(utb, method="first_order")[4], seq[4])
 
 
 def test_se3_raw_homogeneous_arrays_and_batches():
@@ -128,6 +130,11 @@ def test_chain_with_a_partial_relation_is_compounded_sequentially():
     assert got.is_partial
     assert want.is_partial
     np.testing.assert_allclose(got.information, want.information, rtol=1e-10, atol=1e-12)
+    pre = compound_prefixes(rel, method="first_order")  # a list: partial prefixes have no cov
+    assert [p.is_partial for p in pre] == [False, False, True, True]
+    np.testing.assert_allclose(
+        pre[1].cov, rel[0].compound(rel[1], method="first_order").cov, rtol=1e-12
+    )
 
 
 def test_first_order_chain_matches_smith_cheeseman_chain_first_order():
@@ -189,4 +196,4 @@ def test_blocked_prefix_scan_with_padding_equals_sequential_compound(make, n):
     seq = _sequential(rel)
     pre = compound_prefixes(rel, method="first_order")
     for k in (0, 1, 11, 12, 13, n // 2, n - 2, n - 1):
-        _close(pre.transform(k), seq[k], rtol=1e-9)
+        _close(pre[k], seq[k], rtol=1e-9)
