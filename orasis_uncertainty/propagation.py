@@ -35,23 +35,33 @@ Methods (``METHODS``):
     ``n_samples`` seeded samples (``seed``), chunked; mean on the manifold (Gauss-Newton
     iterations of the sample mean of ``Log``) and the covariance about it.
 ``cubature`` and ``precise``
-    Rao-Blackwellized Gauss-Hermite cubature, exact in the translations. Given the two
-    rotation perturbations, ``Exp(a) Exp(b)`` has translation ``V_a rho_a + R_a V_b rho_b``,
-    which is linear in the translation noise ``(rho_a, rho_b)``; conditioned on the
-    rotations that noise is Gaussian, so the translation part of the moments is integrated
-    in closed form, and only the rotation part (2 dims on SE(2), 6 on SE(3)) is integrated
-    numerically with a tensor Gauss-Hermite rule (positive weights). The mean is corrected
-    (moved to the point where the expected ``Log`` vanishes) and the covariance is taken
-    about it. Rules (``_RULES``): SE(2) 12 x 12 nodes (cubature) and 32 x 32 nodes with a
-    second evaluation about the corrected mean (precise); SE(3) 3^6 = 729 nodes (cubature)
-    and 4^6 pruned to the 2688 nodes of weight >= 1e-3 of the largest (precise), one
-    evaluation with the chart moved to the corrected mean to first order.
+    Rao-Blackwellized cubature, exact in the translations. Given the two rotation
+    perturbations, ``Exp(a) Exp(b)`` has translation ``V_a rho_a + R_a V_b rho_b``, which is
+    linear in the translation noise ``(rho_a, rho_b)``; conditioned on the rotations that
+    noise is Gaussian, so the translation part of the moments is integrated in closed
+    form, and only the rotations (2 dims on SE(2), 6 on SE(3)) are integrated numerically
+    with positive-weight rules. The mean is corrected: Gauss-Newton steps move it to the
+    point where the expected ``Log`` vanishes (re-evaluating about it until the shift is
+    below ``_MEAN_TOL``, at most ``evals`` times; the last residual shift is applied to
+    first order), and the covariance is taken about it.
+
+    SE(2): the headings add exactly, so the wrap-around of ``Log`` at +-pi is a jump in
+    the single variable ``s = theta_a + theta_b``; ``s`` is integrated by composite
+    Gauss-Legendre panels split at the jumps (:func:`_se2_heading_rule`), the other heading
+    direction by Gauss-Hermite. ``cubature``: panels of 1 std, 4 x 8 nodes per panel, at
+    most 2 evaluations; ``precise``: panels of 0.5 std, 6 x 12 nodes, at most 6.
+    SE(3): tensor Gauss-Hermite over the six rotation coordinates, ``cubature`` 3^6 = 729
+    nodes, ``precise`` 4^6 pruned to the 2688 nodes of weight >= 1e-3 of the largest; one
+    evaluation. The wrap-around surface is not aligned with any coordinate there, so in
+    the widest cases (rotation std >= 0.85 rad on both poses) the rule error grows (see
+    bench/bench_propagation_accuracy.py).
 ``default``
     What ``a @ b`` uses: :data:`DEFAULTS`, the most accurate method that costs at most
-    about 1 ms per compound. SE(2): ``cubature`` (about 0.3-1 ms; it matches Monte Carlo to
-    its noise floor in the cases of the accuracy benchmark, and corrects the mean). SE(3):
-    ``fourth_order`` (about 0.3 ms; it does not move the mean): the cubature rules that beat
-    it at large angles cost 1.5-3 ms on SE(3), and the 729-node rule is no better than it.
+    about 1 ms per compound. SE(2): ``cubature`` (about 0.5-1 ms; at the Monte Carlo noise
+    floor in the accuracy benchmark up to heading std 1 rad per pose, and it corrects the
+    mean). SE(3): ``fourth_order`` (about 0.3 ms; it keeps the nominal mean): the
+    cubature rules cost 1.5-5 ms on SE(3), and the 729-node rule is not uniformly better
+    than the series (it is at rotation std >= 0.85 rad, it is not at 0.7 rad).
 
 Inversion is exact for every method in this convention: ``(M Exp(xi))^-1 = M^-1
 Exp(-Ad(M) xi)``, so the covariance of the inverse is ``Ad(M) C Ad(M)^T`` with no
