@@ -155,7 +155,7 @@ def section_table(rep: Report, st: Settings, figdir: Path, plt) -> None:
     if st.quick:
         plan = [(st.mc_chains, [1, 10, 100]), (1000, [1000])]
     else:
-        plan = [(st.mc_chains, [1, 10, 100]), (10_000, [1000]), (2000, [10_000])]
+        plan = [(st.mc_chains, [1, 10, 100]), (10_000, [1000]), (1000, [10_000])]
     rng = np.random.default_rng(st.seed)
     rows = []
     for s in sigmas:
@@ -644,7 +644,7 @@ def section_large_angles(rep: Report, st: Settings, figdir: Path, plt) -> None:
     for s, n in combos:
         C = np.diag([0.0, 0.0, s * s])
         ex = chain_moments(STEP_MEAN, C, n).cov
-        chains = 20_000 if st.quick else 100_000
+        chains = 20_000 if st.quick else 50_000
         pos, head = simulate_chains(STEP_MEAN, C, [n], chains, rng)
         mc = np.cov(pos[0].T)
         lin = chain_first_order(STEP_MEAN, C, n)[:2, :2]
@@ -708,7 +708,7 @@ def section_large_angles(rep: Report, st: Settings, figdir: Path, plt) -> None:
         C = np.diag([0.01, 0.01, s * s])
         xy, th, w = se2_increment_nodes(STEP_MEAN, C, 12)
         ex = chain_moments_from_increments(xy, th, n, w).cov
-        chains = 20_000 if st.quick else 100_000
+        chains = 20_000 if st.quick else 50_000
         pos, _ = simulate_chains(STEP_MEAN, C, [n], chains, rng, law="right")
         mc = np.cov(pos[0].T)
         inc = UncertainTransform(SE2(1.0, 0.0, 0.0), C)
