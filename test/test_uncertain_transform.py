@@ -354,3 +354,34 @@ def test_batch_rejects_bad_covariances_naming_the_row():
         UncertainTransformBatch(SE2Batch.identity(10), covs)
     with pytest.raises(ValueError, match="shape"):
         UncertainTransformBatch(SE2Batch.identity(9), np.tile(np.eye(3), (10, 1, 1)))
+
+
+def test_position_only_observation_in_3d_from_parent_information():
+    # a ROS-style observation: parent-frame information, zero on the rotation axes
+    prior = UT(SE3.from_xyz_rpy(2.0, 1.0, 0.5, 0.1, -0.2, 0.3), np.diag([0.3] * 3 + [0.05] * 3))
+    Lp = np.diag([100.0, 100.0, 100.0, 0.0, 0.0, 0.0])
+    obs = UT.from_parent_information(SE3.from_xyz_rpy(2.2, 0.9, 0.4, 0.0, 0.0, 0.0), Lp)
+    assert obs.is_partial
+    assert obs.unknown_basis.shape[1] == 3
+    np.testing.assert_allclose(obs.parent_information(), Lp, atol=1e-10)
+    with pytest.raises(ValueError, match="partial"):
+        obs.parent_cov()
+    fused = prior.merge(obs)
+    assert not fused.is_partial
+    assert np.all(np.isfinite(fused.cov))
+    # the position is pulled to the observation, the orientation keeps the prior's
+    assert np.abs(fused.mean.translation - [2.2, 0.9, 0.4]).max() < 0.01
+    np.testing.assert_allclose(fused.mean.rpy(), [0.1, -0.2, 0.3], atol=0.02)
+    assert np.all(np.diag(fused.parent_cov())[:3] < 0.011)
+
+
+def test_fully_unknown_relation_stays_unknown_without_nan():
+    z = UT.from_information(SE2(1.0, 2.0, 0.3), np.zeros((3, 3)))
+    assert z.unknown_basis.shape[1] == 3
+    c = z @ UT(P2, S2)
+    assert c.is_partial
+    assert np.all(np.isfinite(c.information))
+    m = z.merge(z)
+    assert m.is_partial
+    assert np.all(np.isfinite(m.information))
+    assert np.isfinite(z.mahalanobis(P2))
