@@ -591,6 +591,7 @@ class EstimatorNode(Node):
         self._last_log: dict[str, float] = {}
         self._suppressed: Counter[str] = Counter()
         self._last_pub_stamp = 0.0
+        self._beacon_msgs: tuple[tuple, list] | None = None
 
         sensor = qos_profile_sensor_data
         self.create_subscription(
@@ -838,16 +839,22 @@ class EstimatorNode(Node):
         except ValueError:
             return  # not related to output_frame (yet)
         msg = Odometry()
-        conv.fill_odometry(msg, self.output_frame, beacon, self._out_stamp(), ut)
+        conv.fill_odometry(msg, self.estimator.config.publish_frame, beacon, self._out_stamp(), ut)
         self._pub_beacons.publish(msg)
 
     def _publish_all(self) -> None:
         stamp = self._out_stamp()
-        frame = self.output_frame
+        frame = self.estimator.config.publish_frame
         estimates = self.estimator.estimates()
-        for beacon, ut in estimates:
-            msg = Odometry()
-            conv.fill_odometry(msg, frame, beacon, stamp, ut)
+        key = (self.estimator.version, stamp, frame)
+        if self._beacon_msgs is None or self._beacon_msgs[0] != key:
+            msgs = []
+            for beacon, ut in estimates:
+                msg = Odometry()
+                conv.fill_odometry(msg, frame, beacon, stamp, ut)
+                msgs.append(msg)
+            self._beacon_msgs = (key, msgs)  # nothing changed since: republish these
+        for msg in self._beacon_msgs[1]:
             self._pub_beacons.publish(msg)
         for a, b in self._relations:
             try:
