@@ -1,31 +1,9 @@
 """Uncertain relative transforms on SE(2) and SE(3).
 
 An :class:`UncertainTransform` is a mean pose and a Gaussian on its tangent space, in the
-canonical convention of this package:
-
-==========================  ===============================================================
-quantity                    convention
-==========================  ===============================================================
-group, mean                 :class:`~orasis_uncertainty.se2.SE2` ``(x, y, theta)`` or
-                            :class:`~orasis_uncertainty.se3.SE3`; the child frame in the
-                            parent frame
-perturbation (``cov``)      right: ``T = mean Exp(xi)``, ``xi ~ N(0, cov)``; ``xi`` is
-                            expressed in the *child* frame (manif; GTSAM too)
-tangent order               SE(2) ``(x, y, theta)``; SE(3) ``(x, y, z, rx, ry, rz)``,
-                            translation first (ROS order; GTSAM Pose3 is rotation first)
-information                 ``information = cov^-1`` in the same convention; may be singular
-                            (axes with no information, e.g. a position-only beacon)
-parent (``parent_cov``)     Smith-Cheeseman / ROS: position ``t = t_mean + dp`` (additive,
-                            parent frame); rotation ``R = Exp(dphi) R_mean`` (a rotation about
-                            the parent's fixed axes); ``(dp, dphi) ~ N(0, parent_cov)``.
-                            SE(2): ``theta = theta_mean + dtheta``
-conversion                  ``parent_cov = B cov B^T``, ``B = diag(R, 1)`` (SE(2)) or
-                            ``diag(R, R)`` (SE(3)), ``R`` the mean's rotation; exact for the
-                            rotation block, first order in the position (``Exp``'s ``V``)
-==========================  ===============================================================
-
-In SE(2) a heading error is the same angle in both frames; in SE(3) a rotation error about
-the child's axes ``xi_phi`` equals ``R^T dphi``, so the rotation block is rotated too.
+canonical convention of this package (right perturbation, translation first); the
+conventions, and the parent-frame (Smith-Cheeseman / ROS) one, are tabulated in the
+:class:`UncertainTransform` docstring.
 
 Operations (``method`` is one of :data:`~orasis_uncertainty.propagation.METHODS`, default
 :data:`~orasis_uncertainty.propagation.DEFAULT_METHOD`, see :mod:`.propagation`):
@@ -168,7 +146,33 @@ def _first_order_se2(m1: SE2, C1: np.ndarray, m2: SE2, C2: np.ndarray) -> Uncert
 
 class UncertainTransform:
     """A relation ``T = mean Exp(xi)``, ``xi ~ N(0, cov)`` (right perturbation, translation
-    first); see the module docstring for the table of conventions.
+    first).
+
+    ==========================  ===============================================================
+    quantity                    convention
+    ==========================  ===============================================================
+    group, mean                 :class:`~orasis_uncertainty.se2.SE2` ``(x, y, theta)`` or
+                                :class:`~orasis_uncertainty.se3.SE3`; the child frame in the
+                                parent frame
+    perturbation (``cov``)      right: ``T = mean Exp(xi)``, ``xi ~ N(0, cov)``; ``xi`` is
+                                expressed in the *child* frame (manif; GTSAM too)
+    tangent order               SE(2) ``(x, y, theta)``; SE(3) ``(x, y, z, rx, ry, rz)``,
+                                translation first (ROS order; GTSAM Pose3 is rotation first)
+    information                 ``information = cov^-1`` in the same convention; may be singular
+                                (axes with no information, e.g. a position-only beacon)
+    parent (``parent_cov``)     Smith-Cheeseman / ROS: position ``t = t_mean + dp`` (additive,
+                                parent frame); rotation ``R = Exp(dphi) R_mean`` (a rotation about
+                                the parent's fixed axes); ``(dp, dphi) ~ N(0, parent_cov)``.
+                                SE(2): ``theta = theta_mean + dtheta``
+    conversion                  ``parent_cov = B cov B^T``, ``B = diag(R, 1)`` (SE(2)) or
+                                ``diag(R, R)`` (SE(3)), ``R`` the mean's rotation; exact for the
+                                rotation block, first order in the position (``Exp``'s ``V``)
+    ==========================  ===============================================================
+
+    In SE(2) a heading error is the same angle in both frames; in SE(3) a rotation error
+    about the child's axes ``xi_phi`` equals ``R^T dphi``, so the rotation block is rotated
+    too. The Monte Carlo tests in test/test_uncertain_transform.py draw samples exactly as
+    the table says and recover ``cov`` and ``parent_cov()``.
 
     ``UncertainTransform(mean, cov)``: ``mean`` an SE2 or SE3, ``cov`` a symmetric PSD
     (dof, dof) array (validated; a ValueError names the defect). Zero variances (perfectly
@@ -188,7 +192,12 @@ class UncertainTransform:
 
     @classmethod
     def _make(cls, mean: SE2 | SE3, cov: np.ndarray | None, info: np.ndarray | None = None):
-        """Unchecked constructor for internal results (takes ownership of the arrays)."""
+        """Unchecked constructor for internal results (takes ownership of the arrays and
+        makes them read-only)."""
+        if cov is not None:
+            cov.flags.writeable = False
+        if info is not None:
+            info.flags.writeable = False
         obj = object.__new__(cls)
         obj._mean = mean
         obj._cov = cov
