@@ -241,3 +241,21 @@ def test_banana_first_order_is_the_closed_form_and_understates_along_track(banan
     # D T >= 4
     under = 1.0 - closed[0, 0] / C_mc[0, 0]
     assert 0.30 <= under <= 0.45, under
+
+
+def test_se2_cubature_handles_the_heading_wrap_at_1_rad():
+    # heading std 1 rad on both poses: the compounded heading (std 1.41) wraps at +-pi in
+    # about 3 % of 1 000 000 seeded samples; cubature and precise integrate the heading sum
+    # piecewise at the wrap and match Monte Carlo, the series do not
+    m2 = SE2(2.0, -0.3, 0.7)
+    A = m2.inverse().adjoint()
+    Ca = A @ np.diag([0.01, 0.02, 1.0]) @ A.T
+    Cb = np.diag([0.03, 0.01, 1.0])
+    f = prop.monte_carlo_samples(G2, Ca, Cb, 1_000_000, np.random.default_rng(8))
+    mu_mc, C_mc, S0 = prop.tangent_moments(G2, f)
+    _, C4 = prop.exp_product_moments(G2, Ca, Cb, "fourth_order")
+    err4 = np.linalg.norm(C4 - S0)
+    for m in ("cubature", "precise"):
+        mu, C = prop.exp_product_moments(G2, Ca, Cb, m)
+        assert np.linalg.norm(C - C_mc) < 0.1 * err4, m
+        assert np.linalg.norm(prop._product_log(G2, -mu_mc[None], mu[None], None)) < 0.01
