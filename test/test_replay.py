@@ -130,7 +130,10 @@ def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
     options = replay.ReplayOptions(dataset=dataset6_path(), robot=2, start=60.0, duration=15.0)
     stream = replay.build_stream(options)
     offline = replay.run_offline(stream, progress=False)
-    online = replay.run_online(stream, rate=5.0, progress=False, domain_id=ros_domain.domain_id)
+    online = replay.run_online(
+        stream, rate=5.0, progress=False, domain_id=ros_domain.domain_id, echo_timeout=2.0
+    )
+    assert "online_unconfirmed_odometry" not in online.rejected
     assert set(online.beacons) == set(offline.beacons)
     assert offline.beacons
     for name, (mean, cov) in offline.beacons.items():

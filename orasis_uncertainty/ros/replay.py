@@ -440,7 +440,7 @@ def run_online(
     rate: float = 20.0,
     estimator_params: dict[str, Any] | None = None,
     start_estimator: bool = True,
-    echo_timeout: float = 0.3,
+    echo_timeout: float = 0.5,
     progress: bool = True,
     domain_id: int | None = None,
     final_wait: float = 5.0,
