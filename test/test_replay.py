@@ -139,6 +139,10 @@ def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
     for name, (mean, cov) in offline.beacons.items():
         np.testing.assert_allclose(online.beacons[name][0], mean, rtol=0, atol=1e-9)
         np.testing.assert_allclose(online.beacons[name][1], cov, rtol=1e-7, atol=1e-12)
+    assert online.accepted == offline.accepted  # the node's counters (its /diagnostics)
+    resent = online.rejected.pop("online_resent_odometry", 0)
+    assert resent >= 0
+    assert online.rejected == offline.rejected
     a, b = replay.evaluate(offline), replay.evaluate(online)
     for key in ("landmark_rmse_m", "interlandmark_rmse_m", "mean_nees", "landmarks_seen"):
         assert a[key] == pytest.approx(b[key], rel=1e-7)

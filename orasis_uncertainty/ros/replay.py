@@ -457,6 +457,7 @@ def run_online(
     import tempfile
 
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor
@@ -485,6 +486,7 @@ def run_online(
             "gate_probability": o.gate_probability,
             "publish_rate": 50.0,
             "relations": [f"{o.odom_frame}:{o.base_frame}"],
+            "diagnostics_period": 0.25,
         }
         params.update(estimator_params or {})
         fd, params_name = tempfile.mkstemp(suffix=".yaml", prefix="orasis-replay-")
@@ -546,6 +548,15 @@ def run_online(
 
     node.create_subscription(Odometry, "beacons", on_beacon, reliable)
     node.create_subscription(Odometry, "relations", on_relation, reliable)
+    diagnostics: list[dict[str, str]] = []
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            if "rejected_total" in values:
+                diagnostics.append(values)
+
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, reliable)
     started = time.monotonic()
     history: list = []
     unconfirmed = 0
@@ -625,6 +636,11 @@ def run_online(
             received and all(ns >= final_ns for ns in latest_ns.values())
         ):
             executor.spin_once(timeout_sec=0.02)
+        # the node's counters after everything was processed: the next /diagnostics report
+        seen_reports = len(diagnostics)
+        wait_until = time.monotonic() + final_wait
+        while len(diagnostics) < seen_reports + 2 and time.monotonic() < wait_until:
+            executor.spin_once(timeout_sec=0.02)
     finally:
         executor.shutdown()
         node.destroy_node()
@@ -641,6 +657,20 @@ def run_online(
     final = {k: (v[1], v[2]) for k, v in received.items()}
     history.append((float(stream.stamps[-1]), final))
     rejected = dict(stream.rejected)
+    accepted: dict[str, int] = {}
+    if diagnostics:
+        # the node's refusals, as the offline Estimator counts them; "out_of_order" can only
+        # come from this protocol's resent odometry (the stream's stamps strictly increase)
+        for key, value in diagnostics[-1].items():
+            if key.startswith("rejected.") and int(value):
+                reason = key[len("rejected.") :]
+                if reason == "out_of_order":
+                    reason = "online_resent_odometry"
+                rejected[reason] = rejected.get(reason, 0) + int(value)
+            elif key.startswith("accepted.") and int(value):
+                accepted[key[len("accepted.") :]] = int(value)
+    else:
+        rejected["online_no_diagnostics"] = 1
     if unconfirmed:
         rejected["online_unconfirmed_odometry"] = unconfirmed
     return ReplayResult(
@@ -650,7 +680,7 @@ def run_online(
         history,
         np.zeros((0, 4)),
         rejected,
-        {},
+        accepted,
         time.monotonic() - started,
     )
 
