@@ -153,4 +153,4 @@ def test_simulator_executable_publishes_odometry_observations_and_truth(ros, ros
 def test_simulator_executable_refuses_a_bad_parameter_with_exit_code_2(ros_process):
     proc = ros_process("simulator", params={"rate": -1.0})
     assert proc.wait(timeout=30.0) == 2
-    assert "rate: must be finite and > 0" in proc.output()
+    assert "rate: must be finite and > 0" in proc.output
