@@ -134,7 +134,7 @@ def test_simulator_executable_publishes_odometry_observations_and_truth(ros, ros
             "wait_for_subscribers": 1,
         },
     )
-    assert proc.wait(timeout=30.0) == 0, proc.output()
+    assert proc.wait(timeout=30.0) == 0, proc.output
     beacons.wait_for_count(4, timeout=5.0)
     origin.wait_for_count(1, timeout=5.0)
     msgs = odom.messages
