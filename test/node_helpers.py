@@ -167,5 +167,13 @@ class EstimatorClient:
         """The next `beacons` message for ``name`` (received from now on)."""
         return self.beacon_after(name, len(self.beacons), timeout)
 
+    def fresh_beacon(self, name: str, timeout: float = 10.0):
+        """A `beacons` message for ``name`` certainly published after everything the node has
+        reported in /diagnostics so far: the second one received from now on (the first may
+        have been in flight, published before; topics are not ordered with each other)."""
+        first = self.next_beacon(name, timeout)
+        index = next(i for i, m in enumerate(self.beacons.messages) if m is first)
+        return self.beacon_after(name, index + 1, timeout)
+
     def log_lines(self, needle: str) -> list[str]:
         return [ln for ln in self.proc.stderr.splitlines() if needle in ln]

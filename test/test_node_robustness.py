@@ -96,8 +96,8 @@ def establish(node: EstimatorClient, beacon: str) -> tuple:
 
 
 def state(node: EstimatorClient, beacon: str) -> tuple:
-    """The next periodic estimate of ``beacon`` and the beacon list."""
-    msg = node.next_beacon(beacon)
+    """The current periodic estimate of ``beacon`` and the beacon list."""
+    msg = node.fresh_beacon(beacon)
     return (
         tuple(msg_pose2(msg).to_array()),
         tuple(msg_cov2(msg).ravel()),
@@ -269,7 +269,7 @@ def test_flood_at_ten_times_the_rate_is_limited(node):
     assert 25 <= accepted <= 35, (accepted, limited, received)
     assert limited == received - accepted
     # only the accepted ones are in the store: equal observations -> covariance / accepted
-    msg = node.next_beacon("flood_B")
+    msg = node.fresh_beacon("flood_B")
     np.testing.assert_allclose(msg_cov2(msg), C_OBS / accepted, rtol=1e-6, atol=1e-12)
     one_line(node, "rate_limited")
 

@@ -148,12 +148,15 @@ def test_example_2_reobservation_after_motion_matches_the_core(node):
     np.testing.assert_allclose(msg_cov2(first), D1B.parent_cov(), atol=1e-12)
     node.pub_odometry.publish(pose_stamped_msg("odom", 2.0, P2.mean, cov36_2d(P2.parent_cov())))
     node.wait_count("accepted.odometry", 2)
-    moved = node.next_beacon("B")
+    moved = node.fresh_beacon("B")
     assert msg_pose2(moved).is_close(predicted.mean, 1e-9)
     np.testing.assert_allclose(msg_cov2(moved), predicted.parent_cov(), atol=1e-9)
-    mark = len(node.beacons)
-    node.pub_obs.publish(relation_msg("base_link", "B", 2.0, D2B))
-    after = node.beacon_after("B", mark)
+    # stamped after the odometry, so the answer is told apart from periodic messages by stamp
+    node.pub_obs.publish(relation_msg("base_link", "B", 2.05, D2B))
+    after = node.beacons.wait_for(
+        lambda m: m.child_frame_id == "B" and cv.stamp_to_seconds(m.header.stamp) >= 2.05 - 1e-9,
+        what="the answer to the re-observation",
+    )
     expected = D2B.merge(predicted)
     assert msg_pose2(after).is_close(expected.mean, 1e-4)
     np.testing.assert_allclose(msg_cov2(after), expected.parent_cov(), atol=1e-4)

@@ -30,7 +30,7 @@ def observe(node: EstimatorClient, beacon: str, pose: SE2, stamp: float) -> None
 def estimates(node: EstimatorClient, names: list[str]) -> dict[str, tuple]:
     out = {}
     for name in names:
-        m = node.next_beacon(name)
+        m = node.fresh_beacon(name)
         out[name] = (tuple(msg_pose2(m).to_array()), tuple(msg_cov2(m).ravel()))
     return out
 
