@@ -51,10 +51,12 @@ Methods (``METHODS``):
     direction by Gauss-Hermite. ``cubature``: panels of 1 std, 4 x 8 nodes per panel, at
     most 2 evaluations; ``precise``: panels of 0.5 std, 6 x 12 nodes, at most 6.
     SE(3): tensor Gauss-Hermite over the six rotation coordinates, ``cubature`` 3^6 = 729
-    nodes, ``precise`` 4^6 pruned to the 2688 nodes of weight >= 1e-3 of the largest; one
-    evaluation. The wrap-around surface is not aligned with any coordinate there, so in
-    the widest cases (rotation std >= 0.85 rad on both poses) the rule error grows (see
-    bench/bench_propagation_accuracy.py).
+    nodes; ``precise`` 4^6 pruned to the 2688 nodes of weight >= 1e-3 of the largest,
+    averaged over two fixed orthogonal transforms of the node set (5376 nodes,
+    :func:`_rotated_rule`); one evaluation. The wrap-around surface is not aligned with any
+    coordinate there and polynomial rules resolve it poorly; the averaged copies keep
+    ``precise`` at about 1/3 of the fourth-order error or less from 0.7 to 1 rad (see
+    bench/bench_propagation_accuracy.py), a single grid was erratic.
 ``default``
     What ``a @ b`` uses: :data:`DEFAULTS`, the most accurate method that costs at most
     about 1 ms per compound. SE(2): ``cubature`` (about 0.5-1 ms; at the Monte Carlo noise
@@ -113,7 +115,7 @@ DEFAULTS = {"SE2": "cubature", "SE3": "fourth_order"}
 # order; k > 1: re-evaluated about the corrected mean k - 1 times).
 _RULES = {
     3: {"cubature": ((1.0, 4, 8), 2), "precise": ((0.5, 6, 12), 6)},
-    6: {"cubature": ((3, 0.0), 1), "precise": ((4, 1e-3), 1)},
+    6: {"cubature": ((3, 0.0), 1), "precise": ((4, 1e-3, 2), 1)},
 }
 
 _MC_CHUNK = 200_000
@@ -680,19 +682,39 @@ def _se2_heading_rule(
     return tha.ravel(), thb.ravel(), (ws[:, None] * zw[None, :]).ravel()
 
 
+@lru_cache(maxsize=8)
+def _rotated_rule(nodes: int, prune: float, copies: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The tensor Gauss-Hermite rule in 6 dims, or (``copies`` > 1) the average of
+    ``copies`` copies of it under fixed orthogonal transforms of R^6 (drawn once from
+    ``default_rng(0)``). Each copy is exact for the same total polynomial degree; averaging
+    them decorrelates the node grid from the wrap-around surface of the principal ``Log``
+    (a jump the rule cannot resolve), which measurably steadies the error at large angles.
+    """
+    u, w = gauss_hermite(6, nodes, prune)
+    if copies == 1:
+        return u, w
+    rng = np.random.default_rng(0)
+    Qs = [np.linalg.qr(rng.standard_normal((6, 6)))[0] for _ in range(copies)]
+    pts = np.concatenate([u @ Q.T for Q in Qs])
+    wts = np.concatenate([w] * copies) / copies
+    pts.setflags(write=False)
+    wts.setflags(write=False)
+    return pts, wts
+
+
 def _rb_cubature(
     g: Group, Ca: np.ndarray, Cb: np.ndarray, rule: tuple, evals: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rao-Blackwellized cubature (module docstring): ``evals`` evaluations, the first
     about the nominal mean, each next one about the mean corrected by the previous; with
     one evaluation the chart is moved to the corrected mean to first order. ``rule``:
-    SE(3) ``(nodes, prune)`` of the tensor Gauss-Hermite rule; SE(2) ``(panel, gl, zn)``
+    SE(3) ``(nodes, prune[, copies])`` of :func:`_rotated_rule`; SE(2) ``(panel, gl, zn)``
     of :func:`_se2_heading_rule`. ``evals`` is a maximum: the iteration stops once the
     mean shift found is below ``_MEAN_TOL``."""
     pa, pb = _RBParts(g, Ca), _RBParts(g, Cb)
     mu = np.zeros(g.dof)
     if g.rdim == 3:
-        u, w = gauss_hermite(6, *rule)
+        u, w = _rotated_rule(*rule)
     for it in range(evals):
         if g.rdim == 3:
             mean, S = _rb_eval3(pa, pb, u, w, -mu)
