@@ -134,6 +134,7 @@ def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
         stream, rate=5.0, progress=False, domain_id=ros_domain.domain_id, echo_timeout=2.0
     )
     assert "online_unconfirmed_odometry" not in online.rejected
+    assert "online_unconfirmed_observation" not in online.rejected
     assert set(online.beacons) == set(offline.beacons)
     assert offline.beacons
     for name, (mean, cov) in offline.beacons.items():

@@ -22,8 +22,9 @@ real messages into a running ``estimator`` node (started with ``output_frame: od
 lock step so that the node sees exactly the offline sequence over its best-effort
 subscriptions: after each odometry message it waits until the node's relation odom -> base
 carries that stamp (resending a dropped message; a repeated stamp is refused, harmlessly),
-after each observation for the ``beacons`` answer with its stamp (a short timeout for a gated
-one). At the end it waits for the node's periodic round of every beacon at the last stamp.
+after each observation for the ``beacons`` answer with its stamp, or for a refused one, for the
+node's ``/diagnostics`` count of received observations. At the end it waits for the node's
+periodic round of every beacon at the last stamp, and reads the node's counters.
 
 Evaluation (``orasis_uncertainty.evaluation``): beacon errors in the world frame after the
 SE(2) alignment given by the robot's ground-truth pose at the first replayed stamp (the
@@ -302,6 +303,22 @@ def fill_message(stream: ReplayStream, kind: str, index: int, msg: Any) -> Any:
     return msg
 
 
+def _observation_done(
+    echoes: dict, key: tuple[str, int], before: float, diagnostics: list, sent: int
+) -> bool:
+    """Whether the node has processed the ``sent``-th observation (online lock step).
+
+    Accepted: the beacons answer at its stamp with a covariance smaller than before (or the
+    beacon's first answer). Refused (gated) ones have no answer: then the node's /diagnostics
+    count of received observations must have reached ``sent``.
+    """
+    if key in echoes and (before == math.inf or echoes[key] < before):
+        return True
+    if diagnostics:
+        return int(diagnostics[-1].get("observations_received", "-1")) >= sent
+    return False
+
+
 def _executable(name: str) -> str:
     """The package executable next to this interpreter (a venv), else from PATH."""
     here = Path(sys.executable).parent / name
@@ -486,7 +503,7 @@ def run_online(
             "gate_probability": o.gate_probability,
             "publish_rate": 50.0,
             "relations": [f"{o.odom_frame}:{o.base_frame}"],
-            "diagnostics_period": 0.25,
+            "diagnostics_period": 0.05,
         }
         params.update(estimator_params or {})
         fd, params_name = tempfile.mkstemp(suffix=".yaml", prefix="orasis-replay-")
@@ -560,6 +577,8 @@ def run_online(
     started = time.monotonic()
     history: list = []
     unconfirmed = 0
+    unconfirmed_obs = 0
+    obs_sent = 0
     try:
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline and (
@@ -619,11 +638,14 @@ def run_online(
                 before = float(np.trace(received[beacon][2])) if beacon in received else math.inf
                 before = min(before, echoes.get(key, math.inf))
                 pub_obs.publish(msg)
-                wait_until = time.monotonic() + echo_timeout
-                while echoes.get(key, math.inf) >= before and time.monotonic() < wait_until:
+                obs_sent += 1
+
+                args = (echoes, key, before, diagnostics, obs_sent)
+                wait_until = time.monotonic() + max(echo_timeout, 10.0)
+                while not _observation_done(*args) and time.monotonic() < wait_until:
                     executor.spin_once(timeout_sec=0.002)
-                    if before == math.inf and key in echoes:
-                        break
+                if not _observation_done(*args):
+                    unconfirmed_obs += 1
             if progress:
                 _progress(done, total, started, last, f"online x{rate:g}")
         # the final state: the node publishes every beacon at publish_rate, stamped with its
@@ -673,6 +695,8 @@ def run_online(
         rejected["online_no_diagnostics"] = 1
     if unconfirmed:
         rejected["online_unconfirmed_odometry"] = unconfirmed
+    if unconfirmed_obs:
+        rejected["online_unconfirmed_observation"] = unconfirmed_obs
     return ReplayResult(
         stream,
         f"online x{rate:g}",
