@@ -91,6 +91,18 @@ LARGE_CASES = {
         np.diag([0.2**2] * 3 + [0.1**2] * 3),
         1_000_000,
     ),
+    # rotation std 0.85 and 1.0 rad on both poses (wide: the product's rotation angle
+    # passes pi for 6-14 % of the samples); the gaps are larger, 400 000 samples each
+    "rot0.85_both": (
+        np.diag([0.1**2] * 3 + [0.85**2] * 3),
+        np.diag([0.2**2] * 3 + [0.85**2] * 3),
+        400_000,
+    ),
+    "rot1.0_both": (
+        np.diag([0.1**2] * 3 + [1.0**2] * 3),
+        np.diag([0.2**2] * 3 + [1.0**2] * 3),
+        400_000,
+    ),
 }
 
 
