@@ -271,3 +271,26 @@ def test_se2_cubature_handles_the_heading_wrap_at_1_rad():
         mu, C = prop.exp_product_moments(G2, Ca, Cb, m)
         assert np.linalg.norm(C - C_mc) < 0.1 * err4, m
         assert np.linalg.norm(prop._product_log(G2, -mu_mc[None], mu[None], None)) < 0.01
+
+
+@pytest.mark.parametrize("method", [m for m in prop.METHODS if m != "monte_carlo"])
+def test_exact_rotations_make_every_method_first_order(method):
+    # with no rotation noise the composition is linear in the translation noise, so every
+    # method must give the first-order covariance; zero covariances must stay zero (no NaN)
+    cases = [
+        (SE2(1, 2, 0.3), np.diag([0.1, 0.2, 0.0]), SE2(-1, 0.5, 2.0), np.diag([0.3, 0.1, 0.0])),
+        (SE2(1, 2, 0.3), np.zeros((3, 3)), SE2(-1, 0.5, 2.0), np.zeros((3, 3))),
+        (
+            SE3.from_xyz_rpy(1, 2, 3, 0.1, 0.2, 0.3),
+            np.diag([0.1, 0.2, 0.1, 0, 0, 0]),
+            SE3.from_xyz_rpy(-1, 0.5, 2, 0.3, 0.2, 0.1),
+            np.diag([0.3, 0.1, 0.1, 0, 0, 0]),
+        ),
+    ]
+    for m1, C1, m2, C2 in cases:
+        a, b = UncertainTransform(m1, C1), UncertainTransform(m2, C2)
+        c = a.compound(b, method=method)
+        ref = a.compound(b, method="first_order")
+        assert np.all(np.isfinite(c.cov))
+        np.testing.assert_allclose(c.cov, ref.cov, atol=1e-9)
+        assert c.mean.is_close(ref.mean, 1e-9)
