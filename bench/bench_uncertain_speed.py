@@ -10,6 +10,8 @@ Peer (per call, in the same run): GTSAM ``Pose2.compose(other, H1, H2)`` /
   order, vectorized), reported as operations per second and as a ratio to GTSAM's per-call
   throughput;
 - the per-call cost of the default and precise methods;
+- every timing is the best of 5 repetitions (the machine is shared; the best run is the
+  least disturbed one, on both sides);
 - peak memory (tracemalloc) of building N SE(2) uncertain transforms (means (N, 3) and
   covariances (N, 3, 3) generated, then wrapped in an UncertainTransformBatch), divided by
   the size of their numbers (12 float64 per transform), and of one batch compound.
@@ -37,7 +39,7 @@ except ImportError:  # the benchmark's own dependency, not the package's
     gtsam = None
 
 
-def best_of(f, reps: int = 3) -> float:
+def best_of(f, reps: int = 5) -> float:
     best = float("inf")
     for _ in range(reps):
         t = time.perf_counter()
@@ -103,7 +105,7 @@ def random_se3_batch(n: int, rng: np.random.Generator) -> UncertainTransformBatc
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1_000_000, help="batch size")
-    ap.add_argument("--calls", type=int, default=20_000, help="calls per per-call timing")
+    ap.add_argument("--calls", type=int, default=50_000, help="calls per per-call timing")
     args = ap.parse_args()
     n, calls = args.n, args.calls
     rng = np.random.default_rng(0)
