@@ -483,17 +483,6 @@ class _RBParts:
         self.L = _sqrt_psd(self.P)
 
 
-def _cols(M: np.ndarray) -> list[tuple]:
-    """Columns of a constant (k, c) matrix as tuples of floats (for the vector kernels)."""
-    return [tuple(float(x) for x in M[:, j]) for j in range(M.shape[1])]
-
-
-def _matvec(M: np.ndarray, v: tuple) -> tuple:
-    """Constant (k, k) matrix times a vector of component arrays."""
-    k = M.shape[0]
-    return tuple(sum(M[i, j] * v[j] for j in range(k)) for i in range(k))
-
-
 def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product along axis 0 of stacked vectors (3, ...) (broadcasting)."""
     return np.stack(

@@ -416,8 +416,7 @@ class UncertainTransform:
             return UncertainTransform._make(Minv, None, L)
         if method == "monte_carlo":
             return self._inverse_monte_carlo(**options)
-        Ad = M.adjoint()
-        C = Ad @ self._cov @ Ad.T
+        C = _prop.inverse_cov(M.adjoint(), self._cov)
         C = 0.5 * (C + C.T)
         C.flags.writeable = False
         return UncertainTransform._make(Minv, C)
