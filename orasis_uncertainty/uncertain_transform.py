@@ -703,6 +703,27 @@ class UncertainTransformBatch:
             return NotImplemented
         return self.compound(other)
 
+    def __rmatmul__(self, other: Any) -> UncertainTransformBatch:
+        """``u @ batch`` for a single UncertainTransform ``u``: element-wise ``u o batch[i]``
+        (first order)."""
+        if not isinstance(other, UncertainTransform):
+            return NotImplemented
+        single_means, single_covs = self._pair(other)
+        if isinstance(self._means, SE2Batch):
+            P, C = _prop.first_order_batch_se2(
+                single_means, single_covs, self._means.to_array(), self._covs
+            )
+            return UncertainTransformBatch._make(SE2Batch._make(P), C)
+        R, t, C = _prop.first_order_batch_se3(
+            single_means[0],
+            single_means[1],
+            single_covs,
+            self._means.rotation,
+            self._means.translation,
+            self._covs,
+        )
+        return UncertainTransformBatch._make(SE3Batch._make(R, t), C)
+
     def inverse(self) -> UncertainTransformBatch:
         """Exact element-wise inverse: covariances ``Ad(M) C Ad(M)^T``."""
         Ad = self._means.adjoint()

@@ -341,6 +341,11 @@ def test_batch_first_order_compound_matches_single_se2_and_se3():
         ref = a3[i].compound(b3[i], method="first_order")
         assert c3[i].mean.is_close(ref.mean, 1e-12)
         np.testing.assert_allclose(c3[i].cov, ref.cov, atol=1e-12)
+    # a single transform on the left broadcasts too
+    left = b[3] @ ba
+    np.testing.assert_allclose(left[7].cov, b[3].compound(a[7], "first_order").cov, atol=1e-13)
+    left3 = b3[2] @ UncertainTransformBatch.from_list(a3)
+    np.testing.assert_allclose(left3[5].cov, b3[2].compound(a3[5], "first_order").cov, atol=1e-12)
     inv = UncertainTransformBatch.from_list(a3).inverse()
     np.testing.assert_allclose(inv[4].cov, a3[4].inverse().cov, atol=1e-12)
 
