@@ -22,8 +22,8 @@ real messages into a running ``estimator`` node (started with ``output_frame: od
 lock step so that the node sees exactly the offline sequence over its best-effort
 subscriptions: after each odometry message it waits until the node's relation odom -> base
 carries that stamp (resending a dropped message; a repeated stamp is refused, harmlessly),
-after each observation for the ``beacons`` answer with its stamp, or for a refused one, for the
-node's ``/diagnostics`` count of received observations. At the end it waits for the node's
+after each observation until the node's ``/diagnostics`` (every 0.05 s) count of received
+observations has reached it (accepted or refused alike). At the end it waits for the node's
 periodic round of every beacon at the last stamp, and reads the node's counters.
 
 Evaluation (``orasis_uncertainty.evaluation``): beacon errors in the world frame after the
@@ -303,20 +303,13 @@ def fill_message(stream: ReplayStream, kind: str, index: int, msg: Any) -> Any:
     return msg
 
 
-def _observation_done(
-    echoes: dict, key: tuple[str, int], before: float, diagnostics: list, sent: int
-) -> bool:
-    """Whether the node has processed the ``sent``-th observation (online lock step).
-
-    Accepted: the beacons answer at its stamp with a covariance smaller than before (or the
-    beacon's first answer). Refused (gated) ones have no answer: then the node's /diagnostics
-    count of received observations must have reached ``sent``.
-    """
-    if key in echoes and (before == math.inf or echoes[key] < before):
-        return True
-    if diagnostics:
-        return int(diagnostics[-1].get("observations_received", "-1")) >= sent
-    return False
+def _observation_done(diagnostics: list, sent: int) -> bool:
+    """Whether the node has processed the ``sent``-th observation (online lock step): its
+    /diagnostics count of received observations has reached ``sent`` (a callback counts and
+    processes in one go; accepted or refused alike)."""
+    if not diagnostics:
+        return False
+    return int(diagnostics[-1].get("observations_received", "-1")) >= sent
 
 
 def _executable(name: str) -> str:
@@ -538,7 +531,6 @@ def run_online(
     pub_odom = node.create_publisher(PoseWithCovarianceStamped, "odometry", reliable)
     pub_obs = node.create_publisher(Odometry, "observations", reliable)
     received: dict[str, tuple[float, np.ndarray, np.ndarray]] = {}
-    echoes: dict[tuple[str, int], float] = {}  # (beacon, stamp) -> smallest covariance trace
     latest_ns: dict[str, int] = {}
 
     def on_beacon(msg: Odometry) -> None:
@@ -551,9 +543,6 @@ def run_online(
         if ns >= latest_ns.get(rel.child, -1):
             received[rel.child] = (rel.stamp, mean, cov)
             latest_ns[rel.child] = ns
-        trace = float(np.trace(cov))
-        key = (rel.child, ns)
-        echoes[key] = min(echoes.get(key, math.inf), trace)
 
     anchored_flag: list[bool] = []
     relation_ns = [-1]
@@ -631,20 +620,15 @@ def run_online(
                     unconfirmed += 1
             else:
                 msg = fill_message(stream, kind, index, Odometry())
-                # the answer to an accepted observation: the beacon at this stamp with a
-                # smaller covariance than the node's periodic round published before it
-                beacon = msg.child_frame_id
-                key = (beacon, _stamp_ns(msg.header.stamp))
-                before = float(np.trace(received[beacon][2])) if beacon in received else math.inf
-                before = min(before, echoes.get(key, math.inf))
                 pub_obs.publish(msg)
                 obs_sent += 1
 
-                args = (echoes, key, before, diagnostics, obs_sent)
                 wait_until = time.monotonic() + max(echo_timeout, 10.0)
-                while not _observation_done(*args) and time.monotonic() < wait_until:
+                while not _observation_done(diagnostics, obs_sent) and (
+                    time.monotonic() < wait_until
+                ):
                     executor.spin_once(timeout_sec=0.002)
-                if not _observation_done(*args):
+                if not _observation_done(diagnostics, obs_sent):
                     unconfirmed_obs += 1
             if progress:
                 _progress(done, total, started, last, f"online x{rate:g}")
