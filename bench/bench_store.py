@@ -11,7 +11,11 @@ Prints:
    (mean and covariance, GTSAM's Pose3 tangent reordered to translation first) and the
    time ratio of the two batch solves.
 
-Run: ``PYTHONPATH=. .venv/bin/python bench/bench_store.py [--frames 1000] [--quick]``
+4. the per-observation cost of the node's filter path with 50 beacons (add_relation of a
+   known beacon + relation(base, beacon)), alone with ``--observation``.
+
+Run: ``PYTHONPATH=. .venv/bin/python bench/bench_store.py [--frames 1000] [--quick]
+[--observation]``
 Timings are wall-clock on a shared machine; the ratios in one run are what to compare.
 """
 
@@ -165,6 +169,80 @@ def bench_robot(dim: int, n_beacons: int, reps: int = 300) -> tuple[float, float
     return t_adv, t_obs, t_q
 
 
+def bench_observation(
+    dim: int, n_beacons: int, full_pose: bool, reps: int = 200, blocks: int = 7
+) -> tuple[float, float]:
+    """Per-observation cost of the node's filter path (auto_solve=False): one gated
+    add_relation(base_link, beacon) of a known beacon, then relation(base_link, beacon).
+
+    The observations are the current estimate perturbed by the observation noise (so the
+    iterated EKF iterates as on real data); position-only (information zero on rotation)
+    or full pose. Returns the (add_relation, relation) times in ms: the fastest of
+    ``blocks`` blocks of ``reps`` calls (the least disturbed by other load).
+    """
+    g = Group(dim)
+    rng = np.random.default_rng(11)
+    sig_t, sig_r = 0.1, 0.05
+    cov = np.diag([sig_t**2] * dim + [sig_r**2] * g.rot_dof)
+    if full_pose:  # beacons with an orientation: full relations
+        store = TransformStore(dim, auto_solve=False)
+        store.add_relation("odom", "base_link", _ut(dim, np.eye(g.n), cov * 0.01))
+        for i in range(n_beacons):
+            store.add_relation("base_link", f"f{i}", _ut(dim, g.exp(rng.normal(0, 2, g.dof)), cov))
+        motion = np.zeros(g.dof)
+        motion[0] = 0.01
+        motion = _ut(dim, g.exp(motion), cov * 0.01)
+    else:
+        store, motion, _ = robot_store(dim, n_beacons)
+    for _ in range(20):
+        store.advance("base_link", motion)
+    name = "f" if full_pose else "b"
+    info = np.zeros((g.dof, g.dof))
+    info[:dim, :dim] = np.eye(dim) / sig_t**2
+    t_add, t_rel = [], []
+    for _ in range(blocks):
+        obs = []
+        for i in range(reps):
+            b = f"{name}{i % n_beacons}"
+            T = store.relation("base_link", b).mean.matrix()
+            noise = np.zeros(g.dof)
+            noise[:dim] = rng.normal(0, sig_t, dim)
+            if full_pose:
+                noise[dim:] = rng.normal(0, sig_r, g.rot_dof)
+                obs.append((b, _ut(dim, T @ g.exp(noise), cov)))
+            else:
+                T[:dim, dim] += noise[:dim]
+                mean = se2.SE2.from_matrix(T) if dim == 2 else se3.SE3.from_matrix(T)
+                obs.append((b, UncertainTransform.from_information(mean, info)))
+        ta = tq = 0.0
+        for b, o in obs:
+            t0 = time.perf_counter()
+            store.add_relation("base_link", b, o)
+            t1 = time.perf_counter()
+            store.relation("base_link", b)
+            tq += time.perf_counter() - t1
+            ta += t1 - t0
+        t_add.append(ta / reps)
+        t_rel.append(tq / reps)
+    return min(t_add), min(t_rel)
+
+
+def print_observation_table(n_beacons: int = 50) -> None:
+    print(
+        f"Per-observation filter path (auto_solve=False), {n_beacons} beacons tracked: ms per "
+        "call, fastest of 7 blocks of 200"
+    )
+    print(
+        "| dim | observation | add_relation (gated iterated EKF) | relation(base, beacon) | sum |"
+    )
+    print("|---|---|---|---|---|")
+    for dim in (2, 3):
+        for full in (False, True):
+            ta, tq = bench_observation(dim, n_beacons, full)
+            kind = "full pose" if full else "position-only"
+            print(f"| {dim}D | {kind} | {ta * 1e3:.3f} | {tq * 1e3:.3f} | {(ta + tq) * 1e3:.3f} |")
+
+
 def gtsam_compare(dim, store, truth, edges, meas, C, n_pairs=200):
     if gtsam is None:
         print("GTSAM not importable: skipped (install with .venv/bin/pip install gtsam==4.3.0)")
@@ -284,7 +362,15 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--frames3", type=int, default=300, help="frames of the solved SE(3) graph")
     ap.add_argument("--quick", action="store_true", help="smaller sizes (smoke run)")
+    ap.add_argument(
+        "--observation",
+        action="store_true",
+        help="only the per-observation micro benchmark (add_relation + relation, 50 beacons)",
+    )
     args = ap.parse_args()
+    if args.observation:
+        print_observation_table(50)
+        return
     n = 200 if args.quick else args.frames
     store, truth, edges, meas, C = bench_queries(2, n, 3 * n)
     gtsam_compare(2, store, truth, edges, meas, C)
@@ -319,6 +405,8 @@ def main() -> None:
             t_adv, t_obs, t_q = bench_robot(dim, nb, reps=100 if args.quick else 300)
             print(f"| {dim}D | {nb} | {t_adv * 1e3:.3f} | {t_obs * 1e3:.3f} | {t_q * 1e3:.3f} |")
     print("goal: advance with 100 beacons <= 2 ms")
+    print()
+    print_observation_table(50)
 
 
 if __name__ == "__main__":

@@ -36,6 +36,7 @@ Operations and their cost in the number n of frames of the component:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -95,6 +96,105 @@ class Group:
             return se2.inverse_right_jacobian(xi)
         return self._se3.inverse_right_jacobian(xi)
 
+    # -- single elements (hot path of the filter update; 2D in scalar code) -------------
+    def inv1(self, M: np.ndarray) -> np.ndarray:
+        """Inverse of one homogeneous matrix."""
+        d = self.dim
+        out = np.empty_like(M)
+        Rt = M[:d, :d].T
+        out[:d, :d] = Rt
+        out[:d, d] = -(Rt @ M[:d, d])
+        out[d, :d] = 0.0
+        out[d, d] = 1.0
+        return out
+
+    def retract(self, T: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """T @ Exp(delta) for stacked poses (n, n_h, n_h) and tangents (n, dof)."""
+        if self.dim == 3:
+            return T @ self.exp(delta)
+        px, py, w = delta[:, 0], delta[:, 1], delta[:, 2]
+        w2 = w * w
+        c, s = np.cos(w), np.sin(w)
+        small = np.abs(w) < se2._SERIES_T
+        if small.all():
+            a = so3._series_a(w2)
+            b = w * so3._series_b(w2)
+        else:
+            ws = np.where(small, 1.0, w)
+            h = np.sin(0.5 * ws)
+            a = np.where(small, so3._series_a(w2), s / ws)
+            b = np.where(small, w * so3._series_b(w2), 2.0 * h * h / ws)
+        ex = a * px - b * py
+        ey = b * px + a * py
+        out = np.empty_like(T)
+        R00, R01, R10, R11 = T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1]
+        out[:, 0, 0] = R00 * c + R01 * s
+        out[:, 0, 1] = R01 * c - R00 * s
+        out[:, 1, 0] = R10 * c + R11 * s
+        out[:, 1, 1] = R11 * c - R10 * s
+        out[:, 0, 2] = T[:, 0, 2] + R00 * ex + R01 * ey
+        out[:, 1, 2] = T[:, 1, 2] + R10 * ex + R11 * ey
+        out[:, 2, :2] = 0.0
+        out[:, 2, 2] = 1.0
+        return out
+
+    def exp1(self, xi: np.ndarray) -> np.ndarray:
+        """Exp of one tangent vector as a homogeneous matrix."""
+        if self.dim == 3:
+            R, t = self._se3.exp(xi)
+            return self._se3.to_matrix(R, t)
+        px, py, w = xi.tolist()
+        a, b, _, _ = _coeffs2(w)
+        c, s = math.cos(w), math.sin(w)
+        return np.array([c, -s, a * px - b * py, s, c, b * px + a * py, 0.0, 0.0, 1.0]).reshape(
+            3, 3
+        )
+
+    def exp_jr1(self, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Exp(xi) as a matrix, Jr(xi)) of one tangent vector."""
+        if self.dim == 3:
+            R, t = self._se3.exp(xi)
+            return self._se3.to_matrix(R, t), self._se3.right_jacobian(xi)
+        px, py, w = xi.tolist()
+        a, b, c2, d = _coeffs2(w)
+        c, s = math.cos(w), math.sin(w)
+        E = np.array([c, -s, a * px - b * py, s, c, b * px + a * py, 0.0, 0.0, 1.0])
+        J = np.array([a, b, d * px - c2 * py, -b, a, c2 * px + d * py, 0.0, 0.0, 1.0])
+        return E.reshape(3, 3), J.reshape(3, 3)
+
+    def log1(self, M: np.ndarray) -> np.ndarray:
+        if self.dim == 3:
+            return self._se3.log(M[:3, :3], M[:3, 3])
+        w = math.atan2(M[1, 0], M[0, 0])
+        return se2.log(np.array([M[0, 2], M[1, 2], w]))
+
+    def adjoint1(self, M: np.ndarray) -> np.ndarray:
+        if self.dim == 3:
+            return self._se3.adjoint(M[:3, :3], M[:3, 3])
+        c, s, x, y = M[0, 0], M[1, 0], M[0, 2], M[1, 2]
+        return np.array([c, -s, y, s, c, -x, 0.0, 0.0, 1.0]).reshape(3, 3)
+
+    def jr1(self, xi: np.ndarray) -> np.ndarray:
+        if self.dim == 3:
+            return self._se3.right_jacobian(xi)
+        px, py, w = xi.tolist()
+        a, b, c, d = _coeffs2(w)
+        return np.array([a, b, d * px - c * py, -b, a, c * px + d * py, 0.0, 0.0, 1.0]).reshape(
+            3, 3
+        )
+
+    def jr_inv1(self, xi: np.ndarray) -> np.ndarray:
+        if self.dim == 3:
+            return self._se3.inverse_right_jacobian(xi)
+        px, py, w = xi.tolist()
+        a, b, c, d = _coeffs2(w)
+        m0, m1 = d * px - c * py, c * px + d * py
+        den = a * a + b * b
+        ia, ib = a / den, -b / den
+        return np.array(
+            [ia, ib, -(ia * m0 + ib * m1), -ib, ia, -(-ib * m0 + ia * m1), 0.0, 0.0, 1.0]
+        ).reshape(3, 3)
+
     def rot_derivative(self, t: np.ndarray) -> np.ndarray:
         """d/dphi of Exp(-phi) t at phi = 0, (..., d) -> (..., d, rot_dof)."""
         if self.dim == 2:
@@ -112,6 +212,30 @@ class Group:
         u, _, vt = np.linalg.svd(M[..., :3, :3])
         out[..., :3, :3] = u @ vt
         return out
+
+
+def _coeffs2(w: float) -> tuple[float, float, float, float]:
+    """se2._coeffs in float code: sin w/w, (1 - cos w)/w, (1 - cos w)/w^2, (w - sin w)/w^2."""
+    w2 = w * w
+    if abs(w) < se2._SERIES_T:
+        c = so3._series_b(w2)
+        return so3._series_a(w2), c * w, c, w * so3._series_c(w2)
+    s = math.sin(w)
+    h = math.sin(0.5 * w)
+    c = 2.0 * h * h / w2
+    return s / w, c * w, c, (w - s) / w2
+
+
+def _inv_small(S: np.ndarray) -> np.ndarray:
+    """Inverse of a small SPD matrix (closed form for 1x1 and 2x2)."""
+    k = S.shape[0]
+    if k == 2:
+        a, b, c, d = S.ravel().tolist()
+        det = a * d - b * c
+        return np.array([d / det, -b / det, -c / det, a / det]).reshape(2, 2)
+    if k == 1:
+        return 1.0 / S
+    return np.linalg.inv(S)
 
 
 def whitening(info: np.ndarray, rank_rtol: float = 1e-12) -> np.ndarray:
@@ -329,8 +453,8 @@ class Component:
     def relative(self, sa: int, sb: int) -> tuple[np.ndarray, np.ndarray]:
         """Mean T_a^-1 T_b and covariance J [S_aa S_ab; S_ba S_bb] J^T, J = [-Ad(T_ab^-1), I]."""
         g = self.g
-        Tab = g.inv(self.T[sa]) @ self.T[sb]
-        A = g.adjoint(g.inv(Tab))
+        Tab = g.inv1(self.T[sa]) @ self.T[sb]
+        A = g.adjoint1(g.inv1(Tab))
         da, db = self.dims(sa), self.dims(sb)
         P = self.P
         APab = A @ P[da, db]
@@ -351,47 +475,119 @@ class Component:
         S = H @ Pab @ H.T + np.eye(f.rank)
         return float(y @ np.linalg.solve(S, y)), f.rank
 
-    def iekf_update(self, f: Factor, sa: int, sb: int, max_iter: int = 10, tol: float = 1e-12):
-        """Iterated EKF update with factor f between slots sa and sb, O(n^2).
+    def _free_dims(self, s: int) -> list[int]:
+        """State dims of slot s that are not frozen (a point frame has no rotation dims)."""
+        D = self.g.dof
+        return list(range(s * D, s * D + (self.g.dim if self.point[s] else D)))
+
+    def _single_terms(self, f: Factor, Ta: np.ndarray, Tb: np.ndarray, point_b: bool):
+        """Whitened residual and Jacobians of one factor: y (k,), Ha (k, D), Hb (k, D or d)
+        (for a point child only the translation columns: its rotation is frozen)."""
+        g = self.g
+        d = g.dim
+        if f.kind == "point":
+            Rat = Ta[:d, :d].T
+            t = Rat @ (Tb[:d, d] - Ta[:d, d])
+            WR = f.W @ f.Z[:d, :d].T
+            y = WR @ (t - f.Z[:d, d])
+            Ha = np.empty((WR.shape[0], g.dof))
+            Ha[:, :d] = -WR
+            Ha[:, d:] = WR @ g.rot_derivative(t)
+            if point_b:
+                return y, Ha, WR @ (Rat @ Tb[:d, :d])
+            Hb = np.zeros((WR.shape[0], g.dof))
+            Hb[:, :d] = WR @ (Rat @ Tb[:d, :d])
+            return y, Ha, Hb
+        Tab = g.inv1(Ta) @ Tb
+        r = g.log1(g.inv1(f.Z) @ Tab)
+        Jri = g.jr_inv1(r)
+        WJ = f.W @ Jri
+        return f.W @ r, -(WJ @ g.adjoint1(g.inv1(Tab))), WJ
+
+    def filter_update(
+        self,
+        f: Factor,
+        sa: int,
+        sb: int,
+        threshold: float | None = None,
+        max_iter: int = 10,
+        tol: float = 1e-12,
+    ) -> tuple[float, int, bool]:
+        """Gate, then merge factor f between slots sa and sb by an iterated EKF, O(n^2).
+
+        Returns (d2, dof, applied): the innovation's squared Mahalanobis distance at the
+        current map (the gate's statistic, as :meth:`innovation`), its dof, and whether the
+        update was applied (``d2 <= threshold``, or no threshold). Nothing changes when it
+        is not applied.
 
         The iteration (Bell & Cathey 1993, on the manifold: the iterate is T (+) delta and
-        the Jacobian includes Jr(delta)) only involves the 2D x 2D joint of (a, b); the gain
-        then spreads the correction to every frame of the component.
+        the Jacobian includes Jr(delta)) only involves the joint of (a, b) restricted to
+        their free dims (a point frame's frozen rotation is left out); the gain then spreads
+        the correction to every frame of the component as a rank-k update of P.
         """
         g = self.g
-        idx = np.r_[self.dims(sa), self.dims(sb)]
-        D = g.dof
-        Pab = self.P[np.ix_(idx, idx)]
-        delta = np.zeros(2 * D)
+        D, d = g.dof, g.dim
+        pb = bool(self.point[sb])
+        ia, ib = self._free_dims(sa), self._free_dims(sb)
+        na = len(ia)
+        idx = np.array(ia + ib)
+        P = self.active_cov()
+        Pcols = P[:, idx]  # (m, p)
+        Pab = Pcols[idx, :]
         Ta0, Tb0 = self.T[sa], self.T[sb]
-        for _ in range(max_iter):
-            Ta = Ta0 @ g.exp(delta[:D])
-            Tb = Tb0 @ g.exp(delta[D:])
-            y, Ha, Hb = self.factor_terms(f, Ta, Tb)
-            H = np.hstack([Ha @ g.jr(delta[:D]), Hb @ g.jr(delta[D:])])
-            S = H @ Pab @ H.T + np.eye(f.rank)
+        y, Ha, Hb = self._single_terms(f, Ta0, Tb0, pb)
+        k = f.rank
+        H = np.empty((k, len(idx)))
+        H[:, :na] = Ha
+        H[:, na:] = Hb
+        eye_k = np.eye(k)
+        PHt = Pab @ H.T
+        Sinv = _inv_small(H @ PHt + eye_k)
+        d2 = float(y @ Sinv @ y)
+        if threshold is not None and not d2 <= threshold:
+            return d2, k, False
+        v = -y
+        delta = PHt @ (Sinv @ v)
+        converged = float(np.max(np.abs(delta))) < tol
+        for _ in range(0 if converged else max_iter - 1):
+            da, db = delta[:na], delta[na:]
+            Ea, Ja = g.exp_jr1(da)
+            Ta = Ta0 @ Ea
+            if pb:
+                Tb = Tb0.copy()
+                Tb[:d, d] += Tb0[:d, :d] @ db
+            else:
+                Eb, Jb = g.exp_jr1(db)
+                Tb = Tb0 @ Eb
+            y, Ha, Hb = self._single_terms(f, Ta, Tb, pb)
+            H[:, :na] = Ha @ Ja
+            H[:, na:] = Hb if pb else Hb @ Jb
+            PHt = Pab @ H.T
+            Sinv = _inv_small(H @ PHt + eye_k)
             v = H @ delta - y
-            Sinv_v = np.linalg.solve(S, v)
-            new = Pab @ (H.T @ Sinv_v)
+            new = PHt @ (Sinv @ v)
             step = float(np.max(np.abs(new - delta)))
             delta = new
             if step < tol:
                 break
         # final gain with the last linearization, applied to the whole component
-        P = self.active_cov()
-        PH = P[:, idx] @ H.T  # (m, k)
-        S = H @ Pab @ H.T + np.eye(f.rank)
-        Sinv = np.linalg.inv(S)
-        full_delta = PH @ (Sinv @ v)
-        P -= _outer(PH @ Sinv, PH.T)
+        PH = Pcols @ H.T  # (m, k)
+        K = PH @ Sinv
+        full_delta = K @ v
+        P -= _outer(K, PH.T)
         n = self.size
-        self.T[:n] = self.T[:n] @ g.exp(full_delta.reshape(n, D))
+        self.T[:n] = g.retract(self.T[:n], full_delta.reshape(n, D))
         self.T[self.anchor] = np.eye(g.n)
         self.updates_since_normalize += 1
         if self.updates_since_normalize >= 64:  # round-off housekeeping
             self.T[:n] = g.normalize(self.T[:n])
             self._symmetrize()
             self.updates_since_normalize = 0
+        return d2, k, True
+
+    def iekf_update(self, f: Factor, sa: int, sb: int, max_iter: int = 10, tol: float = 1e-12):
+        """Iterated EKF update with factor f between slots sa and sb (no gate), O(n^2)."""
+        self.filter_update(f, sa, sb, None, max_iter, tol)
 
     def advance(self, s: int, M: np.ndarray, Q: np.ndarray) -> None:
         """Frame at slot s moves by M (right-perturbed covariance Q); the old pose is
@@ -573,9 +769,19 @@ class Component:
         return out
 
 
+#: Above this many output entries, ``_outer`` avoids BLAS (see there).
+_BLAS_MAX_OUTPUT = 300 * 300
+
+
 def _outer(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
-    """X @ Y for a thin inner dimension ((m, k) @ (k, n), k <= 12) without BLAS: on a
-    shared machine multi-threaded BLAS is 5-10x slower than this loop at these shapes."""
+    """X @ Y for a thin inner dimension ((m, k) @ (k, n), k <= 12).
+
+    Small outputs go through BLAS (single-threaded at these sizes: 2-7x faster than einsum
+    for m = n = 156); larger ones through einsum, because OpenBLAS turns multi-threaded
+    there and on a shared 2-core machine that is 5-10x slower than einsum's loop
+    (measured: m = n = 906, k = 3: 11.6 ms BLAS vs 1.4 ms einsum)."""
+    if X.shape[0] * Y.shape[-1] <= _BLAS_MAX_OUTPUT:
+        return X @ Y
     return np.einsum("ij,jk->ik", X, Y)
 
 

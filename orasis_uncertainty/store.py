@@ -69,11 +69,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
 from . import pose_graph as pg
+from .se2 import SE2 as _SE2
+from .se3 import SE3 as _SE3
 from .statistics import chi2_quantile
 
 __all__ = ["RelationResult", "TransformStore"]
@@ -106,6 +109,12 @@ class RelationResult:
     @property
     def distance(self) -> float:
         return math.sqrt(self.distance2) if self.distance2 == self.distance2 else math.nan
+
+
+@lru_cache(maxsize=256)
+def _chi2_threshold(probability: float, dof: int) -> float:
+    """chi2_quantile, cached: the gate asks for the same few (probability, dof) pairs."""
+    return chi2_quantile(probability, dof)
 
 
 def _check_name(what: str, name: Any) -> str:
@@ -248,11 +257,14 @@ class TransformStore:
         scale = float(np.abs(info).max())
         if scale == 0.0:
             raise ValueError(f"{what}: the relation carries no information (zero information)")
-        rot = info[dim:, :].copy()
-        if float(np.abs(rot).max()) <= _ZERO_INFO_RTOL * scale:
+        if float(np.abs(info[dim:, :]).max()) <= _ZERO_INFO_RTOL * scale:
             tt = info[:dim, :dim]
-            w = np.linalg.eigvalsh(tt)
-            if w[0] <= _ZERO_INFO_RTOL * scale:
+            if dim == 2:  # smallest eigenvalue of a symmetric 2x2, closed form
+                a, b, c = float(tt[0, 0]), float(tt[0, 1]), float(tt[1, 1])
+                w0 = 0.5 * (a + c) - math.hypot(0.5 * (a - c), b)
+            else:
+                w0 = float(np.linalg.eigvalsh(tt)[0])
+            if w0 <= _ZERO_INFO_RTOL * scale:
                 raise ValueError(
                     f"{what}: position information of rank < {dim} without rotation "
                     "information is not supported"
@@ -474,18 +486,25 @@ class TransformStore:
     def _update(self, parent, child, npar, nchi, factor, prob) -> RelationResult:
         comp = self._node_comp[npar]
         sa, sb = comp.slot[npar], comp.slot[nchi]
-        d2, dof = comp.innovation(factor, sa, sb)
-        thr = math.nan
-        if prob is not None:
-            thr = chi2_quantile(prob, dof)
-            if not d2 <= thr:
+        thr = math.nan if prob is None else _chi2_threshold(prob, factor.rank)
+        if self.auto_solve or (self.history and comp.prior_mode == "map"):
+            # batch mode, or the map must be snapshotted as a prior before it changes
+            d2, dof = comp.innovation(factor, sa, sb)
+            if prob is not None and not d2 <= thr:
                 return RelationResult(
                     False, "rejected", "gate", d2, dof, thr, parent=parent, child=child
                 )
-        keep = self._history_ready(comp)
+            keep = self._history_ready(comp)
+            if not self.auto_solve:
+                comp.iekf_update(factor, sa, sb)
+        else:  # filter mode: gate and merge at once (one linearization shared), O(n^2)
+            d2, dof, accepted = comp.filter_update(factor, sa, sb, None if prob is None else thr)
+            if not accepted:
+                return RelationResult(
+                    False, "rejected", "gate", d2, dof, thr, parent=parent, child=child
+                )
+            keep = self._history_ready(comp)
         factor.parent, factor.child = npar, nchi
-        if not self.auto_solve:  # filter mode: merge now, O(n^2)
-            comp.iekf_update(factor, sa, sb)
         if keep:
             comp.factors.append(factor.fid)
             comp.dirty = True
@@ -544,19 +563,22 @@ class TransformStore:
             )
         if self.auto_solve and comp.dirty:
             self._solve_component(comp)
-        Tab, C = comp.relative(comp.slot[na], comp.slot[nb])
-        if not comp.point[comp.slot[nb]]:
-            return self._make_ut(Tab, C)
+        sb = comp.slot[nb]
+        Tab, C = comp.relative(comp.slot[na], sb)
+        if not comp.point[sb]:
+            return _ut_internal(self._dim, Tab, C)
         g = self._g
         d = g.dim
         R = Tab[:d, :d]
         Ct = R @ C[:d, :d] @ R.T
+        Lt = np.linalg.inv(Ct)
         info = np.zeros((g.dof, g.dof))
-        info[:d, :d] = np.linalg.inv(Ct)
-        info[:d, :d] = 0.5 * (info[:d, :d] + info[:d, :d].T)
+        info[:d, :d] = Lt
+        info[:d, :d] += Lt.T
+        info[:d, :d] *= 0.5
         T = np.eye(g.n)
         T[:d, d] = Tab[:d, d]
-        return _ut_from(self._dim, T, info=info)
+        return _ut_internal(self._dim, T, info=info)
 
     def passable_probability(
         self, a: str, b: str, breadth: float, samples: int = 200_000, seed: int = 0
@@ -708,6 +730,23 @@ def _ut_info(ut: Any) -> np.ndarray:
 
 def _ut_cov(ut: Any) -> np.ndarray:
     return np.asarray(ut.cov, dtype=np.float64)
+
+
+def _ut_internal(dim: int, T: np.ndarray, cov: np.ndarray | None = None, info=None):
+    """UncertainTransform of a store result, through the unchecked constructors: T is a
+    homogeneous matrix with an orthonormal rotation (the store keeps them so), ``cov`` a
+    symmetric PSD covariance or ``info`` a symmetric PSD information matrix (ownership of
+    the arrays passes to the result)."""
+    from .uncertain_transform import UncertainTransform
+
+    if dim == 2:
+        th = math.atan2(T[1, 0], T[0, 0])
+        mean = _SE2._make(float(T[0, 2]), float(T[1, 2]), math.pi if th == -math.pi else th)
+    else:
+        mean = _SE3._make(T[:3, :3].copy(), T[:3, 3].copy())
+    if info is not None:
+        return UncertainTransform._make(mean, None, info)
+    return UncertainTransform._make(mean, cov)
 
 
 def _ut_from(dim: int, T: np.ndarray, cov: np.ndarray | None = None, info=None):
