@@ -294,3 +294,21 @@ def test_time_jump_backwards_resets_with_a_warning(ros, estimator_process):
     node.wait_values(lambda v: v["beacons"] == "jump_C", what="jump_C alone in the new epoch")
     assert proc.running()
     assert proc.stop(signal.SIGTERM) == 0
+
+
+def test_an_unexpected_error_in_a_callback_is_counted_not_fatal(ros):
+    # in-process node: a bug (not bad input) inside a callback must not stop the node
+    from orasis_uncertainty.ros.estimator_node import EstimatorNode
+
+    node = EstimatorNode(context=ros.context)
+    try:
+
+        def broken(msg):
+            raise RuntimeError("boom")
+
+        node._guarded("observation", broken)(None)
+        node._guarded("observation", broken)(None)
+        assert node.estimator.rejected["internal_error"] == 2
+        assert node.diagnostics_values()["rejected.internal_error"] == "2"
+    finally:
+        node.destroy_node()

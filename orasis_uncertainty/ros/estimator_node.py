@@ -594,13 +594,21 @@ class EstimatorNode(Node):
         self._beacon_msgs: tuple[tuple, list] | None = None
 
         sensor = qos_profile_sensor_data
+        guard = self._guarded
         self.create_subscription(
-            PoseWithCovarianceStamped, "odometry", self._on_odometry_stamped, sensor
+            PoseWithCovarianceStamped,
+            "odometry",
+            guard("odometry", self._on_odometry_stamped),
+            sensor,
         )
         if self.param("use_odom_topic"):
-            self.create_subscription(Odometry, "odom", self._on_odom, sensor)
-        self.create_subscription(Odometry, "observations", self._on_observation, sensor)
-        self.create_subscription(Odometry, "relations_in", self._on_relation, sensor)
+            self.create_subscription(Odometry, "odom", guard("odometry", self._on_odom), sensor)
+        self.create_subscription(
+            Odometry, "observations", guard("observation", self._on_observation), sensor
+        )
+        self.create_subscription(
+            Odometry, "relations_in", guard("relation", self._on_relation), sensor
+        )
         self._pub_beacons = self.create_publisher(Odometry, "beacons", _reliable(100))
         self._pub_relations = self.create_publisher(Odometry, "relations", _reliable(20))
         self._pub_markers = self.create_publisher(MarkerArray, "beacon_markers", _reliable(2))
@@ -750,6 +758,19 @@ class EstimatorNode(Node):
         return True
 
     # -- inputs ----------------------------------------------------------------------------
+
+    def _guarded(self, what: str, callback: Callable[[Any], None]) -> Callable[[Any], None]:
+        """A subscription callback that cannot stop the node: an unexpected exception (a bug,
+        never bad input, which is refused with a reason) is counted as ``internal_error``
+        and logged (throttled) with its type and text."""
+
+        def run(msg: Any) -> None:
+            try:
+                callback(msg)
+            except Exception as exc:  # keep running; the failure is counted and logged
+                self._refuse(what, "internal_error", f"{type(exc).__name__}: {exc}")
+
+        return run
 
     def _on_odometry_stamped(self, msg: PoseWithCovarianceStamped) -> None:
         self._arrivals["odometry"] += 1
