@@ -29,6 +29,7 @@ from node_helpers import (
     pose_stamped_msg,
 )
 
+from orasis_uncertainty.ros import conversions as cv
 from orasis_uncertainty.se2 import SE2
 from ros_harness import DEFAULT_PARAMS_FILE, ProcessFactory, RosTestContext, allocate_domain_id
 
@@ -292,6 +293,10 @@ def test_time_jump_backwards_resets_with_a_warning(ros, estimator_process):
     # the new epoch goes on normally
     node.pub_obs.publish(good("jump_C", stamp=10.05))
     node.wait_values(lambda v: v["beacons"] == "jump_C", what="jump_C alone in the new epoch")
+    node.next_beacon("jump_C")
+    # output stamps never go back, not even across the reset (CONVENTIONS.md)
+    stamps = [cv.stamp_to_seconds(m.header.stamp) for m in node.beacons.messages]
+    assert all(b >= a for a, b in itertools.pairwise(stamps))
     assert proc.running()
     assert proc.stop(signal.SIGTERM) == 0
 

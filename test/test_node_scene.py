@@ -103,6 +103,9 @@ def test_known_scene_estimates_within_3_sigma_and_covariance_shrinks(ros, estima
     assert cp[5, 5] >= cv.NOT_MEASURED_VARIANCE  # still no orientation for a point beacon
     e = np.array([m.pose.pose.position.x, m.pose.pose.position.y]) - point[1]
     assert np.all(np.abs(e) < 3 * np.sqrt(np.diag(cp[:2, :2]))), e
+    # never a stamp older than the last one published
+    stamps = [cv.stamp_to_seconds(m.header.stamp) for m in node.beacons.messages]
+    assert all(b >= a for a, b in itertools.pairwise(stamps))
     assert proc.stop(signal.SIGINT) == 0
 
 
