@@ -452,3 +452,16 @@ def test_estimates_are_cached_until_the_store_changes():
     est.observe("base_link", "B", ut2(1, 1, 0), 1.1)
     assert est.version == v + 1
     np.testing.assert_allclose(est.estimates()[0][1].cov, C_OBS / 2, atol=1e-12)
+
+
+def test_3d_position_only_observation():
+    est = make(dim=3)
+    est.odometry(UncertainTransform(SE3.identity(), np.eye(6) * 1e-6), 1.0)
+    info = np.zeros((6, 6))
+    info[:3, :3] = np.diag([100.0, 50.0, 25.0])
+    obs = UncertainTransform.from_information(SE3.from_xyz_rpy(1, 2, 3, 0, 0, 0), info)
+    assert est.observe("base_link", "P", obs, 1.0).accepted
+    got = est.estimate("P")
+    assert got.is_partial
+    np.testing.assert_allclose(got.mean.translation, [1, 2, 3], atol=1e-12)
+    np.testing.assert_allclose(got.information[:3, :3], info[:3, :3], rtol=1e-3)
