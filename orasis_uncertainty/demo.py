@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
 import threading
 from pathlib import Path
@@ -47,6 +48,7 @@ class DemoResult:
         self.rows: list[dict[str, Any]] = []
         self.summary: dict[str, Any] = {}
         self.lock = threading.Lock()
+        self.interrupted = False  # stopped by Ctrl-C / SIGTERM before the simulator finished
 
     def truth_in_odom(self) -> dict[str, np.ndarray]:
         if self.world_odom is None:
@@ -230,6 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--full-pose-fraction", type=float, default=0.34)
     parser.add_argument("--domain-id", type=int, default=None)
     parser.add_argument("--figure", type=Path, default=Path("orasis_demo.png"))
+    parser.add_argument("--no-figure", action="store_true", help="write no PNG")
     parser.add_argument("--json", type=Path, default=None, help="write the table as JSON")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
@@ -237,6 +240,11 @@ def main(argv: list[str] | None = None) -> int:
         print("orasis-demo: --duration and --time-scale must be > 0", file=sys.stderr)
         return 2
     from .ros.demo_runner import run_demo
+
+    def on_term(signum, frame):  # SIGTERM ends the demo like Ctrl-C: children stopped too
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
 
     try:
         result = run_demo(
@@ -246,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
             num_beacons=args.beacons,
             full_pose_fraction=args.full_pose_fraction,
             domain_id=args.domain_id,
-            figure=args.figure,
+            figure=None if args.no_figure else args.figure,
             progress=not args.quiet,
         )
     except (RuntimeError, ValueError) as exc:
@@ -254,13 +262,17 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
+    if result.interrupted:
+        print("orasis-demo: interrupted; the estimates so far:", file=sys.stderr)
     print(format_table(result))
-    if args.figure is not None and args.figure.exists():
+    if not args.no_figure and args.figure.exists():
         print(f"figure: {args.figure}")
     if args.json is not None:
         args.json.write_text(
             json.dumps({"beacons": result.rows, "summary": result.summary}, indent=2) + "\n"
         )
+    if result.interrupted:
+        return 130
     return 0 if result.rows else 1
 
 

@@ -70,3 +70,47 @@ def test_map_figure_draws_ellipses_and_nees_band(tmp_path: Path):
     )
     out = plotting.map_figure(fig, tmp_path / "f.png")
     assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_ctrl_c_stops_the_demo_and_its_children_and_still_prints_the_table(ros_domain):
+    import signal
+    import threading
+
+    seen = threading.Event()
+    lines: list[str] = []
+
+    def restore_signals() -> None:  # a parent may have left SIGINT ignored
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+    proc = subprocess.Popen(
+        [str(find_executable("orasis-demo")), "--duration", "120", "--time-scale", "2",
+         "--domain-id", str(ros_domain.domain_id), "--no-figure", "--beacons", "4"],
+        env=ros_environment(ros_domain.domain_id),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=restore_signals,
+    )  # fmt: skip
+
+    def pump() -> None:
+        for line in proc.stderr:
+            lines.append(line)
+            if "beacons tracked" in line:
+                seen.set()
+
+    threading.Thread(target=pump, daemon=True).start()
+    try:
+        assert seen.wait(60.0), "".join(lines)
+        proc.send_signal(signal.SIGINT)
+        out = proc.stdout.read()
+        assert proc.wait(timeout=30.0) == 130
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert "interrupted" in "".join(lines)
+    assert "3-sigma" in out
+    # the simulator and estimator it started are gone too
+    listing = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    assert f"--domain-id {ros_domain.domain_id}" not in listing
+    assert not [ln for ln in listing.splitlines() if "orasis-demo-" in ln and "estimator" in ln]
+    assert not [ln for ln in listing.splitlines() if "num_beacons:=4" in ln and "simulator" in ln]

@@ -149,6 +149,8 @@ def run_demo(
         # wait until the estimator is on the graph (its beacons publisher is visible)
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline and node.count_publishers("beacons") == 0:
+            if not context.ok():
+                raise KeyboardInterrupt
             if estimator.poll() is not None:
                 raise RuntimeError(
                     f"estimator exited ({estimator.returncode}): "
@@ -176,6 +178,8 @@ def run_demo(
         last_print = 0.0
         wall_limit = time.monotonic() + duration / time_scale + 60.0
         while simulator.poll() is None and time.monotonic() < wall_limit:
+            if not context.ok():  # Ctrl-C: rclpy's handler shut the context down
+                raise KeyboardInterrupt
             executor.spin_once(timeout_sec=0.05)
             now = time.monotonic()
             if now - last_print >= 1.0:
@@ -195,6 +199,9 @@ def run_demo(
         while time.monotonic() < settle:
             executor.spin_once(timeout_sec=0.05)
         _record_history(result)
+    except KeyboardInterrupt:
+        # Ctrl-C (or SIGTERM): stop the children, then report what was collected so far
+        result.interrupted = True
     finally:
         for proc in procs:
             if proc.poll() is None:
