@@ -12,32 +12,12 @@ import math
 
 import numpy as np
 import pytest
+from numeric_helpers import assert_close, numeric_jacobian, right_minus
 
 from orasis_uncertainty import se2
 from orasis_uncertainty.se2 import SE2, SE2Batch
 
 PI = math.pi
-
-
-def assert_close(actual, desired, atol: float = 1e-12) -> None:
-    """Absolute-tolerance comparison (no hidden relative slack)."""
-    np.testing.assert_allclose(actual, desired, rtol=0, atol=atol)
-
-
-def numeric_jacobian(f, x0: np.ndarray, eps: float = 1e-6) -> np.ndarray:
-    """Central differences of f: R^n -> R^m at x0, as an (m, n) matrix."""
-    x0 = np.asarray(x0, dtype=float)
-    cols = []
-    for i in range(x0.size):
-        e = np.zeros_like(x0)
-        e[i] = eps
-        cols.append((np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * eps))
-    return np.stack(cols, axis=-1)
-
-
-def right_minus(a: SE2, b: SE2) -> np.ndarray:
-    """a (-) b = Log(b^-1 a): the right-perturbation difference."""
-    return b.between(a).log()
 
 
 def assert_pose(p: SE2, x: float, y: float, theta: float, atol: float) -> None:

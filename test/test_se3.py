@@ -10,38 +10,12 @@ import math
 
 import numpy as np
 import pytest
+from numeric_helpers import assert_close, expm, numeric_jacobian, right_minus
 
 from orasis_uncertainty import se3, so3
 from orasis_uncertainty.se3 import SE3, SE3Batch
 
 PI = math.pi
-
-
-def assert_close(actual, desired, atol: float = 1e-12) -> None:
-    np.testing.assert_allclose(actual, desired, rtol=0, atol=atol)
-
-
-def numeric_jacobian(f, x0: np.ndarray, eps: float = 1e-6) -> np.ndarray:
-    x0 = np.asarray(x0, dtype=float)
-    cols = []
-    for i in range(x0.size):
-        e = np.zeros_like(x0)
-        e[i] = eps
-        cols.append((np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * eps))
-    return np.stack(cols, axis=-1)
-
-
-def expm(m: np.ndarray) -> np.ndarray:
-    term, acc = np.eye(m.shape[0]), np.eye(m.shape[0])
-    for k in range(1, 60):
-        term = term @ m / k
-        acc = acc + term
-    return acc
-
-
-def right_minus(a: SE3, b: SE3) -> np.ndarray:
-    """a (-) b = Log(b^-1 a)."""
-    return b.between(a).log()
 
 
 # --------------------------------------------------------------------------------------

@@ -1,0 +1,37 @@
+"""Numeric helpers shared by the geometry tests (test_so3, test_se2, test_se3)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def assert_close(actual, desired, atol: float = 1e-12) -> None:
+    """Absolute-tolerance comparison (no hidden relative slack)."""
+    np.testing.assert_allclose(actual, desired, rtol=0, atol=atol)
+
+
+def numeric_jacobian(f, x0: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """Central differences of f: R^n -> R^m at x0, as an (m, n) matrix."""
+    x0 = np.asarray(x0, dtype=float)
+    cols = []
+    for i in range(x0.size):
+        e = np.zeros_like(x0)
+        e[i] = eps
+        cols.append((np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+def expm(m: np.ndarray) -> np.ndarray:
+    """Matrix exponential by its Taylor series (fine for the small norms used here)."""
+    term, acc = np.eye(m.shape[0]), np.eye(m.shape[0])
+    for k in range(1, 60):
+        term = term @ m / k
+        acc = acc + term
+    return acc
+
+
+def right_minus(a: Any, b: Any) -> np.ndarray:
+    """a (-) b = Log(b^-1 a): the right-perturbation difference (SE2 or SE3)."""
+    return b.between(a).log()
