@@ -865,7 +865,12 @@ def main(argv: list[str] | None = None) -> int:
         help="refit the motion-noise model against ground truth and print the checks",
     )
     parser.add_argument("--offline", action="store_true", help="no ROS graph: pure Estimator")
-    parser.add_argument("--rate", type=float, default=20.0, help="online: x real time")
+    parser.add_argument(
+        "--rate",
+        type=float,
+        default=20.0,
+        help="online: at most this many times real time (the lock step may be slower)",
+    )
     parser.add_argument("--json", type=Path, help="write the summary here")
     parser.add_argument("--figure", type=Path, help="write a PNG figure here (matplotlib)")
     parser.add_argument("--start", type=float, default=0.0, help="s after the first command")
@@ -919,7 +924,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.figure:
         from .. import plotting
 
-        plotting.replay_figure(result, summary, args.figure)
+        try:
+            plotting.replay_figure(result, summary, args.figure)
+        except ImportError as exc:
+            print(f"replay: no figure: {exc}", file=sys.stderr)
+            return 1
         print(f"figure: {args.figure}")
     return 0
 
