@@ -338,34 +338,30 @@ def to_quaternion(R: np.ndarray) -> np.ndarray:
     return np.where(q[..., 3:4] < 0.0, -q, q)
 
 
-def rotx(a: np.ndarray) -> np.ndarray:
-    """Rotation about x by angle(s) ``a`` (...,) -> (..., 3, 3)."""
+def _axis_rotation(a: Any, axis: int) -> np.ndarray:
+    """Rotation about coordinate axis ``axis`` (0, 1, 2) by angle(s) ``a`` -> (..., 3, 3)."""
     a = np.asarray(a, dtype=np.float64)
     c, s = np.cos(a), np.sin(a)
+    i, j = (axis + 1) % 3, (axis + 2) % 3  # the rotated plane, in right-handed order
     out = np.zeros((*a.shape, 3, 3))
-    out[..., 0, 0] = 1.0
-    out[..., 1, 1], out[..., 1, 2], out[..., 2, 1], out[..., 2, 2] = c, -s, s, c
+    out[..., axis, axis] = 1.0
+    out[..., i, i], out[..., i, j], out[..., j, i], out[..., j, j] = c, -s, s, c
     return out
+
+
+def rotx(a: np.ndarray) -> np.ndarray:
+    """Rotation about x by angle(s) ``a`` (...,) -> (..., 3, 3)."""
+    return _axis_rotation(a, 0)
 
 
 def roty(a: np.ndarray) -> np.ndarray:
     """Rotation about y by angle(s) ``a`` (...,) -> (..., 3, 3)."""
-    a = np.asarray(a, dtype=np.float64)
-    c, s = np.cos(a), np.sin(a)
-    out = np.zeros((*a.shape, 3, 3))
-    out[..., 1, 1] = 1.0
-    out[..., 0, 0], out[..., 0, 2], out[..., 2, 0], out[..., 2, 2] = c, s, -s, c
-    return out
+    return _axis_rotation(a, 1)
 
 
 def rotz(a: np.ndarray) -> np.ndarray:
     """Rotation about z by angle(s) ``a`` (...,) -> (..., 3, 3)."""
-    a = np.asarray(a, dtype=np.float64)
-    c, s = np.cos(a), np.sin(a)
-    out = np.zeros((*a.shape, 3, 3))
-    out[..., 2, 2] = 1.0
-    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = c, -s, s, c
-    return out
+    return _axis_rotation(a, 2)
 
 
 def from_rpy(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
