@@ -344,7 +344,39 @@ def _check_translation(name: str, t: Any) -> np.ndarray:
     return check_finite(name, check_shape(name, t, (3,))).copy()
 
 
-class SE3:
+class _RotationTranslation:
+    """Accessors shared by :class:`SE3` and :class:`SE3Batch`, which hold a rotation ``_R``
+    ((3, 3) or (N, 3, 3)) and a translation ``_t`` ((3,) or (N, 3)); shapes below are given
+    for one pose, a batch adds the leading N."""
+
+    __slots__ = ()
+    _R: np.ndarray
+    _t: np.ndarray
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """(3, 3) rotation(s) (a read-only view)."""
+        v = self._R.view()
+        v.flags.writeable = False
+        return v
+
+    @property
+    def translation(self) -> np.ndarray:
+        """(3,) translation(s) (a read-only view)."""
+        v = self._t.view()
+        v.flags.writeable = False
+        return v
+
+    def quaternion(self) -> np.ndarray:
+        """(4,) unit quaternion(s) (x, y, z, w) with ``w >= 0``."""
+        return so3.to_quaternion(self._R)
+
+    def rpy(self) -> np.ndarray:
+        """(3,) fixed-axis (roll, pitch, yaw), ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
+        return so3.to_rpy(self._R)
+
+
+class SE3(_RotationTranslation):
     """A rigid transform in space: rotation ``R`` (3x3) and translation ``t`` (3,).
 
     ``SE3(rotation=None, translation=None)`` validates (orthonormal rotation within 1e-6,
@@ -419,29 +451,7 @@ class SE3:
         R, t = exp(xi)
         return cls._make(R, t)
 
-    # -- properties ---------------------------------------------------------------------
-    @property
-    def rotation(self) -> np.ndarray:
-        """(3, 3) rotation (a read-only view)."""
-        v = self._R.view()
-        v.flags.writeable = False
-        return v
-
-    @property
-    def translation(self) -> np.ndarray:
-        """(3,) translation (a read-only view)."""
-        v = self._t.view()
-        v.flags.writeable = False
-        return v
-
-    def quaternion(self) -> np.ndarray:
-        """Unit quaternion (x, y, z, w) with ``w >= 0``."""
-        return so3.to_quaternion(self._R)
-
-    def rpy(self) -> np.ndarray:
-        """Fixed-axis (roll, pitch, yaw), ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
-        return so3.to_rpy(self._R)
-
+    # -- properties: rotation, translation, quaternion(), rpy() from _RotationTranslation
     def matrix(self) -> np.ndarray:
         """4x4 homogeneous matrix."""
         M = np.eye(4)
@@ -513,7 +523,7 @@ class SE3:
 # --------------------------------------------------------------------------------------
 
 
-class SE3Batch:
+class SE3Batch(_RotationTranslation):
     """N poses held as rotations (N, 3, 3) and translations (N, 3); operations vectorized.
 
     Same conventions as :class:`SE3`. ``batch[i]`` gives an :class:`SE3`, slices and masks
@@ -618,28 +628,7 @@ class SE3Batch:
         for i in range(len(self)):
             yield SE3._make(self._R[i].copy(), self._t[i].copy())
 
-    @property
-    def rotation(self) -> np.ndarray:
-        """(N, 3, 3) rotations (a read-only view)."""
-        v = self._R.view()
-        v.flags.writeable = False
-        return v
-
-    @property
-    def translation(self) -> np.ndarray:
-        """(N, 3) translations (a read-only view)."""
-        v = self._t.view()
-        v.flags.writeable = False
-        return v
-
-    def quaternion(self) -> np.ndarray:
-        """(N, 4) unit quaternions (x, y, z, w), ``w >= 0``."""
-        return so3.to_quaternion(self._R)
-
-    def rpy(self) -> np.ndarray:
-        """(N, 3) fixed-axis (roll, pitch, yaw)."""
-        return so3.to_rpy(self._R)
-
+    # rotation, translation, quaternion(), rpy(): from _RotationTranslation
     def matrix(self) -> np.ndarray:
         """(N, 4, 4) homogeneous matrices."""
         return to_matrix(self._R, self._t)
