@@ -24,38 +24,17 @@ Uncertain-transform (covariance) throughput is in bench/bench_uncertain_speed.py
 from __future__ import annotations
 
 import argparse
-import time
 import tracemalloc
 from collections.abc import Callable
 
 import numpy as np
+from _common import best_of, call_loop, optional_gtsam
 
 from orasis_uncertainty import se2, se3
 from orasis_uncertainty.se2 import SE2, SE2Batch
 from orasis_uncertainty.se3 import SE3, SE3Batch
 
-try:  # benchmark-only dependency
-    import gtsam
-except ImportError:  # pragma: no cover - depends on the environment
-    gtsam = None
-
-
-def best_time(fn: Callable[[], object], repeats: int) -> float:
-    """Best wall time of ``repeats`` runs of ``fn`` (seconds)."""
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
-def per_call(op: Callable[[], object], calls: int) -> Callable[[], None]:
-    def run() -> None:
-        for _ in range(calls):
-            op()
-
-    return run
+gtsam = optional_gtsam()
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -84,10 +63,10 @@ def main(argv: list[str] | None = None) -> None:
     rows.append(("SE3", "orasis SE3 @ SE3 (per call)", calls, 0.0))
     rows.append(("SE3", "orasis SE3 @ SE3 + b.inverse_adjoint() (per call)", calls, 0.0))
     fns: list[Callable[[], None]] = [
-        per_call(lambda: a2 @ b2, calls),
-        per_call(se2_with_jac, calls),
-        per_call(lambda: a3 @ b3, calls),
-        per_call(se3_with_jac, calls),
+        call_loop(lambda: a2 @ b2, calls),
+        call_loop(se2_with_jac, calls),
+        call_loop(lambda: a3 @ b3, calls),
+        call_loop(se3_with_jac, calls),
     ]
     if gtsam is not None:
         g_a2, g_b2 = gtsam.Pose2(1.0, 2.0, 0.3), gtsam.Pose2(0.5, -0.2, 0.1)
@@ -109,10 +88,10 @@ def main(argv: list[str] | None = None) -> None:
             ("SE3", "gtsam Pose3.compose + H1, H2 (per call) [peer]", calls, 0.0),
         ]
         fns += [
-            per_call(lambda: g_a2.compose(g_b2), calls),
-            per_call(lambda: g_a2.compose(g_b2, h2a, h2b), calls),
-            per_call(lambda: g_a3.compose(g_b3), calls),
-            per_call(lambda: g_a3.compose(g_b3, h3a, h3b), calls),
+            call_loop(lambda: g_a2.compose(g_b2), calls),
+            call_loop(lambda: g_a2.compose(g_b2, h2a, h2b), calls),
+            call_loop(lambda: g_a3.compose(g_b3), calls),
+            call_loop(lambda: g_a3.compose(g_b3, h3a, h3b), calls),
         ]
 
     # ---- batches -----------------------------------------------------------------------
@@ -136,7 +115,7 @@ def main(argv: list[str] | None = None) -> None:
     all_fns = fns + [r[2] for r in batch_rows]
     for _ in range(rep):
         for i, fn in enumerate(all_fns):
-            best[i] = min(best[i], best_time(fn, 1))
+            best[i] = min(best[i], best_of(fn, 1))
     table = [(g, lbl, k, best[i]) for i, (g, lbl, k, _) in enumerate(rows)]
     table += [(g, lbl, n, best[len(fns) + i]) for i, (g, lbl, _) in enumerate(batch_rows)]
 

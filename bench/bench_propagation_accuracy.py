@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _common import best_of
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -32,13 +33,9 @@ METHODS = ("first_order", "second_order", "fourth_order", "sigma_point", "cubatu
 
 
 def _time(f, reps: int = 5) -> float:
+    """One warm-up call, then the best of ``reps`` timed calls (seconds)."""
     f()
-    best = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        f()
-        best = min(best, time.perf_counter() - t)
-    return best
+    return best_of(f, reps)
 
 
 def _row(name, err, rel, dmean, dt):

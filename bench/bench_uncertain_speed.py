@@ -23,36 +23,22 @@ GTSAM: .venv/bin/pip install gtsam==4.3.0 (benchmark only; without it our side i
 from __future__ import annotations
 
 import argparse
-import time
 import tracemalloc
 
 import numpy as np
+from _common import best_of, call_loop, optional_gtsam
 
 from orasis_uncertainty import so3
 from orasis_uncertainty.se2 import SE2, SE2Batch
 from orasis_uncertainty.se3 import SE3, SE3Batch
 from orasis_uncertainty.uncertain_transform import UncertainTransform, UncertainTransformBatch
 
-try:
-    import gtsam
-except ImportError:  # the benchmark's own dependency, not the package's
-    gtsam = None
-
-
-def best_of(f, reps: int = 5) -> float:
-    best = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        f()
-        best = min(best, time.perf_counter() - t)
-    return best
+gtsam = optional_gtsam()
 
 
 def per_call(f, calls: int) -> float:
-    def loop():
-        for _ in range(calls):
-            f()
-
+    """Seconds per call of ``f``: a warm-up loop of ``calls`` calls, then the best of 5."""
+    loop = call_loop(f, calls)
     loop()
     return best_of(loop) / calls
 

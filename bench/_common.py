@@ -1,0 +1,42 @@
+"""Helpers shared by the benchmarks: best-of timing, call loops, the optional GTSAM import.
+
+Benchmarks run as scripts (``python bench/bench_<topic>.py``), so this directory is on
+``sys.path`` and they import this module as ``_common``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from types import ModuleType
+
+
+def best_of(fn: Callable[[], object], repeats: int = 5) -> float:
+    """Best wall time of ``repeats`` runs of ``fn`` in seconds (the machine is shared; the
+    best run is the least disturbed one)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def call_loop(op: Callable[[], object], calls: int) -> Callable[[], None]:
+    """A function that calls ``op`` ``calls`` times in a plain Python loop."""
+
+    def run() -> None:
+        for _ in range(calls):
+            op()
+
+    return run
+
+
+def optional_gtsam() -> ModuleType | None:
+    """The ``gtsam`` module, or None when it is not installed (a benchmark-only dependency,
+    installed by ``scripts/bench-setup``)."""
+    try:
+        import gtsam
+    except ImportError:
+        return None
+    return gtsam
