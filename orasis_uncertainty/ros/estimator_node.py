@@ -592,6 +592,7 @@ class EstimatorNode(Node):
         self._suppressed: Counter[str] = Counter()
         self._last_pub_stamp = 0.0
         self._beacon_msgs: tuple[tuple, list] | None = None
+        self._answer = Odometry()
 
         sensor = qos_profile_sensor_data
         guard = self._guarded
@@ -859,7 +860,9 @@ class EstimatorNode(Node):
             ut = self.estimator.estimate(beacon)
         except ValueError:
             return  # not related to output_frame (yet)
-        msg = Odometry()
+        # One message object reused for every answer: publish() serializes it at once, and
+        # fill_odometry writes every field it carries (the twist stays zero).
+        msg = self._answer
         conv.fill_odometry(msg, self.estimator.config.publish_frame, beacon, self._out_stamp(), ut)
         self._pub_beacons.publish(msg)
 
