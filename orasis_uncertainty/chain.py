@@ -671,6 +671,20 @@ def se3_increment_nodes(
     return t, R, w
 
 
+def _check_increment_draws(
+    increment_t: object, increment_R: object, weights: object | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated single-increment draws ``t`` (N, 3), ``R`` (N, 3, 3) and their weights
+    (N,) (``1 / N`` each when ``weights`` is None)."""
+    t = check_finite("increment_t", check_shape("increment_t", increment_t, (None, 3)))
+    R = check_finite("increment_R", check_shape("increment_R", increment_R, (None, 3, 3)))
+    if weights is None:
+        w = np.full(t.shape[0], 1.0 / t.shape[0])
+    else:
+        w = check_finite("weights", check_shape("weights", weights, (t.shape[0],)))
+    return t, R, w
+
+
 def se3_theta_limit(
     increment_t: object, increment_R: object, weights: object | None = None
 ) -> tuple[float, np.ndarray]:
@@ -685,12 +699,7 @@ def se3_theta_limit(
     cubature ``weights`` (:func:`se3_increment_nodes`); returns ``(theta, p_inf)``. No
     chain is simulated.
     """
-    t = check_finite("increment_t", check_shape("increment_t", increment_t, (None, 3)))
-    R = check_finite("increment_R", check_shape("increment_R", increment_R, (None, 3, 3)))
-    if weights is None:
-        w = np.full(t.shape[0], 1.0 / t.shape[0])
-    else:
-        w = check_finite("weights", check_shape("weights", weights, (t.shape[0],)))
+    t, R, w = _check_increment_draws(increment_t, increment_R, weights)
     Et, ER = w @ t, np.einsum("n,nij->ij", w, R)
     p_inf = np.linalg.solve(np.eye(3) - ER, Et)
     dev = (t - Et) + np.einsum("nij,j->ni", R - ER, p_inf)
@@ -723,12 +732,7 @@ def se3_chain_moments(
     of the single-increment moments (no chain is simulated). Returns means (..., 3) and
     covariances (..., 3, 3) stacked over ``n``'s shape.
     """
-    t = check_finite("increment_t", check_shape("increment_t", increment_t, (None, 3)))
-    R = check_finite("increment_R", check_shape("increment_R", increment_R, (None, 3, 3)))
-    if weights is None:
-        w = np.full(t.shape[0], 1.0 / t.shape[0])
-    else:
-        w = check_finite("weights", check_shape("weights", weights, (t.shape[0],)))
+    t, R, w = _check_increment_draws(increment_t, increment_R, weights)
     n_arr = _check_n(n)
     Et = w @ t
     ER = np.einsum("n,nij->ij", w, R)
