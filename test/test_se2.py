@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 import pytest
-from numeric_helpers import assert_close, numeric_jacobian, right_minus
+from numeric_helpers import assert_close, expm, numeric_jacobian, right_minus
 
 from orasis_uncertainty import se2
 from orasis_uncertainty.se2 import SE2, SE2Batch
@@ -220,12 +220,7 @@ def test_ad_is_the_lie_bracket_and_generates_adjoint():
     ha, hb = se2.hat(a), se2.hat(b)
     assert_close(se2.ad(a) @ b, se2.vee(ha @ hb - hb @ ha), atol=1e-14)
     # Ad(Exp(xi)) = expm(ad(xi)), matrix exponential by its (converging) Taylor series
-    m = se2.ad(a)
-    term, acc = np.eye(3), np.eye(3)
-    for k in range(1, 40):
-        term = term @ m / k
-        acc = acc + term
-    assert_close(SE2.exp(a).adjoint(), acc, atol=1e-12)
+    assert_close(SE2.exp(a).adjoint(), expm(se2.ad(a)), atol=1e-12)
 
 
 # --------------------------------------------------------------------------------------
@@ -245,12 +240,7 @@ def test_exp_log_round_trip_across_series_thresholds(w):
 def test_exp_matches_matrix_exponential():
     rng = np.random.default_rng(1)
     for xi in rng.normal(size=(5, 3)):
-        m = se2.hat(xi)
-        term, acc = np.eye(3), np.eye(3)
-        for k in range(1, 40):
-            term = term @ m / k
-            acc = acc + term
-        assert_close(SE2.exp(xi).matrix(), acc, atol=1e-12)
+        assert_close(SE2.exp(xi).matrix(), expm(se2.hat(xi)), atol=1e-12)
 
 
 def test_log_near_pi_and_at_pi():
