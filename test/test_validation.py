@@ -117,6 +117,16 @@ def test_check_quaternion_never_normalizes():
         check_quaternion("qs", qs)
 
 
+def _defect(check, *args) -> str | None:
+    """The defect named by the ValueError of ``check(*args)`` (its message up to the first
+    parenthesis), or None when it passes."""
+    try:
+        check(*args)
+    except ValueError as e:
+        return str(e).split("(")[0].strip()
+    return None
+
+
 def test_single_and_stacked_checks_agree_on_the_same_defects():
     # single matrices take a scalar-code path; the rules must be the same as for stacks
     cases = [
@@ -127,15 +137,8 @@ def test_single_and_stacked_checks_agree_on_the_same_defects():
         np.zeros((3, 3)),
     ]
     for c in cases:
-        single = stacked = None
-        try:
-            check_covariance("c", c, 3)
-        except ValueError as e:
-            single = str(e).split("(")[0].strip()
-        try:
-            check_covariance("c", c[None], 3)
-        except ValueError as e:
-            stacked = str(e).split("(")[0].strip()
+        single = _defect(check_covariance, "c", c, 3)
+        stacked = _defect(check_covariance, "c", c[None], 3)
         assert single == stacked, (c, single, stacked)
     rots = [
         np.eye(3),
@@ -144,24 +147,10 @@ def test_single_and_stacked_checks_agree_on_the_same_defects():
         np.array([[0.0, -1.0], [1.0, 0.0]]),
     ]
     for r in rots:
-        single = stacked = None
-        try:
-            check_rotation("R", r)
-        except ValueError as e:
-            single = str(e).split("(")[0].strip()
-        try:
-            check_rotation("R", r[None])
-        except ValueError as e:
-            stacked = str(e).split("(")[0].strip()
+        single = _defect(check_rotation, "R", r)
+        stacked = _defect(check_rotation, "R", r[None])
         assert single == stacked, (r, single, stacked)
     for q in ([0, 0, 0, 1.0], [0, 0, 0, 1.01], [0, 0, 0, 0.0], [np.nan, 0, 0, 1.0]):
-        single = stacked = None
-        try:
-            check_quaternion("q", q)
-        except ValueError as e:
-            single = str(e).split("(")[0].strip()
-        try:
-            check_quaternion("q", [q])
-        except ValueError as e:
-            stacked = str(e).split("(")[0].strip()
+        single = _defect(check_quaternion, "q", q)
+        stacked = _defect(check_quaternion, "q", [q])
         assert single == stacked, (q, single, stacked)
