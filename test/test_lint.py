@@ -10,22 +10,11 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+from project_rules import ROS_MODULES
+
 from ros_harness import REPO_ROOT
 
 PACKAGE_DIR = REPO_ROOT / "orasis_uncertainty"
-ROS_PREFIXES = (
-    "rclpy",
-    "rcl_interfaces",
-    "builtin_interfaces",
-    "geometry_msgs",
-    "nav_msgs",
-    "std_msgs",
-    "std_srvs",
-    "visualization_msgs",
-    "diagnostic_msgs",
-    "ament_index_python",
-    "rosidl_runtime_py",
-)
 
 # rclpy API that exists on one of the two versions only, or differs (CONVENTIONS.md).
 TRAP_NAMES = {
@@ -82,7 +71,7 @@ def test_no_ros_import_outside_the_ros_subpackage():
             continue
         tree = ast.parse(path.read_text(), filename=str(path))
         for lineno, module in _imported_modules(tree):
-            if module.split(".")[0] in ROS_PREFIXES:
+            if module.split(".")[0] in ROS_MODULES:
                 offenders.append(f"{path.relative_to(REPO_ROOT)}:{lineno} imports {module}")
     assert not offenders, "move ROS code into orasis_uncertainty/ros/: " + "; ".join(offenders)
 

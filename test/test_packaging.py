@@ -17,6 +17,7 @@ from typing import Any
 import pytest
 import setuptools
 import yaml
+from project_rules import ROS_MODULES
 
 from ros_harness import REPO_ROOT, NodeProcess, find_executable, ros_environment
 
@@ -42,21 +43,6 @@ EXEC_DEPENDS = {
     "diagnostic_msgs",
     "python3-numpy",
 }
-
-# Modules of ROS that the math core must never need.
-ROS_MODULES = (
-    "rclpy",
-    "rcl_interfaces",
-    "builtin_interfaces",
-    "geometry_msgs",
-    "nav_msgs",
-    "std_msgs",
-    "std_srvs",
-    "visualization_msgs",
-    "diagnostic_msgs",
-    "ament_index_python",
-    "rosidl_runtime_py",
-)
 
 
 @pytest.fixture(scope="module")
