@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
@@ -345,13 +345,21 @@ def _check_translation(name: str, t: Any) -> np.ndarray:
 
 
 class _RotationTranslation:
-    """Accessors shared by :class:`SE3` and :class:`SE3Batch`, which hold a rotation ``_R``
-    ((3, 3) or (N, 3, 3)) and a translation ``_t`` ((3,) or (N, 3)); shapes below are given
-    for one pose, a batch adds the leading N."""
+    """The unchecked constructor and the accessors shared by :class:`SE3` and
+    :class:`SE3Batch`, which hold a rotation ``_R`` ((3, 3) or (N, 3, 3)) and a translation
+    ``_t`` ((3,) or (N, 3)); shapes below are given for one pose, a batch adds the leading N."""
 
     __slots__ = ()
     _R: np.ndarray
     _t: np.ndarray
+
+    @classmethod
+    def _make(cls, R: np.ndarray, t: np.ndarray) -> Self:
+        """Unchecked constructor for internal results; takes ownership of the arrays."""
+        obj = object.__new__(cls)
+        obj._R = R
+        obj._t = t
+        return obj
 
     @property
     def rotation(self) -> np.ndarray:
@@ -396,14 +404,6 @@ class SE3(_RotationTranslation):
         t = np.zeros(3) if translation is None else _check_translation("translation", translation)
         self._R = R
         self._t = t
-
-    @classmethod
-    def _make(cls, R: np.ndarray, t: np.ndarray) -> SE3:
-        """Unchecked constructor for internal results; takes ownership of the arrays."""
-        obj = object.__new__(cls)
-        obj._R = R
-        obj._t = t
-        return obj
 
     # -- constructors -------------------------------------------------------------------
     @classmethod
@@ -540,14 +540,6 @@ class SE3Batch(_RotationTranslation):
             raise ValueError(f"translation: length {t.shape[0]} != rotation length {R.shape[0]}")
         self._R = R
         self._t = t
-
-    @classmethod
-    def _make(cls, R: np.ndarray, t: np.ndarray) -> SE3Batch:
-        """Unchecked constructor (takes ownership)."""
-        obj = object.__new__(cls)
-        obj._R = R
-        obj._t = t
-        return obj
 
     @classmethod
     def identity(cls, n: int) -> SE3Batch:
