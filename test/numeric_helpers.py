@@ -35,3 +35,16 @@ def expm(m: np.ndarray) -> np.ndarray:
 def right_minus(a: Any, b: Any) -> np.ndarray:
     """a (-) b = Log(b^-1 a): the right-perturbation difference (SE2 or SE3)."""
     return b.between(a).log()
+
+
+def assert_batch_matches_singles(a: Any, b: Any, atol: float = 1e-13) -> None:
+    """Batch operations equal the single-pose ones element-wise: ``a @ b``, ``a.inverse()``,
+    ``a.between(b)``, ``a.log()`` and ``a.adjoint()`` (SE2Batch or SE3Batch)."""
+    ab, ainv, betw, alog, aad = a @ b, a.inverse(), a.between(b), a.log(), a.adjoint()
+    for i in range(len(a)):
+        ai, bi = a[i], b[i]
+        assert ab[i].is_close(ai @ bi, atol=atol)
+        assert ainv[i].is_close(ai.inverse(), atol=atol)
+        assert betw[i].is_close(ai.between(bi), atol=atol)
+        assert_close(alog[i], ai.log(), atol=atol)
+        assert_close(aad[i], ai.adjoint(), atol=atol)

@@ -12,7 +12,13 @@ import math
 
 import numpy as np
 import pytest
-from numeric_helpers import assert_close, expm, numeric_jacobian, right_minus
+from numeric_helpers import (
+    assert_batch_matches_singles,
+    assert_close,
+    expm,
+    numeric_jacobian,
+    right_minus,
+)
 
 from orasis_uncertainty import se2
 from orasis_uncertainty.se2 import SE2, SE2Batch
@@ -283,18 +289,13 @@ def _random_batch(n: int, seed: int) -> SE2Batch:
 
 def test_batch_operations_equal_single_operations():
     a, b = _random_batch(40, 0), _random_batch(40, 1)
-    ab, ainv, alog, aad = a @ b, a.inverse(), a.log(), a.adjoint()
-    betw = a.between(b)
+    assert_batch_matches_singles(a, b, atol=1e-13)
+    alog = a.log()
     ex = SE2Batch.exp(alog)
     jr = se2.right_jacobian(alog)
     jri = se2.inverse_right_jacobian(alog)
     for i in range(len(a)):
-        ai, bi = a[i], b[i]
-        assert ab[i].is_close(ai @ bi, atol=1e-13)
-        assert ainv[i].is_close(ai.inverse(), atol=1e-13)
-        assert betw[i].is_close(ai.between(bi), atol=1e-13)
-        assert_close(alog[i], ai.log(), atol=1e-13)
-        assert_close(aad[i], ai.adjoint(), atol=1e-13)
+        ai = a[i]
         assert ex[i].is_close(ai, atol=1e-12)
         assert_close(jr[i], se2.right_jacobian(ai.log()), atol=1e-13)
         assert_close(jri[i], np.linalg.inv(jr[i]), atol=1e-12)

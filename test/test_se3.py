@@ -10,7 +10,13 @@ import math
 
 import numpy as np
 import pytest
-from numeric_helpers import assert_close, expm, numeric_jacobian, right_minus
+from numeric_helpers import (
+    assert_batch_matches_singles,
+    assert_close,
+    expm,
+    numeric_jacobian,
+    right_minus,
+)
 
 from orasis_uncertainty import se3, so3
 from orasis_uncertainty.se3 import SE3, SE3Batch
@@ -211,16 +217,11 @@ def _random_batch(n: int, seed: int) -> SE3Batch:
 
 def test_batch_operations_equal_single_operations():
     a, b = _random_batch(30, 0), _random_batch(30, 1)
-    ab, ainv, alog, aad, betw = a @ b, a.inverse(), a.log(), a.adjoint(), a.between(b)
-    q, rpy = a.quaternion(), a.rpy()
+    assert_batch_matches_singles(a, b, atol=1e-13)
+    alog, q, rpy = a.log(), a.quaternion(), a.rpy()
     jr = se3.right_jacobian(alog)
     for i in range(len(a)):
-        ai, bi = a[i], b[i]
-        assert ab[i].is_close(ai @ bi, atol=1e-13)
-        assert ainv[i].is_close(ai.inverse(), atol=1e-13)
-        assert betw[i].is_close(ai.between(bi), atol=1e-13)
-        assert_close(alog[i], ai.log(), atol=1e-13)
-        assert_close(aad[i], ai.adjoint(), atol=1e-13)
+        ai = a[i]
         assert_close(q[i], ai.quaternion(), atol=1e-14)
         assert_close(rpy[i], ai.rpy(), atol=1e-14)
         assert_close(jr[i], se3.right_jacobian(ai.log()), atol=1e-13)
