@@ -345,7 +345,7 @@ def _check_translation(name: str, t: Any) -> np.ndarray:
 
 
 class _RotationTranslation:
-    """The unchecked constructor and the accessors shared by :class:`SE3` and
+    """The unchecked constructor, the accessors and log / adjoints shared by :class:`SE3` and
     :class:`SE3Batch`, which hold a rotation ``_R`` ((3, 3) or (N, 3, 3)) and a translation
     ``_t`` ((3,) or (N, 3)); shapes below are given for one pose, a batch adds the leading N."""
 
@@ -382,6 +382,18 @@ class _RotationTranslation:
     def rpy(self) -> np.ndarray:
         """(3,) fixed-axis (roll, pitch, yaw), ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
         return so3.to_rpy(self._R)
+
+    def log(self) -> np.ndarray:
+        """(6,) tangent(s) ``(x, y, z, rx, ry, rz)`` with ``Exp(log(T)) = T``."""
+        return log(self._R, self._t)
+
+    def adjoint(self) -> np.ndarray:
+        """(6, 6) adjoint(s) ``[[R, [t]x R], [0, R]]`` in tangent order (rho, phi)."""
+        return adjoint(self._R, self._t)
+
+    def inverse_adjoint(self) -> np.ndarray:
+        """(6, 6) ``Ad(T^-1)``: the Jacobian ``d(X T)/dX`` of a composition."""
+        return inverse_adjoint(self._R, self._t)
 
 
 class SE3(_RotationTranslation):
@@ -488,18 +500,7 @@ class SE3(_RotationTranslation):
         Rt = self._R.T
         return SE3._make(Rt @ other._R, Rt @ (other._t - self._t))
 
-    def log(self) -> np.ndarray:
-        """Tangent (6,) ``(x, y, z, rx, ry, rz)`` with ``Exp(log(T)) = T``."""
-        return log(self._R, self._t)
-
-    def adjoint(self) -> np.ndarray:
-        """6x6 adjoint ``[[R, [t]x R], [0, R]]`` in tangent order (rho, phi)."""
-        return adjoint(self._R, self._t)
-
-    def inverse_adjoint(self) -> np.ndarray:
-        """``Ad(self^-1)``: the Jacobian ``d(X self)/dX`` of a composition."""
-        return inverse_adjoint(self._R, self._t)
-
+    # log(), adjoint(), inverse_adjoint(): from _RotationTranslation
     def is_close(self, other: SE3, atol: float = 1e-9) -> bool:
         """Whether rotations and translations agree element-wise within ``atol``."""
         return bool(
@@ -652,18 +653,7 @@ class SE3Batch(_RotationTranslation):
         R, t = between(self._R, self._t, other._R, other._t)
         return SE3Batch._make(R, t)
 
-    def log(self) -> np.ndarray:
-        """(N, 6) tangents."""
-        return log(self._R, self._t)
-
-    def adjoint(self) -> np.ndarray:
-        """(N, 6, 6) adjoints."""
-        return adjoint(self._R, self._t)
-
-    def inverse_adjoint(self) -> np.ndarray:
-        """(N, 6, 6) ``Ad(self[i]^-1)``."""
-        return inverse_adjoint(self._R, self._t)
-
+    # log(), adjoint(), inverse_adjoint(): from _RotationTranslation
     def is_close(self, other: SE3Batch, atol: float = 1e-9) -> bool:
         if len(other) != len(self):
             return False
