@@ -271,16 +271,22 @@ def _q_matrix(rho: np.ndarray, phi: np.ndarray) -> np.ndarray:
     )
 
 
-def left_jacobian(xi: np.ndarray) -> np.ndarray:
-    """Left Jacobian (..., 6, 6) ``[[Jl(phi), Q(rho, phi)], [0, Jl(phi)]]``."""
+def _block_jacobian(xi: np.ndarray, diagonal: Any) -> np.ndarray:
+    """``[[D(phi), Q(rho, phi)], [0, D(phi)]]`` (..., 6, 6) with ``D = diagonal(phi)`` (the
+    SO(3) left Jacobian or its inverse) and Barfoot-Furgale's ``Q`` top right."""
     xi = np.asarray(xi, dtype=np.float64)
     rho, phi = xi[..., :3], xi[..., 3:]
     out = np.zeros((*xi.shape[:-1], 6, 6))
-    J = so3.left_jacobian(phi)
-    out[..., :3, :3] = J
-    out[..., 3:, 3:] = J
+    D = diagonal(phi)
+    out[..., :3, :3] = D
+    out[..., 3:, 3:] = D
     out[..., :3, 3:] = _q_matrix(rho, phi)
     return out
+
+
+def left_jacobian(xi: np.ndarray) -> np.ndarray:
+    """Left Jacobian (..., 6, 6) ``[[Jl(phi), Q(rho, phi)], [0, Jl(phi)]]``."""
+    return _block_jacobian(xi, so3.left_jacobian)
 
 
 def right_jacobian(xi: np.ndarray) -> np.ndarray:
@@ -298,14 +304,7 @@ def _inverse_block(J: np.ndarray) -> np.ndarray:
 
 def inverse_left_jacobian(xi: np.ndarray) -> np.ndarray:
     """``Jl(xi)^-1 = [[Jl^-1, -Jl^-1 Q Jl^-1], [0, Jl^-1]]`` (valid for ``|phi| < 2 pi``)."""
-    xi = np.asarray(xi, dtype=np.float64)
-    rho, phi = xi[..., :3], xi[..., 3:]
-    out = np.zeros((*xi.shape[:-1], 6, 6))
-    Ji = so3.inverse_left_jacobian(phi)
-    out[..., :3, :3] = Ji
-    out[..., 3:, 3:] = Ji
-    out[..., :3, 3:] = _q_matrix(rho, phi)
-    return _inverse_block(out)
+    return _inverse_block(_block_jacobian(xi, so3.inverse_left_jacobian))
 
 
 def inverse_right_jacobian(xi: np.ndarray) -> np.ndarray:
