@@ -71,7 +71,10 @@ class EstimatorConfig:
     (right perturbation of the increment). Used when ``odometry_covariance ==
     "motion_model"``, and as the fallback when an odometry message has no usable covariance.
     ``sensor_mounts`` maps a sensor frame to D_base,sensor (an UncertainTransform).
-    ``gate_probability`` >= 1 disables gating.
+    ``gate_probability`` >= 1 disables gating. ``window``: the store's sliding-window
+    smoothing (``TransformStore(window=...)``): base poses that observed something are kept
+    as keyframes and every ``window`` keyframes the window is re-solved by Gauss-Newton and
+    marginalized (against the EKF's linearization overconfidence); 0 = plain iterated EKF.
     """
 
     dim: int = 2
@@ -90,6 +93,7 @@ class EstimatorConfig:
     time_jump: float = 1.0
     max_observation_delay: float = 0.5
     method: str | None = None
+    window: int = 10
 
     def validate(self) -> None:
         """Raise ValueError naming the first unusable setting."""
@@ -121,6 +125,8 @@ class EstimatorConfig:
             v = getattr(self, name)
             if not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name}: must be finite and > 0, got {v}")
+        if not isinstance(self.window, int) or isinstance(self.window, bool) or self.window < 0:
+            raise ValueError(f"window: must be an int >= 0, got {self.window!r}")
         if not self.gate_probability > 0.0:
             raise ValueError(f"gate_probability: must be > 0, got {self.gate_probability}")
         for frame, mount in self.sensor_mounts.items():
@@ -243,6 +249,7 @@ class Estimator:
                 dim=self.config.dim,
                 gate_probability=min(self.config.gate_probability, 0.999999999),
                 auto_solve=False,
+                window=self.config.window,
             )
         self.store = store
         self._beacons: dict[str, None] = {}  # ordered set

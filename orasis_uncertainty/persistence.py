@@ -102,6 +102,8 @@ def store_state(store: Any) -> dict:
         "gate_probability": store.gate_probability,
         "auto_solve": store.auto_solve,
         "history": store.history,
+        "window": store.window,
+        "resolve_every": store.resolve_every,
         "max_iterations": store.max_iterations,
         "tolerance": store.tolerance,
         "next_node": store._next_node,
@@ -223,7 +225,7 @@ def save_store(store: Any, path: str | os.PathLike) -> None:
 def load_store(path: str | os.PathLike):
     """Read a store written by :func:`save_store`; ValueError if the file is not one."""
     from . import pose_graph as pg
-    from .store import TransformStore
+    from .store import _KEYFRAME_PREFIX, TransformStore
 
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -247,6 +249,8 @@ def load_store(path: str | os.PathLike):
             gate_probability=meta["gate_probability"],
             auto_solve=meta["auto_solve"],
             history=meta.get("history"),
+            window=meta.get("window", 0),
+            resolve_every=meta.get("resolve_every", 1),
             max_iterations=meta["max_iterations"],
             tolerance=meta["tolerance"],
         )
@@ -300,4 +304,6 @@ def load_store(path: str | os.PathLike):
             )
     finally:
         con.close()
+    # hidden keyframes of an open sliding window, oldest first (insertion order kept)
+    store._keyframes = [n for n in store._names if n.startswith(_KEYFRAME_PREFIX)]
     return store

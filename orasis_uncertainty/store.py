@@ -81,6 +81,9 @@ from .statistics import chi2_quantile
 
 __all__ = ["RelationResult", "TransformStore"]
 
+#: Name prefix of the sliding window's hidden keyframes (a NUL cannot occur in ROS names).
+_KEYFRAME_PREFIX = "\x00keyframe:"
+
 #: Rotation information at or below this (relative to the translation block) is "absent":
 #: the relation is position-only.
 _ZERO_INFO_RTOL = 1e-12
@@ -146,6 +149,22 @@ class TransformStore:
     for later solves, which costs one O(n^2) copy of the map at the first relation after
     each marginalization; without it, a filter-mode store's ``solve()`` only covers what
     was added before the first marginalization (the map itself is the same).
+
+    ``window`` (filter mode only; default 0 = off, the pure iterated EKF): sliding-window
+    smoothing against the EKF's linearization error. When a moving frame's old pose is
+    referenced by a relation other than its own odometry (it observed something), ``advance``
+    keeps that old pose as an internal keyframe (a hidden frame, not listed by ``frames()``)
+    instead of marginalizing it; a pose referenced only by its odometry is marginalized
+    exactly as before (its odometry factor absorbs the motion). After ``window`` keyframes,
+    the store re-solves the window by Gauss-Newton on the manifold (prior = the map at the
+    window's start, plus every relation since, all relinearized at the new optimum) and
+    marginalizes the window's keyframes into the new prior. ``resolve_every`` (default 1)
+    also re-solves the open window every that many keyframes (only if a relation closed a
+    loop since the last solve), so the live map is the window's optimum up to the relations
+    of the newest keyframe. Between solves every relation is still merged at once by the
+    iterated EKF, so queries stay O(1). Cost: the state holds at most ``window`` extra
+    poses; one dense Gauss-Newton (warm-started, O((frames + window)^3)) per
+    ``resolve_every`` keyframes; nothing grows with the trajectory.
     """
 
     def __init__(
@@ -157,6 +176,8 @@ class TransformStore:
         max_iterations: int = 100,
         tolerance: float = 1e-11,
         history: bool | None = None,
+        window: int = 0,
+        resolve_every: int = 1,
     ) -> None:
         if dim is not None and dim not in (2, 3):
             raise ValueError(f"dim: must be 2, 3 or None, got {dim!r}")
@@ -169,11 +190,26 @@ class TransformStore:
         self._fixed_dim = dim
         self.gate_probability = float(gate_probability)
         self.auto_solve = bool(auto_solve)
+        if not isinstance(window, int) or isinstance(window, bool) or window < 0:
+            raise ValueError(f"window: must be an int >= 0, got {window!r}")
+        if window and self.auto_solve:
+            raise ValueError("window: sliding-window smoothing is a filter-mode option "
+                             "(auto_solve=False)")  # fmt: skip
         if history is None:
-            history = self.auto_solve
+            history = self.auto_solve or window > 0
         if self.auto_solve and not history:
             raise ValueError("history: batch mode (auto_solve=True) needs the history")
+        if window and not history:
+            raise ValueError("history: the sliding window (window > 0) needs the history")
+        if (
+            not isinstance(resolve_every, int)
+            or isinstance(resolve_every, bool)
+            or resolve_every < 1
+        ):
+            raise ValueError(f"resolve_every: must be an int >= 1, got {resolve_every!r}")
         self.history = bool(history)
+        self.window = window
+        self.resolve_every = resolve_every
         self.max_iterations = int(max_iterations)
         self.tolerance = float(tolerance)
         self.reset()
@@ -189,6 +225,7 @@ class TransformStore:
         self._factors: dict[int, pg.Factor] = {}
         self._next_node = 0
         self._next_factor = 0
+        self._keyframes: list[str] = []  # hidden keyframes of the open window, oldest first
 
     clear = reset
 
@@ -198,8 +235,9 @@ class TransformStore:
         return self._dim
 
     def frames(self) -> list[str]:
-        """Names of the frames in the store, in insertion order."""
-        return list(self._names)
+        """Names of the frames in the store, in insertion order (without the hidden
+        keyframes of the sliding window)."""
+        return [n for n in self._names if not n.startswith(_KEYFRAME_PREFIX)]
 
     def has_frame(self, frame: str) -> bool:
         return isinstance(frame, str) and frame in self._names
@@ -216,7 +254,7 @@ class TransformStore:
         return self._node_comp[na] is self._node_comp[nb]
 
     def __len__(self) -> int:
-        return len(self._names)
+        return len(self._names) - len(self._keyframes)
 
     def __contains__(self, frame: object) -> bool:
         return isinstance(frame, str) and frame in self._names
@@ -644,15 +682,11 @@ class TransformStore:
             _check_name("keep_as", keep_as)
             if keep_as in self._names:
                 raise ValueError(f"keep_as: frame {keep_as!r} already exists")
-            del self._names[frame]
-            self._names[keep_as] = node
-            self._node_name[node] = keep_as
+            self._rename(node, frame, keep_as)
             try:
                 self.add_relation(keep_as, frame, motion, source="advance", stamp=stamp, gate=False)
             except Exception:
-                del self._names[keep_as]
-                self._names[frame] = node
-                self._node_name[node] = frame
+                self._rename(node, keep_as, frame)
                 raise
             return
         comp = self._node_comp[node]
@@ -660,9 +694,70 @@ class TransformStore:
             self._solve_component(comp)
         Q = np.linalg.inv(info)
         Q = 0.5 * (Q + Q.T)
+        if self.window and comp.prior_mode != "map":
+            fid = self._sole_odometry_factor(comp, node)
+            if fid is None:  # the old pose observed something: keep it as a keyframe
+                self._keep_keyframe(frame, node, motion, stamp)
+                return
+            # only its own odometry references the old pose: fold the motion into that
+            # factor (exact marginalization of a chain, first order) and keep the history
+            self._factors[fid] = _compose_factor(self._g, self._factors[fid], M, Q)
+            comp.advance(comp.slot[node], M, Q)
+            return
         comp.advance(comp.slot[node], M, Q)
         comp.collapse()
         self._forget_factors_not_in_use()
+
+    def _sole_odometry_factor(self, comp: pg.Component, node: int) -> int | None:
+        """The id of the only factor of the open window referencing ``node``, if that is a
+        full relation with ``node`` as its child and ``node`` is not in the window's prior;
+        else None."""
+        if comp.prior_mode == "snapshot" and node in comp.prior_nodes:
+            return None
+        found = None
+        for fid in comp.factors:
+            f = self._factors[fid]
+            if f.parent == node or f.child == node:
+                if found is not None or f.child != node or f.kind != "full":
+                    return None
+                found = fid
+        return found
+
+    def _keep_keyframe(self, frame: str, node: int, motion: Any, stamp: float | None) -> None:
+        """advance(keep_as=hidden keyframe); closes the window after ``window`` keyframes."""
+        kf = f"{_KEYFRAME_PREFIX}{node}"
+        self._rename(node, frame, kf)
+        try:
+            self.add_relation(kf, frame, motion, source="advance", stamp=stamp, gate=False)
+        except Exception:
+            self._rename(node, kf, frame)
+            raise
+        self._keyframes.append(kf)
+        if len(self._keyframes) >= self.window:
+            self._close_window()
+        elif len(self._keyframes) % self.resolve_every == 0:
+            self._solve_component(self._node_comp[node])  # relinearize the open window
+
+    def _rename(self, node: int, old: str, new: str) -> None:
+        del self._names[old]
+        self._names[new] = node
+        self._node_name[node] = new
+
+    def _close_window(self) -> None:
+        """Gauss-Newton over the window (prior + relations since), then marginalize its
+        keyframes: the optimum's map becomes the prior of the next window."""
+        comps = {id(c): c for c in (self._node_comp[self._names[k]] for k in self._keyframes)}
+        for comp in comps.values():
+            self._solve_component(comp)  # only if a relation closed a loop (dirty)
+        for kf in list(self._keyframes):
+            self.marginalize(kf)  # (also drops it from self._keyframes)
+        self._keyframes = []
+
+    def flush_window(self) -> None:
+        """Close the open sliding window now (solve + marginalize its keyframes); no-op
+        without a window or keyframes."""
+        if self._keyframes:
+            self._close_window()
 
     def marginalize(self, frame: str) -> None:
         """Remove a frame, keeping what it told about the others (their joint covariance)."""
@@ -683,6 +778,8 @@ class TransformStore:
         del self._names[frame]
         del self._node_name[node]
         del self._node_comp[node]
+        if frame in self._keyframes:
+            self._keyframes.remove(frame)
         self._forget_factors_not_in_use()
 
     def remove_frame(self, frame: str) -> None:
@@ -730,6 +827,20 @@ def _ut_info(ut: Any) -> np.ndarray:
 
 def _ut_cov(ut: Any) -> np.ndarray:
     return np.asarray(ut.cov, dtype=np.float64)
+
+
+def _compose_factor(g: pg.Group, f: pg.Factor, M: np.ndarray, Q: np.ndarray) -> pg.Factor:
+    """The factor parent -> child o M: mean Z M, covariance Ad(M^-1) Sigma Ad(M^-1)^T + Q
+    (first-order compounding of two independent relations, right perturbation)."""
+    A = g.adjoint(g.inv(M))
+    S = np.linalg.inv(f.info)
+    C = A @ S @ A.T + Q
+    C = 0.5 * (C + C.T)
+    L = np.linalg.inv(C)
+    return pg.Factor(
+        fid=f.fid, parent=f.parent, child=f.child, kind=f.kind, Z=f.Z @ M,
+        info=0.5 * (L + L.T), source=f.source, stamp=f.stamp,
+    )  # fmt: skip
 
 
 def _ut_internal(dim: int, T: np.ndarray, cov: np.ndarray | None = None, info=None):
