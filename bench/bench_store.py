@@ -12,7 +12,9 @@ Prints:
    time ratio of the two batch solves.
 
 4. the per-observation cost of the node's filter path with 50 beacons (add_relation of a
-   known beacon + relation(base, beacon)), alone with ``--observation``.
+   known beacon + relation(base, beacon)), and the cost of the sliding window
+   (``window=10``: advance with a keyframe, re-solve each keyframe or every 10), alone
+   with ``--observation``.
 
 Run: ``PYTHONPATH=. .venv/bin/python bench/bench_store.py [--frames 1000] [--quick]
 [--observation]``
@@ -243,6 +245,47 @@ def print_observation_table(n_beacons: int = 50) -> None:
             print(f"| {dim}D | {kind} | {ta * 1e3:.3f} | {tq * 1e3:.3f} | {(ta + tq) * 1e3:.3f} |")
 
 
+def bench_window(n_beacons: int, window: int, resolve_every: int, steps: int = 60):
+    """Sliding-window filter (2D): per step one advance of the base (a keyframe, since the
+    base observed something) and 3 position-only observations. Returns (median, mean, max)
+    of the advance times and the median observation time, in ms."""
+    rng = np.random.default_rng(1)
+    store = TransformStore(2, auto_solve=False, window=window, resolve_every=resolve_every)
+    C = np.diag([1e-4, 1e-4, 2.5e-5])
+    store.add_relation("odom", "base_link", _ut(2, np.eye(3), C))
+    for i in range(n_beacons):
+        store.add_relation("base_link", f"b{i}", beacon_obs(2, rng))
+    info = np.zeros((3, 3))
+    info[:2, :2] = np.eye(2) / 0.01
+    motion = _ut(2, Group(2).exp(np.array([0.01, 0.0, 0.002])), C)
+    t_adv, t_obs = [], []
+    for k in range(steps):
+        t0 = time.perf_counter()
+        store.advance("base_link", motion)
+        t_adv.append(time.perf_counter() - t0)
+        for j in range(3):
+            b = f"b{(3 * k + j) % n_beacons}"
+            m = store.relation("base_link", b).mean
+            e = rng.normal(0, 0.1, 2)
+            obs = UncertainTransform.from_information(se2.SE2(m.x + e[0], m.y + e[1], 0.0), info)
+            t0 = time.perf_counter()
+            store.add_relation("base_link", b, obs)
+            t_obs.append(time.perf_counter() - t0)
+    a = np.array(t_adv) * 1e3
+    return float(np.median(a)), float(a.mean()), float(a.max()), float(np.median(t_obs)) * 1e3
+
+
+def print_window_table() -> None:
+    print("Sliding window (2D, window=10): each advance keeps a keyframe; times in ms")
+    print("| beacons | resolve_every | advance median | advance mean | advance max "
+          "| observation median |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
+    for nb in (10, 50, 100):
+        for every in (1, 10):
+            med, mean, mx, obs = bench_window(nb, 10, every)
+            print(f"| {nb} | {every} | {med:.2f} | {mean:.2f} | {mx:.1f} | {obs:.2f} |")
+
+
 def gtsam_compare(dim, store, truth, edges, meas, C, n_pairs=200):
     if gtsam is None:
         print("GTSAM not importable: skipped (install with .venv/bin/pip install gtsam==4.3.0)")
@@ -370,6 +413,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.observation:
         print_observation_table(50)
+        print()
+        print_window_table()
         return
     n = 200 if args.quick else args.frames
     store, truth, edges, meas, C = bench_queries(2, n, 3 * n)
@@ -407,6 +452,8 @@ def main() -> None:
     print("goal: advance with 100 beacons <= 2 ms")
     print()
     print_observation_table(50)
+    print()
+    print_window_table()
 
 
 if __name__ == "__main__":

@@ -277,11 +277,11 @@ class Estimator:
     def set_config(self, **changes) -> None:
         """Change settings at run time (validated first; the store is kept).
 
-        Frames and ``dim`` cannot change without a reset (ValueError).
+        Frames, ``dim`` and ``window`` cannot change without a reset (ValueError).
         """
         new = replace(self.config, **changes)
         new.validate()
-        for name in ("dim", "base_frame", "odom_frame"):
+        for name in ("dim", "base_frame", "odom_frame", "window"):
             if getattr(new, name) != getattr(self.config, name):
                 raise ValueError(f"{name}: cannot change at run time (reset the estimator)")
         self.config = new
