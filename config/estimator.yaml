@@ -19,6 +19,7 @@ estimator:
     # -- store --------------------------------------------------------------------------------
     map_file: ""              # SQLite store: loaded at start, saved on ~/save and shutdown (fixed)
     gate_probability: 0.997   # chi-square gate on the squared Mahalanobis distance
+    store_window: 10          # keyframes of the store's sliding-window smoothing; 0: EKF (fixed)
     # -- odometry -----------------------------------------------------------------------------
     use_odom_topic: false     # also subscribe nav_msgs/Odometry on `odom` (fixed)
     odometry_covariance: "difference"   # or "motion_model"

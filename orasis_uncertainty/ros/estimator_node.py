@@ -341,6 +341,16 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         read_only=True,
     ),
     ParameterSpec(
+        "store_window",
+        10,
+        "Sliding-window smoothing of the store: base poses that observed something are kept as "
+        "keyframes, re-solved by Gauss-Newton and marginalized after this many (against the "
+        "filter's linearization overconfidence); 0 = plain iterated EKF (fixed at start)",
+        unit="keyframes",
+        value_range=(0, 1000),
+        read_only=True,
+    ),
+    ParameterSpec(
         "relations",
         [],
         "Relations to publish on `relations`, as 'A:B' pairs (D_AB, A = header.frame_id); "
@@ -688,6 +698,7 @@ class EstimatorNode(Node):
             burst=float(get("rate_burst")),
             time_jump=float(get("time_jump_threshold")),
             max_observation_delay=float(get("max_observation_delay")),
+            window=int(self.param("store_window")),
         )
 
     def _on_set_parameters(self, params: Sequence[Parameter]) -> SetParametersResult:
