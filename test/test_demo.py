@@ -98,12 +98,14 @@ def test_ctrl_c_stops_the_demo_and_its_children_and_still_prints_the_table(ros_d
             if "beacons tracked" in line:
                 seen.set()
 
-    threading.Thread(target=pump, daemon=True).start()
+    reader = threading.Thread(target=pump, daemon=True)
+    reader.start()
     try:
         assert seen.wait(60.0), "".join(lines)
         proc.send_signal(signal.SIGINT)
         out = proc.stdout.read()
         assert proc.wait(timeout=30.0) == 130
+        reader.join(timeout=10.0)  # the stderr pump reads until EOF
     finally:
         if proc.poll() is None:
             proc.kill()
