@@ -746,8 +746,15 @@ class Component:
             if nd == anchor_node:
                 mask[i, :] = True
         keep = np.flatnonzero(~mask.reshape(-1))
-        P0 = self.prior_P[np.ix_(keep, keep)]
-        Lam = _spd_inverse(P0)
+        # the prior's information is the same for every solve of one snapshot (a sliding
+        # window re-solves it at each keyframe): cache it on (snapshot, kept dims)
+        key = (id(self.prior_P), keep.tobytes())
+        cache = getattr(self, "_prior_info_cache", None)
+        if cache is not None and cache[0] == key and cache[1] is self.prior_P:
+            Lam = cache[2]
+        else:
+            Lam = _spd_inverse(self.prior_P[np.ix_(keep, keep)])
+            self._prior_info_cache = (key, self.prior_P, Lam)
         rows = (ps[:, None] * D + np.arange(D)).reshape(-1)[keep]
         T0inv = g.inv(self.prior_T)
         return ps, (rows, keep), Lam, T0inv, self.point[ps].copy()

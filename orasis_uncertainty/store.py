@@ -84,6 +84,10 @@ __all__ = ["RelationResult", "TransformStore"]
 #: Name prefix of the sliding window's hidden keyframes (a NUL cannot occur in ROS names).
 _KEYFRAME_PREFIX = "\x00keyframe:"
 
+#: Step tolerance of the sliding window's intermediate re-solves (the closing solve of a
+#: window uses the store's ``tolerance``).
+_RESOLVE_TOLERANCE = 1e-8
+
 #: Rotation information at or below this (relative to the translation block) is "absent":
 #: the relation is position-only.
 _ZERO_INFO_RTOL = 1e-12
@@ -655,11 +659,14 @@ class TransformStore:
         report per component solved."""
         return [r for c in self._components() if (r := self._solve_component(c)) is not None]
 
-    def _solve_component(self, comp: pg.Component) -> pg.SolveReport | None:
+    def _solve_component(
+        self, comp: pg.Component, tolerance: float | None = None
+    ) -> pg.SolveReport | None:
         if not comp.dirty:
             return None
         factors = [self._factors[f] for f in comp.factors]
-        return comp.batch_solve(factors, self.max_iterations, self.tolerance)
+        tol = self.tolerance if tolerance is None else max(tolerance, self.tolerance)
+        return comp.batch_solve(factors, self.max_iterations, tol)
 
     # ------------------------------------------------------------------ moving, removing
     def advance(
@@ -736,7 +743,9 @@ class TransformStore:
         if len(self._keyframes) >= self.window:
             self._close_window()
         elif len(self._keyframes) % self.resolve_every == 0:
-            self._solve_component(self._node_comp[node])  # relinearize the open window
+            # relinearize the open window; a step below 1e-8 (m, rad) is left to the next
+            # solve (Gauss-Newton's next step would be ~1e-16: below round-off of the map)
+            self._solve_component(self._node_comp[node], _RESOLVE_TOLERANCE)
 
     def _rename(self, node: int, old: str, new: str) -> None:
         del self._names[old]
