@@ -109,7 +109,7 @@ _orasis_setup() {
     # colcon must never crawl into the venv (it holds ROS package.xml files of its own).
     [ -e "$venv/COLCON_IGNORE" ] || : >"$venv/COLCON_IGNORE"
 
-    req_hash="$(_orasis_hash "$reqs" "$root/requirements/dev.txt")" || return 1
+    req_hash="$(_orasis_hash "$reqs" "$root/requirements/dev.txt" "$root/requirements/plot.txt")" || return 1
     if [ "$(cat "$venv/.orasis-requirements.sha256" 2>/dev/null)" != "$req_hash" ]; then
         echo "orasis env: installing requirements/ros-$distro.txt into $venv" >&2
         VIRTUAL_ENV_PIP="$venv/bin/python" _orasis_pip install --quiet -r "$reqs" ||
