@@ -40,7 +40,7 @@ import numpy as np
 
 from orasis_uncertainty.se2 import SE2
 from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.store import TransformStore
+from orasis_uncertainty.store import RelationResult, TransformStore
 from orasis_uncertainty.uncertain_transform import UncertainTransform
 
 __all__ = ["REJECT_REASONS", "Estimator", "EstimatorConfig", "Outcome", "motion_noise_covariance"]
@@ -496,15 +496,19 @@ class Estimator:
         except ValueError as exc:
             return self.reject("store_error", str(exc))
         if not result.accepted:
-            d2 = float(result.distance2)
-            self.rejected["gated"] += 1
-            detail = f"d^2 = {d2:.3g} > {float(result.threshold2):.3g} (dof {result.dof})"
-            return Outcome(False, "gated", detail, beacon, d2, pre.reset)
+            return self._gated(result, beacon, pre.reset)
         self._commit_time(key, stamp)
         self._beacons[beacon] = None
         self.accepted["observation"] += 1
         d2 = float(result.distance2)
         return Outcome(True, pre.reason, "", beacon, None if math.isnan(d2) else d2, pre.reset)
+
+    def _gated(self, result: RelationResult, beacon: str | None, reset: bool) -> Outcome:
+        """Count a gating rejection; the detail names the Mahalanobis distance and the bound."""
+        d2 = float(result.distance2)
+        self.rejected["gated"] += 1
+        detail = f"d^2 = {d2:.3g} > {float(result.threshold2):.3g} (dof {result.dof})"
+        return Outcome(False, "gated", detail, beacon, d2, reset)
 
     def _method(self) -> dict:
         return {} if self.config.method is None else {"method": self.config.method}
@@ -533,10 +537,7 @@ class Estimator:
         except ValueError as exc:
             return self.reject("store_error", str(exc))
         if not result.accepted:
-            d2 = float(result.distance2)
-            self.rejected["gated"] += 1
-            detail = f"d^2 = {d2:.3g} > {float(result.threshold2):.3g} (dof {result.dof})"
-            return Outcome(False, "gated", detail, None, d2, pre.reset)
+            return self._gated(result, None, pre.reset)
         self._commit_time(key, stamp)
         self.accepted["relation"] += 1
         return pre
