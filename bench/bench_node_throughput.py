@@ -92,6 +92,27 @@ def relay_main() -> int:
 # load generator and receiver
 
 
+def observation_messages() -> list:
+    """One nav_msgs/Odometry observation per beacon (position on a 5 m circle, C_OBS)."""
+    from nav_msgs.msg import Odometry
+
+    from orasis_uncertainty.ros import conversions as cv
+    from orasis_uncertainty.se2 import SE2
+
+    cov = np.zeros(36)
+    cov[cv.FLAT_2D] = C_OBS.ravel()
+    msgs = []
+    for b in range(N_BEACONS):
+        m = Odometry()
+        m.header.frame_id = "base_link"
+        m.child_frame_id = f"B{b:02d}"
+        ang = 2 * np.pi * b / N_BEACONS
+        cv.fill_pose(SE2(5 * np.cos(ang), 5 * np.sin(ang), ang), m.pose.pose)
+        m.pose.covariance = cov
+        msgs.append(m)
+    return msgs
+
+
 class Load:
     """Publishes observations and matches the beacons messages they cause (by stamp)."""
 
@@ -99,7 +120,6 @@ class Load:
         from nav_msgs.msg import Odometry
 
         from orasis_uncertainty.ros import conversions as cv
-        from orasis_uncertainty.se2 import SE2
 
         self.cv = cv
         self.pub = node.create_publisher(Odometry, "observations", _reliable(100))
@@ -110,17 +130,7 @@ class Load:
         self.recv_times: list[float] = []
         node.create_subscription(Odometry, "beacons", self._on_beacon, _reliable(1000))
         self.tick = 0
-        cov = np.zeros(36)
-        cov[cv.FLAT_2D] = C_OBS.ravel()
-        self.templates = []
-        for b in range(N_BEACONS):
-            m = Odometry()
-            m.header.frame_id = "base_link"
-            m.child_frame_id = f"B{b:02d}"
-            ang = 2 * np.pi * b / N_BEACONS
-            cv.fill_pose(SE2(5 * np.cos(ang), 5 * np.sin(ang), ang), m.pose.pose)
-            m.pose.covariance = cov
-            self.templates.append(m)
+        self.templates = observation_messages()
 
     def _on_beacon(self, msg) -> None:
         now = time.perf_counter()
@@ -259,20 +269,9 @@ def in_process_cost() -> dict[str, float]:
 
     from orasis_uncertainty.estimator import Estimator, EstimatorConfig
     from orasis_uncertainty.ros import conversions as cv
-    from orasis_uncertainty.se2 import SE2
 
     est = Estimator(EstimatorConfig(max_observation_rate=1e5, burst=1.0))
-    cov = np.zeros(36)
-    cov[cv.FLAT_2D] = C_OBS.ravel()
-    msgs = []
-    for b in range(N_BEACONS):
-        m = Odometry()
-        m.header.frame_id = "base_link"
-        m.child_frame_id = f"B{b:02d}"
-        ang = 2 * np.pi * b / N_BEACONS
-        cv.fill_pose(SE2(5 * np.cos(ang), 5 * np.sin(ang), ang), m.pose.pose)
-        m.pose.covariance = cov
-        msgs.append(m)
+    msgs = observation_messages()
     steps = {"conversion": [], "Estimator.observe (store update)": [], "estimate query": []}
     steps["output message"] = []
     k = 0
