@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from geometry_msgs.msg import PoseWithCovariance, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
+from node_helpers import odometry_msg
 from visualization_msgs.msg import Marker, MarkerArray
 
 from orasis_uncertainty import so3
@@ -36,13 +37,7 @@ def _odom(
     child: str = "B1",
     stamp: float = 12.5,
 ) -> Odometry:
-    msg = Odometry()
-    msg.header.frame_id = parent
-    msg.child_frame_id = child
-    cv.seconds_to_stamp(stamp, msg.header.stamp)
-    cv.fill_pose(mean, msg.pose.pose)
-    msg.pose.covariance = np.asarray(cov36, dtype=float)
-    return msg
+    return odometry_msg(parent, child, stamp, mean, cov36)
 
 
 def _flat2(C: np.ndarray) -> np.ndarray:
