@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from operator import mul, sub
 
 import numpy as np
 
@@ -109,34 +110,32 @@ class Group:
         return out
 
     def retract(self, T: np.ndarray, delta: np.ndarray) -> np.ndarray:
-        """T @ Exp(delta) for stacked poses (n, n_h, n_h) and tangents (n, dof)."""
+        """T @ Exp(delta) for stacked poses (n, n_h, n_h) and tangents (n, dof).
+
+        2D: Exp(delta) = [[c, -s, ex], [s, c, ey], [0, 0, 1]] with ex + i ey = V(w) (px + i
+        py), V(w) = (e^{iw} - 1) / (iw) (= a + ib, a = sin w / w, b = (1 - cos w) / w;
+        complex expm1 has no cancellation; V(0) = 1), then one stacked matmul."""
         if self.dim == 3:
             return T @ self.exp(delta)
-        px, py, w = delta[:, 0], delta[:, 1], delta[:, 2]
-        w2 = w * w
-        c, s = np.cos(w), np.sin(w)
-        small = np.abs(w) < se2._SERIES_T
-        if small.all():
-            a = so3._series_a(w2)
-            b = w * so3._series_b(w2)
-        else:
-            ws = np.where(small, 1.0, w)
-            h = np.sin(0.5 * ws)
-            a = np.where(small, so3._series_a(w2), s / ws)
-            b = np.where(small, w * so3._series_b(w2), 2.0 * h * h / ws)
-        ex = a * px - b * py
-        ey = b * px + a * py
-        out = np.empty_like(T)
-        R00, R01, R10, R11 = T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1]
-        out[:, 0, 0] = R00 * c + R01 * s
-        out[:, 0, 1] = R01 * c - R00 * s
-        out[:, 1, 0] = R10 * c + R11 * s
-        out[:, 1, 1] = R11 * c - R10 * s
-        out[:, 0, 2] = T[:, 0, 2] + R00 * ex + R01 * ey
-        out[:, 1, 2] = T[:, 1, 2] + R10 * ex + R11 * ey
-        out[:, 2, :2] = 0.0
-        out[:, 2, 2] = 1.0
-        return out
+        n = T.shape[0]
+        delta = np.ascontiguousarray(delta, dtype=np.float64)
+        rho = np.ndarray((n,), np.complex128, delta, 0, (delta.strides[0],))  # px + i py
+        w = delta[:, 2]
+        iw = w * 1j
+        em1 = np.expm1(iw)  # (cos w - 1) + i sin w
+        q = np.divide(em1, iw, out=np.ones(n, np.complex128), where=w != 0.0)
+        q *= rho
+        E = np.empty((n, 3, 3))
+        E[:, 2] = _E_LAST_ROW
+        c = em1.real + 1.0
+        s = em1.imag
+        E[:, 0, 0] = c
+        E[:, 1, 1] = c
+        E[:, 1, 0] = s
+        np.negative(s, out=E[:, 0, 1])
+        E[:, 0, 2] = q.real
+        E[:, 1, 2] = q.imag
+        return T @ E
 
     def exp1(self, xi: np.ndarray) -> np.ndarray:
         """Exp of one tangent vector as a homogeneous matrix."""
@@ -258,7 +257,10 @@ class Factor:
 
     ``kind``: "full" (Log residual, full-rank information), "partial" (Log residual,
     rank-deficient information) or "point" (translation residual, information d x d).
-    ``info`` is the information of the residual, ``W`` its whitening (W^T W = info).
+    ``info`` is the information of the residual, ``W`` its whitening (W^T W = info),
+    computed on first use. ``cov`` (optional) is the residual's covariance ``info^-1`` when
+    the caller already has it (full and position-only relations): the filter update then
+    works with it directly (un-whitened form, the same update) and never needs ``W``.
     """
 
     fid: int
@@ -269,13 +271,20 @@ class Factor:
     info: np.ndarray
     source: str | None = None
     stamp: float | None = None
-    W: np.ndarray = field(init=False, repr=False)
+    cov: np.ndarray | None = field(default=None, repr=False)
+    _W: np.ndarray | None = field(default=None, init=False, repr=False)
 
-    def __post_init__(self) -> None:
-        self.W = whitening(self.info)
+    @property
+    def W(self) -> np.ndarray:  # noqa: N802 (the whitening matrix, named as in the docs)
+        W = self._W
+        if W is None:
+            W = self._W = whitening(self.info)
+        return W
 
     @property
     def rank(self) -> int:
+        if self._W is None and self.cov is not None:
+            return int(self.cov.shape[0])  # a covariance is given only for full-rank info
         return int(self.W.shape[0])
 
 
@@ -353,19 +362,23 @@ class Component:
         return mask.reshape(-1)
 
     def _grow(self, need: int) -> None:
-        cap = self.T.shape[0]
-        if need <= cap:
-            return
-        new = max(need, 2 * cap)
+        """Room for ``need`` frames. The poses grow by doubling; the covariance is resized
+        to exactly ``need`` frames, so that the active block ``P[:m, :m]`` stays one
+        contiguous array (in-place updates of a strided view are ~5x slower)."""
         D = self.g.dof
-        T = np.zeros((new, *self.T.shape[1:]))
-        T[:cap] = self.T
-        P = np.zeros((new * D, new * D))
-        m = self.size * D
-        P[:m, :m] = self.P[:m, :m]
-        point = np.zeros(new, dtype=bool)
-        point[:cap] = self.point
-        self.T, self.P, self.point = T, P, point
+        cap = self.T.shape[0]
+        if need > cap:
+            new = max(need, 2 * cap)
+            T = np.zeros((new, *self.T.shape[1:]))
+            T[:cap] = self.T
+            point = np.zeros(new, dtype=bool)
+            point[:cap] = self.point
+            self.T, self.point = T, point
+        if need * D > self.P.shape[0]:
+            P = np.zeros((need * D, need * D))
+            m = self.size * D
+            P[:m, :m] = self.P[:m, :m]
+            self.P = P
 
     def add_slot(self, node: int, T: np.ndarray, point: bool, cross: np.ndarray, block: np.ndarray):
         """Append a frame with mean T, covariance ``block`` (D, D) and ``cross`` (D, m) to
@@ -406,9 +419,8 @@ class Component:
             self.slot[moved] = s
             if self.anchor == last:
                 self.anchor = s
-        dl = self.dims(last)
-        self.P[dl, :] = 0.0
-        self.P[:, dl] = 0.0
+        m = last * D
+        self.P = self.P[:m, :m].copy()  # drop the last slot's rows (contiguous again)
         self.point[last] = False
         self.nodes.pop()
         del self.slot[node]
@@ -528,6 +540,8 @@ class Component:
         g = self.g
         D, d = g.dof, g.dim
         pb = bool(self.point[sb])
+        if f.cov is not None and f.kind in ("full", "point") and d == 2:
+            return self._filter_update_se2(f, sa, sb, pb, threshold, max_iter, tol)
         ia, ib = self._free_dims(sa), self._free_dims(sb)
         na = len(ia)
         idx = np.array(ia + ib)
@@ -578,6 +592,82 @@ class Component:
         n = self.size
         self.T[:n] = g.retract(self.T[:n], full_delta.reshape(n, D))
         self.T[self.anchor] = np.eye(g.n)
+        self.updates_since_normalize += 1
+        if self.updates_since_normalize >= 64:  # round-off housekeeping
+            self.T[:n] = g.normalize(self.T[:n])
+            self._symmetrize()
+            self.updates_since_normalize = 0
+        return d2, k, True
+
+    def _filter_update_se2(
+        self, f: Factor, sa: int, sb: int, pb: bool, threshold, max_iter: int, tol: float
+    ) -> tuple[float, int, bool]:
+        """:meth:`filter_update` for SE(2) full and position-only factors with a known
+        residual covariance ``R = f.cov``: the same iteration, written with the un-whitened
+        residual (``S = H P H^T + R``, ``d2 = r^T S^-1 r``, ``delta = P H^T S^-1 (H delta -
+        r)``: identical to the whitened form ``y = W r``, ``H_w = W H`` with ``W^T W = R^-1``)
+        and the residual, Jacobians and 2x2 / 3x3 inverses in float arithmetic."""
+        point = f.kind == "point"
+        k = 2 if point else 3
+        nb = 2 if pb else 3
+        oa, ob = 3 * sa, 3 * sb
+        idx = _index_pair(oa, ob, nb)
+        P = self.active_cov()
+        Pcols = P[:, idx]  # (m, 3 + nb)
+        Pab = Pcols[idx, :]
+        (a00, a01, ax), (a10, a11, ay), _ = self.T[sa].tolist()
+        (b00, b01, bx), (b10, b11, by), _ = self.T[sb].tolist()
+        (z00, z01, zx), (z10, z11, zy), _ = f.Z.tolist()
+        Rl = f.cov.ravel().tolist()
+        A0 = (a00, a01, ax, a10, a11, ay)
+        B0 = (b00, b01, bx, b10, b11, by)
+        Zs = (z00, z01, zx, z10, z11, zy)
+        if point:
+            r, H = _point_terms_se2(A0, B0, Zs, pb)
+        else:
+            r, H = _full_terms_se2(A0, B0, Zs)
+        Ha_flat = H  # rows of (3 + nb) entries, row-major
+        Hn = np.array(Ha_flat).reshape(k, 3 + nb)
+        PHt = Pab @ Hn.T
+        Sinv = _inv_sym_plus(Hn @ PHt, Rl, k)
+        d2 = _quad(Sinv, r, k)
+        if threshold is not None and not d2 <= threshold:
+            return d2, k, False
+        v = [-ri for ri in r]
+        delta = (PHt @ np.array(_matvec(Sinv, v, k))).tolist()
+        converged = max(map(abs, delta)) < tol
+        for _ in range(0 if converged else max_iter - 1):
+            A, Ja = _retract1_se2(A0, delta[0], delta[1], delta[2])
+            if pb:
+                da0, da1 = delta[3], delta[4]
+                B = (b00, b01, bx + b00 * da0 + b01 * da1, b10, b11, by + b10 * da0 + b11 * da1)
+                Jb = None
+            else:
+                B, Jb = _retract1_se2(B0, delta[3], delta[4], delta[5])
+            if point:
+                r, H0 = _point_terms_se2(A, B, Zs, pb)
+            else:
+                r, H0 = _full_terms_se2(A, B, Zs)
+            H = _chain_jr_se2(H0, Ja, Jb, k, nb)
+            Hn = np.array(H).reshape(k, 3 + nb)
+            PHt = Pab @ Hn.T
+            Sinv = _inv_sym_plus(Hn @ PHt, Rl, k)
+            v = _hv_minus_r(H, delta, r, k, 3 + nb)
+            new = (PHt @ np.array(_matvec(Sinv, v, k))).tolist()
+            step = max(map(abs, map(sub, new, delta)))
+            delta = new
+            if step < tol:
+                break
+        # final gain with the last linearization, applied to the whole component
+        Sn = np.array(Sinv).reshape(k, k)
+        PH = Pcols @ Hn.T  # (m, k)
+        K = PH @ Sn
+        full_delta = K @ np.array(v)
+        P -= _outer(K, PH.T)
+        n = self.size
+        g = self.g
+        self.T[:n] = g.retract(self.T[:n], full_delta.reshape(n, 3))
+        self.T[self.anchor] = _EYE3
         self.updates_since_normalize += 1
         if self.updates_since_normalize >= 64:  # round-off housekeeping
             self.T[:n] = g.normalize(self.T[:n])
@@ -774,6 +864,183 @@ class Component:
             W = np.stack([f.W for f in fs])
             out[key] = (ia, ib, Z, W)
         return out
+
+
+_EYE3 = np.eye(3)
+_E_LAST_ROW = np.array([0.0, 0.0, 1.0])
+_INDEX_CACHE: dict[tuple[int, int, int], np.ndarray] = {}
+
+
+def _index_pair(oa: int, ob: int, nb: int) -> np.ndarray:
+    """State dims [oa, oa + 3) and [ob, ob + nb) as one index array (cached)."""
+    key = (oa, ob, nb)
+    idx = _INDEX_CACHE.get(key)
+    if idx is None:
+        if len(_INDEX_CACHE) > 4096:
+            _INDEX_CACHE.clear()
+        idx = _INDEX_CACHE[key] = np.array([*range(oa, oa + 3), *range(ob, ob + nb)])
+    return idx
+
+
+def _log_se2(c: float, s: float, x: float, y: float) -> tuple[float, float, float]:
+    """Log of the SE(2) element with rotation (c, s) and translation (x, y), as se2.log."""
+    w = math.atan2(s, c)
+    if w == -math.pi:
+        w = math.pi
+    half = 0.5 * w
+    if abs(w) < se2._SERIES_T:
+        w2 = w * w
+        al = 1.0 - w2 / 12.0 * (1.0 + w2 / 60.0 * (1.0 + w2 / 42.0 * (1.0 + w2 / 40.0)))
+    else:
+        al = half * math.cos(half) / math.sin(half)
+    return al * x + half * y, -half * x + al * y, w
+
+
+def _full_terms_se2(A, B, Zs):
+    """Residual Log(Z^-1 T_a^-1 T_b) (3,) and its Jacobian [-Jr^-1 Ad(T_ab^-1), Jr^-1] as a
+    flat row-major (3 x 6) list; poses as (r00, r01, x, r10, r11, y)."""
+    a00, a01, ax, a10, a11, ay = A
+    b00, b01, bx, b10, b11, by = B
+    z00, z01, zx, z10, z11, zy = Zs
+    # T_ab = T_a^-1 T_b
+    r00 = a00 * b00 + a10 * b10
+    r01 = a00 * b01 + a10 * b11
+    r10 = a01 * b00 + a11 * b10
+    r11 = a01 * b01 + a11 * b11
+    dx, dy = bx - ax, by - ay
+    tx = a00 * dx + a10 * dy
+    ty = a01 * dx + a11 * dy
+    # E = Z^-1 T_ab
+    e00 = z00 * r00 + z10 * r10
+    e10 = z01 * r00 + z11 * r10
+    ux, uy = tx - zx, ty - zy
+    px, py, w = _log_se2(e00, e10, z00 * ux + z10 * uy, z01 * ux + z11 * uy)
+    # Jr^-1(r), as Group.jr_inv1
+    a, b, c2, dd = _coeffs2(w)
+    m0, m1 = dd * px - c2 * py, c2 * px + dd * py
+    den = a * a + b * b
+    ia, ib = a / den, -b / den
+    j02 = -(ia * m0 + ib * m1)
+    j12 = -(-ib * m0 + ia * m1)
+    # Ad(T_ab^-1) = [[c, -s, my], [s, c, -mx], [0, 0, 1]], (c, s) = first column of R_ab^T
+    c, s = r00, r01
+    mx = -(r00 * tx + r10 * ty)
+    my = -(r01 * tx + r11 * ty)
+    H = [
+        -(ia * c + ib * s), -(ib * c - ia * s), -(ia * my - ib * mx + j02), ia, ib, j02,
+        -(ia * s - ib * c), -(ib * s + ia * c), -(-ib * my - ia * mx + j12), -ib, ia, j12,
+        0.0, 0.0, -1.0, 0.0, 0.0, 1.0,
+    ]  # fmt: skip
+    return [px, py, w], H
+
+
+def _point_terms_se2(A, B, Zs, pb: bool):
+    """Position-only residual R_Z^T (t_ab - t_Z) (2,) and its Jacobian (2 x (3 + nb)), flat
+    (for a point child only its translation columns)."""
+    a00, a01, ax, a10, a11, ay = A
+    b00, b01, bx, b10, b11, by = B
+    z00, z01, zx, z10, z11, zy = Zs
+    dx, dy = bx - ax, by - ay
+    tx = a00 * dx + a10 * dy
+    ty = a01 * dx + a11 * dy
+    ux, uy = tx - zx, ty - zy
+    r = [z00 * ux + z10 * uy, z01 * ux + z11 * uy]
+    # R_Z^T R_a^T R_b
+    q00 = a00 * b00 + a10 * b10
+    q01 = a00 * b01 + a10 * b11
+    q10 = a01 * b00 + a11 * b10
+    q11 = a01 * b01 + a11 * b11
+    h03 = z00 * q00 + z10 * q10
+    h04 = z00 * q01 + z10 * q11
+    h13 = z01 * q00 + z11 * q10
+    h14 = z01 * q01 + z11 * q11
+    row0 = [-z00, -z10, z00 * ty - z10 * tx, h03, h04]
+    row1 = [-z01, -z11, z01 * ty - z11 * tx, h13, h14]
+    if not pb:
+        row0.append(0.0)
+        row1.append(0.0)
+    return r, row0 + row1
+
+
+def _retract1_se2(A, px: float, py: float, w: float):
+    """(T Exp(delta) as (r00, r01, x, r10, r11, y), Jr(delta) as (a, b, m0, m1): the top
+    rows [[a, b, m0], [-b, a, m1]] of the right Jacobian)."""
+    a00, a01, ax, a10, a11, ay = A
+    a, b, c2, dd = _coeffs2(w)
+    cw, sw = math.cos(w), math.sin(w)
+    ex, ey = a * px - b * py, b * px + a * py
+    T = (
+        a00 * cw + a01 * sw, a01 * cw - a00 * sw, ax + a00 * ex + a01 * ey,
+        a10 * cw + a11 * sw, a11 * cw - a10 * sw, ay + a10 * ex + a11 * ey,
+    )  # fmt: skip
+    return T, (a, b, dd * px - c2 * py, c2 * px + dd * py)
+
+
+def _chain_jr_se2(H0, Ja, Jb, k: int, nb: int) -> list:
+    """H0 (k x (3 + nb), flat) with its pose-a block times Jr(delta_a) and its pose-b block
+    times Jr(delta_b) (a point child: no factor)."""
+    p = 3 + nb
+    a, b, m0, m1 = Ja
+    out = list(H0)
+    for i in range(k):
+        o = i * p
+        h0, h1, h2 = H0[o], H0[o + 1], H0[o + 2]
+        out[o] = h0 * a - h1 * b
+        out[o + 1] = h0 * b + h1 * a
+        out[o + 2] = h0 * m0 + h1 * m1 + h2
+        if Jb is not None:
+            a2, b2, n0, n1 = Jb
+            g0, g1, g2 = H0[o + 3], H0[o + 4], H0[o + 5]
+            out[o + 3] = g0 * a2 - g1 * b2
+            out[o + 4] = g0 * b2 + g1 * a2
+            out[o + 5] = g0 * n0 + g1 * n1 + g2
+    return out
+
+
+def _inv_sym_plus(M: np.ndarray, R: list, k: int) -> list:
+    """Inverse of M + R (k = 2 or 3; M and R symmetric) as a flat row-major list; read from
+    the upper triangle."""
+    if k == 2:
+        (m00, m01), (_, m11) = M.tolist()
+        a = m00 + R[0]
+        b = m01 + R[1]
+        d = m11 + R[3]
+        det = a * d - b * b
+        return [d / det, -b / det, -b / det, a / det]
+    (m00, m01, m02), (_, m11, m12), (_, _, m22) = M.tolist()
+    a, b, c = m00 + R[0], m01 + R[1], m02 + R[2]
+    d, e, f = m11 + R[4], m12 + R[5], m22 + R[8]
+    A = d * f - e * e
+    B = c * e - b * f
+    C = b * e - c * d
+    det = a * A + b * B + c * C
+    D = a * f - c * c
+    E = b * c - a * e
+    F = a * d - b * b
+    return [A / det, B / det, C / det, B / det, D / det, E / det, C / det, E / det, F / det]
+
+
+def _matvec(M: list, v: list, k: int) -> list:
+    """M v for a flat row-major (k x k) list, k = 2 or 3."""
+    if k == 2:
+        v0, v1 = v
+        return [M[0] * v0 + M[1] * v1, M[2] * v0 + M[3] * v1]
+    v0, v1, v2 = v
+    return [
+        M[0] * v0 + M[1] * v1 + M[2] * v2,
+        M[3] * v0 + M[4] * v1 + M[5] * v2,
+        M[6] * v0 + M[7] * v1 + M[8] * v2,
+    ]
+
+
+def _quad(M: list, v: list, k: int) -> float:
+    """v^T M v."""
+    return sum(map(mul, v, _matvec(M, v, k)))
+
+
+def _hv_minus_r(H: list, delta: list, r: list, k: int, p: int) -> list:
+    """H delta - r for a flat row-major (k x p) H."""
+    return [sum(map(mul, H[i * p : (i + 1) * p], delta)) - r[i] for i in range(k)]
 
 
 #: Above this many output entries, ``_outer`` avoids BLAS (see there).

@@ -280,12 +280,25 @@ class TransformStore:
     # ------------------------------------------------------------------ conversions
     def _parse_relation(self, relation: Any, what: str):
         """(dim, Z matrix, kind, residual information) of an UncertainTransform."""
+        return self._parse_relation_cov(relation, what)[:4]
+
+    def _parse_relation_cov(self, relation: Any, what: str):
+        """(dim, Z, kind, residual information, residual covariance or None).
+
+        The covariance is returned only where it is exact and cheap: the relation's own
+        covariance for a full relation whose information is clearly full rank, or the inverse
+        of a position-only block (2D). SE(2) relations take a scalar path with the same
+        decisions as the general one (it falls back to it near every decision boundary)."""
         from .uncertain_transform import UncertainTransform
 
         if not isinstance(relation, UncertainTransform):
             raise ValueError(
                 f"{what}: expected an UncertainTransform, got {type(relation).__name__}"
             )
+        if type(relation._mean) is _SE2 and self._dim != 3:
+            fast = _parse_se2(relation)
+            if fast is not None:
+                return fast
         dim, Z, info = _ut_parts(relation)
         if self._dim is not None and dim != self._dim:
             raise ValueError(
@@ -311,10 +324,12 @@ class TransformStore:
                     f"{what}: position information of rank < {dim} without rotation "
                     "information is not supported"
                 )
-            return dim, Z, "point", tt.copy()
+            return dim, Z, "point", tt.copy(), None
+        if dim == 3 and relation._cov is not None and _clearly_full_rank(info):
+            return dim, Z, "full", info.copy(), relation._cov
         w = np.linalg.eigvalsh(info)
         kind = "full" if w[0] > _ZERO_INFO_RTOL * float(w[-1]) else "partial"
-        return dim, Z, kind, info.copy()
+        return dim, Z, kind, info.copy(), None
 
     def _make_ut(self, T: np.ndarray, cov: np.ndarray):
         return _ut_from(self._dim, T, cov=cov)
@@ -343,8 +358,8 @@ class TransformStore:
             raise ValueError(f"source: must be a string or None, got {source!r}")
         stamp_v = _check_stamp(stamp)
         prob = self._gate_probability(gate)
-        dim, Z, kind, info = self._parse_relation(relation, "relation")
-        return self._add(parent, child, dim, Z, kind, info, source, stamp_v, prob)
+        dim, Z, kind, info, cov = self._parse_relation_cov(relation, "relation")
+        return self._add(parent, child, dim, Z, kind, info, source, stamp_v, prob, cov)
 
     def _gate_probability(self, gate: Any) -> float | None:
         if gate is None or gate is True:
@@ -357,7 +372,9 @@ class TransformStore:
             f"gate: must be None, True, False or a probability in (0, 1), got {gate!r}"
         )
 
-    def _add(self, parent, child, dim, Z, kind, info, source, stamp, prob) -> RelationResult:
+    def _add(
+        self, parent, child, dim, Z, kind, info, source, stamp, prob, cov=None
+    ) -> RelationResult:
         npar = self._names.get(parent)
         nchi = self._names.get(child)
         g = self._g if self._g is not None else pg.Group(dim)
@@ -389,7 +406,7 @@ class TransformStore:
             )
         factor = pg.Factor(
             fid=self._next_factor, parent=-1, child=-1, kind=kind, Z=Z, info=info,
-            source=source, stamp=stamp,
+            source=source, stamp=stamp, cov=cov,
         )  # fmt: skip
         if factor.rank == 0:
             raise ValueError("relation: the information matrix is zero")
@@ -606,6 +623,8 @@ class TransformStore:
         if self.auto_solve and comp.dirty:
             self._solve_component(comp)
         sb = comp.slot[nb]
+        if self._dim == 2 and (fast := _relation_se2(comp, comp.slot[na], sb)) is not None:
+            return fast
         Tab, C = comp.relative(comp.slot[na], sb)
         if not comp.point[sb]:
             return _ut_internal(self._dim, Tab, C)
@@ -820,6 +839,93 @@ def _ut_parts(ut: Any) -> tuple[int, np.ndarray, np.ndarray]:
     return dim, M, info
 
 
+#: ``_clearly_full_rank`` accepts an eigenvalue ratio bound above this (the rank decision
+#: itself is at ``_ZERO_INFO_RTOL``; the margin makes round-off irrelevant to it).
+_CLEAR_RTOL = 1e-6
+
+
+def _clearly_full_rank(info: np.ndarray) -> bool:
+    """True if the SPD ``info`` certainly has eigenvalue ratio min/max >= ``_CLEAR_RTOL``.
+
+    With eigenvalues l_1 <= ... <= l_k: det <= l_1 l_k^(k-1), and l_k <= the largest
+    absolute row sum (Gershgorin), so l_1 / l_k >= det / l_k^k >= det / rowsum^k. This
+    decides "full" (the kind the eigen-decomposition would give) without one; otherwise the
+    caller decides with one."""
+    top = float(np.abs(info).sum(axis=1).max())
+    if not top > 0.0:
+        return False
+    return float(np.linalg.det(info)) > _CLEAR_RTOL * top ** info.shape[0]
+
+
+def _parse_se2(ut: Any):
+    """Scalar version of ``_parse_relation_cov`` for an SE(2) relation, or None to use the
+    general path (a boundary case, or an input the general path must judge: it raises the
+    errors). Same decisions; values equal to round-off (the 3x3 Cholesky and inverse
+    written out)."""
+    m = ut._mean
+    x, y, t = m._x, m._y, m._t
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(t)):
+        return None
+    c, s = math.cos(t), math.sin(t)
+    Z = np.array([c, -s, x, s, c, y, 0.0, 0.0, 1.0]).reshape(3, 3)
+    C = ut._cov
+    if C is None:  # information form: position-only (or partial, general path)
+        (l00, l01, l02), (l10, l11, l12), (l20, l21, l22) = ut._info.tolist()
+        vals = (l00, l01, l02, l10, l11, l12, l20, l21, l22)
+        if not all(map(math.isfinite, vals)):
+            return None
+        scale = max(map(abs, vals))
+        if scale == 0.0 or max(abs(l20), abs(l21), abs(l22)) > _ZERO_INFO_RTOL * scale:
+            return None
+        w0 = 0.5 * (l00 + l11) - math.hypot(0.5 * (l00 - l11), l01)
+        if not w0 > 2.0 * _ZERO_INFO_RTOL * scale:
+            return None
+        # residual covariance of the whitening the general path would use (its Cholesky
+        # reads the lower triangle): inverse of [[l00, l10], [l10, l11]]
+        det = l00 * l11 - l10 * l10
+        if not det > 0.0:
+            return None
+        tt = np.array([l00, l01, l10, l11]).reshape(2, 2)
+        R = np.array([l11 / det, -l10 / det, -l10 / det, l00 / det]).reshape(2, 2)
+        return 2, Z, "point", tt, R
+    (c00, _c01, _c02), (c10, c11, _c12), (c20, c21, c22) = C.tolist()
+    # Cholesky C = L L^T (lower triangle, as LAPACK's), pivots well away from zero
+    if not c00 > 0.0:
+        return None
+    L00 = math.sqrt(c00)
+    L10 = c10 / L00
+    L20 = c20 / L00
+    p11 = c11 - L10 * L10
+    if not p11 > 1e-8 * c11:
+        return None
+    L11 = math.sqrt(p11)
+    L21 = (c21 - L20 * L10) / L11
+    p22 = c22 - L20 * L20 - L21 * L21
+    if not p22 > 1e-8 * c22:
+        return None
+    L22 = math.sqrt(p22)
+    # info = L^-T L^-1
+    i00, i11, i22 = 1.0 / L00, 1.0 / L11, 1.0 / L22
+    i10 = -L10 * i00 * i11
+    i21 = -L21 * i11 * i22
+    i20 = -(L20 * i00 + L21 * i10) * i22
+    f00 = i00 * i00 + i10 * i10 + i20 * i20
+    f01 = i10 * i11 + i20 * i21
+    f02 = i20 * i22
+    f11 = i11 * i11 + i21 * i21
+    f12 = i21 * i22
+    f22 = i22 * i22
+    if not all(map(math.isfinite, (f00, f01, f02, f11, f12, f22))):
+        return None
+    # clearly full rank (see _clearly_full_rank): then the rotation row is not ~0 either
+    a01, a02, a12 = abs(f01), abs(f02), abs(f12)
+    top = max(f00 + a01 + a02, a01 + f11 + a12, a02 + a12 + f22)
+    if not (i00 * i11 * i22) ** 2 > _CLEAR_RTOL * top**3:
+        return None  # not clearly full rank: the general path decides
+    info = np.array([f00, f01, f02, f01, f11, f12, f02, f12, f22]).reshape(3, 3)
+    return 2, Z, "full", info, C
+
+
 def _ut_info(ut: Any) -> np.ndarray:
     if getattr(ut, "is_partial", False):
         return np.array(ut.information, dtype=np.float64)
@@ -852,14 +958,62 @@ def _compose_factor(g: pg.Group, f: pg.Factor, M: np.ndarray, Q: np.ndarray) -> 
     )  # fmt: skip
 
 
-def _ut_internal(dim: int, T: np.ndarray, cov: np.ndarray | None = None, info=None):
+def _relation_se2(comp: pg.Component, sa: int, sb: int):
+    """``relation`` for SE(2) in float arithmetic: mean T_a^-1 T_b and covariance
+    J [S_aa S_ab; S_ba S_bb] J^T, J = [-Ad(T_ab^-1), I] (as Component.relative); for a point
+    child the information of its position, inv(R C_t R^T), zero on the rotation (None if
+    that covariance is not positive definite: the general code handles it)."""
+    (a00, a01, ax), (a10, a11, ay), _ = comp.T[sa].tolist()
+    (b00, b01, bx), (b10, b11, by), _ = comp.T[sb].tolist()
+    r00 = a00 * b00 + a10 * b10
+    r10 = a01 * b00 + a11 * b10
+    dx, dy = bx - ax, by - ay
+    tx = a00 * dx + a10 * dy
+    ty = a01 * dx + a11 * dy
+    th = math.atan2(r10, r00)
+    mean = _SE2._make(tx, ty, math.pi if th == -math.pi else th)
+    # Ad(T_ab^-1) = [[c, -s, my], [s, c, -mx], [0, 0, 1]] with (c, s) = (r00, r01), the
+    # first column of R_ab^T (as Group.adjoint1 reads it), m = -R_ab^T t_ab
+    r01 = a00 * b01 + a10 * b11
+    r11 = a01 * b01 + a11 * b11
+    mx = -(r00 * tx + r10 * ty)
+    my = -(r01 * tx + r11 * ty)
+    J = np.array([-r00, r01, -my, 1.0, 0.0, 0.0, -r01, -r00, mx, 0.0, 1.0, 0.0,
+                  0.0, 0.0, -1.0, 0.0, 0.0, 1.0]).reshape(3, 6)  # fmt: skip
+    idx = pg._index_pair(3 * sa, 3 * sb, 3)
+    Pj = comp.P[idx][:, idx]
+    C = J @ Pj @ J.T
+    if not comp.point[sb]:
+        C += C.T
+        C *= 0.5
+        return _ut_internal(2, None, C, mean=mean)
+    # translation block R C_t R^T (R = R_ab), its inverse as the information
+    (c00, c01, _), (c10, c11, _), _ = C.tolist()
+    c, s = r00, r10
+    b = 0.5 * (c01 + c10)
+    cs = c * s
+    v00 = c00 * c * c - 2.0 * b * cs + c11 * s * s
+    v01 = (c00 - c11) * cs + b * (c * c - s * s)
+    v11 = c00 * s * s + 2.0 * b * cs + c11 * c * c
+    det = v00 * v11 - v01 * v01
+    if not det > 0.0:
+        return None
+    info = np.array([v11 / det, -v01 / det, 0.0, -v01 / det, v00 / det, 0.0, 0.0, 0.0, 0.0])
+    return _ut_internal(2, None, info=info.reshape(3, 3), mean=_SE2._make(tx, ty, 0.0))
+
+
+def _ut_internal(
+    dim: int, T: np.ndarray | None, cov: np.ndarray | None = None, info=None, mean=None
+):
     """UncertainTransform of a store result, through the unchecked constructors: T is a
     homogeneous matrix with an orthonormal rotation (the store keeps them so), ``cov`` a
     symmetric PSD covariance or ``info`` a symmetric PSD information matrix (ownership of
     the arrays passes to the result)."""
     from .uncertain_transform import UncertainTransform
 
-    if dim == 2:
+    if mean is not None:
+        pass
+    elif dim == 2:
         th = math.atan2(T[1, 0], T[0, 0])
         mean = _SE2._make(float(T[0, 2]), float(T[1, 2]), math.pi if th == -math.pi else th)
     else:

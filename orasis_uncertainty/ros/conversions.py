@@ -64,6 +64,7 @@ IDX_2D = np.array([0, 1, 5], dtype=np.intp)
 #: Flat indices of the (x, y, yaw) block in the row-major 36-vector: 0, 1, 5, 6, 7, 11, 30, 31, 35.
 FLAT_2D = (IDX_2D[:, None] * 6 + IDX_2D[None, :]).ravel()
 _DIAG_2D = np.array([0, 7, 35], dtype=np.intp)
+_FLAT_2D_LIST = tuple(int(i) for i in FLAT_2D)
 _DIAG_3D = np.arange(6, dtype=np.intp) * 7
 
 _SYM_RTOL = 1e-9
@@ -217,6 +218,10 @@ def pose_with_covariance_to_transform(
     A partial covariance becomes an information-form transform whose parent-frame information
     is zero on the not-measured axes (:meth:`UncertainTransform.from_parent_information`).
     """
+    if dim == 2:
+        fast = _pwc_to_transform_2d(pwc)
+        if fast is not None:
+            return fast
     mean = parse_pose(pwc.pose, dim)
     flat = np.asarray(pwc.covariance, dtype=np.float64)
     if flat.shape == (36,) and math.isfinite(flat.sum()):
@@ -239,6 +244,81 @@ def pose_with_covariance_to_transform(
     sub = np.linalg.inv(parsed.block[np.ix_(m, m)])  # non-singular: checked by parse_covariance
     info_parent[np.ix_(m, m)] = 0.5 * (sub + sub.T)
     return UncertainTransform.from_parent_information(mean, info_parent), "partial"
+
+
+def _pwc_to_transform_2d(pwc) -> tuple[UncertainTransform, str] | None:
+    """Scalar fast path of :func:`pose_with_covariance_to_transform` for 2D: a valid pose
+    with a full covariance, or with only the yaw marked "not measured" (a position-only
+    observation). Returns None for anything else, and near every decision boundary of the
+    general path (which then decides, and raises the errors): the same decisions; values
+    equal to round-off (the 3x3 rotations written out)."""
+    pose = pwc.pose
+    p = pose.position
+    o = pose.orientation
+    x, y, z = p.x, p.y, p.z
+    qx, qy, qz, qw = o.x, o.y, o.z, o.w
+    n2 = qx * qx + qy * qy + qz * qz + qw * qw
+    if not (math.isfinite(x + y + z + n2) and abs(math.sqrt(n2) - 1.0) <= 0.5 * _QUAT_TOL):
+        return None
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    if yaw == -math.pi:
+        yaw = math.pi  # SE2's range is (-pi, pi]
+    flat = pwc.covariance
+    if not isinstance(flat, np.ndarray) or flat.shape != (36,) or flat.dtype != np.float64:
+        return None
+    v = flat.tolist()
+    if not math.isfinite(sum(v)):
+        return None
+    c00, c01, c02, c10, c11, c12, c20, c21, c22 = (v[i] for i in _FLAT_2D_LIST)
+    if c00 >= NOT_MEASURED_VARIANCE or c11 >= NOT_MEASURED_VARIANCE or c00 <= 0 or c11 <= 0:
+        return None
+    mean = SE2._make(x, y, yaw)
+    c, s = math.cos(yaw), math.sin(yaw)
+    if c22 >= NOT_MEASURED_VARIANCE or c22 == -1.0:  # position-only
+        scale = max(abs(c00), abs(c01), abs(c10), abs(c11))
+        if abs(c01 - c10) > _SYM_RTOL * scale + _ATOL:
+            return None
+        # eigenvalues of the measured 2x2 block (eigvalsh reads its lower triangle)
+        mid, rad = 0.5 * (c00 + c11), math.hypot(0.5 * (c00 - c11), c10)
+        lo, hi = mid - rad, mid + rad
+        if not lo > 2.0 * (_PSD_RTOL * abs(hi) + _ATOL):
+            return None
+        det = c00 * c11 - c01 * c10
+        a, d = c11 / det, c00 / det
+        b = -0.5 * (c01 + c10) / det  # symmetrized inverse
+        # right information = R^T info_parent R (the yaw row and column stay zero)
+        cs = c * s
+        r00 = a * c * c + 2.0 * b * cs + d * s * s
+        r01 = (d - a) * cs + b * (c * c - s * s)
+        r11 = a * s * s - 2.0 * b * cs + d * c * c
+        info = np.array([r00, r01, 0.0, r01, r11, 0.0, 0.0, 0.0, 0.0]).reshape(3, 3)
+        return UncertainTransform._make(mean, None, info), "partial"
+    if c22 <= 0:
+        return None
+    scale = max(map(abs, (c00, c01, c02, c10, c11, c12, c20, c21, c22)))
+    tol = _SYM_RTOL * scale + _ATOL
+    if abs(c01 - c10) > tol or abs(c02 - c20) > tol or abs(c12 - c21) > tol:
+        return None
+    # positive definite (Cholesky of the lower triangle, pivots well above zero): then
+    # the general path's PSD check passes
+    p11 = c11 - c10 * c10 / c00
+    if not p11 > 1e-6 * c11:
+        return None
+    l21 = (c21 - c20 * c10 / c00) / p11  # (L21 / L11)
+    p22 = c22 - c20 * c20 / c00 - l21 * l21 * p11
+    if not p22 > 1e-6 * c22:
+        return None
+    # right covariance = B^T sym(C) B, B = diag(R, 1)
+    a, b, d = c00, 0.5 * (c01 + c10), c11
+    e0, e1 = 0.5 * (c02 + c20), 0.5 * (c12 + c21)
+    cs = c * s
+    r00 = a * c * c + 2.0 * b * cs + d * s * s
+    r01 = (d - a) * cs + b * (c * c - s * s)
+    r11 = a * s * s - 2.0 * b * cs + d * c * c
+    r02 = c * e0 + s * e1
+    r12 = c * e1 - s * e0
+    C = np.array([r00, r01, r02, r01, r11, r12, r02, r12, c22]).reshape(3, 3)
+    return UncertainTransform._make(mean, C), "full"
 
 
 def _check_frame(name: str, what: str) -> str:
@@ -306,6 +386,55 @@ def _partial_parent_cov(Lp: np.ndarray) -> np.ndarray:
     return 0.5 * (cov + cov.T)
 
 
+def _covariance_36_2d(ut: UncertainTransform) -> np.ndarray | None:
+    """Scalar fast path of :func:`transform_to_covariance` for SE(2): a full covariance, or
+    an information form whose only unknown axis is the yaw (a position-only beacon). None
+    for anything else and near the general path's decision boundaries (it decides then);
+    values equal to round-off."""
+    th = ut.mean.theta
+    c, s = math.cos(th), math.sin(th)
+    cs = c * s
+    M = ut._cov
+    if M is not None:
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = M.tolist()
+        a, b, d = m00, 0.5 * (m01 + m10), m11
+        e0, e1 = 0.5 * (m02 + m20), 0.5 * (m12 + m21)
+        # parent covariance = B sym(C) B^T, B = diag(R, 1)
+        v00 = a * c * c - 2.0 * b * cs + d * s * s
+        v01 = (a - d) * cs + b * (c * c - s * s)
+        v11 = a * s * s + 2.0 * b * cs + d * c * c
+        v02 = c * e0 - s * e1
+        v12 = s * e0 + c * e1
+        row0 = [v00, v01, 0.0, 0.0, 0.0, v02, v01, v11, 0.0, 0.0, 0.0, v12]
+        return np.array([*row0, *_ZEROS_18, v02, v12, 0.0, 0.0, 0.0, m22])
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = ut._info.tolist()
+    a, b, d = m00, 0.5 * (m01 + m10), m11
+    e0, e1 = 0.5 * (m02 + m20), 0.5 * (m12 + m21)
+    # parent information = B sym(L) B^T
+    v00 = a * c * c - 2.0 * b * cs + d * s * s
+    v01 = (a - d) * cs + b * (c * c - s * s)
+    v11 = a * s * s + 2.0 * b * cs + d * c * c
+    v02 = c * e0 - s * e1
+    v12 = s * e0 + c * e1
+    scale = max(abs(v00), abs(v01), abs(v11), abs(v02), abs(v12), abs(m22))
+    tol = 1e-12 * max(scale, 1e-300)
+    if max(abs(v02), abs(v12), abs(m22)) > 0.5 * tol:
+        return None  # the yaw is not (clearly) the only unknown axis
+    if max(abs(v00), abs(v01)) <= 2.0 * tol or max(abs(v01), abs(v11)) <= 2.0 * tol:
+        return None
+    mid, rad = 0.5 * (v00 + v11), math.hypot(0.5 * (v00 - v11), v01)
+    lo, hi = mid - rad, mid + rad
+    if not lo > 2e-12 * hi:
+        return None
+    det = v00 * v11 - v01 * v01
+    i00, i01, i11 = v11 / det, -v01 / det, v00 / det
+    row0 = [i00, i01, 0.0, 0.0, 0.0, 0.0, i01, i11, 0.0, 0.0, 0.0, 0.0]
+    return np.array([*row0, *_ZEROS_18, 0.0, 0.0, 0.0, 0.0, 0.0, NOT_MEASURED_VARIANCE])
+
+
+_ZEROS_18 = [0.0] * 18
+
+
 def transform_to_covariance(ut: UncertainTransform) -> np.ndarray:
     """The ROS 36-vector (parent convention) of ``ut``.
 
@@ -314,6 +443,10 @@ def transform_to_covariance(ut: UncertainTransform) -> np.ndarray:
     on their diagonal, zeros in their rows and columns) and the covariance of the informative
     part elsewhere.
     """
+    if type(ut.mean) is SE2:
+        fast = _covariance_36_2d(ut)
+        if fast is not None:
+            return fast
     out = np.zeros(36)
     dof = 3 if isinstance(ut.mean, SE2) else 6
     cov = _partial_parent_cov(ut.parent_information()) if ut.is_partial else ut.parent_cov()
