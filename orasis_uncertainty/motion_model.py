@@ -42,11 +42,26 @@ Observation model
 A range-bearing reading (r, b) of a point landmark is p = (r cos b, r sin b) in the robot
 frame, with covariance J diag(sigma_r^2, sigma_b^2) J^T, J = d p / d (r, b) (first order;
 the neglected second-order terms are of relative size sigma_b^2, below 1e-3 here; the
-Monte Carlo test states the check). sigma_r grows linearly with range. Defaults, again the
-robust (1.4826 MAD) fit of the dataset-6 residuals against ground truth: sigma_r = 0.03 +
-0.031 r [m] (bins from 1 m to 8 m gave 0.06 to 0.20 m), sigma_b = 0.010 rad (pooled 0.0083,
-bins 0.007 to 0.013). About 2 % of the ranges are off by more than 0.5 m: those outliers
-are not modelled here; the estimator's chi-square gate rejects them.
+Monte Carlo test states the check). sigma_r grows linearly with range.
+
+The MRCLAM camera's ranges carry a systematic error that depends on the bearing (the landmark's
+place in the image): against the Vicon truth of dataset 6 the median relative range error is +3
+% near the image centre and -6 % / -10 % at |b| = 0.45 / 0.55 rad, the same for all five robots
+(at |b| > 0.4 rad the median range error is -0.44 m beyond 5 m). The "2 % of ranges off by more
+than 0.5 m" that an unmodelled reading shows are almost all this effect.
+:class:`RangeCalibration` models it as r_meas = d + r (1 + c0 + c2 b^2 + c4 b^4) and inverts it;
+:func:`fit_range_calibration` is the robust least-squares fit against the true ranges. Defaults:
+the fit pooled over the five robots of dataset 6 (15,181 readings): d 0.0422 m, c0 0.0207, c2
+-0.485, c4 0.123; the fits that leave one robot out differ by at most 0.012 m / 0.006 / 0.037 /
+0.13 (c4 is the least determined; ``replay DATASET --calibrate`` prints them). After the
+correction the robust range sigma falls from 0.05-0.19 m to 0.014 / 0.032 / 0.047 / 0.061 /
+0.088 m in the 1.3 / 2.0 / 3.0 / 4.2 / 5.6 m bins, and almost no range is off by more than 0.5 m
+(pooled: 0.03 % instead of 2.1 %). Defaults of :class:`RangeBearingNoise`, the same robust
+(1.4826 MAD) statistics of the corrected residuals: sigma_r = 0.01 + 0.0128 r [m] (the slope is
+the weighted fit of the bins with the floor fixed at 0.01 m, which keeps short-range covariances
+well conditioned), sigma_b = 0.010 rad (pooled 0.0083, bins 0.007 to 0.013; the correction does
+not change the bearings). These were fitted on the sensor residuals alone, not adjusted to any
+result of the estimator.
 """
 
 from __future__ import annotations
@@ -61,7 +76,9 @@ __all__ = [
     "MotionNoise",
     "OdometryTrack",
     "RangeBearingNoise",
+    "RangeCalibration",
     "fit_motion_noise",
+    "fit_range_calibration",
     "integrate_commands",
     "parent_cov",
     "range_bearing_to_point",
@@ -103,8 +120,8 @@ class MotionNoise:
 class RangeBearingNoise:
     """Range-bearing sensor noise: sigma_r = range_sigma0 + range_sigma_slope * r."""
 
-    range_sigma0: float = 0.03  # m
-    range_sigma_slope: float = 0.031  # m per m of range
+    range_sigma0: float = 0.01  # m
+    range_sigma_slope: float = 0.0128  # m per m of range
     bearing_sigma: float = 0.010  # rad
 
     def __post_init__(self) -> None:
@@ -119,6 +136,93 @@ class RangeBearingNoise:
 
     def range_sigma(self, r: np.ndarray) -> np.ndarray:
         return self.range_sigma0 + self.range_sigma_slope * np.asarray(r, dtype=float)
+
+
+@dataclass(frozen=True)
+class RangeCalibration:
+    """Bearing-dependent range error of a camera: r_meas = d + r (1 + c0 + c2 b^2 + c4 b^4).
+
+    ``correct`` returns the range r that explains a reading (r_meas, b). The defaults are the
+    dataset-6 fit (module docstring); ``RangeCalibration.none()`` is the identity.
+    """
+
+    offset: float = 0.0422  # d, m
+    scale0: float = 0.0207  # c0
+    scale2: float = -0.4850  # c2, per rad^2
+    scale4: float = 0.1233  # c4, per rad^4
+
+    def __post_init__(self) -> None:
+        for name in ("offset", "scale0", "scale2", "scale4"):
+            value = getattr(self, name)
+            if not np.isfinite(value):
+                raise ValueError(f"RangeCalibration.{name} must be finite, got {value}")
+        if not 1.0 + self.scale0 > 0.0:
+            raise ValueError("RangeCalibration: 1 + scale0 must be > 0 (the on-axis range scale)")
+
+    @classmethod
+    def none(cls) -> RangeCalibration:
+        return cls(0.0, 0.0, 0.0, 0.0)
+
+    def scale(self, bearing: np.ndarray) -> np.ndarray:
+        """The range scale 1 + c0 + c2 b^2 + c4 b^4 at each bearing."""
+        b2 = np.asarray(bearing, dtype=float) ** 2
+        return 1.0 + self.scale0 + self.scale2 * b2 + self.scale4 * b2 * b2
+
+    def correct(self, measured_range: np.ndarray, bearing: np.ndarray) -> np.ndarray:
+        """(r_meas - d) / scale(b); ValueError for non-finite input, differing shapes, or a
+        bearing where the model's scale is not positive (outside the camera's field of view)."""
+        r = np.asarray(measured_range, dtype=float)
+        b = np.asarray(bearing, dtype=float)
+        if r.shape != b.shape:
+            raise ValueError("RangeCalibration.correct: range and bearing shapes differ")
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(b))):
+            raise ValueError("RangeCalibration.correct: non-finite range or bearing")
+        scale = self.scale(b)
+        if np.any(scale <= 0.0):
+            worst = float(np.max(np.abs(b[scale <= 0.0])))
+            raise ValueError(
+                f"RangeCalibration.correct: bearing {worst:.3f} rad is outside the model's range"
+            )
+        return (r - self.offset) / scale
+
+
+def fit_range_calibration(
+    measured_range: np.ndarray,
+    bearing: np.ndarray,
+    true_range: np.ndarray,
+    outlier_sigmas: float = 4.0,
+    iterations: int = 5,
+) -> tuple[RangeCalibration, np.ndarray]:
+    """Robust least-squares fit of :class:`RangeCalibration` to readings with known true range.
+
+    r_meas - r = d + r (c0 + c2 b^2 + c4 b^4) is linear in (d, c0, c2, c4). Readings off by more
+    than 0.5 m start excluded; then ``iterations`` times the fit is repeated on the readings
+    within ``outlier_sigmas`` robust sigmas (1.4826 MAD) of it. Returns the calibration and the
+    residuals r_meas - model(r_true) of every reading.
+    """
+    rm = np.asarray(measured_range, dtype=float)
+    b = np.asarray(bearing, dtype=float)
+    rt = np.asarray(true_range, dtype=float)
+    if rm.ndim != 1 or rm.shape != b.shape or rm.shape != rt.shape:
+        raise ValueError("fit_range_calibration: need three 1-D arrays of one length")
+    if rm.size < 8:
+        raise ValueError(f"fit_range_calibration: need at least 8 readings, got {rm.size}")
+    if not (np.all(np.isfinite(rm)) and np.all(np.isfinite(b)) and np.all(np.isfinite(rt))):
+        raise ValueError("fit_range_calibration: non-finite input")
+    b2 = b * b
+    design = np.stack([np.ones_like(rt), rt, rt * b2, rt * b2 * b2], axis=1)
+    err = rm - rt
+    keep = np.abs(err) < 0.5
+    k = np.zeros(4)
+    for _ in range(max(int(iterations), 1)):
+        if np.count_nonzero(keep) < 8:
+            raise ValueError("fit_range_calibration: too few readings left after the outlier cut")
+        k = np.linalg.lstsq(design[keep], err[keep], rcond=None)[0]
+        res = err - design @ k
+        sigma = 1.4826 * float(np.median(np.abs(res[keep])))
+        keep = np.abs(res) < outlier_sigmas * max(sigma, 1e-9)
+    cal = RangeCalibration(*(float(v) for v in k))
+    return cal, rm - (cal.offset + rt * cal.scale(b))
 
 
 _wrap = se2.wrap_angle

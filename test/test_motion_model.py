@@ -88,7 +88,7 @@ def test_standing_still_keeps_a_small_positive_covariance():
 
 
 def test_range_bearing_covariance_matches_monte_carlo():
-    # 200,000 seeded samples at 6 m range, the far end of dataset 6 (sigma_r 0.216 m).
+    # 200,000 seeded samples at 6 m range, the far end of dataset 6 (sigma_r 0.091 m).
     rng = np.random.default_rng(11)
     noise = mm.RangeBearingNoise()
     r, b = 6.0, 0.7
@@ -125,6 +125,15 @@ def test_range_sigma_grows_linearly_with_range():
         lambda: mm.range_bearing_to_point(np.array([np.inf]), np.array([0.0])),
         lambda: mm.MotionNoise(k_along=-1.0),
         lambda: mm.RangeBearingNoise(bearing_sigma=0.0),
+        lambda: mm.RangeCalibration(scale0=-1.0),
+        lambda: mm.RangeCalibration(offset=np.nan),
+        lambda: mm.RangeCalibration().correct(np.array([1.0, 2.0]), np.array([0.0])),
+        lambda: mm.RangeCalibration().correct(np.array([np.nan]), np.array([0.0])),
+        lambda: mm.RangeCalibration(scale2=-1.0, scale4=0.0).correct(
+            np.array([3.0]), np.array([1.5])
+        ),
+        lambda: mm.fit_range_calibration(np.ones(5), np.zeros(5), np.ones(5)),
+        lambda: mm.fit_range_calibration(np.ones(9), np.zeros(8), np.ones(9)),
     ],
 )
 def test_bad_input_raises_value_error(call):
@@ -160,3 +169,35 @@ def test_fit_recovers_the_constants_of_simulated_commands():
     assert fit["k_turn"] + fit["k_drift"] * 0.07 / 0.3 == pytest.approx(
         0.008 + 0.002 * 0.07 / 0.3, rel=0.35
     )
+
+
+def test_range_calibration_inverts_its_model_and_none_is_the_identity():
+    cal = mm.RangeCalibration()
+    r = np.array([1.0, 3.0, 5.5, 4.0])
+    b = np.array([0.0, 0.3, -0.55, 0.62])
+    measured = cal.offset + r * cal.scale(b)
+    np.testing.assert_allclose(cal.correct(measured, b), r, rtol=0, atol=1e-12)
+    # the dataset-6 fit: ranges read long near the image centre, short towards its edges
+    assert cal.scale(0.0) > 1.0 > cal.scale(0.5)
+    np.testing.assert_array_equal(mm.RangeCalibration.none().correct(r, b), r)
+
+
+def test_range_calibration_fit_recovers_simulated_coefficients_despite_outliers():
+    # 4,000 seeded readings, 1-6 m, |bearing| < 0.6 rad, relative noise 1.5 %, and 3 % gross
+    # outliers (+-0.5..1.5 m). The coefficients' sampling errors are ~1e-3 (d), 5e-4 (c0),
+    # 5e-3 (c2), 2e-2 (c4); the fit must land within about 4 of them.
+    rng = np.random.default_rng(21)
+    n = 4000
+    true = mm.RangeCalibration(offset=0.04, scale0=0.02, scale2=-0.45, scale4=-0.1)
+    r = rng.uniform(1.0, 6.0, n)
+    b = rng.uniform(-0.6, 0.6, n)
+    measured = true.offset + r * true.scale(b) + 0.015 * r * rng.standard_normal(n)
+    bad = rng.random(n) < 0.03
+    measured[bad] += rng.choice([-1.0, 1.0], bad.sum()) * rng.uniform(0.5, 1.5, bad.sum())
+    cal, residual = mm.fit_range_calibration(measured, b, r)
+    assert cal.offset == pytest.approx(0.04, abs=0.005)
+    assert cal.scale0 == pytest.approx(0.02, abs=0.002)
+    assert cal.scale2 == pytest.approx(-0.45, abs=0.02)
+    assert cal.scale4 == pytest.approx(-0.1, abs=0.08)
+    assert residual.shape == (n,)
+    assert np.median(np.abs(residual[~bad])) < 0.05

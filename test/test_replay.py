@@ -49,10 +49,45 @@ def test_readings_are_thinned_per_landmark_and_inflated(stream):
     for name in set(stream.obs_name):
         t = stream.obs_stamp[[n == name for n in stream.obs_name]]
         assert np.all(np.diff(t) >= stream.options.observation_interval - 1e-9)
-    rho = math.exp(-5.0 / 7.4)
-    assert stream.inflation == pytest.approx((1 + rho) / (1 - rho))
+    o = stream.options
+    rho_r = math.exp(-5.0 / o.correlation_time)
+    rho_b = math.exp(-5.0 / o.bearing_correlation_time)
+    assert stream.inflation == pytest.approx(((1 + rho_r) / (1 - rho_r), (1 + rho_b) / (1 - rho_b)))
     assert stream.raw_counts["readings_thinned"] > stream.obs_stamp.size
     assert replay.correlation_inflation(0.0, 7.4) == 1.0
+    # each observation: the calibrated range and its bearing, with the covariance of the
+    # sensor model whose range and bearing variances carry their own AR(1) factor
+    from orasis_uncertainty import motion_model as mm
+
+    rng = np.linalg.norm(stream.obs_point, axis=1)
+    bearing = np.arctan2(stream.obs_point[:, 1], stream.obs_point[:, 0])
+    n = o.sensor_noise
+    _, expected = mm.range_bearing_to_point(
+        rng,
+        bearing,
+        mm.RangeBearingNoise(
+            n.range_sigma0 * math.sqrt(stream.inflation[0]),
+            n.range_sigma_slope * math.sqrt(stream.inflation[0]),
+            n.bearing_sigma * math.sqrt(stream.inflation[1]),
+        ),
+    )
+    np.testing.assert_allclose(stream.obs_cov, expected, rtol=1e-12, atol=1e-15)
+
+
+def test_ranges_are_calibrated_before_they_become_points(stream):
+    import dataclasses
+
+    from orasis_uncertainty import motion_model as mm
+
+    raw = replay.build_stream(
+        dataclasses.replace(stream.options, range_calibration=mm.RangeCalibration.none())
+    )
+    np.testing.assert_array_equal(raw.obs_stamp, stream.obs_stamp)
+    r_raw = np.linalg.norm(raw.obs_point, axis=1)
+    bearing = np.arctan2(raw.obs_point[:, 1], raw.obs_point[:, 0])
+    expected = stream.options.range_calibration.correct(r_raw, bearing)
+    np.testing.assert_allclose(np.linalg.norm(stream.obs_point, axis=1), expected, rtol=1e-12)
+    assert not np.allclose(r_raw, expected, atol=0.01)
     assert replay.decimate(np.array([0.0, 1.0, 2.0]), np.array([6, 6, 6]), 0.0).all()
 
 
@@ -119,6 +154,8 @@ def test_offline_slice_writes_the_summary_without_importing_rclpy(tmp_path):
 def test_bad_arguments_are_refused(tmp_path):
     assert replay.main([str(tmp_path), "--robot", "1", "--offline"]) == 2
     assert replay.main([str(dataset6_path()), "--robot", "9", "--offline"]) == 2
+    for bad in ("1,2,3", "a,b,c,d", "0,-1,0,0"):
+        assert replay.main([str(dataset6_path()), "--robot", "1", "--range-calibration", bad]) == 2
     with pytest.raises(ValueError, match="observation_interval"):
         replay.ReplayOptions(dataset=dataset6_path(), robot=1, observation_interval=-1.0)
 

@@ -11,7 +11,8 @@ Both modes build one message stream from the dataset (:func:`build_stream`):
   estimator anchors ``odom`` at the first one, so the odometry frame is the robot's pose at
   the start of the replay and beacon estimates can be asked for in ``odom``;
 - ``observations`` (nav_msgs/Odometry, header.frame_id = base, child = ``landmark_<subject>``):
-  range-bearing readings as a position with the covariance of
+  range-bearing readings, their range corrected for the camera's bearing-dependent range
+  error (``motion_model.RangeCalibration``), as a position with the covariance of
   ``motion_model.RangeBearingNoise``, yaw variance "not measured" (1e6).
 
 ``--offline`` turns each message into the same core types with the same conversion functions
@@ -68,17 +69,24 @@ __all__ = [
 #: Variance of the odometry at its first stamp (the odom origin), m^2 and rad^2.
 ANCHOR_VARIANCE = 1e-9
 #: Errors of successive readings of one landmark are strongly correlated in time. Measured on
-#: dataset 6 (all robots, residuals against ground truth normalized by the range sigma,
-#: |z| < 4): correlation 0.97 / 0.87 / 0.77 / 0.59 / 0.39 / 0.28 at 0.25 / 1 / 2 / 4 / 8 /
-#: 16 s lag (bearing: 0.98 / 0.94 / 0.56 / 0.50 / 0.42 / 0.31), close to exp(-lag / 7.4 s) up
-#: to 8 s. Treating each reading as independent would count the same error dozens of times.
-#: The replay therefore keeps at most one reading per landmark every
-#: ``observation_interval`` seconds and inflates its covariance by the AR(1) factor
-#: (1 + rho) / (1 - rho), rho = exp(-interval / correlation_time): n such readings then carry
-#: the information of the whole correlated sequence. 5 s gives a factor 3.1 (sigma x 1.8), so
-#: the estimator's gate still sees 0.5 m outliers. ``observation_interval = 0`` replays every
-#: reading as independent (factor 1): the naive model, for comparison.
-DEFAULT_CORRELATION_TIME = 7.4
+#: dataset 6 (all robots, residuals against ground truth after the range calibration,
+#: normalized by the sigmas of ``RangeBearingNoise``, |z| < 4, pairs of readings of one
+#: landmark by one robot): range 0.86 / 0.86 / 0.81 / 0.77 / 0.69 / 0.62 / 0.55 at 0.25 / 1 /
+#: 2 / 4 / 8 / 16 / 32 s lag, bearing 0.60 / 0.57 / 0.52 / 0.48 / 0.42 / 0.35 / 0.24
+#: (``replay DATASET --calibrate`` prints them). Treating each reading as independent would
+#: count the same error dozens of times. The replay therefore keeps at most one reading per
+#: landmark every ``observation_interval`` seconds (5 s, kept from the first calibration) and
+#: inflates the range and the bearing variance by the AR(1) factors (1 + rho) / (1 - rho) of
+#: their own correlation at that interval, rho = exp(-interval / correlation_time); the
+#: correlation times are set so that rho(5 s) is the measured one (range 0.75 -> 17.3 s,
+#: bearing 0.46 -> 6.4 s; variance factors 7.0 and 2.7, sigma x 2.6 and x 1.6).
+#: ``observation_interval = 0`` replays every reading as independent (factor 1): the naive
+#: model, for comparison. (Before the range calibration the same measurement gave 0.97 / 0.87 /
+#: 0.77 / 0.59 / 0.39 / 0.28 and one time, 7.4 s, for both.) The slow part of the corrected
+#: range errors is mostly a bias per robot (medians after the leave-one-robot-out calibration
+#: -0.03 / +0.06 / -0.05 / +0.04 / -0.01 m) that no thinning averages away.
+DEFAULT_CORRELATION_TIME = 17.3
+DEFAULT_BEARING_CORRELATION_TIME = 6.4
 DEFAULT_OBSERVATION_INTERVAL = 5.0
 OBSERVATION_YAW_VARIANCE = conv.NOT_MEASURED_VARIANCE
 
@@ -95,9 +103,11 @@ class ReplayOptions:
     command_delay: float = mrclam.DEFAULT_COMMAND_DELAY
     motion_noise: mm.MotionNoise = field(default_factory=mm.MotionNoise)
     sensor_noise: mm.RangeBearingNoise = field(default_factory=mm.RangeBearingNoise)
+    range_calibration: mm.RangeCalibration = field(default_factory=mm.RangeCalibration)
     gate_probability: float = 0.997
     observation_interval: float = DEFAULT_OBSERVATION_INTERVAL  # s per landmark; 0 = all
-    correlation_time: float = DEFAULT_CORRELATION_TIME  # s, AR(1) time of the reading errors
+    correlation_time: float = DEFAULT_CORRELATION_TIME  # s, AR(1) time of the range errors
+    bearing_correlation_time: float = DEFAULT_BEARING_CORRELATION_TIME  # s, of the bearings
     odom_frame: str = "odom"
     base_frame: str = "base_link"
     checkpoint_period: float = 5.0  # s of data between snapshots of the estimates
@@ -114,8 +124,9 @@ class ReplayOptions:
             raise ValueError(f"gate_probability must be > 0, got {self.gate_probability}")
         if not self.observation_interval >= 0.0:
             raise ValueError(f"observation_interval must be >= 0, got {self.observation_interval}")
-        if not self.correlation_time > 0.0:
-            raise ValueError(f"correlation_time must be > 0, got {self.correlation_time}")
+        for name in ("correlation_time", "bearing_correlation_time"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not self.command_delay >= 0.0:
             raise ValueError(f"command_delay must be >= 0, got {self.command_delay}")
 
@@ -142,10 +153,12 @@ class ReplayStream:
     raw_counts: dict[str, int] = field(default_factory=dict)
 
     @property
-    def inflation(self) -> float:
-        """The covariance factor (1 + rho) / (1 - rho) applied to every observation."""
-        return correlation_inflation(
-            self.options.observation_interval, self.options.correlation_time
+    def inflation(self) -> tuple[float, float]:
+        """The variance factors (1 + rho) / (1 - rho) of the range and of the bearing."""
+        o = self.options
+        return (
+            correlation_inflation(o.observation_interval, o.correlation_time),
+            correlation_inflation(o.observation_interval, o.bearing_correlation_time),
         )
 
     @property
@@ -181,6 +194,21 @@ def decimate(t: np.ndarray, subject: np.ndarray, interval: float) -> np.ndarray:
             keep[k] = True
             last[s] = float(t[k])
     return keep
+
+
+def inflated_noise(options: ReplayOptions) -> mm.RangeBearingNoise:
+    """The sensor noise with the range and bearing sigmas scaled by sqrt of their AR(1)
+    factors (exact for the range: its sigma is linear in the constants)."""
+    n = options.sensor_noise
+    f_range = math.sqrt(
+        correlation_inflation(options.observation_interval, options.correlation_time)
+    )
+    f_bearing = math.sqrt(
+        correlation_inflation(options.observation_interval, options.bearing_correlation_time)
+    )
+    return mm.RangeBearingNoise(
+        n.range_sigma0 * f_range, n.range_sigma_slope * f_range, n.bearing_sigma * f_bearing
+    )
 
 
 def landmark_name(subject: int) -> str:
@@ -231,10 +259,8 @@ def build_stream(options: ReplayOptions) -> ReplayStream:
     poses = track.pose[at]
     parent = mm.parent_cov(poses, track.right_cov(at))
     parent = 0.5 * (parent + np.swapaxes(parent, 1, 2))
-    points, covs = mm.range_bearing_to_point(
-        meas.range[keep], meas.bearing[keep], options.sensor_noise
-    )
-    covs = covs * correlation_inflation(options.observation_interval, options.correlation_time)
+    corrected = options.range_calibration.correct(meas.range[keep], meas.bearing[keep])
+    points, covs = mm.range_bearing_to_point(corrected, meas.bearing[keep], inflated_noise(options))
     obs_after = np.searchsorted(stamps, m_t)  # stamps contains every m_t exactly
     anchor = run.groundtruth_pose(t_begin)
     gt = run.groundtruth
@@ -749,8 +775,10 @@ def evaluate(result: ReplayResult) -> dict[str, Any]:
         "sensor_noise": dataclasses.asdict(o.sensor_noise),
         "gate_probability": o.gate_probability,
         "observation_interval_s": o.observation_interval,
+        "range_calibration": dataclasses.asdict(o.range_calibration),
         "correlation_time_s": o.correlation_time,
-        "observation_inflation": s.inflation,
+        "bearing_correlation_time_s": o.bearing_correlation_time,
+        "observation_inflation": list(s.inflation),
     }
     return summary
 
@@ -825,6 +853,7 @@ def calibrate(
         gt = run.groundtruth
         cmd = cmd[(cmd[:, 0] >= gt[0, 0]) & (cmd[:, 0] <= gt[-1, 0])]
         runs.append((cmd, run.groundtruth_pose(cmd[:, 0])))
+    lines += _calibrate_sensor(data, robots)
     keys = ("k_along", "k_lateral", "k_turn", "k_drift")
     for window in windows:
         fits = [
@@ -853,6 +882,126 @@ def calibrate(
         lines.append(f"fit on {window:g} s windows ({n}): {fitted}")
         lines.append("    mean/median NEES (3 dof) by horizon: " + "  ".join(row))
     return "\n".join(lines)
+
+
+def _se2_wrap(angle: np.ndarray) -> np.ndarray:
+    from .. import se2 as _se2
+
+    return _se2.wrap_angle(angle)
+
+
+def _sensor_residuals(data: mrclam.MrclamDataset, robot: int) -> dict[str, np.ndarray]:
+    """Landmark readings of one robot inside its ground truth, with the true range / bearing."""
+    run = data.load_robot(robot)
+    m = run.measurements
+    gt = run.groundtruth
+    sel = (m.t >= gt[0, 0]) & (m.t <= gt[-1, 0])
+    pose = run.groundtruth_pose(m.t[sel])
+    lm = np.array([data.landmarks[int(s)][:2] for s in m.subject[sel]]).reshape(-1, 2)
+    d = lm - pose[:, :2]
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    return {
+        "t": m.t[sel],
+        "subject": m.subject[sel],
+        "range": m.range[sel],
+        "bearing": m.bearing[sel],
+        "true_range": np.hypot(lx, ly),
+        "bearing_error": _se2_wrap(m.bearing[sel] - np.arctan2(ly, lx)),
+    }
+
+
+def _lag_correlation(groups: list[tuple[np.ndarray, np.ndarray]], lag: float) -> float:
+    """Correlation of z(t) and z(t + lag) over pairs of readings of one landmark by one robot
+    (lag tolerance max(0.15 s, 15 %))."""
+    a, b = [], []
+    for t, z in groups:
+        j = np.searchsorted(t, t + lag)
+        i = np.flatnonzero(j < t.size)
+        j = j[i]
+        ok = np.abs(t[j] - t[i] - lag) < max(0.15, 0.15 * lag)
+        a.append(z[i[ok]])
+        b.append(z[j[ok]])
+    a, b = np.concatenate(a), np.concatenate(b)
+    return float(np.corrcoef(a, b)[0, 1]) if a.size > 2 else math.nan
+
+
+def _calibrate_sensor(data: mrclam.MrclamDataset, robots: list[int]) -> list[str]:
+    """Range calibration (pooled and leave-one-robot-out), residual sigmas, time correlation."""
+    per = {r: _sensor_residuals(data, r) for r in robots}
+    cat = {k: np.concatenate([per[r][k] for r in robots]) for k in per[robots[0]]}
+    robot_of = np.concatenate([np.full(per[r]["t"].size, r) for r in robots])
+
+    def robust(x: np.ndarray) -> float:
+        return 1.4826 * float(np.median(np.abs(x - np.median(x))))
+
+    cal, res = mm.fit_range_calibration(cat["range"], cat["bearing"], cat["true_range"])
+    raw = cat["range"] - cat["true_range"]
+    lines = [
+        f"range calibration, pooled ({raw.size} readings): d {cal.offset:.4f} m, "
+        f"c0 {cal.scale0:.4f}, c2 {cal.scale2:.4f}, c4 {cal.scale4:.4f}; "
+        f"|error| > 0.5 m: {np.mean(np.abs(raw) > 0.5):.2%} raw, {np.mean(np.abs(res) > 0.5):.2%} "
+        "corrected"
+    ]
+    if len(robots) > 1:
+        for r in robots:
+            out = robot_of != r
+            loo, _ = mm.fit_range_calibration(
+                cat["range"][out], cat["bearing"][out], cat["true_range"][out]
+            )
+            mine = robot_of == r
+            res_r = cat["range"][mine] - (
+                loo.offset + cat["true_range"][mine] * loo.scale(cat["bearing"][mine])
+            )
+            lines.append(
+                f"    without robot {r}: d {loo.offset:.4f}, c0 {loo.scale0:.4f}, "
+                f"c2 {loo.scale2:.4f}, c4 {loo.scale4:.4f}; robot {r} robust sigma "
+                f"{robust(raw[mine]):.3f} -> {robust(res_r):.3f} m, median "
+                f"{np.median(raw[mine]):+.3f} -> {np.median(res_r):+.3f} m"
+            )
+    bins = ((0.0, 1.5), (1.5, 2.5), (2.5, 3.5), (3.5, 5.0), (5.0, 9.0))
+    row = []
+    for lo, hi in bins:
+        q = (cat["true_range"] >= lo) & (cat["true_range"] < hi)
+        if np.count_nonzero(q) > 10:
+            row.append(
+                f"{np.median(cat['true_range'][q]):.1f} m "
+                f"{robust(raw[q]):.3f}->{robust(res[q]):.3f}"
+            )
+    lines.append("    robust range sigma by range bin (raw -> corrected): " + ", ".join(row))
+    # sigma_r = floor + slope r: weighted (by readings) fit of the bins, floor fixed
+    centre, sd, weight = [], [], []
+    for lo, hi in bins:
+        q = (cat["true_range"] >= lo) & (cat["true_range"] < hi)
+        if np.count_nonzero(q) > 10:
+            centre.append(float(np.median(cat["true_range"][q])))
+            sd.append(robust(res[q]))
+            weight.append(float(np.count_nonzero(q)))
+    centre, sd, weight = np.array(centre), np.array(sd), np.array(weight)
+    floor = mm.RangeBearingNoise().range_sigma0
+    slope = float(np.sum(weight * centre * (sd - floor)) / np.sum(weight * centre**2))
+    lines.append(f"    range sigma fit {floor:g} m + {slope:.4f} r")
+    lines.append(f"    robust bearing sigma {robust(cat['bearing_error']):.4f} rad")
+    noise = mm.RangeBearingNoise()
+    z_r = res / noise.range_sigma(cat["true_range"])
+    z_b = cat["bearing_error"] / noise.bearing_sigma
+    for name, z in (("range (corrected)", z_r), ("bearing", z_b)):
+        groups = []
+        for r in robots:
+            for lm in np.unique(cat["subject"]):
+                q = np.flatnonzero((robot_of == r) & (cat["subject"] == lm) & (np.abs(z) < 4.0))
+                if q.size >= 3:
+                    groups.append((cat["t"][q], z[q]))
+        corr = [
+            f"{lag:g}s {_lag_correlation(groups, lag):.2f}" for lag in (0.25, 1, 2, 4, 5, 8, 16, 32)
+        ]
+        lines.append(f"    time correlation of {name} errors: " + " ".join(corr))
+        rho = _lag_correlation(groups, DEFAULT_OBSERVATION_INTERVAL)
+        lines.append(
+            f"    -> AR(1) correlation time with that rho at {DEFAULT_OBSERVATION_INTERVAL:g} s: "
+            f"{-DEFAULT_OBSERVATION_INTERVAL / math.log(rho):.1f} s"
+        )
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -884,7 +1033,22 @@ def main(argv: list[str] | None = None) -> int:
         default=DEFAULT_OBSERVATION_INTERVAL,
         help="s between used readings of one landmark (0: all, as independent)",
     )
-    parser.add_argument("--correlation-time", type=float, default=DEFAULT_CORRELATION_TIME)
+    parser.add_argument(
+        "--correlation-time",
+        type=float,
+        default=DEFAULT_CORRELATION_TIME,
+        help="s, AR(1) correlation time of the range errors",
+    )
+    parser.add_argument(
+        "--bearing-correlation-time", type=float, default=DEFAULT_BEARING_CORRELATION_TIME
+    )
+    parser.add_argument(
+        "--range-calibration",
+        type=str,
+        default=None,
+        help="d,c0,c2,c4 of r_meas = d + r (1 + c0 + c2 b^2 + c4 b^4) (default: the dataset-6 "
+        "fit; 'none' for raw ranges)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     args = parser.parse_args(argv)
     if args.calibrate:
@@ -907,6 +1071,8 @@ def main(argv: list[str] | None = None) -> int:
             gate_probability=args.gate_probability,
             observation_interval=args.observation_interval,
             correlation_time=args.correlation_time,
+            bearing_correlation_time=args.bearing_correlation_time,
+            range_calibration=_parse_calibration(args.range_calibration),
         )
         stream = build_stream(options)
     except ValueError as exc:
@@ -931,6 +1097,20 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         print(f"figure: {args.figure}")
     return 0
+
+
+def _parse_calibration(text: str | None) -> mm.RangeCalibration:
+    if text is None:
+        return mm.RangeCalibration()
+    if text.strip().lower() == "none":
+        return mm.RangeCalibration.none()
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"--range-calibration: not numbers: {text!r}") from None
+    if len(values) != 4:
+        raise ValueError(f"--range-calibration: need 4 values d,c0,c2,c4, got {len(values)}")
+    return mm.RangeCalibration(*values)
 
 
 def _json_default(value: Any) -> Any:
