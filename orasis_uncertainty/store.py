@@ -282,7 +282,7 @@ class TransformStore:
         """(dim, Z matrix, kind, residual information) of an UncertainTransform."""
         return self._parse_relation_cov(relation, what)[:4]
 
-    def _parse_relation_cov(self, relation: Any, what: str):
+    def _parse_relation_cov(self, relation: Any, what: str, fast: bool = True):
         """(dim, Z, kind, residual information, residual covariance or None).
 
         The covariance is returned only where it is exact and cheap: the relation's own
@@ -295,7 +295,7 @@ class TransformStore:
             raise ValueError(
                 f"{what}: expected an UncertainTransform, got {type(relation).__name__}"
             )
-        if type(relation._mean) is _SE2 and self._dim != 3:
+        if fast and type(relation._mean) is _SE2 and self._dim != 3:
             fast = _parse_se2(relation)
             if fast is not None:
                 return fast
