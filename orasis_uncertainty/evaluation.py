@@ -9,7 +9,10 @@ the estimates). Beacon covariances are 2x2 position covariances in the anchor fr
 
 NEES of a position-only landmark: e^T P^-1 e with 2 degrees of freedom; for n consistent
 landmarks the mean NEES lies in ``statistics.nees_band(2, n)`` with probability 0.95.
-Inter-landmark distances need no alignment at all.
+Inter-landmark distances need no alignment at all. When the landmarks' errors are correlated
+(a map that shares the robot's error at its first sighting), their NEES values are not
+independent trials: ``mean_nees_band_shared`` gives the band of the mean under a joint
+covariance (seeded Monte Carlo).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ __all__ = [
     "beacon_errors",
     "best_fit_alignment",
     "interlandmark_errors",
+    "mean_nees_band_shared",
     "nees_summary",
     "position_rmse",
     "rmse",
@@ -182,3 +186,41 @@ def nees_summary(nees: np.ndarray, dof: int = 2, confidence: float = 0.95) -> di
         "nees_consistent": bool(low <= mean <= high),
         "nees_trials": int(nees.size),
     }
+
+
+def mean_nees_band_shared(
+    joint_cov: np.ndarray,
+    samples: int = 20000,
+    seed: int = 0,
+    confidence: float = 0.95,
+) -> tuple[float, float]:
+    """Two-sided band of the mean 2-dof NEES of n landmarks whose errors are jointly Gaussian.
+
+    ``joint_cov`` (2n, 2n) is the joint covariance of the n stacked position errors (x, y per
+    landmark); each landmark's NEES uses its own 2x2 marginal block, as the per-landmark NEES
+    does. With a block-diagonal ``joint_cov`` the band is the chi-square band
+    ``statistics.nees_band(2, n)`` (up to the Monte Carlo error of ``samples`` draws); shared
+    errors widen it. Seeded (``seed``), so the result is reproducible.
+    """
+    joint = np.asarray(joint_cov, dtype=float)
+    if joint.ndim != 2 or joint.shape[0] != joint.shape[1] or joint.shape[0] % 2 or joint.size == 0:
+        raise ValueError(f"joint_cov must be (2n, 2n), got shape {joint.shape}")
+    if not np.all(np.isfinite(joint)) or not np.allclose(joint, joint.T, atol=1e-12):
+        raise ValueError("joint_cov must be finite and symmetric")
+    if samples < 100:
+        raise ValueError(f"samples must be >= 100, got {samples}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    n = joint.shape[0] // 2
+    try:
+        chol = np.linalg.cholesky(joint)
+    except np.linalg.LinAlgError:
+        raise ValueError("joint_cov is not positive definite") from None
+    rng = np.random.default_rng(seed)
+    errors = (rng.standard_normal((samples, 2 * n)) @ chol.T).reshape(samples, n, 2)
+    blocks = np.stack([joint[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] for i in range(n)])
+    info = np.linalg.inv(blocks)
+    mean = np.einsum("sni,nij,snj->s", errors, info, errors) / n
+    tail = 100.0 * (1.0 - confidence) / 2.0
+    low, high = np.percentile(mean, [tail, 100.0 - tail])
+    return float(low), float(high)

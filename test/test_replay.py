@@ -230,3 +230,35 @@ def test_nees_summary_uses_the_chi_square_band_of_the_trials():
     assert s["nees_band"] == pytest.approx(list(nees_band(2, 3)))
     assert s["nees_consistent"] is True
     assert ev.nees_summary(np.array([50.0]), dof=2)["nees_consistent"] is False
+
+
+def test_batch_reference_recovers_a_consistent_map_and_gates_a_gross_error(stream):
+    # Readings made noise-free and consistent with the odometry messages: the landmarks sit
+    # where the first reading puts them; the full batch must return them (and gate nothing).
+    # One reading then moved by 3 m must be gated and leave the others where they were.
+    import dataclasses
+
+    from orasis_uncertainty import se2
+
+    first: dict[str, np.ndarray] = {}
+    points = stream.obs_point.copy()
+    for k, name in enumerate(stream.obs_name):
+        pose = stream.poses[stream.obs_after[k]]
+        if name not in first:
+            first[name] = se2.compose(pose, np.array([*points[k], 0.0]))[:2]
+        points[k] = se2.compose(se2.inverse(pose), np.array([*first[name], 0.0]))[:2]
+    clean = dataclasses.replace(stream, obs_point=points)
+    beacons, names, joint, gated = replay.batch_reference(clean)
+    assert gated == 0 and names == sorted(first)
+    assert joint.shape == (2 * len(names), 2 * len(names))
+    for name, (mean, cov) in beacons.items():
+        np.testing.assert_allclose(mean, first[name], atol=1e-6)
+        assert np.linalg.eigvalsh(cov)[0] > 0
+    k = next(i for i, n in enumerate(stream.obs_name) if stream.obs_name.count(n) >= 3)
+    bad_points = points.copy()
+    bad_points[k] += np.array([3.0, 0.0])
+    bad = dataclasses.replace(stream, obs_point=bad_points)
+    beacons_bad, _, _, gated_bad = replay.batch_reference(bad)
+    assert gated_bad == 1
+    for name, (mean, _) in beacons_bad.items():
+        np.testing.assert_allclose(mean, first[name], atol=1e-6)

@@ -59,6 +59,8 @@ __all__ = [
     "ReplayOptions",
     "ReplayResult",
     "ReplayStream",
+    "batch_reference",
+    "batch_summary",
     "build_stream",
     "evaluate",
     "main",
@@ -783,6 +785,173 @@ def evaluate(result: ReplayResult) -> dict[str, Any]:
     return summary
 
 
+def batch_reference(
+    stream: ReplayStream, iterations: int = 30, gate_rounds: int = 50
+) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], list[str], np.ndarray, int]:
+    """Full-batch optimum of the replay's own inputs: a diagnostic reference, not the estimator.
+
+    Unknowns: the robot's pose at the first stamp and at every observation stamp, and every
+    landmark, all in the odometry frame. Factors: a prior fixing the first pose, the odometry
+    increments between consecutive unknown poses exactly as the estimator derives them from two
+    messages (``"difference"``: D = P_a^-1 P_b, right covariance C_b - Ad(D^-1) C_a Ad(D^-1)^T),
+    and every observation with its covariance. Gauss-Newton to convergence, relinearizing
+    everything (no marginalization); then the reading with the largest squared Mahalanobis
+    distance, if it exceeds the estimator's gate, is dropped and the problem re-solved, up to
+    ``gate_rounds`` times (one at a time, so that a gross error does not drag the good readings
+    of its landmark out of the gate with it). Returns the landmarks (mean, covariance) as
+    ``ReplayResult.beacons``, their names in the order of the joint covariance, the joint (2n,
+    2n) landmark covariance and the number of readings gated.
+    """
+    from .. import se2 as g
+    from ..statistics import chi2_quantile
+
+    o = stream.options
+    idx = np.unique(np.concatenate([[0], stream.obs_after]))  # indices into stream.stamps
+    n_pose = idx.size
+    pose_of_obs = np.searchsorted(idx, stream.obs_after)
+    names = sorted(set(stream.obs_name))
+    slot = {n: k for k, n in enumerate(names)}
+    lm_of_obs = np.array([slot[n] for n in stream.obs_name], dtype=int)
+    # odometry factors: the increments and covariances the estimator would derive
+    poses = stream.poses[idx]
+    c, s_ = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    binv = np.zeros((n_pose, 3, 3))
+    binv[:, 0, 0], binv[:, 0, 1], binv[:, 1, 0], binv[:, 1, 1] = c, s_, -s_, c
+    binv[:, 2, 2] = 1.0
+    right = binv @ stream.parent_covs[idx] @ np.swapaxes(binv, 1, 2)
+    inc = g.compose(g.inverse(poses[:-1]), poses[1:])
+    ad = g.adjoint(g.inverse(inc))
+    inc_right = right[1:] - ad @ right[:-1] @ np.swapaxes(ad, 1, 2)
+    inc_cov = mm.parent_cov(inc, 0.5 * (inc_right + np.swapaxes(inc_right, 1, 2)))
+    inc_info = np.linalg.inv(inc_cov + np.eye(3) * 1e-15)
+    obs_info = np.linalg.inv(stream.obs_cov)
+    # initial values: dead reckoning, each landmark from its first reading
+    x = poses.copy()
+    lm = np.zeros((len(names), 2))
+    seen = np.zeros(len(names), dtype=bool)
+    for k in range(stream.obs_stamp.size):
+        j = lm_of_obs[k]
+        if not seen[j]:
+            p = x[pose_of_obs[k]]
+            cc, ss = math.cos(p[2]), math.sin(p[2])
+            lm[j] = p[:2] + np.array([[cc, -ss], [ss, cc]]) @ stream.obs_point[k]
+            seen[j] = True
+    gate = chi2_quantile(min(o.gate_probability, 0.999999999), 2)
+    active = np.ones(stream.obs_stamp.size, dtype=bool)
+    nx = 3 * n_pose + 2 * len(names)
+    hessian = np.eye(nx)
+
+    def observation_terms(x: np.ndarray, lm: np.ndarray, sel: np.ndarray):
+        p = x[pose_of_obs[sel]]
+        cc, ss = np.cos(p[:, 2]), np.sin(p[:, 2])
+        d = lm[lm_of_obs[sel]] - p[:, :2]
+        local = np.stack([cc * d[:, 0] + ss * d[:, 1], -ss * d[:, 0] + cc * d[:, 1]], axis=1)
+        err = local - stream.obs_point[sel]
+        jac = np.zeros((sel.size, 2, 5))
+        rt = np.stack([np.stack([cc, ss], 1), np.stack([-ss, cc], 1)], 1)  # R^T
+        jac[:, :, 0:2] = -rt
+        jac[:, 0, 2] = -ss * d[:, 0] + cc * d[:, 1]
+        jac[:, 1, 2] = -cc * d[:, 0] - ss * d[:, 1]
+        jac[:, :, 3:5] = rt
+        return err, jac
+
+    for _round in range(max(gate_rounds, 1)):
+        sel = np.flatnonzero(active)
+        for _it in range(iterations):
+            hessian = np.zeros((nx, nx))
+            grad = np.zeros(nx)
+            hessian[0:3, 0:3] += np.eye(3) / ANCHOR_VARIANCE
+            e0 = x[0] - poses[0]
+            e0[2] = g.wrap_angle(e0[2])
+            grad[0:3] += e0 / ANCHOR_VARIANCE
+            # odometry: e = (R_a^T (p_b - p_a) - d_xy, th_b - th_a - d_th)
+            xa, xb = x[:-1], x[1:]
+            ca, sa = np.cos(xa[:, 2]), np.sin(xa[:, 2])
+            dp = xb[:, :2] - xa[:, :2]
+            err = np.stack(
+                [
+                    ca * dp[:, 0] + sa * dp[:, 1] - inc[:, 0],
+                    -sa * dp[:, 0] + ca * dp[:, 1] - inc[:, 1],
+                    g.wrap_angle(xb[:, 2] - xa[:, 2] - inc[:, 2]),
+                ],
+                axis=1,
+            )
+            jac = np.zeros((n_pose - 1, 3, 6))
+            rt = np.stack([np.stack([ca, sa], 1), np.stack([-sa, ca], 1)], 1)
+            jac[:, 0:2, 0:2] = -rt
+            jac[:, 0, 2] = -sa * dp[:, 0] + ca * dp[:, 1]
+            jac[:, 1, 2] = -ca * dp[:, 0] - sa * dp[:, 1]
+            jac[:, 0:2, 3:5] = rt
+            jac[:, 2, 2], jac[:, 2, 5] = -1.0, 1.0
+            cols = 3 * np.arange(n_pose - 1)[:, None] + np.arange(6)[None, :]
+            _accumulate(hessian, grad, cols, jac, inc_info, err)
+            err, jac = observation_terms(x, lm, sel)
+            cols = np.concatenate(
+                [
+                    3 * pose_of_obs[sel][:, None] + np.arange(3)[None, :],
+                    3 * n_pose + 2 * lm_of_obs[sel][:, None] + np.arange(2)[None, :],
+                ],
+                axis=1,
+            )
+            _accumulate(hessian, grad, cols, jac, obs_info[sel], err)
+            step = -np.linalg.solve(hessian, grad)
+            x += step[: 3 * n_pose].reshape(n_pose, 3)
+            x[:, 2] = g.wrap_angle(x[:, 2])
+            lm += step[3 * n_pose :].reshape(-1, 2)
+            if np.max(np.abs(step)) < 1e-7:
+                break
+        err, _ = observation_terms(x, lm, sel)
+        d2 = np.einsum("ki,kij,kj->k", err, obs_info[sel], err)
+        worst = int(np.argmax(d2))
+        if d2[worst] <= gate:
+            break
+        active[sel[worst]] = False
+    cov = np.linalg.inv(hessian)[3 * n_pose :, 3 * n_pose :]
+    cov = 0.5 * (cov + cov.T)
+    beacons = {
+        n: (lm[k].copy(), cov[2 * k : 2 * k + 2, 2 * k : 2 * k + 2].copy()) for n, k in slot.items()
+    }
+    return beacons, names, cov, int(np.count_nonzero(~active))
+
+
+def _accumulate(
+    hessian: np.ndarray,
+    grad: np.ndarray,
+    cols: np.ndarray,
+    jac: np.ndarray,
+    info: np.ndarray,
+    err: np.ndarray,
+) -> None:
+    """Add sum_k J_k^T W_k J_k and J_k^T W_k e_k at the columns ``cols[k]`` (scatter-add)."""
+    jw = np.einsum("kri,krs->kis", jac, info)  # J^T W
+    blocks = np.einsum("kis,ksj->kij", jw, jac)
+    np.add.at(hessian, (cols[:, :, None], cols[:, None, :]), blocks)
+    np.add.at(grad, cols, np.einsum("kis,ks->ki", jw, err))
+
+
+def batch_summary(stream: ReplayStream) -> dict[str, Any]:
+    """The batch reference's landmark metrics, beside the estimator's (``--batch-reference``)."""
+    beacons, names, joint, gated = batch_reference(stream)
+    result = ReplayResult(stream, "batch", beacons, [], np.zeros((0, 4)), {}, {}, 0.0)
+    errors = ev.beacon_errors(result.beacons, stream.truth, stream.anchor_pose)
+    world = {e.name: e.estimate for e in errors}
+    # the joint covariance rotated into the world frame (the anchor's rotation per block)
+    c, s_ = math.cos(stream.anchor_pose[2]), math.sin(stream.anchor_pose[2])
+    big = np.kron(np.eye(len(names)), np.array([[c, -s_], [s_, c]]))
+    order = [names.index(e.name) for e in errors]
+    sel = np.concatenate([[2 * k, 2 * k + 1] for k in order]) if order else np.zeros(0, int)
+    joint_world = (big @ joint @ big.T)[np.ix_(sel, sel)]
+    out = {
+        "landmark_rmse_m": ev.rmse([e.distance for e in errors]),
+        "interlandmark_rmse_m": ev.rmse(ev.interlandmark_errors(world, stream.truth)),
+        "mean_nees": float(np.mean([e.nees for e in errors])) if errors else math.nan,
+        "gated": gated,
+    }
+    if errors:
+        out["mean_nees_band_shared"] = list(ev.mean_nees_band_shared(joint_world, seed=0))
+    return out
+
+
 def _trajectory_rmse(s: ReplayStream, t: np.ndarray, pose: np.ndarray) -> float:
     """Position RMSE of an odom-frame trajectory against ground truth, on the GT stamps."""
     gt = s.groundtruth
@@ -826,6 +995,14 @@ def format_summary(summary: dict[str, Any]) -> str:
     lines.append(
         "rejected              " + ", ".join(f"{k} {v}" for k, v in summary["rejected"].items())
     )
+    if "batch_reference" in summary:
+        b = summary["batch_reference"]
+        band = b.get("mean_nees_band_shared", [math.nan, math.nan])
+        lines.append(
+            f"batch reference       landmark RMSE {b['landmark_rmse_m']:.3f} m, inter-landmark "
+            f"{b['interlandmark_rmse_m']:.3f} m, mean NEES {b['mean_nees']:.2f} (band with the "
+            f"shared errors [{band[0]:.2f}, {band[1]:.2f}]), gated {b['gated']}"
+        )
     return "\n".join(lines)
 
 
@@ -1049,6 +1226,11 @@ def main(argv: list[str] | None = None) -> int:
         help="d,c0,c2,c4 of r_meas = d + r (1 + c0 + c2 b^2 + c4 b^4) (default: the dataset-6 "
         "fit; 'none' for raw ranges)",
     )
+    parser.add_argument(
+        "--batch-reference",
+        action="store_true",
+        help="also solve the same inputs as one full batch (diagnostic: the model's optimum)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     args = parser.parse_args(argv)
     if args.calibrate:
@@ -1083,6 +1265,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         result = run_online(stream, rate=args.rate, progress=not args.quiet)
     summary = evaluate(result)
+    if args.batch_reference:
+        summary["batch_reference"] = batch_summary(stream)
     print(format_summary(summary))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,52 @@
+"""Evaluation helpers: the band of the mean NEES when landmark errors share a component."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from orasis_uncertainty import evaluation as ev
+from orasis_uncertainty.statistics import nees_band
+
+
+def test_shared_band_of_independent_landmarks_is_the_chi_square_band():
+    # 15 independent landmarks with different covariances: 20,000 seeded draws reproduce the
+    # chi-square band of 15 trials to within its Monte Carlo error (~0.02 at these quantiles).
+    rng = np.random.default_rng(5)
+    blocks = []
+    for _ in range(15):
+        a = rng.normal(size=(2, 2))
+        blocks.append(a @ a.T + 0.1 * np.eye(2))
+    joint = np.zeros((30, 30))
+    for i, b in enumerate(blocks):
+        joint[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = b
+    low, high = ev.mean_nees_band_shared(joint, samples=20000, seed=1)
+    ref = nees_band(2, 15)
+    assert low == pytest.approx(ref[0], abs=0.05)
+    assert high == pytest.approx(ref[1], abs=0.08)
+
+
+def test_a_shared_error_widens_the_band_towards_a_single_trial():
+    # every landmark carries the same error (plus 1 % of its own): the mean NEES is then
+    # close to one chi-square(2) draw, whose 95 % band is [0.05, 7.4].
+    n = 10
+    joint = np.kron(np.ones((n, n)), np.eye(2)) + 0.01 * np.eye(2 * n)
+    low, high = ev.mean_nees_band_shared(joint, samples=20000, seed=2)
+    assert low < 0.1 and high > 6.5
+    assert low < nees_band(2, n)[0] and high > nees_band(2, n)[1]
+
+
+@pytest.mark.parametrize(
+    ("joint", "kwargs"),
+    [
+        (np.eye(3), {}),
+        (np.zeros((0, 0)), {}),
+        (np.array([[1.0, 2.0], [0.0, 1.0]]), {}),
+        (-np.eye(2), {}),
+        (np.eye(2), {"samples": 10}),
+        (np.eye(2), {"confidence": 1.0}),
+    ],
+)
+def test_bad_joint_covariances_are_refused(joint, kwargs):
+    with pytest.raises(ValueError):
+        ev.mean_nees_band_shared(joint, **kwargs)
