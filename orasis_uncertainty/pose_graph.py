@@ -735,6 +735,7 @@ class Component:
         free[self.dims(self.anchor)] = False
         free_idx = np.flatnonzero(free)
         prior = self._prior_setup()
+        contiguous_prior = prior is not None and np.array_equal(prior[0], np.arange(len(prior[0])))
         T = self.T[:n].copy()
         groups = self._group_factors(factors)
 
@@ -763,7 +764,7 @@ class Component:
                 np.add.at(H, (rb[:, :, None], ra[:, None, :]), np.swapaxes(Hab, 1, 2))
                 np.add.at(H, (rb[:, :, None], rb[:, None, :]), Hbb)
             if prior is not None:
-                ps, pidx, Lam, T0inv, ppoint = prior
+                ps, rows, Lam, T0inv, ppoint = prior
                 E = T0inv @ T[ps]
                 r = g.log(E)
                 J = g.jr_inv(r)
@@ -775,18 +776,25 @@ class Component:
                         + T0inv[ppoint][:, :d, d]
                     )
                     J[ppoint] = np.eye(D)
-                sel = pidx[1]
-                rv = r.reshape(-1)[sel]
-                Jfull = np.zeros((len(ps) * D, len(ps) * D))
-                for i in range(len(ps)):
-                    Jfull[i * D : (i + 1) * D, i * D : (i + 1) * D] = J[i]
-                Jv = Jfull[np.ix_(sel, sel)]
-                LJ = Lam @ Jv
-                cost += 0.5 * float(rv @ Lam @ rv)
+                # Lam: the prior information over all D dims of each prior frame, zero on
+                # the excluded ones (point rotations, the anchor); J is block diagonal, so
+                # J^T Lam J is formed block by block, O((p D)^2 D) instead of O((p D)^3)
+                p = len(ps)
+                rv = r.reshape(-1)
+                y = Lam @ rv
+                cost += 0.5 * float(rv @ y)
                 if want_h:
-                    rows = pidx[0]
-                    gvec[rows] += Jv.T @ (Lam @ rv)
-                    H[np.ix_(rows, rows)] += Jv.T @ LJ
+                    gvec[rows] += np.einsum("kji,kj->ki", J, y.reshape(p, D)).reshape(-1)
+                    m = p * D
+                    # J^T Lam J = J^T (J^T Lam)^T (Lam symmetric): two row-block products
+                    # J_i^T X[i, :] (stacked matmuls) around one transpose
+                    Jt = np.ascontiguousarray(np.swapaxes(J, 1, 2))
+                    JL = np.matmul(Jt, Lam.reshape(p, D, m)).reshape(m, m)
+                    JLJ = np.matmul(Jt, np.ascontiguousarray(JL.T).reshape(p, D, m))
+                    if contiguous_prior:  # the prior's frames are slots 0 .. p-1, in order
+                        H[:m, :m] += JLJ.reshape(m, m)
+                    else:
+                        H[np.ix_(rows, rows)] += JLJ.reshape(m, m)
             return H, gvec, cost
 
         converged = False
@@ -801,13 +809,15 @@ class Component:
             alpha = 1.0
             for _ in range(12):
                 Tn = T @ g.exp((alpha * step).reshape(n, D))
-                _, _, c_new = assemble(Tn, False)
+                # the linearization at the trial point is built with its cost: the full
+                # step is nearly always accepted and then needs no second assembly
+                Hn, gn, c_new = assemble(Tn, True)
                 if c_new <= cost * (1.0 + 1e-12) + 1e-300:
                     break
                 alpha *= 0.5
             T = Tn
             max_step = float(np.max(np.abs(alpha * step))) if step.size else 0.0
-            H, gvec, cost = assemble(T, True)
+            H, gvec, cost = Hn, gn, c_new
             if max_step < tol:
                 converged = True
                 break
@@ -843,11 +853,12 @@ class Component:
         if cache is not None and cache[0] == key and cache[1] is self.prior_P:
             Lam = cache[2]
         else:
-            Lam = _spd_inverse(self.prior_P[np.ix_(keep, keep)])
+            Lam = np.zeros((p * D, p * D))  # zero rows / columns on the excluded dims
+            Lam[np.ix_(keep, keep)] = _spd_inverse(self.prior_P[np.ix_(keep, keep)])
             self._prior_info_cache = (key, self.prior_P, Lam)
-        rows = (ps[:, None] * D + np.arange(D)).reshape(-1)[keep]
+        rows = (ps[:, None] * D + np.arange(D)).reshape(-1)
         T0inv = g.inv(self.prior_T)
-        return ps, (rows, keep), Lam, T0inv, self.point[ps].copy()
+        return ps, rows, Lam, T0inv, self.point[ps].copy()
 
     def _group_factors(self, factors: list[Factor]):
         groups: dict[tuple[str, int], list] = {}
