@@ -1,31 +1,48 @@
-"""Throughput and latency of the ``estimator`` node beside a plain rclpy relay (issue 5).
+"""Throughput and latency of the ``estimator`` node beside plain rclpy relays (issue 5).
 
-Both peers run as subprocesses with the same message types and QoS: they subscribe
-``observations`` (nav_msgs/Odometry, SensorDataQoS) and publish ``beacons`` (nav_msgs/Odometry,
-reliable, depth 100) from a SingleThreadedExecutor. The relay republishes each message; the
-estimator converts it, merges it into its store (50 beacons tracked) and publishes the touched
-beacon's new estimate. This process is the load generator and the receiver (one rclpy node,
+Peers, each a subprocess in a ROS domain of its own (``--domain`` D, D + 1, D + 2), all with
+the same message types and QoS: they subscribe ``observations`` (nav_msgs/Odometry,
+SensorDataQoS) and publish ``beacons`` (nav_msgs/Odometry, reliable, depth 100):
+
+- ``relay``: the plain rclpy relay (SingleThreadedExecutor.spin(), republishes each message);
+- ``relay_events``: the same relay on the node's executor (``estimator_node.make_executor``
+  and ``estimator_node.spin``: rclpy's EventsExecutor in short slices, or what
+  ``ORASIS_EXECUTOR`` selects), so the executor's share can be told apart;
+- ``estimator``: the installed ``estimator`` (config/estimator.yaml, ``publish_rate`` from
+  ``--publish-rate``, flood limits off): converts each observation, merges it into its store
+  (50 beacons tracked) and publishes the touched beacon's new estimate.
+
+This process is the load generator and the receiver (per domain one rclpy context and node,
 its executor in a thread); a beacons message is matched to the observation that caused it by
-its stamp (the estimator stamps its output with the newest accepted input stamp).
+its stamp (the estimator stamps its output with the newest accepted input stamp; periodic
+republishing of all beacons is not counted). All peers stay up for the whole run; each of
+``--rounds`` rounds measures every peer in turn (the order rotates), so the load of the
+shared machine falls on all of them alike. Per peer and round:
 
-Phases per peer:
-1. seed: one observation for each of the 50 beacons (so 50 are tracked);
-2. latency: observations paced at ``--rate`` (default 500/s) for ``--seconds``: p50/p99 of
+1. latency: observations paced at ``--rate`` (default 500/s) for ``--seconds``: p50/p99 of
    publish -> receive of the caused beacons message, and the fraction answered;
-3. throughput: observations offered at ``--offered`` (default 3000/s, paced) for
-   ``--seconds``: outputs received per second after a 0.5 s warm-up (sustained; overload
+2. throughput: observations offered at ``--offered`` (default 3000/s, paced) for
+   ``--seconds``: answers received per second after a 0.5 s warm-up (sustained; overload
    drops at the best-effort subscription are part of the measurement).
 
-Goal (issue 5): estimator throughput >= 80 % of the relay's, and p99 added latency (estimator
-p99 - relay p99) <= 2 ms at 500 observations/s. Loopback only (ROS_AUTOMATIC_DISCOVERY_RANGE=
-LOCALHOST), own ROS_DOMAIN_ID (default 31; the node helper's ad-hoc range is 20-39).
+In both phases the peer's CPU time (user + system, /proc) per answer is recorded too: on this
+shared 2-core machine the wall-clock figures swing with the other processes' load, the CPU
+cost per message much less, and relay CPU / estimator CPU per answer is what the throughput
+ratio would be if each peer had a core of its own (a CPU-bound estimate, printed beside it).
 
-    .venv/bin/python bench/bench_node_throughput.py [--rate 500] [--seconds 4] [--domain 31]
+Goal (issue 5): estimator throughput >= 80 % of the relay's, and p99 added latency (estimator
+p99 - relay p99) <= 2 ms at 500 observations/s; printed against both relays (medians over the
+rounds). Loopback only (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST); the three domain ids are
+locked like the test harness's (test/ros_harness.py), so no test shares them.
+
+    .venv/bin/python bench/bench_node_throughput.py [--rate 500] [--seconds 2] [--rounds 3]
+        [--domain 21] [--publish-rate 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import fcntl
 import os
 import subprocess
 import sys
@@ -38,6 +55,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 N_BEACONS = 50
 C_OBS = np.diag([0.04, 0.03, 0.01])
+PEERS = ("relay", "relay_events", "estimator")
+DOMAIN_LOCK_DIR = Path("/tmp/orasis-ros-domains")  # the test harness's lock files
 
 
 def _env(domain: int) -> dict[str, str]:
@@ -48,6 +67,18 @@ def _env(domain: int) -> dict[str, str]:
     env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
     env["PYTHONUNBUFFERED"] = "1"
     return env
+
+
+def _lock_domain(domain: int) -> int:
+    """Hold the harness's flock on ``domain`` for the life of this process (fd returned)."""
+    DOMAIN_LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    fd = os.open(DOMAIN_LOCK_DIR / f"{domain}.lock", os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise SystemExit(f"ROS domain {domain} is in use (locked); pick another --domain") from None
+    return fd
 
 
 def _reliable(depth: int):
@@ -62,23 +93,30 @@ def _reliable(depth: int):
 
 
 # ---------------------------------------------------------------------------------------------
-# the relay peer (run as a subprocess: `bench_node_throughput.py --relay`)
+# the relay peers (run as subprocesses: `bench_node_throughput.py --relay plain|events`)
 
 
-def relay_main() -> int:
+def relay_main(kind: str) -> int:
+    """A relay: subscribe observations, republish each message on beacons. ``plain`` spins a
+    SingleThreadedExecutor; ``events`` the executor the estimator node uses, the same way."""
     import rclpy
     from nav_msgs.msg import Odometry
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.qos import qos_profile_sensor_data
 
+    from orasis_uncertainty.ros import estimator_node
+
     rclpy.init()
     node = rclpy.create_node("relay")
     pub = node.create_publisher(Odometry, "beacons", _reliable(100))
     node.create_subscription(Odometry, "observations", pub.publish, qos_profile_sensor_data)
-    ex = SingleThreadedExecutor()
+    ex = SingleThreadedExecutor() if kind == "plain" else estimator_node.make_executor()
     ex.add_node(node)
     try:
-        ex.spin()
+        if kind == "plain":
+            ex.spin()
+        else:
+            estimator_node.spin(ex)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -119,15 +157,12 @@ class Load:
     def __init__(self, node) -> None:
         from nav_msgs.msg import Odometry
 
-        from orasis_uncertainty.ros import conversions as cv
-
-        self.cv = cv
         self.pub = node.create_publisher(Odometry, "observations", _reliable(100))
         self.lock = threading.Lock()
         self.sent: dict[int, float] = {}
         self.latency: list[float] = []
         self.received = 0
-        self.recv_times: list[float] = []
+        self.answer_times: list[float] = []
         node.create_subscription(Odometry, "beacons", self._on_beacon, _reliable(1000))
         self.tick = 0
         self.templates = observation_messages()
@@ -137,10 +172,10 @@ class Load:
         key = msg.header.stamp.sec * 10_000 + round(msg.header.stamp.nanosec / 100_000)
         with self.lock:
             self.received += 1
-            self.recv_times.append(now)
             t0 = self.sent.pop(key, None)
             if t0 is not None:
                 self.latency.append(now - t0)
+                self.answer_times.append(now)
 
     def publish_one(self) -> None:
         """One observation of the next beacon (round robin), stamp on a 0.1 ms grid.
@@ -164,7 +199,7 @@ class Load:
             self.sent.clear()
             self.latency.clear()
             self.received = 0
-            self.recv_times.clear()
+            self.answer_times.clear()
 
 
 def _wait(pred, timeout: float, what: str) -> None:
@@ -176,38 +211,75 @@ def _wait(pred, timeout: float, what: str) -> None:
         ev.wait(0.02)
 
 
-def measure(kind: str, args, ros_node, executor) -> dict[str, float]:
-    env = _env(args.domain)
-    if kind == "estimator":
-        exe = Path(sys.executable).parent / "estimator"
-        params = REPO / "bench" / "out" / "bench_node_params.yaml"
-        params.parent.mkdir(parents=True, exist_ok=True)
-        params.write_text(
-            "estimator:\n  ros__parameters:\n"
-            "    publish_rate: 1.0\n    max_observation_rate: 100000.0\n"
-            "    rate_burst: 1.0\n    diagnostics_period: 1.0\n    log_throttle_period: 5.0\n"
+def _wait_prime(load: Load, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while load.received == 0:
+        if time.monotonic() > deadline:
+            raise TimeoutError("no answer from the peer")
+        load.publish_one()
+        time.sleep(0.05)
+
+
+class Peer:
+    """One peer process, its domain's rclpy context, load node and receiver thread."""
+
+    def __init__(self, kind: str, domain: int, args) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.kind = kind
+        self.proc = subprocess.Popen(
+            self._argv(kind, args),
+            env=_env(domain),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
         )
-        argv = [str(exe), "--ros-args", "--params-file", str(REPO / "config" / "estimator.yaml")]
-        argv += ["--params-file", str(params)]
-    else:
-        argv = [sys.executable, str(Path(__file__).resolve()), "--relay"]
-    proc = subprocess.Popen(
-        argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-    )
-    load = Load(ros_node)
-    try:
-        _wait(lambda: load.pub.get_subscription_count() > 0, 30.0, f"{kind} to subscribe")
-        # prime until answers come back (both discovery directions matched)
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node(f"bench_load_{kind}", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.load = Load(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    @staticmethod
+    def _argv(kind: str, args) -> list[str]:
+        if kind == "estimator":
+            exe = Path(sys.executable).parent / "estimator"
+            params = REPO / "bench" / "out" / "bench_node_params.yaml"
+            params.parent.mkdir(parents=True, exist_ok=True)
+            params.write_text(
+                "estimator:\n  ros__parameters:\n"
+                f"    publish_rate: {float(args.publish_rate)}\n"
+                "    max_observation_rate: 100000.0\n"
+                "    rate_burst: 1.0\n    diagnostics_period: 1.0\n    log_throttle_period: 5.0\n"
+            )
+            argv = [str(exe), "--ros-args"]
+            argv += ["--params-file", str(REPO / "config" / "estimator.yaml")]
+            return [*argv, "--params-file", str(params)]
+        relay = "plain" if kind == "relay" else "events"
+        return [sys.executable, str(Path(__file__).resolve()), "--relay", relay]
+
+    def prepare(self) -> None:
+        """Wait for the match both ways, then seed the 50 beacons (one observation each)."""
+        load = self.load
+        _wait(lambda: load.pub.get_subscription_count() > 0, 30.0, f"{self.kind} to subscribe")
         load.reset()
         _wait_prime(load, 20.0)
-        # 1. seed the 50 beacons
         load.reset()
         for _ in range(N_BEACONS):
             load.publish_one()
             time.sleep(0.005)
-        _wait(lambda: load.received >= N_BEACONS, 20.0, "the 50 seed answers")
-        # 2. latency at the paced rate
+        _wait(lambda: load.received >= N_BEACONS, 20.0, f"the 50 seed answers of {self.kind}")
+
+    def measure(self, args) -> dict[str, float]:
+        """The latency phase, then the throughput phase (see the module docstring)."""
+        load = self.load
         load.reset()
+        cpu0 = _cpu_seconds(self.proc.pid)
         period = 1.0 / args.rate
         n = int(args.rate * args.seconds)
         t0 = time.perf_counter()
@@ -220,51 +292,68 @@ def measure(kind: str, args, ros_node, executor) -> dict[str, float]:
                 time.sleep(min(dt, 0.0005) if dt > 0.0002 else 0)
             load.publish_one()
         deadline = time.perf_counter() + 2.0
-        while time.perf_counter() < deadline and load.received < n:
+        while time.perf_counter() < deadline and len(load.latency) < n:
             time.sleep(0.01)
         with load.lock:
             lat = np.array(load.latency) * 1e3
-            answered = len(load.latency) / n  # matched answers (periodic ones excluded)
-        # 3. throughput: offered paced at --offered (beyond what either peer can take), so
-        # this process's receiver thread is not starved by a flat-out publishing loop
+            answered = len(load.latency) / n
+        cpu_paced = (_cpu_seconds(self.proc.pid) - cpu0) / max(len(lat), 1)
+        # throughput: offered paced at --offered (beyond what either peer can take), so this
+        # process's receiver thread is not starved by a flat-out publishing loop
         load.reset()
+        cpu0 = _cpu_seconds(self.proc.pid)
         period = 1.0 / args.offered
         n = int(args.offered * args.seconds)
         t_start = time.perf_counter()
         for i in range(n):
-            target = t_start + i * period
-            dt = target - time.perf_counter()
+            dt = t_start + i * period - time.perf_counter()
             if dt > 0:
                 time.sleep(dt)
             load.publish_one()
         t_end = time.perf_counter()
         time.sleep(0.5)
-        offered = n
         with load.lock:
-            times = np.array(load.recv_times)
+            times = np.array(load.answer_times)
+        cpu_loaded = (_cpu_seconds(self.proc.pid) - cpu0) / max(times.size, 1)
         window = times[(times >= t_start + 0.5) & (times <= t_end)]
-        sustained = len(window) / max(t_end - t_start - 0.5, 1e-9)
         return {
             "p50_ms": float(np.percentile(lat, 50)) if lat.size else float("nan"),
             "p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
             "answered": answered,
-            "offered_per_s": offered / (t_end - t_start),
-            "sustained_per_s": sustained,
+            "offered_per_s": n / (t_end - t_start),
+            "sustained_per_s": len(window) / max(t_end - t_start - 0.5, 1e-9),
+            "cpu_ms_paced": 1e3 * cpu_paced,
+            "cpu_ms_loaded": 1e3 * cpu_loaded,
         }
-    finally:
-        proc.send_signal(2)
+
+    def close(self) -> None:
+        self.proc.send_signal(2)
         try:
-            proc.wait(timeout=10)
+            self.proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            proc.kill()
-        if proc.returncode not in (0, None):
-            print(f"{kind} exited {proc.returncode}: {proc.stderr.read()[-2000:]}", file=sys.stderr)
+            self.proc.kill()
+            self.proc.wait()
+            print(f"{self.kind} did not stop on SIGINT (killed)", file=sys.stderr)
+        if self.proc.returncode != 0:
+            err = self.proc.stderr.read()[-2000:]
+            print(f"{self.kind} exited {self.proc.returncode}: {err}", file=sys.stderr)
+        self.executor.shutdown(timeout_sec=1.0)
+        self.thread.join(timeout=2.0)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (Linux /proc; 10 ms resolution)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def in_process_cost() -> dict[str, float]:
     """Where the estimator's time goes: the same path as its observation callback, timed per
     step without rclpy (conversion, Estimator.observe = store update, estimate query, output
-    message), 50 beacons tracked."""
+    message), 50 beacons tracked; median over 5 x 200 observations, plus the p99 of the total
+    per observation (a preemption by another process on a loaded machine shows up there)."""
     from nav_msgs.msg import Odometry
 
     from orasis_uncertainty.estimator import Estimator, EstimatorConfig
@@ -274,6 +363,8 @@ def in_process_cost() -> dict[str, float]:
     msgs = observation_messages()
     steps = {"conversion": [], "Estimator.observe (store update)": [], "estimate query": []}
     steps["output message"] = []
+    totals: list[float] = []
+    o = Odometry()
     k = 0
     for rep in range(6):
         acc = dict.fromkeys(steps, 0.0)
@@ -288,89 +379,110 @@ def in_process_cost() -> dict[str, float]:
             t2 = time.perf_counter()
             ut = est.estimate(out.beacon)
             t3 = time.perf_counter()
-            o = Odometry()
             cv.fill_odometry(o, "base_link", out.beacon, est.stamp, ut)
             t4 = time.perf_counter()
             for name, dt in zip(steps, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
                 acc[name] += dt
+            if rep:
+                totals.append(t4 - t0)
         if rep:  # the first round warms up (and seeds the 50 beacons)
             for name in steps:
                 steps[name].append(acc[name] / 200 * 1e3)
     out = {name: float(np.median(v)) for name, v in steps.items()}
     out["total"] = sum(out.values())
+    out["p99 of the total per observation"] = float(np.percentile(totals, 99) * 1e3)
     return out
 
 
-def _wait_prime(load: Load, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while load.received == 0:
-        if time.monotonic() > deadline:
-            raise TimeoutError("no answer from the peer")
-        load.publish_one()
-        time.sleep(0.05)
+def _row(kind: str, rnd: str, x: dict[str, float]) -> str:
+    return (
+        f"| {kind} | {rnd} | {x['p50_ms']:.3f} | {x['p99_ms']:.3f} | {100 * x['answered']:.1f} % "
+        f"| {x['offered_per_s']:.0f} | {x['sustained_per_s']:.0f} | {x['cpu_ms_paced']:.3f} "
+        f"| {x['cpu_ms_loaded']:.3f} |"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--relay", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--relay", choices=("plain", "events"), help=argparse.SUPPRESS)
     ap.add_argument("--rate", type=float, default=500.0, help="paced observations/s")
-    ap.add_argument("--seconds", type=float, default=4.0, help="duration of each phase")
+    ap.add_argument("--seconds", type=float, default=2.0, help="duration of each phase")
     ap.add_argument(
-        "--offered", type=float, default=3000.0, help="offered observations/s in phase 3"
+        "--offered", type=float, default=3000.0, help="offered observations/s in phase 2"
     )
-    ap.add_argument("--domain", type=int, default=31, help="ROS_DOMAIN_ID (default 31)")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds over all peers")
+    ap.add_argument(
+        "--publish-rate", type=float, default=1.0, help="the estimator's publish_rate (Hz)"
+    )
+    ap.add_argument(
+        "--domain", type=int, default=21, help="first of three ROS_DOMAIN_IDs (default 21)"
+    )
     args = ap.parse_args(argv)
     if args.relay:
-        return relay_main()
+        return relay_main(args.relay)
+    for d in range(args.domain, args.domain + len(PEERS)):
+        _lock_domain(d)
     os.environ.update(_env(args.domain))
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-
-    rclpy.init(domain_id=args.domain)
-    results = {}
-    for kind in ("relay", "estimator"):
-        node = rclpy.create_node(f"bench_load_{kind}")
-        ex = SingleThreadedExecutor()
-        ex.add_node(node)
-        th = threading.Thread(target=ex.spin, daemon=True)
-        th.start()
-        try:
-            results[kind] = measure(kind, args, node, ex)
-        finally:
-            ex.shutdown(timeout_sec=1.0)
-            th.join(timeout=2.0)
-            node.destroy_node()
-    rclpy.try_shutdown()
+    peers: dict[str, Peer] = {}
+    results: dict[str, list[dict[str, float]]] = {kind: [] for kind in PEERS}
+    try:
+        for i, kind in enumerate(PEERS):
+            peers[kind] = Peer(kind, args.domain + i, args)
+        for peer in peers.values():
+            peer.prepare()
+        for r in range(args.rounds):
+            order = PEERS[r % len(PEERS) :] + PEERS[: r % len(PEERS)]
+            for kind in order:
+                results[kind].append(peers[kind].measure(args))
+    finally:
+        for peer in peers.values():
+            peer.close()
     inproc = in_process_cost()
-    r, e = results["relay"], results["estimator"]
+
     print(
         f"# bench_node_throughput: {N_BEACONS} beacons tracked, paced at {args.rate:g} obs/s "
-        f"for {args.seconds:g} s, then offered at {args.offered:g} obs/s for {args.seconds:g} s"
+        f"for {args.seconds:g} s, then offered at {args.offered:g} obs/s for {args.seconds:g} s; "
+        f"{args.rounds} round(s); estimator publish_rate {args.publish_rate:g} Hz; executor "
+        f"{os.environ.get('ORASIS_EXECUTOR') or 'events'} (estimator, relay_events)"
     )
     print()
     print(
-        "| peer | p50 latency (ms) | p99 latency (ms) | answered at pace | offered (obs/s) "
-        "| sustained (obs/s) |"
+        "| peer | round | p50 latency (ms) | p99 latency (ms) | answered at pace "
+        "| offered (obs/s) | sustained (obs/s) | CPU ms / answer at pace | CPU ms / answer loaded |"
     )
-    print("|---|---|---|---|---|---|")
-    for kind, x in results.items():
+    print("|---|---|---|---|---|---|---|---|---|")
+    med: dict[str, dict[str, float]] = {}
+    for kind in PEERS:
+        for r, x in enumerate(results[kind]):
+            print(_row(kind, str(r + 1), x))
+        med[kind] = {k: float(np.median([x[k] for x in results[kind]])) for k in results[kind][0]}
+        print(_row(kind, "median", med[kind]))
+    est = results["estimator"]
+    print()
+    for relay in ("relay", "relay_events"):
+        pairs = list(zip(est, results[relay], strict=True))
+        ratios = [e["sustained_per_s"] / r["sustained_per_s"] for e, r in pairs]
+        added = [e["p99_ms"] - r["p99_ms"] for e, r in pairs]
+        ratio, add = float(np.median(ratios)), float(np.median(added))
         print(
-            f"| {kind} | {x['p50_ms']:.3f} | {x['p99_ms']:.3f} | {100 * x['answered']:.1f} % "
-            f"| {x['offered_per_s']:.0f} | {x['sustained_per_s']:.0f} |"
+            f"vs {relay}: throughput ratio {100 * ratio:.1f} % (rounds: "
+            f"{', '.join(f'{100 * x:.0f}' for x in ratios)}; goal >= 80 %: "
+            f"{'met' if ratio >= 0.8 else 'NOT met'}), p99 added at {args.rate:g} obs/s "
+            f"{add:.3f} ms (rounds: {', '.join(f'{x:.1f}' for x in added)}; goal <= 2 ms: "
+            f"{'met' if add <= 2.0 else 'NOT met'}) [medians of the rounds]"
         )
-    ratio = e["sustained_per_s"] / r["sustained_per_s"]
-    added = e["p99_ms"] - r["p99_ms"]
+    for relay in ("relay", "relay_events"):
+        cpu = [
+            r["cpu_ms_loaded"] / e["cpu_ms_loaded"]
+            for e, r in zip(est, results[relay], strict=True)
+        ]
+        print(
+            f"CPU per answer under load, {relay} / estimator: {100 * float(np.median(cpu)):.1f} % "
+            f"(rounds: {', '.join(f'{100 * x:.0f}' for x in cpu)}; the CPU-bound estimate "
+            "of the throughput ratio)"
+        )
     print()
-    print(
-        f"throughput ratio estimator / relay: {100 * ratio:.1f} % (goal >= 80 %): "
-        f"{'met' if ratio >= 0.8 else 'NOT met'}"
-    )
-    print(
-        f"p99 added latency at {args.rate:g} obs/s: {added:.3f} ms (goal <= 2 ms): "
-        f"{'met' if added <= 2.0 else 'NOT met'}"
-    )
-    print()
-    print("estimator: in-process cost of one observation, no ROS graph (median of 5 x 200, ms):")
+    print("estimator: in-process cost of one observation, no ROS graph (ms):")
     for name, ms in inproc.items():
         print(f"  {name}: {ms:.3f}")
     return 0

@@ -43,6 +43,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+if "numpy" not in sys.modules:
+    # The `estimator` executable (this module is what it imports first): one OpenBLAS thread
+    # unless the user set OPENBLAS_NUM_THREADS. The store's matrices are small; threaded BLAS
+    # made its keyframe update 2-5x slower on a 2-core machine. Read when numpy loads, so
+    # it only applies (and is only set) in a process that has not imported numpy yet.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -75,6 +82,12 @@ from orasis_uncertainty.se3 import SE3
 from orasis_uncertainty.uncertain_transform import UncertainTransform
 
 NODE_NAME = "estimator"
+
+#: Periodic publishing is spread over ticks of at most this many beacon messages (a publish
+#: costs 0.1-0.4 ms here), so no periodic callback holds up the observations for long.
+BEACONS_PER_TICK = 2
+#: Highest tick rate of the periodic publishing (beyond it, slices grow instead).
+MAX_TICK_RATE = 500.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -320,7 +333,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec(
         "publish_rate",
         10.0,
-        "Rate at which all beacons, the relations and the markers are published",
+        "Rate at which all beacons, the relations and the markers are published (spread "
+        f"over each period: timer ticks of at most {BEACONS_PER_TICK} beacons, more when that "
+        f"would exceed {MAX_TICK_RATE:g} ticks/s, then one tick with the relations and the "
+        "markers; every beacon goes out once per period)",
         unit="Hz",
         value_range=(0.1, 1000.0),
     ),
@@ -601,8 +617,14 @@ class EstimatorNode(Node):
         self._last_log: dict[str, float] = {}
         self._suppressed: Counter[str] = Counter()
         self._last_pub_stamp = 0.0
-        self._beacon_msgs: tuple[tuple, list] | None = None
         self._answer = Odometry()
+        # periodic publishing in slices (see _publish_tick)
+        self._periodic: dict[str, tuple[tuple, Odometry, UncertainTransform]] = {}
+        self._round: list[list[str]] = []
+        self._round_estimates: list[tuple[str, UncertainTransform]] = []
+        self._round_markers = False
+        self._tick_index = 0
+        self._ticks_per_round = 1
 
         sensor = qos_profile_sensor_data
         guard = self._guarded
@@ -626,9 +648,8 @@ class EstimatorNode(Node):
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", _reliable(10))
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_service(Trigger, "~/save", self._on_save)
-        self._publish_timer = self.create_timer(
-            1.0 / float(self.param("publish_rate")), self._publish_all
-        )
+        self._publish_rate = float(self.param("publish_rate"))
+        self._publish_timer = self.create_timer(1.0 / self._publish_rate, self._publish_tick)
         self._diag_timer = self.create_timer(
             float(self.param("diagnostics_period")), self._publish_diagnostics
         )
@@ -729,10 +750,8 @@ class EstimatorNode(Node):
         if "log_throttle_period" in changes:
             self._throttle = float(changes["log_throttle_period"])
         if "publish_rate" in changes:
-            self.destroy_timer(self._publish_timer)
-            self._publish_timer = self.create_timer(
-                1.0 / float(changes["publish_rate"]), self._publish_all
-            )
+            # takes effect with the next round (its tick period is set when it is planned)
+            self._publish_rate = float(changes["publish_rate"])
         if "diagnostics_period" in changes:
             self.destroy_timer(self._diag_timer)
             self._diag_timer = self.create_timer(
@@ -877,20 +896,57 @@ class EstimatorNode(Node):
         conv.fill_odometry(msg, self.estimator.config.publish_frame, beacon, self._out_stamp(), ut)
         self._pub_beacons.publish(msg)
 
-    def _publish_all(self) -> None:
+    def _plan_round(self) -> None:
+        """Split the next round of periodic publishing into ticks: ceil(n / BEACONS_PER_TICK)
+        slices of the beacons, then one tick for the relations and the markers, all within
+        one 1 / publish_rate period (the timer's period is set to period / ticks). Beyond
+        MAX_TICK_RATE the slices get larger instead of the ticks more frequent."""
+        names = self.estimator.beacons
+        max_ticks = max(1, int(MAX_TICK_RATE / self._publish_rate))
+        ticks = min(math.ceil(len(names) / BEACONS_PER_TICK) + 1, max_ticks)
+        if ticks == 1:
+            self._round = [names]  # everything in one tick
+        else:
+            size = math.ceil(len(names) / (ticks - 1))
+            self._round = [names[i : i + size] for i in range(0, len(names), size)]
+            self._round += [[]] * (ticks - 1 - len(self._round))
+            self._round.append([])  # the relations / markers tick
+        self._round_estimates = []
+        self._round_markers = self._pub_markers.get_subscription_count() > 0
+        self._tick_index = 0
+        period_ns = round(1e9 / (self._publish_rate * ticks))
+        if ticks != self._ticks_per_round or self._publish_timer.timer_period_ns != period_ns:
+            self._ticks_per_round = ticks
+            self._publish_timer.timer_period_ns = period_ns
+
+    def _publish_tick(self) -> None:
+        """One tick of the periodic publishing: a slice of the beacons, or (last tick of the
+        round) the relations and the markers. Every beacon is published once per round, and a
+        round lasts 1 / publish_rate, so each beacon goes out at publish_rate; no tick blocks
+        the node for longer than about BEACONS_PER_TICK beacon messages take."""
+        if self._tick_index >= len(self._round):
+            self._plan_round()
+        i = self._tick_index
+        self._tick_index += 1
         stamp = self._out_stamp()
         frame = self.estimator.config.publish_frame
-        estimates = self.estimator.estimates()
         key = (self.estimator.version, stamp, frame)
-        if self._beacon_msgs is None or self._beacon_msgs[0] != key:
-            msgs = []
-            for beacon, ut in estimates:
-                msg = Odometry()
+        for beacon in self._round[i]:
+            cached = self._periodic.get(beacon)
+            if cached is None or cached[0] != key:
+                try:
+                    ut = self.estimator.estimate(beacon)
+                except ValueError:
+                    continue  # not related to output_frame (yet)
+                msg = cached[1] if cached is not None else Odometry()
                 conv.fill_odometry(msg, frame, beacon, stamp, ut)
-                msgs.append(msg)
-            self._beacon_msgs = (key, msgs)  # nothing changed since: republish these
-        for msg in self._beacon_msgs[1]:
-            self._pub_beacons.publish(msg)
+                cached = (key, msg, ut)
+                self._periodic[beacon] = cached  # unchanged since: republish this one
+            self._pub_beacons.publish(cached[1])
+            if self._round_markers:
+                self._round_estimates.append((beacon, cached[2]))
+        if self._tick_index < len(self._round):
+            return
         for a, b in self._relations:
             try:
                 ut = self.estimator.relation(a, b)
@@ -900,9 +956,9 @@ class EstimatorNode(Node):
             msg = Odometry()
             conv.fill_odometry(msg, a, b, stamp, ut)
             self._pub_relations.publish(msg)
-        if self._pub_markers.get_subscription_count() > 0:
+        if self._round_markers:
             self._pub_markers.publish(
-                conv.beacon_markers(frame, stamp, estimates, MarkerArray, Marker)
+                conv.beacon_markers(frame, stamp, self._round_estimates, MarkerArray, Marker)
             )
 
     def diagnostics_values(self) -> dict[str, str]:
@@ -1010,21 +1066,68 @@ def _install_signal_handlers() -> None:
     signal.signal(signal.SIGTERM, _handler)
 
 
+#: Environment switch for the executor: ``events`` (default, rclpy's C++ EventsExecutor) or
+#: ``single_threaded`` (rclpy's SingleThreadedExecutor, e.g. on an rclpy without
+#: ``rclpy.experimental``, or to rule the executor out when debugging).
+EXECUTOR_ENV = "ORASIS_EXECUTOR"
+EXECUTORS = ("events", "single_threaded")
+
+#: Longest time one EventsExecutor.spin_once call waits for work. Its spin() cannot be used:
+#: in rclpy 7.1.6 and 9.1.2 (as tried here) it ran no timers and did not return when a signal
+#: shut the context down (the process then hung, later spinning at full CPU); short slices
+#: return to Python, where the loop sees the shutdown.
+SPIN_SLICE_S = 0.1
+
+
+def make_executor(choice: str | None = None):
+    """The executor named by ``choice`` (default: ``$ORASIS_EXECUTOR``, else ``events``).
+
+    ``events`` falls back to the SingleThreadedExecutor (with a message on stderr) when this
+    rclpy has no EventsExecutor. Raises ValueError for an unknown name.
+    """
+    if choice is None:
+        choice = os.environ.get(EXECUTOR_ENV, "") or "events"
+    if choice not in EXECUTORS:
+        raise ValueError(f"{EXECUTOR_ENV}={choice!r}: must be one of {', '.join(EXECUTORS)}")
+    if choice == "events":
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:
+            print(
+                "estimator: rclpy has no EventsExecutor, using SingleThreadedExecutor",
+                file=sys.stderr,
+            )
+        else:
+            return EventsExecutor()
+    return SingleThreadedExecutor()
+
+
+def spin(executor) -> None:
+    """Run callbacks until a signal (or anything else) shuts the context down (the
+    EventsExecutor in SPIN_SLICE_S slices, see there)."""
+    if isinstance(executor, SingleThreadedExecutor):
+        executor.spin()
+        return
+    while rclpy.ok() and not _STOP_REQUESTED.is_set():
+        executor.spin_once(timeout_sec=SPIN_SLICE_S)
+
+
 def main(args: Sequence[str] | None = None) -> int:
     """Entry point of the ``estimator`` executable. Returns 0 on SIGINT/SIGTERM."""
     _install_signal_handlers()
     rclpy.init(args=list(args) if args is not None else sys.argv)
     node: EstimatorNode | None = None
-    executor: SingleThreadedExecutor | None = None
+    executor = None
     code = 0
     try:
         if not _STOP_REQUESTED.is_set():
             # The executor first: a signal that lands while the (slower) node is being built
             # then only interrupts the node's construction, handled below as a clean stop.
-            executor = SingleThreadedExecutor()
+            executor = make_executor()
             node = EstimatorNode()
             executor.add_node(node)
-            executor.spin()
+            node.get_logger().info(f"spinning on {type(executor).__name__}")
+            spin(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception as exc:
@@ -1033,8 +1136,8 @@ def main(args: Sequence[str] | None = None) -> int:
             # to create its services): that is a requested shutdown, not a failure.
             pass
         elif isinstance(exc, ValueError) or "Parameter" in type(exc).__name__:
-            # Bad parameters (ours, or a type/range rclpy refused at declaration) or an
-            # unreadable map_file: say which.
+            # Bad parameters (ours, or a type/range rclpy refused at declaration), an unknown
+            # executor name or an unreadable map_file: say which.
             print(f"estimator: {type(exc).__name__}: {exc}", file=sys.stderr)
             code = 2
         else:
