@@ -37,6 +37,7 @@ Operations and their cost in the number n of frames of the component:
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from operator import mul, sub
 
@@ -1054,8 +1055,17 @@ def _hv_minus_r(H: list, delta: list, r: list, k: int, p: int) -> list:
     return [sum(map(mul, H[i * p : (i + 1) * p], delta)) - r[i] for i in range(k)]
 
 
-#: Above this many output entries, ``_outer`` avoids BLAS (see there).
+#: Above this many output entries, ``_outer`` avoids BLAS (see there) unless BLAS was
+#: started single-threaded.
 _BLAS_MAX_OUTPUT = 300 * 300
+
+#: OpenBLAS / OpenMP limited to one thread by the environment (OpenBLAS reads it when it
+#: starts: set it before the process, or before numpy's first import): then BLAS is the
+#: fast kernel at every size.
+_BLAS_SINGLE_THREAD = (
+    os.environ.get("OPENBLAS_NUM_THREADS", os.environ.get("OMP_NUM_THREADS")) == "1"
+    or os.cpu_count() == 1
+)
 
 
 def _outer(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
@@ -1064,8 +1074,10 @@ def _outer(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     Small outputs go through BLAS (single-threaded at these sizes: 2-7x faster than einsum
     for m = n = 156); larger ones through einsum, because OpenBLAS turns multi-threaded
     there and on a shared 2-core machine that is 5-10x slower than einsum's loop
-    (measured: m = n = 906, k = 3: 11.6 ms BLAS vs 1.4 ms einsum)."""
-    if X.shape[0] * Y.shape[-1] <= _BLAS_MAX_OUTPUT:
+    (measured: m = n = 906, k = 3: 11.6 ms BLAS vs 1.4 ms einsum). With single-threaded
+    BLAS (OPENBLAS_NUM_THREADS=1) BLAS is used at every size (measured: m = n = 306, k = 6:
+    0.04 ms BLAS vs 0.43 ms einsum; m = n = 906, k = 3: 0.54 vs 3.4 ms)."""
+    if _BLAS_SINGLE_THREAD or X.shape[0] * Y.shape[-1] <= _BLAS_MAX_OUTPUT:
         return X @ Y
     return np.einsum("ij,jk->ik", X, Y)
 
