@@ -159,6 +159,10 @@ class Outcome:
     reset: bool = False
 
 
+#: The outcome of a passed stamp check (immutable, so one shared instance).
+_PASSED = Outcome(True)
+
+
 def _dim_of(pose: SE2 | SE3) -> int:
     return 2 if isinstance(pose, SE2) else 3
 
@@ -267,7 +271,15 @@ class Estimator:
         self._estimates_cache: tuple[int, list] | None = None
 
     def _reserved(self) -> set[str]:
-        return {self.config.base_frame, self.config.odom_frame, *self.config.sensor_mounts}
+        """The robot's own frame names (cached per config object; configs are frozen)."""
+        cfg = self.config
+        cache = getattr(self, "_reserved_cache", None)
+        if cache is None or cache[0] is not cfg:
+            cache = self._reserved_cache = (
+                cfg,
+                {cfg.base_frame, cfg.odom_frame, *cfg.sensor_mounts},
+            )
+        return cache[1]
 
     def reset(self) -> None:
         """Empty the store and forget stamps (counters are kept; ``resets`` counts it)."""
@@ -339,7 +351,7 @@ class Estimator:
             self._buckets[key] = bucket
         if not bucket.peek(stamp):
             return self.reject("rate_limited", f"{key[0]} faster than {bucket.rate:g} Hz")
-        return Outcome(True, "time_jump" if reset else None, reset=reset)
+        return Outcome(True, "time_jump", reset=True) if reset else _PASSED
 
     def _commit_time(self, key: tuple, stamp: float) -> None:
         self.version += 1

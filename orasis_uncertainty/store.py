@@ -78,6 +78,7 @@ from . import pose_graph as pg
 from .se2 import SE2 as _SE2
 from .se3 import SE3 as _SE3
 from .statistics import chi2_quantile
+from .uncertain_transform import UncertainTransform
 
 __all__ = ["RelationResult", "TransformStore"]
 
@@ -289,8 +290,6 @@ class TransformStore:
         covariance for a full relation whose information is clearly full rank, or the inverse
         of a position-only block (2D). SE(2) relations take a scalar path with the same
         decisions as the general one (it falls back to it near every decision boundary)."""
-        from .uncertain_transform import UncertainTransform
-
         if not isinstance(relation, UncertainTransform):
             raise ValueError(
                 f"{what}: expected an UncertainTransform, got {type(relation).__name__}"
@@ -1009,8 +1008,6 @@ def _ut_internal(
     homogeneous matrix with an orthonormal rotation (the store keeps them so), ``cov`` a
     symmetric PSD covariance or ``info`` a symmetric PSD information matrix (ownership of
     the arrays passes to the result)."""
-    from .uncertain_transform import UncertainTransform
-
     if mean is not None:
         pass
     elif dim == 2:
