@@ -158,6 +158,13 @@ def test_bad_arguments_are_refused(tmp_path):
         assert replay.main([str(dataset6_path()), "--robot", "1", "--range-calibration", bad]) == 2
     with pytest.raises(ValueError, match="observation_interval"):
         replay.ReplayOptions(dataset=dataset6_path(), robot=1, observation_interval=-1.0)
+    with pytest.raises(ValueError, match="store_window"):
+        replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_window=-3)
+    assert replay.main([str(dataset6_path()), "--robot", "1", "--store-window", "-1"]) == 2
+    o = replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_window=40)
+    assert replay._estimator_config(o).window == 40
+    default = replay.ReplayOptions(dataset=dataset6_path(), robot=1)
+    assert replay._estimator_config(default).window == replay.EstimatorConfig().window
 
 
 def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):

@@ -113,6 +113,7 @@ class ReplayOptions:
     odom_frame: str = "odom"
     base_frame: str = "base_link"
     checkpoint_period: float = 5.0  # s of data between snapshots of the estimates
+    store_window: int | None = None  # the store's sliding window (None: the estimator's default)
 
     def __post_init__(self) -> None:
         for name in ("odom_period", "checkpoint_period"):
@@ -129,6 +130,12 @@ class ReplayOptions:
         for name in ("correlation_time", "bearing_correlation_time"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.store_window is not None and (
+            isinstance(self.store_window, bool)
+            or int(self.store_window) != self.store_window
+            or self.store_window < 0
+        ):
+            raise ValueError(f"store_window must be an integer >= 0, got {self.store_window}")
         if not self.command_delay >= 0.0:
             raise ValueError(f"command_delay must be >= 0, got {self.command_delay}")
 
@@ -390,13 +397,16 @@ def _beacon_from_transform(ut) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _estimator_config(options: ReplayOptions) -> EstimatorConfig:
-    return EstimatorConfig(
+    config = EstimatorConfig(
         dim=2,
         base_frame=options.base_frame,
         odom_frame=options.odom_frame,
         output_frame=options.odom_frame,
         gate_probability=options.gate_probability,
     )
+    if options.store_window is not None:
+        config = dataclasses.replace(config, window=int(options.store_window))
+    return config
 
 
 def _progress(done: int, total: int, started: float, last: list[float], label: str) -> None:
@@ -526,6 +536,8 @@ def run_online(
             "relations": [f"{o.odom_frame}:{o.base_frame}"],
             "diagnostics_period": 0.05,
         }
+        if o.store_window is not None:
+            params["store_window"] = int(o.store_window)
         params.update(estimator_params or {})
         fd, params_name = tempfile.mkstemp(suffix=".yaml", prefix="orasis-replay-")
         with open(fd, "w") as handle:
@@ -781,6 +793,7 @@ def evaluate(result: ReplayResult) -> dict[str, Any]:
         "correlation_time_s": o.correlation_time,
         "bearing_correlation_time_s": o.bearing_correlation_time,
         "observation_inflation": list(s.inflation),
+        "store_window": _estimator_config(o).window,
     }
     return summary
 
@@ -1227,6 +1240,12 @@ def main(argv: list[str] | None = None) -> int:
         "fit; 'none' for raw ranges)",
     )
     parser.add_argument(
+        "--store-window",
+        type=int,
+        default=None,
+        help="the store's sliding window in keyframes (default: the estimator's, 10)",
+    )
+    parser.add_argument(
         "--batch-reference",
         action="store_true",
         help="also solve the same inputs as one full batch (diagnostic: the model's optimum)",
@@ -1255,6 +1274,7 @@ def main(argv: list[str] | None = None) -> int:
             correlation_time=args.correlation_time,
             bearing_correlation_time=args.bearing_correlation_time,
             range_calibration=_parse_calibration(args.range_calibration),
+            store_window=args.store_window,
         )
         stream = build_stream(options)
     except ValueError as exc:
