@@ -138,6 +138,30 @@ class Group:
         E[:, 1, 2] = q.imag
         return T @ E
 
+    def retract_inplace(self, T: np.ndarray, delta: np.ndarray) -> None:
+        """T <- T @ Exp(delta) in place (T a C-contiguous (n, n_h, n_h) stack).
+
+        2D in complex arithmetic: row i of the rotation as r_i = R_i0 + i R_i1, so
+        r_i <- r_i conj(e^{iw}) and t_i <- t_i + Re(r_i conj(q)) with q = V(w) (px + i py)
+        (the same products as ``retract``, no temporary stack of matrices)."""
+        if self.dim == 3:
+            T[...] = T @ self.exp(delta)
+            return
+        n = T.shape[0]
+        delta = np.ascontiguousarray(delta, dtype=np.float64)
+        rho = delta[:, :2].view(np.complex128)[:, 0]  # px + i py
+        w = delta[:, 2]
+        iw = w * 1j
+        em1 = np.expm1(iw)  # (cos w - 1) + i sin w
+        q = np.divide(em1, iw, out=np.ones(n, np.complex128), where=w != 0.0)
+        q *= rho
+        np.conjugate(q, out=q)
+        em1 += 1.0
+        np.conjugate(em1, out=em1)  # e^{-iw}
+        rows = T[:, :2, :2].view(np.complex128)[..., 0]  # (n, 2): R_i0 + i R_i1
+        T[:, :2, 2] += (rows * q[:, None]).real
+        rows *= em1[:, None]
+
     def exp1(self, xi: np.ndarray) -> np.ndarray:
         """Exp of one tangent vector as a homogeneous matrix."""
         if self.dim == 3:
@@ -667,7 +691,7 @@ class Component:
         P -= _outer(K, PH.T)
         n = self.size
         g = self.g
-        self.T[:n] = g.retract(self.T[:n], full_delta.reshape(n, 3))
+        g.retract_inplace(self.T[:n], full_delta.reshape(n, 3))
         self.T[self.anchor] = _EYE3
         self.updates_since_normalize += 1
         if self.updates_since_normalize >= 64:  # round-off housekeeping

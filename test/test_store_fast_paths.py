@@ -195,3 +195,19 @@ def test_2d_message_fast_path_equals_from_parent_cov_and_information(yaw):
         out = cv.transform_to_covariance(ut)
         np.testing.assert_allclose(out, _general_36(ref), rtol=1e-12, atol=1e-15)
         assert out[35] == cv.NOT_MEASURED_VARIANCE
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-3, 0.3, 3.0])
+def test_se2_retract_and_in_place_retract_equal_composition_with_exp(scale):
+    g = pg.Group(2)
+    rng = np.random.default_rng(3)
+    T = g.exp(rng.normal(0.0, 2.0, (30, 3)))
+    delta = rng.normal(0.0, max(scale, 1e-300), (30, 3))
+    delta[::4, 2] = 0.0  # frozen rotations (points) have exactly zero angle
+    if scale == 0.0:
+        delta[:, :2] = rng.normal(0.0, 1.0, (30, 2))
+    expected = T @ g.exp(delta)
+    np.testing.assert_allclose(g.retract(T, delta), expected, rtol=0, atol=1e-14)
+    T2 = T.copy()
+    g.retract_inplace(T2, delta)
+    np.testing.assert_allclose(T2, expected, rtol=0, atol=1e-14)
