@@ -211,3 +211,18 @@ def test_se2_retract_and_in_place_retract_equal_composition_with_exp(scale):
     T2 = T.copy()
     g.retract_inplace(T2, delta)
     np.testing.assert_allclose(T2, expected, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-3, 0.1, 0.3, 1.0])
+def test_se3_single_right_jacobians_equal_the_se3_module(scale):
+    from orasis_uncertainty import se3
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        xi = rng.normal(0.0, scale, 6) if scale else np.r_[rng.normal(0.0, 1.0, 3), 0, 0, 0]
+        np.testing.assert_allclose(
+            pg._se3_jr1(xi, False), se3.right_jacobian(xi), rtol=0, atol=1e-14
+        )
+        np.testing.assert_allclose(
+            pg._se3_jr1(xi, True), se3.inverse_right_jacobian(xi), rtol=0, atol=1e-14
+        )
