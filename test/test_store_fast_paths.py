@@ -226,3 +226,40 @@ def test_se3_single_right_jacobians_equal_the_se3_module(scale):
         np.testing.assert_allclose(
             pg._se3_jr1(xi, True), se3.inverse_right_jacobian(xi), rtol=0, atol=1e-14
         )
+
+
+def _general_36_3d(ut):
+    cov = cv._partial_parent_cov(ut.parent_information()) if ut.is_partial else ut.parent_cov()
+    return cov.reshape(36)
+
+
+def test_3d_message_fast_path_equals_from_parent_cov_and_information():
+    from orasis_uncertainty.se3 import SE3
+
+    rng = np.random.default_rng(12)
+    for _ in range(10):
+        C = _spd(rng, 6, 0.2)
+        m = Odometry()
+        m.header.frame_id = "base_link"
+        m.child_frame_id = "B"
+        m.header.stamp.sec = 3
+        cv.fill_pose(SE3.exp(rng.normal(0, 1.0, 6)), m.pose.pose)
+        m.pose.covariance = C.ravel()
+        ut, kind = cv.pose_with_covariance_to_transform(m.pose, 3)
+        mean = cv.parse_pose(m.pose.pose, 3)
+        ref = UncertainTransform.from_parent_cov(mean, C)
+        assert kind == "full"
+        np.testing.assert_allclose(ut.mean.matrix(), mean.matrix(), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(ut.cov, ref.cov, rtol=0, atol=1e-15)
+        C[3:, :] = C[:, 3:] = 0.0
+        C[3, 3] = C[4, 4] = C[5, 5] = cv.NOT_MEASURED_VARIANCE
+        m.pose.covariance = C.ravel()
+        ut, kind = cv.pose_with_covariance_to_transform(m.pose, 3)
+        info_p = np.zeros((6, 6))
+        info_p[:3, :3] = np.linalg.inv(C[:3, :3])
+        ref = UncertainTransform.from_parent_information(mean, info_p)
+        assert kind == "partial" and ut.is_partial
+        np.testing.assert_allclose(ut.information, ref.information, rtol=1e-12, atol=1e-12)
+        out = cv.transform_to_covariance(ut)
+        np.testing.assert_allclose(out, _general_36_3d(ref), rtol=1e-12, atol=1e-15)
+        assert (out.reshape(6, 6).diagonal()[3:] == cv.NOT_MEASURED_VARIANCE).all()

@@ -218,10 +218,9 @@ def pose_with_covariance_to_transform(
     A partial covariance becomes an information-form transform whose parent-frame information
     is zero on the not-measured axes (:meth:`UncertainTransform.from_parent_information`).
     """
-    if dim == 2:
-        fast = _pwc_to_transform_2d(pwc)
-        if fast is not None:
-            return fast
+    fast = _pwc_to_transform_2d(pwc) if dim == 2 else _pwc_to_transform_3d(pwc)
+    if fast is not None:
+        return fast
     mean = parse_pose(pwc.pose, dim)
     flat = np.asarray(pwc.covariance, dtype=np.float64)
     if flat.shape == (36,) and math.isfinite(flat.sum()):
@@ -319,6 +318,78 @@ def _pwc_to_transform_2d(pwc) -> tuple[UncertainTransform, str] | None:
     r12 = c * e1 - s * e0
     C = np.array([r00, r01, r02, r01, r11, r12, r02, r12, c22]).reshape(3, 3)
     return UncertainTransform._make(mean, C), "full"
+
+
+_T_IDX_3D = np.array([0, 1, 2, 6, 7, 8, 12, 13, 14], dtype=np.intp)
+
+
+def _pwc_to_transform_3d(pwc) -> tuple[UncertainTransform, str] | None:
+    """Fast path of :func:`pose_with_covariance_to_transform` for 3D (full covariance, or
+    the three rotation axes "not measured"), with the rules of the general path; None for
+    anything else and near its decision boundaries (it decides then)."""
+    pose = pwc.pose
+    p = pose.position
+    o = pose.orientation
+    x, y, z = p.x, p.y, p.z
+    qx, qy, qz, qw = o.x, o.y, o.z, o.w
+    n2 = qx * qx + qy * qy + qz * qz + qw * qw
+    if not (math.isfinite(x + y + z + n2) and abs(math.sqrt(n2) - 1.0) <= 0.5 * _QUAT_TOL):
+        return None
+    flat = pwc.covariance
+    if not isinstance(flat, np.ndarray) or flat.shape != (36,) or flat.dtype != np.float64:
+        return None
+    if not math.isfinite(flat.sum()):
+        return None
+    diag = flat[::7].tolist()
+    nm = [v >= NOT_MEASURED_VARIANCE or v == -1.0 for v in diag]
+    if any(nm[:3]) or min(diag[:3]) <= 0.0:
+        return None
+    position_only = all(nm[3:])
+    if not position_only and (any(nm[3:]) or min(diag[3:]) <= 0.0):
+        return None
+    # rotation of the normalized quaternion (as so3.from_quaternion)
+    n = math.sqrt(n2)
+    a, b, c, w = qx / n, qy / n, qz / n, qw / n
+    xx, yy, zz = a * a, b * b, c * c
+    xy, xz, yz = a * b, a * c, b * c
+    wx, wy, wz = w * a, w * b, w * c
+    R = np.array(
+        [
+            1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy),
+            2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx),
+            2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy),
+        ]
+    ).reshape(3, 3)  # fmt: skip
+    mean = SE3._make(R, np.array([x, y, z]))
+    if position_only:
+        Ct = flat[_T_IDX_3D].reshape(3, 3)
+        scale = float(np.abs(Ct).max())
+        if float(np.abs(Ct - Ct.T).max()) > _SYM_RTOL * scale + _ATOL:
+            return None
+        eig = np.linalg.eigvalsh(Ct)
+        if not eig[0] > 2.0 * (_PSD_RTOL * abs(eig[-1]) + _ATOL):
+            return None
+        Lt = np.linalg.inv(Ct)
+        Lt = 0.5 * (Lt + Lt.T)
+        info = np.zeros((6, 6))
+        Lr = R.T @ Lt @ R
+        info[:3, :3] = 0.5 * (Lr + Lr.T)
+        return UncertainTransform._make(mean, None, info), "partial"
+    C = flat.reshape(6, 6)
+    scale = float(np.abs(C).max())
+    if float(np.abs(C - C.T).max()) > _SYM_RTOL * scale + _ATOL:
+        return None
+    try:
+        np.linalg.cholesky(C)  # positive definite: the general PSD check passes
+    except np.linalg.LinAlgError:
+        return None
+    B = np.zeros((6, 6))
+    B[:3, :3] = R
+    B[3:, 3:] = R
+    Cr = B.T @ (0.5 * (C + C.T)) @ B
+    Cr += Cr.T
+    Cr *= 0.5
+    return UncertainTransform._make(mean, Cr), "full"
 
 
 def _check_frame(name: str, what: str) -> str:
@@ -435,6 +506,27 @@ def _covariance_36_2d(ut: UncertainTransform) -> np.ndarray | None:
 _ZEROS_18 = [0.0] * 18
 
 
+def _position_only_36_3d(ut: UncertainTransform) -> np.ndarray | None:
+    """:func:`transform_to_covariance` of a 3D transform whose information is exactly zero on
+    the rotation rows and columns (a position-only beacon): the inverse of the parent-frame
+    position information, 1e6 on the rotation diagonal. None otherwise and near the general
+    path's rank decision."""
+    L = ut._info
+    if L[3:, :].any() or L[:, 3:].any():
+        return None
+    R = ut.mean.rotation
+    Lt = R @ L[:3, :3] @ R.T
+    Lt = 0.5 * (Lt + Lt.T)
+    w = np.linalg.eigvalsh(Lt)
+    if not w[0] > 2e-12 * w[-1]:
+        return None
+    inv = np.linalg.inv(Lt)
+    out = np.zeros((6, 6))
+    out[:3, :3] = 0.5 * (inv + inv.T)
+    out[3, 3] = out[4, 4] = out[5, 5] = NOT_MEASURED_VARIANCE
+    return out.reshape(36)
+
+
 def transform_to_covariance(ut: UncertainTransform) -> np.ndarray:
     """The ROS 36-vector (parent convention) of ``ut``.
 
@@ -445,6 +537,10 @@ def transform_to_covariance(ut: UncertainTransform) -> np.ndarray:
     """
     if type(ut.mean) is SE2:
         fast = _covariance_36_2d(ut)
+        if fast is not None:
+            return fast
+    elif ut.is_partial:
+        fast = _position_only_36_3d(ut)
         if fast is not None:
             return fast
     out = np.zeros(36)
