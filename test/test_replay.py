@@ -269,3 +269,15 @@ def test_batch_reference_recovers_a_consistent_map_and_gates_a_gross_error(strea
     assert gated_bad == 1
     for name, (mean, _) in beacons_bad.items():
         np.testing.assert_allclose(mean, first[name], atol=1e-6)
+    # the summary beside an estimator result: an estimator that returned the batch's own
+    # landmarks is 0 m from it with covariance ratio 1
+    same = replay.ReplayResult(clean, "x", beacons, [], np.zeros((0, 4)), {}, {}, 0.0)
+    summary = replay.batch_summary(clean, same)
+    assert summary["estimator_minus_batch_rms_m"] == pytest.approx(0.0, abs=1e-6)
+    assert summary["covariance_trace_ratio"] == pytest.approx(1.0, rel=1e-6)
+    assert summary["gated"] == 0 and len(summary["mean_nees_band_shared"]) == 2
+    moved = {n: (m + np.array([0.3, 0.4]), 4.0 * c) for n, (m, c) in beacons.items()}
+    other = replay.ReplayResult(clean, "x", moved, [], np.zeros((0, 4)), {}, {}, 0.0)
+    summary = replay.batch_summary(clean, other)
+    assert summary["estimator_minus_batch_rms_m"] == pytest.approx(0.5, abs=1e-6)
+    assert summary["covariance_trace_ratio"] == pytest.approx(4.0, rel=1e-6)

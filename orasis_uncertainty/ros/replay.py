@@ -942,11 +942,15 @@ def _accumulate(
     np.add.at(grad, cols, np.einsum("kis,ks->ki", jw, err))
 
 
-def batch_summary(stream: ReplayStream) -> dict[str, Any]:
-    """The batch reference's landmark metrics, beside the estimator's (``--batch-reference``)."""
+def batch_summary(stream: ReplayStream, result: ReplayResult | None = None) -> dict[str, Any]:
+    """The batch reference's landmark metrics, beside the estimator's (``--batch-reference``).
+
+    With the estimator's ``result`` it also reports how far the estimator is from the batch
+    (no ground truth involved): the RMS distance of the landmark estimates in the odometry
+    frame and the mean ratio of their covariance traces (estimator / batch).
+    """
     beacons, names, joint, gated = batch_reference(stream)
-    result = ReplayResult(stream, "batch", beacons, [], np.zeros((0, 4)), {}, {}, 0.0)
-    errors = ev.beacon_errors(result.beacons, stream.truth, stream.anchor_pose)
+    errors = ev.beacon_errors(beacons, stream.truth, stream.anchor_pose)
     world = {e.name: e.estimate for e in errors}
     # the joint covariance rotated into the world frame (the anchor's rotation per block)
     c, s_ = math.cos(stream.anchor_pose[2]), math.sin(stream.anchor_pose[2])
@@ -962,6 +966,13 @@ def batch_summary(stream: ReplayStream) -> dict[str, Any]:
     }
     if errors:
         out["mean_nees_band_shared"] = list(ev.mean_nees_band_shared(joint_world, seed=0))
+    common = [n for n in names if result is not None and n in result.beacons]
+    if common:
+        diff = [result.beacons[n][0] - beacons[n][0] for n in common]
+        out["estimator_minus_batch_rms_m"] = ev.rmse(np.linalg.norm(diff, axis=1))
+        out["covariance_trace_ratio"] = float(
+            np.mean([np.trace(result.beacons[n][1]) / np.trace(beacons[n][1]) for n in common])
+        )
     return out
 
 
@@ -1016,6 +1027,11 @@ def format_summary(summary: dict[str, Any]) -> str:
             f"{b['interlandmark_rmse_m']:.3f} m, mean NEES {b['mean_nees']:.2f} (band with the "
             f"shared errors [{band[0]:.2f}, {band[1]:.2f}]), gated {b['gated']}"
         )
+        if "estimator_minus_batch_rms_m" in b:
+            lines.append(
+                f"estimator vs batch    landmarks {b['estimator_minus_batch_rms_m']:.3f} m RMS "
+                f"apart, covariance trace ratio {b['covariance_trace_ratio']:.2f}"
+            )
     return "\n".join(lines)
 
 
@@ -1286,7 +1302,7 @@ def main(argv: list[str] | None = None) -> int:
         result = run_online(stream, rate=args.rate, progress=not args.quiet)
     summary = evaluate(result)
     if args.batch_reference:
-        summary["batch_reference"] = batch_summary(stream)
+        summary["batch_reference"] = batch_summary(stream, result)
     print(format_summary(summary))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
