@@ -55,6 +55,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 N_BEACONS = 50
 C_OBS = np.diag([0.04, 0.03, 0.01])
+VARIANTS = 20  # noisy observations per beacon, cycled
+SEED = 5
 PEERS = ("relay", "relay_events", "estimator")
 DOMAIN_LOCK_DIR = Path("/tmp/orasis-ros-domains")  # the test harness's lock files
 
@@ -131,23 +133,30 @@ def relay_main(kind: str) -> int:
 
 
 def observation_messages() -> list:
-    """One nav_msgs/Odometry observation per beacon (position on a 5 m circle, C_OBS)."""
+    """VARIANTS noisy nav_msgs/Odometry observations of each beacon (true poses on a 5 m
+    circle; x, y, yaw perturbed by seeded N(0, C_OBS) noise, covariance C_OBS), ordered so
+    that message k observes beacon k % N_BEACONS. With noise the store's iterated update
+    iterates as on real data (identical observations stop it after the first step)."""
     from nav_msgs.msg import Odometry
 
     from orasis_uncertainty.ros import conversions as cv
     from orasis_uncertainty.se2 import SE2
 
+    rng = np.random.default_rng(SEED)
     cov = np.zeros(36)
     cov[cv.FLAT_2D] = C_OBS.ravel()
     msgs = []
-    for b in range(N_BEACONS):
-        m = Odometry()
-        m.header.frame_id = "base_link"
-        m.child_frame_id = f"B{b:02d}"
-        ang = 2 * np.pi * b / N_BEACONS
-        cv.fill_pose(SE2(5 * np.cos(ang), 5 * np.sin(ang), ang), m.pose.pose)
-        m.pose.covariance = cov
-        msgs.append(m)
+    for _ in range(VARIANTS):
+        noise = rng.multivariate_normal(np.zeros(3), C_OBS, size=N_BEACONS)
+        for b in range(N_BEACONS):
+            m = Odometry()
+            m.header.frame_id = "base_link"
+            m.child_frame_id = f"B{b:02d}"
+            ang = 2 * np.pi * b / N_BEACONS
+            x, y, yaw = np.array([5 * np.cos(ang), 5 * np.sin(ang), ang]) + noise[b]
+            cv.fill_pose(SE2(x, y, yaw), m.pose.pose)
+            m.pose.covariance = cov
+            msgs.append(m)
     return msgs
 
 
@@ -178,14 +187,12 @@ class Load:
                 self.answer_times.append(now)
 
     def publish_one(self) -> None:
-        """One observation of the next beacon (round robin), stamp on a 0.1 ms grid.
-
-        Each beacon is observed at the same pose every time: every observation passes the
-        gate and is merged (the work the estimator does per message does not depend on it).
-        """
+        """One observation of the next beacon (round robin, cycling through its noisy
+        variants), stamp on a 0.1 ms grid. A few (about 0.3 %, the chi-square gate's share)
+        are refused by the estimator's gate and get no answer."""
         self.tick += 1
         k = self.tick
-        m = self.templates[k % N_BEACONS]
+        m = self.templates[k % len(self.templates)]
         sec, tenth_ms = 1000 + k // 10_000, k % 10_000
         m.header.stamp.sec = sec
         m.header.stamp.nanosec = tenth_ms * 100_000
@@ -366,31 +373,38 @@ def in_process_cost() -> dict[str, float]:
     totals: list[float] = []
     o = Odometry()
     k = 0
+    refused = 0
     for rep in range(6):
         acc = dict.fromkeys(steps, 0.0)
+        n = 0
         for _ in range(200):
             k += 1
-            m = msgs[k % N_BEACONS]
+            m = msgs[k % len(msgs)]
             cv.seconds_to_stamp(1000 + k * 1e-4, m.header.stamp)
             t0 = time.perf_counter()
             rel = cv.odometry_to_relation(m, 2)
             t1 = time.perf_counter()
             out = est.observe(rel.parent, rel.child, rel.transform, rel.stamp)
             t2 = time.perf_counter()
+            if not out.accepted:  # gated: the node answers nothing
+                refused += 1
+                continue
             ut = est.estimate(out.beacon)
             t3 = time.perf_counter()
             cv.fill_odometry(o, "base_link", out.beacon, est.stamp, ut)
             t4 = time.perf_counter()
             for name, dt in zip(steps, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
                 acc[name] += dt
+            n += 1
             if rep:
                 totals.append(t4 - t0)
         if rep:  # the first round warms up (and seeds the 50 beacons)
             for name in steps:
-                steps[name].append(acc[name] / 200 * 1e3)
+                steps[name].append(acc[name] / n * 1e3)
     out = {name: float(np.median(v)) for name, v in steps.items()}
     out["total"] = sum(out.values())
     out["p99 of the total per observation"] = float(np.percentile(totals, 99) * 1e3)
+    out["refused by the gate (of 1200)"] = float(refused)
     return out
 
 
@@ -484,7 +498,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print("estimator: in-process cost of one observation, no ROS graph (ms):")
     for name, ms in inproc.items():
-        print(f"  {name}: {ms:.3f}")
+        print(f"  {name}: {ms:g}" if name.startswith("refused") else f"  {name}: {ms:.3f}")
     return 0
 
 
