@@ -193,6 +193,24 @@ def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
         assert a[key] == pytest.approx(b[key], rel=1e-7)
 
 
+def test_online_replay_passes_the_store_window_to_the_node(ros_domain):
+    # the same slice with a 3-keyframe window (the default is 10): online equals offline, and
+    # the window really acts (the estimates differ from the default window's)
+    base = {"dataset": dataset6_path(), "robot": 2, "start": 60.0, "duration": 15.0}
+    stream = replay.build_stream(replay.ReplayOptions(**base, store_window=3))
+    offline = replay.run_offline(stream, progress=False)
+    online = replay.run_online(
+        stream, rate=5.0, progress=False, domain_id=ros_domain.domain_id, echo_timeout=2.0
+    )
+    default = replay.run_offline(replay.build_stream(replay.ReplayOptions(**base)), progress=False)
+    assert set(online.beacons) == set(offline.beacons) == set(default.beacons)
+    for name, (mean, _) in offline.beacons.items():
+        np.testing.assert_allclose(online.beacons[name][0], mean, rtol=0, atol=1e-9)
+    assert (
+        max(np.abs(default.beacons[n][0] - m).max() for n, (m, _) in offline.beacons.items()) > 1e-3
+    )
+
+
 def test_best_fit_alignment_recovers_a_rigid_motion():
     from orasis_uncertainty import evaluation as ev
 
