@@ -255,7 +255,8 @@ def test_flood_at_ten_times_the_rate_is_limited(node):
         ticker.wait(0.005)
     # a sentinel on another beacon: once it is counted, every flood message that arrived was
     # processed (one publisher, one topic: in order)
-    node.pub_obs.publish(good("flood_C", stamp=start + 1.5))
+    sentinel = start + 1.5
+    node.pub_obs.publish(good("flood_C", stamp=sentinel))
     node.wait_values(lambda v: "flood_C" in v["beacons"].split(","), what="the sentinel")
     v = node.values()
 
@@ -269,8 +270,16 @@ def test_flood_at_ten_times_the_rate_is_limited(node):
     # token bucket: 10 tokens of burst + 20/s over 1 s -> about 30 accepted
     assert 25 <= accepted <= 35, (accepted, limited, received)
     assert limited == received - accepted
-    # only the accepted ones are in the store: equal observations -> covariance / accepted
-    msg = node.fresh_beacon("flood_B")
+    # only the accepted ones are in the store: equal observations -> covariance / accepted.
+    # An estimate stamped with the sentinel's stamp was published after the whole flood was
+    # processed (the answers to the flood may still be queued behind it at this receiver).
+    msg = node.beacons.wait_for(
+        lambda m: (
+            m.child_frame_id == "flood_B" and cv.stamp_to_seconds(m.header.stamp) >= sentinel - 1e-6
+        ),
+        timeout=10.0,
+        what="a flood_B estimate published after the sentinel",
+    )
     np.testing.assert_allclose(msg_cov2(msg), C_OBS / accepted, rtol=1e-6, atol=1e-12)
     one_line(node, "rate_limited")
 
