@@ -313,6 +313,25 @@ class Factor:
         return int(self.W.shape[0])
 
 
+#: ``batch_solve`` scatters factor blocks by one np.bincount (a dense temporary of the size
+#: of the information matrix) up to this many entries, by np.add.at above.
+_BINCOUNT_MAX = 1_000_000
+
+
+def _whiten_stacked(factors: list[Factor]) -> None:
+    """Compute the lazy whitening of many factors at once: one stacked Cholesky (the same
+    per-matrix LAPACK call as ``whitening``; if any information is not positive definite,
+    each factor takes ``whitening`` on first use instead)."""
+    if len(factors) < 2:
+        return
+    try:
+        L = np.linalg.cholesky(np.stack([f.info for f in factors]))
+    except np.linalg.LinAlgError:
+        return
+    for f, Lf in zip(factors, L, strict=True):
+        f._W = Lf.T
+
+
 @dataclass
 class SolveReport:
     iterations: int
@@ -779,11 +798,30 @@ class Component:
                 Hb = W @ Jb
                 ra = ia[:, None] * D + ar
                 rb = ib[:, None] * D + ar
-                np.add.at(gvec, ra, np.einsum("kji,kj->ki", Ha, y))
-                np.add.at(gvec, rb, np.einsum("kji,kj->ki", Hb, y))
+                ga = np.einsum("kji,kj->ki", Ha, y)
+                gb = np.einsum("kji,kj->ki", Hb, y)
                 Haa = np.einsum("kji,kjl->kil", Ha, Ha)
                 Hab = np.einsum("kji,kjl->kil", Ha, Hb)
                 Hbb = np.einsum("kji,kjl->kil", Hb, Hb)
+                N = n * D
+                if N * N <= _BINCOUNT_MAX and len(ia) > 1:
+                    # scatter-add of many small blocks: one bincount (np.add.at is slow)
+                    gvec += np.bincount(
+                        np.concatenate([ra.ravel(), rb.ravel()]),
+                        np.concatenate([ga.ravel(), gb.ravel()]),
+                        N,
+                    )
+                    lin = [
+                        (r1[:, :, None] * N + r2[:, None, :]).ravel()
+                        for r1, r2 in ((ra, ra), (ra, rb), (rb, ra), (rb, rb))
+                    ]
+                    vals = (Haa, Hab, np.swapaxes(Hab, 1, 2), Hbb)
+                    H += np.bincount(
+                        np.concatenate(lin), np.concatenate([v.ravel() for v in vals]), N * N
+                    ).reshape(N, N)
+                    continue
+                np.add.at(gvec, ra, ga)
+                np.add.at(gvec, rb, gb)
                 np.add.at(H, (ra[:, :, None], ra[:, None, :]), Haa)
                 np.add.at(H, (ra[:, :, None], rb[:, None, :]), Hab)
                 np.add.at(H, (rb[:, :, None], ra[:, None, :]), np.swapaxes(Hab, 1, 2))
@@ -897,6 +935,7 @@ class Component:
             ia = np.array([self.slot[f.parent] for f in fs], dtype=int)
             ib = np.array([self.slot[f.child] for f in fs], dtype=int)
             Z = np.stack([f.Z for f in fs])
+            _whiten_stacked([f for f in fs if f._W is None])
             W = np.stack([f.W for f in fs])
             out[key] = (ia, ib, Z, W)
         return out
