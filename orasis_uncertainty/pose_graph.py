@@ -406,23 +406,29 @@ class Component:
         return mask.reshape(-1)
 
     def _grow(self, need: int) -> None:
-        """Room for ``need`` frames. The poses grow by doubling; the covariance is resized
-        to exactly ``need`` frames, so that the active block ``P[:m, :m]`` stays one
-        contiguous array (in-place updates of a strided view are ~5x slower)."""
+        """Room for ``need`` frames (capacity doubles: building a store stays O(n^2))."""
         D = self.g.dof
         cap = self.T.shape[0]
         if need > cap:
-            new = max(need, 2 * cap)
-            T = np.zeros((new, *self.T.shape[1:]))
-            T[:cap] = self.T
-            point = np.zeros(new, dtype=bool)
-            point[:cap] = self.point
+            cap = max(need, 2 * cap)
+            T = np.zeros((cap, *self.T.shape[1:]))
+            T[: self.T.shape[0]] = self.T
+            point = np.zeros(cap, dtype=bool)
+            point[: self.point.shape[0]] = self.point
             self.T, self.point = T, point
-        if need * D > self.P.shape[0]:
-            P = np.zeros((need * D, need * D))
+        if need * D > self.P.shape[0]:  # (also after _compact left no spare room)
+            P = np.zeros((cap * D, cap * D))
             m = self.size * D
             P[:m, :m] = self.P[:m, :m]
             self.P = P
+
+    def _compact(self) -> None:
+        """Make the covariance exactly the active block, one contiguous array: the filter
+        update's in-place rank-k update of a strided view is ~5x slower (156 x 156: 24 vs
+        4.7 us). O(m^2) once; the next frame added re-grows it."""
+        m = self.size * self.g.dof
+        if self.P.shape[0] != m:
+            self.P = np.ascontiguousarray(self.P[:m, :m])
 
     def add_slot(self, node: int, T: np.ndarray, point: bool, cross: np.ndarray, block: np.ndarray):
         """Append a frame with mean T, covariance ``block`` (D, D) and ``cross`` (D, m) to
@@ -463,8 +469,9 @@ class Component:
             self.slot[moved] = s
             if self.anchor == last:
                 self.anchor = s
-        m = last * D
-        self.P = self.P[:m, :m].copy()  # drop the last slot's rows (contiguous again)
+        dl = self.dims(last)
+        self.P[dl, :] = 0.0
+        self.P[:, dl] = 0.0
         self.point[last] = False
         self.nodes.pop()
         del self.slot[node]
@@ -589,6 +596,7 @@ class Component:
         ia, ib = self._free_dims(sa), self._free_dims(sb)
         na = len(ia)
         idx = np.array(ia + ib)
+        self._compact()
         P = self.active_cov()
         Pcols = P[:, idx]  # (m, p)
         Pab = Pcols[idx, :]
@@ -656,6 +664,7 @@ class Component:
         nb = 2 if pb else 3
         oa, ob = 3 * sa, 3 * sb
         idx = _index_pair(oa, ob, nb)
+        self._compact()
         P = self.active_cov()
         Pcols = P[:, idx]  # (m, 3 + nb)
         Pab = Pcols[idx, :]
@@ -804,8 +813,9 @@ class Component:
                 Hab = np.einsum("kji,kjl->kil", Ha, Hb)
                 Hbb = np.einsum("kji,kjl->kil", Hb, Hb)
                 N = n * D
-                if N * N <= _BINCOUNT_MAX and len(ia) > 1:
-                    # scatter-add of many small blocks: one bincount (np.add.at is slow)
+                if N * N <= _BINCOUNT_MAX and 16 * len(ia) * D * D >= N * N:
+                    # scatter-add of many small blocks (at least a quarter of H's size): one
+                    # bincount (np.add.at is slow per element; bincount is dense in H)
                     gvec += np.bincount(
                         np.concatenate([ra.ravel(), rb.ravel()]),
                         np.concatenate([ga.ravel(), gb.ravel()]),
