@@ -38,7 +38,7 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -83,9 +83,11 @@ from orasis_uncertainty.uncertain_transform import UncertainTransform
 
 NODE_NAME = "estimator"
 
-#: Periodic publishing is spread over ticks of at most this many beacon messages (a publish
-#: costs 0.1-0.4 ms here), so no periodic callback holds up the observations for long.
-BEACONS_PER_TICK = 2
+#: Periodic publishing is spread over timer ticks that each publish beacons for about this
+#: long (wall time), so no periodic callback holds up the observations for long. The number
+#: of ticks per period follows the measured cost per beacon message (0.03 ms republishing an
+#: unchanged estimate, 0.1-0.2 ms after a change, here).
+TICK_BUDGET_S = 0.0004
 #: Highest tick rate of the periodic publishing (beyond it, slices grow instead).
 MAX_TICK_RATE = 500.0
 
@@ -334,9 +336,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         "publish_rate",
         10.0,
         "Rate at which all beacons, the relations and the markers are published (spread "
-        f"over each period: timer ticks of at most {BEACONS_PER_TICK} beacons, more when that "
-        f"would exceed {MAX_TICK_RATE:g} ticks/s, then one tick with the relations and the "
-        "markers; every beacon goes out once per period)",
+        f"over each period: timer ticks of about {1e3 * TICK_BUDGET_S:g} ms of beacon messages "
+        f"each, at most {MAX_TICK_RATE:g} ticks/s, then the relations and the markers; every "
+        "beacon goes out once per period, a period whose messages got dearer than planned "
+        "ends a few ticks late)",
         unit="Hz",
         value_range=(0.1, 1000.0),
     ),
@@ -620,11 +623,12 @@ class EstimatorNode(Node):
         self._answer = Odometry()
         # periodic publishing in slices (see _publish_tick)
         self._periodic: dict[str, tuple[tuple, Odometry, UncertainTransform]] = {}
-        self._round: list[list[str]] = []
+        self._queue: deque[str] = deque()  # beacons still to publish in this round
+        self._ticks_left = 0
+        self._ticks_per_round = 1
+        self._beacon_cost_s = 1e-4  # running mean wall time of one periodic beacon message
         self._round_estimates: list[tuple[str, UncertainTransform]] = []
         self._round_markers = False
-        self._tick_index = 0
-        self._ticks_per_round = 1
 
         sensor = qos_profile_sensor_data
         guard = self._guarded
@@ -897,41 +901,42 @@ class EstimatorNode(Node):
         self._pub_beacons.publish(msg)
 
     def _plan_round(self) -> None:
-        """Split the next round of periodic publishing into ticks: ceil(n / BEACONS_PER_TICK)
-        slices of the beacons, then one tick for the relations and the markers, all within
-        one 1 / publish_rate period (the timer's period is set to period / ticks). Beyond
-        MAX_TICK_RATE the slices get larger instead of the ticks more frequent."""
-        names = self.estimator.beacons
+        """Plan the next round of periodic publishing (one 1 / publish_rate period): every
+        beacon is queued and the period split into ticks enough for TICK_BUDGET_S of beacon
+        messages each at the measured cost, plus one (capped at MAX_TICK_RATE); the timer's
+        period becomes period / ticks."""
+        self._queue = deque(self.estimator.beacons)
+        per_tick = max(1, int(TICK_BUDGET_S / self._beacon_cost_s))
         max_ticks = max(1, int(MAX_TICK_RATE / self._publish_rate))
-        ticks = min(math.ceil(len(names) / BEACONS_PER_TICK) + 1, max_ticks)
-        if ticks == 1:
-            self._round = [names]  # everything in one tick
-        else:
-            size = math.ceil(len(names) / (ticks - 1))
-            self._round = [names[i : i + size] for i in range(0, len(names), size)]
-            self._round += [[]] * (ticks - 1 - len(self._round))
-            self._round.append([])  # the relations / markers tick
+        ticks = min(math.ceil(len(self._queue) / per_tick) + 1, max_ticks)
+        self._ticks_left = ticks
         self._round_estimates = []
         self._round_markers = self._pub_markers.get_subscription_count() > 0
-        self._tick_index = 0
         period_ns = round(1e9 / (self._publish_rate * ticks))
         if ticks != self._ticks_per_round or self._publish_timer.timer_period_ns != period_ns:
             self._ticks_per_round = ticks
             self._publish_timer.timer_period_ns = period_ns
 
     def _publish_tick(self) -> None:
-        """One tick of the periodic publishing: a slice of the beacons, or (last tick of the
-        round) the relations and the markers. Every beacon is published once per round, and a
-        round lasts 1 / publish_rate, so each beacon goes out at publish_rate; no tick blocks
-        the node for longer than about BEACONS_PER_TICK beacon messages take."""
-        if self._tick_index >= len(self._round):
+        """One tick of the periodic publishing: beacons from the round's queue for about
+        TICK_BUDGET_S (at least one); once the round's ticks are used up and the queue is
+        empty, the relations and the markers, which completes the round. Every beacon is
+        published once per round and a round lasts 1 / publish_rate, so each beacon goes out
+        at publish_rate; when the messages got dearer than planned, the round finishes in a
+        few extra ticks (the next one is planned with the new cost) rather than in one long
+        callback."""
+        if self._ticks_left <= 0 and not self._queue:
             self._plan_round()
-        i = self._tick_index
-        self._tick_index += 1
+        self._ticks_left -= 1
         stamp = self._out_stamp()
         frame = self.estimator.config.publish_frame
         key = (self.estimator.version, stamp, frame)
-        for beacon in self._round[i]:
+        queue = self._queue
+        t0 = time.perf_counter()
+        n = 0
+        while queue and (n == 0 or time.perf_counter() - t0 < TICK_BUDGET_S):
+            beacon = queue.popleft()
+            n += 1
             cached = self._periodic.get(beacon)
             if cached is None or cached[0] != key:
                 try:
@@ -945,8 +950,12 @@ class EstimatorNode(Node):
             self._pub_beacons.publish(cached[1])
             if self._round_markers:
                 self._round_estimates.append((beacon, cached[2]))
-        if self._tick_index < len(self._round):
+        if n:
+            cost = (time.perf_counter() - t0) / n
+            self._beacon_cost_s += 0.2 * (cost - self._beacon_cost_s)
+        if self._ticks_left > 0 or queue:
             return
+        self._ticks_left = 0  # the round is complete: the next tick plans a new one
         for a, b in self._relations:
             try:
                 ut = self.estimator.relation(a, b)
