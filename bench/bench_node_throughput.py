@@ -1,8 +1,9 @@
 """Throughput and latency of the ``estimator`` node beside plain rclpy relays (issue 5).
 
 Peers, each a subprocess in a ROS domain of its own (``--domain`` D, D + 1, D + 2), all with
-the same message types and QoS: they subscribe ``observations`` (nav_msgs/Odometry,
-SensorDataQoS) and publish ``beacons`` (nav_msgs/Odometry, reliable, depth 100):
+the same message types and QoS: they subscribe ``observations`` (nav_msgs/Odometry, the
+node's ``input_qos()``: best effort, depth 50) and publish ``beacons`` (nav_msgs/Odometry,
+reliable, depth 100):
 
 - ``relay``: the plain rclpy relay (SingleThreadedExecutor.spin(), republishes each message);
 - ``relay_events``: the same relay on the node's executor (``estimator_node.make_executor``
@@ -32,11 +33,13 @@ ratio would be if each peer had a core of its own (a CPU-bound estimate, printed
 
 Goal (issue 5): estimator throughput >= 80 % of the relay's, and p99 added latency (estimator
 p99 - relay p99) <= 2 ms at 500 observations/s; printed against both relays (medians over the
-rounds). Loopback only (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST); the three domain ids are
-locked like the test harness's (test/ros_harness.py), so no test shares them.
+rounds). ``--odometry-rate`` adds odometry to the estimator's load (a robot standing still;
+each odometry message after observations makes a keyframe of the store's sliding window);
+the relays get none. Loopback only (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST); the three
+domain ids are locked like the test harness's (test/ros_harness.py), so no test shares them.
 
     .venv/bin/python bench/bench_node_throughput.py [--rate 500] [--seconds 2] [--rounds 3]
-        [--domain 21] [--publish-rate 1]
+        [--domain 21] [--publish-rate 1] [--odometry-rate 0]
 """
 
 from __future__ import annotations
@@ -104,14 +107,14 @@ def relay_main(kind: str) -> int:
     import rclpy
     from nav_msgs.msg import Odometry
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-    from rclpy.qos import qos_profile_sensor_data
 
     from orasis_uncertainty.ros import estimator_node
 
     rclpy.init()
     node = rclpy.create_node("relay")
     pub = node.create_publisher(Odometry, "beacons", _reliable(100))
-    node.create_subscription(Odometry, "observations", pub.publish, qos_profile_sensor_data)
+    sub_qos = estimator_node.input_qos()
+    node.create_subscription(Odometry, "observations", pub.publish, sub_qos)
     ex = SingleThreadedExecutor() if kind == "plain" else estimator_node.make_executor()
     ex.add_node(node)
     try:
@@ -163,10 +166,26 @@ def observation_messages() -> list:
 class Load:
     """Publishes observations and matches the beacons messages they cause (by stamp)."""
 
-    def __init__(self, node) -> None:
+    def __init__(self, node, odometry_rate: float = 0.0) -> None:
+        from geometry_msgs.msg import PoseWithCovarianceStamped
         from nav_msgs.msg import Odometry
 
+        from orasis_uncertainty.ros import conversions as cv
+
         self.pub = node.create_publisher(Odometry, "observations", _reliable(100))
+        # optional odometry (a robot standing still: identity pose, small covariance)
+        self.odometry_period = 1.0 / odometry_rate if odometry_rate > 0 else None
+        self.next_odometry = 0.0
+        if self.odometry_period is not None:
+            self.pub_odometry = node.create_publisher(
+                PoseWithCovarianceStamped, "odometry", _reliable(100)
+            )
+            self.odometry_msg = PoseWithCovarianceStamped()
+            self.odometry_msg.header.frame_id = "odom"
+            self.odometry_msg.pose.pose.orientation.w = 1.0
+            cov = np.zeros(36)
+            cov[cv.FLAT_2D] = (np.eye(3) * 1e-6).ravel()
+            self.odometry_msg.pose.covariance = cov
         self.lock = threading.Lock()
         self.sent: dict[int, float] = {}
         self.latency: list[float] = []
@@ -200,6 +219,12 @@ class Load:
         with self.lock:
             self.sent[key] = time.perf_counter()
         self.pub.publish(m)
+        if self.odometry_period is not None and time.perf_counter() >= self.next_odometry:
+            # stamped just after this observation (the next one is not older than it)
+            self.next_odometry = time.perf_counter() + self.odometry_period
+            self.odometry_msg.header.stamp.sec = sec
+            self.odometry_msg.header.stamp.nanosec = tenth_ms * 100_000 + 50_000
+            self.pub_odometry.publish(self.odometry_msg)
 
     def reset(self) -> None:
         with self.lock:
@@ -248,7 +273,7 @@ class Peer:
         self.node = rclpy.create_node(f"bench_load_{kind}", context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self.load = Load(self.node)
+        self.load = Load(self.node, args.odometry_rate if kind == "estimator" else 0.0)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
         self.thread.start()
 
@@ -261,7 +286,7 @@ class Peer:
             params.write_text(
                 "estimator:\n  ros__parameters:\n"
                 f"    publish_rate: {float(args.publish_rate)}\n"
-                "    max_observation_rate: 100000.0\n"
+                "    max_observation_rate: 100000.0\n    max_odometry_rate: 100000.0\n"
                 "    rate_burst: 1.0\n    diagnostics_period: 1.0\n    log_throttle_period: 5.0\n"
             )
             argv = [str(exe), "--ros-args"]
@@ -431,6 +456,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--domain", type=int, default=21, help="first of three ROS_DOMAIN_IDs (default 21)"
     )
+    ap.add_argument(
+        "--odometry-rate",
+        type=float,
+        default=0.0,
+        help="also send the estimator odometry at this rate (Hz; default 0: none)",
+    )
     args = ap.parse_args(argv)
     if args.relay:
         return relay_main(args.relay)
@@ -457,7 +488,8 @@ def main(argv: list[str] | None = None) -> int:
         f"# bench_node_throughput: {N_BEACONS} beacons tracked, paced at {args.rate:g} obs/s "
         f"for {args.seconds:g} s, then offered at {args.offered:g} obs/s for {args.seconds:g} s; "
         f"{args.rounds} round(s); estimator publish_rate {args.publish_rate:g} Hz; executor "
-        f"{os.environ.get('ORASIS_EXECUTOR') or 'events'} (estimator, relay_events)"
+        f"{os.environ.get('ORASIS_EXECUTOR') or 'events'} (estimator, relay_events); odometry "
+        f"to the estimator {args.odometry_rate:g} Hz"
     )
     print()
     print(

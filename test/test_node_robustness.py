@@ -245,7 +245,7 @@ def test_observation_far_outside_the_gate_is_refused(node):
 
 def test_flood_at_ten_times_the_rate_is_limited(node):
     # max_observation_rate 20 Hz per beacon; a 200 Hz flood for 1 s (stamps 5 ms apart),
-    # paced at 200 Hz in wall time too (the subscription is SensorDataQoS, depth 5)
+    # paced at 200 Hz in wall time too (the subscription is best effort)
     start = clock()
     v0 = node.values()
     n = 200

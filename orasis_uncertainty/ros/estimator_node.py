@@ -10,7 +10,7 @@ Interface (relative names, so they can be remapped; README section 5 is the refe
 - subscribes ``odometry`` (geometry_msgs/PoseWithCovarianceStamped: base_frame in
   odom_frame), ``odom`` (nav_msgs/Odometry, when ``use_odom_topic``), ``observations`` and
   ``relations_in`` (nav_msgs/Odometry as uncertain relations header.frame_id -> child_frame_id),
-  all with SensorDataQoS (best effort, so reliable and best-effort publishers both connect);
+  all best effort (so reliable and best-effort publishers both connect), depth 50;
 - publishes (reliable) ``beacons`` (nav_msgs/Odometry, one per beacon, in output_frame),
   ``relations`` (nav_msgs/Odometry per "A:B" of the ``relations`` parameter),
   ``beacon_markers`` (visualization_msgs/MarkerArray) and ``/diagnostics``;
@@ -70,7 +70,6 @@ from rclpy.qos import (
     HistoryPolicy,
     QoSProfile,
     ReliabilityPolicy,
-    qos_profile_sensor_data,
 )
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
@@ -560,6 +559,23 @@ def _normalized(name: str, value: Any) -> Any:
     return value
 
 
+#: Depth of the input subscriptions. SensorDataQoS's best effort and volatility, but deeper
+#: than its 5: a store update that takes several ms (a keyframe re-solve on odometry) must not
+#: drop the observations that arrive meanwhile (50 = 100 ms at 500 observations/s).
+INPUT_DEPTH = 50
+
+
+def input_qos() -> QoSProfile:
+    """QoS of every input subscription: best effort (reliable and best-effort publishers both
+    connect), volatile, keep last INPUT_DEPTH."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=INPUT_DEPTH,
+        reliability=ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
 def _reliable(depth: int) -> QoSProfile:
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
@@ -630,7 +646,7 @@ class EstimatorNode(Node):
         self._round_estimates: list[tuple[str, UncertainTransform]] = []
         self._round_markers = False
 
-        sensor = qos_profile_sensor_data
+        sensor = input_qos()
         guard = self._guarded
         self.create_subscription(
             PoseWithCovarianceStamped,
