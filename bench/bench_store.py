@@ -15,9 +15,13 @@ Prints:
    known beacon + relation(base, beacon)), and the cost of the sliding window
    (``window=10``: advance with a keyframe, re-solve each keyframe or every 10), alone
    with ``--observation``.
+5. a base standing still: 5,000 observations without motion, then 10 keyframes, with the
+   repeated observations fused (now) and kept as separate factors (before): observation
+   time, keyframe re-solve time, window size, memory held per observation; alone with
+   ``--idle``.
 
 Run: ``PYTHONPATH=. .venv/bin/python bench/bench_store.py [--frames 1000] [--quick]
-[--observation]``
+[--observation] [--idle]``
 Timings are wall-clock on a shared machine; the ratios in one run are what to compare.
 """
 
@@ -286,6 +290,90 @@ def print_window_table() -> None:
             print(f"| {nb} | {every} | {med:.2f} | {mean:.2f} | {mx:.1f} | {obs:.2f} |")
 
 
+def bench_idle(full: bool, fuse: bool, n_beacons: int = 10, idle: int = 5000, keyframes: int = 10):
+    """A base that does not move (2D, window=10) sees ``n_beacons`` beacons round robin
+    ``idle`` times (seeded noisy observations, as a robot standing still), then moves
+    ``keyframes`` times with one observation of every beacon after each advance. ``fuse``
+    False keeps every observation as its own factor (the store's private switch: the
+    behaviour before the window fused repeated observations). Returns (observation median
+    [ms] during the idle phase, keyframe advance median and max [ms], window factors after
+    the idle phase, bytes allocated and still held per idle observation (tracemalloc, a
+    second identical run))."""
+    import tracemalloc
+
+    def run(trace: bool):
+        rng = np.random.default_rng(5)
+        store = TransformStore(2, auto_solve=False, window=10)
+        store._combine_repeated = fuse
+        C = np.diag([1e-4, 1e-4, 2.5e-5])
+        store.add_relation("odom", "base_link", _ut(2, np.eye(3), C))
+        cov = np.diag([0.04, 0.03, 0.01])
+        info = np.zeros((3, 3))
+        info[:2, :2] = np.eye(2) / 0.01
+        truth = rng.uniform(-5, 5, size=(n_beacons, 3))
+
+        def observe(i):
+            e = rng.normal(0, 0.1, 3)
+            if full:
+                obs = _ut(2, se2.to_matrix(truth[i] + e), cov)
+            else:
+                m = se2.SE2(truth[i, 0] + e[0], truth[i, 1] + e[1], 0.0)
+                obs = UncertainTransform.from_information(m, info)
+            t0 = time.perf_counter()
+            store.add_relation("base_link", f"b{i}", obs, gate=False)
+            return time.perf_counter() - t0
+
+        for i in range(n_beacons):
+            observe(i)
+        if trace:
+            tracemalloc.start()
+            m0 = tracemalloc.get_traced_memory()[0]
+        t_obs = []
+        for k in range(idle):
+            t = observe(k % n_beacons)
+            if not trace:  # (the list's own memory is not the store's)
+                t_obs.append(t)
+        held = 0.0
+        if trace:
+            held = (tracemalloc.get_traced_memory()[0] - m0) / idle
+            tracemalloc.stop()
+        comp = store._node_comp[store._names["base_link"]]
+        n_f = len(comp.factors)
+        motion = _ut(2, Group(2).exp(np.array([0.05, 0.0, 0.01])), C)
+        t_kf = []
+        for _ in range(keyframes):
+            t0 = time.perf_counter()
+            store.advance("base_link", motion)
+            t_kf.append(time.perf_counter() - t0)
+            for i in range(n_beacons):
+                observe(i)
+        return t_obs, t_kf, n_f, held
+
+    t_obs, t_kf, n_f, _ = run(False)
+    held = run(True)[3]
+    kf = np.array(t_kf) * 1e3
+    return float(np.median(t_obs)) * 1e3, float(np.median(kf)), float(kf.max()), n_f, held
+
+
+def print_idle_table(idle: int = 5000) -> None:
+    print(
+        f"Base standing still (2D, window=10, 10 beacons): {idle} observations without "
+        "motion, then 10 keyframes; 'separate' = every observation its own factor (before), "
+        "'fused' = repeated observations of a (pose, beacon) pair fused (now)"
+    )
+    print(
+        "| observation | factors | idle observation median [ms] | keyframe median / max [ms] "
+        "| window factors after idle | memory held per idle observation [B] |"
+    )
+    print("|---|---|---|---|---|---|")
+    for full in (False, True):
+        for fuse in (False, True):
+            obs, med, mx, n_f, held = bench_idle(full, fuse, idle=idle)
+            kind = "full pose" if full else "position-only"
+            what = "fused" if fuse else "separate"
+            print(f"| {kind} | {what} | {obs:.3f} | {med:.1f} / {mx:.1f} | {n_f} | {held:.0f} |")
+
+
 def gtsam_compare(dim, store, truth, edges, meas, C, n_pairs=200):
     if gtsam is None:
         print("GTSAM not importable: skipped (install with .venv/bin/pip install gtsam==4.3.0)")
@@ -410,11 +498,21 @@ def main() -> None:
         action="store_true",
         help="only the per-observation micro benchmark (add_relation + relation, 50 beacons)",
     )
+    ap.add_argument(
+        "--idle",
+        action="store_true",
+        help="only the standing-still table (5,000 observations without motion, then keyframes)",
+    )
     args = ap.parse_args()
+    if args.idle:
+        print_idle_table()
+        return
     if args.observation:
         print_observation_table(50)
         print()
         print_window_table()
+        print()
+        print_idle_table()
         return
     n = 200 if args.quick else args.frames
     store, truth, edges, meas, C = bench_queries(2, n, 3 * n)
@@ -454,6 +552,8 @@ def main() -> None:
     print_observation_table(50)
     print()
     print_window_table()
+    print()
+    print_idle_table(1000 if args.quick else 5000)
 
 
 if __name__ == "__main__":

@@ -45,7 +45,15 @@ import numpy as np
 
 from . import se2, so3
 
-__all__ = ["Component", "Factor", "Group", "SolveReport", "whitening"]
+__all__ = [
+    "Component",
+    "Factor",
+    "Group",
+    "SolveReport",
+    "fuse_between",
+    "fuse_points",
+    "whitening",
+]
 
 
 class Group:
@@ -313,6 +321,75 @@ class Factor:
         return int(self.W.shape[0])
 
 
+def fuse_between(
+    g: Group, Zs: np.ndarray, Ls: np.ndarray, max_iter: int = 20, tol: float = 1e-12
+) -> tuple[np.ndarray, np.ndarray]:
+    """(X, L): one Gaussian for K independent measurements ``Zs`` (K, n, n) with
+    informations ``Ls`` (K, D, D) (any may be singular) of the same transform, right
+    perturbation.
+
+    Minimizes ``sum_i |Log(Z_i^-1 X)|^2_{L_i}`` by Gauss-Newton on the manifold
+    (``X <- X Exp(step)``, ``d Log(Z^-1 X Exp(e)) / de = Jr^-1``), started at ``Z_0``, to a
+    step below ``tol``; L is the Gauss-Newton information at X. For K = 2 this is the fusion
+    of ``UncertainTransform.merge`` (test_store_window_idle.py checks them equal). A singular
+    sum (an axis none of them measures) is solved in its range: the step has no component
+    along the unmeasured axes, so X keeps ``Z_0``'s value there.
+    """
+    Zinv = g.inv(Zs)
+    X = Zs[0]
+    full = any(_is_pd(L) for L in Ls)  # the sum is PD if one of them is
+    for _ in range(max_iter):
+        r = g.log(Zinv @ X)
+        J = g.jr_inv(r)
+        A = np.swapaxes(J, 1, 2) @ Ls
+        H = np.einsum("kij,kjl->il", A, J)
+        H = 0.5 * (H + H.T)
+        grad = np.einsum("kij,kj->i", A, r)
+        if full:
+            step = -np.linalg.solve(H, grad)
+        else:
+            w, U = np.linalg.eigh(H)
+            keep = w > 1e-12 * max(float(w[-1]), 0.0)
+            Uk = U[:, keep]
+            step = -(Uk @ ((Uk.T @ grad) / w[keep]))
+        X = X @ g.exp1(step)
+        if float(np.max(np.abs(step))) < tol:
+            break
+    J = g.jr_inv(g.log(Zinv @ X))
+    H = np.einsum("kji,kjl->il", J, Ls @ J)
+    return g.normalize(X[None])[0], 0.5 * (H + H.T)
+
+
+def fuse_points(g: Group, Zs: np.ndarray, Ls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Z, L): one position-only factor for K position-only factors of the same pair
+    (residuals ``r_i = R_i^T (t_ab - t_i)``, informations ``L_i`` (K, d, d)).
+
+    Exact up to a constant of the cost: in ``Z_0``'s rotated frame, factor i has information
+    ``A_i L_i A_i^T`` (``A_i = R_0^T R_i``) about ``u_i = R_0^T (t_i - t_0)``; the sum is the
+    residual ``R_0^T (t_ab - t)`` with ``L = sum A_i L_i A_i^T`` and
+    ``t = t_0 + R_0 L^-1 sum A_i L_i A_i^T u_i`` (L is positive definite: the store accepts
+    position-only relations with full-rank position information only).
+    """
+    d = g.dim
+    R0 = Zs[0, :d, :d]
+    A = R0.T @ Zs[:, :d, :d]
+    Li = A @ Ls @ np.swapaxes(A, 1, 2)
+    Li = 0.5 * (Li + np.swapaxes(Li, 1, 2))
+    u = (Zs[:, :d, d] - Zs[0, :d, d]) @ R0  # rows R0^T (t_i - t_0)
+    L = Li.sum(axis=0)
+    Z = Zs[0].copy()
+    Z[:d, d] += R0 @ np.linalg.solve(L, np.einsum("kij,kj->i", Li, u))
+    return Z, L
+
+
+def _is_pd(L: np.ndarray) -> bool:
+    try:
+        np.linalg.cholesky(L)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
 #: ``batch_solve`` scatters factor blocks by one np.bincount (a dense temporary of the size
 #: of the information matrix) up to this many entries, by np.add.at above.
 _BINCOUNT_MAX = 1_000_000
@@ -382,6 +459,7 @@ class Component:
         self.prior_T: np.ndarray | None = None
         self.prior_P: np.ndarray | None = None
         self.factors: list[int] = []
+        self.history_gen = 0  # +1 whenever ``factors`` restarts (snapshot_prior, collapse)
         self.dirty = False  # factors merged by EKF since the last batch solve
         self.updates_since_normalize = 0
 
@@ -766,6 +844,7 @@ class Component:
         self.prior_T = self.T[:n].copy()
         self.prior_P = self.P[: n * D, : n * D].copy()
         self.factors = []
+        self.history_gen += 1
 
     def collapse(self) -> None:
         """Forget the batch history: the current map becomes the prior (after a
@@ -775,6 +854,7 @@ class Component:
         self.prior_T = None
         self.prior_P = None
         self.factors = []
+        self.history_gen += 1
         self.dirty = False
 
     def batch_solve(

@@ -89,6 +89,11 @@ _KEYFRAME_PREFIX = "\x00keyframe:"
 #: window uses the store's ``tolerance``).
 _RESOLVE_TOLERANCE = 1e-8
 
+#: Window mode: repeated observations of one (parent, child) pair from a frame that did not
+#: move are fused into one factor once there are this many (and when the frame becomes a
+#: keyframe); amortizes the fusion's Gauss-Newton over that many observations.
+_FUSE_AFTER = 16
+
 #: Rotation information at or below this (relative to the translation block) is "absent":
 #: the relation is position-only.
 _ZERO_INFO_RTOL = 1e-12
@@ -217,6 +222,9 @@ class TransformStore:
         self.resolve_every = resolve_every
         self.max_iterations = int(max_iterations)
         self.tolerance = float(tolerance)
+        #: window mode: combine repeated observations of one pair into one factor (a private
+        #: switch for the tests / bench that compare with the factors kept separately)
+        self._combine_repeated = True
         self.reset()
 
     # ------------------------------------------------------------------ basic state
@@ -231,6 +239,9 @@ class TransformStore:
         self._next_node = 0
         self._next_factor = 0
         self._keyframes: list[str] = []  # hidden keyframes of the open window, oldest first
+        # window mode: (parent node, child node, kind) -> (component, its history_gen, fids
+        # of the open window's factors of that pair); valid while both still match
+        self._pair_fid: dict[tuple[int, int, str], tuple[pg.Component, int, list[int]]] = {}
 
     clear = reset
 
@@ -490,7 +501,7 @@ class TransformStore:
             factor.parent, factor.child = known, node
         else:
             factor.parent, factor.child = node, known
-        if keep:
+        if keep and not (self.window and self._combine_repeated and self._combine(comp, factor)):
             comp.factors.append(factor.fid)
         return RelationResult(True, "new_frame", parent=parent, child=child)
 
@@ -563,10 +574,74 @@ class TransformStore:
                 )
             keep = self._history_ready(comp)
         factor.parent, factor.child = npar, nchi
-        if keep:
+        if keep and not (self.window and self._combine_repeated and self._combine(comp, factor)):
             comp.factors.append(factor.fid)
             comp.dirty = True
         return RelationResult(True, "update", None, d2, dof, thr, parent=parent, child=child)
+
+    def _combine(self, comp: pg.Component, factor: pg.Factor) -> bool:
+        """Window mode: record ``factor`` among the open window's factors of the same
+        (parent node, child node, kind); once that pair has ``_FUSE_AFTER`` of them, fuse them
+        into one (:func:`_fuse_pair`). Returns True if it did (the caller then does not record
+        ``factor`` itself). Bounds the window by the number of pairs, not of messages, however
+        long a frame that does not move keeps re-observing the same targets."""
+        key = (factor.parent, factor.child, factor.kind)
+        entry = self._pair_fid.get(key)
+        if entry is None or entry[0] is not comp or entry[1] != comp.history_gen:
+            if len(self._pair_fid) > 64 + 2 * len(self._factors):
+                self._prune_pair_index()
+            self._pair_fid[key] = (comp, comp.history_gen, [factor.fid])
+            return False
+        fids = entry[2]
+        fids.append(factor.fid)
+        if len(fids) < _FUSE_AFTER:
+            return False
+        self._factors[factor.fid] = factor
+        comp.factors.append(factor.fid)
+        self._fuse_pair(comp, key)
+        comp.dirty = True
+        return True
+
+    def _fuse_pair(self, comp: pg.Component, key: tuple[int, int, str]) -> None:
+        """Replace the open window's factors of one pair by one factor (the first one's fid,
+        parent, child, kind and source; the newest stamp)."""
+        fids = self._pair_fid[key][2]
+        if len(fids) < 2:
+            return
+        fs = [self._factors[f] for f in fids]
+        Zs = np.stack([f.Z for f in fs])
+        Ls = np.stack([f.info for f in fs])
+        if key[2] == "point":
+            Z, L = pg.fuse_points(self._g, Zs, Ls)
+        else:
+            Z, L = pg.fuse_between(self._g, Zs, Ls)
+        stamps = [f.stamp for f in fs if f.stamp is not None]
+        f0 = fs[0]
+        self._factors[f0.fid] = pg.Factor(
+            fid=f0.fid, parent=f0.parent, child=f0.child, kind=f0.kind, Z=Z, info=L,
+            source=f0.source, stamp=max(stamps) if stamps else None,
+        )  # fmt: skip
+        gone = set(fids[1:])
+        comp.factors = [f for f in comp.factors if f not in gone]
+        for f in gone:
+            del self._factors[f]
+        self._pair_fid[key] = (comp, comp.history_gen, [f0.fid])
+
+    def _fuse_node_pairs(self, node: int) -> None:
+        """Fuse every pair of the open window whose parent is ``node`` (before it becomes a
+        keyframe: a closed keyframe keeps one factor per target)."""
+        comp = self._node_comp[node]
+        for key, (c, gen, fids) in list(self._pair_fid.items()):
+            if key[0] == node and c is comp and gen == comp.history_gen and len(fids) > 1:
+                self._fuse_pair(comp, key)
+
+    def _prune_pair_index(self) -> None:
+        """Drop the pair index's entries whose window has closed (amortized O(1))."""
+        self._pair_fid = {
+            key: e
+            for key, e in self._pair_fid.items()
+            if self._node_comp.get(key[0]) is e[0] and e[1] == e[0].history_gen
+        }
 
     def _history_ready(self, comp: pg.Component) -> bool:
         """Prepare the component to record one more factor; False if history is off and
@@ -757,6 +832,7 @@ class TransformStore:
         except Exception:
             self._rename(node, kf, frame)
             raise
+        self._fuse_node_pairs(node)
         self._keyframes.append(kf)
         if len(self._keyframes) >= self.window:
             self._close_window()
