@@ -23,6 +23,10 @@ one published. Refused inputs are counted by reason (diagnostics) and logged at 
 Every parameter is declared from :data:`PARAMETERS` (name, default, description, unit,
 range, check), so the node, ``config/estimator.yaml`` and the README table stay in step.
 
+Executor: rclpy's EventsExecutor, spun in short slices (``ORASIS_EXECUTOR=single_threaded``
+selects the SingleThreadedExecutor; see :func:`make_executor` and :func:`spin`); the periodic
+publishing is spread over each period (:meth:`EstimatorNode._publish_tick`).
+
 Portability (rclpy 7.1 on Jazzy and 9.1 on Kilted): no context-manager init, no Duration
 arithmetic, no MessageInfo imports; SIGINT and SIGTERM both end in a clean shutdown with exit
 code 0 (rclpy's signal handlers shut the context down, the spin loop returns, the map is
@@ -922,6 +926,9 @@ class EstimatorNode(Node):
         messages each at the measured cost, plus one (capped at MAX_TICK_RATE); the timer's
         period becomes period / ticks."""
         self._queue = deque(self.estimator.beacons)
+        if len(self._periodic) > len(self._queue):  # beacons dropped (reset): forget them
+            names = set(self._queue)
+            self._periodic = {b: v for b, v in self._periodic.items() if b in names}
         per_tick = max(1, int(TICK_BUDGET_S / self._beacon_cost_s))
         max_ticks = max(1, int(MAX_TICK_RATE / self._publish_rate))
         ticks = min(math.ceil(len(self._queue) / per_tick) + 1, max_ticks)
