@@ -322,7 +322,7 @@ class Factor:
 
 
 def fuse_between(
-    g: Group, Zs: np.ndarray, Ls: np.ndarray, max_iter: int = 20, tol: float = 1e-12
+    g: Group, Zs: np.ndarray, Ls: np.ndarray, max_iter: int = 20, tol: float = 1e-10
 ) -> tuple[np.ndarray, np.ndarray]:
     """(X, L): one Gaussian for K independent measurements ``Zs`` (K, n, n) with
     informations ``Ls`` (K, D, D) (any may be singular) of the same transform, right
@@ -330,7 +330,9 @@ def fuse_between(
 
     Minimizes ``sum_i |Log(Z_i^-1 X)|^2_{L_i}`` by Gauss-Newton on the manifold
     (``X <- X Exp(step)``, ``d Log(Z^-1 X Exp(e)) / de = Jr^-1``), started at ``Z_0``, to a
-    step below ``tol``; L is the Gauss-Newton information at X. For K = 2 this is the fusion
+    step below ``tol`` (the iteration converges linearly, ~1e-3 per step at observation noise:
+    the point left is ~1e-13 from the optimum); L is the Gauss-Newton information at the
+    point before that last step. For K = 2 this is the fusion
     of ``UncertainTransform.merge`` (test_store_window_idle.py checks them equal). A singular
     sum (an axis none of them measures) is solved in its range: the step has no component
     along the unmeasured axes, so X keeps ``Z_0``'s value there.
@@ -355,9 +357,7 @@ def fuse_between(
         X = X @ g.exp1(step)
         if float(np.max(np.abs(step))) < tol:
             break
-    J = g.jr_inv(g.log(Zinv @ X))
-    H = np.einsum("kji,kjl->il", J, Ls @ J)
-    return g.normalize(X[None])[0], 0.5 * (H + H.T)
+    return g.normalize(X[None])[0], H
 
 
 def fuse_points(g: Group, Zs: np.ndarray, Ls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

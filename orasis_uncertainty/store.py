@@ -91,8 +91,9 @@ _RESOLVE_TOLERANCE = 1e-8
 
 #: Window mode: repeated observations of one (parent, child) pair from a frame that did not
 #: move are fused into one factor once there are this many (and when the frame becomes a
-#: keyframe); amortizes the fusion's Gauss-Newton over that many observations.
-_FUSE_AFTER = 16
+#: keyframe). Amortizes the fusion's Gauss-Newton (~0.5 ms for a full pose in 2D, nearly
+#: independent of the count) over that many observations: ~8 us per observation at 64.
+_FUSE_AFTER = 64
 
 #: Rotation information at or below this (relative to the translation block) is "absent":
 #: the relation is position-only.
