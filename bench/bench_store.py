@@ -297,8 +297,8 @@ def bench_idle(full: bool, fuse: bool, n_beacons: int = 10, idle: int = 5000, ke
     False keeps every observation as its own factor (the store's private switch: the
     behaviour before the window fused repeated observations). Returns (observation median
     [ms] during the idle phase, keyframe advance median and max [ms], window factors after
-    the idle phase, bytes allocated and still held per idle observation (tracemalloc, a
-    second identical run))."""
+    the idle phase and after the keyframes, kB allocated during the idle phase and still held
+    at its end (tracemalloc, a second identical run))."""
     import tracemalloc
 
     def run(trace: bool):
@@ -335,7 +335,7 @@ def bench_idle(full: bool, fuse: bool, n_beacons: int = 10, idle: int = 5000, ke
                 t_obs.append(t)
         held = 0.0
         if trace:
-            held = (tracemalloc.get_traced_memory()[0] - m0) / idle
+            held = (tracemalloc.get_traced_memory()[0] - m0) / 1e3
             tracemalloc.stop()
         comp = store._node_comp[store._names["base_link"]]
         n_f = len(comp.factors)
@@ -347,7 +347,7 @@ def bench_idle(full: bool, fuse: bool, n_beacons: int = 10, idle: int = 5000, ke
             t_kf.append(time.perf_counter() - t0)
             for i in range(n_beacons):
                 observe(i)
-        return t_obs, t_kf, n_f, held
+        return t_obs, t_kf, (n_f, len(store._node_comp[store._names["base_link"]].factors)), held
 
     t_obs, t_kf, n_f, _ = run(False)
     held = run(True)[3]
@@ -363,7 +363,7 @@ def print_idle_table(idle: int = 5000) -> None:
     )
     print(
         "| observation | factors | idle observation median [ms] | keyframe median / max [ms] "
-        "| window factors after idle | memory held per idle observation [B] |"
+        "| window factors after idle / after the keyframes | memory held after idle [kB] |"
     )
     print("|---|---|---|---|---|---|")
     for full in (False, True):
@@ -371,7 +371,10 @@ def print_idle_table(idle: int = 5000) -> None:
             obs, med, mx, n_f, held = bench_idle(full, fuse, idle=idle)
             kind = "full pose" if full else "position-only"
             what = "fused" if fuse else "separate"
-            print(f"| {kind} | {what} | {obs:.3f} | {med:.1f} / {mx:.1f} | {n_f} | {held:.0f} |")
+            print(
+                f"| {kind} | {what} | {obs:.3f} | {med:.1f} / {mx:.1f} | {n_f[0]} / {n_f[1]} "
+                f"| {held:.0f} |"
+            )
 
 
 def gtsam_compare(dim, store, truth, edges, meas, C, n_pairs=200):
