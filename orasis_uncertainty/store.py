@@ -176,6 +176,16 @@ class TransformStore:
     iterated EKF, so queries stay O(1). Cost: the state holds at most ``window`` extra
     poses; one dense Gauss-Newton (warm-started, O((frames + window)^3)) per
     ``resolve_every`` keyframes; nothing grows with the trajectory.
+
+    A frame that does not move (no ``advance``) and re-observes the same target keeps one
+    window factor per (pose, target) pair, not one per message: the repeated factors of a
+    pair are fused every ``_FUSE_AFTER`` (64) and when the pose becomes a keyframe. Position-
+    only observations fuse exactly (information form: the window's solves are those of the
+    separate factors to round-off); full / partial poses by the Gauss-Newton fusion of
+    ``UncertainTransform.merge`` (not exact: second order in the observations' spread,
+    ~3e-4 standard deviations at 0.1 m / 0.05 rad in test_store_window_idle.py). The
+    iterated EKF update of each observation is unchanged; so are the results whenever each
+    pair is observed once per pose (a moving robot).
     """
 
     def __init__(
