@@ -15,7 +15,7 @@ def _requirements(name: str) -> list[str]:
     return [ln.split("#")[0].strip() for ln in lines if ln.split("#")[0].strip()]
 
 
-# Fixed in /work/coord/TEAM.md ("Entry points"); other modules rely on these names.
+# The executables named in the README; tests and the demo start them by these names.
 CONSOLE_SCRIPTS = [
     "estimator = orasis_uncertainty.ros.estimator_node:main",
     "simulator = orasis_uncertainty.ros.simulator_node:main",

@@ -35,7 +35,8 @@ With them the mean NEES of the dead-reckoned increment against the truth is 2.1 
 2.7 (3 dof) over half-overlapping 3 / 10 / 30 / 60 s windows: slightly conservative; over 1 s
 windows the mean is 4.4 (median 0.9): heavy tails that no Gaussian random walk captures. They
 were fitted on the odometry residuals alone, not adjusted to any result of the estimator.
-Numbers and commands: /work/coord/notes/replay.md.
+Numbers and commands: ``replay DATASET --calibrate`` prints the fit and these checks
+(README section 7).
 
 Observation model
 -----------------
