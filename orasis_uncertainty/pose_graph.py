@@ -51,6 +51,7 @@ __all__ = [
     "Group",
     "SolveReport",
     "fuse_between",
+    "fuse_between_many",
     "fuse_points",
     "whitening",
 ]
@@ -358,6 +359,46 @@ def fuse_between(
         if float(np.max(np.abs(step))) < tol:
             break
     return g.normalize(X[None])[0], H
+
+
+def fuse_between_many(
+    g: Group, groups: list[tuple[np.ndarray, np.ndarray]], max_iter: int = 20, tol: float = 1e-10
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`fuse_between` of several independent groups ``(Zs, Ls)`` at once (one stacked
+    Gauss-Newton: each group's iterates are those of its own call; all stop together, when
+    every group's step is below ``tol``). Groups whose informations are all singular take
+    :func:`fuse_between` one by one."""
+    out: list = [None] * len(groups)
+    full = [i for i, (_z, Ls) in enumerate(groups) if any(_is_pd(L) for L in Ls)]
+    for i, (Zs, Ls) in enumerate(groups):
+        if i not in full:
+            out[i] = fuse_between(g, Zs, Ls, max_iter, tol)
+    if not full:
+        return out
+    Zs = np.concatenate([groups[i][0] for i in full])
+    Ls = np.concatenate([groups[i][1] for i in full])
+    idx = np.concatenate([np.full(len(groups[i][0]), j) for j, i in enumerate(full)])
+    first = np.concatenate([[0], np.cumsum([len(groups[i][0]) for i in full])[:-1]])
+    P, D = len(full), g.dof
+    Zinv = g.inv(Zs)
+    X = Zs[first].copy()
+    for _ in range(max_iter):
+        r = g.log(Zinv @ X[idx])
+        J = g.jr_inv(r)
+        A = np.swapaxes(J, 1, 2) @ Ls
+        H = np.zeros((P, D, D))
+        np.add.at(H, idx, A @ J)
+        H = 0.5 * (H + np.swapaxes(H, 1, 2))
+        grad = np.zeros((P, D))
+        np.add.at(grad, idx, np.einsum("kij,kj->ki", A, r))
+        step = -np.linalg.solve(H, grad[..., None])[..., 0]
+        X = X @ g.exp(step)
+        if float(np.max(np.abs(step))) < tol:
+            break
+    X = g.normalize(X)
+    for j, i in enumerate(full):
+        out[i] = (X[j], H[j])
+    return out
 
 
 def fuse_points(g: Group, Zs: np.ndarray, Ls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

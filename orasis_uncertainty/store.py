@@ -593,7 +593,7 @@ class TransformStore:
     def _combine(self, comp: pg.Component, factor: pg.Factor) -> bool:
         """Window mode: record ``factor`` among the open window's factors of the same
         (parent node, child node, kind); once that pair has ``_FUSE_AFTER`` of them, fuse them
-        into one (:func:`_fuse_pair`). Returns True if it did (the caller then does not record
+        into one (:meth:`_fuse_pairs`). Returns True if it did (the caller then does not record
         ``factor`` itself). Bounds the window by the number of pairs, not of messages, however
         long a frame that does not move keeps re-observing the same targets."""
         key = (factor.parent, factor.child, factor.kind)
@@ -609,42 +609,50 @@ class TransformStore:
             return False
         self._factors[factor.fid] = factor
         comp.factors.append(factor.fid)
-        self._fuse_pair(comp, key)
+        self._fuse_pairs(comp, [key])
         comp.dirty = True
         return True
 
-    def _fuse_pair(self, comp: pg.Component, key: tuple[int, int, str]) -> None:
-        """Replace the open window's factors of one pair by one factor (the first one's fid,
-        parent, child, kind and source; the newest stamp)."""
-        fids = self._pair_fid[key][2]
-        if len(fids) < 2:
-            return
-        fs = [self._factors[f] for f in fids]
-        Zs = np.stack([f.Z for f in fs])
-        Ls = np.stack([f.info for f in fs])
-        if key[2] == "point":
-            Z, L = pg.fuse_points(self._g, Zs, Ls)
-        else:
-            Z, L = pg.fuse_between(self._g, Zs, Ls)
-        stamps = [f.stamp for f in fs if f.stamp is not None]
-        f0 = fs[0]
-        self._factors[f0.fid] = pg.Factor(
-            fid=f0.fid, parent=f0.parent, child=f0.child, kind=f0.kind, Z=Z, info=L,
-            source=f0.source, stamp=max(stamps) if stamps else None,
-        )  # fmt: skip
-        gone = set(fids[1:])
+    def _fuse_pairs(self, comp: pg.Component, keys: list[tuple[int, int, str]]) -> None:
+        """Replace the open window's factors of each pair by one factor (the first one's fid,
+        parent, child, kind and source; the newest stamp). Poses of several pairs are fused
+        in one stacked Gauss-Newton."""
+        g = self._g
+        stacks = []
+        for key in keys:
+            fs = [self._factors[f] for f in self._pair_fid[key][2]]
+            stacks.append((fs, np.stack([f.Z for f in fs]), np.stack([f.info for f in fs])))
+        poses = [i for i, key in enumerate(keys) if key[2] != "point"]
+        fused = dict(
+            zip(poses, pg.fuse_between_many(g, [stacks[i][1:] for i in poses]), strict=True)
+        )
+        gone: set[int] = set()
+        for i, key in enumerate(keys):
+            fs, Zs, Ls = stacks[i]
+            Z, L = fused[i] if i in fused else pg.fuse_points(g, Zs, Ls)
+            stamps = [f.stamp for f in fs if f.stamp is not None]
+            f0 = fs[0]
+            self._factors[f0.fid] = pg.Factor(
+                fid=f0.fid, parent=f0.parent, child=f0.child, kind=f0.kind, Z=Z, info=L,
+                source=f0.source, stamp=max(stamps) if stamps else None,
+            )  # fmt: skip
+            gone.update(f.fid for f in fs[1:])
+            self._pair_fid[key] = (comp, comp.history_gen, [f0.fid])
         comp.factors = [f for f in comp.factors if f not in gone]
         for f in gone:
             del self._factors[f]
-        self._pair_fid[key] = (comp, comp.history_gen, [f0.fid])
 
     def _fuse_node_pairs(self, node: int) -> None:
         """Fuse every pair of the open window whose parent is ``node`` (before it becomes a
         keyframe: a closed keyframe keeps one factor per target)."""
         comp = self._node_comp[node]
-        for key, (c, gen, fids) in list(self._pair_fid.items()):
-            if key[0] == node and c is comp and gen == comp.history_gen and len(fids) > 1:
-                self._fuse_pair(comp, key)
+        keys = [
+            key
+            for key, (c, gen, fids) in self._pair_fid.items()
+            if key[0] == node and c is comp and gen == comp.history_gen and len(fids) > 1
+        ]
+        if keys:
+            self._fuse_pairs(comp, keys)
 
     def _prune_pair_index(self) -> None:
         """Drop the pair index's entries whose window has closed (amortized O(1))."""

@@ -309,3 +309,22 @@ def test_idle_window_persistence_round_trip_then_more_idle_observations(tmp_path
         np.testing.assert_allclose(ma, mb, atol=1e-9)
         np.testing.assert_allclose(ia, ib, atol=1e-9 * np.abs(ib).max())
     assert len(_window_factors(back)) <= len(_window_factors(st)) + 1
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_fuse_between_many_equals_one_call_per_group(dim):
+    rng = np.random.default_rng(13)
+    g = pg.Group(dim)
+    D = g.dof
+    groups = []
+    for k in (2, 5, 9):
+        T0 = g.exp1(rng.normal(0, 0.5, D))
+        Zs = np.stack([T0 @ g.exp1(rng.normal(0, 0.1, D)) for _ in range(k)])
+        groups.append((Zs, np.stack([np.linalg.inv(_rand_cov(rng, D)) for _ in range(k)])))
+    Lp = np.diag(np.r_[0.0, np.ones(D - 1) * 100.0])  # a group with one axis never measured
+    groups.append((groups[0][0].copy(), np.stack([Lp, Lp])))
+    many = pg.fuse_between_many(g, groups)
+    for (Zs, Ls), (X, L) in zip(groups, many, strict=True):
+        X1, L1 = pg.fuse_between(g, Zs, Ls)
+        np.testing.assert_allclose(X, X1, atol=1e-11)
+        np.testing.assert_allclose(L, L1, atol=1e-9 * np.abs(L1).max())
