@@ -39,6 +39,7 @@ import json
 import math
 import os
 import signal
+import struct
 import sys
 import threading
 import time
@@ -75,6 +76,7 @@ from rclpy.qos import (
     QoSProfile,
     ReliabilityPolicy,
 )
+from rclpy.serialization import deserialize_message
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -580,6 +582,80 @@ def input_qos() -> QoSProfile:
     )
 
 
+# --------------------------------------------------------------------------------------------
+# raw input: nav_msgs/Odometry read straight from its serialized form
+
+# rclpy's deserialization builds the whole rosidl message tree (11 Python message objects,
+# the twist and its covariance included, which the node never reads): ~40 us per message
+# here, while reading the fields the conversions use from the CDR bytes takes ~1.5 us.
+_CDR_LE = b"\x00\x01"  # encapsulation: plain CDR (XCDR1), little endian (Fast DDS, Cyclone)
+_U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<iI")
+_POSE7 = struct.Struct("<7d")
+
+
+class _Fields:
+    """Attribute holder standing in for a message part (header, stamp, pose, ...)."""
+
+    __slots__ = ("__dict__",)
+
+    def __init__(self, **fields: Any) -> None:
+        self.__dict__.update(fields)
+
+
+def odometry_view(data: bytes) -> Any:
+    """The fields of a serialized nav_msgs/Odometry that the conversions read, as an object
+    with the message's attribute names: header (stamp.sec, stamp.nanosec, frame_id),
+    child_frame_id, pose.pose (position x, y, z, orientation x, y, z, w) and pose.covariance
+    (float64 (36,) array, a copy). The twist is not read.
+
+    Layout (plain CDR, little endian; alignment relative to the data after the 4-byte
+    encapsulation header): int32 sec, uint32 nanosec, string frame_id (uint32 length with the
+    terminating NUL, the bytes), string child_frame_id (aligned to 4), then aligned to 8:
+    7 float64 (position, orientation), 36 float64 (covariance). Returns None for any other
+    encapsulation (big endian, XCDR2) or a buffer this cannot read; the caller then
+    deserializes with rclpy, which decides.
+    """
+    if data[:2] != _CDR_LE:
+        return None
+    try:
+        sec, nanosec = _STAMP.unpack_from(data, 4)
+        n = _U32.unpack_from(data, 12)[0]
+        end = 16 + n
+        if n == 0 or data[end - 1] != 0:
+            return None
+        frame = data[16 : end - 1].decode()
+        o = end + (-(end - 4) % 4)
+        n = _U32.unpack_from(data, o)[0]
+        end = o + 4 + n
+        if n == 0 or data[end - 1] != 0:
+            return None
+        child = data[o + 4 : end - 1].decode()
+        o = end + (-(end - 4) % 8)
+        px, py, pz, qx, qy, qz, qw = _POSE7.unpack_from(data, o)
+        cov = np.frombuffer(data, np.float64, 36, o + 56).copy()
+    except (struct.error, ValueError, IndexError):  # short buffer, bad UTF-8
+        return None
+    return _Fields(
+        header=_Fields(stamp=_Fields(sec=sec, nanosec=nanosec), frame_id=frame),
+        child_frame_id=child,
+        pose=_Fields(
+            pose=_Fields(
+                position=_Fields(x=px, y=py, z=pz),
+                orientation=_Fields(x=qx, y=qy, z=qz, w=qw),
+            ),
+            covariance=cov,
+        ),
+    )
+
+
+def read_odometry(data: bytes) -> Any:
+    """A received serialized nav_msgs/Odometry: :func:`odometry_view`, or rclpy's
+    deserialization when the view cannot read it."""
+    view = odometry_view(data)
+    return view if view is not None else deserialize_message(data, Odometry)
+
+
 def _reliable(depth: int) -> QoSProfile:
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
@@ -660,11 +736,22 @@ class EstimatorNode(Node):
         )
         if self.param("use_odom_topic"):
             self.create_subscription(Odometry, "odom", guard("odometry", self._on_odom), sensor)
+        # observations and relations_in arrive serialized (raw=True) and are read by
+        # read_odometry: the same fields as rclpy's message, without building the whole tree
+        on_obs, on_rel = self._on_observation, self._on_relation
         self.create_subscription(
-            Odometry, "observations", guard("observation", self._on_observation), sensor
+            Odometry,
+            "observations",
+            guard("observation", lambda data: on_obs(read_odometry(data))),
+            sensor,
+            raw=True,
         )
         self.create_subscription(
-            Odometry, "relations_in", guard("relation", self._on_relation), sensor
+            Odometry,
+            "relations_in",
+            guard("relation", lambda data: on_rel(read_odometry(data))),
+            sensor,
+            raw=True,
         )
         self._pub_beacons = self.create_publisher(Odometry, "beacons", _reliable(100))
         self._pub_relations = self.create_publisher(Odometry, "relations", _reliable(20))

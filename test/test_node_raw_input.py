@@ -1,0 +1,97 @@
+"""The node's raw input path (estimator_node.odometry_view / read_odometry): the fields it reads
+from a serialized nav_msgs/Odometry equal rclpy's deserialization, the conversions decide the
+same on both (accepted relation, or the same refusal reason), and anything it cannot read falls
+back to rclpy."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from nav_msgs.msg import Odometry
+from rclpy.serialization import deserialize_message, serialize_message
+
+from orasis_uncertainty.ros import conversions as conv
+from orasis_uncertainty.ros.estimator_node import odometry_view, read_odometry
+
+
+def _message(frame: str, child: str, pose: tuple, cov: np.ndarray) -> Odometry:
+    m = Odometry()
+    m.header.frame_id = frame
+    m.child_frame_id = child
+    m.header.stamp.sec = 1234
+    m.header.stamp.nanosec = 567_000_001
+    p, o = m.pose.pose.position, m.pose.pose.orientation
+    p.x, p.y, p.z, o.x, o.y, o.z, o.w = pose
+    m.pose.covariance = cov
+    m.twist.twist.linear.x = 9.0  # not read: must not disturb the layout
+    m.twist.covariance = np.arange(36.0)
+    return m
+
+
+def _full_2d(c: np.ndarray) -> np.ndarray:
+    cov = np.zeros(36)
+    cov[conv.FLAT_2D] = c.ravel()
+    return cov
+
+
+GOOD_COV = _full_2d(np.diag([0.04, 0.03, 0.01]))
+INF_COV = _full_2d(np.diag([0.04, math.inf, 0.01]))
+Q_YAW = (0.0, 0.0, math.sin(0.2), math.cos(0.2))
+CASES = {
+    "plain": ("base_link", "B01", (1.0, -2.0, 0.0, *Q_YAW), GOOD_COV),
+    "odd names": ("a", "é☃-beacon_with_a_long_name", (1.0, 2.0, 0.5, *Q_YAW), GOOD_COV),
+    "name lengths 3 and 4": ("abc", "abcd", (1.0, 2.0, 0.0, *Q_YAW), GOOD_COV),
+    "empty frame": ("", "B01", (1.0, 2.0, 0.0, *Q_YAW), GOOD_COV),
+    "empty child": ("base_link", "", (1.0, 2.0, 0.0, *Q_YAW), GOOD_COV),
+    "nan position": ("base_link", "B01", (math.nan, 2.0, 0.0, *Q_YAW), GOOD_COV),
+    "inf covariance": ("base_link", "B01", (1.0, 2.0, 0.0, *Q_YAW), INF_COV),
+    "zero quaternion": ("base_link", "B01", (1.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0), GOOD_COV),
+    "zero covariance": ("base_link", "B01", (1.0, 2.0, 0.0, *Q_YAW), np.zeros(36)),
+    "non-symmetric": (
+        "base_link",
+        "B01",
+        (1.0, 2.0, 0.0, *Q_YAW),
+        _full_2d(np.array([[0.04, 0.02, 0.0], [0.0, 0.03, 0.0], [0.0, 0.0, 0.01]])),
+    ),
+}
+
+
+def _decide(msg) -> tuple:
+    try:
+        rel = conv.odometry_to_relation(msg, 2, np.diag([0.25, 0.25, 0.1]))
+    except conv.InvalidMessage as exc:
+        return ("refused", exc.reason)
+    ut = rel.transform
+    return (rel.parent, rel.child, rel.stamp, rel.covariance_kind, ut.mean.log().tolist())
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_odometry_view_reads_what_rclpy_deserializes(case: str) -> None:
+    data = serialize_message(_message(*CASES[case]))
+    ros = deserialize_message(data, Odometry)
+    view = read_odometry(data)
+    assert odometry_view(data) is not None  # empty strings too (length 1: the NUL)
+    assert view.header.frame_id == ros.header.frame_id
+    assert view.child_frame_id == ros.child_frame_id
+    assert (view.header.stamp.sec, view.header.stamp.nanosec) == (1234, 567_000_001)
+    for part in ("position", "orientation"):
+        for axis in "xyzw" if part == "orientation" else "xyz":
+            a = getattr(getattr(view.pose.pose, part), axis)
+            b = getattr(getattr(ros.pose.pose, part), axis)
+            assert a == b or (math.isnan(a) and math.isnan(b))
+    cov = view.pose.covariance
+    assert cov.dtype == np.float64 and cov.shape == (36,) and cov.flags.writeable
+    np.testing.assert_array_equal(cov, ros.pose.covariance)
+    assert _decide(view) == _decide(ros)
+
+
+def test_odometry_view_leaves_other_encodings_and_short_buffers_to_rclpy() -> None:
+    data = serialize_message(_message(*CASES["plain"]))
+    assert odometry_view(b"\x00\x00" + data[2:]) is None  # big-endian encapsulation
+    assert odometry_view(data[:40]) is None  # truncated in the pose
+    assert odometry_view(data[:14]) is None  # truncated in the first string's length
+    bad_utf8 = bytearray(data)
+    bad_utf8[16] = 0xFF  # first byte of frame_id
+    assert odometry_view(bytes(bad_utf8)) is None
