@@ -1,7 +1,8 @@
 """The node's raw input path (estimator_node.odometry_view / read_odometry): the fields it reads
 from a serialized nav_msgs/Odometry equal rclpy's deserialization, the conversions decide the
 same on both (accepted relation, or the same refusal reason), and anything it cannot read falls
-back to rclpy."""
+back to rclpy; and the answers it publishes as bytes (odometry_bytes) read back by rclpy as
+exactly the message conv.fill_odometry fills (same length as rclpy's serialization)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,10 @@ from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message, serialize_message
 
 from orasis_uncertainty.ros import conversions as conv
-from orasis_uncertainty.ros.estimator_node import odometry_view, read_odometry
+from orasis_uncertainty.ros.estimator_node import odometry_bytes, odometry_view, read_odometry
+from orasis_uncertainty.se2 import SE2
+from orasis_uncertainty.se3 import SE3
+from orasis_uncertainty.uncertain_transform import UncertainTransform
 
 
 def _message(frame: str, child: str, pose: tuple, cov: np.ndarray) -> Odometry:
@@ -95,3 +99,31 @@ def test_odometry_view_leaves_other_encodings_and_short_buffers_to_rclpy() -> No
     bad_utf8 = bytearray(data)
     bad_utf8[16] = 0xFF  # first byte of frame_id
     assert odometry_view(bytes(bad_utf8)) is None
+
+
+def _estimates() -> dict[str, UncertainTransform]:
+    c2 = np.array([[0.04, 0.01, 0.0], [0.01, 0.03, 0.002], [0.0, 0.002, 0.01]])
+    c3 = np.diag([0.04, 0.03, 0.02, 0.01, 0.02, 0.03])
+    info2 = np.diag([25.0, 30.0, 0.0])  # position only
+    info3 = np.diag([25.0, 30.0, 20.0, 0.0, 0.0, 0.0])
+    m2, m3 = SE2(1.5, -2.0, 2.9), SE3.from_xyz_rpy(1.0, -2.0, 0.5, 0.1, -0.2, 2.5)
+    return {
+        "2d full": UncertainTransform(m2, c2),
+        "2d position only": UncertainTransform.from_parent_information(m2, info2),
+        "3d full": UncertainTransform(m3, c3),
+        "3d position only": UncertainTransform.from_parent_information(m3, info3),
+    }
+
+
+@pytest.mark.parametrize("case", ["2d full", "2d position only", "3d full", "3d position only"])
+@pytest.mark.parametrize("names", [("base_link", "B01"), ("odom", "é☃"), ("abc", "abcd")])
+def test_odometry_bytes_is_rclpys_serialization_of_the_filled_message(
+    case: str, names: tuple[str, str]
+) -> None:
+    ut = _estimates()[case]
+    msg = Odometry()
+    conv.fill_odometry(msg, names[0], names[1], 1234.567000001, ut)
+    data = odometry_bytes(names[0], names[1], 1234.567000001, ut)
+    # rclpy leaves its alignment padding uninitialized: compare the length and the fields
+    assert len(data) == len(serialize_message(msg))
+    assert deserialize_message(data, Odometry) == msg

@@ -656,6 +656,38 @@ def read_odometry(data: bytes) -> Any:
     return view if view is not None else deserialize_message(data, Odometry)
 
 
+_ZERO_TWIST = bytes(8 * (6 + 36))  # twist (linear, angular) and its covariance: all zero
+
+
+def _cdr_string(data: list[bytes], offset: int, text: str) -> int:
+    """Append a CDR string at absolute ``offset`` (aligned to 4 relative to the data after the
+    4-byte encapsulation header, the same as absolute); returns the offset after it."""
+    pad = -offset % 4
+    raw = text.encode()
+    data.append(b"\x00" * pad + _U32.pack(len(raw) + 1) + raw + b"\x00")
+    return offset + pad + 4 + len(raw) + 1
+
+
+def odometry_bytes(parent: str, child: str, stamp: float, ut: UncertainTransform) -> bytes:
+    """The serialized nav_msgs/Odometry (plain CDR, little endian) that
+    ``conv.fill_odometry`` on a fresh message and rclpy's serialization would give (the
+    same field values: conv.seconds_to_stamp, conv.fill_pose, conv.transform_to_covariance;
+    the twist zero), for ``Publisher.publish`` (which sends bytes as they are)."""
+    st = _Fields(sec=0, nanosec=0)
+    conv.seconds_to_stamp(stamp, st)
+    pose = _Fields(position=_Fields(), orientation=_Fields())
+    conv.fill_pose(ut.mean, pose)
+    p, q = pose.position, pose.orientation
+    data = [_CDR_LE + b"\x00\x00" + _STAMP.pack(st.sec, st.nanosec)]
+    o = _cdr_string(data, 12, parent)
+    o = _cdr_string(data, o, child)
+    cov = np.ascontiguousarray(conv.transform_to_covariance(ut), dtype=np.float64)
+    data.append(b"\x00" * (-(o - 4) % 8) + _POSE7.pack(p.x, p.y, p.z, q.x, q.y, q.z, q.w))
+    data.append(cov.tobytes())
+    data.append(_ZERO_TWIST)
+    return b"".join(data)
+
+
 def _reliable(depth: int) -> QoSProfile:
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
@@ -716,7 +748,6 @@ class EstimatorNode(Node):
         self._last_log: dict[str, float] = {}
         self._suppressed: Counter[str] = Counter()
         self._last_pub_stamp = 0.0
-        self._answer = Odometry()
         # periodic publishing in slices (see _publish_tick)
         self._periodic: dict[str, tuple[tuple, Odometry, UncertainTransform]] = {}
         self._queue: deque[str] = deque()  # beacons still to publish in this round
@@ -1001,11 +1032,9 @@ class EstimatorNode(Node):
             ut = self.estimator.estimate(beacon)
         except ValueError:
             return  # not related to output_frame (yet)
-        # One message object reused for every answer: publish() serializes it at once, and
-        # fill_odometry writes every field it carries (the twist stays zero).
-        msg = self._answer
-        conv.fill_odometry(msg, self.estimator.config.publish_frame, beacon, self._out_stamp(), ut)
-        self._pub_beacons.publish(msg)
+        # serialized here (the message conv.fill_odometry would fill, see odometry_bytes)
+        frame = self.estimator.config.publish_frame
+        self._pub_beacons.publish(odometry_bytes(frame, beacon, self._out_stamp(), ut))
 
     def _plan_round(self) -> None:
         """Plan the next round of periodic publishing (one 1 / publish_rate period): every
