@@ -39,7 +39,7 @@ the relays get none. Loopback only (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST); th
 domain ids are locked like the test harness's (test/ros_harness.py), so no test shares them.
 
     .venv/bin/python bench/bench_node_throughput.py [--rate 500] [--seconds 2] [--rounds 3]
-        [--domain 21] [--publish-rate 1] [--odometry-rate 0]
+        [--domain 21] [--publish-rate 1] [--odometry-rate 0] [--estimator-script FILE]
 """
 
 from __future__ import annotations
@@ -289,7 +289,10 @@ class Peer:
                 "    max_observation_rate: 100000.0\n    max_odometry_rate: 100000.0\n"
                 "    rate_burst: 1.0\n    diagnostics_period: 1.0\n    log_throttle_period: 5.0\n"
             )
-            argv = [str(exe), "--ros-args"]
+            argv = [str(exe)] if not args.estimator_script else [sys.executable]
+            if args.estimator_script:  # another version of the node, for an A/B
+                argv.append(str(Path(args.estimator_script).resolve()))
+            argv.append("--ros-args")
             argv += ["--params-file", str(REPO / "config" / "estimator.yaml")]
             return [*argv, "--params-file", str(params)]
         relay = "plain" if kind == "relay" else "events"
@@ -462,6 +465,12 @@ def main(argv: list[str] | None = None) -> int:
         default=0.0,
         help="also send the estimator odometry at this rate (Hz; default 0: none)",
     )
+    ap.add_argument(
+        "--estimator-script",
+        default="",
+        help="run this Python file (e.g. an older estimator_node.py) as the estimator instead "
+        "of the installed `estimator`, for an A/B in the same conditions",
+    )
     args = ap.parse_args(argv)
     if args.relay:
         return relay_main(args.relay)
@@ -489,7 +498,8 @@ def main(argv: list[str] | None = None) -> int:
         f"for {args.seconds:g} s, then offered at {args.offered:g} obs/s for {args.seconds:g} s; "
         f"{args.rounds} round(s); estimator publish_rate {args.publish_rate:g} Hz; executor "
         f"{os.environ.get('ORASIS_EXECUTOR') or 'events'} (estimator, relay_events); odometry "
-        f"to the estimator {args.odometry_rate:g} Hz"
+        f"to the estimator {args.odometry_rate:g} Hz; estimator "
+        f"{args.estimator_script or 'installed'}"
     )
     print()
     print(
