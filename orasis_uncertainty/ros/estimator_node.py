@@ -27,6 +27,12 @@ Executor: rclpy's EventsExecutor, spun in short slices (``ORASIS_EXECUTOR=single
 selects the SingleThreadedExecutor; see :func:`make_executor` and :func:`spin`); the periodic
 publishing is spread over each period (:meth:`EstimatorNode._publish_tick`).
 
+Hot path: ``observations`` and ``relations_in`` are taken serialized and read by
+:func:`odometry_view` (only the fields the conversions use, rclpy's deserialization as the
+fallback), and the answer to an observation is published as the bytes :func:`odometry_bytes`
+packs (the message ``conv.fill_odometry`` would fill): rclpy's Python message conversions in
+both directions cost more per observation than the rest of the node's own glue.
+
 Portability (rclpy 7.1 on Jazzy and 9.1 on Kilted): no context-manager init, no Duration
 arithmetic, no MessageInfo imports; SIGINT and SIGTERM both end in a clean shutdown with exit
 code 0 (rclpy's signal handlers shut the context down, the spin loop returns, the map is
