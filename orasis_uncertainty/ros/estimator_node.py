@@ -755,7 +755,7 @@ class EstimatorNode(Node):
         self._suppressed: Counter[str] = Counter()
         self._last_pub_stamp = 0.0
         # periodic publishing in slices (see _publish_tick)
-        self._periodic: dict[str, tuple[tuple, Odometry, UncertainTransform]] = {}
+        self._periodic: dict[str, tuple[tuple, bytes, UncertainTransform]] = {}
         self._queue: deque[str] = deque()  # beacons still to publish in this round
         self._ticks_left = 0
         self._ticks_per_round = 1
@@ -1088,9 +1088,7 @@ class EstimatorNode(Node):
                     ut = self.estimator.estimate(beacon)
                 except ValueError:
                     continue  # not related to output_frame (yet)
-                msg = cached[1] if cached is not None else Odometry()
-                conv.fill_odometry(msg, frame, beacon, stamp, ut)
-                cached = (key, msg, ut)
+                cached = (key, odometry_bytes(frame, beacon, stamp, ut), ut)
                 self._periodic[beacon] = cached  # unchanged since: republish this one
             self._pub_beacons.publish(cached[1])
             if self._round_markers:
