@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,33 @@ def _ros_env(domain_id: int) -> dict[str, str]:
     env.pop("ROS_LOCALHOST_ONLY", None)
     env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
     return env
+
+
+def _catch_stop_signals(stop: threading.Event) -> dict[int, Any]:
+    """SIGINT and SIGTERM only set ``stop`` (installed before rclpy.init, whose own handler
+    shuts the context down and then chains here). Python's default SIGINT handler would raise
+    KeyboardInterrupt wherever the main thread is, also inside rclpy's C++ take of a message,
+    where pybind11 turns it into a RuntimeError (seen on Kilted 9.1). Returns the previous
+    handlers; nothing is installed outside the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    previous = {}
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        previous[signum] = signal.signal(signum, lambda _signum, _frame: stop.set())
+    return previous
+
+
+def _spin_once(executor: Any, context: Any, stop: threading.Event) -> None:
+    """One executor slice; raises KeyboardInterrupt once a stop signal came (also when the
+    slice failed because the signal shut the context down); other errors propagate."""
+    try:
+        executor.spin_once(timeout_sec=0.05)
+    except Exception:
+        if stop.is_set() or not context.ok():
+            raise KeyboardInterrupt from None
+        raise
+    if stop.is_set():
+        raise KeyboardInterrupt
 
 
 def _write_params(path: Path, params: dict[str, Any]) -> None:
@@ -83,6 +111,8 @@ def run_demo(
         },
     )
     procs: list[subprocess.Popen] = []
+    stop = threading.Event()
+    previous_handlers = _catch_stop_signals(stop)
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
     node = rclpy.create_node("orasis_demo", context=context)
@@ -149,14 +179,14 @@ def run_demo(
         # wait until the estimator is on the graph (its beacons publisher is visible)
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline and node.count_publishers("beacons") == 0:
-            if not context.ok():
+            if stop.is_set() or not context.ok():
                 raise KeyboardInterrupt
             if estimator.poll() is not None:
                 raise RuntimeError(
                     f"estimator exited ({estimator.returncode}): "
                     + (workdir / "estimator.log").read_text()[-2000:]
                 )
-            executor.spin_once(timeout_sec=0.05)
+            _spin_once(executor, context, stop)
         if node.count_publishers("beacons") == 0:
             raise RuntimeError("the estimator did not appear on the ROS graph within 30 s")
         params = {
@@ -178,9 +208,9 @@ def run_demo(
         last_print = 0.0
         wall_limit = time.monotonic() + duration / time_scale + 60.0
         while simulator.poll() is None and time.monotonic() < wall_limit:
-            if not context.ok():  # Ctrl-C: rclpy's handler shut the context down
+            if stop.is_set() or not context.ok():  # Ctrl-C or SIGTERM
                 raise KeyboardInterrupt
-            executor.spin_once(timeout_sec=0.05)
+            _spin_once(executor, context, stop)
             now = time.monotonic()
             if now - last_print >= 1.0:
                 last_print = now
@@ -197,7 +227,7 @@ def run_demo(
         # the last answers of the estimator
         settle = time.monotonic() + 1.5
         while time.monotonic() < settle:
-            executor.spin_once(timeout_sec=0.05)
+            _spin_once(executor, context, stop)
         _record_history(result)
     except KeyboardInterrupt:
         # Ctrl-C (or SIGTERM): stop the children, then report what was collected so far
@@ -215,6 +245,8 @@ def run_demo(
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+        for signum, handler in previous_handlers.items():
+            signal.signal(signum, handler)
     _summarize(result, time.monotonic() - started)
     if figure is not None:
         _figure(result, figure)
