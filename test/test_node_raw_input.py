@@ -1,4 +1,4 @@
-"""The node's raw input path (estimator_node.odometry_view / read_odometry): the fields it reads
+"""The node's raw input path (odometry_cdr.odometry_view / read_odometry): the fields it reads
 from a serialized nav_msgs/Odometry equal rclpy's deserialization, the conversions decide the
 same on both (accepted relation, or the same refusal reason), and anything it cannot read falls
 back to rclpy; and the answers it publishes as bytes (odometry_bytes) read back by rclpy as
@@ -14,7 +14,7 @@ from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message, serialize_message
 
 from orasis_uncertainty.ros import conversions as conv
-from orasis_uncertainty.ros.estimator_node import odometry_bytes, odometry_view, read_odometry
+from orasis_uncertainty.ros.odometry_cdr import odometry_bytes, odometry_view, read_odometry
 from orasis_uncertainty.se2 import SE2
 from orasis_uncertainty.se3 import SE3
 from orasis_uncertainty.uncertain_transform import UncertainTransform
