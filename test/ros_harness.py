@@ -243,11 +243,16 @@ class RosTestContext:
             self._spin_error = exc
 
     def close(self) -> None:
-        """Stop the executor, destroy nodes, shut the context down, release the domain."""
+        """Stop the executor and its thread, destroy nodes, shut the context down, release the
+        domain."""
         import rclpy
 
         try:
             self.executor.shutdown(timeout_sec=2.0)
+            # The spin thread must be out of its last spin_once before nodes go: destroying a
+            # node triggers the executor's guard condition, which on Kilted 9.1 a still
+            # running slice then used after shutdown had destroyed it (InvalidHandle).
+            self._thread.join(timeout=5.0)
             for node in reversed(self._nodes):
                 node.destroy_node()
             self._nodes.clear()
