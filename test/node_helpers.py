@@ -143,6 +143,13 @@ class EstimatorClient:
         except TimeoutError as exc:
             raise TimeoutError(f"{exc}; last diagnostics: {self.values()}") from None
 
+    def observe(self, beacon: str, pose: SE2, stamp: float, cov3: np.ndarray) -> None:
+        """Publish the observation base_link -> ``beacon`` (2D covariance ``cov3``) and wait
+        until the node counts it accepted."""
+        n = self.count("accepted.observation")
+        self.pub_obs.publish(odometry_msg("base_link", beacon, stamp, pose, cov36_2d(cov3)))
+        self.wait_count("accepted.observation", n + 1)
+
     def wait_count(self, key: str, at_least: int, timeout: float = 10.0) -> dict[str, str]:
         return self.wait_values(
             lambda v: int(v.get(key, "0") or 0) >= at_least,

@@ -26,12 +26,6 @@ FAST = {"publish_rate": 20.0, "diagnostics_period": 0.05}
 C_OBS = np.diag([0.04, 0.03, 0.01])
 
 
-def observe(node: EstimatorClient, beacon: str, pose: SE2, stamp: float) -> None:
-    n = node.count("accepted.observation")
-    node.pub_obs.publish(odometry_msg("base_link", beacon, stamp, pose, cov36_2d(C_OBS)))
-    node.wait_count("accepted.observation", n + 1)
-
-
 def test_default_executor_is_the_events_executor(ros, estimator_process):
     proc = estimator_process(params=FAST)
     proc.wait_for_output("spinning on EventsExecutor", timeout=20.0)
@@ -48,7 +42,7 @@ def test_signal_during_a_flood_of_observations_saves_and_exits_zero(
         params={**FAST, "map_file": str(path), "max_observation_rate": 1e5, "rate_burst": 1.0}
     )
     node = EstimatorClient(ros, proc)
-    observe(node, "B0", SE2(2.0, 1.0, 0.0), 10.0)
+    node.observe("B0", SE2(2.0, 1.0, 0.0), 10.0, C_OBS)
     stop = threading.Event()
 
     def flood() -> None:
@@ -82,7 +76,7 @@ def test_single_threaded_executor_switch(ros, estimator_process, tmp_path):
     )
     proc.wait_for_output("spinning on SingleThreadedExecutor", timeout=20.0)
     node = EstimatorClient(ros, proc)
-    observe(node, "B1", SE2(2.0, 1.0, 0.3), 10.0)
+    node.observe("B1", SE2(2.0, 1.0, 0.3), 10.0, C_OBS)
     assert node.fresh_beacon("B1").child_frame_id == "B1"
     assert proc.stop(signal.SIGTERM) == 0, proc.output
     assert "saved 1 beacon(s)" in proc.stderr
@@ -100,7 +94,7 @@ def test_every_beacon_and_relation_is_republished_with_sliced_publishing(ros, es
     node = EstimatorClient(ros, proc)
     names = [f"B{i}" for i in range(7)]  # more than one tick sends: several slices
     for i, name in enumerate(names):
-        observe(node, name, SE2(1.0 + i, 0.5 * i, 0.1 * i), 10.0)
+        node.observe(name, SE2(1.0 + i, 0.5 * i, 0.1 * i), 10.0, C_OBS)
     start_beacons, start_relations = len(node.beacons), len(node.relations)
 
     def republished() -> bool:

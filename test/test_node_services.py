@@ -11,7 +11,7 @@ import signal
 
 import numpy as np
 import pytest
-from node_helpers import EstimatorClient, cov36_2d, msg_cov2, msg_pose2, odometry_msg
+from node_helpers import EstimatorClient, msg_cov2, msg_pose2
 
 from orasis_uncertainty.se2 import SE2
 
@@ -19,12 +19,6 @@ pytestmark = pytest.mark.ros
 
 FAST = {"publish_rate": 20.0, "diagnostics_period": 0.05}
 C_OBS = np.diag([0.04, 0.03, 0.01])
-
-
-def observe(node: EstimatorClient, beacon: str, pose: SE2, stamp: float) -> None:
-    n = node.count("accepted.observation")
-    node.pub_obs.publish(odometry_msg("base_link", beacon, stamp, pose, cov36_2d(C_OBS)))
-    node.wait_count("accepted.observation", n + 1)
 
 
 def estimates(node: EstimatorClient, names: list[str]) -> dict[str, tuple]:
@@ -40,9 +34,9 @@ def test_save_service_and_restart_with_map_file(ros, estimator_process, tmp_path
     params = {**FAST, "map_file": str(path)}
     proc = estimator_process(params=params)
     node = EstimatorClient(ros, proc)
-    observe(node, "B1", SE2(2.0, 1.0, 0.3), 10.0)
-    observe(node, "B2", SE2(-1.0, 3.0, 0.0), 10.0)
-    observe(node, "B1", SE2(2.05, 0.98, 0.31), 10.1)
+    node.observe("B1", SE2(2.0, 1.0, 0.3), 10.0, C_OBS)
+    node.observe("B2", SE2(-1.0, 3.0, 0.0), 10.0, C_OBS)
+    node.observe("B1", SE2(2.05, 0.98, 0.31), 10.1, C_OBS)
     res = ros.call_trigger("/estimator/save", timeout=10.0)
     assert res.success, res.message
     assert path.is_file()
@@ -63,8 +57,8 @@ def test_save_service_and_restart_with_map_file(ros, estimator_process, tmp_path
         np.testing.assert_allclose(after[name][1], before[name][1], atol=1e-12)
     assert node2.values()["beacons_tracked"] == "2"
     # it goes on: a new observation refines B2, a new beacon B3 is added
-    observe(node2, "B2", SE2(-1.0, 3.0, 0.0), 5.0)
-    observe(node2, "B3", SE2(0.0, -2.0, 0.0), 5.0)
+    node2.observe("B2", SE2(-1.0, 3.0, 0.0), 5.0, C_OBS)
+    node2.observe("B3", SE2(0.0, -2.0, 0.0), 5.0, C_OBS)
     assert node2.values()["beacons"].split(",") == ["B1", "B2", "B3"]
     # shutdown by SIGINT saves too
     assert proc2.stop(signal.SIGINT) == 0, proc2.output
@@ -74,14 +68,14 @@ def test_save_service_and_restart_with_map_file(ros, estimator_process, tmp_path
 def test_reset_service_empties_the_store(ros, estimator_process):
     proc = estimator_process(params=FAST)
     node = EstimatorClient(ros, proc)
-    observe(node, "B1", SE2(2.0, 1.0, 0.3), 10.0)
+    node.observe("B1", SE2(2.0, 1.0, 0.3), 10.0, C_OBS)
     res = ros.call_trigger("/estimator/reset", timeout=10.0)
     assert res.success
     assert "1 beacon" in res.message
     node.wait_values(lambda v: v["beacons_tracked"] == "0", what="no beacons after reset")
     assert "store reset" in proc.stderr
     # and the estimator goes on (stamps were forgotten with the store)
-    observe(node, "B9", SE2(1.0, 1.0, 0.0), 1.0)
+    node.observe("B9", SE2(1.0, 1.0, 0.0), 1.0, C_OBS)
     assert node.values()["beacons"] == "B9"
 
 
