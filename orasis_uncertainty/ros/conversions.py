@@ -245,13 +245,10 @@ def pose_with_covariance_to_transform(
     return UncertainTransform.from_parent_information(mean, info_parent), "partial"
 
 
-def _pwc_to_transform_2d(pwc) -> tuple[UncertainTransform, str] | None:
-    """Scalar fast path of :func:`pose_with_covariance_to_transform` for 2D: a valid pose
-    with a full covariance, or with only the yaw marked "not measured" (a position-only
-    observation). Returns None for anything else, and near every decision boundary of the
-    general path (which then decides, and raises the errors): the same decisions; values
-    equal to round-off (the 3x3 rotations written out)."""
-    pose = pwc.pose
+def _clearly_valid_pose(pose) -> tuple[float, ...] | None:
+    """(x, y, z, qx, qy, qz, qw) of a geometry_msgs/Pose whose values are finite and whose
+    quaternion is unit well inside the general path's tolerance; None otherwise (near the
+    boundary the general path decides)."""
     p = pose.position
     o = pose.orientation
     x, y, z = p.x, p.y, p.z
@@ -259,11 +256,29 @@ def _pwc_to_transform_2d(pwc) -> tuple[UncertainTransform, str] | None:
     n2 = qx * qx + qy * qy + qz * qz + qw * qw
     if not (math.isfinite(x + y + z + n2) and abs(math.sqrt(n2) - 1.0) <= 0.5 * _QUAT_TOL):
         return None
+    return x, y, z, qx, qy, qz, qw
+
+
+def _is_float64_36(flat: object) -> bool:
+    """The covariance field as rosidl gives it (a float64 numpy array of 36)."""
+    return isinstance(flat, np.ndarray) and flat.shape == (36,) and flat.dtype == np.float64
+
+
+def _pwc_to_transform_2d(pwc) -> tuple[UncertainTransform, str] | None:
+    """Scalar fast path of :func:`pose_with_covariance_to_transform` for 2D: a valid pose
+    with a full covariance, or with only the yaw marked "not measured" (a position-only
+    observation). Returns None for anything else, and near every decision boundary of the
+    general path (which then decides, and raises the errors): the same decisions; values
+    equal to round-off (the 3x3 rotations written out)."""
+    values = _clearly_valid_pose(pwc.pose)
+    if values is None:
+        return None
+    x, y, _z, qx, qy, qz, qw = values
     yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
     if yaw == -math.pi:
         yaw = math.pi  # SE2's range is (-pi, pi]
     flat = pwc.covariance
-    if not isinstance(flat, np.ndarray) or flat.shape != (36,) or flat.dtype != np.float64:
+    if not _is_float64_36(flat):
         return None
     v = flat.tolist()
     if not math.isfinite(sum(v)):
@@ -327,16 +342,12 @@ def _pwc_to_transform_3d(pwc) -> tuple[UncertainTransform, str] | None:
     """Fast path of :func:`pose_with_covariance_to_transform` for 3D (full covariance, or
     the three rotation axes "not measured"), with the rules of the general path; None for
     anything else and near its decision boundaries (it decides then)."""
-    pose = pwc.pose
-    p = pose.position
-    o = pose.orientation
-    x, y, z = p.x, p.y, p.z
-    qx, qy, qz, qw = o.x, o.y, o.z, o.w
-    n2 = qx * qx + qy * qy + qz * qz + qw * qw
-    if not (math.isfinite(x + y + z + n2) and abs(math.sqrt(n2) - 1.0) <= 0.5 * _QUAT_TOL):
+    values = _clearly_valid_pose(pwc.pose)
+    if values is None:
         return None
+    x, y, z, qx, qy, qz, qw = values
     flat = pwc.covariance
-    if not isinstance(flat, np.ndarray) or flat.shape != (36,) or flat.dtype != np.float64:
+    if not _is_float64_36(flat):
         return None
     if not math.isfinite(flat.sum()):
         return None
@@ -348,7 +359,7 @@ def _pwc_to_transform_3d(pwc) -> tuple[UncertainTransform, str] | None:
     if not position_only and (any(nm[3:]) or min(diag[3:]) <= 0.0):
         return None
     # rotation of the normalized quaternion (as so3.from_quaternion)
-    n = math.sqrt(n2)
+    n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     a, b, c, w = qx / n, qy / n, qz / n, qw / n
     xx, yy, zz = a * a, b * b, c * c
     xy, xz, yz = a * b, a * c, b * c
