@@ -468,6 +468,24 @@ def _partial_parent_cov(Lp: np.ndarray) -> np.ndarray:
     return 0.5 * (cov + cov.T)
 
 
+def _to_parent_frame_2d(M: np.ndarray, c: float, s: float) -> tuple[float, ...]:
+    """Entries (00, 01, 11, 02, 12, 22) of B sym(M) B^T, B = diag(R(theta), 1) with c, s =
+    cos, sin theta: a right-perturbation covariance or information of SE(2) in the parent
+    frame (ROS convention), written out."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = M.tolist()
+    a, b, d = m00, 0.5 * (m01 + m10), m11
+    e0, e1 = 0.5 * (m02 + m20), 0.5 * (m12 + m21)
+    cs = c * s
+    return (
+        a * c * c - 2.0 * b * cs + d * s * s,
+        (a - d) * cs + b * (c * c - s * s),
+        a * s * s + 2.0 * b * cs + d * c * c,
+        c * e0 - s * e1,
+        s * e0 + c * e1,
+        m22,
+    )
+
+
 def _covariance_36_2d(ut: UncertainTransform) -> np.ndarray | None:
     """Scalar fast path of :func:`transform_to_covariance` for SE(2): a full covariance, or
     an information form whose only unknown axis is the yaw (a position-only beacon). None
@@ -475,29 +493,12 @@ def _covariance_36_2d(ut: UncertainTransform) -> np.ndarray | None:
     values equal to round-off."""
     th = ut.mean.theta
     c, s = math.cos(th), math.sin(th)
-    cs = c * s
     M = ut._cov
-    if M is not None:
-        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = M.tolist()
-        a, b, d = m00, 0.5 * (m01 + m10), m11
-        e0, e1 = 0.5 * (m02 + m20), 0.5 * (m12 + m21)
-        # parent covariance = B sym(C) B^T, B = diag(R, 1)
-        v00 = a * c * c - 2.0 * b * cs + d * s * s
-        v01 = (a - d) * cs + b * (c * c - s * s)
-        v11 = a * s * s + 2.0 * b * cs + d * c * c
-        v02 = c * e0 - s * e1
-        v12 = s * e0 + c * e1
+    if M is not None:  # parent covariance = B sym(C) B^T
+        v00, v01, v11, v02, v12, m22 = _to_parent_frame_2d(M, c, s)
         row0 = [v00, v01, 0.0, 0.0, 0.0, v02, v01, v11, 0.0, 0.0, 0.0, v12]
         return np.array([*row0, *_ZEROS_18, v02, v12, 0.0, 0.0, 0.0, m22])
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = ut._info.tolist()
-    a, b, d = m00, 0.5 * (m01 + m10), m11
-    e0, e1 = 0.5 * (m02 + m20), 0.5 * (m12 + m21)
-    # parent information = B sym(L) B^T
-    v00 = a * c * c - 2.0 * b * cs + d * s * s
-    v01 = (a - d) * cs + b * (c * c - s * s)
-    v11 = a * s * s + 2.0 * b * cs + d * c * c
-    v02 = c * e0 - s * e1
-    v12 = s * e0 + c * e1
+    v00, v01, v11, v02, v12, m22 = _to_parent_frame_2d(ut._info, c, s)  # B sym(L) B^T
     scale = max(abs(v00), abs(v01), abs(v11), abs(v02), abs(v12), abs(m22))
     tol = 1e-12 * max(scale, 1e-300)
     if max(abs(v02), abs(v12), abs(m22)) > 0.5 * tol:
