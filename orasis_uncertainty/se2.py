@@ -526,24 +526,14 @@ class SE2:
 
     # -- group operations ---------------------------------------------------------------
     def compose(self, other: SE2) -> SE2:
-        """``self other`` (also ``self @ other``)."""
-        t = self._t
-        c = _cos(t)
-        s = _sin(t)
-        ox = other._x
-        oy = other._y
-        th = t + other._t
-        if th > _PI or th <= -_PI:
-            th = _PI - (_PI - th) % _TWO_PI
-        obj = _new(SE2)
-        obj._x = self._x + c * ox - s * oy
-        obj._y = self._y + s * ox + c * oy
-        obj._t = th
-        return obj
+        """``self other``: the same as ``self @ other`` for an SE2 ``other``."""
+        if type(other) is not SE2:
+            raise ValueError(f"compose: other must be an SE2, got {type(other).__name__}")
+        return self @ other
 
     def __matmul__(self, other: Any) -> Any:
         """``SE2 @ SE2`` -> SE2; ``SE2 @ SE2Batch`` -> SE2Batch; ``SE2 @ points`` (..., 2)."""
-        if type(other) is SE2:  # hot path, same code as compose()
+        if type(other) is SE2:  # hot path: the pose composition, inline
             t = self._t
             c = _cos(t)
             s = _sin(t)

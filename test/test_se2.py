@@ -114,6 +114,14 @@ def test_inverse_value_item8_and_not_the_seed_typo():
     assert_close(inv.matrix(), np.linalg.inv(p.matrix()), atol=1e-15)
 
 
+def test_compose_method_equals_matmul_and_rejects_a_batch_item7():
+    a, b = SE2(1.23, 2.30, 0.2), SE2(0.53, 0.39, 0.15)
+    assert a.compose(b).to_array().tolist() == (a @ b).to_array().tolist()
+    assert_pose(a.compose(b), 1.67195, 2.78752, 0.35, 5e-6)
+    with pytest.raises(ValueError, match="other must be an SE2"):
+        a.compose(SE2Batch.identity(2))
+
+
 def test_compose_to_pi_and_between_item9():
     # REFERENCE_VALUES.md item 9 (GTSAM testPose2.cpp, compose_d / between with pi)
     assert_pose(SE2(1, 1, PI / 2) @ SE2(2, 2, PI / 2), -1.0, 3.0, PI, 1e-12)
