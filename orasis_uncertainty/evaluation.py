@@ -13,6 +13,11 @@ Inter-landmark distances need no alignment at all. When the landmarks' errors ar
 (a map that shares the robot's error at its first sighting), their NEES values are not
 independent trials: ``mean_nees_band_shared`` gives the band of the mean under a joint
 covariance (seeded Monte Carlo).
+
+The placement of a map against the odometry frame is set by the robot's pose at its first
+landmark reading: nothing but the odometry before that reading links the start pose to the
+landmarks, so the error of that dead-reckoned pose moves the whole map rigidly, whatever the
+later readings are. ``placement_errors`` gives the landmark errors this alone would cause.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ __all__ = [
     "interlandmark_errors",
     "mean_nees_band_shared",
     "nees_summary",
+    "placement_errors",
     "position_rmse",
     "rmse",
     "three_sigma_bound",
@@ -67,10 +73,10 @@ def three_sigma_bound(cov: np.ndarray) -> float:
     return 3.0 * math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (cov + cov.T))[-1]), 0.0))
 
 
-def _check_pose(pose: np.ndarray) -> np.ndarray:
+def _check_pose(pose: np.ndarray, name: str = "anchor_pose") -> np.ndarray:
     pose = np.asarray(pose, dtype=float)
     if pose.shape != (3,) or not np.all(np.isfinite(pose)):
-        raise ValueError(f"anchor_pose must be a finite (x, y, theta), got {pose!r}")
+        raise ValueError(f"{name} must be a finite (x, y, theta), got {pose!r}")
     return pose
 
 
@@ -135,6 +141,31 @@ def best_fit_alignment(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
     c, s = math.cos(theta), math.sin(theta)
     t = cg - np.array([[c, -s], [s, c]]) @ ce
     return np.array([t[0], t[1], theta])
+
+
+def placement_errors(
+    estimated_pose: np.ndarray, true_pose: np.ndarray, landmarks: np.ndarray
+) -> np.ndarray:
+    """Landmark position errors (n, 2) caused by placing a perfect map from a wrong pose.
+
+    ``true_pose`` and ``estimated_pose`` are the robot's true and estimated SE(2) poses
+    (x, y, theta) in one frame F (a replay's odometry frame), ``landmarks`` the true (n, 2)
+    landmark positions in F. A map that is exact relative to the robot, placed in F from the
+    estimated pose, puts each landmark at E l with the rigid motion E = estimated . true^-1;
+    the result is E l - l. (A pure heading error d about the robot's position p gives
+    |E l - l| = 2 sin(|d| / 2) |l - p|; a pure position error e gives e for every landmark.)
+    """
+    est = _check_pose(estimated_pose, "estimated_pose")
+    true = _check_pose(true_pose, "true_pose")
+    pts = np.asarray(landmarks, dtype=float).reshape(-1, 2)
+    if not np.all(np.isfinite(pts)):
+        raise ValueError("placement_errors: landmarks must be finite (n, 2)")
+    # E l = R_e R_t^T (l - t_t) + t_e
+    ct, st = math.cos(true[2]), math.sin(true[2])
+    local = (pts - true[:2]) @ np.array([[ct, -st], [st, ct]])  # R_t^T (l - t_t), row-wise
+    ce, se = math.cos(est[2]), math.sin(est[2])
+    moved = local @ np.array([[ce, -se], [se, ce]]).T + est[:2]
+    return moved - pts
 
 
 def interlandmark_errors(

@@ -149,6 +149,12 @@ def test_offline_slice_writes_the_summary_without_importing_rclpy(tmp_path):
     assert summary["rejected"]["other_robot"] > 0
     assert set(summary["rejected"]) >= {"other_robot", "unknown_barcode", "repeated_reading"}
     assert len(summary["landmarks"]) == summary["landmarks_seen"]
+    # the information floor and the band of the mean NEES under the shared placement error
+    assert 0.0 <= summary["placement_floor_m"] < 5.0
+    assert summary["placement"]["landmarks"] == summary["landmarks_seen"]
+    assert math.isfinite(summary["placement"]["dead_reckoning_heading_z"])
+    low, high = summary["nees_band_shared"]
+    assert 0.0 < low < high and isinstance(summary["nees_consistent_shared"], bool)
 
 
 def test_bad_arguments_are_refused(tmp_path):

@@ -64,6 +64,7 @@ __all__ = [
     "build_stream",
     "evaluate",
     "main",
+    "placement_floor",
     "run_offline",
     "run_online",
 ]
@@ -734,8 +735,14 @@ def run_online(
 
 
 # ------------------------------------------------------------------ evaluation
-def evaluate(result: ReplayResult) -> dict[str, Any]:
-    """The summary: landmark, inter-landmark, NEES and dead-reckoning figures."""
+BatchReference = tuple[dict[str, tuple[np.ndarray, np.ndarray]], list[str], np.ndarray, int]
+
+
+def evaluate(result: ReplayResult, batch: BatchReference | None = None) -> dict[str, Any]:
+    """The summary: landmark, inter-landmark, NEES and dead-reckoning figures, the placement
+    floor (:func:`placement_floor`) and the band of the mean NEES under the landmarks' shared
+    errors (from the joint covariance of ``batch``, the :func:`batch_reference` of the same
+    stream, solved here when not given)."""
     s = result.stream
     errors = ev.beacon_errors(result.beacons, s.truth, s.anchor_pose)
     nees = np.array([e.nees for e in errors])
@@ -761,6 +768,13 @@ def evaluate(result: ReplayResult) -> dict[str, Any]:
         summary["landmark_rmse_best_fit_m"] = ev.position_rmse(moved, true_xy)
         summary["best_fit_rotation_rad"] = float(fit[2])
     summary.update(ev.nees_summary(nees, dof=2))
+    if errors and s.obs_stamp.size:
+        if batch is None:
+            batch = batch_reference(s)
+        band = ev.mean_nees_band_shared(_joint_world(s, batch, [e.name for e in errors]), seed=0)
+        summary["nees_band_shared"] = list(band)
+        summary["nees_consistent_shared"] = bool(band[0] <= summary["mean_nees"] <= band[1])
+        summary.update(placement_floor(s, [e.name for e in errors]))
     summary["dead_reckoning_rmse_m"] = _trajectory_rmse(s, s.track_t, s.track_pose)
     if result.trajectory.size:
         summary["estimator_trajectory_rmse_m"] = _trajectory_rmse(
@@ -942,22 +956,35 @@ def _accumulate(
     np.add.at(grad, cols, np.einsum("kis,ks->ki", jw, err))
 
 
-def batch_summary(stream: ReplayStream, result: ReplayResult | None = None) -> dict[str, Any]:
-    """The batch reference's landmark metrics, beside the estimator's (``--batch-reference``).
-
-    With the estimator's ``result`` it also reports how far the estimator is from the batch
-    (no ground truth involved): the RMS distance of the landmark estimates in the odometry
-    frame and the mean ratio of their covariance traces (estimator / batch).
-    """
-    beacons, names, joint, gated = batch_reference(stream)
-    errors = ev.beacon_errors(beacons, stream.truth, stream.anchor_pose)
-    world = {e.name: e.estimate for e in errors}
-    # the joint covariance rotated into the world frame (the anchor's rotation per block)
+def _joint_world(stream: ReplayStream, batch: BatchReference, order: list[str]) -> np.ndarray:
+    """The batch's joint landmark covariance, rotated into the world frame (the anchor's
+    rotation per block) and restricted to the landmarks ``order`` (in that order)."""
+    _, names, joint, _ = batch
+    order = [n for n in order if n in names]
     c, s_ = math.cos(stream.anchor_pose[2]), math.sin(stream.anchor_pose[2])
     big = np.kron(np.eye(len(names)), np.array([[c, -s_], [s_, c]]))
-    order = [names.index(e.name) for e in errors]
-    sel = np.concatenate([[2 * k, 2 * k + 1] for k in order]) if order else np.zeros(0, int)
-    joint_world = (big @ joint @ big.T)[np.ix_(sel, sel)]
+    idx = [names.index(n) for n in order]
+    sel = np.concatenate([[2 * k, 2 * k + 1] for k in idx]) if idx else np.zeros(0, int)
+    return (big @ joint @ big.T)[np.ix_(sel, sel)]
+
+
+def batch_summary(
+    stream: ReplayStream,
+    result: ReplayResult | None = None,
+    batch: BatchReference | None = None,
+) -> dict[str, Any]:
+    """The batch reference's landmark metrics, beside the estimator's (``--batch-reference``).
+
+    ``batch`` is :func:`batch_reference` of ``stream`` (solved here when not given). With the
+    estimator's ``result`` it also reports how far the estimator is from the batch (no ground
+    truth involved): the RMS distance of the landmark estimates in the odometry frame and the
+    mean ratio of their covariance traces (estimator / batch).
+    """
+    if batch is None:
+        batch = batch_reference(stream)
+    beacons, names, _, gated = batch
+    errors = ev.beacon_errors(beacons, stream.truth, stream.anchor_pose)
+    world = {e.name: e.estimate for e in errors}
     out = {
         "landmark_rmse_m": ev.rmse([e.distance for e in errors]),
         "interlandmark_rmse_m": ev.rmse(ev.interlandmark_errors(world, stream.truth)),
@@ -965,7 +992,9 @@ def batch_summary(stream: ReplayStream, result: ReplayResult | None = None) -> d
         "gated": gated,
     }
     if errors:
+        joint_world = _joint_world(stream, batch, [e.name for e in errors])
         out["mean_nees_band_shared"] = list(ev.mean_nees_band_shared(joint_world, seed=0))
+        out["nees_band"] = list(ev.nees_summary(np.array([e.nees for e in errors]))["nees_band"])
     common = [n for n in names if result is not None and n in result.beacons]
     if common:
         diff = [result.beacons[n][0] - beacons[n][0] for n in common]
@@ -974,6 +1003,73 @@ def batch_summary(stream: ReplayStream, result: ReplayResult | None = None) -> d
             np.mean([np.trace(result.beacons[n][1]) / np.trace(beacons[n][1]) for n in common])
         )
     return out
+
+
+def _groundtruth_in_odom(s: ReplayStream, t: float) -> np.ndarray:
+    """The robot's true pose (x, y, theta) at ``t`` in the odometry frame (interpolated, the
+    heading unwrapped; clamped to the ground truth of the span)."""
+    from .. import se2 as g
+
+    gt = s.groundtruth
+    if gt.shape[0] == 0:
+        raise ValueError("no ground truth inside the replayed span")
+    heading = np.unwrap(gt[:, 3])
+    world = np.array(
+        [np.interp(t, gt[:, 0], gt[:, 1]), np.interp(t, gt[:, 0], gt[:, 2]), 0.0], dtype=float
+    )
+    world[2] = g.wrap_angle(float(np.interp(t, gt[:, 0], heading)))
+    return g.compose(g.inverse(np.asarray(s.anchor_pose, dtype=float)), world)
+
+
+def placement_floor(s: ReplayStream, names: list[str] | None = None) -> dict[str, Any]:
+    """The landmark RMSE that the dead-reckoning error at the first kept reading alone causes.
+
+    The odometry frame is the robot's pose at the first stamp; the only factor between that
+    pose and the rest of the problem is the odometry up to the first kept landmark reading
+    (every later factor links poses and landmarks that the first reading already ties
+    together, and is unchanged by moving all of them rigidly). Whatever an estimator does with
+    the readings, its map is therefore placed in the odometry frame by the dead-reckoned pose
+    at that reading: a map exact relative to the robot there would still carry the errors
+    ``evaluation.placement_errors(DR pose, true pose, landmarks)``. Their RMS over the
+    landmarks ``names`` (default: every landmark read) is ``placement_floor_m``: the error the
+    model's own optimum (``--batch-reference``) has when its map is exact relative to the
+    robot at that reading. A diagnostic against the truth, like the landmark RMSE itself; the
+    z-score compares the dead-reckoned heading error with the motion model's sigma there.
+    """
+    if s.obs_stamp.size == 0:
+        return {}
+    k = int(s.obs_after[0])
+    t1 = float(s.obs_stamp[0])
+    dr = np.asarray(s.poses[k], dtype=float)
+    true = _groundtruth_in_odom(s, t1)
+    if names is None:
+        names = sorted(set(s.obs_name))
+    names = [n for n in names if n in s.truth]
+    from .. import se2 as g
+
+    inv_anchor = g.inverse(np.asarray(s.anchor_pose, dtype=float))
+    lm = np.array([g.compose(inv_anchor, np.array([*s.truth[n], 0.0]))[:2] for n in names]).reshape(
+        -1, 2
+    )
+    errors = ev.placement_errors(dr, true, lm)
+    cov = s.parent_covs[k]
+    heading_error = float(g.wrap_angle(dr[2] - true[2]))
+    heading_sigma = math.sqrt(max(float(cov[2, 2]), 0.0))
+    return {
+        "placement_floor_m": ev.rmse(np.linalg.norm(errors, axis=1)),
+        "placement": {
+            "first_reading_s": t1 - s.t0,
+            "first_reading_landmark": s.obs_name[0],
+            "dead_reckoning_heading_error_rad": heading_error,
+            "dead_reckoning_heading_sigma_rad": heading_sigma,
+            "dead_reckoning_heading_z": heading_error / heading_sigma
+            if heading_sigma > 0
+            else math.nan,
+            "dead_reckoning_position_error_m": float(np.hypot(*(dr[:2] - true[:2]))),
+            "dead_reckoning_position_sigma_m": math.sqrt(max(float(cov[0, 0] + cov[1, 1]), 0.0)),
+            "landmarks": len(names),
+        },
+    }
 
 
 def _trajectory_rmse(s: ReplayStream, t: np.ndarray, pose: np.ndarray) -> float:
@@ -1010,10 +1106,26 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"({summary['interlandmark_pairs']} pairs)",
         f"after best rigid fit  {summary.get('landmark_rmse_best_fit_m', math.nan):.3f} m "
         f"(diagnostic; rotation {summary.get('best_fit_rotation_rad', math.nan):+.3f} rad)",
-        f"mean NEES (2 dof)     {summary['mean_nees']:.2f}  95 % band "
-        f"[{band[0]:.2f}, {band[1]:.2f}]  {'inside' if summary['nees_consistent'] else 'OUTSIDE'}",
-        f"dead reckoning RMSE   {summary['dead_reckoning_rmse_m']:.3f} m",
+        f"mean NEES (2 dof)     {summary['mean_nees']:.2f}  95 % band, independent landmarks "
+        f"[{band[0]:.2f}, {band[1]:.2f}] {'inside' if summary['nees_consistent'] else 'OUTSIDE'}",
     ]
+    if "nees_band_shared" in summary:
+        shared = summary["nees_band_shared"]
+        lines.append(
+            f"                      95 % band, shared placement error (batch joint covariance) "
+            f"[{shared[0]:.2f}, {shared[1]:.2f}] "
+            f"{'inside' if summary['nees_consistent_shared'] else 'OUTSIDE'}"
+        )
+    if "placement_floor_m" in summary:
+        p = summary["placement"]
+        lines.append(
+            f"placement floor       {summary['placement_floor_m']:.3f} m (dead reckoning at the "
+            f"first kept reading, {p['first_reading_s']:.1f} s: heading error "
+            f"{p['dead_reckoning_heading_error_rad']:+.3f} rad, model sigma "
+            f"{p['dead_reckoning_heading_sigma_rad']:.3f}, z {p['dead_reckoning_heading_z']:+.2f};"
+            f" position error {p['dead_reckoning_position_error_m']:.3f} m)"
+        )
+    lines.append(f"dead reckoning RMSE   {summary['dead_reckoning_rmse_m']:.3f} m")
     if "estimator_trajectory_rmse_m" in summary:
         lines.append(f"estimator traj. RMSE  {summary['estimator_trajectory_rmse_m']:.3f} m")
     lines.append(
@@ -1023,7 +1135,7 @@ def format_summary(summary: dict[str, Any]) -> str:
         b = summary["batch_reference"]
         band = b.get("mean_nees_band_shared", [math.nan, math.nan])
         lines.append(
-            f"batch reference       landmark RMSE {b['landmark_rmse_m']:.3f} m, inter-landmark "
+            f"batch optimum         landmark RMSE {b['landmark_rmse_m']:.3f} m, inter-landmark "
             f"{b['interlandmark_rmse_m']:.3f} m, mean NEES {b['mean_nees']:.2f} (band with the "
             f"shared errors [{band[0]:.2f}, {band[1]:.2f}]), gated {b['gated']}"
         )
@@ -1300,9 +1412,10 @@ def main(argv: list[str] | None = None) -> int:
         result = run_offline(stream, progress=not args.quiet)
     else:
         result = run_online(stream, rate=args.rate, progress=not args.quiet)
-    summary = evaluate(result)
-    if args.batch_reference:
-        summary["batch_reference"] = batch_summary(stream, result)
+    batch = batch_reference(stream) if stream.obs_stamp.size else None
+    summary = evaluate(result, batch)
+    if args.batch_reference and batch is not None:
+        summary["batch_reference"] = batch_summary(stream, result, batch)
     print(format_summary(summary))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
