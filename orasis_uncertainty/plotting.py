@@ -69,6 +69,8 @@ class MapFigure:
     nees_count: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))  # beacons
     nees_dof: int = 2
     note: str = ""
+    # the 95 % band of the final mean NEES when the beacons share an error (drawn at the end)
+    shared_band: tuple[float, float] | None = None
 
 
 def map_figure(fig_data: MapFigure, path: str | Path, dpi: int = 90) -> Path:
@@ -123,6 +125,17 @@ def map_figure(fig_data: MapFigure, path: str | Path, dpi: int = 90) -> Path:
         )
         bx.fill_between(t, lo, hi, color="tab:green", alpha=0.2, label="chi-square 95 % band")
         bx.axhline(fig_data.nees_dof, color="tab:green", lw=0.8, ls=":")
+        if fig_data.shared_band is not None:
+            lo_s, hi_s = fig_data.shared_band
+            bx.plot(
+                [t[-1], t[-1]],
+                [lo_s, hi_s],
+                color="tab:purple",
+                lw=1.5,
+                marker="_",
+                markersize=10,
+                label="final band, shared placement error",
+            )
         bx.set_yscale("log")
         bx.set_xlabel("time [s]")
         bx.set_ylabel(f"NEES ({fig_data.nees_dof} dof)")
@@ -167,6 +180,15 @@ def replay_figure(result, summary: dict, path: str | Path) -> Path:
         f"mean NEES {summary['mean_nees']:.2f} (band {band[0]:.2f}-{band[1]:.2f}), "
         f"{summary['landmarks_seen']} landmarks"
     )
+    if "nees_band_shared" in summary and "placement_floor_m" in summary:
+        shared = summary["nees_band_shared"]
+        note += (
+            f"\nband with the shared placement error {shared[0]:.2f}-{shared[1]:.2f}; "
+            f"placement floor {summary['placement_floor_m']:.2f} m"
+        )
+    if "batch_reference" in summary:
+        b = summary["batch_reference"]
+        note += f", batch optimum {b['landmark_rmse_m']:.2f} m"
     return map_figure(
         MapFigure(
             title=f"MRCLAM {Path(str(s.options.dataset)).name}, robot {s.options.robot} "
@@ -179,6 +201,9 @@ def replay_figure(result, summary: dict, path: str | Path) -> Path:
             nees_mean=np.array(nees_mean),
             nees_count=np.array(nees_count, dtype=int),
             note=note,
+            shared_band=tuple(summary["nees_band_shared"])
+            if "nees_band_shared" in summary
+            else None,
         ),
         path,
     )
