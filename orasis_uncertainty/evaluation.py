@@ -231,7 +231,11 @@ def mean_nees_band_shared(
     landmark); each landmark's NEES uses its own 2x2 marginal block, as the per-landmark NEES
     does. With a block-diagonal ``joint_cov`` the band is the chi-square band
     ``statistics.nees_band(2, n)`` (up to the Monte Carlo error of ``samples`` draws); shared
-    errors widen it. Seeded (``seed``), so the result is reproducible.
+    errors widen it. Seeded (``seed``), so the result is reproducible. The band depends only
+    on the correlations between the landmarks (whitening each landmark by its own block leaves
+    every NEES unchanged), so the band from one model's joint covariance (the replay's batch
+    optimum) holds for any estimator whose errors have those correlations and whose marginal
+    covariances are right.
     """
     joint = np.asarray(joint_cov, dtype=float)
     if joint.ndim != 2 or joint.shape[0] != joint.shape[1] or joint.shape[0] % 2 or joint.size == 0:

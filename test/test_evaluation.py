@@ -50,3 +50,21 @@ def test_a_shared_error_widens_the_band_towards_a_single_trial():
 def test_bad_joint_covariances_are_refused(joint, kwargs):
     with pytest.raises(ValueError):
         ev.mean_nees_band_shared(joint, **kwargs)
+
+
+def test_shared_band_depends_only_on_the_correlations_between_landmarks():
+    # rescaling each landmark's error by its own lower-triangular B_i (positive diagonal)
+    # leaves every NEES unchanged; with the same seed the Cholesky factor is B L, so the draws
+    # and the band are the same up to rounding
+    rng = np.random.default_rng(7)
+    n = 6
+    a = rng.normal(size=(2 * n, 2 * n))
+    joint = a @ a.T + 0.5 * np.kron(np.ones((n, n)), np.eye(2)) + 0.1 * np.eye(2 * n)
+    b = np.zeros((2 * n, 2 * n))
+    for i in range(n):
+        b[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = [[rng.uniform(0.2, 3.0), 0.0], rng.normal(size=2)]
+        b[2 * i + 1, 2 * i + 1] = abs(b[2 * i + 1, 2 * i + 1]) + 0.1
+    scaled = b @ joint @ b.T
+    scaled = 0.5 * (scaled + scaled.T)
+    band = ev.mean_nees_band_shared(joint, samples=5000, seed=3)
+    assert ev.mean_nees_band_shared(scaled, samples=5000, seed=3) == pytest.approx(band, rel=1e-8)
