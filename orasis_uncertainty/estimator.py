@@ -27,19 +27,37 @@ store unchanged.
   worth (at least 2 tokens); excess inputs are ``"rate_limited"``.
 - Gating: an observation of a known beacon whose squared Mahalanobis distance exceeds the
   chi-square quantile of ``gate_probability`` (degrees of freedom of the observation) is
-  ``"gated"`` and never merged.
+  ``"gated"`` and not merged at the time.
+- Recovery (``recovery``, on by default; see :meth:`Estimator._try_recovery`): gated
+  observations are kept for ``recovery_span`` seconds (at most ``RECOVERY_MAX_READINGS``),
+  carried to the current base by the odometry since. When they cover at least
+  ``recovery_min_beacons`` distinct beacons and agree on one common correction of the base
+  pose (a joint compatibility test, Neira & Tardos 2001: the squared residual after the best
+  base-pose offset, with the store's joint covariance, within the chi-square quantile of
+  ``recovery_probability`` at sum(ranks) - pose dof degrees of freedom), that is taken as
+  evidence of unmodelled motion (a wheel slip, a kidnap): the base gets one extra
+  process-noise step of the posterior second moment of that offset and the kept readings
+  are re-applied through the normal gated update. Counted as ``warnings["recovery"]``
+  (events) and ``warnings["recovered_observation"]`` (readings admitted by them); the
+  observation that completed the evidence returns ``Outcome(True, "recovery", ...)``. A lone
+  outlier, or readings that do not agree on one offset, stay rejected.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import Counter
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from orasis_uncertainty import se2 as _se2_module
+from orasis_uncertainty import se3 as _se3_module
+from orasis_uncertainty import so3 as _so3_module
 from orasis_uncertainty.se2 import SE2
 from orasis_uncertainty.se3 import SE3
+from orasis_uncertainty.statistics import chi2_quantile
 from orasis_uncertainty.store import RelationResult, TransformStore
 from orasis_uncertainty.uncertain_transform import UncertainTransform
 
@@ -60,6 +78,25 @@ REJECT_REASONS = (
 
 ODOMETRY_COVARIANCE_MODES = ("difference", "motion_model")
 
+#: At most this many gated observations are kept for a recovery (the newest ones): bounds the
+#: cost of the joint test (one copy of the store and a few updates per pass) and of carrying
+#: them along with the odometry.
+RECOVERY_MAX_READINGS = 16
+
+#: Name of the trial frame of the joint compatibility test (only in a copy of the store).
+_TRIAL_FRAME = "__recovery_trial__"
+
+#: Standard deviations of the (diffuse) prior of the base-pose offset in the joint test, per
+#: translation axis [m] and rotation axis [rad]. The prior is centred on the previous pass's
+#: estimate, so its pull on the test statistic is of the order of (offset sigma / prior
+#: sigma)^2, i.e. ~1e-4 for a 0.1 m / 0.01 rad well-determined offset: the test is that of a
+#: free offset.
+_TRIAL_SIGMA_T = 10.0
+_TRIAL_SIGMA_R = 1.0
+
+#: Passes of the joint test (each relinearizes every reading at the previous pass's offset).
+_TRIAL_PASSES = 3
+
 
 @dataclass(frozen=True)
 class EstimatorConfig:
@@ -75,6 +112,17 @@ class EstimatorConfig:
     smoothing (``TransformStore(window=...)``): base poses that observed something are kept
     as keyframes and every ``window`` keyframes the window is re-solved by Gauss-Newton and
     marginalized (against the EKF's linearization overconfidence); 0 = plain iterated EKF.
+
+    Recovery from unmodelled motion (see the module docstring): ``recovery`` switches it;
+    ``recovery_probability`` is the probability of the chi-square joint compatibility test
+    (default the gate's 0.997: a set of readings that does agree on one base offset is
+    refused as often as a single consistent reading is gated); ``recovery_span`` [s] how long
+    a gated observation stays a candidate (the test includes the odometry noise over that
+    time, so the span changes how much evidence is pooled, not the test's false-acceptance
+    probability); ``recovery_min_beacons`` the distinct beacons the evidence must cover
+    (default 3: with position-only beacons in 2D, the fewest for which the agreement does
+    not hinge on any one beacon, since any two of them still over-determine the 3-dof
+    correction).
     """
 
     dim: int = 2
@@ -94,6 +142,10 @@ class EstimatorConfig:
     max_observation_delay: float = 0.5
     method: str | None = None
     window: int = 10
+    recovery: bool = True
+    recovery_probability: float = 0.997
+    recovery_span: float = 5.0
+    recovery_min_beacons: int = 3
 
     def validate(self) -> None:
         """Raise ValueError naming the first unusable setting."""
@@ -129,6 +181,19 @@ class EstimatorConfig:
             raise ValueError(f"window: must be an int >= 0, got {self.window!r}")
         if not self.gate_probability > 0.0:
             raise ValueError(f"gate_probability: must be > 0, got {self.gate_probability}")
+        if not isinstance(self.recovery, bool):
+            raise ValueError(f"recovery: must be a bool, got {self.recovery!r}")
+        p = self.recovery_probability
+        if isinstance(p, bool) or not isinstance(p, float | int) or not 0.0 < p < 1.0:
+            raise ValueError(f"recovery_probability: must lie in (0, 1), got {p!r}")
+        span = self.recovery_span
+        if isinstance(span, bool) or not isinstance(span, float | int):
+            raise ValueError(f"recovery_span: must be a number, got {span!r}")
+        if not math.isfinite(span) or span <= 0:
+            raise ValueError(f"recovery_span: must be finite and > 0, got {span!r}")
+        n = self.recovery_min_beacons
+        if not isinstance(n, int) or isinstance(n, bool) or n < 2:
+            raise ValueError(f"recovery_min_beacons: must be an int >= 2, got {n!r}")
         for frame, mount in self.sensor_mounts.items():
             if not frame or frame in (self.base_frame, self.odom_frame):
                 raise ValueError(f"sensor_mounts: bad sensor frame name {frame!r}")
@@ -194,6 +259,34 @@ def _floor_psd(C: np.ndarray, floor: float) -> np.ndarray:
         return C
     w = np.maximum(w, floor)
     return (V * w) @ V.T
+
+
+class _Gated:
+    """A gated observation kept as a recovery candidate: D_base,beacon at the base pose of its
+    time, and ``motion`` = D_base_then,base_now accumulated from the odometry since (None
+    while the base has not moved)."""
+
+    __slots__ = ("beacon", "motion", "relation", "stamp")
+
+    def __init__(self, beacon: str, relation: UncertainTransform, stamp: float) -> None:
+        self.beacon = beacon
+        self.relation = relation
+        self.stamp = stamp
+        self.motion: UncertainTransform | None = None
+
+
+def _copy_store(store: TransformStore) -> TransformStore:
+    """An independent deep copy of a store (the geometry modules a store refers to are shared,
+    not copied: modules cannot be deep-copied)."""
+    memo = {id(m): m for m in (_se2_module, _se3_module, _so3_module)}
+    return copy.deepcopy(store, memo)
+
+
+def _is_point(ut: UncertainTransform, dim: int) -> bool:
+    """A position-only relation: information form with exactly zero rotation rows."""
+    if not ut.is_partial:
+        return False
+    return not np.any(np.asarray(ut.information)[dim:, :])
 
 
 class _Bucket:
@@ -265,6 +358,7 @@ class Estimator:
         self._stream_stamps: dict[tuple, float] = {}
         self._buckets: dict[tuple, _Bucket] = {}
         self._newest: float | None = None
+        self._pending: list[_Gated] = []  # recovery candidates, oldest first
         self.last_update: float | None = None
         #: Incremented by every change of the store (accepted input, reset, load, set_config).
         self.version = getattr(self, "version", 0) + 1
@@ -298,6 +392,8 @@ class Estimator:
                 raise ValueError(f"{name}: cannot change at run time (reset the estimator)")
         self.config = new
         self._buckets.clear()
+        if not new.recovery:
+            self._pending.clear()
         self.version += 1
 
     @property
@@ -322,6 +418,8 @@ class Estimator:
 
     def _store_advance(self, increment: UncertainTransform, stamp: float) -> None:
         self.store.advance(self.config.base_frame, increment, stamp=stamp)
+        if self._pending:
+            self._carry_pending(increment, stamp)
 
     # ------------------------------------------------------------------ helpers
     def reject(self, reason: str, detail: str = "") -> Outcome:
@@ -508,6 +606,12 @@ class Estimator:
         except ValueError as exc:
             return self.reject("store_error", str(exc))
         if not result.accepted:
+            if cfg.recovery and result.reason == "gate":
+                self._pending.append(_Gated(beacon, rel, stamp))
+                self._prune_pending(stamp)
+                recovered = self._try_recovery(key, stamp, pre.reset)
+                if recovered is not None:
+                    return recovered
             return self._gated(result, beacon, pre.reset)
         self._commit_time(key, stamp)
         self._beacons[beacon] = None
@@ -521,6 +625,171 @@ class Estimator:
         self.rejected["gated"] += 1
         detail = f"d^2 = {d2:.3g} > {float(result.threshold2):.3g} (dof {result.dof})"
         return Outcome(False, "gated", detail, beacon, d2, reset)
+
+    # ------------------------------------------------------------------ recovery
+    def _prune_pending(self, stamp: float) -> None:
+        """Forget candidates older than ``recovery_span`` before ``stamp`` (and all but the
+        newest ``RECOVERY_MAX_READINGS``)."""
+        oldest = stamp - self.config.recovery_span
+        pending = [g for g in self._pending if g.stamp >= oldest]
+        self._pending = pending[-RECOVERY_MAX_READINGS:]
+
+    def _carry_pending(self, increment: UncertainTransform, stamp: float) -> None:
+        """The base moved by ``increment``: extend every candidate's motion since its time."""
+        self._prune_pending(stamp)
+        for g in self._pending:
+            if g.motion is None:
+                g.motion = increment
+            else:
+                g.motion = g.motion.compound(increment, method="first_order")
+
+    def _carried(self, g: _Gated) -> UncertainTransform:
+        """A candidate as a relation from the current base: D_now,beacon = M^-1 o D_then,beacon
+        (first order; the odometry noise of M is added to the reading's, i.e. treated as
+        independent of the base's current error: the conservative side)."""
+        z = g.relation
+        if g.motion is None:
+            return z
+        out = g.motion.inverse().compound(z, method="first_order")
+        d = self.config.dim
+        if _is_point(z, d):  # keep a point a point (clear round-off in the rotation rows)
+            info = np.zeros_like(np.asarray(out.information))
+            info[:d, :d] = np.asarray(out.information)[:d, :d]
+            info[:d, :d] = 0.5 * (info[:d, :d] + info[:d, :d].T)
+            out = UncertainTransform.from_information(out.mean, info)
+        return out
+
+    def _joint_test(
+        self, readings: list[tuple[str, UncertainTransform]], start: SE2 | SE3
+    ) -> tuple[float, int, UncertainTransform] | None:
+        """One pass of the joint compatibility test in a copy of the store.
+
+        A trial frame X = base o Exp(offset), offset ~ N(Log(start), diffuse), takes every
+        reading ungated; the sum of their sequential squared innovations is the joint
+        squared innovation of all readings (chain rule of the Gaussian likelihood), which,
+        with the offset's prior diffuse, is the squared residual after the best offset (the
+        store's joint covariance of the map, correlations included). Returns (chi^2, summed
+        reading dof, D_base,X after the readings) or None if a reading does not update."""
+        cfg = self.config
+        trial = _copy_store(self.store)
+        n = 3 if cfg.dim == 2 else 6
+        d = cfg.dim
+        prior = np.empty(n)
+        prior[:d] = _TRIAL_SIGMA_T**2
+        prior[d:] = _TRIAL_SIGMA_R**2
+        trial.add_relation(
+            cfg.base_frame, _TRIAL_FRAME, UncertainTransform(start, np.diag(prior)), gate=False
+        )
+        chi2 = 0.0
+        dof = 0
+        for beacon, z in readings:
+            r = trial.add_relation(_TRIAL_FRAME, beacon, z, gate=False)
+            if r.kind != "update" or not math.isfinite(r.distance2):
+                return None
+            chi2 += float(r.distance2)
+            dof += int(r.dof)
+        return chi2, dof, trial.relation(cfg.base_frame, _TRIAL_FRAME)
+
+    def _compatible(
+        self, readings: list[tuple[str, UncertainTransform]]
+    ) -> tuple[float, float, int, UncertainTransform] | None:
+        """The joint compatibility test of ``readings``: (chi^2, threshold, dof, offset
+        D_base,X) if they agree on one base offset, else None. Relinearizes up to
+        ``_TRIAL_PASSES`` times (until the offset moves by less than 1 % of its standard
+        deviation)."""
+        cfg = self.config
+        start = SE2.identity() if cfg.dim == 2 else SE3.identity()
+        result = None
+        for _ in range(_TRIAL_PASSES):
+            result = self._joint_test(readings, start)
+            if result is None:
+                return None
+            offset = result[2]
+            step = (start.inverse() @ offset.mean).log()
+            start = offset.mean
+            if float(step @ np.linalg.solve(offset.cov, step)) < 1e-4:
+                break
+        chi2, reading_dof, offset = result
+        dof = reading_dof - (3 if cfg.dim == 2 else 6)
+        if dof < 1:
+            return None
+        threshold = chi2_quantile(cfg.recovery_probability, dof)
+        return (chi2, threshold, dof, offset) if chi2 <= threshold else None
+
+    def _try_recovery(self, key: tuple, stamp: float, reset: bool) -> Outcome | None:
+        """Recover from unmodelled motion if gated candidates agree (module docstring).
+
+        Two candidate sets are tested: all kept candidates (the most evidence), else the
+        newest ones that just cover ``recovery_min_beacons`` distinct beacons (a slip between
+        two candidates, or an older outlier among them, breaks the first set's premise of one
+        offset since its oldest reading). A set needs that many distinct beacons and a
+        residual of at least one dof; it passes if its squared residual after the best
+        offset is within ``chi2_quantile(recovery_probability, sum(dof) - pose dof)``.
+
+        Admission: the base takes one unmodelled-motion step ``N(d, d d^T + P)`` (d, P: the
+        offset's posterior mean and covariance; the covariance is the offset's posterior
+        second moment, so the old pose lies within one standard deviation of the step along
+        d, and the step's mean relinearizes the updates at the joint optimum, as the IEKF
+        relinearizes at its iterate; linearized at the old pose a 0.3 rad offset leaves ~0.2 m
+        of second-order error at 4.5 m, beyond the gate of 5 cm readings). Then every
+        candidate (the passing set first, then any older ones) is re-applied through the
+        normal gated update. Returns the outcome of the current observation, or None.
+        """
+        cfg = self.config
+        pending = self._pending
+        if len({g.beacon for g in pending}) < cfg.recovery_min_beacons:
+            return None
+        store = self.store
+        if any(not store.has_frame(g.beacon) for g in pending):
+            return None
+        readings = [(g.beacon, self._carried(g)) for g in pending]
+        first = 0
+        seen: set[str] = set()
+        for first in range(len(readings) - 1, -1, -1):
+            seen.add(readings[first][0])
+            if len(seen) >= cfg.recovery_min_beacons:
+                break
+        used = len(readings)
+        test = self._compatible(readings)
+        current = len(readings) - 1  # the current observation is the newest candidate
+        if test is None and first > 0:
+            test = self._compatible(readings[first:])
+            used = len(readings) - first
+            readings = readings[first:] + readings[:first]
+            current = used - 1
+        if test is None:
+            return None
+        chi2, threshold, dof, offset = test
+        delta = offset.mean.log()
+        Q = np.outer(delta, delta) + offset.cov
+        Q = 0.5 * (Q + Q.T)
+        self._pending = []
+        self.version += 1
+        self.warnings["recovery"] += 1
+        admitted = 0
+        results = {}
+        try:
+            store.advance(cfg.base_frame, UncertainTransform(offset.mean, Q), stamp=stamp)
+            for n, (beacon, z) in enumerate(readings):
+                results[n] = self._store_add(cfg.base_frame, beacon, z, stamp)
+                admitted += bool(results[n].accepted)
+        except ValueError as exc:
+            return self.reject("store_error", f"recovery: {exc}")
+        last = results[current]
+        beacon = readings[current][0]
+        if not last.accepted:
+            self.warnings["recovered_observation"] += admitted
+            return self._gated(last, beacon, reset)
+        self.warnings["recovered_observation"] += admitted - 1
+        self._commit_time(key, stamp)
+        self.accepted["observation"] += 1
+        detail = (
+            f"{used} of {len(pending)} gated readings agree on one base offset (chi^2 "
+            f"{chi2:.3g} <= {threshold:.3g}, dof {dof}; offset "
+            f"{np.array2string(delta, precision=3)}); {admitted} of {len(pending)} re-applied"
+        )
+        d2 = float(last.distance2)
+        return Outcome(True, "recovery", detail, beacon, None if math.isnan(d2) else d2, reset)
 
     def _method(self) -> dict:
         return {} if self.config.method is None else {"method": self.config.method}
