@@ -19,6 +19,13 @@ estimator:
     # -- store --------------------------------------------------------------------------------
     map_file: ""              # SQLite store: loaded at start, saved on ~/save and shutdown (fixed)
     gate_probability: 0.997   # chi-square gate on the squared Mahalanobis distance
+    # recovery from unmodelled motion: gated observations of recovery_min_beacons distinct
+    # beacons within recovery_span s that pass a joint chi-square test (recovery_probability)
+    # on one base-pose correction are admitted after one extra motion step on the base
+    recovery: true
+    recovery_probability: 0.997
+    recovery_span: 5.0        # s
+    recovery_min_beacons: 3
     store_window: 10          # keyframes of the store's sliding-window smoothing; 0: EKF (fixed)
     # -- odometry -----------------------------------------------------------------------------
     use_odom_topic: false     # also subscribe nav_msgs/Odometry on `odom` (fixed)

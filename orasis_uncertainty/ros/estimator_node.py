@@ -362,6 +362,43 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         value_range=(0.5, 0.999999),
     ),
     ParameterSpec(
+        "recovery",
+        True,
+        "Recover from unmodelled motion (a wheel slip, a kidnap): when gated observations of "
+        "recovery_min_beacons distinct beacons within recovery_span agree on one correction of "
+        "the base pose (joint chi-square test), the base takes one extra motion step sized by "
+        "that correction and they are re-applied through the gate (counted as "
+        "warnings.recovery and warnings.recovered_observation); false keeps every gated input "
+        "refused",
+    ),
+    ParameterSpec(
+        "recovery_probability",
+        0.997,
+        "Probability mass of the joint chi-square test of a recovery (squared residual of the "
+        "gated observations after the best base-pose offset, dof = their dof minus the pose's); "
+        "the default equals the gate's, so a set that agrees is refused as often as one "
+        "consistent observation is gated",
+        unit="probability",
+        value_range=(0.5, 0.999999),
+    ),
+    ParameterSpec(
+        "recovery_span",
+        5.0,
+        "How long (observation stamps) a gated observation stays a recovery candidate, carried "
+        "along by the odometry since, whose noise the test includes (at most 16 candidates)",
+        unit="s",
+        value_range=(0.01, 3600.0),
+    ),
+    ParameterSpec(
+        "recovery_min_beacons",
+        3,
+        "Distinct beacons the gated observations of a recovery must cover (3: with "
+        "position-only beacons in 2D the fewest for which any two still over-determine the "
+        "3-dof correction, so no single beacon decides it)",
+        unit="beacons",
+        value_range=(2, 1000),
+    ),
+    ParameterSpec(
         "map_file",
         "",
         "SQLite store file: loaded at start if it exists, saved on ~/save and at shutdown; "
@@ -523,6 +560,10 @@ _SPECS = {spec.name: spec for spec in PARAMETERS}
 _LIVE_CONFIG = {
     "output_frame": "output_frame",
     "gate_probability": "gate_probability",
+    "recovery": "recovery",
+    "recovery_probability": "recovery_probability",
+    "recovery_span": "recovery_span",
+    "recovery_min_beacons": "recovery_min_beacons",
     "odometry_covariance": "odometry_covariance",
     "motion_noise": "motion_noise",
     "motion_noise_floor": "motion_noise_floor",
@@ -761,6 +802,10 @@ class EstimatorNode(Node):
             time_jump=float(get("time_jump_threshold")),
             max_observation_delay=float(get("max_observation_delay")),
             window=int(self.param("store_window")),
+            recovery=bool(get("recovery")),
+            recovery_probability=float(get("recovery_probability")),
+            recovery_span=float(get("recovery_span")),
+            recovery_min_beacons=int(get("recovery_min_beacons")),
         )
 
     def _on_set_parameters(self, params: Sequence[Parameter]) -> SetParametersResult:
