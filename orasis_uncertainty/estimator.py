@@ -81,7 +81,7 @@ ODOMETRY_COVARIANCE_MODES = ("difference", "motion_model")
 #: At most this many gated observations are kept for a recovery (the newest ones): bounds the
 #: cost of the joint test (one copy of the store and a few updates per pass) and of carrying
 #: them along with the odometry.
-RECOVERY_MAX_READINGS = 16
+RECOVERY_MAX_READINGS = 8
 
 #: Name of the trial frame of the joint compatibility test (only in a copy of the store).
 _TRIAL_FRAME = "__recovery_trial__"
@@ -266,12 +266,13 @@ class _Gated:
     time, and ``motion`` = D_base_then,base_now accumulated from the odometry since (None
     while the base has not moved)."""
 
-    __slots__ = ("beacon", "motion", "relation", "stamp")
+    __slots__ = ("beacon", "motion", "relation", "seq", "stamp")
 
-    def __init__(self, beacon: str, relation: UncertainTransform, stamp: float) -> None:
+    def __init__(self, beacon: str, relation: UncertainTransform, stamp: float, seq: int) -> None:
         self.beacon = beacon
         self.relation = relation
         self.stamp = stamp
+        self.seq = seq  # accepted observations before it (Estimator._accepted_seq)
         self.motion: UncertainTransform | None = None
 
 
@@ -359,6 +360,7 @@ class Estimator:
         self._buckets: dict[tuple, _Bucket] = {}
         self._newest: float | None = None
         self._pending: list[_Gated] = []  # recovery candidates, oldest first
+        self._accepted_seq = 0  # accepted observations of the epoch (candidates after the last)
         self.last_update: float | None = None
         #: Incremented by every change of the store (accepted input, reset, load, set_config).
         self.version = getattr(self, "version", 0) + 1
@@ -607,7 +609,7 @@ class Estimator:
             return self.reject("store_error", str(exc))
         if not result.accepted:
             if cfg.recovery and result.reason == "gate":
-                self._pending.append(_Gated(beacon, rel, stamp))
+                self._pending.append(_Gated(beacon, rel, stamp, self._accepted_seq))
                 self._prune_pending(stamp)
                 recovered = self._try_recovery(key, stamp, pre.reset)
                 if recovered is not None:
@@ -616,6 +618,7 @@ class Estimator:
         self._commit_time(key, stamp)
         self._beacons[beacon] = None
         self.accepted["observation"] += 1
+        self._accepted_seq += 1
         d2 = float(result.distance2)
         return Outcome(True, pre.reason, "", beacon, None if math.isnan(d2) else d2, pre.reset)
 
@@ -660,7 +663,10 @@ class Estimator:
         return out
 
     def _joint_test(
-        self, readings: list[tuple[str, UncertainTransform]], start: SE2 | SE3
+        self,
+        readings: list[tuple[str, UncertainTransform]],
+        start: SE2 | SE3,
+        bound: float = math.inf,
     ) -> tuple[float, int, UncertainTransform] | None:
         """One pass of the joint compatibility test in a copy of the store.
 
@@ -669,7 +675,8 @@ class Estimator:
         squared innovation of all readings (chain rule of the Gaussian likelihood), which,
         with the offset's prior diffuse, is the squared residual after the best offset (the
         store's joint covariance of the map, correlations included). Returns (chi^2, summed
-        reading dof, D_base,X after the readings) or None if a reading does not update."""
+        reading dof, D_base,X after the readings) or None if a reading does not update or the
+        partial sum exceeds ``bound`` (the sum only grows)."""
         cfg = self.config
         trial = _copy_store(self.store)
         n = 3 if cfg.dim == 2 else 6
@@ -688,43 +695,52 @@ class Estimator:
                 return None
             chi2 += float(r.distance2)
             dof += int(r.dof)
+            if chi2 > bound:
+                return None
         return chi2, dof, trial.relation(cfg.base_frame, _TRIAL_FRAME)
 
     def _compatible(
         self, readings: list[tuple[str, UncertainTransform]]
     ) -> tuple[float, float, int, UncertainTransform] | None:
         """The joint compatibility test of ``readings``: (chi^2, threshold, dof, offset
-        D_base,X) if they agree on one base offset, else None. Relinearizes up to
-        ``_TRIAL_PASSES`` times (until the offset moves by less than 1 % of its standard
-        deviation)."""
+        D_base,X) if they agree on one base offset, else None. The first pass linearizes at
+        the current base, later ones at the previous pass's offset (up to ``_TRIAL_PASSES``,
+        until the offset moves by less than 1 % of its standard deviation); a later pass
+        stops as soon as its partial sum exceeds the threshold."""
         cfg = self.config
         start = SE2.identity() if cfg.dim == 2 else SE3.identity()
-        result = None
-        for _ in range(_TRIAL_PASSES):
-            result = self._joint_test(readings, start)
-            if result is None:
-                return None
-            offset = result[2]
-            step = (start.inverse() @ offset.mean).log()
-            start = offset.mean
-            if float(step @ np.linalg.solve(offset.cov, step)) < 1e-4:
-                break
-        chi2, reading_dof, offset = result
+        first = self._joint_test(readings, start)
+        if first is None:
+            return None
+        chi2, reading_dof, offset = first
         dof = reading_dof - (3 if cfg.dim == 2 else 6)
         if dof < 1:
             return None
         threshold = chi2_quantile(cfg.recovery_probability, dof)
+        for _ in range(_TRIAL_PASSES - 1):
+            step = (start.inverse() @ offset.mean).log()
+            if float(step @ np.linalg.solve(offset.cov, step)) < 1e-4:
+                break
+            start = offset.mean
+            again = self._joint_test(readings, start, threshold)
+            if again is None:
+                return None
+            chi2, _, offset = again
         return (chi2, threshold, dof, offset) if chi2 <= threshold else None
 
     def _try_recovery(self, key: tuple, stamp: float, reset: bool) -> Outcome | None:
         """Recover from unmodelled motion if gated candidates agree (module docstring).
 
-        Two candidate sets are tested: all kept candidates (the most evidence), else the
-        newest ones that just cover ``recovery_min_beacons`` distinct beacons (a slip between
-        two candidates, or an older outlier among them, breaks the first set's premise of one
-        offset since its oldest reading). A set needs that many distinct beacons and a
-        residual of at least one dof; it passes if its squared residual after the best
-        offset is within ``chi2_quantile(recovery_probability, sum(dof) - pose dof)``.
+        Candidate sets: all kept candidates (the most evidence), else those gated since the
+        last accepted observation (an older candidate, gated by chance or before a slip that
+        came between, breaks the premise of one offset since the oldest reading, while the
+        observations accepted until the slip agreed with the estimate). A set needs
+        ``recovery_min_beacons`` distinct beacons and a residual of at least one dof; it
+        passes if its squared residual after the best offset is within
+        ``chi2_quantile(recovery_probability, sum(dof) - pose dof)``. Consecutive tests while
+        nothing is accepted are of nested sets (each a superset of the previous one until
+        the span or ``RECOVERY_MAX_READINGS`` drops old candidates), so readings that do not
+        agree are not given one chance per reading to agree by chance.
 
         Admission: the base takes one unmodelled-motion step ``N(d, d d^T + P)`` (d, P: the
         offset's posterior mean and covariance; the covariance is the offset's posterior
@@ -743,22 +759,20 @@ class Estimator:
         if any(not store.has_frame(g.beacon) for g in pending):
             return None
         readings = [(g.beacon, self._carried(g)) for g in pending]
-        first = 0
-        seen: set[str] = set()
-        for first in range(len(readings) - 1, -1, -1):
-            seen.add(readings[first][0])
-            if len(seen) >= cfg.recovery_min_beacons:
-                break
         used = len(readings)
+        current = used - 1  # the current observation is the newest candidate
         test = self._compatible(readings)
-        current = len(readings) - 1  # the current observation is the newest candidate
-        if test is None and first > 0:
+        if test is None:
+            first = next(i for i, g in enumerate(pending) if g.seq == self._accepted_seq)
+            recent = {g.beacon for g in pending[first:]}
+            if first == 0 or len(recent) < cfg.recovery_min_beacons:
+                return None
             test = self._compatible(readings[first:])
+            if test is None:
+                return None
             used = len(readings) - first
             readings = readings[first:] + readings[:first]
             current = used - 1
-        if test is None:
-            return None
         chi2, threshold, dof, offset = test
         delta = offset.mean.log()
         Q = np.outer(delta, delta) + offset.cov
@@ -783,6 +797,7 @@ class Estimator:
         self.warnings["recovered_observation"] += admitted - 1
         self._commit_time(key, stamp)
         self.accepted["observation"] += 1
+        self._accepted_seq += 1
         detail = (
             f"{used} of {len(pending)} gated readings agree on one base offset (chi^2 "
             f"{chi2:.3g} <= {threshold:.3g}, dof {dof}; offset "

@@ -133,23 +133,27 @@ def test_a_single_outlier_stays_rejected_and_changes_nothing():
     assert state(est) == state(off)
 
 
-def test_mutually_inconsistent_gated_readings_stay_rejected(monkeypatch):
+@pytest.mark.parametrize("count", [6, 100])
+def test_mutually_inconsistent_gated_readings_stay_rejected(monkeypatch, count):
+    # every reading from step 150 on moved by 1.5 m in a random direction: each is gated,
+    # the joint test runs on the growing (nested) set from the third beacon on and never
+    # passes, also over a long stream (a test per reading on fresh triples would pass ~1 %)
     rng = np.random.default_rng(7)
-    angles = rng.uniform(0, 2 * math.pi, 6)
+    angles = rng.uniform(0, 2 * math.pi, count)
     bad = {150 + i: 1.5 * np.array([math.cos(a), math.sin(a)]) for i, a in enumerate(angles)}
     tested = []
     joint_test = Estimator._compatible
     monkeypatch.setattr(
         Estimator, "_compatible", lambda self, r: tested.append(len(r)) or joint_test(self, r)
     )
-    est, _, outcomes = simulate(bad=bad)
-    # the joint test ran (from the third distinct beacon on: all, then the newest three)
-    assert tested == [3, 4, 3, 5, 3, 6, 3]
+    est, _, outcomes = simulate(bad=bad, steps=150 + count)
+    sizes = [min(n, 8) for n in range(3, count + 1)]  # at most the newest 8 are kept
+    assert tested == sizes
     monkeypatch.undo()
     refused = [k for k, o in outcomes if not o.accepted]
-    assert refused == sorted(bad)  # six distinct beacons, each gated, none admitted
+    assert refused == sorted(bad)
     assert est.warnings["recovery"] == 0 and est.warnings["recovered_observation"] == 0
-    off, _, _ = simulate(bad=bad, recovery=False)
+    off, _, _ = simulate(bad=bad, steps=150 + count, recovery=False)
     assert state(est) == state(off)
 
 
@@ -277,3 +281,33 @@ def test_node_declares_the_recovery_parameters_with_the_estimator_defaults():
         assert type(specs[name].default) is type(getattr(config, name)), name
         assert node._LIVE_CONFIG[name] == name  # changeable at run time, validated
     assert specs["recovery_span"].unit == "s"
+
+
+def test_joint_test_statistic_is_chi_square_with_readings_dof_minus_pose_dof():
+    # Monte Carlo (200 seeded draws of three readings of distinct beacons at the true pose,
+    # after an unmodelled 0.3 rad slip): the summed sequential squared innovation of the
+    # trial with a diffuse offset prior, relinearized once, has the chi-square(6 - 3) mean
+    # and tail. Standard error of the mean sqrt(6 / 200) = 0.17; the map is one fixed draw
+    # (its error, ~6 % of the readings' variance, is not resampled).
+    from orasis_uncertainty.statistics import chi2_quantile
+
+    est, truth, _ = simulate(steps=150)
+    est.odometry_increment(UncertainTransform(SE2(0.0, 0.0, 0.3), np.eye(3) * 1e-9), 15.05)
+    pose = truth[-1]
+    rng = np.random.default_rng(11)
+    chi2 = []
+    for _ in range(200):
+        names = rng.choice(list(BEACONS), 3, replace=False)
+        readings = []
+        for name in map(str, names):
+            local = pose.inverse().rotation @ (BEACONS[name] - pose.translation)
+            readings.append((name, point(local + rng.normal(0.0, SIGMA_OBS, 2))))
+        first = est._joint_test(readings, SE2.identity())
+        value, dof, offset = est._joint_test(readings, first[2].mean)
+        assert dof == 6
+        chi2.append(value)
+        # the offset found is the slip (to the readings' noise)
+        assert abs(offset.mean.theta + 0.3) < 0.05
+    chi2 = np.array(chi2)
+    assert 2.5 < chi2.mean() < 3.6
+    assert 0.90 < np.mean(chi2 <= chi2_quantile(0.95, 3)) < 0.99

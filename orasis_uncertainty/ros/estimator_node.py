@@ -385,7 +385,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         "recovery_span",
         5.0,
         "How long (observation stamps) a gated observation stays a recovery candidate, carried "
-        "along by the odometry since, whose noise the test includes (at most 16 candidates)",
+        "along by the odometry since, whose noise the test includes (at most the newest 8)",
         unit="s",
         value_range=(0.01, 3600.0),
     ),
