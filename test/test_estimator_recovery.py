@@ -311,3 +311,17 @@ def test_joint_test_statistic_is_chi_square_with_readings_dof_minus_pose_dof():
     chi2 = np.array(chi2)
     assert 2.5 < chi2.mean() < 3.6
     assert 0.90 < np.mean(chi2 <= chi2_quantile(0.95, 3)) < 0.99
+
+
+@pytest.mark.parametrize(
+    "slip", [SE2(0.0, 0.0, 1.5), SE2(3.0, 2.0, 0.8)], ids=["heading_1.5rad", "kidnap_3.6m_0.8rad"]
+)
+def test_large_slips_and_kidnaps_recover_within_a_few_readings(slip):
+    # the first pass linearizes at the lost pose; the passes that follow relinearize at the
+    # previous offset, so a larger offset may need more readings before the test passes
+    est, truth, outcomes = simulate(slip_at=150, slip=slip, steps=220)
+    assert est.warnings["recovery"] == 1
+    gated = [k for k, o in outcomes if k >= 150 and o.reason == "gated"]
+    assert len(gated) <= 6 and gated[-1] < 160
+    pos, head = base_error(est, truth[-1])
+    assert pos < 0.1 and head < 0.02
