@@ -104,6 +104,8 @@ def store_state(store: Any) -> dict:
         "history": store.history,
         "window": store.window,
         "resolve_every": store.resolve_every,
+        "window_step": store.window_step,
+        "resolve_iterations": store.resolve_iterations,
         "max_iterations": store.max_iterations,
         "tolerance": store.tolerance,
         "next_node": store._next_node,
@@ -251,6 +253,8 @@ def load_store(path: str | os.PathLike):
             history=meta.get("history"),
             window=meta.get("window", 0),
             resolve_every=meta.get("resolve_every", 1),
+            window_step=meta.get("window_step"),
+            resolve_iterations=meta.get("resolve_iterations"),
             max_iterations=meta["max_iterations"],
             tolerance=meta["tolerance"],
         )

@@ -177,6 +177,33 @@ class TransformStore:
     poses; one dense Gauss-Newton (warm-started, O((frames + window)^3)) per
     ``resolve_every`` keyframes; nothing grows with the trajectory.
 
+    ``resolve_iterations`` (default None: each intermediate re-solve runs Gauss-Newton to a
+    1e-8 step) caps the Gauss-Newton iterations of the intermediate re-solves: with 1, each
+    keyframe relinearizes the open window by one Gauss-Newton step whose H^-1 is also the
+    new covariance (H at the point before that step), so a long window costs one assembly
+    and one dense inverse per keyframe instead of 5-40 solves (the window converges only
+    slowly here: Gauss-Newton's rate in the weakly observed directions is ~0.6 per step).
+    A capped re-solve that did not converge leaves the component dirty, and the window's
+    closing solve (and ``solve()``) still runs to ``tolerance``, so what is marginalized is
+    the window's optimum either way. With ``resolve_iterations=1`` a window of 200
+    keyframes follows MRCLAM dataset 6 within 0.02-0.06 m of the full batch optimum in
+    about twice the run time of ``window=10`` (README section 4 has the table).
+
+    ``window_step`` (default None = ``window``: when the window is full, all its keyframes
+    are marginalized and the next window starts empty) marginalizes only the oldest
+    ``window_step`` keyframes and keeps the factors of the others: a sliding window that
+    always holds at least ``window - window_step`` keyframes (1: the classic sliding
+    window). The prior and the factors of the removed keyframes, linearized at the window's
+    optimum, are reduced to a Gaussian on the frames they involve by a Schur complement
+    with its gradient term (``pose_graph.Component.slide``; exact for a linear problem,
+    test_store_window_options.py checks it against the batch optimum to second order in
+    the noise). Caveat measured on MRCLAM: each marginalization fixes a linearization that
+    later relinearized factors on the same frames no longer share (the inconsistency that
+    first-estimate Jacobians address: Huang, Mourikis & Roumeliotis 2010), and a slide
+    marginalizes ``window / window_step`` times as often as the block window; with
+    ``window=100, window_step=10`` the estimator ended 0.14-0.72 m from the batch optimum
+    and overconfident (covariance trace ratio 0.62), worse than the block window of 100.
+
     A frame that does not move (no ``advance``) and re-observes the same target keeps one
     window factor per (pose, target) pair, not one per message: the repeated factors of a
     pair are fused every ``_FUSE_AFTER`` (64) and when the pose becomes a keyframe. Position-
@@ -199,6 +226,8 @@ class TransformStore:
         history: bool | None = None,
         window: int = 0,
         resolve_every: int = 1,
+        window_step: int | None = None,
+        resolve_iterations: int | None = None,
     ) -> None:
         if dim is not None and dim not in (2, 3):
             raise ValueError(f"dim: must be 2, 3 or None, got {dim!r}")
@@ -228,9 +257,28 @@ class TransformStore:
             or resolve_every < 1
         ):
             raise ValueError(f"resolve_every: must be an int >= 1, got {resolve_every!r}")
+        if window_step is not None:
+            if not isinstance(window_step, int) or isinstance(window_step, bool):
+                raise ValueError(f"window_step: must be an int or None, got {window_step!r}")
+            if not window:
+                raise ValueError("window_step: needs a sliding window (window > 0)")
+            if not 1 <= window_step <= window:
+                raise ValueError(
+                    f"window_step: must lie in [1, window={window}], got {window_step!r}"
+                )
+        if resolve_iterations is not None and (
+            not isinstance(resolve_iterations, int)
+            or isinstance(resolve_iterations, bool)
+            or resolve_iterations < 1
+        ):
+            raise ValueError(
+                f"resolve_iterations: must be an int >= 1 or None, got {resolve_iterations!r}"
+            )
+        self.resolve_iterations = resolve_iterations
         self.history = bool(history)
         self.window = window
         self.resolve_every = resolve_every
+        self.window_step = window_step
         self.max_iterations = int(max_iterations)
         self.tolerance = float(tolerance)
         #: window mode: combine repeated observations of one pair into one factor (a private
@@ -772,13 +820,20 @@ class TransformStore:
         return [r for c in self._components() if (r := self._solve_component(c)) is not None]
 
     def _solve_component(
-        self, comp: pg.Component, tolerance: float | None = None
+        self, comp: pg.Component, tolerance: float | None = None, iterations: int | None = None
     ) -> pg.SolveReport | None:
+        """Gauss-Newton on a dirty component (to ``tolerance``, at most ``iterations``
+        iterations: a solve stopped by that cap leaves the component dirty, so that the next
+        solve, e.g. the window's closing one, continues to convergence)."""
         if not comp.dirty:
             return None
         factors = [self._factors[f] for f in comp.factors]
         tol = self.tolerance if tolerance is None else max(tolerance, self.tolerance)
-        return comp.batch_solve(factors, self.max_iterations, tol)
+        cap = self.max_iterations if iterations is None else min(iterations, self.max_iterations)
+        report = comp.batch_solve(factors, cap, tol, capped=iterations is not None)
+        if iterations is not None and not report.converged:
+            comp.dirty = True
+        return report
 
     # ------------------------------------------------------------------ moving, removing
     def advance(
@@ -858,16 +913,23 @@ class TransformStore:
         elif len(self._keyframes) % self.resolve_every == 0:
             # relinearize the open window; a step below 1e-8 (m, rad) is left to the next
             # solve (Gauss-Newton's next step would be ~1e-16: below round-off of the map)
-            self._solve_component(self._node_comp[node], _RESOLVE_TOLERANCE)
+            self._solve_component(
+                self._node_comp[node], _RESOLVE_TOLERANCE, self.resolve_iterations
+            )
 
     def _rename(self, node: int, old: str, new: str) -> None:
         del self._names[old]
         self._names[new] = node
         self._node_name[node] = new
 
-    def _close_window(self) -> None:
+    def _close_window(self, everything: bool = False) -> None:
         """Gauss-Newton over the window (prior + relations since), then marginalize its
-        keyframes: the optimum's map becomes the prior of the next window."""
+        keyframes: the optimum's map becomes the prior of the next window. With
+        ``window_step`` < ``window`` (and not ``everything``) only the oldest
+        ``window_step`` keyframes are marginalized (:meth:`_slide_window`)."""
+        step = self.window_step or self.window
+        if not everything and step < len(self._keyframes) and self._slide_window(step):
+            return
         comps = {id(c): c for c in (self._node_comp[self._names[k]] for k in self._keyframes)}
         for comp in comps.values():
             self._solve_component(comp)  # only if a relation closed a loop (dirty)
@@ -875,11 +937,36 @@ class TransformStore:
             self.marginalize(kf)  # (also drops it from self._keyframes)
         self._keyframes = []
 
+    def _slide_window(self, step: int) -> bool:
+        """Solve the window, then marginalize its oldest ``window_step`` keyframes into the
+        prior and keep the factors of the others (``pg.Component.slide``). False (nothing
+        changed but maybe the solve) where that does not apply: keyframes in several
+        components, the anchor among them, or a prior that is not positive definite."""
+        old = self._keyframes[:step]
+        nodes = [self._names[k] for k in old]
+        comp = self._node_comp[nodes[0]]
+        if any(self._node_comp[nd] is not comp for nd in nodes):
+            return False
+        if comp.nodes[comp.anchor] in nodes:
+            return False
+        self._solve_component(comp)  # only if a relation closed a loop (dirty)
+        try:
+            comp.slide(nodes, [self._factors[f] for f in comp.factors])
+        except ValueError:
+            return False
+        for kf, nd in zip(old, nodes, strict=True):
+            del self._names[kf]
+            del self._node_name[nd]
+            del self._node_comp[nd]
+        self._keyframes = self._keyframes[step:]
+        self._forget_factors_not_in_use()
+        return True
+
     def flush_window(self) -> None:
-        """Close the open sliding window now (solve + marginalize its keyframes); no-op
+        """Close the open sliding window now (solve + marginalize all its keyframes); no-op
         without a window or keyframes."""
         if self._keyframes:
-            self._close_window()
+            self._close_window(everything=True)
 
     def marginalize(self, frame: str) -> None:
         """Remove a frame, keeping what it told about the others (their joint covariance)."""

@@ -1,0 +1,176 @@
+"""TransformStore window options: ``window_step`` (a sliding window that marginalizes only its
+oldest keyframes) and ``resolve_iterations`` (capped intermediate re-solves).
+
+The reference is the batch pose graph of the same relations (the keyframes kept as frames of a
+batch-mode store): marginalizing a Gaussian is exact, so the windowed store differs from it
+only by where the marginalized factors were linearized, i.e. by the second order of the noise.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from orasis_uncertainty.persistence import states_equal, store_state
+from orasis_uncertainty.se2 import SE2
+from orasis_uncertainty.store import TransformStore
+from orasis_uncertainty.uncertain_transform import UncertainTransform
+
+BEACONS = np.array([[2.0, 1.0], [-1.0, 2.5], [0.5, -2.0], [3.0, -1.5], [-2.0, -1.0]])
+
+
+def pos_only(x, y, var):
+    info = np.zeros((3, 3))
+    info[:2, :2] = np.eye(2) / var
+    return UncertainTransform.from_information(SE2(x, y, 0.0), info)
+
+
+def drive(stores, steps, sigma, seed=3, keep_as=()):
+    """Odometry (0.2 m, 0.15 rad per step, noise sigma / 5) and position-only observations of
+    every beacon (noise sigma) from every pose, the same into every store; ``keep_as`` lists
+    the stores that keep each old pose as a visible frame (the batch reference)."""
+    rng = np.random.default_rng(seed)
+    c_odo = np.diag([(sigma / 5) ** 2] * 3)
+    for s in stores:
+        s.add_relation("odom", "base", UncertainTransform(SE2(0.0, 0.0, 0.0), c_odo))
+    pose = np.zeros(3)
+    for k in range(steps + 1):
+        if k:
+            n = rng.normal(0.0, sigma / 5, 3)
+            motion = SE2(0.2 + n[0], n[1], 0.15 + n[2])
+            c, s_ = math.cos(pose[2]), math.sin(pose[2])
+            pose = pose + np.array([0.2 * c, 0.2 * s_, 0.15])
+            for st in stores:
+                kw = {"keep_as": f"k{k}"} if st in keep_as else {}
+                st.advance("base", UncertainTransform(motion, c_odo), **kw)
+        c, s_ = math.cos(pose[2]), math.sin(pose[2])
+        for i, b in enumerate(BEACONS):
+            d = b - pose[:2]
+            rel = np.array([c * d[0] + s_ * d[1], -s_ * d[0] + c * d[1]]) + rng.normal(0, sigma, 2)
+            for st in stores:
+                st.add_relation("base", f"b{i}", pos_only(*rel, sigma**2), gate=False)
+
+
+def _worst_normalized_gap(win, batch):
+    """Largest |mean difference| / sd and |information ratio - 1| over the beacons and the
+    base (odom frame)."""
+    gap, info_gap = 0.0, 0.0
+    for f in [f"b{i}" for i in range(len(BEACONS))] + ["base"]:
+        a, b = win.relation("odom", f), batch.relation("odom", f)
+        cov = np.linalg.pinv(b.information)[:2, :2]
+        e = a.mean.to_array()[:2] - b.mean.to_array()[:2]
+        gap = max(gap, float(np.max(np.abs(e) / np.sqrt(np.diag(cov)))))
+        ia, ib = a.information[:2, :2], b.information[:2, :2]
+        info_gap = max(info_gap, float(np.max(np.abs(ia - ib)) / np.max(np.abs(ib))))
+    return gap, info_gap
+
+
+@pytest.mark.parametrize("step", [1, 3])
+def test_sliding_window_matches_the_batch_optimum_to_second_order_in_the_noise(step):
+    # 30 poses, window 6: the slide marginalizes `step` keyframes at a time. With small noise
+    # the linearization points are nearly exact and the windowed answer must be the batch
+    # optimum up to O(sigma^2) relative to the standard deviation; a wrong marginal (e.g. a
+    # missing gradient term, or information counted twice) would leave O(1) gaps.
+    gaps = []
+    for sigma in (1e-2, 1e-3):
+        win = TransformStore(2, auto_solve=False, window=6, window_step=step)
+        batch = TransformStore(2)
+        drive([win, batch], steps=30, sigma=sigma, keep_as=[batch])
+        assert len(win._keyframes) >= 6 - step  # the newest keyframes stay in the window
+        win.flush_window()
+        assert win._keyframes == []
+        gaps.append(_worst_normalized_gap(win, batch))
+    print(f"window_step {step}: normalized gaps (mean/sd, information) {gaps}")
+    (g1, i1), (g2, i2) = gaps
+    assert g1 < 0.05 and i1 < 0.05
+    assert g2 < 0.3 * g1 + 1e-6 and i2 < 0.3 * i1 + 1e-6  # shrinks with the noise
+
+
+def test_sliding_window_keeps_the_newest_keyframes_and_bounds_the_state():
+    store = TransformStore(2, auto_solve=False, window=8, window_step=3)
+    sizes = []
+    for k in range(1, 40):
+        if k == 1:
+            drive([store], steps=0, sigma=0.02)
+        else:
+            store.advance("base", UncertainTransform(SE2(0.2, 0.0, 0.15), np.eye(3) * 1e-4))
+            store.add_relation("base", "b0", pos_only(1.0, 0.5, 1e-3), gate=False)
+        sizes.append(len(store._keyframes))
+    assert max(sizes) == 7  # a window of 8 closes at once: 8 -> 5 kept
+    assert min(sizes[10:]) == 5
+    assert len(store._names) <= len(store.frames()) + 7
+
+
+def test_sliding_window_closes_as_before_with_step_equal_to_window():
+    a = TransformStore(2, auto_solve=False, window=5)
+    b = TransformStore(2, auto_solve=False, window=5, window_step=5)
+    drive([a, b], steps=23, sigma=0.05)
+    sa, sb = store_state(a), store_state(b)
+    assert (sa["meta"].pop("window_step"), sb["meta"].pop("window_step")) == (None, 5)
+    assert states_equal(sa, sb)
+
+
+def test_capped_resolves_leave_the_closing_solve_unchanged():
+    # resolve_iterations caps the intermediate re-solves only; the window's closing solve
+    # (here flush_window) still runs Gauss-Newton to the store's tolerance
+    full = TransformStore(2, auto_solve=False, window=1000)
+    capped = TransformStore(2, auto_solve=False, window=1000, resolve_iterations=1)
+    drive([full, capped], steps=15, sigma=0.05)
+    for s in (full, capped):
+        s.flush_window()
+    for f in [f"b{i}" for i in range(len(BEACONS))] + ["base"]:
+        a, b = full.relation("odom", f), capped.relation("odom", f)
+        np.testing.assert_allclose(a.mean.to_array(), b.mean.to_array(), atol=1e-8)
+        np.testing.assert_allclose(a.information, b.information, rtol=1e-6, atol=1e-6)
+
+
+def test_a_capped_resolve_that_did_not_converge_leaves_the_component_dirty():
+    # no intermediate re-solve (resolve_every 1000): the component is dirty from the EKF
+    # updates; one capped iteration cannot reach 1e-14 at this noise, so it stays dirty and
+    # the next uncapped solve converges and clears it
+    store = TransformStore(2, auto_solve=False, window=1000, resolve_every=1000)
+    drive([store], steps=4, sigma=0.3, seed=1)
+    comp = store._node_comp[store._names["odom"]]
+    assert comp.dirty
+    capped = store._solve_component(comp, 1e-14, 1)
+    assert capped.iterations == 1 and not capped.converged and comp.dirty
+    final = store._solve_component(comp)
+    assert final.converged and not comp.dirty
+
+
+def test_window_options_survive_a_persistence_round_trip(tmp_path):
+    store = TransformStore(2, auto_solve=False, window=6, window_step=2, resolve_iterations=3)
+    drive([store], steps=13, sigma=0.05)
+    path = tmp_path / "w.sqlite"
+    store.save(str(path))
+    loaded = TransformStore.load(str(path))
+    assert (loaded.window, loaded.window_step, loaded.resolve_iterations) == (6, 2, 3)
+    assert states_equal(store_state(store), store_state(loaded))
+    for s in (store, loaded):
+        s.advance("base", UncertainTransform(SE2(0.2, 0.0, 0.1), np.eye(3) * 1e-4))
+        s.add_relation("base", "b1", pos_only(-1.0, 2.0, 1e-3), gate=False)
+        s.flush_window()
+    for i in range(len(BEACONS)):
+        a, b = store.relation("odom", f"b{i}"), loaded.relation("odom", f"b{i}")
+        assert a.mean.to_array().tobytes() == b.mean.to_array().tobytes()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"window_step": 2}, "filter-mode|window_step"),
+        ({"auto_solve": False, "window_step": 2}, "window_step: needs a sliding window"),
+        ({"auto_solve": False, "window": 5, "window_step": 0}, r"window_step: must lie in"),
+        ({"auto_solve": False, "window": 5, "window_step": 6}, r"window_step: must lie in"),
+        ({"auto_solve": False, "window": 5, "window_step": True}, "window_step: must be an int"),
+        ({"auto_solve": False, "window": 5, "window_step": 2.0}, "window_step: must be an int"),
+        ({"auto_solve": False, "window": 5, "resolve_iterations": 0}, "resolve_iterations"),
+        ({"auto_solve": False, "window": 5, "resolve_iterations": True}, "resolve_iterations"),
+        ({"auto_solve": False, "window": 5, "resolve_iterations": 1.5}, "resolve_iterations"),
+    ],
+)
+def test_window_option_bad_values_are_refused(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        TransformStore(2, **kwargs)
