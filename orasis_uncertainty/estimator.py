@@ -40,7 +40,10 @@ store unchanged.
   are re-applied through the normal gated update. Counted as ``warnings["recovery"]``
   (events) and ``warnings["recovered_observation"]`` (readings admitted by them); the
   observation that completed the evidence returns ``Outcome(True, "recovery", ...)``. A lone
-  outlier, or readings that do not agree on one offset, stay rejected.
+  outlier, or readings that do not agree on one offset, stay rejected. Cost: nothing while
+  no observation is gated; a gated one, once the candidates cover enough beacons, costs one
+  to three copies of the store and one update per candidate per pass (~4 ms per gated reading
+  with 15 beacons and 8 candidates on the 2-core development machine).
 """
 
 from __future__ import annotations
