@@ -436,6 +436,14 @@ def _is_pd(L: np.ndarray) -> bool:
 _BINCOUNT_MAX = 1_000_000
 
 
+def _visible_columns(free_idx: np.ndarray, hidden: list[int], D: int) -> np.ndarray:
+    """Positions in ``free_idx`` of the dims that do not belong to the ``hidden`` slots."""
+    hid = np.zeros(int(free_idx.max(initial=-1)) + 1 if free_idx.size else 0, dtype=bool)
+    for s in hidden:
+        hid[s * D : (s + 1) * D] = True
+    return np.flatnonzero(~hid[free_idx])
+
+
 def _whiten_stacked(factors: list[Factor]) -> None:
     """Compute the lazy whitening of many factors at once: one stacked Cholesky (the same
     per-matrix LAPACK call as ``whitening``; if any information is not positive definite,
@@ -880,6 +888,8 @@ class Component:
     def snapshot_prior(self) -> None:
         """Freeze the current map as the marginal prior of later batch solves."""
         n, D = self.size, self.g.dof
+        if self.unknown_blocks:
+            raise RuntimeError("snapshot_prior: the map has unknown covariance blocks")
         self.prior_mode = "snapshot"
         self.prior_nodes = list(self.nodes)
         self.prior_T = self.T[:n].copy()
@@ -899,7 +909,12 @@ class Component:
         self.dirty = False
 
     def batch_solve(
-        self, factors: list[Factor], max_iter: int = 100, tol: float = 1e-11, capped: bool = False
+        self,
+        factors: list[Factor],
+        max_iter: int = 100,
+        tol: float = 1e-11,
+        capped: bool = False,
+        hidden: list[int] | None = None,
     ) -> SolveReport:
         """Gauss-Newton on the manifold over the component's factors and prior, then
         P = H^-1 at the optimum. Dense; O(n^3).
@@ -907,7 +922,14 @@ class Component:
         ``capped`` (a relinearization of a few iterations, not a solve to convergence): the
         last of the ``max_iter`` iterations takes its step from H^-1, which then stays the
         covariance (H at the point before that step, as ``fuse_between``), instead of one
-        more solve and one more assembly of H; its step search only evaluates the cost."""
+        more solve and one more assembly of H; its step search only evaluates the cost.
+        ``hidden`` (with ``capped``): slots whose mutual covariance blocks nobody reads (the
+        sliding window's keyframes: every update, query and motion reads the rows of the
+        frames it involves, never a keyframe's block with another keyframe). Then only the
+        columns of the other frames are computed, by one solve with those right-hand sides
+        (O(n^2 m) after the factorization instead of the O(n^3) inverse), and the hidden x
+        hidden blocks are set to NaN (``unknown_blocks``), so that a read of them could not
+        go unnoticed; a full solve fills them again."""
         g = self.g
         n, D = self.size, g.dof
         free = ~self.frozen_mask()
@@ -925,14 +947,19 @@ class Component:
         it = 0
         max_step = np.inf
         H, gvec, cost = assemble(T, True)
-        cov = None
+        cov = cols_cov = None
         for _ in range(max_iter):
             it += 1
             Hf = H[np.ix_(free_idx, free_idx)]
             step = np.zeros(n * D)
             if capped and it == max_iter:
-                cov = _spd_inverse(Hf)
-                step[free_idx] = -(cov @ gvec[free_idx])
+                if hidden:
+                    cols = _visible_columns(free_idx, hidden, D)
+                    if cols.size < free_idx.size:
+                        cols_cov = self._cols_step(Hf, gvec[free_idx], cols, step, free_idx)
+                if cols_cov is None:
+                    cov = _spd_inverse(Hf)
+                    step[free_idx] = -(cov @ gvec[free_idx])
                 alpha = 1.0
                 for _ in range(12):
                     Tn = T @ g.exp((alpha * step).reshape(n, D))
@@ -961,6 +988,12 @@ class Component:
             if max_step < tol:
                 converged = True
                 break
+        if cols_cov is not None:
+            self._write_columns(n, free_idx, *cols_cov)
+            self.T[:n] = g.normalize(T)
+            self.T[self.anchor] = np.eye(g.n)
+            self.dirty = False
+            return SolveReport(iterations=it, cost=cost, converged=converged, max_step=max_step)
         if cov is None:
             cov = _spd_inverse(H[np.ix_(free_idx, free_idx)])
         # cov is exactly symmetric (_spd_inverse): written in place, no symmetrized copy
@@ -970,6 +1003,36 @@ class Component:
         self.T[self.anchor] = np.eye(g.n)
         self.dirty = False
         return SolveReport(iterations=it, cost=cost, converged=converged, max_step=max_step)
+
+    def _cols_step(self, Hf, gf, cols, step, free_idx):
+        """One LU solve of Hf against [the unit columns ``cols``, gf]: writes the Gauss-Newton
+        step into ``step`` and returns (cols, X) with X = Hf^-1[:, cols]."""
+        k = cols.size
+        rhs = np.zeros((free_idx.size, k + 1))
+        rhs[cols, np.arange(k)] = 1.0
+        rhs[:, k] = gf
+        X = _spd_solve(Hf, rhs)
+        step[free_idx] = -X[:, k]
+        return cols, X[:, :k]
+
+    def _write_columns(self, n: int, free_idx: np.ndarray, cols: np.ndarray, X: np.ndarray):
+        """P over the free dims from the columns X = H^-1[:, cols] (symmetrized on the
+        cols x cols block); the other x other block is unknown (NaN)."""
+        m = n * self.g.dof
+        P = self.P
+        P[:m, :m] = 0.0
+        rest = np.setdiff1d(np.arange(free_idx.size), cols)
+        fc, fr = free_idx[cols], free_idx[rest]
+        S = X[cols]
+        P[np.ix_(fc, fc)] = 0.5 * (S + S.T)
+        P[np.ix_(fr, fc)] = X[rest]
+        P[np.ix_(fc, fr)] = X[rest].T
+        P[np.ix_(fr, fr)] = np.nan
+
+    @property
+    def unknown_blocks(self) -> bool:
+        """True if some covariance blocks are unknown (NaN: see ``batch_solve(hidden=)``)."""
+        return bool(np.isnan(self.active_cov()).any())
 
     def slide(self, nodes: list[int], factors: list[Factor]) -> list[int]:
         """Sliding-window marginalization of the frames ``nodes`` (not the anchor) at the

@@ -284,6 +284,9 @@ class TransformStore:
         #: window mode: combine repeated observations of one pair into one factor (a private
         #: switch for the tests / bench that compare with the factors kept separately)
         self._combine_repeated = True
+        #: capped re-solves (resolve_iterations) skip the keyframes' mutual covariance blocks
+        #: (a private switch for the tests that compare with the full inverse)
+        self._skip_keyframe_blocks = True
         self.reset()
 
     # ------------------------------------------------------------------ basic state
@@ -570,6 +573,8 @@ class TransformStore:
         if self.auto_solve:
             self._solve_component(c1)
             self._solve_component(c2)
+        self._complete(c1)
+        self._complete(c2)
         g = c1.g
         D = g.dof
         # pivot x = child (in c2), known k = parent (in c1)
@@ -737,6 +742,8 @@ class TransformStore:
         comp = self._node_comp[npar]
         if comp is not self._node_comp[nchi]:
             raise ValueError(f"frames {parent!r} and {child!r} are not connected")
+        if self.resolve_iterations is not None and _KEYFRAME_PREFIX[0] in (parent[0], child[0]):
+            self._complete(comp)
         _dim, Z, kind, info = self._parse_relation(relation, "relation")
         if self._is_point_node(npar) or (self._is_point_node(nchi) and kind != "point"):
             raise ValueError("relation: incompatible with a position-only frame")
@@ -761,6 +768,8 @@ class TransformStore:
             raise ValueError(
                 f"a: frame {a!r} is position-only (no orientation): relations from it are undefined"
             )
+        if self.resolve_iterations is not None and _KEYFRAME_PREFIX[0] in (a[0], b[0]):
+            self._complete(comp)  # a hidden keyframe: its blocks may be unknown
         if self.auto_solve and comp.dirty:
             self._solve_component(comp)
         sb = comp.slot[nb]
@@ -830,7 +839,11 @@ class TransformStore:
         factors = [self._factors[f] for f in comp.factors]
         tol = self.tolerance if tolerance is None else max(tolerance, self.tolerance)
         cap = self.max_iterations if iterations is None else min(iterations, self.max_iterations)
-        report = comp.batch_solve(factors, cap, tol, capped=iterations is not None)
+        hidden = None
+        if iterations is not None and self._skip_keyframe_blocks:  # blocks nobody reads
+            nodes = (self._names[k] for k in self._keyframes)
+            hidden = [comp.slot[nd] for nd in nodes if self._node_comp[nd] is comp]
+        report = comp.batch_solve(factors, cap, tol, capped=iterations is not None, hidden=hidden)
         if iterations is not None and not report.converged:
             comp.dirty = True
         return report
@@ -866,6 +879,8 @@ class TransformStore:
         comp = self._node_comp[node]
         if self.auto_solve:
             self._solve_component(comp)
+        if comp.slot[node] == comp.anchor:  # the gauge moves: it reads the whole covariance
+            self._complete(comp)
         Q = np.linalg.inv(info)
         Q = 0.5 * (Q + Q.T)
         if self.window and comp.prior_mode != "map":
@@ -916,6 +931,15 @@ class TransformStore:
             self._solve_component(
                 self._node_comp[node], _RESOLVE_TOLERANCE, self.resolve_iterations
             )
+
+    def _complete(self, comp: pg.Component) -> None:
+        """Fill the covariance blocks a capped re-solve left unknown (keyframe x keyframe, see
+        ``resolve_iterations``) by a full solve, before an operation that reads or keeps the
+        whole covariance (a change of gauge, a join, a marginalization that restarts the
+        history). No-op (an O(n^2) check) otherwise."""
+        if self.resolve_iterations is not None and comp.unknown_blocks:
+            comp.dirty = True
+            self._solve_component(comp)
 
     def _rename(self, node: int, old: str, new: str) -> None:
         del self._names[old]
@@ -974,6 +998,7 @@ class TransformStore:
         comp = self._node_comp[node]
         if self.auto_solve:
             self._solve_component(comp)
+        self._complete(comp)
         s = comp.slot[node]
         if comp.size == 1:
             pass

@@ -174,3 +174,72 @@ def test_window_options_survive_a_persistence_round_trip(tmp_path):
 def test_window_option_bad_values_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
         TransformStore(2, **kwargs)
+
+
+# ------------------------------------------------ capped re-solves: keyframe blocks skipped
+def _pair(**kw):
+    """Two stores with the same options: the first skips the keyframes' mutual covariance
+    blocks in its capped re-solves (the default), the second computes the full inverse."""
+    a = TransformStore(2, auto_solve=False, **kw)
+    b = TransformStore(2, auto_solve=False, **kw)
+    b._skip_keyframe_blocks = False
+    return a, b
+
+
+def _assert_same_answers(a, b, frames, atol=1e-9):
+    for f in frames:
+        ra, rb = a.relation("odom", f), b.relation("odom", f)
+        np.testing.assert_allclose(ra.mean.to_array(), rb.mean.to_array(), atol=atol)
+        np.testing.assert_allclose(ra.information, rb.information, rtol=1e-7, atol=atol)
+
+
+VISIBLE = [f"b{i}" for i in range(len(BEACONS))] + ["base"]
+
+
+def test_capped_resolves_skip_only_the_keyframe_blocks_and_answer_the_same():
+    skip, full = _pair(window=50, resolve_iterations=1)
+    drive([skip, full], steps=12, sigma=0.05)
+    comp = skip._node_comp[skip._names["odom"]]
+    kf = sorted(comp.slot[skip._names[k]] for k in skip._keyframes)
+    unknown = np.isnan(comp.active_cov()).reshape(comp.size, 3, comp.size, 3).any(axis=(1, 3))
+    expected = np.zeros_like(unknown)
+    expected[np.ix_(kf, kf)] = True
+    np.testing.assert_array_equal(unknown, expected)  # exactly the keyframe x keyframe blocks
+    assert not np.isnan(full._node_comp[full._names["odom"]].active_cov()).any()
+    _assert_same_answers(skip, full, VISIBLE)
+    for s in (skip, full):  # the closing solve fills everything again
+        s.flush_window()
+    assert not comp.unknown_blocks
+    _assert_same_answers(skip, full, VISIBLE)
+
+
+def test_operations_that_read_the_whole_covariance_fill_the_unknown_blocks_first(tmp_path):
+    skip, full = _pair(window=50, resolve_iterations=1)
+    drive([skip, full], steps=9, sigma=0.05)
+    assert skip._node_comp[skip._names["odom"]].unknown_blocks
+    # filling the blocks is a full solve (the window's optimum, as its closing solve): the
+    # reference store is solved too
+    full.solve()
+    # the relation of two hidden keyframes reads their mutual block
+    k2, k5 = skip._keyframes[2], skip._keyframes[5]
+    assert full._keyframes[2] == k2 and full._keyframes[5] == k5
+    ra, rb = skip.relation(k2, k5), full.relation(k2, k5)
+    np.testing.assert_allclose(ra.mean.to_array(), rb.mean.to_array(), atol=1e-9)
+    np.testing.assert_allclose(ra.cov, rb.cov, rtol=1e-7, atol=1e-12)
+    # persistence keeps the unknown blocks as they are (NaN, bitwise)
+    skip2, _ = _pair(window=50, resolve_iterations=1)
+    drive([skip2], steps=9, sigma=0.05)
+    path = tmp_path / "s.sqlite"
+    skip2.save(str(path))
+    loaded = TransformStore.load(str(path))
+    assert states_equal(store_state(skip2), store_state(loaded))
+    assert loaded._node_comp[loaded._names["odom"]].unknown_blocks
+    # marginalizing the anchor (the estimator does so when odometry restarts): the gauge
+    # moves to another frame, maybe a keyframe, so the whole covariance is needed first
+    for s in (loaded, full):
+        s.marginalize("odom")
+        assert not np.isnan(s._node_comp[s._names["base"]].active_cov()).any()
+    for f in [f"b{i}" for i in range(len(BEACONS))]:
+        ra, rb = loaded.relation("base", f), full.relation("base", f)
+        np.testing.assert_allclose(ra.mean.to_array(), rb.mean.to_array(), atol=1e-9)
+        np.testing.assert_allclose(ra.information, rb.information, rtol=1e-6, atol=1e-9)
