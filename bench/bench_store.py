@@ -19,9 +19,11 @@ Prints:
    repeated observations fused (now) and kept as separate factors (before): observation
    time, keyframe re-solve time, window size, memory held per observation; alone with
    ``--idle``.
+6. (``--long-window``) windows of 10 / 100 / 200 keyframes with 15 beacons, re-solved at each
+   keyframe to convergence or by one capped Gauss-Newton step (``resolve_iterations=1``).
 
 Run: ``PYTHONPATH=. .venv/bin/python bench/bench_store.py [--frames 1000] [--quick]
-[--observation] [--idle]``
+[--observation] [--idle] [--long-window]``
 Timings are wall-clock on a shared machine; the ratios in one run are what to compare.
 """
 
@@ -249,12 +251,24 @@ def print_observation_table(n_beacons: int = 50) -> None:
             print(f"| {dim}D | {kind} | {ta * 1e3:.3f} | {tq * 1e3:.3f} | {(ta + tq) * 1e3:.3f} |")
 
 
-def bench_window(n_beacons: int, window: int, resolve_every: int, steps: int = 60):
+def bench_window(
+    n_beacons: int,
+    window: int,
+    resolve_every: int,
+    steps: int = 60,
+    resolve_iterations: int | None = None,
+):
     """Sliding-window filter (2D): per step one advance of the base (a keyframe, since the
     base observed something) and 3 position-only observations. Returns (median, mean, max)
     of the advance times and the median observation time, in ms."""
     rng = np.random.default_rng(1)
-    store = TransformStore(2, auto_solve=False, window=window, resolve_every=resolve_every)
+    store = TransformStore(
+        2,
+        auto_solve=False,
+        window=window,
+        resolve_every=resolve_every,
+        resolve_iterations=resolve_iterations,
+    )
     C = np.diag([1e-4, 1e-4, 2.5e-5])
     store.add_relation("odom", "base_link", _ut(2, np.eye(3), C))
     for i in range(n_beacons):
@@ -288,6 +302,22 @@ def print_window_table() -> None:
         for every in (1, 10):
             med, mean, mx, obs = bench_window(nb, 10, every)
             print(f"| {nb} | {every} | {med:.2f} | {mean:.2f} | {mx:.1f} | {obs:.2f} |")
+
+
+def print_long_window_table(n_beacons: int = 15, steps: int = 220) -> None:
+    """Long windows (MRCLAM-like: 15 beacons, a keyframe per step, 3 observations each),
+    re-solved at every keyframe to convergence or by one capped Gauss-Newton step
+    (``resolve_iterations=1``); the mean includes the window's closing solve(s)."""
+    print(
+        f"Long sliding windows (2D, {n_beacons} beacons, {steps} keyframes, re-solve every "
+        "keyframe): advance times in ms"
+    )
+    print("| window | resolve_iterations | advance median | advance mean | advance max |")
+    print("|---|---|---|---|---|")
+    for window in (10, 100, 200):
+        for iters in (None, 1):
+            med, mean, mx, _obs = bench_window(n_beacons, window, 1, steps, iters)
+            print(f"| {window} | {iters or 'to convergence'} | {med:.2f} | {mean:.2f} | {mx:.1f} |")
 
 
 def bench_idle(full: bool, fuse: bool, n_beacons: int = 10, idle: int = 5000, keyframes: int = 10):
@@ -502,11 +532,19 @@ def main() -> None:
         help="only the per-observation micro benchmark (add_relation + relation, 50 beacons)",
     )
     ap.add_argument(
+        "--long-window",
+        action="store_true",
+        help="only the long-window table (windows 10 / 100 / 200, capped or not)",
+    )
+    ap.add_argument(
         "--idle",
         action="store_true",
         help="only the standing-still table (5,000 observations without motion, then keyframes)",
     )
     args = ap.parse_args()
+    if args.long_window:
+        print_long_window_table()
+        return
     if args.idle:
         print_idle_table()
         return

@@ -8,13 +8,17 @@ only by where the marginalized factors were linearized, i.e. by the second order
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 import pytest
+from test_store_window import _mc_nees
 
+import orasis_uncertainty.estimator as est
 from orasis_uncertainty.persistence import states_equal, store_state
 from orasis_uncertainty.se2 import SE2
+from orasis_uncertainty.statistics import chi2_quantile
 from orasis_uncertainty.store import TransformStore
 from orasis_uncertainty.uncertain_transform import UncertainTransform
 
@@ -243,3 +247,18 @@ def test_operations_that_read_the_whole_covariance_fill_the_unknown_blocks_first
         ra, rb = loaded.relation("base", f), full.relation("base", f)
         np.testing.assert_allclose(ra.mean.to_array(), rb.mean.to_array(), atol=1e-9)
         np.testing.assert_allclose(ra.information, rb.information, rtol=1e-6, atol=1e-9)
+
+
+def test_capped_long_window_is_consistent_on_simulated_runs(monkeypatch):
+    # 24 of the seeded simulator runs of test_store_window (20 s each, heading uncertain by
+    # ~0.2 rad), estimator store window 30 with one capped Gauss-Newton step per keyframe:
+    # the joint beacon NEES summed over the runs must lie in its chi-square 95 % band.
+    # Measured when written: 1.096 per dof, band [0.843, 1.170] (the same 24 runs uncapped:
+    # window 30 1.096, window 10 1.098; with 40 runs capped 0.999, uncapped window 10 1.018).
+    monkeypatch.setattr(
+        est, "TransformStore", functools.partial(TransformStore, resolve_iterations=1)
+    )
+    nees, dof = _mc_nees(30, 24, 20.0)
+    n = int(dof.sum())
+    print(f"capped window 30: normalized NEES {nees.sum() / n:.3f} (dof {n})")
+    assert chi2_quantile(0.025, n) <= nees.sum() <= chi2_quantile(0.975, n)
