@@ -27,6 +27,7 @@ estimator:
     recovery_span: 5.0        # s
     recovery_min_beacons: 3
     store_window: 10          # keyframes of the store's sliding-window smoothing; 0: EKF (fixed)
+    store_resolve_iterations: 0  # Gauss-Newton steps per keyframe re-solve; 0: to convergence (fixed)
     # -- odometry -----------------------------------------------------------------------------
     use_odom_topic: false     # also subscribe nav_msgs/Odometry on `odom` (fixed)
     odometry_covariance: "difference"   # or "motion_model"

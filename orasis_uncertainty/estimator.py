@@ -115,6 +115,10 @@ class EstimatorConfig:
     smoothing (``TransformStore(window=...)``): base poses that observed something are kept
     as keyframes and every ``window`` keyframes the window is re-solved by Gauss-Newton and
     marginalized (against the EKF's linearization overconfidence); 0 = plain iterated EKF.
+    ``window_resolve_iterations``: the store's ``resolve_iterations`` (None: every keyframe
+    re-solves the window to convergence; 1: one Gauss-Newton step per keyframe, which makes
+    windows of a few hundred keyframes affordable; the closing solve of a window converges
+    either way).
 
     Recovery from unmodelled motion (see the module docstring): ``recovery`` switches it;
     ``recovery_probability`` is the probability of the chi-square joint compatibility test
@@ -145,6 +149,7 @@ class EstimatorConfig:
     max_observation_delay: float = 0.5
     method: str | None = None
     window: int = 10
+    window_resolve_iterations: int | None = None
     recovery: bool = True
     recovery_probability: float = 0.997
     recovery_span: float = 5.0
@@ -182,6 +187,9 @@ class EstimatorConfig:
                 raise ValueError(f"{name}: must be finite and > 0, got {v}")
         if not isinstance(self.window, int) or isinstance(self.window, bool) or self.window < 0:
             raise ValueError(f"window: must be an int >= 0, got {self.window!r}")
+        k = self.window_resolve_iterations
+        if k is not None and (not isinstance(k, int) or isinstance(k, bool) or k < 1):
+            raise ValueError(f"window_resolve_iterations: must be an int >= 1 or None, got {k!r}")
         if not self.gate_probability > 0.0:
             raise ValueError(f"gate_probability: must be > 0, got {self.gate_probability}")
         if not isinstance(self.recovery, bool):
@@ -351,6 +359,7 @@ class Estimator:
                 gate_probability=min(self.config.gate_probability, 0.999999999),
                 auto_solve=False,
                 window=self.config.window,
+                resolve_iterations=self.config.window_resolve_iterations,
             )
         self.store = store
         self._beacons: dict[str, None] = {}  # ordered set

@@ -81,6 +81,17 @@ def test_config_refuses_unusable_settings(bad):
         make(**bad)
 
 
+@pytest.mark.parametrize("bad", [0, -1, 1.0, True, "1"])
+def test_window_resolve_iterations_must_be_none_or_a_positive_int(bad):
+    with pytest.raises(ValueError, match="window_resolve_iterations"):
+        make(window_resolve_iterations=bad)
+
+
+def test_window_resolve_iterations_reaches_the_store():
+    assert make().store.resolve_iterations is None
+    assert make(window=50, window_resolve_iterations=1).store.resolve_iterations == 1
+
+
 def test_set_config_cannot_change_frames_or_dimension():
     est = make()
     with pytest.raises(ValueError, match="base_frame"):

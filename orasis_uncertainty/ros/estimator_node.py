@@ -417,6 +417,16 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         read_only=True,
     ),
     ParameterSpec(
+        "store_resolve_iterations",
+        0,
+        "Gauss-Newton iterations of the window's re-solve at each keyframe: 0 = to "
+        "convergence; 1 = one step per keyframe, which makes windows of a few hundred "
+        "keyframes affordable (the window's closing solve converges either way; fixed at start)",
+        unit="iterations",
+        value_range=(0, 100),
+        read_only=True,
+    ),
+    ParameterSpec(
         "relations",
         [],
         "Relations to publish on `relations`, as 'A:B' pairs (D_AB, A = header.frame_id); "
@@ -802,6 +812,7 @@ class EstimatorNode(Node):
             time_jump=float(get("time_jump_threshold")),
             max_observation_delay=float(get("max_observation_delay")),
             window=int(self.param("store_window")),
+            window_resolve_iterations=int(self.param("store_resolve_iterations")) or None,
             recovery=bool(get("recovery")),
             recovery_probability=float(get("recovery_probability")),
             recovery_span=float(get("recovery_span")),
