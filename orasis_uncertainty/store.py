@@ -1020,6 +1020,20 @@ class TransformStore:
         """Same as :meth:`marginalize` (a stochastic map cannot un-learn what a frame told)."""
         self.marginalize(frame)
 
+    # ------------------------------------------------------------------ copies
+    def copy(self) -> TransformStore:
+        """An independent copy of the store (frames, relations, map, window), e.g. for a
+        trial update that is then thrown away. The geometry helpers (``pose_graph.Group``,
+        stateless) are shared; everything else is copied, so nothing done to one changes the
+        other."""
+        import copy
+
+        memo: dict[int, Any] = {}
+        for g in [self._g, *(c.g for c in self._components())]:
+            if g is not None:
+                memo[id(g)] = g
+        return copy.deepcopy(self, memo)
+
     # ------------------------------------------------------------------ persistence
     def save(self, path: str) -> None:
         """Write the store to an SQLite file (atomic: a crash leaves the old file intact)."""

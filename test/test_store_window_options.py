@@ -262,3 +262,29 @@ def test_capped_long_window_is_consistent_on_simulated_runs(monkeypatch):
     n = int(dof.sum())
     print(f"capped window 30: normalized NEES {nees.sum() / n:.3f} (dof {n})")
     assert chi2_quantile(0.025, n) <= nees.sum() <= chi2_quantile(0.975, n)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_copy_is_independent_of_the_original(dim):
+    from orasis_uncertainty.se3 import SE3
+
+    def rel(x, y, yaw, var=1e-3):
+        if dim == 2:
+            return UncertainTransform(SE2(x, y, yaw), np.eye(3) * var)
+        return UncertainTransform(SE3.from_xyz_rpy(x, y, 0.0, 0.0, 0.0, yaw), np.eye(6) * var)
+
+    store = TransformStore(dim, auto_solve=False, window=4)
+    store.add_relation("odom", "base", rel(0.0, 0.0, 0.0, 1e-6))
+    for k in range(6):
+        store.add_relation("base", "b0", rel(1.0 - 0.1 * k, 0.5, 0.1))
+        store.add_relation("base", "b1", rel(-0.5, 1.0 - 0.1 * k, -0.2))
+        store.advance("base", rel(0.1, 0.0, 0.05, 1e-4))
+    before = store_state(store)
+    twin = store.copy()
+    assert states_equal(before, store_state(twin))
+    assert twin._g is store._g  # the stateless geometry helpers are shared
+    twin.add_relation("base", "b0", rel(0.6, 0.4, 0.1))
+    twin.advance("base", rel(0.1, 0.0, 0.05, 1e-4))
+    twin.add_relation("base", "b2", rel(0.3, -0.3, 0.0))
+    assert states_equal(before, store_state(store))  # the original did not change
+    assert "b2" in twin and "b2" not in store
