@@ -170,7 +170,21 @@ def test_bad_arguments_are_refused(tmp_path):
     o = replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_window=40)
     assert replay._estimator_config(o).window == 40
     default = replay.ReplayOptions(dataset=dataset6_path(), robot=1)
-    assert replay._estimator_config(default).window == replay.EstimatorConfig().window
+    config = replay._estimator_config(default)
+    assert config.window == replay.DEFAULT_STORE_WINDOW
+    assert config.window_resolve_iterations == replay.DEFAULT_STORE_RESOLVE_ITERATIONS
+    # the online mode hands the node the same settings under its parameter names
+    params = replay.node_parameters(default)
+    assert params["store_window"] == replay.DEFAULT_STORE_WINDOW
+    assert params["store_resolve_iterations"] == replay.DEFAULT_STORE_RESOLVE_ITERATIONS
+    exact = replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_resolve_iterations=None)
+    assert replay._estimator_config(exact).window_resolve_iterations is None
+    assert replay.node_parameters(exact)["store_resolve_iterations"] == 0
+    with pytest.raises(ValueError, match="store_resolve_iterations"):
+        replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_resolve_iterations=0)
+    assert (
+        replay.main([str(dataset6_path()), "--robot", "1", "--store-resolve-iterations", "-2"]) == 2
+    )
 
 
 def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
@@ -200,8 +214,8 @@ def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
 
 
 def test_online_replay_passes_the_store_window_to_the_node(ros_domain):
-    # the same slice with a 3-keyframe window (the default is 10): online equals offline, and
-    # the window really acts (the estimates differ from the default window's)
+    # the same slice with a 3-keyframe window (the replay's default is 200): online equals
+    # offline, and the window really acts (the estimates differ from the default window's)
     base = {"dataset": dataset6_path(), "robot": 2, "start": 60.0, "duration": 15.0}
     stream = replay.build_stream(replay.ReplayOptions(**base, store_window=3))
     offline = replay.run_offline(stream, progress=False)

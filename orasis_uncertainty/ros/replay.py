@@ -27,10 +27,16 @@ after each observation until the node's ``/diagnostics`` (every 0.05 s) count of
 observations has reached it (accepted or refused alike). At the end it waits for the node's
 periodic round of every beacon at the last stamp, and reads the node's counters.
 
+The estimator runs with the store window ``--store-window`` (default
+:data:`DEFAULT_STORE_WINDOW` keyframes, one Gauss-Newton step per intermediate re-solve,
+``--store-resolve-iterations``), in both modes (the online mode passes them to the node).
+
 Evaluation (``orasis_uncertainty.evaluation``): beacon errors in the world frame after the
 SE(2) alignment given by the robot's ground-truth pose at the first replayed stamp (the
 odometry frame's origin), inter-landmark distance errors (no alignment), 2-dof NEES against
-the chi-square 95 % band, and the dead-reckoning position RMSE over the same span.
+the chi-square 95 % band, and the dead-reckoning position RMSE over the same span; beside
+them the information floor (:func:`placement_floor`) and the band of the mean NEES when the
+landmarks share the placement error (from the joint covariance of :func:`batch_reference`).
 """
 
 from __future__ import annotations
@@ -64,6 +70,7 @@ __all__ = [
     "build_stream",
     "evaluate",
     "main",
+    "node_parameters",
     "placement_floor",
     "run_offline",
     "run_online",
@@ -92,6 +99,17 @@ DEFAULT_CORRELATION_TIME = 17.3
 DEFAULT_BEARING_CORRELATION_TIME = 6.4
 DEFAULT_OBSERVATION_INTERVAL = 5.0
 OBSERVATION_YAW_VARIANCE = conv.NOT_MEASURED_VARIANCE
+#: The store's sliding window for the replay (keyframes) and the Gauss-Newton steps of its
+#: intermediate re-solves (``EstimatorConfig.window_resolve_iterations``; None = to
+#: convergence). Chosen in session 3 by a criterion stated before the study and free of ground
+#: truth (README section 7): the smallest window whose landmarks are within 0.05 m RMS of the
+#: batch optimum of the same inputs for every dataset-6 robot, covariance trace ratio in
+#: [0.8, 1.25], run time <= 20 s; no candidate met 0.05 m for all five, so the fallback: the
+#: smallest worst-robot distance among those within 20 s. Window 200 with one step per
+#: re-solve: 0.02 / 0.06 / 0.03 / 0.03 / 0.03 m, ratio 0.94-1.01, 6-17 s per run (the
+#: estimator's own default, 10 keyframes: 0.13 / 0.28 / 0.03 / 0.36 / 0.49 m, ratio 0.40-0.87).
+DEFAULT_STORE_WINDOW = 200
+DEFAULT_STORE_RESOLVE_ITERATIONS = 1
 
 
 @dataclass(frozen=True)
@@ -114,7 +132,9 @@ class ReplayOptions:
     odom_frame: str = "odom"
     base_frame: str = "base_link"
     checkpoint_period: float = 5.0  # s of data between snapshots of the estimates
-    store_window: int | None = None  # the store's sliding window (None: the estimator's default)
+    store_window: int | None = DEFAULT_STORE_WINDOW  # keyframes; None: the estimator's default
+    # Gauss-Newton steps per intermediate window re-solve; None: to convergence
+    store_resolve_iterations: int | None = DEFAULT_STORE_RESOLVE_ITERATIONS
 
     def __post_init__(self) -> None:
         for name in ("odom_period", "checkpoint_period"):
@@ -137,6 +157,9 @@ class ReplayOptions:
             or self.store_window < 0
         ):
             raise ValueError(f"store_window must be an integer >= 0, got {self.store_window}")
+        k = self.store_resolve_iterations
+        if k is not None and (isinstance(k, bool) or int(k) != k or k < 1):
+            raise ValueError(f"store_resolve_iterations must be an integer >= 1 or None, got {k}")
         if not self.command_delay >= 0.0:
             raise ValueError(f"command_delay must be >= 0, got {self.command_delay}")
 
@@ -407,7 +430,30 @@ def _estimator_config(options: ReplayOptions) -> EstimatorConfig:
     )
     if options.store_window is not None:
         config = dataclasses.replace(config, window=int(options.store_window))
+    if options.store_resolve_iterations is not None:
+        config = dataclasses.replace(
+            config, window_resolve_iterations=int(options.store_resolve_iterations)
+        )
     return config
+
+
+def node_parameters(options: ReplayOptions) -> dict[str, Any]:
+    """The ``estimator`` node's parameters for the online mode: the settings of
+    :func:`_estimator_config` under the node's names, plus the replay's publishing needs."""
+    params: dict[str, Any] = {
+        "base_frame": options.base_frame,
+        "odom_frame": options.odom_frame,
+        "output_frame": options.odom_frame,
+        "gate_probability": options.gate_probability,
+        "publish_rate": 50.0,
+        "relations": [f"{options.odom_frame}:{options.base_frame}"],
+        "diagnostics_period": 0.05,
+    }
+    if options.store_window is not None:
+        params["store_window"] = int(options.store_window)
+    # the node's 0 means "to convergence" (None in EstimatorConfig)
+    params["store_resolve_iterations"] = int(options.store_resolve_iterations or 0)
+    return params
 
 
 def _progress(done: int, total: int, started: float, last: list[float], label: str) -> None:
@@ -528,17 +574,7 @@ def run_online(
     proc = None
     params_file = None
     if start_estimator:
-        params = {
-            "base_frame": o.base_frame,
-            "odom_frame": o.odom_frame,
-            "output_frame": o.odom_frame,
-            "gate_probability": o.gate_probability,
-            "publish_rate": 50.0,
-            "relations": [f"{o.odom_frame}:{o.base_frame}"],
-            "diagnostics_period": 0.05,
-        }
-        if o.store_window is not None:
-            params["store_window"] = int(o.store_window)
+        params = node_parameters(o)
         params.update(estimator_params or {})
         fd, params_name = tempfile.mkstemp(suffix=".yaml", prefix="orasis-replay-")
         with open(fd, "w") as handle:
@@ -808,6 +844,7 @@ def evaluate(result: ReplayResult, batch: BatchReference | None = None) -> dict[
         "bearing_correlation_time_s": o.bearing_correlation_time,
         "observation_inflation": list(s.inflation),
         "store_window": _estimator_config(o).window,
+        "store_resolve_iterations": _estimator_config(o).window_resolve_iterations,
     }
     return summary
 
@@ -1370,8 +1407,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--store-window",
         type=int,
-        default=None,
-        help="the store's sliding window in keyframes (default: the estimator's, 10)",
+        default=DEFAULT_STORE_WINDOW,
+        help=f"the store's sliding window in keyframes (default {DEFAULT_STORE_WINDOW}; the "
+        "estimator node's own default is 10)",
+    )
+    parser.add_argument(
+        "--store-resolve-iterations",
+        type=int,
+        default=DEFAULT_STORE_RESOLVE_ITERATIONS,
+        help="Gauss-Newton steps per intermediate window re-solve (default "
+        f"{DEFAULT_STORE_RESOLVE_ITERATIONS}; 0: to convergence)",
     )
     parser.add_argument(
         "--batch-reference",
@@ -1403,6 +1448,9 @@ def main(argv: list[str] | None = None) -> int:
             bearing_correlation_time=args.bearing_correlation_time,
             range_calibration=_parse_calibration(args.range_calibration),
             store_window=args.store_window,
+            store_resolve_iterations=None
+            if args.store_resolve_iterations == 0
+            else args.store_resolve_iterations,
         )
         stream = build_stream(options)
     except ValueError as exc:
