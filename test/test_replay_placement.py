@@ -87,6 +87,20 @@ def test_a_heading_error_at_the_first_reading_gives_the_rotation_floor(stream):
     assert p["dead_reckoning_heading_z"] == pytest.approx(d / sigma, rel=1e-6)
     assert p["first_reading_s"] == pytest.approx(stream.obs_stamp[0] - stream.t0)
     assert p["landmarks"] == len(names)
+    assert math.isnan(p["landmark_rmse_placement_removed_m"])
+    # a map exact relative to the robot at the first reading (E l): nothing left once the
+    # placement is undone; the true map itself: undoing E moves it by the floor (a rotation)
+    cov = np.eye(2)
+    placed = {
+        n: (se2.compose(error, np.array([*lm[i], 0.0]))[:2], cov) for i, n in enumerate(names)
+    }
+    out = replay.placement_floor(synthetic, names, placed)
+    assert out["placement"]["landmark_rmse_placement_removed_m"] == pytest.approx(0.0, abs=1e-9)
+    exact = {n: (lm[i], cov) for i, n in enumerate(names)}
+    out = replay.placement_floor(synthetic, names, exact)
+    assert out["placement"]["landmark_rmse_placement_removed_m"] == pytest.approx(
+        expected, rel=1e-6
+    )
 
 
 def test_a_position_error_at_the_first_reading_moves_every_landmark_by_it(stream):
@@ -110,6 +124,7 @@ def test_the_batch_optimum_of_consistent_inputs_sits_exactly_on_the_floor(stream
     summary = replay.evaluate(result, batch)
     assert summary["landmark_rmse_m"] == pytest.approx(summary["placement_floor_m"], abs=1e-5)
     assert summary["placement_floor_m"] > 0.1
+    assert summary["placement"]["landmark_rmse_placement_removed_m"] == pytest.approx(0, abs=1e-5)
     ref = replay.batch_summary(synthetic, result, batch)
     assert ref["landmark_rmse_m"] == pytest.approx(summary["placement_floor_m"], abs=1e-5)
     assert ref["estimator_minus_batch_rms_m"] == pytest.approx(0.0, abs=1e-12)
@@ -120,3 +135,4 @@ def test_the_batch_optimum_of_consistent_inputs_sits_exactly_on_the_floor(stream
     assert summary["nees_consistent_shared"] == (low <= summary["mean_nees"] <= high)
     text = replay.format_summary({**summary, "batch_reference": ref})
     assert "placement floor" in text and "shared placement error" in text
+    assert "placement removed" in text

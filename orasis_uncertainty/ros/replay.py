@@ -810,7 +810,7 @@ def evaluate(result: ReplayResult, batch: BatchReference | None = None) -> dict[
         band = ev.mean_nees_band_shared(_joint_world(s, batch, [e.name for e in errors]), seed=0)
         summary["nees_band_shared"] = list(band)
         summary["nees_consistent_shared"] = bool(band[0] <= summary["mean_nees"] <= band[1])
-        summary.update(placement_floor(s, [e.name for e in errors]))
+        summary.update(placement_floor(s, [e.name for e in errors], result.beacons))
     summary["dead_reckoning_rmse_m"] = _trajectory_rmse(s, s.track_t, s.track_pose)
     if result.trajectory.size:
         summary["estimator_trajectory_rmse_m"] = _trajectory_rmse(
@@ -1058,7 +1058,11 @@ def _groundtruth_in_odom(s: ReplayStream, t: float) -> np.ndarray:
     return g.compose(g.inverse(np.asarray(s.anchor_pose, dtype=float)), world)
 
 
-def placement_floor(s: ReplayStream, names: list[str] | None = None) -> dict[str, Any]:
+def placement_floor(
+    s: ReplayStream,
+    names: list[str] | None = None,
+    estimates: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> dict[str, Any]:
     """The landmark RMSE that the dead-reckoning error at the first kept reading alone causes.
 
     The odometry frame is the robot's pose at the first stamp; the only factor between that
@@ -1072,6 +1076,10 @@ def placement_floor(s: ReplayStream, names: list[str] | None = None) -> dict[str
     model's own optimum (``--batch-reference``) has when its map is exact relative to the
     robot at that reading. A diagnostic against the truth, like the landmark RMSE itself; the
     z-score compares the dead-reckoned heading error with the motion model's sigma there.
+    With the landmark ``estimates`` (odometry frame, as ``ReplayResult.beacons``) it also gives
+    ``placement.landmark_rmse_placement_removed_m``: their RMSE after undoing that rigid
+    placement (E^-1 applied, E = DR pose . true pose^-1 at the first reading), i.e. the error
+    of the map relative to the robot's true pose at its first reading.
     """
     if s.obs_stamp.size == 0:
         return {}
@@ -1089,6 +1097,12 @@ def placement_floor(s: ReplayStream, names: list[str] | None = None) -> dict[str
         -1, 2
     )
     errors = ev.placement_errors(dr, true, lm)
+    removed = math.nan
+    if estimates is not None:
+        # E^-1 = true . DR^-1: placing the estimated map from the true pose instead of DR
+        est = np.array([np.asarray(estimates[n][0], dtype=float)[:2] for n in names]).reshape(-1, 2)
+        moved = est + ev.placement_errors(true, dr, est)
+        removed = ev.rmse(np.linalg.norm(moved - lm, axis=1))
     cov = s.parent_covs[k]
     heading_error = float(g.wrap_angle(dr[2] - true[2]))
     heading_sigma = math.sqrt(max(float(cov[2, 2]), 0.0))
@@ -1105,6 +1119,7 @@ def placement_floor(s: ReplayStream, names: list[str] | None = None) -> dict[str
             "dead_reckoning_position_error_m": float(np.hypot(*(dr[:2] - true[:2]))),
             "dead_reckoning_position_sigma_m": math.sqrt(max(float(cov[0, 0] + cov[1, 1]), 0.0)),
             "landmarks": len(names),
+            "landmark_rmse_placement_removed_m": removed,
         },
     }
 
@@ -1161,6 +1176,10 @@ def format_summary(summary: dict[str, Any]) -> str:
             f"{p['dead_reckoning_heading_error_rad']:+.3f} rad, model sigma "
             f"{p['dead_reckoning_heading_sigma_rad']:.3f}, z {p['dead_reckoning_heading_z']:+.2f};"
             f" position error {p['dead_reckoning_position_error_m']:.3f} m)"
+        )
+        lines.append(
+            f"placement removed     {p['landmark_rmse_placement_removed_m']:.3f} m (diagnostic: "
+            "landmark RMSE of the map placed from the true pose at the first kept reading)"
         )
     lines.append(f"dead reckoning RMSE   {summary['dead_reckoning_rmse_m']:.3f} m")
     if "estimator_trajectory_rmse_m" in summary:
