@@ -149,6 +149,7 @@ def test_offline_slice_writes_the_summary_without_importing_rclpy(tmp_path):
     assert summary["rejected"]["other_robot"] > 0
     assert set(summary["rejected"]) >= {"other_robot", "unknown_barcode", "repeated_reading"}
     assert len(summary["landmarks"]) == summary["landmarks_seen"]
+    assert isinstance(summary["warnings"], dict)
     # the information floor and the band of the mean NEES under the shared placement error
     assert 0.0 <= summary["placement_floor_m"] < 5.0
     assert summary["placement"]["landmarks"] == summary["landmarks_seen"]
@@ -205,6 +206,7 @@ def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
         np.testing.assert_allclose(online.beacons[name][0], mean, rtol=0, atol=1e-9)
         np.testing.assert_allclose(online.beacons[name][1], cov, rtol=1e-7, atol=1e-12)
     assert online.accepted == offline.accepted  # the node's counters (its /diagnostics)
+    assert online.warnings == offline.warnings
     resent = online.rejected.pop("online_resent_odometry", 0)
     assert resent >= 0
     assert online.rejected == offline.rejected

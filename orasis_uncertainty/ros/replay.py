@@ -412,6 +412,7 @@ class ReplayResult:
     rejected: dict[str, int]
     accepted: dict[str, int]
     run_time: float
+    warnings: dict[str, int] = field(default_factory=dict)  # the estimator's (e.g. recovery)
 
 
 def _beacon_from_transform(ut) -> tuple[np.ndarray, np.ndarray]:
@@ -508,6 +509,7 @@ def run_offline(stream: ReplayStream, progress: bool = True) -> ReplayResult:
         rejected,
         dict(est.accepted),
         time.monotonic() - started,
+        {k: int(v) for k, v in est.warnings.items() if v},
     )
 
 
@@ -741,6 +743,7 @@ def run_online(
     history.append((float(stream.stamps[-1]), final))
     rejected = dict(stream.rejected)
     accepted: dict[str, int] = {}
+    warnings: dict[str, int] = {}
     if diagnostics:
         # the node's refusals, as the offline Estimator counts them; "out_of_order" can only
         # come from this protocol's resent odometry (the stream's stamps strictly increase)
@@ -752,6 +755,8 @@ def run_online(
                 rejected[reason] = rejected.get(reason, 0) + int(value)
             elif key.startswith("accepted.") and int(value):
                 accepted[key[len("accepted.") :]] = int(value)
+            elif key.startswith("warnings.") and int(value):
+                warnings[key[len("warnings.") :]] = int(value)
     else:
         rejected["online_no_diagnostics"] = 1
     if unconfirmed:
@@ -767,6 +772,7 @@ def run_online(
         rejected,
         accepted,
         time.monotonic() - started,
+        warnings,
     )
 
 
@@ -818,6 +824,7 @@ def evaluate(result: ReplayResult, batch: BatchReference | None = None) -> dict[
         )
     summary["rejected"] = {k: int(v) for k, v in sorted(result.rejected.items())}
     summary["accepted"] = {k: int(v) for k, v in sorted(result.accepted.items())}
+    summary["warnings"] = {k: int(v) for k, v in sorted(result.warnings.items())}
     summary["counts"] = dict(s.raw_counts)
     summary["run_time_s"] = result.run_time
     summary["landmarks"] = [
@@ -1187,6 +1194,10 @@ def format_summary(summary: dict[str, Any]) -> str:
     lines.append(
         "rejected              " + ", ".join(f"{k} {v}" for k, v in summary["rejected"].items())
     )
+    if summary.get("warnings"):
+        lines.append(
+            "warnings              " + ", ".join(f"{k} {v}" for k, v in summary["warnings"].items())
+        )
     if "batch_reference" in summary:
         b = summary["batch_reference"]
         band = b.get("mean_nees_band_shared", [math.nan, math.nan])
