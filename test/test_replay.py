@@ -216,7 +216,8 @@ def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
 
 
 def test_online_replay_passes_the_store_window_to_the_node(ros_domain):
-    # the same slice with a 3-keyframe window (the replay's default is 200): online equals
+    # the same slice with a 3-keyframe window (the replay's default is 200) and one
+    # Gauss-Newton step per re-solve (the replay's default): online equals
     # offline, and the window really acts (the estimates differ from the default window's)
     base = {"dataset": dataset6_path(), "robot": 2, "start": 60.0, "duration": 15.0}
     stream = replay.build_stream(replay.ReplayOptions(**base, store_window=3))
@@ -230,6 +231,17 @@ def test_online_replay_passes_the_store_window_to_the_node(ros_domain):
         np.testing.assert_allclose(online.beacons[name][0], mean, rtol=0, atol=1e-9)
     assert (
         max(np.abs(default.beacons[n][0] - m).max() for n, (m, _) in offline.beacons.items()) > 1e-3
+    )
+    # the node also got the replay's store_resolve_iterations (1): re-solving to convergence
+    # instead moves the estimates by ~3e-6 m here, far more than online and offline differ
+    exact = replay.run_offline(
+        replay.build_stream(
+            replay.ReplayOptions(**base, store_window=3, store_resolve_iterations=None)
+        ),
+        progress=False,
+    )
+    assert (
+        max(np.abs(exact.beacons[n][0] - online.beacons[n][0]).max() for n in exact.beacons) > 3e-7
     )
 
 
