@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 import pytest
+import test_store_window
 from test_store_window import _mc_nees
 
 import orasis_uncertainty.estimator as est
@@ -255,10 +256,18 @@ def test_capped_long_window_is_consistent_on_simulated_runs(monkeypatch):
     # the joint beacon NEES summed over the runs must lie in its chi-square 95 % band.
     # Measured when written: 1.096 per dof, band [0.843, 1.170] (the same 24 runs uncapped:
     # window 30 1.096, window 10 1.098; with 40 runs capped 0.999, uncapped window 10 1.018).
-    monkeypatch.setattr(
-        est, "TransformStore", functools.partial(TransformStore, resolve_iterations=1)
-    )
+    made = []
+
+    class Spy(TransformStore):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self.resolve_iterations)
+
+    monkeypatch.setattr(est, "TransformStore", Spy)
+    capped = functools.partial(est.EstimatorConfig, window_resolve_iterations=1)
+    monkeypatch.setattr(test_store_window, "EstimatorConfig", capped)
     nees, dof = _mc_nees(30, 24, 20.0)
+    assert len(made) == 24 and set(made) == {1}  # the option reached every run's store
     n = int(dof.sum())
     print(f"capped window 30: normalized NEES {nees.sum() / n:.3f} (dof {n})")
     assert chi2_quantile(0.025, n) <= nees.sum() <= chi2_quantile(0.975, n)
