@@ -297,3 +297,19 @@ def test_copy_is_independent_of_the_original(dim):
     twin.add_relation("base", "b2", rel(0.3, -0.3, 0.0))
     assert states_equal(before, store_state(store))  # the original did not change
     assert "b2" in twin and "b2" not in store
+
+
+def test_sliding_window_with_capped_resolves_marginalizes_at_the_same_optimum():
+    # a slide first solves the window to convergence (a capped re-solve that did not converge
+    # left it dirty) and uses the information matrix, not the map's partly unknown
+    # covariance: the result equals the uncapped slide's
+    capped = TransformStore(2, auto_solve=False, window=8, window_step=3, resolve_iterations=1)
+    full = TransformStore(2, auto_solve=False, window=8, window_step=3)
+    drive([capped, full], steps=25, sigma=0.05)
+    assert capped._node_comp[capped._names["odom"]].unknown_blocks
+    for s in (capped, full):
+        s.flush_window()
+    for f in VISIBLE:
+        a, b = capped.relation("odom", f), full.relation("odom", f)
+        np.testing.assert_allclose(a.mean.to_array(), b.mean.to_array(), atol=1e-7)
+        np.testing.assert_allclose(a.information, b.information, rtol=1e-5, atol=1e-7)
