@@ -864,7 +864,8 @@ def batch_reference(
     Unknowns: the robot's pose at the first stamp and at every observation stamp, and every
     landmark, all in the odometry frame. Factors: a prior fixing the first pose, the odometry
     increments between consecutive unknown poses exactly as the estimator derives them from two
-    messages (``"difference"``: D = P_a^-1 P_b, right covariance C_b - Ad(D^-1) C_a Ad(D^-1)^T),
+    messages (``"difference"``: D = P_a^-1 P_b, right covariance C_b - Ad(D^-1) C_a Ad(D^-1)^T)
+    with the residual the store's between factor uses, Log(D^-1 T_a^-1 T_b) (right covariance),
     and every observation with its covariance. Gauss-Newton to convergence, relinearizing
     everything (no marginalization); then the reading with the largest squared Mahalanobis
     distance, if it exceeds the estimator's gate, is dropped and the problem re-solved, up to
@@ -893,8 +894,13 @@ def batch_reference(
     inc = g.compose(g.inverse(poses[:-1]), poses[1:])
     ad = g.adjoint(g.inverse(inc))
     inc_right = right[1:] - ad @ right[:-1] @ np.swapaxes(ad, 1, 2)
-    inc_cov = mm.parent_cov(inc, 0.5 * (inc_right + np.swapaxes(inc_right, 1, 2)))
-    inc_info = np.linalg.inv(inc_cov + np.eye(3) * 1e-15)
+    inc_info = np.linalg.inv(0.5 * (inc_right + np.swapaxes(inc_right, 1, 2)) + np.eye(3) * 1e-15)
+    # Z^-1 as a left factor and the rotation R_z^T of D -> Z^-1 D (additive coordinates)
+    inc_inv = g.inverse(inc)
+    cz, sz = np.cos(inc[:, 2]), np.sin(inc[:, 2])
+    rzt = np.zeros((n_pose - 1, 3, 3))
+    rzt[:, 0, 0], rzt[:, 0, 1], rzt[:, 1, 0], rzt[:, 1, 1] = cz, sz, -sz, cz
+    rzt[:, 2, 2] = 1.0
     obs_info = np.linalg.inv(stream.obs_cov)
     # initial values: dead reckoning, each landmark from its first reading
     x = poses.copy()
@@ -935,25 +941,36 @@ def batch_reference(
             e0 = x[0] - poses[0]
             e0[2] = g.wrap_angle(e0[2])
             grad[0:3] += e0 / ANCHOR_VARIANCE
-            # odometry: e = (R_a^T (p_b - p_a) - d_xy, th_b - th_a - d_th)
+            # odometry: e = Log(Z^-1 D), D = T_a^-1 T_b = (R_a^T (p_b - p_a), th_b - th_a), with
+            # the increment's right covariance: the store's between factor (first order the
+            # same as the Euclidean D - Z with the parent-rotated covariance, but not beyond:
+            # robot 2's long landmark-free stretches make the difference ~0.07 m)
             xa, xb = x[:-1], x[1:]
             ca, sa = np.cos(xa[:, 2]), np.sin(xa[:, 2])
             dp = xb[:, :2] - xa[:, :2]
-            err = np.stack(
+            d_rel = np.stack(
                 [
-                    ca * dp[:, 0] + sa * dp[:, 1] - inc[:, 0],
-                    -sa * dp[:, 0] + ca * dp[:, 1] - inc[:, 1],
-                    g.wrap_angle(xb[:, 2] - xa[:, 2] - inc[:, 2]),
+                    ca * dp[:, 0] + sa * dp[:, 1],
+                    -sa * dp[:, 0] + ca * dp[:, 1],
+                    xb[:, 2] - xa[:, 2],
                 ],
                 axis=1,
             )
-            jac = np.zeros((n_pose - 1, 3, 6))
+            m_rel = g.compose(inc_inv, d_rel)
+            err = g.log(m_rel)
+            jac_d = np.zeros((n_pose - 1, 3, 6))  # dD / d(x_a, x_b), additive coordinates
             rt = np.stack([np.stack([ca, sa], 1), np.stack([-sa, ca], 1)], 1)
-            jac[:, 0:2, 0:2] = -rt
-            jac[:, 0, 2] = -sa * dp[:, 0] + ca * dp[:, 1]
-            jac[:, 1, 2] = -ca * dp[:, 0] - sa * dp[:, 1]
-            jac[:, 0:2, 3:5] = rt
-            jac[:, 2, 2], jac[:, 2, 5] = -1.0, 1.0
+            jac_d[:, 0:2, 0:2] = -rt
+            jac_d[:, 0, 2] = -sa * dp[:, 0] + ca * dp[:, 1]
+            jac_d[:, 1, 2] = -ca * dp[:, 0] - sa * dp[:, 1]
+            jac_d[:, 0:2, 3:5] = rt
+            jac_d[:, 2, 2], jac_d[:, 2, 5] = -1.0, 1.0
+            # an additive change of M = Z^-1 D is the right perturbation (R_M^T dxy, dth)
+            cm, sm = np.cos(m_rel[:, 2]), np.sin(m_rel[:, 2])
+            rmt = np.zeros((n_pose - 1, 3, 3))
+            rmt[:, 0, 0], rmt[:, 0, 1], rmt[:, 1, 0], rmt[:, 1, 1] = cm, sm, -sm, cm
+            rmt[:, 2, 2] = 1.0
+            jac = g.inverse_right_jacobian(err) @ rmt @ rzt @ jac_d
             cols = 3 * np.arange(n_pose - 1)[:, None] + np.arange(6)[None, :]
             _accumulate(hessian, grad, cols, jac, inc_info, err)
             err, jac = observation_terms(x, lm, sel)
