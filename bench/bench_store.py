@@ -307,17 +307,22 @@ def print_window_table() -> None:
 def print_long_window_table(n_beacons: int = 15, steps: int = 220) -> None:
     """Long windows (MRCLAM-like: 15 beacons, a keyframe per step, 3 observations each),
     re-solved at every keyframe to convergence or by one capped Gauss-Newton step
-    (``resolve_iterations=1``); the mean includes the window's closing solve(s)."""
+    (``resolve_iterations=1``); the mean includes the window's closing solve(s). The
+    observation column is one gated EKF update (O(state^2): it grows with the window)."""
     print(
         f"Long sliding windows (2D, {n_beacons} beacons, {steps} keyframes, re-solve every "
         "keyframe): advance times in ms"
     )
-    print("| window | resolve_iterations | advance median | advance mean | advance max |")
-    print("|---|---|---|---|---|")
+    print(
+        "| window | resolve_iterations | advance median | advance mean | advance max "
+        "| observation median |"
+    )
+    print("|---|---|---|---|---|---|")
     for window in (10, 100, 200):
         for iters in (None, 1):
-            med, mean, mx, _obs = bench_window(n_beacons, window, 1, steps, iters)
-            print(f"| {window} | {iters or 'to convergence'} | {med:.2f} | {mean:.2f} | {mx:.1f} |")
+            med, mean, mx, obs = bench_window(n_beacons, window, 1, steps, iters)
+            it = iters or "to convergence"
+            print(f"| {window} | {it} | {med:.2f} | {mean:.2f} | {mx:.1f} | {obs:.3f} |")
 
 
 def bench_idle(full: bool, fuse: bool, n_beacons: int = 10, idle: int = 5000, keyframes: int = 10):

@@ -1031,8 +1031,11 @@ class Component:
 
     @property
     def unknown_blocks(self) -> bool:
-        """True if some covariance blocks are unknown (NaN: see ``batch_solve(hidden=)``)."""
-        return bool(np.isnan(self.active_cov()).any())
+        """True if some covariance blocks are unknown (NaN: see ``batch_solve(hidden=)``).
+        The unknown blocks are hidden x hidden, diagonal blocks included, so the diagonal
+        tells (O(n))."""
+        m = self.size * self.g.dof
+        return bool(np.isnan(np.diagonal(self.P)[:m]).any())
 
     def slide(self, nodes: list[int], factors: list[Factor]) -> list[int]:
         """Sliding-window marginalization of the frames ``nodes`` (not the anchor) at the
