@@ -136,3 +136,23 @@ def test_the_batch_optimum_of_consistent_inputs_sits_exactly_on_the_floor(stream
     text = replay.format_summary({**summary, "batch_reference": ref})
     assert "placement floor" in text and "shared placement error" in text
     assert "placement removed" in text
+
+
+def test_the_batch_odometry_residual_is_the_between_log_with_its_jacobian():
+    rng = np.random.default_rng(11)
+    n = 6
+    xa = np.column_stack([rng.uniform(-3, 3, (n, 2)), rng.uniform(-3.0, 3.0, n)])
+    z = np.column_stack([rng.uniform(-1, 1, (n, 2)), rng.uniform(-0.8, 0.8, n)])
+    noise = rng.normal(scale=[0.2, 0.2, 0.3], size=(n, 3))
+    xb = se2.compose(se2.compose(xa, z), se2.exp(noise))  # T_b = T_a Z Exp(noise)
+    err, jac = replay.odometry_residual(xa, xb, z)
+    np.testing.assert_allclose(err, noise, atol=1e-12)  # Log(Z^-1 T_a^-1 T_b)
+    h = 1e-6
+    for k in range(6):
+        step = np.zeros((n, 6))
+        step[:, k] = h
+        up = replay.odometry_residual(xa + step[:, :3], xb + step[:, 3:], z)[0]
+        down = replay.odometry_residual(xa - step[:, :3], xb - step[:, 3:], z)[0]
+        np.testing.assert_allclose(jac[:, :, k], (up - down) / (2 * h), atol=1e-7)
+    exact, _ = replay.odometry_residual(xa, se2.compose(xa, z), z)
+    np.testing.assert_allclose(exact, 0.0, atol=1e-12)

@@ -71,6 +71,7 @@ __all__ = [
     "evaluate",
     "main",
     "node_parameters",
+    "odometry_residual",
     "placement_floor",
     "run_offline",
     "run_online",
@@ -896,11 +897,6 @@ def batch_reference(
     inc_right = right[1:] - ad @ right[:-1] @ np.swapaxes(ad, 1, 2)
     inc_info = np.linalg.inv(0.5 * (inc_right + np.swapaxes(inc_right, 1, 2)) + np.eye(3) * 1e-15)
     # Z^-1 as a left factor and the rotation R_z^T of D -> Z^-1 D (additive coordinates)
-    inc_inv = g.inverse(inc)
-    cz, sz = np.cos(inc[:, 2]), np.sin(inc[:, 2])
-    rzt = np.zeros((n_pose - 1, 3, 3))
-    rzt[:, 0, 0], rzt[:, 0, 1], rzt[:, 1, 0], rzt[:, 1, 1] = cz, sz, -sz, cz
-    rzt[:, 2, 2] = 1.0
     obs_info = np.linalg.inv(stream.obs_cov)
     # initial values: dead reckoning, each landmark from its first reading
     x = poses.copy()
@@ -941,36 +937,9 @@ def batch_reference(
             e0 = x[0] - poses[0]
             e0[2] = g.wrap_angle(e0[2])
             grad[0:3] += e0 / ANCHOR_VARIANCE
-            # odometry: e = Log(Z^-1 D), D = T_a^-1 T_b = (R_a^T (p_b - p_a), th_b - th_a), with
-            # the increment's right covariance: the store's between factor (first order the
-            # same as the Euclidean D - Z with the parent-rotated covariance, but not beyond:
-            # robot 2's long landmark-free stretches make the difference ~0.07 m)
-            xa, xb = x[:-1], x[1:]
-            ca, sa = np.cos(xa[:, 2]), np.sin(xa[:, 2])
-            dp = xb[:, :2] - xa[:, :2]
-            d_rel = np.stack(
-                [
-                    ca * dp[:, 0] + sa * dp[:, 1],
-                    -sa * dp[:, 0] + ca * dp[:, 1],
-                    xb[:, 2] - xa[:, 2],
-                ],
-                axis=1,
-            )
-            m_rel = g.compose(inc_inv, d_rel)
-            err = g.log(m_rel)
-            jac_d = np.zeros((n_pose - 1, 3, 6))  # dD / d(x_a, x_b), additive coordinates
-            rt = np.stack([np.stack([ca, sa], 1), np.stack([-sa, ca], 1)], 1)
-            jac_d[:, 0:2, 0:2] = -rt
-            jac_d[:, 0, 2] = -sa * dp[:, 0] + ca * dp[:, 1]
-            jac_d[:, 1, 2] = -ca * dp[:, 0] - sa * dp[:, 1]
-            jac_d[:, 0:2, 3:5] = rt
-            jac_d[:, 2, 2], jac_d[:, 2, 5] = -1.0, 1.0
-            # an additive change of M = Z^-1 D is the right perturbation (R_M^T dxy, dth)
-            cm, sm = np.cos(m_rel[:, 2]), np.sin(m_rel[:, 2])
-            rmt = np.zeros((n_pose - 1, 3, 3))
-            rmt[:, 0, 0], rmt[:, 0, 1], rmt[:, 1, 0], rmt[:, 1, 1] = cm, sm, -sm, cm
-            rmt[:, 2, 2] = 1.0
-            jac = g.inverse_right_jacobian(err) @ rmt @ rzt @ jac_d
+            # the store's between factor (first order the same as the Euclidean D - Z with the
+            # parent-rotated covariance, not beyond: ~0.07 m on robot 2's optimum)
+            err, jac = odometry_residual(x[:-1], x[1:], inc)
             cols = 3 * np.arange(n_pose - 1)[:, None] + np.arange(6)[None, :]
             _accumulate(hessian, grad, cols, jac, inc_info, err)
             err, jac = observation_terms(x, lm, sel)
@@ -1000,6 +969,47 @@ def batch_reference(
         n: (lm[k].copy(), cov[2 * k : 2 * k + 2, 2 * k : 2 * k + 2].copy()) for n, k in slot.items()
     }
     return beacons, names, cov, int(np.count_nonzero(~active))
+
+
+def _rotation_t(theta: np.ndarray) -> np.ndarray:
+    """blockdiag(R(theta)^T, 1), (N, 3, 3)."""
+    c, s = np.cos(theta), np.sin(theta)
+    out = np.zeros((theta.size, 3, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = c, s, -s, c
+    out[:, 2, 2] = 1.0
+    return out
+
+
+def odometry_residual(
+    xa: np.ndarray, xb: np.ndarray, z: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The between factor's residual e = Log(Z^-1 T_a^-1 T_b) (the store's, for a measured
+    increment Z with a right covariance) and its Jacobian (N, 3, 6) with respect to the poses
+    (x_a, x_b) in additive (x, y, theta) coordinates, for (N, 3) arrays.
+
+    D = T_a^-1 T_b = (R_a^T (p_b - p_a), th_b - th_a); M = Z^-1 D changes by
+    blockdiag(R_z^T, 1) dD under an additive change dD, and an additive change dM is the
+    right perturbation blockdiag(R_M^T, 1) dM, so de = Jr^-1(e) R_M^T R_z^T dD.
+    """
+    from .. import se2 as g
+
+    ca, sa = np.cos(xa[:, 2]), np.sin(xa[:, 2])
+    dp = xb[:, :2] - xa[:, :2]
+    d_rel = np.stack(
+        [ca * dp[:, 0] + sa * dp[:, 1], -sa * dp[:, 0] + ca * dp[:, 1], xb[:, 2] - xa[:, 2]],
+        axis=1,
+    )
+    m_rel = g.compose(g.inverse(z), d_rel)
+    err = g.log(m_rel)
+    jac_d = np.zeros((xa.shape[0], 3, 6))  # dD / d(x_a, x_b)
+    rt = np.stack([np.stack([ca, sa], 1), np.stack([-sa, ca], 1)], 1)
+    jac_d[:, 0:2, 0:2] = -rt
+    jac_d[:, 0, 2] = -sa * dp[:, 0] + ca * dp[:, 1]
+    jac_d[:, 1, 2] = -ca * dp[:, 0] - sa * dp[:, 1]
+    jac_d[:, 0:2, 3:5] = rt
+    jac_d[:, 2, 2], jac_d[:, 2, 5] = -1.0, 1.0
+    jac = g.inverse_right_jacobian(err) @ _rotation_t(m_rel[:, 2]) @ _rotation_t(z[:, 2]) @ jac_d
+    return err, jac
 
 
 def _accumulate(
