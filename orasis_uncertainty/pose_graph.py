@@ -926,8 +926,9 @@ class Component:
         ``hidden`` (with ``capped``): slots whose mutual covariance blocks nobody reads (the
         sliding window's keyframes: every update, query and motion reads the rows of the
         frames it involves, never a keyframe's block with another keyframe). Then only the
-        columns of the other frames are computed, by one solve with those right-hand sides
-        (O(n^2 m) after the factorization instead of the O(n^3) inverse), and the hidden x
+        columns of the other frames are computed, by the same LU solve as the step, with
+        those right-hand sides (O(n^2 m) after the factorization instead of the O(n^3)
+        inverse; no Cholesky check of H there: a full solve makes it), and the hidden x
         hidden blocks are set to NaN (``unknown_blocks``), so that a read of them could not
         go unnoticed; a full solve fills them again."""
         g = self.g

@@ -181,13 +181,19 @@ class TransformStore:
     1e-8 step) caps the Gauss-Newton iterations of the intermediate re-solves: with 1, each
     keyframe relinearizes the open window by one Gauss-Newton step whose H^-1 is also the
     new covariance (H at the point before that step), so a long window costs one assembly
-    and one dense inverse per keyframe instead of 5-40 solves (the window converges only
-    slowly here: Gauss-Newton's rate in the weakly observed directions is ~0.6 per step).
+    and one LU solve per keyframe instead of 5-40 solves and a dense inverse (the window
+    converges only slowly here: Gauss-Newton's rate in the weakly observed directions is
+    ~0.6 per step). That solve computes only the covariance columns of the frames that are
+    not keyframes: the keyframe x keyframe blocks, which no update, query or motion reads,
+    are left unknown (NaN) and filled by a full solve before anything that reads the whole
+    covariance (a marginalization, a join, a moving anchor, a query of a hidden keyframe;
+    the hidden keyframes are internal: relations to them from outside are not supported).
     A capped re-solve that did not converge leaves the component dirty, and the window's
     closing solve (and ``solve()``) still runs to ``tolerance``, so what is marginalized is
     the window's optimum either way. With ``resolve_iterations=1`` a window of 200
     keyframes follows MRCLAM dataset 6 within 0.02-0.06 m of the full batch optimum in
-    about twice the run time of ``window=10`` (README section 4 has the table).
+    1.1-1.7 times the run time of ``window=10`` (README section 4 has the table); each
+    observation's EKF update grows with the state (O(state^2)).
 
     ``window_step`` (default None = ``window``: when the window is full, all its keyframes
     are marginalized and the next window starts empty) marginalizes only the oldest
@@ -936,7 +942,7 @@ class TransformStore:
         """Fill the covariance blocks a capped re-solve left unknown (keyframe x keyframe, see
         ``resolve_iterations``) by a full solve, before an operation that reads or keeps the
         whole covariance (a change of gauge, a join, a marginalization that restarts the
-        history). No-op (an O(n^2) check) otherwise."""
+        history). No-op (an O(n) check) otherwise."""
         if self.resolve_iterations is not None and comp.unknown_blocks:
             comp.dirty = True
             self._solve_component(comp)
