@@ -178,9 +178,10 @@ class TransformStore:
     ``resolve_every`` keyframes; nothing grows with the trajectory.
 
     ``resolve_iterations`` (default None: each intermediate re-solve runs Gauss-Newton to a
-    1e-8 step) caps the Gauss-Newton iterations of the intermediate re-solves: with 1, each
-    keyframe relinearizes the open window by one Gauss-Newton step whose H^-1 is also the
-    new covariance (H at the point before that step), so a long window costs one assembly
+    1e-8 step; without a window there are none and it has no effect) caps the Gauss-Newton
+    iterations of the intermediate re-solves: with 1, each keyframe relinearizes the open
+    window by one Gauss-Newton step whose H^-1 is also the new covariance (H at the point
+    before that step), so a long window costs one assembly
     and one LU solve per keyframe instead of 5-40 solves and a dense inverse (the window
     converges only slowly here: Gauss-Newton's rate in the weakly observed directions is
     ~0.6 per step). That solve computes only the covariance columns of the frames that are
