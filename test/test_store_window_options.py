@@ -313,3 +313,40 @@ def test_sliding_window_with_capped_resolves_marginalizes_at_the_same_optimum():
         a, b = capped.relation("odom", f), full.relation("odom", f)
         np.testing.assert_allclose(a.mean.to_array(), b.mean.to_array(), atol=1e-7)
         np.testing.assert_allclose(a.information, b.information, rtol=1e-5, atol=1e-7)
+
+
+def test_capped_resolves_in_3d_answer_as_with_the_full_inverse():
+    from orasis_uncertainty.se3 import SE3
+
+    rng = np.random.default_rng(11)
+    skip, full = (
+        TransformStore(3, auto_solve=False, window=30, resolve_iterations=1),
+        TransformStore(3, auto_solve=False, window=30, resolve_iterations=1),
+    )
+    full._skip_keyframe_blocks = False
+    beacons = np.array([[2.0, 1.0, 0.5], [-1.0, 2.5, -0.3], [0.5, -2.0, 1.0]])
+    c_odo = np.eye(6) * 1e-4
+    for s in (skip, full):
+        s.add_relation(
+            "odom", "base", UncertainTransform(SE3.from_xyz_rpy(0, 0, 0, 0, 0, 0), c_odo)
+        )
+    info = np.zeros((6, 6))
+    info[:3, :3] = np.eye(3) / 0.05**2
+    pose = SE3.from_xyz_rpy(0, 0, 0, 0, 0, 0)
+    step = SE3.from_xyz_rpy(0.2, 0.0, 0.02, 0.01, -0.02, 0.15)
+    for k in range(10):
+        if k:
+            pose = pose @ step
+            for s in (skip, full):
+                s.advance("base", UncertainTransform(step, c_odo))
+        R, t = pose.rotation, pose.translation
+        for i, b in enumerate(beacons):
+            rel = R.T @ (b - t) + rng.normal(0, 0.05, 3)
+            obs = UncertainTransform.from_information(SE3.from_xyz_rpy(*rel, 0, 0, 0), info)
+            for s in (skip, full):
+                s.add_relation("base", f"b{i}", obs, gate=False)
+    assert skip._node_comp[skip._names["odom"]].unknown_blocks
+    for f in ["b0", "b1", "b2", "base"]:
+        ra, rb = skip.relation("odom", f), full.relation("odom", f)
+        np.testing.assert_allclose(ra.mean.matrix(), rb.mean.matrix(), atol=1e-9)
+        np.testing.assert_allclose(ra.information, rb.information, rtol=1e-6, atol=1e-9)
