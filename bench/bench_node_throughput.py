@@ -35,11 +35,16 @@ Goal (issue 5): estimator throughput >= 80 % of the relay's, and p99 added laten
 p99 - relay p99) <= 2 ms at 500 observations/s; printed against both relays (medians over the
 rounds). ``--odometry-rate`` adds odometry to the estimator's load (a robot standing still;
 each odometry message after observations makes a keyframe of the store's sliding window);
-the relays get none. Loopback only (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST); the three
+the relays get none; with odometry the bench also prints the estimator's in-process CPU cost
+per odometry message and per observation over ``window + 20`` keyframes (the node bench's own
+~40 keyframes per round may not fill a long window). ``--store-window`` and
+``--store-resolve-iterations`` set the estimator's store parameters (default: those of
+config/estimator.yaml). Loopback only (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST); the three
 domain ids are locked like the test harness's (test/ros_harness.py), so no test shares them.
 
     .venv/bin/python bench/bench_node_throughput.py [--rate 500] [--seconds 2] [--rounds 3]
         [--domain 21] [--publish-rate 1] [--odometry-rate 0] [--estimator-script FILE]
+        [--store-window W] [--store-resolve-iterations K]
 """
 
 from __future__ import annotations
@@ -99,6 +104,16 @@ def _reliable(depth: int):
 
 # ---------------------------------------------------------------------------------------------
 # the relay peers (run as subprocesses: `bench_node_throughput.py --relay plain|events`)
+
+
+def _store_params(args) -> dict[str, int]:
+    """The store parameters given on the command line (unset: config/estimator.yaml's)."""
+    out = {}
+    if args.store_window is not None:
+        out["store_window"] = args.store_window
+    if args.store_resolve_iterations is not None:
+        out["store_resolve_iterations"] = args.store_resolve_iterations
+    return out
 
 
 def relay_main(kind: str) -> int:
@@ -288,6 +303,7 @@ class Peer:
                 f"    publish_rate: {float(args.publish_rate)}\n"
                 "    max_observation_rate: 100000.0\n    max_odometry_rate: 100000.0\n"
                 "    rate_burst: 1.0\n    diagnostics_period: 1.0\n    log_throttle_period: 5.0\n"
+                + "".join(f"    {k}: {v}\n" for k, v in _store_params(args).items())
             )
             argv = [str(exe)] if not args.estimator_script else [sys.executable]
             if args.estimator_script:  # another version of the node, for an A/B
@@ -436,6 +452,72 @@ def in_process_cost() -> dict[str, float]:
     return out
 
 
+def in_process_keyframes(args) -> dict[str, float]:
+    """The estimator with odometry, no ROS graph: the bench's observation stream (50 beacons,
+    ``--rate`` obs/s of stamps) with a standing robot's odometry at ``--odometry-rate`` (every
+    message after observations is a keyframe of the store's window), for ``window + 20``
+    keyframes (at least 60), so every window size closes at least once. CPU time
+    (``time.thread_time``) per odometry message (mean, p99, max: the worst is a window's
+    closing solve) and per observation (mean over the stream, and over the last 25 % of it,
+    when the window holds the most keyframes)."""
+    from orasis_uncertainty.estimator import Estimator, EstimatorConfig
+    from orasis_uncertainty.ros import conversions as cv
+    from orasis_uncertainty.se2 import SE2
+    from orasis_uncertainty.uncertain_transform import UncertainTransform
+
+    store = {}
+    if args.store_window is not None:
+        store["window"] = args.store_window
+    if args.store_resolve_iterations is not None:
+        store["window_resolve_iterations"] = args.store_resolve_iterations or None
+    cfg = EstimatorConfig(max_observation_rate=1e5, max_odometry_rate=1e5, burst=1.0, **store)
+    est = Estimator(cfg)
+    msgs = observation_messages()
+    for m in msgs:
+        m.header.stamp.sec = 1  # the stamp is the stream's (below), not the message's
+    rels = [cv.odometry_to_relation(m, 2) for m in msgs]
+    per_keyframe = max(1, round(args.rate / args.odometry_rate))
+    n_keyframes = max(60, cfg.window + 20)
+    odom = UncertainTransform(SE2.identity(), np.eye(3) * 1e-6)
+    t_odom: list[float] = []
+    t_obs: list[float] = []
+    stamp = 1000.0
+    est.odometry(odom, stamp)
+    k = 0
+    for _ in range(n_keyframes):
+        for _ in range(per_keyframe):
+            k += 1
+            stamp += 1.0 / args.rate
+            rel = rels[k % len(rels)]
+            t0 = time.thread_time()
+            out = est.observe(rel.parent, rel.child, rel.transform, stamp)
+            if out.accepted:
+                est.estimate(out.beacon)
+            t_obs.append(time.thread_time() - t0)
+        stamp += 0.5 / args.rate
+        t0 = time.thread_time()
+        est.odometry(odom, stamp)
+        t_odom.append(time.thread_time() - t0)
+    odo = np.array(t_odom[1:]) * 1e3  # the first keyframe seeds the window
+    obs = np.array(t_obs) * 1e3
+    return {
+        "window": float(cfg.window),
+        "resolve_iterations (0 = to convergence)": float(cfg.window_resolve_iterations or 0),
+        "keyframes": float(n_keyframes),
+        "observations per keyframe": float(per_keyframe),
+        "odometry mean": float(odo.mean()),
+        "odometry p50": float(np.percentile(odo, 50)),
+        "odometry p99": float(np.percentile(odo, 99)),
+        "odometry max": float(odo.max()),
+        "observation mean": float(obs.mean()),
+        "observation mean, last 25 %": float(obs[3 * obs.size // 4 :].mean()),
+        "observation p99": float(np.percentile(obs, 99)),
+        "CPU per answer at --rate (observations + odometry)": float(
+            (obs.sum() + odo.sum()) / obs.size
+        ),
+    }
+
+
 def _row(kind: str, rnd: str, x: dict[str, float]) -> str:
     return (
         f"| {kind} | {rnd} | {x['p50_ms']:.3f} | {x['p99_ms']:.3f} | {100 * x['answered']:.1f} % "
@@ -471,6 +553,19 @@ def main(argv: list[str] | None = None) -> int:
         help="run this Python file (e.g. an older estimator_node.py) as the estimator instead "
         "of the installed `estimator`, for an A/B in the same conditions",
     )
+    ap.add_argument(
+        "--store-window",
+        type=int,
+        default=None,
+        help="the estimator's store_window (default: config/estimator.yaml's)",
+    )
+    ap.add_argument(
+        "--store-resolve-iterations",
+        type=int,
+        default=None,
+        help="the estimator's store_resolve_iterations (0 = to convergence; default: "
+        "config/estimator.yaml's)",
+    )
     args = ap.parse_args(argv)
     if args.relay:
         return relay_main(args.relay)
@@ -492,6 +587,7 @@ def main(argv: list[str] | None = None) -> int:
         for peer in peers.values():
             peer.close()
     inproc = in_process_cost()
+    keyframes = in_process_keyframes(args) if args.odometry_rate > 0 else None
 
     print(
         f"# bench_node_throughput: {N_BEACONS} beacons tracked, paced at {args.rate:g} obs/s "
@@ -499,7 +595,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.rounds} round(s); estimator publish_rate {args.publish_rate:g} Hz; executor "
         f"{os.environ.get('ORASIS_EXECUTOR') or 'events'} (estimator, relay_events); odometry "
         f"to the estimator {args.odometry_rate:g} Hz; estimator "
-        f"{args.estimator_script or 'installed'}"
+        f"{args.estimator_script or 'installed'}; store "
+        f"{_store_params(args) or 'as in config/estimator.yaml'}"
     )
     print()
     print(
@@ -541,6 +638,15 @@ def main(argv: list[str] | None = None) -> int:
     print("estimator: in-process cost of one observation, no ROS graph (ms):")
     for name, ms in inproc.items():
         print(f"  {name}: {ms:g}" if name.startswith("refused") else f"  {name}: {ms:.3f}")
+    if keyframes is not None:
+        print()
+        print(
+            f"estimator with odometry at {args.odometry_rate:g} Hz, no ROS graph (CPU ms; "
+            "thread_time):"
+        )
+        for name, ms in keyframes.items():
+            count = not name.startswith(("odometry ", "observation ", "CPU"))
+            print(f"  {name}: {ms:g}" if count else f"  {name}: {ms:.3f}")
     return 0
 
 
