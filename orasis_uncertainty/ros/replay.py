@@ -432,10 +432,10 @@ def _estimator_config(options: ReplayOptions) -> EstimatorConfig:
     )
     if options.store_window is not None:
         config = dataclasses.replace(config, window=int(options.store_window))
-    if options.store_resolve_iterations is not None:
-        config = dataclasses.replace(
-            config, window_resolve_iterations=int(options.store_resolve_iterations)
-        )
+    # unconditionally: None = to convergence, whatever EstimatorConfig's default (the node
+    # gets 0 for it, node_parameters)
+    k = options.store_resolve_iterations
+    config = dataclasses.replace(config, window_resolve_iterations=None if k is None else int(k))
     return config
 
 
