@@ -105,10 +105,10 @@ OBSERVATION_YAW_VARIANCE = conv.NOT_MEASURED_VARIANCE
 #: convergence). Chosen in session 3 by a criterion stated before the study and free of ground
 #: truth (README section 7): the smallest window whose landmarks are within 0.05 m RMS of the
 #: batch optimum of the same inputs for every dataset-6 robot, covariance trace ratio in
-#: [0.8, 1.25], run time <= 20 s; no candidate met 0.05 m for all five, so the fallback: the
-#: smallest worst-robot distance among those within 20 s. Window 200 with one step per
-#: re-solve: 0.02 / 0.06 / 0.03 / 0.03 / 0.03 m, ratio 0.94-1.01, 6-17 s per run (the
-#: estimator's own default, 10 keyframes: 0.13 / 0.28 / 0.03 / 0.36 / 0.49 m, ratio 0.40-0.87).
+#: [0.8, 1.25], run time <= 20 s (else the smallest worst-robot distance within 20 s).
+#: Window 200 with one step per re-solve: 0.019 / 0.006 / 0.023 / 0.022 / 0.031 m from the
+#: batch optimum (its odometry residual the store's Log), ratio 0.95-1.01, 6-17 s per run;
+#: window 150 misses 0.05 m (robot 4: 0.09 m); window 10: 0.13 / 0.28 / 0.03 / 0.36 / 0.49 m.
 DEFAULT_STORE_WINDOW = 200
 DEFAULT_STORE_RESOLVE_ITERATIONS = 1
 
@@ -1465,8 +1465,8 @@ def main(argv: list[str] | None = None) -> int:
         "--store-window",
         type=int,
         default=DEFAULT_STORE_WINDOW,
-        help=f"the store's sliding window in keyframes (default {DEFAULT_STORE_WINDOW}; the "
-        "estimator node's own default is 10)",
+        help=f"the store's sliding window in keyframes (default {DEFAULT_STORE_WINDOW}, the "
+        "replay's own; the estimator node has its own default)",
     )
     parser.add_argument(
         "--store-resolve-iterations",
