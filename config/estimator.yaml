@@ -26,8 +26,8 @@ estimator:
     recovery_probability: 0.997
     recovery_span: 5.0        # s
     recovery_min_beacons: 3
-    store_window: 10          # keyframes of the store's sliding-window smoothing; 0: EKF (fixed)
-    store_resolve_iterations: 0  # Gauss-Newton steps per keyframe re-solve; 0: to convergence (fixed)
+    store_window: 50          # keyframes of the store's sliding-window smoothing; 0: EKF (fixed)
+    store_resolve_iterations: 1  # Gauss-Newton steps per keyframe re-solve; 0: to convergence (fixed)
     # -- odometry -----------------------------------------------------------------------------
     use_odom_topic: false     # also subscribe nav_msgs/Odometry on `odom` (fixed)
     odometry_covariance: "difference"   # or "motion_model"

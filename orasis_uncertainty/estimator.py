@@ -118,7 +118,10 @@ class EstimatorConfig:
     ``window_resolve_iterations``: the store's ``resolve_iterations`` (None: every keyframe
     re-solves the window to convergence; 1: one Gauss-Newton step per keyframe, which makes
     windows of a few hundred keyframes affordable; the closing solve of a window converges
-    either way).
+    either way). Defaults 50 and 1, the node's (README section 5 says how they were chosen):
+    with 50 beacons and odometry at 20 Hz the node is no slower than with window 10
+    re-solved to convergence, and on MRCLAM dataset 6 the estimates end closer to the batch
+    optimum; the MRCLAM replay uses 200 and 1.
 
     Recovery from unmodelled motion (see the module docstring): ``recovery`` switches it;
     ``recovery_probability`` is the probability of the chi-square joint compatibility test
@@ -148,8 +151,8 @@ class EstimatorConfig:
     time_jump: float = 1.0
     max_observation_delay: float = 0.5
     method: str | None = None
-    window: int = 10
-    window_resolve_iterations: int | None = None
+    window: int = 50
+    window_resolve_iterations: int | None = 1
     recovery: bool = True
     recovery_probability: float = 0.997
     recovery_span: float = 5.0

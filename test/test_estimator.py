@@ -88,8 +88,31 @@ def test_window_resolve_iterations_must_be_none_or_a_positive_int(bad):
 
 
 def test_window_resolve_iterations_reaches_the_store():
-    assert make().store.resolve_iterations is None
-    assert make(window=50, window_resolve_iterations=1).store.resolve_iterations == 1
+    assert make().store.resolve_iterations == 1  # the default: one Gauss-Newton step
+    assert make().store.window == 50
+    assert make(window_resolve_iterations=None).store.resolve_iterations is None
+    assert make(window=10, window_resolve_iterations=3).store.resolve_iterations == 3
+
+
+def test_node_declares_the_store_window_parameters_with_the_estimator_defaults():
+    # the node's store_window / store_resolve_iterations (0 = None, to convergence) defaults
+    # are EstimatorConfig's, and config/estimator.yaml holds the same values
+    pytest.importorskip("rclpy")
+    from pathlib import Path
+
+    from orasis_uncertainty.ros import estimator_node as node
+
+    specs = {spec.name: spec for spec in node.PARAMETERS}
+    config = EstimatorConfig()
+    assert specs["store_window"].default == config.window
+    assert specs["store_resolve_iterations"].default == (config.window_resolve_iterations or 0)
+    yaml = pytest.importorskip("yaml")
+    doc = yaml.safe_load(
+        (Path(__file__).resolve().parent.parent / "config" / "estimator.yaml").read_text()
+    )
+    params = doc["estimator"]["ros__parameters"]
+    assert params["store_window"] == config.window
+    assert params["store_resolve_iterations"] == (config.window_resolve_iterations or 0)
 
 
 def test_set_config_cannot_change_frames_or_dimension():

@@ -408,17 +408,19 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ),
     ParameterSpec(
         "store_window",
-        10,
+        50,
         "Sliding-window smoothing of the store: base poses that observed something are kept as "
         "keyframes, re-solved by Gauss-Newton and marginalized after this many (against the "
-        "filter's linearization overconfidence); 0 = plain iterated EKF (fixed at start)",
+        "filter's linearization overconfidence); 0 = plain iterated EKF; the default 50 with "
+        "store_resolve_iterations 1 costs the node no more than 10 re-solved to convergence "
+        "(section 'Store window' below; fixed at start)",
         unit="keyframes",
         value_range=(0, 1000),
         read_only=True,
     ),
     ParameterSpec(
         "store_resolve_iterations",
-        0,
+        1,
         "Gauss-Newton iterations of the window's re-solve at each keyframe: 0 = to "
         "convergence; 1 = one step per keyframe, which makes windows of a few hundred "
         "keyframes affordable (the window's closing solve converges either way; fixed at start)",
