@@ -413,7 +413,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         "keyframes, re-solved by Gauss-Newton and marginalized after this many (against the "
         "filter's linearization overconfidence); 0 = plain iterated EKF; the default 50 with "
         "store_resolve_iterations 1 costs the node no more than 10 re-solved to convergence "
-        "(section 'Store window' below; fixed at start)",
+        "(README section 5, 'Store window'; fixed at start)",
         unit="keyframes",
         value_range=(0, 1000),
         read_only=True,
