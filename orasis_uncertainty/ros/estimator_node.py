@@ -411,8 +411,8 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         50,
         "Sliding-window smoothing of the store: base poses that observed something are kept as "
         "keyframes, re-solved by Gauss-Newton and marginalized after this many (against the "
-        "filter's linearization overconfidence); 0 = plain iterated EKF; the default 50 with "
-        "store_resolve_iterations 1 costs the node no more than 10 re-solved to convergence "
+        "filter's linearization overconfidence); 0 = plain iterated EKF; longer windows end "
+        "nearer the optimum after long stretches without beacons and cost more per keyframe "
         "(README section 5, 'Store window'; fixed at start)",
         unit="keyframes",
         value_range=(0, 1000),
