@@ -395,21 +395,42 @@ class RosTestContext:
     # --- services ---------------------------------------------------------------------------
 
     def call_service(
-        self, srv_type: type, name: str, request: Any = None, timeout: float = DEFAULT_TIMEOUT
+        self,
+        srv_type: type,
+        name: str,
+        request: Any = None,
+        timeout: float = DEFAULT_TIMEOUT,
+        resend_after: float | None = None,
     ) -> Any:
-        """Call service ``name`` and return its response (waits for the server first)."""
+        """Call service ``name`` and return its response (waits for the server first).
+
+        ``resend_after`` [s], for idempotent services only (parameter queries and sets):
+        re-send the request when no reply came in that time. The server can be "ready" (its
+        request reader matched ours) before its reply writer has matched our reply reader, and
+        DDS then drops the first reply (seen once under load in CI); a repeated request gets
+        through. Non-idempotent services (``call_trigger``) are sent once.
+        """
         client = self.node.create_client(srv_type, name)
+        futures = []
         try:
             wait_until(client.service_is_ready, timeout, f"service {name} to be ready")
             req = srv_type.Request() if request is None else request
-            future = client.call_async(req)
             done = threading.Event()
-            future.add_done_callback(lambda _f: done.set())
-            if not done.wait(timeout):
-                future.cancel()
-                raise TimeoutError(f"timed out after {timeout:.1f} s waiting for {name} reply")
-            return future.result()
+            deadline = time.monotonic() + timeout
+            while True:
+                future = client.call_async(req)
+                future.add_done_callback(lambda _f: done.set())
+                futures.append(future)
+                left = deadline - time.monotonic()
+                wait = left if resend_after is None else min(left, resend_after)
+                if done.wait(max(wait, 0.0)):
+                    return next(f for f in futures if f.done()).result()
+                if time.monotonic() >= deadline:
+                    raise TimeoutError(f"timed out after {timeout:.1f} s waiting for {name} reply")
         finally:
+            for future in futures:
+                if not future.done():
+                    future.cancel()
             self.node.destroy_client(client)
 
     def call_trigger(self, name: str, timeout: float = DEFAULT_TIMEOUT) -> Any:
@@ -437,7 +458,9 @@ class RosTestContext:
             param = value if isinstance(value, Parameter) else Parameter(name, value=value)
             req.parameters.append(param.to_parameter_msg())
         fq = node_name if node_name.startswith("/") else f"/{node_name}"
-        return list(self.call_service(SetParameters, f"{fq}/set_parameters", req, timeout).results)
+        return list(
+            self.call_service(SetParameters, f"{fq}/set_parameters", req, timeout, 2.0).results
+        )
 
     def get_parameters(
         self, node_name: str, names: Sequence[str], timeout: float = DEFAULT_TIMEOUT
@@ -448,7 +471,7 @@ class RosTestContext:
 
         req = GetParameters.Request(names=list(names))
         fq = node_name if node_name.startswith("/") else f"/{node_name}"
-        res = self.call_service(GetParameters, f"{fq}/get_parameters", req, timeout)
+        res = self.call_service(GetParameters, f"{fq}/get_parameters", req, timeout, 2.0)
         return {n: parameter_value_to_python(v) for n, v in zip(names, res.values, strict=True)}
 
 

@@ -37,7 +37,9 @@ def test_estimator_declares_every_parameter_with_description_and_range(ros, esti
     estimator_process()
     names = [spec.name for spec in PARAMETERS]
     req = DescribeParameters.Request(names=names)
-    res = ros.call_service(DescribeParameters, "/estimator/describe_parameters", req, 15.0)
+    res = ros.call_service(
+        DescribeParameters, "/estimator/describe_parameters", req, 15.0, resend_after=2.0
+    )
     by_name = {d.name: d for d in res.descriptors}
     assert set(by_name) == set(names)
     for spec in PARAMETERS:
