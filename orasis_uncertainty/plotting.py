@@ -188,7 +188,7 @@ def replay_figure(result, summary: dict, path: str | Path) -> Path:
         )
     if "batch_reference" in summary:
         b = summary["batch_reference"]
-        note += f", batch optimum {b['landmark_rmse_m']:.2f} m"
+        note += f"\nbatch optimum {b['landmark_rmse_m']:.2f} m"
     return map_figure(
         MapFigure(
             title=f"MRCLAM {Path(str(s.options.dataset)).name}, robot {s.options.robot} "
