@@ -48,16 +48,12 @@ store unchanged.
 
 from __future__ import annotations
 
-import copy
 import math
 from collections import Counter
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from orasis_uncertainty import se2 as _se2_module
-from orasis_uncertainty import se3 as _se3_module
-from orasis_uncertainty import so3 as _so3_module
 from orasis_uncertainty.se2 import SE2
 from orasis_uncertainty.se3 import SE3
 from orasis_uncertainty.statistics import chi2_quantile
@@ -288,13 +284,6 @@ class _Gated:
         self.stamp = stamp
         self.seq = seq  # accepted observations before it (Estimator._accepted_seq)
         self.motion: UncertainTransform | None = None
-
-
-def _copy_store(store: TransformStore) -> TransformStore:
-    """An independent deep copy of a store (the geometry modules a store refers to are shared,
-    not copied: modules cannot be deep-copied)."""
-    memo = {id(m): m for m in (_se2_module, _se3_module, _so3_module)}
-    return copy.deepcopy(store, memo)
 
 
 def _is_point(ut: UncertainTransform, dim: int) -> bool:
@@ -693,7 +682,7 @@ class Estimator:
         reading dof, D_base,X after the readings) or None if a reading does not update or the
         partial sum exceeds ``bound`` (the sum only grows)."""
         cfg = self.config
-        trial = _copy_store(self.store)
+        trial = self.store.copy()
         n = 3 if cfg.dim == 2 else 6
         d = cfg.dim
         prior = np.empty(n)
