@@ -192,9 +192,11 @@ class TransformStore:
     A capped re-solve that did not converge leaves the component dirty, and the window's
     closing solve (and ``solve()``) still runs to ``tolerance``, so what is marginalized is
     the window's optimum either way. With ``resolve_iterations=1`` a window of 200
-    keyframes follows MRCLAM dataset 6 within 0.02-0.06 m of the full batch optimum in
-    1.1-1.7 times the run time of ``window=10`` (README section 4 has the table); each
-    observation's EKF update grows with the state (O(state^2)).
+    keyframes follows MRCLAM dataset 6 within 0.006-0.031 m of the full batch optimum (the
+    replay's ``--batch-reference``, whose odometry residual is this store's Log; 0.02-0.06 m
+    from the earlier Euclidean-residual reference) in 1.1-1.7 times the run time of
+    ``window=10`` (README section 4 has the table); each observation's EKF update grows with
+    the state (O(state^2)).
 
     ``window_step`` (default None = ``window``: when the window is full, all its keyframes
     are marginalized and the next window starts empty) marginalizes only the oldest
@@ -209,7 +211,8 @@ class TransformStore:
     first-estimate Jacobians address: Huang, Mourikis & Roumeliotis 2010), and a slide
     marginalizes ``window / window_step`` times as often as the block window; with
     ``window=100, window_step=10`` the estimator ended 0.14-0.72 m from the batch optimum
-    and overconfident (covariance trace ratio 0.62), worse than the block window of 100.
+    (measured against the earlier Euclidean-residual reference) and overconfident
+    (covariance trace ratio 0.62), worse than the block window of 100.
 
     A frame that does not move (no ``advance``) and re-observes the same target keeps one
     window factor per (pose, target) pair, not one per message: the repeated factors of a
