@@ -163,9 +163,7 @@ def placement_errors(
     # E l = R_e R_t^T (l - t_t) + t_e
     ct, st = math.cos(true[2]), math.sin(true[2])
     local = (pts - true[:2]) @ np.array([[ct, -st], [st, ct]])  # R_t^T (l - t_t), row-wise
-    ce, se = math.cos(est[2]), math.sin(est[2])
-    moved = local @ np.array([[ce, -se], [se, ce]]).T + est[:2]
-    return moved - pts
+    return align_points(est, local) - pts
 
 
 def interlandmark_errors(
