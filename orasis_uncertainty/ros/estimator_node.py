@@ -84,7 +84,7 @@ from rclpy.qos import (
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from orasis_uncertainty.estimator import Estimator, EstimatorConfig
+from orasis_uncertainty.estimator import RECOVERY_MAX_READINGS, Estimator, EstimatorConfig
 from orasis_uncertainty.ros import conversions as conv
 from orasis_uncertainty.ros.odometry_cdr import odometry_bytes, read_odometry
 from orasis_uncertainty.se2 import SE2
@@ -385,7 +385,8 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         "recovery_span",
         5.0,
         "How long (observation stamps) a gated observation stays a recovery candidate, carried "
-        "along by the odometry since, whose noise the test includes (at most the newest 8)",
+        "along by the odometry since, whose noise the test includes (at most the newest "
+        f"{RECOVERY_MAX_READINGS})",
         unit="s",
         value_range=(0.01, 3600.0),
     ),
