@@ -42,8 +42,9 @@ store unchanged.
   observation that completed the evidence returns ``Outcome(True, "recovery", ...)``. A lone
   outlier, or readings that do not agree on one offset, stay rejected. Cost: nothing while
   no observation is gated; a gated one, once the candidates cover enough beacons, costs one
-  to three copies of the store and one update per candidate per pass (~4 ms per gated reading
-  with 15 beacons and 8 candidates on the 2-core development machine).
+  to three passes (a copy of the store and one update per candidate each) per candidate set
+  tested, at most two sets (~4 ms per gated reading with 15 beacons and 8 candidates on the
+  2-core development machine).
 """
 
 from __future__ import annotations
