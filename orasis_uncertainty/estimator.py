@@ -390,11 +390,12 @@ class Estimator:
     def set_config(self, **changes) -> None:
         """Change settings at run time (validated first; the store is kept).
 
-        Frames, ``dim`` and ``window`` cannot change without a reset (ValueError).
+        Frames, ``dim``, ``window`` and ``window_resolve_iterations`` (the store is built with
+        them) cannot change without a reset (ValueError).
         """
         new = replace(self.config, **changes)
         new.validate()
-        for name in ("dim", "base_frame", "odom_frame", "window"):
+        for name in ("dim", "base_frame", "odom_frame", "window", "window_resolve_iterations"):
             if getattr(new, name) != getattr(self.config, name):
                 raise ValueError(f"{name}: cannot change at run time (reset the estimator)")
         self.config = new

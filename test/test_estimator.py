@@ -87,6 +87,13 @@ def test_window_resolve_iterations_must_be_none_or_a_positive_int(bad):
         make(window_resolve_iterations=bad)
 
 
+def test_window_resolve_iterations_cannot_change_at_run_time():
+    est = make(window=50, window_resolve_iterations=1)
+    with pytest.raises(ValueError, match="window_resolve_iterations: cannot change"):
+        est.set_config(window_resolve_iterations=None)
+    assert est.config.window_resolve_iterations == 1 == est.store.resolve_iterations
+
+
 def test_window_resolve_iterations_reaches_the_store():
     assert make().store.resolve_iterations == 1  # the default: one Gauss-Newton step
     assert make().store.window == 50
