@@ -527,13 +527,13 @@ class SE2:
     # -- group operations ---------------------------------------------------------------
     def compose(self, other: SE2) -> SE2:
         """``self other``: the same as ``self @ other`` for an SE2 ``other``."""
-        if type(other) is not SE2:
+        if not isinstance(other, SE2):
             raise ValueError(f"compose: other must be an SE2, got {type(other).__name__}")
         return self @ other
 
     def __matmul__(self, other: Any) -> Any:
         """``SE2 @ SE2`` -> SE2; ``SE2 @ SE2Batch`` -> SE2Batch; ``SE2 @ points`` (..., 2)."""
-        if type(other) is SE2:  # hot path: the pose composition, inline
+        if isinstance(other, SE2):  # hot path: the pose composition, inline
             t = self._t
             c = _cos(t)
             s = _sin(t)
@@ -549,8 +549,6 @@ class SE2:
             return obj
         if isinstance(other, SE2Batch):
             return SE2Batch._make(compose(self.to_array(), other._p))
-        if isinstance(other, SE2):
-            return self.compose(other)
         if isinstance(other, np.ndarray | list | tuple):
             pts = check_finite("point", other)
             if pts.ndim == 0 or pts.shape[-1] != 2:

@@ -141,7 +141,7 @@ def _first_order_se2(m1: SE2, C1: np.ndarray, m2: SE2, C2: np.ndarray) -> Uncert
             a22 + b22,
         ]
     ).reshape(3, 3)
-    return UncertainTransform._make(m1.compose(m2), C)
+    return UncertainTransform._make(m1 @ m2, C)
 
 
 class UncertainTransform:

@@ -121,6 +121,13 @@ def test_compose_method_equals_matmul_and_rejects_a_batch_item7():
     with pytest.raises(ValueError, match="other must be an SE2"):
         a.compose(SE2Batch.identity(2))
 
+    class Tagged(SE2):
+        pass
+
+    tagged = Tagged(0.53, 0.39, 0.15)
+    assert a.compose(tagged).to_array().tolist() == (a @ b).to_array().tolist()
+    assert (a @ tagged).to_array().tolist() == (a @ b).to_array().tolist()
+
 
 def test_compose_to_pi_and_between_item9():
     # REFERENCE_VALUES.md item 9 (GTSAM testPose2.cpp, compose_d / between with pi)
