@@ -42,6 +42,9 @@ DOMAIN_LOCK_DIR = Path("/tmp/orasis-ros-domains")
 DOMAIN_ORDER: tuple[int, ...] = (*range(70, 102), *range(10), *range(10, 60))
 
 DEFAULT_TIMEOUT = 10.0
+#: Re-send an idempotent service request (parameter get / set / describe) after this long
+#: without a reply [s] (see RosTestContext.call_service).
+PARAMETER_RESEND_S = 2.0
 POLL_INTERVAL = 0.02
 
 
@@ -459,7 +462,9 @@ class RosTestContext:
             req.parameters.append(param.to_parameter_msg())
         fq = node_name if node_name.startswith("/") else f"/{node_name}"
         return list(
-            self.call_service(SetParameters, f"{fq}/set_parameters", req, timeout, 2.0).results
+            self.call_service(
+                SetParameters, f"{fq}/set_parameters", req, timeout, PARAMETER_RESEND_S
+            ).results
         )
 
     def get_parameters(
@@ -471,7 +476,9 @@ class RosTestContext:
 
         req = GetParameters.Request(names=list(names))
         fq = node_name if node_name.startswith("/") else f"/{node_name}"
-        res = self.call_service(GetParameters, f"{fq}/get_parameters", req, timeout, 2.0)
+        res = self.call_service(
+            GetParameters, f"{fq}/get_parameters", req, timeout, PARAMETER_RESEND_S
+        )
         return {n: parameter_value_to_python(v) for n, v in zip(names, res.values, strict=True)}
 
 

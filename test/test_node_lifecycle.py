@@ -11,7 +11,7 @@ import signal
 import pytest
 
 from orasis_uncertainty.ros.estimator_node import PARAMETERS
-from ros_harness import RosTestContext
+from ros_harness import PARAMETER_RESEND_S, RosTestContext
 
 pytestmark = pytest.mark.ros
 
@@ -38,7 +38,11 @@ def test_estimator_declares_every_parameter_with_description_and_range(ros, esti
     names = [spec.name for spec in PARAMETERS]
     req = DescribeParameters.Request(names=names)
     res = ros.call_service(
-        DescribeParameters, "/estimator/describe_parameters", req, 15.0, resend_after=2.0
+        DescribeParameters,
+        "/estimator/describe_parameters",
+        req,
+        15.0,
+        resend_after=PARAMETER_RESEND_S,
     )
     by_name = {d.name: d for d in res.descriptors}
     assert set(by_name) == set(names)
