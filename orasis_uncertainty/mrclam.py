@@ -40,6 +40,7 @@ __all__ = [
     "MrclamDataset",
     "RobotRun",
     "estimate_command_delay",
+    "interpolate_groundtruth",
     "load_dataset",
     "merged_event_order",
     "read_table",
@@ -145,14 +146,24 @@ class RobotRun:
 
         Times outside the ground-truth span are clamped to its ends.
         """
-        gt = self.groundtruth
-        heading = np.unwrap(gt[:, 3])
-        t_arr = np.asarray(t, dtype=float)
-        x = np.interp(t_arr, gt[:, 0], gt[:, 1])
-        y = np.interp(t_arr, gt[:, 0], gt[:, 2])
-        th = np.interp(t_arr, gt[:, 0], heading)
+        x, y, th = interpolate_groundtruth(self.groundtruth, t)
         th = (th + np.pi) % (2.0 * np.pi) - np.pi
         return np.stack([x, y, th], axis=-1)
+
+
+def interpolate_groundtruth(
+    groundtruth: np.ndarray, t: np.ndarray | float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, y and the (unwrapped, not yet wrapped) heading of rows (time, x, y, theta) at time(s)
+    t, linearly interpolated; times outside the rows' span are clamped to its ends."""
+    heading = np.unwrap(groundtruth[:, 3])
+    t_arr = np.asarray(t, dtype=float)
+    stamps = groundtruth[:, 0]
+    return (
+        np.interp(t_arr, stamps, groundtruth[:, 1]),
+        np.interp(t_arr, stamps, groundtruth[:, 2]),
+        np.interp(t_arr, stamps, heading),
+    )
 
 
 @dataclass(frozen=True)

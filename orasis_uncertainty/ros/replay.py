@@ -1084,11 +1084,8 @@ def _groundtruth_in_odom(s: ReplayStream, t: float) -> np.ndarray:
     gt = s.groundtruth
     if gt.shape[0] == 0:
         raise ValueError("no ground truth inside the replayed span")
-    heading = np.unwrap(gt[:, 3])
-    world = np.array(
-        [np.interp(t, gt[:, 0], gt[:, 1]), np.interp(t, gt[:, 0], gt[:, 2]), 0.0], dtype=float
-    )
-    world[2] = g.wrap_angle(float(np.interp(t, gt[:, 0], heading)))
+    x, y, heading = mrclam.interpolate_groundtruth(gt, t)
+    world = np.array([x, y, g.wrap_angle(float(heading))], dtype=float)
     return g.compose(g.inverse(np.asarray(s.anchor_pose, dtype=float)), world)
 
 
