@@ -466,6 +466,12 @@ class SolveReport:
     max_step: float
 
 
+def _prior_is_leading(prior) -> bool:
+    """Whether the prior (``Component._prior_setup``) covers slots 0 .. p-1 in order, so its
+    Hessian block is the leading one (assembled without an index scatter)."""
+    return prior is not None and np.array_equal(prior[0], np.arange(len(prior[0])))
+
+
 def _residuals(g: Group, kind: str, Z: np.ndarray, Ta: np.ndarray, Tb: np.ndarray):
     """Residuals and Jacobians of stacked factors of one kind: r (K, m), Ja, Jb (K, m, D)."""
     d, D = g.dim, g.dof
@@ -937,7 +943,7 @@ class Component:
         free[self.dims(self.anchor)] = False
         free_idx = np.flatnonzero(free)
         prior = self._prior_setup()
-        contiguous_prior = prior is not None and np.array_equal(prior[0], np.arange(len(prior[0])))
+        contiguous_prior = _prior_is_leading(prior)
         T = self.T[:n].copy()
         groups = self._group_factors(factors)
 
@@ -1063,7 +1069,7 @@ class Component:
         gone = [f for f in factors if f.parent in gone_nodes or f.child in gone_nodes]
         kept = [f.fid for f in factors if not (f.parent in gone_nodes or f.child in gone_nodes)]
         prior = self._prior_setup()
-        contiguous = prior is not None and np.array_equal(prior[0], np.arange(len(prior[0])))
+        contiguous = _prior_is_leading(prior)
         T = self.T[:n].copy()
         H, gvec, _cost = self._assemble(self._group_factors(gone), prior, contiguous, T, True)
         involved = set(self.prior_nodes) if self.prior_mode == "snapshot" else set()
