@@ -19,9 +19,9 @@ def _requirements(name: str) -> list[str]:
 CONSOLE_SCRIPTS = [
     "estimator = orasis_uncertainty.ros.estimator_node:main",
     "simulator = orasis_uncertainty.ros.simulator_node:main",
-    "replay = orasis_uncertainty.ros.replay:main",
-    "orasis-report = orasis_uncertainty.report:main",
-    "orasis-demo = orasis_uncertainty.demo:main",
+    "replay = orasis_uncertainty.apps.replay:main",
+    "orasis-report = orasis_uncertainty.analysis.chain_report:main",
+    "orasis-demo = orasis_uncertainty.apps.demo:main",
 ]
 
 setup(

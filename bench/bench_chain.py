@@ -17,11 +17,7 @@ import time
 
 import numpy as np
 
-from orasis_uncertainty.chain import (
-    chain_moments,
-    compound_prefixes,
-    simulate_chains,
-)
+from orasis_uncertainty.uncertainty.chain import chain_moments, compound_prefixes, simulate_chains
 
 MEAN = np.array([1.0, 0.05, 0.02])
 COV = np.array([[0.01, 0.002, 0.001], [0.002, 0.02, -0.001], [0.001, -0.001, 0.01]])

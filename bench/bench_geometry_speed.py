@@ -30,9 +30,9 @@ from collections.abc import Callable
 import numpy as np
 from _common import best_of, call_loop, optional_gtsam
 
-from orasis_uncertainty import se2, se3
-from orasis_uncertainty.se2 import SE2, SE2Batch
-from orasis_uncertainty.se3 import SE3, SE3Batch
+from orasis_uncertainty.geometry import se2, se3
+from orasis_uncertainty.geometry.se2 import SE2, SE2Batch
+from orasis_uncertainty.geometry.se3 import SE3, SE3Batch
 
 gtsam = optional_gtsam()
 

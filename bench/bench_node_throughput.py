@@ -157,8 +157,8 @@ def observation_messages() -> list:
     iterates as on real data (identical observations stop it after the first step)."""
     from nav_msgs.msg import Odometry
 
+    from orasis_uncertainty.geometry.se2 import SE2
     from orasis_uncertainty.ros import conversions as cv
-    from orasis_uncertainty.se2 import SE2
 
     rng = np.random.default_rng(SEED)
     cov = np.zeros(36)
@@ -407,7 +407,7 @@ def in_process_cost() -> dict[str, float]:
     per observation (a preemption by another process on a loaded machine shows up there)."""
     from nav_msgs.msg import Odometry
 
-    from orasis_uncertainty.estimator import Estimator, EstimatorConfig
+    from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
     from orasis_uncertainty.ros import conversions as cv
 
     est = Estimator(EstimatorConfig(max_observation_rate=1e5, burst=1.0))
@@ -460,10 +460,10 @@ def in_process_keyframes(args) -> dict[str, float]:
     (``time.thread_time``) per odometry message (mean, p99, max: the worst is a window's
     closing solve) and per observation (mean over the stream, and over the last 25 % of it,
     when the window holds the most keyframes)."""
-    from orasis_uncertainty.estimator import Estimator, EstimatorConfig
+    from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
+    from orasis_uncertainty.geometry.se2 import SE2
     from orasis_uncertainty.ros import conversions as cv
-    from orasis_uncertainty.se2 import SE2
-    from orasis_uncertainty.uncertain_transform import UncertainTransform
+    from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
     store = {}
     if args.store_window is not None:

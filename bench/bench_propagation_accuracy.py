@@ -23,11 +23,11 @@ from _common import best_of
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from orasis_uncertainty import propagation as prop
-from orasis_uncertainty import se2
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.geometry import se2
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
+from orasis_uncertainty.uncertainty import propagation as prop
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 METHODS = ("first_order", "second_order", "fourth_order", "sigma_point", "cubature", "precise")
 

@@ -34,10 +34,10 @@ import time
 
 import numpy as np
 
-from orasis_uncertainty import se2, se3
-from orasis_uncertainty.pose_graph import Group
-from orasis_uncertainty.store import TransformStore
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.geometry import se2, se3
+from orasis_uncertainty.mapping.pose_graph import Group
+from orasis_uncertainty.mapping.store import TransformStore
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 try:  # optional peer
     import gtsam

@@ -28,10 +28,13 @@ import tracemalloc
 import numpy as np
 from _common import best_of, call_loop, optional_gtsam
 
-from orasis_uncertainty import so3
-from orasis_uncertainty.se2 import SE2, SE2Batch
-from orasis_uncertainty.se3 import SE3, SE3Batch
-from orasis_uncertainty.uncertain_transform import UncertainTransform, UncertainTransformBatch
+from orasis_uncertainty.geometry import so3
+from orasis_uncertainty.geometry.se2 import SE2, SE2Batch
+from orasis_uncertainty.geometry.se3 import SE3, SE3Batch
+from orasis_uncertainty.uncertainty.uncertain_transform import (
+    UncertainTransform,
+    UncertainTransformBatch,
+)
 
 gtsam = optional_gtsam()
 

@@ -1,43 +1,40 @@
 """orasis_uncertainty: uncertain relative transforms on SE(2) and SE(3).
 
-The math core (geometry, uncertainty propagation, the store, chains) is pure numpy and
-imports without rclpy; the ROS layer lives in ``orasis_uncertainty.ros``.
+Layers, each a subpackage that imports only lower ones:
 
-Public names are resolved lazily, so ``import orasis_uncertainty`` stays cheap and a
-missing optional piece fails only when it is used.
+- ``geometry``: SO(3), SE(2), SE(3) and argument checks;
+- ``uncertainty``: the uncertain transform, propagation methods, cubature, chains, statistics;
+- ``models``: motion and sensor models;
+- ``mapping``: the pose graph, the relative-transform store and its persistence;
+- ``estimation``: the estimator that turns odometry and readings into store updates;
+- ``simulation``, ``datasets``, ``evaluation``, ``analysis``: tools built on the estimator;
+- ``ros``: the ROS 2 nodes and message conversions (the only layer that imports rclpy);
+- ``apps``: the command-line programs.
+
+The names below are the library's public entry points.
 """
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from orasis_uncertainty.geometry.se2 import SE2, SE2Batch
+from orasis_uncertainty.geometry.se3 import SE3, SE3Batch
+from orasis_uncertainty.mapping.store import RelationResult, TransformStore
+from orasis_uncertainty.uncertainty.chain import chain_moments, compound_chain, compound_prefixes
+from orasis_uncertainty.uncertainty.uncertain_transform import (
+    UncertainTransform,
+    UncertainTransformBatch,
+)
 
-# public name -> module (relative to this package) that defines it
-_EXPORTS = {
-    "SE2": "se2",
-    "SE2Batch": "se2",
-    "SE3": "se3",
-    "SE3Batch": "se3",
-    "UncertainTransform": "uncertain_transform",
-    "UncertainTransformBatch": "uncertain_transform",
-    "compound_chain": "chain",
-    "compound_prefixes": "chain",
-    "chain_moments": "chain",
-    "TransformStore": "store",
-    "RelationResult": "store",
-}
-
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'orasis_uncertainty' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__all__ = [
+    "SE2",
+    "SE3",
+    "RelationResult",
+    "SE2Batch",
+    "SE3Batch",
+    "TransformStore",
+    "UncertainTransform",
+    "UncertainTransformBatch",
+    "chain_moments",
+    "compound_chain",
+    "compound_prefixes",
+]

@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.ros import conversions as cv
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 from ros_harness import NodeProcess, RosTestContext, wait_until
 
 

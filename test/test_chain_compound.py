@@ -8,15 +8,18 @@ import time
 import numpy as np
 import pytest
 
-from orasis_uncertainty import so3
-from orasis_uncertainty.chain import (
+from orasis_uncertainty.geometry import so3
+from orasis_uncertainty.geometry.se2 import SE2, SE2Batch
+from orasis_uncertainty.geometry.se3 import SE3, SE3Batch
+from orasis_uncertainty.uncertainty.chain import (
     chain_first_order,
     compound_chain,
     compound_prefixes,
 )
-from orasis_uncertainty.se2 import SE2, SE2Batch
-from orasis_uncertainty.se3 import SE3, SE3Batch
-from orasis_uncertainty.uncertain_transform import UncertainTransform, UncertainTransformBatch
+from orasis_uncertainty.uncertainty.uncertain_transform import (
+    UncertainTransform,
+    UncertainTransformBatch,
+)
 
 
 def _random_cov(rng, d, scale):

@@ -8,8 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from orasis_uncertainty import se3, so3
-from orasis_uncertainty.chain import (
+from orasis_uncertainty.geometry import se3, so3
+from orasis_uncertainty.uncertainty.chain import (
     chain_moments,
     eigenvalue_ratio,
     isotropic_rotation_mean,

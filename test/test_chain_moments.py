@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from orasis_uncertainty.chain import (
+from orasis_uncertainty.uncertainty.chain import (
     chain_first_order,
     chain_moments,
     chain_moments_from_increments,
@@ -235,7 +235,7 @@ def test_bad_input_raises_value_error_naming_it(mean, cov, n, match):
 def test_node_based_recursion_equals_closed_form_for_the_smith_cheeseman_law(s_theta):
     # Gauss-Hermite nodes of the Smith-Cheeseman Gaussian (20^3 nodes) in the general
     # recursion reproduce the closed-form coefficients.
-    from orasis_uncertainty.cubature import gauss_hermite
+    from orasis_uncertainty.uncertainty.cubature import gauss_hermite
 
     C = _cov(s_theta)
     z, w = gauss_hermite(3, 20)

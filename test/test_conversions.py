@@ -14,12 +14,12 @@ from nav_msgs.msg import Odometry
 from node_helpers import odometry_msg
 from visualization_msgs.msg import Marker, MarkerArray
 
-from orasis_uncertainty import so3
+from orasis_uncertainty.geometry import so3
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
 from orasis_uncertainty.ros import conversions as cv
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.statistics import chi2_quantile
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.uncertainty.statistics import chi2_quantile
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 COV2 = np.array([[0.04, 0.01, 0.002], [0.01, 0.09, -0.003], [0.002, -0.003, 0.02]])
 

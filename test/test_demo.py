@@ -54,7 +54,7 @@ def test_map_figure_draws_ellipses_and_nees_band(tmp_path: Path):
     pytest.importorskip("matplotlib")
     import numpy as np
 
-    from orasis_uncertainty import plotting
+    from orasis_uncertainty.evaluation import plotting
 
     ring = plotting.ellipse_points(np.zeros(2), np.diag([4.0, 1.0]), 0.95, n=360)
     # the 95 % contour of N(0, diag(4, 1)): semi-axes 2 sqrt(5.991) and sqrt(5.991)

@@ -1,4 +1,4 @@
-"""The pure Estimator (orasis_uncertainty.estimator): odometry, observations, relations,
+"""The pure Estimator (orasis_uncertainty.estimation.estimator): odometry, observations, relations,
 the refusal rules and the queries. No ROS.
 
 Example 2 is R. Schott's (shared/seed): D*_O2B = D_O2B n (D_O1O2^-1 o D_O1B).
@@ -12,15 +12,15 @@ import math
 import numpy as np
 import pytest
 
-from orasis_uncertainty.estimator import (
+from orasis_uncertainty.estimation.estimator import (
     Estimator,
     EstimatorConfig,
     Outcome,
     motion_noise_covariance,
 )
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 C_OBS = np.diag([0.04, 0.03, 0.01])
 

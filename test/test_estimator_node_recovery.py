@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from node_helpers import EstimatorClient, cov36_2d, msg_pose2, odometry_msg, pose_stamped_msg
 
-from orasis_uncertainty.se2 import SE2
+from orasis_uncertainty.geometry.se2 import SE2
 
 pytestmark = pytest.mark.ros
 

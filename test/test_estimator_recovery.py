@@ -15,10 +15,10 @@ import math
 import numpy as np
 import pytest
 
-from orasis_uncertainty.estimator import Estimator, EstimatorConfig
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 BEACONS = {
     f"b{i}": 4.5 * np.array([math.cos(2 * math.pi * i / 8), math.sin(2 * math.pi * i / 8)])
@@ -289,7 +289,7 @@ def test_joint_test_statistic_is_chi_square_with_readings_dof_minus_pose_dof():
     # trial with a diffuse offset prior, relinearized once, has the chi-square(6 - 3) mean
     # and tail. Standard error of the mean sqrt(6 / 200) = 0.17; the map is one fixed draw
     # (its error, ~6 % of the readings' variance, is not resampled).
-    from orasis_uncertainty.statistics import chi2_quantile
+    from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 
     est, truth, _ = simulate(steps=150)
     est.odometry_increment(UncertainTransform(SE2(0.0, 0.0, 0.3), np.eye(3) * 1e-9), 15.05)

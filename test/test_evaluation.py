@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from orasis_uncertainty import evaluation as ev
-from orasis_uncertainty.statistics import nees_band
+from orasis_uncertainty.evaluation import metrics as ev
+from orasis_uncertainty.uncertainty.statistics import nees_band
 
 
 def test_shared_band_of_independent_landmarks_is_the_chi_square_band():

@@ -64,16 +64,16 @@ def _imported_modules(tree: ast.AST) -> list[tuple[int, str]]:
     return found
 
 
-def test_no_ros_import_outside_the_ros_subpackage():
+def test_no_ros_import_below_the_ros_and_apps_layers():
     offenders = []
     for path in _python_files(PACKAGE_DIR):
-        if (PACKAGE_DIR / "ros") in path.parents:
+        if (PACKAGE_DIR / "ros") in path.parents or (PACKAGE_DIR / "apps") in path.parents:
             continue
         tree = ast.parse(path.read_text(), filename=str(path))
         for lineno, module in _imported_modules(tree):
             if module.split(".")[0] in ROS_MODULES:
                 offenders.append(f"{path.relative_to(REPO_ROOT)}:{lineno} imports {module}")
-    assert not offenders, "move ROS code into orasis_uncertainty/ros/: " + "; ".join(offenders)
+    assert not offenders, "move ROS code into ros/ or apps/: " + "; ".join(offenders)
 
 
 def test_ros_code_avoids_rclpy_portability_traps():

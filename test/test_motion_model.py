@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from orasis_uncertainty import motion_model as mm
-from orasis_uncertainty import se2
+from orasis_uncertainty.geometry import se2
+from orasis_uncertainty.models import motion_model as mm
 
 
 def test_constant_commands_integrate_to_the_exact_arc_and_line():

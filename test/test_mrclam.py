@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from orasis_uncertainty import mrclam
+from orasis_uncertainty.datasets import mrclam
 
 _CANDIDATES = [
     os.environ.get("ORASIS_MRCLAM_DATASET", ""),

@@ -23,7 +23,7 @@ def test_readme_parameter_table_is_the_declared_table():
 
 
 def test_readme_names_every_refusal_reason():
-    from orasis_uncertainty.estimator import REJECT_REASONS
+    from orasis_uncertainty.estimation.estimator import REJECT_REASONS
     from orasis_uncertainty.ros.conversions import REASONS
 
     section = _section5()

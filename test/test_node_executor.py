@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from node_helpers import EstimatorClient, cov36_2d, odometry_msg
 
-from orasis_uncertainty.se2 import SE2
+from orasis_uncertainty.geometry.se2 import SE2
 from ros_harness import wait_until
 
 pytestmark = pytest.mark.ros

@@ -13,11 +13,11 @@ import pytest
 from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message, serialize_message
 
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
 from orasis_uncertainty.ros import conversions as conv
 from orasis_uncertainty.ros.odometry_cdr import odometry_bytes, odometry_view, read_odometry
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 
 def _message(frame: str, child: str, pose: tuple, cov: np.ndarray) -> Odometry:

@@ -29,8 +29,8 @@ from node_helpers import (
     pose_stamped_msg,
 )
 
+from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.ros import conversions as cv
-from orasis_uncertainty.se2 import SE2
 from ros_harness import DEFAULT_PARAMS_FILE, ProcessFactory, RosTestContext, allocate_domain_id
 
 pytestmark = pytest.mark.ros

@@ -30,10 +30,10 @@ from node_helpers import (
     relation_msg,
 )
 
+from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.ros import conversions as cv
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.statistics import chi2_quantile
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.uncertainty.statistics import chi2_quantile
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 from ros_harness import DEFAULT_PARAMS_FILE, ProcessFactory, RosTestContext, allocate_domain_id
 
 pytestmark = pytest.mark.ros
@@ -255,7 +255,7 @@ def test_observation_from_a_mounted_sensor_is_compounded_with_the_mount(node):
 def test_3d_odometry_on_odom_topic_and_observation(ros, estimator_process):
     from nav_msgs.msg import Odometry
 
-    from orasis_uncertainty.se3 import SE3
+    from orasis_uncertainty.geometry.se3 import SE3
 
     proc = estimator_process(params={**FAST, "dimension": 3, "use_odom_topic": True})
     node = EstimatorClient(ros, proc)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from node_helpers import EstimatorClient, msg_cov2, msg_pose2
 
-from orasis_uncertainty.se2 import SE2
+from orasis_uncertainty.geometry.se2 import SE2
 
 pytestmark = pytest.mark.ros
 

@@ -27,9 +27,9 @@ PACKAGE = "orasis_uncertainty"
 ENTRY_POINTS = {
     "estimator": "orasis_uncertainty.ros.estimator_node:main",
     "simulator": "orasis_uncertainty.ros.simulator_node:main",
-    "replay": "orasis_uncertainty.ros.replay:main",
-    "orasis-report": "orasis_uncertainty.report:main",
-    "orasis-demo": "orasis_uncertainty.demo:main",
+    "replay": "orasis_uncertainty.apps.replay:main",
+    "orasis-report": "orasis_uncertainty.analysis.chain_report:main",
+    "orasis-demo": "orasis_uncertainty.apps.demo:main",
 }
 
 # Issue 2: exec_depend / test_depend of package.xml.
@@ -189,8 +189,17 @@ def test_parameters_markdown_lists_every_parameter_once():
 
 
 def _core_modules() -> list[str]:
+    # every module below the ROS layer and the apps
     pkg = REPO_ROOT / PACKAGE
-    names = sorted(p.stem for p in pkg.glob("*.py") if p.stem != "__init__")
+    names = []
+    for path in sorted(pkg.rglob("*.py")):
+        parts = path.relative_to(pkg).with_suffix("").parts
+        if parts[0] in ("ros", "apps"):
+            continue
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        if parts:
+            names.append(".".join(parts))
     return [PACKAGE, *(f"{PACKAGE}.{n}" for n in names)]
 
 
@@ -210,12 +219,11 @@ for mod in sys.argv[2:]:
     except BaseException as exc:
         report[mod] = f"{type(exc).__name__}: {exc}"
 import orasis_uncertainty as pkg
-for name, mod in pkg._EXPORTS.items():
-    if report.get(f"orasis_uncertainty.{mod}") == "ok":
-        try:
-            getattr(pkg, name)
-        except BaseException as exc:
-            report[f"orasis_uncertainty.{name}"] = f"{type(exc).__name__}: {exc}"
+for name in pkg.__all__:
+    try:
+        getattr(pkg, name)
+    except BaseException as exc:
+        report[f"orasis_uncertainty.{name}"] = f"{type(exc).__name__}: {exc}"
 report["loaded ROS modules"] = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
 print(json.dumps(report))
 """

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from orasis_uncertainty.persistence import SCHEMA_VERSION, states_equal, store_state
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.store import TransformStore
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
+from orasis_uncertainty.mapping.persistence import SCHEMA_VERSION, states_equal, store_state
+from orasis_uncertainty.mapping.store import TransformStore
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -107,10 +107,10 @@ _WRITER = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from orasis_uncertainty import persistence
-    from orasis_uncertainty.se2 import SE2
-    from orasis_uncertainty.store import TransformStore
-    from orasis_uncertainty.uncertain_transform import UncertainTransform
+    from orasis_uncertainty.mapping import persistence
+    from orasis_uncertainty.geometry.se2 import SE2
+    from orasis_uncertainty.mapping.store import TransformStore
+    from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
     s = TransformStore(2, auto_solve=False)
     C = np.diag([0.01, 0.02, 0.003])

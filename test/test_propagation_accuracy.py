@@ -14,11 +14,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from orasis_uncertainty import propagation as prop
-from orasis_uncertainty import se2
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.geometry import se2
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
+from orasis_uncertainty.uncertainty import propagation as prop
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 G3 = prop.SE3_GROUP
 G2 = prop.SE2_GROUP

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from test_mrclam import dataset6_path
 
-from orasis_uncertainty.ros import replay
+from orasis_uncertainty.apps import replay
 
 SLICE = {"robot": 2, "start": 120.0, "duration": 40.0}
 JSON_KEYS = (
@@ -57,7 +57,7 @@ def test_readings_are_thinned_per_landmark_and_inflated(stream):
     assert replay.correlation_inflation(0.0, 7.4) == 1.0
     # each observation: the calibrated range and its bearing, with the covariance of the
     # sensor model whose range and bearing variances carry their own AR(1) factor
-    from orasis_uncertainty import motion_model as mm
+    from orasis_uncertainty.models import motion_model as mm
 
     rng = np.linalg.norm(stream.obs_point, axis=1)
     bearing = np.arctan2(stream.obs_point[:, 1], stream.obs_point[:, 0])
@@ -77,7 +77,7 @@ def test_readings_are_thinned_per_landmark_and_inflated(stream):
 def test_ranges_are_calibrated_before_they_become_points(stream):
     import dataclasses
 
-    from orasis_uncertainty import motion_model as mm
+    from orasis_uncertainty.models import motion_model as mm
 
     raw = replay.build_stream(
         dataclasses.replace(stream.options, range_calibration=mm.RangeCalibration.none())
@@ -94,9 +94,9 @@ def test_ranges_are_calibrated_before_they_become_points(stream):
 def test_odometry_messages_carry_the_motion_model_increments(stream):
     # what the estimator derives from two consecutive messages ("difference" covariance) is the
     # motion model's own increment covariance
-    from orasis_uncertainty import motion_model as mm
-    from orasis_uncertainty.se2 import SE2
-    from orasis_uncertainty.uncertain_transform import UncertainTransform
+    from orasis_uncertainty.geometry.se2 import SE2
+    from orasis_uncertainty.models import motion_model as mm
+    from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
     k = 50
     a = UncertainTransform.from_parent_cov(SE2(*stream.poses[k]), stream.parent_covs[k])
@@ -117,7 +117,7 @@ def test_odometry_messages_carry_the_motion_model_increments(stream):
 
 
 def _commands(stream):
-    from orasis_uncertainty import mrclam
+    from orasis_uncertainty.datasets import mrclam
 
     run = mrclam.load_dataset(stream.options.dataset).load_robot(stream.options.robot)
     cmd = run.odometry.copy()
@@ -130,7 +130,7 @@ def test_offline_slice_writes_the_summary_without_importing_rclpy(tmp_path):
     out = tmp_path / "summary.json"
     code = (
         "import sys\n"
-        "from orasis_uncertainty.ros import replay\n"
+        "from orasis_uncertainty.apps import replay\n"
         f"rc = replay.main([{str(dataset6_path())!r}, '--robot', '2', '--offline', '--quiet',\n"
         f"    '--start', '120', '--duration', '40', '--json', {str(out)!r}])\n"
         "assert 'rclpy' not in sys.modules, 'rclpy imported on the offline path'\n"
@@ -246,7 +246,7 @@ def test_online_replay_passes_the_store_window_to_the_node(ros_domain):
 
 
 def test_best_fit_alignment_recovers_a_rigid_motion():
-    from orasis_uncertainty import evaluation as ev
+    from orasis_uncertainty.evaluation import metrics as ev
 
     rng = np.random.default_rng(4)
     pts = rng.uniform(-5, 5, size=(8, 2))
@@ -258,7 +258,7 @@ def test_best_fit_alignment_recovers_a_rigid_motion():
 
 
 def test_beacon_errors_align_with_the_anchor_pose_and_rotate_covariances():
-    from orasis_uncertainty import evaluation as ev
+    from orasis_uncertainty.evaluation import metrics as ev
 
     anchor = np.array([2.0, 1.0, np.pi / 2])
     truth = {"a": np.array([2.0, 4.0]), "b": np.array([0.0, 1.0])}
@@ -281,8 +281,8 @@ def test_beacon_errors_align_with_the_anchor_pose_and_rotate_covariances():
 
 
 def test_nees_summary_uses_the_chi_square_band_of_the_trials():
-    from orasis_uncertainty import evaluation as ev
-    from orasis_uncertainty.statistics import nees_band
+    from orasis_uncertainty.evaluation import metrics as ev
+    from orasis_uncertainty.uncertainty.statistics import nees_band
 
     s = ev.nees_summary(np.array([1.0, 2.0, 3.0]), dof=2)
     assert s["mean_nees"] == pytest.approx(2.0)
@@ -297,7 +297,7 @@ def test_batch_reference_recovers_a_consistent_map_and_gates_a_gross_error(strea
     # One reading then moved by 3 m must be gated and leave the others where they were.
     import dataclasses
 
-    from orasis_uncertainty import se2
+    from orasis_uncertainty.geometry import se2
 
     first: dict[str, np.ndarray] = {}
     points = stream.obs_point.copy()

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from test_mrclam import dataset6_path
 
-from orasis_uncertainty import evaluation as ev
-from orasis_uncertainty import se2
-from orasis_uncertainty.ros import replay
+from orasis_uncertainty.apps import replay
+from orasis_uncertainty.evaluation import metrics as ev
+from orasis_uncertainty.geometry import se2
 
 
 @pytest.fixture(scope="module")

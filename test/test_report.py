@@ -8,7 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from orasis_uncertainty.report import hilare_area_ratio, main, passability_probability
+from orasis_uncertainty.analysis.chain_report import (
+    hilare_area_ratio,
+    main,
+    passability_probability,
+)
 
 FIGURES = {
     "chain_trace_vs_n.png",

@@ -20,8 +20,8 @@ from numeric_helpers import (
     right_minus,
 )
 
-from orasis_uncertainty import se2
-from orasis_uncertainty.se2 import SE2, SE2Batch
+from orasis_uncertainty.geometry import se2
+from orasis_uncertainty.geometry.se2 import SE2, SE2Batch
 
 PI = math.pi
 

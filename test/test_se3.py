@@ -18,8 +18,8 @@ from numeric_helpers import (
     right_minus,
 )
 
-from orasis_uncertainty import se3, so3
-from orasis_uncertainty.se3 import SE3, SE3Batch
+from orasis_uncertainty.geometry import se3, so3
+from orasis_uncertainty.geometry.se3 import SE3, SE3Batch
 
 PI = math.pi
 

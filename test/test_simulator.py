@@ -8,9 +8,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from orasis_uncertainty import se2
+from orasis_uncertainty.geometry import se2
 from orasis_uncertainty.ros.simulator_node import SimConfig, Simulation
-from orasis_uncertainty.statistics import nees_band
+from orasis_uncertainty.uncertainty.statistics import nees_band
 
 
 def test_same_seed_same_run_other_seed_other_run():

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from numeric_helpers import assert_close, expm, numeric_jacobian
 
-from orasis_uncertainty import so3
+from orasis_uncertainty.geometry import so3
 
 PI = math.pi
 

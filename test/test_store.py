@@ -12,12 +12,12 @@ import math
 import numpy as np
 import pytest
 
-from orasis_uncertainty.persistence import states_equal, store_state
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.statistics import chi2_quantile
-from orasis_uncertainty.store import TransformStore
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
+from orasis_uncertainty.mapping.persistence import states_equal, store_state
+from orasis_uncertainty.mapping.store import TransformStore
+from orasis_uncertainty.uncertainty.statistics import chi2_quantile
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 C2 = np.diag([0.01, 0.02, 0.003])
 C3 = np.diag([0.01, 0.02, 0.015, 0.002, 0.003, 0.004])

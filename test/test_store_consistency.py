@@ -15,12 +15,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from orasis_uncertainty.pose_graph import Group
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.statistics import nees_band
-from orasis_uncertainty.store import TransformStore
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
+from orasis_uncertainty.mapping.pose_graph import Group
+from orasis_uncertainty.mapping.store import TransformStore
+from orasis_uncertainty.uncertainty.statistics import nees_band
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 
 def _pose(dim, T):

@@ -14,11 +14,11 @@ import math
 import numpy as np
 import pytest
 
-from orasis_uncertainty import pose_graph as pg
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.mapping import pose_graph as pg
+from orasis_uncertainty.mapping.store import TransformStore, _parse_se2
 from orasis_uncertainty.ros import conversions as cv
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.store import TransformStore, _parse_se2
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 Odometry = pytest.importorskip("nav_msgs.msg").Odometry
 
@@ -215,7 +215,7 @@ def test_se2_retract_and_in_place_retract_equal_composition_with_exp(scale):
 
 @pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-3, 0.1, 0.3, 1.0])
 def test_se3_single_right_jacobians_equal_the_se3_module(scale):
-    from orasis_uncertainty import se3
+    from orasis_uncertainty.geometry import se3
 
     rng = np.random.default_rng(4)
     for _ in range(20):
@@ -234,7 +234,7 @@ def _general_36_3d(ut):
 
 
 def test_3d_message_fast_path_equals_from_parent_cov_and_information():
-    from orasis_uncertainty.se3 import SE3
+    from orasis_uncertainty.geometry.se3 import SE3
 
     rng = np.random.default_rng(12)
     for _ in range(10):

@@ -15,13 +15,13 @@ import math
 import numpy as np
 import pytest
 
-from orasis_uncertainty.estimator import Estimator, EstimatorConfig
-from orasis_uncertainty.persistence import states_equal, store_state
+from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.mapping.persistence import states_equal, store_state
+from orasis_uncertainty.mapping.store import TransformStore
 from orasis_uncertainty.ros.simulator_node import SimConfig, Simulation
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.statistics import chi2_quantile
-from orasis_uncertainty.store import TransformStore
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.uncertainty.statistics import chi2_quantile
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 C_ODO = np.diag([0.01**2, 0.01**2, 0.01**2])
 BEACONS = np.array([[2.0, 1.0], [-1.0, 2.5], [0.5, -2.0], [3.0, -1.5]])

@@ -15,12 +15,12 @@ import math
 import numpy as np
 import pytest
 
-from orasis_uncertainty import pose_graph as pg
-from orasis_uncertainty import store as store_mod
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.store import TransformStore
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
+from orasis_uncertainty.mapping import pose_graph as pg
+from orasis_uncertainty.mapping import store as store_mod
+from orasis_uncertainty.mapping.store import TransformStore
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 C_ODO = np.diag([0.01**2, 0.01**2, 0.01**2])
 BEACONS = np.array([[2.0, 1.0], [-1.0, 2.5], [0.5, -2.0], [3.0, -1.5]])

@@ -16,12 +16,12 @@ import pytest
 import test_store_window
 from test_store_window import _mc_nees
 
-import orasis_uncertainty.estimator as est
-from orasis_uncertainty.persistence import states_equal, store_state
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.statistics import chi2_quantile
-from orasis_uncertainty.store import TransformStore
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+import orasis_uncertainty.estimation.estimator as est
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.mapping.persistence import states_equal, store_state
+from orasis_uncertainty.mapping.store import TransformStore
+from orasis_uncertainty.uncertainty.statistics import chi2_quantile
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 BEACONS = np.array([[2.0, 1.0], [-1.0, 2.5], [0.5, -2.0], [3.0, -1.5], [-2.0, -1.0]])
 
@@ -275,7 +275,7 @@ def test_capped_long_window_is_consistent_on_simulated_runs(monkeypatch):
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_copy_is_independent_of_the_original(dim):
-    from orasis_uncertainty.se3 import SE3
+    from orasis_uncertainty.geometry.se3 import SE3
 
     def rel(x, y, yaw, var=1e-3):
         if dim == 2:
@@ -316,7 +316,7 @@ def test_sliding_window_with_capped_resolves_marginalizes_at_the_same_optimum():
 
 
 def test_capped_resolves_in_3d_answer_as_with_the_full_inverse():
-    from orasis_uncertainty.se3 import SE3
+    from orasis_uncertainty.geometry.se3 import SE3
 
     rng = np.random.default_rng(11)
     skip, full = (

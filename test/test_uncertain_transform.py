@@ -11,10 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from orasis_uncertainty import so3
-from orasis_uncertainty.se2 import SE2, SE2Batch
-from orasis_uncertainty.se3 import SE3, SE3Batch
-from orasis_uncertainty.uncertain_transform import UncertainTransform as UT  # noqa: N817
+from orasis_uncertainty.geometry import so3
+from orasis_uncertainty.geometry.se2 import SE2, SE2Batch
+from orasis_uncertainty.geometry.se3 import SE3, SE3Batch
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform as UT  # noqa: N817
 
 # Smith-Cheeseman first order, REFERENCE_VALUES.md (re-derived, checked against central
 # differences; gtsam 4.3.0 agrees): p1 = (1, 0.5, 0.4), p2 = (2, -0.3, 0.7).
@@ -62,7 +62,7 @@ def test_first_order_compound_se3_is_adjoint_sandwich():
 
 def test_matmul_uses_default_method():
     a, b = UT(P1, S1), UT(P2, S2)
-    from orasis_uncertainty.propagation import DEFAULT_METHOD
+    from orasis_uncertainty.uncertainty.propagation import DEFAULT_METHOD
 
     np.testing.assert_allclose((a @ b).cov, a.compound(b, DEFAULT_METHOD).cov, atol=1e-15)
 
@@ -131,7 +131,7 @@ def test_merge_large_difference_is_a_stationary_point():
     M2 = P1 @ SE2.exp(np.array([0.8, -0.5, 1.0]))
     m = UT(P1, C1).merge(UT(M2, C2))
     X = m.mean
-    from orasis_uncertainty import se2
+    from orasis_uncertainty.geometry import se2
 
     r1 = P1.between(X).log()
     r2 = M2.between(X).log()
@@ -153,7 +153,7 @@ def test_merge_se3_symmetric_and_stationary():
     b = UT(M2, C2).merge(UT(M1, C1))
     assert a.mean.is_close(b.mean, 1e-8)
     np.testing.assert_allclose(a.cov, b.cov, atol=1e-8)
-    from orasis_uncertainty import se3
+    from orasis_uncertainty.geometry import se3
 
     r1, r2 = M1.between(a.mean).log(), M2.between(a.mean).log()
     g = se3.inverse_right_jacobian(r1).T @ np.linalg.solve(C1, r1)
@@ -198,7 +198,7 @@ def test_parent_cov_means_additive_position_and_fixed_axis_rotation_se3():
 
 
 def _between_batch(m: SE3, b: SE3Batch):
-    from orasis_uncertainty import se3
+    from orasis_uncertainty.geometry import se3
 
     return se3.between(m.rotation, m.translation, b.rotation, b.translation)
 
@@ -319,7 +319,7 @@ def test_bad_mean_and_mismatched_groups_raise():
 
 
 def test_batch_first_order_compound_matches_single_se2_and_se3():
-    from orasis_uncertainty.uncertain_transform import UncertainTransformBatch
+    from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransformBatch
 
     rng = np.random.default_rng(12)
     n = 50
@@ -351,7 +351,7 @@ def test_batch_first_order_compound_matches_single_se2_and_se3():
 
 
 def test_batch_rejects_bad_covariances_naming_the_row():
-    from orasis_uncertainty.uncertain_transform import UncertainTransformBatch
+    from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransformBatch
 
     covs = np.tile(np.eye(3), (10, 1, 1))
     covs[7, 0, 1] = 0.5

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from orasis_uncertainty.validation import (
+from orasis_uncertainty.geometry.validation import (
     check_covariance,
     check_finite,
     check_quaternion,

@@ -31,11 +31,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from orasis_uncertainty import so3
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.statistics import chi2_quantile
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.geometry import so3
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
+from orasis_uncertainty.uncertainty.statistics import chi2_quantile
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 __all__ = [
     "NOT_MEASURED_VARIANCE",

@@ -2,8 +2,8 @@
 config/estimator.yaml``): messages -> conversions -> Estimator/store -> conversions -> messages.
 
 The node only translates: every decision (odometry increments, gating, stamps, flood
-protection, counters) is in :class:`orasis_uncertainty.estimator.Estimator`, every message
-layout in :mod:`orasis_uncertainty.ros.conversions`.
+protection, counters) is in :class:`~orasis_uncertainty.estimation.estimator.Estimator`,
+every message layout in :mod:`orasis_uncertainty.ros.conversions`.
 
 Interface (relative names, so they can be remapped; README section 5 is the reference):
 
@@ -84,12 +84,16 @@ from rclpy.qos import (
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from orasis_uncertainty.estimator import RECOVERY_MAX_READINGS, Estimator, EstimatorConfig
+from orasis_uncertainty.estimation.estimator import (
+    RECOVERY_MAX_READINGS,
+    Estimator,
+    EstimatorConfig,
+)
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
 from orasis_uncertainty.ros import conversions as conv
 from orasis_uncertainty.ros.odometry_cdr import odometry_bytes, read_odometry
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 NODE_NAME = "estimator"
 

@@ -18,7 +18,7 @@ from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message
 
 from orasis_uncertainty.ros import conversions as conv
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 _CDR_LE = b"\x00\x01"  # encapsulation: plain CDR (XCDR1), little endian (Fast DDS, Cyclone)
 _U32 = struct.Struct("<I")

@@ -9,7 +9,7 @@ yaw rate ``speed / radius`` plus ``wiggle`` sin(2 pi t / ``wiggle_period``), sta
 Noise (drawn, then reported honestly with the same model):
 
 - motion: each step's true motion is the commanded arc times Exp(xi), xi ~ N(0, Q) with Q
-  from :class:`~orasis_uncertainty.motion_model.MotionNoise` (``k_along`` ... ``k_drift``
+  from :class:`~orasis_uncertainty.models.motion_model.MotionNoise` (``k_along`` ... ``k_drift``
   parameters, per unit of path); the odometry reports the commanded arcs integrated, with the
   first-order cumulative covariance of that model, which grows without bound;
 - observations (``observation_rate``, beacons within ``max_range``): range-bearing with
@@ -42,10 +42,10 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .. import motion_model as mm
-from .. import se2
-from ..se2 import SE2
-from ..uncertain_transform import UncertainTransform
+from orasis_uncertainty.geometry import se2
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.models import motion_model as mm
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 __all__ = ["Observation", "SimConfig", "Simulation", "main"]
 
@@ -339,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-    from . import conversions as conv
+    from orasis_uncertainty.ros import conversions as conv
 
     rclpy.init(args=argv if argv is not None else sys.argv)
     node = rclpy.create_node("simulator")

@@ -78,8 +78,8 @@ from typing import Any
 
 import numpy as np
 
-from . import se2, se3, so3
-from .cubature import gauss_hermite, unscented
+from orasis_uncertainty.geometry import se2, se3, so3
+from orasis_uncertainty.uncertainty.cubature import gauss_hermite, unscented
 
 __all__ = [
     "DEFAULT_METHOD",

@@ -71,7 +71,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import se2
+from orasis_uncertainty.geometry import se2
 
 __all__ = [
     "MotionNoise",

@@ -3,8 +3,8 @@
 Every function accepts any leading batch shape: a rotation vector is ``(..., 3)``, a matrix
 ``(..., 3, 3)``, a quaternion ``(..., 4)`` in the order (x, y, z, w) (the ROS order).
 No Python loop over the batch. These raw functions do not validate their input (they
-are the hot path); the public classes in :mod:`orasis_uncertainty.se3` do, through
-:mod:`orasis_uncertainty.validation`.
+are the hot path); the public classes in :mod:`orasis_uncertainty.geometry.se3` do, through
+:mod:`orasis_uncertainty.geometry.validation`.
 
 Conventions (Sola, Deray, Atchuthan 2018, "A micro Lie theory for state estimation in
 robotics", arXiv:1812.01537, Sec. 4 and App. B):

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .statistics import chi2_quantile, nees_band
+from orasis_uncertainty.uncertainty.statistics import chi2_quantile, nees_band
 
 __all__ = ["BeaconPlot", "MapFigure", "ellipse_points", "map_figure", "replay_figure"]
 
@@ -153,7 +153,7 @@ def map_figure(fig_data: MapFigure, path: str | Path, dpi: int = 90) -> Path:
 
 def replay_figure(result, summary: dict, path: str | Path) -> Path:
     """The figure of one MRCLAM replay (``ros.replay.ReplayResult`` and its summary)."""
-    from . import evaluation as ev
+    from orasis_uncertainty.evaluation import metrics as ev
 
     s = result.stream
     anchor = s.anchor_pose

@@ -31,7 +31,7 @@ The estimator runs with the store window ``--store-window`` (default
 :data:`DEFAULT_STORE_WINDOW` keyframes, one Gauss-Newton step per intermediate re-solve,
 ``--store-resolve-iterations``), in both modes (the online mode passes them to the node).
 
-Evaluation (``orasis_uncertainty.evaluation``): beacon errors in the world frame after the
+Evaluation (``orasis_uncertainty.evaluation.metrics``): beacon errors in the world frame after the
 SE(2) alignment given by the robot's ground-truth pose at the first replayed stamp (the
 odometry frame's origin), inter-landmark distance errors (no alignment), 2-dof NEES against
 the chi-square 95 % band, and the dead-reckoning position RMSE over the same span; beside
@@ -54,12 +54,12 @@ from typing import Any
 
 import numpy as np
 
-from .. import evaluation as ev
-from .. import motion_model as mm
-from .. import mrclam
-from ..estimator import Estimator, EstimatorConfig
-from ..se2 import SE2
-from . import conversions as conv
+from orasis_uncertainty.datasets import mrclam
+from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
+from orasis_uncertainty.evaluation import metrics as ev
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.models import motion_model as mm
+from orasis_uncertainty.ros import conversions as conv
 
 __all__ = [
     "ReplayOptions",
@@ -875,8 +875,8 @@ def batch_reference(
     ``ReplayResult.beacons``, their names in the order of the joint covariance, the joint (2n,
     2n) landmark covariance and the number of readings gated.
     """
-    from .. import se2 as g
-    from ..statistics import chi2_quantile
+    from orasis_uncertainty.geometry import se2 as g
+    from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 
     o = stream.options
     idx = np.unique(np.concatenate([[0], stream.obs_after]))  # indices into stream.stamps
@@ -991,7 +991,7 @@ def odometry_residual(
     blockdiag(R_z^T, 1) dD under an additive change dD, and an additive change dM is the
     right perturbation blockdiag(R_M^T, 1) dM, so de = Jr^-1(e) R_M^T R_z^T dD.
     """
-    from .. import se2 as g
+    from orasis_uncertainty.geometry import se2 as g
 
     ca, sa = np.cos(xa[:, 2]), np.sin(xa[:, 2])
     dp = xb[:, :2] - xa[:, :2]
@@ -1079,7 +1079,7 @@ def batch_summary(
 def _groundtruth_in_odom(s: ReplayStream, t: float) -> np.ndarray:
     """The robot's true pose (x, y, theta) at ``t`` in the odometry frame (interpolated, the
     heading unwrapped; clamped to the ground truth of the span)."""
-    from .. import se2 as g
+    from orasis_uncertainty.geometry import se2 as g
 
     gt = s.groundtruth
     if gt.shape[0] == 0:
@@ -1121,7 +1121,7 @@ def placement_floor(
     if names is None:
         names = sorted(set(s.obs_name))
     names = [n for n in names if n in s.truth]
-    from .. import se2 as g
+    from orasis_uncertainty.geometry import se2 as g
 
     inv_anchor = g.inverse(np.asarray(s.anchor_pose, dtype=float))
     lm = np.array([g.compose(inv_anchor, np.array([*s.truth[n], 0.0]))[:2] for n in names]).reshape(
@@ -1247,7 +1247,7 @@ def calibrate(
 ) -> str:
     """Refit the motion noise on each window length (pooled over the robots) and report the
     mean / median NEES of dead-reckoned increments against the truth for each horizon."""
-    from .. import se2 as _se2
+    from orasis_uncertainty.geometry import se2 as _se2
 
     data = mrclam.load_dataset(dataset)
     robots = robots or [int(s) for s in data.robot_subjects]
@@ -1294,7 +1294,7 @@ def calibrate(
 
 
 def _se2_wrap(angle: np.ndarray) -> np.ndarray:
-    from .. import se2 as _se2
+    from orasis_uncertainty.geometry import se2 as _se2
 
     return _se2.wrap_angle(angle)
 
@@ -1523,7 +1523,7 @@ def main(argv: list[str] | None = None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
     if args.figure:
-        from .. import plotting
+        from orasis_uncertainty.evaluation import plotting
 
         try:
             plotting.replay_figure(result, summary, args.figure)

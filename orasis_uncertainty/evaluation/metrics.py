@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .statistics import nees_band
+from orasis_uncertainty.uncertainty.statistics import nees_band
 
 __all__ = [
     "BeaconError",

@@ -1,7 +1,7 @@
 """The relative-transform store: uncertain relations between any two named frames.
 
 ``TransformStore`` keeps independent measurements ``D_parent,child`` (each an
-:class:`~orasis_uncertainty.uncertain_transform.UncertainTransform`, full or partial) and
+:class:`~orasis_uncertainty.UncertainTransform`, full or partial) and
 answers ``relation(a, b)``: the best estimate of ``D_ab`` from everything in the store, with
 the correlations right. Conventions: right perturbation ``D = mean . Exp(xi)``, tangent
 translation first ((x, y, theta) in 2D, (x, y, z, rx, ry, rz) in 3D); a store is one
@@ -74,11 +74,12 @@ from typing import Any
 
 import numpy as np
 
-from . import pose_graph as pg
-from .se2 import SE2 as _SE2
-from .se3 import SE3 as _SE3
-from .statistics import chi2_quantile
-from .uncertain_transform import UncertainTransform
+from orasis_uncertainty.errors import NotConnectedError, UnknownFrameError
+from orasis_uncertainty.geometry.se2 import SE2 as _SE2
+from orasis_uncertainty.geometry.se3 import SE3 as _SE3
+from orasis_uncertainty.mapping import pose_graph as pg
+from orasis_uncertainty.uncertainty.statistics import chi2_quantile
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 __all__ = ["RelationResult", "TransformStore"]
 
@@ -351,7 +352,9 @@ class TransformStore:
         _check_name(what, frame)
         node = self._names.get(frame)
         if node is None:
-            raise ValueError(f"{what}: unknown frame {frame!r}")
+            raise UnknownFrameError(
+                f"{what}: unknown frame {frame!r} (known: {_some_frames(self)})"
+            )
         return node
 
     def _components(self) -> list[pg.Component]:
@@ -773,7 +776,9 @@ class TransformStore:
             return self._make_ut(np.eye(self._g.n), np.zeros((D, D)))
         comp = self._node_comp[na]
         if comp is not self._node_comp[nb]:
-            raise ValueError(f"frames {a!r} and {b!r} are not connected (no relation links them)")
+            raise NotConnectedError(
+                f"frames {a!r} and {b!r} are not connected (no relation links them)"
+            )
         if comp.point[comp.slot[na]]:
             raise ValueError(
                 f"a: frame {a!r} is position-only (no orientation): relations from it are undefined"
@@ -1047,14 +1052,14 @@ class TransformStore:
     # ------------------------------------------------------------------ persistence
     def save(self, path: str) -> None:
         """Write the store to an SQLite file (atomic: a crash leaves the old file intact)."""
-        from .persistence import save_store
+        from orasis_uncertainty.mapping.persistence import save_store
 
         save_store(self, path)
 
     @classmethod
     def load(cls, path: str) -> TransformStore:
         """Read a store written by :meth:`save` (exact round trip)."""
-        from .persistence import load_store
+        from orasis_uncertainty.mapping.persistence import load_store
 
         return load_store(path)
 
@@ -1252,10 +1257,18 @@ def _ut_internal(
 
 
 def _ut_from(dim: int, T: np.ndarray, cov: np.ndarray | None = None, info=None):
-    from . import se2, se3
-    from .uncertain_transform import UncertainTransform
+    from orasis_uncertainty.geometry import se2, se3
+    from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
     mean = se2.SE2.from_matrix(T) if dim == 2 else se3.SE3.from_matrix(T)
     if info is not None:
         return UncertainTransform.from_information(mean, info)
     return UncertainTransform(mean, cov)
+
+
+def _some_frames(store: TransformStore, limit: int = 8) -> str:
+    """A short list of the store's visible frames, for error messages."""
+    names = store.frames()
+    shown = ", ".join(repr(n) for n in names[:limit])
+    more = f", ... ({len(names)} in all)" if len(names) > limit else ""
+    return f"[{shown}{more}]" if names else "none yet"

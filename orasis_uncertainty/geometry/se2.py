@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from . import so3
-from .validation import check_finite, check_rotation, check_shape
+from orasis_uncertainty.geometry import so3
+from orasis_uncertainty.geometry.validation import check_finite, check_rotation, check_shape
 
 __all__ = [
     "DOF",

@@ -1,4 +1,4 @@
-"""Saving and loading a :class:`~orasis_uncertainty.store.TransformStore` to SQLite.
+"""Saving and loading a :class:`~orasis_uncertainty.mapping.store.TransformStore` to SQLite.
 
 File format (``SCHEMA_VERSION`` = 1), tables:
 
@@ -226,8 +226,8 @@ def save_store(store: Any, path: str | os.PathLike) -> None:
 
 def load_store(path: str | os.PathLike):
     """Read a store written by :func:`save_store`; ValueError if the file is not one."""
-    from . import pose_graph as pg
-    from .store import _KEYFRAME_PREFIX, TransformStore
+    from orasis_uncertainty.mapping import pose_graph as pg
+    from orasis_uncertainty.mapping.store import _KEYFRAME_PREFIX, TransformStore
 
     path = os.fspath(path)
     if not os.path.isfile(path):

@@ -1,6 +1,6 @@
 """The ROS side of ``orasis-demo``: start simulator and estimator, listen, collect.
 
-See :mod:`orasis_uncertainty.demo` for what the demo shows; this module holds everything that
+See :mod:`orasis_uncertainty.apps.demo` for what the demo shows; this module holds everything that
 touches rclpy (the package keeps rclpy under ``orasis_uncertainty/ros/``).
 """
 
@@ -19,7 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from ..demo import DemoResult, _figure, _print_progress, _record_history, _summarize
+from orasis_uncertainty.apps.demo import (
+    DemoResult,
+    _figure,
+    _print_progress,
+    _record_history,
+    _summarize,
+)
 
 __all__ = ["run_demo"]
 
@@ -90,7 +96,7 @@ def run_demo(
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-    from . import conversions as conv
+    from orasis_uncertainty.ros import conversions as conv
 
     if domain_id is None:
         domain_id = int(os.environ.get("ROS_DOMAIN_ID", "47"))

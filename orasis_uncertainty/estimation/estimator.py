@@ -1,6 +1,6 @@
 """The estimator's decisions, without ROS: what the ``estimator`` node and the offline replay share.
 
-An :class:`Estimator` holds a :class:`~orasis_uncertainty.store.TransformStore` and decides
+An :class:`Estimator` holds a :class:`~orasis_uncertainty.mapping.store.TransformStore` and decides
 what goes into it. It takes core types (``UncertainTransform``, ``SE2``/``SE3``) and stamps in
 float seconds, never messages; the node (``orasis_uncertainty.ros.estimator_node``) only
 translates messages into these calls and the answers back into messages.
@@ -55,11 +55,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from orasis_uncertainty.se2 import SE2
-from orasis_uncertainty.se3 import SE3
-from orasis_uncertainty.statistics import chi2_quantile
-from orasis_uncertainty.store import RelationResult, TransformStore
-from orasis_uncertainty.uncertain_transform import UncertainTransform
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
+from orasis_uncertainty.mapping.store import RelationResult, TransformStore
+from orasis_uncertainty.uncertainty.statistics import chi2_quantile
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 __all__ = ["REJECT_REASONS", "Estimator", "EstimatorConfig", "Outcome", "motion_noise_covariance"]
 

@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from . import evaluation as ev
-from . import se2
-from .statistics import chi2_quantile
+from orasis_uncertainty.evaluation import metrics as ev
+from orasis_uncertainty.geometry import se2
+from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 
 __all__ = ["DemoResult", "format_table", "main"]
 
@@ -164,7 +164,7 @@ def format_table(result: DemoResult) -> str:
 
 def _figure(result: DemoResult, path: Path) -> Path | None:
     try:
-        from . import plotting
+        from orasis_uncertainty.evaluation import plotting
 
         plotting._pyplot()
     except ImportError as exc:
@@ -239,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.duration <= 0 or args.time_scale <= 0:
         print("orasis-demo: --duration and --time-scale must be > 0", file=sys.stderr)
         return 2
-    from .ros.demo_runner import run_demo
+    from orasis_uncertainty.apps.demo_runner import run_demo
 
     def on_term(signum, frame):  # SIGTERM ends the demo like Ctrl-C: children stopped too
         raise KeyboardInterrupt

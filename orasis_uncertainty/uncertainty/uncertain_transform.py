@@ -5,8 +5,8 @@ canonical convention of this package (right perturbation, translation first); th
 conventions, and the parent-frame (Smith-Cheeseman / ROS) one, are tabulated in the
 :class:`UncertainTransform` docstring.
 
-Operations (``method`` is one of :data:`~orasis_uncertainty.propagation.METHODS`, default
-:data:`~orasis_uncertainty.propagation.DEFAULT_METHOD`, see :mod:`.propagation`):
+Operations (``method`` is one of :data:`~.propagation.METHODS`, default
+:data:`~orasis_uncertainty.uncertainty.propagation.DEFAULT_METHOD`, see :mod:`.propagation`):
 ``a.compound(b)`` / ``a @ b`` (``D_ik = D_ij o D_jk``, ``a`` and ``b`` independent),
 ``a.inverse()`` (exact for every method), ``a.merge(b)`` (two independent estimates of the
 same relation, iterated Gauss-Newton on the manifold), ``sample``, ``mahalanobis``.
@@ -26,12 +26,12 @@ from typing import Any
 
 import numpy as np
 
-from . import propagation as _prop
-from . import se2 as _se2
-from . import se3 as _se3
-from .se2 import SE2, SE2Batch
-from .se3 import SE3, SE3Batch
-from .validation import check_covariance
+from orasis_uncertainty.geometry import se2 as _se2
+from orasis_uncertainty.geometry import se3 as _se3
+from orasis_uncertainty.geometry.se2 import SE2, SE2Batch
+from orasis_uncertainty.geometry.se3 import SE3, SE3Batch
+from orasis_uncertainty.geometry.validation import check_covariance
+from orasis_uncertainty.uncertainty import propagation as _prop
 
 __all__ = ["UncertainTransform", "UncertainTransformBatch"]
 
@@ -151,8 +151,8 @@ class UncertainTransform:
     ==========================  ===============================================================
     quantity                    convention
     ==========================  ===============================================================
-    group, mean                 :class:`~orasis_uncertainty.se2.SE2` ``(x, y, theta)`` or
-                                :class:`~orasis_uncertainty.se3.SE3`; the child frame in the
+    group, mean                 :class:`~orasis_uncertainty.geometry.se2.SE2` ``(x, y, theta)`` or
+                                :class:`~.se3.SE3`; the child frame in the
                                 parent frame
     perturbation (``cov``)      right: ``T = mean Exp(xi)``, ``xi ~ N(0, cov)``; ``xi`` is
                                 expressed in the *child* frame (manif; GTSAM too)

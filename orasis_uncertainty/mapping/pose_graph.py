@@ -43,7 +43,7 @@ from operator import mul, sub
 
 import numpy as np
 
-from . import se2, so3
+from orasis_uncertainty.geometry import se2, so3
 
 __all__ = [
     "Component",
@@ -68,7 +68,7 @@ class Group:
         self.rot_dof = 1 if dim == 2 else 3
         self.n = dim + 1
         if dim == 3:
-            from . import se3
+            from orasis_uncertainty.geometry import se3
 
             self._se3 = se3
 
@@ -1296,7 +1296,7 @@ def _se3_jr1(xi: np.ndarray, inverse: bool) -> np.ndarray:
     [a]x [b]x = b a^T - (a . b) I (s = phi . rho, u = phi x rho, t2 = |phi|^2):
     Q(r, f) = P/2 + c1 (r f^T + f r^T - 2 s I - s F) + c2 (u f^T - f u^T + s F)
     - 2 c3 s (f f^T - t2 I), with P = [r]x, F = [f]x and se3's coefficients c1, c2, c3."""
-    from . import se3
+    from orasis_uncertainty.geometry import se3
 
     x, y, z, wx, wy, wz = xi.tolist()
     r = (-x, -y, -z)

@@ -25,8 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import se2, so3
-from .chain import (
+from orasis_uncertainty.geometry import se2, so3
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.uncertainty.chain import (
     chain_first_order,
     chain_moments,
     chain_moments_from_increments,
@@ -42,9 +43,8 @@ from .chain import (
     simulate_se3_chains,
     theta_limit,
 )
-from .se2 import SE2
-from .statistics import chi2_quantile
-from .uncertain_transform import UncertainTransform
+from orasis_uncertainty.uncertainty.statistics import chi2_quantile
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 __all__ = [
     "hilare_area_ratio",

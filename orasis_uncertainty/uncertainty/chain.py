@@ -32,8 +32,13 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import se2, se3
-from .validation import check_covariance, check_finite, check_rotation, check_shape
+from orasis_uncertainty.geometry import se2, se3
+from orasis_uncertainty.geometry.validation import (
+    check_covariance,
+    check_finite,
+    check_rotation,
+    check_shape,
+)
 
 __all__ = [
     "ChainMoments",
@@ -275,7 +280,7 @@ def se2_increment_nodes(
     :func:`chain_moments_from_increments`; ``theta = theta_M + xi_theta`` is kept unwrapped.
     Tensor rule with ``nodes_per_axis ** 3`` nodes.
     """
-    from .cubature import gauss_hermite
+    from orasis_uncertainty.uncertainty.cubature import gauss_hermite
 
     m = check_finite("mean", check_shape("mean", mean, (3,)))
     C = check_covariance("cov", cov, 3)
@@ -658,7 +663,7 @@ def se3_increment_nodes(
     moderate rotation noise). Returns ``(t (m, 3), R (m, 3, 3), weights (m,))`` for
     :func:`se3_chain_moments` and :func:`se3_theta_limit`.
     """
-    from .cubature import gauss_hermite
+    from orasis_uncertainty.uncertainty.cubature import gauss_hermite
 
     Rm = check_rotation("R_mean", check_shape("R_mean", R_mean, (3, 3)))
     tm = check_finite("t_mean", check_shape("t_mean", t_mean, (3,)))
@@ -761,7 +766,10 @@ def _raw_from_relations(relations):
     SE2Batch / SE3Batch with an (n, d, d) array) or "array" (raw arrays with optional
     leading batch dims).
     """
-    from .uncertain_transform import UncertainTransform, UncertainTransformBatch
+    from orasis_uncertainty.uncertainty.uncertain_transform import (
+        UncertainTransform,
+        UncertainTransformBatch,
+    )
 
     if isinstance(relations, UncertainTransformBatch):  # validated on construction
         if len(relations) == 0:
@@ -844,7 +852,7 @@ def _pairwise(rel: list, method: str, options: dict):
 
 def _to_transforms(group: str, means, covs) -> list:
     """Raw (axis-0) means and covariances of one chain as UncertainTransforms."""
-    from .uncertain_transform import UncertainTransform
+    from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
     if group == "SE2":
         return [UncertainTransform._make(se2.SE2(*p), c) for p, c in zip(means, covs, strict=True)]
@@ -867,8 +875,11 @@ def _from_transforms(group: str, rel: list):
 
 
 def _compound(relations, method: str | None, options: dict, prefixes: bool):
-    from . import propagation
-    from .uncertain_transform import UncertainTransform, UncertainTransformBatch
+    from orasis_uncertainty.uncertainty import propagation
+    from orasis_uncertainty.uncertainty.uncertain_transform import (
+        UncertainTransform,
+        UncertainTransformBatch,
+    )
 
     group, means, covs, kind = _raw_from_relations(relations)
     if method is None:

@@ -1,0 +1,1 @@
+"""The chain report: propagation methods held against Monte Carlo, tables and figures."""

@@ -1,0 +1,1 @@
+"""Command-line programs: the demo, the MRCLAM replay (offline and through the node)."""

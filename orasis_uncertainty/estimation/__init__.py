@@ -1,0 +1,1 @@
+"""The estimator: odometry and readings in, store updates and beacon estimates out (no ROS)."""

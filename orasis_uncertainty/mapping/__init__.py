@@ -1,0 +1,1 @@
+"""The relative-transform store: pose-graph components, the store facade, SQLite persistence."""

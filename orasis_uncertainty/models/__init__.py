@@ -1,0 +1,1 @@
+"""Motion and sensor models: odometry noise, range-bearing readings and their calibration."""

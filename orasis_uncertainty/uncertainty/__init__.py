@@ -1,0 +1,1 @@
+"""Uncertain transforms: mean + covariance on SE(n), propagation, cubature, chains, statistics."""
