@@ -68,3 +68,16 @@ def test_shared_band_depends_only_on_the_correlations_between_landmarks():
     scaled = 0.5 * (scaled + scaled.T)
     band = ev.mean_nees_band_shared(joint, samples=5000, seed=3)
     assert ev.mean_nees_band_shared(scaled, samples=5000, seed=3) == pytest.approx(band, rel=1e-8)
+
+
+def test_landmark_names_sort_by_their_number():
+    from orasis_uncertainty.evaluation.metrics import natural_key
+
+    names = ["landmark_10", "landmark_6", "landmark_20", "landmark_9", "beacon_1"]
+    assert sorted(names, key=natural_key) == [
+        "beacon_1",
+        "landmark_6",
+        "landmark_9",
+        "landmark_10",
+        "landmark_20",
+    ]

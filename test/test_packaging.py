@@ -42,6 +42,7 @@ EXEC_DEPENDS = {
     "visualization_msgs",
     "diagnostic_msgs",
     "python3-numpy",
+    "python3-matplotlib",
 }
 
 
@@ -332,7 +333,8 @@ def test_colcon_build_installs_estimator_for_ros2_run(tmp_path, ros_domain):
             "-c",
             "from ament_index_python.packages import get_package_prefix as g; "
             "import orasis_uncertainty.ros.estimator_node as m; "
-            f"print(g('{PACKAGE}')); print(m.__file__)",
+            "from orasis_uncertainty.apps.executables import find_executable as f; "
+            f"print(g('{PACKAGE}')); print(m.__file__); print(f('estimator'))",
         ],
         env=sourced,
         cwd=tmp_path,  # not the repo: `python -c` puts the cwd first on sys.path
@@ -341,9 +343,13 @@ def test_colcon_build_installs_estimator_for_ros2_run(tmp_path, ros_domain):
         timeout=60,
         check=True,
     )
-    found_prefix, module_file = probe.stdout.split()
+    found_prefix, module_file, found_exe = probe.stdout.split()
     assert Path(found_prefix) == prefix
     assert Path(module_file).is_relative_to(prefix), "the colcon install, not the venv copy"
+    # orasis-demo and replay start the estimator of their own installation: under colcon
+    # the one in lib/orasis_uncertainty, not the venv's
+    assert Path(found_exe) == exe
+    assert (prefix / "lib" / PACKAGE / "orasis-demo").is_file()
 
     proc = NodeProcess(
         [str(exe), "--ros-args", "--params-file", str(installed_yaml)], sourced, cwd=tmp_path

@@ -548,3 +548,13 @@ def test_filter_mode_without_history_skips_the_prior_snapshot():
     assert store.solve() == []  # nothing recorded to re-solve; the map is the EKF's
     with pytest.raises(ValueError, match="history"):
         TransformStore(2, auto_solve=True, history=False)
+
+
+def test_repr_shows_dimension_frames_components_and_mode():
+    store = TransformStore(2)
+    C = np.diag([0.01, 0.01, 0.002])
+    store.add_relation("O", "B1", UncertainTransform(SE2(1.0, 0.5, 0.4), C))
+    store.add_relation("X", "Y", UncertainTransform(SE2(1.0, 0.0, 0.0), C))
+    assert repr(store) == "TransformStore(SE(2), 4 frames [O, B1, X, Y], 2 components, batch)"
+    filt = TransformStore(3, auto_solve=False, window=10)
+    assert repr(filt) == "TransformStore(SE(3), 0 frames [], 0 components, filter, window 10)"

@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from orasis_uncertainty.apps.cli import HelpFormatter, description
+from orasis_uncertainty.blas import bound_blas_threads
 from orasis_uncertainty.evaluation import metrics as ev
 from orasis_uncertainty.geometry import se2
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile
@@ -166,7 +168,7 @@ def _figure(result: DemoResult, path: Path) -> Path | None:
     try:
         from orasis_uncertainty.evaluation import plotting
 
-        plotting._pyplot()
+        plotting.pyplot()
     except ImportError as exc:
         print(f"[demo] no figure: {exc}", file=sys.stderr)
         return None
@@ -223,19 +225,54 @@ def _rotate_cov(cov: np.ndarray, angle: float) -> np.ndarray:
     return r @ cov @ r.T
 
 
+#: The demo's output folder unless --output names one (in the current directory; the
+#: repository's .gitignore covers it).
+DEFAULT_OUTPUT = Path("orasis_demo")
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="orasis-demo", description=__doc__.split("\n\n")[0])
+    bound_blas_threads()
+    parser = argparse.ArgumentParser(
+        prog="orasis-demo", description=description(__doc__), formatter_class=HelpFormatter
+    )
     parser.add_argument("--duration", type=float, default=60.0, help="simulated seconds")
-    parser.add_argument("--time-scale", type=float, default=4.0, help="x real time")
-    parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--beacons", type=int, default=6)
-    parser.add_argument("--full-pose-fraction", type=float, default=0.34)
-    parser.add_argument("--domain-id", type=int, default=None)
-    parser.add_argument("--figure", type=Path, default=Path("orasis_demo.png"))
+    parser.add_argument(
+        "--time-scale", type=float, default=4.0, help="at most this many times real time"
+    )
+    parser.add_argument("--seed", type=int, default=1, help="seed of the scene and its noise")
+    parser.add_argument("--beacons", type=int, default=6, help="beacons in the scene")
+    parser.add_argument(
+        "--full-pose-fraction",
+        type=float,
+        default=0.34,
+        help="share of the beacons whose orientation is measured too",
+    )
+    parser.add_argument(
+        "--domain-id",
+        type=int,
+        default=None,
+        help="ROS domain of the demo's nodes (default: $ROS_DOMAIN_ID, else 47)",
+    )
+    parser.add_argument(
+        "--output",
+        type=Path,
+        default=DEFAULT_OUTPUT,
+        metavar="DIR",
+        help="folder for demo.png and demo.json (created)",
+    )
+    parser.add_argument(
+        "--figure", type=Path, default=None, help="the PNG's path (default: DIR/demo.png)"
+    )
     parser.add_argument("--no-figure", action="store_true", help="write no PNG")
-    parser.add_argument("--json", type=Path, default=None, help="write the table as JSON")
-    parser.add_argument("--quiet", action="store_true")
+    parser.add_argument(
+        "--json", type=Path, default=None, help="the JSON's path (default: DIR/demo.json)"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     args = parser.parse_args(argv)
+    if args.figure is None:
+        args.figure = args.output / "demo.png"
+    if args.json is None:
+        args.json = args.output / "demo.json"
     if args.duration <= 0 or args.time_scale <= 0:
         print("orasis-demo: --duration and --time-scale must be > 0", file=sys.stderr)
         return 2
@@ -257,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
             figure=None if args.no_figure else args.figure,
             progress=not args.quiet,
         )
-    except (RuntimeError, ValueError) as exc:
+    except (RuntimeError, ValueError, OSError) as exc:
         print(f"orasis-demo: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
@@ -268,6 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_figure and args.figure.exists():
         print(f"figure: {args.figure}")
     if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(
             json.dumps({"beacons": result.rows, "summary": result.summary}, indent=2) + "\n"
         )

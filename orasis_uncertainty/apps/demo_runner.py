@@ -26,13 +26,9 @@ from orasis_uncertainty.apps.demo import (
     _record_history,
     _summarize,
 )
+from orasis_uncertainty.apps.executables import find_executable
 
 __all__ = ["run_demo"]
-
-
-def _executable(name: str) -> str:
-    here = Path(sys.executable).parent / name
-    return str(here) if here.exists() else name
 
 
 def _ros_env(domain_id: int) -> dict[str, str]:
@@ -85,7 +81,7 @@ def run_demo(
     num_beacons: int = 6,
     full_pose_fraction: float = 0.34,
     domain_id: int | None = None,
-    figure: Path | None = Path("orasis_demo.png"),
+    figure: Path | None = None,
     progress: bool = True,
     sim_params: dict[str, Any] | None = None,
 ) -> DemoResult:
@@ -176,7 +172,7 @@ def run_demo(
     started = time.monotonic()
     try:
         estimator = subprocess.Popen(
-            [_executable("estimator"), "--ros-args", "--params-file", str(params_file)],
+            [find_executable("estimator"), "--ros-args", "--params-file", str(params_file)],
             env=env,
             stdout=subprocess.DEVNULL,
             stderr=(workdir / "estimator.log").open("w"),
@@ -204,7 +200,7 @@ def run_demo(
             "wait_for_subscribers": 2,  # the estimator and this node
         }
         params.update(sim_params or {})
-        cmd = [_executable("simulator"), "--ros-args"]
+        cmd = [find_executable("simulator"), "--ros-args"]
         for key, value in params.items():
             cmd += ["-p", f"{key}:={value}"]
         simulator = subprocess.Popen(

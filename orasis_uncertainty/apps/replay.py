@@ -54,6 +54,9 @@ from typing import Any
 
 import numpy as np
 
+from orasis_uncertainty.apps.cli import HelpFormatter, description
+from orasis_uncertainty.apps.executables import find_executable
+from orasis_uncertainty.blas import bound_blas_threads
 from orasis_uncertainty.datasets import mrclam
 from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
 from orasis_uncertainty.evaluation import metrics as ev
@@ -372,12 +375,6 @@ def _observation_done(diagnostics: list, sent: int) -> bool:
     return int(diagnostics[-1].get("observations_received", "-1")) >= sent
 
 
-def _executable(name: str) -> str:
-    """The package executable next to this interpreter (a venv), else from PATH."""
-    here = Path(sys.executable).parent / name
-    return str(here) if here.exists() else name
-
-
 def _stamp_ns(stamp: Any) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
@@ -587,7 +584,7 @@ def run_online(
         params_file = Path(params_name)
         proc = subprocess.Popen(
             [
-                _executable("estimator"),
+                find_executable("estimator"),
                 "--ros-args",
                 "--params-file",
                 str(params_file),
@@ -1414,28 +1411,65 @@ def _calibrate_sensor(data: mrclam.MrclamDataset, robots: list[int]) -> list[str
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="replay", description=__doc__.split("\n\n")[0])
-    parser.add_argument("dataset", type=Path, help="MRCLAM dataset folder")
-    parser.add_argument("--robot", type=int, help="robot number (1-5)")
-    parser.add_argument(
-        "--calibrate",
-        action="store_true",
-        help="refit the motion-noise model against ground truth and print the checks",
+    bound_blas_threads()
+    parser = argparse.ArgumentParser(
+        prog="replay", description=description(__doc__), formatter_class=HelpFormatter
     )
-    parser.add_argument("--offline", action="store_true", help="no ROS graph: pure Estimator")
+    parser.add_argument(
+        "dataset", type=Path, help="MRCLAM dataset folder (holding Robot<N>_*.dat, Barcodes.dat)"
+    )
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--robot", type=int, metavar="N", help="replay this robot (1-5)")
+    which.add_argument(
+        "--calibrate",
+        type=int,
+        nargs="*",
+        metavar="ROBOT",
+        help="instead of replaying: refit the sensor and motion models against the ground "
+        "truth of these robots (none given: all) and print the checks",
+    )
+    parser.add_argument(
+        "--offline",
+        action="store_true",
+        help="no ROS graph: feed the pure Estimator in-process (otherwise a fresh estimator "
+        "node is started and fed over ROS topics)",
+    )
     parser.add_argument(
         "--rate",
         type=float,
         default=20.0,
         help="online: at most this many times real time (the lock step may be slower)",
     )
-    parser.add_argument("--json", type=Path, help="write the summary here")
-    parser.add_argument("--figure", type=Path, help="write a PNG figure here (matplotlib)")
-    parser.add_argument("--start", type=float, default=0.0, help="s after the first command")
-    parser.add_argument("--duration", type=float, default=None, help="s of data to replay")
-    parser.add_argument("--odom-period", type=float, default=0.1)
-    parser.add_argument("--command-delay", type=float, default=mrclam.DEFAULT_COMMAND_DELAY)
-    parser.add_argument("--gate-probability", type=float, default=0.997)
+    parser.add_argument(
+        "--json", type=Path, help="write the summary as JSON to this file (default: none)"
+    )
+    parser.add_argument(
+        "--figure", type=Path, help="write a PNG figure to this file (matplotlib; default: none)"
+    )
+    parser.add_argument(
+        "--start", type=float, default=0.0, help="s after the first command to start at"
+    )
+    parser.add_argument(
+        "--duration", type=float, default=None, help="s of data to replay (default: all)"
+    )
+    parser.add_argument(
+        "--odom-period",
+        type=float,
+        default=0.1,
+        help="s between odometry messages (besides one at every reading)",
+    )
+    parser.add_argument(
+        "--command-delay",
+        type=float,
+        default=mrclam.DEFAULT_COMMAND_DELAY,
+        help="s by which the robots execute a velocity command after its stamp",
+    )
+    parser.add_argument(
+        "--gate-probability",
+        type=float,
+        default=0.997,
+        help="probability mass of the estimator's chi-square gate on each reading",
+    )
     parser.add_argument(
         "--observation-interval",
         type=float,
@@ -1449,45 +1483,45 @@ def main(argv: list[str] | None = None) -> int:
         help="s, AR(1) correlation time of the range errors",
     )
     parser.add_argument(
-        "--bearing-correlation-time", type=float, default=DEFAULT_BEARING_CORRELATION_TIME
+        "--bearing-correlation-time",
+        type=float,
+        default=DEFAULT_BEARING_CORRELATION_TIME,
+        help="s, AR(1) correlation time of the bearing errors",
     )
     parser.add_argument(
         "--range-calibration",
         type=str,
         default=None,
         help="d,c0,c2,c4 of r_meas = d + r (1 + c0 + c2 b^2 + c4 b^4) (default: the dataset-6 "
-        "fit; 'none' for raw ranges)",
+        "fit of motion_model.RangeCalibration; 'none' for raw ranges)",
     )
     parser.add_argument(
         "--store-window",
         type=int,
         default=DEFAULT_STORE_WINDOW,
-        help=f"the store's sliding window in keyframes (default {DEFAULT_STORE_WINDOW}, the "
-        "replay's own; the estimator node has its own default)",
+        help="the store's sliding window in keyframes (the replay's own default; the "
+        "estimator node has its own)",
     )
     parser.add_argument(
         "--store-resolve-iterations",
         type=int,
         default=DEFAULT_STORE_RESOLVE_ITERATIONS,
-        help="Gauss-Newton steps per intermediate window re-solve (default "
-        f"{DEFAULT_STORE_RESOLVE_ITERATIONS}; 0: to convergence)",
+        help="Gauss-Newton steps per intermediate window re-solve (0: to convergence)",
     )
     parser.add_argument(
         "--batch-reference",
         action="store_true",
         help="also solve the same inputs as one full batch (diagnostic: the model's optimum)",
     )
-    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     args = parser.parse_args(argv)
-    if args.calibrate:
+    if args.calibrate is not None:
         try:
-            print(calibrate(args.dataset, [args.robot] if args.robot else None))
+            print(calibrate(args.dataset, args.calibrate or None))
         except ValueError as exc:
             print(f"replay: {exc}", file=sys.stderr)
             return 2
         return 0
-    if args.robot is None:
-        parser.error("--robot is required")
     try:
         options = ReplayOptions(
             dataset=args.dataset,

@@ -23,6 +23,7 @@ later readings are. ``placement_errors`` gives the landmark errors this alone wo
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,6 +37,7 @@ __all__ = [
     "best_fit_alignment",
     "interlandmark_errors",
     "mean_nees_band_shared",
+    "natural_key",
     "nees_summary",
     "placement_errors",
     "position_rmse",
@@ -88,12 +90,19 @@ def align_points(anchor_pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.asarray(points, dtype=float) @ rot.T + anchor_pose[:2]
 
 
+def natural_key(name: str) -> tuple:
+    """Sort key that orders the digit runs of a name by value: ``landmark_6`` before
+    ``landmark_10`` (plain text order puts ``landmark_10`` first)."""
+    return tuple(int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name))
+
+
 def beacon_errors(
     estimates: dict[str, tuple[np.ndarray, np.ndarray]],
     truth: dict[str, np.ndarray],
     anchor_pose: np.ndarray,
 ) -> list[BeaconError]:
-    """Per-beacon errors for every estimated beacon that has a truth, sorted by name.
+    """Per-beacon errors for every estimated beacon that has a truth, in the natural order of
+    their names (:func:`natural_key`).
 
     ``estimates`` maps a name to (mean (2,), cov (2, 2)) in the anchor frame; ``truth`` maps
     a name to its world position (2,). A covariance that is not symmetric positive definite
@@ -103,7 +112,7 @@ def beacon_errors(
     c, s = math.cos(anchor_pose[2]), math.sin(anchor_pose[2])
     rot = np.array([[c, -s], [s, c]])
     out = []
-    for name in sorted(estimates):
+    for name in sorted(estimates, key=natural_key):
         if name not in truth:
             continue
         mean, cov = estimates[name]

@@ -12,6 +12,7 @@ matplotlib raises ImportError with that hint.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,10 +20,19 @@ import numpy as np
 
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile, nees_band
 
-__all__ = ["BeaconPlot", "MapFigure", "ellipse_points", "map_figure", "replay_figure"]
+__all__ = [
+    "BeaconPlot",
+    "MapFigure",
+    "dataset_title",
+    "ellipse_points",
+    "map_figure",
+    "pyplot",
+    "readable_log_ticks",
+    "replay_figure",
+]
 
 
-def _pyplot():
+def pyplot():
     try:
         import matplotlib
 
@@ -73,9 +83,29 @@ class MapFigure:
     shared_band: tuple[float, float] | None = None
 
 
+def dataset_title(dataset: str | Path) -> str:
+    """``MRCLAM dataset 6`` for a folder named ``MRCLAM_Dataset6`` (other names as they are,
+    prefixed ``MRCLAM`` once)."""
+    name = Path(str(dataset)).name
+    m = re.fullmatch(r"(?i)mrclam[_ -]?dataset[_ -]?(\d+)", name)
+    if m:
+        return f"MRCLAM dataset {int(m.group(1))}"
+    return name if name.upper().startswith("MRCLAM") else f"MRCLAM {name}"
+
+
+def readable_log_ticks(axis) -> None:
+    """Ticks of a log axis at 1, 2 and 5 times the powers of ten, labelled as plain numbers
+    (0.05, 0.1, 0.2, ..., 10) instead of powers of ten."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    axis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
+    axis.set_minor_formatter(NullFormatter())
+
+
 def map_figure(fig_data: MapFigure, path: str | Path, dpi: int = 90) -> Path:
     """Write the two-panel PNG to ``path`` and return the path."""
-    plt = _pyplot()
+    plt = pyplot()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 5.4), gridspec_kw={"width_ratios": [1.2, 1]})
@@ -137,6 +167,7 @@ def map_figure(fig_data: MapFigure, path: str | Path, dpi: int = 90) -> Path:
                 label="final band, shared placement error",
             )
         bx.set_yscale("log")
+        readable_log_ticks(bx.yaxis)
         bx.set_xlabel("time [s]")
         bx.set_ylabel(f"NEES ({fig_data.nees_dof} dof)")
         bx.legend(fontsize=7, loc="upper left")
@@ -191,8 +222,7 @@ def replay_figure(result, summary: dict, path: str | Path) -> Path:
         note += f"\nbatch optimum {b['landmark_rmse_m']:.2f} m"
     return map_figure(
         MapFigure(
-            title=f"MRCLAM {Path(str(s.options.dataset)).name}, robot {s.options.robot} "
-            f"({result.mode})",
+            title=f"{dataset_title(s.options.dataset)}, robot {s.options.robot} ({result.mode})",
             beacons=beacons,
             truth_path=gt,
             dead_reckoning_path=dr,

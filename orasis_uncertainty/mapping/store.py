@@ -318,6 +318,22 @@ class TransformStore:
 
     clear = reset
 
+    def __repr__(self) -> str:
+        """Dimension, frames (the first few), connected components and mode, e.g.
+        ``TransformStore(SE(2), 3 frames [O, B1, B2], 1 component, filter, window 10)``."""
+        frames = self.frames()
+        shown = ", ".join(frames[:6]) + (f", ... (+{len(frames) - 6})" if len(frames) > 6 else "")
+        comps = {id(self._node_comp[node]) for node in self._names.values()}
+        mode = "batch" if self.auto_solve else "filter"
+        if self.window:
+            mode += f", window {self.window}"
+        dim = f"SE({self._dim})" if self._dim else "dimension unset"
+        n, c = len(frames), len(comps)
+        return (
+            f"TransformStore({dim}, {n} frame{'s' * (n != 1)} [{shown}], "
+            f"{c} component{'s' * (c != 1)}, {mode})"
+        )
+
     @property
     def dim(self) -> int | None:
         """2 or 3 (None while the store is empty and no dimension was given)."""
