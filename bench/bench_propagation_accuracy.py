@@ -147,7 +147,7 @@ def main() -> None:
     n = args.samples
     print("Propagation accuracy versus seeded Monte Carlo (Frobenius norms)")
 
-    # Smith-Cheeseman example of REFERENCE_VALUES.md (small noise)
+    # Smith-Cheeseman example of docs/reference_values.md (small noise)
     compound_case(
         "SE(2) Smith-Cheeseman example: p1 = (1, 0.5, 0.4), p2 = (2, -0.3, 0.7)",
         prop.SE2_GROUP,

@@ -31,7 +31,7 @@ from ros_harness import (
     allocate_domain_id,
 )
 
-# Every ROS participant this test run creates stays on this machine (CONVENTIONS.md).
+# Every ROS participant this test run creates stays on this machine (docs/conventions.md).
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.pop("ROS_LOCALHOST_ONLY", None)
 os.environ.setdefault("AMENT_PREFIX_PATH", sys.prefix)

@@ -1,4 +1,4 @@
-"""Facts of the project rules (TEAM.md) that more than one test checks."""
+"""Facts of the project rules (docs/development.md) that more than one test checks."""
 
 from __future__ import annotations
 

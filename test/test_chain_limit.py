@@ -1,4 +1,4 @@
-"""The seed's limit theorem (section 4): isotropy of Cov(S_n)/n, Gaussianity, SE(3) chains.
+"""The paper's limit theorem (section 4): isotropy of Cov(S_n)/n, Gaussianity, SE(3) chains.
 
 Monte Carlo references are seeded (numpy PCG64); chain counts are stated per test.
 """

@@ -1,7 +1,7 @@
 """The pure Estimator (orasis_uncertainty.estimation.estimator): odometry, observations, relations,
 the refusal rules and the queries. No ROS.
 
-Example 2 is R. Schott's (shared/seed): D*_O2B = D_O2B n (D_O1O2^-1 o D_O1B).
+Example 2 is R. Schott's (the paper the package implements): D*_O2B = D_O2B n (D_O1O2^-1 o D_O1B).
 """
 
 from __future__ import annotations
@@ -461,7 +461,7 @@ def test_save_and_load_continue_with_the_same_beacons(tmp_path):
     a, b = est.estimate("B1"), est2.estimate("B1")
     assert a.mean.is_close(b.mean, 1e-12)
     np.testing.assert_allclose(a.cov, b.cov, atol=1e-12)
-    # the loaded odom frame is replaced by the new session's first odometry
+    # the loaded odom frame is replaced by the new run's first odometry
     assert est2.odometry(ut2(5.0, 0, 0, np.eye(3) * 1e-6), 1.0).accepted
     assert est2.relation("odom", "base_link").mean.is_close(SE2(5.0, 0, 0), 1e-9)
     assert est2.estimate("B1").mean.is_close(a.mean, 1e-9)

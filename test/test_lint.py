@@ -1,7 +1,8 @@
 """Project rules that ruff cannot check (ruff itself runs in scripts/test):
 
-- no ROS import anywhere in orasis_uncertainty/ outside orasis_uncertainty/ros/ (TEAM.md);
-- no rclpy API that breaks between Jazzy (rclpy 7.1) and Kilted (9.1) (CONVENTIONS.md);
+- no ROS import anywhere in orasis_uncertainty/ outside orasis_uncertainty/ros/ (the layout,
+  docs/development.md);
+- no rclpy API that breaks between Jazzy (rclpy 7.1) and Kilted (9.1) (docs/conventions.md);
 - every declare_parameter call passes a default and a ParameterDescriptor.
 """
 
@@ -16,7 +17,7 @@ from ros_harness import REPO_ROOT
 
 PACKAGE_DIR = REPO_ROOT / "orasis_uncertainty"
 
-# rclpy API that exists on one of the two versions only, or differs (CONVENTIONS.md).
+# rclpy API that exists on one of the two versions only, or differs (docs/conventions.md).
 TRAP_NAMES = {
     "MessageInfo": "MessageInfo's import differs between rclpy 7.1 and 9.1",
     "TimerInfo": "TimerInfo does not exist on rclpy 7.1",

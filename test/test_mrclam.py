@@ -1,8 +1,9 @@
 """MRCLAM reader: parsing, barcode mapping and rejection counts on dataset 6 (real data).
 
-Facts pinned here come from the dataset itself (Leung et al., IJRR 2011; the copy described
-in shared/data/mrclam/README.md): 20 subjects, robots 1-5 with barcodes 5, 14, 41, 32, 23,
-15 landmarks (subjects 6-20), and Robot1_Measurement.dat holding one unknown barcode (43).
+Facts pinned here come from the dataset itself (Leung et al., IJRR 2011; found in
+``$ORASIS_MRCLAM_DATASET``, ``$ORASIS_DATA/mrclam`` or ``../shared/data/mrclam`` beside the
+repository): 20 subjects, robots 1-5 with barcodes 5, 14, 41, 32, 23, 15 landmarks
+(subjects 6-20), and Robot1_Measurement.dat holding one unknown barcode (43).
 """
 
 from __future__ import annotations
@@ -17,8 +18,10 @@ from orasis_uncertainty.datasets import mrclam
 
 _CANDIDATES = [
     os.environ.get("ORASIS_MRCLAM_DATASET", ""),
+    str(Path(os.environ.get("ORASIS_DATA", "")) / "mrclam/MRCLAM_Dataset6")
+    if os.environ.get("ORASIS_DATA")
+    else "",
     str(Path(__file__).resolve().parents[2] / "shared/data/mrclam/MRCLAM_Dataset6"),
-    "/work/shared/data/mrclam/MRCLAM_Dataset6",
 ]
 
 

@@ -1,4 +1,4 @@
-"""README section 5 documents the estimator node as it is (parameters, refusal reasons)."""
+"""docs/node.md documents the estimator node as it is (parameters, refusal reasons, topics)."""
 
 from __future__ import annotations
 
@@ -6,34 +6,34 @@ from pathlib import Path
 
 import pytest
 
-README = Path(__file__).resolve().parent.parent / "README.md"
+NODE_DOC = Path(__file__).resolve().parent.parent / "docs" / "node.md"
 
 
-def _section5() -> str:
-    text = README.read_text()
-    start = text.index("## 5. The estimator node")
-    return text[start : text.index("\n## 6.", start)]
+def _reference() -> str:
+    return NODE_DOC.read_text()
 
 
-def test_readme_parameter_table_is_the_declared_table():
+def test_node_reference_parameter_table_is_the_declared_table():
     pytest.importorskip("rclpy")
     from orasis_uncertainty.ros.estimator_node import parameters_markdown
 
-    assert parameters_markdown() in _section5()
+    assert parameters_markdown() in _reference(), (
+        "docs/node.md's parameter table is stale: paste parameters_markdown() into it"
+    )
 
 
-def test_readme_names_every_refusal_reason():
+def test_node_reference_names_every_refusal_reason():
     from orasis_uncertainty.estimation.estimator import REJECT_REASONS
     from orasis_uncertainty.ros.conversions import REASONS
 
-    section = _section5()
-    missing = [r for r in (*REJECT_REASONS, *REASONS) if f"`{r}`" not in section]
-    assert not missing, f"README section 5 does not name: {missing}"
+    text = _reference()
+    missing = [r for r in (*REJECT_REASONS, *REASONS) if f"`{r}`" not in text]
+    assert not missing, f"docs/node.md does not name: {missing}"
 
 
-def test_readme_names_every_topic_and_service():
-    section = _section5()
+def test_node_reference_names_every_topic_and_service():
+    text = _reference()
     for name in ("odometry", "odom", "observations", "relations_in", "beacons", "relations"):
-        assert f"| `{name}` |" in section, name
+        assert f"| `{name}` |" in text, name
     for name in ("beacon_markers", "/diagnostics", "~/reset", "~/save", "map_file"):
-        assert name in section, name
+        assert name in text, name

@@ -303,7 +303,7 @@ def test_time_jump_backwards_resets_with_a_warning(ros, estimator_process):
     node.pub_obs.publish(good("jump_C", stamp=10.05))
     node.wait_values(lambda v: v["beacons"] == "jump_C", what="jump_C alone in the new epoch")
     node.next_beacon("jump_C")
-    # output stamps never go back, not even across the reset (CONVENTIONS.md)
+    # output stamps never go back, not even across the reset (docs/conventions.md)
     stamps = [cv.stamp_to_seconds(m.header.stamp) for m in node.beacons.messages]
     assert all(b >= a for a, b in itertools.pairwise(stamps))
     assert proc.running()

@@ -23,7 +23,7 @@ from ros_harness import REPO_ROOT, NodeProcess, find_executable, ros_environment
 
 PACKAGE = "orasis_uncertainty"
 
-# TEAM.md "Entry points": fixed names the other modules rely on.
+# The entry points: fixed names the other modules rely on.
 ENTRY_POINTS = {
     "estimator": "orasis_uncertainty.ros.estimator_node:main",
     "simulator": "orasis_uncertainty.ros.simulator_node:main",

@@ -1,6 +1,6 @@
 """Accuracy of the propagation methods against published values and seeded Monte Carlo.
 
-Sources: REFERENCE_VALUES.md (Smith-Cheeseman first order; mrob's Barfoot-Furgale second
+Sources: docs/reference_values.md (Smith-Cheeseman first order; mrob's Barfoot-Furgale second
 and fourth order, mrobpy/tests/se3cov_test.py; the banana distribution of Long, Wolfe,
 Mashner and Chirikjian, RSS 2012); Barfoot & Furgale, IEEE T-RO 30(3) 2014 for the
 large-angle regime. Every Monte Carlo reference is seeded and states its sample count.
@@ -61,7 +61,7 @@ def test_barfoot_furgale_compounding_matches_mrob(method, expected):
 
 
 def test_sigma_point_on_stacked_noise_only_reaches_second_order():
-    # CONVENTIONS.md: each sigma point perturbs one pose, so the cross terms ad(a) b are
+    # docs/conventions.md: each sigma point perturbs one pose, so the cross terms ad(a) b are
     # missed; for compounding the result equals the first-order covariance.
     rng = np.random.default_rng(20)
     X = rng.standard_normal((6, 6)) * 0.3
@@ -249,7 +249,7 @@ def test_banana_first_order_is_the_closed_form_and_understates_along_track(banan
     np.testing.assert_allclose(u.cov, closed, rtol=0.01, atol=1e-6)
     f = se2.log(se2.between(u.mean.to_array(), banana_mc))
     _, C_mc, _ = prop.tangent_moments(G2, f)
-    # REFERENCE_VALUES.md: the first-order closed form under-states v1 by 30-45 % once
+    # docs/reference_values.md: the first-order closed form under-states v1 by 30-45 % once
     # D T >= 4
     under = 1.0 - closed[0, 0] / C_mc[0, 0]
     assert 0.30 <= under <= 0.45, under

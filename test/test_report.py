@@ -1,4 +1,4 @@
-"""orasis-report on the reduced (--quick) setting, and the seed's example functions."""
+"""orasis-report on the reduced (--quick) setting, and the paper's example functions."""
 
 from __future__ import annotations
 

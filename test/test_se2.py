@@ -1,7 +1,7 @@
 """SE(2) geometry: reference values, Jacobians against central differences, round trips,
 batch/single agreement and input validation.
 
-Reference values are from /work/shared/design/REFERENCE_VALUES.md, which takes them from
+Reference values are from docs/reference_values.md, which takes them from
 borglab/gtsam gtsam/geometry/tests/testPose2.cpp (GTSAM) and artivis/manif
 test/se2/gtest_se2.cpp (manif); each test names its item.
 """
@@ -34,17 +34,17 @@ def assert_pose(p: SE2, x: float, y: float, theta: float, atol: float) -> None:
 
 
 # --------------------------------------------------------------------------------------
-# REFERENCE_VALUES.md items
+# docs/reference_values.md items
 # --------------------------------------------------------------------------------------
 
 
 def test_exp_small_tangent_matches_gtsam_item1():
-    # REFERENCE_VALUES.md item 1 (GTSAM testPose2.cpp, Expmap)
+    # docs/reference_values.md item 1 (GTSAM testPose2.cpp, Expmap)
     assert_pose(SE2.exp([0.01, -0.015, 0.018]), 0.0101345, -0.0149092, 0.018, 5e-8)
 
 
 def test_exp_quarter_half_and_full_turns_item2():
-    # REFERENCE_VALUES.md item 2 (GTSAM testPose2.cpp, expmap2 / expmap0 full circle)
+    # docs/reference_values.md item 2 (GTSAM testPose2.cpp, expmap2 / expmap0 full circle)
     assert_pose(SE2.exp([PI / 2, 0, PI / 2]), 1.0, 1.0, PI / 2, 1e-12)
     p = SE2.exp([PI, 0, PI])
     assert_pose(p, 0.0, 2.0, PI, 1e-12)
@@ -53,20 +53,20 @@ def test_exp_quarter_half_and_full_turns_item2():
 
 
 def test_exp_log_pure_sideways_item3():
-    # REFERENCE_VALUES.md item 3 (manif gtest_se2.cpp, SE2 exp/log of (0, 0.3, 0.3))
+    # docs/reference_values.md item 3 (manif gtest_se2.cpp, SE2 exp/log of (0, 0.3, 0.3))
     p = SE2.exp([0.0, 0.3, 0.3])
     assert_pose(p, -0.0446635, 0.29552, 0.3, 5e-7)
     assert_close(p.log(), [0.0, 0.3, 0.3], atol=1e-14)
 
 
 def test_right_plus_item4():
-    # REFERENCE_VALUES.md item 4 (GTSAM testPose2.cpp, retract with full Expmap)
+    # docs/reference_values.md item 4 (GTSAM testPose2.cpp, retract with full Expmap)
     p = SE2(1, 2, PI / 2) @ SE2.exp([0.01, -0.015, 0.99])
     assert_pose(p, 1.00811, 2.01528, 2.5608, 5e-6)
 
 
 def test_compose_value_and_jacobians_item5():
-    # REFERENCE_VALUES.md item 5 (GTSAM testPose2.cpp, compose_a)
+    # docs/reference_values.md item 5 (GTSAM testPose2.cpp, compose_a)
     a = SE2(math.sqrt(0.5), math.sqrt(0.5), PI / 4)
     b = SE2(0, 2, PI / 2)
     ab = a @ b
@@ -80,7 +80,7 @@ def test_compose_value_and_jacobians_item5():
 
 
 def test_between_value_and_jacobian_item6():
-    # REFERENCE_VALUES.md item 6 (GTSAM testPose2.cpp, between)
+    # docs/reference_values.md item 6 (GTSAM testPose2.cpp, between)
     a = SE2(1, 2, PI / 2)
     b = SE2(-1, 4, PI)
     d = a.between(b)
@@ -93,17 +93,17 @@ def test_between_value_and_jacobian_item6():
 
 
 def test_compose_value_item7():
-    # REFERENCE_VALUES.md item 7 (GTSAM testPose2.cpp, compose_b/c)
+    # docs/reference_values.md item 7 (GTSAM testPose2.cpp, compose_b/c)
     assert_pose(SE2(1.23, 2.30, 0.2) @ SE2(0.53, 0.39, 0.15), 1.67195, 2.78752, 0.35, 5e-6)
 
 
 def test_inverse_value_item8_and_not_the_seed_typo():
-    # REFERENCE_VALUES.md item 8 (GTSAM testPose2.cpp, inverse)
+    # docs/reference_values.md item 8 (GTSAM testPose2.cpp, inverse)
     p = SE2(0.7, 2.3, PI / 3)
     inv = p.inverse()
     assert_pose(inv, -2.341858428704209, -0.543782217350893, -1.04719755119660, 1e-12)
     # MISSION.md: correct inverse of (theta, X, Y) is
-    # (-theta, -X cos(theta) - Y sin(theta), X sin(theta) - Y cos(theta)); the seed's plane
+    # (-theta, -X cos(theta) - Y sin(theta), X sin(theta) - Y cos(theta)); the paper's plane
     # formula flips a sign. Check the correct components explicitly.
     c, s = math.cos(PI / 3), math.sin(PI / 3)
     assert inv.x == pytest.approx(-0.7 * c - 2.3 * s, abs=1e-15)
@@ -130,13 +130,13 @@ def test_compose_method_equals_matmul_and_rejects_a_batch_item7():
 
 
 def test_compose_to_pi_and_between_item9():
-    # REFERENCE_VALUES.md item 9 (GTSAM testPose2.cpp, compose_d / between with pi)
+    # docs/reference_values.md item 9 (GTSAM testPose2.cpp, compose_d / between with pi)
     assert_pose(SE2(1, 1, PI / 2) @ SE2(2, 2, PI / 2), -1.0, 3.0, PI, 1e-12)
     assert_pose(SE2(1, 1, PI).between(SE2(2, 2, PI / 2)), -1.0, -1.0, -PI / 2, 1e-12)
 
 
 def test_right_jacobian_value_item10():
-    # REFERENCE_VALUES.md item 10 (manif gtest_se2.cpp; Sola 2018 App. C)
+    # docs/reference_values.md item 10 (manif gtest_se2.cpp; Sola 2018 App. C)
     expected = [
         [0.985067, -0.148878, -0.138968],
         [0.148878, 0.985067, 0.036187],
@@ -146,20 +146,20 @@ def test_right_jacobian_value_item10():
 
 
 def test_adjoint_sandwich_heading_seen_from_20m_item11():
-    # REFERENCE_VALUES.md item 11 (GTSAM TransformCovariance test): Ad C Ad^T
+    # docs/reference_values.md item 11 (GTSAM TransformCovariance test): Ad C Ad^T
     ad = SE2(20, 0, 0).adjoint()
     c = np.diag([0.0, 0.0, 0.01])
     assert_close(np.diag(ad @ c @ ad.T), [0.0, 4.0, 0.01], atol=1e-12)
 
 
-# Smith-Cheeseman first-order example of REFERENCE_VALUES.md (re-derived there and checked
+# Smith-Cheeseman first-order example of docs/reference_values.md (re-derived there and checked
 # against central differences): p1 = (1, 0.5, 0.4), p2 = (2, -0.3, 0.7).
 P1 = (1.0, 0.5, 0.4)
 P2 = (2.0, -0.3, 0.7)
 
 
 def test_smith_cheeseman_compound_jacobian_in_parent_coordinates():
-    # REFERENCE_VALUES.md, Smith-Cheeseman first order, J_compound: derivative of the
+    # docs/reference_values.md, Smith-Cheeseman first order, J_compound: derivative of the
     # composed (x, y, theta) with respect to the six additive parameters.
     expected = [
         [1, 0, -0.502518, 0.921061, -0.389418, 0],
@@ -171,14 +171,14 @@ def test_smith_cheeseman_compound_jacobian_in_parent_coordinates():
 
 
 def test_smith_cheeseman_inverse_jacobian_in_parent_coordinates():
-    # REFERENCE_VALUES.md, Smith-Cheeseman first order, J_inverse(p1)
+    # docs/reference_values.md, Smith-Cheeseman first order, J_inverse(p1)
     expected = [[-0.921061, -0.389418, -0.071112], [0.389418, -0.921061, 1.11577], [0, 0, -1]]
     j = numeric_jacobian(se2.inverse, np.array(P1))
     assert_close(j, expected, atol=2e-6)
 
 
 def test_right_convention_compound_covariance_reference():
-    # REFERENCE_VALUES.md: compounded right covariance Ad(p2^-1) S1 Ad(p2^-1)^T + S2
+    # docs/reference_values.md: compounded right covariance Ad(p2^-1) S1 Ad(p2^-1)^T + S2
     # (gtsam 4.3.0 agrees, per that file)
     s1 = np.diag([0.01, 0.02, 0.05])
     s2 = np.diag([0.03, 0.01, 0.02])

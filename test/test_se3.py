@@ -1,7 +1,7 @@
 """SE(3) geometry: reference values, Jacobians against central differences, exp/log round
 trips (tiny angles, near pi), batch/single agreement, constructors and input validation.
 
-Tangent order here is (x, y, z, rx, ry, rz) (translation first, CONVENTIONS.md).
+Tangent order here is (x, y, z, rx, ry, rz) (translation first, docs/conventions.md).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ PI = math.pi
 
 
 def test_exp_reference_value():
-    # REFERENCE_VALUES.md SE(3): Exp(rho = (0.3, 0, 1), phi = (0, 0, 0.3)) has R = Rz(0.3),
+    # docs/reference_values.md SE(3): Exp(rho = (0.3, 0, 1), phi = (0, 0, 0.3)) has R = Rz(0.3),
     # t = (0.29552, 0.0446635, 1); bench_geometry_speed.py also cross-checks Pose3.Expmap of gtsam.
     T = SE3.exp([0.3, 0.0, 1.0, 0.0, 0.0, 0.3])
     assert_close(T.rotation, so3.rotz(0.3), atol=1e-15)
@@ -39,7 +39,7 @@ def test_exp_reference_value():
 
 
 def test_adjoint_sandwich_heading_seen_from_20m():
-    # REFERENCE_VALUES.md item 11 lifted to SE(3) (GTSAM TransformCovariance test):
+    # docs/reference_values.md item 11 lifted to SE(3) (GTSAM TransformCovariance test):
     # a yaw variance 0.01 seen from 20 m along x gives y variance 4.0
     ad = SE3.from_xyz_rpy(20, 0, 0, 0, 0, 0).adjoint()
     c = np.diag([0, 0, 0, 0, 0, 0.01])
@@ -48,7 +48,7 @@ def test_adjoint_sandwich_heading_seen_from_20m():
 
 def test_ad_translation_first_matches_mrob_case_structure():
     # Barfoot-Furgale use ad(xi) = [[phi^, rho^], [0, phi^]] in (rho, phi) order; for the
-    # mrob case of REFERENCE_VALUES.md (pure translation (1, 0, 0)) ad has only rho^.
+    # mrob case of docs/reference_values.md (pure translation (1, 0, 0)) ad has only rho^.
     a = se3.ad([1.0, 0, 0, 0, 0, 0])
     expected = np.zeros((6, 6))
     expected[:3, 3:] = so3.hat([1.0, 0, 0])

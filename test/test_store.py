@@ -1,7 +1,7 @@
-"""TransformStore: the seed's examples, partial relations, gating, moving frames, bad input.
+"""TransformStore: the paper's examples, partial relations, gating, moving frames, bad input.
 
 Seed: R. Schott, "On mobile robots: a probabilistic model for the representation and
-manipulation of spatial uncertainty" (../shared/seed/000_b797949cc43020c7.txt): Example 1
+manipulation of spatial uncertainty" (its section 2): Example 1
 (D_OB2 = D_OB1 o D_B1B2), Example 2 (D*_O2B = D_O2B n (D_O1O2^-1 o D_O1B)), the two walls.
 """
 
@@ -99,7 +99,7 @@ def test_example2_with_a_moving_robot_frame_gives_the_same_answer():
 
 def test_example2_inconsistent_measurements_match_the_seed_formula_to_second_order():
     # With a loop residual e (here |e| ~ 0.07) the batch optimum linearizes at the optimum,
-    # the seed's formula at the measurements: they differ by second-order terms,
+    # the paper's formula at the measurements: they differ by second-order terms,
     # O(|e|^2 sigma) ~ 5e-4 at most here (measured: 2e-5 on the mean, 1e-5 on the cov).
     d_o1b, d_o1o2, d_o2b, via_o1 = _example2_inputs(consistent=False)
     expected = d_o2b.merge(via_o1)
@@ -114,10 +114,10 @@ def test_example2_inconsistent_measurements_match_the_seed_formula_to_second_ord
 
 # ---------------------------------------------------------------------------- two walls
 def _walls_store():
-    """The seed's figure 2/3: the robot R is located in the absolute frame W with 1 unit of
+    """The paper's figure 2/3: the robot R is located in the absolute frame W with 1 unit of
     uncertainty (standard deviation 1 on x and y); from R it sees both wall ends A and B,
     2 units apart, with independent position errors of 0.25 / sqrt(2) per axis, so that the
-    A-B distance has the seed's 0.25 uncertainty."""
+    A-B distance has the paper's 0.25 uncertainty."""
     sigma_obs = 0.25 / math.sqrt(2.0)
     store = TransformStore(2)
     store.add_relation("W", "R", ut2(5.0, 3.0, 0.3, np.diag([1.0, 1.0, 0.05])))
@@ -135,7 +135,7 @@ def test_two_walls_relative_uncertainty_is_a_quarter_unit():
     t = rel.mean.translation
     assert np.linalg.norm(t) == pytest.approx(2.0, abs=1e-12)
     u = t / np.linalg.norm(t)
-    # along A-B (to first order the distance's variance) the std is the seed's 0.25
+    # along A-B (to first order the distance's variance) the std is the paper's 0.25
     assert math.sqrt(u @ rel.cov[:2, :2] @ u) == pytest.approx(0.25, rel=1e-9)
     # while each end has more than one unit of absolute uncertainty
     for end in ("A", "B"):
@@ -148,7 +148,7 @@ def test_two_walls_gap_is_passable_from_the_relative_relation():
     p_rel = store.passable_probability("A", "B", breadth=1.0)
     # 2 units +- 0.25: (1 - 2) / 0.25 = -4 sigma
     assert p_rel > 0.9999
-    # from the two absolute estimates taken as independent (the seed's figure 3: two
+    # from the two absolute estimates taken as independent (the paper's figure 3: two
     # uncertainty disks of radius 1 whose centres are 2 apart), a robot requiring 95 %
     # confidence would not go: about 0.91 (seeded, 100,000 samples)
     wa, wb = store.relation("W", "A"), store.relation("W", "B")

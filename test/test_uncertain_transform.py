@@ -16,7 +16,7 @@ from orasis_uncertainty.geometry.se2 import SE2, SE2Batch
 from orasis_uncertainty.geometry.se3 import SE3, SE3Batch
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform as UT  # noqa: N817
 
-# Smith-Cheeseman first order, REFERENCE_VALUES.md (re-derived, checked against central
+# Smith-Cheeseman first order, docs/reference_values.md (re-derived, checked against central
 # differences; gtsam 4.3.0 agrees): p1 = (1, 0.5, 0.4), p2 = (2, -0.3, 0.7).
 P1 = SE2(1.0, 0.5, 0.4)
 P2 = SE2(2.0, -0.3, 0.7)
@@ -68,7 +68,7 @@ def test_matmul_uses_default_method():
 
 
 def test_heading_uncertainty_seen_20m_away():
-    # REFERENCE_VALUES.md item 11 (GTSAM TransformCovariance test): Ad(T) C Ad(T)^T for
+    # docs/reference_values.md item 11 (GTSAM TransformCovariance test): Ad(T) C Ad(T)^T for
     # T = (20, 0, 0), C = diag(0, 0, 0.01) has diagonal (0, 4.0, 0.01); inverse() of a
     # transform with mean T applies exactly that sandwich.
     T = SE2(20.0, 0.0, 0.0)

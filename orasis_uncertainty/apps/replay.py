@@ -105,13 +105,12 @@ DEFAULT_OBSERVATION_INTERVAL = 5.0
 OBSERVATION_YAW_VARIANCE = conv.NOT_MEASURED_VARIANCE
 #: The store's sliding window for the replay (keyframes) and the Gauss-Newton steps of its
 #: intermediate re-solves (``EstimatorConfig.window_resolve_iterations``; None = to
-#: convergence). Chosen in session 3 by a criterion stated before the study and free of ground
-#: truth (README section 7): the smallest window whose landmarks are within 0.05 m RMS of the
-#: batch optimum of the same inputs for every dataset-6 robot, covariance trace ratio in
-#: [0.8, 1.25], run time <= 20 s (else the smallest worst-robot distance within 20 s).
-#: Window 200 with one step per re-solve: 0.019 / 0.006 / 0.023 / 0.022 / 0.031 m from the
-#: batch optimum (its odometry residual the store's Log), ratio 0.95-1.01, 6-17 s per run;
-#: window 150 misses 0.05 m (robot 4: 0.09 m); window 10: 0.13 / 0.28 / 0.03 / 0.36 / 0.49 m.
+#: convergence). Chosen by a criterion free of ground truth (docs/mrclam.md): the smallest
+#: window whose landmarks are within 0.05 m RMS of the batch optimum of the same inputs for
+#: every dataset-6 robot, covariance trace ratio in [0.8, 1.25], run time <= 20 s (else the
+#: smallest worst-robot distance within 20 s). Window 200 with one step per re-solve: 0.019 /
+#: 0.006 / 0.023 / 0.022 / 0.031 m from the batch optimum, ratio 0.95-1.01; window 150 misses
+#: 0.05 m (robot 4: 0.09 m); window 10: 0.13 / 0.28 / 0.03 / 0.36 / 0.49 m.
 DEFAULT_STORE_WINDOW = 200
 DEFAULT_STORE_RESOLVE_ITERATIONS = 1
 
@@ -568,7 +567,7 @@ def run_online(
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env.pop("ROS_LOCALHOST_ONLY", None)
     env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
-    # this process joins the graph too: never beyond this machine (CONVENTIONS.md)
+    # this process joins the graph too: never beyond this machine (docs/conventions.md)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ.pop("ROS_LOCALHOST_ONLY", None)
     proc = None

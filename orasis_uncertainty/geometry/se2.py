@@ -1,7 +1,7 @@
 """SE(2): planar rigid transforms, as single poses (:class:`SE2`), batches (:class:`SE2Batch`)
 and vectorized module-level functions on raw arrays.
 
-Conventions (CONVENTIONS.md; Sola, Deray, Atchuthan 2018, "A micro Lie theory for state
+Conventions (docs/conventions.md; Sola, Deray, Atchuthan 2018, "A micro Lie theory for state
 estimation in robotics", arXiv:1812.01537, Sec. 4 and App. C):
 
 - A pose is ``(x, y, theta)``: the child frame's origin and heading in the parent frame,
@@ -160,7 +160,7 @@ def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def inverse(a: np.ndarray) -> np.ndarray:
     """Inverse of poses (..., 3): ``(-R^T t, -theta)``.
 
-    In components: ``(-x cos th - y sin th, x sin th - y cos th, -th)`` (the seed's plane
+    In components: ``(-x cos th - y sin th, x sin th - y cos th, -th)`` (the paper's plane
     formula has a sign typo in the second component; this is the correct one).
     """
     a = np.asarray(a, dtype=np.float64)

@@ -1,7 +1,7 @@
 """SE(3): rigid transforms in space, as single poses (:class:`SE3`), batches (:class:`SE3Batch`)
 and vectorized module-level functions on raw arrays.
 
-Conventions (CONVENTIONS.md; Sola, Deray, Atchuthan 2018, "A micro Lie theory for state
+Conventions (docs/conventions.md; Sola, Deray, Atchuthan 2018, "A micro Lie theory for state
 estimation in robotics", arXiv:1812.01537, Sec. 4 and App. D; Barfoot & Furgale, IEEE T-RO
 30(3) 2014):
 

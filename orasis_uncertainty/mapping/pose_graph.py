@@ -1,7 +1,7 @@
 """Numerical core of the relative-transform store: a stochastic map kept consistent with a
 pose graph.
 
-Conventions (CONVENTIONS.md): poses are homogeneous matrices (3x3 in SE(2), 4x4 in SE(3)),
+Conventions (docs/conventions.md): poses are homogeneous matrices (3x3 in SE(2), 4x4 in SE(3)),
 relative to the anchor frame of their connected component; uncertainty is a right
 perturbation, ``T = mean . Exp(delta)``, tangent translation first. The state of a component
 is the joint Gaussian over all its frames (Smith, Self & Cheeseman 1990, "Estimating

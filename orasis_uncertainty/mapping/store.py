@@ -196,7 +196,7 @@ class TransformStore:
     keyframes follows MRCLAM dataset 6 within 0.006-0.031 m of the full batch optimum (the
     replay's ``--batch-reference``, whose odometry residual is this store's Log; 0.02-0.06 m
     from the earlier Euclidean-residual reference) in 1.1-1.7 times the run time of
-    ``window=10`` (README section 4 has the table); each observation's EKF update grows with
+    ``window=10`` (docs/store.md has the table); each observation's EKF update grows with
     the state (O(state^2)).
 
     ``window_step`` (default None = ``window``: when the window is full, all its keyframes

@@ -2,7 +2,7 @@
 
 Conventions: poses are SE(2) (x, y, theta) in metres and radians; uncertainty is the
 package's canonical right perturbation, T = mean . Exp(xi), xi ~ N(0, cov), tangent order
-(x, y, theta) (see CONVENTIONS.md). ``parent_cov`` converts to the ROS / Smith-Cheeseman
+(x, y, theta) (see docs/conventions.md). ``parent_cov`` converts to the ROS / Smith-Cheeseman
 convention C_parent = B C_right B^T, B = diag(R, 1).
 
 Motion model
@@ -36,7 +36,7 @@ With them the mean NEES of the dead-reckoned increment against the truth is 2.1 
 windows the mean is 4.4 (median 0.9): heavy tails that no Gaussian random walk captures. They
 were fitted on the odometry residuals alone, not adjusted to any result of the estimator.
 Numbers and commands: ``replay DATASET --calibrate`` prints the fit and these checks
-(README section 7).
+(docs/mrclam.md).
 
 Observation model
 -----------------

@@ -1,6 +1,6 @@
 """ROS message <-> core conversions: the only module that knows message layouts.
 
-Conventions (see shared CONVENTIONS.md):
+Conventions (see shared docs/conventions.md):
 
 - ``PoseWithCovariance.covariance`` is a row-major 6x6 float64[36] in the order
   (x, y, z, rot X, rot Y, rot Z) about the *parent's fixed axes*: the Smith-Cheeseman

@@ -5,7 +5,7 @@ The node only translates: every decision (odometry increments, gating, stamps, f
 protection, counters) is in :class:`~orasis_uncertainty.estimation.estimator.Estimator`,
 every message layout in :mod:`orasis_uncertainty.ros.conversions`.
 
-Interface (relative names, so they can be remapped; README section 5 is the reference):
+Interface (relative names, so they can be remapped; docs/node.md is the reference):
 
 - subscribes ``odometry`` (geometry_msgs/PoseWithCovarianceStamped: base_frame in
   odom_frame), ``odom`` (nav_msgs/Odometry, when ``use_odom_topic``), ``observations`` and
@@ -21,7 +21,7 @@ one published. Refused inputs are counted by reason (diagnostics) and logged at 
 ``log_throttle_period`` per reason.
 
 Every parameter is declared from :data:`PARAMETERS` (name, default, description, unit,
-range, check), so the node, ``config/estimator.yaml`` and the README table stay in step.
+range, check), so the node, ``config/estimator.yaml`` and the table of docs/node.md stay in step.
 
 Executor: rclpy's EventsExecutor, spun in short slices (``ORASIS_EXECUTOR=single_threaded``
 selects the SingleThreadedExecutor; see :func:`make_executor` and :func:`spin`); the periodic
@@ -418,7 +418,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         "keyframes, re-solved by Gauss-Newton and marginalized after this many (against the "
         "filter's linearization overconfidence); 0 = plain iterated EKF; longer windows end "
         "nearer the optimum after long stretches without beacons and cost more per keyframe "
-        "(README section 5, 'Store window'; fixed at start)",
+        "(docs/node.md, 'Store window'; fixed at start)",
         unit="keyframes",
         value_range=(0, 1000),
         read_only=True,

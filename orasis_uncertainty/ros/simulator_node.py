@@ -21,7 +21,7 @@ Topics (relative names, remappable):
 
 - ``odometry`` (geometry_msgs/PoseWithCovarianceStamped, ``odom_frame``): base in odom;
 - ``observations`` (nav_msgs/Odometry, header.frame_id = ``base_frame``, child = beacon):
-  position-only beacons carry yaw variance 1e6 ("not measured", CONVENTIONS.md);
+  position-only beacons carry yaw variance 1e6 ("not measured", docs/conventions.md);
 - ``ground_truth/pose`` (geometry_msgs/PoseStamped, ``world_frame``): the true base pose;
 - ``ground_truth/odom`` (nav_msgs/Odometry ``world_frame`` -> ``odom_frame``, latched): where
   the odometry frame is (the robot's start pose);

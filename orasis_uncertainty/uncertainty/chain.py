@@ -1,6 +1,6 @@
-"""Chains of relative transforms: exact moments, the seed's limit theorem, and compounding.
+"""Chains of relative transforms: exact moments, the paper's limit theorem, and compounding.
 
-Convention of :func:`chain_moments` (Smith-Cheeseman, the seed's section 2): an increment
+Convention of :func:`chain_moments` (Smith-Cheeseman, the paper's section 2): an increment
 ``D = (x, y, theta)`` first moves by ``(x, y)`` in the current frame, then turns by
 ``theta``; ``(x, y, theta)`` is jointly Gaussian with mean ``(3,)`` and covariance
 ``(3, 3)`` in that order. The chain ``D_1n = D_12 o ... o D_n,n+1`` of ``n`` i.i.d.
@@ -20,7 +20,7 @@ no special case when the heading's ratio ``E[u]`` equals 1), and every coefficie
 formed without cancellation (``1 - |E u|^2 = -expm1(-s^2)`` etc.), so the covariance is
 accurate even when it is tiny compared with the mean.
 
-Also here: :func:`theta_limit` (the seed's constant in closed form), the same recursion for
+Also here: :func:`theta_limit` (the paper's constant in closed form), the same recursion for
 any increment law (:func:`chain_moments_from_increments`) and for SE(3)
 (:func:`se3_chain_moments`), Monte Carlo references, Mardia's normality statistics, and
 :func:`compound_chain` / :func:`compound_prefixes` for chains of UncertainTransforms.
@@ -293,7 +293,7 @@ def se2_increment_nodes(
 
 
 def theta_limit(mean: object, cov: object) -> float:
-    """The seed's constant: ``lim Cov(S_n) / n = theta Id`` for Smith-Cheeseman increments.
+    """The paper's constant: ``lim Cov(S_n) / n = theta Id`` for Smith-Cheeseman increments.
 
     Closed form, with ``c = E[exp(i theta)] = exp(i mu_theta - s^2 / 2)``,
     ``mu = mu_x + i mu_y`` and ``gamma = Cov(x, theta) + i Cov(y, theta)``::

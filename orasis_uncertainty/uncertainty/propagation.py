@@ -30,7 +30,7 @@ Methods (``METHODS``):
     Unscented transform on the stacked noise ``(a, b)`` (``4 d + 1`` points,
     ``kappa = 3 - 2 d``), weighted mean on the manifold, covariance about it. Each point
     perturbs only one of ``a``, ``b``, so the cross terms ``ad(a) b`` are missed and the
-    covariance is only second-order accurate for compounding (CONVENTIONS.md).
+    covariance is only second-order accurate for compounding (docs/conventions.md).
 ``monte_carlo``
     ``n_samples`` seeded samples (``seed``), chunked; mean on the manifold (Gauss-Newton
     iterations of the sample mean of ``Log``) and the covariance about it.

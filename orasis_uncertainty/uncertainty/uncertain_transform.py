@@ -444,7 +444,7 @@ class UncertainTransform:
         return self.inverse().compound(other, method, **options)
 
     def merge(self, other: UncertainTransform) -> UncertainTransform:
-        """Fuse two independent estimates of the same relation (the seed's ``n``).
+        """Fuse two independent estimates of the same relation (the paper's ``n``).
 
         Minimizes ``|Log(M1^-1 X)|^2_{L1} + |Log(M2^-1 X)|^2_{L2}`` over ``X`` by Gauss-Newton
         on the tangent at ``M1`` with the exact right Jacobians, and returns ``X`` with the
