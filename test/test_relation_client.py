@@ -114,10 +114,12 @@ def test_relation_client_in_another_process_gets_relations_and_explains_errors(
     assert said["reverse"]["stamp"] >= beacon["stamp"] - 1.0
     assert "no_such_frame" in said["unknown"]["error"] and "not known" in said["unknown"]["error"]
     assert "beacon_7" in said["timeout"]["error"] and "1 s" in said["timeout"]["error"]
-    # the client asked the estimator for the pairs it did not publish; base_link -> beacon_0
-    # came on `beacons` (output_frame is the base frame) and was not asked for
-    relations = ros.get_parameters("estimator", ["relations"])["relations"]
-    assert sorted(relations) == ["odom:base_link", "odom:beacon_7"]
+    # the client asked the estimator for the pairs it did not publish (base_link -> beacon_0
+    # comes on `beacons`, output_frame being the base frame, unless the client asked before
+    # the first one arrived)
+    relations = set(ros.get_parameters("estimator", ["relations"])["relations"])
+    assert {"odom:base_link", "odom:beacon_7"} <= relations
+    assert relations <= {"odom:base_link", "odom:beacon_7", "base_link:beacon_0"}
 
 
 def test_readme_client_snippet_runs_as_pasted(fed_estimator, ros_domain):

@@ -259,8 +259,10 @@ class RelationClient:
         found = self._cached(a, b)
         if found is not None:
             return found
-        self._estimator_settings(max(0.0, min(self._service_timeout, timeout)))
-        self._request(a, b, max(0.0, min(self._service_timeout, deadline - time.monotonic())))
+        # the service calls get their own timeout: a short wait must not turn a slow reply
+        # into "estimator not running"
+        self._estimator_settings(self._service_timeout)
+        self._request(a, b, self._service_timeout)
         with self._lock:
             while True:
                 found = self._cached(a, b)
