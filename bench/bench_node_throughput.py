@@ -112,7 +112,7 @@ def _store_params(args) -> dict[str, int]:
     if args.store_window is not None:
         out["store_window"] = args.store_window
     if args.store_resolve_iterations is not None:
-        out["store_resolve_iterations"] = args.store_resolve_iterations
+        out["window_resolve_iterations"] = args.store_resolve_iterations
     return out
 
 
@@ -410,7 +410,7 @@ def in_process_cost() -> dict[str, float]:
     from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
     from orasis_uncertainty.ros import conversions as cv
 
-    est = Estimator(EstimatorConfig(max_observation_rate=1e5, burst=1.0))
+    est = Estimator(EstimatorConfig(max_observation_rate=1e5, rate_burst=1.0))
     msgs = observation_messages()
     steps = {"conversion": [], "Estimator.observe (store update)": [], "estimate query": []}
     steps["output message"] = []
@@ -470,7 +470,7 @@ def in_process_keyframes(args) -> dict[str, float]:
         store["window"] = args.store_window
     if args.store_resolve_iterations is not None:
         store["window_resolve_iterations"] = args.store_resolve_iterations or None
-    cfg = EstimatorConfig(max_observation_rate=1e5, max_odometry_rate=1e5, burst=1.0, **store)
+    cfg = EstimatorConfig(max_observation_rate=1e5, max_odometry_rate=1e5, rate_burst=1.0, **store)
     est = Estimator(cfg)
     msgs = observation_messages()
     for m in msgs:

@@ -1,5 +1,5 @@
 # Parameters of the `estimator` node (orasis_uncertainty/ros/estimator_node.py declares each one
-# with a description, unit and range; README section 5 lists them with their meaning).
+# with a description, unit and range; docs/node.md lists them with their meaning).
 # Floats are written with a decimal point (10.0, not 10; 1.0e-09, not 1e-9): ROS parameters
 # are typed. Parameters marked (fixed) are read-only at run time.
 estimator:
@@ -27,7 +27,7 @@ estimator:
     recovery_span: 5.0        # s
     recovery_min_beacons: 3
     store_window: 50          # keyframes of the store's sliding-window smoothing; 0: EKF (fixed)
-    store_resolve_iterations: 1  # Gauss-Newton steps per keyframe re-solve; 0: to convergence (fixed)
+    window_resolve_iterations: 1  # Gauss-Newton steps per keyframe re-solve; 0: to convergence (fixed)
     # -- odometry -----------------------------------------------------------------------------
     use_odom_topic: false     # also subscribe nav_msgs/Odometry on `odom` (fixed)
     odometry_covariance: "difference"   # or "motion_model"
@@ -47,5 +47,15 @@ estimator:
     max_observation_rate: 100.0   # Hz per beacon
     max_relation_rate: 100.0      # Hz per relations_in pair
     rate_burst: 0.5               # s worth of messages above the limits (at least 2)
-    time_jump_threshold: 1.0      # s back in time -> reset (bag loop); less -> out of order
+    # time policy: a stamp farther than time_jump_threshold s from the newest is refused
+    # (bad_stamp); a jump is believed when time_jump_evidence such inputs agree (two input
+    # kinds when more are in use): back -> reset (bag loop), ahead -> go on
+    time_jump_threshold: 1.0      # s
+    time_jump_evidence: 3         # inputs
+    max_stamp_lead: 1.0           # s ahead of the clock -> refused (bad_stamp)
     max_observation_delay: 0.5    # s behind the newest odometry -> refused as stale
+    max_tilt: 0.05                # rad, 2D: roll / pitch beyond it -> refused (not_planar)
+    # limits (beyond them: too_many_beacons / too_many_frames / too_many_relation_pairs)
+    max_beacons: 1000
+    max_frames: 2000
+    max_relation_pairs: 1000      # also the most entries of `relations`

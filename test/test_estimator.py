@@ -102,7 +102,7 @@ def test_window_resolve_iterations_reaches_the_store():
 
 
 def test_node_declares_the_store_window_parameters_with_the_estimator_defaults():
-    # the node's store_window / store_resolve_iterations (0 = None, to convergence) defaults
+    # the node's store_window / window_resolve_iterations (0 = None, to convergence) defaults
     # are EstimatorConfig's, and config/estimator.yaml holds the same values
     pytest.importorskip("rclpy")
     from pathlib import Path
@@ -112,14 +112,14 @@ def test_node_declares_the_store_window_parameters_with_the_estimator_defaults()
     specs = {spec.name: spec for spec in node.PARAMETERS}
     config = EstimatorConfig()
     assert specs["store_window"].default == config.window
-    assert specs["store_resolve_iterations"].default == (config.window_resolve_iterations or 0)
+    assert specs["window_resolve_iterations"].default == (config.window_resolve_iterations or 0)
     yaml = pytest.importorskip("yaml")
     doc = yaml.safe_load(
         (Path(__file__).resolve().parent.parent / "config" / "estimator.yaml").read_text()
     )
     params = doc["estimator"]["ros__parameters"]
     assert params["store_window"] == config.window
-    assert params["store_resolve_iterations"] == (config.window_resolve_iterations or 0)
+    assert params["window_resolve_iterations"] == (config.window_resolve_iterations or 0)
 
 
 def test_set_config_cannot_change_frames_or_dimension():
@@ -346,21 +346,25 @@ def test_time_jump_backwards_resets_with_a_warning():
     est.observe("base_link", "B", ut2(1, 1, 0), 100.0)
     est.odometry(ut2(0.1, 0, 0, np.eye(3) * 2e-6), 101.0)
     assert est.beacons == ["B"]
-    out = est.odometry(ut2(0, 0, 0, np.eye(3) * 1e-6), 10.0)  # the bag looped
+    # the bag looped: the jump is believed once three inputs of two kinds agree on it
+    before = snapshot(est)
+    assert_refused(est, est.odometry(ut2(0, 0, 0, np.eye(3) * 1e-6), 10.0), "bad_stamp", before)
+    assert_refused(est, est.observe("base_link", "B", ut2(1, 1, 0), 10.02), "bad_stamp", before)
+    out = est.odometry(ut2(0, 0, 0, np.eye(3) * 1e-6), 10.05)
     assert out.accepted
     assert out.reset
     assert out.reason == "time_jump"
     assert est.warnings["time_jump"] == 1
     assert est.beacons == []
-    assert est.stamp == 10.0
+    assert est.stamp == 10.05
     # a small step back is out of order, not a jump
     before = snapshot(est)
-    assert_refused(est, est.odometry(ut2(0, 0, 0), 9.5), "out_of_order", before)
+    assert_refused(est, est.odometry(ut2(0, 0, 0), 9.55), "out_of_order", before)
 
 
 def test_flood_at_ten_times_the_rate_is_limited():
     rate = 20.0
-    est = make(max_observation_rate=rate, burst=0.5)
+    est = make(max_observation_rate=rate, rate_burst=0.5)
     n = 400  # 2 s at 200 Hz = 10 x a 20 Hz sensor
     accepted = 0
     for k in range(n):
@@ -378,7 +382,7 @@ def test_flood_at_ten_times_the_rate_is_limited():
 
 
 def test_rate_limited_input_leaves_the_store_unchanged():
-    est = make(max_observation_rate=1.0, burst=0.001)
+    est = make(max_observation_rate=1.0, rate_burst=0.001)
     est.observe("base_link", "B", ut2(1, 1, 0), 1.0)
     est.observe("base_link", "B", ut2(1, 1, 0), 1.0)
     before = snapshot(est)

@@ -273,13 +273,14 @@ def test_switching_recovery_off_at_run_time_forgets_the_candidates():
 
 def test_node_declares_the_recovery_parameters_with_the_estimator_defaults():
     from orasis_uncertainty.ros import estimator_node as node
+    from orasis_uncertainty.ros import estimator_parameters as parameters
 
     specs = {spec.name: spec for spec in node.PARAMETERS}
     config = EstimatorConfig()
     for name in ("recovery", "recovery_probability", "recovery_span", "recovery_min_beacons"):
         assert specs[name].default == getattr(config, name), name
         assert type(specs[name].default) is type(getattr(config, name)), name
-        assert node._LIVE_CONFIG[name] == name  # changeable at run time, validated
+        assert parameters.LIVE_CONFIG[name] == name  # changeable at run time, validated
     assert specs["recovery_span"].unit == "s"
 
 

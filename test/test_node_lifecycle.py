@@ -91,12 +91,12 @@ def test_estimator_accepts_valid_parameter_values(ros, estimator_process):
     estimator_process()
     ros.wait_for_service("/estimator/set_parameters", timeout=15.0)
     assert _set_one(ros, "publish_rate", 25.0) == (True, "")
-    assert _set_one(ros, "output_frame", "map")[0]
+    assert _set_one(ros, "output_frame", "odom")[0]
     assert _set_one(ros, "relations", ["odom:base_link"])[0]
     empty = Parameter("relations", Parameter.Type.STRING_ARRAY, [])
     assert _set_one(ros, "relations", empty)[0]
     got = ros.get_parameters("estimator", ["publish_rate", "output_frame", "relations"])
-    assert got == {"publish_rate": 25.0, "output_frame": "map", "relations": []}
+    assert got == {"publish_rate": 25.0, "output_frame": "odom", "relations": []}
 
 
 def test_estimator_reads_params_file_overrides(ros, estimator_process):

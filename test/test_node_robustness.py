@@ -292,8 +292,14 @@ def test_time_jump_backwards_resets_with_a_warning(ros, estimator_process):
     node.pub_obs.publish(good("jump_B", stamp=100.1))
     node.wait_count("accepted.observation", 1)
     node.next_beacon("jump_B")
-    # the bag loops: odometry from 10 s again
+    # the bag loops: odometry and observations from 10 s again; one message is refused
+    # (bad_stamp), the jump is believed once three of two kinds agree
     node.pub_odometry.publish(pose_stamped_msg("odom", 10.0, SE2(0, 0, 0), cov36_2d(C_OBS)))
+    node.wait_count("rejected.bad_stamp", 1)
+    assert node.values()["beacons"] == "jump_B"
+    node.pub_obs.publish(good("jump_C", stamp=10.02))
+    node.wait_count("rejected.bad_stamp", 2)
+    node.pub_odometry.publish(pose_stamped_msg("odom", 10.04, SE2(0, 0, 0), cov36_2d(C_OBS)))
     v = node.wait_count("warnings.time_jump", 1)
     assert v["beacons_tracked"] == "0"
     lines = node.log_lines(": time_jump: ")

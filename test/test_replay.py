@@ -177,10 +177,10 @@ def test_bad_arguments_are_refused(tmp_path):
     # the online mode hands the node the same settings under its parameter names
     params = replay.node_parameters(default)
     assert params["store_window"] == replay.DEFAULT_STORE_WINDOW
-    assert params["store_resolve_iterations"] == replay.DEFAULT_STORE_RESOLVE_ITERATIONS
+    assert params["window_resolve_iterations"] == replay.DEFAULT_STORE_RESOLVE_ITERATIONS
     exact = replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_resolve_iterations=None)
     assert replay._estimator_config(exact).window_resolve_iterations is None
-    assert replay.node_parameters(exact)["store_resolve_iterations"] == 0
+    assert replay.node_parameters(exact)["window_resolve_iterations"] == 0
     with pytest.raises(ValueError, match="store_resolve_iterations"):
         replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_resolve_iterations=0)
     assert (

@@ -134,14 +134,23 @@ def test_simulator_executable_publishes_odometry_observations_and_truth(ros, ros
             "wait_for_subscribers": 1,
         },
     )
+    beacons.wait_for_count(4, timeout=30.0)
+    (start,) = origin.wait_for_count(1, timeout=30.0)
+    end = start.header.stamp.sec + 1e-9 * start.header.stamp.nanosec + 4.0
+
+    def stamp(m) -> float:
+        return m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec
+
+    # conditions with deadlines, never a count of what arrived in some time: the run ends at
+    # the 4 s stamp (80 steps at 20 Hz), whatever the machine's load
+    odom.wait_for(lambda m: stamp(m) >= end - 1e-6, timeout=60.0, what="the last odometry")
+    truth.wait_for(lambda m: stamp(m) >= end - 1e-6, timeout=60.0, what="the last truth pose")
     assert proc.wait(timeout=30.0) == 0, proc.output
-    beacons.wait_for_count(4, timeout=5.0)
-    origin.wait_for_count(1, timeout=5.0)
     msgs = odom.messages
-    # 80 steps of 4 s at 20 Hz. The simulator starts once it sees our subscription, but under
-    # load our side may match its writer a little later, so the first messages can be missed;
-    # from the first one received, none may be missing (reliable) and the run must end at 4 s.
-    assert len(msgs) >= 20
+    # The simulator starts once it sees our subscription, but under load our side may match
+    # its writer a little later, so the first messages can be missed; from the first one
+    # received, none may be missing (reliable) and the run must end at 4 s.
+    assert len(msgs) >= 2
     stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in msgs]
     assert np.allclose(np.diff(stamps), 1.0 / 20.0, atol=1e-6)
     assert msgs[-1].pose.covariance[0] > msgs[0].pose.covariance[0] > 0.0
@@ -150,8 +159,9 @@ def test_simulator_executable_publishes_odometry_observations_and_truth(ros, ros
     assert seen, "no observations"
     assert all(m.header.frame_id == "base_link" for m in seen)
     assert {m.child_frame_id for m in seen} <= {f"beacon_{i}" for i in range(4)}
-    truth_stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in truth.messages]
-    assert len(truth_stamps) >= 20
+    truth_stamps = [stamp(m) for m in truth.messages]
+    assert len(truth_stamps) >= 2
+    assert stamps[-1] == pytest.approx(end)
     assert np.allclose(np.diff(truth_stamps), 1.0 / 20.0, atol=1e-6)
     assert truth_stamps[-1] == pytest.approx(stamps[-1])
 

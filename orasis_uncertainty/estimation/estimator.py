@@ -16,15 +16,37 @@ Rules (each one a counted reason, see :data:`REJECT_REASONS`): every refused inp
 store unchanged.
 
 - Stamps per stream must not go backwards (``"out_of_order"``; odometry must strictly
-  increase). A stamp more than ``time_jump`` seconds older than the newest stamp seen is a
-  time jump (a bag loop): the store is reset (``"time_jump"`` warning) and the input is then
-  processed as the first one of the new epoch.
+  increase). Time policy (no single message can reset the store or move its time):
+
+  - a negative stamp, or one more than ``max_stamp_lead`` seconds ahead of the clock
+    (:attr:`Estimator.clock`, when set: the node's ROS clock) is ``"bad_stamp"``;
+  - a stamp more than ``time_jump`` seconds away from the newest accepted stamp (either
+    way) is ``"bad_stamp"`` and kept as evidence of a time jump; the jump is believed once
+    ``time_jump_evidence`` such inputs agree (same direction, stamps within ``time_jump`` of
+    each other, no input accepted on the old timeline in between) and, when the epoch has
+    accepted more than one input kind (odometry, observations, relations), come from at
+    least two kinds. A believed jump back (a bag loop) resets the store (``"time_jump"``
+    warning) and the input that completed the evidence is the first of the new epoch; a
+    believed jump ahead (all streams silent for a while) is accepted as it is
+    (``"time_leap"`` warning). A jump ahead that the clock vouches for (the stamp within
+    ``time_jump`` of it) needs no evidence. Overload cannot fake a jump: an input that is
+    late in its queue is alone against the accepted inputs of the other kind, which clear
+    the evidence;
+  - :meth:`Estimator.clock_jumped` (the node calls it when /clock goes back under
+    ``use_sim_time``) resets at once.
 - An observation older than the newest odometry by more than ``max_observation_delay`` is
   ``"stale"``: the base has moved since (within the delay it is applied to the current base,
   an approximation the docstring of :meth:`Estimator.observe` states).
 - Flood protection: a token bucket per stream (odometry; each observed beacon; each relation
-  pair) driven by the stamps, refilling at ``max_*_rate`` with a burst of ``burst`` seconds'
+  pair) driven by the stamps, refilling at ``max_*_rate`` with a burst of ``rate_burst`` seconds'
   worth (at least 2 tokens); excess inputs are ``"rate_limited"``.
+- Limits: at most ``max_beacons`` beacons, ``max_frames`` frames in the store and
+  ``max_relation_pairs`` distinct ``add_relation`` pairs tracked (``"too_many_beacons"``,
+  ``"too_many_frames"``, ``"too_many_relation_pairs"``); frame names must pass
+  :func:`frame_name_error` (``"bad_frame_name"``: ROS-style names, at most
+  ``MAX_FRAME_NAME`` characters, no control characters, nothing starting with ``__``, so the
+  store's internal frames cannot be named from outside). A refused input leaves no trace
+  beyond its counter (no per-name state is kept for it).
 - Gating: an observation of a known beacon whose squared Mahalanobis distance exceeds the
   chi-square quantile of ``gate_probability`` (degrees of freedom of the observation) is
   ``"gated"`` and not merged at the time.
@@ -50,7 +72,9 @@ store unchanged.
 from __future__ import annotations
 
 import math
+import re
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -61,7 +85,15 @@ from orasis_uncertainty.mapping.store import RelationResult, TransformStore
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
-__all__ = ["REJECT_REASONS", "Estimator", "EstimatorConfig", "Outcome", "motion_noise_covariance"]
+__all__ = [
+    "MAX_FRAME_NAME",
+    "REJECT_REASONS",
+    "Estimator",
+    "EstimatorConfig",
+    "Outcome",
+    "frame_name_error",
+    "motion_noise_covariance",
+]
 
 #: Reasons the estimator itself refuses an input for (conversions add message-level ones).
 REJECT_REASONS = (
@@ -74,7 +106,44 @@ REJECT_REASONS = (
     "rate_limited",
     "gated",
     "store_error",
+    "bad_stamp",
+    "bad_frame_name",
+    "too_many_beacons",
+    "too_many_frames",
+    "too_many_relation_pairs",
 )
+
+#: Longest frame name accepted [characters].
+MAX_FRAME_NAME = 256
+#: ROS-style frame name: tokens of letters, digits and '_', separated by single '/'.
+_FRAME_NAME = re.compile(r"[A-Za-z0-9_]+(?:/[A-Za-z0-9_]+)*")
+
+
+def frame_name_error(name: object) -> str | None:
+    """Why ``name`` is not an acceptable frame name, or None.
+
+    Accepted: 1 to :data:`MAX_FRAME_NAME` characters, tokens of ASCII letters, digits and
+    ``_`` separated by single ``/`` (no leading or trailing ``/``: tf2 frame ids are
+    relative), not starting with ``__`` (reserved: the store's and the estimator's internal
+    frames). So no NUL, control characters, whitespace or commas.
+    """
+    if not isinstance(name, str):
+        return "must be a string"
+    if not name:
+        return "is empty"
+    if len(name) > MAX_FRAME_NAME:
+        return f"is longer than {MAX_FRAME_NAME} characters ({len(name)})"
+    if _FRAME_NAME.fullmatch(name) is None:
+        return "is not a ROS frame name (letters, digits and '_', separated by single '/')"
+    if name.startswith("__"):
+        return "starts with '__' (reserved for internal frames)"
+    return None
+
+
+def short_name(name: str, limit: int = 40) -> str:
+    """``repr`` of a (possibly hostile) name, cut to ``limit`` characters for a log line."""
+    return repr(name) if len(name) <= limit else f"{name[:limit]!r}... ({len(name)} chars)"
+
 
 ODOMETRY_COVARIANCE_MODES = ("difference", "motion_model")
 
@@ -115,10 +184,15 @@ class EstimatorConfig:
     ``window_resolve_iterations``: the store's ``resolve_iterations`` (None: every keyframe
     re-solves the window to convergence; 1: one Gauss-Newton step per keyframe, which makes
     windows of a few hundred keyframes affordable; the closing solve of a window converges
-    either way). Defaults 50 and 1, the node's (README section 5 says how they were chosen):
+    either way). Defaults 50 and 1, the node's (docs/node.md says how they were chosen):
     with 50 beacons and odometry at 20 Hz the node is no slower than with window 10
     re-solved to convergence, and on MRCLAM dataset 6 the estimates end closer to the batch
     optimum; the MRCLAM replay uses 200 and 1.
+
+    Time policy and limits (module docstring): ``time_jump`` [s], ``time_jump_evidence``
+    (inputs that must agree before a jump is believed), ``max_stamp_lead`` [s] (how far
+    ahead of the clock a stamp may be), ``max_beacons``, ``max_frames``,
+    ``max_relation_pairs``.
 
     Recovery from unmodelled motion (see the module docstring): ``recovery`` switches it;
     ``recovery_probability`` is the probability of the chi-square joint compatibility test
@@ -144,9 +218,14 @@ class EstimatorConfig:
     max_odometry_rate: float = 500.0
     max_observation_rate: float = 100.0
     max_relation_rate: float = 100.0
-    burst: float = 0.5
+    rate_burst: float = 0.5
     time_jump: float = 1.0
+    time_jump_evidence: int = 3
+    max_stamp_lead: float = 1.0
     max_observation_delay: float = 0.5
+    max_beacons: int = 1000
+    max_frames: int = 2000
+    max_relation_pairs: int = 1000
     method: str | None = None
     window: int = 50
     window_resolve_iterations: int | None = 1
@@ -178,13 +257,18 @@ class EstimatorConfig:
             "max_odometry_rate",
             "max_observation_rate",
             "max_relation_rate",
-            "burst",
+            "rate_burst",
             "time_jump",
+            "max_stamp_lead",
             "max_observation_delay",
         ):
             v = getattr(self, name)
             if not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name}: must be finite and > 0, got {v}")
+        for name in ("time_jump_evidence", "max_beacons", "max_frames", "max_relation_pairs"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name}: must be an int >= 1, got {v!r}")
         if not isinstance(self.window, int) or isinstance(self.window, bool) or self.window < 0:
             raise ValueError(f"window: must be an int >= 0, got {self.window!r}")
         k = self.window_resolve_iterations
@@ -342,6 +426,9 @@ class Estimator:
         self.rejected: Counter[str] = Counter()
         self.accepted: Counter[str] = Counter()
         self.warnings: Counter[str] = Counter()
+        #: The current time [s] for the far-future check (the node's ROS clock), or None;
+        #: a callable returning None (no time yet, e.g. no /clock) disables the check.
+        self.clock: Callable[[], float | None] | None = None
         self._new_epoch(store)
 
     # ------------------------------------------------------------------ state
@@ -364,6 +451,8 @@ class Estimator:
         self._stream_stamps: dict[tuple, float] = {}
         self._buckets: dict[tuple, _Bucket] = {}
         self._newest: float | None = None
+        self._jump_evidence: list[tuple[str, float, bool]] = []  # (kind, stamp, ahead)
+        self._kinds: set[str] = set()  # input kinds accepted in this epoch
         self._pending: list[_Gated] = []  # recovery candidates, oldest first
         self._accepted_seq = 0  # accepted observations of the epoch (candidates after the last)
         self.last_update: float | None = None
@@ -435,34 +524,94 @@ class Estimator:
         self.rejected[reason] += 1
         return Outcome(False, reason, detail)
 
-    def _check_time(self, key: tuple, stamp: float, strict: bool) -> Outcome | None:
-        """Stamp rules for one stream: time jump (reset), out of order, flood."""
+    def clock_jumped(self) -> None:
+        """The clock went back (e.g. /clock under use_sim_time: a bag loop): reset at once."""
+        self.warnings["time_jump"] += 1
+        self._new_epoch()
+
+    def _now(self) -> float | None:
+        clock = self.clock
+        return None if clock is None else clock()
+
+    def _check_time(self, key: tuple, stamp: float, strict: bool) -> Outcome:
+        """Stamp rules for one stream (module docstring): bad stamps, time jumps (evidence,
+        reset), out of order, flood."""
+        cfg = self.config
         if not math.isfinite(stamp):
             return self.reject("non_finite", "stamp is not finite")
-        reset = False
-        if self._newest is not None and stamp < self._newest - self.config.time_jump:
-            self.warnings["time_jump"] += 1
-            self._new_epoch()
-            reset = True
+        if stamp < 0.0:
+            return self.reject("bad_stamp", f"stamp {stamp:.9f} is negative")
+        now = self._now()
+        if now is not None and stamp > now + cfg.max_stamp_lead:
+            return self.reject("bad_stamp", f"stamp {stamp - now:.3g} s ahead of the clock")
+        reset = leap = False
+        newest = self._newest
+        if newest is not None and abs(stamp - newest) > cfg.time_jump:
+            ahead = stamp > newest
+            vouched = ahead and now is not None and stamp >= now - cfg.time_jump
+            if not vouched and not self._believe_jump(key[0], stamp, ahead):
+                gap = stamp - newest
+                return self.reject(
+                    "bad_stamp",
+                    f"stamp {gap:+.3g} s from the newest input; a time jump needs "
+                    f"{cfg.time_jump_evidence} agreeing inputs",
+                )
+            if ahead:
+                self.warnings["time_leap"] += 1
+                leap = True
+            else:
+                self.warnings["time_jump"] += 1
+                self._new_epoch()
+                reset = True
         last = self._stream_stamps.get(key)
         if last is not None and (stamp < last or (strict and stamp == last)):
             return self.reject("out_of_order", f"stamp {stamp:.9f} after {last:.9f}")
+        bucket = self._bucket(key)
+        if not bucket.peek(stamp):
+            return self.reject("rate_limited", f"{key[0]} faster than {bucket.rate:g} Hz")
+        if reset:
+            return Outcome(True, "time_jump", reset=True)
+        return Outcome(True, "time_leap") if leap else _PASSED
+
+    def _believe_jump(self, kind: str, stamp: float, ahead: bool) -> bool:
+        """Add one input to the evidence of a time jump; True once it is enough (module
+        docstring), which also clears it."""
+        cfg = self.config
+        evidence = self._jump_evidence
+        if evidence and (evidence[0][2] != ahead or abs(stamp - evidence[0][1]) > cfg.time_jump):
+            evidence.clear()  # not the same new timeline: start over
+        evidence.append((kind, stamp, ahead))
+        del evidence[: -4 * cfg.time_jump_evidence]  # bounded under a one-kind flood
+        kinds_needed = 2 if len(self._kinds) > 1 else 1
+        if (
+            len(evidence) >= cfg.time_jump_evidence
+            and len({k for k, _, _ in evidence}) >= kinds_needed
+        ):
+            evidence.clear()
+            return True
+        return False
+
+    def _bucket(self, key: tuple) -> _Bucket:
+        """The flood bucket of a stream (a new one is kept only once an input is accepted)."""
         bucket = self._buckets.get(key)
         if bucket is None:
             rate = {
                 "odometry": self.config.max_odometry_rate,
                 "observation": self.config.max_observation_rate,
             }.get(key[0], self.config.max_relation_rate)
-            bucket = _Bucket(rate, max(2.0, rate * self.config.burst))
-            self._buckets[key] = bucket
-        if not bucket.peek(stamp):
-            return self.reject("rate_limited", f"{key[0]} faster than {bucket.rate:g} Hz")
-        return Outcome(True, "time_jump", reset=True) if reset else _PASSED
+            bucket = _Bucket(rate, max(2.0, rate * self.config.rate_burst))
+        return bucket
 
     def _commit_time(self, key: tuple, stamp: float) -> None:
         self.version += 1
-        self._buckets[key].take(stamp)
+        bucket = self._buckets.get(key)
+        if bucket is None:
+            bucket = self._buckets[key] = self._bucket(key)
+        bucket.take(stamp)
         self._stream_stamps[key] = stamp
+        self._kinds.add(key[0])
+        if self._jump_evidence:
+            self._jump_evidence.clear()  # the old timeline is alive
         if self._newest is None or stamp > self._newest:
             self._newest = stamp
         if self.last_update is None or stamp > self.last_update:
@@ -591,9 +740,11 @@ class Estimator:
         if not frame or not beacon:
             return self.reject("empty_frame", "observing frame or beacon name is empty")
         if frame != cfg.base_frame and frame not in cfg.sensor_mounts:
-            return self.reject("unknown_frame", f"observing frame {frame!r} is not known")
+            return self.reject("unknown_frame", f"observing frame {short_name(frame)} is not known")
         if beacon in self._reserved():
             return self.reject("frame_conflict", f"beacon {beacon!r} is a robot frame")
+        if beacon not in self._beacons and (bad := self._new_frames_error((beacon,), True)):
+            return bad
         key = ("observation", beacon)
         pre = self._check_time(key, stamp, strict=False)
         if not pre.accepted:
@@ -627,6 +778,29 @@ class Estimator:
         self._accepted_seq += 1
         d2 = float(result.distance2)
         return Outcome(True, pre.reason, "", beacon, None if math.isnan(d2) else d2, pre.reset)
+
+    def _new_frames_error(self, names: tuple[str, ...], beacon: bool = False) -> Outcome | None:
+        """Refusal of an input that would add the frames among ``names`` the store does not
+        have yet: a bad name, or beyond ``max_frames`` (and ``max_beacons`` when the new
+        frame is a ``beacon``); None if fine.
+        Costs one name check per name; the limits are counted only when a frame is new."""
+        cfg = self.config
+        new = []
+        for name in names:
+            if (err := frame_name_error(name)) is not None:
+                return self.reject("bad_frame_name", f"frame {short_name(name)} {err}")
+            if name not in self._beacons and not self.store.has_frame(name):
+                new.append(name)
+        if not new:
+            return None
+        if beacon and len(self._beacons) + len(new) > cfg.max_beacons:
+            return self.reject(
+                "too_many_beacons", f"already {len(self._beacons)} beacons (max_beacons)"
+            )
+        frames = len(self._store_frames())
+        if frames + len(new) > cfg.max_frames:
+            return self.reject("too_many_frames", f"already {frames} frames (max_frames)")
+        return None
 
     def _gated(self, result: RelationResult, beacon: str | None, reset: bool) -> Outcome:
         """Count a gating rejection; the detail names the Mahalanobis distance and the bound."""
@@ -828,9 +1002,21 @@ class Estimator:
             return bad
         if not parent or not child:
             return self.reject("empty_frame", "parent or child frame is empty")
+        for name in (parent, child):
+            if (err := frame_name_error(name)) is not None:
+                return self.reject("bad_frame_name", f"frame {short_name(name)} {err}")
         if parent == child:
             return self.reject("self_relation", f"relation of {parent!r} to itself")
         key = ("relation", parent, child)
+        if key not in self._stream_stamps:
+            pairs = sum(1 for k in self._stream_stamps if k[0] == "relation")
+            if pairs >= self.config.max_relation_pairs:
+                return self.reject(
+                    "too_many_relation_pairs",
+                    f"already {pairs} relation pairs (max_relation_pairs)",
+                )
+        if (bad := self._new_frames_error((parent, child))) is not None:
+            return bad
         pre = self._check_time(key, stamp, strict=False)
         if not pre.accepted:
             return pre

@@ -17,6 +17,13 @@ Conventions (see shared docs/conventions.md):
   information on those axes); otherwise ``"full"``.
 - A quaternion is (x, y, z, w); |q| must be within 1e-3 of 1 and q != 0 (reason
   ``"bad_quaternion"``); it is not renormalized beyond the tolerance the core accepts.
+- Limits (refused with their own reason, never repaired): a position coordinate beyond
+  :data:`MAX_COORDINATE` (``"out_of_range"``); a measured covariance block whose smallest
+  eigenvalue is below :data:`MIN_VARIANCE` or whose condition number exceeds
+  :data:`MAX_CONDITION` (``"ill_conditioned"``); in 2D an orientation tilted (roll / pitch)
+  by more than ``max_tilt`` radians (``"not_planar"``; default :data:`DEFAULT_MAX_TILT`, a
+  larger value keeps only the yaw); frame names that fail
+  :func:`~orasis_uncertainty.estimation.estimator.frame_name_error` (``"bad_frame_name"``).
 - nav_msgs/Odometry is "the uncertain relation header.frame_id -> child_frame_id" (its pose
   is child_frame_id expressed in header.frame_id); the twist is ignored.
 
@@ -31,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from orasis_uncertainty.estimation.estimator import frame_name_error, short_name
 from orasis_uncertainty.geometry import so3
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.geometry.se3 import SE3
@@ -58,6 +66,14 @@ __all__ = [
 
 #: A diagonal variance at or above this value (or exactly -1) marks a "not measured" axis.
 NOT_MEASURED_VARIANCE = 1.0e6
+#: Largest accepted |coordinate| of a position [m].
+MAX_COORDINATE = 1.0e6
+#: Smallest accepted eigenvalue of a measured covariance block [m^2 or rad^2].
+MIN_VARIANCE = 1.0e-12
+#: Largest accepted condition number (largest / smallest eigenvalue) of a measured block.
+MAX_CONDITION = 1.0e12
+#: Default largest roll / pitch tilt of a 2D pose [rad] (beyond it: "not_planar").
+DEFAULT_MAX_TILT = 0.05
 
 #: Rows/columns of (x, y, yaw) inside the ROS 6x6.
 IDX_2D = np.array([0, 1, 5], dtype=np.intp)
@@ -80,6 +96,12 @@ REASONS = (
     "empty_frame",
     "zero_stamp",
     "no_information",
+    "out_of_range",
+    "ill_conditioned",
+    "not_planar",
+    "bad_frame_name",
+    "bad_message",
+    "bad_stamp",
 )
 
 
@@ -180,13 +202,27 @@ def parse_covariance(values, dim: int) -> ParsedCovariance:
     if kind == "partial" and eig[0] <= _PSD_RTOL * abs(eig[-1]) + _ATOL:
         # The information form needs the inverse of the measured block.
         raise InvalidMessage("bad_covariance", "measured block of a partial covariance is singular")
+    if kind == "full" and eig[0] <= 0.0:
+        return ParsedCovariance(kind, block, measured)  # PSD but singular: the core decides
+    if eig[0] < MIN_VARIANCE or eig[-1] > MAX_CONDITION * eig[0]:
+        raise InvalidMessage(
+            "ill_conditioned",
+            f"covariance eigenvalues {eig[0]:.3g} .. {eig[-1]:.3g} (need >= {MIN_VARIANCE:g}, "
+            f"condition <= {MAX_CONDITION:g})",
+        )
     return ParsedCovariance(kind, block, measured)
 
 
-def parse_pose(pose, dim: int) -> SE2 | SE3:
+def _tilt_cos(qx: float, qy: float, n2: float) -> float:
+    """cos of the angle between the rotated and the parent z axis (R[2, 2])."""
+    return 1.0 - 2.0 * (qx * qx + qy * qy) / n2
+
+
+def parse_pose(pose, dim: int, max_tilt: float = DEFAULT_MAX_TILT) -> SE2 | SE3:
     """geometry_msgs/Pose -> SE2 (yaw of the quaternion) or SE3.
 
-    Raises :class:`InvalidMessage` (``"non_finite"``, ``"bad_quaternion"``).
+    Raises :class:`InvalidMessage` (``"non_finite"``, ``"bad_quaternion"``,
+    ``"out_of_range"``, in 2D ``"not_planar"`` for a tilt beyond ``max_tilt`` [rad]).
     """
     p = pose.position
     o = pose.orientation
@@ -194,11 +230,20 @@ def parse_pose(pose, dim: int) -> SE2 | SE3:
     qx, qy, qz, qw = o.x, o.y, o.z, o.w
     if not all(map(math.isfinite, (x, y, z, qx, qy, qz, qw))):
         raise InvalidMessage("non_finite", "pose contains NaN or inf")
+    if max(abs(x), abs(y), abs(z)) > MAX_COORDINATE:
+        raise InvalidMessage(
+            "out_of_range", f"position beyond {MAX_COORDINATE:g} m ({x:.3g}, {y:.3g}, {z:.3g})"
+        )
     n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     if n == 0.0:
         raise InvalidMessage("bad_quaternion", "quaternion is zero")
     if abs(n - 1.0) > _QUAT_TOL:
         raise InvalidMessage("bad_quaternion", f"quaternion is not normalized (|q| = {n:.6g})")
+    if dim == 2 and _tilt_cos(qx, qy, n * n) < math.cos(min(max_tilt, math.pi)):
+        tilt = math.acos(max(-1.0, min(1.0, _tilt_cos(qx, qy, n * n))))
+        raise InvalidMessage(
+            "not_planar", f"2D pose tilted by {tilt:.3g} rad (roll / pitch; max_tilt {max_tilt:g})"
+        )
     if dim == 2:
         # yaw of R = Rz(yaw) Ry(pitch) Rx(roll) (REP 103), from the quaternion directly
         yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
@@ -209,7 +254,7 @@ def parse_pose(pose, dim: int) -> SE2 | SE3:
 
 
 def pose_with_covariance_to_transform(
-    pwc, dim: int, default_cov: np.ndarray | None = None
+    pwc, dim: int, default_cov: np.ndarray | None = None, max_tilt: float = DEFAULT_MAX_TILT
 ) -> tuple[UncertainTransform, str]:
     """geometry_msgs/PoseWithCovariance -> (UncertainTransform, covariance kind).
 
@@ -218,10 +263,10 @@ def pose_with_covariance_to_transform(
     A partial covariance becomes an information-form transform whose parent-frame information
     is zero on the not-measured axes (:meth:`UncertainTransform.from_parent_information`).
     """
-    fast = _pwc_to_transform_2d(pwc) if dim == 2 else _pwc_to_transform_3d(pwc)
+    fast = _pwc_to_transform_2d(pwc, max_tilt) if dim == 2 else _pwc_to_transform_3d(pwc)
     if fast is not None:
         return fast
-    mean = parse_pose(pwc.pose, dim)
+    mean = parse_pose(pwc.pose, dim, max_tilt)
     flat = np.asarray(pwc.covariance, dtype=np.float64)
     if flat.shape == (36,) and math.isfinite(flat.sum()):
         # Fast path for the common case (finite, no zero block, no "not measured" axis): the
@@ -229,6 +274,7 @@ def pose_with_covariance_to_transform(
         block = flat[FLAT_2D].reshape(3, 3) if dim == 2 else flat.reshape(6, 6)
         diag = block.diagonal()
         if block.any() and not ((diag >= NOT_MEASURED_VARIANCE) | (diag == -1.0)).any():
+            parse_covariance(flat, dim)  # the conditioning limits (raises)
             try:
                 return UncertainTransform.from_parent_cov(mean, block), "full"
             except ValueError as exc:
@@ -256,7 +302,17 @@ def _clearly_valid_pose(pose) -> tuple[float, ...] | None:
     n2 = qx * qx + qy * qy + qz * qz + qw * qw
     if not (math.isfinite(x + y + z + n2) and abs(math.sqrt(n2) - 1.0) <= 0.5 * _QUAT_TOL):
         return None
+    if max(abs(x), abs(y), abs(z)) > 0.5 * MAX_COORDINATE:
+        return None
     return x, y, z, qx, qy, qz, qw
+
+
+def _well_conditioned_diagonal(diag: list[float]) -> bool:
+    """The diagonal of a measured block clearly inside the conditioning limits (the general
+    path decides near them); with the fast paths' Cholesky pivots above 1e-6 of their
+    diagonal, the block's eigenvalues are then within the limits too."""
+    lo, hi = min(diag), max(diag)
+    return lo >= 1e6 * MIN_VARIANCE and hi <= 1e-8 * MAX_CONDITION * lo
 
 
 def _is_float64_36(flat: object) -> bool:
@@ -264,7 +320,7 @@ def _is_float64_36(flat: object) -> bool:
     return isinstance(flat, np.ndarray) and flat.shape == (36,) and flat.dtype == np.float64
 
 
-def _pwc_to_transform_2d(pwc) -> tuple[UncertainTransform, str] | None:
+def _pwc_to_transform_2d(pwc, max_tilt: float) -> tuple[UncertainTransform, str] | None:
     """Scalar fast path of :func:`pose_with_covariance_to_transform` for 2D: a valid pose
     with a full covariance, or with only the yaw marked "not measured" (a position-only
     observation). Returns None for anything else, and near every decision boundary of the
@@ -274,6 +330,11 @@ def _pwc_to_transform_2d(pwc) -> tuple[UncertainTransform, str] | None:
     if values is None:
         return None
     x, y, _z, qx, qy, qz, qw = values
+    tilt_limit = math.cos(0.5 * min(max_tilt, math.pi))
+    if (qx != 0.0 or qy != 0.0) and _tilt_cos(qx, qy, qx * qx + qy * qy + qz * qz + qw * qw) < (
+        tilt_limit
+    ):
+        return None  # near or beyond the tilt limit: the general path decides
     yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
     if yaw == -math.pi:
         yaw = math.pi  # SE2's range is (-pi, pi]
@@ -289,6 +350,8 @@ def _pwc_to_transform_2d(pwc) -> tuple[UncertainTransform, str] | None:
     mean = SE2._make(x, y, yaw)
     c, s = math.cos(yaw), math.sin(yaw)
     if c22 >= NOT_MEASURED_VARIANCE or c22 == -1.0:  # position-only
+        if not _well_conditioned_diagonal([c00, c11]):
+            return None
         scale = max(abs(c00), abs(c01), abs(c10), abs(c11))
         if abs(c01 - c10) > _SYM_RTOL * scale + _ATOL:
             return None
@@ -307,7 +370,7 @@ def _pwc_to_transform_2d(pwc) -> tuple[UncertainTransform, str] | None:
         r11 = a * s * s - 2.0 * b * cs + d * c * c
         info = np.array([r00, r01, 0.0, r01, r11, 0.0, 0.0, 0.0, 0.0]).reshape(3, 3)
         return UncertainTransform._make(mean, None, info), "partial"
-    if c22 <= 0:
+    if c22 <= 0 or not _well_conditioned_diagonal([c00, c11, c22]):
         return None
     scale = max(map(abs, (c00, c01, c02, c10, c11, c12, c20, c21, c22)))
     tol = _SYM_RTOL * scale + _ATOL
@@ -358,6 +421,8 @@ def _pwc_to_transform_3d(pwc) -> tuple[UncertainTransform, str] | None:
     position_only = all(nm[3:])
     if not position_only and (any(nm[3:]) or min(diag[3:]) <= 0.0):
         return None
+    if not _well_conditioned_diagonal(diag[:3] if position_only else diag):
+        return None
     # rotation of the normalized quaternion (as so3.from_quaternion)
     n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     a, b, c, w = qx / n, qy / n, qz / n, qw / n
@@ -406,32 +471,44 @@ def _pwc_to_transform_3d(pwc) -> tuple[UncertainTransform, str] | None:
 def _check_frame(name: str, what: str) -> str:
     if not name:
         raise InvalidMessage("empty_frame", f"{what} is empty")
+    if (err := frame_name_error(name)) is not None:
+        raise InvalidMessage("bad_frame_name", f"{what} {short_name(name)} {err}")
     return name
 
 
 def _check_stamp(stamp) -> float:
+    if not 0 <= stamp.nanosec < 1_000_000_000:
+        raise InvalidMessage("bad_stamp", f"header.stamp.nanosec {stamp.nanosec} not in [0, 1e9)")
     t = stamp_to_seconds(stamp)
     if t == 0.0:
         raise InvalidMessage("zero_stamp", "header.stamp is zero (not set)")
+    if t < 0.0:
+        raise InvalidMessage("bad_stamp", f"header.stamp is negative ({t:.9f} s)")
     return t
 
 
-def odometry_to_relation(msg, dim: int, default_cov: np.ndarray | None = None) -> MessageRelation:
+def odometry_to_relation(
+    msg, dim: int, default_cov: np.ndarray | None = None, max_tilt: float = DEFAULT_MAX_TILT
+) -> MessageRelation:
     """nav_msgs/Odometry -> the relation header.frame_id -> child_frame_id (twist ignored)."""
     parent = _check_frame(msg.header.frame_id, "header.frame_id")
     child = _check_frame(msg.child_frame_id, "child_frame_id")
     stamp = _check_stamp(msg.header.stamp)
-    ut, kind = pose_with_covariance_to_transform(msg.pose, dim, default_cov)
+    ut, kind = pose_with_covariance_to_transform(msg.pose, dim, default_cov, max_tilt)
     return MessageRelation(parent, child, stamp, ut, kind)
 
 
 def pose_stamped_to_relation(
-    msg, child: str, dim: int, default_cov: np.ndarray | None = None
+    msg,
+    child: str,
+    dim: int,
+    default_cov: np.ndarray | None = None,
+    max_tilt: float = DEFAULT_MAX_TILT,
 ) -> MessageRelation:
     """geometry_msgs/PoseWithCovarianceStamped -> header.frame_id -> ``child`` (it has no child)."""
     parent = _check_frame(msg.header.frame_id, "header.frame_id")
     stamp = _check_stamp(msg.header.stamp)
-    ut, kind = pose_with_covariance_to_transform(msg.pose, dim, default_cov)
+    ut, kind = pose_with_covariance_to_transform(msg.pose, dim, default_cov, max_tilt)
     return MessageRelation(parent, child, stamp, ut, kind)
 
 

@@ -41,16 +41,14 @@ saved and the node destroyed before ``rclpy.try_shutdown()``).
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import signal
+import sqlite3
 import sys
-import threading
+import tempfile
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 if "numpy" not in sys.modules:
@@ -65,14 +63,10 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import (
-    FloatingPointRange,
-    IntegerRange,
-    ParameterDescriptor,
-    ParameterType,
-    SetParametersResult,
-)
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.clock import JumpThreshold, TimeJump
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (
@@ -84,549 +78,57 @@ from rclpy.qos import (
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from orasis_uncertainty.estimation.estimator import (
-    RECOVERY_MAX_READINGS,
-    Estimator,
-    EstimatorConfig,
-)
+from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.geometry.se3 import SE3
+from orasis_uncertainty.mapping.persistence import remove_stale_temporaries
 from orasis_uncertainty.ros import conversions as conv
+from orasis_uncertainty.ros.estimator_executor import (
+    EXECUTOR_ENV,
+    EXECUTORS,
+    SPIN_SLICE_S,
+    ignore_further_signals,
+    install_signal_handlers,
+    make_executor,
+    spin,
+    stop_requested,
+)
+from orasis_uncertainty.ros.estimator_parameters import (
+    DEPRECATED_ALIASES,
+    LIVE_CONFIG,
+    MAX_TICK_RATE,
+    PARAMETERS,
+    SPECS,
+    TICK_BUDGET_S,
+    ParameterSpec,
+    check_value,
+    default_covariance,
+    normalized,
+    parameters_markdown,
+    parse_relation_pairs,
+)
 from orasis_uncertainty.ros.odometry_cdr import odometry_bytes, read_odometry
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
+__all__ = [
+    "EXECUTORS",
+    "EXECUTOR_ENV",
+    "MAX_TICK_RATE",
+    "NODE_NAME",
+    "PARAMETERS",
+    "SPIN_SLICE_S",
+    "TICK_BUDGET_S",
+    "EstimatorNode",
+    "ParameterSpec",
+    "default_covariance",
+    "input_qos",
+    "main",
+    "make_executor",
+    "parameters_markdown",
+    "spin",
+]
+
 NODE_NAME = "estimator"
-
-#: Periodic publishing is spread over timer ticks that each publish beacons for about this
-#: long (wall time), so no periodic callback holds up the observations for long. The number
-#: of ticks per period follows the measured cost per beacon message (0.03 ms republishing an
-#: unchanged estimate, 0.1-0.2 ms after a change, here).
-TICK_BUDGET_S = 0.0004
-#: Highest tick rate of the periodic publishing (beyond it, slices grow instead).
-MAX_TICK_RATE = 500.0
-
-
-# --------------------------------------------------------------------------------------------
-# parameter checks
-
-
-def _frame_name(value: Any, *, allow_empty: bool = False) -> str | None:
-    """Return an error for an unusable tf frame id (REP 105 names, no leading '/')."""
-    if not isinstance(value, str):
-        return "must be a string"
-    if value == "":
-        return None if allow_empty else "must not be empty"
-    if value.startswith("/"):
-        return "must not start with '/' (tf2 frame ids are relative)"
-    if any(c.isspace() for c in value):
-        return "must not contain whitespace"
-    return None
-
-
-def _string_list(value: Any) -> tuple[str, ...] | None:
-    """Normalize a string-array parameter: unset / any empty array -> (), strings -> tuple."""
-    if value is None:  # `[]` in a params file arrives as an unset value
-        return ()
-    if isinstance(value, list | tuple) and len(value) == 0:  # [] from Python is a BYTE_ARRAY
-        return ()
-    if isinstance(value, list | tuple) and all(isinstance(v, str) for v in value):
-        return tuple(value)
-    return None
-
-
-def _float_list(value: Any) -> tuple[float, ...] | None:
-    """Normalize a double-array parameter: unset / empty -> (), numbers -> tuple of float."""
-    if value is None:
-        return ()
-    if isinstance(value, list | tuple | np.ndarray) and len(value) == 0:
-        return ()
-    if isinstance(value, list | tuple | np.ndarray) and all(
-        isinstance(v, float | int) and not isinstance(v, bool) for v in value
-    ):
-        return tuple(float(v) for v in value)
-    return None
-
-
-def parse_relation_pairs(value: Any) -> tuple[tuple[str, str], ...] | str:
-    """``["A:B", ...]`` -> ((A, B), ...), or an error text."""
-    items = _string_list(value)
-    if items is None:
-        return "must be a string array of 'A:B' pairs"
-    pairs = []
-    for item in items:
-        parts = item.split(":")
-        if len(parts) != 2:
-            return f"entry {item!r} is not of the form 'A:B'"
-        a, b = parts
-        for f in (a, b):
-            err = _frame_name(f)
-            if err is not None:
-                return f"entry {item!r}: frame {f!r} {err}"
-        if a == b:
-            return f"entry {item!r} relates a frame to itself"
-        pairs.append((a, b))
-    return tuple(pairs)
-
-
-def _relations_error(value: Any) -> str | None:
-    got = parse_relation_pairs(value)
-    return got if isinstance(got, str) else None
-
-
-def _sensor_frames_error(value: Any) -> str | None:
-    items = _string_list(value)
-    if items is None:
-        return "must be a string array"
-    for f in items:
-        err = _frame_name(f)
-        if err is not None:
-            return f"frame {f!r} {err}"
-    if len(set(items)) != len(items):
-        return "frames must be distinct"
-    return None
-
-
-def _floats_error(
-    *, lengths: tuple[int, ...] | None = None, multiple: int | None = None, nonneg: bool = True
-) -> Callable[[Any], str | None]:
-    def check(value: Any) -> str | None:
-        vals = _float_list(value)
-        if vals is None:
-            return "must be an array of numbers"
-        if lengths is not None and len(vals) not in lengths:
-            return f"must have {' or '.join(map(str, lengths))} values, got {len(vals)}"
-        if multiple is not None and len(vals) % multiple:
-            return f"must have a multiple of {multiple} values, got {len(vals)}"
-        if not all(math.isfinite(v) for v in vals):
-            return "values must be finite"
-        if nonneg and any(v < 0 for v in vals):
-            return "values must be >= 0"
-        return None
-
-    return check
-
-
-def _default_cov_error(value: Any) -> str | None:
-    err = _floats_error(lengths=(6, 36), nonneg=False)(value)
-    if err is not None:
-        return err
-    try:
-        default_covariance(value, 3)
-    except ValueError as exc:
-        return str(exc)
-    return None
-
-
-def _choice(*options: str) -> Callable[[Any], str | None]:
-    def check(value: Any) -> str | None:
-        if value not in options:
-            return f"must be one of {', '.join(options)}"
-        return None
-
-    return check
-
-
-def default_covariance(value: Any, dim: int) -> np.ndarray:
-    """``default_observation_covariance`` -> the parent-frame (3, 3) or (6, 6) covariance.
-
-    6 values: variances of x, y, z, roll, pitch, yaw (2D uses x, y, yaw); 36 values: the
-    row-major 6x6 (2D takes its (x, y, yaw) block). Must be a valid full covariance.
-    """
-    vals = np.asarray(_float_list(value), dtype=float)
-    if vals.size == 6:
-        flat = np.zeros(36)
-        flat[np.arange(6) * 7] = vals
-    elif vals.size == 36:
-        flat = vals
-    else:
-        raise ValueError(f"need 6 or 36 values, got {vals.size}")
-    try:
-        parsed = conv.parse_covariance(flat, dim)
-    except conv.InvalidMessage as exc:
-        raise ValueError(f"not a valid covariance ({exc})") from None
-    if parsed.kind != "full":
-        raise ValueError("must be a full covariance (no zero, -1 or >= 1e6 'not measured' axes)")
-    if np.linalg.eigvalsh(parsed.block)[0] <= 0.0:
-        raise ValueError("must be positive definite")
-    return parsed.block
-
-
-# --------------------------------------------------------------------------------------------
-# the parameter table
-
-
-@dataclass(frozen=True)
-class ParameterSpec:
-    """One declared parameter: the row a README table is generated from.
-
-    ``value_range`` is inclusive (from, to) and becomes a FloatingPointRange (float default) or
-    IntegerRange (int default) on the descriptor, which rclpy enforces on every set.
-    ``check`` returns an error text for values the range cannot express, or None.
-    ``dynamic_typing`` is only for parameters whose empty default has no ROS type (``[]``).
-    ``read_only``: fixed at start (rclpy refuses run-time changes with a reason).
-    """
-
-    name: str
-    default: Any
-    description: str
-    unit: str = ""
-    value_range: tuple[float, float] | None = None
-    check: Callable[[Any], str | None] | None = None
-    dynamic_typing: bool = False
-    type_name: str = ""
-    read_only: bool = False
-
-    @property
-    def ros_type(self) -> str:
-        """Human-readable type for docs (string, double, integer, bool, *_array)."""
-        if self.type_name:
-            return self.type_name
-        if isinstance(self.default, bool):
-            return "bool"
-        if isinstance(self.default, int):
-            return "integer"
-        if isinstance(self.default, float):
-            return "double"
-        if isinstance(self.default, str):
-            return "string"
-        raise TypeError(f"{self.name}: give type_name for default {self.default!r}")
-
-    def descriptor(self) -> ParameterDescriptor:
-        unit = f" [{self.unit}]" if self.unit else ""
-        desc = ParameterDescriptor(
-            name=self.name,
-            description=f"{self.description}{unit}",
-            dynamic_typing=self.dynamic_typing,
-            read_only=self.read_only,
-        )
-        if self.dynamic_typing:
-            desc.type = ParameterType.PARAMETER_NOT_SET
-        if self.value_range is not None:
-            lo, hi = self.value_range
-            if isinstance(self.default, float):
-                desc.floating_point_range = [
-                    FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)
-                ]
-            elif isinstance(self.default, int) and not isinstance(self.default, bool):
-                desc.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=0)]
-            else:
-                raise TypeError(f"{self.name}: a range needs a numeric default")
-            desc.additional_constraints = f"{lo} <= {self.name} <= {hi}"
-        elif self.check is not None and self.type_name.endswith("array"):
-            desc.additional_constraints = "see the description"
-        return desc
-
-
-PARAMETERS: tuple[ParameterSpec, ...] = (
-    ParameterSpec(
-        "base_frame",
-        "base_link",
-        "Robot body frame (REP 105) that odometry and observations refer to (fixed at start)",
-        check=_frame_name,
-        read_only=True,
-    ),
-    ParameterSpec(
-        "odom_frame",
-        "odom",
-        "Odometry frame (REP 105), parent of base_frame in odometry messages (fixed at start)",
-        check=_frame_name,
-        read_only=True,
-    ),
-    ParameterSpec(
-        "output_frame",
-        "",
-        "Frame the beacon estimates are published in (any frame of the store, e.g. odom or a "
-        "beacon); empty means base_frame",
-        check=lambda v: _frame_name(v, allow_empty=True),
-    ),
-    ParameterSpec(
-        "dimension",
-        2,
-        "2 for SE(2) (reads the x, y, yaw block of covariances), 3 for SE(3) (fixed at start)",
-        value_range=(2, 3),
-        read_only=True,
-    ),
-    ParameterSpec(
-        "publish_rate",
-        10.0,
-        "Rate at which all beacons, the relations and the markers are published (spread "
-        f"over each period: timer ticks of about {1e3 * TICK_BUDGET_S:g} ms of beacon messages "
-        f"each, at most {MAX_TICK_RATE:g} ticks/s, then the relations and the markers; every "
-        "beacon goes out once per period, a period whose messages got dearer than planned "
-        "ends a few ticks late)",
-        unit="Hz",
-        value_range=(0.1, 1000.0),
-    ),
-    ParameterSpec(
-        "gate_probability",
-        0.997,
-        "Probability mass of the chi-square gate on the squared Mahalanobis distance of an "
-        "observation (or relation) against the store; outside it the input is refused",
-        unit="probability",
-        value_range=(0.5, 0.999999),
-    ),
-    ParameterSpec(
-        "recovery",
-        True,
-        "Recover from unmodelled motion (a wheel slip, a kidnap): when gated observations of "
-        "recovery_min_beacons distinct beacons within recovery_span agree on one correction of "
-        "the base pose (joint chi-square test), the base takes one extra motion step sized by "
-        "that correction and they are re-applied through the gate (counted as "
-        "warnings.recovery and warnings.recovered_observation); false keeps every gated input "
-        "refused",
-    ),
-    ParameterSpec(
-        "recovery_probability",
-        0.997,
-        "Probability mass of the joint chi-square test of a recovery (squared residual of the "
-        "gated observations after the best base-pose offset, dof = their dof minus the pose's); "
-        "the default equals the gate's, so a set that agrees is refused as often as one "
-        "consistent observation is gated",
-        unit="probability",
-        value_range=(0.5, 0.999999),
-    ),
-    ParameterSpec(
-        "recovery_span",
-        5.0,
-        "How long (observation stamps) a gated observation stays a recovery candidate, carried "
-        "along by the odometry since, whose noise the test includes (at most the newest "
-        f"{RECOVERY_MAX_READINGS})",
-        unit="s",
-        value_range=(0.01, 3600.0),
-    ),
-    ParameterSpec(
-        "recovery_min_beacons",
-        3,
-        "Distinct beacons the gated observations of a recovery must cover (3: with "
-        "position-only beacons in 2D the fewest for which any two still over-determine the "
-        "3-dof correction, so no single beacon decides it)",
-        unit="beacons",
-        value_range=(2, 1000),
-    ),
-    ParameterSpec(
-        "map_file",
-        "",
-        "SQLite store file: loaded at start if it exists, saved on ~/save and at shutdown; "
-        "empty disables both (fixed at start)",
-        unit="path",
-        read_only=True,
-    ),
-    ParameterSpec(
-        "store_window",
-        50,
-        "Sliding-window smoothing of the store: base poses that observed something are kept as "
-        "keyframes, re-solved by Gauss-Newton and marginalized after this many (against the "
-        "filter's linearization overconfidence); 0 = plain iterated EKF; longer windows end "
-        "nearer the optimum after long stretches without beacons and cost more per keyframe "
-        "(docs/node.md, 'Store window'; fixed at start)",
-        unit="keyframes",
-        value_range=(0, 1000),
-        read_only=True,
-    ),
-    ParameterSpec(
-        "store_resolve_iterations",
-        1,
-        "Gauss-Newton iterations of the window's re-solve at each keyframe: 0 = to "
-        "convergence; 1 = one step per keyframe, which makes windows of a few hundred "
-        "keyframes affordable (the window's closing solve converges either way; fixed at start)",
-        unit="iterations",
-        value_range=(0, 100),
-        read_only=True,
-    ),
-    ParameterSpec(
-        "relations",
-        [],
-        "Relations to publish on `relations`, as 'A:B' pairs (D_AB, A = header.frame_id); "
-        "[] or unset means none",
-        check=_relations_error,
-        dynamic_typing=True,
-        type_name="string_array",
-    ),
-    ParameterSpec(
-        "use_odom_topic",
-        False,
-        "Also subscribe nav_msgs/Odometry on `odom` (same meaning as `odometry`) (fixed at start)",
-        read_only=True,
-    ),
-    ParameterSpec(
-        "odometry_covariance",
-        "difference",
-        "Covariance of the motion between two odometry messages: 'difference' (from the two "
-        "messages' covariances, floored to PSD) or 'motion_model' (motion_noise)",
-        check=_choice("difference", "motion_model"),
-    ),
-    ParameterSpec(
-        "motion_noise",
-        [0.01, 0.001, 0.001, 0.01],
-        "Motion-noise model a1..a4 per odometry step of d metres and a radians: translation "
-        "variance a1 d + a2 a, rotation variance a3 d + a4 a (per axis)",
-        unit="m^2/m, m^2/rad, rad^2/m, rad^2/rad",
-        check=_floats_error(lengths=(4,)),
-        type_name="double_array",
-    ),
-    ParameterSpec(
-        "motion_noise_floor",
-        1e-9,
-        "Variance added to every axis of an odometry step (keeps it positive definite)",
-        unit="m^2 or rad^2",
-        value_range=(1e-15, 1.0),
-    ),
-    ParameterSpec(
-        "default_observation_covariance",
-        [0.25, 0.25, 0.25, 0.1, 0.1, 0.1],
-        "Covariance applied (with a warning) to an observation or relation whose covariance "
-        "is all zeros: 6 variances (x, y, z, roll, pitch, yaw; 2D uses x, y, yaw) or the "
-        "row-major 6x6, parent-frame (ROS) convention",
-        unit="m^2, rad^2",
-        check=_default_cov_error,
-        type_name="double_array",
-    ),
-    ParameterSpec(
-        "sensor_frames",
-        [],
-        "Sensor frames observations may come from besides base_frame (fixed at start)",
-        check=_sensor_frames_error,
-        dynamic_typing=True,
-        type_name="string_array",
-        read_only=True,
-    ),
-    ParameterSpec(
-        "sensor_mount_poses",
-        [],
-        "Mount of each sensor frame on base_frame, 6 values per sensor (x, y, z, roll, pitch, "
-        "yaw), in the order of sensor_frames (fixed at start)",
-        unit="m, rad",
-        check=_floats_error(multiple=6, nonneg=False),
-        dynamic_typing=True,
-        type_name="double_array",
-        read_only=True,
-    ),
-    ParameterSpec(
-        "sensor_mount_variances",
-        [],
-        "Variances of each mount, 6 per sensor (x, y, z, roll, pitch, yaw; parent-frame "
-        "convention); [] means exact mounts (fixed at start)",
-        unit="m^2, rad^2",
-        check=_floats_error(multiple=6),
-        dynamic_typing=True,
-        type_name="double_array",
-        read_only=True,
-    ),
-    ParameterSpec(
-        "max_odometry_rate",
-        500.0,
-        "Flood limit on odometry (token bucket on the stamps); faster input is refused",
-        unit="Hz",
-        value_range=(0.1, 1e6),
-    ),
-    ParameterSpec(
-        "max_observation_rate",
-        100.0,
-        "Flood limit per observed beacon (token bucket on the stamps)",
-        unit="Hz",
-        value_range=(0.1, 1e6),
-    ),
-    ParameterSpec(
-        "max_relation_rate",
-        100.0,
-        "Flood limit per relations_in pair (token bucket on the stamps)",
-        unit="Hz",
-        value_range=(0.1, 1e6),
-    ),
-    ParameterSpec(
-        "rate_burst",
-        0.5,
-        "Burst allowed above the flood limits, in seconds' worth of messages (at least 2)",
-        unit="s",
-        value_range=(0.001, 60.0),
-    ),
-    ParameterSpec(
-        "time_jump_threshold",
-        1.0,
-        "A stamp this much older than the newest is a time jump (bag loop): the store is "
-        "reset with a warning; smaller steps back are refused as out of order",
-        unit="s",
-        value_range=(0.001, 1e6),
-    ),
-    ParameterSpec(
-        "max_observation_delay",
-        0.5,
-        "Observations older than the newest odometry by more than this are refused (stale)",
-        unit="s",
-        value_range=(0.0001, 1e6),
-    ),
-    ParameterSpec(
-        "diagnostics_period",
-        1.0,
-        "Period of the /diagnostics message",
-        unit="s",
-        value_range=(0.05, 3600.0),
-    ),
-    ParameterSpec(
-        "log_throttle_period",
-        5.0,
-        "At most one log line per refusal reason in this period",
-        unit="s",
-        value_range=(0.0, 3600.0),
-    ),
-)
-
-_SPECS = {spec.name: spec for spec in PARAMETERS}
-
-#: Parameters applied to the Estimator's config on a run-time change (name -> config field).
-_LIVE_CONFIG = {
-    "output_frame": "output_frame",
-    "gate_probability": "gate_probability",
-    "recovery": "recovery",
-    "recovery_probability": "recovery_probability",
-    "recovery_span": "recovery_span",
-    "recovery_min_beacons": "recovery_min_beacons",
-    "odometry_covariance": "odometry_covariance",
-    "motion_noise": "motion_noise",
-    "motion_noise_floor": "motion_noise_floor",
-    "max_odometry_rate": "max_odometry_rate",
-    "max_observation_rate": "max_observation_rate",
-    "max_relation_rate": "max_relation_rate",
-    "rate_burst": "burst",
-    "time_jump_threshold": "time_jump",
-    "max_observation_delay": "max_observation_delay",
-}
-
-
-def parameters_markdown(specs: Sequence[ParameterSpec] = PARAMETERS) -> str:
-    """The parameter table as Markdown (name, type, default, unit, range, description), for the
-    README; a test can compare the README's table with this text."""
-    rows = [
-        "| parameter | type | default | unit | range | description |",
-        "|---|---|---|---|---|---|",
-    ]
-    for spec in specs:
-        rng = f"[{spec.value_range[0]}, {spec.value_range[1]}]" if spec.value_range else ""
-        default = f"`{json.dumps(spec.default)}`"
-        rows.append(
-            f"| `{spec.name}` | {spec.ros_type} | {default} | {spec.unit} | {rng} "
-            f"| {spec.description} |"
-        )
-    return "\n".join(rows) + "\n"
-
-
-def _check_value(spec: ParameterSpec, value: Any) -> str | None:
-    """Errors rclpy does not catch itself (for dynamic typing and the custom checks)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return "must be finite"
-    if spec.check is not None:
-        return spec.check(value)
-    return None
-
-
-def _normalized(name: str, value: Any) -> Any:
-    spec = _SPECS[name]
-    if spec.type_name == "string_array":
-        return _string_list(value)
-    if spec.type_name == "double_array":
-        return _float_list(value)
-    return value
-
 
 #: Depth of the input subscriptions. SensorDataQoS's best effort and volatility, but deeper
 #: than its 5: a store update that takes several ms (a keyframe re-solve on odometry) must not
@@ -665,14 +167,26 @@ class EstimatorNode(Node):
         super().__init__(NODE_NAME, **kwargs)
         for spec in PARAMETERS:
             self.declare_parameter(spec.name, spec.default, spec.descriptor())
+        for old in DEPRECATED_ALIASES:
+            self.declare_parameter(
+                old,
+                None,
+                ParameterDescriptor(
+                    name=old,
+                    description=f"deprecated: use {DEPRECATED_ALIASES[old]}",
+                    dynamic_typing=True,
+                    read_only=True,
+                ),
+            )
         # Initial values (defaults or params-file overrides) go through the same checks.
         errors = [
             f"{spec.name}: {err}"
             for spec in PARAMETERS
-            if (err := _check_value(spec, self.get_parameter(spec.name).value)) is not None
+            if (err := check_value(spec, self.get_parameter(spec.name).value)) is not None
         ]
         if errors:
             raise ValueError("invalid estimator parameters: " + "; ".join(errors))
+        self._aliased = self._deprecated_values()
         self.dim = int(self.param("dimension"))
         self.base_frame = self.param("base_frame")
         self.odom_frame = self.param("odom_frame")
@@ -681,9 +195,23 @@ class EstimatorNode(Node):
         )
         self._relations = parse_relation_pairs(self.param("relations"))
         self._throttle = float(self.param("log_throttle_period"))
+        self._max_tilt = float(self.param("max_tilt"))
         self.estimator = Estimator(self._config())
+        self.estimator.clock = self._clock_seconds
+        self._sim_time = bool(self.get_parameter("use_sim_time").value)
+        self._jump_handle = self.get_clock().create_jump_callback(
+            JumpThreshold(
+                min_forward=None,
+                min_backward=Duration(nanoseconds=-int(1e9 * self.param("time_jump_threshold"))),
+                on_clock_change=False,
+            ),
+            post_callback=self._on_clock_jump,
+        )
 
         self.map_file = self.param("map_file")
+        if self.map_file:
+            for tmp in remove_stale_temporaries(self.map_file):
+                self.get_logger().warning(f"removed {tmp}, left by an interrupted save")
         if self.map_file and os.path.exists(self.map_file):
             try:
                 self.estimator.load(self.map_file)
@@ -695,11 +223,15 @@ class EstimatorNode(Node):
             )
         elif self.map_file:
             self.get_logger().info(f"map_file {self.map_file} does not exist yet: empty store")
+        if (err := self._output_frame_error(self.param("output_frame"))) is not None:
+            raise ValueError(f"output_frame: {err}")
+        if len(self._relations) > int(self.param("max_relation_pairs")):
+            raise ValueError("relations: more entries than max_relation_pairs")
 
         # bookkeeping for diagnostics and logs
         self._arrivals: Counter[str] = Counter()
         self._arrivals_prev: Counter[str] = Counter()
-        self._diag_time = time.monotonic()
+        self._diag_time = self._now_s()
         self._last_accept_wall: float | None = None
         self._rejected_prev = 0
         self._last_log: dict[str, float] = {}
@@ -726,18 +258,17 @@ class EstimatorNode(Node):
             self.create_subscription(Odometry, "odom", guard("odometry", self._on_odom), sensor)
         # observations and relations_in arrive serialized (raw=True) and are read by
         # read_odometry: the same fields as rclpy's message, without building the whole tree
-        on_obs, on_rel = self._on_observation, self._on_relation
         self.create_subscription(
             Odometry,
             "observations",
-            guard("observation", lambda data: on_obs(read_odometry(data))),
+            guard("observation", self._on_raw("observations", "observation", self._on_observation)),
             sensor,
             raw=True,
         )
         self.create_subscription(
             Odometry,
             "relations_in",
-            guard("relation", lambda data: on_rel(read_odometry(data))),
+            guard("relation", self._on_raw("relations_in", "relation", self._on_relation)),
             sensor,
             raw=True,
         )
@@ -761,7 +292,72 @@ class EstimatorNode(Node):
 
     def param(self, name: str) -> Any:
         """Current value of a declared parameter, normalized (arrays -> tuples)."""
-        return _normalized(name, self.get_parameter(name).value)
+        if name in self._aliased:
+            return self._aliased[name]
+        return normalized(name, self.get_parameter(name).value)
+
+    def _deprecated_values(self) -> dict[str, Any]:
+        """Values given under a deprecated name (DEPRECATED_ALIASES), with a warning each;
+        the current name wins when both are given and differ from its default."""
+        values = {}
+        for old, new in DEPRECATED_ALIASES.items():
+            value = self.get_parameter(old).value
+            if value is None:
+                continue
+            spec = SPECS[new]
+            if (err := check_value(spec, value)) is not None or type(value) is not type(
+                spec.default
+            ):
+                raise ValueError(f"{old} (deprecated name of {new}): {err or 'wrong type'}")
+            if self.get_parameter(new).value != spec.default:
+                self.get_logger().warning(
+                    f"parameter {old} is deprecated and ignored: {new} is set; remove {old}"
+                )
+                continue
+            self.get_logger().warning(
+                f"parameter {old} is deprecated (it goes in the next release): use {new}"
+            )
+            values[new] = value
+        return values
+
+    def _now_s(self) -> float:
+        """Time for the diagnostics' rates and ages [s]: the node's clock under use_sim_time
+        (so they follow /clock), else the monotonic wall clock."""
+        if self._sim_time:
+            return self.get_clock().now().nanoseconds * 1e-9
+        return time.monotonic()
+
+    def _on_clock_jump(self, jump: TimeJump) -> None:
+        """/clock went back by more than time_jump_threshold (use_sim_time: a bag loop)."""
+        if jump.delta.nanoseconds >= 0:
+            return
+        n = len(self.estimator.beacons)
+        self.estimator.clock_jumped()
+        self.get_logger().warning(
+            f"/clock went back {-jump.delta.nanoseconds * 1e-9:.3f} s: store reset "
+            f"({n} beacon(s) dropped)"
+        )
+
+    def _clock_seconds(self) -> float | None:
+        """The node's clock [s] (wall time, or /clock under use_sim_time), None before
+        /clock has given a time."""
+        ns = self.get_clock().now().nanoseconds
+        return None if ns == 0 else ns * 1e-9
+
+    def _output_frame_error(self, frame: str) -> str | None:
+        """Why ``frame`` cannot be the output frame: it must be empty (base_frame), a robot
+        frame or a frame of the store."""
+        if not frame:
+            return None
+        cfg = self.estimator.config
+        if frame in (cfg.base_frame, cfg.odom_frame) or frame in cfg.sensor_mounts:
+            return None
+        if self.estimator.store.has_frame(frame) and frame in self.estimator.store.frames():
+            return None
+        return (
+            f"{frame!r} is not a frame of the store (robot frames, beacons, related frames; "
+            "empty means base_frame)"
+        )
 
     @property
     def output_frame(self) -> str:
@@ -799,7 +395,7 @@ class EstimatorNode(Node):
     def _config(self, overrides: dict[str, Any] | None = None) -> EstimatorConfig:
         def get(name: str) -> Any:
             if overrides and name in overrides:
-                return _normalized(name, overrides[name])
+                return normalized(name, overrides[name])
             return self.param(name)
 
         return EstimatorConfig(
@@ -815,11 +411,16 @@ class EstimatorNode(Node):
             max_odometry_rate=float(get("max_odometry_rate")),
             max_observation_rate=float(get("max_observation_rate")),
             max_relation_rate=float(get("max_relation_rate")),
-            burst=float(get("rate_burst")),
+            rate_burst=float(get("rate_burst")),
             time_jump=float(get("time_jump_threshold")),
+            time_jump_evidence=int(get("time_jump_evidence")),
+            max_stamp_lead=float(get("max_stamp_lead")),
             max_observation_delay=float(get("max_observation_delay")),
+            max_beacons=int(get("max_beacons")),
+            max_frames=int(get("max_frames")),
+            max_relation_pairs=int(get("max_relation_pairs")),
             window=int(self.param("store_window")),
-            window_resolve_iterations=int(self.param("store_resolve_iterations")) or None,
+            window_resolve_iterations=int(self.param("window_resolve_iterations")) or None,
             recovery=bool(get("recovery")),
             recovery_probability=float(get("recovery_probability")),
             recovery_span=float(get("recovery_span")),
@@ -830,14 +431,30 @@ class EstimatorNode(Node):
         """Validate every changed parameter, then apply them all (or none)."""
         changes: dict[str, Any] = {}
         for p in params:
-            spec = _SPECS.get(p.name)
+            spec = SPECS.get(p.name)
             if spec is None:
                 continue
-            err = _check_value(spec, p.value)
+            if p.type_ == Parameter.Type.NOT_SET:
+                return SetParametersResult(
+                    successful=False, reason=f"{p.name}: cannot be unset (give [] for none)"
+                )
+            err = check_value(spec, p.value)
             if err is not None:
                 return SetParametersResult(successful=False, reason=f"{p.name}: {err}")
             changes[p.name] = p.value
-        live = {_LIVE_CONFIG[n]: _normalized(n, v) for n, v in changes.items() if n in _LIVE_CONFIG}
+        if "output_frame" in changes:
+            err = self._output_frame_error(changes["output_frame"])
+            if err is not None:
+                return SetParametersResult(successful=False, reason=f"output_frame: {err}")
+        pairs_limit = int(changes.get("max_relation_pairs", self.param("max_relation_pairs")))
+        pairs = parse_relation_pairs(changes.get("relations", self.param("relations")))
+        if len(pairs) > pairs_limit:
+            return SetParametersResult(
+                successful=False,
+                reason=f"relations: {len(pairs)} entries, more than max_relation_pairs "
+                f"{pairs_limit}",
+            )
+        live = {LIVE_CONFIG[n]: normalized(n, v) for n, v in changes.items() if n in LIVE_CONFIG}
         if live:
             try:
                 new = self._config(changes)
@@ -853,6 +470,8 @@ class EstimatorNode(Node):
             )
         if "log_throttle_period" in changes:
             self._throttle = float(changes["log_throttle_period"])
+        if "max_tilt" in changes:
+            self._max_tilt = float(changes["max_tilt"])
         if "publish_rate" in changes:
             # takes effect with the next round (its tick period is set when it is planned)
             self._publish_rate = float(changes["publish_rate"])
@@ -889,7 +508,7 @@ class EstimatorNode(Node):
             self._log_refusal(
                 what, "time_jump", "stamps jumped back in time (bag loop?): store reset"
             )
-        self._last_accept_wall = time.monotonic()
+        self._last_accept_wall = self._now_s()
         return True
 
     # -- inputs ----------------------------------------------------------------------------
@@ -904,6 +523,22 @@ class EstimatorNode(Node):
                 callback(msg)
             except Exception as exc:  # keep running; the failure is counted and logged
                 self._refuse(what, "internal_error", f"{type(exc).__name__}: {exc}")
+
+        return run
+
+    def _on_raw(
+        self, topic: str, what: str, callback: Callable[[Any], None]
+    ) -> Callable[[bytes], None]:
+        """A serialized-message callback: read_odometry, then ``callback``; a payload that
+        cannot be deserialized is refused as ``bad_message`` (counted as received)."""
+
+        def run(data: bytes) -> None:
+            try:
+                msg = read_odometry(data)
+            except conv.InvalidMessage as exc:
+                self._arrivals[topic] += 1
+                return self._refuse(what, exc.reason, exc.detail)
+            callback(msg)
 
         return run
 
@@ -930,12 +565,14 @@ class EstimatorNode(Node):
         if stamp == 0.0:
             return self._refuse(what, "zero_stamp", "header.stamp is zero (not set)")
         try:
-            pose, kind = conv.pose_with_covariance_to_transform(pwc, self.dim)
+            pose, kind = conv.pose_with_covariance_to_transform(
+                pwc, self.dim, max_tilt=self._max_tilt
+            )
         except conv.InvalidMessage as exc:
             if exc.reason != "unknown_covariance":
                 return self._refuse(what, exc.reason, exc.detail)
             try:
-                pose, kind = conv.parse_pose(pwc.pose, self.dim), "unknown"
+                pose, kind = conv.parse_pose(pwc.pose, self.dim, self._max_tilt), "unknown"
             except conv.InvalidMessage as exc2:
                 return self._refuse(what, exc2.reason, exc2.detail)
         if kind != "full" and self.param("odometry_covariance") == "difference":
@@ -947,7 +584,7 @@ class EstimatorNode(Node):
     def _on_observation(self, msg: Odometry) -> None:
         self._arrivals["observations"] += 1
         try:
-            rel = conv.odometry_to_relation(msg, self.dim, self._default_cov)
+            rel = conv.odometry_to_relation(msg, self.dim, self._default_cov, self._max_tilt)
         except conv.InvalidMessage as exc:
             return self._refuse("observation", exc.reason, exc.detail)
         if rel.covariance_kind == "unknown":
@@ -964,7 +601,7 @@ class EstimatorNode(Node):
     def _on_relation(self, msg: Odometry) -> None:
         self._arrivals["relations_in"] += 1
         try:
-            rel = conv.odometry_to_relation(msg, self.dim, self._default_cov)
+            rel = conv.odometry_to_relation(msg, self.dim, self._default_cov, self._max_tilt)
         except conv.InvalidMessage as exc:
             return self._refuse("relation", exc.reason, exc.detail)
         if rel.covariance_kind == "unknown":
@@ -1071,7 +708,7 @@ class EstimatorNode(Node):
 
     def diagnostics_values(self) -> dict[str, str]:
         """The key/values of the /diagnostics status (also used by tests)."""
-        now = time.monotonic()
+        now = self._now_s()
         dt = max(now - self._diag_time, 1e-9)
         est = self.estimator
         values: dict[str, str] = {}
@@ -1096,7 +733,7 @@ class EstimatorNode(Node):
     def _publish_diagnostics(self) -> None:
         values = self.diagnostics_values()
         self._arrivals_prev = Counter(self._arrivals)
-        self._diag_time = time.monotonic()
+        self._diag_time = self._now_s()
         total = int(values["rejected_total"])
         new = total - self._rejected_prev
         self._rejected_prev = total
@@ -1132,7 +769,7 @@ class EstimatorNode(Node):
             return response
         try:
             self.estimator.save(self.map_file)
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, sqlite3.Error) as exc:
             response.success = False
             response.message = f"save failed: {exc}"
             return response
@@ -1140,95 +777,54 @@ class EstimatorNode(Node):
         response.message = f"saved {len(self.estimator.beacons)} beacon(s) to {self.map_file}"
         return response
 
-    def save_on_shutdown(self) -> None:
-        """Save the store to map_file (if set); called after the executor has stopped."""
+    def save_on_shutdown(self) -> bool:
+        """Save the store to map_file (if set); called after the executor has stopped.
+
+        On failure (a read-only or missing folder, a full disk) the map is written to a
+        recovery copy (:func:`recovery_path`) and one line on stderr names both; returns
+        False then (the executable exits with code 1)."""
         if not self.map_file:
-            return
+            return True
         try:
             self.estimator.save(self.map_file)
-            print(
-                f"estimator: saved {len(self.estimator.beacons)} beacon(s) to {self.map_file}",
-                file=sys.stderr,
-            )
-        except (OSError, ValueError) as exc:
-            print(f"estimator: could not save {self.map_file}: {exc}", file=sys.stderr)
+        except (OSError, ValueError, sqlite3.Error) as exc:
+            kept = "and no recovery copy could be written"
+            for copy in recovery_paths(self.map_file):
+                try:
+                    self.estimator.save(copy)
+                except (OSError, ValueError, sqlite3.Error):
+                    continue
+                kept = f"the map is kept in {copy}"
+                break
+            print(f"estimator: could not save {self.map_file} ({exc}); {kept}", file=sys.stderr)
+            return False
+        print(
+            f"estimator: saved {len(self.estimator.beacons)} beacon(s) to {self.map_file}",
+            file=sys.stderr,
+        )
+        return True
 
 
-_STOP_REQUESTED = threading.Event()
-
-
-def _install_signal_handlers() -> None:
-    """SIGINT and SIGTERM both end in a clean shutdown with exit code 0.
-
-    Installed before ``rclpy.init``: rclpy's own C handler (SignalHandlerOptions.ALL) shuts
-    the context down, which wakes the executor, and then chains to this Python handler, which
-    only makes sure of the shutdown. It neither raises KeyboardInterrupt in the middle of the
-    cleanup nor lets SIGTERM kill the process.
-    """
-
-    def _handler(signum: int, frame: Any) -> None:
-        _STOP_REQUESTED.set()  # also covers a signal that lands before rclpy.init
-        rclpy.try_shutdown()
-
-    signal.signal(signal.SIGINT, _handler)
-    signal.signal(signal.SIGTERM, _handler)
-
-
-#: Environment switch for the executor: ``events`` (default, rclpy's C++ EventsExecutor) or
-#: ``single_threaded`` (rclpy's SingleThreadedExecutor, e.g. on an rclpy without
-#: ``rclpy.experimental``, or to rule the executor out when debugging).
-EXECUTOR_ENV = "ORASIS_EXECUTOR"
-EXECUTORS = ("events", "single_threaded")
-
-#: Longest time one EventsExecutor.spin_once call waits for work. Its spin() cannot be used:
-#: in rclpy 7.1.6 and 9.1.2 (as tried here) it ran no timers and did not return when a signal
-#: shut the context down (the process then hung, later spinning at full CPU); short slices
-#: return to Python, where the loop sees the shutdown.
-SPIN_SLICE_S = 0.1
-
-
-def make_executor(choice: str | None = None):
-    """The executor named by ``choice`` (default: ``$ORASIS_EXECUTOR``, else ``events``).
-
-    ``events`` falls back to the SingleThreadedExecutor (with a message on stderr) when this
-    rclpy has no EventsExecutor. Raises ValueError for an unknown name.
-    """
-    if choice is None:
-        choice = os.environ.get(EXECUTOR_ENV, "") or "events"
-    if choice not in EXECUTORS:
-        raise ValueError(f"{EXECUTOR_ENV}={choice!r}: must be one of {', '.join(EXECUTORS)}")
-    if choice == "events":
-        try:
-            from rclpy.experimental import EventsExecutor
-        except ImportError:
-            print(
-                "estimator: rclpy has no EventsExecutor, using SingleThreadedExecutor",
-                file=sys.stderr,
-            )
-        else:
-            return EventsExecutor()
-    return SingleThreadedExecutor()
-
-
-def spin(executor) -> None:
-    """Run callbacks until a signal (or anything else) shuts the context down (the
-    EventsExecutor in SPIN_SLICE_S slices, see there)."""
-    if isinstance(executor, SingleThreadedExecutor):
-        executor.spin()
-        return
-    while rclpy.ok() and not _STOP_REQUESTED.is_set():
-        executor.spin_once(timeout_sec=SPIN_SLICE_S)
+def recovery_paths(map_file: str) -> list[str]:
+    """Where a map that could not be saved to ``map_file`` is written instead, in order of
+    preference: ``$ROS_HOME`` (default ``~/.ros``), then the temporary folder; the name has
+    the map file's name, the time and the process id, so it never replaces another file."""
+    name = f"{os.path.basename(map_file) or 'map'}.{time.strftime('%Y%m%dT%H%M%S')}"
+    name += f".{os.getpid()}.recovered"
+    ros_home = os.environ.get("ROS_HOME") or os.path.join(os.path.expanduser("~"), ".ros")
+    return [os.path.join(folder, name) for folder in (ros_home, tempfile.gettempdir())]
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    """Entry point of the ``estimator`` executable. Returns 0 on SIGINT/SIGTERM."""
-    _install_signal_handlers()
+    """Entry point of the ``estimator`` executable. Returns 0 on SIGINT/SIGTERM, 1 when the
+    map could not be saved at shutdown, 2 for bad parameters or an unreadable map_file."""
+    install_signal_handlers()
     rclpy.init(args=list(args) if args is not None else sys.argv)
     node: EstimatorNode | None = None
     executor = None
     code = 0
     try:
-        if not _STOP_REQUESTED.is_set():
+        if not stop_requested():
             # The executor first: a signal that lands while the (slower) node is being built
             # then only interrupts the node's construction, handled below as a clean stop.
             executor = make_executor()
@@ -1251,12 +847,15 @@ def main(args: Sequence[str] | None = None) -> int:
         else:
             raise
     finally:
+        ignore_further_signals()  # a second signal must not cut the save short
         if executor is not None:
             executor.shutdown(timeout_sec=1.0)
         if node is not None:
-            node.save_on_shutdown()
+            if not node.save_on_shutdown() and code == 0:
+                code = 1
             node.destroy_node()
         rclpy.try_shutdown()
+        ignore_further_signals()
     return code
 
 

@@ -5,7 +5,10 @@ twist and its covariance included, which the node never reads): ~40 us per messa
 reading the fields the conversions use straight from the CDR bytes takes ~1.5 us. Likewise an
 answer packed as bytes skips rclpy's Python-to-C message conversion on publish. Both sides
 produce exactly what :mod:`.conversions` reads and writes (tests: test/test_node_raw_input.py);
-anything this cannot read goes through rclpy's deserialization, which decides.
+anything this cannot read goes through rclpy's deserialization, which decides: the reader
+refuses exactly what rclpy refuses (a truncated buffer, a bad encapsulation or string length;
+like rclpy it ignores bytes after the message), with reason ``"bad_message"``
+(test/test_fuzz.py compares both on mutated messages).
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ _CDR_LE = b"\x00\x01"  # encapsulation: plain CDR (XCDR1), little endian (Fast D
 _U32 = struct.Struct("<I")
 _STAMP = struct.Struct("<iI")
 _POSE7 = struct.Struct("<7d")
+#: Bytes after the pose covariance: the twist (6 float64) and its covariance (36 float64).
+_TWIST_BYTES = 8 * (6 + 36)
 
 
 class _Fields:
@@ -44,9 +49,11 @@ def odometry_view(data: bytes) -> Any:
     Layout (plain CDR, little endian; alignment relative to the data after the 4-byte
     encapsulation header): int32 sec, uint32 nanosec, string frame_id (uint32 length with the
     terminating NUL, the bytes), string child_frame_id (aligned to 4), then aligned to 8:
-    7 float64 (position, orientation), 36 float64 (covariance). Returns None for any other
-    encapsulation (big endian, XCDR2) or a buffer this cannot read; the caller then
-    deserializes with rclpy, which decides.
+    7 float64 (position, orientation), 36 float64 (covariance), then the twist (not read,
+    but it must be there). Returns None for any other encapsulation (big endian, XCDR2), a
+    buffer too short for the whole message, a string without its terminating NUL, with an
+    inner NUL or not UTF-8: rclpy's deserialization then decides (it keeps such strings in
+    its own way or refuses the buffer).
     """
     if data[:2] != _CDR_LE:
         return None
@@ -54,16 +61,24 @@ def odometry_view(data: bytes) -> Any:
         sec, nanosec = _STAMP.unpack_from(data, 4)
         n = _U32.unpack_from(data, 12)[0]
         end = 16 + n
-        if n == 0 or data[end - 1] != 0:
+        if n == 0 or end > len(data) or data[end - 1] != 0:
             return None
-        frame = data[16 : end - 1].decode()
+        raw = data[16 : end - 1]
+        if b"\x00" in raw:
+            return None
+        frame = raw.decode()
         o = end + (-(end - 4) % 4)
         n = _U32.unpack_from(data, o)[0]
         end = o + 4 + n
-        if n == 0 or data[end - 1] != 0:
+        if n == 0 or end > len(data) or data[end - 1] != 0:
             return None
-        child = data[o + 4 : end - 1].decode()
+        raw = data[o + 4 : end - 1]
+        if b"\x00" in raw:
+            return None
+        child = raw.decode()
         o = end + (-(end - 4) % 8)
+        if o + 56 + 288 + _TWIST_BYTES > len(data):
+            return None  # truncated (rclpy refuses it)
         px, py, pz, qx, qy, qz, qw = _POSE7.unpack_from(data, o)
         cov = np.frombuffer(data, np.float64, 36, o + 56).copy()
     except (struct.error, ValueError, IndexError):  # short buffer, bad UTF-8
@@ -83,9 +98,17 @@ def odometry_view(data: bytes) -> Any:
 
 def read_odometry(data: bytes) -> Any:
     """A received serialized nav_msgs/Odometry: :func:`odometry_view`, or rclpy's
-    deserialization when the view cannot read it."""
+    deserialization when the view cannot read it. Raises ``conv.InvalidMessage`` with reason
+    ``"bad_message"`` for what rclpy cannot deserialize either."""
     view = odometry_view(data)
-    return view if view is not None else deserialize_message(data, Odometry)
+    if view is not None:
+        return view
+    try:
+        return deserialize_message(data, Odometry)
+    except Exception as exc:  # rclpy's RMWError (or a TypeError for a non-bytes payload)
+        raise conv.InvalidMessage(
+            "bad_message", f"cannot deserialize {len(data)} bytes as nav_msgs/Odometry"
+        ) from exc
 
 
 _ZERO_TWIST = bytes(8 * (6 + 36))  # twist (linear, angular) and its covariance: all zero

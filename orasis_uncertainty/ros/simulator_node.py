@@ -336,6 +336,7 @@ def main(argv: list[str] | None = None) -> int:
     from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
     from nav_msgs.msg import Odometry
     from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.duration import Duration
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
@@ -423,9 +424,9 @@ def main(argv: list[str] | None = None) -> int:
         while rclpy.ok() and not done["flag"]:
             executor.spin_once(timeout_sec=0.1)
         if done["flag"]:
-            # give subscribers a moment to take the last messages
-            for _ in range(5):
-                executor.spin_once(timeout_sec=0.05)
+            # the reliable subscribers have every message before the process exits (bounded)
+            for pub in (pub_odom, pub_obs, pub_truth):
+                pub.wait_for_all_acked(Duration(seconds=2.0))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
