@@ -1,4 +1,5 @@
-"""orasis-demo end to end: simulator + estimator over ROS, a per-beacon table and a PNG."""
+"""orasis-demo end to end: the simulated scene into the estimator node over ROS, a per-beacon
+table with its verdict, a PNG, and the same table on every run of one seed."""
 
 from __future__ import annotations
 
@@ -39,6 +40,8 @@ def test_short_demo_prints_the_beacon_table_and_writes_a_png(ros_domain, tmp_pat
     out = done.stdout
     assert "beacon" in out and "3-sigma" in out and "NEES" in out
     assert "mean NEES" in out
+    assert "verdict: " in out and "band" in out
+    assert any(w in out for w in ("inside:", "below:", "above:"))  # what the verdict means
     if _has_matplotlib():  # the plot extra (requirements/plot.txt); scripts/demo installs it
         assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     data = json.loads(summary.read_text())
@@ -48,6 +51,13 @@ def test_short_demo_prints_the_beacon_table_and_writes_a_png(ros_domain, tmp_pat
         assert row["error_m"] >= 0.0 and row["bound_3sigma_m"] > 0.0 and row["nees"] >= 0.0
     assert data["summary"]["beacons_seen"] == len(rows)
     assert data["summary"]["nees_dof"] == 2
+    s = data["summary"]
+    assert s["nees_verdict"] in ("inside", "below", "above")
+    lo, hi = s["nees_band_shared"]
+    assert lo < hi
+    assert s["nees_verdict"] == (
+        "below" if s["mean_nees"] < lo else "above" if s["mean_nees"] > hi else "inside"
+    )
 
 
 def test_map_figure_draws_ellipses_and_nees_band(tmp_path: Path):
@@ -111,8 +121,53 @@ def test_ctrl_c_stops_the_demo_and_its_children_and_still_prints_the_table(ros_d
             proc.kill()
     assert "interrupted" in "".join(lines)
     assert "3-sigma" in out
-    # the simulator and estimator it started are gone too
+    # the estimator it started is gone too
     listing = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
     assert f"--domain-id {ros_domain.domain_id}" not in listing
     assert not [ln for ln in listing.splitlines() if "orasis-demo-" in ln and "estimator" in ln]
-    assert not [ln for ln in listing.splitlines() if "num_beacons:=4" in ln and "simulator" in ln]
+
+
+def _demo_table(domain_id: int, tmp_path: Path, name: str) -> str:
+    args = ["--duration", "12", "--time-scale", "8", "--seed", "5", "--beacons", "4"]
+    args += ["--no-figure", "--quiet", "--domain-id", str(domain_id)]
+    done = subprocess.run(
+        [str(find_executable("orasis-demo")), *args, "--output", str(tmp_path / name)],
+        env=ros_environment(domain_id),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    return done.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.ros
+def test_two_runs_of_one_seed_print_the_same_table(ros_domain, tmp_path: Path):
+    first = _demo_table(ros_domain.domain_id, tmp_path, "a")
+    second = _demo_table(ros_domain.domain_id, tmp_path, "b")
+    assert "verdict" in first
+    assert first == second
+    data = json.loads((tmp_path / "a" / "demo.json").read_text())
+    assert data["summary"]["unconfirmed"] == {"odometry": 0, "observations": 0}
+
+
+def test_verdict_says_inside_below_or_above_and_what_it_means():
+    from orasis_uncertainty.apps.demo_report import verdict_lines
+    from orasis_uncertainty.evaluation.metrics import VERDICT_MEANING, nees_verdict
+
+    assert nees_verdict(0.1, (0.3, 5.0)) == "below"
+    assert nees_verdict(2.0, (0.3, 5.0)) == "inside"
+    assert nees_verdict(7.0, (0.3, 5.0)) == "above"
+    assert nees_verdict(float("nan"), (0.3, 5.0)) == "none"
+    assert "cautious" in VERDICT_MEANING["below"] and "overconfident" in VERDICT_MEANING["above"]
+    summary = {
+        "mean_nees": 0.1,
+        "beacons_seen": 4,
+        "nees_band": [0.6, 4.0],
+        "nees_band_shared": [0.3, 5.0],
+        "nees_verdict": "below",
+    }
+    text = "\n".join(verdict_lines(summary))
+    assert "verdict: below the 95 % band [0.30, 5.00]" in text
+    assert VERDICT_MEANING["below"] in text

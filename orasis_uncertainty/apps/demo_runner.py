@@ -1,16 +1,24 @@
-"""The ROS side of ``orasis-demo``: start simulator and estimator, listen, collect.
+"""The ROS side of ``orasis-demo``: the simulated scene into an ``estimator`` node, in lock step.
 
-See :mod:`orasis_uncertainty.apps.demo` for what the demo shows; this module holds everything that
-touches rclpy (the package keeps rclpy under ``orasis_uncertainty/ros/``).
+The scene is the ``simulator``'s (:class:`~orasis_uncertainty.ros.simulator_node.Simulation`,
+a deterministic function of its seed), stepped here in simulated time and published into a
+freshly started ``estimator`` executable over its topics. The estimator subscribes best effort,
+and a message processed later or lost would change its answers, so the demo goes in lock step
+(as the replay's online mode does): after each odometry message it waits until the node's
+relation ``odom:base_link`` carries that stamp (resending a lost message), after the
+observations of a step until the node's ``/diagnostics`` count of received observations has
+reached them. The node then sees exactly one sequence of inputs for a given seed, whatever the
+machine's load, and two runs print the same table. The pace is at most ``time_scale`` times
+real time. This module holds everything that touches rclpy.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -19,16 +27,37 @@ from typing import Any
 
 import numpy as np
 
-from orasis_uncertainty.apps.demo import (
+from orasis_uncertainty.apps.demo_report import (
     DemoResult,
-    _figure,
-    _print_progress,
-    _record_history,
-    _summarize,
+    demo_figure,
+    print_progress,
+    record_history,
+    summarize,
 )
 from orasis_uncertainty.apps.executables import find_executable
+from orasis_uncertainty.geometry.se2 import SE2
 
-__all__ = ["run_demo"]
+__all__ = ["ECHO_TIMEOUT_S", "ESTIMATOR_PARAMETERS", "run_demo"]
+
+#: The estimator's parameters for the demo: estimates in the odometry frame, the robot's pose
+#: as a relation (the lock step's echo), and fast outputs so the lock step waits little.
+ESTIMATOR_PARAMETERS: dict[str, Any] = {
+    "base_frame": "base_link",
+    "odom_frame": "odom",
+    "output_frame": "odom",
+    "publish_rate": 200.0,
+    "relations": ["odom:base_link"],
+    "diagnostics_period": 0.05,
+}
+#: Wait this long for the echo of an odometry message before sending it again (long: a resend
+#: is for a lost message; a copy of one that is only late was seen to change the estimates).
+ECHO_TIMEOUT_S = 5.0
+#: Give up on the observations of a step after this long (counted, the run goes on).
+OBSERVATION_TIMEOUT_S = 10.0
+#: Periodic rounds of every beacon awaited after the last input (see run_demo's end).
+FINAL_ROUNDS = 10
+#: Simulated seconds between two points of the NEES history.
+HISTORY_PERIOD_S = 1.0
 
 
 def _ros_env(domain_id: int) -> dict[str, str]:
@@ -36,7 +65,6 @@ def _ros_env(domain_id: int) -> dict[str, str]:
     env["ROS_DOMAIN_ID"] = str(domain_id)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env.pop("ROS_LOCALHOST_ONLY", None)
-    env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
     return env
 
 
@@ -44,8 +72,8 @@ def _catch_stop_signals(stop: threading.Event) -> dict[int, Any]:
     """SIGINT and SIGTERM only set ``stop`` (installed before rclpy.init, whose own handler
     shuts the context down and then chains here). Python's default SIGINT handler would raise
     KeyboardInterrupt wherever the main thread is, also inside rclpy's C++ take of a message,
-    where pybind11 turns it into a RuntimeError (seen on Kilted 9.1). Returns the previous
-    handlers; nothing is installed outside the main thread."""
+    where pybind11 turns it into a RuntimeError. Returns the previous handlers; nothing is
+    installed outside the main thread."""
     if threading.current_thread() is not threading.main_thread():
         return {}
     previous = {}
@@ -54,11 +82,11 @@ def _catch_stop_signals(stop: threading.Event) -> dict[int, Any]:
     return previous
 
 
-def _spin_once(executor: Any, context: Any, stop: threading.Event) -> None:
+def _spin_once(executor: Any, context: Any, stop: threading.Event, timeout: float) -> None:
     """One executor slice; raises KeyboardInterrupt once a stop signal came (also when the
     slice failed because the signal shut the context down); other errors propagate."""
     try:
-        executor.spin_once(timeout_sec=0.05)
+        executor.spin_once(timeout_sec=timeout)
     except Exception:
         if stop.is_set() or not context.ok():
             raise KeyboardInterrupt from None
@@ -74,6 +102,10 @@ def _write_params(path: Path, params: dict[str, Any]) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+def _stamp_ns(stamp: Any) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
 def run_demo(
     duration: float = 60.0,
     time_scale: float = 4.0,
@@ -85,33 +117,41 @@ def run_demo(
     progress: bool = True,
     sim_params: dict[str, Any] | None = None,
 ) -> DemoResult:
-    """Run simulator + estimator for ``duration`` simulated seconds; return the result."""
+    """Run the scene for ``duration`` simulated seconds through a fresh estimator node and
+    return what was collected, summarized (``DemoResult.rows`` / ``.summary``)."""
     import rclpy
-    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseWithCovarianceStamped
     from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     from orasis_uncertainty.ros import conversions as conv
+    from orasis_uncertainty.ros.simulator_node import SimConfig, Simulation
 
+    sim = Simulation(
+        SimConfig(
+            seed=int(seed),
+            num_beacons=int(num_beacons),
+            full_pose_fraction=float(full_pose_fraction),
+            duration=float(duration),
+            **(sim_params or {}),
+        )
+    )
+    cfg = sim.config
     if domain_id is None:
         domain_id = int(os.environ.get("ROS_DOMAIN_ID", "47"))
     env = _ros_env(domain_id)
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     os.environ.pop("ROS_LOCALHOST_ONLY", None)
     result = DemoResult()
+    result.world_odom = np.array(sim.world_odom, dtype=float)
+    result.truth_world = {
+        n: np.array(p, dtype=float) for n, p in zip(sim.beacon_names, sim.beacon_poses, strict=True)
+    }
     workdir = Path(tempfile.mkdtemp(prefix="orasis-demo-"))
     params_file = workdir / "estimator.yaml"
-    _write_params(
-        params_file,
-        {
-            "base_frame": "base_link",
-            "odom_frame": "odom",
-            "output_frame": "odom",
-            "publish_rate": 2.0,
-            "relations": ["odom:base_link"],
-        },
-    )
+    _write_params(params_file, ESTIMATOR_PARAMETERS)
     procs: list[subprocess.Popen] = []
     stop = threading.Event()
     previous_handlers = _catch_stop_signals(stop)
@@ -120,13 +160,12 @@ def run_demo(
     node = rclpy.create_node("orasis_demo", context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
-    reliable = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
-    best_effort = QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT)
-    latched = QoSProfile(
-        depth=1000,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL,
-    )
+    reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    pub_odom = node.create_publisher(PoseWithCovarianceStamped, "odometry", reliable)
+    pub_obs = node.create_publisher(Odometry, "observations", reliable)
+    relation_ns = [-1]
+    received_obs = [-1]
+    beacon_messages: dict[str, int] = {}  # messages received per beacon
 
     def on_beacon(msg: Odometry) -> None:
         try:
@@ -135,6 +174,10 @@ def run_demo(
             return
         cov36 = np.asarray(conv.transform_to_covariance(rel.transform))
         with result.lock:
+            beacon_messages[rel.child] = beacon_messages.get(rel.child, 0) + 1
+            if rel.stamp < result.beacon_stamps.get(rel.child, -math.inf):
+                return
+            result.beacon_stamps[rel.child] = rel.stamp
             result.beacons[rel.child] = (
                 np.array([rel.transform.mean.x, rel.transform.mean.y]),
                 cov36[[0, 1, 6, 7]].reshape(2, 2),
@@ -144,32 +187,61 @@ def run_demo(
 
     def on_relation(msg: Odometry) -> None:
         if msg.header.frame_id == "odom" and msg.child_frame_id == "base_link":
-            p = msg.pose.pose.position
-            result.estimate_path.append((conv.stamp_to_seconds(msg.header.stamp), p.x, p.y))
+            ns = _stamp_ns(msg.header.stamp)
+            if ns > relation_ns[0]:  # the first answer at each stamp: its pose after that input
+                relation_ns[0] = ns
+                p = msg.pose.pose.position
+                result.estimate_path.append((ns * 1e-9, p.x, p.y))
 
-    def on_truth_beacon(msg: Odometry) -> None:
-        pose = conv.parse_pose(msg.pose.pose, 2)
-        result.truth_world[msg.child_frame_id] = np.array([pose.x, pose.y, pose.theta])
+    node_counters: dict[str, int] = {}
 
-    def on_truth_odom(msg: Odometry) -> None:
-        pose = conv.parse_pose(msg.pose.pose, 2)
-        result.world_odom = np.array([pose.x, pose.y, pose.theta])
-
-    def on_truth_pose(msg: PoseStamped) -> None:
-        p = msg.pose.position
-        result.truth_path.append((conv.stamp_to_seconds(msg.header.stamp), p.x, p.y))
-
-    def on_odometry(msg: PoseWithCovarianceStamped) -> None:
-        p = msg.pose.pose.position
-        result.odometry_path.append((conv.stamp_to_seconds(msg.header.stamp), p.x, p.y))
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            if "observations_received" in values:
+                received_obs[0] = max(received_obs[0], int(values["observations_received"]))
+                node_counters.clear()
+                node_counters.update(
+                    {
+                        k: int(v)
+                        for k, v in values.items()
+                        if k.startswith(("accepted.", "rejected.", "warnings.")) and v.isdigit()
+                    }
+                )
 
     node.create_subscription(Odometry, "beacons", on_beacon, reliable)
     node.create_subscription(Odometry, "relations", on_relation, reliable)
-    node.create_subscription(Odometry, "ground_truth/beacons", on_truth_beacon, latched)
-    node.create_subscription(Odometry, "ground_truth/odom", on_truth_odom, latched)
-    node.create_subscription(PoseStamped, "ground_truth/pose", on_truth_pose, best_effort)
-    node.create_subscription(PoseWithCovarianceStamped, "odometry", on_odometry, best_effort)
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, reliable)
+
+    def spin_until(done: Any, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not done():
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                return False
+            _spin_once(executor, context, stop, min(0.005, left))
+        return True
+
+    def odometry_message(stamp: float, pose: np.ndarray, parent_cov: np.ndarray) -> Any:
+        msg = PoseWithCovarianceStamped()
+        msg.header.frame_id = cfg.odom_frame
+        conv.seconds_to_stamp(stamp, msg.header.stamp)
+        conv.fill_pose(SE2(*(float(v) for v in pose)), msg.pose.pose)
+        cov = np.zeros(36)
+        cov[conv.FLAT_2D] = parent_cov.ravel()
+        msg.pose.covariance = cov.tolist()
+        return msg
+
+    def send_odometry(msg: Any, timeout: float, attempts: int = 5) -> bool:
+        ns = _stamp_ns(msg.header.stamp)
+        for _ in range(attempts):
+            pub_odom.publish(msg)
+            if spin_until(lambda: relation_ns[0] >= ns, timeout):
+                return True
+        return False
+
     started = time.monotonic()
+    unconfirmed = {"odometry": 0, "observations": 0}
     try:
         estimator = subprocess.Popen(
             [find_executable("estimator"), "--ros-args", "--params-file", str(params_file)],
@@ -178,61 +250,84 @@ def run_demo(
             stderr=(workdir / "estimator.log").open("w"),
         )
         procs.append(estimator)
-        # wait until the estimator is on the graph (its beacons publisher is visible)
-        deadline = time.monotonic() + 30.0
-        while time.monotonic() < deadline and node.count_publishers("beacons") == 0:
-            if stop.is_set() or not context.ok():
-                raise KeyboardInterrupt
+        if progress:
+            print_progress(result, duration)
+
+        def subscribed() -> bool:
             if estimator.poll() is not None:
                 raise RuntimeError(
                     f"estimator exited ({estimator.returncode}): "
                     + (workdir / "estimator.log").read_text()[-2000:]
                 )
-            _spin_once(executor, context, stop)
-        if node.count_publishers("beacons") == 0:
-            raise RuntimeError("the estimator did not appear on the ROS graph within 30 s")
-        params = {
-            "duration": float(duration),
-            "time_scale": float(time_scale),
-            "seed": int(seed),
-            "num_beacons": int(num_beacons),
-            "full_pose_fraction": float(full_pose_fraction),
-            "wait_for_subscribers": 2,  # the estimator and this node
-        }
-        params.update(sim_params or {})
-        cmd = [find_executable("simulator"), "--ros-args"]
-        for key, value in params.items():
-            cmd += ["-p", f"{key}:={value}"]
-        simulator = subprocess.Popen(
-            cmd, env=env, stdout=subprocess.DEVNULL, stderr=(workdir / "simulator.log").open("w")
-        )
-        procs.append(simulator)
-        last_print = 0.0
-        wall_limit = time.monotonic() + duration / time_scale + 60.0
-        while simulator.poll() is None and time.monotonic() < wall_limit:
-            if stop.is_set() or not context.ok():  # Ctrl-C or SIGTERM
-                raise KeyboardInterrupt
-            _spin_once(executor, context, stop)
-            now = time.monotonic()
-            if now - last_print >= 1.0:
-                last_print = now
-                _record_history(result)
-                if progress:
-                    _print_progress(result, duration)
-        if simulator.poll() is None:
-            raise RuntimeError("the simulator did not finish in time")
-        if simulator.returncode != 0:
-            raise RuntimeError(
-                f"simulator exited {simulator.returncode}: "
-                + (workdir / "simulator.log").read_text()[-2000:]
-            )
-        # the last answers of the estimator
-        settle = time.monotonic() + 1.5
-        while time.monotonic() < settle:
-            _spin_once(executor, context, stop)
-        _record_history(result)
+            return pub_odom.get_subscription_count() > 0 and pub_obs.get_subscription_count() > 0
+
+        if not spin_until(subscribed, 30.0):
+            raise RuntimeError("the estimator did not subscribe to odometry within 30 s")
+        # the first odometry message anchors odom: resend it until the node answers (a
+        # subscription still matching may lose it; a repeated stamp is refused harmlessly)
+        anchor = odometry_message(sim.stamp, sim.odom, np.eye(3) * 1e-9)
+        result.inputs.poses.append(sim.odom.copy())
+        result.inputs.parent_covs.append(np.eye(3) * 1e-9)
+        result.odometry_path.append((sim.stamp, 0.0, 0.0))
+        result.truth_path.append((sim.stamp, *sim.truth_world()[:2]))
+        if not send_odometry(anchor, 0.2, attempts=150):
+            raise RuntimeError("the estimator did not answer the first odometry within 30 s")
+        wall_start = time.monotonic()
+        t_start = sim.stamp
+        sent_obs = 0
+        next_history = t_start + HISTORY_PERIOD_S
+        last_print = time.monotonic()
+        while sim.stamp - t_start < duration - 1e-9:
+            step = sim.step()
+            # pace: at most time_scale times real time
+            target = wall_start + (step.stamp - t_start) / time_scale
+            while time.monotonic() < target:
+                _spin_once(executor, context, stop, min(0.01, target - time.monotonic()))
+            k = len(result.inputs.poses)
+            result.inputs.poses.append(step.odometry.copy())
+            result.inputs.parent_covs.append(step.odometry_parent_cov.copy())
+            result.odometry_path.append((step.stamp, *step.odometry[:2]))
+            result.truth_path.append((step.stamp, *step.truth[:2]))
+            msg = odometry_message(step.stamp, step.odometry, step.odometry_parent_cov)
+            if not send_odometry(msg, ECHO_TIMEOUT_S):
+                unconfirmed["odometry"] += 1
+            for ob in step.observations:
+                out = Odometry()
+                conv.fill_odometry(out, cfg.base_frame, ob.beacon, step.stamp, ob.transform())
+                pub_obs.publish(out)
+                sent_obs += 1
+                result.inputs.obs_after.append(k)
+                result.inputs.obs_name.append(ob.beacon)
+                result.inputs.obs_point.append(np.array(ob.mean[:2], dtype=float))
+                result.inputs.obs_cov.append(np.array(ob.parent_cov[:2, :2], dtype=float))
+            if step.observations and not spin_until(
+                lambda n=sent_obs: received_obs[0] >= n, OBSERVATION_TIMEOUT_S
+            ):
+                unconfirmed["observations"] += 1
+            if step.stamp >= next_history:
+                record_history(result, step.stamp)
+                next_history += HISTORY_PERIOD_S
+            if progress and time.monotonic() - last_print >= 1.0:
+                last_print = time.monotonic()
+                print_progress(result, duration)
+        # the final state: every input is confirmed processed, and the node republishes every
+        # beacon at publish_rate. A message of the same stamp may still have been computed
+        # before the last observations were processed; the beacons topic has one writer, so
+        # its messages arrive in publishing order, and FINAL_ROUNDS more messages per beacon
+        # are from rounds that began after them.
+        final = sim.stamp
+        with result.lock:
+            seen = dict(beacon_messages)
+
+        def final_rounds() -> bool:
+            with result.lock:
+                return all(beacon_messages[b] >= n + FINAL_ROUNDS for b, n in seen.items())
+
+        if not spin_until(final_rounds, 10.0):
+            unconfirmed["final_round"] = 1
+        record_history(result, final)
     except KeyboardInterrupt:
-        # Ctrl-C (or SIGTERM): stop the children, then report what was collected so far
+        # Ctrl-C (or SIGTERM): stop the estimator, then report what was collected so far
         result.interrupted = True
     finally:
         for proc in procs:
@@ -249,7 +344,9 @@ def run_demo(
         rclpy.try_shutdown(context=context)
         for signum, handler in previous_handlers.items():
             signal.signal(signum, handler)
-    _summarize(result, time.monotonic() - started)
+    summarize(result, time.monotonic() - started)
+    result.summary["unconfirmed"] = dict(unconfirmed)
+    result.summary["estimator_counters"] = {k: v for k, v in sorted(node_counters.items()) if v}
     if figure is not None:
-        _figure(result, figure)
+        demo_figure(result, figure)
     return result

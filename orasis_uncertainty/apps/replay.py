@@ -59,7 +59,9 @@ from orasis_uncertainty.apps.executables import find_executable
 from orasis_uncertainty.blas import bound_blas_threads
 from orasis_uncertainty.datasets import mrclam
 from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
+from orasis_uncertainty.evaluation import batch_reference as batch
 from orasis_uncertainty.evaluation import metrics as ev
+from orasis_uncertainty.evaluation.batch_reference import BatchReference, odometry_residual
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.models import motion_model as mm
 from orasis_uncertainty.ros import conversions as conv
@@ -774,7 +776,6 @@ def run_online(
 
 
 # ------------------------------------------------------------------ evaluation
-BatchReference = tuple[dict[str, tuple[np.ndarray, np.ndarray]], list[str], np.ndarray, int]
 
 
 def evaluate(result: ReplayResult, batch: BatchReference | None = None) -> dict[str, Any]:
@@ -813,6 +814,7 @@ def evaluate(result: ReplayResult, batch: BatchReference | None = None) -> dict[
         band = ev.mean_nees_band_shared(_joint_world(s, batch, [e.name for e in errors]), seed=0)
         summary["nees_band_shared"] = list(band)
         summary["nees_consistent_shared"] = bool(band[0] <= summary["mean_nees"] <= band[1])
+        summary["nees_verdict"] = ev.nees_verdict(summary["mean_nees"], band)
         summary.update(placement_floor(s, [e.name for e in errors], result.beacons))
     summary["dead_reckoning_rmse_m"] = _trajectory_rmse(s, s.track_t, s.track_pose)
     if result.trajectory.size:
@@ -855,172 +857,15 @@ def evaluate(result: ReplayResult, batch: BatchReference | None = None) -> dict[
 
 def batch_reference(
     stream: ReplayStream, iterations: int = 30, gate_rounds: int = 50
-) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], list[str], np.ndarray, int]:
-    """Full-batch optimum of the replay's own inputs: a diagnostic reference, not the estimator.
-
-    Unknowns: the robot's pose at the first stamp and at every observation stamp, and every
-    landmark, all in the odometry frame. Factors: a prior fixing the first pose, the odometry
-    increments between consecutive unknown poses exactly as the estimator derives them from two
-    messages (``"difference"``: D = P_a^-1 P_b, right covariance C_b - Ad(D^-1) C_a Ad(D^-1)^T)
-    with the residual the store's between factor uses, Log(D^-1 T_a^-1 T_b) (right covariance),
-    and every observation with its covariance. Gauss-Newton to convergence, relinearizing
-    everything (no marginalization); then the reading with the largest squared Mahalanobis
-    distance, if it exceeds the estimator's gate, is dropped and the problem re-solved, up to
-    ``gate_rounds`` times (one at a time, so that a gross error does not drag the good readings
-    of its landmark out of the gate with it). Returns the landmarks (mean, covariance) as
-    ``ReplayResult.beacons``, their names in the order of the joint covariance, the joint (2n,
-    2n) landmark covariance and the number of readings gated.
-    """
-    from orasis_uncertainty.geometry import se2 as g
-    from orasis_uncertainty.uncertainty.statistics import chi2_quantile
-
-    o = stream.options
-    idx = np.unique(np.concatenate([[0], stream.obs_after]))  # indices into stream.stamps
-    n_pose = idx.size
-    pose_of_obs = np.searchsorted(idx, stream.obs_after)
-    names = sorted(set(stream.obs_name))
-    slot = {n: k for k, n in enumerate(names)}
-    lm_of_obs = np.array([slot[n] for n in stream.obs_name], dtype=int)
-    # odometry factors: the increments and covariances the estimator would derive
-    poses = stream.poses[idx]
-    c, s_ = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    binv = np.zeros((n_pose, 3, 3))
-    binv[:, 0, 0], binv[:, 0, 1], binv[:, 1, 0], binv[:, 1, 1] = c, s_, -s_, c
-    binv[:, 2, 2] = 1.0
-    right = binv @ stream.parent_covs[idx] @ np.swapaxes(binv, 1, 2)
-    inc = g.compose(g.inverse(poses[:-1]), poses[1:])
-    ad = g.adjoint(g.inverse(inc))
-    inc_right = right[1:] - ad @ right[:-1] @ np.swapaxes(ad, 1, 2)
-    inc_info = np.linalg.inv(0.5 * (inc_right + np.swapaxes(inc_right, 1, 2)) + np.eye(3) * 1e-15)
-    # Z^-1 as a left factor and the rotation R_z^T of D -> Z^-1 D (additive coordinates)
-    obs_info = np.linalg.inv(stream.obs_cov)
-    # initial values: dead reckoning, each landmark from its first reading
-    x = poses.copy()
-    lm = np.zeros((len(names), 2))
-    seen = np.zeros(len(names), dtype=bool)
-    for k in range(stream.obs_stamp.size):
-        j = lm_of_obs[k]
-        if not seen[j]:
-            p = x[pose_of_obs[k]]
-            cc, ss = math.cos(p[2]), math.sin(p[2])
-            lm[j] = p[:2] + np.array([[cc, -ss], [ss, cc]]) @ stream.obs_point[k]
-            seen[j] = True
-    gate = chi2_quantile(min(o.gate_probability, 0.999999999), 2)
-    active = np.ones(stream.obs_stamp.size, dtype=bool)
-    nx = 3 * n_pose + 2 * len(names)
-    hessian = np.eye(nx)
-
-    def observation_terms(x: np.ndarray, lm: np.ndarray, sel: np.ndarray):
-        p = x[pose_of_obs[sel]]
-        cc, ss = np.cos(p[:, 2]), np.sin(p[:, 2])
-        d = lm[lm_of_obs[sel]] - p[:, :2]
-        local = np.stack([cc * d[:, 0] + ss * d[:, 1], -ss * d[:, 0] + cc * d[:, 1]], axis=1)
-        err = local - stream.obs_point[sel]
-        jac = np.zeros((sel.size, 2, 5))
-        rt = np.stack([np.stack([cc, ss], 1), np.stack([-ss, cc], 1)], 1)  # R^T
-        jac[:, :, 0:2] = -rt
-        jac[:, 0, 2] = -ss * d[:, 0] + cc * d[:, 1]
-        jac[:, 1, 2] = -cc * d[:, 0] - ss * d[:, 1]
-        jac[:, :, 3:5] = rt
-        return err, jac
-
-    for _round in range(max(gate_rounds, 1)):
-        sel = np.flatnonzero(active)
-        for _it in range(iterations):
-            hessian = np.zeros((nx, nx))
-            grad = np.zeros(nx)
-            hessian[0:3, 0:3] += np.eye(3) / ANCHOR_VARIANCE
-            e0 = x[0] - poses[0]
-            e0[2] = g.wrap_angle(e0[2])
-            grad[0:3] += e0 / ANCHOR_VARIANCE
-            # the store's between factor (first order the same as the Euclidean D - Z with the
-            # parent-rotated covariance, not beyond: ~0.07 m on robot 2's optimum)
-            err, jac = odometry_residual(x[:-1], x[1:], inc)
-            cols = 3 * np.arange(n_pose - 1)[:, None] + np.arange(6)[None, :]
-            _accumulate(hessian, grad, cols, jac, inc_info, err)
-            err, jac = observation_terms(x, lm, sel)
-            cols = np.concatenate(
-                [
-                    3 * pose_of_obs[sel][:, None] + np.arange(3)[None, :],
-                    3 * n_pose + 2 * lm_of_obs[sel][:, None] + np.arange(2)[None, :],
-                ],
-                axis=1,
-            )
-            _accumulate(hessian, grad, cols, jac, obs_info[sel], err)
-            step = -np.linalg.solve(hessian, grad)
-            x += step[: 3 * n_pose].reshape(n_pose, 3)
-            x[:, 2] = g.wrap_angle(x[:, 2])
-            lm += step[3 * n_pose :].reshape(-1, 2)
-            if np.max(np.abs(step)) < 1e-7:
-                break
-        err, _ = observation_terms(x, lm, sel)
-        d2 = np.einsum("ki,kij,kj->k", err, obs_info[sel], err)
-        worst = int(np.argmax(d2))
-        if d2[worst] <= gate:
-            break
-        active[sel[worst]] = False
-    cov = np.linalg.inv(hessian)[3 * n_pose :, 3 * n_pose :]
-    cov = 0.5 * (cov + cov.T)
-    beacons = {
-        n: (lm[k].copy(), cov[2 * k : 2 * k + 2, 2 * k : 2 * k + 2].copy()) for n, k in slot.items()
-    }
-    return beacons, names, cov, int(np.count_nonzero(~active))
-
-
-def _rotation_t(theta: np.ndarray) -> np.ndarray:
-    """blockdiag(R(theta)^T, 1), (N, 3, 3)."""
-    c, s = np.cos(theta), np.sin(theta)
-    out = np.zeros((theta.size, 3, 3))
-    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = c, s, -s, c
-    out[:, 2, 2] = 1.0
-    return out
-
-
-def odometry_residual(
-    xa: np.ndarray, xb: np.ndarray, z: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """The between factor's residual e = Log(Z^-1 T_a^-1 T_b) (the store's, for a measured
-    increment Z with a right covariance) and its Jacobian (N, 3, 6) with respect to the poses
-    (x_a, x_b) in additive (x, y, theta) coordinates, for (N, 3) arrays.
-
-    D = T_a^-1 T_b = (R_a^T (p_b - p_a), th_b - th_a); M = Z^-1 D changes by
-    blockdiag(R_z^T, 1) dD under an additive change dD, and an additive change dM is the
-    right perturbation blockdiag(R_M^T, 1) dM, so de = Jr^-1(e) R_M^T R_z^T dD.
-    """
-    from orasis_uncertainty.geometry import se2 as g
-
-    ca, sa = np.cos(xa[:, 2]), np.sin(xa[:, 2])
-    dp = xb[:, :2] - xa[:, :2]
-    d_rel = np.stack(
-        [ca * dp[:, 0] + sa * dp[:, 1], -sa * dp[:, 0] + ca * dp[:, 1], xb[:, 2] - xa[:, 2]],
-        axis=1,
+) -> BatchReference:
+    """Full-batch optimum of the replay's own inputs (:func:`evaluation.batch_reference.
+    batch_reference` of the stream, with the replay's gate and anchor variance)."""
+    return batch.batch_reference(
+        batch.BatchInputs.from_stream(stream, stream.options.gate_probability),
+        iterations=iterations,
+        gate_rounds=gate_rounds,
+        anchor_variance=ANCHOR_VARIANCE,
     )
-    m_rel = g.compose(g.inverse(z), d_rel)
-    err = g.log(m_rel)
-    jac_d = np.zeros((xa.shape[0], 3, 6))  # dD / d(x_a, x_b)
-    rt = np.stack([np.stack([ca, sa], 1), np.stack([-sa, ca], 1)], 1)
-    jac_d[:, 0:2, 0:2] = -rt
-    jac_d[:, 0, 2] = -sa * dp[:, 0] + ca * dp[:, 1]
-    jac_d[:, 1, 2] = -ca * dp[:, 0] - sa * dp[:, 1]
-    jac_d[:, 0:2, 3:5] = rt
-    jac_d[:, 2, 2], jac_d[:, 2, 5] = -1.0, 1.0
-    jac = g.inverse_right_jacobian(err) @ _rotation_t(m_rel[:, 2]) @ _rotation_t(z[:, 2]) @ jac_d
-    return err, jac
-
-
-def _accumulate(
-    hessian: np.ndarray,
-    grad: np.ndarray,
-    cols: np.ndarray,
-    jac: np.ndarray,
-    info: np.ndarray,
-    err: np.ndarray,
-) -> None:
-    """Add sum_k J_k^T W_k J_k and J_k^T W_k e_k at the columns ``cols[k]`` (scatter-add)."""
-    jw = np.einsum("kri,krs->kis", jac, info)  # J^T W
-    blocks = np.einsum("kis,ksj->kij", jw, jac)
-    np.add.at(hessian, (cols[:, :, None], cols[:, None, :]), blocks)
-    np.add.at(grad, cols, np.einsum("kis,ks->ki", jw, err))
 
 
 def _joint_world(stream: ReplayStream, batch: BatchReference, order: list[str]) -> np.ndarray:
@@ -1185,28 +1030,34 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"({summary['interlandmark_pairs']} pairs)",
         f"after best rigid fit  {summary.get('landmark_rmse_best_fit_m', math.nan):.3f} m "
         f"(diagnostic; rotation {summary.get('best_fit_rotation_rad', math.nan):+.3f} rad)",
-        f"mean NEES (2 dof)     {summary['mean_nees']:.2f}  95 % band, independent landmarks "
-        f"[{band[0]:.2f}, {band[1]:.2f}] {'inside' if summary['nees_consistent'] else 'OUTSIDE'}",
+        f"mean NEES (2 dof)     {summary['mean_nees']:.2f} (2 on average when the covariances "
+        "are right)",
     ]
     if "nees_band_shared" in summary:
         shared = summary["nees_band_shared"]
+        verdict = summary.get("nees_verdict", "none")
         lines.append(
-            f"                      95 % band, shared placement error (batch joint covariance) "
-            f"[{shared[0]:.2f}, {shared[1]:.2f}] "
-            f"{'inside' if summary['nees_consistent_shared'] else 'OUTSIDE'}"
+            f"verdict               {verdict} the 95 % band [{shared[0]:.2f}, {shared[1]:.2f}] "
+            "of landmarks with a shared placement error (batch joint covariance)"
         )
+        lines.append(f"                      {ev.VERDICT_MEANING.get(verdict, '')}")
+    lines.append(
+        f"                      (chi-square band if the landmarks were independent: "
+        f"[{band[0]:.2f}, {band[1]:.2f}])"
+    )
     if "placement_floor_m" in summary:
         p = summary["placement"]
         lines.append(
-            f"placement floor       {summary['placement_floor_m']:.3f} m (dead reckoning at the "
-            f"first kept reading, {p['first_reading_s']:.1f} s: heading error "
+            f"placement floor       {summary['placement_floor_m']:.3f} m (the landmark RMSE that "
+            "the dead-reckoned pose at the first kept reading alone causes: no estimator does "
+            f"better; at {p['first_reading_s']:.1f} s: heading error "
             f"{p['dead_reckoning_heading_error_rad']:+.3f} rad, model sigma "
             f"{p['dead_reckoning_heading_sigma_rad']:.3f}, z {p['dead_reckoning_heading_z']:+.2f};"
             f" position error {p['dead_reckoning_position_error_m']:.3f} m)"
         )
         lines.append(
-            f"placement removed     {p['landmark_rmse_placement_removed_m']:.3f} m (diagnostic: "
-            "landmark RMSE of the map placed from the true pose at the first kept reading)"
+            f"placement removed     {p['landmark_rmse_placement_removed_m']:.3f} m (the map's "
+            "RMSE placed from the true pose at the first kept reading: the quality of its shape)"
         )
     lines.append(f"dead reckoning RMSE   {summary['dead_reckoning_rmse_m']:.3f} m")
     if "estimator_trajectory_rmse_m" in summary:

@@ -39,6 +39,7 @@ __all__ = [
     "mean_nees_band_shared",
     "natural_key",
     "nees_summary",
+    "nees_verdict",
     "placement_errors",
     "position_rmse",
     "rmse",
@@ -224,6 +225,29 @@ def nees_summary(nees: np.ndarray, dof: int = 2, confidence: float = 0.95) -> di
         "nees_consistent": bool(low <= mean <= high),
         "nees_trials": int(nees.size),
     }
+
+
+#: What a mean NEES against its band means, in one sentence each.
+VERDICT_MEANING = {
+    "inside": "inside: the covariances the estimator claims fit the errors it makes.",
+    "below": "below: the estimator is more cautious than its errors (its covariances are "
+    "larger than its errors).",
+    "above": "above: the estimator is overconfident (its errors are larger than its "
+    "covariances claim).",
+}
+
+
+def nees_verdict(mean_nees: float, band: tuple[float, float] | list[float]) -> str:
+    """'inside', 'below' or 'above' the (low, high) band ('none' for a NaN mean or band);
+    :data:`VERDICT_MEANING` says what each means."""
+    low, high = float(band[0]), float(band[1])
+    if not (math.isfinite(mean_nees) and math.isfinite(low) and math.isfinite(high)):
+        return "none"
+    if mean_nees < low:
+        return "below"
+    if mean_nees > high:
+        return "above"
+    return "inside"
 
 
 def mean_nees_band_shared(

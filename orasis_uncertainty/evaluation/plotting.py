@@ -153,7 +153,9 @@ def map_figure(fig_data: MapFigure, path: str | Path, dpi: int = 90) -> Path:
         hi = np.array(
             [nees_band(fig_data.nees_dof, max(int(c), 1))[1] for c in fig_data.nees_count]
         )
-        bx.fill_between(t, lo, hi, color="tab:green", alpha=0.2, label="chi-square 95 % band")
+        bx.fill_between(
+            t, lo, hi, color="tab:green", alpha=0.2, label="chi-square 95 % band, independent"
+        )
         bx.axhline(fig_data.nees_dof, color="tab:green", lw=0.8, ls=":")
         if fig_data.shared_band is not None:
             lo_s, hi_s = fig_data.shared_band
@@ -164,7 +166,7 @@ def map_figure(fig_data: MapFigure, path: str | Path, dpi: int = 90) -> Path:
                 lw=1.5,
                 marker="_",
                 markersize=10,
-                label="final band, shared placement error",
+                label="final 95 % band, shared errors",
             )
         bx.set_yscale("log")
         readable_log_ticks(bx.yaxis)
@@ -207,16 +209,19 @@ def replay_figure(result, summary: dict, path: str | Path) -> Path:
     note = (
         f"landmark RMSE {summary['landmark_rmse_m']:.2f} m, inter-landmark "
         f"{summary['interlandmark_rmse_m']:.2f} m, "
-        f"dead reckoning {summary['dead_reckoning_rmse_m']:.2f} m\n"
-        f"mean NEES {summary['mean_nees']:.2f} (band {band[0]:.2f}-{band[1]:.2f}), "
+        f"dead reckoning {summary['dead_reckoning_rmse_m']:.2f} m, "
         f"{summary['landmarks_seen']} landmarks"
     )
-    if "nees_band_shared" in summary and "placement_floor_m" in summary:
+    if "nees_band_shared" in summary:
         shared = summary["nees_band_shared"]
         note += (
-            f"\nband with the shared placement error {shared[0]:.2f}-{shared[1]:.2f}; "
-            f"placement floor {summary['placement_floor_m']:.2f} m"
+            f"\nmean NEES {summary['mean_nees']:.2f}: {summary.get('nees_verdict', 'none')} the "
+            f"95 % band {shared[0]:.2f}-{shared[1]:.2f} (shared placement error)"
         )
+    else:
+        note += f"\nmean NEES {summary['mean_nees']:.2f} (band {band[0]:.2f}-{band[1]:.2f})"
+    if "placement_floor_m" in summary:
+        note += f"; placement floor {summary['placement_floor_m']:.2f} m"
     if "batch_reference" in summary:
         b = summary["batch_reference"]
         note += f"\nbatch optimum {b['landmark_rmse_m']:.2f} m"
