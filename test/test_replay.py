@@ -169,9 +169,9 @@ def test_bad_arguments_are_refused(tmp_path):
         replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_window=-3)
     assert replay.main([str(dataset6_path()), "--robot", "1", "--store-window", "-1"]) == 2
     o = replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_window=40)
-    assert replay._estimator_config(o).window == 40
+    assert replay.estimator_config(o).window == 40
     default = replay.ReplayOptions(dataset=dataset6_path(), robot=1)
-    config = replay._estimator_config(default)
+    config = replay.estimator_config(default)
     assert config.window == replay.DEFAULT_STORE_WINDOW
     assert config.window_resolve_iterations == replay.DEFAULT_STORE_RESOLVE_ITERATIONS
     # the online mode hands the node the same settings under its parameter names
@@ -179,7 +179,7 @@ def test_bad_arguments_are_refused(tmp_path):
     assert params["store_window"] == replay.DEFAULT_STORE_WINDOW
     assert params["window_resolve_iterations"] == replay.DEFAULT_STORE_RESOLVE_ITERATIONS
     exact = replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_resolve_iterations=None)
-    assert replay._estimator_config(exact).window_resolve_iterations is None
+    assert replay.estimator_config(exact).window_resolve_iterations is None
     assert replay.node_parameters(exact)["window_resolve_iterations"] == 0
     with pytest.raises(ValueError, match="store_resolve_iterations"):
         replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_resolve_iterations=0)
