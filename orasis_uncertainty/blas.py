@@ -88,8 +88,8 @@ def small_matrix_blas(func: _F | None = None, *, limit: int = SMALL_MATRIX_THREA
     """Run a call with the BLAS pool bounded to ``limit`` threads, restored afterwards.
 
     As a decorator (``@small_matrix_blas``) or a context manager (``with
-    small_matrix_blas():``). Costs one threadpoolctl query per call (~0.1 ms): meant for calls
-    that take seconds (a batch solve, a replay), not for per-message paths."""
+    small_matrix_blas():``). Costs two threadpoolctl calls (1-2 ms): meant for calls that take
+    seconds (a batch solve, a replay), not for per-message paths."""
     if func is None:
         return _bounded(limit)
 

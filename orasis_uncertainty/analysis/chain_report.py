@@ -737,8 +737,17 @@ def section_large_angles(rep: Report, st: Settings, figdir: Path, plt) -> None:
         k = min(4000, len(pos0))
         ax.plot(pos0[:k, 0], pos0[:k, 1], ".", ms=1.5, color="0.6", label="Monte Carlo chains")
         _ellipse(ax, m.mean, m.cov, "C0", "exact moments (chain_moments), 95 %")
+        # first order linearizes the heading: a heading-only noise moves the end point only
+        # across the track, so its 95 % region has no along-track extent (a segment)
         lin = chain_first_order(STEP_MEAN, np.diag([0.0, 0.0, 0.49]), 5)[:2, :2]
-        _ellipse(ax, np.array([5.0, 0.0]), lin, "C3", "first order, 95 %")
+        _ellipse(
+            ax,
+            np.array([5.0, 0.0]),
+            lin,
+            "C3",
+            "first order, 95 % (no along-track variance: a segment)",
+            lw=2.0,
+        )
         ax.plot(
             smp[:k, 0],
             smp[:k, 1],
@@ -749,7 +758,9 @@ def section_large_angles(rep: Report, st: Settings, figdir: Path, plt) -> None:
             label="core cubature Gaussian, samples",
         )
         ax.set_aspect("equal")
-        ax.set_title("n = 5 steps, heading std 0.7 rad per step")
+        ax.set_xlabel("x [m] (along the commanded path)")
+        ax.set_ylabel("y [m]")
+        ax.set_title("end of n = 5 unit steps, heading std 0.7 rad per step")
         ax.legend(fontsize=7, loc="lower left")
         _save(fig, figdir, "large_angle_banana.png", rep, plt)
 
@@ -774,11 +785,12 @@ def _tangent_cov(poses: np.ndarray, iters: int = 20) -> np.ndarray:
     return D.T @ D / len(D)
 
 
-def _ellipse(ax, center, C, color, label) -> None:
+def _ellipse(ax, center, C, color, label, lw: float = 1.5) -> None:
+    """The 95 % contour of N(center, C) (a segment when C is singular)."""
     ev, U = np.linalg.eigh(C)
     t = np.linspace(0, 2 * math.pi, 200)
     pts = (U * np.sqrt(np.clip(ev, 0, None) * CHI2_95_2D)) @ np.vstack([np.cos(t), np.sin(t)])
-    ax.plot(center[0] + pts[0], center[1] + pts[1], color=color, label=label)
+    ax.plot(center[0] + pts[0], center[1] + pts[1], color=color, label=label, lw=lw)
 
 
 def _save(fig, figdir: Path, name: str, rep: Report, plt) -> None:

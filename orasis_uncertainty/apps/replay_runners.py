@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from orasis_uncertainty.apps.executables import find_executable
+from orasis_uncertainty.blas import small_matrix_blas
 from orasis_uncertainty.datasets.mrclam_stream import (
     OBSERVATION_YAW_VARIANCE,
     ReplayOptions,
@@ -135,6 +136,7 @@ def _progress(done: int, total: int, started: float, last: list[float], label: s
     )
 
 
+@small_matrix_blas
 def run_offline(stream: ReplayStream, progress: bool = True) -> ReplayResult:
     """Feed the stream to the pure Estimator through the node's conversion functions."""
     o = stream.options

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from orasis_uncertainty.blas import small_matrix_blas
 from orasis_uncertainty.geometry import se2 as g
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 
@@ -62,6 +63,7 @@ class BatchInputs:
         )
 
 
+@small_matrix_blas
 def batch_reference(
     stream: BatchInputs,
     iterations: int = 30,
