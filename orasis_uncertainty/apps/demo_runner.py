@@ -49,9 +49,12 @@ ESTIMATOR_PARAMETERS: dict[str, Any] = {
     "relations": ["odom:base_link"],
     "diagnostics_period": 0.05,
 }
-#: Wait this long for the echo of an odometry message before sending it again (long: a resend
-#: is for a lost message; a copy of one that is only late was seen to change the estimates).
-ECHO_TIMEOUT_S = 5.0
+#: Wait this long for the echo of an odometry message before sending it again (long: after the
+#: handshake nothing is lost, and a copy of a message that was only late was seen to change
+#: the node's estimates).
+ECHO_TIMEOUT_S = 10.0
+#: Frame of the handshake's probes (unknown to the estimator, so they are refused).
+PROBE_FRAME = "orasis_demo_probe"
 #: Give up on the observations of a step after this long (counted, the run goes on).
 OBSERVATION_TIMEOUT_S = 10.0
 #: Periodic rounds of every beacon awaited after the last input (see run_demo's end).
@@ -100,6 +103,12 @@ def _write_params(path: Path, params: dict[str, Any]) -> None:
     for key, value in params.items():
         lines.append(f"    {key}: {json.dumps(value)}")
     path.write_text("\n".join(lines) + "\n")
+
+
+def _exact() -> Any:
+    from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
+
+    return UncertainTransform(SE2(1.0, 0.0, 0.0), np.eye(3) * 1e-6)
 
 
 def _stamp_ns(stamp: Any) -> int:
@@ -165,6 +174,7 @@ def run_demo(
     pub_obs = node.create_publisher(Odometry, "observations", reliable)
     relation_ns = [-1]
     received_obs = [-1]
+    received_odom = [-1]
     beacon_messages: dict[str, int] = {}  # messages received per beacon
 
     def on_beacon(msg: Odometry) -> None:
@@ -200,6 +210,7 @@ def run_demo(
             values = {kv.key: kv.value for kv in status.values}
             if "observations_received" in values:
                 received_obs[0] = max(received_obs[0], int(values["observations_received"]))
+                received_odom[0] = max(received_odom[0], int(values.get("odometry_received", -1)))
                 node_counters.clear()
                 node_counters.update(
                     {
@@ -232,7 +243,7 @@ def run_demo(
         msg.pose.covariance = cov.tolist()
         return msg
 
-    def send_odometry(msg: Any, timeout: float, attempts: int = 5) -> bool:
+    def send_odometry(msg: Any, timeout: float, attempts: int = 2) -> bool:
         ns = _stamp_ns(msg.header.stamp)
         for _ in range(attempts):
             pub_odom.publish(msg)
@@ -263,18 +274,37 @@ def run_demo(
 
         if not spin_until(subscribed, 30.0):
             raise RuntimeError("the estimator did not subscribe to odometry within 30 s")
-        # the first odometry message anchors odom: resend it until the node answers (a
-        # subscription still matching may lose it; a repeated stamp is refused harmlessly)
+        # Handshake: until both of the node's subscriptions have matched this node's
+        # publishers, a message can be lost. Probes from a frame the node does not know are
+        # refused (counted as rejected.unknown_frame, the store untouched) but counted as
+        # received in its /diagnostics: once both counts move, nothing is lost any more, and
+        # no input of the scene is ever sent twice (a late copy was seen to change the node's
+        # estimates).
+        probe_odom = odometry_message(sim.stamp, sim.odom, np.eye(3) * 1e-9)
+        probe_odom.header.frame_id = PROBE_FRAME
+        probe_obs = Odometry()
+        conv.fill_odometry(probe_obs, PROBE_FRAME, PROBE_FRAME + "_target", sim.stamp, _exact())
+        deadline = time.monotonic() + 30.0
+        while received_odom[0] < 1 or received_obs[0] < 1:
+            if time.monotonic() > deadline:
+                raise RuntimeError("the estimator did not receive this node's messages in 30 s")
+            pub_odom.publish(probe_odom)
+            pub_obs.publish(probe_obs)
+            spin_until(lambda: received_odom[0] >= 1 and received_obs[0] >= 1, 0.2)
+        # let probes still in flight land (six diagnostics periods), then count from there:
+        # the probes count as received observations
+        spin_until(lambda: False, 0.3)
+        sent_obs = received_obs[0]
+        # the first odometry message anchors odom
         anchor = odometry_message(sim.stamp, sim.odom, np.eye(3) * 1e-9)
         result.inputs.poses.append(sim.odom.copy())
         result.inputs.parent_covs.append(np.eye(3) * 1e-9)
         result.odometry_path.append((sim.stamp, 0.0, 0.0))
         result.truth_path.append((sim.stamp, *sim.truth_world()[:2]))
-        if not send_odometry(anchor, 0.2, attempts=150):
+        if not send_odometry(anchor, 30.0, attempts=1):
             raise RuntimeError("the estimator did not answer the first odometry within 30 s")
         wall_start = time.monotonic()
         t_start = sim.stamp
-        sent_obs = 0
         next_history = t_start + HISTORY_PERIOD_S
         last_print = time.monotonic()
         while sim.stamp - t_start < duration - 1e-9:
