@@ -19,6 +19,7 @@
   <exec_depend>python3-numpy</exec_depend>
   <!-- the figures of orasis-demo, the replay and orasis-report -->
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

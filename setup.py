@@ -35,7 +35,7 @@ setup(
     ],
     # rclpy and the message packages come from ROS (apt or the ros-<distro>-* wheels pinned in
     # requirements/), so they are not listed here.
-    install_requires=["numpy", "threadpoolctl"],
+    install_requires=["numpy", "threadpoolctl", "scipy", "qdldl"],
     extras_require={
         "test": ["pytest"],
         "bench": _requirements("bench"),

@@ -43,6 +43,7 @@ EXEC_DEPENDS = {
     "diagnostic_msgs",
     "python3-numpy",
     "python3-matplotlib",
+    "python3-scipy",  # the sparse back end (qdldl comes from pip: no rosdep key)
 }
 
 

@@ -77,6 +77,7 @@ import numpy as np
 from orasis_uncertainty.errors import NotConnectedError, UnknownFrameError
 from orasis_uncertainty.geometry.se2 import SE2 as _SE2
 from orasis_uncertainty.geometry.se3 import SE3 as _SE3
+from orasis_uncertainty.mapping import factors as fg
 from orasis_uncertainty.mapping import pose_graph as pg
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
@@ -821,6 +822,59 @@ class TransformStore:
         T = np.eye(g.n)
         T[:d, d] = Tab[:d, d]
         return _ut_internal(self._dim, T, info=info)
+
+    def joint_positions(self, frames: Any, reference: str) -> tuple[np.ndarray, np.ndarray]:
+        """Joint Gaussian of the positions of ``frames`` in ``reference``'s axes and origin.
+
+        Returns ``(mean, cov)``: ``mean`` (k, dim), row i the position of ``frames[i]`` in
+        ``reference``; ``cov`` (k*dim, k*dim), their joint covariance (first order, right
+        perturbations), position blocks in the order given, correlations included. Point
+        (position-only) frames and full frames alike; ``reference`` itself gives a zero row
+        and zero covariance. The relative position of two frames is ``mean[1] - mean[0]``
+        with covariance ``C11 + C00 - C01 - C10``. ``reference`` must have an orientation
+        and be connected to every frame (UnknownFrameError / NotConnectedError / ValueError
+        otherwise). Cost: O(k^2) reads of the joint covariance (batch mode: after the lazy
+        solve of a changed component)."""
+        if isinstance(frames, str) or not hasattr(frames, "__iter__"):
+            raise ValueError(f"frames: must be a sequence of frame names, got {frames!r}")
+        frames = list(frames)
+        nr = self._node(reference, "reference")
+        nodes = [self._node(f, "frames") for f in frames]
+        comp = self._node_comp[nr]
+        for f, nd in zip(frames, nodes, strict=True):
+            if self._node_comp[nd] is not comp:
+                raise NotConnectedError(
+                    f"frames: {f!r} and the reference {reference!r} are not connected"
+                )
+        if comp.point[comp.slot[nr]]:
+            raise ValueError(
+                f"reference: frame {reference!r} is position-only (no axes to express positions in)"
+            )
+        if self.resolve_iterations is not None and any(
+            n.startswith(_KEYFRAME_PREFIX) for n in [reference, *frames]
+        ):
+            self._complete(comp)
+        if self.auto_solve and comp.dirty:
+            self._solve_component(comp)
+        g = self._g
+        d, D = g.dim, g.dof
+        k = len(frames)
+        if k == 0:
+            return np.zeros((0, d)), np.zeros((0, 0))
+        slots = np.array([comp.slot[nd] for nd in nodes], dtype=int)
+        sr = comp.slot[nr]
+        T = comp.T[slots]
+        mean, Ji, Jr = fg.relative_positions(T, T[:, :d, :d], comp.T[sr])
+        # J over the stacked perturbations [frame_0 .. frame_k-1, reference] (D dims each)
+        J = np.zeros((k * d, (k + 1) * D))
+        for i in range(k):
+            J[i * d : (i + 1) * d, i * D : i * D + d] = Ji[i]
+            J[i * d : (i + 1) * d, k * D :] = Jr[i]
+        idx = (np.append(slots, sr)[:, None] * D + np.arange(D)).reshape(-1)
+        cov = J @ comp.P[np.ix_(idx, idx)] @ J.T
+        cov += cov.T
+        cov *= 0.5
+        return mean, cov
 
     def passable_probability(
         self, a: str, b: str, breadth: float, samples: int = 200_000, seed: int = 0

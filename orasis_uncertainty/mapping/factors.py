@@ -1,0 +1,185 @@
+"""Vectorized linearization of pose-graph factors, SE(2) and SE(3).
+
+Conventions (as the store's): poses are homogeneous matrices ``(k, n, n)`` relative to the
+anchor of their component, uncertainty a right perturbation ``T = mean . Exp(delta)`` with
+the tangent translation first. A *point* variable (a position-only frame) is its position
+``p`` (``(k, d)``) in the anchor's axes, perturbed additively ``p = mean + delta``.
+
+Factors (residual ``r``, whitened by ``W`` with ``W^T W`` the factor's information, so that a
+rank-deficient information is handled by the same code):
+
+- between (``"full"`` / ``"partial"``): ``r = Log(Z^-1 T_a^-1 T_b)`` (GTSAM's BetweenFactor),
+  ``dr/d delta_a = -Jr^-1(r) Ad(T_ab^-1)``, ``dr/d delta_b = Jr^-1(r)`` (Sola et al. 2018,
+  "A micro Lie theory", eqs. 41-44);
+- point (``"point"``): ``r = R_Z^T (R_a^T (p_b - t_a) - t_Z)``: the translation of
+  ``Z^-1 T_a^-1 T_b``, independent of any orientation of b.
+
+The group arithmetic is geometry's (``se2`` / ``se3`` kernels); this module only stacks it.
+Cost: O(k) numpy work per call, no Python loop over factors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from orasis_uncertainty.geometry import se2, se3, so3
+
+__all__ = [
+    "FactorBlock",
+    "between_terms",
+    "exp_retract",
+    "log_error",
+    "point_terms",
+    "relative_positions",
+    "whitening",
+]
+
+
+def whitening(info: np.ndarray, rank_rtol: float = 1e-12) -> np.ndarray:
+    """A ``(r, m)`` matrix W with ``W^T W = info`` (PSD), r = numerical rank of info."""
+    m = info.shape[0]
+    try:
+        return np.linalg.cholesky(info).T
+    except np.linalg.LinAlgError:
+        pass
+    w, U = np.linalg.eigh(0.5 * (info + info.T))
+    keep = w > rank_rtol * max(float(w.max()), 0.0)
+    if not keep.any():
+        return np.zeros((0, m))
+    return np.sqrt(w[keep])[:, None] * U[:, keep].T
+
+
+def _inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of homogeneous matrices (k, n, n), through geometry's kernels."""
+    d = T.shape[-1] - 1
+    out = np.zeros_like(T)
+    if d == 2:
+        return se2.to_matrix(se2.inverse(se2.from_matrix(T)))
+    R, t = se3.inverse(T[..., :3, :3], T[..., :3, 3])
+    out[..., :3, :3] = R
+    out[..., :3, 3] = t
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def log_error(E: np.ndarray) -> np.ndarray:
+    """``Log`` of homogeneous matrices (k, n, n) -> tangents (k, dof)."""
+    if E.shape[-1] == 3:
+        return se2.log(se2.from_matrix(E))
+    return se3.log(E[..., :3, :3], E[..., :3, 3])
+
+
+def exp_retract(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """``T Exp(delta)`` for poses (k, n, n) and tangents (k, dof); rotations re-orthonormalized
+    (2D: exactly, through the heading; 3D: by the polar factor)."""
+    if T.shape[-1] == 3:
+        return se2.to_matrix(se2.compose(se2.from_matrix(T), se2.exp(delta)))
+    out = T @ se3.to_matrix(*se3.exp(delta))
+    u, _, vt = np.linalg.svd(out[..., :3, :3])
+    out[..., :3, :3] = u @ vt
+    return out
+
+
+def _inv_jr(r: np.ndarray) -> np.ndarray:
+    if r.shape[-1] == 3:
+        return se2.inverse_right_jacobian(r)
+    return se3.inverse_right_jacobian(r)
+
+
+def _inv_adjoint(T: np.ndarray) -> np.ndarray:
+    if T.shape[-1] == 3:
+        return se2.inverse_adjoint(se2.from_matrix(T))
+    return se3.inverse_adjoint(T[..., :3, :3], T[..., :3, 3])
+
+
+def between_terms(
+    Ta: np.ndarray, Tb: np.ndarray, Zinv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residual ``Log(Z^-1 T_a^-1 T_b)`` (k, D) and its Jacobians (k, D, D) in delta_a and
+    delta_b (right perturbations). ``Zinv`` is the stack of ``Z^-1``."""
+    Tab = _inverse(Ta) @ Tb
+    r = log_error(Zinv @ Tab)
+    Jinv = _inv_jr(r)
+    Ja = -Jinv @ _inv_adjoint(Tab)
+    return r, Ja, Jinv
+
+
+def point_terms(
+    Ta: np.ndarray, pb: np.ndarray, Z: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residual ``R_Z^T (R_a^T (p_b - t_a) - t_Z)`` (k, d) and its Jacobians in delta_a
+    (k, d, D: right perturbation of pose a) and in delta_b (k, d, d: additive on the point).
+
+    With ``T_a Exp(rho, phi)``: ``R_a^T (p_b - t_a)`` moves by ``-rho + [t_ab]x phi`` (3D;
+    2D: ``phi (t_y, -t_x)``), and by ``R_a^T delta_b`` for the point."""
+    d = Z.shape[-1] - 1
+    Ra = Ta[:, :d, :d]
+    RZt = np.swapaxes(Z[:, :d, :d], 1, 2)
+    RaT = np.swapaxes(Ra, 1, 2)
+    tab = np.einsum("kij,kj->ki", RaT, pb - Ta[:, :d, d])
+    r = np.einsum("kij,kj->ki", RZt, tab - Z[:, :d, d])
+    k = Ta.shape[0]
+    J0 = np.empty((k, d, d + (1 if d == 2 else 3)))
+    J0[:, :, :d] = -np.eye(d)
+    if d == 2:
+        J0[:, 0, 2] = tab[:, 1]
+        J0[:, 1, 2] = -tab[:, 0]
+    else:
+        J0[:, :, 3:] = so3.hat(tab)
+    Ja = RZt @ J0
+    Jb = RZt @ RaT
+    return r, Ja, Jb
+
+
+@dataclass
+class FactorBlock:
+    """Stacked factors of one kind and one rank: variable indices ``ia``/``ib`` (k,), the
+    measurements ``Z`` (k, n, n) and whitenings ``W`` (k, r, m) (m = D, or d for points)."""
+
+    kind: str  # "between" (full or partial information) or "point"
+    ia: np.ndarray
+    ib: np.ndarray
+    Z: np.ndarray
+    W: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.Zinv = _inverse(self.Z) if self.kind != "point" else None
+
+    def linearize(self, T: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Whitened residuals (k, r) and Jacobians ``W J_a``, ``W J_b`` at poses ``T``
+        (homogeneous, indexed by pose variable) and points ``P`` (indexed by point
+        variable; ``ib`` indexes them for a point block)."""
+        if self.kind == "point":
+            r, Ja, Jb = point_terms(T[self.ia], P[self.ib], self.Z)
+        else:
+            r, Ja, Jb = between_terms(T[self.ia], T[self.ib], self.Zinv)
+        W = self.W
+        return np.einsum("kij,kj->ki", W, r), W @ Ja, W @ Jb
+
+
+def relative_positions(
+    T: np.ndarray, axes: np.ndarray, Tr: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions of frames in a reference frame, and their first-order Jacobians.
+
+    ``T`` (k, n, n): the frames (anchor coordinates); ``axes`` (k, d, d): the rotation that
+    maps each frame's position perturbation to anchor axes (``R_i`` for a right perturbation,
+    the identity for an additive point); ``Tr`` (n, n): the reference (right perturbation).
+    Returns ``p`` (k, d) = ``R_r^T (t_i - t_r)``, ``Ji`` (k, d, d) on each frame's position
+    perturbation (``R_r^T axes_i``) and ``Jr`` (k, d, D) on the reference's perturbation
+    (``[-I, [p]x]``; 2D: ``[-I, (p_y, -p_x)]``)."""
+    d = Tr.shape[-1] - 1
+    RrT = Tr[:d, :d].T
+    p = (T[:, :d, d] - Tr[:d, d]) @ RrT.T
+    Ji = RrT @ axes
+    k = T.shape[0]
+    Jr = np.zeros((k, d, 3 if d == 2 else 6))
+    Jr[:, :, :d] = -np.eye(d)
+    if d == 2:
+        Jr[:, 0, 2] = p[:, 1]
+        Jr[:, 1, 2] = -p[:, 0]
+    else:
+        Jr[:, :, 3:] = so3.hat(p)
+    return p, Ji, Jr

@@ -1,0 +1,438 @@
+"""Sparse information-form pose-graph solver with selective covariance recovery.
+
+A graph of N nodes (frames): pose nodes (``D`` = 3 in 2D, 6 in 3D, right perturbation) and
+point nodes (position only, ``d`` dims, additive perturbation in the anchor's axes), one
+anchor node fixed at its mean (the gauge: its covariance is zero, as in the store), and
+stacked factors (:class:`~orasis_uncertainty.mapping.factors.FactorBlock`).
+
+- :meth:`SparseGraph.solve`: Gauss-Newton on the manifold; each iteration linearizes every
+  factor (vectorized), assembles the sparse information matrix ``H = J^T J`` and gradient,
+  and solves with a sparse LDL^T factorization (QDLDL with AMD ordering, ``qdldl``: see
+  requirements/dev.txt for why); the symbolic analysis is done once per graph. Cost per
+  iteration: O(factors) numpy work plus the factorization, O(nnz(L)); memory O(nnz(L)),
+  never a dense N x N matrix.
+- :meth:`SparseGraph.joint_covariance`: the joint marginal covariance of a few nodes,
+  correlations included (the blocks of ``H^-1``), never a dense inverse: with
+  ``H = P (I + L) D (I + L)^T P^T``, ``H^-1[i, j] = Y_i^T D^-1 Y_j`` where
+  ``Y_i = (I + L)^-1 P^T E_i`` is nonzero only on the elimination-tree ancestors of node i's
+  columns; each node's ``Y`` is one sparse triangular solve restricted to them, cached until
+  the next factorization (a node asked for every message costs one solve per solve of the
+  graph), and a pair is a product over their common ancestors.
+
+The factorization kept is the one of the last Gauss-Newton iteration, i.e. ``H`` at the
+point before the last step (below ``tolerance`` at convergence).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import qdldl
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from orasis_uncertainty.mapping.factors import (
+    FactorBlock,
+    exp_retract,
+    relative_positions,
+    whitening,
+)
+
+__all__ = ["SolveReport", "SparseGraph"]
+
+
+@dataclass(frozen=True)
+class SolveReport:
+    """Outcome of :meth:`SparseGraph.solve`: iterations run, whether the last step was below
+    the tolerance, the cost ``0.5 |y|^2`` at the linearization point of the last iteration."""
+
+    iterations: int
+    converged: bool
+    cost: float
+
+
+def _singular() -> ValueError:
+    return ValueError(
+        "the information matrix of the pose graph is singular: some frame is not fully "
+        "determined by the relations"
+    )
+
+
+class SparseGraph:
+    """Nodes, factors and a solver (see the module docstring).
+
+    ``T`` (N, n, n): node means (a point node's rotation block is ignored, its position is
+    ``T[:, :d, d]``); ``point`` (N,) bool; ``blocks``: factor stacks indexing nodes; ``anchor``:
+    the node fixed as the gauge.
+    """
+
+    def __init__(
+        self,
+        T: np.ndarray,
+        point: np.ndarray,
+        blocks: list[FactorBlock],
+        anchor: int = 0,
+    ) -> None:
+        self.T = np.array(T, dtype=np.float64)
+        self.n = self.T.shape[-1]
+        self.d = self.n - 1
+        self.D = 3 if self.d == 2 else 6
+        self.point = np.asarray(point, dtype=bool).copy()
+        if self.point[anchor]:
+            raise ValueError("anchor: a position-only node cannot be the gauge")
+        self.blocks = blocks
+        self.anchor = int(anchor)
+        dims = np.where(self.point, self.d, self.D)
+        dims[self.anchor] = 0  # fixed: no columns in the system
+        self.dims = dims
+        self.offset = np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(np.int64)
+        self.size = int(dims.sum())
+        self._factor: qdldl.Solver | None = None
+        self._factor_pattern: np.ndarray | None = None
+        self._slot: np.ndarray | None = None
+        self._ldl: _Factor | None = None
+        self._columns: dict[int, np.ndarray] = {}
+
+    @classmethod
+    def from_factors(
+        cls,
+        T: np.ndarray,
+        point: np.ndarray,
+        factors: list[tuple[int, int, str, np.ndarray, np.ndarray]],
+        anchor: int = 0,
+    ) -> SparseGraph:
+        """A graph from factors ``(parent node, child node, kind, Z, information)`` (kind
+        "full" / "partial": between, "point": position-only; information D x D, or d x d for
+        a point), stacked by kind and rank."""
+        groups: dict[tuple[str, int], list] = {}
+        for a, b, kind, Z, info in factors:
+            W = whitening(np.asarray(info, dtype=np.float64))
+            if W.shape[0]:
+                groups.setdefault((kind, W.shape[0]), []).append((a, b, Z, W))
+        blocks = [
+            FactorBlock(
+                "point" if kind == "point" else "between",
+                np.array([f[0] for f in fs], dtype=np.int64),
+                np.array([f[1] for f in fs], dtype=np.int64),
+                np.stack([f[2] for f in fs]).astype(np.float64),
+                np.stack([f[3] for f in fs]),
+            )
+            for (kind, _r), fs in groups.items()
+        ]
+        return cls(T, point, blocks, anchor)
+
+    def positions(self, nodes: list[int], reference: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(mean (k, d), cov (k d, k d))`` of the nodes' positions in the reference node's
+        axes and origin (the store's ``joint_positions`` contract), correlations included."""
+        if self.point[reference]:
+            raise ValueError("reference: a position-only node has no axes")
+        nodes = list(nodes)
+        k, d, D = len(nodes), self.d, self.D
+        idx = np.array(nodes, dtype=np.int64)
+        axes = np.where(self.point[idx][:, None, None], np.eye(d), self.T[idx, :d, :d])
+        mean, Ji, Jr = relative_positions(self.T[idx], axes, self.T[reference])
+        S = self.joint_covariance([*nodes, reference])
+        starts = np.concatenate(
+            [[0], np.cumsum([d if self.point[nd] else D for nd in [*nodes, reference]])]
+        )
+        J = np.zeros((k * d, S.shape[0]))
+        for i in range(k):
+            J[i * d : (i + 1) * d, starts[i] : starts[i] + d] = Ji[i]
+            J[i * d : (i + 1) * d, starts[k] :] = Jr[i]
+        cov = J @ S @ J.T
+        cov += cov.T
+        cov *= 0.5
+        return mean, cov
+
+    # ------------------------------------------------------------------ assembly
+    def _block_entries(self, blk: FactorBlock):
+        """Row and column indices of the Hessian entries of one factor block, in the order
+        :meth:`_linear_system` emits their values: (aa, bb, ab) blocks, each (k, m1, m2)."""
+        da = self.D
+        db = self.d if blk.kind == "point" else self.D
+        ra = self.offset[blk.ia][:, None] + np.arange(da)
+        rb = self.offset[blk.ib][:, None] + np.arange(db)
+        out = []
+        for r1, r2 in ((ra, ra), (rb, rb), (ra, rb)):
+            out.append(
+                (
+                    np.broadcast_to(r1[:, :, None], (len(r1), r1.shape[1], r2.shape[1])),
+                    np.broadcast_to(r2[:, None, :], (len(r1), r1.shape[1], r2.shape[1])),
+                )
+            )
+        return out
+
+    def _pattern(self) -> None:
+        """The upper triangle of H in CSC form (indptr, indices) and, for every entry the
+        assembly emits, its slot in the CSC data (or the dummy slot nnz for the entries of
+        the anchor and of the lower triangle). Computed once per graph structure."""
+        live = self.dims > 0
+        rows, cols, ok = [], [], []
+        for blk in self.blocks:
+            fa, fb = live[blk.ia], live[blk.ib]
+            for (r, c), m in zip(self._block_entries(blk), (fa, fb, fa & fb), strict=True):
+                # (ab blocks: the entry (i, j) or, if below the diagonal, its mirror (j, i))
+                lo, hi = np.minimum(r, c), np.maximum(r, c)
+                rows.append(lo.ravel())
+                cols.append(hi.ravel())
+                ok.append(np.broadcast_to(m[:, None, None], r.shape).ravel().copy())
+        rows_a = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+        cols_a = np.concatenate(cols) if cols else np.zeros(0, np.int64)
+        ok_a = np.concatenate(ok) if ok else np.zeros(0, bool)
+        # diagonal blocks: keep only their upper triangle once (their lower entries mirror
+        # onto the same slot and would count twice)
+        diag_lower = (
+            np.concatenate([m for blk in self.blocks for m in self._diag_lower_masks(blk)])
+            if self.blocks
+            else np.zeros(0, bool)
+        )
+        ok_a &= ~diag_lower
+        n = self.size
+        key = cols_a[ok_a] * n + rows_a[ok_a]
+        uniq, inv = np.unique(key, return_inverse=True)
+        slot = np.full(len(rows_a), len(uniq), dtype=np.int64)
+        slot[ok_a] = inv
+        ucol = uniq // n
+        self._indices = (uniq - ucol * n).astype(np.int64)
+        self._indptr = np.concatenate([[0], np.cumsum(np.bincount(ucol, minlength=n))])
+        self._slot = slot
+        self._nnz = len(uniq)
+
+    def _diag_lower_masks(self, blk: FactorBlock):
+        da = self.D
+        db = self.d if blk.kind == "point" else self.D
+        k = len(blk.ia)
+        low_a = np.broadcast_to(np.tril(np.ones((da, da), bool), -1), (k, da, da)).ravel()
+        low_b = np.broadcast_to(np.tril(np.ones((db, db), bool), -1), (k, db, db)).ravel()
+        return [low_a, low_b, np.zeros(k * da * db, bool)]
+
+    def _linear_system(self) -> tuple[sp.csc_matrix, np.ndarray, float]:
+        """(upper triangle of H as CSC, gradient J^T y, cost) at the current means."""
+        if getattr(self, "_slot", None) is None:
+            self._pattern()
+        vals: list[np.ndarray] = []
+        gidx: list[np.ndarray] = []
+        gval: list[np.ndarray] = []
+        cost = 0.0
+        live = self.dims > 0
+        for blk in self.blocks:
+            y, A, B = blk.linearize(self.T, self.T[:, : self.d, self.d])
+            cost += 0.5 * float(np.einsum("ki,ki->", y, y))
+            At = np.swapaxes(A, 1, 2)
+            Bt = np.swapaxes(B, 1, 2)
+            vals += [(At @ A).ravel(), (Bt @ B).ravel(), (At @ B).ravel()]
+            for J, nodes in ((At, blk.ia), (Bt, blk.ib)):
+                m = live[nodes]
+                gidx.append((self.offset[nodes[m]][:, None] + np.arange(J.shape[1])).ravel())
+                gval.append(np.einsum("kij,kj->ki", J[m], y[m]).ravel())
+        n = self.size
+        if vals:
+            data = np.bincount(self._slot, np.concatenate(vals), minlength=self._nnz + 1)
+            grad = np.bincount(np.concatenate(gidx), np.concatenate(gval), minlength=n)
+        else:
+            data, grad = np.zeros(1), np.zeros(n)
+        H = sp.csc_matrix((data[: self._nnz], self._indices, self._indptr), shape=(n, n))
+        return H, grad, cost
+
+    def _factorize(self, H: sp.csc_matrix) -> qdldl.Solver | None:
+        """LDL^T of the upper triangle H (AMD ordering; the symbolic analysis of the first
+        factorization of a graph is reused by the next ones). ValueError on a zero pivot;
+        the positive definiteness of the kept factorization is checked by
+        :meth:`_factors`."""
+        self._ldl = None
+        if self.size == 0:
+            return None
+        try:
+            if self._factor is not None and self._factor_pattern is self._indices:
+                self._factor.update(H, upper=True)
+                fac = self._factor
+            else:
+                fac = qdldl.Solver(H, upper=True)
+        except (ValueError, RuntimeError):
+            raise _singular() from None
+        self._factor_pattern = self._indices
+        return fac
+
+    def _factors(self) -> _Factor:
+        """The kept factorization's L, D and permutation (extracted once per factorization);
+        ValueError if a pivot is not positive (H not positive definite)."""
+        if self._ldl is None:
+            if self._factor is None:
+                self.factorize()
+            L, dvec, perm = self._factor.factors()
+            if not (np.all(dvec > 0) and np.all(np.isfinite(dvec))):
+                raise _singular()
+            self._ldl = _Factor(L, dvec, perm)
+        return self._ldl
+
+    def _solve_with(self, fac: qdldl.Solver, b: np.ndarray) -> np.ndarray:
+        if b.ndim == 1:
+            x = fac.solve(b)
+        else:
+            x = np.empty_like(b)
+            for c in range(b.shape[1]):
+                x[:, c] = fac.solve(np.ascontiguousarray(b[:, c]))
+        if not np.isfinite(x).all():
+            raise _singular()
+        return x
+
+    # ------------------------------------------------------------------ solving
+    def _retract(self, step: np.ndarray) -> None:
+        live = self.dims > 0
+        pose = live & ~self.point
+        if pose.any():
+            idx = np.flatnonzero(pose)
+            delta = step[self.offset[idx][:, None] + np.arange(self.D)]
+            self.T[idx] = exp_retract(self.T[idx], delta)
+        pts = live & self.point
+        if pts.any():
+            idx = np.flatnonzero(pts)
+            self.T[idx, : self.d, self.d] += step[self.offset[idx][:, None] + np.arange(self.d)]
+
+    def solve(self, max_iterations: int = 100, tolerance: float = 1e-11) -> SolveReport:
+        """Gauss-Newton until the largest step component is below ``tolerance`` (m, rad) or
+        ``max_iterations``; keeps the last iteration's factorization for the covariances.
+        ValueError if the information matrix is singular."""
+        self._columns.clear()
+        it, converged, cost = 0, False, 0.0
+        while it < max_iterations:
+            H, grad, cost = self._linear_system()
+            fac = self._factorize(H)
+            self._factor = fac
+            it += 1
+            if self.size == 0:
+                converged = True
+                break
+            step = -self._solve_with(fac, grad)
+            self._retract(step)
+            if float(np.max(np.abs(step))) < tolerance:
+                converged = True
+                break
+        if self.size:
+            self._factors()  # positive definite, else ValueError
+        return SolveReport(it, converged, cost)
+
+    def cost(self) -> float:
+        """``0.5 sum |W r|^2`` over all factors at the current means."""
+        return float(sum(0.5 * np.einsum("ki,ki->", y, y) for y, _a, _b in self._linearized()))
+
+    def _linearized(self):
+        for blk in self.blocks:
+            yield blk.linearize(self.T, self.T[:, : self.d, self.d])
+
+    def factorize(self) -> None:
+        """Factorize ``H`` at the current means (no step): the covariances are then those of
+        the linearization at this point (GTSAM's ``Marginals`` of these values)."""
+        self._columns.clear()
+        H, _grad, _cost = self._linear_system()
+        self._factor = self._factorize(H)
+
+    # ------------------------------------------------------------------ covariances
+    def _node_solution(self, nd: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(R, Y)`` of a node, cached until the next factorization: ``Y = (I + L)^-1 P^T E``
+        for the node's columns E, nonzero only on the rows R (the node's elimination-tree
+        ancestors), so that ``H^-1[i, j] = Y_i^T D^-1 Y_j`` over the common rows."""
+        got = self._columns.get(nd)
+        if got is None:
+            cols = self.offset[nd] + np.arange(int(self.dims[nd]))
+            got = self._columns[nd] = self._factors().forward_unit(cols)
+        return got
+
+    def covariance_block(self, a: int, b: int) -> np.ndarray:
+        """``H^-1`` between the dims of nodes a and b, (dims(a), dims(b)); empty for the
+        anchor."""
+        wa, wb = int(self.dims[a]), int(self.dims[b])
+        if not (wa and wb):
+            return np.zeros((wa, wb))
+        Ra, Ya = self._node_solution(a)
+        Rb, Yb = self._node_solution(b)
+        dinv = self._factors().dinv
+        if a == b:
+            return (Ya.T * dinv[Ra]) @ Ya
+        _common, ia, ib = np.intersect1d(Ra, Rb, assume_unique=True, return_indices=True)
+        return (Ya[ia].T * dinv[Ra[ia]]) @ Yb[ib]
+
+    def joint_covariance(self, nodes: list[int]) -> np.ndarray:
+        """Joint covariance of the nodes' perturbations, stacked in the order given (each
+        node D dims, a point d, the anchor D zeros), correlations included. Per node not
+        cached: one sparse triangular solve restricted to its elimination-tree ancestors
+        (O(nnz of L in those columns)); per pair of nodes: a product over their common
+        ancestors."""
+        nodes = [int(nd) for nd in nodes]
+        full = [self.d if self.point[nd] else self.D for nd in nodes]
+        starts = np.concatenate([[0], np.cumsum(full)]).astype(int)
+        out = np.zeros((starts[-1], starts[-1]))
+        for i, ni in enumerate(nodes):
+            for j in range(i, len(nodes)):
+                B = self.covariance_block(ni, nodes[j])
+                si, sj = starts[i], starts[j]
+                out[si : si + B.shape[0], sj : sj + B.shape[1]] = B
+                out[sj : sj + B.shape[1], si : si + B.shape[0]] = B.T
+        out += out.T
+        out *= 0.5
+        return out
+
+
+class _Factor:
+    """``H = P (I + L) D (I + L)^T P^T`` (QDLDL's factors: ``L`` strictly lower CSC, ``P``
+    with ``P[perm[k], k] = 1``), with its elimination tree for restricted solves."""
+
+    def __init__(self, L: sp.csc_matrix, d: np.ndarray, perm: np.ndarray) -> None:
+        L = sp.csc_matrix(L)
+        L.sort_indices()
+        n = L.shape[0]
+        self.dinv = 1.0 / np.asarray(d, dtype=np.float64)
+        self.pinv = np.empty(n, dtype=np.int64)
+        self.pinv[np.asarray(perm, dtype=np.int64)] = np.arange(n)
+        self.indptr = L.indptr.astype(np.int64)
+        self.indices = L.indices.astype(np.int64)
+        self.data = L.data
+        counts = np.diff(self.indptr)
+        head = self.indices[np.minimum(self.indptr[:-1], max(L.nnz - 1, 0))] if L.nnz else 0
+        # the elimination tree: the parent of column j is its first subdiagonal row
+        self.parent = np.where(counts > 0, head, -1).tolist()
+        self._pos = np.full(n, -1, dtype=np.int64)
+
+    def _reach(self, starts: list[int]) -> np.ndarray:
+        """Sorted union of the elimination-tree paths from ``starts`` to the root."""
+        parent = self.parent
+        seen: set[int] = set()
+        for k in starts:
+            while k >= 0 and k not in seen:
+                seen.add(k)
+                k = parent[k]
+        return np.fromiter(sorted(seen), dtype=np.int64, count=len(seen))
+
+    def forward_unit(self, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(R, Y)``: ``(I + L) y = P^T e_c`` solved for each original column c, on the
+        rows R (sorted) where the solutions can be nonzero; Y is (|R|, len(cols))."""
+        ks = self.pinv[cols]
+        R = self._reach(ks.tolist())
+        m = len(R)
+        pos = self._pos
+        pos[R] = np.arange(m)
+        start = self.indptr[R]
+        cnt = self.indptr[R + 1] - start
+        total = int(cnt.sum())
+        # the columns R of L (their rows are ancestors, so all in R), renumbered into R,
+        # each led by its unit diagonal entry
+        colptr = np.concatenate([[0], np.cumsum(cnt + 1)])
+        src = np.repeat(start - colptr[:-1] - 1, cnt + 1) + np.arange(total + m)
+        lead = colptr[:-1]
+        body = np.ones(total + m, dtype=bool)
+        body[lead] = False
+        rows = np.empty(total + m, dtype=np.int64)
+        vals = np.empty(total + m)
+        rows[lead] = np.arange(m)
+        vals[lead] = 1.0
+        rows[body] = pos[self.indices[src[body]]]
+        vals[body] = self.data[src[body]]
+        pos[R] = -1
+        A = sp.csc_matrix((vals, rows, colptr), shape=(m, m))
+        E = np.zeros((m, len(cols)))
+        E[np.searchsorted(R, ks), np.arange(len(cols))] = 1.0
+        Y = spla.spsolve_triangular(
+            A, E, lower=True, unit_diagonal=True, overwrite_A=True, overwrite_b=True
+        )
+        return R, np.asarray(Y).reshape(m, len(cols))

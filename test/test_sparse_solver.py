@@ -1,0 +1,178 @@
+"""The sparse back end (mapping/sparse_solver.py, mapping/factors.py) against the dense store,
+and ``TransformStore.joint_positions``, the public joint query.
+
+The dense store's batch solve is the reference: its pose-graph marginals are checked against
+GTSAM 4.3 in bench/bench_store.py; here two independent implementations (dense Gauss-Newton
+with a dense inverse, sparse Gauss-Newton with selected columns of the inverse) must agree.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orasis_uncertainty.datasets.isam import read_isam
+from orasis_uncertainty.errors import NotConnectedError, UnknownFrameError
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
+from orasis_uncertainty.mapping.factors import FactorBlock
+from orasis_uncertainty.mapping.sparse_solver import SparseGraph
+from orasis_uncertainty.mapping.store import TransformStore
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
+
+POSEGRAPHS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "posegraphs"
+
+
+def _pose(dim: int, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
+    if dim == 2:
+        return SE2(*(rng.normal(size=2) * scale), rng.normal() * 0.5).matrix()
+    return SE3.from_xyz_rpy(*(rng.normal(size=3) * scale), *(rng.normal(size=3) * 0.3)).matrix()
+
+
+def _ut(dim: int, M: np.ndarray, cov: np.ndarray) -> UncertainTransform:
+    mean = SE2.from_matrix(M) if dim == 2 else SE3.from_matrix(M)
+    return UncertainTransform(mean, cov)
+
+
+def _point_ut(dim: int, t: np.ndarray, var: float) -> UncertainTransform:
+    D = 3 if dim == 2 else 6
+    info = np.zeros((D, D))
+    info[:dim, :dim] = np.eye(dim) / var
+    M = np.eye(dim + 1)
+    M[:dim, dim] = t
+    mean = SE2.from_matrix(M) if dim == 2 else SE3.from_matrix(M)
+    return UncertainTransform.from_information(mean, info)
+
+
+def _random_problem(dim: int, seed: int, poses: int = 12, beacons: int = 4):
+    """A noisy chain with loop closures and position-only beacons, given both to a batch
+    TransformStore and as (parent, child, kind, Z, information) factors with chained initial
+    values."""
+    rng = np.random.default_rng(seed)
+    D = 3 if dim == 2 else 6
+    cov = np.diag([0.02**2] * dim + [0.01**2] * (D - dim))
+    truth = [np.eye(dim + 1)]
+    for _ in range(poses - 1):
+        truth.append(truth[-1] @ _pose(dim, rng, 0.7))
+    marks = [rng.normal(size=dim) * 2.0 for _ in range(beacons)]
+    names = [f"x{i}" for i in range(poses)] + [f"b{j}" for j in range(beacons)]
+    store = TransformStore(dim)
+    factors = []
+    init = [np.eye(dim + 1)]
+
+    def noisy(M):
+        xi = rng.multivariate_normal(np.zeros(D), cov)
+        E = SE2.exp(xi).matrix() if dim == 2 else SE3.exp(xi).matrix()
+        return M @ E
+
+    for i in range(1, poses):
+        Z = noisy(np.linalg.inv(truth[i - 1]) @ truth[i])
+        store.add_relation(f"x{i - 1}", f"x{i}", _ut(dim, Z, cov), gate=False)
+        factors.append((i - 1, i, "full", Z, np.linalg.inv(cov)))
+        init.append(init[-1] @ Z)
+    for i, j in [(0, poses - 1), (2, poses - 3), (1, poses // 2)]:
+        Z = noisy(np.linalg.inv(truth[i]) @ truth[j])
+        store.add_relation(f"x{i}", f"x{j}", _ut(dim, Z, cov), gate=False)
+        factors.append((i, j, "full", Z, np.linalg.inv(cov)))
+    point_init = {}
+    for j, m in enumerate(marks):
+        for i in (j, j + 3, poses - 1 - j):
+            R, t = truth[i][:dim, :dim], truth[i][:dim, dim]
+            z = R.T @ (m - t) + rng.normal(size=dim) * 0.03
+            store.add_relation(f"x{i}", f"b{j}", _point_ut(dim, z, 0.03**2), gate=False)
+            M = np.eye(dim + 1)
+            M[:dim, dim] = z
+            factors.append((i, poses + j, "point", M, np.eye(dim) / 0.03**2))
+            point_init.setdefault(j, init[i][:dim, :dim] @ z + init[i][:dim, dim])
+    T = np.stack(init + [np.eye(dim + 1) for _ in marks])
+    for j, p in point_init.items():
+        T[poses + j, :dim, dim] = p
+    point = np.array([False] * poses + [True] * beacons)
+    return store, SparseGraph.from_factors(T, point, factors, anchor=0), names
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_sparse_solve_equals_the_dense_batch_optimum_and_its_marginals(dim):
+    store, graph, names = _random_problem(dim, seed=3)
+    report = graph.solve()
+    assert report.converged
+    for k, name in enumerate(names):
+        if graph.point[k]:
+            mean, _ = store.joint_positions([name], "x0")
+            np.testing.assert_allclose(graph.T[k, :dim, dim], mean[0], atol=1e-9)
+        else:
+            M = store.relation("x0", name).mean.matrix()
+            np.testing.assert_allclose(graph.T[k], M, atol=1e-9)
+    chosen = ["x3", "b1", "x9", "b3", "x0"]
+    idx = [names.index(n) for n in chosen]
+    mean_s, cov_s = graph.positions(idx, names.index("x5"))
+    mean_d, cov_d = store.joint_positions(chosen, "x5")
+    np.testing.assert_allclose(mean_s, mean_d, atol=1e-9)
+    np.testing.assert_allclose(cov_s, cov_d, atol=1e-9 * np.abs(cov_d).max())
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_joint_positions_of_two_full_frames_match_their_relation(dim):
+    store, _graph, _names = _random_problem(dim, seed=5)
+    rel = store.relation("x2", "x7")
+    R = rel.mean.matrix()[:dim, :dim]
+    mean, cov = store.joint_positions(["x7", "x2"], "x2")
+    np.testing.assert_allclose(mean[0], rel.mean.matrix()[:dim, dim], atol=1e-12)
+    np.testing.assert_allclose(mean[1], np.zeros(dim), atol=1e-12)
+    # the relation's translation perturbation is in x7's axes: R C_tt R^T in x2's
+    np.testing.assert_allclose(cov[:dim, :dim], R @ rel.cov[:dim, :dim] @ R.T, atol=1e-12)
+    np.testing.assert_allclose(cov[dim:, :], 0.0, atol=1e-15)
+
+
+def test_joint_positions_difference_of_two_beacons_is_their_relative_position():
+    store, _graph, _names = _random_problem(2, seed=7)
+    mean, cov = store.joint_positions(["b0", "b2"], "x4")
+    mean0, cov0 = store.joint_positions(["b0", "b2"], "x0")
+    d = mean[1] - mean[0]
+    C = cov[2:, 2:] + cov[:2, :2] - cov[:2, 2:] - cov[2:, :2]
+    # the same relative position seen from the anchor: rotated by R_04
+    R = store.relation("x0", "x4").mean.matrix()[:2, :2]
+    np.testing.assert_allclose(R @ d, mean0[1] - mean0[0], atol=1e-12)
+    # from the anchor (zero covariance) it is the difference of the two beacons' marginals
+    C0 = cov0[2:, 2:] + cov0[:2, :2] - cov0[:2, 2:] - cov0[2:, :2]
+    assert np.linalg.eigvalsh(C)[0] > 0 and np.linalg.eigvalsh(C0)[0] > 0
+    # correlations matter: the joint differs from independent marginals
+    assert np.abs(cov[:2, 2:]).max() > 1e-3 * np.abs(cov).max()
+
+
+def test_joint_positions_refuses_bad_frames_and_a_point_reference():
+    store, _graph, _names = _random_problem(2, seed=9)
+    store.add_relation("p", "q", _ut(2, np.eye(3), np.eye(3) * 0.01))
+    with pytest.raises(UnknownFrameError):
+        store.joint_positions(["x1", "nowhere"], "x0")
+    with pytest.raises(NotConnectedError):
+        store.joint_positions(["x1", "q"], "x0")
+    with pytest.raises(ValueError, match="position-only"):
+        store.joint_positions(["x1"], "b0")
+    with pytest.raises(ValueError, match="sequence"):
+        store.joint_positions("x1", "x0")
+    mean, cov = store.joint_positions([], "x0")
+    assert mean.shape == (0, 2) and cov.shape == (0, 0)
+
+
+def test_sparse_solver_refuses_an_undetermined_graph():
+    # pose 2 is linked only by a rank-deficient (rotation-free) relation: singular
+    Z = np.eye(3)
+    info_partial = np.diag([100.0, 100.0, 0.0])
+    factors = [(0, 1, "full", Z, np.eye(3) * 100.0), (1, 2, "partial", Z, info_partial)]
+    graph = SparseGraph.from_factors(np.stack([np.eye(3)] * 3), np.zeros(3, bool), factors)
+    with pytest.raises(ValueError, match="singular"):
+        graph.solve()
+
+
+@pytest.mark.skipif(not (POSEGRAPHS / "sphere400.txt").exists(), reason="needs the data")
+def test_sparse_solver_reads_and_solves_sphere400_to_a_stationary_point():
+    g = read_isam(POSEGRAPHS / "sphere400.txt")
+    blk = FactorBlock("between", g.i, g.j, g.Z, g.sqrt_info)
+    graph = SparseGraph(g.initial, np.zeros(len(g.initial), bool), [blk])
+    report = graph.solve()
+    assert report.converged
+    _H, grad, _cost = graph._linear_system()
+    assert np.abs(grad).max() < 1e-6
