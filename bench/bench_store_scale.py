@@ -162,6 +162,48 @@ def run_ours(g: PoseGraphFile, queries: int, repeats: int) -> dict:
     }  # fmt: skip
 
 
+def run_store(g: PoseGraphFile, queries: int, repeats: int, gate: bool = False) -> dict:
+    """The store itself (``SparseTransformStore``): every edge through ``add_relation``
+    (``gate=False``: the same factors as GTSAM; with ``gate``: the default gate, and the
+    rejected count), then the first ``relation`` (the batch solve included)."""
+    from orasis_uncertainty.mapping.sparse_store import SparseTransformStore
+    from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
+
+    n = g.initial.shape[0]
+    pairs = _pairs(n, queries + 1)
+    mean = se2.SE2.from_matrix if g.dim == 2 else se3.SE3.from_matrix
+    rels = []
+    for k in range(len(g.i)):
+        W = g.sqrt_info[k]
+        rels.append(
+            (f"x{g.i[k]}", f"x{g.j[k]}", UncertainTransform(mean(g.Z[k]), np.linalg.inv(W.T @ W)))
+        )
+    base = _maxrss_mb()
+    best = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        store = SparseTransformStore(g.dim)
+        rejected = 0
+        for a, b, r in rels:
+            rejected += not store.add_relation(a, b, r, gate=None if gate else False).accepted
+        t1 = time.perf_counter()
+        first = store.relation(f"x{pairs[0, 0]}", f"x{pairs[0, 1]}")
+        t2 = time.perf_counter()
+        if best is None or t2 - t0 < best[0] + best[1]:
+            best = (t1 - t0, t2 - t1, store, first, rejected)
+    add_s, first_s, store, first, rejected = best
+    t0 = time.perf_counter()
+    for a, b in pairs[1:]:
+        store.relation(f"x{a}", f"x{b}")
+    query_s = (time.perf_counter() - t0) / max(queries, 1)
+    poses = [store.relation("x0", f"x{k}").mean.matrix()[: g.dim, g.dim].tolist() for k in range(n)]
+    return {
+        "solve_s": add_s, "first_s": first_s, "query_s": query_s, "iterations": 0,
+        "peak_mb": _maxrss_mb(), "base_mb": base, "cost": float("nan"), "poses": poses,
+        "first_cov": None, "rejected": rejected,
+    }  # fmt: skip
+
+
 def run_gtsam(g: PoseGraphFile, queries: int, repeats: int) -> dict:
     import gtsam
 
@@ -236,8 +278,11 @@ def run_gtsam(g: PoseGraphFile, queries: int, repeats: int) -> dict:
 
 def _child(args: argparse.Namespace) -> None:
     g = load_graph(args.graph)
-    fn = run_ours if args.child == "ours" else run_gtsam
-    out = fn(g, args.queries, args.repeats)
+    if args.child == "store-gated":
+        out = run_store(g, args.queries, args.repeats, gate=True)
+    else:
+        fn = {"ours": run_ours, "store": run_store, "gtsam": run_gtsam}[args.child]
+        out = fn(g, args.queries, args.repeats)
     out["poses_n"] = int(g.initial.shape[0])
     out["edges"] = len(g.i)
     Path(args.out).write_text(json.dumps(out))
@@ -259,7 +304,11 @@ def main(argv: list[str] | None = None) -> int:
                     "NAME@N takes the first N poses of a file")  # fmt: skip
     ap.add_argument("--queries", type=int, default=100, help="random pairs asked of each")
     ap.add_argument("--repeats", type=int, default=3, help="solves per child (best is kept)")
-    ap.add_argument("--child", choices=["ours", "gtsam"], help=argparse.SUPPRESS)
+    ap.add_argument("--store", action="store_true",
+                    help="also run the store itself (SparseTransformStore: add_relation of "
+                    "every edge, ungated and gated, then relation)")  # fmt: skip
+    ap.add_argument("--child", choices=["ours", "store", "store-gated", "gtsam"],
+                    help=argparse.SUPPRESS)  # fmt: skip
     ap.add_argument("--graph", help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -267,6 +316,7 @@ def main(argv: list[str] | None = None) -> int:
         _child(args)
         return 0
     rows = []
+    store_rows = []
     for spec in args.graphs:
         ours = _run_child("ours", spec, args.queries, args.repeats)
         peer = _run_child("gtsam", spec, args.queries, args.repeats)
@@ -274,6 +324,11 @@ def main(argv: list[str] | None = None) -> int:
         Co, Cg = np.array(ours["first_cov"]), np.array(peer["first_cov"])
         dc = float(np.abs(Co - Cg).max() / np.abs(Cg).max())
         rows.append((spec, ours, peer, dp, dc))
+        if args.store:
+            for kind in ("store", "store-gated"):
+                st = _run_child(kind, spec, args.queries, args.repeats)
+                dps = float(np.max(np.linalg.norm(np.subtract(st["poses"], peer["poses"]), axis=1)))
+                store_rows.append((spec, kind, st, peer, dps))
     print("Sparse back end (mapping.sparse_solver) vs GTSAM 4.3, same factors, same run")
     head = (f"{'graph':<16}{'poses':>6}{'edges':>7} | {'ours s':>7}{'gtsam s':>8}{'ratio':>6} | "
             f"{'ours MB':>8}{'gtsam MB':>9}{'ratio':>6}{'+ours':>7}{'+gtsam':>7} | "
@@ -301,6 +356,27 @@ def main(argv: list[str] | None = None) -> int:
         "stationary point of the cost: dcost < 0 means ours is lower); q: one "
         "random pair's joint marginal (ours: no cached columns)."
     )
+    if store_rows:
+        print()
+        print("The store (SparseTransformStore) fed edge by edge, vs the same GTSAM run")
+        head = (f"{'graph':<16}{'mode':<12} | {'add s':>7}{'first s':>8}{'total':>7}{'gtsam s':>8}"
+                f"{'ratio':>6} | {'MB':>6}{'gtsam':>6}{'ratio':>6} | {'pose m':>8}"
+                f"{'rejected':>9} | {'q ms':>7}{'q gtsam':>8}")  # fmt: skip
+        print(head)
+        print("-" * len(head))
+        for spec, kind, st, p, dps in store_rows:
+            to, tp = st["solve_s"] + st["first_s"], p["solve_s"] + p["first_s"]
+            print(
+                f"{spec:<16}{kind:<12} | {st['solve_s']:>7.3f}{st['first_s']:>8.3f}{to:>7.3f}"
+                f"{tp:>8.3f}{to / tp:>6.2f} | {st['peak_mb']:>6.0f}{p['peak_mb']:>6.0f}"
+                f"{st['peak_mb'] / p['peak_mb']:>6.2f} | {dps:>8.1e}{st['rejected']:>9d} | "
+                f"{st['query_s'] * 1e3:>7.3f}{p['query_s'] * 1e3:>8.3f}"
+            )  # fmt: skip
+        print(
+            "add s: every edge through add_relation (store: gate=False, the same factors as "
+            "GTSAM; store-gated: the default gate 0.997); first s: the first relation (the "
+            "batch solve); pose m: against GTSAM; q: relation(a, b) of a random pair."
+        )
     return 0
 
 

@@ -558,3 +558,29 @@ def test_repr_shows_dimension_frames_components_and_mode():
     assert repr(store) == "TransformStore(SE(2), 4 frames [O, B1, X, Y], 2 components, batch)"
     filt = TransformStore(3, auto_solve=False, window=10)
     assert repr(filt) == "TransformStore(SE(3), 0 frames [], 0 components, filter, window 10)"
+
+
+# ---------------------------------------------------------------------------- gating policy
+@pytest.mark.parametrize("auto_solve", [True, False])
+def test_gate_policy_odometry_edges_and_first_links_are_never_gated(auto_solve):
+    store = TransformStore(2, gate_probability=0.99, auto_solve=auto_solve)
+    store.add_relation("x0", "x1", ut2(1.0, 0.0, 0.0))
+    store.add_relation("x1", "x2", ut2(1.0, 0.0, 0.0))
+    bad = ut2(5.0, 3.0, 1.0)  # far from x0 -> x2 = (2, 0, 0)
+    assert store.mahalanobis("x0", "x2", bad)[0] > chi2_quantile(0.99, 3)
+    # a loop closure that inconsistent is gated ...
+    gated = store.add_relation("x0", "x2", bad)
+    assert not gated.accepted and gated.reason == "gate"
+    # ... an odometry edge is not: it is kept (and moves the map)
+    odo = store.add_relation("x0", "x2", bad, source="odometry")
+    assert odo.accepted and odo.kind == "update"
+    assert math.isnan(odo.threshold2)
+    # unless a gate is asked for explicitly in that call
+    again = store.add_relation("x0", "x2", bad, source="odometry", gate=0.99)
+    assert not again.accepted
+    # a relation that introduces a frame (its only link) or joins components: never gated
+    first = store.add_relation("x2", "x3", bad)
+    assert first.accepted and first.kind == "new_frame"
+    store.add_relation("y0", "y1", ut2(1.0, 0.0, 0.0))
+    joined = store.add_relation("x3", "y0", bad)
+    assert joined.accepted and joined.kind == "joined"

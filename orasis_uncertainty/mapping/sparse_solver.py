@@ -105,21 +105,30 @@ class SparseGraph:
         """A graph from factors ``(parent node, child node, kind, Z, information)`` (kind
         "full" / "partial": between, "point": position-only; information D x D, or d x d for
         a point), stacked by kind and rank."""
-        groups: dict[tuple[str, int], list] = {}
-        for a, b, kind, Z, info in factors:
-            W = whitening(np.asarray(info, dtype=np.float64))
-            if W.shape[0]:
-                groups.setdefault((kind, W.shape[0]), []).append((a, b, Z, W))
-        blocks = [
-            FactorBlock(
-                "point" if kind == "point" else "between",
-                np.array([f[0] for f in fs], dtype=np.int64),
-                np.array([f[1] for f in fs], dtype=np.int64),
-                np.stack([f[2] for f in fs]).astype(np.float64),
-                np.stack([f[3] for f in fs]),
-            )
-            for (kind, _r), fs in groups.items()
-        ]
+        by_kind: dict[str, list] = {}
+        for row in factors:
+            by_kind.setdefault("point" if row[2] == "point" else "between", []).append(row)
+        blocks = []
+        for kind, rows in by_kind.items():
+            info = np.stack([np.asarray(r[4], dtype=np.float64) for r in rows])
+            try:  # all full rank: one stacked Cholesky
+                Ws = list(np.swapaxes(np.linalg.cholesky(info), 1, 2))
+            except np.linalg.LinAlgError:
+                Ws = [whitening(L) for L in info]
+            groups: dict[int, list] = {}
+            for r, W in zip(rows, Ws, strict=True):
+                if W.shape[0]:
+                    groups.setdefault(W.shape[0], []).append((r[0], r[1], r[3], W))
+            blocks += [
+                FactorBlock(
+                    kind,
+                    np.array([f[0] for f in fs], dtype=np.int64),
+                    np.array([f[1] for f in fs], dtype=np.int64),
+                    np.stack([f[2] for f in fs]).astype(np.float64),
+                    np.stack([f[3] for f in fs]),
+                )
+                for fs in groups.values()
+            ]
         return cls(T, point, blocks, anchor)
 
     def positions(self, nodes: list[int], reference: int) -> tuple[np.ndarray, np.ndarray]:
@@ -144,6 +153,21 @@ class SparseGraph:
         cov += cov.T
         cov *= 0.5
         return mean, cov
+
+    def __deepcopy__(self, memo: dict) -> SparseGraph:
+        """A copy without the solver object (its L, D and permutation are kept: covariance
+        queries need only them; the next solve factorizes anew)."""
+        import copy
+
+        out = SparseGraph.__new__(SparseGraph)
+        memo[id(self)] = out
+        for k, v in self.__dict__.items():
+            out.__dict__[k] = (
+                None if k in ("_factor", "_factor_pattern") else copy.deepcopy(v, memo)
+            )
+        if self._factor is not None and out._ldl is None:
+            out._ldl = copy.deepcopy(self._factors(), memo)
+        return out
 
     # ------------------------------------------------------------------ assembly
     def _block_entries(self, blk: FactorBlock):

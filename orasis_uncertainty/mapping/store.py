@@ -63,6 +63,16 @@ its rank) against ``chi2_quantile(gate_probability, dof)``. An inconsistent rela
 merged; ``add_relation`` returns a :class:`RelationResult` with ``accepted=False``,
 ``reason="gate"`` and the distance (it does not raise: a rejection is an outcome, not bad
 input). Bad input raises ``ValueError`` naming the problem, and the store is unchanged.
+
+Gating policy (what is never gated, in both modes, so that the gate cannot silently discard
+what nothing else carries): a relation that introduces a frame (its only link at that point)
+or joins two components (nothing to test it against); the motion of ``advance``; a relation
+added with ``source="odometry"`` (``ODOMETRY_SOURCE``: an edge of the robot's own chain; an
+odometry step dropped by a nominal false alarm would leave the chain's later poses resting on
+loop closures alone) unless a ``gate`` is given explicitly for that call; and any call with
+``gate=False``. Everything else (loop closures, re-observations) is gated at
+``gate_probability``, whose complement is the gate's nominal false-alarm rate (0.3 % at the
+default 0.997).
 """
 
 from __future__ import annotations
@@ -82,7 +92,10 @@ from orasis_uncertainty.mapping import pose_graph as pg
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
-__all__ = ["RelationResult", "TransformStore"]
+__all__ = ["ODOMETRY_SOURCE", "RelationResult", "TransformStore", "relation_result"]
+
+#: ``source`` of an odometry edge: not gated unless ``gate`` is given for that call.
+ODOMETRY_SOURCE = "odometry"
 
 #: Name prefix of the sliding window's hidden keyframes (a NUL cannot occur in ROS names).
 _KEYFRAME_PREFIX = "\x00keyframe:"
@@ -448,7 +461,8 @@ class TransformStore:
     ) -> RelationResult:
         """Add one independent measurement of D_parent,child (see the module docstring).
 
-        ``gate``: None uses ``gate_probability``, False disables gating, a float in (0, 1)
+        ``gate``: None uses ``gate_probability`` (but no gate for ``source="odometry"``: see
+        the gating policy in the module docstring), False disables gating, a float in (0, 1)
         is the probability for this call. Returns a :class:`RelationResult`; a gating
         rejection returns ``accepted=False`` and leaves the store unchanged.
         """
@@ -459,7 +473,7 @@ class TransformStore:
         if source is not None and not isinstance(source, str):
             raise ValueError(f"source: must be a string or None, got {source!r}")
         stamp_v = _check_stamp(stamp)
-        prob = self._gate_probability(gate)
+        prob = None if gate is None and source == ODOMETRY_SOURCE else self._gate_probability(gate)
         dim, Z, kind, info, cov = self._parse_relation_cov(relation, "relation")
         return self._add(parent, child, dim, Z, kind, info, source, stamp_v, prob, cov)
 
@@ -808,33 +822,11 @@ class TransformStore:
         if self._dim == 2 and (fast := _relation_se2(comp, comp.slot[na], sb)) is not None:
             return fast
         Tab, C = comp.relative(comp.slot[na], sb)
-        if not comp.point[sb]:
-            return _ut_internal(self._dim, Tab, C)
-        g = self._g
-        d = g.dim
-        R = Tab[:d, :d]
-        Ct = R @ C[:d, :d] @ R.T
-        Lt = np.linalg.inv(Ct)
-        info = np.zeros((g.dof, g.dof))
-        info[:d, :d] = Lt
-        info[:d, :d] += Lt.T
-        info[:d, :d] *= 0.5
-        T = np.eye(g.n)
-        T[:d, d] = Tab[:d, d]
-        return _ut_internal(self._dim, T, info=info)
+        return relation_result(self._dim, self._g, Tab, C, bool(comp.point[sb]))
 
-    def joint_positions(self, frames: Any, reference: str) -> tuple[np.ndarray, np.ndarray]:
-        """Joint Gaussian of the positions of ``frames`` in ``reference``'s axes and origin.
-
-        Returns ``(mean, cov)``: ``mean`` (k, dim), row i the position of ``frames[i]`` in
-        ``reference``; ``cov`` (k*dim, k*dim), their joint covariance (first order, right
-        perturbations), position blocks in the order given, correlations included. Point
-        (position-only) frames and full frames alike; ``reference`` itself gives a zero row
-        and zero covariance. The relative position of two frames is ``mean[1] - mean[0]``
-        with covariance ``C11 + C00 - C01 - C10``. ``reference`` must have an orientation
-        and be connected to every frame (UnknownFrameError / NotConnectedError / ValueError
-        otherwise). Cost: O(k^2) reads of the joint covariance (batch mode: after the lazy
-        solve of a changed component)."""
+    def _joint_positions_args(self, frames: Any, reference: str):
+        """Checked (frames, their nodes, the reference's node, the component) of a
+        ``joint_positions`` call."""
         if isinstance(frames, str) or not hasattr(frames, "__iter__"):
             raise ValueError(f"frames: must be a sequence of frame names, got {frames!r}")
         frames = list(frames)
@@ -850,6 +842,25 @@ class TransformStore:
             raise ValueError(
                 f"reference: frame {reference!r} is position-only (no axes to express positions in)"
             )
+        return frames, nodes, nr, comp
+
+    def _gate_threshold(self, probability: float, dof: int) -> float:
+        """The squared distance the gate holds an innovation of ``dof`` dims against."""
+        return _chi2_threshold(probability, dof)
+
+    def joint_positions(self, frames: Any, reference: str) -> tuple[np.ndarray, np.ndarray]:
+        """Joint Gaussian of the positions of ``frames`` in ``reference``'s axes and origin.
+
+        Returns ``(mean, cov)``: ``mean`` (k, dim), row i the position of ``frames[i]`` in
+        ``reference``; ``cov`` (k*dim, k*dim), their joint covariance (first order, right
+        perturbations), position blocks in the order given, correlations included. Point
+        (position-only) frames and full frames alike; ``reference`` itself gives a zero row
+        and zero covariance. The relative position of two frames is ``mean[1] - mean[0]``
+        with covariance ``C11 + C00 - C01 - C10``. ``reference`` must have an orientation
+        and be connected to every frame (UnknownFrameError / NotConnectedError / ValueError
+        otherwise). Cost: O(k^2) reads of the joint covariance (batch mode: after the lazy
+        solve of a changed component)."""
+        frames, nodes, nr, comp = self._joint_positions_args(frames, reference)
         if self.resolve_iterations is not None and any(
             n.startswith(_KEYFRAME_PREFIX) for n in [reference, *frames]
         ):
@@ -1135,6 +1146,26 @@ class TransformStore:
 
 
 # ---------------------------------------------------------------------- UT adapters
+def relation_result(dim: int, g: pg.Group, Tab: np.ndarray, C: np.ndarray, point_b: bool):
+    """The UncertainTransform ``relation`` returns for mean ``Tab`` and right-perturbation
+    covariance ``C`` of the relative pose: full, or for a position-only child b the
+    information of its position (``inv(R C_t R^T)``, zero on the rotation, identity
+    rotation)."""
+    if not point_b:
+        return _ut_internal(dim, Tab, C)
+    d = g.dim
+    R = Tab[:d, :d]
+    Ct = R @ C[:d, :d] @ R.T
+    Lt = np.linalg.inv(Ct)
+    info = np.zeros((g.dof, g.dof))
+    info[:d, :d] = Lt
+    info[:d, :d] += Lt.T
+    info[:d, :d] *= 0.5
+    T = np.eye(g.n)
+    T[:d, d] = Tab[:d, d]
+    return _ut_internal(dim, T, info=info)
+
+
 def _ut_parts(ut: Any) -> tuple[int, np.ndarray, np.ndarray]:
     """(dim, homogeneous mean, right-perturbation information) of an UncertainTransform."""
     mean = ut.mean

@@ -1,0 +1,436 @@
+"""The relative-transform store on the sparse back end, batch mode: ``SparseTransformStore``.
+
+The same public API and answers as :class:`~orasis_uncertainty.mapping.store.TransformStore`
+in batch mode (``auto_solve=True``), without its dense joint covariance: memory and time grow
+with the factors and the fill of a sparse factorization, not with N^2 / N^3.
+
+State of a connected component (:class:`SparseComponent`): the mean poses of its frames
+(relative to its anchor, the gauge), the factors, and
+
+- the last batch solve (a :class:`~orasis_uncertainty.mapping.sparse_solver.SparseGraph`
+  with its factorization): the joint covariance of the frames it solved, recovered a few
+  blocks at a time (selected columns of H^-1), never as a dense matrix;
+- the frames added since, as a tree hanging from solved frames: a frame seen for the first
+  time enters through one relation (its only link), ``delta_new = G delta_known + noise(N)``
+  (first order, right perturbations, as the dense store's augmentation), so the joint
+  covariance of any two frames is ``Phi_a S(r_a, r_b) Phi_b^T`` plus the noise of their
+  shared tree path, with ``Phi`` the product of the ``G`` from the solved root
+  (``Ad(T_x^-1 T_root)`` for full frames). A query costs the two tree paths, O(depth).
+
+Batch semantics (those of ``TransformStore`` with ``auto_solve=True``): a relation between
+two frames already connected is gated against this map (the last solve plus the frames added
+since: lenient for a second inconsistent relation added before a query, never stricter), then
+kept and the component marked dirty; ``relation``, ``joint_positions``,
+``passable_probability`` and ``solve`` re-solve a dirty component first (Gauss-Newton to the
+store's tolerance, from the current means). Joining two components solves both first and
+then the merged one (a join is the joining relation's only use: the optimum does not move).
+
+Not supported on this back end yet (a ValueError naming the operation, the store unchanged):
+marginalizing a frame (``marginalize``, ``remove_frame``, ``advance`` without ``keep_as``),
+filter mode and the sliding window, ``save``. ``advance(frame, motion, keep_as=name)`` works
+(it is a relation from the kept pose).
+"""
+
+from __future__ import annotations
+
+import copy as _copy
+import math
+from typing import Any
+
+import numpy as np
+
+from orasis_uncertainty.errors import NotConnectedError
+from orasis_uncertainty.mapping import factors as fg
+from orasis_uncertainty.mapping import pose_graph as pg
+from orasis_uncertainty.mapping.sparse_solver import SparseGraph
+from orasis_uncertainty.mapping.store import (
+    RelationResult,
+    TransformStore,
+    relation_result,
+)
+
+__all__ = ["SparseComponent", "SparseTransformStore"]
+
+
+class SparseComponent:
+    """One connected group of frames on the sparse back end (see the module docstring).
+
+    Slots index the frames in insertion order; ``slot``/``point``/``nodes`` are read by the
+    store's bookkeeping as for the dense component. Perturbations follow the dense store's
+    convention (D dims per frame; a point frame's position perturbation is in its frozen
+    axes ``T[:d, :d]``, its rotation dims are zero)."""
+
+    def __init__(self, g: pg.Group) -> None:
+        self.g = g
+        self.nodes: list[int] = []
+        self.slot: dict[int, int] = {}
+        self._T: list[np.ndarray] = []
+        self._point: list[bool] = []
+        self._point_arr = np.zeros(8, dtype=bool)  # _point as a growing array (point view)
+        self.anchor = 0
+        self.factors: list[int] = []
+        self.dirty = False
+        # the tree of frames added since the last solve: parent slot (-1: solved), G of the
+        # edge, cumulative noise N (relative to the solved root), the root's slot
+        self._tparent: list[int] = []
+        self._G: list[np.ndarray | None] = []
+        self._N: list[np.ndarray] = []
+        self._root: list[int] = []
+        self._depth: list[int] = []  # depth in the tree (0: solved)
+        self._up: list[list[int]] = []  # binary lifting: the 2^k-th tree ancestors
+        self.graph: SparseGraph | None = None  # last solve (slots = its nodes, then)
+
+    # -- bookkeeping ----------------------------------------------------------------------
+    @property
+    def size(self) -> int:
+        return len(self.nodes)
+
+    @property
+    def point(self) -> np.ndarray:
+        return self._point_arr[: len(self._point)]
+
+    def means(self) -> np.ndarray:
+        """The frames' mean poses (size, n, n), relative to the anchor."""
+        return np.stack(self._T) if self._T else np.zeros((0, self.g.n, self.g.n))
+
+    def add_root(self, node: int) -> None:
+        """The first frame: the anchor (identity pose, zero covariance)."""
+        self._append(node, np.eye(self.g.n), False, -1, None, np.zeros((self.g.dof,) * 2), 0)
+
+    def add_frame(
+        self, node: int, T: np.ndarray, point: bool, known: int, G: np.ndarray, N: np.ndarray
+    ) -> None:
+        """A frame entering through one relation to slot ``known``:
+        ``delta_new = G delta_known + noise(N)``."""
+        cum = G @ self._N[known] @ G.T + N
+        self._append(node, T, point, known, G, 0.5 * (cum + cum.T), self._root[known])
+
+    def _append(self, node, T, point, tparent, G, N, root) -> None:
+        self.slot[node] = len(self.nodes)
+        self.nodes.append(node)
+        self._T.append(np.array(T, dtype=np.float64))
+        self._point.append(bool(point))
+        n = len(self._point)
+        if n > len(self._point_arr):
+            self._point_arr = np.concatenate([self._point_arr, np.zeros(n, dtype=bool)])
+        self._point_arr[n - 1] = bool(point)
+        self._tparent.append(tparent)
+        self._G.append(G)
+        self._N.append(N)
+        self._root.append(root if tparent >= 0 else len(self.nodes) - 1)
+        self._depth.append(self._depth[tparent] + 1 if tparent >= 0 else 0)
+        up = [tparent]
+        while up[-1] >= 0 and len(self._up[up[-1]]) >= len(up):
+            up.append(self._up[up[-1]][len(up) - 1])
+        self._up.append(up)
+
+    # -- covariances ------------------------------------------------------------------------
+    def _solved_cov(self, sa: int, sb: int) -> np.ndarray:
+        """Covariance block (D, D) between two solved slots, in the store's convention."""
+        D = self.g.dof
+        if self.graph is None:  # never solved: the only solved slot is the anchor
+            return np.zeros((D, D))
+        S = self.graph.covariance_block(sa, sb)
+        return self._embed(sa) @ S @ self._embed(sb).T
+
+    def _embed(self, s: int) -> np.ndarray:
+        """(D, w): the store's perturbation of solved slot s from the graph's (w dims: none
+        for the anchor; a point's graph perturbation is additive in anchor axes, the
+        store's in the point's frozen axes R: rho = R^T delta)."""
+        g = self.g
+        w = int(self.graph.dims[s])
+        E = np.zeros((g.dof, w))
+        if w and self._point[s]:
+            E[: g.dim, :] = self._T[s][: g.dim, : g.dim].T
+        elif w:
+            E[:, :] = np.eye(w)
+        return E
+
+    def _ancestor(self, s: int, k: int) -> int:
+        """The k-th tree ancestor of slot s (k <= its depth)."""
+        bit = 0
+        while k:
+            if k & 1:
+                s = self._up[s][bit]
+            k >>= 1
+            bit += 1
+        return s
+
+    def _lca(self, a: int, b: int) -> int:
+        """The lowest common ancestor of two slots of one tree (their solved root if they
+        share no unsolved frame), O(log depth)."""
+        da, db = self._depth[a], self._depth[b]
+        if da > db:
+            a = self._ancestor(a, da - db)
+        elif db > da:
+            b = self._ancestor(b, db - da)
+        if a == b:
+            return a
+        for k in range(len(self._up[a]) - 1, -1, -1):
+            ua, ub = self._up[a], self._up[b]
+            if k < len(ua) and k < len(ub) and ua[k] != ub[k]:
+                a, b = ua[k], ub[k]
+        return self._up[a][0]
+
+    def _phi(self, s: int, c: int) -> np.ndarray:
+        """The map from the perturbation of tree ancestor c (or c = s) to that of s."""
+        g = self.g
+        if s == c:
+            return np.eye(g.dof)
+        if self._point[s]:  # a leaf: its G, then its parent's full-frame path
+            p = self._tparent[s]
+            return self._G[s] @ self._phi(p, c)
+        return g.adjoint1(g.inv1(self._T[s]) @ self._T[c])
+
+    def cov_block(self, sa: int, sb: int) -> np.ndarray:
+        """Joint covariance block (D, D) of slots a and b (see the module docstring):
+        ``Phi_a S(r_a, r_b) Phi_b^T``, plus the noise of the shared tree path from their
+        lowest common ancestor c: ``Psi_a(c) N_c Psi_b(c)^T``."""
+        ra, rb = self._root[sa], self._root[sb]
+        C = self._phi(sa, ra) @ self._solved_cov(ra, rb) @ self._phi(sb, rb).T
+        if ra == rb:
+            c = self._lca(sa, sb)
+            if c != ra:
+                C = C + self._phi(sa, c) @ self._N[c] @ self._phi(sb, c).T
+        return C
+
+    def joint_cov(self, slots: list[int]) -> np.ndarray:
+        """Joint covariance (k D, k D) of the slots, in the order given."""
+        D = self.g.dof
+        k = len(slots)
+        P = np.zeros((k * D, k * D))
+        for i in range(k):
+            for j in range(i, k):
+                B = self.cov_block(slots[i], slots[j])
+                P[i * D : (i + 1) * D, j * D : (j + 1) * D] = B
+                P[j * D : (j + 1) * D, i * D : (i + 1) * D] = B.T
+        P += P.T
+        P *= 0.5
+        return P
+
+    def innovation(self, f: pg.Factor, sa: int, sb: int) -> tuple[float, int]:
+        """Mahalanobis d^2 of the factor's innovation against this map, and its dof."""
+        y, Ha, Hb = self._terms(f, sa, sb)
+        H = np.hstack([Ha, Hb])
+        S = H @ self.joint_cov([sa, sb]) @ H.T + np.eye(f.rank)
+        return float(y @ np.linalg.solve(S, y)), f.rank
+
+    def _terms(self, f: pg.Factor, sa: int, sb: int):
+        """Whitened residual and Jacobians (rank, D) of one factor at the current means (the
+        residuals of ``factors``; single-element kernels: this runs once per relation)."""
+        g = self.g
+        d, D = g.dim, g.dof
+        Ta, Tb = self._T[sa], self._T[sb]
+        W = f.W
+        if f.kind == "point":
+            Rat = Ta[:d, :d].T
+            t = Rat @ (Tb[:d, d] - Ta[:d, d])
+            WR = W @ f.Z[:d, :d].T
+            Ha = np.empty((W.shape[0], D))
+            Ha[:, :d] = -WR
+            Ha[:, d:] = WR @ g.rot_derivative(t)
+            Hb = np.zeros((W.shape[0], D))
+            Hb[:, :d] = WR @ (Rat @ Tb[:d, :d])
+            return WR @ (t - f.Z[:d, d]), Ha, Hb
+        Tab = g.inv1(Ta) @ Tb
+        r = g.log1(g.inv1(f.Z) @ Tab)
+        WJ = W @ g.jr_inv1(r)
+        return W @ r, -(WJ @ g.adjoint1(g.inv1(Tab))), WJ
+
+    # -- solving ----------------------------------------------------------------------------
+    def solve(self, factors: list[pg.Factor], max_iterations: int, tolerance: float):
+        """Gauss-Newton over every factor of the component from the current means; then
+        every frame is solved (the tree is empty). ValueError if H is singular (nothing
+        changed then)."""
+        slot = self.slot
+        rows = [(slot[f.parent], slot[f.child], f.kind, f.Z, f.info) for f in factors]
+        graph = SparseGraph.from_factors(self.means(), self.point, rows, anchor=self.anchor)
+        report = graph.solve(max_iterations=max_iterations, tolerance=tolerance)
+        d = self.g.dim
+        for s in range(self.size):
+            if self._point[s]:
+                self._T[s] = self._T[s].copy()
+                self._T[s][:d, d] = graph.T[s, :d, d]
+            else:
+                self._T[s] = graph.T[s].copy()
+        self.graph = graph
+        D = self.g.dof
+        self._tparent = [-1] * self.size
+        self._G = [None] * self.size
+        self._N = [np.zeros((D, D)) for _ in range(self.size)]
+        self._root = list(range(self.size))
+        self._depth = [0] * self.size
+        self._up = [[-1] for _ in range(self.size)]
+        self.dirty = False
+        return report
+
+    def absorb(self, other: SparseComponent, Tx: np.ndarray, sx: int) -> None:
+        """Append ``other``'s frames, re-expressed so that its slot ``sx`` is at ``Tx``
+        (the caller then solves the merged component: covariances are stale until then)."""
+        g = self.g
+        Tinv = g.inv1(other._T[sx])
+        for node, T, pt in zip(other.nodes, other._T, other._point, strict=True):
+            self._append(node, Tx @ Tinv @ T, pt, -1, None, np.zeros((g.dof, g.dof)), 0)
+        # (stale until the caller's solve: every frame is marked solved, with no graph)
+        self.factors = self.factors + other.factors
+        self.graph = None
+        self.dirty = True
+
+    def __deepcopy__(self, memo: dict) -> SparseComponent:
+        out = SparseComponent.__new__(SparseComponent)
+        memo[id(self)] = out
+        for k, v in self.__dict__.items():
+            out.__dict__[k] = v if k == "g" else _copy.deepcopy(v, memo)
+        return out
+
+
+class SparseTransformStore(TransformStore):
+    """``TransformStore`` in batch mode on the sparse back end (see the module docstring).
+
+    Parameters as ``TransformStore`` (``auto_solve`` must stay True; ``window`` and
+    ``history=False`` are refused)."""
+
+    def __init__(self, dim: int | None = None, **kwargs: Any) -> None:
+        if not kwargs.get("auto_solve", True):
+            raise ValueError("auto_solve: the sparse back end runs in batch mode only")
+        if kwargs.get("window", 0):
+            raise ValueError("window: the sliding window is a dense filter-mode option")
+        super().__init__(dim, **kwargs)
+
+    # -- adding ------------------------------------------------------------------------------
+    def _new_component(self, g, parent, child, factor) -> RelationResult:
+        comp = SparseComponent(g)
+        _G, N, Trel = self._augment_terms(g, factor, True)
+        npar = self._register(parent, comp)
+        comp.add_root(npar)
+        nchi = self._register(child, comp)
+        G0 = np.zeros((g.dof, g.dof))  # the anchor has no perturbation
+        comp.add_frame(nchi, Trel.copy(), factor.kind == "point", 0, G0, N)
+        factor.parent, factor.child = npar, nchi
+        comp.factors.append(factor.fid)
+        return RelationResult(True, "new_component", parent=parent, child=child)
+
+    def _new_frame(self, g, parent, child, npar, nchi, factor) -> RelationResult:
+        new_is_child = nchi is None
+        known = npar if new_is_child else nchi
+        comp = self._node_comp[known]
+        G, N, Trel = self._augment_terms(g, factor, new_is_child)
+        sk = comp.slot[known]
+        node = self._register(child if new_is_child else parent, comp)
+        comp.add_frame(node, comp._T[sk] @ Trel, factor.kind == "point", sk, G, N)
+        factor.parent, factor.child = (known, node) if new_is_child else (node, known)
+        comp.factors.append(factor.fid)
+        return RelationResult(True, "new_frame", parent=parent, child=child)
+
+    def _join(self, parent, child, npar, nchi, factor) -> RelationResult:
+        c1, c2 = self._node_comp[npar], self._node_comp[nchi]
+        self._solve_component(c1)
+        self._solve_component(c2)
+        g = c1.g
+        _G, _N, Trel = self._augment_terms(g, factor, True)
+        sk, sx = c1.slot[npar], c2.slot[nchi]
+        c1.absorb(c2, c1._T[sk] @ Trel, sx)
+        for node in c2.nodes:
+            self._node_comp[node] = c1
+        factor.parent, factor.child = npar, nchi
+        c1.factors.append(factor.fid)
+        self._factors[factor.fid] = factor  # the solve below reads it
+        self._solve_component(c1)
+        return RelationResult(True, "joined", parent=parent, child=child)
+
+    def _update(self, parent, child, npar, nchi, factor, prob) -> RelationResult:
+        comp = self._node_comp[npar]
+        sa, sb = comp.slot[npar], comp.slot[nchi]
+        thr = math.nan if prob is None else self._gate_threshold(prob, factor.rank)
+        d2, dof = comp.innovation(factor, sa, sb)
+        if prob is not None and not d2 <= thr:
+            return RelationResult(
+                False, "rejected", "gate", d2, dof, thr, parent=parent, child=child
+            )
+        factor.parent, factor.child = npar, nchi
+        comp.factors.append(factor.fid)
+        comp.dirty = True
+        return RelationResult(True, "update", None, d2, dof, thr, parent=parent, child=child)
+
+    # -- queries -----------------------------------------------------------------------------
+    def _solve_component(self, comp, tolerance=None, iterations=None):
+        if not comp.dirty:
+            return None
+        factors = [self._factors[f] for f in comp.factors]
+        return comp.solve(factors, self.max_iterations, self.tolerance)
+
+    def relation(self, a: str, b: str):
+        na, nb = self._node(a, "a"), self._node(b, "b")
+        g = self._g
+        if na == nb:
+            return self._make_ut(np.eye(g.n), np.zeros((g.dof, g.dof)))
+        comp = self._node_comp[na]
+        if comp is not self._node_comp[nb]:
+            raise NotConnectedError(
+                f"frames {a!r} and {b!r} are not connected (no relation links them)"
+            )
+        sa, sb = comp.slot[na], comp.slot[nb]
+        if comp._point[sa]:
+            raise ValueError(
+                f"a: frame {a!r} is position-only (no orientation): relations from it are undefined"
+            )
+        self._solve_component(comp)
+        Ta, Tb = comp._T[sa], comp._T[sb]
+        Tab = g.inv1(Ta) @ Tb
+        A = g.adjoint1(g.inv1(Tab))
+        P = comp.joint_cov([sa, sb])
+        D = g.dof
+        APab = A @ P[:D, D:]
+        C = A @ P[:D, :D] @ A.T - APab - APab.T + P[D:, D:]
+        return relation_result(self._dim, g, Tab, 0.5 * (C + C.T), comp._point[sb])
+
+    def joint_positions(self, frames: Any, reference: str) -> tuple[np.ndarray, np.ndarray]:
+        frames, nodes, nr, comp = self._joint_positions_args(frames, reference)
+        self._solve_component(comp)
+        g = self._g
+        d, D = g.dim, g.dof
+        k = len(frames)
+        if k == 0:
+            return np.zeros((0, d)), np.zeros((0, 0))
+        slots = [comp.slot[nd] for nd in nodes]
+        sr = comp.slot[nr]
+        T = np.stack([comp._T[s] for s in slots])
+        mean, Ji, Jr = fg.relative_positions(T, T[:, :d, :d], comp._T[sr])
+        J = np.zeros((k * d, (k + 1) * D))
+        for i in range(k):
+            J[i * d : (i + 1) * d, i * D : i * D + d] = Ji[i]
+            J[i * d : (i + 1) * d, k * D :] = Jr[i]
+        cov = J @ comp.joint_cov([*slots, sr]) @ J.T
+        cov += cov.T
+        cov *= 0.5
+        return mean, cov
+
+    # -- not supported on this back end ----------------------------------------------------
+    def _unsupported(self, what: str) -> ValueError:
+        return ValueError(
+            f"{what}: not supported by the sparse back end yet (it keeps every frame; use "
+            "TransformStore for marginalization, filter mode and files)"
+        )
+
+    def advance(self, frame, motion, stamp=None, keep_as=None) -> None:
+        if keep_as is None:
+            self._node(frame, "frame")
+            raise self._unsupported("advance without keep_as (marginalizing the old pose)")
+        super().advance(frame, motion, stamp=stamp, keep_as=keep_as)
+
+    def marginalize(self, frame: str) -> None:
+        self._node(frame, "frame")
+        raise self._unsupported("marginalize")
+
+    def flush_window(self) -> None:
+        return None
+
+    def save(self, path: str) -> None:
+        raise self._unsupported("save")
+
+    def copy(self) -> SparseTransformStore:
+        """An independent copy (frames, relations, map, the last solve's factorization)."""
+        memo: dict[int, Any] = {}
+        if self._g is not None:
+            memo[id(self._g)] = self._g
+        return _copy.deepcopy(self, memo)
