@@ -187,11 +187,15 @@ class SparseComponent:
         ``Phi_a S(r_a, r_b) Phi_b^T``, plus the noise of the shared tree path from their
         lowest common ancestor c: ``Psi_a(c) N_c Psi_b(c)^T``."""
         ra, rb = self._root[sa], self._root[sb]
-        C = self._phi(sa, ra) @ self._solved_cov(ra, rb) @ self._phi(sb, rb).T
+        D = self.g.dof
+        if self.graph is None or ra == self.anchor or rb == self.anchor:
+            C = np.zeros((D, D))  # the anchor's covariance is zero
+        else:
+            C = self._phi(sa, ra) @ self._solved_cov(ra, rb) @ self._phi(sb, rb).T
         if ra == rb:
             c = self._lca(sa, sb)
             if c != ra:
-                C = C + self._phi(sa, c) @ self._N[c] @ self._phi(sb, c).T
+                C += self._phi(sa, c) @ self._N[c] @ self._phi(sb, c).T
         return C
 
     def joint_cov(self, slots: list[int]) -> np.ndarray:
