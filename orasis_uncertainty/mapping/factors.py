@@ -154,6 +154,7 @@ class FactorBlock:
         if self.kind == "point":
             r, Ja, Jb = point_terms(T[self.ia], P[self.ib], self.Z)
         else:
+            assert self.Zinv is not None
             r, Ja, Jb = between_terms(T[self.ia], T[self.ib], self.Zinv)
         W = self.W
         return np.einsum("kij,kj->ki", W, r), W @ Ja, W @ Jb

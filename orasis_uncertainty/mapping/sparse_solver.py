@@ -28,9 +28,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import qdldl
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
+import qdldl  # type: ignore[import-not-found]
+import scipy.sparse as sp  # type: ignore[import-untyped]
+import scipy.sparse.linalg as spla  # type: ignore[import-untyped]
 
 from orasis_uncertainty.mapping.factors import (
     FactorBlock,
@@ -92,7 +92,7 @@ class SparseGraph:
         self._factor_pattern: np.ndarray | None = None
         self._slot: np.ndarray | None = None
         self._ldl: _Factor | None = None
-        self._columns: dict[int, np.ndarray] = {}
+        self._columns: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     @classmethod
     def from_factors(
@@ -251,6 +251,7 @@ class SparseGraph:
                 gidx.append((self.offset[nodes[m]][:, None] + np.arange(J.shape[1])).ravel())
                 gval.append(np.einsum("kij,kj->ki", J[m], y[m]).ravel())
         n = self.size
+        assert self._slot is not None
         if vals:
             data = np.bincount(self._slot, np.concatenate(vals), minlength=self._nnz + 1)
             grad = np.bincount(np.concatenate(gidx), np.concatenate(gval), minlength=n)
@@ -284,6 +285,8 @@ class SparseGraph:
         if self._ldl is None:
             if self._factor is None:
                 self.factorize()
+            if self._factor is None:
+                raise _singular()  # an empty system has no factors
             L, dvec, perm = self._factor.factors()
             if not (np.all(dvec > 0) and np.all(np.isfinite(dvec))):
                 raise _singular()
@@ -357,7 +360,7 @@ class SparseGraph:
         """``(R, Y)`` of a node, cached until the next factorization: ``Y = (I + L)^-1 P^T E``
         for the node's columns E, nonzero only on the rows R (the node's elimination-tree
         ancestors), so that ``H^-1[i, j] = Y_i^T D^-1 Y_j`` over the common rows."""
-        got = self._columns.get(nd)
+        got: tuple[np.ndarray, np.ndarray] | None = self._columns.get(nd)
         if got is None:
             cols = self.offset[nd] + np.arange(int(self.dims[nd]))
             got = self._columns[nd] = self._factors().forward_unit(cols)

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import copy as _copy
 import math
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -138,6 +138,7 @@ class SparseComponent:
         for the anchor; a point's graph perturbation is additive in anchor axes, the
         store's in the point's frozen axes R: rho = R^T delta)."""
         g = self.g
+        assert self.graph is not None
         w = int(self.graph.dims[s])
         E = np.zeros((g.dof, w))
         if w and self._point[s]:
@@ -301,13 +302,34 @@ class SparseTransformStore(TransformStore):
             raise ValueError("window: the sliding window is a dense filter-mode option")
         super().__init__(dim, **kwargs)
 
+    def _sparse(self, node: int) -> SparseComponent:
+        """The component of a node (this store's components are all sparse)."""
+        return cast(SparseComponent, self._node_comp[node])
+
+    def _group(self) -> pg.Group:
+        assert self._g is not None, "the dimension is set by the first relation"
+        return self._g
+
     # -- adding ------------------------------------------------------------------------------
+    def _augment_terms(self, g: pg.Group, factor: pg.Factor, new_is_child: bool):
+        """As ``TransformStore._augment_terms`` (the same G, N, T_rel), with the single-element
+        kernels and the relation's own covariance when it came with one."""
+        if factor.kind == "point":
+            return super()._augment_terms(g, factor, new_is_child)
+        Z = factor.Z
+        Sigma = factor.cov if factor.cov is not None else np.linalg.inv(factor.info)
+        Zinv = g.inv1(Z)
+        if new_is_child:
+            return g.adjoint1(Zinv), Sigma, Z
+        AdZ = g.adjoint1(Z)
+        return AdZ, AdZ @ Sigma @ AdZ.T, Zinv
+
     def _new_component(self, g, parent, child, factor) -> RelationResult:
         comp = SparseComponent(g)
         _G, N, Trel = self._augment_terms(g, factor, True)
-        npar = self._register(parent, comp)
+        npar = self._register(parent, cast(Any, comp))
         comp.add_root(npar)
-        nchi = self._register(child, comp)
+        nchi = self._register(child, cast(Any, comp))
         G0 = np.zeros((g.dof, g.dof))  # the anchor has no perturbation
         comp.add_frame(nchi, Trel.copy(), factor.kind == "point", 0, G0, N)
         factor.parent, factor.child = npar, nchi
@@ -317,17 +339,17 @@ class SparseTransformStore(TransformStore):
     def _new_frame(self, g, parent, child, npar, nchi, factor) -> RelationResult:
         new_is_child = nchi is None
         known = npar if new_is_child else nchi
-        comp = self._node_comp[known]
+        comp = self._sparse(known)
         G, N, Trel = self._augment_terms(g, factor, new_is_child)
         sk = comp.slot[known]
-        node = self._register(child if new_is_child else parent, comp)
+        node = self._register(child if new_is_child else parent, cast(Any, comp))
         comp.add_frame(node, comp._T[sk] @ Trel, factor.kind == "point", sk, G, N)
         factor.parent, factor.child = (known, node) if new_is_child else (node, known)
         comp.factors.append(factor.fid)
         return RelationResult(True, "new_frame", parent=parent, child=child)
 
     def _join(self, parent, child, npar, nchi, factor) -> RelationResult:
-        c1, c2 = self._node_comp[npar], self._node_comp[nchi]
+        c1, c2 = self._sparse(npar), self._sparse(nchi)
         self._solve_component(c1)
         self._solve_component(c2)
         g = c1.g
@@ -335,7 +357,7 @@ class SparseTransformStore(TransformStore):
         sk, sx = c1.slot[npar], c2.slot[nchi]
         c1.absorb(c2, c1._T[sk] @ Trel, sx)
         for node in c2.nodes:
-            self._node_comp[node] = c1
+            self._node_comp[node] = cast(Any, c1)
         factor.parent, factor.child = npar, nchi
         c1.factors.append(factor.fid)
         self._factors[factor.fid] = factor  # the solve below reads it
@@ -343,7 +365,7 @@ class SparseTransformStore(TransformStore):
         return RelationResult(True, "joined", parent=parent, child=child)
 
     def _update(self, parent, child, npar, nchi, factor, prob) -> RelationResult:
-        comp = self._node_comp[npar]
+        comp = self._sparse(npar)
         sa, sb = comp.slot[npar], comp.slot[nchi]
         thr = math.nan if prob is None else self._gate_threshold(prob, factor.rank)
         d2, dof = comp.innovation(factor, sa, sb)
@@ -365,11 +387,11 @@ class SparseTransformStore(TransformStore):
 
     def relation(self, a: str, b: str):
         na, nb = self._node(a, "a"), self._node(b, "b")
-        g = self._g
+        g = self._group()
         if na == nb:
             return self._make_ut(np.eye(g.n), np.zeros((g.dof, g.dof)))
-        comp = self._node_comp[na]
-        if comp is not self._node_comp[nb]:
+        comp = self._sparse(na)
+        if comp is not self._sparse(nb):
             raise NotConnectedError(
                 f"frames {a!r} and {b!r} are not connected (no relation links them)"
             )
@@ -386,12 +408,13 @@ class SparseTransformStore(TransformStore):
         D = g.dof
         APab = A @ P[:D, D:]
         C = A @ P[:D, :D] @ A.T - APab - APab.T + P[D:, D:]
-        return relation_result(self._dim, g, Tab, 0.5 * (C + C.T), comp._point[sb])
+        return relation_result(g.dim, g, Tab, 0.5 * (C + C.T), comp._point[sb])
 
     def joint_positions(self, frames: Any, reference: str) -> tuple[np.ndarray, np.ndarray]:
-        frames, nodes, nr, comp = self._joint_positions_args(frames, reference)
+        frames, nodes, nr, _comp = self._joint_positions_args(frames, reference)
+        comp = self._sparse(nr)
         self._solve_component(comp)
-        g = self._g
+        g = self._group()
         d, D = g.dim, g.dof
         k = len(frames)
         if k == 0:

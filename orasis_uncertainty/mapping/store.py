@@ -54,6 +54,14 @@ Cheeseman (1990), a joint Gaussian over all frames, and the marginals of a pose 
   cannot be the parent of a relation or the first frame of a query. Other rank-deficient
   relations are accepted between frames already connected (an EKF update of the measured
   subspace).
+- Scale: the joint covariance is dense, O(n^2) memory and O(n^3) per batch solve in the
+  frames n of a component. ``SparseTransformStore`` (``mapping.sparse_store``) is batch mode
+  with the same API and answers on a sparse back end (``mapping.sparse_solver``), for maps of
+  thousands of frames; it does not marginalize (yet), so filter mode, the sliding window and
+  ``advance`` without ``keep_as`` stay here.
+- ``joint_positions(frames, reference)``: the joint Gaussian of several frames' positions in
+  one reference (point and full frames), correlations included, for outside checks of
+  relative positions (``mean[1] - mean[0]``, ``C11 + C00 - C01 - C10``).
 - Series-parallel closed forms are not special-cased: with the covariance form, a query is
   O(1) on any graph, so they would only add a second code path to keep consistent.
 
@@ -822,7 +830,9 @@ class TransformStore:
         if self._dim == 2 and (fast := _relation_se2(comp, comp.slot[na], sb)) is not None:
             return fast
         Tab, C = comp.relative(comp.slot[na], sb)
-        return relation_result(self._dim, self._g, Tab, C, bool(comp.point[sb]))
+        g = self._g
+        assert g is not None  # a store with frames has its dimension
+        return relation_result(g.dim, g, Tab, C, bool(comp.point[sb]))
 
     def _joint_positions_args(self, frames: Any, reference: str):
         """Checked (frames, their nodes, the reference's node, the component) of a
@@ -868,6 +878,7 @@ class TransformStore:
         if self.auto_solve and comp.dirty:
             self._solve_component(comp)
         g = self._g
+        assert g is not None  # a store with frames has its dimension
         d, D = g.dim, g.dof
         k = len(frames)
         if k == 0:
