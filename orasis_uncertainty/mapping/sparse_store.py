@@ -193,7 +193,9 @@ class SparseComponent:
             C = np.zeros((D, D))  # the anchor's covariance is zero
         else:
             C = self._phi(sa, ra) @ self._solved_cov(ra, rb) @ self._phi(sb, rb).T
-        if ra == rb:
+        if sa == sb:
+            C += self._N[sa]  # the frame's own tree noise
+        elif ra == rb:
             c = self._lca(sa, sb)
             if c != ra:
                 C += self._phi(sa, c) @ self._N[c] @ self._phi(sb, c).T
