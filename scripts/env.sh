@@ -8,7 +8,8 @@
 #           ORASIS_ROS_DISTRO=kilted          -> .venv-kilted   requirements/ros-kilted.txt
 # Optional: ORASIS_PYTHON=/path/to/python3.11 (interpreter used to create the venv),
 #           ORASIS_VENV=/path (venv location), ROS_DOMAIN_ID (kept when already set).
-# Exports:  VIRTUAL_ENV, PATH, AMENT_PREFIX_PATH=$VIRTUAL_ENV,
+# Exports:  VIRTUAL_ENV, PATH, AMENT_PREFIX_PATH=$VIRTUAL_ENV, ORASIS_DATA (when found, see
+#           _orasis_find_data; kept when already set),
 #           ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, ROS_DOMAIN_ID, ORASIS_ROOT,
 #           ORASIS_ROS_DISTRO.
 
@@ -66,6 +67,24 @@ _orasis_pick_domain() {
             return 0
         fi
         exec {fd}>&-
+    done
+    return 1
+}
+
+# The evaluation data (MRCLAM, pose graphs) lives in shared/data beside the repository: beside
+# this checkout, or beside the repository it was cloned from (a clean clone made elsewhere).
+_orasis_find_data() {
+    local dir origin
+    for dir in "$1" "$(git -C "$1" config --get remote.origin.url 2>/dev/null)"; do
+        [ -n "$dir" ] && [ -d "$dir" ] || continue
+        dir="$(cd "$dir" && pwd)"
+        while [ "$dir" != "/" ]; do
+            dir="$(dirname "$dir")"
+            if [ -d "$dir/shared/data/mrclam" ]; then
+                echo "$dir/shared/data"
+                return 0
+            fi
+        done
     done
     return 1
 }
@@ -131,6 +150,10 @@ _orasis_setup() {
     fi
 
     export ORASIS_ROOT="$root" ORASIS_ROS_DISTRO="$distro" VIRTUAL_ENV="$venv"
+    if [ -z "${ORASIS_DATA:-}" ]; then
+        local data
+        data="$(_orasis_find_data "$root")" && export ORASIS_DATA="$data"
+    fi
     case ":$PATH:" in
         *":$venv/bin:"*) ;;
         *) export PATH="$venv/bin:$PATH" ;;
