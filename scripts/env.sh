@@ -74,8 +74,9 @@ _orasis_pick_domain() {
 # The evaluation data (MRCLAM, pose graphs) lives in shared/data beside the repository: beside
 # this checkout, or beside the repository it was cloned from (a clean clone made elsewhere).
 _orasis_find_data() {
-    local dir origin
+    local dir
     for dir in "$1" "$(git -C "$1" config --get remote.origin.url 2>/dev/null)"; do
+        dir="${dir#file://}"
         [ -n "$dir" ] && [ -d "$dir" ] || continue
         dir="$(cd "$dir" && pwd)"
         while [ "$dir" != "/" ]; do
