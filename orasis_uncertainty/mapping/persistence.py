@@ -67,13 +67,25 @@ CREATE TABLE factors (fid INTEGER PRIMARY KEY, parent INTEGER NOT NULL, child IN
 """
 
 
+#: A strided array is encoded in row chunks of about this many bytes (np.save's own chunked
+#: path buffers 16 MiB).
+_CHUNK_BYTES = 1 << 20
+
+
 def _encode(a: np.ndarray | None) -> memoryview | None:
-    """An array as ``.npy`` bytes (a view of one buffer; a strided array is written in
-    chunks, not copied whole first)."""
+    """An array as ``.npy`` bytes (what ``np.save`` writes; a view of one buffer): a strided
+    array (a block of a larger one) is written in row chunks, never copied whole first."""
     if a is None:
         return None
     buf = io.BytesIO()
-    np.save(buf, a, allow_pickle=False)
+    if a.ndim == 0 or a.flags.c_contiguous or a.dtype.hasobject:
+        np.save(buf, a, allow_pickle=False)
+        return buf.getbuffer()
+    fmt = np.lib.format
+    fmt.write_array_header_1_0(buf, fmt.header_data_from_array_1_0(a))
+    rows = max(1, _CHUNK_BYTES // max(1, a[0].nbytes))
+    for i in range(0, a.shape[0], rows):
+        buf.write(np.ascontiguousarray(a[i : i + rows]).data)
     return buf.getbuffer()
 
 

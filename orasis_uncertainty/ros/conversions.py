@@ -268,7 +268,7 @@ def pose_with_covariance_to_transform(
         return fast
     mean = parse_pose(pwc.pose, dim, max_tilt)
     flat = np.asarray(pwc.covariance, dtype=np.float64)
-    if flat.shape == (36,) and math.isfinite(flat.sum()):
+    if flat.shape == (36,) and np.isfinite(flat).all():
         # Fast path for the common case (finite, no zero block, no "not measured" axis): the
         # symmetry and PSD checks are the core's own (same tolerances), mapped to our reason.
         block = flat[FLAT_2D].reshape(3, 3) if dim == 2 else flat.reshape(6, 6)
@@ -412,7 +412,7 @@ def _pwc_to_transform_3d(pwc) -> tuple[UncertainTransform, str] | None:
     flat = pwc.covariance
     if not _is_float64_36(flat):
         return None
-    if not math.isfinite(flat.sum()):
+    if not np.isfinite(flat).all():
         return None
     diag = flat[::7].tolist()
     nm = [v >= NOT_MEASURED_VARIANCE or v == -1.0 for v in diag]

@@ -41,6 +41,7 @@ saved and the node destroyed before ``rclpy.try_shutdown()``).
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import sqlite3
@@ -82,6 +83,7 @@ from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.geometry.se3 import SE3
 from orasis_uncertainty.mapping.persistence import remove_stale_temporaries
+from orasis_uncertainty.ros import cli
 from orasis_uncertainty.ros import conversions as conv
 from orasis_uncertainty.ros.estimator_executor import (
     EXECUTOR_ENV,
@@ -815,11 +817,39 @@ def recovery_paths(map_file: str) -> list[str]:
     return [os.path.join(folder, name) for folder in (ros_home, tempfile.gettempdir())]
 
 
+USAGE = """usage: estimator [-h] [--ros-args [--params-file FILE] [-p NAME:=VALUE] ...]
+
+The estimator node: odometry and beacon observations in, beacon estimates (mean and
+covariance) out; topics, services and the refusal reasons are described in docs/node.md.
+Exit codes: 0 after SIGINT / SIGTERM (the map saved), 1 when the map could not be saved at
+shutdown (a recovery copy is named), 2 for a bad params file, bad parameters or a map_file
+that cannot be loaded. Deprecated parameter names still read (with a warning): """ + ", ".join(
+    f"{old} -> {new}" for old, new in DEPRECATED_ALIASES.items()
+)
+
+
+def help_rows() -> list[tuple[str, str, str, str, str]]:
+    """The parameter table of ``--help``: (name, type, default, unit, meaning)."""
+    return [(s.name, s.ros_type, json.dumps(s.default), s.unit, s.description) for s in PARAMETERS]
+
+
 def main(args: Sequence[str] | None = None) -> int:
-    """Entry point of the ``estimator`` executable. Returns 0 on SIGINT/SIGTERM, 1 when the
-    map could not be saved at shutdown, 2 for bad parameters or an unreadable map_file."""
+    """Entry point of the ``estimator`` executable. Returns 0 on SIGINT/SIGTERM (and for
+    ``--help``), 1 when the map could not be saved at shutdown, 2 for a bad params file, bad
+    parameters or an unreadable map_file."""
+    argv = list(args) if args is not None else list(sys.argv)
+    if cli.help_requested(argv):
+        cli.print_help(USAGE, help_rows())
+        return 0
+    if (err := cli.params_file_error(argv)) is not None:
+        print(f"estimator: {err}", file=sys.stderr)
+        return 2
     install_signal_handlers()
-    rclpy.init(args=list(args) if args is not None else sys.argv)
+    try:
+        rclpy.init(args=argv)
+    except Exception as exc:  # rcl refused the ROS arguments (it logs its own line too)
+        print(f"estimator: bad ROS arguments: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
     node: EstimatorNode | None = None
     executor = None
     code = 0
@@ -829,6 +859,11 @@ def main(args: Sequence[str] | None = None) -> int:
             # then only interrupts the node's construction, handled below as a clean stop.
             executor = make_executor()
             node = EstimatorNode()
+            problems = cli.override_warnings(
+                argv, node.get_fully_qualified_name(), node.has_parameter
+            )
+            if problems:
+                node.get_logger().warning("; ".join(problems))
             executor.add_node(node)
             node.get_logger().info(f"spinning on {type(executor).__name__}")
             spin(executor)

@@ -330,8 +330,45 @@ def _config_from_node(node) -> SimConfig:
     return SimConfig(**values)
 
 
+SIMULATOR_USAGE = """usage: simulator [-h] [--ros-args [--params-file FILE] [-p NAME:=VALUE] ...]
+
+The simulator node: a robot driving a loop among beacons, publishing odometry, range-bearing
+beacon observations and the ground truth (topics in the module docstring and docs/node.md).
+Exit codes: 0 at the end of `duration` or after SIGINT / SIGTERM, 2 for a bad params file or
+bad parameters."""
+
+
+def simulator_help_rows() -> list[tuple[str, str, str, str, str]]:
+    """The parameter table of ``--help``: (name, type, default, unit, meaning); the unit is
+    the bracketed part of the description."""
+    import json
+    import re
+
+    types = {bool: "bool", int: "integer", float: "double", str: "string"}
+    rows = []
+    defaults = SimConfig()
+    for f in fields(SimConfig):
+        default = getattr(defaults, f.name)
+        text = _DESCRIPTIONS[f.name]
+        m = re.search(r"\s*\[([^\]]*)\]\s*$", text)
+        unit = m.group(1) if m else ""
+        meaning = text[: m.start()] if m else text
+        rows.append((f.name, types[type(default)], json.dumps(default), unit, meaning))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``simulator`` executable."""
+    from orasis_uncertainty.ros import cli
+
+    argv = list(argv) if argv is not None else list(sys.argv)
+    if cli.help_requested(argv):
+        cli.print_help(SIMULATOR_USAGE, simulator_help_rows())
+        return 0
+    if (err := cli.params_file_error(argv)) is not None:
+        print(f"simulator: {err}", file=sys.stderr)
+        return 2
+
     import rclpy
     from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
     from nav_msgs.msg import Odometry
@@ -342,15 +379,28 @@ def main(argv: list[str] | None = None) -> int:
 
     from orasis_uncertainty.ros import conversions as conv
 
-    rclpy.init(args=argv if argv is not None else sys.argv)
+    try:
+        rclpy.init(args=argv)
+    except Exception as exc:  # rcl refused the ROS arguments (it logs its own line too)
+        print(f"simulator: bad ROS arguments: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
     node = rclpy.create_node("simulator")
     defaults = SimConfig()
-    for f in fields(SimConfig):
-        node.declare_parameter(
-            f.name,
-            getattr(defaults, f.name),
-            ParameterDescriptor(description=_DESCRIPTIONS[f.name]),
-        )
+    try:
+        for f in fields(SimConfig):
+            node.declare_parameter(
+                f.name,
+                getattr(defaults, f.name),
+                ParameterDescriptor(description=_DESCRIPTIONS[f.name]),
+            )
+    except Exception as exc:  # a value of the wrong type (rclpy's parameter exceptions)
+        print(f"simulator: {type(exc).__name__}: {exc}", file=sys.stderr)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        return 2
+    problems = cli.override_warnings(argv, node.get_fully_qualified_name(), node.has_parameter)
+    if problems:
+        node.get_logger().warning("; ".join(problems))
     try:
         sim = Simulation(_config_from_node(node))
     except ValueError as exc:
