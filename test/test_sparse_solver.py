@@ -174,5 +174,5 @@ def test_sparse_solver_reads_and_solves_sphere400_to_a_stationary_point():
     graph = SparseGraph(g.initial, np.zeros(len(g.initial), bool), [blk])
     report = graph.solve()
     assert report.converged
-    _H, grad, _cost = graph._linear_system()
+    _H, grad, _cost = graph.linear_system()
     assert np.abs(grad).max() < 1e-6

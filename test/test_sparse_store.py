@@ -146,20 +146,20 @@ def test_sparse_store_refuses_what_it_does_not_support_and_stays_unchanged(tmp_p
     for a, b, r in _events(2, seed=3, poses=6, beacons=1, outlier=False):
         sparse.add_relation(a, b, r)
     before = sparse.relation("x0", "x5")
-    motion = _ut(2, SE2(0.1, 0.0, 0.0).matrix(), np.eye(3) * 1e-4)
-    for call in (
-        lambda: sparse.advance("x5", motion),
-        lambda: sparse.marginalize("x2"),
-        lambda: sparse.remove_frame("x2"),
-        lambda: sparse.save(str(tmp_path / "m.db")),
-    ):
-        with pytest.raises(ValueError, match="sparse back end"):
-            call()
+    with pytest.raises(ValueError, match="sparse back end"):
+        sparse.save(str(tmp_path / "m.db"))
+    assert not (tmp_path / "m.db").exists()
     with pytest.raises(ValueError, match="batch mode"):
         SparseTransformStore(2, auto_solve=False)
+    with pytest.raises(ValueError, match="window"):
+        SparseTransformStore(2, window=10)
     _close_ut(sparse.relation("x0", "x5"), before, 0.0)
-    sparse.advance("x5", motion, keep_as="x5_old")  # keeping the old pose is supported
+    motion = _ut(2, SE2(0.1, 0.0, 0.0).matrix(), np.eye(3) * 1e-4)
+    sparse.advance("x5", motion, keep_as="x5_old")  # keeping the old pose
     assert "x5_old" in sparse and "x5" in sparse
+    with pytest.raises(ValueError, match="position-only"):
+        sparse.advance("b0", motion)  # bad input: refused, as by the dense store
+    assert "b0" in sparse
 
 
 def test_sparse_store_copy_is_independent():
@@ -191,3 +191,37 @@ def test_sparse_store_equals_the_dense_store_on_a_manhattan_prefix():
     for b in ("x37", "x99", "x149"):
         _close_ut(dense.relation("x0", b), sparse.relation("x0", b), 1e-8)
         _close_ut(dense.relation("x20", b), sparse.relation("x20", b), 1e-8)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_sparse_store_marginalize_and_advance_match_the_dense_store(dim):
+    dense, sparse = TransformStore(dim), SparseTransformStore(dim)
+    for a, b, r in _events(dim, seed=21, outlier=False):
+        dense.add_relation(a, b, r)
+        sparse.add_relation(a, b, r)
+    D = 3 if dim == 2 else 6
+    motion = _ut(
+        dim,
+        (SE2(0.3, 0.1, 0.05) if dim == 2 else SE3.from_xyz_rpy(0.3, 0.1, 0, 0, 0, 0.05)).matrix(),
+        np.eye(D) * 1e-3,
+    )
+    for s in (dense, sparse):
+        s.marginalize("x4")  # an inner pose, with a loop closure and beacons
+        s.advance("x13", motion)  # the newest pose moves on
+        s.advance("x0", motion)  # the anchor moves: the gauge moves to another frame
+    assert sparse.frames() == dense.frames()
+    # right after the marginalizations both are the same Gaussian (first order exact)
+    for a, b in [("x1", "x13"), ("x0", "b1"), ("x13", "b0"), ("x7", "x0")]:
+        _close_ut(dense.relation(a, b), sparse.relation(a, b), 1e-7)
+    md, cd = dense.joint_positions(["b0", "b2", "x9"], "x13")
+    ms, cs = sparse.joint_positions(["b0", "b2", "x9"], "x13")
+    np.testing.assert_allclose(ms, md, atol=1e-7)
+    np.testing.assert_allclose(cs, cd, atol=1e-9)
+    # a relation after the marginalization: both re-solve; the dense store keeps the whole map
+    # as its prior, this one only the marginalized frames' Schur complements: equal to first
+    # order in the change of linearization point
+    C = np.eye(D) * 1e-3
+    rel = dense.relation("x2", "x13")
+    for s in (dense, sparse):
+        s.add_relation("x2", "x13", _ut(dim, rel.mean.matrix(), C))
+    _close_ut(dense.relation("x1", "x13"), sparse.relation("x1", "x13"), 1e-6)

@@ -28,6 +28,7 @@ from orasis_uncertainty.geometry import se2, se3, so3
 
 __all__ = [
     "FactorBlock",
+    "PriorBlock",
     "between_terms",
     "exp_retract",
     "log_error",
@@ -184,3 +185,49 @@ def relative_positions(
     else:
         Jr[:, :, 3:] = so3.hat(p)
     return p, Ji, Jr
+
+
+@dataclass
+class PriorBlock:
+    """A Gaussian on several nodes left by a marginalization (a Schur complement, linearized
+    at ``T0``): whitened residual ``y = W [l_1; ...; l_k] + y0`` with ``l_i = Log(T0_i^-1 T_i)``
+    for a pose node (Jacobian ``Jr^-1(l_i)``) and ``l_i = p_i - p0_i`` for a point node
+    (additive, anchor axes). ``widths[i]`` columns of W belong to node i (0: the node was
+    the fixed anchor then, and does not enter)."""
+
+    nodes: np.ndarray
+    T0: np.ndarray
+    point: np.ndarray
+    widths: np.ndarray
+    W: np.ndarray
+    y0: np.ndarray
+
+    def remap(self, index: dict[int, int]) -> PriorBlock:
+        """The same prior with its nodes renamed through ``index``."""
+        nodes = np.array([index[int(n)] for n in self.nodes], dtype=np.int64)
+        return PriorBlock(nodes, self.T0, self.point, self.widths, self.W, self.y0)
+
+    def linearize(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Whitened residual (r,) and Jacobian (r, sum widths) at the nodes' means ``T``."""
+        d = T.shape[-1] - 1
+        locs, jacs = [], []
+        for k, nd in enumerate(self.nodes):
+            w = int(self.widths[k])
+            if not w:
+                continue
+            if self.point[k]:
+                locs.append(T[nd, :d, d] - self.T0[k, :d, d])
+                jacs.append(np.eye(w))
+            else:
+                E = _inverse(self.T0[k][None]) @ T[nd][None]
+                r = log_error(E)
+                locs.append(r[0])
+                jacs.append(_inv_jr(r)[0])
+        local = np.concatenate(locs) if locs else np.zeros(0)
+        J = np.zeros((len(local), len(local)))
+        c = 0
+        for Jk in jacs:
+            w = Jk.shape[0]
+            J[c : c + w, c : c + w] = Jk
+            c += w
+        return self.W @ local + self.y0, self.W @ J

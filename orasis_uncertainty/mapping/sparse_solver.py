@@ -34,6 +34,7 @@ import scipy.sparse.linalg as spla  # type: ignore[import-untyped]
 
 from orasis_uncertainty.mapping.factors import (
     FactorBlock,
+    PriorBlock,
     exp_retract,
     relative_positions,
     whitening,
@@ -72,19 +73,22 @@ class SparseGraph:
         T: np.ndarray,
         point: np.ndarray,
         blocks: list[FactorBlock],
-        anchor: int = 0,
+        anchor: int | None = 0,
+        priors: list[PriorBlock] | None = None,
     ) -> None:
         self.T = np.array(T, dtype=np.float64)
         self.n = self.T.shape[-1]
         self.d = self.n - 1
         self.D = 3 if self.d == 2 else 6
         self.point = np.asarray(point, dtype=bool).copy()
-        if self.point[anchor]:
+        if anchor is not None and self.point[anchor]:
             raise ValueError("anchor: a position-only node cannot be the gauge")
         self.blocks = blocks
-        self.anchor = int(anchor)
+        self.priors = list(priors or [])
+        self.anchor = None if anchor is None else int(anchor)
         dims = np.where(self.point, self.d, self.D)
-        dims[self.anchor] = 0  # fixed: no columns in the system
+        if self.anchor is not None:
+            dims[self.anchor] = 0  # fixed: no columns in the system
         self.dims = dims
         self.offset = np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(np.int64)
         self.size = int(dims.sum())
@@ -100,7 +104,8 @@ class SparseGraph:
         T: np.ndarray,
         point: np.ndarray,
         factors: list[tuple[int, int, str, np.ndarray, np.ndarray]],
-        anchor: int = 0,
+        anchor: int | None = 0,
+        priors: list[PriorBlock] | None = None,
     ) -> SparseGraph:
         """A graph from factors ``(parent node, child node, kind, Z, information)`` (kind
         "full" / "partial": between, "point": position-only; information D x D, or d x d for
@@ -129,7 +134,7 @@ class SparseGraph:
                 )
                 for fs in groups.values()
             ]
-        return cls(T, point, blocks, anchor)
+        return cls(T, point, blocks, anchor, priors)
 
     def positions(self, nodes: list[int], reference: int) -> tuple[np.ndarray, np.ndarray]:
         """``(mean (k, d), cov (k d, k d))`` of the nodes' positions in the reference node's
@@ -172,7 +177,7 @@ class SparseGraph:
     # ------------------------------------------------------------------ assembly
     def _block_entries(self, blk: FactorBlock):
         """Row and column indices of the Hessian entries of one factor block, in the order
-        :meth:`_linear_system` emits their values: (aa, bb, ab) blocks, each (k, m1, m2)."""
+        :meth:`linear_system` emits their values: (aa, bb, ab) blocks, each (k, m1, m2)."""
         da = self.D
         db = self.d if blk.kind == "point" else self.D
         ra = self.offset[blk.ia][:, None] + np.arange(da)
@@ -212,6 +217,18 @@ class SparseGraph:
             else np.zeros(0, bool)
         )
         ok_a &= ~diag_lower
+        # priors: dense blocks over their nodes' columns, upper triangle only
+        prow, pcol, pok = [], [], []
+        for pr in self.priors:
+            idx = self._prior_columns(pr)
+            r, c = np.meshgrid(idx, idx, indexing="ij")
+            prow.append(r.ravel())
+            pcol.append(c.ravel())
+            pok.append(((r >= 0) & (c >= 0) & (r <= c)).ravel())
+        if self.priors:
+            rows_a = np.concatenate([rows_a, *prow])
+            cols_a = np.concatenate([cols_a, *pcol])
+            ok_a = np.concatenate([ok_a, *pok])
         n = self.size
         key = cols_a[ok_a] * n + rows_a[ok_a]
         uniq, inv = np.unique(key, return_inverse=True)
@@ -223,6 +240,17 @@ class SparseGraph:
         self._slot = slot
         self._nnz = len(uniq)
 
+    def _prior_columns(self, pr: PriorBlock) -> np.ndarray:
+        """Global column of each of the prior's columns (-1 where the node is fixed now)."""
+        out = []
+        for nd, w in zip(pr.nodes, pr.widths, strict=True):
+            w = int(w)
+            if self.dims[nd]:
+                out.append(self.offset[nd] + np.arange(w))
+            else:
+                out.append(np.full(w, -1, dtype=np.int64))
+        return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
+
     def _diag_lower_masks(self, blk: FactorBlock):
         da = self.D
         db = self.d if blk.kind == "point" else self.D
@@ -231,9 +259,9 @@ class SparseGraph:
         low_b = np.broadcast_to(np.tril(np.ones((db, db), bool), -1), (k, db, db)).ravel()
         return [low_a, low_b, np.zeros(k * da * db, bool)]
 
-    def _linear_system(self) -> tuple[sp.csc_matrix, np.ndarray, float]:
+    def linear_system(self) -> tuple[sp.csc_matrix, np.ndarray, float]:
         """(upper triangle of H as CSC, gradient J^T y, cost) at the current means."""
-        if getattr(self, "_slot", None) is None:
+        if self._slot is None:
             self._pattern()
         vals: list[np.ndarray] = []
         gidx: list[np.ndarray] = []
@@ -250,6 +278,14 @@ class SparseGraph:
                 m = live[nodes]
                 gidx.append((self.offset[nodes[m]][:, None] + np.arange(J.shape[1])).ravel())
                 gval.append(np.einsum("kij,kj->ki", J[m], y[m]).ravel())
+        for pr in self.priors:
+            y, J = pr.linearize(self.T)
+            cost += 0.5 * float(y @ y)
+            vals.append((J.T @ J).ravel())
+            idx = self._prior_columns(pr)
+            keep = idx >= 0
+            gidx.append(idx[keep])
+            gval.append((J.T @ y)[keep])
         n = self.size
         assert self._slot is not None
         if vals:
@@ -324,7 +360,7 @@ class SparseGraph:
         self._columns.clear()
         it, converged, cost = 0, False, 0.0
         while it < max_iterations:
-            H, grad, cost = self._linear_system()
+            H, grad, cost = self.linear_system()
             fac = self._factorize(H)
             self._factor = fac
             it += 1
@@ -352,7 +388,7 @@ class SparseGraph:
         """Factorize ``H`` at the current means (no step): the covariances are then those of
         the linearization at this point (GTSAM's ``Marginals`` of these values)."""
         self._columns.clear()
-        H, _grad, _cost = self._linear_system()
+        H, _grad, _cost = self.linear_system()
         self._factor = self._factorize(H)
 
     # ------------------------------------------------------------------ covariances

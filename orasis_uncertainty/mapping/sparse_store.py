@@ -25,10 +25,16 @@ kept and the component marked dirty; ``relation``, ``joint_positions``,
 store's tolerance, from the current means). Joining two components solves both first and
 then the merged one (a join is the joining relation's only use: the optimum does not move).
 
+Marginalizing a frame (``marginalize``, ``remove_frame``, ``advance`` without ``keep_as``)
+solves the component, then turns the frame's relations into one Gaussian prior on its
+neighbours (a Schur complement at the optimum, formed with no frame fixed: relative
+information only), and drops the frame: the state stays linear in the frames and factors
+kept. Later solves relinearize every relation but those priors (the dense store instead
+freezes the whole map as its prior: the two agree right after a marginalization and to first
+order in the later change of linearization point).
+
 Not supported on this back end yet (a ValueError naming the operation, the store unchanged):
-marginalizing a frame (``marginalize``, ``remove_frame``, ``advance`` without ``keep_as``),
-filter mode and the sliding window, ``save``. ``advance(frame, motion, keep_as=name)`` works
-(it is a relation from the kept pose).
+filter mode and the sliding window, ``save``.
 """
 
 from __future__ import annotations
@@ -50,6 +56,9 @@ from orasis_uncertainty.mapping.store import (
 )
 
 __all__ = ["SparseComponent", "SparseTransformStore"]
+
+#: Name of a moving frame's old pose while ``advance`` marginalizes it (NUL: not a ROS name).
+_MOVED_PREFIX = "\x00moved:"
 
 
 class SparseComponent:
@@ -79,6 +88,8 @@ class SparseComponent:
         self._depth: list[int] = []  # depth in the tree (0: solved)
         self._up: list[list[int]] = []  # binary lifting: the 2^k-th tree ancestors
         self.graph: SparseGraph | None = None  # last solve (slots = its nodes, then)
+        #: Gaussians left by marginalizations (nodes as node ids, graph conventions)
+        self.priors: list[fg.PriorBlock] = []
 
     # -- bookkeeping ----------------------------------------------------------------------
     @property
@@ -251,7 +262,10 @@ class SparseComponent:
         changed then)."""
         slot = self.slot
         rows = [(slot[f.parent], slot[f.child], f.kind, f.Z, f.info) for f in factors]
-        graph = SparseGraph.from_factors(self.means(), self.point, rows, anchor=self.anchor)
+        priors = [p.remap(slot) for p in self.priors]
+        graph = SparseGraph.from_factors(
+            self.means(), self.point, rows, anchor=self.anchor, priors=priors
+        )
         report = graph.solve(max_iterations=max_iterations, tolerance=tolerance)
         d = self.g.dim
         for s in range(self.size):
@@ -280,8 +294,117 @@ class SparseComponent:
             self._append(node, Tx @ Tinv @ T, pt, -1, None, np.zeros((g.dof, g.dof)), 0)
         # (stale until the caller's solve: every frame is marked solved, with no graph)
         self.factors = self.factors + other.factors
+        self.priors = self.priors + other.priors
         self.graph = None
         self.dirty = True
+
+    def has_tree(self) -> bool:
+        """True if frames were added since the last solve."""
+        return any(p >= 0 for p in self._tparent)
+
+    def marginalize(self, s: int, factors: list[pg.Factor]) -> None:
+        """Remove slot s, keeping what it told about the others: its factors (``factors``,
+        every one that references it) and the priors on it, linearized at the current means,
+        become one Gaussian prior on its neighbours (Schur complement with its gradient term,
+        formed with no frame fixed, so it carries relative information only; if s is the
+        anchor, the gauge moves to the first other full frame). Call on a solved component
+        (no tree); ValueError if the frame's own information is singular (nothing changed
+        then)."""
+        g = self.g
+        node = self.nodes[s]
+        touching = [p for p in self.priors if node in p.nodes]
+        local = [s]
+        for f in factors:
+            for nd in (f.parent, f.child):
+                if self.slot[nd] not in local:
+                    local.append(self.slot[nd])
+        for p in touching:
+            for nd in p.nodes:
+                if self.slot[int(nd)] not in local:
+                    local.append(self.slot[int(nd)])
+        li = {sl: i for i, sl in enumerate(local)}
+        by_node = {self.nodes[sl]: i for sl, i in li.items()}
+        rows = [(by_node[f.parent], by_node[f.child], f.kind, f.Z, f.info) for f in factors]
+        Tl = np.stack([self._T[sl] for sl in local])
+        pl = np.array([self._point[sl] for sl in local], dtype=bool)
+        # no node fixed: the prior stays gauge-free (relative), so that fixing any anchor
+        # later gives covariances relative to it, as the dense store's re-anchoring does
+        graph = SparseGraph.from_factors(
+            Tl, pl, rows, anchor=None, priors=[p.remap(by_node) for p in touching]
+        )
+        Hu, grad, _cost = graph.linear_system()
+        H = Hu.toarray()
+        H = H + np.triu(H, 1).T
+        w0 = int(graph.dims[0])  # Schur complement of the frame's own dims
+        Hmm, Hmr = H[:w0, :w0], H[:w0, w0:]
+        try:
+            np.linalg.cholesky(Hmm)
+        except np.linalg.LinAlgError:
+            raise ValueError(
+                "frame: its information is singular; it cannot be marginalized"
+            ) from None
+        K = np.linalg.solve(Hmm, np.hstack([Hmr, grad[:w0, None]]))
+        Hp = H[w0:, w0:] - Hmr.T @ K[:, :-1]
+        gp = grad[w0:] - Hmr.T @ K[:, -1]
+        Hp = 0.5 * (Hp + Hp.T)
+        W = fg.whitening(Hp)
+        new_prior = None
+        if W.shape[0]:
+            y0 = np.linalg.lstsq(W.T, gp, rcond=None)[0]
+            keep = local[1:]
+            new_prior = fg.PriorBlock(
+                np.array([self.nodes[sl] for sl in keep], dtype=np.int64),
+                Tl[1:].copy(),
+                pl[1:].copy(),
+                np.array([int(graph.dims[i]) for i in range(1, len(local))], dtype=np.int64),
+                W,
+                y0,
+            )
+        # -- nothing fails below: change the component --
+        self.priors = [p for p in self.priors if node not in p.nodes]
+        if new_prior is not None:
+            self.priors.append(new_prior)
+        if s == self.anchor:
+            a = next(sl for sl in range(self.size) if sl != s and not self._point[sl])
+            self._reanchor(a)
+        order = [sl for sl in range(self.size) if sl != s]
+        anchor_node = self.nodes[self.anchor]
+        self.nodes = [self.nodes[sl] for sl in order]
+        self.slot = {nd: i for i, nd in enumerate(self.nodes)}
+        self._T = [self._T[sl] for sl in order]
+        self._point = [self._point[sl] for sl in order]
+        self._point_arr = np.array([*self._point, False], dtype=bool)
+        self.anchor = self.slot[anchor_node]
+        D = g.dof
+        n = len(order)
+        self._tparent = [-1] * n
+        self._G = [None] * n
+        self._N = [np.zeros((D, D)) for _ in range(n)]
+        self._root = list(range(n))
+        self._depth = [0] * n
+        self._up = [[-1] for _ in range(n)]
+        self.graph = None
+        self.dirty = True
+
+    def _reanchor(self, a: int) -> None:
+        """Express every mean (and the priors' linearization points) relative to slot a."""
+        g = self.g
+        d = g.dim
+        Ta_inv = g.inv1(self._T[a])
+        Ra = self._T[a][:d, :d].copy()
+        self._T = [Ta_inv @ T for T in self._T]
+        moved = []
+        for p in self.priors:
+            W = p.W.copy()
+            c = 0
+            for k, w in enumerate(p.widths):  # additive point columns: delta_old = R_a delta
+                if p.point[k] and w:
+                    W[:, c : c + w] = W[:, c : c + w] @ Ra
+                c += int(w)
+            T0 = np.stack([Ta_inv @ T for T in p.T0])
+            moved.append(fg.PriorBlock(p.nodes, T0, p.point, p.widths, W, p.y0))
+        self.priors = moved
+        self.anchor = a
 
     def __deepcopy__(self, memo: dict) -> SparseComponent:
         out = SparseComponent.__new__(SparseComponent)
@@ -442,14 +565,52 @@ class SparseTransformStore(TransformStore):
         )
 
     def advance(self, frame, motion, stamp=None, keep_as=None) -> None:
-        if keep_as is None:
-            self._node(frame, "frame")
-            raise self._unsupported("advance without keep_as (marginalizing the old pose)")
-        super().advance(frame, motion, stamp=stamp, keep_as=keep_as)
+        """As ``TransformStore.advance``: the frame moves (new pose = old pose o motion); the
+        old pose is kept as ``keep_as``, or marginalized (:meth:`marginalize`). The frame keeps
+        its place in ``frames()``."""
+        if keep_as is not None:
+            super().advance(frame, motion, stamp=stamp, keep_as=keep_as)
+            return
+        self._node(frame, "frame")
+        order = list(self._names)
+        old = f"{_MOVED_PREFIX}{frame}"
+        super().advance(frame, motion, stamp=stamp, keep_as=old)
+        self.marginalize(old)
+        place = order.index(frame)
+        names = [n for n in self._names if n != frame]
+        names.insert(place, frame)
+        self._names = {n: self._names[n] for n in names}
 
     def marginalize(self, frame: str) -> None:
-        self._node(frame, "frame")
-        raise self._unsupported("marginalize")
+        """Remove a frame, keeping what it told about the others: its relations become one
+        Gaussian prior on its neighbours, linearized at the batch optimum (a component with
+        relations added since its last solve is solved first). Later solves relinearize every
+        relation but that prior (the dense store instead keeps the whole map as the prior)."""
+        node = self._node(frame, "frame")
+        comp = self._sparse(node)
+        if comp.size > 1:
+            if comp.dirty or comp.has_tree():
+                comp.dirty = True
+                self._solve_component(comp)
+            fids = [
+                fid
+                for fid in comp.factors
+                if node in (self._factors[fid].parent, self._factors[fid].child)
+            ]
+            comp.marginalize(comp.slot[node], [self._factors[f] for f in fids])
+            gone = set(fids)
+            comp.factors = [f for f in comp.factors if f not in gone]
+            for fid in gone:
+                del self._factors[fid]
+        del self._names[frame]
+        del self._node_name[node]
+        del self._node_comp[node]
+        if comp.size > 1:
+            self._solve_component(comp)
+
+    def remove_frame(self, frame: str) -> None:
+        """Same as :meth:`marginalize`."""
+        self.marginalize(frame)
 
     def flush_window(self) -> None:
         return None
