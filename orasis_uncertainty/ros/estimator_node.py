@@ -52,13 +52,6 @@ from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from typing import Any
 
-if "numpy" not in sys.modules:
-    # The `estimator` executable (this module is what it imports first): one OpenBLAS thread
-    # unless the user set OPENBLAS_NUM_THREADS. The store's matrices are small; threaded BLAS
-    # made its keyframe update 2-5x slower on a 2-core machine. Read when numpy loads, so
-    # it only applies (and is only set) in a process that has not imported numpy yet.
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -79,6 +72,7 @@ from rclpy.qos import (
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
+from orasis_uncertainty.blas import bound_blas_threads
 from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.geometry.se3 import SE3
@@ -844,6 +838,9 @@ def main(args: Sequence[str] | None = None) -> int:
     if (err := cli.params_file_error(argv)) is not None:
         print(f"estimator: {err}", file=sys.stderr)
         return 2
+    # One BLAS thread unless the user set a count: the store's matrices are small, and
+    # threaded BLAS made its keyframe update 2-5x slower on a 2-core machine.
+    bound_blas_threads()
     install_signal_handlers()
     try:
         rclpy.init(args=argv)
