@@ -155,9 +155,10 @@ def test_two_runs_of_one_seed_give_the_same_table(ros_domain, tmp_path: Path):
     # move by up to a few millimetres with no input differing (not understood yet), so the
     # rows are compared to 5 mm and the verdict exactly.
     a, b = (r["beacons"] for r in runs)
-    assert [r["beacon"] for r in a] == [r["beacon"] for r in b]
+    counters = [r["summary"]["estimator_counters"] for r in runs]
+    assert [r["beacon"] for r in a] == [r["beacon"] for r in b], (counters, first, second)
     for ra, rb in zip(a, b, strict=True):
-        assert ra["error_m"] == pytest.approx(rb["error_m"], abs=5e-3), (first, second)
+        assert ra["error_m"] == pytest.approx(rb["error_m"], abs=5e-3), (counters, first, second)
         assert ra["bound_3sigma_m"] == pytest.approx(rb["bound_3sigma_m"], rel=0.02)
     assert runs[0]["summary"]["nees_verdict"] == runs[1]["summary"]["nees_verdict"]
     assert runs[0]["summary"]["estimator_counters"].get("accepted.odometry") == runs[1]["summary"][

@@ -178,22 +178,23 @@ def run_demo(
     beacon_messages: dict[str, int] = {}  # messages received per beacon
 
     def on_beacon(msg: Odometry) -> None:
-        try:
-            rel = conv.odometry_to_relation(msg, 2)
-        except conv.InvalidMessage:
+        # the node's own output, read as it is (the input limits of the conversions are for
+        # what comes in: a beacon estimate with a "not measured" yaw is no bad input)
+        cov36 = np.asarray(msg.pose.covariance, dtype=float)
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        if not (np.all(np.isfinite(cov36)) and math.isfinite(p.x) and math.isfinite(p.y)):
             return
-        cov36 = np.asarray(conv.transform_to_covariance(rel.transform))
+        stamp = _stamp_ns(msg.header.stamp) * 1e-9
         with result.lock:
-            beacon_messages[rel.child] = beacon_messages.get(rel.child, 0) + 1
-            if rel.stamp < result.beacon_stamps.get(rel.child, -math.inf):
+            name = msg.child_frame_id
+            beacon_messages[name] = beacon_messages.get(name, 0) + 1
+            if stamp < result.beacon_stamps.get(name, -math.inf):
                 return
-            result.beacon_stamps[rel.child] = rel.stamp
-            result.beacons[rel.child] = (
-                np.array([rel.transform.mean.x, rel.transform.mean.y]),
-                cov36[[0, 1, 6, 7]].reshape(2, 2),
-            )
+            result.beacon_stamps[name] = stamp
+            result.beacons[name] = (np.array([p.x, p.y]), cov36[[0, 1, 6, 7]].reshape(2, 2))
             if cov36[35] < conv.NOT_MEASURED_VARIANCE:
-                result.beacon_yaw[rel.child] = (float(rel.transform.mean.theta), float(cov36[35]))
+                yaw = 2.0 * math.atan2(q.z, q.w)
+                result.beacon_yaw[name] = (math.atan2(math.sin(yaw), math.cos(yaw)), cov36[35])
 
     def on_relation(msg: Odometry) -> None:
         if msg.header.frame_id == "odom" and msg.child_frame_id == "base_link":
