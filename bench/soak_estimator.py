@@ -15,9 +15,12 @@ control character, 10 kB long, or new every time (then stamped 5 s old); truncat
 script fails (exit 1) if a time jump is counted, a beacon is lost or an internal error
 counted.
 
-Printed every ``--report`` seconds: elapsed time, the node's resident memory (RSS), answers
-per second, answer latency (publish of an observation to receipt of its answer on
-``beacons``) p50 / p99 / max, beacons tracked, refusals. Memory is "flat after warm-up"
+Printed every ``--report`` seconds: elapsed time, the node's resident memory (RSS), the
+observations it accepted per second (its /diagnostics), answer latency (publish of an
+observation to receipt of the answer stamped with that observation's stamp on ``beacons``;
+an answer stamped newer, because odometry of the next step was taken first, is not
+matched, so "matched/s" is a lower bound of the answers) p50 / p99 / max, beacons tracked,
+refusals. Memory is "flat after warm-up"
 when the RSS of the last reports stays within a few MB.
 
     python bench/soak_estimator.py --minutes 30 --load 2
@@ -282,16 +285,17 @@ def main(argv: list[str] | None = None) -> int:
         f"{100 * args.hostile:g} % hostile); estimator pid {proc.pid}, log {workdir}"
     )
     print(
-        "| t [min] | RSS [MB] | answers/s | latency p50 [ms] | p99 [ms] | max [ms] "
-        "| beacons | refused | time jumps | internal errors |"
+        "| t [min] | RSS [MB] | accepted obs/s | matched/s | latency p50 [ms] | p99 [ms] "
+        "| max [ms] | beacons | refused | time jumps | internal errors |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     soak.t0 = time.time()
     end = soak.t0 + 60.0 * args.minutes
     next_report = soak.t0 + args.report
     k = 0
     failed = []
     last_answers = 0
+    last_accepted = int(soak.values.get("accepted.observation", "0"))
     last_report_t = soak.t0
     try:
         while time.time() < end and proc.poll() is None:
@@ -319,15 +323,18 @@ def main(argv: list[str] | None = None) -> int:
                     if lat.size
                     else (math.nan,) * 3
                 )
+                accepted = int(v.get("accepted.observation", "0"))
+                span = now - last_report_t
                 print(
                     f"| {(now - soak.t0) / 60:.1f} | {rss:.1f} | "
-                    f"{(answers - last_answers) / (now - last_report_t):.1f} | {p50:.2f} | "
+                    f"{(accepted - last_accepted) / span:.1f} | "
+                    f"{(answers - last_answers) / span:.1f} | {p50:.2f} | "
                     f"{p99:.2f} | {pmax:.1f} | {v.get('beacons_tracked')} | "
                     f"{v.get('rejected_total')} | {v.get('warnings.time_jump', '0')} | "
                     f"{v.get('rejected.internal_error', '0')} |",
                     flush=True,
                 )
-                last_answers, last_report_t = answers, now
+                last_answers, last_accepted, last_report_t = answers, accepted, now
                 next_report += args.report
                 if v.get("warnings.time_jump", "0") != "0":
                     failed.append("a time jump was believed")

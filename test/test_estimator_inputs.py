@@ -101,6 +101,33 @@ def test_a_lagging_odometry_queue_never_resets():
     assert est.beacons == ["B", "C"]
 
 
+def test_lagging_streams_with_old_hostile_inputs_never_reset():
+    # after a stall the odometry queue lags 4.5 s behind the observations while a hostile
+    # publisher sends observations of a known beacon stamped to agree with it: the lagging
+    # odometry is refused but is no evidence (its own stream never goes back), so one
+    # hostile kind alone cannot make the jump believed
+    est = running()
+    est.clock = lambda: 106.0
+    assert est.observe("base_link", "C", ut2(2, 1, 0), 106.0).accepted  # the clock vouches
+    for k in range(20):
+        t = 101.5 + 0.01 * k
+        assert est.odometry(ut2(0.1, 0, 0, (3 + k) * ODO_COV), t).reason == "bad_stamp"
+        assert est.observe("base_link", "C", ut2(2, 1, 0), t + 0.005).reason == "bad_stamp"
+    assert est.warnings["time_jump"] == 0
+    assert est.beacons == ["B", "C"]
+
+
+def test_an_old_input_on_a_new_stream_is_no_evidence():
+    est = running()
+    for k in range(10):
+        assert est.observe("base_link", f"N{k}", ut2(1, 1, 0), 10.0 + 0.01 * k).reason == (
+            "bad_stamp"
+        )
+        assert est.add_relation("B", f"R{k}", ut2(1, 0, 0), 10.0 + 0.01 * k).reason == "bad_stamp"
+    assert est.warnings["time_jump"] == 0
+    assert est.beacons == ["B", "C"]
+
+
 def test_a_jump_ahead_is_believed_on_evidence_or_when_the_clock_vouches():
     est = running()
     assert est.odometry(ut2(0.1, 0, 0, 2 * ODO_COV), 200.0).reason == "bad_stamp"

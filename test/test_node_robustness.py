@@ -297,7 +297,7 @@ def test_time_jump_backwards_resets_with_a_warning(ros, estimator_process):
     node.pub_odometry.publish(pose_stamped_msg("odom", 10.0, SE2(0, 0, 0), cov36_2d(C_OBS)))
     node.wait_count("rejected.bad_stamp", 1)
     assert node.values()["beacons"] == "jump_B"
-    node.pub_obs.publish(good("jump_C", stamp=10.02))
+    node.pub_obs.publish(good("jump_B", stamp=10.02))
     node.wait_count("rejected.bad_stamp", 2)
     node.pub_odometry.publish(pose_stamped_msg("odom", 10.04, SE2(0, 0, 0), cov36_2d(C_OBS)))
     v = node.wait_count("warnings.time_jump", 1)

@@ -21,7 +21,9 @@ store unchanged.
   - a negative stamp, or one more than ``max_stamp_lead`` seconds ahead of the clock
     (:attr:`Estimator.clock`, when set: the node's ROS clock) is ``"bad_stamp"``;
   - a stamp more than ``time_jump`` seconds away from the newest accepted stamp (either
-    way) is ``"bad_stamp"`` and kept as evidence of a time jump; the jump is believed once
+    way) is ``"bad_stamp"``; it is evidence of a time jump when it is ahead, or behind and
+    older than the last accepted input of its own stream (odometry, one beacon's
+    observations, one relation pair: a stream that went back); the jump is believed once
     ``time_jump_evidence`` such inputs agree (same direction, stamps within ``time_jump`` of
     each other, no input accepted on the old timeline in between) and, when the epoch has
     accepted more than one input kind (odometry, observations, relations), come from at
@@ -29,9 +31,9 @@ store unchanged.
     warning) and the input that completed the evidence is the first of the new epoch; a
     believed jump ahead (all streams silent for a while) is accepted as it is
     (``"time_leap"`` warning). A jump ahead that the clock vouches for (the stamp within
-    ``time_jump`` of it) needs no evidence. Overload cannot fake a jump: an input that is
-    late in its queue is alone against the accepted inputs of the other kind, which clear
-    the evidence;
+    ``time_jump`` of it) needs no evidence. Overload cannot fake a jump: an input late in
+    its queue is newer than its stream's last one, so it is refused but is no evidence,
+    and the accepted inputs of the other streams clear the evidence;
   - :meth:`Estimator.clock_jumped` (the node calls it when /clock goes back under
     ``use_sim_time``) resets at once.
 - An observation older than the newest odometry by more than ``max_observation_delay`` is
@@ -546,10 +548,14 @@ class Estimator:
             return self.reject("bad_stamp", f"stamp {stamp - now:.3g} s ahead of the clock")
         reset = leap = False
         newest = self._newest
+        last = self._stream_stamps.get(key)
         if newest is not None and abs(stamp - newest) > cfg.time_jump:
             ahead = stamp > newest
             vouched = ahead and now is not None and stamp >= now - cfg.time_jump
-            if not vouched and not self._believe_jump(key[0], stamp, ahead):
+            # evidence of a jump back: the input's own stream went back (a queue lagging
+            # under overload is late, never older than its stream's last input)
+            evidence = ahead or (last is not None and stamp < last)
+            if not vouched and not (evidence and self._believe_jump(key[0], stamp, ahead)):
                 gap = stamp - newest
                 return self.reject(
                     "bad_stamp",
@@ -563,7 +569,7 @@ class Estimator:
                 self.warnings["time_jump"] += 1
                 self._new_epoch()
                 reset = True
-        last = self._stream_stamps.get(key)
+                last = None
         if last is not None and (stamp < last or (strict and stamp == last)):
             return self.reject("out_of_order", f"stamp {stamp:.9f} after {last:.9f}")
         bucket = self._bucket(key)

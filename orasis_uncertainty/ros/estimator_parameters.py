@@ -474,7 +474,8 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         "time_jump_threshold",
         1.0,
         "Time policy: a stamp farther than this from the newest accepted one (either way) is "
-        "refused as bad_stamp and taken as evidence of a time jump; the jump is believed once "
+        "refused as bad_stamp, and is evidence of a time jump when it is ahead or older than "
+        "the last input of its own stream; the jump is believed once "
         "time_jump_evidence such inputs agree (same direction, within this of each other, "
         "nothing accepted on the old timeline in between; from two input kinds when more "
         "than one is in use): back (a bag loop) resets the store with a warning, ahead (a "
