@@ -143,27 +143,48 @@ def _demo_table(domain_id: int, tmp_path: Path, name: str) -> str:
 
 @pytest.mark.slow
 @pytest.mark.ros
-def test_two_runs_of_one_seed_give_the_same_table(ros_domain, tmp_path: Path):
+def test_two_runs_of_one_seed_print_the_same_table(ros_domain, tmp_path: Path):
     first = _demo_table(ros_domain.domain_id, tmp_path, "a")
     second = _demo_table(ros_domain.domain_id, tmp_path, "b")
     assert "verdict" in first
     runs = [json.loads((tmp_path / n / "demo.json").read_text()) for n in ("a", "b")]
+    counters = [r["summary"]["estimator_counters"] for r in runs]
+    assert first == second, (counters, first, second)
     for run in runs:
         assert run["summary"]["unconfirmed"] == {"odometry": 0, "observations": 0}
-    # The node gets exactly the same inputs in the same order (lock step). On a quiet machine
-    # the two tables are identical; under heavy load the node's final estimates were seen to
-    # move by up to a few millimetres with no input differing (not understood yet), so the
-    # rows are compared to 5 mm and the verdict exactly.
-    a, b = (r["beacons"] for r in runs)
-    counters = [r["summary"]["estimator_counters"] for r in runs]
-    assert [r["beacon"] for r in a] == [r["beacon"] for r in b], (counters, first, second)
-    for ra, rb in zip(a, b, strict=True):
-        assert ra["error_m"] == pytest.approx(rb["error_m"], abs=5e-3), (counters, first, second)
-        assert ra["bound_3sigma_m"] == pytest.approx(rb["bound_3sigma_m"], rel=0.02)
-    assert runs[0]["summary"]["nees_verdict"] == runs[1]["summary"]["nees_verdict"]
-    assert runs[0]["summary"]["estimator_counters"].get("accepted.odometry") == runs[1]["summary"][
-        "estimator_counters"
-    ].get("accepted.odometry")
+
+
+@pytest.mark.slow
+@pytest.mark.ros
+def test_the_demo_reports_what_the_pure_estimator_computes_from_the_same_inputs(
+    ros_domain, tmp_path: Path
+):
+    import numpy as np
+
+    from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
+    from orasis_uncertainty.geometry.se2 import SE2
+    from orasis_uncertainty.ros.simulator_node import SimConfig, Simulation
+    from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
+
+    _demo_table(ros_domain.domain_id, tmp_path, "a")
+    rows = json.loads((tmp_path / "a" / "demo.json").read_text())["beacons"]
+    # the same scene through the pure Estimator: anchor, every step, the closing message
+    sim = Simulation(SimConfig(seed=5, num_beacons=4, full_pose_fraction=0.34, duration=12.0))
+    est = Estimator(EstimatorConfig(output_frame="odom"))
+    est.odometry(UncertainTransform.from_parent_cov(SE2(0.0, 0.0, 0.0), np.eye(3) * 1e-9), 1000.0)
+    last = None
+    while sim.stamp - 1000.0 < 12.0 - 1e-9:
+        step = sim.step()
+        last = UncertainTransform.from_parent_cov(SE2(*step.odometry), step.odometry_parent_cov)
+        est.odometry(last, step.stamp)
+        for ob in step.observations:
+            est.observe("base_link", ob.beacon, ob.transform(), step.stamp)
+    est.odometry(last, sim.stamp + 1.0 / sim.config.rate)
+    truth = sim.beacons_in_odom()
+    for row in rows:
+        m = est.estimate(row["beacon"]).mean
+        error = float(np.hypot(m.x - truth[row["beacon"]][0], m.y - truth[row["beacon"]][1]))
+        assert row["error_m"] == pytest.approx(error, abs=1e-6), row["beacon"]
 
 
 def test_verdict_says_inside_below_or_above_and_what_it_means():

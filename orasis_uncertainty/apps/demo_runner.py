@@ -7,9 +7,11 @@ and a message processed later or lost would change its answers, so the demo goes
 (as the replay's online mode does): after each odometry message it waits until the node's
 relation ``odom:base_link`` carries that stamp (resending a lost message), after the
 observations of a step until the node's ``/diagnostics`` count of received observations has
-reached them. The node then sees exactly one sequence of inputs for a given seed, whatever the
-machine's load, and two runs print the same table. The pace is at most ``time_scale`` times
-real time. This module holds everything that touches rclpy.
+reached them; a closing odometry message without motion marks the end, so the final state is
+read from messages computed after every input. The node then sees exactly one sequence of
+inputs for a given seed, whatever the machine's load, and two runs print the same table, equal
+to the pure ``Estimator``'s on the same inputs. The pace is at most ``time_scale`` times real
+time. This module holds everything that touches rclpy.
 """
 
 from __future__ import annotations
@@ -57,8 +59,6 @@ ECHO_TIMEOUT_S = 10.0
 PROBE_FRAME = "orasis_demo_probe"
 #: Give up on the observations of a step after this long (counted, the run goes on).
 OBSERVATION_TIMEOUT_S = 10.0
-#: Periodic rounds of every beacon awaited after the last input (see run_demo's end).
-FINAL_ROUNDS = 10
 #: Simulated seconds between two points of the NEES history.
 HISTORY_PERIOD_S = 1.0
 
@@ -175,7 +175,6 @@ def run_demo(
     relation_ns = [-1]
     received_obs = [-1]
     received_odom = [-1]
-    beacon_messages: dict[str, int] = {}  # messages received per beacon
 
     def on_beacon(msg: Odometry) -> None:
         # the node's own output, read as it is (the input limits of the conversions are for
@@ -187,7 +186,6 @@ def run_demo(
         stamp = _stamp_ns(msg.header.stamp) * 1e-9
         with result.lock:
             name = msg.child_frame_id
-            beacon_messages[name] = beacon_messages.get(name, 0) + 1
             if stamp < result.beacon_stamps.get(name, -math.inf):
                 return
             result.beacon_stamps[name] = stamp
@@ -341,20 +339,26 @@ def run_demo(
             if progress and time.monotonic() - last_print >= 1.0:
                 last_print = time.monotonic()
                 print_progress(result, duration)
-        # the final state: every input is confirmed processed, and the node republishes every
-        # beacon at publish_rate. A message of the same stamp may still have been computed
-        # before the last observations were processed; the beacons topic has one writer, so
-        # its messages arrive in publishing order, and FINAL_ROUNDS more messages per beacon
-        # are from rounds that began after them.
-        final = sim.stamp
-        with result.lock:
-            seen = dict(beacon_messages)
+        # The final state. A periodic message stamped with the last step's stamp may have
+        # been computed before that step's observations were processed, and under load this
+        # node can lag far behind the node's 200 Hz rounds, so counting messages proves
+        # nothing. A closing odometry message one step later with the same pose (no motion)
+        # moves the node's stamp past everything: a message with that stamp was computed
+        # after every input.
+        closing_stamp = sim.stamp + 1.0 / cfg.rate
+        last_pose, last_cov = result.inputs.poses[-1], result.inputs.parent_covs[-1]
+        result.inputs.poses.append(last_pose.copy())
+        result.inputs.parent_covs.append(last_cov.copy())
+        if not send_odometry(odometry_message(closing_stamp, last_pose, last_cov), ECHO_TIMEOUT_S):
+            unconfirmed["odometry"] += 1
+        final = closing_stamp
 
-        def final_rounds() -> bool:
+        def final_round() -> bool:
             with result.lock:
-                return all(beacon_messages[b] >= n + FINAL_ROUNDS for b, n in seen.items())
+                stamps = list(result.beacon_stamps.values())
+            return bool(stamps) and all(st >= final - 1e-6 for st in stamps)
 
-        if not spin_until(final_rounds, 10.0):
+        if not spin_until(final_round, 10.0):
             unconfirmed["final_round"] = 1
         record_history(result, final)
     except KeyboardInterrupt:
