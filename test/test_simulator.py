@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from orasis_uncertainty.geometry import se2
-from orasis_uncertainty.ros.simulator_node import SimConfig, Simulation
+from orasis_uncertainty.simulation.simulator import SimConfig, Simulation
 from orasis_uncertainty.uncertainty.statistics import nees_band
 
 

@@ -19,7 +19,7 @@ from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.mapping.persistence import states_equal, store_state
 from orasis_uncertainty.mapping.store import TransformStore
-from orasis_uncertainty.ros.simulator_node import SimConfig, Simulation
+from orasis_uncertainty.simulation.simulator import SimConfig, Simulation
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 

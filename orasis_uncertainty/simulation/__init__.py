@@ -1,0 +1,2 @@
+"""Simulated worlds with ground truth (no ROS): what the simulator node publishes and the
+consistency studies run."""
