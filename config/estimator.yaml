@@ -42,6 +42,16 @@ estimator:
     sensor_frames: []
     sensor_mount_poses: []
     sensor_mount_variances: []
+    # noise law of the readings of each listed observing frame (base_frame or a sensor frame)
+    # (fixed): "range_bearing" evaluates sigma_r = a + b r, sigma_bearing and sigma_elevation
+    # at the *predicted* reading (for sensors that report covariances computed at the
+    # measurement); "as_given" (and every frame not listed) keeps the message's covariance.
+    # 4 coefficients per frame: a [m], b [m per m], bearing [rad], elevation [rad] (3D).
+    # Example (the simulator's defaults): ["base_link"], ["range_bearing"],
+    # [0.03, 0.02, 0.01, 0.01]
+    reading_model_frames: []
+    reading_models: []
+    reading_model_coefficients: []
     # -- robustness ---------------------------------------------------------------------------
     max_odometry_rate: 500.0      # Hz, flood limit (token bucket on the stamps)
     max_observation_rate: 100.0   # Hz per beacon

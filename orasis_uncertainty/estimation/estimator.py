@@ -84,6 +84,7 @@ import numpy as np
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.geometry.se3 import SE3
 from orasis_uncertainty.mapping.store import RelationResult, TransformStore
+from orasis_uncertainty.models.reading_model import RangeBearingModel
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
@@ -179,6 +180,11 @@ class EstimatorConfig:
     (right perturbation of the increment). Used when ``odometry_covariance ==
     "motion_model"``, and as the fallback when an odometry message has no usable covariance.
     ``sensor_mounts`` maps a sensor frame to D_base,sensor (an UncertainTransform).
+    ``reading_models`` maps an observing frame (``base_frame`` or a sensor frame) to the noise
+    law of its readings (:class:`~orasis_uncertainty.models.reading_model.RangeBearingModel`):
+    the translation covariance of each reading is then that law evaluated at the *predicted*
+    reading (see :meth:`Estimator.observe`); a frame without an entry takes readings' covariances
+    as given (``models.reading_model`` says when each applies).
     ``gate_probability`` >= 1 disables gating. ``window``: the store's sliding-window
     smoothing (``TransformStore(window=...)``): base poses that observed something are kept
     as keyframes and every ``window`` keyframes the window is re-solved by Gauss-Newton and
@@ -213,6 +219,7 @@ class EstimatorConfig:
     odom_frame: str = "odom"
     output_frame: str = ""
     sensor_mounts: dict[str, UncertainTransform] = field(default_factory=dict)
+    reading_models: dict[str, RangeBearingModel] = field(default_factory=dict)
     odometry_covariance: str = "difference"
     motion_noise: tuple[float, float, float, float] = (0.01, 0.001, 0.001, 0.01)
     motion_noise_floor: float = 1e-9
@@ -296,6 +303,16 @@ class EstimatorConfig:
                 raise ValueError(f"sensor_mounts: bad sensor frame name {frame!r}")
             if _dim_of(mount.mean) != self.dim:
                 raise ValueError(f"sensor_mounts[{frame!r}]: mount is not {self.dim}D")
+        for frame, model in self.reading_models.items():
+            if frame != self.base_frame and frame not in self.sensor_mounts:
+                raise ValueError(
+                    f"reading_models: frame {frame!r} is neither base_frame nor a sensor frame"
+                )
+            if not isinstance(model, RangeBearingModel):
+                raise ValueError(
+                    f"reading_models[{frame!r}]: expected a RangeBearingModel, "
+                    f"got {type(model).__name__}"
+                )
 
     @property
     def publish_frame(self) -> str:
@@ -734,6 +751,12 @@ class Estimator:
     ) -> Outcome:
         """Observation D_frame,beacon at ``stamp``; ``frame`` is the base or a mounted sensor.
 
+        A frame with a reading model (``config.reading_models``) has its reading's translation
+        covariance replaced by the model evaluated at the predicted point in that frame (the
+        store's D_base,beacon carried into the frame by the mount's mean; the measured point
+        for a beacon not known yet). The prediction is the map's before this reading, so it
+        does not depend on the reading's own noise; the store's iterated update then
+        relinearizes the relation with that covariance.
         A sensor observation becomes D_base,beacon = D_base,sensor o D_sensor,beacon (the
         mount's covariance is compounded in each time, i.e. treated as independent per
         observation). It is applied to the *current* base: an observation up to
@@ -760,8 +783,14 @@ class Estimator:
                 "stale", f"observation {self._odom_stamp - stamp:.3f} s older than odometry"
             )
         rel = observation
+        model = cfg.reading_models.get(frame)
+        if model is not None:
+            try:
+                rel = self._modelled(frame, beacon, observation, model)
+            except ValueError as exc:
+                return self.reject("store_error", f"reading model: {exc}")
         if frame != cfg.base_frame:
-            rel = cfg.sensor_mounts[frame].compound(observation, **self._method())
+            rel = cfg.sensor_mounts[frame].compound(rel, **self._method())
         try:
             if rel.is_partial and not self.store.has_frame(cfg.base_frame):
                 # a position-only relation cannot introduce its parent: until odometry
@@ -807,6 +836,35 @@ class Estimator:
         if frames + len(new) > cfg.max_frames:
             return self.reject("too_many_frames", f"already {frames} frames (max_frames)")
         return None
+
+    def _modelled(
+        self, frame: str, beacon: str, reading: UncertainTransform, model: RangeBearingModel
+    ) -> UncertainTransform:
+        """The reading with its translation covariance from ``model`` at the predicted point."""
+        cfg = self.config
+        d = cfg.dim
+        point = _is_point(reading, d)
+        if reading.is_partial and not point:
+            return reading  # a rank-deficient pose reading: the law does not describe it
+        mean = reading.mean
+        predicted = np.asarray(mean.translation, dtype=float)
+        store = self.store
+        base = cfg.base_frame
+        if store.has_frame(beacon) and store.has_frame(base) and store.connected(base, beacon):
+            seen = store.relation(base, beacon).mean
+            if frame != base:
+                seen = cfg.sensor_mounts[frame].mean.inverse() @ seen
+            predicted = np.asarray(seen.translation, dtype=float)
+        cov_t = model.point_covariance(predicted)
+        if point:
+            info = np.zeros((mean.dof, mean.dof))
+            info[:d, :d] = np.linalg.inv(cov_t)
+            return UncertainTransform.from_parent_information(mean, info)
+        cov = np.array(reading.parent_cov(), dtype=float)
+        cov[:d, :] = 0.0
+        cov[:, :d] = 0.0
+        cov[:d, :d] = cov_t
+        return UncertainTransform.from_parent_cov(mean, cov)
 
     def _gated(self, result: RelationResult, beacon: str | None, reset: bool) -> Outcome:
         """Count a gating rejection; the detail names the Mahalanobis distance and the bound."""

@@ -898,6 +898,57 @@ class TransformStore:
         cov *= 0.5
         return mean, cov
 
+    def joint_relations(self, a: str, frames: list[str]) -> tuple[list[Any], np.ndarray]:
+        """Means of D_a,f for every f in ``frames`` and the joint covariance of their errors.
+
+        The error vector stacks, per frame, the right perturbation of D_a,f (D = 3 / 6 values)
+        or, for a position-only frame, its translation error in a's coordinates (2 / 3 values,
+        the perturbation of ``relation(a, f)``'s translation); the covariance is that of the
+        whole stack, correlations included (what a joint NEES needs). The means are SE2 / SE3.
+        Same errors as :meth:`relation`; cost O(k^2) for k frames.
+        """
+        na = self._node(a, "a")
+        nodes = [self._node(f, "frames") for f in frames]
+        if len(set(nodes)) != len(nodes) or na in nodes:
+            raise ValueError("frames: must be distinct and must not contain a")
+        comp = self._node_comp[na]
+        for f, nd in zip(frames, nodes, strict=True):
+            if self._node_comp[nd] is not comp:
+                raise NotConnectedError(f"frames {a!r} and {f!r} are not connected")
+        if comp.point[comp.slot[na]]:
+            raise ValueError(f"a: frame {a!r} is position-only: relations from it are undefined")
+        if self.resolve_iterations is not None and any(
+            n[0] == _KEYFRAME_PREFIX[0] for n in (a, *frames)
+        ):
+            self._complete(comp)
+        if self.auto_solve and comp.dirty:
+            self._solve_component(comp)
+        g = self._g
+        D, d = g.dof, g.dim
+        sa = comp.slot[na]
+        slots = [sa] + [comp.slot[nd] for nd in nodes]
+        idx = np.concatenate([np.arange(s * D, (s + 1) * D) for s in slots])
+        P = comp.active_cov()[np.ix_(idx, idx)]
+        rows = []
+        means = []
+        Ta_inv = g.inv(comp.T[sa])
+        k = len(nodes)
+        for i, s in enumerate(slots[1:]):
+            Tab = Ta_inv @ comp.T[s]
+            J = np.zeros((D, (k + 1) * D))
+            J[:, :D] = -g.adjoint(g.inv(Tab))
+            J[:, (i + 1) * D : (i + 2) * D] = np.eye(D)
+            if comp.point[s]:
+                J = Tab[:d, :d] @ J[:d]  # translation error, rotated into a's coordinates
+                T = np.eye(g.n)
+                T[:d, d] = Tab[:d, d]
+                Tab = T
+            rows.append(J)
+            means.append(_SE2.from_matrix(Tab) if d == 2 else _SE3.from_matrix(Tab))
+        Jall = np.vstack(rows) if rows else np.zeros((0, (k + 1) * D))
+        C = Jall @ P @ Jall.T
+        return means, 0.5 * (C + C.T)
+
     def passable_probability(
         self, a: str, b: str, breadth: float, samples: int = 200_000, seed: int = 0
     ) -> float:

@@ -77,6 +77,7 @@ from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.geometry.se3 import SE3
 from orasis_uncertainty.mapping.persistence import remove_stale_temporaries
+from orasis_uncertainty.models.reading_model import reading_models_from_lists
 from orasis_uncertainty.ros import cli
 from orasis_uncertainty.ros import conversions as conv
 from orasis_uncertainty.ros.estimator_executor import (
@@ -400,6 +401,11 @@ class EstimatorNode(Node):
             odom_frame=self.odom_frame,
             output_frame=get("output_frame"),
             sensor_mounts=self._sensor_mounts(),
+            reading_models=reading_models_from_lists(
+                self.param("reading_model_frames"),
+                self.param("reading_models"),
+                self.param("reading_model_coefficients"),
+            ),
             odometry_covariance=get("odometry_covariance"),
             motion_noise=tuple(get("motion_noise")),
             motion_noise_floor=float(get("motion_noise_floor")),

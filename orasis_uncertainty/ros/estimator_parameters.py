@@ -26,6 +26,7 @@ from orasis_uncertainty.estimation.estimator import (
     RECOVERY_MAX_READINGS,
     frame_name_error,
 )
+from orasis_uncertainty.models.reading_model import COEFFICIENTS_PER_FRAME, READING_MODELS
 from orasis_uncertainty.ros import conversions as conv
 
 #: Periodic publishing is spread over timer ticks that each publish beacons for about this
@@ -145,6 +146,17 @@ def _default_cov_error(value: Any) -> str | None:
     except ValueError as exc:
         return str(exc)
     return None
+
+
+def _string_choices_error(options: tuple[str, ...]) -> Callable[[Any], str | None]:
+    def check(value: Any) -> str | None:
+        items = _string_list(value)
+        if items is None:
+            return "must be a string array"
+        bad = [v for v in items if v not in options]
+        return f"{bad[0]!r} is not one of {', '.join(options)}" if bad else None
+
+    return check
 
 
 def _choice(*options: str) -> Callable[[Any], str | None]:
@@ -438,6 +450,39 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         "convention); [] means exact mounts (fixed at start)",
         unit="m^2, rad^2",
         check=_floats_error(multiple=6),
+        dynamic_typing=True,
+        type_name="double_array",
+        read_only=True,
+    ),
+    ParameterSpec(
+        "reading_model_frames",
+        [],
+        "Observing frames (base_frame or sensor frames) whose readings follow a noise law "
+        "(reading_models); readings of other frames keep their covariance as given (fixed at "
+        "start)",
+        check=_sensor_frames_error,
+        dynamic_typing=True,
+        type_name="string_array",
+        read_only=True,
+    ),
+    ParameterSpec(
+        "reading_models",
+        [],
+        "Noise law of each reading_model_frames entry: 'range_bearing' (sigma_r = a + b r, "
+        "sigma_bearing, sigma_elevation, evaluated at the predicted reading: for sensors that "
+        "report covariances computed at the measurement) or 'as_given' (fixed at start)",
+        check=_string_choices_error(READING_MODELS),
+        dynamic_typing=True,
+        type_name="string_array",
+        read_only=True,
+    ),
+    ParameterSpec(
+        "reading_model_coefficients",
+        [],
+        "4 values per reading_model_frames entry: range sigma at zero range a [m], its growth "
+        "b [m per m], bearing sigma [rad], elevation sigma [rad, 3D] (fixed at start)",
+        unit="m, m/m, rad, rad",
+        check=_floats_error(multiple=COEFFICIENTS_PER_FRAME),
         dynamic_typing=True,
         type_name="double_array",
         read_only=True,
