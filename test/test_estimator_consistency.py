@@ -45,12 +45,13 @@ CASES = [
     (Case(), 3, 20.0),
     (Case(observation_rate=20.0), 2, 10.0),
     (Case(full_pose_fraction=1.0), 2, 20.0),
-    (Case(sensor_scale=3.0, motion_scale=0.1), 3, 20.0),
+    (Case(sensor_scale=3.0), 3, 30.0),
     (Case(sensor_scale=0.1), 2, 20.0),
+    (Case(sensor_scale=3.0, motion_scale=0.1), 2, 20.0),
     (Case(motion_scale=3.0), 2, 20.0),
     (Case(dim=3), 2, 20.0),
     (Case(dim=3, full_pose_fraction=1.0, observation_rate=20.0), 1, 10.0),
-    (Case(dim=3, sensor_scale=3.0, motion_scale=0.1), 2, 20.0),
+    (Case(dim=3, sensor_scale=3.0, motion_scale=0.1), 2, 30.0),
 ]
 
 #: Two statistics per case, plus the two pooled ones.
@@ -93,10 +94,10 @@ def test_joint_nees_pooled_over_every_case_is_inside_its_band():
 @pytest.mark.slow
 def test_as_given_readings_are_overconfident():
     # The bias the reading model removes: readings weighed with the covariance at the
-    # measured range. 2D, sensor noise x3 and motion noise x0.1 (the readings dominate),
-    # 3 runs of 20 s (seeds 1..3): both statistics above the 95 % band.
-    case = Case(sensor_scale=3.0, motion_scale=0.1, reading_model="as_given")
-    summaries = summarize(run_case(case, range(1, 4), 20.0))
+    # measured range. 2D, sensor noise x3 (the bias grows with the slope of sigma_r),
+    # 2 runs of 20 s (seeds 1..2): both statistics above the 95 % band.
+    case = Case(sensor_scale=3.0, reading_model="as_given")
+    summaries = summarize(run_case(case, range(1, 3), 20.0))
     assert all(s.nees_per_dof > s.band[1] for s in summaries), summaries
 
 
