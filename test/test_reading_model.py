@@ -30,6 +30,12 @@ def test_2d_covariance_is_the_range_bearing_propagation():
         np.testing.assert_allclose(MODEL.point_covariance(point), expected, atol=1e-15)
 
 
+def test_planar_covariances_are_the_point_covariances():
+    points = np.array([[3.0, 0.5], [-1.0, 2.0], [0.0, -0.3]])
+    expected = np.stack([MODEL.point_covariance(p) for p in points])
+    np.testing.assert_allclose(MODEL.planar_covariances(points), expected, atol=1e-15)
+
+
 def test_3d_covariance_matches_a_numerical_jacobian():
     r, b, e = 3.0, 0.7, -0.4
 

@@ -13,7 +13,9 @@ Both modes build one message stream from the dataset (:func:`build_stream`):
 - ``observations`` (nav_msgs/Odometry, header.frame_id = base, child = ``landmark_<subject>``):
   range-bearing readings, their range corrected for the camera's bearing-dependent range
   error (``motion_model.RangeCalibration``), as a position with the covariance of
-  ``motion_model.RangeBearingNoise``, yaw variance "not measured" (1e6).
+  ``motion_model.RangeBearingNoise`` at the measured range (as a sensor reports it), yaw
+  variance "not measured" (1e6). The estimator gets that noise law as the base frame's
+  reading model (``models.reading_model``) and evaluates it at its predicted range.
 
 ``--offline`` turns each message into the same core types with the same conversion functions
 the node uses (``ros/conversions.py``, on plain stand-in objects) and calls the pure

@@ -20,6 +20,7 @@ from orasis_uncertainty.datasets.mrclam_stream import (
     ReplayOptions,
     ReplayStream,
     estimator_config,
+    reading_model,
 )
 from orasis_uncertainty.estimation.estimator import Estimator
 from orasis_uncertainty.evaluation.mrclam_evaluation import ReplayResult
@@ -116,6 +117,15 @@ def node_parameters(options: ReplayOptions) -> dict[str, Any]:
         "relations": [f"{options.odom_frame}:{options.base_frame}"],
         "diagnostics_period": 0.05,
     }
+    model = reading_model(options)
+    params["reading_model_frames"] = [options.base_frame]
+    params["reading_models"] = ["range_bearing"]
+    params["reading_model_coefficients"] = [
+        model.range_sigma0,
+        model.range_sigma_slope,
+        model.bearing_sigma,
+        model.elevation,
+    ]
     if options.store_window is not None:
         params["store_window"] = int(options.store_window)
     # the node's 0 means "to convergence" (None in EstimatorConfig)

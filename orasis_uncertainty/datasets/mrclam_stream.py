@@ -11,7 +11,9 @@ messages the estimator gets, identical offline and over ROS:
 - ``observations`` (base -> ``landmark_<subject>``): range-bearing readings, their range
   corrected for the camera's bearing-dependent error (``motion_model.RangeCalibration``), as
   a position with the covariance of ``motion_model.RangeBearingNoise`` (inflated for the
-  readings' correlation in time), yaw "not measured".
+  readings' correlation in time) at the measured range, as a sensor reports it, yaw "not
+  measured". The estimator gets that noise law as the base frame's reading model
+  (:func:`reading_model`, ``models.reading_model``) and evaluates it at its predicted range.
 
 Plus what the evaluation needs (ground truth, dead reckoning on the fine command grid). No ROS
 here: the runners (:mod:`orasis_uncertainty.apps.replay_runners`) publish or call the
@@ -30,6 +32,7 @@ import numpy as np
 from orasis_uncertainty.datasets import mrclam
 from orasis_uncertainty.estimation.estimator import EstimatorConfig
 from orasis_uncertainty.models import motion_model as mm
+from orasis_uncertainty.models.reading_model import RangeBearingModel
 
 __all__ = [
     "ANCHOR_VARIANCE",
@@ -43,6 +46,7 @@ __all__ = [
     "estimator_config",
     "inflated_noise",
     "landmark_name",
+    "reading_model",
 ]
 
 #: Variance of the odometry at its first stamp (the odom origin), m^2 and rad^2.
@@ -294,6 +298,12 @@ def build_stream(options: ReplayOptions) -> ReplayStream:
     )
 
 
+def reading_model(options: ReplayOptions) -> RangeBearingModel:
+    """The readings' noise law (:func:`inflated_noise`) as the estimator's reading model."""
+    n = inflated_noise(options)
+    return RangeBearingModel(n.range_sigma0, n.range_sigma_slope, n.bearing_sigma)
+
+
 def estimator_config(options: ReplayOptions) -> EstimatorConfig:
     config = EstimatorConfig(
         dim=2,
@@ -301,6 +311,7 @@ def estimator_config(options: ReplayOptions) -> EstimatorConfig:
         odom_frame=options.odom_frame,
         output_frame=options.odom_frame,
         gate_probability=options.gate_probability,
+        reading_models={options.base_frame: reading_model(options)},
     )
     if options.store_window is not None:
         config = dataclasses.replace(config, window=int(options.store_window))

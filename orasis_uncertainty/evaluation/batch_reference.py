@@ -20,6 +20,7 @@ import numpy as np
 
 from orasis_uncertainty.blas import small_matrix_blas
 from orasis_uncertainty.geometry import se2 as g
+from orasis_uncertainty.models.reading_model import RangeBearingModel
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 
 __all__ = ["BatchInputs", "BatchReference", "batch_reference", "odometry_residual"]
@@ -39,7 +40,10 @@ class BatchInputs:
     ``poses`` (K, 3) base in odom and ``parent_covs`` (K, 3, 3) their ROS (parent-frame)
     covariances; reading m follows odometry message ``obs_after[m]`` and is of landmark
     ``obs_name[m]``, at ``obs_point[m]`` (2,) in the base frame with covariance
-    ``obs_cov[m]`` (2, 2). ``gate_probability`` is the estimator's chi-square gate."""
+    ``obs_cov[m]`` (2, 2). ``gate_probability`` is the estimator's chi-square gate.
+    ``reading_model``: the estimator's reading model of the base frame, if it has one; the
+    readings' information is then that law at the predicted reading of each iterate (instead
+    of ``obs_cov``, the covariance at the measured reading)."""
 
     poses: np.ndarray
     parent_covs: np.ndarray
@@ -48,9 +52,12 @@ class BatchInputs:
     obs_point: np.ndarray
     obs_cov: np.ndarray
     gate_probability: float
+    reading_model: RangeBearingModel | None = None
 
     @classmethod
-    def from_stream(cls, stream: Any, gate_probability: float) -> BatchInputs:
+    def from_stream(
+        cls, stream: Any, gate_probability: float, reading_model: RangeBearingModel | None = None
+    ) -> BatchInputs:
         """From any object with the attributes of the same names (a replay's stream)."""
         return cls(
             np.asarray(stream.poses, dtype=float),
@@ -60,6 +67,7 @@ class BatchInputs:
             np.asarray(stream.obs_point, dtype=float).reshape(-1, 2),
             np.asarray(stream.obs_cov, dtype=float).reshape(-1, 2, 2),
             float(gate_probability),
+            reading_model,
         )
 
 
@@ -77,7 +85,8 @@ def batch_reference(
     increments between consecutive unknown poses exactly as the estimator derives them from two
     messages (``"difference"``: D = P_a^-1 P_b, right covariance C_b - Ad(D^-1) C_a Ad(D^-1)^T)
     with the residual the store's between factor uses, Log(D^-1 T_a^-1 T_b) (right covariance),
-    and every observation with its covariance. Gauss-Newton to convergence, relinearizing
+    and every observation with its covariance (or ``reading_model`` at the predicted reading of
+    the iterate). Gauss-Newton to convergence, relinearizing
     everything (no marginalization); then the reading with the largest squared Mahalanobis
     distance, if it exceeds the estimator's gate, is dropped and the problem re-solved, up to
     ``gate_rounds`` times (one at a time, so that a gross error does not drag the good readings
@@ -104,8 +113,15 @@ def batch_reference(
     ad = g.adjoint(g.inverse(inc))
     inc_right = right[1:] - ad @ right[:-1] @ np.swapaxes(ad, 1, 2)
     inc_info = np.linalg.inv(0.5 * (inc_right + np.swapaxes(inc_right, 1, 2)) + np.eye(3) * 1e-15)
-    # Z^-1 as a left factor and the rotation R_z^T of D -> Z^-1 D (additive coordinates)
-    obs_info = np.linalg.inv(stream.obs_cov)
+    given_info = np.linalg.inv(stream.obs_cov)
+    model = stream.reading_model
+
+    def observation_info(local: np.ndarray, sel: np.ndarray) -> np.ndarray:
+        """Information of the readings ``sel`` predicted at ``local`` (base frame)."""
+        if model is None:
+            return given_info[sel]
+        return np.linalg.inv(model.planar_covariances(local))
+
     # initial values: dead reckoning, each landmark from its first reading
     x = poses.copy()
     lm = np.zeros((len(names), 2))
@@ -128,13 +144,14 @@ def batch_reference(
         d = lm[lm_of_obs[sel]] - p[:, :2]
         local = np.stack([cc * d[:, 0] + ss * d[:, 1], -ss * d[:, 0] + cc * d[:, 1]], axis=1)
         err = local - stream.obs_point[sel]
+        info = observation_info(local, sel)
         jac = np.zeros((sel.size, 2, 5))
         rt = np.stack([np.stack([cc, ss], 1), np.stack([-ss, cc], 1)], 1)  # R^T
         jac[:, :, 0:2] = -rt
         jac[:, 0, 2] = -ss * d[:, 0] + cc * d[:, 1]
         jac[:, 1, 2] = -cc * d[:, 0] - ss * d[:, 1]
         jac[:, :, 3:5] = rt
-        return err, jac
+        return err, jac, info
 
     for _round in range(max(gate_rounds, 1)):
         sel = np.flatnonzero(active)
@@ -150,7 +167,7 @@ def batch_reference(
             err, jac = odometry_residual(x[:-1], x[1:], inc)
             cols = 3 * np.arange(n_pose - 1)[:, None] + np.arange(6)[None, :]
             _accumulate(hessian, grad, cols, jac, inc_info, err)
-            err, jac = observation_terms(x, lm, sel)
+            err, jac, info = observation_terms(x, lm, sel)
             cols = np.concatenate(
                 [
                     3 * pose_of_obs[sel][:, None] + np.arange(3)[None, :],
@@ -158,15 +175,15 @@ def batch_reference(
                 ],
                 axis=1,
             )
-            _accumulate(hessian, grad, cols, jac, obs_info[sel], err)
+            _accumulate(hessian, grad, cols, jac, info, err)
             step = -np.linalg.solve(hessian, grad)
             x += step[: 3 * n_pose].reshape(n_pose, 3)
             x[:, 2] = g.wrap_angle(x[:, 2])
             lm += step[3 * n_pose :].reshape(-1, 2)
             if np.max(np.abs(step)) < 1e-7:
                 break
-        err, _ = observation_terms(x, lm, sel)
-        d2 = np.einsum("ki,kij,kj->k", err, obs_info[sel], err)
+        err, _, info = observation_terms(x, lm, sel)
+        d2 = np.einsum("ki,kij,kj->k", err, info, err)
         worst = int(np.argmax(d2))
         if d2[worst] <= gate:
             break

@@ -22,6 +22,7 @@ from orasis_uncertainty.datasets.mrclam_stream import (
     ANCHOR_VARIANCE,
     ReplayStream,
     estimator_config,
+    reading_model,
 )
 from orasis_uncertainty.evaluation import batch_reference as batch
 from orasis_uncertainty.evaluation import metrics as ev
@@ -135,9 +136,12 @@ def batch_reference(
     stream: ReplayStream, iterations: int = 30, gate_rounds: int = 50
 ) -> BatchReference:
     """Full-batch optimum of the replay's own inputs (:func:`evaluation.batch_reference.
-    batch_reference` of the stream, with the replay's gate and anchor variance)."""
+    batch_reference` of the stream, with the replay's gate, anchor variance and reading
+    model)."""
     return batch.batch_reference(
-        batch.BatchInputs.from_stream(stream, stream.options.gate_probability),
+        batch.BatchInputs.from_stream(
+            stream, stream.options.gate_probability, reading_model(stream.options)
+        ),
         iterations=iterations,
         gate_rounds=gate_rounds,
         anchor_variance=ANCHOR_VARIANCE,

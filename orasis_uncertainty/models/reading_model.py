@@ -90,6 +90,18 @@ class RangeBearingModel:
     def range_sigma(self, r: np.ndarray | float) -> np.ndarray:
         return self.range_sigma0 + self.range_sigma_slope * np.asarray(r, dtype=float)
 
+    def planar_covariances(self, points: np.ndarray) -> np.ndarray:
+        """(N, 2, 2) covariances of 2D readings of ``points`` (N, 2), as point_covariance."""
+        p = np.asarray(points, dtype=float)
+        r = np.maximum(np.hypot(p[:, 0], p[:, 1]), _MIN_RANGE)
+        u = p / r[:, None]
+        n = np.stack([-u[:, 1], u[:, 0]], axis=1)
+        radial = np.asarray(self.range_sigma(r)) ** 2
+        tangential = (r * self.bearing_sigma) ** 2
+        return radial[:, None, None] * (u[:, :, None] * u[:, None, :]) + tangential[
+            :, None, None
+        ] * (n[:, :, None] * n[:, None, :])
+
     def point_covariance(self, point: np.ndarray) -> np.ndarray:
         """(d, d) covariance of a reading of ``point`` (d = 2 or 3, sensor frame), first order.
 
