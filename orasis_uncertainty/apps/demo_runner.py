@@ -1,6 +1,6 @@
 """The ROS side of ``orasis-demo``: the simulated scene into an ``estimator`` node, in lock step.
 
-The scene is the ``simulator``'s (:class:`~orasis_uncertainty.ros.simulator_node.Simulation`,
+The scene is the ``simulator``'s (:class:`~orasis_uncertainty.simulation.simulator.Simulation`,
 a deterministic function of its seed), stepped here in simulated time and published into a
 freshly started ``estimator`` executable over its topics. The estimator subscribes best effort,
 and a message processed later or lost would change its answers, so the demo goes in lock step
@@ -98,6 +98,22 @@ def _spin_once(executor: Any, context: Any, stop: threading.Event, timeout: floa
         raise KeyboardInterrupt
 
 
+def reading_model_parameters(cfg: Any) -> dict[str, Any]:
+    """The estimator's reading model of base_link: the scene's sensor law (``cfg`` a
+    SimConfig). The simulator reports covariances at the measured range; the estimator
+    evaluates the law at its predicted range (``models.reading_model``)."""
+    return {
+        "reading_model_frames": [cfg.base_frame],
+        "reading_models": ["range_bearing"],
+        "reading_model_coefficients": [
+            float(cfg.range_sigma0),
+            float(cfg.range_sigma_slope),
+            float(cfg.bearing_sigma),
+            float(cfg.bearing_sigma),
+        ],
+    }
+
+
 def _write_params(path: Path, params: dict[str, Any]) -> None:
     lines = ["estimator:", "  ros__parameters:"]
     for key, value in params.items():
@@ -136,7 +152,7 @@ def run_demo(
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     from orasis_uncertainty.ros import conversions as conv
-    from orasis_uncertainty.ros.simulator_node import SimConfig, Simulation
+    from orasis_uncertainty.simulation.simulator import SimConfig, Simulation
 
     sim = Simulation(
         SimConfig(
@@ -160,7 +176,7 @@ def run_demo(
     }
     workdir = Path(tempfile.mkdtemp(prefix="orasis-demo-"))
     params_file = workdir / "estimator.yaml"
-    _write_params(params_file, ESTIMATOR_PARAMETERS)
+    _write_params(params_file, {**ESTIMATOR_PARAMETERS, **reading_model_parameters(cfg)})
     procs: list[subprocess.Popen] = []
     stop = threading.Event()
     previous_handlers = _catch_stop_signals(stop)
