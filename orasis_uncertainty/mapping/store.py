@@ -905,7 +905,8 @@ class TransformStore:
         or, for a position-only frame, its translation error in a's coordinates (2 / 3 values,
         the perturbation of ``relation(a, f)``'s translation); the covariance is that of the
         whole stack, correlations included (what a joint NEES needs). The means are SE2 / SE3.
-        Same errors as :meth:`relation`; cost O(k^2) for k frames.
+        Same errors as :meth:`relation` (:meth:`joint_positions` gives the positions alone,
+        in a's axes); cost O(k^2) for k frames.
         """
         na = self._node(a, "a")
         nodes = [self._node(f, "frames") for f in frames]
