@@ -161,8 +161,10 @@ def test_the_demo_reports_what_the_pure_estimator_computes_from_the_same_inputs(
 ):
     import numpy as np
 
+    from orasis_uncertainty.apps.demo_runner import reading_model_parameters
     from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
     from orasis_uncertainty.geometry.se2 import SE2
+    from orasis_uncertainty.models.reading_model import reading_models_from_lists
     from orasis_uncertainty.ros.simulator_node import SimConfig, Simulation
     from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
@@ -170,7 +172,18 @@ def test_the_demo_reports_what_the_pure_estimator_computes_from_the_same_inputs(
     rows = json.loads((tmp_path / "a" / "demo.json").read_text())["beacons"]
     # the same scene through the pure Estimator: anchor, every step, the closing message
     sim = Simulation(SimConfig(seed=5, num_beacons=4, full_pose_fraction=0.34, duration=12.0))
-    est = Estimator(EstimatorConfig(output_frame="odom"))
+    # the demo's reading model of base_link (the scene's sensor law), as the node gets it
+    models = reading_model_parameters(sim.config)
+    est = Estimator(
+        EstimatorConfig(
+            output_frame="odom",
+            reading_models=reading_models_from_lists(
+                models["reading_model_frames"],
+                models["reading_models"],
+                models["reading_model_coefficients"],
+            ),
+        )
+    )
     est.odometry(UncertainTransform.from_parent_cov(SE2(0.0, 0.0, 0.0), np.eye(3) * 1e-9), 1000.0)
     last = None
     while sim.stamp - 1000.0 < 12.0 - 1e-9:
