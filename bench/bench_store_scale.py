@@ -276,6 +276,34 @@ def run_gtsam(g: PoseGraphFile, queries: int, repeats: int) -> dict:
     }  # fmt: skip
 
 
+def run_online(spec: str) -> None:
+    """The store used online: every edge through ``add_relation`` (default gate), then
+    ``relation(x0, newest)``, which re-solves the batch problem whenever a loop closed (batch
+    mode has no incremental update): per-edge times. The estimate after each query is the
+    batch optimum of the edges accepted so far, by construction."""
+    from orasis_uncertainty.mapping.sparse_store import SparseTransformStore
+    from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
+
+    g = load_graph(spec)
+    mean = se2.SE2.from_matrix if g.dim == 2 else se3.SE3.from_matrix
+    store = SparseTransformStore(g.dim)
+    times = []
+    newest = 0
+    for k in range(len(g.i)):
+        W = g.sqrt_info[k]
+        rel = UncertainTransform(mean(g.Z[k]), np.linalg.inv(W.T @ W))
+        t0 = time.perf_counter()
+        store.add_relation(f"x{g.i[k]}", f"x{g.j[k]}", rel)
+        newest = max(newest, int(g.i[k]), int(g.j[k]))
+        store.relation("x0", f"x{newest}")
+        times.append(time.perf_counter() - t0)
+    t = np.array(times) * 1e3
+    print(
+        f"online {spec}: {len(t)} edges, per edge median {np.median(t):.2f} ms, "
+        f"p99 {np.percentile(t, 99):.1f} ms, max {t.max():.0f} ms, total {t.sum() / 1e3:.1f} s"
+    )
+
+
 def _child(args: argparse.Namespace) -> None:
     g = load_graph(args.graph)
     if args.child == "store-gated":
@@ -307,6 +335,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--store", action="store_true",
                     help="also run the store itself (SparseTransformStore: add_relation of "
                     "every edge, ungated and gated, then relation)")  # fmt: skip
+    ap.add_argument("--online", nargs="*", default=None, metavar="GRAPH",
+                    help="instead: feed these graphs edge by edge to the store, one "
+                    "relation(x0, newest) after each edge (e.g. manhattan@1000)")  # fmt: skip
     ap.add_argument("--child", choices=["ours", "store", "store-gated", "gtsam"],
                     help=argparse.SUPPRESS)  # fmt: skip
     ap.add_argument("--graph", help=argparse.SUPPRESS)
@@ -314,6 +345,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.child:
         _child(args)
+        return 0
+    if args.online is not None:
+        for spec in args.online:
+            run_online(spec)
         return 0
     rows = []
     store_rows = []
