@@ -97,10 +97,10 @@ def main(argv: list[str] | None = None) -> None:
     # ---- batches -----------------------------------------------------------------------
     pa = se2.exp(rng.normal(size=(n, 3)))
     pb = se2.exp(rng.normal(size=(n, 3)))
-    ba, bb = SE2Batch._make(pa), SE2Batch._make(pb)
+    ba, bb = SE2Batch.unchecked(pa), SE2Batch.unchecked(pb)
     Ra, ta = se3.exp(rng.normal(size=(n, 6)))
     Rb, tb = se3.exp(rng.normal(size=(n, 6)))
-    Ba, Bb = SE3Batch._make(Ra, ta), SE3Batch._make(Rb, tb)
+    Ba, Bb = SE3Batch.unchecked(Ra, ta), SE3Batch.unchecked(Rb, tb)
     batch_rows = [
         ("SE2", f"orasis se2.compose raw (N={n:.0e})", lambda: se2.compose(pa, pb)),
         ("SE2", f"orasis SE2Batch @ SE2Batch (N={n:.0e})", lambda: ba @ bb),

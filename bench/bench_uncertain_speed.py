@@ -79,7 +79,7 @@ def random_se2_batch(n: int, rng: np.random.Generator) -> UncertainTransformBatc
     d = rng.uniform(0.01, 0.1, (n, 3))
     covs[:, 0, 0], covs[:, 1, 1], covs[:, 2, 2] = d[:, 0], d[:, 1], d[:, 2]
     covs[:, 0, 1] = covs[:, 1, 0] = 0.3 * np.sqrt(d[:, 0] * d[:, 1])
-    return UncertainTransformBatch(SE2Batch._make(p), covs)
+    return UncertainTransformBatch(SE2Batch.unchecked(p), covs)
 
 
 def random_se3_batch(n: int, rng: np.random.Generator) -> UncertainTransformBatch:
@@ -88,7 +88,7 @@ def random_se3_batch(n: int, rng: np.random.Generator) -> UncertainTransformBatc
     covs = np.zeros((n, 6, 6))
     idx = np.arange(6)
     covs[:, idx, idx] = rng.uniform(0.01, 0.1, (n, 6))
-    return UncertainTransformBatch(SE3Batch._make(R, t), covs)
+    return UncertainTransformBatch(SE3Batch.unchecked(R, t), covs)
 
 
 def main() -> None:

@@ -33,7 +33,7 @@ def _random_cov(rng: np.random.Generator, d: int, scale: float) -> np.ndarray:
 
 
 def _pose3(rng: np.random.Generator) -> SE3:
-    return SE3._make(so3.exp(rng.standard_normal(3)), rng.standard_normal(3) * 2.0)
+    return SE3.unchecked(so3.exp(rng.standard_normal(3)), rng.standard_normal(3) * 2.0)
 
 
 def test_first_order_compound_matches_smith_cheeseman_reference():
@@ -185,8 +185,8 @@ def test_parent_cov_means_additive_position_and_fixed_axis_rotation_se3():
     z = rng.standard_normal((n, 6)) @ np.linalg.cholesky(Cp).T
     R = so3.exp(z[:, 3:]) @ m.rotation
     t = m.translation + z[:, :3]
-    xi = SE3Batch._make(R, t)
-    xi = SE3Batch._make(*_between_batch(m, xi))
+    xi = SE3Batch.unchecked(R, t)
+    xi = SE3Batch.unchecked(*_between_batch(m, xi))
     cov_mc = np.cov(xi.log().T)
     np.testing.assert_allclose(cov_mc, u.cov, atol=0.02 * np.abs(u.cov).max())
     # and the other way: samples of u (right perturbation) expressed as (dp, dphi)

@@ -33,6 +33,7 @@ __all__ = [
 
 
 def pyplot():
+    """matplotlib.pyplot on the Agg backend; ImportError naming the install when it is missing."""
     try:
         import matplotlib
 

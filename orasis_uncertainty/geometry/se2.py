@@ -60,7 +60,7 @@ __all__ = [
 DOF = 3
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
-_SERIES_T = 0.1  # below this |theta|, series replace cancelling closed forms
+SERIES_THRESHOLD = 0.1  # below this |theta|, series replace cancelling closed forms
 _cos = math.cos
 _sin = math.sin
 _new = object.__new__
@@ -185,29 +185,35 @@ def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return compose(inverse(a), b)
 
 
-def _coeffs(t: Any) -> tuple[Any, Any, Any, Any]:
+def jacobian_coeffs_float(w: float) -> tuple[float, float, float, float]:
+    """Scalar :func:`jacobian_coeffs` of one heading ``w`` (rad), in Python floats."""
+    w2 = w * w
+    if abs(w) < SERIES_THRESHOLD:
+        c = so3.series_b(w2)
+        return so3.series_a(w2), c * w, c, w * so3.series_c(w2)
+    s = _sin(w)
+    h = _sin(0.5 * w)
+    c = 2.0 * h * h / w2
+    return s / w, c * w, c, (w - s) / w2
+
+
+def jacobian_coeffs(t: Any) -> tuple[Any, Any, Any, Any]:
     """a = sin t/t, b = (1 - cos t)/t, c = (1 - cos t)/t^2, d = (t - sin t)/t^2, series-safe.
 
-    0-d input takes a scalar path (math module) and returns numpy float64 scalars.
+    0-d input takes the scalar path (:func:`jacobian_coeffs_float`) and returns numpy
+    float64 scalars.
     """
     if np.ndim(t) == 0:
-        tf = float(t)
-        t2 = tf * tf
-        if abs(tf) < _SERIES_T:
-            a, c, d = so3._series_a(t2), so3._series_b(t2), tf * so3._series_c(t2)
-        else:
-            s = math.sin(tf)
-            h = math.sin(0.5 * tf)
-            a, c, d = s / tf, 2.0 * h * h / t2, (tf - s) / t2
-        return np.float64(a), np.float64(c * tf), np.float64(c), np.float64(d)
+        a, b, c, d = jacobian_coeffs_float(float(t))
+        return np.float64(a), np.float64(b), np.float64(c), np.float64(d)
     t2 = t * t
-    small = np.abs(t) < _SERIES_T
+    small = np.abs(t) < SERIES_THRESHOLD
     ts = np.where(small, 1.0, t)
     s = np.sin(ts)
     h = np.sin(0.5 * ts)
-    a = np.where(small, so3._series_a(t2), s / ts)
-    c = np.where(small, so3._series_b(t2), 2.0 * h * h / (ts * ts))
-    d = np.where(small, t * so3._series_c(t2), (ts - s) / (ts * ts))
+    a = np.where(small, so3.series_a(t2), s / ts)
+    c = np.where(small, so3.series_b(t2), 2.0 * h * h / (ts * ts))
+    d = np.where(small, t * so3.series_c(t2), (ts - s) / (ts * ts))
     return a, c * t, c, d
 
 
@@ -219,7 +225,7 @@ def exp(xi: np.ndarray) -> np.ndarray:
     """
     xi = np.asarray(xi, dtype=np.float64)
     px, py, w = xi[..., 0], xi[..., 1], xi[..., 2]
-    a, b, _, _ = _coeffs(w)
+    a, b, _, _ = jacobian_coeffs(w)
     out = np.empty(xi.shape)
     out[..., 0] = a * px - b * py
     out[..., 1] = b * px + a * py
@@ -236,7 +242,7 @@ def log(p: np.ndarray) -> np.ndarray:
     x, y = p[..., 0], p[..., 1]
     w = wrap_angle(p[..., 2])
     half = 0.5 * w
-    small = np.abs(w) < _SERIES_T
+    small = np.abs(w) < SERIES_THRESHOLD
     hs = np.where(small, 1.0, half)
     w2 = w * w
     series = 1.0 - w2 / 12.0 * (1.0 + w2 / 60.0 * (1.0 + w2 / 42.0 * (1.0 + w2 / 40.0)))
@@ -330,7 +336,7 @@ def right_jacobian(xi: np.ndarray) -> np.ndarray:
     """
     xi = np.asarray(xi, dtype=np.float64)
     px, py, w = xi[..., 0], xi[..., 1], xi[..., 2]
-    a, b, c, d = _coeffs(w)
+    a, b, c, d = jacobian_coeffs(w)
     out = np.zeros((*xi.shape[:-1], 3, 3))
     out[..., 0, 0] = a
     out[..., 0, 1] = b
@@ -346,7 +352,7 @@ def left_jacobian(xi: np.ndarray) -> np.ndarray:
     """Left Jacobian of Exp (Sola 2018, App. C), ``Jl(xi) = Jr(-xi)``, (..., 3, 3)."""
     xi = np.asarray(xi, dtype=np.float64)
     px, py, w = xi[..., 0], xi[..., 1], xi[..., 2]
-    a, b, c, d = _coeffs(w)
+    a, b, c, d = jacobian_coeffs(w)
     out = np.zeros((*xi.shape[:-1], 3, 3))
     out[..., 0, 0] = a
     out[..., 0, 1] = -b
@@ -426,7 +432,7 @@ class SE2:
     """A planar rigid transform ``(x, y, theta)``, theta in (-pi, pi] (see module docstring).
 
     ``SE2(x, y, theta)`` validates (finite numbers) and wraps theta. Results of operations
-    are built with the unchecked :meth:`_make`, so single-pose arithmetic stays cheap.
+    are built with :meth:`unchecked` (no validation), so single-pose arithmetic stays cheap.
     Right perturbation: ``T Exp(xi)``; tangent order (x, y, theta).
     """
 
@@ -446,7 +452,7 @@ class SE2:
         self._t = tf if -_PI < tf <= _PI else _PI - (_PI - tf) % _TWO_PI
 
     @classmethod
-    def _make(cls, x: float, y: float, theta: float) -> SE2:
+    def unchecked(cls, x: float, y: float, theta: float) -> SE2:
         """Unchecked constructor for internal results (theta must already be in (-pi, pi])."""
         obj = object.__new__(cls)
         obj._x = x
@@ -458,7 +464,7 @@ class SE2:
     @classmethod
     def identity(cls) -> SE2:
         """The identity transform."""
-        return cls._make(0.0, 0.0, 0.0)
+        return cls.unchecked(0.0, 0.0, 0.0)
 
     @classmethod
     def from_matrix(cls, M: Any) -> SE2:
@@ -468,7 +474,7 @@ class SE2:
         if abs(M[2, 0]) > 1e-9 or abs(M[2, 1]) > 1e-9 or abs(M[2, 2] - 1.0) > 1e-9:
             raise ValueError(f"M: last row must be (0, 0, 1), got {M[2].tolist()}")
         th = math.atan2(M[1, 0], M[0, 0])
-        return cls._make(float(M[0, 2]), float(M[1, 2]), _PI if th == -_PI else th)
+        return cls.unchecked(float(M[0, 2]), float(M[1, 2]), _PI if th == -_PI else th)
 
     @classmethod
     def from_array(cls, p: Any) -> SE2:
@@ -489,7 +495,7 @@ class SE2:
             h = math.sin(0.5 * w)
             a = math.sin(w) / w
             b = 2.0 * h * h / w
-        return cls._make(a * px - b * py, b * px + a * py, wrap_angle(w))
+        return cls.unchecked(a * px - b * py, b * px + a * py, wrap_angle(w))
 
     # -- properties ---------------------------------------------------------------------
     @property
@@ -548,7 +554,7 @@ class SE2:
             obj._t = th
             return obj
         if isinstance(other, SE2Batch):
-            return SE2Batch._make(compose(self.to_array(), other._p))
+            return SE2Batch.unchecked(compose(self.to_array(), other._p))
         if isinstance(other, np.ndarray | list | tuple):
             pts = check_finite("point", other)
             if pts.ndim == 0 or pts.shape[-1] != 2:
@@ -650,7 +656,7 @@ class SE2Batch:
         self._p = p
 
     @classmethod
-    def _make(cls, p: np.ndarray) -> SE2Batch:
+    def unchecked(cls, p: np.ndarray) -> SE2Batch:
         """Unchecked constructor from an (N, 3) array (theta already wrapped); no copy."""
         obj = object.__new__(cls)
         obj._p = p
@@ -661,7 +667,7 @@ class SE2Batch:
         """From an (N, 3) array ``[x, y, theta]`` (validated, copied, theta wrapped)."""
         p = check_finite("poses", check_shape("poses", p, (None, 3))).copy()
         p[:, 2] = wrap_angle(p[:, 2])
-        return cls._make(p)
+        return cls.unchecked(p)
 
     @classmethod
     def from_list(cls, poses: Iterable[SE2]) -> SE2Batch:
@@ -671,7 +677,7 @@ class SE2Batch:
             if not isinstance(p, SE2):
                 raise ValueError(f"poses[{i}]: expected SE2, got {type(p).__name__}")
             rows.append((p._x, p._y, p._t))
-        return cls._make(np.array(rows, dtype=np.float64).reshape(-1, 3))
+        return cls.unchecked(np.array(rows, dtype=np.float64).reshape(-1, 3))
 
     @classmethod
     def stack(cls, items: Sequence[SE2 | SE2Batch]) -> SE2Batch:
@@ -685,26 +691,26 @@ class SE2Batch:
             else:
                 raise ValueError(f"items[{i}]: expected SE2 or SE2Batch, got {type(it).__name__}")
         if not parts:
-            return cls._make(np.empty((0, 3)))
-        return cls._make(np.concatenate(parts, axis=0))
+            return cls.unchecked(np.empty((0, 3)))
+        return cls.unchecked(np.concatenate(parts, axis=0))
 
     @classmethod
     def identity(cls, n: int) -> SE2Batch:
         """``n`` identity poses."""
-        return cls._make(np.zeros((int(n), 3)))
+        return cls.unchecked(np.zeros((int(n), 3)))
 
     @classmethod
     def exp(cls, xi: Any) -> SE2Batch:
         """``Exp`` of (N, 3) tangents (validated)."""
         xi = check_finite("xi", check_shape("xi", xi, (None, 3)))
-        return cls._make(exp(xi))
+        return cls.unchecked(exp(xi))
 
     @classmethod
     def from_matrix(cls, M: Any) -> SE2Batch:
         """From (N, 3, 3) homogeneous matrices (rotation blocks validated)."""
         M = check_finite("M", check_shape("M", M, (None, 3, 3)))
         check_rotation("M[:, :2, :2]", M[:, :2, :2])
-        return cls._make(from_matrix(M))
+        return cls.unchecked(from_matrix(M))
 
     # -- access -------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -713,12 +719,12 @@ class SE2Batch:
     def __getitem__(self, idx: Any) -> SE2 | SE2Batch:
         if isinstance(idx, int | np.integer):
             r = self._p[idx]
-            return SE2._make(float(r[0]), float(r[1]), float(r[2]))
-        return SE2Batch._make(self._p[idx].reshape(-1, 3))
+            return SE2.unchecked(float(r[0]), float(r[1]), float(r[2]))
+        return SE2Batch.unchecked(self._p[idx].reshape(-1, 3))
 
     def __iter__(self):
         for r in self._p.tolist():
-            yield SE2._make(r[0], r[1], r[2])
+            yield SE2.unchecked(r[0], r[1], r[2])
 
     @property
     def x(self) -> np.ndarray:
@@ -759,8 +765,8 @@ class SE2Batch:
         if isinstance(other, SE2Batch):
             if len(other) != len(self):
                 raise ValueError(f"other: batch length {len(other)} != {len(self)}")
-            return SE2Batch._make(compose(self._p, other._p))
-        return SE2Batch._make(compose(self._p, other.to_array()))
+            return SE2Batch.unchecked(compose(self._p, other._p))
+        return SE2Batch.unchecked(compose(self._p, other.to_array()))
 
     def __matmul__(self, other: Any) -> Any:
         if isinstance(other, SE2 | SE2Batch):
@@ -769,16 +775,16 @@ class SE2Batch:
 
     def __rmatmul__(self, other: Any) -> Any:
         if isinstance(other, SE2):
-            return SE2Batch._make(compose(other.to_array(), self._p))
+            return SE2Batch.unchecked(compose(other.to_array(), self._p))
         return NotImplemented
 
     def inverse(self) -> SE2Batch:
-        return SE2Batch._make(inverse(self._p))
+        return SE2Batch.unchecked(inverse(self._p))
 
     def between(self, other: SE2 | SE2Batch) -> SE2Batch:
         """Element-wise ``self[i]^-1 other[i]``."""
         o = other._p if isinstance(other, SE2Batch) else other.to_array()
-        return SE2Batch._make(between(self._p, o))
+        return SE2Batch.unchecked(between(self._p, o))
 
     def log(self) -> np.ndarray:
         """(N, 3) tangents."""

@@ -109,19 +109,19 @@ def _cross3(a: tuple, b: tuple) -> tuple[float, float, float]:
 def _exp_single(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Scalar-code :func:`exp` of one tangent (6,)."""
     x, y, z, wx, wy, wz = xi.tolist()
-    _, B, C = so3._coeffs_float(wx * wx + wy * wy + wz * wz)
+    _, B, C = so3.exp_coeffs_float(wx * wx + wy * wy + wz * wz)
     phi, rho = (wx, wy, wz), (x, y, z)
     pr = _cross3(phi, rho)
     ppr = _cross3(phi, pr)
-    R = np.array(so3._exp_rows(wx, wy, wz))
+    R = np.array(so3.exp_rows(wx, wy, wz))
     t = np.array([rho[i] + B * pr[i] + C * ppr[i] for i in range(3)])
     return R, t
 
 
 def _log_single(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Scalar-code :func:`log` of one pose."""
-    phi = tuple(so3._log_single(R).tolist())
-    D = so3._inv_coeff_float(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+    phi = tuple(so3.log_one(R).tolist())
+    D = so3.log_coeff_float(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
     tt = tuple(t.tolist())
     pt = _cross3(phi, tt)
     ppt = _cross3(phi, pt)
@@ -138,7 +138,7 @@ def exp(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return _exp_single(xi)
     rho, phi = xi[..., :3], xi[..., 3:]
     t2 = np.einsum("...i,...i->...", phi, phi)
-    A, B, C = so3._coeffs(t2, np.sqrt(t2))
+    A, B, C = so3.exp_coeffs(t2, np.sqrt(t2))
     K = so3.hat(phi)
     R = _EYE3 + A[..., None, None] * K + B[..., None, None] * (K @ K)
     pr = _cross(phi, rho)
@@ -158,7 +158,7 @@ def log(R: np.ndarray, t: np.ndarray) -> np.ndarray:
         return _log_single(R, t)
     phi = so3.log(R)
     t2 = np.einsum("...i,...i->...", phi, phi)
-    D = so3._inv_coeff(t2, np.sqrt(t2))
+    D = so3.log_coeff(t2, np.sqrt(t2))
     pt = _cross(phi, t)
     rho = t - 0.5 * pt + D[..., None] * _cross(phi, pt)
     return np.concatenate([rho, phi], axis=-1)
@@ -232,14 +232,14 @@ def _series_q3(t2: Any) -> Any:
     return 1.0 / 120.0 - t2 / 2520.0 * (1.0 - t2 / 48.0 * (1.0 - t2 / 82.5 * (1.0 - t2 / 124.8)))
 
 
-def _q_coeffs(t2: Any) -> tuple[Any, Any, Any]:
+def q_coeffs(t2: Any) -> tuple[Any, Any, Any]:
     """Coefficients of Barfoot's Q: c1 = (t - sin t)/t^3, c2 = (t^2 + 2 cos t - 2)/(2 t^4),
     c3 = (2 t - 3 sin t + t cos t)/(2 t^5); Taylor series below |t| = 0.2."""
     if np.ndim(t2) == 0:
         t2 = float(t2)
         t = math.sqrt(t2)
         if t < _SERIES_T:
-            c1, c2, c3 = so3._series_c(t2), _series_q2(t2), _series_q3(t2)
+            c1, c2, c3 = so3.series_c(t2), _series_q2(t2), _series_q3(t2)
         else:
             s, c = math.sin(t), math.cos(t)
             c1 = (t - s) / (t2 * t)
@@ -251,7 +251,7 @@ def _q_coeffs(t2: Any) -> tuple[Any, Any, Any]:
     ts = np.where(small, 1.0, t)
     s, c = np.sin(ts), np.cos(ts)
     ts2 = ts * ts
-    c1 = np.where(small, so3._series_c(t2), (ts - s) / (ts2 * ts))
+    c1 = np.where(small, so3.series_c(t2), (ts - s) / (ts2 * ts))
     c2 = np.where(small, _series_q2(t2), (ts2 + 2.0 * c - 2.0) / (2.0 * ts2 * ts2))
     c3 = np.where(small, _series_q3(t2), (2.0 * ts - 3.0 * s + ts * c) / (2.0 * ts2 * ts2 * ts))
     return c1, c2, c3
@@ -260,7 +260,7 @@ def _q_coeffs(t2: Any) -> tuple[Any, Any, Any]:
 def _q_matrix(rho: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """Barfoot's Q(rho, phi) (Barfoot & Furgale, T-RO 2014; Sola 2018 App. D), (..., 3, 3)."""
     t2 = np.einsum("...i,...i->...", phi, phi)
-    c1, c2, c3 = _q_coeffs(t2)
+    c1, c2, c3 = q_coeffs(t2)
     P = so3.hat(rho)
     F = so3.hat(phi)
     FP = F @ P
@@ -358,7 +358,7 @@ class _RotationTranslation:
     _t: np.ndarray
 
     @classmethod
-    def _make(cls, R: np.ndarray, t: np.ndarray) -> Self:
+    def unchecked(cls, R: np.ndarray, t: np.ndarray) -> Self:
         """Unchecked constructor for internal results; takes ownership of the arrays."""
         obj = object.__new__(cls)
         obj._R = R
@@ -405,7 +405,7 @@ class SE3(_RotationTranslation):
 
     ``SE3(rotation=None, translation=None)`` validates (orthonormal rotation within 1e-6,
     det +1, finite translation); missing parts are identity / zero. Results of operations
-    use the unchecked :meth:`_make`. Right perturbation ``T Exp(xi)``, tangent
+    use :meth:`unchecked` (no validation). Right perturbation ``T Exp(xi)``, tangent
     ``(x, y, z, rx, ry, rz)``. Quaternions are (x, y, z, w) as in ROS.
     """
 
@@ -424,7 +424,7 @@ class SE3(_RotationTranslation):
     # -- constructors -------------------------------------------------------------------
     @classmethod
     def identity(cls) -> SE3:
-        return cls._make(np.eye(3), np.zeros(3))
+        return cls.unchecked(np.eye(3), np.zeros(3))
 
     @classmethod
     def from_rotation_translation(cls, R: Any, t: Any) -> SE3:
@@ -438,7 +438,7 @@ class SE3(_RotationTranslation):
         if np.abs(M[3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 1e-9:
             raise ValueError(f"M: last row must be (0, 0, 0, 1), got {M[3].tolist()}")
         R = check_rotation("M[:3, :3]", M[:3, :3]).copy()
-        return cls._make(R, M[:3, 3].copy())
+        return cls.unchecked(R, M[:3, 3].copy())
 
     @classmethod
     def from_xyz_rpy(
@@ -446,7 +446,7 @@ class SE3(_RotationTranslation):
     ) -> SE3:
         """From a position and fixed-axis angles (ROS): ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
         v = check_finite("xyz_rpy", [x, y, z, roll, pitch, yaw])
-        return cls._make(so3.from_rpy(v[3], v[4], v[5]), v[:3].copy())
+        return cls.unchecked(so3.from_rpy(v[3], v[4], v[5]), v[:3].copy())
 
     @classmethod
     def from_quaternion(cls, translation: Any, quaternion: Any) -> SE3:
@@ -458,14 +458,14 @@ class SE3(_RotationTranslation):
         t = _check_translation("translation", translation)
         q = check_quaternion("quaternion", check_shape("quaternion", quaternion, (4,)))
         q = q / np.sqrt(q @ q)
-        return cls._make(so3.from_quaternion(q), t)
+        return cls.unchecked(so3.from_quaternion(q), t)
 
     @classmethod
     def exp(cls, xi: Any) -> SE3:
         """``Exp(xi)`` of a tangent (6,) ``(x, y, z, rx, ry, rz)`` (validated)."""
         xi = check_finite("xi", check_shape("xi", xi, (6,)))
         R, t = exp(xi)
-        return cls._make(R, t)
+        return cls.unchecked(R, t)
 
     # -- properties: rotation, translation, quaternion(), rpy() from _RotationTranslation
     def matrix(self) -> np.ndarray:
@@ -479,7 +479,7 @@ class SE3(_RotationTranslation):
     def compose(self, other: SE3) -> SE3:
         """``self other`` (also ``self @ other``)."""
         R = self._R
-        return SE3._make(R @ other._R, R @ other._t + self._t)
+        return SE3.unchecked(R @ other._R, R @ other._t + self._t)
 
     def __matmul__(self, other: Any) -> Any:
         """``SE3 @ SE3`` -> SE3; ``SE3 @ SE3Batch`` -> SE3Batch; ``SE3 @ points`` for (..., 3)."""
@@ -487,7 +487,7 @@ class SE3(_RotationTranslation):
             return self.compose(other)
         if isinstance(other, SE3Batch):
             R, t = compose(self._R, self._t, other._R, other._t)
-            return SE3Batch._make(R, t)
+            return SE3Batch.unchecked(R, t)
         if isinstance(other, np.ndarray | list | tuple):
             pts = check_finite("point", other)
             if pts.ndim == 0 or pts.shape[-1] != 3:
@@ -497,12 +497,12 @@ class SE3(_RotationTranslation):
 
     def inverse(self) -> SE3:
         Rt = self._R.T.copy()
-        return SE3._make(Rt, -(Rt @ self._t))
+        return SE3.unchecked(Rt, -(Rt @ self._t))
 
     def between(self, other: SE3) -> SE3:
         """``self^-1 other``."""
         Rt = self._R.T
-        return SE3._make(Rt @ other._R, Rt @ (other._t - self._t))
+        return SE3.unchecked(Rt @ other._R, Rt @ (other._t - self._t))
 
     # log(), adjoint(), inverse_adjoint(): from _RotationTranslation
     def is_close(self, other: SE3, atol: float = 1e-9) -> bool:
@@ -520,7 +520,7 @@ class SE3(_RotationTranslation):
         )
 
     def __reduce__(self) -> tuple:
-        return (SE3._make, (self._R.copy(), self._t.copy()))
+        return (SE3.unchecked, (self._R.copy(), self._t.copy()))
 
 
 # --------------------------------------------------------------------------------------
@@ -549,14 +549,14 @@ class SE3Batch(_RotationTranslation):
     @classmethod
     def identity(cls, n: int) -> SE3Batch:
         n = int(n)
-        return cls._make(np.broadcast_to(np.eye(3), (n, 3, 3)).copy(), np.zeros((n, 3)))
+        return cls.unchecked(np.broadcast_to(np.eye(3), (n, 3, 3)).copy(), np.zeros((n, 3)))
 
     @classmethod
     def exp(cls, xi: Any) -> SE3Batch:
         """``Exp`` of (N, 6) tangents (validated)."""
         xi = check_finite("xi", check_shape("xi", xi, (None, 6)))
         R, t = exp(xi)
-        return cls._make(R, t)
+        return cls.unchecked(R, t)
 
     @classmethod
     def from_matrix(cls, M: Any) -> SE3Batch:
@@ -565,7 +565,7 @@ class SE3Batch(_RotationTranslation):
         if M.shape[0] and np.abs(M[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max() > 1e-9:
             raise ValueError("M: last rows must be (0, 0, 0, 1)")
         R = check_rotation("M[:, :3, :3]", M[:, :3, :3]).copy()
-        return cls._make(R, M[:, :3, 3].copy())
+        return cls.unchecked(R, M[:, :3, 3].copy())
 
     @classmethod
     def from_quaternion(cls, translation: Any, quaternion: Any) -> SE3Batch:
@@ -575,13 +575,13 @@ class SE3Batch(_RotationTranslation):
         if q.shape[0] != t.shape[0]:
             raise ValueError(f"quaternion: length {q.shape[0]} != translation length {t.shape[0]}")
         q = q / np.sqrt(np.einsum("ni,ni->n", q, q))[:, None]
-        return cls._make(so3.from_quaternion(q), t)
+        return cls.unchecked(so3.from_quaternion(q), t)
 
     @classmethod
     def from_xyz_rpy(cls, xyz_rpy: Any) -> SE3Batch:
         """From an (N, 6) array of rows (x, y, z, roll, pitch, yaw) (fixed axes, ROS)."""
         v = check_finite("xyz_rpy", check_shape("xyz_rpy", xyz_rpy, (None, 6)))
-        return cls._make(so3.from_rpy(v[:, 3], v[:, 4], v[:, 5]), v[:, :3].copy())
+        return cls.unchecked(so3.from_rpy(v[:, 3], v[:, 4], v[:, 5]), v[:, :3].copy())
 
     @classmethod
     def from_list(cls, poses: Iterable[SE3]) -> SE3Batch:
@@ -592,8 +592,8 @@ class SE3Batch(_RotationTranslation):
             Rs.append(p._R)
             ts.append(p._t)
         if not Rs:
-            return cls._make(np.empty((0, 3, 3)), np.empty((0, 3)))
-        return cls._make(np.stack(Rs), np.stack(ts))
+            return cls.unchecked(np.empty((0, 3, 3)), np.empty((0, 3)))
+        return cls.unchecked(np.stack(Rs), np.stack(ts))
 
     @classmethod
     def stack(cls, items: Sequence[SE3 | SE3Batch]) -> SE3Batch:
@@ -609,8 +609,8 @@ class SE3Batch(_RotationTranslation):
             else:
                 raise ValueError(f"items[{i}]: expected SE3 or SE3Batch, got {type(it).__name__}")
         if not Rs:
-            return cls._make(np.empty((0, 3, 3)), np.empty((0, 3)))
-        return cls._make(np.concatenate(Rs), np.concatenate(ts))
+            return cls.unchecked(np.empty((0, 3, 3)), np.empty((0, 3)))
+        return cls.unchecked(np.concatenate(Rs), np.concatenate(ts))
 
     # -- access -------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -618,12 +618,12 @@ class SE3Batch(_RotationTranslation):
 
     def __getitem__(self, idx: Any) -> SE3 | SE3Batch:
         if isinstance(idx, int | np.integer):
-            return SE3._make(self._R[idx].copy(), self._t[idx].copy())
-        return SE3Batch._make(self._R[idx].reshape(-1, 3, 3), self._t[idx].reshape(-1, 3))
+            return SE3.unchecked(self._R[idx].copy(), self._t[idx].copy())
+        return SE3Batch.unchecked(self._R[idx].reshape(-1, 3, 3), self._t[idx].reshape(-1, 3))
 
     def __iter__(self):
         for i in range(len(self)):
-            yield SE3._make(self._R[i].copy(), self._t[i].copy())
+            yield SE3.unchecked(self._R[i].copy(), self._t[i].copy())
 
     # rotation, translation, quaternion(), rpy(): from _RotationTranslation
     def matrix(self) -> np.ndarray:
@@ -636,7 +636,7 @@ class SE3Batch(_RotationTranslation):
         if isinstance(other, SE3Batch) and len(other) != len(self):
             raise ValueError(f"other: batch length {len(other)} != {len(self)}")
         R, t = compose(self._R, self._t, other._R, other._t)
-        return SE3Batch._make(R, t)
+        return SE3Batch.unchecked(R, t)
 
     def __matmul__(self, other: Any) -> Any:
         if isinstance(other, SE3 | SE3Batch):
@@ -646,16 +646,16 @@ class SE3Batch(_RotationTranslation):
     def __rmatmul__(self, other: Any) -> Any:
         if isinstance(other, SE3):
             R, t = compose(other._R, other._t, self._R, self._t)
-            return SE3Batch._make(R, t)
+            return SE3Batch.unchecked(R, t)
         return NotImplemented
 
     def inverse(self) -> SE3Batch:
         R, t = inverse(self._R, self._t)
-        return SE3Batch._make(np.ascontiguousarray(R), t)
+        return SE3Batch.unchecked(np.ascontiguousarray(R), t)
 
     def between(self, other: SE3 | SE3Batch) -> SE3Batch:
         R, t = between(self._R, self._t, other._R, other._t)
-        return SE3Batch._make(R, t)
+        return SE3Batch.unchecked(R, t)
 
     # log(), adjoint(), inverse_adjoint(): from _RotationTranslation
     def is_close(self, other: SE3Batch, atol: float = 1e-9) -> bool:

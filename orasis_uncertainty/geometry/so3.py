@@ -77,67 +77,67 @@ def _angle(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t2, np.sqrt(t2)
 
 
-def _series_a(t2: Any) -> Any:
+def series_a(t2: Any) -> Any:
     """sin t / t by its Taylor series in t^2 (floats or arrays)."""
     return 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0)))
 
 
-def _series_b(t2: Any) -> Any:
+def series_b(t2: Any) -> Any:
     """(1 - cos t) / t^2 by its Taylor series."""
     return 0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0)))
 
 
-def _series_c(t2: Any) -> Any:
+def series_c(t2: Any) -> Any:
     """(t - sin t) / t^3 by its Taylor series."""
     return 1.0 / 6.0 - t2 / 120.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0)))
 
 
-def _series_d(t2: Any) -> Any:
+def series_d(t2: Any) -> Any:
     """1/t^2 - (1 + cos t) / (2 t sin t) by its Taylor series."""
     return 1.0 / 12.0 + t2 * (1.0 / 720.0 + t2 * (1.0 / 30240.0 + t2 / 1209600.0))
 
 
-def _coeffs_float(t2: float) -> tuple[float, float, float]:
-    """Python-float version of :func:`_coeffs` from t^2 (scalar hot paths)."""
+def exp_coeffs_float(t2: float) -> tuple[float, float, float]:
+    """Python-float version of :func:`exp_coeffs` from t^2 (scalar hot paths)."""
     t = math.sqrt(t2)
     if t < _SERIES_T:
-        return _series_a(t2), _series_b(t2), _series_c(t2)
+        return series_a(t2), series_b(t2), series_c(t2)
     s = math.sin(t)
     h = math.sin(0.5 * t)
     return s / t, 2.0 * h * h / t2, (t - s) / (t2 * t)
 
 
-def _inv_coeff_float(t2: float) -> float:
-    """Python-float version of :func:`_inv_coeff` from t^2."""
+def log_coeff_float(t2: float) -> float:
+    """Python-float version of :func:`log_coeff` from t^2."""
     t = math.sqrt(t2)
     if t < _SERIES_T:
-        return _series_d(t2)
+        return series_d(t2)
     h = 0.5 * t  # (1 + cos t) / sin t = cot(t/2), accurate up to t = pi
     return 1.0 / t2 - math.cos(h) / (2.0 * t * math.sin(h))
 
 
-def _coeffs(t2: Any, t: Any) -> tuple[Any, Any, Any]:
+def exp_coeffs(t2: Any, t: Any) -> tuple[Any, Any, Any]:
     """A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3, all series-safe.
 
     0-d inputs take a scalar path (math module) and return numpy float64 scalars.
     """
     if np.ndim(t) == 0:
-        A, B, C = _coeffs_float(float(t2))
+        A, B, C = exp_coeffs_float(float(t2))
         return np.float64(A), np.float64(B), np.float64(C)
     small = t < _SERIES_T
     ts = np.where(small, 1.0, t)  # avoid 0/0 in the unused branch
     s = np.sin(ts)
     half = np.sin(0.5 * ts)
-    A = np.where(small, _series_a(t2), s / ts)
-    B = np.where(small, _series_b(t2), 2.0 * half * half / (ts * ts))
-    C = np.where(small, _series_c(t2), (ts - s) / (ts * ts * ts))
+    A = np.where(small, series_a(t2), s / ts)
+    B = np.where(small, series_b(t2), 2.0 * half * half / (ts * ts))
+    C = np.where(small, series_c(t2), (ts - s) / (ts * ts * ts))
     return A, B, C
 
 
-def _exp_rows(wx: float, wy: float, wz: float) -> list[list[float]]:
+def exp_rows(wx: float, wy: float, wz: float) -> list[list[float]]:
     """Rodrigues' formula in scalar code: rows of exp(w) for one rotation vector."""
     xx, yy, zz = wx * wx, wy * wy, wz * wz
-    A, B, _ = _coeffs_float(xx + yy + zz)
+    A, B, _ = exp_coeffs_float(xx + yy + zz)
     bxy, bxz, byz = B * wx * wy, B * wx * wz, B * wy * wz
     ax, ay, az = A * wx, A * wy, A * wz
     return [
@@ -151,9 +151,9 @@ def exp(w: np.ndarray) -> np.ndarray:
     """Exponential map (Rodrigues): rotation vectors (..., 3) -> rotation matrices (..., 3, 3)."""
     w = np.asarray(w, dtype=np.float64)
     if w.ndim == 1:
-        return np.array(_exp_rows(*w.tolist()))
+        return np.array(exp_rows(*w.tolist()))
     t2, t = _angle(w)
-    A, B, _ = _coeffs(t2, t)
+    A, B, _ = exp_coeffs(t2, t)
     K = hat(w)
     KK = K @ K
     return np.eye(3) + A[..., None, None] * K + B[..., None, None] * KK
@@ -169,7 +169,7 @@ def log(R: np.ndarray) -> np.ndarray:
     """
     R = np.asarray(R, dtype=np.float64)
     if R.ndim == 2:
-        return _log_single(R)
+        return log_one(R)
     a = vee(R)
     s = np.sqrt(np.einsum("...i,...i->...", a, a))
     c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
@@ -192,7 +192,7 @@ def log(R: np.ndarray) -> np.ndarray:
     return w
 
 
-def _log_single(R: np.ndarray) -> np.ndarray:
+def log_one(R: np.ndarray) -> np.ndarray:
     """Scalar-code version of :func:`log` for one (3, 3) matrix (same algorithm)."""
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
     ax, ay, az = 0.5 * (r21 - r12), 0.5 * (r02 - r20), 0.5 * (r10 - r01)
@@ -220,7 +220,7 @@ def right_jacobian(w: np.ndarray) -> np.ndarray:
     """Right Jacobian ``Jr(w) = I - B [w]x + C [w]x^2`` (Sola 2018, App. B), (..., 3, 3)."""
     w = np.asarray(w, dtype=np.float64)
     t2, t = _angle(w)
-    _, B, C = _coeffs(t2, t)
+    _, B, C = exp_coeffs(t2, t)
     K = hat(w)
     return np.eye(3) - B[..., None, None] * K + C[..., None, None] * (K @ K)
 
@@ -229,28 +229,28 @@ def left_jacobian(w: np.ndarray) -> np.ndarray:
     """Left Jacobian ``Jl(w) = I + B [w]x + C [w]x^2 = Jr(-w)`` (Sola 2018, App. B)."""
     w = np.asarray(w, dtype=np.float64)
     t2, t = _angle(w)
-    _, B, C = _coeffs(t2, t)
+    _, B, C = exp_coeffs(t2, t)
     K = hat(w)
     return np.eye(3) + B[..., None, None] * K + C[..., None, None] * (K @ K)
 
 
-def _inv_coeff(t2: Any, t: Any) -> Any:
+def log_coeff(t2: Any, t: Any) -> Any:
     """D = 1/t^2 - (1 + cos t) / (2 t sin t) = 1/t^2 - cot(t/2) / (2 t), series for small t
     (singular at t = 2 pi)."""
     if np.ndim(t) == 0:
-        return np.float64(_inv_coeff_float(float(t2)))
+        return np.float64(log_coeff_float(float(t2)))
     small = t < _SERIES_T
     ts = np.where(small, 1.0, t)
     h = 0.5 * ts  # (1 + cos t) / sin t = cot(t/2), accurate up to t = pi
     direct = 1.0 / (ts * ts) - np.cos(h) / (2.0 * ts * np.sin(h))
-    return np.where(small, _series_d(t2), direct)
+    return np.where(small, series_d(t2), direct)
 
 
 def inverse_right_jacobian(w: np.ndarray) -> np.ndarray:
     """``Jr(w)^-1 = I + [w]x / 2 + D [w]x^2`` (Sola 2018, App. B), valid for ``|w| < 2 pi``."""
     w = np.asarray(w, dtype=np.float64)
     t2, t = _angle(w)
-    D = _inv_coeff(t2, t)
+    D = log_coeff(t2, t)
     K = hat(w)
     return np.eye(3) + 0.5 * K + D[..., None, None] * (K @ K)
 
@@ -259,7 +259,7 @@ def inverse_left_jacobian(w: np.ndarray) -> np.ndarray:
     """``Jl(w)^-1 = I - [w]x / 2 + D [w]x^2`` (Sola 2018, App. B), valid for ``|w| < 2 pi``."""
     w = np.asarray(w, dtype=np.float64)
     t2, t = _angle(w)
-    D = _inv_coeff(t2, t)
+    D = log_coeff(t2, t)
     K = hat(w)
     return np.eye(3) - 0.5 * K + D[..., None, None] * (K @ K)
 

@@ -177,7 +177,7 @@ class Group:
             R, t = self._se3.exp(xi)
             return self._se3.to_matrix(R, t)
         px, py, w = xi.tolist()
-        a, b, _, _ = _coeffs2(w)
+        a, b, _, _ = se2.jacobian_coeffs_float(w)
         c, s = math.cos(w), math.sin(w)
         return np.array([c, -s, a * px - b * py, s, c, b * px + a * py, 0.0, 0.0, 1.0]).reshape(
             3, 3
@@ -189,7 +189,7 @@ class Group:
             R, t = self._se3.exp(xi)
             return self._se3.to_matrix(R, t), _se3_jr1(xi, False)
         px, py, w = xi.tolist()
-        a, b, c2, d = _coeffs2(w)
+        a, b, c2, d = se2.jacobian_coeffs_float(w)
         c, s = math.cos(w), math.sin(w)
         E = np.array([c, -s, a * px - b * py, s, c, b * px + a * py, 0.0, 0.0, 1.0])
         J = np.array([a, b, d * px - c2 * py, -b, a, c2 * px + d * py, 0.0, 0.0, 1.0])
@@ -211,7 +211,7 @@ class Group:
         if self.dim == 3:
             return _se3_jr1(xi, False)
         px, py, w = xi.tolist()
-        a, b, c, d = _coeffs2(w)
+        a, b, c, d = se2.jacobian_coeffs_float(w)
         return np.array([a, b, d * px - c * py, -b, a, c * px + d * py, 0.0, 0.0, 1.0]).reshape(
             3, 3
         )
@@ -220,7 +220,7 @@ class Group:
         if self.dim == 3:
             return _se3_jr1(xi, True)
         px, py, w = xi.tolist()
-        a, b, c, d = _coeffs2(w)
+        a, b, c, d = se2.jacobian_coeffs_float(w)
         m0, m1 = d * px - c * py, c * px + d * py
         den = a * a + b * b
         ia, ib = a / den, -b / den
@@ -245,18 +245,6 @@ class Group:
         u, _, vt = np.linalg.svd(M[..., :3, :3])
         out[..., :3, :3] = u @ vt
         return out
-
-
-def _coeffs2(w: float) -> tuple[float, float, float, float]:
-    """se2._coeffs in float code: sin w/w, (1 - cos w)/w, (1 - cos w)/w^2, (w - sin w)/w^2."""
-    w2 = w * w
-    if abs(w) < se2._SERIES_T:
-        c = so3._series_b(w2)
-        return so3._series_a(w2), c * w, c, w * so3._series_c(w2)
-    s = math.sin(w)
-    h = math.sin(0.5 * w)
-    c = 2.0 * h * h / w2
-    return s / w, c * w, c, (w - s) / w2
 
 
 def _inv_small(S: np.ndarray) -> np.ndarray:
@@ -628,10 +616,10 @@ class Component:
         dk = self.dims(k)
         Pk = P[dk, :].copy()  # (D, nD)
         Pkk = P[dk, dk].copy()
-        AP = _outer(A, Pk)  # (nD, nD)
+        AP = thin_product(A, Pk)  # (nD, nD)
         P -= AP
         P -= AP.T
-        P += _outer(A @ Pkk, A.T)
+        P += thin_product(A @ Pkk, A.T)
         self.T[:n] = Tn
         self.T[k] = np.eye(g.n)
         self.anchor = k
@@ -773,7 +761,7 @@ class Component:
         PH = Pcols @ H.T  # (m, k)
         K = PH @ Sinv
         full_delta = K @ v
-        P -= _outer(K, PH.T)
+        P -= thin_product(K, PH.T)
         n = self.size
         self.T[:n] = g.retract(self.T[:n], full_delta.reshape(n, D))
         self.T[self.anchor] = np.eye(g.n)
@@ -796,7 +784,7 @@ class Component:
         k = 2 if point else 3
         nb = 2 if pb else 3
         oa, ob = 3 * sa, 3 * sb
-        idx = _index_pair(oa, ob, nb)
+        idx = index_pair(oa, ob, nb)
         self._compact()
         P = self.active_cov()
         Pcols = P[:, idx]  # (m, 3 + nb)
@@ -849,7 +837,7 @@ class Component:
         PH = Pcols @ Hn.T  # (m, k)
         K = PH @ Sn
         full_delta = K @ np.array(v)
-        P -= _outer(K, PH.T)
+        P -= thin_product(K, PH.T)
         n = self.size
         g = self.g
         g.retract_inplace(self.T[:n], full_delta.reshape(n, 3))
@@ -883,7 +871,7 @@ class Component:
             return
         A = g.adjoint(g.inv(M))
         m = self.size * g.dof
-        row = _outer(A, self.P[ds, :m])
+        row = thin_product(A, self.P[ds, :m])
         self.P[ds, :m] = row
         self.P[:m, ds] = row.T
         blk = row[:, ds] @ A.T + Q
@@ -1262,7 +1250,7 @@ _E_LAST_ROW = np.array([0.0, 0.0, 1.0])
 _INDEX_CACHE: dict[tuple[int, int, int], np.ndarray] = {}
 
 
-def _index_pair(oa: int, ob: int, nb: int) -> np.ndarray:
+def index_pair(oa: int, ob: int, nb: int) -> np.ndarray:
     """State dims [oa, oa + 3) and [ob, ob + nb) as one index array (cached)."""
     key = (oa, ob, nb)
     idx = _INDEX_CACHE.get(key)
@@ -1302,7 +1290,7 @@ def _se3_jr1(xi: np.ndarray, inverse: bool) -> np.ndarray:
     r = (-x, -y, -z)
     f = (-wx, -wy, -wz)
     t2 = f[0] * f[0] + f[1] * f[1] + f[2] * f[2]
-    c1, c2, c3 = (float(c) for c in se3._q_coeffs(t2))
+    c1, c2, c3 = (float(c) for c in se3.q_coeffs(t2))
     sdot = f[0] * r[0] + f[1] * r[1] + f[2] * r[2]
     u = (f[1] * r[2] - f[2] * r[1], f[2] * r[0] - f[0] * r[2], f[0] * r[1] - f[1] * r[0])
     P = _hat3(r)
@@ -1321,9 +1309,9 @@ def _se3_jr1(xi: np.ndarray, inverse: bool) -> np.ndarray:
             Q.append(v + kd if i == j else v)
     FF = tuple(f[i] * f[j] - (t2 if i == j else 0.0) for i in range(3) for j in range(3))
     if inverse:
-        a, b = -0.5, so3._inv_coeff_float(t2)
+        a, b = -0.5, so3.log_coeff_float(t2)
     else:
-        _, a, b = so3._coeffs_float(t2)
+        _, a, b = so3.exp_coeffs_float(t2)
     Dm = tuple((1.0 if k in (0, 4, 8) else 0.0) + a * F[k] + b * FF[k] for k in range(9))
     if inverse:
         Q = [-q for q in _mm3(_mm3(Dm, tuple(Q)), Dm)]
@@ -1343,7 +1331,7 @@ def _log_se2(c: float, s: float, x: float, y: float) -> tuple[float, float, floa
     if w == -math.pi:
         w = math.pi
     half = 0.5 * w
-    if abs(w) < se2._SERIES_T:
+    if abs(w) < se2.SERIES_THRESHOLD:
         w2 = w * w
         al = 1.0 - w2 / 12.0 * (1.0 + w2 / 60.0 * (1.0 + w2 / 42.0 * (1.0 + w2 / 40.0)))
     else:
@@ -1371,7 +1359,7 @@ def _full_terms_se2(A, B, Zs):
     ux, uy = tx - zx, ty - zy
     px, py, w = _log_se2(e00, e10, z00 * ux + z10 * uy, z01 * ux + z11 * uy)
     # Jr^-1(r), as Group.jr_inv1
-    a, b, c2, dd = _coeffs2(w)
+    a, b, c2, dd = se2.jacobian_coeffs_float(w)
     m0, m1 = dd * px - c2 * py, c2 * px + dd * py
     den = a * a + b * b
     ia, ib = a / den, -b / den
@@ -1421,7 +1409,7 @@ def _retract1_se2(A, px: float, py: float, w: float):
     """(T Exp(delta) as (r00, r01, x, r10, r11, y), Jr(delta) as (a, b, m0, m1): the top
     rows [[a, b, m0], [-b, a, m1]] of the right Jacobian)."""
     a00, a01, ax, a10, a11, ay = A
-    a, b, c2, dd = _coeffs2(w)
+    a, b, c2, dd = se2.jacobian_coeffs_float(w)
     cw, sw = math.cos(w), math.sin(w)
     ex, ey = a * px - b * py, b * px + a * py
     T = (
@@ -1498,7 +1486,7 @@ def _hv_minus_r(H: list, delta: list, r: list, k: int, p: int) -> list:
     return [sum(map(mul, H[i * p : (i + 1) * p], delta)) - r[i] for i in range(k)]
 
 
-#: Above this many output entries, ``_outer`` avoids BLAS (see there) unless BLAS was
+#: Above this many output entries, ``thin_product`` avoids BLAS (see there) unless BLAS was
 #: started single-threaded.
 _BLAS_MAX_OUTPUT = 300 * 300
 
@@ -1511,7 +1499,7 @@ _BLAS_SINGLE_THREAD = (
 )
 
 
-def _outer(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+def thin_product(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     """X @ Y for a thin inner dimension ((m, k) @ (k, n), k <= 12).
 
     Small outputs go through BLAS (single-threaded at these sizes: 2-7x faster than einsum

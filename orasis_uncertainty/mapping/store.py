@@ -638,10 +638,10 @@ class TransformStore:
         Tx_new = c1.T[sk] @ Trel
         Txj = g.inv(c2.T[sx]) @ c2.T[:n2]  # (n2, n, n)
         B = g.adjoint(g.inv(Txj)).reshape(n2 * D, D)
-        BP = pg._outer(B, P2[dx, :])
-        cov22 = P2 - BP - BP.T + pg._outer(B @ P2[dx, dx], B.T)
-        cov22 += pg._outer(B @ (G @ P1[dk, dk] @ G.T + N), B.T)
-        cross = pg._outer(B @ G, P1[dk, :])  # (n2 D, n1 D)
+        BP = pg.thin_product(B, P2[dx, :])
+        cov22 = P2 - BP - BP.T + pg.thin_product(B @ P2[dx, dx], B.T)
+        cov22 += pg.thin_product(B @ (G @ P1[dk, dk] @ G.T + N), B.T)
+        cross = pg.thin_product(B @ G, P1[dk, :])  # (n2 D, n1 D)
         # build the merged map in c1
         new_T = Tx_new @ Txj
         history_ok = c1.prior_mode == "none" and c2.prior_mode == "none"
@@ -1370,7 +1370,7 @@ def _relation_se2(comp: pg.Component, sa: int, sb: int):
     tx = a00 * dx + a10 * dy
     ty = a01 * dx + a11 * dy
     th = math.atan2(r10, r00)
-    mean = _SE2._make(tx, ty, math.pi if th == -math.pi else th)
+    mean = _SE2.unchecked(tx, ty, math.pi if th == -math.pi else th)
     # Ad(T_ab^-1) = [[c, -s, my], [s, c, -mx], [0, 0, 1]] with (c, s) = (r00, r01), the
     # first column of R_ab^T (as Group.adjoint1 reads it), m = -R_ab^T t_ab
     r01 = a00 * b01 + a10 * b11
@@ -1379,7 +1379,7 @@ def _relation_se2(comp: pg.Component, sa: int, sb: int):
     my = -(r01 * tx + r11 * ty)
     J = np.array([-r00, r01, -my, 1.0, 0.0, 0.0, -r01, -r00, mx, 0.0, 1.0, 0.0,
                   0.0, 0.0, -1.0, 0.0, 0.0, 1.0]).reshape(3, 6)  # fmt: skip
-    idx = pg._index_pair(3 * sa, 3 * sb, 3)
+    idx = pg.index_pair(3 * sa, 3 * sb, 3)
     Pj = comp.P[idx][:, idx]
     C = J @ Pj @ J.T
     if not comp.point[sb]:
@@ -1398,7 +1398,7 @@ def _relation_se2(comp: pg.Component, sa: int, sb: int):
     if not det > 0.0:
         return None
     info = np.array([v11 / det, -v01 / det, 0.0, -v01 / det, v00 / det, 0.0, 0.0, 0.0, 0.0])
-    return _ut_internal(2, None, info=info.reshape(3, 3), mean=_SE2._make(tx, ty, 0.0))
+    return _ut_internal(2, None, info=info.reshape(3, 3), mean=_SE2.unchecked(tx, ty, 0.0))
 
 
 def _ut_internal(
@@ -1412,12 +1412,12 @@ def _ut_internal(
         pass
     elif dim == 2:
         th = math.atan2(T[1, 0], T[0, 0])
-        mean = _SE2._make(float(T[0, 2]), float(T[1, 2]), math.pi if th == -math.pi else th)
+        mean = _SE2.unchecked(float(T[0, 2]), float(T[1, 2]), math.pi if th == -math.pi else th)
     else:
-        mean = _SE3._make(T[:3, :3].copy(), T[:3, 3].copy())
+        mean = _SE3.unchecked(T[:3, :3].copy(), T[:3, 3].copy())
     if info is not None:
-        return UncertainTransform._make(mean, None, info)
-    return UncertainTransform._make(mean, cov)
+        return UncertainTransform.unchecked(mean, None, info)
+    return UncertainTransform.unchecked(mean, cov)
 
 
 def _ut_from(dim: int, T: np.ndarray, cov: np.ndarray | None = None, info=None):

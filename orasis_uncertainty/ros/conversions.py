@@ -250,7 +250,7 @@ def parse_pose(pose, dim: int, max_tilt: float = DEFAULT_MAX_TILT) -> SE2 | SE3:
         return SE2(x, y, yaw)
     # Already validated above: the unchecked constructor avoids a second validation pass.
     R = so3.from_quaternion(np.array([qx / n, qy / n, qz / n, qw / n]))
-    return SE3._make(R, np.array([x, y, z]))
+    return SE3.unchecked(R, np.array([x, y, z]))
 
 
 def pose_with_covariance_to_transform(
@@ -347,7 +347,7 @@ def _pwc_to_transform_2d(pwc, max_tilt: float) -> tuple[UncertainTransform, str]
     c00, c01, c02, c10, c11, c12, c20, c21, c22 = (v[i] for i in _FLAT_2D_LIST)
     if c00 >= NOT_MEASURED_VARIANCE or c11 >= NOT_MEASURED_VARIANCE or c00 <= 0 or c11 <= 0:
         return None
-    mean = SE2._make(x, y, yaw)
+    mean = SE2.unchecked(x, y, yaw)
     c, s = math.cos(yaw), math.sin(yaw)
     if c22 >= NOT_MEASURED_VARIANCE or c22 == -1.0:  # position-only
         if not _well_conditioned_diagonal([c00, c11]):
@@ -369,7 +369,7 @@ def _pwc_to_transform_2d(pwc, max_tilt: float) -> tuple[UncertainTransform, str]
         r01 = (d - a) * cs + b * (c * c - s * s)
         r11 = a * s * s - 2.0 * b * cs + d * c * c
         info = np.array([r00, r01, 0.0, r01, r11, 0.0, 0.0, 0.0, 0.0]).reshape(3, 3)
-        return UncertainTransform._make(mean, None, info), "partial"
+        return UncertainTransform.unchecked(mean, None, info), "partial"
     if c22 <= 0 or not _well_conditioned_diagonal([c00, c11, c22]):
         return None
     scale = max(map(abs, (c00, c01, c02, c10, c11, c12, c20, c21, c22)))
@@ -395,7 +395,7 @@ def _pwc_to_transform_2d(pwc, max_tilt: float) -> tuple[UncertainTransform, str]
     r02 = c * e0 + s * e1
     r12 = c * e1 - s * e0
     C = np.array([r00, r01, r02, r01, r11, r12, r02, r12, c22]).reshape(3, 3)
-    return UncertainTransform._make(mean, C), "full"
+    return UncertainTransform.unchecked(mean, C), "full"
 
 
 _T_IDX_3D = np.array([0, 1, 2, 6, 7, 8, 12, 13, 14], dtype=np.intp)
@@ -436,7 +436,7 @@ def _pwc_to_transform_3d(pwc) -> tuple[UncertainTransform, str] | None:
             2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy),
         ]
     ).reshape(3, 3)  # fmt: skip
-    mean = SE3._make(R, np.array([x, y, z]))
+    mean = SE3.unchecked(R, np.array([x, y, z]))
     if position_only:
         Ct = flat[_T_IDX_3D].reshape(3, 3)
         scale = float(np.abs(Ct).max())
@@ -450,7 +450,7 @@ def _pwc_to_transform_3d(pwc) -> tuple[UncertainTransform, str] | None:
         info = np.zeros((6, 6))
         Lr = R.T @ Lt @ R
         info[:3, :3] = 0.5 * (Lr + Lr.T)
-        return UncertainTransform._make(mean, None, info), "partial"
+        return UncertainTransform.unchecked(mean, None, info), "partial"
     C = flat.reshape(6, 6)
     scale = float(np.abs(C).max())
     if float(np.abs(C - C.T).max()) > _SYM_RTOL * scale + _ATOL:
@@ -465,7 +465,7 @@ def _pwc_to_transform_3d(pwc) -> tuple[UncertainTransform, str] | None:
     Cr = B.T @ (0.5 * (C + C.T)) @ B
     Cr += Cr.T
     Cr *= 0.5
-    return UncertainTransform._make(mean, Cr), "full"
+    return UncertainTransform.unchecked(mean, Cr), "full"
 
 
 def _check_frame(name: str, what: str) -> str:

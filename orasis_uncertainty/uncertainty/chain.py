@@ -855,9 +855,11 @@ def _to_transforms(group: str, means, covs) -> list:
     from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
     if group == "SE2":
-        return [UncertainTransform._make(se2.SE2(*p), c) for p, c in zip(means, covs, strict=True)]
+        return [
+            UncertainTransform.unchecked(se2.SE2(*p), c) for p, c in zip(means, covs, strict=True)
+        ]
     return [
-        UncertainTransform._make(se3.SE3.from_rotation_translation(R, t), c)
+        UncertainTransform.unchecked(se3.SE3.from_rotation_translation(R, t), c)
         for R, t, c in zip(means[0], means[1], covs, strict=True)
     ]
 
@@ -908,7 +910,7 @@ def _compound(relations, method: str | None, options: dict, prefixes: bool):
                 return _array_of(res_m, group), res_c
             if any(r.is_partial for r in out):
                 return out  # partial prefixes have no covariance to stack
-            return UncertainTransformBatch._make(_batch_of(res_m, group), res_c)
+            return UncertainTransformBatch.unchecked(_batch_of(res_m, group), res_c)
         if any(r.is_partial for r in rel):
             res = _sequential(rel, method, options, False)
         else:
@@ -928,14 +930,14 @@ def _compound(relations, method: str | None, options: dict, prefixes: bool):
         return mean_out, cov_out
     if prefixes:
         if group == "SE2":
-            mb = se2.SE2Batch._make(np.ascontiguousarray(mean_out))
+            mb = se2.SE2Batch.unchecked(np.ascontiguousarray(mean_out))
         else:
-            mb = se3.SE3Batch._make(mean_out[0], mean_out[1])
-        return UncertainTransformBatch._make(mb, np.ascontiguousarray(cov_out))
+            mb = se3.SE3Batch.unchecked(mean_out[0], mean_out[1])
+        return UncertainTransformBatch.unchecked(mb, np.ascontiguousarray(cov_out))
     m = se2.SE2(*mean_out) if group == "SE2" else se3.SE3.from_rotation_translation(*mean_out)
     C = np.array(cov_out)
     C.flags.writeable = False
-    return UncertainTransform._make(m, C)
+    return UncertainTransform.unchecked(m, C)
 
 
 def _homogeneous(R: np.ndarray, t: np.ndarray) -> np.ndarray:

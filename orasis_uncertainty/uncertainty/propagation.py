@@ -328,7 +328,7 @@ def inverse_cov(Ad_M: np.ndarray, C: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 
 
-def _sqrt_psd(C: np.ndarray) -> np.ndarray:
+def sqrt_psd(C: np.ndarray) -> np.ndarray:
     """A square root ``L`` with ``L L^T = C`` for a PSD ``C`` (eigen-decomposition, tiny
     negative round-off eigenvalues treated as 0)."""
     w, U = np.linalg.eigh(0.5 * (C + C.T))
@@ -389,8 +389,8 @@ def _weighted_manifold_moments(
 def _pair_points(g: Group, Ca: np.ndarray, Cb: np.ndarray, z: np.ndarray):
     """Poses ``Exp(a_k) Exp(b_k)`` for standard-normal rows ``z`` (m, 2 dof)."""
     d = g.dof
-    a = z[:, :d] @ _sqrt_psd(Ca).T
-    b = z[:, d:] @ _sqrt_psd(Cb).T
+    a = z[:, :d] @ sqrt_psd(Ca).T
+    b = z[:, d:] @ sqrt_psd(Cb).T
     return g.compose(*g.exp(a), *g.exp(b))
 
 
@@ -406,7 +406,7 @@ def monte_carlo_samples(
     """Tangent samples ``Log(Exp(a) Exp(b))`` (n, dof), ``a ~ N(0, Ca)``, ``b ~ N(0, Cb)``,
     drawn in chunks from ``rng``."""
     out = np.empty((n_samples, g.dof))
-    La, Lb = _sqrt_psd(Ca), _sqrt_psd(Cb)
+    La, Lb = sqrt_psd(Ca), sqrt_psd(Cb)
     for s in range(0, n_samples, _MC_CHUNK):
         m = min(_MC_CHUNK, n_samples - s)
         a = rng.standard_normal((m, g.dof)) @ La.T
@@ -477,10 +477,10 @@ class _RBParts:
             self.F = np.array([[np.sqrt(max(v, 0.0))]])
             self.G = Crp / v if v > 0.0 else np.zeros_like(Crp)
         else:
-            self.F = _sqrt_psd(Cpp)  # phi = F u, u ~ N(0, I)
+            self.F = sqrt_psd(Cpp)  # phi = F u, u ~ N(0, I)
             self.G = Crp @ _pinv_psd(Cpp)  # E[rho | phi] = G phi
         self.P = _sym(Crr - self.G @ Crp.T)  # Cov[rho | phi]
-        self.L = _sqrt_psd(self.P)
+        self.L = sqrt_psd(self.P)
 
 
 def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -510,8 +510,8 @@ def _rb_eval3(
     phib = pb.F @ u[:, 3:].T
     t2a = np.einsum("im,im->m", phia, phia)
     t2b = np.einsum("im,im->m", phib, phib)
-    _, Ba, Ca = so3._coeffs(t2a, np.sqrt(t2a))
-    _, Bb, Cb = so3._coeffs(t2b, np.sqrt(t2b))
+    _, Ba, Ca = so3.exp_coeffs(t2a, np.sqrt(t2a))
+    _, Bb, Cb = so3.exp_coeffs(t2b, np.sqrt(t2b))
     # V_a [G_a phi_a, L_a]   and   V_b [G_b phi_b, L_b]
     Xa = np.empty((3, 4, m))
     Xa[:, 0] = pa.G @ phia
@@ -564,7 +564,7 @@ def _rb_eval3(
     small = nv < 1e-8
     ratio = np.where(small, 2.0 / np.where(small, qw, 1.0), th / np.where(small, 1.0, nv))
     ephi = qv * ratio
-    D = so3._inv_coeff(th * th, th)
+    D = so3.log_coeff(th * th, th)
     e1 = ephi[:, None, :]
     c1 = _cross3(e1, Z)
     c2 = _cross3(e1, c1)
@@ -603,8 +603,8 @@ def _rb_eval2(
     small = np.abs(eth) < 1e-4
     hs = np.where(small, 1.0, h)
     al = np.where(small, 1.0 - eth * eth / 12.0, hs / np.tan(hs))
-    aa, ba, _, _ = se2._coeffs(tha)
-    ab, bb, _, _ = se2._coeffs(thb)
+    aa, ba, _, _ = se2.jacobian_coeffs(tha)
+    ab, bb, _, _ = se2.jacobian_coeffs(thb)
     ca, sa = np.cos(tha), np.sin(tha)
     # [G_a tha, L_a] and [G_b thb, L_b] as (2, 3, m)
     Xa = np.empty((2, 3, m))

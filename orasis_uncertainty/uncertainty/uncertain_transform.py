@@ -60,8 +60,8 @@ def _exp(mean: SE2 | SE3, xi: np.ndarray) -> SE2 | SE3:
     """Pose ``Exp(xi)`` of the same group as ``mean`` (no validation)."""
     if type(mean) is SE2:
         p = _se2.exp(xi)
-        return SE2._make(float(p[0]), float(p[1]), float(p[2]))
-    return SE3._make(*_se3.exp(xi))
+        return SE2.unchecked(float(p[0]), float(p[1]), float(p[2]))
+    return SE3.unchecked(*_se3.exp(xi))
 
 
 def _jr_inv(mean: SE2 | SE3, xi: np.ndarray) -> np.ndarray:
@@ -141,7 +141,7 @@ def _first_order_se2(m1: SE2, C1: np.ndarray, m2: SE2, C2: np.ndarray) -> Uncert
             a22 + b22,
         ]
     ).reshape(3, 3)
-    return UncertainTransform._make(m1 @ m2, C)
+    return UncertainTransform.unchecked(m1 @ m2, C)
 
 
 class UncertainTransform:
@@ -191,7 +191,7 @@ class UncertainTransform:
         self._info = None
 
     @classmethod
-    def _make(cls, mean: SE2 | SE3, cov: np.ndarray | None, info: np.ndarray | None = None):
+    def unchecked(cls, mean: SE2 | SE3, cov: np.ndarray | None, info: np.ndarray | None = None):
         """Unchecked constructor for internal results (takes ownership of the arrays and
         makes them read-only)."""
         if cov is not None:
@@ -220,8 +220,8 @@ class UncertainTransform:
             C = (U / w) @ U.T
             C = 0.5 * (C + C.T)
             C.flags.writeable = False
-            return cls._make(mean, C, L)
-        return cls._make(mean, None, L)
+            return cls.unchecked(mean, C, L)
+        return cls.unchecked(mean, None, L)
 
     @classmethod
     def from_parent_cov(cls, mean: SE2 | SE3, cov: Any) -> UncertainTransform:
@@ -233,7 +233,7 @@ class UncertainTransform:
         C = B.T @ Cp @ B
         C = 0.5 * (C + C.T)
         C.flags.writeable = False
-        return cls._make(mean, C)
+        return cls.unchecked(mean, C)
 
     @classmethod
     def from_parent_information(cls, mean: SE2 | SE3, info: Any) -> UncertainTransform:
@@ -339,7 +339,7 @@ class UncertainTransform:
                 A = m2.inverse_adjoint()
                 C = A @ C1 @ A.T
                 C += C2
-                return UncertainTransform._make(m1.compose(m2), C)
+                return UncertainTransform.unchecked(m1.compose(m2), C)
         self._check_other(other)
         if method is None or method == "default":
             partial = self._cov is None or other._cov is None
@@ -362,7 +362,7 @@ class UncertainTransform:
         mu, C = _prop.exp_product_moments(g, Ca, other._cov, method, **options)
         if np.any(mu != 0.0):
             mean = mean @ _exp(mean, mu)
-        return UncertainTransform._make(mean, C)
+        return UncertainTransform.unchecked(mean, C)
 
     def _compound_partial(
         self, other: UncertainTransform, mean: SE2 | SE3, A: np.ndarray
@@ -381,13 +381,13 @@ class UncertainTransform:
         r = int(np.sum(s > 1e-9 * max(float(s.max(initial=0.0)), 1.0)))
         W = U[:, r:]
         if W.shape[1] == 0:
-            return UncertainTransform._make(mean, None, np.zeros((d, d)))
+            return UncertainTransform.unchecked(mean, None, np.zeros((d, d)))
         Cww = W.T @ C @ W
         Lww = _inv_checked("compound", Cww, "the covariance of the informative axes of the result")
         L = W @ Lww @ W.T
         L = 0.5 * (L + L.T)
         L.flags.writeable = False
-        return UncertainTransform._make(mean, None, L)
+        return UncertainTransform.unchecked(mean, None, L)
 
     def __matmul__(self, other: Any) -> UncertainTransform:
         if not isinstance(other, UncertainTransform):
@@ -413,13 +413,13 @@ class UncertainTransform:
             L = Ai.T @ self._info @ Ai
             L = 0.5 * (L + L.T)
             L.flags.writeable = False
-            return UncertainTransform._make(Minv, None, L)
+            return UncertainTransform.unchecked(Minv, None, L)
         if method == "monte_carlo":
             return self._inverse_monte_carlo(**options)
         C = _prop.inverse_cov(M.adjoint(), self._cov)
         C = 0.5 * (C + C.T)
         C.flags.writeable = False
-        return UncertainTransform._make(Minv, C)
+        return UncertainTransform.unchecked(Minv, C)
 
     def _inverse_monte_carlo(self, n_samples: int = 100_000, seed: Any = 0) -> UncertainTransform:
         g = _group(self._mean)
@@ -427,7 +427,7 @@ class UncertainTransform:
         if n < 2:
             raise ValueError(f"n_samples: need at least 2 Monte Carlo samples, got {n_samples}")
         rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-        xi = rng.standard_normal((n, g.dof)) @ _prop._sqrt_psd(self._cov).T
+        xi = rng.standard_normal((n, g.dof)) @ _prop.sqrt_psd(self._cov).T
         # samples of Log(M Exp(-xi) M^-1) ... i.e. of the inverse's right perturbation
         Minv = self._mean.inverse()
         R0, t0 = _rt(Minv)
@@ -437,7 +437,7 @@ class UncertainTransform:
         mu, C, _ = _prop.tangent_moments(g, f)
         mean = Minv @ _exp(Minv, mu)
         C.flags.writeable = False
-        return UncertainTransform._make(mean, C)
+        return UncertainTransform.unchecked(mean, C)
 
     def between(self, other: UncertainTransform, method: str | None = None, **options: Any):
         """``self^-1 o other`` for independent ``self`` and ``other``."""
@@ -487,7 +487,7 @@ class UncertainTransform:
         C = J @ P @ J.T
         C = 0.5 * (C + C.T)
         C.flags.writeable = False
-        return UncertainTransform._make(M1 @ _exp(M1, delta), C)
+        return UncertainTransform.unchecked(M1 @ _exp(M1, delta), C)
 
     def _merge_info(self, other: UncertainTransform) -> UncertainTransform:
         M1, M2 = self._mean, other._mean
@@ -530,12 +530,12 @@ class UncertainTransform:
         if self._cov is None:
             raise ValueError("sample: a partial transform (unknown axes) cannot be sampled")
         rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-        xi = rng.standard_normal((n, self.dof)) @ _prop._sqrt_psd(self._cov).T
+        xi = rng.standard_normal((n, self.dof)) @ _prop.sqrt_psd(self._cov).T
         m = self._mean
         if type(m) is SE2:
-            return SE2Batch._make(_se2.compose(m.to_array(), _se2.exp(xi)))
+            return SE2Batch.unchecked(_se2.compose(m.to_array(), _se2.exp(xi)))
         R, t = _se3.exp(xi)
-        return SE3Batch._make(*_se3.compose(m._R, m._t, R, t))
+        return SE3Batch.unchecked(*_se3.compose(m._R, m._t, R, t))
 
     def mahalanobis(self, pose: SE2 | SE3, squared: bool = False) -> float:
         """Mahalanobis distance of ``pose`` from this distribution, ``r = Log(mean^-1 pose)``,
@@ -605,7 +605,7 @@ class UncertainTransformBatch:
         self._covs = C
 
     @classmethod
-    def _make(cls, means: SE2Batch | SE3Batch, covs: np.ndarray) -> UncertainTransformBatch:
+    def unchecked(cls, means: SE2Batch | SE3Batch, covs: np.ndarray) -> UncertainTransformBatch:
         obj = object.__new__(cls)
         obj._means = means
         obj._covs = covs
@@ -623,7 +623,7 @@ class UncertainTransformBatch:
                 raise ValueError(f"items[{i}]: group mismatch")
         B = SE2Batch if type(items[0].mean) is SE2 else SE3Batch
         means = B.from_list([it.mean for it in items])
-        return cls._make(means, np.array([it.cov for it in items]))
+        return cls.unchecked(means, np.array([it.cov for it in items]))
 
     # -- access -------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -646,9 +646,9 @@ class UncertainTransformBatch:
         if isinstance(idx, int | np.integer):
             C = self._covs[idx].copy()
             C.flags.writeable = False
-            return UncertainTransform._make(self._means[idx], C)
+            return UncertainTransform.unchecked(self._means[idx], C)
         m = self._means[idx]
-        return UncertainTransformBatch._make(m, self._covs[idx].reshape(len(m), self.dof, -1))
+        return UncertainTransformBatch.unchecked(m, self._covs[idx].reshape(len(m), self.dof, -1))
 
     def to_list(self) -> list[UncertainTransform]:
         return [self[i] for i in range(len(self))]
@@ -693,10 +693,10 @@ class UncertainTransformBatch:
         m2, C2 = self._pair(other)
         if isinstance(self._means, SE2Batch):
             P, C = _prop.first_order_batch_se2(self._means.to_array(), self._covs, m2, C2)
-            return UncertainTransformBatch._make(SE2Batch._make(P), C)
+            return UncertainTransformBatch.unchecked(SE2Batch.unchecked(P), C)
         R1, t1 = self._means.rotation, self._means.translation
         R, t, C = _prop.first_order_batch_se3(R1, t1, self._covs, m2[0], m2[1], C2)
-        return UncertainTransformBatch._make(SE3Batch._make(R, t), C)
+        return UncertainTransformBatch.unchecked(SE3Batch.unchecked(R, t), C)
 
     def __matmul__(self, other: Any) -> UncertainTransformBatch:
         if not isinstance(other, UncertainTransform | UncertainTransformBatch):
@@ -713,7 +713,7 @@ class UncertainTransformBatch:
             P, C = _prop.first_order_batch_se2(
                 single_means, single_covs, self._means.to_array(), self._covs
             )
-            return UncertainTransformBatch._make(SE2Batch._make(P), C)
+            return UncertainTransformBatch.unchecked(SE2Batch.unchecked(P), C)
         R, t, C = _prop.first_order_batch_se3(
             single_means[0],
             single_means[1],
@@ -722,13 +722,13 @@ class UncertainTransformBatch:
             self._means.translation,
             self._covs,
         )
-        return UncertainTransformBatch._make(SE3Batch._make(R, t), C)
+        return UncertainTransformBatch.unchecked(SE3Batch.unchecked(R, t), C)
 
     def inverse(self) -> UncertainTransformBatch:
         """Exact element-wise inverse: covariances ``Ad(M) C Ad(M)^T``."""
         Ad = self._means.adjoint()
         C = np.matmul(np.matmul(Ad, self._covs), np.swapaxes(Ad, 1, 2))
-        return UncertainTransformBatch._make(self._means.inverse(), C)
+        return UncertainTransformBatch.unchecked(self._means.inverse(), C)
 
     def __repr__(self) -> str:
         return f"UncertainTransformBatch({type(self._means).__name__}, n={len(self)})"
