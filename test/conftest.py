@@ -38,6 +38,26 @@ os.environ.setdefault("AMENT_PREFIX_PATH", sys.prefix)
 os.environ.setdefault("ROS_LOG_DIR", str(Path(tempfile.gettempdir()) / "orasis-ros-log"))
 
 
+#: Fixtures that start ROS participants or hand out a ROS domain: a test using one is a
+#: ``ros`` test and must say so (``scripts/test --fast`` leaves those out by their mark).
+ROS_FIXTURES = frozenset({"ros", "ros_domain", "ros_process", "estimator_process"})
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Refuse the session when a test uses a ROS fixture without the ``ros`` mark."""
+    unmarked = [
+        item.nodeid
+        for item in items
+        if ROS_FIXTURES & set(getattr(item, "fixturenames", ()))
+        and item.get_closest_marker("ros") is None
+    ]
+    if unmarked:
+        raise pytest.UsageError(
+            "these tests start ROS participants but are not marked 'ros' "
+            "(add @pytest.mark.ros or pytestmark): " + ", ".join(unmarked)
+        )
+
+
 @pytest.fixture
 def ros_domain() -> Iterator[DomainLease]:
     """A ROS domain id locked for this test alone (released at teardown)."""

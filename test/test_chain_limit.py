@@ -65,6 +65,7 @@ def test_isotropy_ratio_decays_like_one_over_n():
     np.testing.assert_allclose(excess * n, (excess * n)[-1], rtol=0.02)
 
 
+@pytest.mark.slow
 def test_theta_limit_matches_monte_carlo_growth_of_trace():
     # 1e5 seeded chains to n = 200: the per-step growth of tr Cov between n = 100 and 200.
     mean = np.array([1.0, 0.1, 0.2])
@@ -105,6 +106,7 @@ def se3_mc_chains():
     return ts
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("source", ["draws", "cubature"])
 def test_se3_chain_moments_match_monte_carlo_chains(source, se3_mc_chains):
     # One-increment moments from 1e6 seeded draws or from a 7^6 Gauss-Hermite rule.

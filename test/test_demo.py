@@ -20,6 +20,8 @@ def _has_matplotlib() -> bool:
     return True
 
 
+@pytest.mark.slow
+@pytest.mark.ros
 def test_short_demo_prints_the_beacon_table_and_writes_a_png(ros_domain, tmp_path: Path):
     figure = tmp_path / "demo.png"
     summary = tmp_path / "demo.json"
@@ -82,6 +84,8 @@ def test_map_figure_draws_ellipses_and_nees_band(tmp_path: Path):
     assert out.read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.slow
+@pytest.mark.ros
 def test_ctrl_c_stops_the_demo_and_its_children_and_still_prints_the_table(ros_domain):
     import signal
     import threading

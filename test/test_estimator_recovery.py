@@ -92,6 +92,7 @@ def state(est: Estimator) -> list:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "slip",
     [SE2(0.0, 0.0, 0.3), SE2(0.0, 0.8, 0.0)],
@@ -124,6 +125,7 @@ def test_burst_of_consistent_gated_readings_after_a_slip_recovers_near_truth(sli
     assert pos_off > 0.5 or head_off > 0.25
 
 
+@pytest.mark.slow
 def test_a_single_outlier_stays_rejected_and_changes_nothing():
     bad = {150: np.array([2.0, -1.0])}
     est, _, outcomes = simulate(bad=bad)
@@ -133,6 +135,7 @@ def test_a_single_outlier_stays_rejected_and_changes_nothing():
     assert state(est) == state(off)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("count", [6, 100])
 def test_mutually_inconsistent_gated_readings_stay_rejected(monkeypatch, count):
     # every reading from step 150 on moved by 1.5 m in a random direction: each is gated,
@@ -157,6 +160,7 @@ def test_mutually_inconsistent_gated_readings_stay_rejected(monkeypatch, count):
     assert state(est) == state(off)
 
 
+@pytest.mark.slow
 def test_consistent_readings_of_too_few_beacons_are_not_enough():
     # after the slip only two beacons are read: no recovery with the default minimum of 3,
     # recovery with recovery_min_beacons=2 (two position readings still over-determine it)
@@ -170,6 +174,7 @@ def test_consistent_readings_of_too_few_beacons_are_not_enough():
     assert pos < 0.1 and head < 0.02
 
 
+@pytest.mark.slow
 def test_gated_readings_older_than_the_span_are_not_pooled():
     # one reading per 2 s after the slip: with a span of 3 s at most two candidates are
     # pooled (never three beacons), with 10 s the third reading recovers
@@ -201,6 +206,7 @@ def test_gated_readings_older_than_the_span_are_not_pooled():
     assert sparse(10.0).warnings["recovery"] == 1
 
 
+@pytest.mark.slow
 def test_without_gating_the_recovery_changes_nothing_bitwise():
     est, _, outcomes = simulate(steps=200)
     assert est.rejected["gated"] == 0 and all(o.accepted for _, o in outcomes)
@@ -209,6 +215,7 @@ def test_without_gating_the_recovery_changes_nothing_bitwise():
     assert est.accepted == off.accepted and est.warnings == off.warnings
 
 
+@pytest.mark.slow
 def test_recovery_in_3d_with_position_only_beacons():
     rng = np.random.default_rng(5)
     est = Estimator(EstimatorConfig(dim=3))
@@ -284,6 +291,7 @@ def test_node_declares_the_recovery_parameters_with_the_estimator_defaults():
     assert specs["recovery_span"].unit == "s"
 
 
+@pytest.mark.slow
 def test_joint_test_statistic_is_chi_square_with_readings_dof_minus_pose_dof():
     # Monte Carlo (200 seeded draws of three readings of distinct beacons at the true pose,
     # after an unmodelled 0.3 rad slip): the summed sequential squared innovation of the
@@ -314,6 +322,7 @@ def test_joint_test_statistic_is_chi_square_with_readings_dof_minus_pose_dof():
     assert 0.90 < np.mean(chi2 <= chi2_quantile(0.95, 3)) < 0.99
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "slip", [SE2(0.0, 0.0, 1.5), SE2(3.0, 2.0, 0.8)], ids=["heading_1.5rad", "kidnap_3.6m_0.8rad"]
 )

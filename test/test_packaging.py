@@ -294,6 +294,7 @@ def _sourced_env(setup_bash: Path, base: dict[str, str]) -> dict[str, str]:
     return dict(item.split("=", 1) for item in out.split("\0") if "=" in item)
 
 
+@pytest.mark.ros
 @pytest.mark.slow
 def test_colcon_build_installs_estimator_for_ros2_run(tmp_path, ros_domain):
     colcon = Path(sys.executable).parent / "colcon"

@@ -132,6 +132,7 @@ def large_angle_results():
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(LARGE_CASES))
 def test_precise_halves_fourth_order_error_at_large_angles(large_angle_results, case):
     errs, _, noise = large_angle_results[case]
@@ -141,18 +142,21 @@ def test_precise_halves_fourth_order_error_at_large_angles(large_angle_results, 
     assert errs["precise"] <= 0.25 * min(errs["first_order"], errs["second_order"]), errs
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(LARGE_CASES))
 def test_default_is_no_worse_than_fourth_order(large_angle_results, case):
     errs, _, _ = large_angle_results[case]
     assert errs["default"] <= errs["fourth_order"] * (1 + 1e-9), errs
 
 
+@pytest.mark.slow
 def test_default_far_below_first_order_at_0p7_rad(large_angle_results):
     errs, _, noise = large_angle_results["rot0.7_both"]
     assert errs["default"] <= 0.25 * min(errs["first_order"], errs["second_order"]), errs
     assert noise < 0.25 * (errs["first_order"] - errs["default"])
 
 
+@pytest.mark.slow
 def test_precise_moves_the_mean_toward_monte_carlo(large_angle_results):
     # rotation std 0.7 rad: the Monte Carlo mean is about 0.066 away from M1 M2; the
     # methods that keep the nominal mean are that far off, precise much less
@@ -227,6 +231,7 @@ def banana_mc():
     return _banana_monte_carlo(7.0, 100_000, seed=42)
 
 
+@pytest.mark.slow
 def test_banana_default_matches_monte_carlo_within_5_percent(banana_mc):
     u = _banana_chain(7.0, "default")
     f = se2.log(se2.between(u.mean.to_array(), banana_mc))
@@ -236,6 +241,7 @@ def test_banana_default_matches_monte_carlo_within_5_percent(banana_mc):
     assert rel.max() <= 0.05, (u.cov, C_mc)
 
 
+@pytest.mark.slow
 def test_banana_first_order_is_the_closed_form_and_understates_along_track(banana_mc):
     D, t, r, lb, v = 7.0, 1.0, R_WHEEL, L_BASE, V
     closed = D * np.array(
@@ -255,6 +261,7 @@ def test_banana_first_order_is_the_closed_form_and_understates_along_track(banan
     assert 0.30 <= under <= 0.45, under
 
 
+@pytest.mark.slow
 def test_se2_cubature_handles_the_heading_wrap_at_1_rad():
     # heading std 1 rad on both poses: the compounded heading (std 1.41) wraps at +-pi in
     # about 3 % of 1 000 000 seeded samples; cubature and precise integrate the heading sum

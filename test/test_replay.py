@@ -188,6 +188,8 @@ def test_bad_arguments_are_refused(tmp_path):
     )
 
 
+@pytest.mark.slow
+@pytest.mark.ros
 def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
     # 15 s of robot 2 (167 odometry messages, 19 observations of 8 landmarks) published into
     # the installed estimator at 5x real time; the beacons it publishes must be the offline
@@ -215,6 +217,8 @@ def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
         assert a[key] == pytest.approx(b[key], rel=1e-7)
 
 
+@pytest.mark.slow
+@pytest.mark.ros
 def test_online_replay_passes_the_store_window_to_the_node(ros_domain):
     # the same slice with a 3-keyframe window (the replay's default is 200) and one
     # Gauss-Newton step per re-solve (the replay's default): online equals

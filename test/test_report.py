@@ -32,6 +32,7 @@ def quick_report(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_quick_report_writes_markdown_and_png_figures(quick_report):
     md = (quick_report / "report.md").read_text(encoding="utf-8")
     for heading in ("## 1.", "## 2.", "## 3.", "## 4.", "## 5.", "## 6."):
@@ -44,6 +45,7 @@ def test_quick_report_writes_markdown_and_png_figures(quick_report):
         assert f"(figures/{name})" in md
 
 
+@pytest.mark.slow
 def test_quick_report_key_numbers_are_sane(quick_report):
     num = json.loads((quick_report / "report_numbers.json").read_text(encoding="utf-8"))
     assert num["quick"] is True

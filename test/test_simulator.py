@@ -34,6 +34,7 @@ def test_scene_respects_area_and_separation():
     assert d[~np.eye(12, dtype=bool)].min() >= 1.5
 
 
+@pytest.mark.slow
 def test_odometry_covariance_is_honest_over_200_seeded_runs():
     # 200 runs (seeds 0..199) of 6 s at 20 Hz; NEES of the dead-reckoned pose against the
     # true pose (both in odom, right error, 3 dof): the mean must lie in the chi-square 95 %
@@ -109,6 +110,8 @@ def test_bad_settings_raise_value_error(change):
         Simulation(dataclasses.replace(SimConfig(), **change))
 
 
+@pytest.mark.slow
+@pytest.mark.ros
 def test_simulator_executable_publishes_odometry_observations_and_truth(ros, ros_process):
     from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
     from nav_msgs.msg import Odometry
@@ -166,6 +169,7 @@ def test_simulator_executable_publishes_odometry_observations_and_truth(ros, ros
     assert truth_stamps[-1] == pytest.approx(stamps[-1])
 
 
+@pytest.mark.ros
 def test_simulator_executable_refuses_a_bad_parameter_with_exit_code_2(ros_process):
     proc = ros_process("simulator", params={"rate": -1.0})
     assert proc.wait(timeout=30.0) == 2

@@ -108,6 +108,7 @@ def _random_loopy_graph(rng, n, extra):
     return edges
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dim", [2, 3])
 def test_mean_nees_of_relation_on_random_loopy_graphs_is_in_the_95_band(dim):
     trials, n, extra = 500, 6, 4
@@ -156,6 +157,7 @@ def _robot_chain_trial(g, rng, store_kwargs):
     return store, truth, edges, rels
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dim", [2, 3])
 def test_robot_chain_observing_two_beacons_relation_b1_b2_is_consistent(dim):
     trials = 300

@@ -194,6 +194,7 @@ def _mc_nees(window: int, runs: int, seconds: float) -> tuple[np.ndarray, np.nda
     return np.array(nees), np.array(dofs)
 
 
+@pytest.mark.slow
 def test_window_reduces_the_filter_overconfidence_on_simulated_runs():
     # 40 seeded simulator runs of 20 s, the same runs with and without the window; joint
     # beacon NEES summed over the runs is chi-square (dof = 2 per beacon) if consistent.

@@ -90,6 +90,7 @@ def _max_rel_diff(ea, eb):
     return dm, di
 
 
+@pytest.mark.slow
 def test_idle_observations_keep_window_size_bounded():
     n_pairs = len(BEACONS)
     sizes = []
@@ -119,6 +120,7 @@ def test_idle_observations_keep_window_size_bounded():
     assert dm < 1e-9 and di < 1e-9, (dm, di)
 
 
+@pytest.mark.slow
 def test_idle_position_only_fusion_stays_exact_after_the_window_closes():
     fused = _run("point", True, idle=300, moves=12, seed=5)
     separate = _run("point", False, idle=300, moves=12, seed=5)
@@ -151,6 +153,7 @@ def _max_sigma_diff(ea, eb) -> tuple[float, float]:
     return dsig, dinf
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_idle_full_pose_fusion_stays_close_to_separate_factors(seed):
     """Full poses: the fusion is not exact (the separate factors' cost is quadratic in the
@@ -167,6 +170,7 @@ def test_idle_full_pose_fusion_stays_close_to_separate_factors(seed):
     assert dsig < 2e-3 and dinf < 1e-4
 
 
+@pytest.mark.slow
 def test_idle_partial_observations_keep_their_unmeasured_axis():
     a = _run("partial", True, idle=200, moves=3)
     b = _run("partial", False, idle=200, moves=3)
@@ -246,6 +250,7 @@ def test_fuse_points_is_the_information_form_sum():
         np.testing.assert_allclose(gf, gs, rtol=0, atol=1e-10 * np.abs(gs).max())
 
 
+@pytest.mark.slow
 def test_idle_3d_position_only_observations_fuse_exactly():
     rng = np.random.default_rng(2)
     stores = []

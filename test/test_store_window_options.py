@@ -72,6 +72,7 @@ def _worst_normalized_gap(win, batch):
     return gap, info_gap
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("step", [1, 3])
 def test_sliding_window_matches_the_batch_optimum_to_second_order_in_the_noise(step):
     # 30 poses, window 6: the slide marginalizes `step` keyframes at a time. With small noise
@@ -93,6 +94,7 @@ def test_sliding_window_matches_the_batch_optimum_to_second_order_in_the_noise(s
     assert g2 < 0.3 * g1 + 1e-6 and i2 < 0.3 * i1 + 1e-6  # shrinks with the noise
 
 
+@pytest.mark.slow
 def test_sliding_window_keeps_the_newest_keyframes_and_bounds_the_state():
     store = TransformStore(2, auto_solve=False, window=8, window_step=3)
     sizes = []
@@ -250,6 +252,7 @@ def test_operations_that_read_the_whole_covariance_fill_the_unknown_blocks_first
         np.testing.assert_allclose(ra.information, rb.information, rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_capped_long_window_is_consistent_on_simulated_runs(monkeypatch):
     # 24 of the seeded simulator runs of test_store_window (20 s each, heading uncertain by
     # ~0.2 rad), estimator store window 30 with one capped Gauss-Newton step per keyframe:
