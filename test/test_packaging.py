@@ -3,6 +3,7 @@ rclpy, the console scripts are installed, and a colcon build gives the `ros2 run
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 import runpy
@@ -86,6 +87,21 @@ def test_setup_py_agrees_with_package_xml(setup_kwargs, package_xml):
     assert f"{PACKAGE}.ros" in setup_kwargs["packages"]
     assert not [p for p in setup_kwargs["packages"] if p.startswith(("test", "bench"))]
     assert "tests_require" not in setup_kwargs
+
+
+def test_changelog_newest_release_is_the_package_version(package_xml):
+    # CHANGELOG.rst in the ROS style: "X.Y.Z (YYYY-MM-DD)" headings underlined with dashes,
+    # newest first; the newest is the version package.xml (and setup.py) carry.
+    lines = (REPO_ROOT / "CHANGELOG.rst").read_text(encoding="utf-8").splitlines()
+    headings = [
+        a
+        for a, b in itertools.pairwise(lines)
+        if re.fullmatch(r"\d+\.\d+\.\d+ \(\d{4}-\d{2}-\d{2}\)", a) and b == "-" * len(a)
+    ]
+    assert headings, "CHANGELOG.rst has no 'X.Y.Z (YYYY-MM-DD)' release heading"
+    assert headings[0].split()[0] == package_xml.findtext("version")
+    versions = [tuple(int(p) for p in h.split()[0].split(".")) for h in headings]
+    assert versions == sorted(versions, reverse=True), "releases must be listed newest first"
 
 
 def test_console_scripts_are_the_team_entry_points(setup_kwargs):
