@@ -79,7 +79,7 @@ def _catch_stop_signals(stop: threading.Event) -> dict[int, Any]:
     installed outside the main thread."""
     if threading.current_thread() is not threading.main_thread():
         return {}
-    previous = {}
+    previous: dict[int, Any] = {}
     for signum in (signal.SIGINT, signal.SIGTERM):
         previous[signum] = signal.signal(signum, lambda _signum, _frame: stop.set())
     return previous

@@ -52,8 +52,7 @@ def candidate_dirs() -> list[Path]:
         if prefix is not None:
             dirs += [prefix / "lib" / PACKAGE, prefix / "bin"]
     dirs.append(Path(sys.executable).parent)
-    seen: set[Path] = set()
-    return [d for d in dirs if not (d in seen or seen.add(d))]
+    return list(dict.fromkeys(dirs))  # first occurrence of each, in order
 
 
 def find_executable(name: str) -> str:

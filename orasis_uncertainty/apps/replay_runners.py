@@ -205,7 +205,9 @@ def _robot_pose(est: Estimator, o: ReplayOptions, stamp: float):
         ut = est.relation(o.odom_frame, o.base_frame)
     except ValueError:
         return None
-    return (stamp, float(ut.mean.x), float(ut.mean.y), float(ut.mean.theta))
+    m = ut.mean
+    assert isinstance(m, SE2)  # the replay is planar
+    return (stamp, float(m.x), float(m.y), float(m.theta))
 
 
 # ------------------------------------------------------------------ online
@@ -330,7 +332,8 @@ def run_online(
             pub_odom.get_subscription_count() == 0 or pub_obs.get_subscription_count() == 0
         ):
             if proc is not None and proc.poll() is not None:
-                raise RuntimeError(f"estimator exited early: {proc.stderr.read()[-2000:]}")
+                err = proc.stderr.read() if proc.stderr is not None else ""
+                raise RuntimeError(f"estimator exited early: {err[-2000:]}")
             executor.spin_once(timeout_sec=0.05)
         if pub_odom.get_subscription_count() == 0:
             raise RuntimeError("no estimator subscribed to odometry within 30 s")

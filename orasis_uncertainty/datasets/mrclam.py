@@ -333,5 +333,5 @@ def estimate_command_delay(
         idx = np.clip(np.searchsorted(odo[:, 0], grid - delay, side="right") - 1, 0, len(odo) - 1)
         commanded = np.convolve(odo[idx, 2], np.ones(width) / width, mode="same")
         table[float(delay)] = float(np.mean((commanded - true_rate) ** 2))
-    best = min(table, key=table.get)
+    best = min(table, key=lambda d: table[d])
     return best, table

@@ -25,8 +25,10 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from orasis_uncertainty.uncertainty.statistics import nees_band
 
@@ -190,7 +192,7 @@ def interlandmark_errors(
     return np.asarray(errors, dtype=float)
 
 
-def rmse(values: np.ndarray) -> float:
+def rmse(values: ArrayLike) -> float:
     """Root mean square of the values (NaN for an empty array)."""
     values = np.asarray(values, dtype=float)
     return float(np.sqrt(np.mean(values**2))) if values.size else math.nan
@@ -205,7 +207,7 @@ def position_rmse(estimated_xy: np.ndarray, true_xy: np.ndarray) -> float:
     return rmse(np.linalg.norm(estimated_xy - true_xy, axis=-1))
 
 
-def nees_summary(nees: np.ndarray, dof: int = 2, confidence: float = 0.95) -> dict[str, object]:
+def nees_summary(nees: np.ndarray, dof: int = 2, confidence: float = 0.95) -> dict[str, Any]:
     """Mean NEES, its chi-square band for len(nees) trials and whether the mean lies inside."""
     nees = np.asarray(nees, dtype=float)
     if nees.size == 0:

@@ -177,7 +177,7 @@ def batch_summary(
     beacons, names, _, gated = batch
     errors = ev.beacon_errors(beacons, stream.truth, stream.anchor_pose)
     world = {e.name: e.estimate for e in errors}
-    out = {
+    out: dict[str, Any] = {
         "landmark_rmse_m": ev.rmse([e.distance for e in errors]),
         "interlandmark_rmse_m": ev.rmse(ev.interlandmark_errors(world, stream.truth)),
         "mean_nees": float(np.mean([e.nees for e in errors])) if errors else math.nan,
@@ -187,8 +187,8 @@ def batch_summary(
         joint_world = _joint_world(stream, batch, [e.name for e in errors])
         out["mean_nees_band_shared"] = list(ev.mean_nees_band_shared(joint_world, seed=0))
         out["nees_band"] = list(ev.nees_summary(np.array([e.nees for e in errors]))["nees_band"])
-    common = [n for n in names if result is not None and n in result.beacons]
-    if common:
+    common = [n for n in names if n in result.beacons] if result is not None else []
+    if common and result is not None:
         diff = [result.beacons[n][0] - beacons[n][0] for n in common]
         out["estimator_minus_batch_rms_m"] = ev.rmse(np.linalg.norm(diff, axis=1))
         out["covariance_trace_ratio"] = float(

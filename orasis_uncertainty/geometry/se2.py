@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 
@@ -716,6 +716,10 @@ class SE2Batch:
     def __len__(self) -> int:
         return self._p.shape[0]
 
+    @overload
+    def __getitem__(self, idx: int | np.integer) -> SE2: ...
+    @overload
+    def __getitem__(self, idx: slice | np.ndarray | list[int]) -> SE2Batch: ...
     def __getitem__(self, idx: Any) -> SE2 | SE2Batch:
         if isinstance(idx, int | np.integer):
             r = self._p[idx]

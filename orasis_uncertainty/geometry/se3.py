@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from typing import Any, Self
+from typing import Any, Self, overload
 
 import numpy as np
 
@@ -353,7 +353,7 @@ class _RotationTranslation:
     :class:`SE3Batch`, which hold a rotation ``_R`` ((3, 3) or (N, 3, 3)) and a translation
     ``_t`` ((3,) or (N, 3)); shapes below are given for one pose, a batch adds the leading N."""
 
-    __slots__ = ()
+    __slots__ = ("_R", "_t")
     _R: np.ndarray
     _t: np.ndarray
 
@@ -409,7 +409,7 @@ class SE3(_RotationTranslation):
     ``(x, y, z, rx, ry, rz)``. Quaternions are (x, y, z, w) as in ROS.
     """
 
-    __slots__ = ("_R", "_t")
+    __slots__ = ()
     dof = DOF
 
     def __init__(self, rotation: Any = None, translation: Any = None) -> None:
@@ -535,7 +535,7 @@ class SE3Batch(_RotationTranslation):
     an :class:`SE3Batch`. An :class:`SE3` broadcasts against a batch in composition.
     """
 
-    __slots__ = ("_R", "_t")
+    __slots__ = ()
     dof = DOF
 
     def __init__(self, rotation: Any, translation: Any) -> None:
@@ -616,6 +616,10 @@ class SE3Batch(_RotationTranslation):
     def __len__(self) -> int:
         return self._t.shape[0]
 
+    @overload
+    def __getitem__(self, idx: int | np.integer) -> SE3: ...
+    @overload
+    def __getitem__(self, idx: slice | np.ndarray | list[int]) -> SE3Batch: ...
     def __getitem__(self, idx: Any) -> SE3 | SE3Batch:
         if isinstance(idx, int | np.integer):
             return SE3.unchecked(self._R[idx].copy(), self._t[idx].copy())

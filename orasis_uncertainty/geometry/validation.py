@@ -1,9 +1,10 @@
 """Input validation shared by the public constructors.
 
-Every check raises ``ValueError`` whose message starts with the argument's name and says
-what is wrong (non-finite entries, wrong shape, asymmetry, a negative eigenvalue, a
-non-orthonormal rotation, an unnormalized quaternion). Nothing is repaired silently: an
-unnormalized quaternion or a slightly non-symmetric covariance is rejected, not fixed.
+Every check raises ``ValueError`` (a wrong shape: its subclass ``DimensionError``) whose
+message starts with the argument's name and says what is wrong (non-finite entries, wrong
+shape, asymmetry, a negative eigenvalue, a non-orthonormal rotation, an unnormalized
+quaternion). Nothing is repaired silently: an unnormalized quaternion or a slightly
+non-symmetric covariance is rejected, not fixed.
 
 All checks accept stacked inputs (any leading batch shape) and report the first offending
 batch index, so they double as the vectorized variants for batches.  Internal hot paths
@@ -14,8 +15,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from types import EllipsisType
 
 import numpy as np
+
+from orasis_uncertainty.errors import DimensionError
 
 __all__ = [
     "as_float_array",
@@ -59,8 +63,9 @@ def check_finite(name: str, array: object) -> np.ndarray:
     return arr
 
 
-def check_shape(name: str, array: object, shape: Sequence[int | None]) -> np.ndarray:
-    """Return ``array`` as float64; raise ValueError unless its shape matches ``shape``.
+def check_shape(name: str, array: object, shape: Sequence[int | EllipsisType | None]) -> np.ndarray:
+    """Return ``array`` as float64; raise DimensionError (a ValueError) unless its shape
+    matches ``shape``.
 
     ``None`` in ``shape`` matches any length; a leading ``...`` (Ellipsis) matches any
     number of leading batch dimensions, e.g. ``(..., 3, 3)``.
@@ -82,7 +87,7 @@ def check_shape(name: str, array: object, shape: Sequence[int | None]) -> np.nda
             "..." if s is Ellipsis else ("N" if s is None else str(s)) for s in spec
         )
         want += ",)" if len(spec) == 1 else ")"
-        raise ValueError(f"{name}: expected shape {want}, got {arr.shape}")
+        raise DimensionError(f"{name}: expected shape {want}, got {arr.shape}")
     return arr
 
 

@@ -472,6 +472,7 @@ def _read_store(con: sqlite3.Connection):
     for cid, anchor, mode, dirty, updates, nodes, T, P, point, pn, pT, pP, fids in rows:
         what = f"component {cid}"
         g = store._g
+        assert g is not None  # refused above when rows exist without a dimension
         node_list = _int_list(nodes, f"{what} nodes")
         n, D, m = len(node_list), g.dof, g.n
         c = pg.Component(g, capacity=max(1, n))
@@ -524,7 +525,7 @@ def _read_store(con: sqlite3.Connection):
         if kind not in ("full", "partial", "point"):
             raise _Invalid(f"{what}: kind {kind!r}")
         z = _array(Z, f"{what} measurement", None)
-        r = store._g.dim if kind == "point" else D
+        r = D if kind != "point" else (store._g.dim if store._g is not None else 0)
         inf = _array(info, f"{what} information", (r, r))
         _check_information(inf, f"{what} information")
         store._factors[fid] = pg.Factor(

@@ -792,6 +792,7 @@ class Component:
         (a00, a01, ax), (a10, a11, ay), _ = self.T[sa].tolist()
         (b00, b01, bx), (b10, b11, by), _ = self.T[sb].tolist()
         (z00, z01, zx), (z10, z11, zy), _ = f.Z.tolist()
+        assert f.cov is not None  # the scalar path is taken for factors with a covariance
         Rl = f.cov.ravel().tolist()
         A0 = (a00, a01, ax, a10, a11, ay)
         B0 = (b00, b01, bx, b10, b11, by)
@@ -1129,7 +1130,7 @@ class Component:
             r, Ja, Jb = _residuals(g, kind, Z, T[ia], T[ib])
             y = np.einsum("kij,kj->ki", W, r)
             cost += 0.5 * float(np.sum(y * y))
-            if not want_h:
+            if H is None:  # not want_h
                 continue
             Ha = W @ Ja
             Hb = W @ Jb
@@ -1184,7 +1185,7 @@ class Component:
             rv = r.reshape(-1)
             y = Lam @ rv
             cost += 0.5 * float(rv @ y)
-            if want_h:
+            if H is not None:  # want_h
                 gvec[rows] += np.einsum("kji,kj->ki", J, y.reshape(p, D)).reshape(-1)
                 m = p * D
                 # J^T Lam J = J^T (J^T Lam)^T (Lam symmetric): two row-block products
@@ -1201,6 +1202,7 @@ class Component:
     def _prior_setup(self):
         if self.prior_mode != "snapshot":
             return None
+        assert self.prior_T is not None and self.prior_P is not None  # set with the mode
         g = self.g
         D = g.dof
         ps = np.array([self.slot[nd] for nd in self.prior_nodes], dtype=int)

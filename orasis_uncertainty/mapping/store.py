@@ -455,6 +455,7 @@ class TransformStore:
         return dim, Z, kind, info.copy(), None
 
     def _make_ut(self, T: np.ndarray, cov: np.ndarray):
+        assert self._dim is not None  # set by the first relation
         return _ut_from(self._dim, T, cov=cov)
 
     # ------------------------------------------------------------------ adding
@@ -518,13 +519,19 @@ class TransformStore:
                 f"parent: a position-only relation cannot introduce its parent frame {parent!r}"
                 f" to a known frame {child!r} (its orientation would be unknown)"
             )
-        same = npar is not None and nchi is not None
-        if kind == "partial" and not (same and self._node_comp[npar] is self._node_comp[nchi]):
+        if kind == "partial" and not (
+            npar is not None and nchi is not None and self._node_comp[npar] is self._node_comp[nchi]
+        ):
             raise ValueError(
                 "relation: a partial relation (rank-deficient information) must link two frames "
                 "that are already connected"
             )
-        if kind == "point" and same and self._node_comp[npar] is not self._node_comp[nchi]:
+        if (
+            kind == "point"
+            and npar is not None
+            and nchi is not None
+            and self._node_comp[npar] is not self._node_comp[nchi]
+        ):
             raise ValueError(
                 "relation: a position-only relation cannot join two unconnected groups of frames"
             )
@@ -723,6 +730,7 @@ class TransformStore:
         parent, child, kind and source; the newest stamp). Poses of several pairs are fused
         in one stacked Gauss-Newton."""
         g = self._g
+        assert g is not None  # set by the first relation
         stacks = []
         for key in keys:
             fs = [self._factors[f] for f in self._pair_fid[key][2]]
@@ -811,6 +819,7 @@ class TransformStore:
         """
         na, nb = self._node(a, "a"), self._node(b, "b")
         if na == nb:
+            assert self._g is not None  # a known frame: the group is set
             D = self._g.dof
             return self._make_ut(np.eye(self._g.n), np.zeros((D, D)))
         comp = self._node_comp[na]
@@ -969,6 +978,7 @@ class TransformStore:
             raise ValueError(f"samples: must be an int >= 100, got {samples!r}")
         rel = self.relation(a, b)
         g = self._g
+        assert g is not None  # relation() found both frames
         d = g.dim
         _, T, info = _ut_parts(rel)
         rng = np.random.default_rng(seed)
@@ -1049,6 +1059,7 @@ class TransformStore:
                 return
             # only its own odometry references the old pose: fold the motion into that
             # factor (exact marginalization of a chain, first order) and keep the history
+            assert self._g is not None  # a component exists: the group is set
             self._factors[fid] = _compose_factor(self._g, self._factors[fid], M, Q)
             comp.advance(comp.slot[node], M, Q)
             return
@@ -1408,13 +1419,13 @@ def _ut_internal(
     homogeneous matrix with an orthonormal rotation (the store keeps them so), ``cov`` a
     symmetric PSD covariance or ``info`` a symmetric PSD information matrix (ownership of
     the arrays passes to the result)."""
-    if mean is not None:
-        pass
-    elif dim == 2:
-        th = math.atan2(T[1, 0], T[0, 0])
-        mean = _SE2.unchecked(float(T[0, 2]), float(T[1, 2]), math.pi if th == -math.pi else th)
-    else:
-        mean = _SE3.unchecked(T[:3, :3].copy(), T[:3, 3].copy())
+    if mean is None:
+        assert T is not None  # the matrix when no mean is given
+        if dim == 2:
+            th = math.atan2(T[1, 0], T[0, 0])
+            mean = _SE2.unchecked(float(T[0, 2]), float(T[1, 2]), math.pi if th == -math.pi else th)
+        else:
+            mean = _SE3.unchecked(T[:3, :3].copy(), T[:3, 3].copy())
     if info is not None:
         return UncertainTransform.unchecked(mean, None, info)
     return UncertainTransform.unchecked(mean, cov)

@@ -135,7 +135,7 @@ class RangeBearingNoise:
         if self.bearing_sigma == 0.0:
             raise ValueError("RangeBearingNoise: bearing_sigma must be > 0")
 
-    def range_sigma(self, r: np.ndarray) -> np.ndarray:
+    def range_sigma(self, r: float | np.ndarray) -> np.ndarray:
         return self.range_sigma0 + self.range_sigma_slope * np.asarray(r, dtype=float)
 
 

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -218,7 +219,13 @@ def _tilt_cos(qx: float, qy: float, n2: float) -> float:
     return 1.0 - 2.0 * (qx * qx + qy * qy) / n2
 
 
-def parse_pose(pose, dim: int, max_tilt: float = DEFAULT_MAX_TILT) -> SE2 | SE3:
+@overload
+def parse_pose(pose: Any, dim: Literal[2], max_tilt: float = ...) -> SE2: ...
+@overload
+def parse_pose(pose: Any, dim: Literal[3], max_tilt: float = ...) -> SE3: ...
+@overload
+def parse_pose(pose: Any, dim: int, max_tilt: float = ...) -> SE2 | SE3: ...
+def parse_pose(pose: Any, dim: int, max_tilt: float = DEFAULT_MAX_TILT) -> SE2 | SE3:
     """geometry_msgs/Pose -> SE2 (yaw of the quaternion) or SE3.
 
     Raises :class:`InvalidMessage` (``"non_finite"``, ``"bad_quaternion"``,
@@ -568,14 +575,18 @@ def _covariance_36_2d(ut: UncertainTransform) -> np.ndarray | None:
     an information form whose only unknown axis is the yaw (a position-only beacon). None
     for anything else and near the general path's decision boundaries (it decides then);
     values equal to round-off."""
-    th = ut.mean.theta
+    mean = ut.mean
+    assert isinstance(mean, SE2)  # the caller dispatches on the group
+    th = mean.theta
     c, s = math.cos(th), math.sin(th)
     M = ut._cov
     if M is not None:  # parent covariance = B sym(C) B^T
         v00, v01, v11, v02, v12, m22 = _to_parent_frame_2d(M, c, s)
         row0 = [v00, v01, 0.0, 0.0, 0.0, v02, v01, v11, 0.0, 0.0, 0.0, v12]
         return np.array([*row0, *_ZEROS_18, v02, v12, 0.0, 0.0, 0.0, m22])
-    v00, v01, v11, v02, v12, m22 = _to_parent_frame_2d(ut._info, c, s)  # B sym(L) B^T
+    L = ut._info
+    assert L is not None  # no covariance: the information is set
+    v00, v01, v11, v02, v12, m22 = _to_parent_frame_2d(L, c, s)  # B sym(L) B^T
     scale = max(abs(v00), abs(v01), abs(v11), abs(v02), abs(v12), abs(m22))
     tol = 1e-12 * max(scale, 1e-300)
     if max(abs(v02), abs(v12), abs(m22)) > 0.5 * tol:
@@ -601,7 +612,7 @@ def _position_only_36_3d(ut: UncertainTransform) -> np.ndarray | None:
     position information, 1e6 on the rotation diagonal. None otherwise and near the general
     path's rank decision."""
     L = ut._info
-    if L[3:, :].any() or L[:, 3:].any():
+    if L is None or L[3:, :].any() or L[:, 3:].any():
         return None
     R = ut.mean.rotation
     Lt = R @ L[:3, :3] @ R.T

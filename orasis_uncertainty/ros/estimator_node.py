@@ -190,7 +190,9 @@ class EstimatorNode(Node):
         self._default_cov = default_covariance(
             self.param("default_observation_covariance"), self.dim
         )
-        self._relations = parse_relation_pairs(self.param("relations"))
+        relations = parse_relation_pairs(self.param("relations"))
+        assert not isinstance(relations, str)  # validated with the other parameters above
+        self._relations = relations
         self._throttle = float(self.param("log_throttle_period"))
         self._max_tilt = float(self.param("max_tilt"))
         self.estimator = Estimator(self._config())
@@ -465,7 +467,9 @@ class EstimatorNode(Node):
                 return SetParametersResult(successful=False, reason=str(exc))
             self.estimator.set_config(**{k: getattr(new, k) for k in live})
         if "relations" in changes:
-            self._relations = parse_relation_pairs(changes["relations"])
+            relations = parse_relation_pairs(changes["relations"])
+            assert not isinstance(relations, str)  # validated above
+            self._relations = relations
         if "default_observation_covariance" in changes:
             self._default_cov = default_covariance(
                 changes["default_observation_covariance"], self.dim

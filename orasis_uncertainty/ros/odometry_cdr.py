@@ -39,6 +39,9 @@ class _Fields:
     def __init__(self, **fields: Any) -> None:
         self.__dict__.update(fields)
 
+    def __getattr__(self, name: str) -> Any:  # for the type checker: fields are dynamic
+        raise AttributeError(name)
+
 
 def odometry_view(data: bytes) -> Any:
     """The fields of a serialized nav_msgs/Odometry that the conversions read, as an object

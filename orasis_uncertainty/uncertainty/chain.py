@@ -429,7 +429,7 @@ def _hs_scan(elems: tuple[np.ndarray, ...], combine) -> tuple[np.ndarray, ...]:
     return elems
 
 
-def _identity_like(e: np.ndarray) -> np.ndarray:
+def _identity_like(e: np.ndarray) -> np.ndarray | float:
     """Identity padding: I for (..., d, d) rotation / adjoint blocks, else 0."""
     return np.eye(e.shape[-1]) if e.ndim >= 3 and e.shape[-1] == e.shape[-2] else 0.0
 
@@ -792,7 +792,11 @@ def _raw_from_relations(relations):
                 raise ValueError(f"covs: {C.shape[0]} covariances for {len(means)} means")
             if len(means) == 0:
                 raise ValueError("relations: empty chain")
-            m = means.to_array() if group == "SE2" else (means.rotation, means.translation)
+            m = (
+                means.to_array()
+                if isinstance(means, se2.SE2Batch)
+                else (means.rotation, means.translation)
+            )
             return group, m, C, "batch"
         M = check_finite("means", means)
         if M.ndim >= 2 and M.shape[-1] == 3:
@@ -908,7 +912,7 @@ def _compound(relations, method: str | None, options: dict, prefixes: bool):
             res_m, res_c = [r.mean for r in out], _stack_cov(out)
             if kind == "array":
                 return _array_of(res_m, group), res_c
-            if any(r.is_partial for r in out):
+            if res_c is None:
                 return out  # partial prefixes have no covariance to stack
             return UncertainTransformBatch.unchecked(_batch_of(res_m, group), res_c)
         if any(r.is_partial for r in rel):

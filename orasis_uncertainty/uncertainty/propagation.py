@@ -113,7 +113,7 @@ DEFAULTS = {"SE2": "cubature", "SE3": "fourth_order"}
 # Gauss-Hermite nodes per rotation axis, pruning threshold, and number of evaluations
 # (1: one evaluation at the nominal mean, the chart moved to the corrected mean to first
 # order; k > 1: re-evaluated about the corrected mean k - 1 times).
-_RULES = {
+_RULES: dict[int, dict[str, tuple[tuple[float, ...], int]]] = {
     3: {"cubature": ((1.0, 4, 8), 2), "precise": ((0.5, 6, 12), 6)},
     6: {"cubature": ((3, 0.0), 1), "precise": ((4, 1e-3, 2), 1)},
 }

@@ -22,7 +22,7 @@ methods and sampling need a proper distribution and raise ``ValueError`` for it.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, cast, overload
 
 import numpy as np
 
@@ -181,6 +181,9 @@ class UncertainTransform:
     """
 
     __slots__ = ("_cov", "_info", "_mean")
+    _mean: SE2 | SE3
+    _cov: np.ndarray | None
+    _info: np.ndarray | None
 
     def __init__(self, mean: SE2 | SE3, cov: Any) -> None:
         _check_mean(mean)
@@ -191,7 +194,9 @@ class UncertainTransform:
         self._info = None
 
     @classmethod
-    def unchecked(cls, mean: SE2 | SE3, cov: np.ndarray | None, info: np.ndarray | None = None):
+    def unchecked(
+        cls, mean: SE2 | SE3, cov: np.ndarray | None, info: np.ndarray | None = None
+    ) -> UncertainTransform:
         """Unchecked constructor for internal results (takes ownership of the arrays and
         makes them read-only)."""
         if cov is not None:
@@ -273,6 +278,7 @@ class UncertainTransform:
         """Information matrix (dof, dof), right perturbation; raises if ``cov`` is singular
         (a perfectly known axis has infinite information)."""
         if self._info is None:
+            assert self._cov is not None  # one of the two is always set
             L = _inv_checked("information", self._cov, "the covariance")
             L = 0.5 * (L + L.T)
             L.flags.writeable = False
@@ -285,6 +291,7 @@ class UncertainTransform:
         (k = 0 for an ordinary transform)."""
         if self._cov is not None:
             return np.zeros((self.dof, 0))
+        assert self._info is not None  # a partial transform keeps its information
         return _split_rank(self._info)[2]
 
     def parent_cov(self) -> np.ndarray:
@@ -304,6 +311,7 @@ class UncertainTransform:
         """(covariance restricted to the informative axes, basis of the unknown axes)."""
         if self._cov is not None:
             return self._cov, np.zeros((self.dof, 0))
+        assert self._info is not None  # a partial transform keeps its information
         w, U, N = _split_rank(self._info)
         return (U / w) @ U.T, N
 
@@ -332,14 +340,13 @@ class UncertainTransform:
             m2 = other._mean
             C1 = self._cov
             C2 = other._cov
-            t1 = type(m1)
-            if t1 is type(m2) and C1 is not None and C2 is not None:
-                if t1 is SE2:
+            if type(m1) is type(m2) and C1 is not None and C2 is not None:
+                if type(m1) is SE2 and isinstance(m2, SE2):
                     return _first_order_se2(m1, C1, m2, C2)
                 A = m2.inverse_adjoint()
                 C = A @ C1 @ A.T
                 C += C2
-                return UncertainTransform.unchecked(m1.compose(m2), C)
+                return UncertainTransform.unchecked(m1 @ m2, C)
         self._check_other(other)
         if method is None or method == "default":
             partial = self._cov is None or other._cov is None
@@ -427,7 +434,7 @@ class UncertainTransform:
         if n < 2:
             raise ValueError(f"n_samples: need at least 2 Monte Carlo samples, got {n_samples}")
         rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-        xi = rng.standard_normal((n, g.dof)) @ _prop.sqrt_psd(self._cov).T
+        xi = rng.standard_normal((n, g.dof)) @ _prop.sqrt_psd(self.cov).T
         # samples of Log(M Exp(-xi) M^-1) ... i.e. of the inverse's right perturbation
         Minv = self._mean.inverse()
         R0, t0 = _rt(Minv)
@@ -461,7 +468,7 @@ class UncertainTransform:
 
     def _merge_cov(self, other: UncertainTransform) -> UncertainTransform:
         M1, M2 = self._mean, other._mean
-        C1, C2 = self._cov, other._cov
+        C1, C2 = self.cov, other.cov
         d = C1.shape[0]
         D = M2.inverse() @ M1  # r2(delta) = Log(D Exp(delta))
         delta = np.zeros(d)
@@ -494,9 +501,9 @@ class UncertainTransform:
         L1 = self.information if self._cov is None else None
         L2 = other.information if other._cov is None else None
         if L1 is None:
-            L1 = _inv_checked("merge", self._cov, "self.cov (needed as information)")
+            L1 = _inv_checked("merge", self.cov, "self.cov (needed as information)")
         if L2 is None:
-            L2 = _inv_checked("merge", other._cov, "other.cov (needed as information)")
+            L2 = _inv_checked("merge", other.cov, "other.cov (needed as information)")
         d = L1.shape[0]
         D = M2.inverse() @ M1
         delta = np.zeros(d)
@@ -532,10 +539,10 @@ class UncertainTransform:
         rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         xi = rng.standard_normal((n, self.dof)) @ _prop.sqrt_psd(self._cov).T
         m = self._mean
-        if type(m) is SE2:
+        if isinstance(m, SE2):
             return SE2Batch.unchecked(_se2.compose(m.to_array(), _se2.exp(xi)))
         R, t = _se3.exp(xi)
-        return SE3Batch.unchecked(*_se3.compose(m._R, m._t, R, t))
+        return SE3Batch.unchecked(*_se3.compose(m.rotation, m.translation, R, t))
 
     def mahalanobis(self, pose: SE2 | SE3, squared: bool = False) -> float:
         """Mahalanobis distance of ``pose`` from this distribution, ``r = Log(mean^-1 pose)``,
@@ -546,7 +553,7 @@ class UncertainTransform:
             raise ValueError(
                 f"pose: expected {type(self._mean).__name__}, got {type(pose).__name__}"
             )
-        r = self._mean.between(pose).log()
+        r = cast(Any, self._mean).between(pose).log()  # same group, checked above
         if self._cov is None:
             d2 = float(r @ self._info @ r)
         else:
@@ -621,7 +628,7 @@ class UncertainTransformBatch:
                 raise ValueError(f"items[{i}]: expected a full-covariance UncertainTransform")
             if type(it.mean) is not type(items[0].mean):
                 raise ValueError(f"items[{i}]: group mismatch")
-        B = SE2Batch if type(items[0].mean) is SE2 else SE3Batch
+        B: Any = SE2Batch if type(items[0].mean) is SE2 else SE3Batch
         means = B.from_list([it.mean for it in items])
         return cls.unchecked(means, np.array([it.cov for it in items]))
 
@@ -642,6 +649,10 @@ class UncertainTransformBatch:
         """(N, dof, dof) covariances (the stored array; do not modify)."""
         return self._covs
 
+    @overload
+    def __getitem__(self, idx: int | np.integer) -> UncertainTransform: ...
+    @overload
+    def __getitem__(self, idx: slice | np.ndarray | list[int]) -> UncertainTransformBatch: ...
     def __getitem__(self, idx: Any) -> UncertainTransform | UncertainTransformBatch:
         if isinstance(idx, int | np.integer):
             C = self._covs[idx].copy()
@@ -662,7 +673,7 @@ class UncertainTransformBatch:
                 raise ValueError("other: group mismatch")
             n = len(self)
             if isinstance(self._means, SE2Batch):
-                mp = np.broadcast_to(other.mean.to_array(), (n, 3))
+                mp = np.broadcast_to(cast(SE2, other.mean).to_array(), (n, 3))
                 return mp, np.broadcast_to(other.cov, (n, 3, 3))
             Rm = np.broadcast_to(other.mean.rotation, (n, 3, 3))
             tm = np.broadcast_to(other.mean.translation, (n, 3))
@@ -677,7 +688,7 @@ class UncertainTransformBatch:
         if len(other) != len(self):
             raise ValueError(f"other: batch length {len(other)} != {len(self)}")
         if isinstance(self._means, SE2Batch):
-            return other._means.to_array(), other._covs
+            return cast(SE2Batch, other._means).to_array(), other._covs
         return (other._means.rotation, other._means.translation), other._covs
 
     def compound(self, other: Any, method: str = "first_order") -> UncertainTransformBatch:
