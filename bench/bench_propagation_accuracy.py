@@ -23,7 +23,7 @@ from _common import best_of
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from orasis_uncertainty.geometry import se2
+from orasis_uncertainty.geometry import pairs, se2
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.geometry.se3 import SE3
 from orasis_uncertainty.uncertainty import propagation as prop
@@ -72,7 +72,7 @@ def compound_case(title, g, m1, C1, m2, C2, n, seed=100):
         mu, C = prop.exp_product_moments(g, Ca, Cb, m)
         ref = S0 if not np.any(mu) else C_mc
         err = float(np.linalg.norm(C - ref))
-        dmean = float(np.linalg.norm(prop._product_log(g, -mu_mc[None], mu[None], None)))
+        dmean = float(np.linalg.norm(pairs.product_log(g, -mu_mc[None], mu[None], None)))
         dt = _time(lambda m=m: a.compound(b, method=m))
         label = m if m != "default" else f"default={prop.DEFAULTS[g.name]}"
         _row(label, err, err / np.linalg.norm(ref), dmean, dt)
@@ -117,7 +117,7 @@ def banana_case(D: float, n: int, seed: int = 42, steps_log2: int = 8):
         for _ in range(steps_log2):
             u = u.compound(u, method=m)
         f = se2.log(se2.between(u.mean.to_array(), final))
-        mu, C_mc, _ = prop.tangent_moments(prop.SE2_GROUP, f)
+        mu, C_mc, _ = prop.tangent_moments(pairs.SE2_PAIRS, f)
         big = np.abs(C_mc) > 0.01 * np.abs(C_mc).max()
         rel_e = float((np.abs(u.cov - C_mc)[big] / np.abs(C_mc)[big]).max())
         err = float(np.linalg.norm(u.cov - C_mc))
@@ -150,7 +150,7 @@ def main() -> None:
     # Smith-Cheeseman example of docs/reference_values.md (small noise)
     compound_case(
         "SE(2) Smith-Cheeseman example: p1 = (1, 0.5, 0.4), p2 = (2, -0.3, 0.7)",
-        prop.SE2_GROUP,
+        pairs.SE2_PAIRS,
         SE2(1.0, 0.5, 0.4),
         np.diag([0.01, 0.02, 0.05]),
         SE2(2.0, -0.3, 0.7),
@@ -159,7 +159,7 @@ def main() -> None:
     )
     compound_case(
         "SE(2) large heading noise: std 0.7 rad on both",
-        prop.SE2_GROUP,
+        pairs.SE2_PAIRS,
         SE2(1.0, 0.5, 0.4),
         np.diag([0.01, 0.02, 0.49]),
         SE2(2.0, -0.3, 0.7),
@@ -178,7 +178,7 @@ def main() -> None:
     ):
         compound_case(
             title + " (translation std 0.1 m and 0.2 m)",
-            prop.SE3_GROUP,
+            pairs.SE3_PAIRS,
             m1,
             np.diag([0.1**2] * 3 + [r1**2] * 3),
             m2,

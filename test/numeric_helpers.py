@@ -33,8 +33,8 @@ def expm(m: np.ndarray) -> np.ndarray:
 
 
 def right_minus(a: Any, b: Any) -> np.ndarray:
-    """a (-) b = Log(b^-1 a): the right-perturbation difference (SE2 or SE3)."""
-    return b.between(a).log()
+    """a (-) b = Log(b^-1 a): the right-perturbation difference (SE2 or SE3), the library's."""
+    return a.minus(b)
 
 
 def assert_batch_matches_singles(a: Any, b: Any, atol: float = 1e-13) -> None:

@@ -14,14 +14,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from orasis_uncertainty.geometry import se2
+from orasis_uncertainty.geometry import pairs, se2
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.geometry.se3 import SE3
 from orasis_uncertainty.uncertainty import propagation as prop
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
-G3 = prop.SE3_GROUP
-G2 = prop.SE2_GROUP
+G3 = pairs.SE3_PAIRS
+G2 = pairs.SE2_PAIRS
 
 
 def _reorder_phi_rho(C: np.ndarray) -> np.ndarray:
@@ -127,7 +127,7 @@ def large_angle_results():
             mu, C = prop.exp_product_moments(G3, Ca, Cb, m)
             ref = S0 if not np.any(mu) else C_mc
             errs[m] = float(np.linalg.norm(C - ref))
-            dmean[m] = float(np.linalg.norm(prop._product_log(G3, -mu_mc[None], mu[None], None)))
+            dmean[m] = float(np.linalg.norm(pairs.product_log(G3, -mu_mc[None], mu[None], None)))
         out[name] = (errs, dmean, noise)
     return out
 
@@ -277,7 +277,7 @@ def test_se2_cubature_handles_the_heading_wrap_at_1_rad():
     for m in ("cubature", "precise"):
         mu, C = prop.exp_product_moments(G2, Ca, Cb, m)
         assert np.linalg.norm(C - C_mc) < 0.1 * err4, m
-        assert np.linalg.norm(prop._product_log(G2, -mu_mc[None], mu[None], None)) < 0.01
+        assert np.linalg.norm(pairs.product_log(G2, -mu_mc[None], mu[None], None)) < 0.01
 
 
 @pytest.mark.parametrize("method", [m for m in prop.METHODS if m != "monte_carlo"])

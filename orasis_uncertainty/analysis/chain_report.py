@@ -45,6 +45,7 @@ from orasis_uncertainty.uncertainty.chain import (
     simulate_se3_chains,
     theta_limit,
 )
+from orasis_uncertainty.uncertainty.propagation import Method
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
@@ -586,7 +587,14 @@ def section_walls(rep: Report, st: Settings, figdir: Path, plt) -> None:
 
 def section_large_angles(rep: Report, st: Settings, figdir: Path, plt) -> None:
     """Where first order breaks: the core's methods and chain_moments against MC."""
-    methods = ["first_order", "second_order", "fourth_order", "sigma_point", "cubature", "precise"]
+    methods: list[Method] = [
+        "first_order",
+        "second_order",
+        "fourth_order",
+        "sigma_point",
+        "cubature",
+        "precise",
+    ]
     n_mc = 50_000 if st.quick else 200_000
     rep.add(
         "## 6. Large angular errors",
@@ -630,7 +638,7 @@ def section_large_angles(rep: Report, st: Settings, figdir: Path, plt) -> None:
         "Monte Carlo chains' tangent covariance about their manifold mean.",
         "",
     )
-    chain_methods = ["first_order", "fourth_order", "cubature", "precise"]
+    chain_methods: list[Method] = ["first_order", "fourth_order", "cubature", "precise"]
     rep.add(
         "| s | n | exact | MC (chains) | 1st (linear) | "
         + " | ".join(f"{m} (sampled)" for m in chain_methods)

@@ -9,8 +9,9 @@ estimation in robotics", arXiv:1812.01537, Sec. 4 and App. C):
   Raw arrays hold poses as ``(..., 3)`` ``[x, y, theta]`` (any leading batch shape).
 - Tangent vectors are ``xi = (x, y, theta)`` = ``(rho_x, rho_y, omega)``, translation first,
   ``Exp(xi) = expm([[omega^, rho], [0, 0]])``.
-- Perturbations are on the right: ``T (+) xi = T Exp(xi)``; uncertainty is
-  ``T = mean Exp(xi), xi ~ N(0, cov)``.
+- Perturbations are on the right: ``T (+) xi = T Exp(xi)`` (``T.plus(xi)``) and
+  ``T1 (-) T0 = Log(T0^-1 T1)`` (``T1.minus(T0)``); uncertainty is
+  ``T = mean Exp(xi), xi ~ N(0, cov)``. The classes share :class:`~.transform.RigidTransform`.
 - Jacobians (right, Sola 2018 Sec. IV and App. C): ``d(X Y)/dX = Ad(Y^-1)``, ``d(X Y)/dY = I``,
   ``d(X^-1)/dX = -Ad(X)``, ``Exp(xi + d) ~= Exp(xi) Exp(Jr(xi) d)``,
   ``Exp(xi + d) ~= Exp(Jl(xi) d) Exp(xi)``.
@@ -30,6 +31,7 @@ from typing import Any, overload
 import numpy as np
 
 from orasis_uncertainty.geometry import so3
+from orasis_uncertainty.geometry.transform import RigidTransform
 from orasis_uncertainty.geometry.validation import check_finite, check_rotation, check_shape
 
 __all__ = [
@@ -112,9 +114,9 @@ def cos_sin(theta: Any) -> tuple[np.ndarray, np.ndarray]:
 
     Half-angle form: with ``u = tan(theta/2)`` and ``d = 1 / (1 + u^2)``,
     ``cos = 2 d - 1`` and ``sin = 2 u d`` (valid for every theta; absolute error ~2e-16,
-    at theta = +-pi too, where u is ~1e16 but finite). numpy's float64 tan costs about as
-    much as one of sin or cos, so this is about 3x cheaper than ``np.cos`` plus ``np.sin``
-    on large batches. Small inputs (fewer than 64 elements) use ``np.cos`` / ``np.sin``.
+    at theta = +-pi too, where u is ~1e16 but finite). Cost: one ``tan`` per element instead
+    of a ``cos`` and a ``sin``, plus five arithmetic passes. Small inputs (fewer than 64
+    elements) use ``np.cos`` / ``np.sin``.
     """
     th = np.asarray(theta, dtype=np.float64)
     if th.size < 64:
@@ -135,7 +137,7 @@ def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Composition ``a b`` of poses (..., 3) (broadcasting), theta wrapped to (-pi, pi].
 
     Written with in-place operations: besides the result, only cos and sin of a's heading
-    are allocated (peak memory about 1.7x the result for large batches).
+    are allocated.
     """
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
@@ -428,7 +430,7 @@ def transform_points(p: np.ndarray, pts: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 
 
-class SE2:
+class SE2(RigidTransform):
     """A planar rigid transform ``(x, y, theta)``, theta in (-pi, pi] (see module docstring).
 
     ``SE2(x, y, theta)`` validates (finite numbers) and wraps theta. Results of operations
@@ -438,6 +440,7 @@ class SE2:
 
     __slots__ = ("_t", "_x", "_y")
     dof = DOF
+    group = "SE2"
 
     def __init__(self, x: float, y: float, theta: float) -> None:
         try:
@@ -534,7 +537,7 @@ class SE2:
     def compose(self, other: SE2) -> SE2:
         """``self other``: the same as ``self @ other`` for an SE2 ``other``."""
         if not isinstance(other, SE2):
-            raise ValueError(f"compose: other must be an SE2, got {type(other).__name__}")
+            self._check_operand(other, "compose", SE2)
         return self @ other
 
     def __matmul__(self, other: Any) -> Any:
@@ -629,7 +632,7 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return v
 
 
-class SE2Batch:
+class SE2Batch(RigidTransform):
     """N planar poses held in one (N, 3) array ``[x, y, theta]``; all operations vectorized.
 
     Same conventions as :class:`SE2`. ``batch[i]`` gives an :class:`SE2`, ``batch[a:b]`` or
@@ -639,6 +642,7 @@ class SE2Batch:
 
     __slots__ = ("_p",)
     dof = DOF
+    group = "SE2"
 
     def __init__(self, x: Any, y: Any, theta: Any) -> None:
         x = check_finite("x", x)
@@ -766,6 +770,7 @@ class SE2Batch:
     # -- operations ---------------------------------------------------------------------
     def compose(self, other: SE2 | SE2Batch) -> SE2Batch:
         """Element-wise ``self[i] other[i]`` (an SE2 ``other`` broadcasts)."""
+        self._check_operand(other, "compose", SE2, SE2Batch)
         if isinstance(other, SE2Batch):
             if len(other) != len(self):
                 raise ValueError(f"other: batch length {len(other)} != {len(self)}")
@@ -787,6 +792,7 @@ class SE2Batch:
 
     def between(self, other: SE2 | SE2Batch) -> SE2Batch:
         """Element-wise ``self[i]^-1 other[i]``."""
+        self._check_operand(other, "between", SE2, SE2Batch)
         o = other._p if isinstance(other, SE2Batch) else other.to_array()
         return SE2Batch.unchecked(between(self._p, o))
 

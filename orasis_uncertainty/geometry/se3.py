@@ -12,8 +12,9 @@ estimation in robotics", arXiv:1812.01537, Sec. 4 and App. D; Barfoot & Furgale,
   ROS covariance order); ``Exp(xi) = (exp(phi), Jl(phi) rho)``. GTSAM orders Pose3 tangents
   (phi, rho); mrob and Barfoot-Furgale's paper order them (rho, phi) too but perturb on the
   left.
-- Perturbations are on the right: ``T (+) xi = T Exp(xi)``; uncertainty is
-  ``T = mean Exp(xi), xi ~ N(0, cov)``.
+- Perturbations are on the right: ``T (+) xi = T Exp(xi)`` (``T.plus(xi)``) and
+  ``T1 (-) T0 = Log(T0^-1 T1)`` (``T1.minus(T0)``); uncertainty is
+  ``T = mean Exp(xi), xi ~ N(0, cov)``. The classes share :class:`~.transform.RigidTransform`.
 - Jacobians (right, Sola 2018 Sec. IV and App. D): ``d(X Y)/dX = Ad(Y^-1)``, ``d(X Y)/dY = I``,
   ``d(X^-1)/dX = -Ad(X)``, ``Exp(xi + d) ~= Exp(xi) Exp(Jr(xi) d)``.
 - ``Ad(T) = [[R, [t]x R], [0, R]]`` so that ``T Exp(xi) = Exp(Ad(T) xi) T``.
@@ -32,6 +33,7 @@ from typing import Any, Self, overload
 import numpy as np
 
 from orasis_uncertainty.geometry import so3
+from orasis_uncertainty.geometry.transform import RigidTransform
 from orasis_uncertainty.geometry.validation import (
     check_finite,
     check_quaternion,
@@ -73,7 +75,7 @@ _EYE3 = np.eye(3)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product over the last axis (broadcasting); cheaper than np.cross on small input."""
+    """Cross product over the last axis (broadcasting), component by component."""
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
@@ -348,7 +350,7 @@ def _check_translation(name: str, t: Any) -> np.ndarray:
     return check_finite(name, check_shape(name, t, (3,))).copy()
 
 
-class _RotationTranslation:
+class _RotationTranslation(RigidTransform):
     """The unchecked constructor, the accessors and log / adjoints shared by :class:`SE3` and
     :class:`SE3Batch`, which hold a rotation ``_R`` ((3, 3) or (N, 3, 3)) and a translation
     ``_t`` ((3,) or (N, 3)); shapes below are given for one pose, a batch adds the leading N."""
@@ -411,6 +413,7 @@ class SE3(_RotationTranslation):
 
     __slots__ = ()
     dof = DOF
+    group = "SE3"
 
     def __init__(self, rotation: Any = None, translation: Any = None) -> None:
         if rotation is None:
@@ -478,6 +481,8 @@ class SE3(_RotationTranslation):
     # -- group operations ---------------------------------------------------------------
     def compose(self, other: SE3) -> SE3:
         """``self other`` (also ``self @ other``)."""
+        if not isinstance(other, SE3):
+            self._check_operand(other, "compose", SE3)
         R = self._R
         return SE3.unchecked(R @ other._R, R @ other._t + self._t)
 
@@ -501,6 +506,8 @@ class SE3(_RotationTranslation):
 
     def between(self, other: SE3) -> SE3:
         """``self^-1 other``."""
+        if not isinstance(other, SE3):
+            self._check_operand(other, "between", SE3)
         Rt = self._R.T
         return SE3.unchecked(Rt @ other._R, Rt @ (other._t - self._t))
 
@@ -518,6 +525,14 @@ class SE3(_RotationTranslation):
             f"SE3(xyz=({t[0]:.6g}, {t[1]:.6g}, {t[2]:.6g}), "
             f"rpy=({r[0]:.6g}, {r[1]:.6g}, {r[2]:.6g}))"
         )
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, SE3):
+            return NotImplemented
+        return bool(np.array_equal(self._R, other._R) and np.array_equal(self._t, other._t))
+
+    def __hash__(self) -> int:
+        return hash((*self._R.ravel().tolist(), *self._t.tolist()))
 
     def __reduce__(self) -> tuple:
         return (SE3.unchecked, (self._R.copy(), self._t.copy()))
@@ -537,6 +552,7 @@ class SE3Batch(_RotationTranslation):
 
     __slots__ = ()
     dof = DOF
+    group = "SE3"
 
     def __init__(self, rotation: Any, translation: Any) -> None:
         R = check_rotation("rotation", check_shape("rotation", rotation, (None, 3, 3))).copy()
@@ -637,6 +653,7 @@ class SE3Batch(_RotationTranslation):
     # -- operations ---------------------------------------------------------------------
     def compose(self, other: SE3 | SE3Batch) -> SE3Batch:
         """Element-wise ``self[i] other[i]`` (an SE3 ``other`` broadcasts)."""
+        self._check_operand(other, "compose", SE3, SE3Batch)
         if isinstance(other, SE3Batch) and len(other) != len(self):
             raise ValueError(f"other: batch length {len(other)} != {len(self)}")
         R, t = compose(self._R, self._t, other._R, other._t)
@@ -658,6 +675,8 @@ class SE3Batch(_RotationTranslation):
         return SE3Batch.unchecked(np.ascontiguousarray(R), t)
 
     def between(self, other: SE3 | SE3Batch) -> SE3Batch:
+        """Element-wise ``self[i]^-1 other[i]`` (an SE3 ``other`` broadcasts)."""
+        self._check_operand(other, "between", SE3, SE3Batch)
         R, t = between(self._R, self._t, other._R, other._t)
         return SE3Batch.unchecked(R, t)
 

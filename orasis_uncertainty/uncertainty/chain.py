@@ -28,7 +28,7 @@ any increment law (:func:`chain_moments_from_increments`) and for SE(3)
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -39,6 +39,9 @@ from orasis_uncertainty.geometry.validation import (
     check_rotation,
     check_shape,
 )
+
+if TYPE_CHECKING:
+    from orasis_uncertainty.uncertainty.propagation import Method
 
 __all__ = [
     "ChainMoments",
@@ -834,14 +837,14 @@ def _raw_from_relations(relations):
     return ("SE2" if kinds == {se2.SE2} else "SE3"), rel, None, "list"
 
 
-def _sequential(rel: list, method: str, options: dict, prefixes: bool):
+def _sequential(rel: list, method: Method, options: dict, prefixes: bool):
     out = [rel[0]]
     for r in rel[1:]:
         out.append(out[-1].compound(r, method=method, **options))
     return out if prefixes else out[-1]
 
 
-def _pairwise(rel: list, method: str, options: dict):
+def _pairwise(rel: list, method: Method, options: dict):
     """Tree reduction: each compound joins two disjoint (hence independent) sub-chains."""
     while len(rel) > 1:
         nxt = [
@@ -880,7 +883,7 @@ def _from_transforms(group: str, rel: list):
     return means, np.array([r.cov for r in rel])
 
 
-def _compound(relations, method: str | None, options: dict, prefixes: bool):
+def _compound(relations, method: Method | None, options: dict, prefixes: bool):
     from orasis_uncertainty.uncertainty import propagation
     from orasis_uncertainty.uncertainty.uncertain_transform import (
         UncertainTransform,
@@ -968,7 +971,7 @@ def _stack_cov(rel: list) -> np.ndarray | None:
     return np.array([r.cov for r in rel])
 
 
-def compound_chain(relations, method: str | None = None, **options):
+def compound_chain(relations, method: Method | None = None, **options):
     """``D_1n = D_12 o D_23 o ... o D_n,n+1`` of independent relations.
 
     ``relations``: a sequence of :class:`UncertainTransform` (SE(2) or SE(3)); an
@@ -988,7 +991,7 @@ def compound_chain(relations, method: str | None = None, **options):
     return _compound(relations, method, options, prefixes=False)
 
 
-def compound_prefixes(relations, method: str | None = None, **options):
+def compound_prefixes(relations, method: Method | None = None, **options):
     """All prefixes ``D_11, D_12, ..., D_1n`` at once (same inputs as :func:`compound_chain`).
 
     ``first_order``: a prefix scan with O(n) work and log depth (blocks of ~sqrt(n)

@@ -53,17 +53,19 @@ Methods (``METHODS``):
     SE(3): tensor Gauss-Hermite over the six rotation coordinates, ``cubature`` 3^6 = 729
     nodes; ``precise`` 4^6 pruned to the 2688 nodes of weight >= 1e-3 of the largest,
     averaged over two fixed orthogonal transforms of the node set (5376 nodes,
-    :func:`_rotated_rule`); one evaluation. The wrap-around surface is not aligned with any
-    coordinate there and polynomial rules resolve it poorly; the averaged copies keep
-    ``precise`` at about 1/3 of the fourth-order error or less from 0.7 to 1 rad (see
-    bench/bench_propagation_accuracy.py), a single grid was erratic.
+    :func:`_rotated_rule`); one evaluation (the wrap-around surface of ``Log`` is not
+    aligned with any coordinate there, which the averaged copies decorrelate from the grid).
 ``default``
-    What ``a @ b`` uses: :data:`DEFAULTS`, the most accurate method that costs at most
-    about 1 ms per compound. SE(2): ``cubature`` (about 0.5-1 ms; at the Monte Carlo noise
-    floor in the accuracy benchmark up to heading std 1 rad per pose, and it corrects the
-    mean). SE(3): ``fourth_order`` (about 0.3 ms; it keeps the nominal mean): the
-    cubature rules cost 1.5-5 ms on SE(3), and the 729-node rule is not uniformly better
-    than the series (it is at rotation std >= 0.85 rad, it is not at 0.7 rad).
+    What ``a @ b`` uses: :data:`DEFAULTS`, chosen as the most accurate method within about
+    1 ms per compound: ``cubature`` on SE(2) (it corrects the mean), ``fourth_order`` on
+    SE(3) (it keeps the nominal mean).
+
+Costs, per compound of two transforms: ``first_order`` / ``second_order`` O(d^2);
+``fourth_order`` O(d^5) from the structure constants (d = 3 or 6); ``sigma_point`` 4 d + 1
+group evaluations; ``cubature`` / ``precise`` the node counts above, each a fixed number of
+numpy passes; ``monte_carlo`` O(n_samples). The measured accuracy and time of every method
+against seeded Monte Carlo, and why the defaults are what they are, are in
+docs/propagation.md (``bench/bench_propagation_accuracy.py``).
 
 Inversion is exact for every method in this convention: ``(M Exp(xi))^-1 = M^-1
 Exp(-Ad(M) xi)``, so the covariance of the inverse is ``Ad(M) C Ad(M)^T`` with no
@@ -72,29 +74,29 @@ approximation (:func:`inverse_cov`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
 from orasis_uncertainty.geometry import se2, se3, so3
+from orasis_uncertainty.geometry.pairs import PairGroup, product_log, quat_exp, quat_product
 from orasis_uncertainty.uncertainty.cubature import gauss_hermite, unscented
 
 __all__ = [
     "DEFAULT_METHOD",
     "METHODS",
-    "SE2_GROUP",
-    "SE3_GROUP",
-    "Group",
+    "Method",
     "check_method",
     "exp_product_moments",
     "first_order_batch_se2",
     "first_order_batch_se3",
     "inverse_cov",
+    "se2_first_order_cov",
 ]
 
-METHODS = (
+#: A propagation method's name (a plain string at run time; a typed name for the checker).
+Method = Literal[
     "default",
     "first_order",
     "second_order",
@@ -103,12 +105,12 @@ METHODS = (
     "monte_carlo",
     "cubature",
     "precise",
-)
+]
+METHODS: tuple[Method, ...] = get_args(Method)
 #: The name ``a @ b`` uses; it resolves per group through :data:`DEFAULTS`.
-DEFAULT_METHOD = "default"
-#: The most accurate method that costs at most about 1 ms per compound, per group (see
-#: the module docstring and bench/bench_propagation_accuracy.py for the measurements).
-DEFAULTS = {"SE2": "cubature", "SE3": "fourth_order"}
+DEFAULT_METHOD: Method = "default"
+#: The method ``"default"`` resolves to, per group (module docstring; docs/propagation.md).
+DEFAULTS: dict[str, Method] = {"SE2": "cubature", "SE3": "fourth_order"}
 
 # Gauss-Hermite nodes per rotation axis, pruning threshold, and number of evaluations
 # (1: one evaluation at the nominal mean, the chart moved to the corrected mean to first
@@ -122,200 +124,13 @@ _MC_CHUNK = 200_000
 _MEAN_TOL = 1e-4
 
 
-def check_method(method: str) -> str:
+def check_method(method: str) -> Method:
     """Return ``method`` if it is a known method name, else raise ValueError naming it."""
     if method not in METHODS:
         raise ValueError(
             f"method: unknown propagation method {method!r}; expected one of {METHODS}"
         )
     return method
-
-
-# --------------------------------------------------------------------------------------
-# group adapters on (R, t) pairs: R (..., k, k), t (..., k)
-# --------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Group:
-    """Minimal view of SE(2) / SE(3) on rotation-translation pairs (R, t).
-
-    ``rdim`` is the dimension of the rotation tangent (1 or 3), ``tdim`` of the
-    translation (2 or 3); tangents are ``[rho (tdim), phi (rdim)]``. The functions are
-    built from :mod:`so3` / :mod:`se2`.
-    """
-
-    name: str
-    dof: int
-    tdim: int
-    rdim: int
-    generators: np.ndarray  # (dof, dof, dof): generators[i] = ad(e_i)
-
-    def rexp(self, phi: np.ndarray) -> np.ndarray:
-        if self.rdim == 3:
-            return so3.exp(phi)
-        th = phi[..., 0]
-        c, s = np.cos(th), np.sin(th)
-        out = np.empty((*th.shape, 2, 2))
-        out[..., 0, 0] = c
-        out[..., 0, 1] = -s
-        out[..., 1, 0] = s
-        out[..., 1, 1] = c
-        return out
-
-    def rlog(self, R: np.ndarray) -> np.ndarray:
-        if self.rdim == 3:
-            return so3.log(R)
-        return np.arctan2(R[..., 1, 0], R[..., 0, 0])[..., None]
-
-    def vmat(self, phi: np.ndarray) -> np.ndarray:
-        """Translation part of the left Jacobian: ``Exp([rho, phi]).t = V(phi) rho``."""
-        if self.rdim == 3:
-            return so3.left_jacobian(phi)
-        xi = np.zeros((*phi.shape[:-1], 3))
-        xi[..., 2] = phi[..., 0]
-        return se2.left_jacobian(xi)[..., :2, :2]
-
-    def vmat_inv(self, phi: np.ndarray) -> np.ndarray:
-        if self.rdim == 3:
-            return so3.inverse_left_jacobian(phi)
-        xi = np.zeros((*phi.shape[:-1], 3))
-        xi[..., 2] = phi[..., 0]
-        return se2.inverse_left_jacobian(xi)[..., :2, :2]
-
-    def exp(self, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if self.rdim == 3:
-            return se3.exp(xi)
-        rho, phi = xi[..., : self.tdim], xi[..., self.tdim :]
-        return self.rexp(phi), np.einsum("...ij,...j->...i", self.vmat(phi), rho)
-
-    def log(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        if self.rdim == 3:
-            return se3.log(R, t)
-        phi = self.rlog(R)
-        rho = np.einsum("...ij,...j->...i", self.vmat_inv(phi), t)
-        return np.concatenate([rho, phi], axis=-1)
-
-    @staticmethod
-    def compose(
-        R1: np.ndarray, t1: np.ndarray, R2: np.ndarray, t2: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        return R1 @ R2, t1 + np.einsum("...ij,...j->...i", R1, t2)
-
-    @staticmethod
-    def inverse(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        Rt = np.swapaxes(R, -1, -2)
-        return Rt, -np.einsum("...ij,...j->...i", Rt, t)
-
-    def adjoint(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """``Ad(T)`` (..., dof, dof), ``T Exp(xi) T^-1 = Exp(Ad(T) xi)``."""
-        if self.rdim == 3:
-            return se3.adjoint(R, t)
-        out = np.zeros((*R.shape[:-2], self.dof, self.dof))
-        k = self.tdim
-        out[..., :k, :k] = R
-        out[..., 0, 2] = t[..., 1]
-        out[..., 1, 2] = -t[..., 0]
-        out[..., 2, 2] = 1.0
-        return out
-
-
-SE2_GROUP = Group("SE2", 3, 2, 1, se2.ad(np.eye(3)))
-SE3_GROUP = Group("SE3", 6, 3, 3, se3.ad(np.eye(6)))
-
-
-# --------------------------------------------------------------------------------------
-# fast element-wise kernels for Monte Carlo (unit quaternion + translation on SE(3);
-# the raw (x, y, theta) functions of se2 on SE(2)); no (N, 3, 3) matrix products
-# --------------------------------------------------------------------------------------
-
-
-def _cross(a: tuple, b: tuple) -> tuple:
-    ax, ay, az = a
-    bx, by, bz = b
-    return (ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx)
-
-
-def _q_exp(xi: np.ndarray) -> tuple:
-    """SE(3) ``Exp`` of tangents (N, 6) as (qx, qy, qz, qw, tx, ty, tz) component arrays."""
-    rho = (xi[:, 0], xi[:, 1], xi[:, 2])
-    phi = (xi[:, 3], xi[:, 4], xi[:, 5])
-    t2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
-    t = np.sqrt(t2)
-    small = t < 1e-3
-    ts = np.where(small, 1.0, t)
-    sh = np.where(small, 0.5 - t2 / 48.0, np.sin(0.5 * ts) / ts)
-    qw = np.cos(0.5 * t)
-    B = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(ts)) / (ts * ts))
-    C = np.where(small, 1.0 / 6.0 - t2 / 120.0, (ts - np.sin(ts)) / (ts * ts * ts))
-    pr = _cross(phi, rho)
-    ppr = _cross(phi, pr)
-    tr = tuple(rho[i] + B * pr[i] + C * ppr[i] for i in range(3))
-    return (sh * phi[0], sh * phi[1], sh * phi[2], qw, *tr)
-
-
-def _q_compose(a: tuple, b: tuple) -> tuple:
-    """Product of two SE(3) element arrays (quaternion, translation components)."""
-    ax, ay, az, aw = a[:4]
-    bx, by, bz, bw = b[:4]
-    qx = aw * bx + ax * bw + ay * bz - az * by
-    qy = aw * by - ax * bz + ay * bw + az * bx
-    qz = aw * bz + ax * by - ay * bx + az * bw
-    qw = aw * bw - ax * bx - ay * by - az * bz
-    v = (ax, ay, az)
-    tb = b[4:]
-    c1 = _cross(v, tb)
-    c2 = _cross(v, c1)
-    t = tuple(a[4 + i] + tb[i] + 2.0 * (aw * c1[i] + c2[i]) for i in range(3))
-    return (qx, qy, qz, qw, *t)
-
-
-def _q_log(p: tuple) -> np.ndarray:
-    """SE(3) ``Log`` of element arrays -> tangents (N, 6), ``|phi| <= pi``."""
-    qx, qy, qz, qw = p[:4]
-    sgn = np.where(qw < 0.0, -1.0, 1.0)
-    qx, qy, qz, qw = qx * sgn, qy * sgn, qz * sgn, qw * sgn
-    n = np.sqrt(qx * qx + qy * qy + qz * qz)
-    th = 2.0 * np.arctan2(n, qw)
-    small = n < 1e-8
-    ratio = np.where(small, 2.0 / np.where(small, qw, 1.0), th / np.where(small, 1.0, n))
-    phi = (qx * ratio, qy * ratio, qz * ratio)
-    t2 = th * th
-    smallt = th < 1e-3
-    ths = np.where(smallt, 1.0, th)
-    half = 0.5 * ths
-    D = np.where(
-        smallt,
-        1.0 / 12.0 + t2 / 720.0,
-        1.0 / (ths * ths) - np.cos(half) / (2.0 * ths * np.sin(half)),
-    )
-    t = p[4:]
-    pt = _cross(phi, t)
-    ppt = _cross(phi, pt)
-    out = np.empty((qx.shape[0], 6))
-    for i in range(3):
-        out[:, i] = t[i] - 0.5 * pt[i] + D * ppt[i]
-        out[:, 3 + i] = phi[i]
-    return out
-
-
-def _product_log(g: Group, x: np.ndarray, y: np.ndarray | None, left: np.ndarray | None):
-    """``Log(Exp(left) Exp(x) Exp(y))`` for tangent batches ``x``, ``y`` (N, dof) and a
-    single tangent ``left`` (or None), with the element-wise kernels."""
-    if g.dof == 3:
-        p = se2.exp(x)
-        if y is not None:
-            p = se2.compose(p, se2.exp(y))
-        if left is not None:
-            p = se2.compose(se2.exp(left), p)
-        return se2.log(p)
-    p = _q_exp(x)
-    if y is not None:
-        p = _q_compose(p, _q_exp(y))
-    if left is not None:
-        lq = _q_exp(left[None, :])
-        p = _q_compose(lq, p)
-    return _q_log(p)
 
 
 def inverse_cov(Ad_M: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -348,7 +163,7 @@ def _sym(C: np.ndarray) -> np.ndarray:
     return 0.5 * (C + np.swapaxes(C, -1, -2))
 
 
-def _fourth_order_cov(g: Group, Ca: np.ndarray, Cb: np.ndarray) -> np.ndarray:
+def _fourth_order_cov(g: PairGroup, Ca: np.ndarray, Cb: np.ndarray) -> np.ndarray:
     """Barfoot-Furgale fourth-order covariance of ``Log(Exp(a) Exp(b))``."""
     G = g.generators
     # E[ad(a) ad(a)] = sum_ij Ca_ij G_i G_j
@@ -361,7 +176,7 @@ def _fourth_order_cov(g: Group, Ca: np.ndarray, Cb: np.ndarray) -> np.ndarray:
 
 
 def _weighted_manifold_moments(
-    g: Group, R: np.ndarray, t: np.ndarray, w: np.ndarray, iters: int = 4
+    g: PairGroup, R: np.ndarray, t: np.ndarray, w: np.ndarray, iters: int = 4
 ) -> tuple[np.ndarray, np.ndarray]:
     """Mean ``mu`` (tangent at the identity, the set's frame) and covariance about
     ``Exp(mu)`` of weighted poses ``(R, t)``: Gauss-Newton on ``sum_k w_k Log(Exp(mu)^-1 X_k) = 0``.
@@ -386,7 +201,7 @@ def _weighted_manifold_moments(
     return mu, _sym(C)
 
 
-def _pair_points(g: Group, Ca: np.ndarray, Cb: np.ndarray, z: np.ndarray):
+def _pair_points(g: PairGroup, Ca: np.ndarray, Cb: np.ndarray, z: np.ndarray):
     """Poses ``Exp(a_k) Exp(b_k)`` for standard-normal rows ``z`` (m, 2 dof)."""
     d = g.dof
     a = z[:, :d] @ sqrt_psd(Ca).T
@@ -394,14 +209,14 @@ def _pair_points(g: Group, Ca: np.ndarray, Cb: np.ndarray, z: np.ndarray):
     return g.compose(*g.exp(a), *g.exp(b))
 
 
-def _sigma_point(g: Group, Ca: np.ndarray, Cb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _sigma_point(g: PairGroup, Ca: np.ndarray, Cb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     z, w = unscented(2 * g.dof)
     R, t = _pair_points(g, Ca, Cb, np.asarray(z))
     return _weighted_manifold_moments(g, R, t, np.asarray(w))
 
 
 def monte_carlo_samples(
-    g: Group, Ca: np.ndarray, Cb: np.ndarray, n_samples: int, rng: np.random.Generator
+    g: PairGroup, Ca: np.ndarray, Cb: np.ndarray, n_samples: int, rng: np.random.Generator
 ) -> np.ndarray:
     """Tangent samples ``Log(Exp(a) Exp(b))`` (n, dof), ``a ~ N(0, Ca)``, ``b ~ N(0, Cb)``,
     drawn in chunks from ``rng``."""
@@ -411,12 +226,12 @@ def monte_carlo_samples(
         m = min(_MC_CHUNK, n_samples - s)
         a = rng.standard_normal((m, g.dof)) @ La.T
         b = rng.standard_normal((m, g.dof)) @ Lb.T
-        out[s : s + m] = _product_log(g, a, b, None)
+        out[s : s + m] = product_log(g, a, b, None)
     return out
 
 
 def tangent_moments(
-    g: Group, f: np.ndarray, iters: int = 10
+    g: PairGroup, f: np.ndarray, iters: int = 10
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Moments of equally weighted tangent samples ``f`` (n, dof) taken about the identity.
 
@@ -436,19 +251,19 @@ def tangent_moments(
         tot = np.zeros(g.dof)
         S = np.zeros((g.dof, g.dof))
         for s in range(0, n, _MC_CHUNK):
-            e = _product_log(g, f[s : s + _MC_CHUNK], None, -mu)
+            e = product_log(g, f[s : s + _MC_CHUNK], None, -mu)
             tot += e.sum(axis=0)
             S += e.T @ e
         delta = tot / n
         if it == iters or not np.any(np.abs(delta) > 1e-9):
             C = S / n - np.outer(delta, delta)
             break
-        mu = _product_log(g, mu[None, :], delta[None, :], None)[0]
+        mu = product_log(g, mu[None, :], delta[None, :], None)[0]
     return mu, _sym(C), _sym(S0)
 
 
 def _monte_carlo(
-    g: Group, Ca: np.ndarray, Cb: np.ndarray, n_samples: int, seed: Any
+    g: PairGroup, Ca: np.ndarray, Cb: np.ndarray, n_samples: int, seed: Any
 ) -> tuple[np.ndarray, np.ndarray]:
     n = int(n_samples)
     if n < 2:
@@ -469,7 +284,7 @@ class _RBParts:
 
     __slots__ = ("F", "G", "L", "P")
 
-    def __init__(self, g: Group, C: np.ndarray) -> None:
+    def __init__(self, g: PairGroup, C: np.ndarray) -> None:
         k = g.tdim
         Cpp, Crp, Crr = C[k:, k:], C[:k, k:], C[:k, :k]
         if g.rdim == 1:  # SE(2): a scalar heading variance
@@ -542,20 +357,10 @@ def _rb_eval3(
     Z = np.tensordot(Rc, Z, axes=(1, 0))
     Z[:, 0] += tc[:, None]
     # rotation: q = q_c q_a q_b, e_phi = log
-    lq = _q_exp(left[None, :])
-    cx, cy, cz, cw = (float(v[0]) for v in lq[:4])
-    ax, ay, az = qav
-    bx, by, bz = qbv
-    # q_c q_a
-    dx = cw * ax + cx * qaw + cy * az - cz * ay
-    dy = cw * ay - cx * az + cy * qaw + cz * ax
-    dz = cw * az + cx * ay - cy * ax + cz * qaw
-    dw = cw * qaw - cx * ax - cy * ay - cz * az
-    # (q_c q_a) q_b
-    qx = dw * bx + dx * qbw + dy * bz - dz * by
-    qy = dw * by - dx * bz + dy * qbw + dz * bx
-    qz = dw * bz + dx * by - dy * bx + dz * qbw
-    qw = dw * qbw - dx * bx - dy * by - dz * bz
+    lq = quat_exp(left[None, :])
+    qc = tuple(float(v[0]) for v in lq[:4])
+    d = quat_product(qc, (*qav, qaw))  # q_c q_a
+    qx, qy, qz, qw = quat_product(d, (*qbv, qbw))  # (q_c q_a) q_b
     sgn = np.where(qw < 0.0, -1.0, 1.0)
     qv = np.stack([qx, qy, qz]) * sgn
     qw = qw * sgn
@@ -677,7 +482,7 @@ def _rotated_rule(nodes: int, prune: float, copies: int = 1) -> tuple[np.ndarray
     ``copies`` copies of it under fixed orthogonal transforms of R^6 (drawn once from
     ``default_rng(0)``). Each copy is exact for the same total polynomial degree; averaging
     them decorrelates the node grid from the wrap-around surface of the principal ``Log``
-    (a jump the rule cannot resolve), which measurably steadies the error at large angles.
+    (a jump the rule cannot resolve).
     """
     u, w = gauss_hermite(6, nodes, prune)
     if copies == 1:
@@ -692,7 +497,7 @@ def _rotated_rule(nodes: int, prune: float, copies: int = 1) -> tuple[np.ndarray
 
 
 def _rb_cubature(
-    g: Group, Ca: np.ndarray, Cb: np.ndarray, rule: tuple, evals: int
+    g: PairGroup, Ca: np.ndarray, Cb: np.ndarray, rule: tuple, evals: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rao-Blackwellized cubature (module docstring): ``evals`` evaluations, the first
     about the nominal mean, each next one about the mean corrected by the previous; with
@@ -712,10 +517,10 @@ def _rb_cubature(
             mean, S = _rb_eval2(pa, pb, tha, thb, w2, -mu)
         if it == evals - 1 or float(np.max(np.abs(mean))) < _MEAN_TOL:
             break
-        mu = _product_log(g, mu[None, :], mean[None, :], None)[0]
+        mu = product_log(g, mu[None, :], mean[None, :], None)[0]
     C = S - np.outer(mean, mean)
     if np.any(np.abs(mean) > 1e-14):
-        mu = _product_log(g, mu[None, :], mean[None, :], None)[0]
+        mu = product_log(g, mu[None, :], mean[None, :], None)[0]
         # the residual shift: move the chart to the corrected mean to first order,
         # Exp(mean + d) ~= Exp(mean) Exp(Jr(mean) d)
         J = (se3 if g.rdim == 3 else se2).right_jacobian(mean)
@@ -729,6 +534,30 @@ def _rb_cubature(
 
 _BATCH_CHUNK = 4096
 _BATCH_CHUNK_SE3 = 1024
+
+
+def se2_first_order_cov(c: Any, s: Any, u: Any, v: Any, a: Any, b: Any) -> tuple:
+    """Upper triangle ``(r00, r01, r02, r11, r12, r22)`` of ``A C1 A^T + C2``, ``A =
+    Ad(p2^-1) = [[c, s, u], [-s, c, v], [0, 0, 1]]`` (``c, s`` of p2's heading, ``u = s x2 -
+    c y2``, ``v = c x2 + s y2``), from the upper triangles ``a`` of C1 and ``b`` of C2 in the
+    same order. Floats (one pair, the scalar hot path) or arrays (a batch, element-wise)."""
+    a00, a01, a02, a11, a12, a22 = a
+    b00, b01, b02, b11, b12, b22 = b
+    # rows of A C1 (the third is C1's third row)
+    p00 = c * a00 + s * a01 + u * a02
+    p01 = c * a01 + s * a11 + u * a12
+    p02 = c * a02 + s * a12 + u * a22
+    p10 = c * a01 - s * a00 + v * a02
+    p11 = c * a11 - s * a01 + v * a12
+    p12 = c * a12 - s * a02 + v * a22
+    return (
+        c * p00 + s * p01 + u * p02 + b00,
+        c * p01 - s * p00 + v * p02 + b01,
+        p02 + b02,
+        c * p11 - s * p10 + v * p12 + b11,
+        p12 + b12,
+        a22 + b22,
+    )
 
 
 def first_order_batch_se2(
@@ -757,21 +586,11 @@ def first_order_batch_se2(
         u -= c * y2
         v = c * x2
         v += s * y2
-        a00, a01, a02, _, a11, a12, _, _, a22 = A1
+        upper = (0, 1, 2, 4, 5, 8)
+        r = se2_first_order_cov(c, s, u, v, [A1[i] for i in upper], [A2[i] for i in upper])
         out = np.empty((9, k))
-        # rows of A C1 (the third is C1's third row)
-        p00 = c * a00 + s * a01 + u * a02
-        p01 = c * a01 + s * a11 + u * a12
-        p02 = c * a02 + s * a12 + u * a22
-        p10 = c * a01 - s * a00 + v * a02
-        p11 = c * a11 - s * a01 + v * a12
-        p12 = c * a12 - s * a02 + v * a22
-        np.add(c * p00 + s * p01 + u * p02, A2[0], out=out[0])
-        np.add(c * p01 - s * p00 + v * p02, A2[1], out=out[1])
-        np.add(p02, A2[2], out=out[2])
-        np.add(c * p11 - s * p10 + v * p12, A2[4], out=out[4])
-        np.add(p12, A2[5], out=out[5])
-        np.add(a22, A2[8], out=out[8])
+        for i, ri in zip(upper, r, strict=True):
+            out[i] = ri
         out[3] = out[1]
         out[6] = out[2]
         out[7] = out[5]
@@ -825,10 +644,10 @@ def first_order_batch_se3(
 
 
 def exp_product_moments(
-    g: Group,
+    g: PairGroup,
     Ca: np.ndarray,
     Cb: np.ndarray,
-    method: str = DEFAULT_METHOD,
+    method: Method = DEFAULT_METHOD,
     *,
     n_samples: int = 100_000,
     seed: Any = 0,

@@ -5,9 +5,9 @@ canonical convention of this package (right perturbation, translation first); th
 conventions, and the parent-frame (Smith-Cheeseman / ROS) one, are tabulated in the
 :class:`UncertainTransform` docstring.
 
-Operations (``method`` is one of :data:`~.propagation.METHODS`, default
-:data:`~orasis_uncertainty.uncertainty.propagation.DEFAULT_METHOD`, see :mod:`.propagation`):
-``a.compound(b)`` / ``a @ b`` (``D_ik = D_ij o D_jk``, ``a`` and ``b`` independent),
+Operations (``method`` is a :data:`~.propagation.Method`, one of :data:`~.propagation.METHODS`,
+default ``"default"``, see :mod:`.propagation`): ``a.compound(b)`` (``D_ik = D_ij o D_jk``,
+``a`` and ``b`` independent),
 ``a.inverse()`` (exact for every method), ``a.merge(b)`` (two independent estimates of the
 same relation, iterated Gauss-Newton on the manifold), ``sample``, ``mahalanobis``.
 
@@ -17,6 +17,12 @@ information matrix; such a transform :attr:`is_partial`, has no ``cov`` (it rais
 in information form), inverted (exact), and compounded to first order: the unknown axes are
 carried through ``Ad``, so anything that depends on them becomes unknown. Higher-order
 methods and sampling need a proper distribution and raise ``ValueError`` for it.
+
+``a @ b`` means one thing: ``a.compound(b)`` with the method ``"default"``, for singles and
+batches alike. ``"default"`` resolves to the most accurate method within about 1 ms per
+compound for two single transforms (``propagation.DEFAULTS``: cubature on SE(2), fourth order
+on SE(3)), and to first order wherever a batch is involved (``batch @ batch``, ``u @ batch``,
+``batch @ u``), the one method batches have. Use ``compound(b, method)`` to choose.
 """
 
 from __future__ import annotations
@@ -28,10 +34,12 @@ import numpy as np
 
 from orasis_uncertainty.geometry import se2 as _se2
 from orasis_uncertainty.geometry import se3 as _se3
+from orasis_uncertainty.geometry.pairs import SE2_PAIRS, SE3_PAIRS, PairGroup
 from orasis_uncertainty.geometry.se2 import SE2, SE2Batch
 from orasis_uncertainty.geometry.se3 import SE3, SE3Batch
 from orasis_uncertainty.geometry.validation import check_covariance
 from orasis_uncertainty.uncertainty import propagation as _prop
+from orasis_uncertainty.uncertainty.propagation import Method
 
 __all__ = ["UncertainTransform", "UncertainTransformBatch"]
 
@@ -43,8 +51,8 @@ _MERGE_MAX_ITERS = 50
 _MERGE_TOL = 1e-12
 
 
-def _group(mean: Any) -> _prop.Group:
-    return _prop.SE2_GROUP if type(mean) is SE2 else _prop.SE3_GROUP
+def _group(mean: Any) -> PairGroup:
+    return SE2_PAIRS if type(mean) is SE2 else SE3_PAIRS
 
 
 def _check_mean(mean: Any) -> None:
@@ -119,28 +127,10 @@ def _first_order_se2(m1: SE2, C1: np.ndarray, m2: SE2, C2: np.ndarray) -> Uncert
     v = c * x2 + s * y2
     a00, a01, a02, _, a11, a12, _, _, a22 = C1.ravel().tolist()
     b00, b01, b02, _, b11, b12, _, _, b22 = C2.ravel().tolist()
-    p00 = c * a00 + s * a01 + u * a02
-    p01 = c * a01 + s * a11 + u * a12
-    p02 = c * a02 + s * a12 + u * a22
-    p10 = c * a01 - s * a00 + v * a02
-    p11 = c * a11 - s * a01 + v * a12
-    p12 = c * a12 - s * a02 + v * a22
-    r01 = c * p01 - s * p00 + v * p02 + b01
-    r02 = p02 + b02
-    r12 = p12 + b12
-    C = np.array(
-        [
-            c * p00 + s * p01 + u * p02 + b00,
-            r01,
-            r02,
-            r01,
-            c * p11 - s * p10 + v * p12 + b11,
-            r12,
-            r02,
-            r12,
-            a22 + b22,
-        ]
-    ).reshape(3, 3)
+    r00, r01, r02, r11, r12, r22 = _prop.se2_first_order_cov(
+        c, s, u, v, (a00, a01, a02, a11, a12, a22), (b00, b01, b02, b11, b12, b22)
+    )
+    C = np.array([r00, r01, r02, r01, r11, r12, r02, r12, r22]).reshape(3, 3)
     return UncertainTransform.unchecked(m1 @ m2, C)
 
 
@@ -326,7 +316,7 @@ class UncertainTransform:
 
     # -- operations ---------------------------------------------------------------------
     def compound(
-        self, other: UncertainTransform, method: str | None = None, **options: Any
+        self, other: UncertainTransform, method: Method | None = None, **options: Any
     ) -> UncertainTransform:
         """``self o other`` (``D_ik = D_ij o D_jk``) for independent ``self`` and ``other``.
 
@@ -397,11 +387,12 @@ class UncertainTransform:
         return UncertainTransform.unchecked(mean, None, L)
 
     def __matmul__(self, other: Any) -> UncertainTransform:
+        """``a @ b`` is ``a.compound(b)``: the default method (see the module docstring)."""
         if not isinstance(other, UncertainTransform):
             return NotImplemented
         return self.compound(other)
 
-    def inverse(self, method: str | None = None, **options: Any) -> UncertainTransform:
+    def inverse(self, method: Method | None = None, **options: Any) -> UncertainTransform:
         """``self^-1``. Exact for every method: ``(M Exp(xi))^-1 = M^-1 Exp(-Ad(M) xi)``,
         so the covariance is ``Ad(M) cov Ad(M)^T`` (information ``Ad(M^-1)^T info
         Ad(M^-1)``). ``method`` is validated; ``monte_carlo`` samples the inverse and
@@ -446,7 +437,7 @@ class UncertainTransform:
         C.flags.writeable = False
         return UncertainTransform.unchecked(mean, C)
 
-    def between(self, other: UncertainTransform, method: str | None = None, **options: Any):
+    def between(self, other: UncertainTransform, method: Method | None = None, **options: Any):
         """``self^-1 o other`` for independent ``self`` and ``other``."""
         return self.inverse().compound(other, method, **options)
 
@@ -691,11 +682,12 @@ class UncertainTransformBatch:
             return cast(SE2Batch, other._means).to_array(), other._covs
         return (other._means.rotation, other._means.translation), other._covs
 
-    def compound(self, other: Any, method: str = "first_order") -> UncertainTransformBatch:
+    def compound(self, other: Any, method: Method = "default") -> UncertainTransformBatch:
         """Element-wise ``self[i] o other[i]`` (an UncertainTransform broadcasts), to first
-        order: ``C = Ad(M2^-1) C1 Ad(M2^-1)^T + C2``. Other methods: compound single
-        transforms (``UncertainTransform.compound``)."""
-        if method != "first_order":
+        order: ``C = Ad(M2^-1) C1 Ad(M2^-1)^T + C2``; ``"default"`` is ``"first_order"``,
+        the one batched method. Other methods: compound single transforms
+        (``UncertainTransform.compound``). Cost: O(N) numpy passes, chunked."""
+        if method not in ("first_order", "default"):
             _prop.check_method(method)
             raise ValueError(
                 f"method: batches compound with 'first_order' only (got {method!r}); use "
@@ -710,13 +702,14 @@ class UncertainTransformBatch:
         return UncertainTransformBatch.unchecked(SE3Batch.unchecked(R, t), C)
 
     def __matmul__(self, other: Any) -> UncertainTransformBatch:
+        """``a @ b`` is ``a.compound(b)``: the default method, first order for batches."""
         if not isinstance(other, UncertainTransform | UncertainTransformBatch):
             return NotImplemented
         return self.compound(other)
 
     def __rmatmul__(self, other: Any) -> UncertainTransformBatch:
         """``u @ batch`` for a single UncertainTransform ``u``: element-wise ``u o batch[i]``
-        (first order)."""
+        with the default method of batches (first order)."""
         if not isinstance(other, UncertainTransform):
             return NotImplemented
         single_means, single_covs = self._pair(other)
