@@ -424,8 +424,8 @@ def load_store(path: str | os.PathLike):
 
 
 def _read_store(con: sqlite3.Connection):
-    from orasis_uncertainty.estimation.estimator import frame_name_error
     from orasis_uncertainty.mapping import pose_graph as pg
+    from orasis_uncertainty.mapping.frames import frame_name_error
     from orasis_uncertainty.mapping.store import _KEYFRAME_PREFIX, TransformStore
 
     try:
