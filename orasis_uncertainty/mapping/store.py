@@ -1076,7 +1076,7 @@ class TransformStore:
         found = None
         for fid in comp.factors:
             f = self._factors[fid]
-            if f.parent == node or f.child == node:
+            if node in (f.parent, f.child):
                 if found is not None or f.child != node or f.kind != "full":
                     return None
                 found = fid

@@ -661,11 +661,11 @@ def exp_product_moments(
     """
     if method == "default":
         method = DEFAULTS[g.name]
-    if method == "first_order" or method == "second_order":
+    if method in ("first_order", "second_order"):
         return np.zeros(g.dof), Ca + Cb
     if method == "fourth_order":
         return np.zeros(g.dof), _fourth_order_cov(g, Ca, Cb)
-    if method == "cubature" or method == "precise":
+    if method in ("cubature", "precise"):
         rule, evals = _RULES[g.dof][method]
         return _rb_cubature(g, Ca, Cb, rule, evals)
     if method == "sigma_point":
