@@ -7,7 +7,8 @@ Layers, each a subpackage that imports only lower ones:
 - ``models``: motion and sensor models;
 - ``mapping``: the pose graph, the relative-transform store and its persistence;
 - ``estimation``: the estimator that turns odometry and readings into store updates;
-- ``simulation``, ``datasets``, ``evaluation``, ``analysis``: tools built on the estimator;
+- ``simulation``, ``datasets``: data sources for the estimator (simulated, recorded);
+- ``evaluation``, ``analysis``: what judges the estimates and the propagation methods;
 - ``ros``: the ROS 2 nodes and message conversions (the only layer that imports rclpy);
 - ``apps``: the command-line programs.
 

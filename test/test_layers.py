@@ -9,8 +9,9 @@ No module reaches into another module's private names: no ``from m import _x``, 
 module. (A private attribute read on an *instance*, ``obj._x``, has no static type here and
 is not checked.)
 
-Two known violations are pinned as strict xfails, each its own case: they turn the test red
-once they are fixed, and the xfail must then be removed.
+Known violations are pinned as strict xfails, each its own case: they turn the test red once
+they are fixed, and the xfail must then be removed (the demo / demo runner one was fixed and
+is a plain test now).
 """
 
 from __future__ import annotations
@@ -36,15 +37,16 @@ LAYER_RANK = {
     "models": 3,
     "mapping": 3,
     "estimation": 4,
+    # the tools on top of the estimator: data sources below what judges them
     "simulation": 5,
     "datasets": 5,
-    "evaluation": 5,
-    "analysis": 5,
-    "ros": 6,
-    "apps": 7,
+    "evaluation": 6,
+    "analysis": 6,
+    "ros": 7,
+    "apps": 8,
 }
 
-#: The two known violations, each pinned by its own strict xfail below.
+#: The known violations, each pinned by its own test below (strict xfail while it stands).
 STORE_PERSISTENCE = frozenset({f"{PACKAGE}.mapping.store", f"{PACKAGE}.mapping.persistence"})
 DEMO_RUNNER = frozenset({f"{PACKAGE}.apps.demo", f"{PACKAGE}.apps.demo_runner"})
 KNOWN = (STORE_PERSISTENCE, DEMO_RUNNER)
@@ -282,7 +284,7 @@ def test_layer_checker_sees_a_planted_upward_import(tmp_path):
         found = [f for f in _layer_findings() if f.module == planted]
     finally:
         del mods[planted]
-    assert len(found) == 1 and "rank 6" in found[0].text
+    assert len(found) == 1 and "rank 7" in found[0].text
 
 
 def test_cycle_finder_sees_a_planted_cycle():
@@ -305,11 +307,6 @@ def test_store_and_persistence_are_layered():
     assert not found, "\n" + _report(found)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="apps/demo <-> apps/demo_runner: an import cycle, and demo_runner imports demo's "
-    "private helpers (being fixed in the demo split); remove this xfail then",
-)
 def test_demo_and_demo_runner_are_layered():
     found = [f for f in _all_findings() if _known(f, DEMO_RUNNER)]
     assert not found, "\n" + _report(found)
