@@ -12,6 +12,7 @@ fixed number of numpy passes over the batch.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -70,16 +71,13 @@ class PairGroup:
         """Translation part of the left Jacobian: ``Exp([rho, phi]).t = V(phi) rho``."""
         if self.rdim == 3:
             return so3.left_jacobian(phi)
-        xi = np.zeros((*phi.shape[:-1], 3))
-        xi[..., 2] = phi[..., 0]
-        return se2.left_jacobian(xi)[..., :2, :2]
+        return _heading_block(se2.left_jacobian, phi)
 
     def vmat_inv(self, phi: np.ndarray) -> np.ndarray:
+        """``V(phi)^-1``."""
         if self.rdim == 3:
             return so3.inverse_left_jacobian(phi)
-        xi = np.zeros((*phi.shape[:-1], 3))
-        xi[..., 2] = phi[..., 0]
-        return se2.inverse_left_jacobian(xi)[..., :2, :2]
+        return _heading_block(se2.inverse_left_jacobian, phi)
 
     def exp(self, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.rdim == 3:
@@ -105,6 +103,13 @@ class PairGroup:
     def inverse(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``T^-1`` on pairs: :func:`.se3.inverse`, which holds for any dimension."""
         return se3.inverse(R, t)
+
+
+def _heading_block(jacobian: Any, phi: np.ndarray) -> np.ndarray:
+    """The translation block (..., 2, 2) of an SE(2) Jacobian at tangents ``(0, 0, phi)``."""
+    xi = np.zeros((*phi.shape[:-1], 3))
+    xi[..., 2] = phi[..., 0]
+    return jacobian(xi)[..., :2, :2]
 
 
 SE2_PAIRS = PairGroup("SE2", 3, 2, 1, se2.ad(np.eye(3)))
