@@ -221,10 +221,13 @@ def test_se3_single_right_jacobians_equal_the_se3_module(scale):
     for _ in range(20):
         xi = rng.normal(0.0, scale, 6) if scale else np.r_[rng.normal(0.0, 1.0, 3), 0, 0, 0]
         np.testing.assert_allclose(
-            pg._se3_jr1(xi, False), se3.right_jacobian(xi), rtol=0, atol=1e-14
+            se3.right_jacobian_float(xi), se3.right_jacobian(xi), rtol=0, atol=1e-14
         )
         np.testing.assert_allclose(
-            pg._se3_jr1(xi, True), se3.inverse_right_jacobian(xi), rtol=0, atol=1e-14
+            se3.right_jacobian_float(xi, inverse=True),
+            se3.inverse_right_jacobian(xi),
+            rtol=0,
+            atol=1e-14,
         )
 
 

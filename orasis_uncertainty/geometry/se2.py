@@ -52,6 +52,7 @@ __all__ = [
     "inverse_right_jacobian",
     "left_jacobian",
     "log",
+    "log_float",
     "right_jacobian",
     "to_matrix",
     "transform_points",
@@ -254,6 +255,21 @@ def log(p: np.ndarray) -> np.ndarray:
     out[..., 1] = -half * x + al * y
     out[..., 2] = w
     return out
+
+
+def log_float(c: float, s: float, x: float, y: float) -> tuple[float, float, float]:
+    """:func:`log` of one element given by its rotation ``(cos, sin)`` and translation
+    ``(x, y)``, in scalar float arithmetic (the per-factor hot path of the pose graph)."""
+    w = math.atan2(s, c)
+    if w == -math.pi:
+        w = math.pi
+    half = 0.5 * w
+    if abs(w) < SERIES_THRESHOLD:
+        w2 = w * w
+        al = 1.0 - w2 / 12.0 * (1.0 + w2 / 60.0 * (1.0 + w2 / 42.0 * (1.0 + w2 / 40.0)))
+    else:
+        al = half * math.cos(half) / math.sin(half)
+    return al * x + half * y, -half * x + al * y, w
 
 
 def adjoint(p: np.ndarray) -> np.ndarray:

@@ -59,6 +59,7 @@ __all__ = [
     "left_jacobian",
     "log",
     "right_jacobian",
+    "right_jacobian_float",
     "to_matrix",
     "transform_points",
     "vee",
@@ -318,6 +319,69 @@ def inverse_right_jacobian(xi: np.ndarray) -> np.ndarray:
     """``Jr(xi)^-1 = Jl(-xi)^-1`` (valid for ``|phi| < 2 pi``)."""
     xi = np.asarray(xi, dtype=np.float64)
     return inverse_left_jacobian(-xi)
+
+
+def _hat_tuple(v: tuple) -> tuple:
+    x, y, z = v
+    return (0.0, -z, y, z, 0.0, -x, -y, x, 0.0)
+
+
+def _matmul3_tuple(A: tuple, B: tuple) -> tuple:
+    """Product of two 3x3 matrices given as flat row-major tuples."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = B
+    return (
+        a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
+        a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
+        a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8,
+    )  # fmt: skip
+
+
+def right_jacobian_float(xi: np.ndarray, inverse: bool = False) -> np.ndarray:
+    """:func:`right_jacobian` (or, ``inverse``, :func:`inverse_right_jacobian`) of one
+    tangent (6,) in scalar float arithmetic (the per-factor hot path of the pose graph):
+    Jr(xi) = Jl(-xi) = [[D, Q], [0, D]] with D = Jl(-phi) (or Jl(-phi)^-1 and top right
+    -D Q D), Q = Q(-rho, -phi) of Barfoot & Furgale (2014), expanded with
+    [a]x [b]x = b a^T - (a . b) I (s = phi . rho, u = phi x rho, t2 = |phi|^2):
+    Q(r, f) = P/2 + c1 (r f^T + f r^T - 2 s I - s F) + c2 (u f^T - f u^T + s F)
+    - 2 c3 s (f f^T - t2 I), with P = [r]x, F = [f]x and se3's coefficients c1, c2, c3."""
+    x, y, z, wx, wy, wz = xi.tolist()
+    r = (-x, -y, -z)
+    f = (-wx, -wy, -wz)
+    t2 = f[0] * f[0] + f[1] * f[1] + f[2] * f[2]
+    c1, c2, c3 = (float(c) for c in q_coeffs(t2))
+    sdot = f[0] * r[0] + f[1] * r[1] + f[2] * r[2]
+    u = (f[1] * r[2] - f[2] * r[1], f[2] * r[0] - f[0] * r[2], f[0] * r[1] - f[1] * r[0])
+    P = _hat_tuple(r)
+    F = _hat_tuple(f)
+    kF = (c2 - c1) * sdot
+    kd = -2.0 * c1 * sdot + 2.0 * c3 * sdot * t2
+    kff = -2.0 * c3 * sdot
+    Q = []
+    for i in range(3):
+        for j in range(3):
+            v = (
+                0.5 * P[3 * i + j] + kF * F[3 * i + j]
+                + c1 * (r[i] * f[j] + f[i] * r[j]) + c2 * (u[i] * f[j] - f[i] * u[j])
+                + kff * f[i] * f[j]
+            )  # fmt: skip
+            Q.append(v + kd if i == j else v)
+    FF = tuple(f[i] * f[j] - (t2 if i == j else 0.0) for i in range(3) for j in range(3))
+    if inverse:
+        a, b = -0.5, so3.log_coeff_float(t2)
+    else:
+        _, a, b = so3.exp_coeffs_float(t2)
+    Dm = tuple((1.0 if k in (0, 4, 8) else 0.0) + a * F[k] + b * FF[k] for k in range(9))
+    if inverse:
+        Q = [-q for q in _matmul3_tuple(_matmul3_tuple(Dm, tuple(Q)), Dm)]
+    d0, d1, d2, d3, d4, d5, d6, d7, d8 = Dm
+    q0, q1, q2, q3, q4, q5, q6, q7, q8 = Q
+    return np.array(
+        [
+            d0, d1, d2, q0, q1, q2, d3, d4, d5, q3, q4, q5, d6, d7, d8, q6, q7, q8,
+            0.0, 0.0, 0.0, d0, d1, d2, 0.0, 0.0, 0.0, d3, d4, d5, 0.0, 0.0, 0.0, d6, d7, d8,
+        ]
+    ).reshape(6, 6)  # fmt: skip
 
 
 def to_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -43,7 +43,7 @@ from operator import mul, sub
 
 import numpy as np
 
-from orasis_uncertainty.geometry import se2, so3
+from orasis_uncertainty.geometry import se2, se3, so3
 
 __all__ = [
     "Component",
@@ -76,9 +76,7 @@ class Group:
     def inv(self, M: np.ndarray) -> np.ndarray:
         d = self.dim
         out = np.zeros_like(M)
-        Rt = np.swapaxes(M[..., :d, :d], -1, -2)
-        out[..., :d, :d] = Rt
-        out[..., :d, d] = -np.einsum("...ij,...j->...i", Rt, M[..., :d, d])
+        out[..., :d, :d], out[..., :d, d] = se3.inverse(M[..., :d, :d], M[..., :d, d])
         out[..., d, d] = 1.0
         return out
 
@@ -187,7 +185,7 @@ class Group:
         """(Exp(xi) as a matrix, Jr(xi)) of one tangent vector."""
         if self.dim == 3:
             R, t = self._se3.exp(xi)
-            return self._se3.to_matrix(R, t), _se3_jr1(xi, False)
+            return self._se3.to_matrix(R, t), se3.right_jacobian_float(xi)
         px, py, w = xi.tolist()
         a, b, c2, d = se2.jacobian_coeffs_float(w)
         c, s = math.cos(w), math.sin(w)
@@ -209,7 +207,7 @@ class Group:
 
     def jr1(self, xi: np.ndarray) -> np.ndarray:
         if self.dim == 3:
-            return _se3_jr1(xi, False)
+            return se3.right_jacobian_float(xi)
         px, py, w = xi.tolist()
         a, b, c, d = se2.jacobian_coeffs_float(w)
         return np.array([a, b, d * px - c * py, -b, a, c * px + d * py, 0.0, 0.0, 1.0]).reshape(
@@ -218,7 +216,7 @@ class Group:
 
     def jr_inv1(self, xi: np.ndarray) -> np.ndarray:
         if self.dim == 3:
-            return _se3_jr1(xi, True)
+            return se3.right_jacobian_float(xi, inverse=True)
         px, py, w = xi.tolist()
         a, b, c, d = se2.jacobian_coeffs_float(w)
         m0, m1 = d * px - c * py, c * px + d * py
@@ -1263,84 +1261,6 @@ def index_pair(oa: int, ob: int, nb: int) -> np.ndarray:
     return idx
 
 
-def _hat3(v: tuple) -> tuple:
-    x, y, z = v
-    return (0.0, -z, y, z, 0.0, -x, -y, x, 0.0)
-
-
-def _mm3(A: tuple, B: tuple) -> tuple:
-    """Product of two 3x3 matrices given as flat row-major tuples."""
-    a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
-    b0, b1, b2, b3, b4, b5, b6, b7, b8 = B
-    return (
-        a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
-        a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
-        a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8,
-    )  # fmt: skip
-
-
-def _se3_jr1(xi: np.ndarray, inverse: bool) -> np.ndarray:
-    """se3.right_jacobian(xi) (or se3.inverse_right_jacobian(xi)) of one tangent in float
-    arithmetic: Jr(xi) = Jl(-xi) = [[D, Q], [0, D]] with D = Jl(-phi) (or Jl(-phi)^-1 and
-    top right -D Q D), Q = Q(-rho, -phi) of Barfoot & Furgale (2014), expanded with
-    [a]x [b]x = b a^T - (a . b) I (s = phi . rho, u = phi x rho, t2 = |phi|^2):
-    Q(r, f) = P/2 + c1 (r f^T + f r^T - 2 s I - s F) + c2 (u f^T - f u^T + s F)
-    - 2 c3 s (f f^T - t2 I), with P = [r]x, F = [f]x and se3's coefficients c1, c2, c3."""
-    from orasis_uncertainty.geometry import se3
-
-    x, y, z, wx, wy, wz = xi.tolist()
-    r = (-x, -y, -z)
-    f = (-wx, -wy, -wz)
-    t2 = f[0] * f[0] + f[1] * f[1] + f[2] * f[2]
-    c1, c2, c3 = (float(c) for c in se3.q_coeffs(t2))
-    sdot = f[0] * r[0] + f[1] * r[1] + f[2] * r[2]
-    u = (f[1] * r[2] - f[2] * r[1], f[2] * r[0] - f[0] * r[2], f[0] * r[1] - f[1] * r[0])
-    P = _hat3(r)
-    F = _hat3(f)
-    kF = (c2 - c1) * sdot
-    kd = -2.0 * c1 * sdot + 2.0 * c3 * sdot * t2
-    kff = -2.0 * c3 * sdot
-    Q = []
-    for i in range(3):
-        for j in range(3):
-            v = (
-                0.5 * P[3 * i + j] + kF * F[3 * i + j]
-                + c1 * (r[i] * f[j] + f[i] * r[j]) + c2 * (u[i] * f[j] - f[i] * u[j])
-                + kff * f[i] * f[j]
-            )  # fmt: skip
-            Q.append(v + kd if i == j else v)
-    FF = tuple(f[i] * f[j] - (t2 if i == j else 0.0) for i in range(3) for j in range(3))
-    if inverse:
-        a, b = -0.5, so3.log_coeff_float(t2)
-    else:
-        _, a, b = so3.exp_coeffs_float(t2)
-    Dm = tuple((1.0 if k in (0, 4, 8) else 0.0) + a * F[k] + b * FF[k] for k in range(9))
-    if inverse:
-        Q = [-q for q in _mm3(_mm3(Dm, tuple(Q)), Dm)]
-    d0, d1, d2, d3, d4, d5, d6, d7, d8 = Dm
-    q0, q1, q2, q3, q4, q5, q6, q7, q8 = Q
-    return np.array(
-        [
-            d0, d1, d2, q0, q1, q2, d3, d4, d5, q3, q4, q5, d6, d7, d8, q6, q7, q8,
-            0.0, 0.0, 0.0, d0, d1, d2, 0.0, 0.0, 0.0, d3, d4, d5, 0.0, 0.0, 0.0, d6, d7, d8,
-        ]
-    ).reshape(6, 6)  # fmt: skip
-
-
-def _log_se2(c: float, s: float, x: float, y: float) -> tuple[float, float, float]:
-    """Log of the SE(2) element with rotation (c, s) and translation (x, y), as se2.log."""
-    w = math.atan2(s, c)
-    if w == -math.pi:
-        w = math.pi
-    half = 0.5 * w
-    if abs(w) < se2.SERIES_THRESHOLD:
-        w2 = w * w
-        al = 1.0 - w2 / 12.0 * (1.0 + w2 / 60.0 * (1.0 + w2 / 42.0 * (1.0 + w2 / 40.0)))
-    else:
-        al = half * math.cos(half) / math.sin(half)
-    return al * x + half * y, -half * x + al * y, w
-
-
 def _full_terms_se2(A, B, Zs):
     """Residual Log(Z^-1 T_a^-1 T_b) (3,) and its Jacobian [-Jr^-1 Ad(T_ab^-1), Jr^-1] as a
     flat row-major (3 x 6) list; poses as (r00, r01, x, r10, r11, y)."""
@@ -1359,7 +1279,7 @@ def _full_terms_se2(A, B, Zs):
     e00 = z00 * r00 + z10 * r10
     e10 = z01 * r00 + z11 * r10
     ux, uy = tx - zx, ty - zy
-    px, py, w = _log_se2(e00, e10, z00 * ux + z10 * uy, z01 * ux + z11 * uy)
+    px, py, w = se2.log_float(e00, e10, z00 * ux + z10 * uy, z01 * ux + z11 * uy)
     # Jr^-1(r), as Group.jr_inv1
     a, b, c2, dd = se2.jacobian_coeffs_float(w)
     m0, m1 = dd * px - c2 * py, c2 * px + dd * py
