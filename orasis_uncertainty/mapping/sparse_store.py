@@ -200,7 +200,7 @@ class SparseComponent:
         lowest common ancestor c: ``Psi_a(c) N_c Psi_b(c)^T``."""
         ra, rb = self._root[sa], self._root[sb]
         D = self.g.dof
-        if self.graph is None or ra == self.anchor or rb == self.anchor:
+        if self.graph is None or self.anchor in (ra, rb):
             C = np.zeros((D, D))  # the anchor's covariance is zero
         else:
             C = self._phi(sa, ra) @ self._solved_cov(ra, rb) @ self._phi(sb, rb).T
