@@ -934,6 +934,7 @@ class TransformStore:
         if self.auto_solve and comp.dirty:
             self._solve_component(comp)
         g = self._g
+        assert g is not None  # known frames: the group is set
         D, d = g.dof, g.dim
         sa = comp.slot[na]
         slots = [sa] + [comp.slot[nd] for nd in nodes]

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
+from typing import Any, cast
 
 import numpy as np
 
@@ -34,6 +35,7 @@ from orasis_uncertainty.models.reading_model import RangeBearingModel
 from orasis_uncertainty.simulation.simulator import SimConfig, Simulation
 from orasis_uncertainty.simulation.spatial import Simulation3D, SpatialConfig
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 __all__ = [
     "Case",
@@ -144,7 +146,7 @@ def run_once(
     simulation,
     duration: float,
     estimator_config: EstimatorConfig,
-    odometry: Callable[[object], object],
+    odometry: Callable[[Any], UncertainTransform],
 ) -> RunNees:
     """Feed ``duration`` s of ``simulation`` into a new estimator; the run's joint NEES.
 
@@ -245,7 +247,9 @@ class Case:
         c = simulation.config
         models = {}
         if self.reading_model == "range_bearing":
-            elevation = simulation.spatial.elevation_sigma if self.dim == 3 else None
+            elevation = (
+                cast(Simulation3D, simulation).spatial.elevation_sigma if self.dim == 3 else None
+            )
             models[c.base_frame] = RangeBearingModel(
                 c.range_sigma0, c.range_sigma_slope, c.bearing_sigma, elevation
             )
