@@ -225,3 +225,15 @@ def test_sparse_store_marginalize_and_advance_match_the_dense_store(dim):
     for s in (dense, sparse):
         s.add_relation("x2", "x13", _ut(dim, rel.mean.matrix(), C))
     _close_ut(dense.relation("x1", "x13"), sparse.relation("x1", "x13"), 1e-6)
+
+
+def test_sparse_store_joint_relations_match_the_dense_store():
+    dense, sparse = TransformStore(2), SparseTransformStore(2)
+    for a, b, r in _events(2, seed=13, outlier=False):
+        dense.add_relation(a, b, r)
+        sparse.add_relation(a, b, r)
+    md, cd = dense.joint_relations("x3", ["x9", "b1", "x0"])
+    ms, cs = sparse.joint_relations("x3", ["x9", "b1", "x0"])
+    for u, v in zip(md, ms, strict=True):
+        np.testing.assert_allclose(u.matrix(), v.matrix(), atol=1e-8)
+    np.testing.assert_allclose(cs, cd, atol=1e-10)

@@ -535,6 +535,43 @@ class SparseTransformStore(TransformStore):
         C = A @ P[:D, :D] @ A.T - APab - APab.T + P[D:, D:]
         return relation_result(g.dim, g, Tab, 0.5 * (C + C.T), comp._point[sb])
 
+    def joint_relations(self, a: str, frames: list[str]) -> tuple[list[Any], np.ndarray]:
+        """As ``TransformStore.joint_relations`` (the same errors and stacking), from this
+        back end's joint covariance."""
+        na = self._node(a, "a")
+        nodes = [self._node(f, "frames") for f in frames]
+        if len(set(nodes)) != len(nodes) or na in nodes:
+            raise ValueError("frames: must be distinct and must not contain a")
+        comp = self._sparse(na)
+        for f, nd in zip(frames, nodes, strict=True):
+            if self._sparse(nd) is not comp:
+                raise NotConnectedError(f"frames {a!r} and {f!r} are not connected")
+        if comp._point[comp.slot[na]]:
+            raise ValueError(f"a: frame {a!r} is position-only: relations from it are undefined")
+        self._solve_component(comp)
+        g = self._group()
+        D, d = g.dof, g.dim
+        slots = [comp.slot[na]] + [comp.slot[nd] for nd in nodes]
+        P = comp.joint_cov(slots)
+        Ta_inv = g.inv1(comp._T[slots[0]])
+        k = len(nodes)
+        rows, means = [], []
+        for i, s in enumerate(slots[1:]):
+            Tab = Ta_inv @ comp._T[s]
+            J = np.zeros((D, (k + 1) * D))
+            J[:, :D] = -g.adjoint1(g.inv1(Tab))
+            J[:, (i + 1) * D : (i + 2) * D] = np.eye(D)
+            if comp._point[s]:
+                J = Tab[:d, :d] @ J[:d]  # translation error, rotated into a's coordinates
+                T = np.eye(g.n)
+                T[:d, d] = Tab[:d, d]
+                Tab = T
+            rows.append(J)
+            means.append(self._make_ut(Tab, np.zeros((D, D))).mean)
+        Jall = np.vstack(rows) if rows else np.zeros((0, (k + 1) * D))
+        C = Jall @ P @ Jall.T
+        return means, 0.5 * (C + C.T)
+
     def joint_positions(self, frames: Any, reference: str) -> tuple[np.ndarray, np.ndarray]:
         frames, nodes, nr, _comp = self._joint_positions_args(frames, reference)
         comp = self._sparse(nr)
