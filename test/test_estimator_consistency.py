@@ -107,6 +107,7 @@ def test_chi2_band_is_the_two_sided_quantile_band():
     np.testing.assert_allclose(chi2_band(30), np.array(nees_band(30, 1)) / 30)
 
 
+@pytest.mark.slow
 def test_spatial_simulator_odometry_covariance_matches_the_spread_of_its_truth():
     # 150 seeded runs (seeds 0..149) of 4 s at 20 Hz, motion noise 2x the defaults' sigma:
     # NEES of the dead-reckoned pose against the true one (right error, 6 dof); the mean must

@@ -228,6 +228,7 @@ def test_beyond_max_relation_pairs_is_refused():
     assert est.add_relation("b0", "s0", ut2(1, 0, 0), 1.02).accepted  # a known pair goes on
 
 
+@pytest.mark.slow
 def test_refused_inputs_with_new_names_leave_no_state_behind():
     est = running()
     est.odometry(ut2(0.2, 0, 0, 3 * ODO_COV), 102.0)

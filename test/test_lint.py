@@ -11,6 +11,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
 from project_rules import ROS_MODULES
 
 from ros_harness import REPO_ROOT
@@ -77,6 +78,7 @@ def test_no_ros_import_below_the_ros_and_apps_layers():
     assert not offenders, "move ROS code into ros/ or apps/: " + "; ".join(offenders)
 
 
+@pytest.mark.slow
 def test_ros_code_avoids_rclpy_portability_traps():
     offenders = []
     for path in _python_files(PACKAGE_DIR, REPO_ROOT / "test", REPO_ROOT / "bench"):
