@@ -44,6 +44,7 @@ from operator import mul, sub
 import numpy as np
 
 from orasis_uncertainty.geometry import se2, se3, so3
+from orasis_uncertainty.mapping.factors import whitening
 
 __all__ = [
     "Component",
@@ -255,20 +256,6 @@ def _inv_small(S: np.ndarray) -> np.ndarray:
     if k == 1:
         return 1.0 / S
     return np.linalg.inv(S)
-
-
-def whitening(info: np.ndarray, rank_rtol: float = 1e-12) -> np.ndarray:
-    """A (k, m) matrix W with W^T W = info (PSD), k = numerical rank of info."""
-    m = info.shape[0]
-    try:
-        return np.linalg.cholesky(info).T
-    except np.linalg.LinAlgError:
-        pass
-    w, U = np.linalg.eigh(0.5 * (info + info.T))
-    keep = w > rank_rtol * max(float(w.max()), 0.0)
-    if not keep.any():
-        return np.zeros((0, m))
-    return np.sqrt(w[keep])[:, None] * U[:, keep].T
 
 
 @dataclass
