@@ -8,6 +8,7 @@ with a dense inverse, sparse Gauss-Newton with selected columns of the inverse) 
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,11 @@ from orasis_uncertainty.mapping.sparse_solver import SparseGraph
 from orasis_uncertainty.mapping.store import TransformStore
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
-POSEGRAPHS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "posegraphs"
+# the pose graphs beside the repository, or in $ORASIS_DATA (scripts/env.sh finds it)
+POSEGRAPHS = (
+    Path(os.environ.get("ORASIS_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+    / "posegraphs"
+)
 
 
 def _pose(dim: int, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:

@@ -4,6 +4,7 @@ refuses what it does not support with the store unchanged."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,11 @@ from orasis_uncertainty.mapping.sparse_store import SparseTransformStore
 from orasis_uncertainty.mapping.store import TransformStore
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
-POSEGRAPHS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "posegraphs"
+# the pose graphs beside the repository, or in $ORASIS_DATA (scripts/env.sh finds it)
+POSEGRAPHS = (
+    Path(os.environ.get("ORASIS_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+    / "posegraphs"
+)
 
 
 def _ut(dim, M, cov):
