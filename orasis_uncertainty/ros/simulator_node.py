@@ -1,25 +1,9 @@
 """``simulator``: the ROS translation of :mod:`orasis_uncertainty.simulation.simulator`.
 
-The simulation itself (scene, motion, noise; every parameter is a field of ``SimConfig``)
-lives in the simulation layer; this node declares its parameters and publishes its steps:
-
-A seeded scene: ``num_beacons`` beacons at random positions in a square of side ``area``
-(at least ``min_separation`` apart), a fraction ``full_pose_fraction`` of them with an
-orientation that the sensor measures too. The robot drives a loop: forward speed ``speed``,
-yaw rate ``speed / radius`` plus ``wiggle`` sin(2 pi t / ``wiggle_period``), starting at
-(radius, 0) heading +y, so it circles the middle of the scene.
-
-Noise (drawn, then reported honestly with the same model):
-
-- motion: each step's true motion is the commanded arc times Exp(xi), xi ~ N(0, Q) with Q
-  from :class:`~orasis_uncertainty.models.motion_model.MotionNoise` (``k_along`` ... ``k_drift``
-  parameters, per unit of path); the odometry reports the commanded arcs integrated, with the
-  first-order cumulative covariance of that model, which grows without bound;
-- observations (``observation_rate``, beacons within ``max_range``): range-bearing with
-  sigma_r = ``range_sigma0`` + ``range_sigma_slope`` r and ``bearing_sigma``, turned into a
-  position in the base frame with covariance J diag(sigma_r^2, sigma_b^2) J^T at the
-  measured reading (as a real sensor reports it); full-pose
-  beacons add the relative yaw with ``yaw_sigma``.
+The simulation itself (the seeded scene, the robot's loop, the motion and sensor noise and
+how it is reported; every parameter is a field of ``SimConfig``) is described in that module;
+this node declares those fields as parameters and publishes each step. Readings carry their
+covariance evaluated at the measured reading, as a real sensor reports it.
 
 Topics (relative names, remappable):
 
