@@ -175,12 +175,27 @@ class EstimatorClient:
         return self.beacon_after(name, len(self.beacons), timeout)
 
     def fresh_beacon(self, name: str, timeout: float = 10.0):
-        """A `beacons` message for ``name`` certainly published after everything the node has
-        reported in /diagnostics so far: the second one received from now on (the first may
-        have been in flight, published before; topics are not ordered with each other)."""
+        """A `beacons` message for ``name`` published after everything the node has reported
+        in /diagnostics so far.
+
+        Two conditions, each necessary and together sufficient on a loaded machine: it is
+        not the first message received from now on (that one may have been in flight,
+        published before; topics are not ordered with each other), and its stamp reaches the
+        ``last_update_stamp`` of the newest diagnostics (the node stamps an estimate with its
+        newest accepted input stamp, so an older stamp was published before that input).
+        """
+        newest = self.values().get("last_update_stamp", "")
+        need = float(newest) - 1e-9 if newest else -math.inf  # the text has 9 decimals
         first = self.next_beacon(name, timeout)
-        index = next(i for i, m in enumerate(self.beacons.messages) if m is first)
-        return self.beacon_after(name, index + 1, timeout)
+        start = next(i for i, m in enumerate(self.beacons.messages) if m is first) + 1
+
+        def find():
+            for m in self.beacons.messages[start:]:
+                if m.child_frame_id == name and cv.stamp_to_seconds(m.header.stamp) >= need:
+                    return (m,)
+            return None
+
+        return wait_until(find, timeout, f"a beacons message for {name!r} stamped {newest}")[0]
 
     def log_lines(self, needle: str) -> list[str]:
         return [ln for ln in self.proc.stderr.splitlines() if needle in ln]
