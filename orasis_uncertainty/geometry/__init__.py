@@ -8,9 +8,10 @@ Two levels:
 
 - The classes ``SE2``, ``SE3``, ``SE2Batch``, ``SE3Batch`` validate what users hand them and
   raise ``ValueError`` subclasses naming the argument.
-- The kernels: the module-level functions of :mod:`.so3`, :mod:`.se2`, :mod:`.se3` on raw
-  arrays (any leading batch shape), without validation. They are the one implementation of
-  the group arithmetic that the other layers call:
+- The kernels: the module-level functions of :mod:`.so3`, :mod:`.se2` (written in
+  :mod:`.se2_arrays`) and :mod:`.se3` on raw arrays (any leading batch shape), without
+  validation. They are the one implementation of the group arithmetic that the other layers
+  call:
 
   - SE(2) on ``(..., 3)`` arrays ``[x, y, theta]``: ``se2.compose``, ``inverse``,
     ``between``, ``exp``, ``log``, ``adjoint``, ``inverse_adjoint``, ``right_jacobian`` /

@@ -141,10 +141,10 @@ def quat_exp(xi: np.ndarray) -> tuple:
     t = np.sqrt(t2)
     small = t < 1e-3
     ts = np.where(small, 1.0, t)
-    sh = np.where(small, 0.5 - t2 / 48.0, np.sin(0.5 * ts) / ts)
+    sh = np.where(small, 0.5 * so3.series_a(0.25 * t2), np.sin(0.5 * ts) / ts)
     qw = np.cos(0.5 * t)
-    B = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(ts)) / (ts * ts))
-    C = np.where(small, 1.0 / 6.0 - t2 / 120.0, (ts - np.sin(ts)) / (ts * ts * ts))
+    B = np.where(small, so3.series_b(t2), (1.0 - np.cos(ts)) / (ts * ts))
+    C = np.where(small, so3.series_c(t2), (ts - np.sin(ts)) / (ts * ts * ts))
     pr = _cross_tuple(phi, rho)
     ppr = _cross_tuple(phi, pr)
     tr = tuple(rho[i] + B * pr[i] + C * ppr[i] for i in range(3))
@@ -191,7 +191,7 @@ def quat_log(p: tuple) -> np.ndarray:
     half = 0.5 * ths
     D = np.where(
         smallt,
-        1.0 / 12.0 + t2 / 720.0,
+        so3.series_d(t2),
         1.0 / (ths * ths) - np.cos(half) / (2.0 * ths * np.sin(half)),
     )
     t = p[4:]

@@ -167,10 +167,7 @@ class Step:
 
 def _exp(vx: float, vy: float, w: float) -> np.ndarray:
     """SE(2) Exp of one tangent vector (scalar math: the simulator's hot path)."""
-    if abs(w) < 1e-9:
-        a, b = 1.0 - w * w / 6.0, 0.5 * w
-    else:
-        a, b = math.sin(w) / w, (1.0 - math.cos(w)) / w
+    a, b, _, _ = se2.jacobian_coeffs_float(w)
     return np.array([a * vx - b * vy, b * vx + a * vy, w])
 
 

@@ -405,9 +405,7 @@ def _rb_eval2(
     cc, sc = float(np.cos(lc[2])), float(np.sin(lc[2]))
     eth = se2.wrap_angle(lc[2] + tha + thb)
     h = 0.5 * eth
-    small = np.abs(eth) < 1e-4
-    hs = np.where(small, 1.0, h)
-    al = np.where(small, 1.0 - eth * eth / 12.0, hs / np.tan(hs))
+    al = se2.half_angle_cot(eth)
     aa, ba, _, _ = se2.jacobian_coeffs(tha)
     ab, bb, _, _ = se2.jacobian_coeffs(thb)
     ca, sa = np.cos(tha), np.sin(tha)
