@@ -16,7 +16,8 @@ import pytest
 
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.mapping import pose_graph as pg
-from orasis_uncertainty.mapping.store import TransformStore, _parse_se2
+from orasis_uncertainty.mapping.store import TransformStore
+from orasis_uncertainty.mapping.store_conversions import parse_se2
 from orasis_uncertainty.ros import conversions as cv
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
@@ -101,7 +102,7 @@ def test_se2_parser_fast_path_equals_the_general_parser():
     rels = [UncertainTransform(SE2(*rng.normal(0, 2, 3)), s * _spd(rng, 3)) for s in (1e-4, 1, 1e3)]
     rels += [_pos_only(*rng.normal(0, 2, 3), s * _spd(rng, 2)) for s in (1e-3, 1, 1e4)]
     for rel in rels:
-        fast = _parse_se2(rel)
+        fast = parse_se2(rel)
         assert fast is not None
         dim, Z, kind, info, cov = fast
         g_dim, g_Z, g_kind, g_info, _ = store._parse_relation_cov(rel, "relation", fast=False)
@@ -127,7 +128,7 @@ def test_se2_parser_fast_path_equals_the_general_parser():
     ],
 )
 def test_se2_parser_fast_path_leaves_boundary_cases_to_the_general_parser(rel):
-    assert _parse_se2(rel) is None
+    assert parse_se2(rel) is None
 
 
 @pytest.mark.parametrize("child", ["f2", "p3", "base", "odom"])

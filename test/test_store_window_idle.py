@@ -18,7 +18,7 @@ import pytest
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.geometry.se3 import SE3
 from orasis_uncertainty.mapping import pose_graph as pg
-from orasis_uncertainty.mapping import store as store_mod
+from orasis_uncertainty.mapping import store_fusion
 from orasis_uncertainty.mapping.store import TransformStore
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
@@ -105,12 +105,12 @@ def test_idle_observations_keep_window_size_bounded():
         for (p, _c), count in pairs.items():
             # closed keyframes: one factor per (keyframe, beacon); the live pose: fewer than
             # the fusion batch (it is fused when it reaches it)
-            assert count <= (store_mod._FUSE_AFTER - 1 if p == base else 1)
+            assert count <= (store_fusion._FUSE_AFTER - 1 if p == base else 1)
         assert len(st._factors) <= len(fs) + 1  # nothing else kept
         assert len(st._pair_fid) <= 64 + 2 * len(st._factors) + 1
 
     fused = _run("point", True, idle=1500, moves=5, check=check)
-    bound = n_pairs * store_mod._FUSE_AFTER + 1
+    bound = n_pairs * store_fusion._FUSE_AFTER + 1
     assert max(sizes) <= bound
     separate = _run("point", False, idle=1500, moves=5)
     assert len(_window_factors(separate)) > 1500 * n_pairs  # the defect this bounds
@@ -276,7 +276,7 @@ def test_idle_3d_position_only_observations_fuse_exactly():
                                     gate=False)  # fmt: skip
         stores.append(st)
     a, b = stores
-    assert len(_window_factors(a)) <= 3 * 4 + 1 + 3 * store_mod._FUSE_AFTER
+    assert len(_window_factors(a)) <= 3 * 4 + 1 + 3 * store_fusion._FUSE_AFTER
     assert len(_window_factors(b)) > 600
     for name in ["b0", "b1", "b2", "base"]:
         ra, rb = a.relation("odom", name), b.relation("odom", name)

@@ -426,7 +426,8 @@ def load_store(path: str | os.PathLike):
 def _read_store(con: sqlite3.Connection):
     from orasis_uncertainty.mapping import pose_graph as pg
     from orasis_uncertainty.mapping.frames import frame_name_error
-    from orasis_uncertainty.mapping.store import _KEYFRAME_PREFIX, TransformStore
+    from orasis_uncertainty.mapping.store import TransformStore
+    from orasis_uncertainty.mapping.store_core import KEYFRAME_PREFIX as _KEYFRAME_PREFIX
 
     try:
         meta = {k: _meta_value(v) for k, v in con.execute("SELECT key, value FROM meta")}

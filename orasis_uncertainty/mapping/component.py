@@ -1,0 +1,241 @@
+"""The state of one connected component of the dense store: frames, mean poses, the joint
+covariance and the batch history.
+
+Conventions as ``pose_graph``: mean poses ``T`` relative to the anchor (the gauge, zero
+covariance), one dense covariance ``P`` over the stacked right perturbations (D dims per
+frame; the rotation dims of a position-only frame are frozen at zero).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from orasis_uncertainty.mapping.dense_linalg import thin_product
+from orasis_uncertainty.mapping.group import Group
+
+__all__ = ["StochasticMap"]
+
+
+class StochasticMap:
+    """The joint Gaussian (stochastic map) over one connected group of frames: its state and
+    the operations that rewrite it exactly (append, remove, re-anchor, move a frame).
+
+    ``pose_graph.Component`` adds the measurement updates (``component_filter``) and the
+    batch solve (``component_solver``)."""
+
+    def __init__(self, g: Group, capacity: int = 8) -> None:
+        self.g = g
+        D, n = g.dof, g.n
+        self.nodes: list[int] = []  # slot -> node id
+        self.slot: dict[int, int] = {}  # node id -> slot
+        self.point = np.zeros(capacity, dtype=bool)  # slot -> position-only frame
+        self.T = np.zeros((capacity, n, n))
+        self.P = np.zeros((capacity * D, capacity * D))
+        self.anchor = 0  # slot of the gauge frame (zero covariance)
+        # batch history: factors since the last marginalization, and the marginal prior
+        # it left: "none" (factors are the whole history), "map" (the current map is the
+        # prior, no factors since), "snapshot" (prior_* hold the map as it was then)
+        self.prior_mode = "none"
+        self.prior_nodes: list[int] = []
+        self.prior_T: np.ndarray | None = None
+        self.prior_P: np.ndarray | None = None
+        self.factors: list[int] = []
+        self.history_gen = 0  # +1 whenever ``factors`` restarts (snapshot_prior, collapse)
+        self.dirty = False  # factors merged by EKF since the last batch solve
+        self.updates_since_normalize = 0
+
+    # -- bookkeeping --------------------------------------------------------------------
+    @property
+    def size(self) -> int:
+        return len(self.nodes)
+
+    def active_cov(self) -> np.ndarray:
+        m = self.size * self.g.dof
+        return self.P[:m, :m]
+
+    def dims(self, s: int) -> slice:
+        D = self.g.dof
+        return slice(s * D, (s + 1) * D)
+
+    def frozen_mask(self) -> np.ndarray:
+        """Boolean mask over the active dims: True for the rotation dims of point frames."""
+        D, d = self.g.dof, self.g.dim
+        mask = np.zeros((self.size, D), dtype=bool)
+        mask[:, d:] = self.point[: self.size, None]
+        return mask.reshape(-1)
+
+    def _grow(self, need: int) -> None:
+        """Room for ``need`` frames (capacity doubles: building a store stays O(n^2))."""
+        D = self.g.dof
+        cap = self.T.shape[0]
+        if need > cap:
+            cap = max(need, 2 * cap)
+            T = np.zeros((cap, *self.T.shape[1:]))
+            T[: self.T.shape[0]] = self.T
+            point = np.zeros(cap, dtype=bool)
+            point[: self.point.shape[0]] = self.point
+            self.T, self.point = T, point
+        if need * D > self.P.shape[0]:  # (also after _compact left no spare room)
+            P = np.zeros((cap * D, cap * D))
+            m = self.size * D
+            P[:m, :m] = self.P[:m, :m]
+            self.P = P
+
+    def _compact(self) -> None:
+        """Make the covariance exactly the active block, one contiguous array: the filter
+        update's in-place rank-k update of a strided view is ~5x slower (156 x 156: 24 vs
+        4.7 us). O(m^2) once; the next frame added re-grows it."""
+        m = self.size * self.g.dof
+        if self.P.shape[0] != m:
+            self.P = np.ascontiguousarray(self.P[:m, :m])
+
+    def add_slot(self, node: int, T: np.ndarray, point: bool, cross: np.ndarray, block: np.ndarray):
+        """Append a frame with mean T, covariance ``block`` (D, D) and ``cross`` (D, m) to
+        the existing active dims. Returns the slot."""
+        s = self.size
+        self._grow(s + 1)
+        D = self.g.dof
+        m = s * D
+        self.T[s] = T
+        self.point[s] = point
+        self.P[m : m + D, :m] = cross
+        self.P[:m, m : m + D] = cross.T
+        self.P[m : m + D, m : m + D] = 0.5 * (block + block.T)
+        self.nodes.append(node)
+        self.slot[node] = s
+        return s
+
+    def remove_slot(self, s: int) -> None:
+        """Drop a frame (marginalization of a Gaussian: delete its rows and columns).
+
+        The last slot moves into the hole. The anchor must not be removed (re-anchor first).
+        """
+        if s == self.anchor:
+            raise RuntimeError("remove_slot: re-anchor before removing the anchor")
+        last = self.size - 1
+        D = self.g.dof
+        node = self.nodes[s]
+        if s != last:
+            ds, dl = self.dims(s), self.dims(last)
+            m = self.size * D
+            self.P[ds, :m] = self.P[dl, :m]
+            self.P[:m, ds] = self.P[:m, dl]
+            self.P[ds, ds] = self.P[dl, dl]
+            self.T[s] = self.T[last]
+            self.point[s] = self.point[last]
+            moved = self.nodes[last]
+            self.nodes[s] = moved
+            self.slot[moved] = s
+            if self.anchor == last:
+                self.anchor = s
+        dl = self.dims(last)
+        self.P[dl, :] = 0.0
+        self.P[:, dl] = 0.0
+        self.point[last] = False
+        self.nodes.pop()
+        del self.slot[node]
+
+    def _zero_frozen(self) -> None:
+        mask = self.frozen_mask()
+        if mask.any():
+            m = mask.size
+            self.P[:m, :m][mask, :] = 0.0
+            self.P[:m, :m][:, mask] = 0.0
+
+    def reanchor(self, k: int) -> None:
+        """Make slot k the gauge frame: T_i <- T_k^-1 T_i, delta_i <- delta_i - A_i delta_k
+        with A_i = Ad((T_k^-1 T_i)^-1). O(n^2)."""
+        g = self.g
+        n, D = self.size, g.dof
+        Tk_inv = g.inv(self.T[k])
+        Tn = Tk_inv @ self.T[:n]
+        A = g.adjoint(g.inv(Tn)).reshape(n * D, D)  # stacked (n D, D)
+        P = self.active_cov()
+        dk = self.dims(k)
+        Pk = P[dk, :].copy()  # (D, nD)
+        Pkk = P[dk, dk].copy()
+        AP = thin_product(A, Pk)  # (nD, nD)
+        P -= AP
+        P -= AP.T
+        P += thin_product(A @ Pkk, A.T)
+        self.T[:n] = Tn
+        self.T[k] = np.eye(g.n)
+        self.anchor = k
+        self._zero_frozen()
+        P[dk, :] = 0.0
+        P[:, dk] = 0.0
+        self._symmetrize()
+
+    def _symmetrize(self) -> None:
+        P = self.active_cov()
+        P += P.T
+        P *= 0.5
+
+    # -- queries ------------------------------------------------------------------------
+    def relative(self, sa: int, sb: int) -> tuple[np.ndarray, np.ndarray]:
+        """Mean T_a^-1 T_b and covariance J [S_aa S_ab; S_ba S_bb] J^T, J = [-Ad(T_ab^-1), I]."""
+        g = self.g
+        Tab = g.inv1(self.T[sa]) @ self.T[sb]
+        A = g.adjoint1(g.inv1(Tab))
+        da, db = self.dims(sa), self.dims(sb)
+        P = self.P
+        APab = A @ P[da, db]
+        C = A @ P[da, da] @ A.T - APab - APab.T + P[db, db]
+        return Tab, 0.5 * (C + C.T)
+
+    def advance(self, s: int, M: np.ndarray, Q: np.ndarray) -> None:
+        """Frame at slot s moves by M (right-perturbed covariance Q); the old pose is
+        marginalized: delta_s <- Ad(M^-1) delta_s + xi. O(n); if s is the anchor, the gauge
+        first moves to another oriented frame, O(n^2) once."""
+        g = self.g
+        ds = self.dims(s)
+        if s == self.anchor:
+            # hand the gauge to a frame that stays (O(n^2) once; later advances are O(n))
+            others = [i for i in range(self.size) if i != s and not self.point[i]]
+            if others:
+                self.reanchor(others[0])
+        if s == self.anchor:  # nothing else has an orientation: the gauge moves each time
+            self.T[s] = M.copy()
+            self.P[ds, ds] = Q
+            self.reanchor(s)
+            return
+        A = g.adjoint(g.inv(M))
+        m = self.size * g.dof
+        row = thin_product(A, self.P[ds, :m])
+        self.P[ds, :m] = row
+        self.P[:m, ds] = row.T
+        blk = row[:, ds] @ A.T + Q
+        self.P[ds, ds] = 0.5 * (blk + blk.T)
+        self.T[s] = g.normalize(self.T[s] @ M)
+
+    # -- batch history ------------------------------------------------------------------
+    def snapshot_prior(self) -> None:
+        """Freeze the current map as the marginal prior of later batch solves."""
+        n, D = self.size, self.g.dof
+        if self.unknown_blocks:
+            raise RuntimeError("snapshot_prior: the map has unknown covariance blocks")
+        self.prior_mode = "snapshot"
+        self.prior_nodes = list(self.nodes)
+        self.prior_T = self.T[:n].copy()
+        self.prior_P = self.P[: n * D, : n * D].copy()
+        self.factors = []
+        self.history_gen += 1
+
+    def collapse(self) -> None:
+        """Forget the batch history: the current map becomes the prior (after a
+        marginalization or a change of gauge, the old factors no longer apply)."""
+        self.prior_mode = "map"
+        self.prior_nodes = []
+        self.prior_T = None
+        self.prior_P = None
+        self.factors = []
+        self.history_gen += 1
+        self.dirty = False
+
+    @property
+    def unknown_blocks(self) -> bool:
+        """True if some covariance blocks are unknown (NaN: see ``batch_solve(hidden=)``).
+        The unknown blocks are hidden x hidden, diagonal blocks included, so the diagonal
+        tells (O(n))."""
+        m = self.size * self.g.dof
+        return bool(np.isnan(np.diagonal(self.P)[:m]).any())

@@ -1,0 +1,292 @@
+"""Conversions between :class:`~orasis_uncertainty.UncertainTransform` and the dense store's
+arrays: parsing a relation (mean matrix, kind, residual information) and building the
+``UncertainTransform`` a query returns, with the SE(2) scalar fast paths of both.
+
+Conventions as the store's: right perturbation ``D = mean . Exp(xi)``, tangent translation
+first; a position-only relation has zero information on the rotation block.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from orasis_uncertainty.geometry.se2 import SE2 as _SE2
+from orasis_uncertainty.geometry.se3 import SE3 as _SE3
+from orasis_uncertainty.mapping import pose_graph as pg
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
+
+__all__ = [
+    "CLEAR_RTOL",
+    "ZERO_INFO_RTOL",
+    "clearly_full_rank",
+    "parse_relation",
+    "parse_se2",
+    "relation_result",
+    "relation_se2",
+    "ut_cov",
+    "ut_from",
+    "ut_info",
+    "ut_internal",
+    "ut_parts",
+]
+
+#: Rotation information at or below this (relative to the translation block) is "absent":
+#: the relation is position-only.
+ZERO_INFO_RTOL = 1e-12
+
+
+def parse_relation(relation: Any, what: str, store_dim: int | None, fast: bool = True):
+    """(dim, Z, kind, residual information, residual covariance or None) of an
+    UncertainTransform entering a store of dimension ``store_dim`` (None: not set yet).
+
+    The covariance is returned only where it is exact and cheap: the relation's own
+    covariance for a full relation whose information is clearly full rank, or the inverse
+    of a position-only block (2D). SE(2) relations take a scalar path with the same
+    decisions as the general one (it falls back to it near every decision boundary)."""
+    if not isinstance(relation, UncertainTransform):
+        raise ValueError(f"{what}: expected an UncertainTransform, got {type(relation).__name__}")
+    if fast and type(relation._mean) is _SE2 and store_dim != 3:
+        fast = parse_se2(relation)
+        if fast is not None:
+            return fast
+    dim, Z, info = ut_parts(relation)
+    if store_dim is not None and dim != store_dim:
+        raise ValueError(
+            f"{what}: an SE({dim}) relation cannot enter an SE({store_dim}) store "
+            "(mismatched dimensions)"
+        )
+    if not np.isfinite(Z).all():
+        raise ValueError(f"{what}: the mean contains non-finite values")
+    if not np.isfinite(info).all():
+        raise ValueError(f"{what}: the covariance/information contains non-finite values")
+    scale = float(np.abs(info).max())
+    if scale == 0.0:
+        raise ValueError(f"{what}: the relation carries no information (zero information)")
+    if float(np.abs(info[dim:, :]).max()) <= ZERO_INFO_RTOL * scale:
+        tt = info[:dim, :dim]
+        if dim == 2:  # smallest eigenvalue of a symmetric 2x2, closed form
+            a, b, c = float(tt[0, 0]), float(tt[0, 1]), float(tt[1, 1])
+            w0 = 0.5 * (a + c) - math.hypot(0.5 * (a - c), b)
+        else:
+            w0 = float(np.linalg.eigvalsh(tt)[0])
+        if w0 <= ZERO_INFO_RTOL * scale:
+            raise ValueError(
+                f"{what}: position information of rank < {dim} without rotation "
+                "information is not supported"
+            )
+        return dim, Z, "point", tt.copy(), None
+    if dim == 3 and relation._cov is not None and clearly_full_rank(info):
+        return dim, Z, "full", info.copy(), relation._cov
+    w = np.linalg.eigvalsh(info)
+    kind = "full" if w[0] > ZERO_INFO_RTOL * float(w[-1]) else "partial"
+    return dim, Z, kind, info.copy(), None
+
+
+def relation_result(dim: int, g: pg.Group, Tab: np.ndarray, C: np.ndarray, point_b: bool):
+    """The UncertainTransform ``relation`` returns for mean ``Tab`` and right-perturbation
+    covariance ``C`` of the relative pose: full, or for a position-only child b the
+    information of its position (``inv(R C_t R^T)``, zero on the rotation, identity
+    rotation)."""
+    if not point_b:
+        return ut_internal(dim, Tab, C)
+    d = g.dim
+    R = Tab[:d, :d]
+    Ct = R @ C[:d, :d] @ R.T
+    Lt = np.linalg.inv(Ct)
+    info = np.zeros((g.dof, g.dof))
+    info[:d, :d] = Lt
+    info[:d, :d] += Lt.T
+    info[:d, :d] *= 0.5
+    T = np.eye(g.n)
+    T[:d, d] = Tab[:d, d]
+    return ut_internal(dim, T, info=info)
+
+
+def ut_parts(ut: Any) -> tuple[int, np.ndarray, np.ndarray]:
+    """(dim, homogeneous mean, right-perturbation information) of an UncertainTransform."""
+    mean = ut.mean
+    M = np.asarray(mean.matrix(), dtype=np.float64)
+    dim = M.shape[0] - 1
+    info = ut_info(ut)
+    return dim, M, info
+
+
+#: ``clearly_full_rank`` accepts an eigenvalue ratio bound above this (the rank decision
+#: itself is at ``ZERO_INFO_RTOL``; the margin makes round-off irrelevant to it).
+CLEAR_RTOL = 1e-6
+
+
+def clearly_full_rank(info: np.ndarray) -> bool:
+    """True if the SPD ``info`` certainly has eigenvalue ratio min/max >= ``CLEAR_RTOL``.
+
+    With eigenvalues l_1 <= ... <= l_k: det <= l_1 l_k^(k-1), and l_k <= the largest
+    absolute row sum (Gershgorin), so l_1 / l_k >= det / l_k^k >= det / rowsum^k. This
+    decides "full" (the kind the eigen-decomposition would give) without one; otherwise the
+    caller decides with one."""
+    top = float(np.abs(info).sum(axis=1).max())
+    if not top > 0.0:
+        return False
+    return float(np.linalg.det(info)) > CLEAR_RTOL * top ** info.shape[0]
+
+
+def parse_se2(ut: Any):
+    """Scalar version of ``parse_relation`` for an SE(2) relation, or None to use the
+    general path (a boundary case, or an input the general path must judge: it raises the
+    errors). Same decisions; values equal to round-off (the 3x3 Cholesky and inverse
+    written out)."""
+    m = ut._mean
+    x, y, t = m._x, m._y, m._t
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(t)):
+        return None
+    c, s = math.cos(t), math.sin(t)
+    Z = np.array([c, -s, x, s, c, y, 0.0, 0.0, 1.0]).reshape(3, 3)
+    C = ut._cov
+    if C is None:  # information form: position-only (or partial, general path)
+        (l00, l01, l02), (l10, l11, l12), (l20, l21, l22) = ut._info.tolist()
+        vals = (l00, l01, l02, l10, l11, l12, l20, l21, l22)
+        if not all(map(math.isfinite, vals)):
+            return None
+        scale = max(map(abs, vals))
+        if scale == 0.0 or max(abs(l20), abs(l21), abs(l22)) > ZERO_INFO_RTOL * scale:
+            return None
+        w0 = 0.5 * (l00 + l11) - math.hypot(0.5 * (l00 - l11), l01)
+        if not w0 > 2.0 * ZERO_INFO_RTOL * scale:
+            return None
+        # residual covariance of the whitening the general path would use (its Cholesky
+        # reads the lower triangle): inverse of [[l00, l10], [l10, l11]]
+        det = l00 * l11 - l10 * l10
+        if not det > 0.0:
+            return None
+        tt = np.array([l00, l01, l10, l11]).reshape(2, 2)
+        R = np.array([l11 / det, -l10 / det, -l10 / det, l00 / det]).reshape(2, 2)
+        return 2, Z, "point", tt, R
+    (c00, _c01, _c02), (c10, c11, _c12), (c20, c21, c22) = C.tolist()
+    # Cholesky C = L L^T (lower triangle, as LAPACK's), pivots well away from zero
+    if not c00 > 0.0:
+        return None
+    L00 = math.sqrt(c00)
+    L10 = c10 / L00
+    L20 = c20 / L00
+    p11 = c11 - L10 * L10
+    if not p11 > 1e-8 * c11:
+        return None
+    L11 = math.sqrt(p11)
+    L21 = (c21 - L20 * L10) / L11
+    p22 = c22 - L20 * L20 - L21 * L21
+    if not p22 > 1e-8 * c22:
+        return None
+    L22 = math.sqrt(p22)
+    # info = L^-T L^-1
+    i00, i11, i22 = 1.0 / L00, 1.0 / L11, 1.0 / L22
+    i10 = -L10 * i00 * i11
+    i21 = -L21 * i11 * i22
+    i20 = -(L20 * i00 + L21 * i10) * i22
+    f00 = i00 * i00 + i10 * i10 + i20 * i20
+    f01 = i10 * i11 + i20 * i21
+    f02 = i20 * i22
+    f11 = i11 * i11 + i21 * i21
+    f12 = i21 * i22
+    f22 = i22 * i22
+    if not all(map(math.isfinite, (f00, f01, f02, f11, f12, f22))):
+        return None
+    # clearly full rank (see clearly_full_rank): then the rotation row is not ~0 either
+    a01, a02, a12 = abs(f01), abs(f02), abs(f12)
+    top = max(f00 + a01 + a02, a01 + f11 + a12, a02 + a12 + f22)
+    if not (i00 * i11 * i22) ** 2 > CLEAR_RTOL * top**3:
+        return None  # not clearly full rank: the general path decides
+    info = np.array([f00, f01, f02, f01, f11, f12, f02, f12, f22]).reshape(3, 3)
+    return 2, Z, "full", info, C
+
+
+def ut_info(ut: Any) -> np.ndarray:
+    if getattr(ut, "is_partial", False):
+        return np.array(ut.information, dtype=np.float64)
+    cov = np.asarray(ut.cov, dtype=np.float64)
+    try:
+        L = np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        raise ValueError(
+            "relation: the covariance is singular; give partial relations in information form"
+        ) from None
+    Linv = np.linalg.inv(L)
+    return Linv.T @ Linv
+
+
+def ut_cov(ut: Any) -> np.ndarray:
+    return np.asarray(ut.cov, dtype=np.float64)
+
+
+def relation_se2(comp: pg.Component, sa: int, sb: int):
+    """``relation`` for SE(2) in float arithmetic: mean T_a^-1 T_b and covariance
+    J [S_aa S_ab; S_ba S_bb] J^T, J = [-Ad(T_ab^-1), I] (as Component.relative); for a point
+    child the information of its position, inv(R C_t R^T), zero on the rotation (None if
+    that covariance is not positive definite: the general code handles it)."""
+    (a00, a01, ax), (a10, a11, ay), _ = comp.T[sa].tolist()
+    (b00, b01, bx), (b10, b11, by), _ = comp.T[sb].tolist()
+    r00 = a00 * b00 + a10 * b10
+    r10 = a01 * b00 + a11 * b10
+    dx, dy = bx - ax, by - ay
+    tx = a00 * dx + a10 * dy
+    ty = a01 * dx + a11 * dy
+    th = math.atan2(r10, r00)
+    mean = _SE2.unchecked(tx, ty, math.pi if th == -math.pi else th)
+    # Ad(T_ab^-1) = [[c, -s, my], [s, c, -mx], [0, 0, 1]] with (c, s) = (r00, r01), the
+    # first column of R_ab^T (as Group.adjoint1 reads it), m = -R_ab^T t_ab
+    r01 = a00 * b01 + a10 * b11
+    r11 = a01 * b01 + a11 * b11
+    mx = -(r00 * tx + r10 * ty)
+    my = -(r01 * tx + r11 * ty)
+    J = np.array([-r00, r01, -my, 1.0, 0.0, 0.0, -r01, -r00, mx, 0.0, 1.0, 0.0,
+                  0.0, 0.0, -1.0, 0.0, 0.0, 1.0]).reshape(3, 6)  # fmt: skip
+    idx = pg.index_pair(3 * sa, 3 * sb, 3)
+    Pj = comp.P[idx][:, idx]
+    C = J @ Pj @ J.T
+    if not comp.point[sb]:
+        C += C.T
+        C *= 0.5
+        return ut_internal(2, None, C, mean=mean)
+    # translation block R C_t R^T (R = R_ab), its inverse as the information
+    (c00, c01, _), (c10, c11, _), _ = C.tolist()
+    c, s = r00, r10
+    b = 0.5 * (c01 + c10)
+    cs = c * s
+    v00 = c00 * c * c - 2.0 * b * cs + c11 * s * s
+    v01 = (c00 - c11) * cs + b * (c * c - s * s)
+    v11 = c00 * s * s + 2.0 * b * cs + c11 * c * c
+    det = v00 * v11 - v01 * v01
+    if not det > 0.0:
+        return None
+    info = np.array([v11 / det, -v01 / det, 0.0, -v01 / det, v00 / det, 0.0, 0.0, 0.0, 0.0])
+    return ut_internal(2, None, info=info.reshape(3, 3), mean=_SE2.unchecked(tx, ty, 0.0))
+
+
+def ut_internal(
+    dim: int, T: np.ndarray | None, cov: np.ndarray | None = None, info=None, mean=None
+):
+    """UncertainTransform of a store result, through the unchecked constructors: T is a
+    homogeneous matrix with an orthonormal rotation (the store keeps them so), ``cov`` a
+    symmetric PSD covariance or ``info`` a symmetric PSD information matrix (ownership of
+    the arrays passes to the result)."""
+    if mean is None:
+        assert T is not None  # the matrix when no mean is given
+        if dim == 2:
+            th = math.atan2(T[1, 0], T[0, 0])
+            mean = _SE2.unchecked(float(T[0, 2]), float(T[1, 2]), math.pi if th == -math.pi else th)
+        else:
+            mean = _SE3.unchecked(T[:3, :3].copy(), T[:3, 3].copy())
+    if info is not None:
+        return UncertainTransform.unchecked(mean, None, info)
+    return UncertainTransform.unchecked(mean, cov)
+
+
+def ut_from(dim: int, T: np.ndarray, cov: np.ndarray | None = None, info=None):
+    from orasis_uncertainty.geometry import se2, se3
+    from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
+
+    mean = se2.SE2.from_matrix(T) if dim == 2 else se3.SE3.from_matrix(T)
+    if info is not None:
+        return UncertainTransform.from_information(mean, info)
+    return UncertainTransform(mean, cov)
