@@ -52,6 +52,7 @@ from orasis_uncertainty.mapping.sparse_solver import SparseGraph
 from orasis_uncertainty.mapping.store import (
     RelationResult,
     TransformStore,
+    joint_relation_errors,
     relation_result,
 )
 
@@ -99,6 +100,10 @@ class SparseComponent:
     @property
     def point(self) -> np.ndarray:
         return self._point_arr[: len(self._point)]
+
+    def pose(self, s: int) -> np.ndarray:
+        """The mean pose of slot ``s`` (relative to the anchor)."""
+        return self._T[s]
 
     def means(self) -> np.ndarray:
         """The frames' mean poses (size, n, n), relative to the anchor."""
@@ -538,39 +543,14 @@ class SparseTransformStore(TransformStore):
     def joint_relations(self, a: str, frames: list[str]) -> tuple[list[Any], np.ndarray]:
         """As ``TransformStore.joint_relations`` (the same errors and stacking), from this
         back end's joint covariance."""
-        na = self._node(a, "a")
-        nodes = [self._node(f, "frames") for f in frames]
-        if len(set(nodes)) != len(nodes) or na in nodes:
-            raise ValueError("frames: must be distinct and must not contain a")
-        comp = self._sparse(na)
-        for f, nd in zip(frames, nodes, strict=True):
-            if self._sparse(nd) is not comp:
-                raise NotConnectedError(f"frames {a!r} and {f!r} are not connected")
-        if comp._point[comp.slot[na]]:
-            raise ValueError(f"a: frame {a!r} is position-only: relations from it are undefined")
+        nodes, na, comp = self._joint_relations_args(a, frames)
         self._solve_component(comp)
-        g = self._group()
-        D, d = g.dof, g.dim
         slots = [comp.slot[na]] + [comp.slot[nd] for nd in nodes]
+        poses = [comp.pose(s) for s in slots[1:]]
         P = comp.joint_cov(slots)
-        Ta_inv = g.inv1(comp._T[slots[0]])
-        k = len(nodes)
-        rows, means = [], []
-        for i, s in enumerate(slots[1:]):
-            Tab = Ta_inv @ comp._T[s]
-            J = np.zeros((D, (k + 1) * D))
-            J[:, :D] = -g.adjoint1(g.inv1(Tab))
-            J[:, (i + 1) * D : (i + 2) * D] = np.eye(D)
-            if comp._point[s]:
-                J = Tab[:d, :d] @ J[:d]  # translation error, rotated into a's coordinates
-                T = np.eye(g.n)
-                T[:d, d] = Tab[:d, d]
-                Tab = T
-            rows.append(J)
-            means.append(self._make_ut(Tab, np.zeros((D, D))).mean)
-        Jall = np.vstack(rows) if rows else np.zeros((0, (k + 1) * D))
-        C = Jall @ P @ Jall.T
-        return means, 0.5 * (C + C.T)
+        return joint_relation_errors(
+            self._group(), comp.pose(slots[0]), poses, comp.point[slots[1:]], P
+        )
 
     def joint_positions(self, frames: Any, reference: str) -> tuple[np.ndarray, np.ndarray]:
         frames, nodes, nr, _comp = self._joint_positions_args(frames, reference)

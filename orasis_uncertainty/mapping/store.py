@@ -109,7 +109,13 @@ from orasis_uncertainty.mapping.store_conversions import (
 from orasis_uncertainty.mapping.store_core import KEYFRAME_PREFIX, ODOMETRY_SOURCE, RelationResult
 from orasis_uncertainty.mapping.store_window import StoreWindow
 
-__all__ = ["ODOMETRY_SOURCE", "RelationResult", "TransformStore", "relation_result"]
+__all__ = [
+    "ODOMETRY_SOURCE",
+    "RelationResult",
+    "TransformStore",
+    "joint_relation_errors",
+    "relation_result",
+]
 
 
 class TransformStore(StoreWindow):
@@ -308,6 +314,26 @@ class TransformStore(StoreWindow):
         Same errors as :meth:`relation` (:meth:`joint_positions` gives the positions alone,
         in a's axes); cost O(k^2) for k frames.
         """
+        nodes, na, comp = self._joint_relations_args(a, frames)
+        if self.resolve_iterations is not None and any(
+            n[0] == KEYFRAME_PREFIX[0] for n in (a, *frames)
+        ):
+            self._complete(comp)
+        if self.auto_solve and comp.dirty:
+            self._solve_component(comp)
+        g = self._g
+        assert g is not None  # known frames: the group is set
+        D = g.dof
+        slots = [comp.slot[na]] + [comp.slot[nd] for nd in nodes]
+        idx = np.concatenate([np.arange(s * D, (s + 1) * D) for s in slots])
+        P = comp.active_cov()[np.ix_(idx, idx)]
+        return joint_relation_errors(
+            g, comp.T[slots[0]], [comp.T[s] for s in slots[1:]], comp.point[slots[1:]], P
+        )
+
+    def _joint_relations_args(self, a: str, frames: list[str]) -> tuple[list[int], int, Any]:
+        """Checked (nodes of ``frames``, node of ``a``, their component) of a
+        ``joint_relations`` call."""
         na = self._node(a, "a")
         nodes = [self._node(f, "frames") for f in frames]
         if len(set(nodes)) != len(nodes) or na in nodes:
@@ -318,38 +344,7 @@ class TransformStore(StoreWindow):
                 raise NotConnectedError(f"frames {a!r} and {f!r} are not connected")
         if comp.point[comp.slot[na]]:
             raise ValueError(f"a: frame {a!r} is position-only: relations from it are undefined")
-        if self.resolve_iterations is not None and any(
-            n[0] == KEYFRAME_PREFIX[0] for n in (a, *frames)
-        ):
-            self._complete(comp)
-        if self.auto_solve and comp.dirty:
-            self._solve_component(comp)
-        g = self._g
-        assert g is not None  # known frames: the group is set
-        D, d = g.dof, g.dim
-        sa = comp.slot[na]
-        slots = [sa] + [comp.slot[nd] for nd in nodes]
-        idx = np.concatenate([np.arange(s * D, (s + 1) * D) for s in slots])
-        P = comp.active_cov()[np.ix_(idx, idx)]
-        rows = []
-        means = []
-        Ta_inv = g.inv(comp.T[sa])
-        k = len(nodes)
-        for i, s in enumerate(slots[1:]):
-            Tab = Ta_inv @ comp.T[s]
-            J = np.zeros((D, (k + 1) * D))
-            J[:, :D] = -g.adjoint(g.inv(Tab))
-            J[:, (i + 1) * D : (i + 2) * D] = np.eye(D)
-            if comp.point[s]:
-                J = Tab[:d, :d] @ J[:d]  # translation error, rotated into a's coordinates
-                T = np.eye(g.n)
-                T[:d, d] = Tab[:d, d]
-                Tab = T
-            rows.append(J)
-            means.append(_SE2.from_matrix(Tab) if d == 2 else _SE3.from_matrix(Tab))
-        Jall = np.vstack(rows) if rows else np.zeros((0, (k + 1) * D))
-        C = Jall @ P @ Jall.T
-        return means, 0.5 * (C + C.T)
+        return nodes, na, comp
 
     def passable_probability(
         self, a: str, b: str, breadth: float, samples: int = 200_000, seed: int = 0
@@ -410,3 +405,34 @@ class TransformStore(StoreWindow):
         from orasis_uncertainty.mapping.persistence import load_store
 
         return load_store(path)
+
+
+def joint_relation_errors(
+    g: pg.Group, Ta: np.ndarray, poses: list[np.ndarray], points: Any, P: np.ndarray
+) -> tuple[list[Any], np.ndarray]:
+    """What :meth:`TransformStore.joint_relations` returns, from the mean pose ``Ta`` of a, the
+    mean poses ``poses`` of the k frames (all relative to one anchor), their point flags and
+    ``P``, the joint covariance of the stacked right perturbations [a, frame_0, ...,
+    frame_k-1] (D dims each). Per frame the error is ``-Ad(D_af^-1) delta_a + delta_f`` (the
+    right perturbation of D_af), or for a point frame its translation rows rotated into a's
+    axes; returns (means as SE2 / SE3, covariance ``J P J^T`` of the stack), O(k^2 D^2)."""
+    D, d = g.dof, g.dim
+    rows = []
+    means = []
+    Ta_inv = g.inv(Ta)
+    k = len(poses)
+    for i, Tf in enumerate(poses):
+        Tab = Ta_inv @ Tf
+        J = np.zeros((D, (k + 1) * D))
+        J[:, :D] = -g.adjoint(g.inv(Tab))
+        J[:, (i + 1) * D : (i + 2) * D] = np.eye(D)
+        if points[i]:
+            J = Tab[:d, :d] @ J[:d]  # translation error, rotated into a's coordinates
+            T = np.eye(g.n)
+            T[:d, d] = Tab[:d, d]
+            Tab = T
+        rows.append(J)
+        means.append(_SE2.from_matrix(Tab) if d == 2 else _SE3.from_matrix(Tab))
+    Jall = np.vstack(rows) if rows else np.zeros((0, (k + 1) * D))
+    C = Jall @ P @ Jall.T
+    return means, 0.5 * (C + C.T)
