@@ -154,8 +154,8 @@ def test_sparse_store_refuses_what_it_does_not_support_and_stays_unchanged(tmp_p
     with pytest.raises(ValueError, match="sparse back end"):
         sparse.save(str(tmp_path / "m.db"))
     assert not (tmp_path / "m.db").exists()
-    with pytest.raises(ValueError, match="batch mode"):
-        SparseTransformStore(2, auto_solve=False)
+    with pytest.raises(ValueError, match="history"):
+        SparseTransformStore(2, history=False)
     with pytest.raises(ValueError, match="window"):
         SparseTransformStore(2, window=10)
     _close_ut(sparse.relation("x0", "x5"), before, 0.0)

@@ -391,6 +391,16 @@ class SparseGraph:
         H, _grad, _cost = self.linear_system()
         self._factor = self._factorize(H)
 
+    def solve_information(self, B: np.ndarray) -> np.ndarray:
+        """``H^-1 B`` (size, k) with the kept factorization (one forward and one backward
+        sparse triangular solve per column: O(nnz(L)) each); ValueError if H is singular."""
+        B = np.asarray(B, dtype=np.float64).reshape(self.size, -1)
+        if self.size == 0:
+            return np.zeros_like(B)
+        if self._factor is not None:
+            return self._solve_with(self._factor, B)
+        return self._factors().solve(B)  # a copy: no solver object, its factors only
+
     # ------------------------------------------------------------------ covariances
     def _node_solution(self, nd: int) -> tuple[np.ndarray, np.ndarray]:
         """``(R, Y)`` of a node, cached until the next factorization: ``Y = (I + L)^-1 P^T E``
@@ -456,6 +466,23 @@ class _Factor:
         # the elimination tree: the parent of column j is its first subdiagonal row
         self.parent = np.where(counts > 0, head, -1).tolist()
         self._pos = np.full(n, -1, dtype=np.int64)
+        self._unit: sp.csr_matrix | None = None
+
+    def solve(self, B: np.ndarray) -> np.ndarray:
+        """``H^-1 B`` for B (n, k), by triangular solves with ``I + L``."""
+        if self._unit is None:
+            n = len(self.dinv)
+            self._unit = sp.csr_matrix(
+                sp.csc_matrix((self.data, self.indices, self.indptr), shape=(n, n))
+                + sp.identity(n, format="csc")
+            )
+        A = self._unit
+        Y = spla.spsolve_triangular(A, B[self.pinv.argsort()], lower=True, unit_diagonal=True)
+        Y = np.asarray(Y).reshape(B.shape) * self.dinv[:, None]
+        X = spla.spsolve_triangular(A.T.tocsr(), Y, lower=False, unit_diagonal=True)
+        out = np.empty_like(B)
+        out[self.pinv.argsort()] = np.asarray(X).reshape(B.shape)
+        return out
 
     def _reach(self, starts: list[int]) -> np.ndarray:
         """Sorted union of the elimination-tree paths from ``starts`` to the root."""

@@ -48,6 +48,7 @@ import numpy as np
 from orasis_uncertainty.errors import NotConnectedError
 from orasis_uncertainty.mapping import factors as fg
 from orasis_uncertainty.mapping import pose_graph as pg
+from orasis_uncertainty.mapping.incremental import IncrementalComponent, LowRankUpdate, TreeView
 from orasis_uncertainty.mapping.sparse_solver import SparseGraph
 from orasis_uncertainty.mapping.store import (
     RelationResult,
@@ -58,11 +59,16 @@ from orasis_uncertainty.mapping.store import (
 
 __all__ = ["SparseComponent", "SparseTransformStore"]
 
+#: Incremental mode: Gauss-Newton steps of a relinearization at most, and the step (m, rad)
+#: below which it stops (a few steps from the current means reach the optimum closely).
+_RELINEARIZE_ITERATIONS = 3
+_RELINEARIZE_TOLERANCE = 1e-4
+
 #: Name of a moving frame's old pose while ``advance`` marginalizes it (NUL: not a ROS name).
 _MOVED_PREFIX = "\x00moved:"
 
 
-class SparseComponent:
+class SparseComponent(IncrementalComponent):
     """One connected group of frames on the sparse back end (see the module docstring).
 
     Slots index the frames in insertion order; ``slot``/``point``/``nodes`` are read by the
@@ -85,12 +91,19 @@ class SparseComponent:
         self._tparent: list[int] = []
         self._G: list[np.ndarray | None] = []
         self._N: list[np.ndarray] = []
+        self._Ne: list[np.ndarray] = []  # the edge's own noise
+        self._tree: list[int] = []  # the tree's slots, in insertion order
         self._root: list[int] = []
         self._depth: list[int] = []  # depth in the tree (0: solved)
         self._up: list[list[int]] = []  # binary lifting: the 2^k-th tree ancestors
         self.graph: SparseGraph | None = None  # last solve (slots = its nodes, then)
         #: Gaussians left by marginalizations (nodes as node ids, graph conventions)
         self.priors: list[fg.PriorBlock] = []
+        #: incremental mode: the loop closures folded in since the last factorization
+        self.low: LowRankUpdate | None = None
+        self.converged = True  # the last solve ran to its tolerance
+        self._stacked: tuple[int, int, dict] | None = None  # see _blocks
+        self._view: tuple[Any, Any, TreeView] | None = None  # see tree_view
 
     # -- bookkeeping ----------------------------------------------------------------------
     @property
@@ -102,8 +115,8 @@ class SparseComponent:
         return self._point_arr[: len(self._point)]
 
     def pose(self, s: int) -> np.ndarray:
-        """The mean pose of slot ``s`` (relative to the anchor)."""
-        return self._T[s]
+        """The current mean pose of slot ``s`` (relative to the anchor; :meth:`mean`)."""
+        return self.mean(s)
 
     def means(self) -> np.ndarray:
         """The frames' mean poses (size, n, n), relative to the anchor."""
@@ -120,6 +133,10 @@ class SparseComponent:
         ``delta_new = G delta_known + noise(N)``."""
         cum = G @ self._N[known] @ G.T + N
         self._append(node, T, point, known, G, 0.5 * (cum + cum.T), self._root[known])
+        self._Ne[-1] = N
+        self._tree.append(len(self.nodes) - 1)
+        if self.low is not None:
+            self.low.new_frame(self.tree_view(), len(self.nodes) - 1)
 
     def _append(self, node, T, point, tparent, G, N, root) -> None:
         self.slot[node] = len(self.nodes)
@@ -133,6 +150,7 @@ class SparseComponent:
         self._tparent.append(tparent)
         self._G.append(G)
         self._N.append(N)
+        self._Ne.append(N)
         self._root.append(root if tparent >= 0 else len(self.nodes) - 1)
         self._depth.append(self._depth[tparent] + 1 if tparent >= 0 else 0)
         up = [tparent]
@@ -215,6 +233,8 @@ class SparseComponent:
             c = self._lca(sa, sb)
             if c != ra:
                 C += self._phi(sa, c) @ self._N[c] @ self._phi(sb, c).T
+        if self.low is not None and self.low.m:
+            C = C - self.low.correction(self.tree_view(), sa, sb)
         return C
 
     def joint_cov(self, slots: list[int]) -> np.ndarray:
@@ -233,17 +253,19 @@ class SparseComponent:
 
     def innovation(self, f: pg.Factor, sa: int, sb: int) -> tuple[float, int]:
         """Mahalanobis d^2 of the factor's innovation against this map, and its dof."""
-        y, Ha, Hb = self._terms(f, sa, sb)
+        y, Ha, Hb = self._terms(f, sa, sb, self.mean(sa), self.mean(sb))
         H = np.hstack([Ha, Hb])
         S = H @ self.joint_cov([sa, sb]) @ H.T + np.eye(f.rank)
         return float(y @ np.linalg.solve(S, y)), f.rank
 
-    def _terms(self, f: pg.Factor, sa: int, sb: int):
-        """Whitened residual and Jacobians (rank, D) of one factor at the current means (the
-        residuals of ``factors``; single-element kernels: this runs once per relation)."""
+    def _terms(self, f: pg.Factor, sa: int, sb: int, Ta=None, Tb=None):
+        """Whitened residual and Jacobians (rank, D) of one factor at poses Ta, Tb (default:
+        the linearization points; the residuals of ``factors``; single-element kernels: this
+        runs once per relation)."""
         g = self.g
         d, D = g.dim, g.dof
-        Ta, Tb = self._T[sa], self._T[sb]
+        Ta = self._T[sa] if Ta is None else Ta
+        Tb = self._T[sb] if Tb is None else Tb
         W = f.W
         if f.kind == "point":
             Rat = Ta[:d, :d].T
@@ -265,30 +287,63 @@ class SparseComponent:
         """Gauss-Newton over every factor of the component from the current means; then
         every frame is solved (the tree is empty). ValueError if H is singular (nothing
         changed then)."""
-        slot = self.slot
-        rows = [(slot[f.parent], slot[f.child], f.kind, f.Z, f.info) for f in factors]
-        priors = [p.remap(slot) for p in self.priors]
-        graph = SparseGraph.from_factors(
-            self.means(), self.point, rows, anchor=self.anchor, priors=priors
+        priors = [p.remap(self.slot) for p in self.priors]
+        graph = SparseGraph(
+            self.means(), self.point, self._blocks(factors), anchor=self.anchor, priors=priors
         )
         report = graph.solve(max_iterations=max_iterations, tolerance=tolerance)
-        d = self.g.dim
-        for s in range(self.size):
-            if self._point[s]:
-                self._T[s] = self._T[s].copy()
-                self._T[s][:d, d] = graph.T[s, :d, d]
-            else:
-                self._T[s] = graph.T[s].copy()
+        self._T = list(graph.T.copy())  # (a point's rotation is left as it was)
         self.graph = graph
-        D = self.g.dof
-        self._tparent = [-1] * self.size
-        self._G = [None] * self.size
-        self._N = [np.zeros((D, D)) for _ in range(self.size)]
-        self._root = list(range(self.size))
-        self._depth = [0] * self.size
-        self._up = [[-1] for _ in range(self.size)]
+        self.converged = report.converged
+        self._no_tree()
         self.dirty = False
         return report
+
+    def _no_tree(self) -> None:
+        """Every frame factorized: no tree, no low-rank part."""
+        n, D = self.size, self.g.dof
+        self._tparent = [-1] * n
+        self._G = [None] * n
+        self._N = [np.zeros((D, D))] * n  # (shared: never written in place)
+        self._Ne = list(self._N)
+        self._tree = []
+        self.low = None
+        self._root = list(range(n))
+        self._depth = [0] * n
+        self._up = [[-1] for _ in range(n)]
+
+    def _blocks(self, factors: list[pg.Factor]) -> list[fg.FactorBlock]:
+        """The factors stacked by kind and rank (``FactorBlock`` per group). The stacks of the
+        last call are kept and extended when ``factors`` starts with the same factors (slots
+        do not change between marginalizations)."""
+        cache = self._stacked
+        done = 0
+        if (
+            cache is not None
+            and len(factors) >= cache[0]
+            and (cache[0] == 0 or factors[cache[0] - 1].fid == cache[1])
+        ):
+            done = cache[0]
+        groups = {} if done == 0 or cache is None else cache[2]
+        fresh: dict[tuple[bool, int], list[pg.Factor]] = {}
+        for f in factors[done:]:
+            fresh.setdefault((f.kind == "point", f.W.shape[0]), []).append(f)
+        slot = self.slot
+        out = dict(groups)
+        for key, fs in fresh.items():
+            ia = np.array([slot[f.parent] for f in fs], dtype=np.int64)
+            ib = np.array([slot[f.child] for f in fs], dtype=np.int64)
+            Z = np.stack([f.Z for f in fs]).astype(np.float64)
+            W = np.stack([f.W for f in fs]).astype(np.float64)
+            if key in out:
+                old = out[key]
+                ia, ib = np.concatenate([old[0], ia]), np.concatenate([old[1], ib])
+                Z, W = np.concatenate([old[2], Z]), np.concatenate([old[3], W])
+            out[key] = (ia, ib, Z, W)
+        self._stacked = (len(factors), factors[-1].fid if factors else -1, out)
+        return [
+            fg.FactorBlock("point" if key[0] else "between", *arrays) for key, arrays in out.items()
+        ]
 
     def absorb(self, other: SparseComponent, Tx: np.ndarray, sx: int) -> None:
         """Append ``other``'s frames, re-expressed so that its slot ``sx`` is at ``Tx``
@@ -301,6 +356,7 @@ class SparseComponent:
         self.factors = self.factors + other.factors
         self.priors = self.priors + other.priors
         self.graph = None
+        self.low = None
         self.dirty = True
 
     def has_tree(self) -> bool:
@@ -315,7 +371,6 @@ class SparseComponent:
         anchor, the gauge moves to the first other full frame). Call on a solved component
         (no tree); ValueError if the frame's own information is singular (nothing changed
         then)."""
-        g = self.g
         node = self.nodes[s]
         touching = [p for p in self.priors if node in p.nodes]
         local = [s]
@@ -380,14 +435,8 @@ class SparseComponent:
         self._point = [self._point[sl] for sl in order]
         self._point_arr = np.array([*self._point, False], dtype=bool)
         self.anchor = self.slot[anchor_node]
-        D = g.dof
-        n = len(order)
-        self._tparent = [-1] * n
-        self._G = [None] * n
-        self._N = [np.zeros((D, D)) for _ in range(n)]
-        self._root = list(range(n))
-        self._depth = [0] * n
-        self._up = [[-1] for _ in range(n)]
+        self._stacked = None
+        self._no_tree()
         self.graph = None
         self.dirty = True
 
@@ -415,7 +464,7 @@ class SparseComponent:
         out = SparseComponent.__new__(SparseComponent)
         memo[id(self)] = out
         for k, v in self.__dict__.items():
-            out.__dict__[k] = v if k == "g" else _copy.deepcopy(v, memo)
+            out.__dict__[k] = v if k == "g" else None if k == "_view" else _copy.deepcopy(v, memo)
         return out
 
 
@@ -425,12 +474,36 @@ class SparseTransformStore(TransformStore):
     Parameters as ``TransformStore`` (``auto_solve`` must stay True; ``window`` and
     ``history=False`` are refused)."""
 
-    def __init__(self, dim: int | None = None, **kwargs: Any) -> None:
-        if not kwargs.get("auto_solve", True):
-            raise ValueError("auto_solve: the sparse back end runs in batch mode only")
+    def __init__(
+        self,
+        dim: int | None = None,
+        *,
+        relinearize_every: int = 64,
+        relinearize_threshold: float = 0.05,
+        **kwargs: Any,
+    ) -> None:
         if kwargs.get("window", 0):
             raise ValueError("window: the sliding window is a dense filter-mode option")
+        if kwargs.get("history") is False:
+            raise ValueError("history: the sparse back end keeps every relation")
+        if not (
+            isinstance(relinearize_every, int)
+            and not isinstance(relinearize_every, bool)
+            and relinearize_every >= 1
+        ):
+            raise ValueError(f"relinearize_every: must be an int >= 1, got {relinearize_every!r}")
+        if not (
+            isinstance(relinearize_threshold, float | int)
+            and math.isfinite(relinearize_threshold)
+            and relinearize_threshold > 0
+        ):
+            raise ValueError(
+                f"relinearize_threshold: must be positive, got {relinearize_threshold!r}"
+            )
+        kwargs["history"] = True
         super().__init__(dim, **kwargs)
+        self.relinearize_every = relinearize_every
+        self.relinearize_threshold = float(relinearize_threshold)
 
     def _sparse(self, node: int) -> SparseComponent:
         """The component of a node (this store's components are all sparse)."""
@@ -482,6 +555,8 @@ class SparseTransformStore(TransformStore):
         c1, c2 = self._sparse(npar), self._sparse(nchi)
         self._solve_component(c1)
         self._solve_component(c2)
+        c1.fold_deltas()  # incremental mode: start the merged solve from the current means
+        c2.fold_deltas()
         g = c1.g
         _G, _N, Trel = self._augment_terms(g, factor, True)
         sk, sx = c1.slot[npar], c2.slot[nchi]
@@ -498,6 +573,8 @@ class SparseTransformStore(TransformStore):
         comp = self._sparse(npar)
         sa, sb = comp.slot[npar], comp.slot[nchi]
         thr = math.nan if prob is None else self._gate_threshold(prob, factor.rank)
+        if not self.auto_solve:
+            return self._fold(comp, parent, child, npar, nchi, factor, thr)
         d2, dof = comp.innovation(factor, sa, sb)
         if prob is not None and not d2 <= thr:
             return RelationResult(
@@ -508,12 +585,59 @@ class SparseTransformStore(TransformStore):
         comp.dirty = True
         return RelationResult(True, "update", None, d2, dof, thr, parent=parent, child=child)
 
+    def _fold(self, comp, parent, child, npar, nchi, factor, thr) -> RelationResult:
+        """Incremental mode: gate the loop closure against the current posterior, then fold
+        it into the low-rank part (relinearizing first when that is full, and after it when a
+        frame it touches turned by more than ``relinearize_threshold``)."""
+        if comp.dirty:
+            self._relinearize(comp)
+        sa, sb = comp.slot[npar], comp.slot[nchi]
+        rows = self.relinearize_every * self._group().dof
+        outcome, d2 = comp.fold_relation(factor, sa, sb, thr, rows)
+        if outcome == "rejected":
+            return RelationResult(
+                False, "rejected", "gate", d2, factor.rank, thr, parent=parent, child=child
+            )
+        if outcome == "full":
+            self._relinearize(comp)
+            comp.fold_relation(factor, sa, sb, math.nan, rows)
+        factor.parent, factor.child = npar, nchi
+        comp.factors.append(factor.fid)
+        if comp.turned(sa, sb) > self.relinearize_threshold:
+            self._factors[factor.fid] = factor  # the relinearization reads it
+            self._relinearize(comp)
+        return RelationResult(
+            True, "update", None, d2, factor.rank, thr, parent=parent, child=child
+        )
+
+    def _relinearize(self, comp: SparseComponent):
+        """Incremental mode: move the linearization points to the current means, then
+        refactorize (Gauss-Newton over every relation: at most ``_RELINEARIZE_ITERATIONS``
+        steps, to a step of ``_RELINEARIZE_TOLERANCE``)."""
+        comp.dirty = True
+        return self._solve_component(
+            comp, max(self.tolerance, _RELINEARIZE_TOLERANCE), _RELINEARIZE_ITERATIONS
+        )
+
     # -- queries -----------------------------------------------------------------------------
     def _solve_component(self, comp, tolerance=None, iterations=None):
         if not comp.dirty:
             return None
+        comp.fold_deltas()
         factors = [self._factors[f] for f in comp.factors]
-        return comp.solve(factors, self.max_iterations, self.tolerance)
+        cap = self.max_iterations if iterations is None else iterations
+        return comp.solve(factors, cap, self.tolerance if tolerance is None else tolerance)
+
+    def solve(self) -> list[pg.SolveReport]:
+        """Batch Gauss-Newton to convergence on every component changed since its last solve
+        (incremental mode: on every component with relations folded in or frames added since
+        its last factorization); one report per component solved."""
+        if not self.auto_solve:
+            for c in self._components():
+                sc = cast(SparseComponent, c)
+                if sc.low is not None or sc.has_tree() or not sc.converged:
+                    sc.dirty = True
+        return super().solve()
 
     def relation(self, a: str, b: str):
         na, nb = self._node(a, "a"), self._node(b, "b")
@@ -531,7 +655,7 @@ class SparseTransformStore(TransformStore):
                 f"a: frame {a!r} is position-only (no orientation): relations from it are undefined"
             )
         self._solve_component(comp)
-        Ta, Tb = comp._T[sa], comp._T[sb]
+        Ta, Tb = comp.mean(sa), comp.mean(sb)
         Tab = g.inv1(Ta) @ Tb
         A = g.adjoint1(g.inv1(Tab))
         P = comp.joint_cov([sa, sb])
@@ -563,8 +687,8 @@ class SparseTransformStore(TransformStore):
             return np.zeros((0, d)), np.zeros((0, 0))
         slots = [comp.slot[nd] for nd in nodes]
         sr = comp.slot[nr]
-        T = np.stack([comp._T[s] for s in slots])
-        mean, Ji, Jr = fg.relative_positions(T, T[:, :d, :d], comp._T[sr])
+        T = np.stack([comp.mean(s) for s in slots])
+        mean, Ji, Jr = fg.relative_positions(T, T[:, :d, :d], comp.mean(sr))
         J = np.zeros((k * d, (k + 1) * D))
         for i in range(k):
             J[i * d : (i + 1) * d, i * D : i * D + d] = Ji[i]
@@ -573,6 +697,20 @@ class SparseTransformStore(TransformStore):
         cov += cov.T
         cov *= 0.5
         return mean, cov
+
+    def mean_poses(self, reference: str) -> dict[str, np.ndarray]:
+        """The mean pose (homogeneous, n x n) of every frame connected to ``reference``, in
+        ``reference``'s frame, without covariances: O(frames), no solve (a component with
+        relations not yet solved in batch mode is solved first)."""
+        nr = self._node(reference, "reference")
+        comp = self._sparse(nr)
+        if comp._point[comp.slot[nr]]:
+            raise ValueError(f"reference: frame {reference!r} is position-only (no axes)")
+        self._solve_component(comp)
+        g = self._group()
+        T = comp.current_means()
+        Tr_inv = g.inv1(T[comp.slot[nr]])
+        return {self._node_name[nd]: Tr_inv @ T[s] for s, nd in enumerate(comp.nodes)}
 
     # -- not supported on this back end ----------------------------------------------------
     def _unsupported(self, what: str) -> ValueError:
@@ -606,7 +744,7 @@ class SparseTransformStore(TransformStore):
         node = self._node(frame, "frame")
         comp = self._sparse(node)
         if comp.size > 1:
-            if comp.dirty or comp.has_tree():
+            if comp.dirty or comp.has_tree() or comp.low is not None:
                 comp.dirty = True
                 self._solve_component(comp)
             fids = [

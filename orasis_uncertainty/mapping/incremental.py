@@ -1,0 +1,389 @@
+"""Loop closures folded into a kept sparse factorization as a low-rank update (the sparse
+store's incremental mode).
+
+The linear model, at the linearization point ``x_bar`` (the frames' means when the component
+was last factorized, and for frames added since, chained from it through the relation that
+introduced them):
+
+- the prior ``delta ~ N(0, S0)``: ``S0`` is the covariance of the last factorization's frames
+  (``H0^-1``, kept as a sparse LDL^T) with the frames added since hanging from them as a tree
+  (``delta_t = G_t delta_parent + noise(Ne_t)``);
+- the loop closures since (relations between frames already connected), each linearized at
+  ``x_bar``: whitened residual ``y_i + V_i delta``, ``V_i`` a few rows on two frames.
+
+Its posterior, by the Woodbury identity with ``C = I + V S0 V^T`` (m x m, m = the rows of the
+loop closures folded in, at most ``capacity``), is exact for this model:
+
+- mean ``mu = -S0 V^T C^-1 y``;
+- covariance ``S = S0 - (S0 V^T) C^-1 (S0 V^T)^T``.
+
+The state is ``Z = S0 V^T`` (one row block per frame; for the factorized frames the columns
+are ``H0^-1`` times the loop closures' Jacobians carried up the tree: r sparse solves per
+loop closure of rank r, O(nnz(L)) each), ``C`` and ``w = C^-1 y``. A frame's mean and a
+pair's joint covariance are then O(m) from its rows of Z plus the prior's block (the selected
+inverse of the sparse solver and the tree), never a dense N x N matrix. The component folds
+everything into its means and refactorizes (Gauss-Newton from there) when the low-rank part
+is full or the linearization no longer describes the map (see
+``SparseTransformStore``).
+
+Conventions: perturbations as the store's (D dims per frame; right perturbation of a pose;
+a point frame's position perturbation in its frozen axes, its rotation dims zero). The
+factorized frames' rows of Z are kept in the sparse graph's coordinates (``embed`` maps them
+to the store's).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from orasis_uncertainty.mapping import factors as fg
+
+__all__ = ["IncrementalComponent", "LowRankUpdate", "TreeView"]
+
+
+class TreeView:
+    """What the low-rank update reads of a component (lists indexed by frame slot, shared,
+    not copied): ``parents`` (-1: factorized), the edge Jacobian ``G`` and edge noise ``Ne``
+    of a tree frame; ``solved(s)``: a factorized slot's graph columns and embedding
+    ``(offset, width, E (D, width))``; ``solve_information(B)``: ``H0^-1 B``."""
+
+    def __init__(
+        self,
+        parents: list[int],
+        G: list,
+        Ne: list,
+        solved: Callable[[int], tuple[int, int, np.ndarray]],
+        solve_information: Callable[[np.ndarray], np.ndarray],
+        graph_size: int,
+    ) -> None:
+        self.parents = parents
+        self.G = G
+        self.Ne = Ne
+        self.solved = solved
+        self.solve_information = solve_information
+        self.graph_size = graph_size
+
+    def parent(self, s: int) -> int:
+        return self.parents[s]
+
+
+class LowRankUpdate:
+    """``Z = S0 V^T``, ``C``, ``y`` and ``w = C^-1 y`` of the loop closures folded in since
+    the last factorization (see the module docstring). ``capacity``: rows of V kept at most."""
+
+    def __init__(self, dof: int, graph_size: int, capacity: int) -> None:
+        self.D = dof
+        self.capacity = int(capacity)
+        self.m = 0
+        self.Zg = np.zeros((graph_size, self.capacity))
+        self.Zt: dict[int, np.ndarray] = {}  # tree slot -> (D, capacity)
+        self.C = np.zeros((self.capacity, self.capacity))
+        self.y = np.zeros(self.capacity)
+        self.w = np.zeros(0)
+        self.rows: list[tuple[int, int, np.ndarray, np.ndarray, int]] = []  # (sa, sb, Ha, Hb, row0)
+        self.Cinv = np.zeros((0, 0))  # C^-1, by block updates
+
+    # -- rows of Z ------------------------------------------------------------------------
+    def u(self, tree: TreeView, s: int) -> np.ndarray | None:
+        """Frame s's rows of ``Z`` (D, m): ``S0[s, :] V^T``; None where they are zero (the
+        anchor)."""
+        m = self.m
+        if tree.parent(s) >= 0:
+            z = self.Zt.get(s)
+            return None if z is None else z[:, :m]
+        off, w, E = tree.solved(s)
+        if not w:
+            return None
+        return E @ self.Zg[off : off + w, :m]
+
+    def new_frame(self, tree: TreeView, s: int) -> None:
+        """A tree frame s just added: no loop closure touches it yet, so its rows are
+        ``G_s`` times its parent's."""
+        if self.m == 0:
+            return
+        up = self.u(tree, tree.parent(s))
+        if up is None:
+            return
+        z = np.zeros((self.D, self.capacity))
+        z[:, : self.m] = tree.G[s] @ up
+        self.Zt[s] = z
+
+    def delta(self, tree: TreeView, s: int) -> np.ndarray:
+        """The posterior mean of frame s's perturbation from ``x_bar`` (D,)."""
+        u = self.u(tree, s) if self.m else None
+        return np.zeros(self.D) if u is None else -(u @ self.w)
+
+    def correction(self, tree: TreeView, a: int, b: int) -> np.ndarray:
+        """``(S0 V^T)_a C^-1 (S0 V^T)_b^T`` (D, D): what the loop closures took from the
+        prior's block (a, b)."""
+        ua = self.u(tree, a) if self.m else None
+        ub = ua if a == b else self.u(tree, b) if self.m else None
+        if ua is None or ub is None:
+            return np.zeros((self.D, self.D))
+        return ua @ (self.Cinv @ ub.T)
+
+    # -- adding a loop closure --------------------------------------------------------------
+    def columns(
+        self, tree: TreeView, tree_slots: list[int], sa: int, sb: int, Ha: np.ndarray,
+        Hb: np.ndarray,
+    ) -> tuple[np.ndarray, dict[int, np.ndarray]]:  # fmt: skip
+        """``S0 V_i^T`` for a new loop closure on slots (sa, sb) with Jacobians (r, D): the
+        factorized frames' part (graph_size, r) and the tree frames' (D, r) each.
+
+        Up the tree: ``a_t`` = the Jacobians' transposes carried from each touched frame to
+        its tree ancestors (``a_parent += G_t^T a_t``), then onto the factorized roots, where
+        ``H0^-1`` applies; down the tree: ``z_t = G_t z_parent + Ne_t a_t``."""
+        r = Ha.shape[0]
+        acc: dict[int, np.ndarray] = {}
+        for s, H in ((sa, Ha), (sb, Hb)):
+            acc[s] = acc[s] + H.T if s in acc else H.T.copy()
+        up = set()
+        for s in (sa, sb):
+            while tree.parent(s) >= 0 and s not in up:
+                up.add(s)
+                s = tree.parent(s)
+        parents, Gs, Nes = tree.parents, tree.G, tree.Ne
+        for s in sorted(up, reverse=True):  # children before parents
+            p = parents[s]
+            carried = Gs[s].T @ acc[s]
+            acc[p] = acc[p] + carried if p in acc else carried
+        b = np.zeros((tree.graph_size, r))
+        for s, a in acc.items():
+            if tree.parent(s) < 0:
+                off, w, E = tree.solved(s)
+                if w:
+                    b[off : off + w] += E.T @ a
+        zg = tree.solve_information(b) if tree.graph_size else b
+        zt: dict[int, np.ndarray] = {}
+        for t in tree_slots:  # parents before children
+            p = parents[t]
+            zp = zt.get(p)
+            if zp is None:  # a factorized parent
+                off, w, E = tree.solved(p)
+                zp = zt[p] = E @ zg[off : off + w] if w else np.zeros((self.D, r))
+            a = acc.get(t)
+            zt[t] = Gs[t] @ zp if a is None else Gs[t] @ zp + Nes[t] @ a
+        for s in [s for s in zt if parents[s] < 0]:
+            del zt[s]
+        return zg, zt
+
+    def candidate(
+        self, tree: TreeView, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray,
+        cols: tuple[np.ndarray, dict[int, np.ndarray]],
+    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """``(V S0 V_i^T (m, r), V_i S0 V_i^T + I (r, r))`` for the new loop closure."""
+        zg, zt = cols
+        r = Ha.shape[0]
+        parents = tree.parents
+        seen: dict[int, np.ndarray] = {}
+
+        def new_rows(s: int) -> np.ndarray:
+            if parents[s] >= 0:
+                return zt[s]
+            z = seen.get(s)
+            if z is None:
+                off, w, E = tree.solved(s)
+                z = seen[s] = E @ zg[off : off + w] if w else np.zeros((self.D, r))
+            return z
+
+        cross = np.zeros((self.m, r))
+        for pa, pb, Ja, Jb, row0 in self.rows:
+            cross[row0 : row0 + Ja.shape[0]] = Ja @ new_rows(pa) + Jb @ new_rows(pb)
+        corner = Ha @ new_rows(sa) + Hb @ new_rows(sb) + np.eye(r)
+        return cross, 0.5 * (corner + corner.T)
+
+    def innovation_cov(self, cross: np.ndarray, corner: np.ndarray) -> np.ndarray:
+        """The new loop closure's whitened innovation covariance given the ones folded in:
+        the Schur complement ``corner - cross^T C^-1 cross``."""
+        if self.m == 0:
+            return corner
+        S = corner - cross.T @ (self.Cinv @ cross)
+        return 0.5 * (S + S.T)
+
+    def fold(
+        self, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray, y: np.ndarray,
+        cols: tuple[np.ndarray, dict[int, np.ndarray]], cross: np.ndarray, corner: np.ndarray,
+    ) -> None:  # fmt: skip
+        """Append the loop closure (its residual ``y`` at ``x_bar``); the caller checked
+        ``m + r <= capacity``."""
+        zg, zt = cols
+        m, r = self.m, Ha.shape[0]
+        self.Zg[:, m : m + r] = zg
+        for t, z in zt.items():
+            Z = self.Zt.get(t)
+            if Z is None:
+                Z = self.Zt[t] = np.zeros((self.D, self.capacity))
+            Z[:, m : m + r] = z
+        self.C[:m, m : m + r] = cross
+        self.C[m : m + r, :m] = cross.T
+        self.C[m : m + r, m : m + r] = corner
+        self.y[m : m + r] = y
+        self.rows.append((sa, sb, Ha, Hb, m))
+        # C^-1 of the bordered matrix [[C, c], [c^T, k]]: with S = k - c^T C^-1 c and
+        # B = C^-1 c, [[C^-1 + B S^-1 B^T, -B S^-1], [-S^-1 B^T, S^-1]]
+        B = self.Cinv @ cross
+        Sinv = np.linalg.inv(self.innovation_cov(cross, corner))
+        Cinv = np.empty((m + r, m + r))
+        BS = B @ Sinv
+        Cinv[:m, :m] = self.Cinv + BS @ B.T
+        Cinv[:m, m:] = -BS
+        Cinv[m:, :m] = -BS.T
+        Cinv[m:, m:] = Sinv
+        self.Cinv = 0.5 * (Cinv + Cinv.T)
+        self.m = m + r
+        self.w = self.Cinv @ self.y[: self.m]
+
+    def graph_step(self) -> np.ndarray:
+        """The factorized frames' posterior mean (graph coordinates): ``-Zg w``."""
+        return -(self.Zg[:, : self.m] @ self.w) if self.m else np.zeros(self.Zg.shape[0])
+
+
+class IncrementalComponent:
+    """The incremental mode of a sparse store's component (a mixin of
+    ``sparse_store.SparseComponent``, whose state it reads: the linearization points ``_T``,
+    the tree, the last factorization ``graph`` and the low-rank part ``low``)."""
+
+    g: Any
+    graph: Any
+    low: LowRankUpdate | None
+    _T: list[np.ndarray]
+    _point: list[bool]
+    _tparent: list[int]
+    _G: list[np.ndarray | None]
+    _Ne: list[np.ndarray]
+    _tree: list[int]
+    _view: tuple[Any, Any, TreeView] | None
+
+    def _embed(self, s: int) -> np.ndarray:
+        raise NotImplementedError
+
+    def _terms(self, f: Any, sa: int, sb: int, Ta: Any = None, Tb: Any = None) -> Any:
+        raise NotImplementedError
+
+    def tree_view(self) -> TreeView:
+        """The tree and the factorized frames as ``LowRankUpdate`` reads them (kept until
+        the next factorization)."""
+        graph = self.graph
+        view = self._view
+        if view is not None and view[0] is graph and view[1] is self._tparent:
+            return view[2]
+        embedded: dict[int, tuple[int, int, np.ndarray]] = {}
+        empty = (0, 0, np.zeros((self.g.dof, 0)))
+
+        def solved(s: int) -> tuple[int, int, np.ndarray]:
+            got = embedded.get(s)
+            if got is None:
+                if graph is None or s >= len(graph.dims):
+                    return empty
+                got = embedded[s] = (int(graph.offset[s]), int(graph.dims[s]), self._embed(s))
+            return got
+
+        def solve_information(b: np.ndarray) -> np.ndarray:
+            assert graph is not None
+            return graph.solve_information(b)
+
+        out = TreeView(
+            self._tparent, self._G, self._Ne, solved, solve_information,
+            0 if graph is None else graph.size,
+        )  # fmt: skip
+        self._view = (graph, self._tparent, out)
+        return out
+
+    def tree_slots(self) -> list[int]:
+        """The slots added since the last factorization, in insertion order."""
+        return self._tree
+
+    def delta(self, s: int) -> np.ndarray:
+        """Slot s's posterior perturbation from its linearization point (D,)."""
+        if self.low is None or not self.low.m:
+            return np.zeros(self.g.dof)
+        return self.low.delta(self.tree_view(), s)
+
+    def mean(self, s: int) -> np.ndarray:
+        """Slot s's current mean pose: its linearization point moved by :meth:`delta`."""
+        if self.low is None or not self.low.m:
+            return self._T[s]
+        return self._moved(s, self.delta(s))
+
+    def _moved(self, s: int, mu: np.ndarray) -> np.ndarray:
+        g = self.g
+        d = g.dim
+        T = self._T[s]
+        if self._point[s]:
+            out = T.copy()
+            out[:d, d] += T[:d, :d] @ mu[:d]
+            return out
+        return T @ g.exp1(mu)
+
+    def current_means(self) -> list[np.ndarray]:
+        """Every slot's current mean (:meth:`mean`), O(frames): the factorized frames' moves
+        are one product with the low-rank state, the tree frames' one each."""
+        low = self.low
+        if low is None or not low.m:
+            return list(self._T)
+        g = self.g
+        d, D = g.dim, g.dof
+        view = self.tree_view()
+        out = list(self._T)
+        graph = self.graph
+        if graph is not None:
+            step = low.graph_step()
+            n_solved = len(graph.dims)
+            live = np.flatnonzero(graph.dims[:n_solved] > 0).tolist()
+            poses = [s for s in live if not self._point[s]]
+            if poses:
+                idx = np.array(poses)
+                xi = step[graph.offset[idx][:, None] + np.arange(D)]
+                Tn = fg.exp_retract(np.stack([self._T[s] for s in poses]), xi)
+                for k, s in enumerate(poses):
+                    out[s] = Tn[k]
+            for s in live:
+                if self._point[s]:
+                    T = self._T[s].copy()
+                    T[:d, d] += step[graph.offset[s] + np.arange(d)]
+                    out[s] = T
+        for t in self._tree:
+            out[t] = self._moved(t, low.delta(view, t))
+        return out
+
+    def fold_deltas(self) -> None:
+        """Move every linearization point to the current mean and drop the low-rank part
+        (the covariances are stale until the next factorization)."""
+        self._T = self.current_means()
+        self.low = None
+
+    def turned(self, sa: int, sb: int) -> float:
+        """The larger rotation (rad, largest component) of two slots' current means from
+        their linearization points."""
+        rot = slice(self.g.dim, self.g.dof)
+        return max(float(np.abs(self.delta(s)[rot]).max()) for s in (sa, sb))
+
+    def fold_relation(
+        self, f: Any, sa: int, sb: int, threshold2: float, rows: int
+    ) -> tuple[str, float]:
+        """Gate a relation between two slots against the current posterior (``threshold2``:
+        the chi-square bound of its whitened innovation, NaN for none) and fold it into the
+        low-rank part (``rows``: its capacity). Returns ``("rejected" | "full" | "folded",
+        d2)``: "full" changes nothing (the caller relinearizes and folds again)."""
+        low = self.low
+        if low is None:
+            size = 0 if self.graph is None else self.graph.size
+            low = LowRankUpdate(self.g.dof, size, rows)
+        view = self.tree_view()
+        y0, Ha, Hb = self._terms(f, sa, sb)  # at the linearization points
+        pred = y0 + Ha @ self.delta(sa) + Hb @ self.delta(sb)  # at the current means
+        cols = low.columns(view, self._tree, sa, sb, Ha, Hb)
+        cross, corner = low.candidate(view, sa, sb, Ha, Hb, cols)
+        S = low.innovation_cov(cross, corner)
+        d2 = float(pred @ np.linalg.solve(S, pred))
+        if not math.isnan(threshold2) and not d2 <= threshold2:
+            return "rejected", d2
+        if low.m + Ha.shape[0] > low.capacity:
+            return "full", d2
+        low.fold(sa, sb, Ha, Hb, y0, cols, cross, corner)
+        self.low = low
+        return "folded", d2
