@@ -42,7 +42,12 @@ import numpy as np
 
 from orasis_uncertainty.mapping import factors as fg
 
-__all__ = ["IncrementalComponent", "LowRankUpdate", "TreeView"]
+__all__ = ["IncrementalComponent", "IncrementalStore", "LowRankUpdate", "TreeView"]
+
+#: Gauss-Newton steps of a relinearization at most, and the step (m, rad) below which it
+#: stops (a few steps from the current means reach the optimum closely).
+RELINEARIZE_ITERATIONS = 3
+RELINEARIZE_TOLERANCE = 1e-4
 
 
 class TreeView:
@@ -387,3 +392,49 @@ class IncrementalComponent:
         low.fold(sa, sb, Ha, Hb, y0, cols, cross, corner)
         self.low = low
         return "folded", d2
+
+
+class IncrementalStore:
+    """The incremental mode of ``sparse_store.SparseTransformStore`` (a mixin: it reads the
+    store's factors, options and solver)."""
+
+    relinearize_every: int
+    relinearize_threshold: float
+    tolerance: float
+    _factors: dict[int, Any]
+
+    def _group(self) -> Any:
+        raise NotImplementedError
+
+    def _solve_component(self, comp: Any, tolerance: Any = None, iterations: Any = None) -> Any:
+        raise NotImplementedError
+
+    def _fold(self, comp: Any, npar: int, nchi: int, factor: Any, thr: float) -> tuple[bool, float]:
+        """Gate a loop closure against the current posterior, then fold it into the low-rank
+        part (relinearizing first when that is full, and after it when a frame it touches
+        turned by more than ``relinearize_threshold``). Returns (accepted, d2)."""
+        if comp.dirty:
+            self._relinearize(comp)
+        sa, sb = comp.slot[npar], comp.slot[nchi]
+        rows = self.relinearize_every * self._group().dof
+        outcome, d2 = comp.fold_relation(factor, sa, sb, thr, rows)
+        if outcome == "rejected":
+            return False, d2
+        if outcome == "full":
+            self._relinearize(comp)
+            comp.fold_relation(factor, sa, sb, math.nan, rows)
+        factor.parent, factor.child = npar, nchi
+        comp.factors.append(factor.fid)
+        if comp.turned(sa, sb) > self.relinearize_threshold:
+            self._factors[factor.fid] = factor  # the relinearization reads it
+            self._relinearize(comp)
+        return True, d2
+
+    def _relinearize(self, comp: Any) -> Any:
+        """Move the component's linearization points to its current means, then refactorize
+        (Gauss-Newton over every relation: at most ``RELINEARIZE_ITERATIONS`` steps, to a step
+        of ``RELINEARIZE_TOLERANCE``)."""
+        comp.dirty = True
+        return self._solve_component(
+            comp, max(self.tolerance, RELINEARIZE_TOLERANCE), RELINEARIZE_ITERATIONS
+        )

@@ -1,8 +1,10 @@
-"""The relative-transform store on the sparse back end, batch mode: ``SparseTransformStore``.
+"""The relative-transform store on the sparse back end: ``SparseTransformStore``.
 
 The same public API and answers as :class:`~orasis_uncertainty.mapping.store.TransformStore`
 in batch mode (``auto_solve=True``), without its dense joint covariance: memory and time grow
-with the factors and the fill of a sparse factorization, not with N^2 / N^3.
+with the factors and the fill of a sparse factorization, not with N^2 / N^3. Incremental mode
+(``auto_solve=False``, see the class docstring and ``mapping.incremental``) folds each loop
+closure into the last factorization at once.
 
 State of a connected component (:class:`SparseComponent`): the mean poses of its frames
 (relative to its anchor, the gauge), the factors, and
@@ -34,7 +36,7 @@ freezes the whole map as its prior: the two agree right after a marginalization 
 order in the later change of linearization point).
 
 Not supported on this back end yet (a ValueError naming the operation, the store unchanged):
-filter mode and the sliding window, ``save``.
+the sliding window, ``save``.
 """
 
 from __future__ import annotations
@@ -48,7 +50,12 @@ import numpy as np
 from orasis_uncertainty.errors import NotConnectedError
 from orasis_uncertainty.mapping import factors as fg
 from orasis_uncertainty.mapping import pose_graph as pg
-from orasis_uncertainty.mapping.incremental import IncrementalComponent, LowRankUpdate, TreeView
+from orasis_uncertainty.mapping.incremental import (
+    IncrementalComponent,
+    IncrementalStore,
+    LowRankUpdate,
+    TreeView,
+)
 from orasis_uncertainty.mapping.sparse_solver import SparseGraph
 from orasis_uncertainty.mapping.store import (
     RelationResult,
@@ -58,11 +65,6 @@ from orasis_uncertainty.mapping.store import (
 )
 
 __all__ = ["SparseComponent", "SparseTransformStore"]
-
-#: Incremental mode: Gauss-Newton steps of a relinearization at most, and the step (m, rad)
-#: below which it stops (a few steps from the current means reach the optimum closely).
-_RELINEARIZE_ITERATIONS = 3
-_RELINEARIZE_TOLERANCE = 1e-4
 
 #: Name of a moving frame's old pose while ``advance`` marginalizes it (NUL: not a ROS name).
 _MOVED_PREFIX = "\x00moved:"
@@ -468,11 +470,26 @@ class SparseComponent(IncrementalComponent):
         return out
 
 
-class SparseTransformStore(TransformStore):
-    """``TransformStore`` in batch mode on the sparse back end (see the module docstring).
+class SparseTransformStore(IncrementalStore, TransformStore):
+    """``TransformStore`` on the sparse back end (see the module docstring). Parameters as
+    ``TransformStore`` (``window`` and ``history=False`` are refused), and:
 
-    Parameters as ``TransformStore`` (``auto_solve`` must stay True; ``window`` and
-    ``history=False`` are refused)."""
+    - ``auto_solve=True`` (default): batch mode, the dense store's answers.
+    - ``auto_solve=False``: incremental mode. Every relation is merged at once: one between
+      two frames already connected (a loop closure) is gated against the current posterior,
+      then folded into the last factorization as a low-rank update (``mapping.incremental``),
+      which moves the means of every frame, old ones included. ``relation``,
+      ``joint_positions`` and ``joint_relations`` are then the exact posterior (means and
+      joint covariance, correlations included) of every relation linearized at the current
+      linearization points. After ``relinearize_every`` loop closures, or when a frame a loop
+      closure touches turned by more than ``relinearize_threshold`` (rad) from its
+      linearization point, the component is relinearized at its current means and
+      refactorized (Gauss-Newton, at most 3 steps); ``solve()`` runs Gauss-Newton to
+      ``tolerance``, the batch optimum. Cost of a loop closure of rank r: r sparse solves with
+      the kept factor, O(nnz(L)) each, plus O(m) per frame added or queried (m <=
+      ``relinearize_every`` * D rows of low-rank state); of a relinearization: one sparse
+      factorization per step. A new frame costs what batch mode's does.
+    """
 
     def __init__(
         self,
@@ -574,7 +591,11 @@ class SparseTransformStore(TransformStore):
         sa, sb = comp.slot[npar], comp.slot[nchi]
         thr = math.nan if prob is None else self._gate_threshold(prob, factor.rank)
         if not self.auto_solve:
-            return self._fold(comp, parent, child, npar, nchi, factor, thr)
+            accepted, d2 = self._fold(comp, npar, nchi, factor, thr)
+            return RelationResult(
+                accepted, "update" if accepted else "rejected", None if accepted else "gate",
+                d2, factor.rank, thr, parent=parent, child=child,
+            )  # fmt: skip
         d2, dof = comp.innovation(factor, sa, sb)
         if prob is not None and not d2 <= thr:
             return RelationResult(
@@ -584,40 +605,6 @@ class SparseTransformStore(TransformStore):
         comp.factors.append(factor.fid)
         comp.dirty = True
         return RelationResult(True, "update", None, d2, dof, thr, parent=parent, child=child)
-
-    def _fold(self, comp, parent, child, npar, nchi, factor, thr) -> RelationResult:
-        """Incremental mode: gate the loop closure against the current posterior, then fold
-        it into the low-rank part (relinearizing first when that is full, and after it when a
-        frame it touches turned by more than ``relinearize_threshold``)."""
-        if comp.dirty:
-            self._relinearize(comp)
-        sa, sb = comp.slot[npar], comp.slot[nchi]
-        rows = self.relinearize_every * self._group().dof
-        outcome, d2 = comp.fold_relation(factor, sa, sb, thr, rows)
-        if outcome == "rejected":
-            return RelationResult(
-                False, "rejected", "gate", d2, factor.rank, thr, parent=parent, child=child
-            )
-        if outcome == "full":
-            self._relinearize(comp)
-            comp.fold_relation(factor, sa, sb, math.nan, rows)
-        factor.parent, factor.child = npar, nchi
-        comp.factors.append(factor.fid)
-        if comp.turned(sa, sb) > self.relinearize_threshold:
-            self._factors[factor.fid] = factor  # the relinearization reads it
-            self._relinearize(comp)
-        return RelationResult(
-            True, "update", None, d2, factor.rank, thr, parent=parent, child=child
-        )
-
-    def _relinearize(self, comp: SparseComponent):
-        """Incremental mode: move the linearization points to the current means, then
-        refactorize (Gauss-Newton over every relation: at most ``_RELINEARIZE_ITERATIONS``
-        steps, to a step of ``_RELINEARIZE_TOLERANCE``)."""
-        comp.dirty = True
-        return self._solve_component(
-            comp, max(self.tolerance, _RELINEARIZE_TOLERANCE), _RELINEARIZE_ITERATIONS
-        )
 
     # -- queries -----------------------------------------------------------------------------
     def _solve_component(self, comp, tolerance=None, iterations=None):
