@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
                     "takes the first N poses")  # fmt: skip
     ap.add_argument("--relinearize-every", type=int, default=64,
                     help="ours: loop closures folded in before a refactorization")  # fmt: skip
-    ap.add_argument("--relinearize-threshold", type=float, default=0.2,
+    ap.add_argument("--relinearize-threshold", type=float, default=0.1,
                     help="ours: rotation move (rad) of a frame a loop closure touches beyond "
                     "which the map is relinearized")  # fmt: skip
     ap.add_argument(

@@ -496,7 +496,7 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         dim: int | None = None,
         *,
         relinearize_every: int = 64,
-        relinearize_threshold: float = 0.05,
+        relinearize_threshold: float = 0.1,
         **kwargs: Any,
     ) -> None:
         if kwargs.get("window", 0):
