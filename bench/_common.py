@@ -1,4 +1,5 @@
-"""Helpers shared by the benchmarks: best-of timing, call loops, the optional GTSAM import.
+"""Helpers shared by the benchmarks: best-of timing, call loops, the optional GTSAM import, and
+the environment of the ROS processes a node benchmark starts.
 
 Benchmarks run as scripts (``python bench/bench_<topic>.py``), so this directory is on
 ``sys.path`` and they import this module as ``_common``.
@@ -6,6 +7,8 @@ Benchmarks run as scripts (``python bench/bench_<topic>.py``), so this directory
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 from collections.abc import Callable
 from types import ModuleType
@@ -40,3 +43,16 @@ def optional_gtsam() -> ModuleType | None:
     except ImportError:
         return None
     return gtsam
+
+
+def node_env(domain: int) -> dict[str, str]:
+    """The environment of a ROS process a benchmark starts: this one's, on ROS domain
+    ``domain``, loopback discovery only, this interpreter's prefix as the ament prefix (when
+    none is set) and unbuffered output."""
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
+    env["PYTHONUNBUFFERED"] = "1"
+    return env

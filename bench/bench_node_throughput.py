@@ -38,13 +38,13 @@ each odometry message after observations makes a keyframe of the store's sliding
 the relays get none; with odometry the bench also prints the estimator's in-process CPU cost
 per odometry message and per observation over ``window + 20`` keyframes (the node bench's own
 ~40 keyframes per round may not fill a long window). ``--store-window`` and
-``--store-resolve-iterations`` set the estimator's store parameters (default: those of
+``--window-resolve-iterations`` set the estimator's store parameters (default: those of
 config/estimator.yaml). Loopback only (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST); the three
 domain ids are locked like the test harness's (test/ros_harness.py), so no test shares them.
 
     .venv/bin/python bench/bench_node_throughput.py [--rate 500] [--seconds 2] [--rounds 3]
         [--domain 21] [--publish-rate 1] [--odometry-rate 0] [--estimator-script FILE]
-        [--store-window W] [--store-resolve-iterations K]
+        [--store-window W] [--window-resolve-iterations K]
 """
 
 from __future__ import annotations
@@ -59,6 +59,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _common import node_env
 
 REPO = Path(__file__).resolve().parent.parent
 N_BEACONS = 50
@@ -67,16 +68,6 @@ VARIANTS = 20  # noisy observations per beacon, cycled
 SEED = 5
 PEERS = ("relay", "relay_events", "estimator")
 DOMAIN_LOCK_DIR = Path("/tmp/orasis-ros-domains")  # the test harness's lock files
-
-
-def _env(domain: int) -> dict[str, str]:
-    env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(domain)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
 
 
 def _lock_domain(domain: int) -> int:
@@ -92,14 +83,10 @@ def _lock_domain(domain: int) -> int:
 
 
 def _reliable(depth: int):
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    """Reliable, volatile, keep last ``depth``: the node's output QoS."""
+    from orasis_uncertainty.ros.estimator_outputs import reliable_qos
 
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=depth,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    return reliable_qos(depth)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -111,8 +98,8 @@ def _store_params(args) -> dict[str, int]:
     out = {}
     if args.store_window is not None:
         out["store_window"] = args.store_window
-    if args.store_resolve_iterations is not None:
-        out["window_resolve_iterations"] = args.store_resolve_iterations
+    if args.window_resolve_iterations is not None:
+        out["window_resolve_iterations"] = args.window_resolve_iterations
     return out
 
 
@@ -278,7 +265,7 @@ class Peer:
         self.kind = kind
         self.proc = subprocess.Popen(
             self._argv(kind, args),
-            env=_env(domain),
+            env=node_env(domain),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
@@ -468,8 +455,8 @@ def in_process_keyframes(args) -> dict[str, float]:
     store = {}
     if args.store_window is not None:
         store["window"] = args.store_window
-    if args.store_resolve_iterations is not None:
-        store["window_resolve_iterations"] = args.store_resolve_iterations or None
+    if args.window_resolve_iterations is not None:
+        store["window_resolve_iterations"] = args.window_resolve_iterations or None
     cfg = EstimatorConfig(max_observation_rate=1e5, max_odometry_rate=1e5, rate_burst=1.0, **store)
     est = Estimator(cfg)
     msgs = observation_messages()
@@ -502,7 +489,7 @@ def in_process_keyframes(args) -> dict[str, float]:
     obs = np.array(t_obs) * 1e3
     return {
         "window": float(cfg.window),
-        "resolve_iterations (0 = to convergence)": float(cfg.window_resolve_iterations or 0),
+        "window_resolve_iterations (0 = to convergence)": float(cfg.window_resolve_iterations or 0),
         "keyframes": float(n_keyframes),
         "observations per keyframe": float(per_keyframe),
         "odometry mean": float(odo.mean()),
@@ -560,10 +547,10 @@ def main(argv: list[str] | None = None) -> int:
         help="the estimator's store_window (default: config/estimator.yaml's)",
     )
     ap.add_argument(
-        "--store-resolve-iterations",
+        "--window-resolve-iterations",
         type=int,
         default=None,
-        help="the estimator's store_resolve_iterations (0 = to convergence; default: "
+        help="the estimator's window_resolve_iterations (0 = to convergence; default: "
         "config/estimator.yaml's)",
     )
     args = ap.parse_args(argv)
@@ -571,7 +558,7 @@ def main(argv: list[str] | None = None) -> int:
         return relay_main(args.relay)
     for d in range(args.domain, args.domain + len(PEERS)):
         _lock_domain(d)
-    os.environ.update(_env(args.domain))
+    os.environ.update(node_env(args.domain))
     peers: dict[str, Peer] = {}
     results: dict[str, list[dict[str, float]]] = {kind: [] for kind in PEERS}
     try:

@@ -40,20 +40,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _common import node_env
 
 REPO = Path(__file__).resolve().parent.parent
 N_BEACONS = 50
 SIGMA = np.array([0.05, 0.05, 0.02])  # observation noise: x, y [m], yaw [rad]
-
-
-def _env(domain: int) -> dict[str, str]:
-    env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(domain)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env.pop("ROS_LOCALHOST_ONLY", None)
-    env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
 
 
 def _rss_mb(pid: int) -> float:
@@ -65,14 +56,10 @@ def _rss_mb(pid: int) -> float:
 
 
 def _qos(depth: int):
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    """Reliable, volatile, keep last ``depth``: the node's output QoS."""
+    from orasis_uncertainty.ros.estimator_outputs import reliable_qos
 
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=depth,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    return reliable_qos(depth)
 
 
 class Soak:
@@ -259,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     cmd = [str(exe), "--ros-args", "--params-file", str(REPO / "config" / "estimator.yaml")]
     proc = subprocess.Popen(
         [*cmd, "--params-file", str(params)],
-        env=_env(args.domain),
+        env=node_env(args.domain),
         stdout=subprocess.DEVNULL,
         stderr=open(workdir / "estimator.log", "w"),  # noqa: SIM115 (lives with the process)
     )

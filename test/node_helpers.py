@@ -7,8 +7,11 @@ its /diagnostics key/values. Messages are built with orasis_uncertainty.ros.conv
 
 from __future__ import annotations
 
+import itertools
 import math
-from collections.abc import Callable
+import signal
+from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,7 +19,14 @@ import numpy as np
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.ros import conversions as cv
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
-from ros_harness import NodeProcess, RosTestContext, wait_until
+from ros_harness import (
+    DEFAULT_PARAMS_FILE,
+    NodeProcess,
+    ProcessFactory,
+    RosTestContext,
+    allocate_domain_id,
+    wait_until,
+)
 
 
 def cov36_2d(C3: np.ndarray) -> np.ndarray:
@@ -67,14 +77,10 @@ def msg_cov2(msg) -> np.ndarray:
 
 
 def reliable(depth: int = 1000):
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    """Reliable, volatile, keep last ``depth`` (the node's output QoS)."""
+    from orasis_uncertainty.ros.estimator_outputs import reliable_qos
 
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=depth,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    return reliable_qos(depth)
 
 
 class EstimatorClient:
@@ -199,3 +205,60 @@ class EstimatorClient:
 
     def log_lines(self, needle: str) -> list[str]:
         return [ln for ln in self.proc.stderr.splitlines() if needle in ln]
+
+
+class StampClock:
+    """Increasing stamps for the cases of one module: ``start + step k`` for k = 1, 2, ...
+    (well behind the wall clock, so no stamp is ahead of the node's clock)."""
+
+    def __init__(self, start: float = 1000.0, step: float = 0.01) -> None:
+        self._ticks = itertools.count(1)
+        self.start = start
+        self.step = step
+
+    def __call__(self) -> float:
+        return self.start + self.step * next(self._ticks)
+
+
+def shared_estimator(
+    tmp_path_factory, name: str, params: dict, clock: Callable[[], float]
+) -> Iterator[EstimatorClient]:
+    """The body of a module-scoped fixture: one ``estimator`` process in a domain of its own,
+    anchored by one odometry message (no motion afterwards), checked at the end to have run
+    to a clean SIGINT exit without a traceback."""
+    lease = allocate_domain_id()
+    ros = RosTestContext(lease)
+    factory = ProcessFactory(lease.domain_id, Path(tmp_path_factory.mktemp(name)))
+    try:
+        proc = factory("estimator", params=params, params_file=DEFAULT_PARAMS_FILE)
+        client = EstimatorClient(ros, proc)
+        client.pub_odometry.publish(
+            pose_stamped_msg("odom", clock(), SE2(0.0, 0.0, 0.0), cov36_2d(np.eye(3) * 1e-6))
+        )
+        client.wait_count("accepted.odometry", 1)
+        yield client
+        assert proc.running(), proc.output
+        assert proc.stop(signal.SIGINT) == 0, proc.output
+        assert "Traceback" not in proc.output, proc.output
+    finally:
+        factory.close()
+        ros.close()
+
+
+def beacon_state(node: EstimatorClient, beacon: str) -> tuple:
+    """The current periodic estimate of ``beacon`` (pose, covariance) and the beacon list."""
+    msg = node.fresh_beacon(beacon)
+    return (
+        tuple(msg_pose2(msg).to_array()),
+        tuple(msg_cov2(msg).ravel()),
+        node.values()["beacons"],
+    )
+
+
+def establish_with(node: EstimatorClient, observation) -> tuple:
+    """Publish one good ``observation`` of a beacon, wait until it is accepted and return the
+    beacon's :func:`beacon_state`."""
+    n = node.count("accepted.observation")
+    node.pub_obs.publish(observation)
+    node.wait_count("accepted.observation", n + 1)
+    return beacon_state(node, observation.child_frame_id)

@@ -16,22 +16,23 @@ import math
 import signal
 import threading
 from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
 from node_helpers import (
     EstimatorClient,
+    StampClock,
+    beacon_state,
     cov36_2d,
+    establish_with,
     msg_cov2,
-    msg_pose2,
     odometry_msg,
     pose_stamped_msg,
+    shared_estimator,
 )
 
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.ros import conversions as cv
-from ros_harness import DEFAULT_PARAMS_FILE, ProcessFactory, RosTestContext, allocate_domain_id
 
 pytestmark = pytest.mark.ros
 
@@ -47,34 +48,12 @@ PARAMS = {
     "gate_probability": 0.997,
     "default_observation_covariance": [0.25, 0.16, 0.5, 0.5, 0.5, 0.09],
 }
-_TICKS = itertools.count(1)
-
-
-def clock() -> float:
-    """Increasing stamps shared by the module's cases (10 ms apart)."""
-    return 1000.0 + 0.01 * next(_TICKS)
+clock = StampClock()  # increasing stamps shared by the module's cases (10 ms apart)
 
 
 @pytest.fixture(scope="module")
 def node(tmp_path_factory) -> Iterator[EstimatorClient]:
-    lease = allocate_domain_id()
-    ros = RosTestContext(lease)
-    factory = ProcessFactory(lease.domain_id, Path(tmp_path_factory.mktemp("robust")))
-    try:
-        proc = factory("estimator", params=PARAMS, params_file=DEFAULT_PARAMS_FILE)
-        client = EstimatorClient(ros, proc)
-        # the odometry anchor (first message: no motion, nothing moves afterwards)
-        client.pub_odometry.publish(
-            pose_stamped_msg("odom", clock(), SE2(0.0, 0.0, 0.0), cov36_2d(np.eye(3) * 1e-6))
-        )
-        client.wait_count("accepted.odometry", 1)
-        yield client
-        assert proc.running(), proc.output
-        assert proc.stop(signal.SIGINT) == 0, proc.output
-        assert "Traceback" not in proc.output, proc.output
-    finally:
-        factory.close()
-        ros.close()
+    yield from shared_estimator(tmp_path_factory, "robust", PARAMS, clock)
 
 
 def good(beacon: str, x: float = 2.0, y: float = 1.0, stamp: float | None = None):
@@ -90,20 +69,10 @@ def obs(beacon: str, cov36=None, parent: str = "base_link"):
 
 def establish(node: EstimatorClient, beacon: str) -> tuple:
     """Add ``beacon`` with one good observation; return its periodic estimate (pose, cov)."""
-    n = node.count("accepted.observation")
-    node.pub_obs.publish(good(beacon))
-    node.wait_count("accepted.observation", n + 1)
-    return state(node, beacon)
+    return establish_with(node, good(beacon))
 
 
-def state(node: EstimatorClient, beacon: str) -> tuple:
-    """The current periodic estimate of ``beacon`` and the beacon list."""
-    msg = node.fresh_beacon(beacon)
-    return (
-        tuple(msg_pose2(msg).to_array()),
-        tuple(msg_cov2(msg).ravel()),
-        node.values()["beacons"],
-    )
+state = beacon_state  # the current periodic estimate of a beacon and the beacon list
 
 
 def refused(node: EstimatorClient, reason: str, msgs: list[tuple[object, object]]) -> None:

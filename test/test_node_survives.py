@@ -9,7 +9,6 @@ the lifecycle cases (map files, signals, parameters at start) start processes of
 
 from __future__ import annotations
 
-import itertools
 import math
 import os
 import signal
@@ -22,16 +21,17 @@ import numpy as np
 import pytest
 from node_helpers import (
     EstimatorClient,
+    StampClock,
+    beacon_state,
     cov36_2d,
-    msg_cov2,
-    msg_pose2,
+    establish_with,
     odometry_msg,
     pose_stamped_msg,
+    shared_estimator,
 )
 
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.mapping.store import TransformStore
-from ros_harness import DEFAULT_PARAMS_FILE, ProcessFactory, RosTestContext, allocate_domain_id
 
 pytestmark = pytest.mark.ros
 
@@ -42,33 +42,12 @@ PARAMS = {
     "log_throttle_period": 60.0,
     "max_observation_rate": 1000.0,
 }
-_TICKS = itertools.count(1)
-
-
-def clock() -> float:
-    """Increasing stamps (10 ms apart) near the wall clock's past (well behind it)."""
-    return 1000.0 + 0.01 * next(_TICKS)
+clock = StampClock()  # increasing stamps shared by the module's cases (10 ms apart)
 
 
 @pytest.fixture(scope="module")
 def node(tmp_path_factory) -> Iterator[EstimatorClient]:
-    lease = allocate_domain_id()
-    ros = RosTestContext(lease)
-    factory = ProcessFactory(lease.domain_id, Path(tmp_path_factory.mktemp("survives")))
-    try:
-        proc = factory("estimator", params=PARAMS, params_file=DEFAULT_PARAMS_FILE)
-        client = EstimatorClient(ros, proc)
-        client.pub_odometry.publish(
-            pose_stamped_msg("odom", clock(), SE2(0.0, 0.0, 0.0), cov36_2d(np.eye(3) * 1e-6))
-        )
-        client.wait_count("accepted.odometry", 1)
-        yield client
-        assert proc.running(), proc.output
-        assert proc.stop(signal.SIGINT) == 0, proc.output
-        assert "Traceback" not in proc.output, proc.output
-    finally:
-        factory.close()
-        ros.close()
+    yield from shared_estimator(tmp_path_factory, "survives", PARAMS, clock)
 
 
 def good(beacon: str, x: float = 2.0, y: float = 1.0, stamp: float | None = None):
@@ -78,19 +57,11 @@ def good(beacon: str, x: float = 2.0, y: float = 1.0, stamp: float | None = None
 
 
 def establish(node: EstimatorClient, beacon: str) -> tuple:
-    n = node.count("accepted.observation")
-    node.pub_obs.publish(good(beacon))
-    node.wait_count("accepted.observation", n + 1)
-    return state(node, beacon)
+    """Add ``beacon`` with one good observation; return its periodic estimate (pose, cov)."""
+    return establish_with(node, good(beacon))
 
 
-def state(node: EstimatorClient, beacon: str) -> tuple:
-    msg = node.fresh_beacon(beacon)
-    return (
-        tuple(msg_pose2(msg).to_array()),
-        tuple(msg_cov2(msg).ravel()),
-        node.values()["beacons"],
-    )
+state = beacon_state  # the current periodic estimate of a beacon and the beacon list
 
 
 def refused(node: EstimatorClient, reason: str, publish: list) -> None:

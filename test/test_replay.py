@@ -173,19 +173,29 @@ def test_bad_arguments_are_refused(tmp_path):
     default = replay.ReplayOptions(dataset=dataset6_path(), robot=1)
     config = replay.estimator_config(default)
     assert config.window == replay.DEFAULT_STORE_WINDOW
-    assert config.window_resolve_iterations == replay.DEFAULT_STORE_RESOLVE_ITERATIONS
+    assert config.window_resolve_iterations == replay.DEFAULT_WINDOW_RESOLVE_ITERATIONS
     # the online mode hands the node the same settings under its parameter names
     params = replay.node_parameters(default)
     assert params["store_window"] == replay.DEFAULT_STORE_WINDOW
-    assert params["window_resolve_iterations"] == replay.DEFAULT_STORE_RESOLVE_ITERATIONS
-    exact = replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_resolve_iterations=None)
+    assert params["window_resolve_iterations"] == replay.DEFAULT_WINDOW_RESOLVE_ITERATIONS
+    exact = replay.ReplayOptions(dataset=dataset6_path(), robot=1, window_resolve_iterations=None)
     assert replay.estimator_config(exact).window_resolve_iterations is None
     assert replay.node_parameters(exact)["window_resolve_iterations"] == 0
-    with pytest.raises(ValueError, match="store_resolve_iterations"):
-        replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_resolve_iterations=0)
+    with pytest.raises(ValueError, match="window_resolve_iterations"):
+        replay.ReplayOptions(dataset=dataset6_path(), robot=1, window_resolve_iterations=0)
     assert (
-        replay.main([str(dataset6_path()), "--robot", "1", "--store-resolve-iterations", "-2"]) == 2
+        replay.main([str(dataset6_path()), "--robot", "1", "--window-resolve-iterations", "-2"])
+        == 2
     )
+
+
+def test_the_deprecated_store_resolve_iterations_flag_still_applies_with_a_warning(capsys):
+    # the old flag's value reaches the options (and -2 is refused there: exit code 2)
+    code = replay.main([str(dataset6_path()), "--robot", "1", "--store-resolve-iterations", "-2"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "--store-resolve-iterations is deprecated" in err
+    assert "window_resolve_iterations" in err
 
 
 @pytest.mark.slow
@@ -236,11 +246,11 @@ def test_online_replay_passes_the_store_window_to_the_node(ros_domain):
     assert (
         max(np.abs(default.beacons[n][0] - m).max() for n, (m, _) in offline.beacons.items()) > 1e-3
     )
-    # the node also got the replay's store_resolve_iterations (1): re-solving to convergence
+    # the node also got the replay's window_resolve_iterations (1): re-solving to convergence
     # instead moves the estimates by ~3e-6 m here, far more than online and offline differ
     exact = replay.run_offline(
         replay.build_stream(
-            replay.ReplayOptions(**base, store_window=3, store_resolve_iterations=None)
+            replay.ReplayOptions(**base, store_window=3, window_resolve_iterations=None)
         ),
         progress=False,
     )

@@ -197,23 +197,19 @@ def _path_rmse(result: DemoResult, path: list[tuple[float, float, float]]) -> fl
 
 def verdict_lines(summary: dict[str, Any]) -> list[str]:
     """The verdict and what it means, as printed under the table."""
-    lo, hi = summary["nees_band"]
     lines = [
         f"mean NEES {summary['mean_nees']:.2f} over {summary['beacons_seen']} beacons "
         "(2 dof each: 2 on average when the covariances are right)"
     ]
-    verdict = summary.get("nees_verdict", "none")
-    if "nees_band_shared" in summary:
-        slo, shi = summary["nees_band_shared"]
-        lines.append(
-            f"verdict: {verdict} the 95 % band [{slo:.2f}, {shi:.2f}] for beacons that share "
-            "the robot's errors (joint covariance of the batch optimum of the same readings)"
-        )
-        lines.append("  " + ev.VERDICT_MEANING[verdict])
-    else:
-        lines.append("verdict: none (no joint covariance of the beacons to judge by)")
-    lines.append(f"  (the chi-square band if the beacons were independent: [{lo:.2f}, {hi:.2f}])")
-    return lines
+    return lines + ev.verdict_lines(
+        summary,
+        label="verdict: ",
+        indent="  ",
+        shared="for beacons that share the robot's errors (joint covariance of the batch "
+        "optimum of the same readings)",
+        independent="the chi-square band if the beacons were independent",
+        missing="none (no joint covariance of the beacons to judge by)",
+    )
 
 
 def format_table(result: DemoResult) -> str:

@@ -31,7 +31,7 @@ periodic round of every beacon at the last stamp, and reads the node's counters.
 
 The estimator runs with the store window ``--store-window`` (default
 :data:`DEFAULT_STORE_WINDOW` keyframes, one Gauss-Newton step per intermediate re-solve,
-``--store-resolve-iterations``), in both modes (the online mode passes them to the node).
+``--window-resolve-iterations``), in both modes (the online mode passes them to the node).
 
 Evaluation (``orasis_uncertainty.evaluation.metrics``): beacon errors in the world frame after the
 SE(2) alignment given by the robot's ground-truth pose at the first replayed stamp (the
@@ -66,8 +66,8 @@ from orasis_uncertainty.datasets.mrclam_stream import (
     DEFAULT_BEARING_CORRELATION_TIME,
     DEFAULT_CORRELATION_TIME,
     DEFAULT_OBSERVATION_INTERVAL,
-    DEFAULT_STORE_RESOLVE_ITERATIONS,
     DEFAULT_STORE_WINDOW,
+    DEFAULT_WINDOW_RESOLVE_ITERATIONS,
     ReplayOptions,
     ReplayStream,
     build_stream,
@@ -90,8 +90,8 @@ from orasis_uncertainty.models import motion_model as mm
 # The replay's parts live in their layers; these names stay importable from here.
 __all__ = [
     "ANCHOR_VARIANCE",
-    "DEFAULT_STORE_RESOLVE_ITERATIONS",
     "DEFAULT_STORE_WINDOW",
+    "DEFAULT_WINDOW_RESOLVE_ITERATIONS",
     "ReplayOptions",
     "ReplayResult",
     "ReplayStream",
@@ -125,7 +125,6 @@ def format_summary(summary: dict[str, Any]) -> str:
             f"{row['name']:<14}{row['error_m']:>10.3f}{row['bound_3sigma_m']:>13.3f}"
             f"{row['nees']:>9.2f}"
         )
-    band = summary["nees_band"]
     lines += [
         f"landmarks seen        {summary['landmarks_seen']}",
         f"landmark RMSE         {summary['landmark_rmse_m']:.3f} m",
@@ -136,17 +135,12 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"mean NEES (2 dof)     {summary['mean_nees']:.2f} (2 on average when the covariances "
         "are right)",
     ]
-    if "nees_band_shared" in summary:
-        shared = summary["nees_band_shared"]
-        verdict = summary.get("nees_verdict", "none")
-        lines.append(
-            f"verdict               {verdict} the 95 % band [{shared[0]:.2f}, {shared[1]:.2f}] "
-            "of landmarks with a shared placement error (batch joint covariance)"
-        )
-        lines.append(f"                      {ev.VERDICT_MEANING.get(verdict, '')}")
-    lines.append(
-        f"                      (chi-square band if the landmarks were independent: "
-        f"[{band[0]:.2f}, {band[1]:.2f}])"
+    lines += ev.verdict_lines(
+        summary,
+        label=f"{'verdict':<22}",
+        indent=" " * 22,
+        shared="of landmarks with a shared placement error (batch joint covariance)",
+        independent="chi-square band if the landmarks were independent",
     )
     if "placement_floor_m" in summary:
         p = summary["placement"]
@@ -281,10 +275,16 @@ def main(argv: list[str] | None = None) -> int:
         "estimator node has its own)",
     )
     parser.add_argument(
+        "--window-resolve-iterations",
+        type=int,
+        default=DEFAULT_WINDOW_RESOLVE_ITERATIONS,
+        help="Gauss-Newton steps per intermediate window re-solve (0: to convergence)",
+    )
+    parser.add_argument(  # the old name, read for one release (with a warning)
         "--store-resolve-iterations",
         type=int,
-        default=DEFAULT_STORE_RESOLVE_ITERATIONS,
-        help="Gauss-Newton steps per intermediate window re-solve (0: to convergence)",
+        dest="deprecated_resolve_iterations",
+        help=argparse.SUPPRESS,
     )
     parser.add_argument(
         "--batch-reference",
@@ -293,6 +293,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     args = parser.parse_args(argv)
+    if args.deprecated_resolve_iterations is not None:
+        print(
+            "replay: --store-resolve-iterations is deprecated (it goes in the next release): "
+            "use --window-resolve-iterations",
+            file=sys.stderr,
+        )
+        args.window_resolve_iterations = args.deprecated_resolve_iterations
     if args.calibrate is not None:
         try:
             print(calibrate(args.dataset, args.calibrate or None))
@@ -314,9 +321,9 @@ def main(argv: list[str] | None = None) -> int:
             bearing_correlation_time=args.bearing_correlation_time,
             range_calibration=_parse_calibration(args.range_calibration),
             store_window=args.store_window,
-            store_resolve_iterations=None
-            if args.store_resolve_iterations == 0
-            else args.store_resolve_iterations,
+            window_resolve_iterations=None
+            if args.window_resolve_iterations == 0
+            else args.window_resolve_iterations,
         )
         stream = build_stream(options)
     except ValueError as exc:

@@ -129,7 +129,7 @@ def node_parameters(options: ReplayOptions) -> dict[str, Any]:
     if options.store_window is not None:
         params["store_window"] = int(options.store_window)
     # the node's 0 means "to convergence" (None in EstimatorConfig)
-    params["window_resolve_iterations"] = int(options.store_resolve_iterations or 0)
+    params["window_resolve_iterations"] = int(options.window_resolve_iterations or 0)
     return params
 
 

@@ -36,8 +36,8 @@ from orasis_uncertainty.models.reading_model import RangeBearingModel
 
 __all__ = [
     "ANCHOR_VARIANCE",
-    "DEFAULT_STORE_RESOLVE_ITERATIONS",
     "DEFAULT_STORE_WINDOW",
+    "DEFAULT_WINDOW_RESOLVE_ITERATIONS",
     "ReplayOptions",
     "ReplayStream",
     "build_stream",
@@ -83,7 +83,7 @@ OBSERVATION_YAW_VARIANCE = 1.0e6
 #: 0.006 / 0.023 / 0.022 / 0.031 m from the batch optimum, ratio 0.95-1.01; window 150 misses
 #: 0.05 m (robot 4: 0.09 m); window 10: 0.13 / 0.28 / 0.03 / 0.36 / 0.49 m.
 DEFAULT_STORE_WINDOW = 200
-DEFAULT_STORE_RESOLVE_ITERATIONS = 1
+DEFAULT_WINDOW_RESOLVE_ITERATIONS = 1
 
 
 @dataclass(frozen=True)
@@ -108,7 +108,7 @@ class ReplayOptions:
     checkpoint_period: float = 5.0  # s of data between snapshots of the estimates
     store_window: int | None = DEFAULT_STORE_WINDOW  # keyframes; None: the estimator's default
     # Gauss-Newton steps per intermediate window re-solve; None: to convergence
-    store_resolve_iterations: int | None = DEFAULT_STORE_RESOLVE_ITERATIONS
+    window_resolve_iterations: int | None = DEFAULT_WINDOW_RESOLVE_ITERATIONS
 
     def __post_init__(self) -> None:
         for name in ("odom_period", "checkpoint_period"):
@@ -131,9 +131,9 @@ class ReplayOptions:
             or self.store_window < 0
         ):
             raise ValueError(f"store_window must be an integer >= 0, got {self.store_window}")
-        k = self.store_resolve_iterations
+        k = self.window_resolve_iterations
         if k is not None and (isinstance(k, bool) or int(k) != k or k < 1):
-            raise ValueError(f"store_resolve_iterations must be an integer >= 1 or None, got {k}")
+            raise ValueError(f"window_resolve_iterations must be an integer >= 1 or None, got {k}")
         if not self.command_delay >= 0.0:
             raise ValueError(f"command_delay must be >= 0, got {self.command_delay}")
 
@@ -317,6 +317,6 @@ def estimator_config(options: ReplayOptions) -> EstimatorConfig:
         config = dataclasses.replace(config, window=int(options.store_window))
     # unconditionally: None = to convergence, whatever EstimatorConfig's default (the node
     # gets 0 for it, node_parameters)
-    k = options.store_resolve_iterations
+    k = options.window_resolve_iterations
     config = dataclasses.replace(config, window_resolve_iterations=None if k is None else int(k))
     return config

@@ -46,6 +46,7 @@ __all__ = [
     "position_rmse",
     "rmse",
     "three_sigma_bound",
+    "verdict_lines",
 ]
 
 
@@ -250,6 +251,33 @@ def nees_verdict(mean_nees: float, band: tuple[float, float] | list[float]) -> s
     if mean_nees > high:
         return "above"
     return "inside"
+
+
+def verdict_lines(
+    summary: dict,
+    *,
+    label: str,
+    indent: str,
+    shared: str,
+    independent: str,
+    missing: str | None = None,
+) -> list[str]:
+    """The verdict of a summary (``nees_verdict`` against ``nees_band_shared``), what it means,
+    and the chi-square band ``nees_band`` of independent errors, as printed lines: ``label`` +
+    the verdict + the shared band + ``shared`` (what the band is of); ``indent`` + the meaning;
+    ``indent`` + ``(independent: [low, high])``. Without a shared band, ``label`` + ``missing``
+    (when given) stands for the first two lines."""
+    lines = []
+    if "nees_band_shared" in summary:
+        low, high = summary["nees_band_shared"]
+        verdict = summary.get("nees_verdict", "none")
+        lines.append(f"{label}{verdict} the 95 % band [{low:.2f}, {high:.2f}] {shared}")
+        lines.append(indent + VERDICT_MEANING.get(verdict, ""))
+    elif missing is not None:
+        lines.append(label + missing)
+    low, high = summary["nees_band"]
+    lines.append(f"{indent}({independent}: [{low:.2f}, {high:.2f}])")
+    return lines
 
 
 def mean_nees_band_shared(

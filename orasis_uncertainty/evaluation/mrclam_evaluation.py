@@ -127,7 +127,7 @@ def evaluate(result: ReplayResult, batch: BatchReference | None = None) -> dict[
         "bearing_correlation_time_s": o.bearing_correlation_time,
         "observation_inflation": list(s.inflation),
         "store_window": estimator_config(o).window,
-        "store_resolve_iterations": estimator_config(o).window_resolve_iterations,
+        "window_resolve_iterations": estimator_config(o).window_resolve_iterations,
     }
     return summary
 

@@ -31,67 +31,29 @@ from typing import Any, overload
 
 import numpy as np
 
+from orasis_uncertainty.geometry import se2_arrays
+from orasis_uncertainty.geometry.se2_arrays import *  # noqa: F403 (the kernels, re-exported)
 from orasis_uncertainty.geometry.se2_arrays import (
     DOF,
-    SERIES_THRESHOLD,
-    ad,
     adjoint,
     between,
     compose,
-    cos_sin,
     exp,
     from_matrix,
-    half_angle_cot,
-    hat,
     inverse,
     inverse_adjoint,
-    inverse_left_jacobian,
-    inverse_right_jacobian,
-    jacobian_coeffs,
     jacobian_coeffs_float,
-    left_jacobian,
     log,
-    log_float,
     log_heading_float,
-    right_jacobian,
     to_matrix,
     transform_points,
-    vee,
     wrap_angle,
 )
 from orasis_uncertainty.geometry.transform import RigidTransform
 from orasis_uncertainty.geometry.validation import check_finite, check_rotation, check_shape
 
-__all__ = [
-    "DOF",
-    "SE2",
-    "SERIES_THRESHOLD",
-    "SE2Batch",
-    "ad",
-    "adjoint",
-    "between",
-    "compose",
-    "cos_sin",
-    "exp",
-    "from_matrix",
-    "half_angle_cot",
-    "hat",
-    "inverse",
-    "inverse_adjoint",
-    "inverse_left_jacobian",
-    "inverse_right_jacobian",
-    "jacobian_coeffs",
-    "jacobian_coeffs_float",
-    "left_jacobian",
-    "log",
-    "log_float",
-    "log_heading_float",
-    "right_jacobian",
-    "to_matrix",
-    "transform_points",
-    "vee",
-    "wrap_angle",
-]
+__all__ = ["SE2", "SE2Batch"]
+__all__ += se2_arrays.__all__
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
