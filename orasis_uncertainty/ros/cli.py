@@ -24,6 +24,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 __all__ = [
+    "early_exit",
     "help_requested",
     "override_warnings",
     "parameter_table",
@@ -175,3 +176,21 @@ def parameter_table(rows: Sequence[tuple[str, str, str, str, str]]) -> str:
 def print_help(usage: str, rows: Sequence[tuple[str, str, str, str, str]]) -> None:
     """Write ``usage`` and the parameter table to stdout."""
     sys.stdout.write(usage.rstrip() + "\n\nParameters:\n" + parameter_table(rows) + "\n")
+
+
+def early_exit(
+    prog: str,
+    argv: Sequence[str],
+    usage: str,
+    rows: Callable[[], Sequence[tuple[str, str, str, str, str]]],
+) -> int | None:
+    """What an executable does before it starts ROS: 0 after printing its help (``usage`` and
+    the parameter table ``rows()``) when asked, 2 after naming a params file it cannot use
+    (one line on stderr, prefixed ``prog``), else None (go on)."""
+    if help_requested(argv):
+        print_help(usage, rows())
+        return 0
+    if (err := params_file_error(argv)) is not None:
+        print(f"{prog}: {err}", file=sys.stderr)
+        return 2
+    return None

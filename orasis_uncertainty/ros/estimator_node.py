@@ -613,12 +613,8 @@ def main(args: Sequence[str] | None = None) -> int:
     ``--help``), 1 when the map could not be saved at shutdown, 2 for a bad params file, bad
     parameters or an unreadable map_file."""
     argv = list(args) if args is not None else list(sys.argv)
-    if cli.help_requested(argv):
-        cli.print_help(USAGE, help_rows())
-        return 0
-    if (err := cli.params_file_error(argv)) is not None:
-        print(f"estimator: {err}", file=sys.stderr)
-        return 2
+    if (code := cli.early_exit("estimator", argv, USAGE, help_rows)) is not None:
+        return code
     # One BLAS thread unless the user set a count: the store's matrices are small, and
     # threaded BLAS made its keyframe update 2-5x slower on a 2-core machine.
     bound_blas_threads()

@@ -108,12 +108,10 @@ def main(argv: list[str] | None = None) -> int:
     from orasis_uncertainty.ros import cli
 
     argv = list(argv) if argv is not None else list(sys.argv)
-    if cli.help_requested(argv):
-        cli.print_help(SIMULATOR_USAGE, simulator_help_rows())
-        return 0
-    if (err := cli.params_file_error(argv)) is not None:
-        print(f"simulator: {err}", file=sys.stderr)
-        return 2
+    if (
+        code := cli.early_exit("simulator", argv, SIMULATOR_USAGE, simulator_help_rows)
+    ) is not None:
+        return code
 
     import rclpy
     from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
