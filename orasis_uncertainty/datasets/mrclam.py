@@ -12,12 +12,17 @@ dataset", IJRR 30(8), 2011. A dataset folder holds, with ``#`` comment headers:
 - ``RobotN_Groundtruth.dat``: t [s], x [m], y [m], theta [rad] (Vicon, world frame).
 
 Subjects listed in Landmark_Groundtruth.dat are landmarks; every other subject of
-Barcodes.dat is a robot. A measurement is classified as a landmark, another robot
-(rejected, counted as ``other_robot``) or an unknown barcode (rejected, counted as
-``unknown_barcode``). A landmark reading whose range and bearing repeat the previous reading
-of the same landmark exactly is a stale frame of the camera pipeline, not a new measurement
-(the robot moves between frames): it is rejected as ``repeated_reading`` (1-2 % of the
-landmark readings of dataset 6). Malformed files raise ValueError naming the file and the problem.
+Barcodes.dat is a robot, and its subject number is the robot's number N of its
+``RobotN_*.dat`` files (subjects 1-5: robots 1-5). A measurement is classified as a landmark,
+another robot or an unknown barcode (rejected, counted as ``unknown_barcode``). Readings of
+another robot are kept apart (``RobotRun.robot_measurements``, subject = the robot read): the
+single-robot replay does not use them and counts them as ``other_robot`` (its reject stamps
+``rejected_t``), the cooperative replay (``datasets.mrclam_fleet``) does. A reading whose range
+and bearing repeat the previous reading of the same subject exactly is a stale frame of the
+camera pipeline, not a new measurement (the robot moves between frames): it is rejected as
+``repeated_reading`` (1-2 % of the landmark readings of dataset 6; for robot readings it is
+counted in ``RobotRun.robot_repeated``). Malformed files raise ValueError naming the file and
+the problem.
 """
 
 from __future__ import annotations
@@ -136,6 +141,9 @@ class RobotRun:
     rejected: dict[str, int] = field(default_factory=dict)  # counts by reason
     rejected_t: dict[str, np.ndarray] = field(default_factory=dict)  # stamps by reason
     raw_measurement_count: int = 0
+    #: readings of other robots' barcodes (subject = the robot read), repeats removed
+    robot_measurements: Measurements | None = None
+    robot_repeated: int = 0  # robot readings that repeat the previous one of that robot
 
     @property
     def start_time(self) -> float:
@@ -209,6 +217,7 @@ class MrclamDataset:
         if np.any(measurement[:, 2] < 0.0):
             raise ValueError(f"{files['Measurement'].name}: negative range")
         measurements, rejected_t = self.classify(measurement)
+        robots, robot_repeated = self.robot_readings(measurement)
         return RobotRun(
             robot=int(robot),
             odometry=odometry,
@@ -217,6 +226,8 @@ class MrclamDataset:
             rejected={reason: int(t.size) for reason, t in rejected_t.items()},
             rejected_t=rejected_t,
             raw_measurement_count=len(measurement),
+            robot_measurements=robots,
+            robot_repeated=robot_repeated,
         )
 
     def classify(self, measurement: np.ndarray) -> tuple[Measurements, dict[str, np.ndarray]]:
@@ -232,13 +243,7 @@ class MrclamDataset:
         is_unknown = subjects < 0
         is_robot = np.isin(subjects, np.asarray(self.robot_subjects, dtype=int))
         is_landmark = ~is_unknown & ~is_robot
-        is_repeat = np.zeros(len(measurement), dtype=bool)
-        previous: dict[int, tuple[float, float]] = {}
-        for k in np.flatnonzero(is_landmark):
-            reading = (float(measurement[k, 2]), float(measurement[k, 3]))
-            if previous.get(int(subjects[k])) == reading:
-                is_repeat[k] = True
-            previous[int(subjects[k])] = reading
+        is_repeat = _repeats(measurement, subjects, is_landmark)
         is_landmark &= ~is_repeat
         rejected_t = {
             REJECT_OTHER_ROBOT: measurement[is_robot, 0],
@@ -250,6 +255,34 @@ class MrclamDataset:
             Measurements(kept[:, 0], subjects[is_landmark], kept[:, 2], kept[:, 3]),
             rejected_t,
         )
+
+    def robot_readings(self, measurement: np.ndarray) -> tuple[Measurements, int]:
+        """The raw (t, barcode, range, bearing) rows that read another robot's barcode, as
+        measurements whose subject is the robot read, without the exact repeats (stale camera
+        frames); and the number of repeats removed."""
+        codes = np.round(measurement[:, 1]).astype(int)
+        subjects = np.array([self.barcode_to_subject.get(int(c), -1) for c in codes], dtype=int)
+        is_robot = np.isin(subjects, np.asarray(self.robot_subjects, dtype=int))
+        is_repeat = _repeats(measurement, subjects, is_robot)
+        keep = is_robot & ~is_repeat
+        kept = measurement[keep]
+        return (
+            Measurements(kept[:, 0], subjects[keep], kept[:, 2], kept[:, 3]),
+            int(np.count_nonzero(is_repeat)),
+        )
+
+
+def _repeats(measurement: np.ndarray, subjects: np.ndarray, among: np.ndarray) -> np.ndarray:
+    """Mask of the rows ``among`` whose (range, bearing) equal the previous row of the same
+    subject exactly."""
+    is_repeat = np.zeros(len(measurement), dtype=bool)
+    previous: dict[int, tuple[float, float]] = {}
+    for k in np.flatnonzero(among):
+        reading = (float(measurement[k, 2]), float(measurement[k, 3]))
+        if previous.get(int(subjects[k])) == reading:
+            is_repeat[k] = True
+        previous[int(subjects[k])] = reading
+    return is_repeat
 
 
 def load_dataset(path: str | Path) -> MrclamDataset:

@@ -222,10 +222,21 @@ def landmark_name(subject: int) -> str:
     return f"landmark_{int(subject)}"
 
 
-def build_stream(options: ReplayOptions) -> ReplayStream:
-    """Read the dataset and build the replay's odometry and observation streams."""
-    data = mrclam.load_dataset(options.dataset)
-    run = data.load_robot(options.robot)
+def build_stream(
+    options: ReplayOptions,
+    extra_stamps: np.ndarray | None = None,
+    data: mrclam.MrclamDataset | None = None,
+    run: mrclam.RobotRun | None = None,
+) -> ReplayStream:
+    """Read the dataset and build the replay's odometry and observation streams.
+
+    ``extra_stamps``: further stamps [s] that get an odometry message (those inside the
+    replayed span; the cooperative replay's robot-robot readings). ``data`` / ``run``: the
+    dataset and the robot's run, if already read."""
+    if data is None:
+        data = mrclam.load_dataset(options.dataset)
+    if run is None:
+        run = data.load_robot(options.robot)
     cmd = run.odometry.copy()
     cmd[:, 0] += options.command_delay
     t_begin = float(cmd[0, 0]) + options.start
@@ -249,7 +260,8 @@ def build_stream(options: ReplayOptions) -> ReplayStream:
         rejected["outside_odometry"] = outside
     m_t = meas.t[keep]
     grid = np.arange(t_begin, t_end + 1e-9, options.odom_period)
-    stamps = np.unique(np.concatenate([[t_begin], grid, m_t]))
+    extra = np.zeros(0) if extra_stamps is None else np.asarray(extra_stamps, dtype=float)
+    stamps = np.unique(np.concatenate([[t_begin], grid, m_t, extra]))
     stamps = stamps[(stamps >= t_begin) & (stamps <= t_end)]
     # fine timeline: every command stamp inside the span plus every output stamp
     cmd_t = cmd[:, 0]

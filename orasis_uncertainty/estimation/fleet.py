@@ -1,0 +1,583 @@
+"""Fleet estimation: several robots' measurement streams into one relative map (no ROS).
+
+:class:`FleetEstimator` takes each robot's odometry, landmark readings and robot-robot
+readings, each a measurement with a unique, stable id ``(robot, sequence)``, and keeps one
+:class:`~orasis_uncertainty.mapping.sparse_store.SparseTransformStore` (batch mode: relations
+are added, the map is re-solved on query) over every robot's whole trajectory and the shared
+landmarks. Information is never counted twice: what enters the store are measurements, never
+estimates, and a measurement id seen before is ignored (idempotent).
+
+Frames (SE(2)): ``world``; per robot N its odometry frame ``robot<N>/odom`` (its start pose in
+``world``, a prior of the configured placement covariance) and its keyframes
+``robot<N>/kf<k>`` (the base at keyframe stamps); each landmark (a position-only point frame)
+under its own name.
+
+Keyframe policy: a keyframe at the robot's first odometry message, at the stamp of every
+reading the robot makes or that another robot makes of it, and at the first odometry message
+``keyframe_period`` s after the previous keyframe (so that the trajectory between readings is
+carried by poses too). Consecutive keyframes are linked by the odometry between them, taken as
+the difference of the two cumulative odometry poses, ``D = P_a^-1 P_b``, with the right
+covariance ``C_b - Ad(D^-1) C_a Ad(D^-1)^T`` (the integrated odometry is a chain of
+independent steps, so this is the exact marginal of the steps in between and no step is used
+twice). The pose at a reading's stamp is the odometry interpolated at that stamp (exact when an
+odometry message has that stamp, as in the MRCLAM stream; otherwise along the increment
+between the two messages around it, the covariance interpolated linearly).
+
+Readings: a landmark reading is a position-only relation from the keyframe at its stamp to
+the landmark; a robot-robot reading is a position-only relation from the observer's keyframe
+at the stamp to the observed robot's base origin at the same stamp: a point frame
+``<keyframe>/base`` tied to the observed robot's keyframe there by the mount
+(:data:`MOUNT_VARIANCE`). With a reading model (:class:`~orasis_uncertainty.models.reading_model.
+RangeBearingModel`), a reading's covariance is that law evaluated at the *predicted* reading
+(the map of the last periodic solve and the odometry since; the measured point for a landmark
+not known yet), as the single-robot estimator does; without one, the reading's own covariance.
+Re-observations and robot-robot readings are gated by the store (``gate_probability``); a
+gated reading is counted, not kept.
+
+Order: measurements are buffered and applied in stamp order (odometry before readings at one
+stamp, then robot, then sequence) once every robot's received odometry has reached their
+stamp (the watermark), so that any interleaving of the robots' streams builds the same map;
+:meth:`FleetEstimator.flush` applies everything still buffered (the end of a run). A reading
+older than a keyframe already made for its robot cannot be placed any more (its keyframe would
+split an odometry relation already in the store): it is counted as ``late`` and not used.
+Each robot's received odometry is kept whole (the interpolation and the trajectory read it).
+
+Bad input (a non-finite value, an unknown robot, a bad covariance, a conflicting reuse of an
+id) raises :class:`FleetInputError` (a ValueError) naming the problem; the estimator is then
+unchanged. Cost: a periodic solve (``solve_period`` s of data) is one sparse Gauss-Newton over
+the whole graph; a measurement between solves costs what it touches.
+"""
+
+from __future__ import annotations
+
+import bisect
+import heapq
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from orasis_uncertainty.errors import OrasisValueError
+from orasis_uncertainty.geometry import se2 as g
+from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.mapping.sparse_store import SparseTransformStore
+from orasis_uncertainty.models.reading_model import RangeBearingModel
+from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
+
+__all__ = [
+    "WORLD_FRAME",
+    "FleetConfig",
+    "FleetEstimator",
+    "FleetInputError",
+    "LandmarkReading",
+    "Odometry",
+    "RobotReading",
+    "keyframe_name",
+    "odom_name",
+]
+
+WORLD_FRAME = "world"
+#: Order of the measurement kinds at one stamp (odometry first: a reading is applied after the
+#: motion up to its own time).
+_KIND_ORDER = {"odometry": 0, "landmark": 1, "robot": 2}
+#: Variance (m^2, per axis) of the position of a robot's reading target (its barcode) in its
+#: base frame, taken at the base origin: a robot-robot reading is a position-only relation to
+#: a point frame ``<keyframe>/base`` that this near-rigid mount ties to the observed keyframe
+#: (the sparse back end's position-only factors end at a point frame).
+MOUNT_VARIANCE = 1e-6
+#: Eigenvalue floor (m^2, rad^2) of a keyframe increment's covariance: a robot at rest has an
+#: increment of (numerically) zero covariance.
+_INCREMENT_VARIANCE_FLOOR = 1e-12
+
+
+class FleetInputError(OrasisValueError):
+    """A fleet measurement refused as bad input (the estimator is unchanged)."""
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """Robot ``robot``'s base in its odometry frame at ``stamp`` [s]: ``pose`` (x, y, theta)
+    and its covariance ``cov`` (3, 3) in the parent (ROS) convention, cumulative since the
+    odometry frame's origin."""
+
+    robot: int
+    seq: int
+    stamp: float
+    pose: np.ndarray
+    cov: np.ndarray
+
+
+@dataclass(frozen=True)
+class LandmarkReading:
+    """Robot ``robot`` reads landmark ``landmark`` at ``point`` (x, y) [m] in its base frame at
+    ``stamp``, with covariance ``cov`` (2, 2) (the sensor's, at the measured point)."""
+
+    robot: int
+    seq: int
+    stamp: float
+    landmark: str
+    point: np.ndarray
+    cov: np.ndarray
+
+
+@dataclass(frozen=True)
+class RobotReading:
+    """Robot ``robot`` reads robot ``observed``'s base origin at ``point`` (x, y) [m] in its
+    own base frame at ``stamp``, with covariance ``cov`` (2, 2)."""
+
+    robot: int
+    seq: int
+    stamp: float
+    observed: int
+    point: np.ndarray
+    cov: np.ndarray
+
+
+Measurement = Odometry | LandmarkReading | RobotReading
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """The fleet: its robots, their start poses (the world pose of each odometry frame's
+    origin, (x, y, theta)) and the placement covariance of those (3, 3, world axes, the same
+    for every robot), the readings' noise law, the store's gate, and the keyframe and
+    re-solve periods [s of data]."""
+
+    robots: tuple[int, ...]
+    start_poses: dict[int, np.ndarray]
+    start_cov: np.ndarray = field(default_factory=lambda: np.eye(3) * 1e-9)
+    reading_model: RangeBearingModel | None = None
+    gate_probability: float = 0.997
+    keyframe_period: float = 10.0
+    solve_period: float = 10.0
+
+    def __post_init__(self) -> None:
+        robots = tuple(self.robots)
+        if not robots or len(set(robots)) != len(robots):
+            raise FleetInputError(f"robots: need distinct robot numbers, got {self.robots!r}")
+        for r in robots:
+            if isinstance(r, bool) or not isinstance(r, int | np.integer) or r < 0:
+                raise FleetInputError(f"robots: {r!r} is not a robot number (an int >= 0)")
+            pose = self.start_poses.get(r)
+            if pose is None:
+                raise FleetInputError(f"start_poses: robot {r} has no start pose")
+            _vector(pose, 3, f"start_poses[{r}]")
+        _covariance(self.start_cov, 3, "start_cov", definite=True)
+        if not 0.0 < self.gate_probability < 1.0:
+            raise FleetInputError(
+                f"gate_probability must lie in (0, 1), got {self.gate_probability}"
+            )
+        for name in ("keyframe_period", "solve_period"):
+            if not getattr(self, name) > 0.0:
+                raise FleetInputError(f"{name} must be > 0, got {getattr(self, name)}")
+
+
+def odom_name(robot: int) -> str:
+    return f"robot{int(robot)}/odom"
+
+
+def keyframe_name(robot: int, k: int) -> str:
+    return f"robot{int(robot)}/kf{int(k)}"
+
+
+def _vector(v: Any, n: int, what: str) -> np.ndarray:
+    a = np.asarray(v, dtype=float)
+    if a.shape != (n,):
+        raise FleetInputError(f"{what}: expected {n} values, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise FleetInputError(f"{what}: non-finite value")
+    return a
+
+
+def _covariance(c: Any, n: int, what: str, definite: bool) -> np.ndarray:
+    a = np.asarray(c, dtype=float)
+    if a.shape != (n, n):
+        raise FleetInputError(f"{what}: expected a ({n}, {n}) covariance, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise FleetInputError(f"{what}: non-finite covariance")
+    scale = max(float(np.abs(a).max()), 1e-300)
+    if not np.allclose(a, a.T, rtol=1e-9, atol=1e-12 * scale):
+        raise FleetInputError(f"{what}: covariance is not symmetric")
+    w = np.linalg.eigvalsh(0.5 * (a + a.T))
+    if definite and not w[0] > 0.0:
+        raise FleetInputError(f"{what}: covariance is not positive definite")
+    if w[0] < -1e-9 * scale:
+        raise FleetInputError(f"{what}: covariance is not positive semi-definite")
+    return 0.5 * (a + a.T)
+
+
+def _right_cov(pose: np.ndarray, parent_cov: np.ndarray) -> np.ndarray:
+    """Parent-convention covariance of ``pose`` in the right convention, B C B^T."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    B = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    return B @ parent_cov @ B.T
+
+
+def _floored(cov: np.ndarray) -> np.ndarray:
+    w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+    return (v * np.maximum(w, _INCREMENT_VARIANCE_FLOOR)) @ v.T
+
+
+def _point_relation(point: np.ndarray, cov: np.ndarray) -> UncertainTransform:
+    """A position-only relation: ``point`` with information ``cov^-1``, none on rotation."""
+    info = np.zeros((3, 3))
+    info[:2, :2] = np.linalg.inv(cov)
+    return UncertainTransform.from_information(SE2(float(point[0]), float(point[1]), 0.0), info)
+
+
+@dataclass
+class _Robot:
+    """One robot's received odometry (sorted by stamp) and its keyframes."""
+
+    stamps: list[float] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)
+    covs: list[np.ndarray] = field(default_factory=list)
+    kf_stamps: list[float] = field(default_factory=list)
+    kf_poses: list[np.ndarray] = field(default_factory=list)  # odometry pose at the keyframe
+    kf_covs: list[np.ndarray] = field(default_factory=list)  # right covariance there
+    # prediction base: (world pose of a keyframe at the last solve, its odometry pose)
+    predicted_world: np.ndarray | None = None
+    predicted_odom: np.ndarray | None = None
+
+    def latest(self) -> float:
+        return self.stamps[-1] if self.stamps else -math.inf
+
+    def odometry_at(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The odometry pose and parent covariance at ``t``, interpolated; None if ``t`` is
+        outside the received odometry."""
+        i = bisect.bisect_left(self.stamps, t)
+        if i < len(self.stamps) and self.stamps[i] == t:
+            return self.poses[i], self.covs[i]
+        if i == 0 or i == len(self.stamps):
+            return None
+        t0, t1 = self.stamps[i - 1], self.stamps[i]
+        a = (t - t0) / (t1 - t0)
+        p0, p1 = self.poses[i - 1], self.poses[i]
+        step = g.log(g.compose(g.inverse(p0), p1))
+        pose = g.compose(p0, g.exp(a * step))
+        return pose, (1.0 - a) * self.covs[i - 1] + a * self.covs[i]
+
+
+class FleetEstimator:
+    """Several robots' measurements into one map (see the module docstring)."""
+
+    def __init__(self, config: FleetConfig) -> None:
+        self.config = config
+        self.store = SparseTransformStore(dim=2, gate_probability=config.gate_probability)
+        self._robots: dict[int, _Robot] = {int(r): _Robot() for r in config.robots}
+        self._seen: dict[tuple[int, int], Measurement] = {}
+        self._pending: list[tuple[float, int, int, int, Measurement]] = []
+        self._landmarks: dict[str, np.ndarray] = {}  # name -> predicted world position
+        self._applied_until = -math.inf
+        self._next_solve: float | None = None
+        self.accepted: dict[str, int] = {"odometry": 0, "landmark": 0, "robot": 0}
+        self.rejected: dict[str, int] = {}
+        self.duplicates = 0
+        self.solves = 0
+        for r in config.robots:
+            pose = np.asarray(config.start_poses[r], dtype=float)
+            self.store.add_relation(
+                WORLD_FRAME,
+                odom_name(r),
+                UncertainTransform(SE2(*pose), np.asarray(config.start_cov, dtype=float)),
+            )
+
+    # ------------------------------------------------------------------ input
+    def add(self, m: Measurement) -> bool:
+        """Take one measurement; False if its id was seen before (nothing changes then).
+
+        FleetInputError if it is bad input (see the module docstring); nothing changes then.
+        """
+        key = self._validate(m)
+        old = self._seen.get(key)
+        if old is not None:
+            if not _same(old, m):
+                raise FleetInputError(
+                    f"measurement id (robot {key[0]}, seq {key[1]}) reused for a different "
+                    "measurement"
+                )
+            self.duplicates += 1
+            return False
+        robot = self._robots[m.robot]
+        if isinstance(m, Odometry):
+            i = bisect.bisect_left(robot.stamps, m.stamp)
+            if i < len(robot.stamps) and robot.stamps[i] == m.stamp:
+                raise FleetInputError(
+                    f"odometry of robot {m.robot}: a second message at stamp {m.stamp}"
+                )
+            if robot.kf_stamps and m.stamp <= robot.kf_stamps[-1]:
+                self._count("late")
+                self._seen[key] = m
+                return True
+        self._seen[key] = m
+        if isinstance(m, Odometry):
+            i = bisect.bisect_left(robot.stamps, m.stamp)
+            robot.stamps.insert(i, float(m.stamp))
+            robot.poses.insert(i, np.asarray(m.pose, dtype=float).copy())
+            robot.covs.insert(i, np.asarray(m.cov, dtype=float).copy())
+        kind = _KIND_ORDER[_kind(m)]
+        heapq.heappush(self._pending, (float(m.stamp), kind, m.robot, m.seq, m))
+        self._apply(self._watermark())
+        return True
+
+    def flush(self) -> None:
+        """Apply every buffered measurement now (the end of a run, or before a query)."""
+        self._apply(math.inf)
+
+    def _watermark(self) -> float:
+        return min(r.latest() for r in self._robots.values())
+
+    def _validate(self, m: Any) -> tuple[int, int]:
+        if not isinstance(m, Odometry | LandmarkReading | RobotReading):
+            raise FleetInputError(f"not a fleet measurement: {type(m).__name__}")
+        if isinstance(m.robot, bool) or not isinstance(m.robot, int | np.integer):
+            raise FleetInputError(f"robot: expected a robot number, got {m.robot!r}")
+        if int(m.robot) not in self._robots:
+            raise FleetInputError(f"robot {m.robot} is not in the fleet {self.config.robots}")
+        if isinstance(m.seq, bool) or not isinstance(m.seq, int | np.integer) or m.seq < 0:
+            raise FleetInputError(f"seq: expected an int >= 0, got {m.seq!r}")
+        if not isinstance(m.stamp, float | int) or not math.isfinite(m.stamp):
+            raise FleetInputError(f"stamp: expected a finite number, got {m.stamp!r}")
+        if isinstance(m, Odometry):
+            _vector(m.pose, 3, "odometry pose")
+            _covariance(m.cov, 3, "odometry covariance", definite=False)
+        else:
+            _vector(m.point, 2, "reading point")
+            _covariance(m.cov, 2, "reading covariance", definite=True)
+        if isinstance(m, LandmarkReading):
+            if not isinstance(m.landmark, str) or not m.landmark:
+                raise FleetInputError(f"landmark: expected a non-empty name, got {m.landmark!r}")
+            if m.landmark == WORLD_FRAME or m.landmark.startswith("robot"):
+                raise FleetInputError(f"landmark {m.landmark!r}: the name of a fleet frame")
+        if isinstance(m, RobotReading):
+            if isinstance(m.observed, bool) or int(m.observed) not in self._robots:
+                raise FleetInputError(
+                    f"observed robot {m.observed!r} is not in the fleet {self.config.robots}"
+                )
+            if int(m.observed) == int(m.robot):
+                raise FleetInputError(f"robot {m.robot} cannot read itself")
+        return int(m.robot), int(m.seq)
+
+    def _count(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    # ------------------------------------------------------------------ applying
+    def _apply(self, until: float) -> None:
+        while self._pending and self._pending[0][0] <= until:
+            stamp, _kind, _robot, _seq, m = heapq.heappop(self._pending)
+            self._applied_until = max(self._applied_until, stamp)
+            if isinstance(m, Odometry):
+                self._apply_odometry(m)
+            elif isinstance(m, LandmarkReading):
+                self._apply_landmark(m)
+            else:
+                self._apply_robot(m)
+            if self._next_solve is None:
+                self._next_solve = stamp + self.config.solve_period
+            elif stamp >= self._next_solve:
+                self._next_solve = stamp + self.config.solve_period
+                self._solve()
+
+    def _apply_odometry(self, m: Odometry) -> None:
+        robot = self._robots[m.robot]
+        if not robot.kf_stamps or m.stamp >= robot.kf_stamps[-1] + self.config.keyframe_period:
+            self._keyframe(m.robot, float(m.stamp))
+        self.accepted["odometry"] += 1
+
+    def _keyframe(self, r: int, t: float) -> str | None:
+        """The name of robot r's keyframe at ``t`` (made now if ``t`` is after its last one);
+        None if ``t`` is before its last keyframe or outside its odometry."""
+        robot = self._robots[r]
+        n = len(robot.kf_stamps)
+        if n and robot.kf_stamps[-1] == t:
+            return keyframe_name(r, n - 1)
+        if n and t < robot.kf_stamps[-1]:
+            return None
+        at = robot.odometry_at(t)
+        if at is None:
+            return None
+        pose, parent_cov = at
+        right = _right_cov(pose, parent_cov)
+        name = keyframe_name(r, n)
+        if n == 0:
+            rel = UncertainTransform(SE2(*pose), _floored(right))
+            self.store.add_relation(odom_name(r), name, rel, source="odometry", stamp=t)
+            robot.predicted_world = g.compose(np.asarray(self.config.start_poses[r]), pose)
+            robot.predicted_odom = pose
+        else:
+            pa, ca = robot.kf_poses[-1], robot.kf_covs[-1]
+            inc = g.compose(g.inverse(pa), pose)
+            ad = g.adjoint(g.inverse(inc))
+            cov = _floored(right - ad @ ca @ ad.T)
+            rel = UncertainTransform(SE2(*inc), cov)
+            self.store.add_relation(keyframe_name(r, n - 1), name, rel, source="odometry", stamp=t)
+        robot.kf_stamps.append(t)
+        robot.kf_poses.append(pose)
+        robot.kf_covs.append(right)
+        return name
+
+    def _predicted_pose(self, r: int, t: float) -> np.ndarray | None:
+        """Robot r's world pose at ``t`` predicted from the last solve and the odometry since."""
+        robot = self._robots[r]
+        at = robot.odometry_at(t)
+        if at is None or robot.predicted_world is None or robot.predicted_odom is None:
+            return None
+        return g.compose(robot.predicted_world, g.compose(g.inverse(robot.predicted_odom), at[0]))
+
+    def _reading_cov(
+        self, m: LandmarkReading | RobotReading, predicted: np.ndarray | None
+    ) -> np.ndarray:
+        """The reading's covariance: the reading model at the predicted point (at the measured
+        one without a prediction), or the reading's own covariance without a model."""
+        model = self.config.reading_model
+        if model is None:
+            return np.asarray(m.cov, dtype=float)
+        at = np.asarray(m.point, dtype=float) if predicted is None else predicted
+        return model.planar_covariances(at[None, :])[0]
+
+    def _apply_landmark(self, m: LandmarkReading) -> None:
+        kf = self._keyframe(m.robot, float(m.stamp))
+        if kf is None:
+            self._count("late")
+            return
+        pose = self._predicted_pose(m.robot, float(m.stamp))
+        known = self._landmarks.get(m.landmark)
+        predicted = None
+        if pose is not None and known is not None:
+            predicted = g.transform_points(g.inverse(pose), known[None, :])[0]
+        cov = self._reading_cov(m, predicted)
+        result = self.store.add_relation(
+            kf, m.landmark, _point_relation(np.asarray(m.point), cov), stamp=float(m.stamp)
+        )
+        if not result.accepted:
+            self._count(str(result.reason or "gate"))
+            return
+        if known is None and pose is not None:
+            self._landmarks[m.landmark] = g.transform_points(pose, np.asarray(m.point)[None, :])[0]
+        self.accepted["landmark"] += 1
+
+    def _apply_robot(self, m: RobotReading) -> None:
+        t = float(m.stamp)
+        observed = int(m.observed)
+        # both keyframes must be placeable before either is made
+        for r in (m.robot, observed):
+            robot = self._robots[r]
+            if robot.odometry_at(t) is None or (robot.kf_stamps and t < robot.kf_stamps[-1]):
+                self._count("late")
+                return
+        kf_a = self._keyframe(m.robot, t)
+        kf_b = self._keyframe(observed, t)
+        assert kf_a is not None and kf_b is not None
+        pa = self._predicted_pose(m.robot, t)
+        pb = self._predicted_pose(observed, t)
+        predicted = None
+        if pa is not None and pb is not None:
+            predicted = g.transform_points(g.inverse(pa), pb[None, :2])[0]
+        cov = self._reading_cov(m, predicted)
+        target = f"{kf_b}/base"
+        if not self.store.has_frame(target):
+            mount = _point_relation(np.zeros(2), np.eye(2) * MOUNT_VARIANCE)
+            self.store.add_relation(kf_b, target, mount, stamp=t)
+        result = self.store.add_relation(
+            kf_a, target, _point_relation(np.asarray(m.point), cov), stamp=t
+        )
+        if not result.accepted:
+            self._count(str(result.reason or "gate"))
+            return
+        self.accepted["robot"] += 1
+
+    def _solve(self) -> None:
+        """Re-solve the map and refresh the predictions (the landmarks, each robot's latest
+        keyframe)."""
+        self.store.solve()
+        self.solves += 1
+        for name in self._landmarks:
+            self._landmarks[name] = _xy(self.store.relation(WORLD_FRAME, name))
+        for r, robot in self._robots.items():
+            if robot.kf_stamps:
+                k = len(robot.kf_stamps) - 1
+                robot.predicted_world = _pose(self.store.relation(WORLD_FRAME, keyframe_name(r, k)))
+                robot.predicted_odom = robot.kf_poses[k]
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def landmarks(self) -> list[str]:
+        """The landmarks in the map, in the order they were first read."""
+        return list(self._landmarks)
+
+    def landmark_map(self) -> tuple[list[str], np.ndarray, np.ndarray]:
+        """(names, means (L, 2), joint covariance (2L, 2L)) of the landmarks in ``world``, at
+        the batch optimum of everything applied (buffered measurements are applied first)."""
+        self.flush()
+        names = self.landmarks
+        if not names:
+            return [], np.zeros((0, 2)), np.zeros((0, 0))
+        mean, cov = self.store.joint_positions(names, WORLD_FRAME)
+        return names, np.asarray(mean), np.asarray(cov)
+
+    def keyframes(self, robot: int) -> tuple[np.ndarray, np.ndarray]:
+        """(stamps (K,), world poses (K, 3)) of a robot's keyframes at the batch optimum."""
+        self.flush()
+        r = self._robots[int(robot)]
+        poses = [
+            _pose(self.store.relation(WORLD_FRAME, keyframe_name(robot, k)))
+            for k in range(len(r.kf_stamps))
+        ]
+        return np.asarray(r.kf_stamps), np.asarray(poses).reshape(-1, 3)
+
+    def trajectory(self, robot: int) -> tuple[np.ndarray, np.ndarray]:
+        """(stamps (N,), world poses (N, 3)) at every received odometry stamp from the first
+        keyframe on: the latest keyframe at or before the stamp, moved by the odometry since."""
+        kf_t, kf_pose = self.keyframes(robot)
+        r = self._robots[int(robot)]
+        stamps = np.asarray(r.stamps)
+        if kf_t.size == 0:
+            return np.zeros(0), np.zeros((0, 3))
+        keep = stamps >= kf_t[0]
+        stamps = stamps[keep]
+        odom = np.asarray(r.poses)[keep]
+        k = np.searchsorted(kf_t, stamps, side="right") - 1
+        kf_odom = np.asarray(r.kf_poses)[k]
+        poses = g.compose(kf_pose[k], g.compose(g.inverse(kf_odom), odom))
+        return stamps, poses
+
+    def counts(self) -> dict[str, Any]:
+        """Accepted and refused measurements, duplicates ignored, solves, keyframes."""
+        return {
+            "accepted": dict(self.accepted),
+            "rejected": dict(sorted(self.rejected.items())),
+            "duplicates": self.duplicates,
+            "solves": self.solves,
+            "keyframes": {r: len(v.kf_stamps) for r, v in self._robots.items()},
+            "pending": len(self._pending),
+        }
+
+
+def _kind(m: Measurement) -> str:
+    if isinstance(m, Odometry):
+        return "odometry"
+    return "landmark" if isinstance(m, LandmarkReading) else "robot"
+
+
+def _same(a: Measurement, b: Measurement) -> bool:
+    if type(a) is not type(b):
+        return False
+    for name in a.__dataclass_fields__:
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            if not np.array_equal(np.asarray(x), np.asarray(y)):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+def _xy(ut: Any) -> np.ndarray:
+    m = ut.mean
+    return np.array([float(m.x), float(m.y)])
+
+
+def _pose(ut: Any) -> np.ndarray:
+    m = ut.mean
+    return np.array([float(m.x), float(m.y), float(m.theta)])
