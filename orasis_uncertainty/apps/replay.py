@@ -2,6 +2,12 @@
 
 ``replay DATASET_DIR --robot N [--offline] [--rate R] [--json PATH] [--figure PATH]``
 
+``replay DATASET_DIR --robots 1,2,3,4,5 --offline [--json PATH] [--figure PATH]
+[--batch-reference]``: the cooperative replay (``apps.replay_fleet``): every robot's stream,
+robot-robot readings included, in stamp order into one fleet estimator; the JSON keeps the
+single-robot keys per robot (``per_robot``) and adds ``robot_rmse_m`` and ``cooperative``.
+Offline only for now.
+
 Both modes build one message stream from the dataset (:func:`build_stream`):
 
 - ``odometry`` (geometry_msgs/PoseWithCovarianceStamped, pose of base in odom): the
@@ -53,6 +59,11 @@ from typing import Any
 import numpy as np
 
 from orasis_uncertainty.apps.cli import HelpFormatter, description
+from orasis_uncertainty.apps.replay_fleet import (
+    ONLINE_MISSING,
+    format_fleet_summary,
+    run_fleet_offline,
+)
 from orasis_uncertainty.apps.replay_runners import (
     fill_message,
     node_parameters,
@@ -61,6 +72,7 @@ from orasis_uncertainty.apps.replay_runners import (
 )
 from orasis_uncertainty.blas import bound_blas_threads
 from orasis_uncertainty.datasets import mrclam
+from orasis_uncertainty.datasets.mrclam_fleet import build_fleet_stream
 from orasis_uncertainty.datasets.mrclam_stream import (
     ANCHOR_VARIANCE,
     DEFAULT_BEARING_CORRELATION_TIME,
@@ -193,6 +205,13 @@ def main(argv: list[str] | None = None) -> int:
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--robot", type=int, metavar="N", help="replay this robot (1-5)")
     which.add_argument(
+        "--robots",
+        type=str,
+        metavar="N,M,...",
+        help="cooperative replay of these robots (e.g. 1,2,3,4,5) into one shared map, their "
+        "robot-robot readings included (needs --offline for now)",
+    )
+    which.add_argument(
         "--calibrate",
         type=int,
         nargs="*",
@@ -307,10 +326,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"replay: {exc}", file=sys.stderr)
             return 2
         return 0
+    robots = _parse_robots(args)
+    if isinstance(robots, str):
+        print(f"replay: {robots}", file=sys.stderr)
+        return 2
     try:
         options = ReplayOptions(
             dataset=args.dataset,
-            robot=args.robot,
+            robot=args.robot if robots is None else robots[0] if robots else 1,
             start=args.start,
             duration=args.duration,
             odom_period=args.odom_period,
@@ -325,6 +348,8 @@ def main(argv: list[str] | None = None) -> int:
             if args.window_resolve_iterations == 0
             else args.window_resolve_iterations,
         )
+        if robots is not None:
+            return _cooperative(build_fleet_stream(options, robots), args)
         stream = build_stream(options)
     except ValueError as exc:
         print(f"replay: {exc}", file=sys.stderr)
@@ -346,6 +371,40 @@ def main(argv: list[str] | None = None) -> int:
 
         try:
             plotting.replay_figure(result, summary, args.figure)
+        except ImportError as exc:
+            print(f"replay: no figure: {exc}", file=sys.stderr)
+            return 1
+        print(f"figure: {args.figure}")
+    return 0
+
+
+def _parse_robots(args: argparse.Namespace) -> list[int] | str | None:
+    """The robots of ``--robots`` (None without it), or the message refusing them."""
+    if args.robots is None:
+        return None
+    if not args.offline:
+        return ONLINE_MISSING
+    try:
+        return [int(v) for v in args.robots.split(",") if v.strip()]
+    except ValueError:
+        return f"--robots: not robot numbers: {args.robots!r}"
+
+
+def _cooperative(fleet: Any, args: argparse.Namespace) -> int:
+    """The cooperative replay's output: table, JSON, figure."""
+    summary = run_fleet_offline(
+        fleet, batch_reference=args.batch_reference, progress=not args.quiet
+    )
+    print(format_fleet_summary(summary))
+    public = {k: v for k, v in summary.items() if not k.startswith("_")}
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(public, indent=2, default=_json_default) + "\n")
+    if args.figure:
+        from orasis_uncertainty.evaluation.fleet_plotting import fleet_figure
+
+        try:
+            fleet_figure(fleet, summary, args.figure)
         except ImportError as exc:
             print(f"replay: no figure: {exc}", file=sys.stderr)
             return 1

@@ -273,6 +273,11 @@ class FleetEstimator:
         self._next_solve: float | None = None
         self.accepted: dict[str, int] = {"odometry": 0, "landmark": 0, "robot": 0}
         self.rejected: dict[str, int] = {}
+        self.accepted_by_robot: dict[int, dict[str, int]] = {
+            int(r): {"odometry": 0, "landmark": 0, "robot": 0} for r in config.robots
+        }
+        #: the refusals by the robot whose measurement it was
+        self.rejected_by_robot: dict[int, dict[str, int]] = {int(r): {} for r in config.robots}
         self.duplicates = 0
         self.solves = 0
         for r in config.robots:
@@ -307,7 +312,7 @@ class FleetEstimator:
                     f"odometry of robot {m.robot}: a second message at stamp {m.stamp}"
                 )
             if robot.kf_stamps and m.stamp <= robot.kf_stamps[-1]:
-                self._count("late")
+                self._count("late", m.robot)
                 self._seen[key] = m
                 return True
         self._seen[key] = m
@@ -359,8 +364,10 @@ class FleetEstimator:
                 raise FleetInputError(f"robot {m.robot} cannot read itself")
         return int(m.robot), int(m.seq)
 
-    def _count(self, reason: str) -> None:
+    def _count(self, reason: str, robot: int) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        mine = self.rejected_by_robot[int(robot)]
+        mine[reason] = mine.get(reason, 0) + 1
 
     # ------------------------------------------------------------------ applying
     def _apply(self, until: float) -> None:
@@ -384,6 +391,7 @@ class FleetEstimator:
         if not robot.kf_stamps or m.stamp >= robot.kf_stamps[-1] + self.config.keyframe_period:
             self._keyframe(m.robot, float(m.stamp))
         self.accepted["odometry"] += 1
+        self.accepted_by_robot[m.robot]["odometry"] += 1
 
     def _keyframe(self, r: int, t: float) -> str | None:
         """The name of robot r's keyframe at ``t`` (made now if ``t`` is after its last one);
@@ -439,7 +447,7 @@ class FleetEstimator:
     def _apply_landmark(self, m: LandmarkReading) -> None:
         kf = self._keyframe(m.robot, float(m.stamp))
         if kf is None:
-            self._count("late")
+            self._count("late", m.robot)
             return
         pose = self._predicted_pose(m.robot, float(m.stamp))
         known = self._landmarks.get(m.landmark)
@@ -451,11 +459,12 @@ class FleetEstimator:
             kf, m.landmark, _point_relation(np.asarray(m.point), cov), stamp=float(m.stamp)
         )
         if not result.accepted:
-            self._count(str(result.reason or "gate"))
+            self._count(str(result.reason or "gate"), m.robot)
             return
         if known is None and pose is not None:
             self._landmarks[m.landmark] = g.transform_points(pose, np.asarray(m.point)[None, :])[0]
         self.accepted["landmark"] += 1
+        self.accepted_by_robot[m.robot]["landmark"] += 1
 
     def _apply_robot(self, m: RobotReading) -> None:
         t = float(m.stamp)
@@ -464,7 +473,7 @@ class FleetEstimator:
         for r in (m.robot, observed):
             robot = self._robots[r]
             if robot.odometry_at(t) is None or (robot.kf_stamps and t < robot.kf_stamps[-1]):
-                self._count("late")
+                self._count("late", m.robot)
                 return
         kf_a = self._keyframe(m.robot, t)
         kf_b = self._keyframe(observed, t)
@@ -483,9 +492,10 @@ class FleetEstimator:
             kf_a, target, _point_relation(np.asarray(m.point), cov), stamp=t
         )
         if not result.accepted:
-            self._count(str(result.reason or "gate"))
+            self._count(str(result.reason or "gate"), m.robot)
             return
         self.accepted["robot"] += 1
+        self.accepted_by_robot[m.robot]["robot"] += 1
 
     def _solve(self) -> None:
         """Re-solve the map and refresh the predictions (the landmarks, each robot's latest

@@ -1,0 +1,160 @@
+"""The cooperative replay: ``replay DATASET --robots 1,2,3,4,5 --offline``.
+
+Every robot's stream (``datasets.mrclam_fleet``: odometry, landmark readings, robot-robot
+readings) goes in stamp order into one :class:`~orasis_uncertainty.estimation.fleet.
+FleetEstimator` in this process; the shared map and every robot's trajectory are then
+evaluated per robot with the single-robot figures (``evaluation.mrclam_fleet``). The online
+mode (one estimator node per robot over DDS) is not built yet: :data:`ONLINE_MISSING` says
+what is missing.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from orasis_uncertainty.datasets.mrclam_fleet import FleetStream, fleet_config
+from orasis_uncertainty.estimation.fleet import FleetEstimator
+from orasis_uncertainty.evaluation import metrics as ev
+from orasis_uncertainty.evaluation.mrclam_evaluation import batch_summary, evaluate
+from orasis_uncertainty.evaluation.mrclam_fleet import (
+    fleet_batch_reference,
+    fleet_summary,
+    robot_batch,
+    robot_results,
+)
+
+__all__ = ["ONLINE_MISSING", "format_fleet_summary", "run_fleet_offline"]
+
+ONLINE_MISSING = (
+    "--robots needs --offline: the online cooperative mode (one estimator node per robot "
+    "exchanging its measurements over DDS) is not built yet; the estimator node has no fleet "
+    "mode (measurement topics with (robot, sequence) ids, a catch-up history for late joiners)"
+)
+
+
+def run_fleet_offline(
+    fs: FleetStream, batch_reference: bool = False, progress: bool = True
+) -> dict[str, Any]:
+    """Feed every measurement to one FleetEstimator and evaluate it; the summary (JSON)."""
+    config = fleet_config(fs)
+    est = FleetEstimator(config)
+    started = time.monotonic()
+    last = started
+    total = len(fs.measurements)
+    for done, m in enumerate(fs.measurements, start=1):
+        est.add(m)
+        now = time.monotonic()
+        if progress and (now - last >= 2.0 or done == total):
+            last = now
+            print(
+                f"[replay fleet] {done}/{total} measurements ({100.0 * done / total:.0f} %), "
+                f"{now - started:.1f} s",
+                file=sys.stderr,
+                flush=True,
+            )
+    names, means, cov = est.landmark_map()
+    trajectories = {r: est.trajectory(r) for r in fs.robots}
+    run_time = time.monotonic() - started
+    results = robot_results(
+        fs,
+        (names, means, cov),
+        trajectories,
+        (est.rejected_by_robot, est.accepted_by_robot),
+        run_time,
+    )
+    batch = None
+    if names:
+        # initial values: the estimator's solution (the same values a GTSAM comparison would
+        # start from); from dead reckoning Gauss-Newton takes hundreds of iterations here
+        initial = (
+            {r: _pose_lookup(*est.keyframes(r)) for r in fs.robots},
+            {n: means[k] for k, n in enumerate(names)},
+        )
+        batch = fleet_batch_reference(fs, config, initial=initial)
+    per_robot: dict[str, Any] = {}
+    for r in fs.robots:
+        rb = robot_batch(fs, batch, r) if batch is not None else None
+        summary = evaluate(results[r], rb)
+        summary["robot_rmse_m"] = summary.get("estimator_trajectory_rmse_m", float("nan"))
+        summary["cooperative"] = True
+        summary["robot_readings"] = fs.robot_counts[r]
+        if batch_reference and rb is not None:
+            summary["batch_reference"] = batch_summary(fs.streams[r], results[r], rb)
+        per_robot[str(r)] = summary
+    world_err = [float(np.hypot(*(means[k] - fs.truth[n]))) for k, n in enumerate(names)]
+    out: dict[str, Any] = {
+        "dataset": str(fs.options.dataset),
+        "robots": list(fs.robots),
+        "mode": "offline",
+        "cooperative": True,
+        "run_time_s": run_time,
+        "landmark_rmse_m": ev.rmse(world_err),
+        "landmarks_seen": len(names),
+        "robot_rmse_m": {str(r): per_robot[str(r)]["robot_rmse_m"] for r in fs.robots},
+        "counts": est.counts(),
+        "per_robot": per_robot,
+    }
+    if batch_reference:
+        out["batch_reference"] = fleet_summary(batch, fs.truth)
+        if batch is not None:
+            diff = [
+                float(np.hypot(*(means[names.index(n)] - batch.means[k])))
+                for k, n in enumerate(batch.names)
+                if n in names
+            ]
+            out["batch_reference"]["estimator_minus_batch_rms_m"] = ev.rmse(diff)
+    out["_results"] = results
+    out["_trajectories"] = trajectories
+    out["_map"] = (names, means, cov)
+    return out
+
+
+def _pose_lookup(stamps: np.ndarray, poses: np.ndarray):
+    """A function of stamps giving the poses at those (keyframe) stamps."""
+
+    def at(t: np.ndarray) -> np.ndarray:
+        idx = np.clip(np.searchsorted(stamps, t), 0, stamps.size - 1)
+        if not np.array_equal(stamps[idx], t):
+            raise ValueError("batch initial values: a batch pose stamp is not a keyframe stamp")
+        return poses[idx]
+
+    return at
+
+
+def format_fleet_summary(summary: dict[str, Any]) -> str:
+    """A table: one line per robot, then the fleet's map."""
+    lines = [
+        f"MRCLAM cooperative replay: robots {','.join(map(str, summary['robots']))} "
+        f"({summary['mode']}), {summary['run_time_s']:.1f} s",
+        f"{'robot':<6}{'landmarks':>10}{'RMSE [m]':>10}{'mean NEES':>11}{'band (shared)':>18}"
+        f"{'verdict':>9}{'robot RMSE [m]':>16}{'batch RMSE [m]':>16}",
+    ]
+    for r, s in summary["per_robot"].items():
+        band = s.get("nees_band_shared", [float("nan")] * 2)
+        b = s.get("batch_reference", {})
+        lines.append(
+            f"{r:<6}{s['landmarks_seen']:>10}{s['landmark_rmse_m']:>10.3f}{s['mean_nees']:>11.2f}"
+            f"{f'[{band[0]:.2f}, {band[1]:.2f}]':>18}{s.get('nees_verdict', 'none'):>9}"
+            f"{s['robot_rmse_m']:>16.3f}{b.get('landmark_rmse_m', float('nan')):>16.3f}"
+        )
+    lines.append(
+        f"shared map: {summary['landmarks_seen']} landmarks, "
+        f"RMSE {summary['landmark_rmse_m']:.3f} m"
+    )
+    c = summary["counts"]
+    lines.append(
+        f"accepted {c['accepted']}, refused {c['rejected']}, duplicates {c['duplicates']}, "
+        f"solves {c['solves']}, keyframes {c['keyframes']}"
+    )
+    if "batch_reference" in summary:
+        b = summary["batch_reference"]
+        lines.append(
+            f"batch optimum: landmark RMSE {b.get('landmark_rmse_m', float('nan')):.3f} m, gated "
+            f"{b.get('gated')}, estimator {b.get('estimator_minus_batch_rms_m', float('nan')):.3f}"
+            " m RMS from it"
+        )
+    return "\n".join(lines)
