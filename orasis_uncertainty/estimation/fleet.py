@@ -35,8 +35,10 @@ Re-observations and robot-robot readings are gated by the store (``gate_probabil
 gated reading is counted, not kept.
 
 Order: measurements are buffered and applied in stamp order (odometry before readings at one
-stamp, then robot, then sequence) once every robot's received odometry has reached their
-stamp (the watermark), so that any interleaving of the robots' streams builds the same map;
+stamp, then robot, then sequence) once every robot's received odometry has passed their
+stamp (the watermark: each robot's stream is taken to be in order, so its readings of a stamp
+have all arrived once its odometry is beyond it), so that any interleaving of the robots'
+streams builds the same map;
 :meth:`FleetEstimator.flush` applies everything still buffered (the end of a run). A reading
 older than a keyframe already made for its robot cannot be placed any more (its keyframe would
 split an odometry relation already in the store): it is counted as ``late`` and not used.
@@ -323,7 +325,7 @@ class FleetEstimator:
             robot.covs.insert(i, np.asarray(m.cov, dtype=float).copy())
         kind = _KIND_ORDER[_kind(m)]
         heapq.heappush(self._pending, (float(m.stamp), kind, m.robot, m.seq, m))
-        self._apply(self._watermark())
+        self._apply(self._watermark(), strict=True)
         return True
 
     def flush(self) -> None:
@@ -370,8 +372,12 @@ class FleetEstimator:
         mine[reason] = mine.get(reason, 0) + 1
 
     # ------------------------------------------------------------------ applying
-    def _apply(self, until: float) -> None:
-        while self._pending and self._pending[0][0] <= until:
+    def _apply(self, until: float, strict: bool = False) -> None:
+        """Apply the buffered measurements stamped before ``until`` (or at it, unless
+        ``strict``), in stamp order."""
+        while self._pending and (
+            self._pending[0][0] < until or (not strict and self._pending[0][0] == until)
+        ):
             stamp, _kind, _robot, _seq, m = heapq.heappop(self._pending)
             self._applied_until = max(self._applied_until, stamp)
             if isinstance(m, Odometry):
