@@ -66,13 +66,13 @@ def test_the_help_shows_the_defaults(tool, option, default, capsys):
 
 def test_replay_usage_shows_the_robot_as_required(capsys):
     usage = " ".join(_help(MAINS["replay"], capsys).split("\n\n")[0].split())
-    assert "(--robot N | --calibrate [ROBOT ...])" in usage
+    assert "(--robot N | --robots N,M,... | --calibrate [ROBOT ...])" in usage
     from orasis_uncertainty.apps.replay import main
 
     with pytest.raises(SystemExit) as done:
         main([str(REPO_ROOT)])
     assert done.value.code == 2
-    assert "one of the arguments --robot --calibrate is required" in capsys.readouterr().err
+    assert "one of the arguments --robot --robots --calibrate is required" in capsys.readouterr().err
 
 
 def test_report_writes_outside_the_source_tree_by_default():
