@@ -72,7 +72,8 @@ def test_replay_usage_shows_the_robot_as_required(capsys):
     with pytest.raises(SystemExit) as done:
         main([str(REPO_ROOT)])
     assert done.value.code == 2
-    assert "one of the arguments --robot --robots --calibrate is required" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "one of the arguments --robot --robots --calibrate is required" in err
 
 
 def test_report_writes_outside_the_source_tree_by_default():
