@@ -320,12 +320,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         args.window_resolve_iterations = args.deprecated_resolve_iterations
     if args.calibrate is not None:
-        try:
-            print(calibrate(args.dataset, args.calibrate or None))
-        except ValueError as exc:
-            print(f"replay: {exc}", file=sys.stderr)
-            return 2
-        return 0
+        return _calibrate(args)
     robots = _parse_robots(args)
     if isinstance(robots, str):
         print(f"replay: {robots}", file=sys.stderr)
@@ -375,6 +370,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"replay: no figure: {exc}", file=sys.stderr)
             return 1
         print(f"figure: {args.figure}")
+    return 0
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    """``--calibrate``: refit the models and print the checks."""
+    try:
+        print(calibrate(args.dataset, args.calibrate or None))
+    except ValueError as exc:
+        print(f"replay: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 
