@@ -222,14 +222,30 @@ class Soak:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--minutes", type=float, default=30.0, help="run time (default 30)")
-    ap.add_argument("--load", type=float, default=2.0, help="multiple of the nominal rates")
-    ap.add_argument("--per-step", type=int, default=5, help="observations per odometry step")
-    ap.add_argument("--hostile", type=float, default=0.05, help="share of hostile messages")
-    ap.add_argument("--report", type=float, default=60.0, help="seconds between reports")
-    ap.add_argument("--domain", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", "77")))
-    ap.add_argument("--seed", type=int, default=13)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0].replace("\n", " "),
+        epilog="Exit code 0 when the node kept every beacon, counted no time jump and no "
+        "internal error, and exited 0 with its map saved; 1 otherwise.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    ap.add_argument("--minutes", type=float, default=30.0, help="run time [min]")
+    ap.add_argument(
+        "--load", type=float, default=2.0, help="multiple of the nominal rates (1 = a 10 Hz robot)"
+    )
+    ap.add_argument(
+        "--per-step", type=int, default=5, help="observations per odometry step (at --load 1)"
+    )
+    ap.add_argument(
+        "--hostile", type=float, default=0.05, help="share of the observations that are hostile"
+    )
+    ap.add_argument("--report", type=float, default=60.0, help="seconds between report rows")
+    ap.add_argument(
+        "--domain",
+        type=int,
+        default=int(os.environ.get("ROS_DOMAIN_ID", "77")),
+        help="ROS_DOMAIN_ID of the node and the script ($ROS_DOMAIN_ID if set, else 77)",
+    )
+    ap.add_argument("--seed", type=int, default=13, help="seed of the noise and hostile draws")
     args = ap.parse_args(argv)
 
     import rclpy
@@ -337,6 +353,7 @@ def main(argv: list[str] | None = None) -> int:
             proc.kill()
             code = -9
         executor.shutdown(timeout_sec=1.0)
+        spinner.join(timeout=5.0)  # a thread left spinning aborts the interpreter at exit
         node.destroy_node()
         rclpy.try_shutdown(context=context)
     v = soak.values
