@@ -10,8 +10,8 @@ module. (A private attribute read on an *instance*, ``obj._x``, has no static ty
 is not checked.)
 
 Known violations are pinned as strict xfails, each its own case: they turn the test red once
-they are fixed, and the xfail must then be removed (the demo / demo runner one was fixed and
-is a plain test now).
+they are fixed, and the xfail must then be removed (the store / persistence and the demo /
+demo runner ones were fixed and are plain tests now).
 """
 
 from __future__ import annotations
@@ -21,8 +21,6 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-
-import pytest
 
 PACKAGE = "orasis_uncertainty"
 PACKAGE_DIR = Path(__file__).resolve().parent.parent / PACKAGE
@@ -297,11 +295,6 @@ def test_imports_respect_the_layers_without_cycles_or_private_reads():
     assert not rest, "\n" + _report(rest)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="mapping/store <-> mapping/persistence: an import cycle, and persistence reads "
-    "store privates (being fixed by the store's public state API); remove this xfail then",
-)
 def test_store_and_persistence_are_layered():
     found = [f for f in _all_findings() if _known(f, STORE_PERSISTENCE)]
     assert not found, "\n" + _report(found)

@@ -21,11 +21,17 @@ a time, so beyond the store it needs about one encoded copy of its largest covar
 
 Paths are opened as paths (never as ``file:`` URIs, so ``#``, ``?`` and ``%`` are ordinary
 characters). A load opens the file read-only in effect (``PRAGMA query_only``), never
-changes it, and validates what it reads (:func:`load_store`): the schema, the frame names,
-every array finite and of the right shape, the poses rigid transforms, the joint covariance
-blocks symmetric and positive definite (gauge frame and the rotation of position-only frames
-excepted), the factors' information symmetric positive semi-definite; anything else is a
+changes it, and validates what it reads (:func:`load_store`): the schema and the encoding
+here, then everything else by ``TransformStore.from_state`` (the frame names, every array
+finite and of the right shape, the poses rigid transforms, the joint covariance blocks
+symmetric and positive definite (gauge frame and the rotation of position-only frames
+excepted), the factors' information symmetric positive semi-definite); anything else is a
 ValueError naming the defect.
+
+The store is reached only through its public state API (``state()`` / ``from_state``, the
+values of ``store_state``). This module does not import the store (the store imports it for
+``save`` / ``load``): the class :func:`load_store` builds is registered by the store module
+(:func:`register_store_class`).
 """
 
 from __future__ import annotations
@@ -36,17 +42,29 @@ import json
 import os
 import sqlite3
 import tempfile
-from collections.abc import Iterator
+from dataclasses import fields
 from typing import Any
 
 import numpy as np
 
+from orasis_uncertainty.mapping.store_state import (
+    ComponentState,
+    FactorState,
+    FrameState,
+    StoreSettings,
+    StoreState,
+)
+
 __all__ = [
     "SCHEMA_VERSION",
     "load_store",
+    "read_state",
+    "register_store_class",
     "remove_stale_temporaries",
     "save_store",
+    "states_equal",
     "store_state",
+    "write_state",
 ]
 
 SCHEMA_VERSION = 1
@@ -95,71 +113,42 @@ def _decode(b: bytes | None) -> np.ndarray | None:
     return np.load(io.BytesIO(b), allow_pickle=False)
 
 
-def _component_rows(store: Any, copy: bool) -> Iterator[dict]:
-    """One dict per component (arrays copied, or views of the store's when not ``copy``)."""
-    D = store._g.dof if store._g is not None else 0
-
-    def own(a: np.ndarray | None) -> np.ndarray | None:
-        return None if a is None else (a.copy() if copy else a)
-
-    for c in store._components():
-        n = c.size
-        yield {
-            "anchor": c.anchor,
-            "prior_mode": c.prior_mode,
-            "dirty": bool(c.dirty),
-            "updates": int(c.updates_since_normalize),
-            "nodes": list(c.nodes),
-            "T": own(c.T[:n]),
-            "P": own(c.P[: n * D, : n * D]),
-            "point": own(c.point[:n]),
-            "prior_nodes": list(c.prior_nodes),
-            "prior_T": own(c.prior_T),
-            "prior_P": own(c.prior_P),
-            "factors": list(c.factors),
-        }
+def _component_row(c: ComponentState) -> dict:
+    return {f.name: getattr(c, f.name) for f in fields(c)}
 
 
-def _frame_rows(store: Any) -> list[tuple[str, int, int, int]]:
-    cid = {id(c): i for i, c in enumerate(store._components())}
-    return [
-        (name, node, cid[id(store._node_comp[node])], store._node_comp[node].slot[node])
-        for name, node in store._names.items()
-    ]
+def _factor_row(f: FactorState) -> tuple:
+    return (f.fid, f.parent, f.child, f.kind, f.Z, f.info, f.source, f.stamp)
 
 
-def _factor_rows(store: Any, copy: bool) -> Iterator[tuple]:
-    for f in store._factors.values():
-        Z, info = (f.Z.copy(), f.info.copy()) if copy else (f.Z, f.info)
-        yield (f.fid, f.parent, f.child, f.kind, Z, info, f.source, f.stamp)
-
-
-def _store_meta(store: Any) -> dict:
+def _state_meta(state: StoreState) -> dict:
+    s = state.settings
     return {
-        "dim": store._dim,
-        "fixed_dim": store._fixed_dim,
-        "gate_probability": store.gate_probability,
-        "auto_solve": store.auto_solve,
-        "history": store.history,
-        "window": store.window,
-        "resolve_every": store.resolve_every,
-        "window_step": store.window_step,
-        "resolve_iterations": store.resolve_iterations,
-        "max_iterations": store.max_iterations,
-        "tolerance": store.tolerance,
-        "next_node": store._next_node,
-        "next_factor": store._next_factor,
+        "dim": state.dim,
+        "fixed_dim": s.dim,
+        "gate_probability": s.gate_probability,
+        "auto_solve": s.auto_solve,
+        "history": s.history,
+        "window": s.window,
+        "resolve_every": s.resolve_every,
+        "window_step": s.window_step,
+        "resolve_iterations": s.resolve_iterations,
+        "max_iterations": s.max_iterations,
+        "tolerance": s.tolerance,
+        "next_node": state.next_node,
+        "next_factor": state.next_factor,
     }
 
 
 def store_state(store: Any) -> dict:
-    """The complete state of a store as plain Python / numpy values (what ``save`` writes;
-    two stores with equal states answer every query identically)."""
+    """The complete state of a store (``store.state()``) as plain Python / numpy values: what
+    ``save`` writes; two stores with equal states answer every query identically."""
+    state = store.state()
     return {
-        "meta": _store_meta(store),
-        "frames": _frame_rows(store),
-        "components": list(_component_rows(store, copy=True)),
-        "factors": list(_factor_rows(store, copy=True)),
+        "meta": _state_meta(state),
+        "frames": [(f.name, f.node, f.component, f.slot) for f in state.frames],
+        "components": [_component_row(c) for c in state.components],
+        "factors": [_factor_row(f) for f in state.factors],
     }
 
 
@@ -224,7 +213,13 @@ def remove_stale_temporaries(path: str | os.PathLike) -> list[str]:
 
 
 def save_store(store: Any, path: str | os.PathLike) -> None:
-    """Write ``store`` to ``path`` atomically (temp file in the same folder, then rename).
+    """Write ``store`` (its ``state()``, taken without copies) to ``path`` atomically: see
+    :func:`write_state`."""
+    write_state(store.state(copy=False), path)
+
+
+def write_state(state: StoreState, path: str | os.PathLike) -> None:
+    """Write a store's state to ``path`` atomically (temp file in the same folder, then rename).
 
     Raises ValueError for an empty path or a missing folder, OSError / sqlite3.Error when the
     folder cannot be written; the previous file at ``path`` is then unchanged.
@@ -242,18 +237,15 @@ def save_store(store: Any, path: str | os.PathLike) -> None:
         try:
             con.executescript(_SCHEMA)
             with con:
-                meta = {"format": _FORMAT, "schema_version": SCHEMA_VERSION, **_store_meta(store)}
+                meta = {"format": _FORMAT, "schema_version": SCHEMA_VERSION, **_state_meta(state)}
                 con.executemany(
                     "INSERT INTO meta VALUES (?, ?)", [(k, _meta_text(v)) for k, v in meta.items()]
                 )
                 con.executemany(
                     "INSERT INTO frames VALUES (?, ?, ?, ?, ?)",
-                    [
-                        (i, node, name, cid, slot)
-                        for i, (name, node, cid, slot) in enumerate(_frame_rows(store))
-                    ],
+                    [(i, f.node, f.name, f.component, f.slot) for i, f in enumerate(state.frames)],
                 )
-                for cid, c in enumerate(_component_rows(store, copy=False)):
+                for cid, c in enumerate(map(_component_row, state.components)):
                     con.execute(
                         "INSERT INTO components VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                         (
@@ -272,7 +264,9 @@ def save_store(store: Any, path: str | os.PathLike) -> None:
                             json.dumps(c["factors"]),
                         ),
                     )
-                for fid, parent, child, kind, Z, info, source, stamp in _factor_rows(store, False):
+                for fid, parent, child, kind, Z, info, source, stamp in map(
+                    _factor_row, state.factors
+                ):
                     con.execute(
                         "INSERT INTO factors VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                         (fid, parent, child, kind, _encode(Z), _encode(info), source, stamp),
@@ -300,31 +294,15 @@ class _Invalid(ValueError):
     """A defect of a file being loaded (turned into the ValueError naming the file)."""
 
 
-def _array(
-    b: Any,
-    what: str,
-    shape: tuple[int | None, ...] | None,
-    dtype: Any = np.float64,
-    finite: bool = True,
-):
-    """Decode a blob and check its dtype, shape (None: any length / any shape) and
-    finiteness."""
+def _blob(b: Any, what: str) -> np.ndarray:
+    """Decode an array blob (its dtype, shape and values are checked by ``from_state``)."""
     if not isinstance(b, bytes):
         raise _Invalid(f"{what}: not an array blob")
     try:
         a = _decode(b)
     except (ValueError, OSError, EOFError) as exc:
         raise _Invalid(f"{what}: unreadable array ({exc})") from None
-    if a is None or a.dtype != dtype:
-        raise _Invalid(f"{what}: expected a {dtype.__name__} array")
-    if shape is not None and a.ndim != len(shape):
-        raise _Invalid(f"{what}: expected {len(shape)} dimensions, got shape {a.shape}")
-    if shape is not None and any(
-        want is not None and got != want for got, want in zip(a.shape, shape, strict=True)
-    ):
-        raise _Invalid(f"{what}: shape {a.shape}, expected {shape}")
-    if finite and dtype is np.float64 and not np.isfinite(a).all():
-        raise _Invalid(f"{what}: not finite")
+    assert a is not None  # a blob decodes to an array
     return a
 
 
@@ -338,64 +316,35 @@ def _int_list(text: Any, what: str) -> list[int]:
     return v
 
 
-def _check_poses(T: np.ndarray, what: str) -> None:
-    """Homogeneous rigid transforms: last row (0, .., 0, 1), rotation orthonormal, det +1."""
-    n = T.shape[-1]
-    bottom = np.zeros(n)
-    bottom[-1] = 1.0
-    if not np.array_equal(T[:, -1, :], np.broadcast_to(bottom, (T.shape[0], n))):
-        raise _Invalid(f"{what}: not homogeneous transforms")
-    R = T[:, :-1, :-1]
-    err = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(n - 1)).max(initial=0.0)
-    if err > 1e-6 or (T.shape[0] and np.linalg.det(R).min() <= 0.0):
-        raise _Invalid(f"{what}: rotations are not orthonormal (error {err:.3g})")
+#: The class :func:`load_store` builds (``from_state``); ``mapping.store`` registers
+#: ``TransformStore`` when it is imported.
+_store_class: Any = None
 
 
-def _check_covariance(P: np.ndarray, keep: np.ndarray, what: str) -> None:
-    """Symmetric, and positive definite on the dims ``keep`` (zero covariance elsewhere is
-    allowed: the gauge frame, the rotation of position-only frames)."""
-    scale = float(np.abs(P).max(initial=0.0))
-    if float(np.abs(P - P.T).max(initial=0.0)) > 1e-9 * scale + 1e-300:
-        raise _Invalid(f"{what}: not symmetric")
-    sub = P[np.ix_(keep, keep)]
-    if sub.size:
-        try:
-            np.linalg.cholesky(sub)
-        except np.linalg.LinAlgError:
-            raise _Invalid(f"{what}: not positive definite") from None
-
-
-def _check_component_covariance(c: Any, names: dict, keyframe_prefix: str, what: str) -> None:
-    """The joint covariance of a component: finite except the unknown (NaN) blocks a
-    window's solve leaves between hidden keyframes (their dims x their dims, nothing else),
-    symmetric and positive definite on the known dims (gauge frame and the rotation of
-    position-only frames excepted)."""
-    D, n = c.g.dof, c.size
-    P = c.P[: n * D, : n * D]
-    unknown = np.isnan(np.diagonal(P))
-    hidden = np.repeat([names[nd].startswith(keyframe_prefix) for nd in c.nodes], D)
-    if (unknown & ~hidden).any():
-        raise _Invalid(f"{what} covariance: not finite")
-    nan = np.isnan(P)
-    if not np.array_equal(nan, np.outer(unknown, unknown)) or np.isinf(P).any():
-        raise _Invalid(f"{what} covariance: not finite")
-    keep = ~c.frozen_mask().ravel() & ~unknown
-    keep[c.dims(c.anchor)] = False
-    _check_covariance(np.where(nan, 0.0, P), keep, f"{what} covariance")
-
-
-def _check_information(info: np.ndarray, what: str) -> None:
-    scale = float(np.abs(info).max(initial=0.0))
-    if float(np.abs(info - info.T).max(initial=0.0)) > 1e-9 * scale + 1e-300:
-        raise _Invalid(f"{what}: not symmetric")
-    if info.size and np.linalg.eigvalsh(0.5 * (info + info.T))[0] < -1e-9 * scale:
-        raise _Invalid(f"{what}: not positive semi-definite")
+def register_store_class(cls: Any) -> None:
+    """Make ``cls`` (a class with ``from_state(StoreState)``) the one :func:`load_store`
+    builds. The store module registers ``TransformStore`` when it is imported (importing this
+    package imports it)."""
+    global _store_class
+    _store_class = cls
 
 
 def load_store(path: str | os.PathLike):
     """Read a store written by :func:`save_store`; ValueError naming the file and the defect
     if it is not one or does not pass the checks of the module docstring. The file is opened
     as a path, for reading only, and left unchanged."""
+    if _store_class is None:
+        raise RuntimeError("load_store: no store class registered (import mapping.store)")
+    return _load(path, _store_class.from_state)
+
+
+def read_state(path: str | os.PathLike) -> StoreState:
+    """The state a file written by :func:`write_state` holds, as read (ValueError naming the
+    file if it is not one; the values themselves are checked by ``from_state``)."""
+    return _load(path, lambda state: state)
+
+
+def _load(path: str | os.PathLike, build: Any) -> Any:
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise ValueError(f"path: no such file {path!r}")
@@ -412,7 +361,11 @@ def load_store(path: str | os.PathLike):
         raise ValueError(f"path: cannot open {path!r} ({exc})") from None
     try:
         con.execute("PRAGMA query_only = ON")
-        return _read_store(con)
+        state = _read_state(con)
+        try:
+            return build(state)
+        except ValueError as exc:
+            raise _Invalid(str(exc)) from None
     except _Invalid as exc:
         raise ValueError(f"path: {path!r} is not a saved TransformStore: {exc}") from None
     except (sqlite3.Error, KeyError, TypeError, IndexError, OverflowError) as exc:
@@ -423,12 +376,7 @@ def load_store(path: str | os.PathLike):
         con.close()
 
 
-def _read_store(con: sqlite3.Connection):
-    from orasis_uncertainty.mapping import pose_graph as pg
-    from orasis_uncertainty.mapping.frames import frame_name_error
-    from orasis_uncertainty.mapping.store import TransformStore
-    from orasis_uncertainty.mapping.store_core import KEYFRAME_PREFIX as _KEYFRAME_PREFIX
-
+def _read_state(con: sqlite3.Connection) -> StoreState:
     try:
         meta = {k: _meta_value(v) for k, v in con.execute("SELECT key, value FROM meta")}
     except (sqlite3.DatabaseError, ValueError, TypeError) as exc:
@@ -438,107 +386,70 @@ def _read_store(con: sqlite3.Connection):
     version = meta.get("schema_version")
     if version != SCHEMA_VERSION:
         raise _Invalid(f"schema version {version!r}; this code reads version {SCHEMA_VERSION}")
-    dim = meta["dim"]
-    if meta["fixed_dim"] not in (None, 2, 3) or dim not in (None, 2, 3):
-        raise _Invalid(f"dimension {dim!r}")
-    try:
-        store = TransformStore(
-            meta["fixed_dim"],
-            gate_probability=meta["gate_probability"],
-            auto_solve=meta["auto_solve"],
-            history=meta.get("history"),
-            window=meta.get("window", 0),
-            resolve_every=meta.get("resolve_every", 1),
-            window_step=meta.get("window_step"),
-            resolve_iterations=meta.get("resolve_iterations"),
-            max_iterations=meta["max_iterations"],
-            tolerance=meta["tolerance"],
-        )
-    except ValueError as exc:
-        raise _Invalid(f"settings: {exc}") from None
-    for key in ("next_node", "next_factor"):
-        if type(meta[key]) is not int or meta[key] < 0:
-            raise _Invalid(f"{key} {meta[key]!r}")
-    store._dim = dim
-    store._g = pg.Group(dim) if dim else None
-    store._next_node = meta["next_node"]
-    store._next_factor = meta["next_factor"]
-    comps: dict[int, pg.Component] = {}
+    settings = StoreSettings(
+        dim=meta["fixed_dim"],
+        gate_probability=meta["gate_probability"],
+        auto_solve=meta["auto_solve"],
+        history=meta.get("history"),
+        window=meta.get("window", 0),
+        resolve_every=meta.get("resolve_every", 1),
+        window_step=meta.get("window_step"),
+        resolve_iterations=meta.get("resolve_iterations"),
+        max_iterations=meta["max_iterations"],
+        tolerance=meta["tolerance"],
+    )
+    components: list[ComponentState] = []
+    index: dict[Any, int] = {}
     rows = con.execute(
         "SELECT cid, anchor, prior_mode, dirty, updates, nodes, T, P, point, prior_nodes, "
         "prior_T, prior_P, factors FROM components ORDER BY cid"
     ).fetchall()
-    if rows and store._g is None:
-        raise _Invalid("components without a dimension")
     for cid, anchor, mode, dirty, updates, nodes, T, P, point, pn, pT, pP, fids in rows:
         what = f"component {cid}"
-        g = store._g
-        assert g is not None  # refused above when rows exist without a dimension
-        node_list = _int_list(nodes, f"{what} nodes")
-        n, D, m = len(node_list), g.dof, g.n
-        c = pg.Component(g, capacity=max(1, n))
-        c.nodes = node_list
-        c.slot = {nd: s for s, nd in enumerate(c.nodes)}
-        if len(c.slot) != n or type(anchor) is not int or not 0 <= anchor < max(n, 1):
-            raise _Invalid(f"{what}: nodes or anchor")
-        c.T[:n] = _array(T, f"{what} poses", (n, m, m))
-        _check_poses(c.T[:n], f"{what} poses")
-        c.point[:n] = _array(point, f"{what} point flags", (n,), np.bool_)
-        c.P[: n * D, : n * D] = _array(P, f"{what} covariance", (n * D, n * D), finite=False)
-        c.anchor = anchor
-        if mode not in ("none", "map", "snapshot"):
-            raise _Invalid(f"{what}: prior mode {mode!r}")
-        c.prior_mode = mode
-        c.dirty = bool(dirty)
-        c.updates_since_normalize = int(updates)
-        c.prior_nodes = _int_list(pn, f"{what} prior nodes")
-        k = len(c.prior_nodes)
-        if pT is not None:
-            c.prior_T = _array(pT, f"{what} prior poses", (k, m, m))
-            _check_poses(c.prior_T, f"{what} prior poses")
-        if pP is not None:
-            c.prior_P = _array(pP, f"{what} prior covariance", (None, None))
-            _check_information(c.prior_P, f"{what} prior covariance")
-        c.factors = _int_list(fids, f"{what} factors")
-        comps[cid] = c
-    for _ord, node, name, cid, slot in con.execute(
-        "SELECT ord, node, name, cid, slot FROM frames ORDER BY ord"
-    ):
-        if not isinstance(name, str) or (
-            not name.startswith(_KEYFRAME_PREFIX) and frame_name_error(name) is not None
-        ):
-            raise _Invalid(f"frame name {name!r}")
-        comp = comps.get(cid)
-        if comp is None or comp.slot.get(node) != slot:
-            raise _Invalid(f"frame {name!r} is inconsistent with its component")
-        store._names[name] = node
-        store._node_name[node] = name
-        store._node_comp[node] = comp
-    if sum(c.size for c in comps.values()) != len(store._names):
-        raise _Invalid("components hold frames that have no name")
-    for cid, c in comps.items():
-        _check_component_covariance(c, store._node_name, _KEYFRAME_PREFIX, f"component {cid}")
-    D = store._g.dof if store._g is not None else 0
-    for fid, parent, child, kind, Z, info, source, stamp in con.execute(
-        "SELECT fid, parent, child, kind, Z, info, source, stamp FROM factors ORDER BY fid"
-    ):
-        what = f"factor {fid}"
-        if kind not in ("full", "partial", "point"):
-            raise _Invalid(f"{what}: kind {kind!r}")
-        z = _array(Z, f"{what} measurement", None)
-        r = D if kind != "point" else (store._g.dim if store._g is not None else 0)
-        inf = _array(info, f"{what} information", (r, r))
-        _check_information(inf, f"{what} information")
-        store._factors[fid] = pg.Factor(
-            fid=fid,
-            parent=parent,
-            child=child,
-            kind=kind,
-            Z=z,
-            info=inf,
-            source=source,
-            stamp=stamp,
+        index[cid] = len(components)
+        components.append(
+            ComponentState(
+                anchor=anchor,
+                prior_mode=mode,
+                dirty=dirty,
+                updates=updates,
+                nodes=_int_list(nodes, f"{what} nodes"),
+                T=_blob(T, f"{what} poses"),
+                P=_blob(P, f"{what} covariance"),
+                point=_blob(point, f"{what} point flags"),
+                prior_nodes=_int_list(pn, f"{what} prior nodes"),
+                prior_T=None if pT is None else _blob(pT, f"{what} prior poses"),
+                prior_P=None if pP is None else _blob(pP, f"{what} prior covariance"),
+                factors=_int_list(fids, f"{what} factors"),
+            )
         )
-    # hidden keyframes of an open sliding window, oldest first (insertion order kept)
-    store._keyframes = [n for n in store._names if n.startswith(_KEYFRAME_PREFIX)]
-    return store
+    frames = [
+        FrameState(name, node, index.get(cid, -1), slot)
+        for _ord, node, name, cid, slot in con.execute(
+            "SELECT ord, node, name, cid, slot FROM frames ORDER BY ord"
+        )
+    ]
+    factors = [
+        FactorState(
+            fid,
+            parent,
+            child,
+            kind,
+            _blob(Z, f"factor {fid} measurement"),
+            _blob(info, f"factor {fid} information"),
+            source,
+            stamp,
+        )
+        for fid, parent, child, kind, Z, info, source, stamp in con.execute(
+            "SELECT fid, parent, child, kind, Z, info, source, stamp FROM factors ORDER BY fid"
+        )
+    ]
+    return StoreState(
+        settings=settings,
+        dim=meta["dim"],
+        next_node=meta["next_node"],
+        next_factor=meta["next_factor"],
+        frames=frames,
+        components=components,
+        factors=factors,
+    )

@@ -99,6 +99,7 @@ from orasis_uncertainty.errors import NotConnectedError
 from orasis_uncertainty.geometry.se2 import SE2 as _SE2
 from orasis_uncertainty.geometry.se3 import SE3 as _SE3
 from orasis_uncertainty.mapping import factors as fg
+from orasis_uncertainty.mapping import persistence
 from orasis_uncertainty.mapping import pose_graph as pg
 from orasis_uncertainty.mapping.store_conversions import (
     relation_result,
@@ -394,17 +395,18 @@ class TransformStore(StoreWindow):
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str) -> None:
-        """Write the store to an SQLite file (atomic: a crash leaves the old file intact)."""
-        from orasis_uncertainty.mapping.persistence import save_store
-
-        save_store(self, path)
+        """Write the store to an SQLite file (atomic: a crash leaves the old file intact;
+        ``mapping.persistence``, from :meth:`state`)."""
+        persistence.save_store(self, path)
 
     @classmethod
     def load(cls, path: str) -> TransformStore:
-        """Read a store written by :meth:`save` (exact round trip)."""
-        from orasis_uncertainty.mapping.persistence import load_store
+        """Read a store written by :meth:`save` (exact round trip; :meth:`from_state` checks
+        what the file holds)."""
+        return persistence.load_store(path)
 
-        return load_store(path)
+
+persistence.register_store_class(TransformStore)
 
 
 def joint_relation_errors(

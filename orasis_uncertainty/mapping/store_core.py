@@ -1,5 +1,6 @@
 """The dense store's state and bookkeeping: settings, the frame registry, the connected
-components and the factors kept, the parsing of relations, and the component solve.
+components and the factors kept, the parsing of relations, the component solve, and the
+state snapshot (``state`` / ``from_state``: ``store_state``).
 
 :class:`StoreCore` is the base of :class:`~orasis_uncertainty.mapping.store.TransformStore`
 (its constructor takes the store's settings: see there); ``store_fusion`` adds relations,
@@ -8,16 +9,29 @@ components and the factors kept, the parsing of relations, and the component sol
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
 from orasis_uncertainty.errors import UnknownFrameError
 from orasis_uncertainty.mapping import pose_graph as pg
+from orasis_uncertainty.mapping.frames import frame_name_error
 from orasis_uncertainty.mapping.store_conversions import parse_relation, ut_from
+from orasis_uncertainty.mapping.store_state import (
+    ComponentState,
+    FactorState,
+    FrameState,
+    StoreSettings,
+    StoreState,
+    check_array,
+    check_component_covariance,
+    check_information,
+    check_poses,
+)
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 
 __all__ = [
@@ -333,6 +347,178 @@ class StoreCore:
         if self.resolve_iterations is not None and comp.unknown_blocks:
             comp.dirty = True
             self._solve_component(comp)
+
+    # ------------------------------------------------------------------ state snapshot
+    def state(self, copy: bool = True) -> StoreState:
+        """The complete state of the store (``store_state.StoreState``): ``from_state`` of it
+        gives a store that answers every query identically. ``copy=False`` gives views of the
+        store's arrays instead of copies (no memory beyond the lists; valid until the store
+        next changes: for writing it out). ValueError for a store whose components are not
+        the dense ones (another back end). Cost O(frames + factors), plus the copies."""
+        comps = self._components()
+        for comp in comps:
+            if not isinstance(comp, pg.Component):
+                raise ValueError("state: only the dense store's components have a state snapshot")
+        D = self._g.dof if self._g is not None else 0
+
+        def own(a: np.ndarray | None) -> Any:
+            return None if a is None else (a.copy() if copy else a)
+
+        cid = {id(c): i for i, c in enumerate(comps)}
+        return StoreState(
+            settings=StoreSettings(
+                dim=self._fixed_dim,
+                gate_probability=self.gate_probability,
+                auto_solve=self.auto_solve,
+                history=self.history,
+                window=self.window,
+                resolve_every=self.resolve_every,
+                window_step=self.window_step,
+                resolve_iterations=self.resolve_iterations,
+                max_iterations=self.max_iterations,
+                tolerance=self.tolerance,
+            ),
+            dim=self._dim,
+            next_node=self._next_node,
+            next_factor=self._next_factor,
+            frames=[
+                FrameState(
+                    name, node, cid[id(self._node_comp[node])], self._node_comp[node].slot[node]
+                )
+                for name, node in self._names.items()
+            ],
+            components=[
+                ComponentState(
+                    anchor=c.anchor,
+                    prior_mode=c.prior_mode,
+                    dirty=bool(c.dirty),
+                    updates=int(c.updates_since_normalize),
+                    nodes=list(c.nodes),
+                    T=own(c.T[: c.size]),
+                    P=own(c.P[: c.size * D, : c.size * D]),
+                    point=own(c.point[: c.size]),
+                    prior_nodes=list(c.prior_nodes),
+                    prior_T=own(c.prior_T),
+                    prior_P=own(c.prior_P),
+                    factors=list(c.factors),
+                )
+                for c in comps
+            ],
+            factors=[
+                FactorState(
+                    f.fid, f.parent, f.child, f.kind, own(f.Z), own(f.info), f.source, f.stamp
+                )
+                for f in self._factors.values()
+            ],
+        )
+
+    @classmethod
+    def from_state(cls, state: StoreState) -> Self:
+        """The store whose :meth:`state` is ``state`` (arrays copied in). ValueError naming
+        the first defect when ``state`` is not one a store can have: settings, ids, array
+        shapes, rigid poses, frame names, frames consistent with their components, joint
+        covariances symmetric and positive definite (the gauge, the rotation of position-only
+        frames and the unknown blocks between hidden keyframes excepted), informations
+        symmetric positive semi-definite. For the dense store only (another back end's
+        subclass does not take it)."""
+        s = state.settings
+        dim = state.dim
+        if s.dim not in (None, 2, 3) or dim not in (None, 2, 3):
+            raise ValueError(f"dimension {dim!r}")
+        try:
+            store = cls(**dataclasses.asdict(s))
+        except ValueError as exc:
+            raise ValueError(f"settings: {exc}") from None
+        for key, value in (("next_node", state.next_node), ("next_factor", state.next_factor)):
+            if type(value) is not int or value < 0:
+                raise ValueError(f"{key} {value!r}")
+        store._dim = dim
+        store._g = pg.Group(dim) if dim else None
+        store._next_node = state.next_node
+        store._next_factor = state.next_factor
+        if state.components and store._g is None:
+            raise ValueError("components without a dimension")
+        comps = [
+            store._restore_component(c, f"component {i}") for i, c in enumerate(state.components)
+        ]
+        store._restore_frames(state.frames, comps)
+        for i, c in enumerate(comps):
+            hidden = [store._node_name[nd].startswith(KEYFRAME_PREFIX) for nd in c.nodes]
+            n = c.size
+            P = c.P[: n * c.g.dof, : n * c.g.dof]
+            check_component_covariance(P, c.point[:n], c.anchor, hidden, c.g.dim, f"component {i}")
+        for f in state.factors:
+            store._restore_factor(f)
+        # hidden keyframes of an open sliding window, oldest first (insertion order kept)
+        store._keyframes = [n for n in store._names if n.startswith(KEYFRAME_PREFIX)]
+        return store
+
+    def _restore_component(self, cs: ComponentState, what: str) -> pg.Component:
+        """A component of :meth:`from_state` (checked; not yet linked to frames)."""
+        g = self._g
+        assert g is not None  # from_state refuses components without a dimension
+        n, D, m = len(cs.nodes), g.dof, g.n
+        c = pg.Component(g, capacity=max(1, n))
+        c.nodes = list(cs.nodes)
+        c.slot = {nd: s for s, nd in enumerate(c.nodes)}
+        anchor = cs.anchor
+        if len(c.slot) != n or type(anchor) is not int or not 0 <= anchor < max(n, 1):
+            raise ValueError(f"{what}: nodes or anchor")
+        c.T[:n] = check_array(cs.T, f"{what} poses", (n, m, m))
+        check_poses(c.T[:n], f"{what} poses")
+        c.point[:n] = check_array(cs.point, f"{what} point flags", (n,), np.bool_)
+        c.P[: n * D, : n * D] = check_array(
+            cs.P, f"{what} covariance", (n * D, n * D), finite=False
+        )
+        c.anchor = anchor
+        if cs.prior_mode not in ("none", "map", "snapshot"):
+            raise ValueError(f"{what}: prior mode {cs.prior_mode!r}")
+        c.prior_mode = cs.prior_mode
+        c.dirty = bool(cs.dirty)
+        c.updates_since_normalize = int(cs.updates)
+        c.prior_nodes = list(cs.prior_nodes)
+        k = len(c.prior_nodes)
+        if cs.prior_T is not None:
+            c.prior_T = check_array(cs.prior_T, f"{what} prior poses", (k, m, m)).copy()
+            check_poses(c.prior_T, f"{what} prior poses")
+        if cs.prior_P is not None:
+            c.prior_P = check_array(cs.prior_P, f"{what} prior covariance", (None, None)).copy()
+            check_information(c.prior_P, f"{what} prior covariance")
+        c.factors = list(cs.factors)
+        return c
+
+    def _restore_frames(self, frames: list[FrameState], comps: list[pg.Component]) -> None:
+        """The frames of :meth:`from_state`, each checked against its component."""
+        for fr in frames:
+            name, node = fr.name, fr.node
+            if not isinstance(name, str) or (
+                not name.startswith(KEYFRAME_PREFIX) and frame_name_error(name) is not None
+            ):
+                raise ValueError(f"frame name {name!r}")
+            comp = comps[fr.component] if 0 <= fr.component < len(comps) else None
+            if comp is None or comp.slot.get(node) != fr.slot:
+                raise ValueError(f"frame {name!r} is inconsistent with its component")
+            self._names[name] = node
+            self._node_name[node] = name
+            self._node_comp[node] = comp
+        if sum(c.size for c in comps) != len(self._names):
+            raise ValueError("components hold frames that have no name")
+
+    def _restore_factor(self, f: FactorState) -> None:
+        """A factor of :meth:`from_state` (checked)."""
+        what = f"factor {f.fid}"
+        if f.kind not in ("full", "partial", "point"):
+            raise ValueError(f"{what}: kind {f.kind!r}")
+        g = self._g
+        D = g.dof if g is not None else 0
+        r = D if f.kind != "point" else (g.dim if g is not None else 0)
+        Z = check_array(f.Z, f"{what} measurement", None).copy()
+        info = check_array(f.info, f"{what} information", (r, r)).copy()
+        check_information(info, f"{what} information")
+        self._factors[f.fid] = pg.Factor(
+            fid=f.fid, parent=f.parent, child=f.child, kind=f.kind, Z=Z, info=info,
+            source=f.source, stamp=f.stamp,
+        )  # fmt: skip
 
 
 def _some_frames(store: StoreCore, limit: int = 8) -> str:
