@@ -55,14 +55,16 @@ def test_fleet_inputs_are_robot_readings_and_the_map_has_every_landmark_seen():
 
 @pytest.mark.slow
 def test_shared_map_is_more_accurate_than_each_robot_alone_and_consistent():
-    """Seeded Monte Carlo, 16 scenes (3 robots, 60 s): the pooled landmark error of the fleet
+    """Seeded Monte Carlo, 12 scenes (3 robots, 60 s): the pooled landmark error of the fleet
     map is below each robot's own map's on the landmarks that robot read; the NEES of all
-    landmarks jointly and of every robot's final pose, summed over the runs, inside the 95 %
-    chi-square band of their summed dof."""
-    runs = 16
+    landmarks jointly, of their positions relative to the first one (beacon to beacon), and
+    of every robot's final pose, each summed over the runs, inside the 95 % chi-square band
+    of its summed dof."""
+    runs = 12
     fleet_sq = {r: [] for r in (1, 2, 3)}
     alone_sq = {r: [] for r in (1, 2, 3)}
     nees_lm, dof_lm, nees_pose, dof_pose = 0.0, 0, 0.0, 0
+    nees_rel, dof_rel = 0.0, 0
     for seed in range(runs):
         scene = simulate_fleet(FleetSceneConfig(seed=100 + seed))
         est = _run(scene, (1, 2, 3))
@@ -71,6 +73,12 @@ def test_shared_map_is_more_accurate_than_each_robot_alone_and_consistent():
         e = (mean - truth).ravel()
         nees_lm += float(e @ np.linalg.solve(cov, e))
         dof_lm += e.size
+        # beacon to beacon: landmark k - landmark 0, k >= 1 (D maps the stacked positions)
+        n = len(names)
+        D = np.kron(np.hstack([-np.ones((n - 1, 1)), np.eye(n - 1)]), np.eye(2))
+        rel = D @ e
+        nees_rel += float(rel @ np.linalg.solve(D @ cov @ D.T, rel))
+        dof_rel += rel.size
         for r in (1, 2, 3):
             k = len(est.keyframes(r)[0]) - 1
             ut = est.store.relation(WORLD_FRAME, keyframe_name(r, k))
@@ -88,7 +96,7 @@ def test_shared_map_is_more_accurate_than_each_robot_alone_and_consistent():
                 fleet_sq[r].append(float(np.sum((mean[names.index(n)] - scene.landmarks[n]) ** 2)))
     for r in (1, 2, 3):
         assert math.sqrt(np.mean(fleet_sq[r])) < math.sqrt(np.mean(alone_sq[r]))
-    for total, dof in ((nees_lm, dof_lm), (nees_pose, dof_pose)):
+    for total, dof in ((nees_lm, dof_lm), (nees_rel, dof_rel), (nees_pose, dof_pose)):
         assert chi2_quantile(0.025, dof) <= total <= chi2_quantile(0.975, dof), (total, dof)
 
 

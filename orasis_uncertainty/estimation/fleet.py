@@ -193,20 +193,25 @@ def _vector(v: Any, n: int, what: str) -> np.ndarray:
 
 
 def _covariance(c: Any, n: int, what: str, definite: bool) -> np.ndarray:
+    """The covariance ``c`` (n, n) symmetrized; FleetInputError unless it is finite, symmetric
+    and positive definite (``definite``) or semi-definite (to 1e-9 of its scale)."""
     a = np.asarray(c, dtype=float)
     if a.shape != (n, n):
         raise FleetInputError(f"{what}: expected a ({n}, {n}) covariance, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise FleetInputError(f"{what}: non-finite covariance")
     scale = max(float(np.abs(a).max()), 1e-300)
-    if not np.allclose(a, a.T, rtol=1e-9, atol=1e-12 * scale):
+    if float(np.abs(a - a.T).max()) > 1e-9 * scale:
         raise FleetInputError(f"{what}: covariance is not symmetric")
-    w = np.linalg.eigvalsh(0.5 * (a + a.T))
-    if definite and not w[0] > 0.0:
+    sym = 0.5 * (a + a.T)
+    try:  # a Cholesky factorization exists exactly for positive definite matrices
+        np.linalg.cholesky(sym if definite else sym + np.eye(n) * (1e-9 * scale))
+    except np.linalg.LinAlgError:
+        kind = "definite" if definite else "semi-definite"
+        raise FleetInputError(f"{what}: covariance is not positive {kind}") from None
+    if definite and not float(np.min(np.diag(sym))) > 0.0:
         raise FleetInputError(f"{what}: covariance is not positive definite")
-    if w[0] < -1e-9 * scale:
-        raise FleetInputError(f"{what}: covariance is not positive semi-definite")
-    return 0.5 * (a + a.T)
+    return sym
 
 
 def _right_cov(pose: np.ndarray, parent_cov: np.ndarray) -> np.ndarray:
@@ -508,12 +513,13 @@ class FleetEstimator:
         keyframe)."""
         self.store.solve()
         self.solves += 1
+        means = self.store.mean_poses(WORLD_FRAME)
         for name in self._landmarks:
-            self._landmarks[name] = _xy(self.store.relation(WORLD_FRAME, name))
+            self._landmarks[name] = means[name][:2, 2].copy()
         for r, robot in self._robots.items():
             if robot.kf_stamps:
                 k = len(robot.kf_stamps) - 1
-                robot.predicted_world = _pose(self.store.relation(WORLD_FRAME, keyframe_name(r, k)))
+                robot.predicted_world = _pose_of(means[keyframe_name(r, k)])
                 robot.predicted_odom = robot.kf_poses[k]
 
     # ------------------------------------------------------------------ queries
@@ -536,10 +542,8 @@ class FleetEstimator:
         """(stamps (K,), world poses (K, 3)) of a robot's keyframes at the batch optimum."""
         self.flush()
         r = self._robots[int(robot)]
-        poses = [
-            _pose(self.store.relation(WORLD_FRAME, keyframe_name(robot, k)))
-            for k in range(len(r.kf_stamps))
-        ]
+        means = self.store.mean_poses(WORLD_FRAME)
+        poses = [_pose_of(means[keyframe_name(robot, k)]) for k in range(len(r.kf_stamps))]
         return np.asarray(r.kf_stamps), np.asarray(poses).reshape(-1, 3)
 
     def trajectory(self, robot: int) -> tuple[np.ndarray, np.ndarray]:
@@ -589,11 +593,6 @@ def _same(a: Measurement, b: Measurement) -> bool:
     return True
 
 
-def _xy(ut: Any) -> np.ndarray:
-    m = ut.mean
-    return np.array([float(m.x), float(m.y)])
-
-
-def _pose(ut: Any) -> np.ndarray:
-    m = ut.mean
-    return np.array([float(m.x), float(m.y), float(m.theta)])
+def _pose_of(T: np.ndarray) -> np.ndarray:
+    """(x, y, theta) of a homogeneous 3 x 3 pose."""
+    return np.array([T[0, 2], T[1, 2], math.atan2(T[1, 0], T[0, 0])])
