@@ -72,7 +72,7 @@ def assert_refused(est: Estimator, out: Outcome, reason: str, before: tuple) -> 
         {"motion_noise": (0.1, 0.1, 0.1)},
         {"motion_noise": (0.1, -0.1, 0.1, 0.1)},
         {"max_observation_rate": 0.0},
-        {"time_jump": math.nan},
+        {"time_jump_threshold": math.nan},
         {"gate_probability": 0.0},
     ],
 )
@@ -341,7 +341,7 @@ def test_stale_observation_is_refused():
 
 
 def test_time_jump_backwards_resets_with_a_warning():
-    est = make(time_jump=1.0)
+    est = make(time_jump_threshold=1.0)
     est.odometry(ut2(0, 0, 0, np.eye(3) * 1e-6), 100.0)
     est.observe("base_link", "B", ut2(1, 1, 0), 100.0)
     est.odometry(ut2(0.1, 0, 0, np.eye(3) * 2e-6), 101.0)

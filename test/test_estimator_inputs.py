@@ -15,7 +15,7 @@ ODO_COV = np.eye(3) * 1e-6
 
 def running(**kw):
     """An estimator with odometry at 100.0-101.0 s and beacons B and C observed."""
-    est = make(time_jump=1.0, **kw)
+    est = make(time_jump_threshold=1.0, **kw)
     est.odometry(ut2(0, 0, 0, ODO_COV), 100.0)
     assert est.observe("base_link", "B", ut2(1, 1, 0), 100.0).accepted
     assert est.observe("base_link", "C", ut2(2, 1, 0), 100.0).accepted
@@ -142,7 +142,7 @@ def test_a_jump_ahead_is_believed_on_evidence_or_when_the_clock_vouches():
 
 
 def test_only_one_input_kind_in_use_needs_only_that_kind():
-    est = make(time_jump=1.0)
+    est = make(time_jump_threshold=1.0)
     for k in range(3):
         est.odometry(ut2(0.1 * k, 0, 0, ODO_COV), 100.0 + k * 0.1)
     assert est.odometry(ut2(0, 0, 0, ODO_COV), 10.0).reason == "bad_stamp"

@@ -73,7 +73,8 @@ class EstimatorConfig:
     re-solved to convergence, and on MRCLAM dataset 6 the estimates end closer to the batch
     optimum; the MRCLAM replay uses 200 and 1.
 
-    Time policy and limits (:mod:`.estimator` docstring): ``time_jump`` [s], ``time_jump_evidence``
+    Time policy and limits (:mod:`.estimator` docstring): ``time_jump_threshold`` [s],
+    ``time_jump_evidence``
     (inputs that must agree before a jump is believed), ``max_stamp_lead`` [s] (how far
     ahead of the clock a stamp may be), ``max_beacons``, ``max_frames``,
     ``max_relation_pairs``.
@@ -104,7 +105,7 @@ class EstimatorConfig:
     max_observation_rate: float = 100.0
     max_relation_rate: float = 100.0
     rate_burst: float = 0.5
-    time_jump: float = 1.0
+    time_jump_threshold: float = 1.0
     time_jump_evidence: int = 3
     max_stamp_lead: float = 1.0
     max_observation_delay: float = 0.5
@@ -143,7 +144,7 @@ class EstimatorConfig:
             "max_observation_rate",
             "max_relation_rate",
             "rate_burst",
-            "time_jump",
+            "time_jump_threshold",
             "max_stamp_lead",
             "max_observation_delay",
         ):

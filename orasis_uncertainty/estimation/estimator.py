@@ -20,20 +20,20 @@ store unchanged.
 
   - a negative stamp, or one more than ``max_stamp_lead`` seconds ahead of the clock
     (:attr:`Estimator.clock`, when set: the node's ROS clock) is ``"bad_stamp"``;
-  - a stamp more than ``time_jump`` seconds away from the newest accepted stamp (either
-    way) is ``"bad_stamp"``; it is evidence of a time jump when it is ahead, or behind and
-    older than the last accepted input of its own stream (odometry, one beacon's
+  - a stamp more than ``time_jump_threshold`` seconds away from the newest accepted stamp
+    (either way) is ``"bad_stamp"``; it is evidence of a time jump when it is ahead, or
+    behind and older than the last accepted input of its own stream (odometry, one beacon's
     observations, one relation pair: a stream that went back); the jump is believed once
-    ``time_jump_evidence`` such inputs agree (same direction, stamps within ``time_jump`` of
-    each other, no input accepted on the old timeline in between) and, when the epoch has
-    accepted more than one input kind (odometry, observations, relations), come from at
-    least two kinds. A believed jump back (a bag loop) resets the store (``"time_jump"``
-    warning) and the input that completed the evidence is the first of the new epoch; a
-    believed jump ahead (all streams silent for a while) is accepted as it is
-    (``"time_leap"`` warning). A jump ahead that the clock vouches for (the stamp within
-    ``time_jump`` of it) needs no evidence. Overload cannot fake a jump: an input late in
-    its queue is newer than its stream's last one, so it is refused but is no evidence,
-    and the accepted inputs of the other streams clear the evidence;
+    ``time_jump_evidence`` such inputs agree (same direction, stamps within
+    ``time_jump_threshold`` of each other, no input accepted on the old timeline in between)
+    and, when the epoch has accepted more than one input kind (odometry, observations,
+    relations), come from at least two kinds. A believed jump back (a bag loop) resets the
+    store (``"time_jump"`` warning) and the input that completed the evidence is the first
+    of the new epoch; a believed jump ahead (all streams silent for a while) is accepted as
+    it is (``"time_leap"`` warning). A jump ahead that the clock vouches for (the stamp
+    within ``time_jump_threshold`` of it) needs no evidence. Overload cannot fake a jump: an
+    input late in its queue is newer than its stream's last one, so it is refused but is no
+    evidence, and the accepted inputs of the other streams clear the evidence;
   - :meth:`Estimator.clock_jumped` (the node calls it when /clock goes back under
     ``use_sim_time``) resets at once.
 - An observation older than the newest odometry by more than ``max_observation_delay`` is

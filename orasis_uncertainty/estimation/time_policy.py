@@ -82,9 +82,9 @@ class TimePolicy:
         reset = leap = False
         newest = self._newest
         last = self._stream_stamps.get(key)
-        if newest is not None and abs(stamp - newest) > cfg.time_jump:
+        if newest is not None and abs(stamp - newest) > cfg.time_jump_threshold:
             ahead = stamp > newest
-            vouched = ahead and now is not None and stamp >= now - cfg.time_jump
+            vouched = ahead and now is not None and stamp >= now - cfg.time_jump_threshold
             # evidence of a jump back: the input's own stream went back (a queue lagging
             # under overload is late, never older than its stream's last input)
             evidence = ahead or (last is not None and stamp < last)
@@ -117,7 +117,9 @@ class TimePolicy:
         docstring), which also clears it."""
         cfg = self.config
         evidence = self._jump_evidence
-        if evidence and (evidence[0][2] != ahead or abs(stamp - evidence[0][1]) > cfg.time_jump):
+        if evidence and (
+            evidence[0][2] != ahead or abs(stamp - evidence[0][1]) > cfg.time_jump_threshold
+        ):
             evidence.clear()  # not the same new timeline: start over
         evidence.append((kind, stamp, ahead))
         del evidence[: -4 * cfg.time_jump_evidence]  # bounded under a one-kind flood

@@ -386,7 +386,7 @@ class EstimatorNode(EstimatorOutputs):
             max_observation_rate=float(get("max_observation_rate")),
             max_relation_rate=float(get("max_relation_rate")),
             rate_burst=float(get("rate_burst")),
-            time_jump=float(get("time_jump_threshold")),
+            time_jump_threshold=float(get("time_jump_threshold")),
             time_jump_evidence=int(get("time_jump_evidence")),
             max_stamp_lead=float(get("max_stamp_lead")),
             max_observation_delay=float(get("max_observation_delay")),

@@ -617,7 +617,7 @@ LIVE_CONFIG = {
     "max_observation_rate": "max_observation_rate",
     "max_relation_rate": "max_relation_rate",
     "rate_burst": "rate_burst",
-    "time_jump_threshold": "time_jump",
+    "time_jump_threshold": "time_jump_threshold",
     "time_jump_evidence": "time_jump_evidence",
     "max_stamp_lead": "max_stamp_lead",
     "max_beacons": "max_beacons",
