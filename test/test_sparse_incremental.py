@@ -57,10 +57,11 @@ def _linear_model_posterior(store, frames):
     return comp, out_mu, blocks
 
 
-@pytest.mark.parametrize("dim", [2, 3])
-def test_incremental_posterior_is_the_exact_one_of_the_linearized_model(dim):
-    # first a tree only (no factorization yet), then a factorization followed by new frames
-    # and loop closures: both cases of the prior
+@pytest.mark.parametrize(("dim", "between"), [(2, "solve"), (3, "solve"), (2, "relinearize")])
+def test_incremental_posterior_is_the_exact_one_of_the_linearized_model(dim, between):
+    # first a tree only (no factorization yet), then a factorization (converged, or one
+    # relinearization whose Gauss-Newton step is the prior mean) followed by new frames and
+    # loop closures: every case of the prior
     events = _events(dim, seed=11, outlier=False)
     store = SparseTransformStore(dim, auto_solve=False, relinearize_every=100,
                                  relinearize_threshold=10.0)  # fmt: skip
@@ -77,7 +78,10 @@ def test_incremental_posterior_is_the_exact_one_of_the_linearized_model(dim):
             for b in frames:
                 sb = comp.slot[store._node(b, "f")]
                 np.testing.assert_allclose(comp.cov_block(s, sb), blocks[(a, b)], atol=1e-11)
-        store.solve()  # the second stage starts from a factorization
+        if between == "solve":
+            store.solve()  # the second stage starts from a converged factorization
+        else:
+            store._relinearize(comp)
 
 
 @pytest.mark.parametrize("dim", [2, 3])

@@ -41,13 +41,9 @@ from typing import Any
 import numpy as np
 
 from orasis_uncertainty.mapping import factors as fg
+from orasis_uncertainty.mapping.sparse_solver import SparseGraph
 
 __all__ = ["IncrementalComponent", "IncrementalStore", "LowRankUpdate", "TreeView"]
-
-#: Gauss-Newton steps of a relinearization at most, and the step (m, rad) below which it
-#: stops (a few steps from the current means reach the optimum closely).
-RELINEARIZE_ITERATIONS = 3
-RELINEARIZE_TOLERANCE = 1e-4
 
 
 class TreeView:
@@ -78,11 +74,17 @@ class TreeView:
 
 class LowRankUpdate:
     """``Z = S0 V^T``, ``C``, ``y`` and ``w = C^-1 y`` of the loop closures folded in since
-    the last factorization (see the module docstring). ``capacity``: rows of V kept at most."""
+    the last factorization (see the module docstring). ``capacity``: rows of V kept at most;
+    ``prior_step``: the prior mean ``mu0`` of the factorized frames (graph coordinates: the
+    Gauss-Newton step of the last factorization, not taken; None: zero)."""
 
-    def __init__(self, dof: int, graph_size: int, capacity: int) -> None:
+    def __init__(
+        self, dof: int, graph_size: int, capacity: int, prior_step: np.ndarray | None = None
+    ) -> None:
         self.D = dof
         self.capacity = int(capacity)
+        self.mu0g = np.zeros(graph_size) if prior_step is None else prior_step
+        self.mu0t: dict[int, np.ndarray] = {}  # tree slot -> its prior mean (D,)
         self.m = 0
         self.Zg = np.zeros((graph_size, self.capacity))
         self.Zt: dict[int, np.ndarray] = {}  # tree slot -> (D, capacity)
@@ -105,9 +107,18 @@ class LowRankUpdate:
             return None
         return E @ self.Zg[off : off + w, :m]
 
+    def prior_delta(self, tree: TreeView, s: int) -> np.ndarray:
+        """Frame s's prior mean ``mu0`` (D,): ``G_s`` times its parent's for a tree frame."""
+        if tree.parent(s) >= 0:
+            got = self.mu0t.get(s)
+            return np.zeros(self.D) if got is None else got
+        off, w, E = tree.solved(s)
+        return E @ self.mu0g[off : off + w] if w else np.zeros(self.D)
+
     def new_frame(self, tree: TreeView, s: int) -> None:
         """A tree frame s just added: no loop closure touches it yet, so its rows are
-        ``G_s`` times its parent's."""
+        ``G_s`` times its parent's (and so is its prior mean)."""
+        self.mu0t[s] = tree.G[s] @ self.prior_delta(tree, tree.parent(s))
         if self.m == 0:
             return
         up = self.u(tree, tree.parent(s))
@@ -118,9 +129,11 @@ class LowRankUpdate:
         self.Zt[s] = z
 
     def delta(self, tree: TreeView, s: int) -> np.ndarray:
-        """The posterior mean of frame s's perturbation from ``x_bar`` (D,)."""
+        """The posterior mean of frame s's perturbation from ``x_bar`` (D,):
+        ``mu0 - Z C^-1 (y + V mu0)``."""
         u = self.u(tree, s) if self.m else None
-        return np.zeros(self.D) if u is None else -(u @ self.w)
+        mu0 = self.prior_delta(tree, s)
+        return mu0 if u is None else mu0 - u @ self.w
 
     def correction(self, tree: TreeView, a: int, b: int) -> np.ndarray:
         """``(S0 V^T)_a C^-1 (S0 V^T)_b^T`` (D, D): what the loop closures took from the
@@ -213,8 +226,8 @@ class LowRankUpdate:
         self, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray, y: np.ndarray,
         cols: tuple[np.ndarray, dict[int, np.ndarray]], cross: np.ndarray, corner: np.ndarray,
     ) -> None:  # fmt: skip
-        """Append the loop closure (its residual ``y`` at ``x_bar``); the caller checked
-        ``m + r <= capacity``."""
+        """Append the loop closure (``y``: its linearized residual at the prior mean, ``y0 +
+        V_i mu0``); the caller checked ``m + r <= capacity``."""
         zg, zt = cols
         m, r = self.m, Ha.shape[0]
         self.Zg[:, m : m + r] = zg
@@ -243,8 +256,8 @@ class LowRankUpdate:
         self.w = self.Cinv @ self.y[: self.m]
 
     def graph_step(self) -> np.ndarray:
-        """The factorized frames' posterior mean (graph coordinates): ``-Zg w``."""
-        return -(self.Zg[:, : self.m] @ self.w) if self.m else np.zeros(self.Zg.shape[0])
+        """The factorized frames' posterior mean (graph coordinates): ``mu0 - Zg w``."""
+        return self.mu0g - self.Zg[:, : self.m] @ self.w if self.m else self.mu0g
 
 
 class IncrementalComponent:
@@ -262,12 +275,46 @@ class IncrementalComponent:
     _Ne: list[np.ndarray]
     _tree: list[int]
     _view: tuple[Any, Any, TreeView] | None
+    slot: dict[int, int]
+    priors: list[Any]
+    anchor: int
+    converged: bool
+    dirty: bool
+
+    def means(self) -> np.ndarray:
+        raise NotImplementedError
+
+    @property
+    def point(self) -> np.ndarray:
+        raise NotImplementedError
 
     def _embed(self, s: int) -> np.ndarray:
         raise NotImplementedError
 
     def _terms(self, f: Any, sa: int, sb: int, Ta: Any = None, Tb: Any = None) -> Any:
         raise NotImplementedError
+
+    def _blocks(self, factors: list[Any]) -> list[fg.FactorBlock]:
+        raise NotImplementedError
+
+    def _no_tree(self) -> None:
+        raise NotImplementedError
+
+    def relinearize(self, factors: list[Any], rows: int, tolerance: float) -> None:
+        """Factorize every relation at the current linearization points (the caller moved
+        them to the current means) and keep the Gauss-Newton step from there as the prior
+        mean of the linear model, not taken; ``rows``: the low-rank capacity. ValueError if
+        the information matrix is singular (nothing changed then)."""
+        priors = [p.remap(self.slot) for p in self.priors]
+        graph = SparseGraph(
+            self.means(), self.point, self._blocks(factors), anchor=self.anchor, priors=priors
+        )
+        step = graph.gauss_newton_step()
+        self.graph = graph
+        self._no_tree()
+        self.low = LowRankUpdate(self.g.dof, graph.size, rows, prior_step=step)
+        self.converged = bool(step.size == 0 or float(np.abs(step).max()) < tolerance)
+        self.dirty = False
 
     def tree_view(self) -> TreeView:
         """The tree and the factorized frames as ``LowRankUpdate`` reads them (kept until
@@ -304,13 +351,13 @@ class IncrementalComponent:
 
     def delta(self, s: int) -> np.ndarray:
         """Slot s's posterior perturbation from its linearization point (D,)."""
-        if self.low is None or not self.low.m:
+        if self.low is None:
             return np.zeros(self.g.dof)
         return self.low.delta(self.tree_view(), s)
 
     def mean(self, s: int) -> np.ndarray:
         """Slot s's current mean pose: its linearization point moved by :meth:`delta`."""
-        if self.low is None or not self.low.m:
+        if self.low is None:
             return self._T[s]
         return self._moved(s, self.delta(s))
 
@@ -328,7 +375,7 @@ class IncrementalComponent:
         """Every slot's current mean (:meth:`mean`), O(frames): the factorized frames' moves
         are one product with the low-rank state, the tree frames' one each."""
         low = self.low
-        if low is None or not low.m:
+        if low is None:
             return list(self._T)
         g = self.g
         d, D = g.dim, g.dof
@@ -381,6 +428,7 @@ class IncrementalComponent:
         view = self.tree_view()
         y0, Ha, Hb = self._terms(f, sa, sb)  # at the linearization points
         pred = y0 + Ha @ self.delta(sa) + Hb @ self.delta(sb)  # at the current means
+        y_prior = y0 + Ha @ low.prior_delta(view, sa) + Hb @ low.prior_delta(view, sb)
         cols = low.columns(view, self._tree, sa, sb, Ha, Hb)
         cross, corner = low.candidate(view, sa, sb, Ha, Hb, cols)
         S = low.innovation_cov(cross, corner)
@@ -389,7 +437,7 @@ class IncrementalComponent:
             return "rejected", d2
         if low.m + Ha.shape[0] > low.capacity:
             return "full", d2
-        low.fold(sa, sb, Ha, Hb, y0, cols, cross, corner)
+        low.fold(sa, sb, Ha, Hb, y_prior, cols, cross, corner)
         self.low = low
         return "folded", d2
 
@@ -404,9 +452,6 @@ class IncrementalStore:
     _factors: dict[int, Any]
 
     def _group(self) -> Any:
-        raise NotImplementedError
-
-    def _solve_component(self, comp: Any, tolerance: Any = None, iterations: Any = None) -> Any:
         raise NotImplementedError
 
     def _fold(self, comp: Any, npar: int, nchi: int, factor: Any, thr: float) -> tuple[bool, float]:
@@ -430,11 +475,10 @@ class IncrementalStore:
             self._relinearize(comp)
         return True, d2
 
-    def _relinearize(self, comp: Any) -> Any:
-        """Move the component's linearization points to its current means, then refactorize
-        (Gauss-Newton over every relation: at most ``RELINEARIZE_ITERATIONS`` steps, to a step
-        of ``RELINEARIZE_TOLERANCE``)."""
-        comp.dirty = True
-        return self._solve_component(
-            comp, max(self.tolerance, RELINEARIZE_TOLERANCE), RELINEARIZE_ITERATIONS
-        )
+    def _relinearize(self, comp: Any) -> None:
+        """Move the component's linearization points to its current means and refactorize
+        there (every relation); the Gauss-Newton step from there becomes the prior mean of
+        the linear model (iSAM2's linearization point and delta), not taken."""
+        comp.fold_deltas()
+        factors = [self._factors[f] for f in comp.factors]
+        comp.relinearize(factors, self.relinearize_every * self._group().dof, self.tolerance)

@@ -391,6 +391,18 @@ class SparseGraph:
         H, _grad, _cost = self.linear_system()
         self._factor = self._factorize(H)
 
+    def gauss_newton_step(self) -> np.ndarray:
+        """Factorize ``H`` at the current means and return the Gauss-Newton step
+        ``-H^-1 g`` (size,) without taking it: the kept factorization is that of these means.
+        ValueError if H is not positive definite."""
+        self._columns.clear()
+        H, grad, _cost = self.linear_system()
+        self._factor = self._factorize(H)
+        if self.size == 0:
+            return np.zeros(0)
+        self._factors()  # positive definite, else ValueError
+        return -self._solve_with(self._factor, grad)
+
     def solve_information(self, B: np.ndarray) -> np.ndarray:
         """``H^-1 B`` (size, k) with the kept factorization (one forward and one backward
         sparse triangular solve per column: O(nnz(L)) each); ValueError if H is singular."""
