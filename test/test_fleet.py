@@ -199,7 +199,6 @@ def test_mrclam_robot_readings_are_read_with_the_robot_they_see():
     assert set(np.unique(m.subject)) == {2, 3, 4, 5}
 
 
-@pytest.mark.slow
 def test_cooperative_replay_of_a_short_span_is_at_its_batch_optimum():
     from pathlib import Path
 

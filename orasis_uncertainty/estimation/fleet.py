@@ -32,7 +32,7 @@ RangeBearingModel`), a reading's covariance is that law evaluated at the *predic
 (the map of the last periodic solve and the odometry since; the measured point for a landmark
 not known yet), as the single-robot estimator does; without one, the reading's own covariance.
 Re-observations and robot-robot readings are gated by the store (``gate_probability``); a
-gated reading is counted, not kept.
+gated reading is counted (``gate``, ``robot_reading_gate``), not kept.
 
 Order: measurements are buffered and applied in stamp order (odometry before readings at one
 stamp, then robot, then sequence) once every robot's received odometry has passed their
@@ -503,7 +503,7 @@ class FleetEstimator:
             kf_a, target, _point_relation(np.asarray(m.point), cov), stamp=t
         )
         if not result.accepted:
-            self._count(str(result.reason or "gate"), m.robot)
+            self._count(f"robot_reading_{result.reason or 'gate'}", m.robot)
             return
         self.accepted["robot"] += 1
         self.accepted_by_robot[m.robot]["robot"] += 1
