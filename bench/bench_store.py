@@ -20,7 +20,7 @@ Prints:
    time, keyframe re-solve time, window size, memory held per observation; alone with
    ``--idle``.
 6. (``--long-window``) windows of 10 / 100 / 200 keyframes with 15 beacons, re-solved at each
-   keyframe to convergence or by one capped Gauss-Newton step (``resolve_iterations=1``).
+   keyframe to convergence or by one capped Gauss-Newton step (``window_resolve_iterations=1``).
 
 Run: ``PYTHONPATH=. .venv/bin/python bench/bench_store.py [--frames 1000] [--quick]
 [--observation] [--idle] [--long-window]``
@@ -256,7 +256,7 @@ def bench_window(
     window: int,
     resolve_every: int,
     steps: int = 60,
-    resolve_iterations: int | None = None,
+    window_resolve_iterations: int | None = None,
 ):
     """Sliding-window filter (2D): per step one advance of the base (a keyframe, since the
     base observed something) and 3 position-only observations. Returns (median, mean, max)
@@ -267,7 +267,7 @@ def bench_window(
         auto_solve=False,
         window=window,
         resolve_every=resolve_every,
-        resolve_iterations=resolve_iterations,
+        window_resolve_iterations=window_resolve_iterations,
     )
     C = np.diag([1e-4, 1e-4, 2.5e-5])
     store.add_relation("odom", "base_link", _ut(2, np.eye(3), C))
@@ -307,14 +307,14 @@ def print_window_table() -> None:
 def print_long_window_table(n_beacons: int = 15, steps: int = 220) -> None:
     """Long windows (MRCLAM-like: 15 beacons, a keyframe per step, 3 observations each),
     re-solved at every keyframe to convergence or by one capped Gauss-Newton step
-    (``resolve_iterations=1``); the mean includes the window's closing solve(s). The
+    (``window_resolve_iterations=1``); the mean includes the window's closing solve(s). The
     observation column is one gated EKF update (O(state^2): it grows with the window)."""
     print(
         f"Long sliding windows (2D, {n_beacons} beacons, {steps} keyframes, re-solve every "
         "keyframe): advance times in ms"
     )
     print(
-        "| window | resolve_iterations | advance median | advance mean | advance max "
+        "| window | window_resolve_iterations | advance median | advance mean | advance max "
         "| observation median |"
     )
     print("|---|---|---|---|---|---|")

@@ -91,14 +91,14 @@ def test_window_resolve_iterations_cannot_change_at_run_time():
     est = make(window=50, window_resolve_iterations=1)
     with pytest.raises(ValueError, match="window_resolve_iterations: cannot change"):
         est.set_config(window_resolve_iterations=None)
-    assert est.config.window_resolve_iterations == 1 == est.store.resolve_iterations
+    assert est.config.window_resolve_iterations == 1 == est.store.window_resolve_iterations
 
 
 def test_window_resolve_iterations_reaches_the_store():
-    assert make().store.resolve_iterations == 1  # the default: one Gauss-Newton step
+    assert make().store.window_resolve_iterations == 1  # the default: one Gauss-Newton step
     assert make().store.window == 50
-    assert make(window_resolve_iterations=None).store.resolve_iterations is None
-    assert make(window=10, window_resolve_iterations=3).store.resolve_iterations == 3
+    assert make(window_resolve_iterations=None).store.window_resolve_iterations is None
+    assert make(window=10, window_resolve_iterations=3).store.window_resolve_iterations == 3
 
 
 def test_node_declares_the_store_window_parameters_with_the_estimator_defaults():

@@ -22,7 +22,7 @@ def _window_store() -> TransformStore:
     """Filter mode with an open sliding window (hidden keyframes), a point frame and two
     components."""
     rng = np.random.default_rng(5)
-    s = TransformStore(2, auto_solve=False, window=4, resolve_iterations=1)
+    s = TransformStore(2, auto_solve=False, window=4, window_resolve_iterations=1)
     s.add_relation("odom", "base", UncertainTransform(SE2(0.1, 0.2, 0.3), C2), "odometry", 1.0)
     for i in range(3):
         s.add_relation("base", f"b{i}", UncertainTransform(SE2(*rng.normal(0, 2, 3)), C2))

@@ -1,5 +1,5 @@
 """TransformStore window options: ``window_step`` (a sliding window that marginalizes only its
-oldest keyframes) and ``resolve_iterations`` (capped intermediate re-solves).
+oldest keyframes) and ``window_resolve_iterations`` (capped intermediate re-solves).
 
 The reference is the batch pose graph of the same relations (the keyframes kept as frames of a
 batch-mode store): marginalizing a Gaussian is exact, so the windowed store differs from it
@@ -120,10 +120,10 @@ def test_sliding_window_closes_as_before_with_step_equal_to_window():
 
 
 def test_capped_resolves_leave_the_closing_solve_unchanged():
-    # resolve_iterations caps the intermediate re-solves only; the window's closing solve
+    # window_resolve_iterations caps the intermediate re-solves only; the window's closing solve
     # (here flush_window) still runs Gauss-Newton to the store's tolerance
     full = TransformStore(2, auto_solve=False, window=1000)
-    capped = TransformStore(2, auto_solve=False, window=1000, resolve_iterations=1)
+    capped = TransformStore(2, auto_solve=False, window=1000, window_resolve_iterations=1)
     drive([full, capped], steps=15, sigma=0.05)
     for s in (full, capped):
         s.flush_window()
@@ -148,12 +148,14 @@ def test_a_capped_resolve_that_did_not_converge_leaves_the_component_dirty():
 
 
 def test_window_options_survive_a_persistence_round_trip(tmp_path):
-    store = TransformStore(2, auto_solve=False, window=6, window_step=2, resolve_iterations=3)
+    store = TransformStore(
+        2, auto_solve=False, window=6, window_step=2, window_resolve_iterations=3
+    )
     drive([store], steps=13, sigma=0.05)
     path = tmp_path / "w.sqlite"
     store.save(str(path))
     loaded = TransformStore.load(str(path))
-    assert (loaded.window, loaded.window_step, loaded.resolve_iterations) == (6, 2, 3)
+    assert (loaded.window, loaded.window_step, loaded.window_resolve_iterations) == (6, 2, 3)
     assert states_equal(store_state(store), store_state(loaded))
     for s in (store, loaded):
         s.advance("base", UncertainTransform(SE2(0.2, 0.0, 0.1), np.eye(3) * 1e-4))
@@ -173,9 +175,18 @@ def test_window_options_survive_a_persistence_round_trip(tmp_path):
         ({"auto_solve": False, "window": 5, "window_step": 6}, r"window_step: must lie in"),
         ({"auto_solve": False, "window": 5, "window_step": True}, "window_step: must be an int"),
         ({"auto_solve": False, "window": 5, "window_step": 2.0}, "window_step: must be an int"),
-        ({"auto_solve": False, "window": 5, "resolve_iterations": 0}, "resolve_iterations"),
-        ({"auto_solve": False, "window": 5, "resolve_iterations": True}, "resolve_iterations"),
-        ({"auto_solve": False, "window": 5, "resolve_iterations": 1.5}, "resolve_iterations"),
+        (
+            {"auto_solve": False, "window": 5, "window_resolve_iterations": 0},
+            "window_resolve_iterations",
+        ),
+        (
+            {"auto_solve": False, "window": 5, "window_resolve_iterations": True},
+            "window_resolve_iterations",
+        ),
+        (
+            {"auto_solve": False, "window": 5, "window_resolve_iterations": 1.5},
+            "window_resolve_iterations",
+        ),
     ],
 )
 def test_window_option_bad_values_are_refused(kwargs, match):
@@ -204,7 +215,7 @@ VISIBLE = [f"b{i}" for i in range(len(BEACONS))] + ["base"]
 
 
 def test_capped_resolves_skip_only_the_keyframe_blocks_and_answer_the_same():
-    skip, full = _pair(window=50, resolve_iterations=1)
+    skip, full = _pair(window=50, window_resolve_iterations=1)
     drive([skip, full], steps=12, sigma=0.05)
     comp = skip._node_comp[skip._names["odom"]]
     kf = sorted(comp.slot[skip._names[k]] for k in skip._keyframes)
@@ -221,7 +232,7 @@ def test_capped_resolves_skip_only_the_keyframe_blocks_and_answer_the_same():
 
 
 def test_operations_that_read_the_whole_covariance_fill_the_unknown_blocks_first(tmp_path):
-    skip, full = _pair(window=50, resolve_iterations=1)
+    skip, full = _pair(window=50, window_resolve_iterations=1)
     drive([skip, full], steps=9, sigma=0.05)
     assert skip._node_comp[skip._names["odom"]].unknown_blocks
     # filling the blocks is a full solve (the window's optimum, as its closing solve): the
@@ -234,7 +245,7 @@ def test_operations_that_read_the_whole_covariance_fill_the_unknown_blocks_first
     np.testing.assert_allclose(ra.mean.to_array(), rb.mean.to_array(), atol=1e-9)
     np.testing.assert_allclose(ra.cov, rb.cov, rtol=1e-7, atol=1e-12)
     # persistence keeps the unknown blocks as they are (NaN, bitwise)
-    skip2, _ = _pair(window=50, resolve_iterations=1)
+    skip2, _ = _pair(window=50, window_resolve_iterations=1)
     drive([skip2], steps=9, sigma=0.05)
     path = tmp_path / "s.sqlite"
     skip2.save(str(path))
@@ -264,7 +275,7 @@ def test_capped_long_window_is_consistent_on_simulated_runs(monkeypatch):
     class Spy(TransformStore):
         def __init__(self, *args, **kwargs):
             super().__init__(*args, **kwargs)
-            made.append(self.resolve_iterations)
+            made.append(self.window_resolve_iterations)
 
     monkeypatch.setattr(est, "TransformStore", Spy)
     capped = functools.partial(est.EstimatorConfig, window_resolve_iterations=1)
@@ -306,7 +317,9 @@ def test_sliding_window_with_capped_resolves_marginalizes_at_the_same_optimum():
     # a slide first solves the window to convergence (a capped re-solve that did not converge
     # left it dirty) and uses the information matrix, not the map's partly unknown
     # covariance: the result equals the uncapped slide's
-    capped = TransformStore(2, auto_solve=False, window=8, window_step=3, resolve_iterations=1)
+    capped = TransformStore(
+        2, auto_solve=False, window=8, window_step=3, window_resolve_iterations=1
+    )
     full = TransformStore(2, auto_solve=False, window=8, window_step=3)
     drive([capped, full], steps=25, sigma=0.05)
     assert capped._node_comp[capped._names["odom"]].unknown_blocks
@@ -323,8 +336,8 @@ def test_capped_resolves_in_3d_answer_as_with_the_full_inverse():
 
     rng = np.random.default_rng(11)
     skip, full = (
-        TransformStore(3, auto_solve=False, window=30, resolve_iterations=1),
-        TransformStore(3, auto_solve=False, window=30, resolve_iterations=1),
+        TransformStore(3, auto_solve=False, window=30, window_resolve_iterations=1),
+        TransformStore(3, auto_solve=False, window=30, window_resolve_iterations=1),
     )
     full._skip_keyframe_blocks = False
     beacons = np.array([[2.0, 1.0, 0.5], [-1.0, 2.5, -0.3], [0.5, -2.0, 1.0]])

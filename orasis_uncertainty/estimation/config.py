@@ -65,7 +65,7 @@ class EstimatorConfig:
     smoothing (``TransformStore(window=...)``): base poses that observed something are kept
     as keyframes and every ``window`` keyframes the window is re-solved by Gauss-Newton and
     marginalized (against the EKF's linearization overconfidence); 0 = plain iterated EKF.
-    ``window_resolve_iterations``: the store's ``resolve_iterations`` (None: every keyframe
+    ``window_resolve_iterations``: the store's setting of that name (None: every keyframe
     re-solves the window to convergence; 1: one Gauss-Newton step per keyframe, which makes
     windows of a few hundred keyframes affordable; the closing solve of a window converges
     either way). Defaults 50 and 1, the node's (docs/node.md says how they were chosen):

@@ -160,7 +160,7 @@ class Estimator(TimePolicy, Recovery):
                 gate_probability=min(self.config.gate_probability, 0.999999999),
                 auto_solve=False,
                 window=self.config.window,
-                resolve_iterations=self.config.window_resolve_iterations,
+                window_resolve_iterations=self.config.window_resolve_iterations,
             )
         self.store = store
         self._beacons: dict[str, None] = {}  # ordered set

@@ -132,7 +132,7 @@ def _state_meta(state: StoreState) -> dict:
         "window": s.window,
         "resolve_every": s.resolve_every,
         "window_step": s.window_step,
-        "resolve_iterations": s.resolve_iterations,
+        "resolve_iterations": s.window_resolve_iterations,  # the file's key (schema unchanged)
         "max_iterations": s.max_iterations,
         "tolerance": s.tolerance,
         "next_node": state.next_node,
@@ -394,7 +394,7 @@ def _read_state(con: sqlite3.Connection) -> StoreState:
         window=meta.get("window", 0),
         resolve_every=meta.get("resolve_every", 1),
         window_step=meta.get("window_step"),
-        resolve_iterations=meta.get("resolve_iterations"),
+        window_resolve_iterations=meta.get("resolve_iterations"),
         max_iterations=meta["max_iterations"],
         tolerance=meta["tolerance"],
     )

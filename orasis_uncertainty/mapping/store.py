@@ -147,7 +147,7 @@ class TransformStore(StoreWindow):
     poses; one dense Gauss-Newton (warm-started, O((frames + window)^3)) per
     ``resolve_every`` keyframes; nothing grows with the trajectory.
 
-    ``resolve_iterations`` (default None: each intermediate re-solve runs Gauss-Newton to a
+    ``window_resolve_iterations`` (default None: each intermediate re-solve runs Gauss-Newton to a
     1e-8 step; without a window there are none and it has no effect) caps the Gauss-Newton
     iterations of the intermediate re-solves: with 1, each keyframe relinearizes the open
     window by one Gauss-Newton step whose H^-1 is also the new covariance (H at the point
@@ -161,7 +161,7 @@ class TransformStore(StoreWindow):
     the hidden keyframes are internal: relations to them from outside are not supported).
     A capped re-solve that did not converge leaves the component dirty, and the window's
     closing solve (and ``solve()``) still runs to ``tolerance``, so what is marginalized is
-    the window's optimum either way. With ``resolve_iterations=1`` a window of 200
+    the window's optimum either way. With ``window_resolve_iterations=1`` a window of 200
     keyframes follows MRCLAM dataset 6 within 0.006-0.031 m of the full batch optimum (the
     replay's ``--batch-reference``, whose odometry residual is this store's Log; 0.02-0.06 m
     from the earlier Euclidean-residual reference) in 1.1-1.7 times the run time of
@@ -204,7 +204,10 @@ class TransformStore(StoreWindow):
         comp = self._node_comp[npar]
         if comp is not self._node_comp[nchi]:
             raise ValueError(f"frames {parent!r} and {child!r} are not connected")
-        if self.resolve_iterations is not None and KEYFRAME_PREFIX[0] in (parent[0], child[0]):
+        if self.window_resolve_iterations is not None and KEYFRAME_PREFIX[0] in (
+            parent[0],
+            child[0],
+        ):
             self._complete(comp)
         _dim, Z, kind, info = self._parse_relation(relation, "relation")
         if self._is_point_node(npar) or (self._is_point_node(nchi) and kind != "point"):
@@ -233,7 +236,7 @@ class TransformStore(StoreWindow):
             raise ValueError(
                 f"a: frame {a!r} is position-only (no orientation): relations from it are undefined"
             )
-        if self.resolve_iterations is not None and KEYFRAME_PREFIX[0] in (a[0], b[0]):
+        if self.window_resolve_iterations is not None and KEYFRAME_PREFIX[0] in (a[0], b[0]):
             self._complete(comp)  # a hidden keyframe: its blocks may be unknown
         if self.auto_solve and comp.dirty:
             self._solve_component(comp)
@@ -278,7 +281,7 @@ class TransformStore(StoreWindow):
         otherwise). Cost: O(k^2) reads of the joint covariance (batch mode: after the lazy
         solve of a changed component)."""
         frames, nodes, nr, comp = self._joint_positions_args(frames, reference)
-        if self.resolve_iterations is not None and any(
+        if self.window_resolve_iterations is not None and any(
             n.startswith(KEYFRAME_PREFIX) for n in [reference, *frames]
         ):
             self._complete(comp)
@@ -316,7 +319,7 @@ class TransformStore(StoreWindow):
         in a's axes); cost O(k^2) for k frames.
         """
         nodes, na, comp = self._joint_relations_args(a, frames)
-        if self.resolve_iterations is not None and any(
+        if self.window_resolve_iterations is not None and any(
             n[0] == KEYFRAME_PREFIX[0] for n in (a, *frames)
         ):
             self._complete(comp)

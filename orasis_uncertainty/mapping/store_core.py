@@ -101,7 +101,7 @@ def check_stamp(stamp: Any) -> float | None:
 
 
 def _check_window_options(
-    window: int, resolve_every: Any, window_step: Any, resolve_iterations: Any
+    window: int, resolve_every: Any, window_step: Any, window_resolve_iterations: Any
 ) -> None:
     """ValueError naming the first invalid sliding-window setting (``window`` already
     checked)."""
@@ -114,13 +114,14 @@ def _check_window_options(
             raise ValueError("window_step: needs a sliding window (window > 0)")
         if not 1 <= window_step <= window:
             raise ValueError(f"window_step: must lie in [1, window={window}], got {window_step!r}")
-    if resolve_iterations is not None and (
-        not isinstance(resolve_iterations, int)
-        or isinstance(resolve_iterations, bool)
-        or resolve_iterations < 1
+    if window_resolve_iterations is not None and (
+        not isinstance(window_resolve_iterations, int)
+        or isinstance(window_resolve_iterations, bool)
+        or window_resolve_iterations < 1
     ):
         raise ValueError(
-            f"resolve_iterations: must be an int >= 1 or None, got {resolve_iterations!r}"
+            "window_resolve_iterations: must be an int >= 1 or None, "
+            f"got {window_resolve_iterations!r}"
         )
 
 
@@ -141,7 +142,7 @@ class StoreCore:
         window: int = 0,
         resolve_every: int = 1,
         window_step: int | None = None,
-        resolve_iterations: int | None = None,
+        window_resolve_iterations: int | None = None,
     ) -> None:
         if dim is not None and dim not in (2, 3):
             raise ValueError(f"dim: must be 2, 3 or None, got {dim!r}")
@@ -165,8 +166,8 @@ class StoreCore:
             raise ValueError("history: batch mode (auto_solve=True) needs the history")
         if window and not history:
             raise ValueError("history: the sliding window (window > 0) needs the history")
-        _check_window_options(window, resolve_every, window_step, resolve_iterations)
-        self.resolve_iterations = resolve_iterations
+        _check_window_options(window, resolve_every, window_step, window_resolve_iterations)
+        self.window_resolve_iterations = window_resolve_iterations
         self.history = bool(history)
         self.window = window
         self.resolve_every = resolve_every
@@ -176,7 +177,7 @@ class StoreCore:
         #: window mode: combine repeated observations of one pair into one factor (a private
         #: switch for the tests / bench that compare with the factors kept separately)
         self._combine_repeated = True
-        #: capped re-solves (resolve_iterations) skip the keyframes' mutual covariance blocks
+        #: capped re-solves (window_resolve_iterations) skip the keyframes' mutual covariance blocks
         #: (a private switch for the tests that compare with the full inverse)
         self._skip_keyframe_blocks = True
         self.reset()
@@ -341,10 +342,10 @@ class StoreCore:
 
     def _complete(self, comp: pg.Component) -> None:
         """Fill the covariance blocks a capped re-solve left unknown (keyframe x keyframe, see
-        ``resolve_iterations``) by a full solve, before an operation that reads or keeps the
+        ``window_resolve_iterations``) by a full solve, before an operation that reads or keeps the
         whole covariance (a change of gauge, a join, a marginalization that restarts the
         history). No-op (an O(n) check) otherwise."""
-        if self.resolve_iterations is not None and comp.unknown_blocks:
+        if self.window_resolve_iterations is not None and comp.unknown_blocks:
             comp.dirty = True
             self._solve_component(comp)
 
@@ -374,7 +375,7 @@ class StoreCore:
                 window=self.window,
                 resolve_every=self.resolve_every,
                 window_step=self.window_step,
-                resolve_iterations=self.resolve_iterations,
+                window_resolve_iterations=self.window_resolve_iterations,
                 max_iterations=self.max_iterations,
                 tolerance=self.tolerance,
             ),

@@ -46,7 +46,7 @@ class StoreSettings:
     window: int
     resolve_every: int
     window_step: int | None
-    resolve_iterations: int | None
+    window_resolve_iterations: int | None
     max_iterations: int
     tolerance: float
 

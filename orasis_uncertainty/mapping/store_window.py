@@ -109,7 +109,7 @@ class StoreWindow(StoreFusion):
             # relinearize the open window; a step below 1e-8 (m, rad) is left to the next
             # solve (Gauss-Newton's next step would be ~1e-16: below round-off of the map)
             self._solve_component(
-                self._node_comp[node], _RESOLVE_TOLERANCE, self.resolve_iterations
+                self._node_comp[node], _RESOLVE_TOLERANCE, self.window_resolve_iterations
             )
 
     def _close_window(self, everything: bool = False) -> None:
