@@ -221,11 +221,13 @@ def replay_figure(result, summary: dict, path: str | Path) -> Path:
         )
     else:
         note += f"\nmean NEES {summary['mean_nees']:.2f} (band {band[0]:.2f}-{band[1]:.2f})"
+    floors = []  # one short line: the title must fit above the NEES panel
     if "placement_floor_m" in summary:
-        note += f"; placement floor {summary['placement_floor_m']:.2f} m"
+        floors.append(f"placement floor {summary['placement_floor_m']:.2f} m")
     if "batch_reference" in summary:
-        b = summary["batch_reference"]
-        note += f"\nbatch optimum {b['landmark_rmse_m']:.2f} m"
+        floors.append(f"batch optimum {summary['batch_reference']['landmark_rmse_m']:.2f} m")
+    if floors:
+        note += "\n" + ", ".join(floors)
     return map_figure(
         MapFigure(
             title=f"{dataset_title(s.options.dataset)}, robot {s.options.robot} ({result.mode})",
