@@ -205,3 +205,29 @@ def test_seeded_mutations_never_crash_the_decoder():
         assert encode_batch(robot, ms) == bytes(data)
     assert refused > 1000  # most mutations break a batch ...
     assert decoded > 0  # ... some (a changed value) leave a valid one
+
+
+def test_the_outbox_releases_in_stamp_order_behind_the_newest_odometry_and_refuses_late():
+    from orasis_uncertainty.estimation.fleet_outbox import FleetOutbox
+
+    odo, lm, _rr = decode_batch(_valid_batch())[1]
+    box = FleetOutbox(reorder_delay=0.5)
+
+    def at(m, t):
+        return dataclasses.replace(m, stamp=t)
+
+    # a reading and odometry out of order, then odometry far enough ahead
+    assert box.push(at(odo, 1.0)) and box.push(at(lm, 1.0)) and box.push(at(odo, 0.9))
+    assert box.release() == []  # nothing is 0.5 s behind the newest odometry (1.0)
+    assert box.push(at(odo, 1.5))
+    got = box.release()
+    assert [(type(m), m.stamp) for m in got] == [
+        (Odometry, 0.9),
+        (Odometry, 1.0),
+        (LandmarkReading, 1.0),
+    ]
+    assert not box.push(at(lm, 1.0))  # behind what was released: refused, counted
+    assert box.late == 1
+    assert [m.stamp for m in box.release(flush=True)] == [1.5]
+    with pytest.raises(FleetInputError):
+        FleetOutbox(reorder_delay=math.nan)

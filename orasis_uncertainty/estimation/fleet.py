@@ -144,7 +144,7 @@ class FleetConfig:
     """The fleet: its robots, their start poses (the world pose of each odometry frame's
     origin, (x, y, theta)) and the placement covariance of those (3, 3, world axes, the same
     for every robot), the readings' noise law, the store's gate, and the keyframe and
-    re-solve periods [s of data]."""
+    re-solve periods [s of data]; ``keep_solved_map``: see the field."""
 
     robots: tuple[int, ...]
     start_poses: dict[int, np.ndarray]
@@ -153,6 +153,9 @@ class FleetConfig:
     gate_probability: float = 0.997
     keyframe_period: float = 10.0
     solve_period: float = 10.0
+    #: keep the landmark map of every periodic solve (``FleetEstimator.solved_map``): what a
+    #: node publishes without a solve of its own, which would change the store's iterates
+    keep_solved_map: bool = False
 
     def __post_init__(self) -> None:
         robots = tuple(self.robots)
@@ -287,6 +290,9 @@ class FleetEstimator:
         self.rejected_by_robot: dict[int, dict[str, int]] = {int(r): {} for r in config.robots}
         self.duplicates = 0
         self.solves = 0
+        #: (stamp, names, means (L, 2), joint covariance (2L, 2L)) in ``world`` at the last
+        #: periodic solve, with ``keep_solved_map``; None before the first
+        self.solved_map: tuple[float, list[str], np.ndarray, np.ndarray] | None = None
         for r in config.robots:
             pose = np.asarray(config.start_poses[r], dtype=float)
             self.store.add_relation(
@@ -395,7 +401,7 @@ class FleetEstimator:
                 self._next_solve = stamp + self.config.solve_period
             elif stamp >= self._next_solve:
                 self._next_solve = stamp + self.config.solve_period
-                self._solve()
+                self._solve(stamp)
 
     def _apply_odometry(self, m: Odometry) -> None:
         robot = self._robots[m.robot]
@@ -508,11 +514,15 @@ class FleetEstimator:
         self.accepted["robot"] += 1
         self.accepted_by_robot[m.robot]["robot"] += 1
 
-    def _solve(self) -> None:
+    def _solve(self, stamp: float) -> None:
         """Re-solve the map and refresh the predictions (the landmarks, each robot's latest
-        keyframe)."""
+        keyframe); keep the landmark map with ``keep_solved_map``."""
         self.store.solve()
         self.solves += 1
+        if self.config.keep_solved_map and self._landmarks:
+            names = list(self._landmarks)
+            mean, cov = self.store.joint_positions(names, WORLD_FRAME)
+            self.solved_map = (stamp, names, np.asarray(mean), np.asarray(cov))
         means = self.store.mean_poses(WORLD_FRAME)
         for name in self._landmarks:
             self._landmarks[name] = means[name][:2, 2].copy()
