@@ -4,8 +4,8 @@ Every robot's stream (``datasets.mrclam_fleet``: odometry, landmark readings, ro
 readings) goes in stamp order into one :class:`~orasis_uncertainty.estimation.fleet.
 FleetEstimator` in this process; the shared map and every robot's trajectory are then
 evaluated per robot with the single-robot figures (``evaluation.mrclam_fleet``). The online
-mode (one estimator node per robot over DDS) is not built yet: :data:`ONLINE_MISSING` says
-what is missing.
+mode (one fleet node per robot over DDS) is not built into the replay yet:
+:data:`ONLINE_MISSING` says what is missing.
 """
 
 from __future__ import annotations
@@ -30,9 +30,9 @@ from orasis_uncertainty.evaluation.mrclam_fleet import (
 __all__ = ["ONLINE_MISSING", "format_fleet_summary", "run_fleet_offline"]
 
 ONLINE_MISSING = (
-    "--robots needs --offline: the online cooperative mode (one estimator node per robot "
-    "exchanging its measurements over DDS) is not built yet; the estimator node has no fleet "
-    "mode (measurement topics with (robot, sequence) ids, a catch-up history for late joiners)"
+    "--robots needs --offline: the replay's online fleet mode (one fleet node per robot, "
+    "python -m orasis_uncertainty.ros.fleet_node, fed its robot's stream over DDS in one "
+    "domain) is not built yet"
 )
 
 
