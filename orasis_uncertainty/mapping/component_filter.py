@@ -144,11 +144,7 @@ class FilterUpdates(StochasticMap):
         n = self.size
         self.T[:n] = g.retract(self.T[:n], full_delta.reshape(n, D))
         self.T[self.anchor] = np.eye(g.n)
-        self.updates_since_normalize += 1
-        if self.updates_since_normalize >= 64:  # round-off housekeeping
-            self.T[:n] = g.normalize(self.T[:n])
-            self._symmetrize()
-            self.updates_since_normalize = 0
+        self._count_update(n)
         return d2, k, True
 
     def _filter_update_se2(
@@ -222,12 +218,17 @@ class FilterUpdates(StochasticMap):
         g = self.g
         g.retract_inplace(self.T[:n], full_delta.reshape(n, 3))
         self.T[self.anchor] = _EYE3
+        self._count_update(n)
+        return d2, k, True
+
+    def _count_update(self, n: int) -> None:
+        """Count one applied update; every 64th re-orthonormalizes the n poses and
+        symmetrizes P (round-off housekeeping)."""
         self.updates_since_normalize += 1
-        if self.updates_since_normalize >= 64:  # round-off housekeeping
-            self.T[:n] = g.normalize(self.T[:n])
+        if self.updates_since_normalize >= 64:
+            self.T[:n] = self.g.normalize(self.T[:n])
             self._symmetrize()
             self.updates_since_normalize = 0
-        return d2, k, True
 
     def iekf_update(self, f: Factor, sa: int, sb: int, max_iter: int = 10, tol: float = 1e-12):
         """Iterated EKF update with factor f between slots sa and sb (no gate), O(n^2)."""

@@ -48,12 +48,7 @@ class StoreWindow(StoreFusion):
             check_name("keep_as", keep_as)
             if keep_as in self._names:
                 raise ValueError(f"keep_as: frame {keep_as!r} already exists")
-            self._rename(node, frame, keep_as)
-            try:
-                self.add_relation(keep_as, frame, motion, source="advance", stamp=stamp, gate=False)
-            except Exception:
-                self._rename(node, keep_as, frame)
-                raise
+            self._keep_old_pose(node, frame, keep_as, motion, stamp)
             return
         comp = self._node_comp[node]
         if self.auto_solve:
@@ -92,15 +87,22 @@ class StoreWindow(StoreFusion):
                 found = fid
         return found
 
+    def _keep_old_pose(
+        self, node: int, frame: str, old: str, motion: Any, stamp: float | None
+    ) -> None:
+        """``frame``'s old pose (node ``node``) becomes the frame ``old`` and ``frame`` moves
+        on by ``motion`` (one relation from ``old``, not gated); undone if it is refused."""
+        self._rename(node, frame, old)
+        try:
+            self.add_relation(old, frame, motion, source="advance", stamp=stamp, gate=False)
+        except Exception:
+            self._rename(node, old, frame)
+            raise
+
     def _keep_keyframe(self, frame: str, node: int, motion: Any, stamp: float | None) -> None:
         """advance(keep_as=hidden keyframe); closes the window after ``window`` keyframes."""
         kf = f"{KEYFRAME_PREFIX}{node}"
-        self._rename(node, frame, kf)
-        try:
-            self.add_relation(kf, frame, motion, source="advance", stamp=stamp, gate=False)
-        except Exception:
-            self._rename(node, kf, frame)
-            raise
+        self._keep_old_pose(node, frame, kf, motion, stamp)
         self._fuse_node_pairs(node)
         self._keyframes.append(kf)
         if len(self._keyframes) >= self.window:
