@@ -179,14 +179,6 @@ def test_bad_fleet_configurations_are_refused():
         FleetConfig(robots=(1,), start_poses=start, gate_probability=1.5)
 
 
-def test_replay_with_robots_refuses_without_offline_naming_what_is_missing(capsys):
-    from orasis_uncertainty.apps.replay import main
-
-    assert main(["nowhere", "--robots", "1,2"]) == 2
-    err = capsys.readouterr().err
-    assert "--offline" in err and "online" in err and "fleet mode" in err
-
-
 def test_mrclam_robot_readings_are_read_with_the_robot_they_see():
     from orasis_uncertainty.datasets import mrclam
 

@@ -32,7 +32,7 @@ from orasis_uncertainty.ros import conversions as cv
 from orasis_uncertainty.simulation.fleet_scene import FleetSceneConfig, simulate_fleet
 from ros_harness import wait_until
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 ROBOTS = (1, 2, 3)
 SOLVE_PERIOD = 4.0

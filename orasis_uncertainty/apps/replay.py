@@ -6,7 +6,10 @@
 [--batch-reference]``: the cooperative replay (``apps.replay_fleet``): every robot's stream,
 robot-robot readings included, in stamp order into one fleet estimator; the JSON keeps the
 single-robot keys per robot (``per_robot``) and adds ``robot_rmse_m`` and ``cooperative``.
-Offline only for now.
+Without ``--offline`` (``apps.replay_fleet_online``): one fleet node per robot
+(``ros.fleet_node``) in this process, exchanging the measurements over DDS in the domain of
+``ROS_DOMAIN_ID``, each fed its robot's stream over its input topics; the same summary, with
+the nodes' traffic and the largest difference between two nodes' maps.
 
 Both modes build one message stream from the dataset (:func:`build_stream`):
 
@@ -60,7 +63,6 @@ import numpy as np
 
 from orasis_uncertainty.apps.cli import HelpFormatter, description
 from orasis_uncertainty.apps.replay_fleet import (
-    ONLINE_MISSING,
     format_fleet_summary,
     run_fleet_offline,
 )
@@ -209,7 +211,8 @@ def main(argv: list[str] | None = None) -> int:
         type=str,
         metavar="N,M,...",
         help="cooperative replay of these robots (e.g. 1,2,3,4,5) into one shared map, their "
-        "robot-robot readings included (needs --offline for now)",
+        "robot-robot readings included (with --offline one fleet estimator in-process, "
+        "otherwise one fleet node per robot over DDS)",
     )
     which.add_argument(
         "--calibrate",
@@ -387,8 +390,6 @@ def _parse_robots(args: argparse.Namespace) -> list[int] | str | None:
     """The robots of ``--robots`` (None without it), or the message refusing them."""
     if args.robots is None:
         return None
-    if not args.offline:
-        return ONLINE_MISSING
     try:
         return [int(v) for v in args.robots.split(",") if v.strip()]
     except ValueError:
@@ -397,9 +398,16 @@ def _parse_robots(args: argparse.Namespace) -> list[int] | str | None:
 
 def _cooperative(fleet: Any, args: argparse.Namespace) -> int:
     """The cooperative replay's output: table, JSON, figure."""
-    summary = run_fleet_offline(
-        fleet, batch_reference=args.batch_reference, progress=not args.quiet
-    )
+    if args.offline:
+        summary = run_fleet_offline(
+            fleet, batch_reference=args.batch_reference, progress=not args.quiet
+        )
+    else:
+        from orasis_uncertainty.apps.replay_fleet_online import run_fleet_online
+
+        summary = run_fleet_online(
+            fleet, batch_reference=args.batch_reference, progress=not args.quiet
+        )
     print(format_fleet_summary(summary))
     public = {k: v for k, v in summary.items() if not k.startswith("_")}
     if args.json:

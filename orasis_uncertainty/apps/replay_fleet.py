@@ -4,8 +4,7 @@ Every robot's stream (``datasets.mrclam_fleet``: odometry, landmark readings, ro
 readings) goes in stamp order into one :class:`~orasis_uncertainty.estimation.fleet.
 FleetEstimator` in this process; the shared map and every robot's trajectory are then
 evaluated per robot with the single-robot figures (``evaluation.mrclam_fleet``). The online
-mode (one fleet node per robot over DDS) is not built into the replay yet:
-:data:`ONLINE_MISSING` says what is missing.
+mode (one fleet node per robot over DDS) is ``apps.replay_fleet_online``.
 """
 
 from __future__ import annotations
@@ -27,13 +26,7 @@ from orasis_uncertainty.evaluation.mrclam_fleet import (
     robot_results,
 )
 
-__all__ = ["ONLINE_MISSING", "format_fleet_summary", "run_fleet_offline"]
-
-ONLINE_MISSING = (
-    "--robots needs --offline: the replay's online fleet mode (one fleet node per robot, "
-    "python -m orasis_uncertainty.ros.fleet_node, fed its robot's stream over DDS in one "
-    "domain) is not built yet"
-)
+__all__ = ["fleet_summary_of", "format_fleet_summary", "run_fleet_offline"]
 
 
 def run_fleet_offline(
@@ -56,6 +49,16 @@ def run_fleet_offline(
                 file=sys.stderr,
                 flush=True,
             )
+    return fleet_summary_of(fs, est, started, batch_reference, "offline")
+
+
+def fleet_summary_of(
+    fs: FleetStream, est: FleetEstimator, started: float, batch_reference: bool, mode: str
+) -> dict[str, Any]:
+    """The replay's summary (JSON) of a fleet estimator that has taken ``fs``'s stream: the
+    final map and trajectories (everything buffered applied), evaluated per robot; the run
+    time is from ``started`` (time.monotonic) to the final map and trajectories."""
+    config = est.config
     names, means, cov = est.landmark_map()
     trajectories = {r: est.trajectory(r) for r in fs.robots}
     run_time = time.monotonic() - started
@@ -89,7 +92,7 @@ def run_fleet_offline(
     out: dict[str, Any] = {
         "dataset": str(fs.options.dataset),
         "robots": list(fs.robots),
-        "mode": "offline",
+        "mode": mode,
         "cooperative": True,
         "run_time_s": run_time,
         "landmark_rmse_m": ev.rmse(world_err),

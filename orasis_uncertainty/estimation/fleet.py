@@ -288,6 +288,8 @@ class FleetEstimator:
         }
         #: the refusals by the robot whose measurement it was
         self.rejected_by_robot: dict[int, dict[str, int]] = {int(r): {} for r in config.robots}
+        #: distinct measurement ids taken per robot (duplicates and refusals not counted)
+        self.received_by_robot: dict[int, int] = dict.fromkeys(self._robots, 0)
         self.duplicates = 0
         self.solves = 0
         #: (stamp, names, means (L, 2), joint covariance (2L, 2L)) in ``world`` at the last
@@ -327,8 +329,10 @@ class FleetEstimator:
             if robot.kf_stamps and m.stamp <= robot.kf_stamps[-1]:
                 self._count("late", m.robot)
                 self._seen[key] = m
+                self.received_by_robot[key[0]] += 1
                 return True
         self._seen[key] = m
+        self.received_by_robot[key[0]] += 1
         if isinstance(m, Odometry):
             i = bisect.bisect_left(robot.stamps, m.stamp)
             robot.stamps.insert(i, float(m.stamp))

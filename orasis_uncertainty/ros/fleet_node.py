@@ -180,6 +180,12 @@ class FleetNode(Node):
         self.create_timer(float(p("diagnostics_period")), self._publish_diagnostics)
         self.get_logger().info(f"fleet node of robot {self.robot} ready, fleet {list(robots)}")
 
+    @property
+    def next_seq(self) -> int:
+        """The sequence number of this robot's next measurement (so many have been sent or
+        are queued to be)."""
+        return self._next_seq
+
     def param(self, name: str) -> Any:
         return self.get_parameter(name).value
 

@@ -1,0 +1,47 @@
+"""The online cooperative replay (``replay DATASET --robots ...`` without --offline): one fleet
+node per robot over DDS in one domain gives the offline replay's figures."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from test_mrclam import dataset6_path
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+ROBOTS = "1,2,4"
+DURATION = "90"
+
+
+def _figures(summary: dict) -> dict[str, float]:
+    out = {"landmark_rmse_m": summary["landmark_rmse_m"]}
+    for r, s in summary["per_robot"].items():
+        for key in ("landmark_rmse_m", "robot_rmse_m", "mean_nees"):
+            out[f"{r}/{key}"] = s[key]
+    return out
+
+
+def test_online_cooperative_replay_gives_the_offline_figures(ros_domain, tmp_path, monkeypatch):
+    from orasis_uncertainty.apps.replay import main
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(ros_domain.domain_id))
+    dataset = str(dataset6_path())
+    common = [dataset, "--robots", ROBOTS, "--duration", DURATION, "--quiet"]
+    assert main([*common, "--offline", "--json", str(tmp_path / "offline.json")]) == 0
+    assert main([*common, "--json", str(tmp_path / "online.json")]) == 0
+    offline = json.loads((tmp_path / "offline.json").read_text())
+    online = json.loads((tmp_path / "online.json").read_text())
+    assert (offline["mode"], online["mode"]) == ("offline", "online")
+    assert online["counts"] == offline["counts"]
+    assert online["counts"]["accepted"]["robot"] > 0  # robot-robot readings crossed over
+    a, b = _figures(offline), _figures(online)
+    assert set(a) == set(b) and len(a) == 10
+    for key in a:
+        assert math.isfinite(a[key])
+        assert abs(a[key] - b[key]) <= 1e-6, (key, a[key], b[key])
+    assert online["online_node_difference_m"] <= 1e-9
+    assert not any(online["online_refused"].values())
+    for traffic in online["online_traffic"].values():
+        assert traffic["bytes_received"] > 0 and traffic["batches_sent"] > 0
