@@ -37,6 +37,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 ROBOTS = (1, 2, 3)
 SOLVE_PERIOD = 4.0
 TIMEOUT = 60.0
+HANDSHAKE = "handshake"  # the frame of the messages that go first (refused: unknown_frame)
 
 
 @functools.cache
@@ -117,14 +118,22 @@ def _feed(ros, node, stream: list[Measurement]) -> None:
     ns = f"/robot{node.robot}"
     pub_odo = ros.publisher(PoseWithCovarianceStamped, f"{ns}/odometry", 10)
     pub_obs = ros.publisher(OdometryMsg, f"{ns}/observations", 10)
-    wait_until(
-        lambda: pub_odo.get_subscription_count() > 0 and pub_obs.get_subscription_count() > 0,
-        TIMEOUT,
-        "the node's input subscriptions",
-    )
+    # handshake: a best-effort sample sent before the node's reader has matched the writer is
+    # lost, so messages of another frame (refused, unknown_frame) go first until one arrives
+    for pub, key, make in (
+        (pub_odo, "odometry_in", pose_stamped_msg),
+        (pub_obs, "observations_in", lambda *a: odometry_msg(HANDSHAKE, "x", *a[1:])),
+    ):
+        if node.traffic[key] == 0:
+            msg = make(HANDSHAKE, 1.0, SE2(0.0, 0.0, 0.0), cov36_2d(np.eye(3)))
+            ros.publish_until(pub, msg, lambda key=key: node.traffic[key] > 0, TIMEOUT)
+
+    def taken() -> int:  # the stream's messages received (not the handshake's)
+        t = node.traffic
+        return t["odometry_in"] + t["observations_in"] - node.refused["unknown_frame"]
+
     for m in stream:
-        key = "odometry_in" if isinstance(m, Odometry) else "observations_in"
-        before = node.traffic[key]
+        before = taken()
         if isinstance(m, Odometry):
             pub_odo.publish(pose_stamped_msg("odom", m.stamp, SE2(*m.pose), cov36_2d(m.cov)))
         else:
@@ -133,9 +142,7 @@ def _feed(ros, node, stream: list[Measurement]) -> None:
             cov[:2, :2] = m.cov
             msg = odometry_msg("base_link", child, m.stamp, SE2(*m.point, 0.0), cov36_2d(cov))
             pub_obs.publish(msg)
-        wait_until(
-            lambda key=key, before=before: node.traffic[key] > before, TIMEOUT, f"{ns} taking {m}"
-        )
+        wait_until(lambda before=before: taken() > before, TIMEOUT, f"{ns} taking {m}")
     ros.node.destroy_publisher(pub_odo)
     ros.node.destroy_publisher(pub_obs)
 
@@ -219,7 +226,7 @@ def test_fleet_nodes_reach_the_offline_map_and_a_late_joiner_catches_up(ros):
     for r in ROBOTS:
         beacons.wait_for(r, stamps, counts)
     _check_maps(beacons, offline, stamps)
-    assert not any(n.refused for n in nodes.values())
+    assert all(set(n.refused) <= {"unknown_frame"} for n in nodes.values())
 
 
 def _probe_publisher(ros):
@@ -272,7 +279,7 @@ def test_duplicated_and_reinterleaved_batches_give_the_same_map(ros):
             np.testing.assert_allclose(got[_stamp(t)][name][0], means[k], rtol=0, atol=1e-9)
     n23 = len(streams[2]) + len(streams[3])
     wait_until(lambda: node.fleet.duplicates == 2 * n23, TIMEOUT, "every duplicate counted")
-    assert not node.refused
+    assert set(node.refused) <= {"unknown_frame"}  # only the handshake
 
 
 def _garbage_batches() -> list[tuple[str, bytes]]:

@@ -6,7 +6,10 @@ namespace ``/robot<N>``, all in this process and in the ROS domain of the enviro
 publishes every robot's stream (``datasets.mrclam_fleet``: the offline replay's measurements,
 in their order) on its node's ``odometry`` and ``observations`` topics, at most
 :data:`WINDOW` messages ahead of what that node has taken (flow control: the best-effort inputs
-drop nothing, whatever the machine's speed). At the end every node releases what it still
+drop nothing, whatever the machine's speed), after a handshake on each topic (messages of
+frame :data:`HANDSHAKE_FRAME`, refused as ``unknown_frame`` and counted, until the node has
+one: a best-effort sample sent before the node's reader matched the writer is lost). At the
+end every node releases what it still
 holds, the run waits until every node holds every robot's measurements, checks that every
 node's map is the same, and evaluates the first robot's node's estimator as the offline replay
 evaluates its own (``replay_fleet.fleet_summary_of``).
@@ -30,6 +33,8 @@ __all__ = ["STALL_TIMEOUT_S", "WINDOW", "run_fleet_online"]
 WINDOW = 4
 #: Wall time without progress after which the run gives up [s].
 STALL_TIMEOUT_S = 60.0
+#: The frame of the messages sent before a node's stream (each refused: unknown_frame).
+HANDSHAKE_FRAME = "replay_handshake"
 #: How far behind its newest odometry a node releases its inputs in the replay [s]: the
 #: feeder is in stamp order, so this only absorbs the two input topics' relative order.
 REORDER_DELAY_S = 5.0
@@ -128,11 +133,7 @@ def run_fleet_online(
             for r in fs.robots
         }
         started = time.monotonic()
-        _spin_until(
-            executor,
-            lambda: all(p.get_subscription_count() > 0 for d in pubs.values() for p in d.values()),
-            "the nodes' input subscriptions",
-        )
+        _handshake(executor, nodes, pubs)
         _feed(executor, fs, nodes, streams, pubs, started, progress)
         for node in nodes.values():
             node.flush()
@@ -168,6 +169,28 @@ def run_fleet_online(
         rclpy.try_shutdown(context=context)
 
 
+def _handshake(executor: Any, nodes: dict[int, Any], pubs: dict[int, dict[str, Any]]) -> None:
+    """Publish messages of frame HANDSHAKE_FRAME on every input topic until each node has
+    received one (refused by it as unknown_frame): a best-effort sample sent before the
+    node's reader has matched the writer is lost, so the stream waits for that."""
+    for r, node in nodes.items():
+        for topic, key in (("odometry", "odometry_in"), ("observations", "observations_in")):
+            deadline = time.monotonic() + STALL_TIMEOUT_S
+            m: Measurement
+            if topic == "odometry":
+                m = Odometry(r, 0, 1.0, np.zeros(3), np.eye(3))
+            else:
+                m = LandmarkReading(r, 0, 1.0, "handshake", np.zeros(2), np.eye(2))
+            msg = _messages(m, HANDSHAKE_FRAME, HANDSHAKE_FRAME)[1]
+            while node.traffic[key] == 0:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"online replay: robot {r}'s node never got {topic}")
+                pubs[r][topic].publish(msg)
+                end = time.monotonic() + 0.05
+                while node.traffic[key] == 0 and time.monotonic() < end:
+                    executor.spin_once(timeout_sec=0.01)
+
+
 def _spin_until(executor: Any, done: Any, what: str) -> None:
     """Spin until ``done()``; RuntimeError after STALL_TIMEOUT_S without it."""
     deadline = time.monotonic() + STALL_TIMEOUT_S
@@ -184,9 +207,9 @@ def _feed(executor, fs, nodes, streams, pubs, started: float, progress: bool) ->
     last_progress = last_report = time.monotonic()
     done_before = 0
 
-    def taken(r: int) -> int:
+    def taken(r: int) -> int:  # the stream's messages received (not the handshake's)
         t = nodes[r].traffic
-        return t["odometry_in"] + t["observations_in"]
+        return t["odometry_in"] + t["observations_in"] - nodes[r].refused["unknown_frame"]
 
     while True:
         for r in fs.robots:
