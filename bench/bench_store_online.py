@@ -163,7 +163,118 @@ def run_batch(g: PoseGraphFile, args: argparse.Namespace) -> dict:
     return {"poses": [(Tinv @ T)[: g.dim, g.dim].tolist() for T in graph.T]}
 
 
+def beacon_scene(beacons: int, revisit: int, seed: int = 0):
+    """A robot (SE(2)) mowing rows through a field of ``beacons`` position-only beacons (a
+    square grid, 2 m apart; rows 2 m apart, steps of 1 m, odometry sigma 0.02 m / 0.005 rad),
+    observing every beacon within 1.5 m (position in the robot's frame, sigma 0.05 m); then
+    ``revisit`` more steps along the first row, whose observations are all of known beacons.
+    Returns (events, timed_from): events ``("odo", k, Z)`` / ``("obs", k, j, p)``."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(beacons)))
+    marks = np.array([(2.0 * (j % side), 2.0 * (j // side)) for j in range(beacons)])
+    path = []
+    for row in range(side):
+        xs = np.arange(0.0, 2.0 * side - 1.0)
+        for x in xs if row % 2 == 0 else xs[::-1]:
+            path.append((x, 2.0 * row + 1.0, 0.0 if row % 2 == 0 else np.pi))
+    path += [(x, 1.0, 0.0) for x in np.arange(0.0, float(revisit)) % (2.0 * side - 1.0)]
+    events, timed_from = [], None
+    prev = None
+    for k, (x, y, th) in enumerate(path):
+        T = se2.SE2(x, y, th).matrix()
+        if k == len(path) - revisit:
+            timed_from = len(events)
+        if prev is not None:
+            xi = rng.normal(size=3) * [0.02, 0.02, 0.005]
+            events.append(("odo", k, np.linalg.inv(prev) @ T @ se2.SE2.exp(xi).matrix()))
+        near = np.flatnonzero(np.linalg.norm(marks - [x, y], axis=1) < 1.5)
+        for j in near:
+            p = T[:2, :2].T @ (marks[j] - [x, y]) + rng.normal(size=2) * 0.05
+            events.append(("obs", k, int(j), p))
+        prev = T
+    return events, timed_from
+
+
+def run_beacons_ours(args: argparse.Namespace) -> dict:
+    from orasis_uncertainty.mapping.sparse_store import SparseTransformStore
+    from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
+
+    events, timed_from = beacon_scene(args.beacons, args.revisit)
+    C = np.diag([0.02**2, 0.02**2, 0.005**2])
+    info = np.zeros((3, 3))
+    info[:2, :2] = np.eye(2) / 0.05**2
+    store = SparseTransformStore(2, auto_solve=False)
+    times = []
+    for n, ev in enumerate(events):
+        t0 = time.perf_counter()
+        if ev[0] == "odo":
+            store.add_relation(
+                f"x{ev[1] - 1}", f"x{ev[1]}", UncertainTransform(se2.SE2.from_matrix(ev[2]), C)
+            )
+        else:
+            M = np.eye(3)
+            M[:2, 2] = ev[3]
+            rel = UncertainTransform.from_information(se2.SE2.from_matrix(M), info)
+            store.add_relation(f"x{ev[1]}", f"b{ev[2]}", rel, gate=False)
+            store.relation(f"x{ev[1]}", f"b{ev[2]}")
+            if n >= timed_from:
+                times.append(time.perf_counter() - t0)
+    return {**_summary(times), "peak_mb": _maxrss_mb(), "observations": len(times)}
+
+
+def run_beacons_isam2(args: argparse.Namespace) -> dict:
+    import gtsam
+
+    events, timed_from = beacon_scene(args.beacons, args.revisit)
+    isam = gtsam.ISAM2(gtsam.ISAM2Params())
+    odo = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.02, 0.02, 0.005]))
+    X = lambda k: gtsam.symbol("x", k)  # noqa: E731
+    L = lambda j: gtsam.symbol("l", j)  # noqa: E731
+    seen: set[int] = set()
+    times = []
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph.add(
+        gtsam.PriorFactorPose2(X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6))
+    )
+    values.insert(X(0), gtsam.Pose2())
+    isam.update(graph, values)
+    for n, ev in enumerate(events):
+        t0 = time.perf_counter()
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        if ev[0] == "odo":
+            Z = ev[2]
+            pz = gtsam.Pose2(Z[0, 2], Z[1, 2], float(np.arctan2(Z[1, 0], Z[0, 0])))
+            graph.add(gtsam.BetweenFactorPose2(X(ev[1] - 1), X(ev[1]), pz, odo))
+            values.insert(X(ev[1]), isam.calculateEstimatePose2(X(ev[1] - 1)).compose(pz))
+            isam.update(graph, values)
+            continue
+        k, j, p = ev[1], ev[2], ev[3]
+        r = float(np.linalg.norm(p))
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.05 / r, 0.05]))
+        graph.add(
+            gtsam.BearingRangeFactor2D(
+                X(k), L(j), gtsam.Rot2(float(np.arctan2(p[1], p[0]))), r, noise
+            )
+        )
+        if j not in seen:
+            values.insert(L(j), isam.calculateEstimatePose2(X(k)).transformFrom(p))
+            seen.add(j)
+        isam.update(graph, values)
+        isam.calculateEstimatePoint2(L(j))
+        keys = gtsam.KeyVector()
+        keys.append(X(k))
+        keys.append(L(j))
+        isam.jointMarginalCovariance(keys)
+        if n >= timed_from:
+            times.append(time.perf_counter() - t0)
+    return {**_summary(times), "peak_mb": _maxrss_mb(), "observations": len(times)}
+
+
 def _child(args: argparse.Namespace) -> None:
+    if args.child.startswith("beacons"):
+        fn = run_beacons_ours if args.child == "beacons-ours" else run_beacons_isam2
+        Path(args.out).write_text(json.dumps(fn(args)))
+        return
     g = load_graph(args.graph)
     fn = {"ours": run_ours, "isam2": run_isam2, "batch": run_batch}[args.child]
     out = fn(g, args)
@@ -176,7 +287,8 @@ def _run_child(engine: str, args: argparse.Namespace, graph: str) -> dict:
         out = Path(tmp) / "out.json"
         cmd = [sys.executable, __file__, "--child", engine, "--graph", graph, "--out", str(out),
                "--relinearize-every", str(args.relinearize_every),
-               "--relinearize-threshold", str(args.relinearize_threshold)]  # fmt: skip
+               "--relinearize-threshold", str(args.relinearize_threshold),
+               "--beacons", str(args.beacons), "--revisit", str(args.revisit)]  # fmt: skip
         if args.isam2_skip is not None:
             cmd += ["--isam2-skip", str(args.isam2_skip)]
         subprocess.run(cmd, check=True)
@@ -199,12 +311,29 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="ISAM2's relinearizeSkip (default: GTSAM's, 10)",
     )
-    ap.add_argument("--child", choices=["ours", "isam2", "batch"], help=argparse.SUPPRESS)
+    ap.add_argument("--beacons", type=int, default=0,
+                    help="instead: a field of this many position-only beacons (beacon_scene); "
+                    "per observation of a known beacon (add_relation + relation(pose, "
+                    "beacon)), ours and ISAM2")  # fmt: skip
+    ap.add_argument("--revisit", type=int, default=100,
+                    help="--beacons: steps of the timed revisit")  # fmt: skip
+    ap.add_argument("--child", choices=["ours", "isam2", "batch", "beacons-ours",
+                    "beacons-isam2"], help=argparse.SUPPRESS)  # fmt: skip
     ap.add_argument("--graph", help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
         _child(args)
+        return 0
+    if args.beacons:
+        print(f"{args.beacons} position-only beacons: per observation of a known beacon, "
+              "answer included (ours: add_relation + relation(pose, beacon); ISAM2: update + "
+              "calculateEstimatePoint2 + jointMarginalCovariance)")  # fmt: skip
+        for engine in ("beacons-ours", "beacons-isam2"):
+            r = _run_child(engine, args, "")
+            print(f"{engine[8:]:<6} {r['observations']} observations: median "
+                  f"{r['median_ms']:.2f} ms, p99 {r['p99_ms']:.1f} ms, max {r['max_ms']:.0f} "
+                  f"ms, peak {r['peak_mb']:.0f} MB")  # fmt: skip
         return 0
     print("The sparse store online (incremental mode) vs GTSAM 4.3 ISAM2, same edges, same run")
     head = (f"{'graph':<16}{'poses':>6}{'edges':>7} | {'engine':<6}{'median ms':>10}{'p99 ms':>8}"

@@ -5,26 +5,29 @@ The linear model, at the linearization point ``x_bar`` (the frames' means when t
 was last factorized, and for frames added since, chained from it through the relation that
 introduced them):
 
-- the prior ``delta ~ N(0, S0)``: ``S0`` is the covariance of the last factorization's frames
-  (``H0^-1``, kept as a sparse LDL^T) with the frames added since hanging from them as a tree
-  (``delta_t = G_t delta_parent + noise(Ne_t)``);
+- the prior ``delta ~ N(mu0, S0)``: ``S0`` is the covariance of the last factorization's
+  frames (``H0^-1``, kept as a sparse LDL^T) with the frames added since hanging from them as
+  a tree (``delta_t = G_t delta_parent + noise(Ne_t)``); ``mu0`` is the Gauss-Newton step of
+  that factorization, not taken (``-H0^-1 g0``; zero after a solve to convergence; a tree
+  frame's is ``G_t`` times its parent's);
 - the loop closures since (relations between frames already connected), each linearized at
   ``x_bar``: whitened residual ``y_i + V_i delta``, ``V_i`` a few rows on two frames.
 
 Its posterior, by the Woodbury identity with ``C = I + V S0 V^T`` (m x m, m = the rows of the
 loop closures folded in, at most ``capacity``), is exact for this model:
 
-- mean ``mu = -S0 V^T C^-1 y``;
+- mean ``mu = mu0 - S0 V^T C^-1 (y + V mu0)``;
 - covariance ``S = S0 - (S0 V^T) C^-1 (S0 V^T)^T``.
 
 The state is ``Z = S0 V^T`` (one row block per frame; for the factorized frames the columns
 are ``H0^-1`` times the loop closures' Jacobians carried up the tree: r sparse solves per
-loop closure of rank r, O(nnz(L)) each), ``C`` and ``w = C^-1 y``. A frame's mean and a
-pair's joint covariance are then O(m) from its rows of Z plus the prior's block (the selected
-inverse of the sparse solver and the tree), never a dense N x N matrix. The component folds
-everything into its means and refactorizes (Gauss-Newton from there) when the low-rank part
-is full or the linearization no longer describes the map (see
-``SparseTransformStore``).
+loop closure of rank r, O(nnz(L)) each), ``C`` and ``w = C^-1 (y + V mu0)``. A frame's mean
+and a
+pair's joint covariance are then O(m) from its rows of Z plus the prior's block (the
+selected inverse of the sparse solver and the tree), never a dense N x N matrix. The
+component moves its linearization points to the current means and refactorizes there (its
+Gauss-Newton step the new ``mu0``) when the low-rank part is full or the linearization no
+longer describes the map (see ``SparseTransformStore``).
 
 Conventions: perturbations as the store's (D dims per frame; right perturbation of a pose;
 a point frame's position perturbation in its frozen axes, its rotation dims zero). The

@@ -483,12 +483,13 @@ class SparseTransformStore(IncrementalStore, TransformStore):
       joint covariance, correlations included) of every relation linearized at the current
       linearization points. After ``relinearize_every`` loop closures, or when a frame a loop
       closure touches turned by more than ``relinearize_threshold`` (rad) from its
-      linearization point, the component is relinearized at its current means and
-      refactorized (Gauss-Newton, at most 3 steps); ``solve()`` runs Gauss-Newton to
+      linearization point, the component is relinearized at its current means (one
+      sparse factorization there; its Gauss-Newton step, not taken, becomes the linear
+      model's prior mean, as iSAM2's delta); ``solve()`` runs Gauss-Newton to
       ``tolerance``, the batch optimum. Cost of a loop closure of rank r: r sparse solves with
       the kept factor, O(nnz(L)) each, plus O(m) per frame added or queried (m <=
       ``relinearize_every`` * D rows of low-rank state); of a relinearization: one sparse
-      factorization per step. A new frame costs what batch mode's does.
+      factorization. A new frame costs what batch mode's does.
     """
 
     def __init__(
