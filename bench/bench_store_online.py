@@ -19,8 +19,12 @@ edge, no extra solve) from the batch optimum, with the ratios ours / ISAM2. Grap
 ``bench_store_scale.py`` (``manhattan``, ``sphere``, ``grid2d:N``, ``grid3d:N``, a path;
 ``NAME@N`` = the first N poses).
 
+``--beacons N`` instead: a robot mowing a field of N position-only beacons
+(``beacon_scene``), per observation of a known beacon (answer included), ours (incremental
+mode, every pose kept) and ISAM2 (``BearingRangeFactor2D`` of the same observations).
+
 Run (after ``scripts/bench-setup``): ``OPENBLAS_NUM_THREADS=1 python bench/bench_store_online.py
-[--graphs manhattan sphere grid2d:10000]``.
+[--graphs manhattan sphere grid2d:10000]`` or ``... --beacons 2000``.
 """
 
 from __future__ import annotations
@@ -333,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
             r = _run_child(engine, args, "")
             print(f"{engine[8:]:<6} {r['observations']} observations: median "
                   f"{r['median_ms']:.2f} ms, p99 {r['p99_ms']:.1f} ms, max {r['max_ms']:.0f} "
-                  f"ms, peak {r['peak_mb']:.0f} MB")  # fmt: skip
+                  f"ms, peak {r['peak_mb']:.0f} MB", flush=True)  # fmt: skip
         return 0
     print("The sparse store online (incremental mode) vs GTSAM 4.3 ISAM2, same edges, same run")
     head = (f"{'graph':<16}{'poses':>6}{'edges':>7} | {'engine':<6}{'median ms':>10}{'p99 ms':>8}"
@@ -342,14 +346,14 @@ def main(argv: list[str] | None = None) -> int:
     print("-" * len(head))
     for spec in args.graphs:
         batch = _run_child("batch", args, spec)
-        rows = {e: _run_child(e, args, spec) for e in ("ours", "isam2")}
-        for engine, r in rows.items():
+        rows = {}
+        for engine in ("ours", "isam2"):  # each row as soon as its child is done
+            r = rows[engine] = _run_child(engine, args, spec)
             dist = float(np.max(np.linalg.norm(np.subtract(r["poses"], batch["poses"]), axis=1)))
-            r["final_m"] = dist
             print(
                 f"{spec:<16}{r['poses_n']:>6}{r['edges']:>7} | {engine:<6}{r['median_ms']:>10.2f}"
                 f"{r['p99_ms']:>8.1f}{r['max_ms']:>8.0f}{r['total_s']:>8.1f}{r['peak_mb']:>6.0f}"
-                f" | {dist:>8.1e}"
+                f" | {dist:>8.1e}", flush=True,
             )  # fmt: skip
         o, p = rows["ours"], rows["isam2"]
         print(
