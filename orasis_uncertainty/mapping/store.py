@@ -55,10 +55,10 @@ Cheeseman (1990), a joint Gaussian over all frames, and the marginals of a pose 
   relations are accepted between frames already connected (an EKF update of the measured
   subspace).
 - Scale: the joint covariance is dense, O(n^2) memory and O(n^3) per batch solve in the
-  frames n of a component. ``SparseTransformStore`` (``mapping.sparse_store``) is batch mode
-  with the same API and answers on a sparse back end (``mapping.sparse_solver``), for maps of
-  thousands of frames; it does not marginalize (yet), so filter mode, the sliding window and
-  ``advance`` without ``keep_as`` stay here.
+  frames n of a component. ``SparseTransformStore`` (``mapping.sparse_store``) has the same
+  API on a sparse back end (``mapping.sparse_solver``), for maps of thousands of frames: batch
+  mode with the same answers, and an incremental mode (``auto_solve=False``,
+  ``mapping.incremental``) in place of filter mode; the sliding window stays here.
 - ``joint_positions(frames, reference)``: the joint Gaussian of several frames' positions in
   one reference (point and full frames), correlations included, for outside checks of
   relative positions (``mean[1] - mean[0]``, ``C11 + C00 - C01 - C10``).
