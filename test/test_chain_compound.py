@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import time
 
 import numpy as np
 import pytest
@@ -150,15 +149,13 @@ def test_first_order_chain_matches_smith_cheeseman_chain_first_order():
     np.testing.assert_allclose(got.parent_cov(), chain_first_order(mean, C, n), rtol=1e-9)
 
 
-def test_long_prefix_scan_is_vectorized_and_accurate():
+def test_long_prefix_scan_equals_the_chain_and_sequential_compounding():
+    # 1e5 steps: the scan's round-off stays at the chain's (its speed is bench_chain.py's)
     rng = np.random.default_rng(7)
     n = 100_000
     means = np.column_stack([np.ones(n), rng.normal(0, 0.1, n), rng.normal(0, 0.05, n)])
     covs = np.broadcast_to(np.diag([1e-4, 1e-4, 1e-4]), (n, 3, 3)).copy()
-    t0 = time.perf_counter()
     m_all, c_all = compound_prefixes((means, covs), method="first_order")
-    elapsed = time.perf_counter() - t0
-    assert elapsed < 5.0  # a Python loop of 1e5 compounds takes several seconds alone
     m_end, c_end = compound_chain((means, covs), method="first_order")
     np.testing.assert_allclose(m_all[-1], m_end, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(c_all[-1], c_end, rtol=1e-9)

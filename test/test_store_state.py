@@ -137,3 +137,7 @@ def test_the_sparse_store_has_no_state_snapshot():
     sparse.add_relation("a", "b", UncertainTransform(SE2(1.0, 0.0, 0.0), C2))
     with pytest.raises(ValueError, match="dense"):
         sparse.state()
+    dense = TransformStore(2)
+    dense.add_relation("a", "b", UncertainTransform(SE2(1.0, 0.0, 0.0), C2))
+    with pytest.raises(ValueError, match="sparse back end"):
+        SparseTransformStore.from_state(dense.state())

@@ -701,10 +701,11 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         return {self._node_name[nd]: Tr_inv @ T[s] for s, nd in enumerate(comp.nodes)}
 
     # -- not supported on this back end ----------------------------------------------------
-    def _unsupported(self, what: str) -> ValueError:
+    @staticmethod
+    def _unsupported(what: str) -> ValueError:
         return ValueError(
-            f"{what}: not supported by the sparse back end yet (it keeps every frame; use "
-            "TransformStore for marginalization, filter mode and files)"
+            f"{what}: not supported by the sparse back end yet (for map files and state "
+            "snapshots use TransformStore)"
         )
 
     def advance(self, frame, motion, stamp=None, keep_as=None) -> None:
@@ -760,6 +761,11 @@ class SparseTransformStore(IncrementalStore, TransformStore):
 
     def save(self, path: str) -> None:
         raise self._unsupported("save")
+
+    @classmethod
+    def from_state(cls, state: Any) -> Any:
+        """Refused (ValueError): snapshots are the dense store's (``TransformStore.state``)."""
+        raise cls._unsupported("from_state")
 
     def copy(self) -> SparseTransformStore:
         """An independent copy (frames, relations, map, the last solve's factorization)."""
