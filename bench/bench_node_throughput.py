@@ -37,14 +37,14 @@ rounds). ``--odometry-rate`` adds odometry to the estimator's load (a robot stan
 each odometry message after observations makes a keyframe of the store's sliding window);
 the relays get none; with odometry the bench also prints the estimator's in-process CPU cost
 per odometry message and per observation over ``window + 20`` keyframes (the node bench's own
-~40 keyframes per round may not fill a long window). ``--store-window`` and
+~40 keyframes per round may not fill a long window). ``--window`` and
 ``--window-resolve-iterations`` set the estimator's store parameters (default: those of
 config/estimator.yaml). Loopback only (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST); the three
 domain ids are locked like the test harness's (test/ros_harness.py), so no test shares them.
 
     .venv/bin/python bench/bench_node_throughput.py [--rate 500] [--seconds 2] [--rounds 3]
         [--domain 21] [--publish-rate 1] [--odometry-rate 0] [--estimator-script FILE]
-        [--store-window W] [--window-resolve-iterations K]
+        [--window W] [--window-resolve-iterations K]
 """
 
 from __future__ import annotations
@@ -96,8 +96,8 @@ def _reliable(depth: int):
 def _store_params(args) -> dict[str, int]:
     """The store parameters given on the command line (unset: config/estimator.yaml's)."""
     out = {}
-    if args.store_window is not None:
-        out["store_window"] = args.store_window
+    if args.window is not None:
+        out["window"] = args.window
     if args.window_resolve_iterations is not None:
         out["window_resolve_iterations"] = args.window_resolve_iterations
     return out
@@ -453,8 +453,8 @@ def in_process_keyframes(args) -> dict[str, float]:
     from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
     store = {}
-    if args.store_window is not None:
-        store["window"] = args.store_window
+    if args.window is not None:
+        store["window"] = args.window
     if args.window_resolve_iterations is not None:
         store["window_resolve_iterations"] = args.window_resolve_iterations or None
     cfg = EstimatorConfig(max_observation_rate=1e5, max_odometry_rate=1e5, rate_burst=1.0, **store)
@@ -541,10 +541,10 @@ def main(argv: list[str] | None = None) -> int:
         "of the installed `estimator`, for an A/B in the same conditions",
     )
     ap.add_argument(
-        "--store-window",
+        "--window",
         type=int,
         default=None,
-        help="the estimator's store_window (default: config/estimator.yaml's)",
+        help="the estimator's window (default: config/estimator.yaml's)",
     )
     ap.add_argument(
         "--window-resolve-iterations",

@@ -8,7 +8,7 @@ estimator:
     base_frame: "base_link"   # robot body frame: odometry child, observing frame
     odom_frame: "odom"        # odometry parent frame
     output_frame: ""          # frame of the published beacons; empty: base_frame
-    dimension: 2              # 2: SE(2) (x, y, yaw block of covariances), 3: SE(3) (fixed)
+    dim: 2                    # 2: SE(2) (x, y, yaw block of covariances), 3: SE(3) (fixed)
     # -- outputs ------------------------------------------------------------------------------
     publish_rate: 10.0        # Hz: all beacons, relations, markers
     # "A:B" pairs published on `relations` (D_AB). An empty YAML list has no type in ROS
@@ -26,7 +26,7 @@ estimator:
     recovery_probability: 0.997
     recovery_span: 5.0        # s
     recovery_min_beacons: 3
-    store_window: 50          # keyframes of the store's sliding-window smoothing; 0: EKF (fixed)
+    window: 50                # keyframes of the store's sliding-window smoothing; 0: EKF (fixed)
     window_resolve_iterations: 1  # Gauss-Newton steps per keyframe re-solve; 0: to convergence (fixed)
     # -- odometry -----------------------------------------------------------------------------
     use_odom_topic: false     # also subscribe nav_msgs/Odometry on `odom` (fixed)

@@ -51,7 +51,7 @@ def test_every_option_of_the_tool_has_help_text(tool, capsys):
     ("tool", "option", "default"),
     [
         ("replay", "--rate", "20.0"),
-        ("replay", "--store-window", "200"),
+        ("replay", "--window", "200"),
         ("orasis-demo", "--duration", "60.0"),
         ("orasis-demo", "--output", "orasis_demo"),
         ("orasis-report", "--output", "orasis_report"),

@@ -101,8 +101,8 @@ def test_window_resolve_iterations_reaches_the_store():
     assert make(window=10, window_resolve_iterations=3).store.window_resolve_iterations == 3
 
 
-def test_node_declares_the_store_window_parameters_with_the_estimator_defaults():
-    # the node's store_window / window_resolve_iterations (0 = None, to convergence) defaults
+def test_node_declares_the_window_parameters_with_the_estimator_defaults():
+    # the node's window / window_resolve_iterations (0 = None, to convergence) defaults
     # are EstimatorConfig's, and config/estimator.yaml holds the same values
     pytest.importorskip("rclpy")
     from pathlib import Path
@@ -111,14 +111,14 @@ def test_node_declares_the_store_window_parameters_with_the_estimator_defaults()
 
     specs = {spec.name: spec for spec in node.PARAMETERS}
     config = EstimatorConfig()
-    assert specs["store_window"].default == config.window
+    assert specs["window"].default == config.window
     assert specs["window_resolve_iterations"].default == (config.window_resolve_iterations or 0)
     yaml = pytest.importorskip("yaml")
     doc = yaml.safe_load(
         (Path(__file__).resolve().parent.parent / "config" / "estimator.yaml").read_text()
     )
     params = doc["estimator"]["ros__parameters"]
-    assert params["store_window"] == config.window
+    assert params["window"] == config.window
     assert params["window_resolve_iterations"] == (config.window_resolve_iterations or 0)
 
 

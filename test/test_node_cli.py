@@ -116,6 +116,26 @@ def test_the_deprecated_store_resolve_iterations_still_applies_with_a_warning(
     assert proc.stop(signal.SIGINT) == 0
 
 
+@pytest.mark.ros
+def test_the_deprecated_store_window_still_applies_with_a_warning(ros, estimator_process):
+    proc = estimator_process(params={"store_window": 7})
+    proc.wait_for_output("spinning", timeout=30.0)
+    assert "store_window is deprecated" in proc.stderr
+    assert ", window=7," in proc.stderr  # the value the node runs with
+    assert "unknown parameters" not in proc.stderr
+    assert proc.stop(signal.SIGINT) == 0
+
+
+@pytest.mark.ros
+def test_the_deprecated_dimension_still_applies_with_a_warning(ros, estimator_process):
+    proc = estimator_process(params={"dimension": 3})
+    proc.wait_for_output("spinning", timeout=30.0)
+    assert "dimension is deprecated" in proc.stderr
+    assert ", dim=3," in proc.stderr  # the value the node runs with
+    assert "unknown parameters" not in proc.stderr
+    assert proc.stop(signal.SIGINT) == 0
+
+
 def test_override_warnings_read_node_keys_with_namespaces_and_wildcards(tmp_path):
     path = tmp_path / "p.yaml"
     path.write_text(

@@ -257,7 +257,7 @@ def test_3d_odometry_on_odom_topic_and_observation(ros, estimator_process):
 
     from orasis_uncertainty.geometry.se3 import SE3
 
-    proc = estimator_process(params={**FAST, "dimension": 3, "use_odom_topic": True})
+    proc = estimator_process(params={**FAST, "dim": 3, "use_odom_topic": True})
     node = EstimatorClient(ros, proc)
     odom_pub = ros.publisher(Odometry, "odom", 10)
     ros.wait_for_subscribers(odom_pub, 1, 15.0)

@@ -165,18 +165,18 @@ def test_bad_arguments_are_refused(tmp_path):
         assert replay.main([str(dataset6_path()), "--robot", "1", "--range-calibration", bad]) == 2
     with pytest.raises(ValueError, match="observation_interval"):
         replay.ReplayOptions(dataset=dataset6_path(), robot=1, observation_interval=-1.0)
-    with pytest.raises(ValueError, match="store_window"):
-        replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_window=-3)
-    assert replay.main([str(dataset6_path()), "--robot", "1", "--store-window", "-1"]) == 2
-    o = replay.ReplayOptions(dataset=dataset6_path(), robot=1, store_window=40)
+    with pytest.raises(ValueError, match="window must be an integer"):
+        replay.ReplayOptions(dataset=dataset6_path(), robot=1, window=-3)
+    assert replay.main([str(dataset6_path()), "--robot", "1", "--window", "-1"]) == 2
+    o = replay.ReplayOptions(dataset=dataset6_path(), robot=1, window=40)
     assert replay.estimator_config(o).window == 40
     default = replay.ReplayOptions(dataset=dataset6_path(), robot=1)
     config = replay.estimator_config(default)
-    assert config.window == replay.DEFAULT_STORE_WINDOW
+    assert config.window == replay.DEFAULT_WINDOW
     assert config.window_resolve_iterations == replay.DEFAULT_WINDOW_RESOLVE_ITERATIONS
     # the online mode hands the node the same settings under its parameter names
     params = replay.node_parameters(default)
-    assert params["store_window"] == replay.DEFAULT_STORE_WINDOW
+    assert params["window"] == replay.DEFAULT_WINDOW
     assert params["window_resolve_iterations"] == replay.DEFAULT_WINDOW_RESOLVE_ITERATIONS
     exact = replay.ReplayOptions(dataset=dataset6_path(), robot=1, window_resolve_iterations=None)
     assert replay.estimator_config(exact).window_resolve_iterations is None
@@ -196,6 +196,15 @@ def test_the_deprecated_store_resolve_iterations_flag_still_applies_with_a_warni
     err = capsys.readouterr().err
     assert "--store-resolve-iterations is deprecated" in err
     assert "window_resolve_iterations" in err
+
+
+def test_the_deprecated_store_window_flag_still_applies_with_a_warning(capsys):
+    # the old flag's value reaches the options (and -1 is refused there: exit code 2)
+    code = replay.main([str(dataset6_path()), "--robot", "1", "--store-window", "-1"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "--store-window is deprecated" in err
+    assert "window must be an integer >= 0, got -1" in err
 
 
 @pytest.mark.slow
@@ -229,12 +238,12 @@ def test_online_replay_gives_the_offline_numbers_on_a_short_slice(ros_domain):
 
 @pytest.mark.slow
 @pytest.mark.ros
-def test_online_replay_passes_the_store_window_to_the_node(ros_domain):
+def test_online_replay_passes_the_window_to_the_node(ros_domain):
     # the same slice with a 3-keyframe window (the replay's default is 200) and one
     # Gauss-Newton step per re-solve (the replay's default): online equals
     # offline, and the window really acts (the estimates differ from the default window's)
     base = {"dataset": dataset6_path(), "robot": 2, "start": 60.0, "duration": 15.0}
-    stream = replay.build_stream(replay.ReplayOptions(**base, store_window=3))
+    stream = replay.build_stream(replay.ReplayOptions(**base, window=3))
     offline = replay.run_offline(stream, progress=False)
     online = replay.run_online(
         stream, rate=5.0, progress=False, domain_id=ros_domain.domain_id, echo_timeout=2.0
@@ -249,9 +258,7 @@ def test_online_replay_passes_the_store_window_to_the_node(ros_domain):
     # the node also got the replay's window_resolve_iterations (1): re-solving to convergence
     # instead moves the estimates by ~3e-6 m here, far more than online and offline differ
     exact = replay.run_offline(
-        replay.build_stream(
-            replay.ReplayOptions(**base, store_window=3, window_resolve_iterations=None)
-        ),
+        replay.build_stream(replay.ReplayOptions(**base, window=3, window_resolve_iterations=None)),
         progress=False,
     )
     assert (

@@ -38,8 +38,8 @@ after each observation until the node's ``/diagnostics`` (every 0.05 s) count of
 observations has reached it (accepted or refused alike). At the end it waits for the node's
 periodic round of every beacon at the last stamp, and reads the node's counters.
 
-The estimator runs with the store window ``--store-window`` (default
-:data:`DEFAULT_STORE_WINDOW` keyframes, one Gauss-Newton step per intermediate re-solve,
+The estimator runs with the store's sliding window ``--window`` (default
+:data:`DEFAULT_WINDOW` keyframes, one Gauss-Newton step per intermediate re-solve,
 ``--window-resolve-iterations``), in both modes (the online mode passes them to the node).
 
 Evaluation (``orasis_uncertainty.evaluation.metrics``): beacon errors in the world frame after the
@@ -80,7 +80,7 @@ from orasis_uncertainty.datasets.mrclam_stream import (
     DEFAULT_BEARING_CORRELATION_TIME,
     DEFAULT_CORRELATION_TIME,
     DEFAULT_OBSERVATION_INTERVAL,
-    DEFAULT_STORE_WINDOW,
+    DEFAULT_WINDOW,
     DEFAULT_WINDOW_RESOLVE_ITERATIONS,
     ReplayOptions,
     ReplayStream,
@@ -104,7 +104,7 @@ from orasis_uncertainty.models import motion_model as mm
 # The replay's parts live in their layers; these names stay importable from here.
 __all__ = [
     "ANCHOR_VARIANCE",
-    "DEFAULT_STORE_WINDOW",
+    "DEFAULT_WINDOW",
     "DEFAULT_WINDOW_RESOLVE_ITERATIONS",
     "ReplayOptions",
     "ReplayResult",
@@ -194,6 +194,30 @@ def format_summary(summary: dict[str, Any]) -> str:
                 f"apart, covariance trace ratio {b['covariance_trace_ratio']:.2f}"
             )
     return "\n".join(lines)
+
+
+#: Deprecated options (read for one release, with a warning) -> the current option.
+DEPRECATED_FLAGS = {
+    "--store-resolve-iterations": "--window-resolve-iterations",
+    "--store-window": "--window",
+}
+
+
+def _deprecated_dest(flag: str) -> str:
+    return "deprecated_" + flag.lstrip("-").replace("-", "_")
+
+
+def _apply_deprecated_flags(args: argparse.Namespace) -> None:
+    """Move the values given under a deprecated option to the current one, warning on stderr."""
+    for old, new in DEPRECATED_FLAGS.items():
+        value = getattr(args, _deprecated_dest(old))
+        if value is None:
+            continue
+        print(
+            f"replay: {old} is deprecated (it goes in the next release): use {new}",
+            file=sys.stderr,
+        )
+        setattr(args, new.lstrip("-").replace("-", "_"), value)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -290,9 +314,9 @@ def main(argv: list[str] | None = None) -> int:
         "fit of motion_model.RangeCalibration; 'none' for raw ranges)",
     )
     parser.add_argument(
-        "--store-window",
+        "--window",
         type=int,
-        default=DEFAULT_STORE_WINDOW,
+        default=DEFAULT_WINDOW,
         help="the store's sliding window in keyframes (the replay's own default; the "
         "estimator node has its own)",
     )
@@ -302,12 +326,8 @@ def main(argv: list[str] | None = None) -> int:
         default=DEFAULT_WINDOW_RESOLVE_ITERATIONS,
         help="Gauss-Newton steps per intermediate window re-solve (0: to convergence)",
     )
-    parser.add_argument(  # the old name, read for one release (with a warning)
-        "--store-resolve-iterations",
-        type=int,
-        dest="deprecated_resolve_iterations",
-        help=argparse.SUPPRESS,
-    )
+    for old in DEPRECATED_FLAGS:  # the old names, read for one release (with a warning)
+        parser.add_argument(old, type=int, dest=_deprecated_dest(old), help=argparse.SUPPRESS)
     parser.add_argument(
         "--batch-reference",
         action="store_true",
@@ -315,13 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     args = parser.parse_args(argv)
-    if args.deprecated_resolve_iterations is not None:
-        print(
-            "replay: --store-resolve-iterations is deprecated (it goes in the next release): "
-            "use --window-resolve-iterations",
-            file=sys.stderr,
-        )
-        args.window_resolve_iterations = args.deprecated_resolve_iterations
+    _apply_deprecated_flags(args)
     if args.calibrate is not None:
         return _calibrate(args)
     robots = _parse_robots(args)
@@ -341,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
             correlation_time=args.correlation_time,
             bearing_correlation_time=args.bearing_correlation_time,
             range_calibration=_parse_calibration(args.range_calibration),
-            store_window=args.store_window,
+            window=args.window,
             window_resolve_iterations=None
             if args.window_resolve_iterations == 0
             else args.window_resolve_iterations,

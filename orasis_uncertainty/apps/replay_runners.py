@@ -126,8 +126,8 @@ def node_parameters(options: ReplayOptions) -> dict[str, Any]:
         model.bearing_sigma,
         model.elevation,
     ]
-    if options.store_window is not None:
-        params["store_window"] = int(options.store_window)
+    if options.window is not None:
+        params["window"] = int(options.window)
     # the node's 0 means "to convergence" (None in EstimatorConfig)
     params["window_resolve_iterations"] = int(options.window_resolve_iterations or 0)
     return params

@@ -36,7 +36,7 @@ from orasis_uncertainty.models.reading_model import RangeBearingModel
 
 __all__ = [
     "ANCHOR_VARIANCE",
-    "DEFAULT_STORE_WINDOW",
+    "DEFAULT_WINDOW",
     "DEFAULT_WINDOW_RESOLVE_ITERATIONS",
     "ReplayOptions",
     "ReplayStream",
@@ -82,7 +82,7 @@ OBSERVATION_YAW_VARIANCE = 1.0e6
 #: smallest worst-robot distance within 20 s). Window 200 with one step per re-solve: 0.019 /
 #: 0.006 / 0.023 / 0.022 / 0.031 m from the batch optimum, ratio 0.95-1.01; window 150 misses
 #: 0.05 m (robot 4: 0.09 m); window 10: 0.13 / 0.28 / 0.03 / 0.36 / 0.49 m.
-DEFAULT_STORE_WINDOW = 200
+DEFAULT_WINDOW = 200
 DEFAULT_WINDOW_RESOLVE_ITERATIONS = 1
 
 
@@ -106,7 +106,7 @@ class ReplayOptions:
     odom_frame: str = "odom"
     base_frame: str = "base_link"
     checkpoint_period: float = 5.0  # s of data between snapshots of the estimates
-    store_window: int | None = DEFAULT_STORE_WINDOW  # keyframes; None: the estimator's default
+    window: int | None = DEFAULT_WINDOW  # keyframes; None: the estimator's default
     # Gauss-Newton steps per intermediate window re-solve; None: to convergence
     window_resolve_iterations: int | None = DEFAULT_WINDOW_RESOLVE_ITERATIONS
 
@@ -125,12 +125,10 @@ class ReplayOptions:
         for name in ("correlation_time", "bearing_correlation_time"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.store_window is not None and (
-            isinstance(self.store_window, bool)
-            or int(self.store_window) != self.store_window
-            or self.store_window < 0
+        if self.window is not None and (
+            isinstance(self.window, bool) or int(self.window) != self.window or self.window < 0
         ):
-            raise ValueError(f"store_window must be an integer >= 0, got {self.store_window}")
+            raise ValueError(f"window must be an integer >= 0, got {self.window}")
         k = self.window_resolve_iterations
         if k is not None and (isinstance(k, bool) or int(k) != k or k < 1):
             raise ValueError(f"window_resolve_iterations must be an integer >= 1 or None, got {k}")
@@ -325,8 +323,8 @@ def estimator_config(options: ReplayOptions) -> EstimatorConfig:
         gate_probability=options.gate_probability,
         reading_models={options.base_frame: reading_model(options)},
     )
-    if options.store_window is not None:
-        config = dataclasses.replace(config, window=int(options.store_window))
+    if options.window is not None:
+        config = dataclasses.replace(config, window=int(options.window))
     # unconditionally: None = to convergence, whatever EstimatorConfig's default (the node
     # gets 0 for it, node_parameters)
     k = options.window_resolve_iterations

@@ -126,7 +126,7 @@ def evaluate(result: ReplayResult, batch: BatchReference | None = None) -> dict[
         "correlation_time_s": o.correlation_time,
         "bearing_correlation_time_s": o.bearing_correlation_time,
         "observation_inflation": list(s.inflation),
-        "store_window": estimator_config(o).window,
+        "window": estimator_config(o).window,
         "window_resolve_iterations": estimator_config(o).window_resolve_iterations,
     }
     return summary

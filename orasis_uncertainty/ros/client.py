@@ -129,7 +129,7 @@ class RelationClient:
                 raise
 
     def _on_message(self, msg: Any) -> None:
-        dim = (self._settings or {}).get("dimension", 2)
+        dim = (self._settings or {}).get("dim", 2)
         try:
             rel = conv.odometry_to_relation(msg, int(dim))
         except conv.InvalidMessage:
@@ -179,7 +179,7 @@ class RelationClient:
         """The estimator's frames and dimension (asked once)."""
         if self._settings is None:
             self._settings = self._parameters(
-                ["dimension", "base_frame", "odom_frame", "output_frame"], timeout
+                ["dim", "base_frame", "odom_frame", "output_frame"], timeout
             )
         return self._settings
 

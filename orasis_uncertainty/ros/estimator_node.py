@@ -161,7 +161,7 @@ class EstimatorNode(EstimatorOutputs):
         if errors:
             raise ValueError("invalid estimator parameters: " + "; ".join(errors))
         self._aliased = self._deprecated_values()
-        self.dim = int(self.param("dimension"))
+        self.dim = int(self.param("dim"))
         self.base_frame = self.param("base_frame")
         self.odom_frame = self.param("odom_frame")
         self._default_cov = default_covariance(
@@ -393,7 +393,7 @@ class EstimatorNode(EstimatorOutputs):
             max_beacons=int(get("max_beacons")),
             max_frames=int(get("max_frames")),
             max_relation_pairs=int(get("max_relation_pairs")),
-            window=int(self.param("store_window")),
+            window=int(self.param("window")),
             window_resolve_iterations=int(self.param("window_resolve_iterations")) or None,
             recovery=bool(get("recovery")),
             recovery_probability=float(get("recovery_probability")),

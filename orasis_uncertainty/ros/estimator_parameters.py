@@ -282,7 +282,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         check=lambda v: _frame_name(v, allow_empty=True),
     ),
     ParameterSpec(
-        "dimension",
+        "dim",
         2,
         "2 for SE(2) (reads the x, y, yaw block of covariances), 3 for SE(3) (fixed at start)",
         value_range=(2, 3),
@@ -354,13 +354,13 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         read_only=True,
     ),
     ParameterSpec(
-        "store_window",
+        "window",
         50,
         "Sliding-window smoothing of the store: base poses that observed something are kept as "
         "keyframes, re-solved by Gauss-Newton and marginalized after this many (against the "
         "filter's linearization overconfidence); 0 = plain iterated EKF; longer windows end "
         "nearer the optimum after long stretches without beacons and cost more per keyframe "
-        "(docs/node.md, 'Store window'; fixed at start)",
+        "(docs/node.md, 'Sliding window'; fixed at start)",
         unit="keyframes",
         value_range=(0, 1000),
         read_only=True,
@@ -628,7 +628,11 @@ LIVE_CONFIG = {
 
 
 #: Deprecated parameter names (kept for one release, with a warning) -> the current name.
-DEPRECATED_ALIASES = {"store_resolve_iterations": "window_resolve_iterations"}
+DEPRECATED_ALIASES = {
+    "store_resolve_iterations": "window_resolve_iterations",
+    "store_window": "window",
+    "dimension": "dim",
+}
 
 
 def parameters_markdown(specs: Sequence[ParameterSpec] = PARAMETERS) -> str:
