@@ -165,6 +165,11 @@ def test_sparse_store_refuses_what_it_does_not_support_and_stays_unchanged(tmp_p
     with pytest.raises(ValueError, match="position-only"):
         sparse.advance("b0", motion)  # bad input: refused, as by the dense store
     assert "b0" in sparse
+    # a position-only relation to a full frame: the solver would take x5 for a point
+    before = sparse.relation("x0", "x5")
+    with pytest.raises(ValueError, match="full frame 'x5'"):
+        sparse.add_relation("x0", "x5", _point(2, [5.0, 0.0], 0.01))
+    _close_ut(sparse.relation("x0", "x5"), before, 0.0)
 
 
 def test_sparse_store_copy_is_independent():
