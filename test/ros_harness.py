@@ -42,6 +42,9 @@ DOMAIN_LOCK_DIR = Path("/tmp/orasis-ros-domains")
 DOMAIN_ORDER: tuple[int, ...] = (*range(70, 102), *range(10), *range(10, 60))
 
 DEFAULT_TIMEOUT = 10.0
+#: Fast DDS's default participant lease duration (20 s) plus a margin: the longest a
+#: participant that exited without its removal announcement arriving stays in the graph.
+PARTICIPANT_GONE_S = 30.0
 #: Re-send an idempotent service request (parameter get / set / describe) after this long
 #: without a reply [s] (see RosTestContext.call_service).
 PARAMETER_RESEND_S = 2.0
@@ -295,7 +298,10 @@ class RosTestContext:
         fq = name if name.startswith("/") else f"/{name}"
         wait_until(lambda: fq in self.node_names(), timeout, f"node {fq} on the graph")
 
-    def wait_for_node_gone(self, name: str, timeout: float = DEFAULT_TIMEOUT) -> None:
+    def wait_for_node_gone(self, name: str, timeout: float = PARTICIPANT_GONE_S) -> None:
+        """Wait until ``name`` has left the graph. A participant that exits announces it, but
+        that announcement is best effort: when it is lost (a loaded machine), the others drop
+        the participant only when its lease runs out, hence the default deadline."""
         fq = name if name.startswith("/") else f"/{name}"
         wait_until(lambda: fq not in self.node_names(), timeout, f"node {fq} leaving the graph")
 

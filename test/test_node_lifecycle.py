@@ -28,7 +28,7 @@ def test_estimator_appears_on_graph_and_exits_zero_on_signal(ros, estimator_proc
     assert proc.stop_seconds is not None
     assert proc.stop_seconds < STOP_LIMIT_S, f"took {proc.stop_seconds:.2f} s"
     assert "Traceback" not in proc.output, proc.output
-    ros.wait_for_node_gone("estimator", timeout=10.0)
+    ros.wait_for_node_gone("estimator")
 
 
 def test_estimator_declares_every_parameter_with_description_and_range(ros, estimator_process):
