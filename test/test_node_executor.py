@@ -59,7 +59,9 @@ def test_signal_during_a_flood_of_observations_saves_and_exits_zero(
     thread.start()
     try:
         node.wait_count("accepted.observation", 50, timeout=20.0)
-        code = proc.stop(sig, timeout=5.0)
+        # the behaviour, not the speed: saved and exit code 0 (a loaded machine under the
+        # flood took more than 5 s)
+        code = proc.stop(sig, timeout=30.0)
     finally:
         stop.set()
         thread.join(2.0)
