@@ -1,5 +1,6 @@
-"""Helpers shared by the benchmarks: best-of timing, call loops, the optional GTSAM import, and
-the environment of the ROS processes a node benchmark starts.
+"""Helpers shared by the benchmarks: best-of timing, call loops, the optional GTSAM import, a
+measurement run in a child process of its own, and the environment of the ROS processes a node
+benchmark starts.
 
 Benchmarks run as scripts (``python bench/bench_<topic>.py``), so this directory is on
 ``sys.path`` and they import this module as ``_common``.
@@ -7,10 +8,14 @@ Benchmarks run as scripts (``python bench/bench_<topic>.py``), so this directory
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 from types import ModuleType
 
 
@@ -43,6 +48,15 @@ def optional_gtsam() -> ModuleType | None:
     except ImportError:
         return None
     return gtsam
+
+
+def run_child(script: str, args: list[str]) -> dict:
+    """Run ``python script args --out FILE`` in a fresh process (its own peak memory and
+    allocator state) and return the JSON it wrote to FILE."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "out.json"
+        subprocess.run([sys.executable, script, *args, "--out", str(out)], check=True)
+        return json.loads(out.read_text())
 
 
 def node_env(domain: int) -> dict[str, str]:

@@ -32,9 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -44,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _common import run_child  # noqa: E402
 from bench_store_scale import load_graph  # noqa: E402
 
 from orasis_uncertainty.datasets.isam import PoseGraphFile  # noqa: E402
@@ -287,16 +286,13 @@ def _child(args: argparse.Namespace) -> None:
 
 
 def _run_child(engine: str, args: argparse.Namespace, graph: str) -> dict:
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "out.json"
-        cmd = [sys.executable, __file__, "--child", engine, "--graph", graph, "--out", str(out),
-               "--relinearize-every", str(args.relinearize_every),
-               "--relinearize-threshold", str(args.relinearize_threshold),
-               "--beacons", str(args.beacons), "--revisit", str(args.revisit)]  # fmt: skip
-        if args.isam2_skip is not None:
-            cmd += ["--isam2-skip", str(args.isam2_skip)]
-        subprocess.run(cmd, check=True)
-        return json.loads(out.read_text())
+    extra = ["--child", engine, "--graph", graph,
+             "--relinearize-every", str(args.relinearize_every),
+             "--relinearize-threshold", str(args.relinearize_threshold),
+             "--beacons", str(args.beacons), "--revisit", str(args.revisit)]  # fmt: skip
+    if args.isam2_skip is not None:
+        extra += ["--isam2-skip", str(args.isam2_skip)]
+    return run_child(__file__, extra)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -31,9 +31,7 @@ import argparse
 import json
 import os
 import resource
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -41,6 +39,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _common import run_child  # noqa: E402
 
 from orasis_uncertainty.datasets.isam import PoseGraphFile, read_isam  # noqa: E402
 from orasis_uncertainty.geometry import se2, se3  # noqa: E402
@@ -317,12 +317,8 @@ def _child(args: argparse.Namespace) -> None:
 
 
 def _run_child(engine: str, graph: str, queries: int, repeats: int) -> dict:
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "out.json"
-        cmd = [sys.executable, __file__, "--child", engine, "--graph", graph, "--out", str(out),
-               "--queries", str(queries), "--repeats", str(repeats)]  # fmt: skip
-        subprocess.run(cmd, check=True)
-        return json.loads(out.read_text())
+    return run_child(__file__, ["--child", engine, "--graph", graph,
+                                "--queries", str(queries), "--repeats", str(repeats)])  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
