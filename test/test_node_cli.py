@@ -105,33 +105,21 @@ def test_unknown_parameters_are_named_in_one_warning_and_the_node_runs(
 
 
 @pytest.mark.ros
-def test_the_deprecated_store_resolve_iterations_still_applies_with_a_warning(
-    ros, estimator_process
+@pytest.mark.parametrize(
+    ("old", "value", "runs_with"),
+    [
+        ("store_resolve_iterations", 0, "window_resolve_iterations=0"),
+        ("store_window", 7, ", window=7,"),
+        ("dimension", 3, ", dim=3,"),
+    ],
+)
+def test_a_deprecated_parameter_name_still_applies_with_a_warning(
+    ros, estimator_process, old, value, runs_with
 ):
-    proc = estimator_process(params={"store_resolve_iterations": 0})
+    proc = estimator_process(params={old: value})
     proc.wait_for_output("spinning", timeout=30.0)
-    assert "store_resolve_iterations is deprecated" in proc.stderr
-    assert "window_resolve_iterations=0" in proc.stderr  # the value the node runs with
-    assert "unknown parameters" not in proc.stderr
-    assert proc.stop(signal.SIGINT) == 0
-
-
-@pytest.mark.ros
-def test_the_deprecated_store_window_still_applies_with_a_warning(ros, estimator_process):
-    proc = estimator_process(params={"store_window": 7})
-    proc.wait_for_output("spinning", timeout=30.0)
-    assert "store_window is deprecated" in proc.stderr
-    assert ", window=7," in proc.stderr  # the value the node runs with
-    assert "unknown parameters" not in proc.stderr
-    assert proc.stop(signal.SIGINT) == 0
-
-
-@pytest.mark.ros
-def test_the_deprecated_dimension_still_applies_with_a_warning(ros, estimator_process):
-    proc = estimator_process(params={"dimension": 3})
-    proc.wait_for_output("spinning", timeout=30.0)
-    assert "dimension is deprecated" in proc.stderr
-    assert ", dim=3," in proc.stderr  # the value the node runs with
+    assert f"{old} is deprecated" in proc.stderr
+    assert runs_with in proc.stderr  # the value the node runs with
     assert "unknown parameters" not in proc.stderr
     assert proc.stop(signal.SIGINT) == 0
 
