@@ -35,14 +35,25 @@ Re-observations and robot-robot readings are gated by the store (``gate_probabil
 gated reading is counted (``gate``, ``robot_reading_gate``), not kept.
 
 Order: measurements are buffered and applied in stamp order (odometry before readings at one
-stamp, then robot, then sequence) once every robot's received odometry has passed their
-stamp (the watermark: each robot's stream is taken to be in order, so its readings of a stamp
-have all arrived once its odometry is beyond it), so that any interleaving of the robots'
-streams builds the same map;
-:meth:`FleetEstimator.flush` applies everything still buffered (the end of a run). A reading
-older than a keyframe already made for its robot cannot be placed any more (its keyframe would
-split an odometry relation already in the store): it is counted as ``late`` and not used.
-Each robot's received odometry is kept whole (the interpolation and the trajectory read it).
+stamp, then robot, then sequence) once every robot's odometry has passed their stamp (the
+watermark). A robot numbers its measurements in stamp order, so the watermark of a robot is
+the newest odometry stamp of the *contiguous prefix* of its ids (0 .. k all held): a
+measurement that arrives out of its robot's order, or after a gap, waits until the gap is
+filled, and any interleaving or reordering of the streams builds the same map.
+:meth:`FleetEstimator.set_waiting` restricts the robots the watermark waits for (a fleet
+node leaves out a robot that has gone silent, so the others' map goes on).
+:meth:`FleetEstimator.flush` applies everything still buffered (the end of a run).
+
+The measurement log: every measurement taken is kept, by id, in wire form
+(:func:`~.fleet_wire.encode_record`, 85 bytes for odometry), up to ``max_log`` measurements
+of all robots (then :class:`FleetLogFull`). The map is a function of the log: a measurement
+that arrives after something later in the order was applied (after a flush, after a silent
+robot was left out, after a partition heals) marks the map ``stale``; :meth:`FleetEstimator.
+rebuild` then rebuilds the store from the log, applying it in order up to the watermark (a
+reading left unplaced because its robot's odometry did not reach it yet marks the map stale
+when that odometry comes). The rebuilt map is the map of one estimator fed the whole log in
+order, bit for bit, whatever the arrival order: the same map on every node that holds the same
+log. A rebuild costs a replay of the whole log (the offline run's work).
 
 Bad input (a non-finite value, an unknown robot, a bad covariance, a conflicting reuse of an
 id) raises :class:`FleetInputError` (a ValueError) naming the problem; the estimator is then
@@ -60,7 +71,14 @@ from typing import Any
 
 import numpy as np
 
-from orasis_uncertainty.errors import OrasisValueError
+from orasis_uncertainty.estimation.fleet_measurements import (
+    FleetInputError,
+    LandmarkReading,
+    Measurement,
+    Odometry,
+    RobotReading,
+)
+from orasis_uncertainty.estimation.fleet_wire import decode_record, encode_record, record_head
 from orasis_uncertainty.geometry import se2 as g
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.mapping.sparse_store import SparseTransformStore
@@ -72,7 +90,9 @@ __all__ = [
     "FleetConfig",
     "FleetEstimator",
     "FleetInputError",
+    "FleetLogFull",
     "LandmarkReading",
+    "Measurement",
     "Odometry",
     "RobotReading",
     "keyframe_name",
@@ -88,55 +108,16 @@ _KIND_ORDER = {"odometry": 0, "landmark": 1, "robot": 2}
 #: a point frame ``<keyframe>/base`` that this near-rigid mount ties to the observed keyframe
 #: (the sparse back end's position-only factors end at a point frame).
 MOUNT_VARIANCE = 1e-6
+#: Most measurements of all robots in the log (``FleetConfig.max_log``): 2 million, about
+#: 0.2 GB of wire records with their index.
+MAX_LOG = 2_000_000
 #: Eigenvalue floor (m^2, rad^2) of a keyframe increment's covariance: a robot at rest has an
 #: increment of (numerically) zero covariance.
 _INCREMENT_VARIANCE_FLOOR = 1e-12
 
 
-class FleetInputError(OrasisValueError):
-    """A fleet measurement refused as bad input (the estimator is unchanged)."""
-
-
-@dataclass(frozen=True)
-class Odometry:
-    """Robot ``robot``'s base in its odometry frame at ``stamp`` [s]: ``pose`` (x, y, theta)
-    and its covariance ``cov`` (3, 3) in the parent (ROS) convention, cumulative since the
-    odometry frame's origin."""
-
-    robot: int
-    seq: int
-    stamp: float
-    pose: np.ndarray
-    cov: np.ndarray
-
-
-@dataclass(frozen=True)
-class LandmarkReading:
-    """Robot ``robot`` reads landmark ``landmark`` at ``point`` (x, y) [m] in its base frame at
-    ``stamp``, with covariance ``cov`` (2, 2) (the sensor's, at the measured point)."""
-
-    robot: int
-    seq: int
-    stamp: float
-    landmark: str
-    point: np.ndarray
-    cov: np.ndarray
-
-
-@dataclass(frozen=True)
-class RobotReading:
-    """Robot ``robot`` reads robot ``observed``'s base origin at ``point`` (x, y) [m] in its
-    own base frame at ``stamp``, with covariance ``cov`` (2, 2)."""
-
-    robot: int
-    seq: int
-    stamp: float
-    observed: int
-    point: np.ndarray
-    cov: np.ndarray
-
-
-Measurement = Odometry | LandmarkReading | RobotReading
+class FleetLogFull(FleetInputError):
+    """The measurement log holds ``max_log`` measurements: a new one is refused."""
 
 
 @dataclass(frozen=True)
@@ -156,6 +137,8 @@ class FleetConfig:
     #: keep the landmark map of every periodic solve (``FleetEstimator.solved_map``): what a
     #: node publishes without a solve of its own, which would change the store's iterates
     keep_solved_map: bool = False
+    #: most measurements (of all robots) in the measurement log
+    max_log: int = MAX_LOG
 
     def __post_init__(self) -> None:
         robots = tuple(self.robots)
@@ -173,6 +156,8 @@ class FleetConfig:
             raise FleetInputError(
                 f"gate_probability must lie in (0, 1), got {self.gate_probability}"
             )
+        if isinstance(self.max_log, bool) or not int(self.max_log) >= 1:
+            raise FleetInputError(f"max_log must be an int >= 1, got {self.max_log!r}")
         for name in ("keyframe_period", "solve_period"):
             if not getattr(self, name) > 0.0:
                 raise FleetInputError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -250,8 +235,10 @@ class _Robot:
     predicted_world: np.ndarray | None = None
     predicted_odom: np.ndarray | None = None
 
-    def latest(self) -> float:
-        return self.stamps[-1] if self.stamps else -math.inf
+    def reset_keyframes(self) -> None:
+        """Forget the keyframes and predictions (the odometry stays)."""
+        self.kf_stamps, self.kf_poses, self.kf_covs = [], [], []
+        self.predicted_world = self.predicted_odom = None
 
     def odometry_at(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The odometry pose and parent covariance at ``t``, interpolated; None if ``t`` is
@@ -274,12 +261,33 @@ class FleetEstimator:
 
     def __init__(self, config: FleetConfig) -> None:
         self.config = config
-        self.store = SparseTransformStore(dim=2, gate_probability=config.gate_probability)
         self._robots: dict[int, _Robot] = {int(r): _Robot() for r in config.robots}
-        self._seen: dict[tuple[int, int], Measurement] = {}
+        #: the measurement log: robot -> seq -> its wire record (encode_record)
+        self._log: dict[int, dict[int, bytes]] = {int(r): {} for r in config.robots}
+        self._log_size = 0
+        #: per robot: ids 0 .. prefix - 1 are all held; the newest odometry stamp among them
+        self._prefix: dict[int, int] = dict.fromkeys(self._robots, 0)
+        self._prefix_odometry: dict[int, float] = dict.fromkeys(self._robots, -math.inf)
+        self._beyond: dict[int, set[int]] = {r: set() for r in self._robots}  # held past a gap
+        self._waiting: frozenset[int] = frozenset(self._robots)
+        #: the map needs a rebuild from the log (see the module docstring)
+        self.stale = False
+        self.duplicates = 0
+        self.rebuilds = 0
+        self._reset_map()
+
+    def _reset_map(self) -> None:
+        """Everything derived from the log (the store, keyframes, counts) back to the start."""
+        config = self.config
+        self.store = SparseTransformStore(dim=2, gate_probability=config.gate_probability)
+        for robot in self._robots.values():
+            robot.reset_keyframes()
         self._pending: list[tuple[float, int, int, int, Measurement]] = []
         self._landmarks: dict[str, np.ndarray] = {}  # name -> predicted world position
-        self._applied_until = -math.inf
+        self._last_applied: tuple[float, int, int, int] | None = None
+        #: per robot, the earliest stamp of a reading left unplaced: its odometry did not
+        #: reach that stamp when it was applied
+        self._unplaced: dict[int, float] = {}
         self._next_solve: float | None = None
         self.accepted: dict[str, int] = {"odometry": 0, "landmark": 0, "robot": 0}
         self.rejected: dict[str, int] = {}
@@ -288,9 +296,6 @@ class FleetEstimator:
         }
         #: the refusals by the robot whose measurement it was
         self.rejected_by_robot: dict[int, dict[str, int]] = {int(r): {} for r in config.robots}
-        #: distinct measurement ids taken per robot (duplicates and refusals not counted)
-        self.received_by_robot: dict[int, int] = dict.fromkeys(self._robots, 0)
-        self.duplicates = 0
         self.solves = 0
         #: (stamp, names, means (L, 2), joint covariance (2L, 2L)) in ``world`` at the last
         #: periodic solve, with ``keep_solved_map``; None before the first
@@ -304,51 +309,170 @@ class FleetEstimator:
             )
 
     # ------------------------------------------------------------------ input
-    def add(self, m: Measurement) -> bool:
+    def add(self, m: Measurement, apply: bool = True) -> bool:
         """Take one measurement; False if its id was seen before (nothing changes then).
 
-        FleetInputError if it is bad input (see the module docstring); nothing changes then.
+        The measurement is kept in the log in wire form, and used as it decodes from there
+        (its covariance symmetrized by its upper part), so that a map rebuilt from the log is
+        the same bit for bit. With ``apply`` (the default), what the watermark allows is
+        applied now (:meth:`apply_due`, rebuilding a stale map first); without it, the caller
+        calls :meth:`apply_due` (after a batch, say).
+
+        FleetInputError if it is bad input (see the module docstring), or if it is out of its
+        robot's stamp order against the neighbouring ids held; FleetLogFull if the log is
+        full. Nothing changes then.
         """
-        key = self._validate(m)
-        old = self._seen.get(key)
-        if old is not None:
-            if not _same(old, m):
+        r, seq = self._validate(m)
+        record = encode_record(m)
+        log = self._log[r]
+        held = log.get(seq)
+        if held is not None:
+            if held != record:
                 raise FleetInputError(
-                    f"measurement id (robot {key[0]}, seq {key[1]}) reused for a different "
-                    "measurement"
+                    f"measurement id (robot {r}, seq {seq}) reused for a different measurement"
                 )
             self.duplicates += 1
             return False
-        robot = self._robots[m.robot]
-        if isinstance(m, Odometry):
-            i = bisect.bisect_left(robot.stamps, m.stamp)
-            if i < len(robot.stamps) and robot.stamps[i] == m.stamp:
+        m = decode_record(record, r)
+        stamp = float(m.stamp)
+        for other, later in ((seq - 1, False), (seq + 1, True)):
+            near = log.get(other)
+            if near is None:
+                continue
+            near_stamp = record_head(near)[2]
+            if (near_stamp < stamp) if later else (near_stamp > stamp):
                 raise FleetInputError(
-                    f"odometry of robot {m.robot}: a second message at stamp {m.stamp}"
+                    f"robot {r}, seq {seq} at stamp {stamp} is out of its robot's stamp order "
+                    f"(seq {other} is at {near_stamp})"
                 )
-            if robot.kf_stamps and m.stamp <= robot.kf_stamps[-1]:
-                self._count("late", m.robot)
-                self._seen[key] = m
-                self.received_by_robot[key[0]] += 1
-                return True
-        self._seen[key] = m
-        self.received_by_robot[key[0]] += 1
+        robot = self._robots[r]
         if isinstance(m, Odometry):
-            i = bisect.bisect_left(robot.stamps, m.stamp)
-            robot.stamps.insert(i, float(m.stamp))
+            i = bisect.bisect_left(robot.stamps, stamp)
+            if i < len(robot.stamps) and robot.stamps[i] == stamp:
+                raise FleetInputError(f"odometry of robot {r}: a second message at stamp {stamp}")
+        if self._log_size >= self.config.max_log:
+            raise FleetLogFull(f"the measurement log holds max_log = {self.config.max_log}")
+        log[seq] = record
+        self._log_size += 1
+        self._advance_prefix(r, seq)
+        if isinstance(m, Odometry):
+            robot.stamps.insert(i, stamp)
             robot.poses.insert(i, np.asarray(m.pose, dtype=float).copy())
             robot.covs.insert(i, np.asarray(m.cov, dtype=float).copy())
-        kind = _KIND_ORDER[_kind(m)]
-        heapq.heappush(self._pending, (float(m.stamp), kind, m.robot, m.seq, m))
-        self._apply(self._watermark(), strict=True)
+            if stamp >= self._unplaced.get(r, math.inf):
+                self.stale = True
+        order = (stamp, _KIND_ORDER[_kind(m)], r, seq)
+        if self._last_applied is not None and order < self._last_applied:
+            self.stale = True
+        if not self.stale:
+            heapq.heappush(self._pending, (*order, m))
+        if apply:
+            self.apply_due()
         return True
 
+    def _advance_prefix(self, r: int, seq: int) -> None:
+        """Note that robot r's ``seq`` is held; move its contiguous prefix on."""
+        log = self._log[r]
+        if seq != self._prefix[r]:
+            self._beyond[r].add(seq)
+            return
+        k = seq
+        beyond = self._beyond[r]
+        while k in log:
+            beyond.discard(k)
+            kind, _seq, stamp = record_head(log[k])
+            if kind == 0:
+                self._prefix_odometry[r] = max(self._prefix_odometry[r], stamp)
+            k += 1
+        self._prefix[r] = k
+
+    def apply_due(self, rebuild: bool = True) -> None:
+        """Apply what the watermark allows; a stale map is rebuilt first (with ``rebuild``)
+        or left as it is, nothing applied (without: the caller rebuilds later)."""
+        if self.stale:
+            if rebuild:
+                self.rebuild()
+            return
+        self._apply(self._watermark(), strict=True)
+
     def flush(self) -> None:
-        """Apply every buffered measurement now (the end of a run, or before a query)."""
+        """Apply every buffered measurement now (the end of a run, or before a query); a
+        stale map is rebuilt first."""
+        if self.stale:
+            self.rebuild()
         self._apply(math.inf)
 
+    def rebuild(self) -> None:
+        """Rebuild the map from the log: a fresh store, every logged measurement applied in
+        order up to the watermark (the rest buffered). Cost: the whole log's replay."""
+        self._reset_map()
+        pending = []
+        for r, log in self._log.items():
+            for seq, record in log.items():
+                m = decode_record(record, r)
+                pending.append((float(m.stamp), _KIND_ORDER[_kind(m)], r, seq, m))
+        heapq.heapify(pending)
+        self._pending = pending
+        self.stale = False
+        self.rebuilds += 1
+        self._apply(self._watermark(), strict=True)
+
+    def set_waiting(self, robots: Any) -> None:
+        """The robots the watermark waits for (all by default): measurements are applied
+        once the odometry of each of these is beyond their stamp. Applies nothing by itself
+        (call :meth:`apply_due`)."""
+        chosen = frozenset(int(r) for r in robots)
+        if not chosen <= set(self._robots):
+            raise FleetInputError(f"set_waiting: {sorted(chosen)} is not within the fleet")
+        self._waiting = chosen
+
+    @property
+    def waiting(self) -> frozenset[int]:
+        return self._waiting
+
     def _watermark(self) -> float:
-        return min(r.latest() for r in self._robots.values())
+        return min((self._prefix_odometry[r] for r in self._waiting), default=math.inf)
+
+    # ------------------------------------------------------------------ the log
+    @property
+    def received_by_robot(self) -> dict[int, int]:
+        """Distinct measurement ids held per robot (duplicates and refusals not counted)."""
+        return {r: len(log) for r, log in self._log.items()}
+
+    @property
+    def log_size(self) -> int:
+        """Measurements in the log (all robots)."""
+        return self._log_size
+
+    def held_ranges(self, robot: int) -> list[tuple[int, int]]:
+        """The ids of ``robot`` held, as sorted inclusive ranges (first, last) of seq."""
+        r = int(robot)
+        out: list[tuple[int, int]] = []
+        if self._prefix[r]:
+            out.append((0, self._prefix[r] - 1))
+        for seq in sorted(self._beyond[r]):
+            if out and out[-1][1] == seq - 1:
+                out[-1] = (out[-1][0], seq)
+            else:
+                out.append((seq, seq))
+        return out
+
+    def next_seq(self, robot: int) -> int:
+        """One past the highest seq of ``robot`` held (0 if none)."""
+        r = int(robot)
+        return max(self._beyond[r], default=self._prefix[r] - 1) + 1
+
+    def records(self, robot: int, first: int, last: int) -> list[bytes]:
+        """The wire records of ``robot``'s ids ``first .. last`` held, in seq order."""
+        log = self._log[int(robot)]
+        if last - first < len(log):
+            return [log[s] for s in range(int(first), int(last) + 1) if s in log]
+        return [log[s] for s in sorted(log) if first <= s <= last]
+
+    def measurement(self, robot: int, seq: int) -> Measurement | None:
+        """The measurement ``(robot, seq)`` of the log, None if it is not held."""
+        record = self._log.get(int(robot), {}).get(int(seq))
+        return None if record is None else decode_record(record, int(robot))
 
     def _validate(self, m: Any) -> tuple[int, int]:
         if not isinstance(m, Odometry | LandmarkReading | RobotReading):
@@ -393,8 +517,8 @@ class FleetEstimator:
         while self._pending and (
             self._pending[0][0] < until or (not strict and self._pending[0][0] == until)
         ):
-            stamp, _kind, _robot, _seq, m = heapq.heappop(self._pending)
-            self._applied_until = max(self._applied_until, stamp)
+            stamp, kind, robot, seq, m = heapq.heappop(self._pending)
+            self._last_applied = (stamp, kind, robot, seq)
             if isinstance(m, Odometry):
                 self._apply_odometry(m)
             elif isinstance(m, LandmarkReading):
@@ -406,6 +530,15 @@ class FleetEstimator:
             elif stamp >= self._next_solve:
                 self._next_solve = stamp + self.config.solve_period
                 self._solve(stamp)
+
+    def _unplaced_reading(self, r: int, t: float, reader: int) -> None:
+        """A reading of ``reader`` at ``t`` cannot be placed: robot r's odometry does not
+        reach ``t`` (or r has a keyframe after it). Counted ``late``; odometry of r at or
+        after ``t`` arriving later marks the map stale (a rebuild places the reading)."""
+        self._count("late", reader)
+        stamps = self._robots[r].stamps
+        if stamps and t > stamps[-1]:  # placeable once odometry at or after t arrives
+            self._unplaced[r] = min(self._unplaced.get(r, math.inf), t)
 
     def _apply_odometry(self, m: Odometry) -> None:
         robot = self._robots[m.robot]
@@ -468,7 +601,7 @@ class FleetEstimator:
     def _apply_landmark(self, m: LandmarkReading) -> None:
         kf = self._keyframe(m.robot, float(m.stamp))
         if kf is None:
-            self._count("late", m.robot)
+            self._unplaced_reading(m.robot, float(m.stamp), m.robot)
             return
         pose = self._predicted_pose(m.robot, float(m.stamp))
         known = self._landmarks.get(m.landmark)
@@ -494,7 +627,7 @@ class FleetEstimator:
         for r in (m.robot, observed):
             robot = self._robots[r]
             if robot.odometry_at(t) is None or (robot.kf_stamps and t < robot.kf_stamps[-1]):
-                self._count("late", m.robot)
+                self._unplaced_reading(r, t, m.robot)
                 return
         kf_a = self._keyframe(m.robot, t)
         kf_b = self._keyframe(observed, t)
@@ -592,19 +725,6 @@ def _kind(m: Measurement) -> str:
     if isinstance(m, Odometry):
         return "odometry"
     return "landmark" if isinstance(m, LandmarkReading) else "robot"
-
-
-def _same(a: Measurement, b: Measurement) -> bool:
-    if type(a) is not type(b):
-        return False
-    for name in a.__dataclass_fields__:
-        x, y = getattr(a, name), getattr(b, name)
-        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
-            if not np.array_equal(np.asarray(x), np.asarray(y)):
-                return False
-        elif x != y:
-            return False
-    return True
 
 
 def _pose_of(T: np.ndarray) -> np.ndarray:

@@ -44,10 +44,11 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
-from orasis_uncertainty.estimation.fleet import (
+from orasis_uncertainty.estimation.fleet_measurements import (
     FleetInputError,
     LandmarkReading,
     Measurement,
@@ -56,14 +57,24 @@ from orasis_uncertainty.estimation.fleet import (
 )
 
 __all__ = [
+    "EVERY_NODE",
     "HEADER_SIZE",
     "MAGIC",
     "MAX_RECORDS",
+    "SYNC_MAGIC",
+    "SYNC_VERSION",
     "WIRE_VERSION",
+    "SyncMessage",
     "WireFormatError",
     "canonical",
     "decode_batch",
+    "decode_record",
+    "decode_sync",
     "encode_batch",
+    "encode_record",
+    "encode_records",
+    "encode_sync",
+    "record_head",
     "record_size",
 ]
 
@@ -105,6 +116,51 @@ def record_size(m: Measurement) -> int:
     return _RECORD.size + _OBSERVED.size + _READING.size
 
 
+def encode_record(m: Measurement) -> bytes:
+    """The record of ``m`` (its robot goes in the batch header, not the record).
+
+    WireFormatError if it cannot be written (a number out of its field's range, a landmark
+    name that is empty or longer than 255 bytes in UTF-8, not a measurement).
+    """
+    if not 0 <= int(m.seq) <= _MAX_U32:
+        raise WireFormatError("bad_seq", f"seq {m.seq} does not fit a u32")
+    if isinstance(m, Odometry):
+        cov = np.asarray(m.cov, dtype=float)
+        return _RECORD.pack(KIND_ODOMETRY, int(m.seq), float(m.stamp)) + _ODOMETRY.pack(
+            *np.asarray(m.pose, float), *cov[_ODOMETRY_UPPER]
+        )
+    if isinstance(m, LandmarkReading):
+        name = m.landmark.encode("utf-8")
+        if not 1 <= len(name) <= 255:
+            raise WireFormatError("bad_name", f"landmark name of {len(name)} bytes (1..255)")
+        head = _RECORD.pack(KIND_LANDMARK, int(m.seq), float(m.stamp))
+        head += _NAME_LENGTH.pack(len(name)) + name
+    elif isinstance(m, RobotReading):
+        if not 0 <= int(m.observed) <= _MAX_U16:
+            raise WireFormatError("bad_robot", f"observed robot {m.observed} is not a u16")
+        head = _RECORD.pack(KIND_ROBOT, int(m.seq), float(m.stamp))
+        head += _OBSERVED.pack(int(m.observed))
+    else:
+        raise WireFormatError("unknown_kind", f"not a fleet measurement: {type(m).__name__}")
+    cov = np.asarray(m.cov, dtype=float)
+    return head + _READING.pack(*np.asarray(m.point, dtype=float), *cov[_READING_UPPER])
+
+
+def decode_record(record: bytes, robot: int) -> Measurement:
+    """The measurement of robot ``robot`` that ``record`` (one whole record) holds;
+    WireFormatError as :func:`decode_batch`."""
+    m, at = _read_record(bytes(record), 0, int(robot), "record")
+    if at != len(record):
+        raise WireFormatError("trailing_bytes", f"{len(record) - at} bytes after the record")
+    return m
+
+
+def record_head(record: bytes) -> tuple[int, int, float]:
+    """(kind, seq, stamp) of a record written by :func:`encode_record` (not checked)."""
+    kind, seq, stamp = _RECORD.unpack_from(record, 0)
+    return int(kind), int(seq), float(stamp)
+
+
 def encode_batch(robot: int, measurements: Sequence[Measurement]) -> bytes:
     """The batch of robot ``robot``'s ``measurements`` (1..MAX_RECORDS of them, in order).
 
@@ -119,30 +175,15 @@ def encode_batch(robot: int, measurements: Sequence[Measurement]) -> bytes:
     for m in measurements:
         if int(m.robot) != int(robot):
             raise WireFormatError("bad_robot", f"a measurement of robot {m.robot} in {robot}'s")
-        if not 0 <= int(m.seq) <= _MAX_U32:
-            raise WireFormatError("bad_seq", f"seq {m.seq} does not fit a u32")
-        if isinstance(m, Odometry):
-            cov = np.asarray(m.cov, dtype=float)
-            parts.append(_RECORD.pack(KIND_ODOMETRY, int(m.seq), float(m.stamp)))
-            parts.append(_ODOMETRY.pack(*np.asarray(m.pose, float), *cov[_ODOMETRY_UPPER]))
-            continue
-        cov = np.asarray(m.cov, dtype=float)
-        point = np.asarray(m.point, dtype=float)
-        if isinstance(m, LandmarkReading):
-            name = m.landmark.encode("utf-8")
-            if not 1 <= len(name) <= 255:
-                raise WireFormatError("bad_name", f"landmark name of {len(name)} bytes (1..255)")
-            parts.append(_RECORD.pack(KIND_LANDMARK, int(m.seq), float(m.stamp)))
-            parts.append(_NAME_LENGTH.pack(len(name)) + name)
-        elif isinstance(m, RobotReading):
-            if not 0 <= int(m.observed) <= _MAX_U16:
-                raise WireFormatError("bad_robot", f"observed robot {m.observed} is not a u16")
-            parts.append(_RECORD.pack(KIND_ROBOT, int(m.seq), float(m.stamp)))
-            parts.append(_OBSERVED.pack(int(m.observed)))
-        else:
-            raise WireFormatError("unknown_kind", f"not a fleet measurement: {type(m).__name__}")
-        parts.append(_READING.pack(*point, *cov[_READING_UPPER]))
+        parts.append(encode_record(m))
     return b"".join(parts)
+
+
+def encode_records(robot: int, records: Sequence[bytes]) -> bytes:
+    """The batch of robot ``robot``'s ``records`` (each from :func:`encode_record`)."""
+    if not 1 <= len(records) <= MAX_RECORDS:
+        raise WireFormatError("bad_count", f"{len(records)} records (1..{MAX_RECORDS})")
+    return _HEADER.pack(MAGIC, WIRE_VERSION, 0, int(robot), len(records)) + b"".join(records)
 
 
 def canonical(m: Measurement) -> Measurement:
@@ -241,3 +282,80 @@ def _read_record(buf: bytes, at: int, robot: int, where: str) -> tuple[Measureme
 def _finite(values: tuple[float, ...], where: str) -> None:
     if not all(math.isfinite(v) for v in values):
         raise WireFormatError("non_finite", f"{where}: a value is NaN or infinite")
+
+
+# ---------------------------------------------------------------------------------- sync
+#: Magic of a sync message (an announcement or a request; docs/fleet.md).
+SYNC_MAGIC = b"OS"
+SYNC_VERSION = 1
+#: The target of an announcement: every node.
+EVERY_NODE = 0xFFFF
+SYNC_KINDS = ("announce", "request")
+_SYNC_HEADER = struct.Struct("<2sBBHHH")
+_RANGE = struct.Struct("<HII")
+
+
+@dataclass(frozen=True)
+class SyncMessage:
+    """An announcement (``kind`` "announce": the ids ``sender`` holds) or a request (kind
+    "request": the ids ``sender`` asks ``target`` for); ``ranges`` are (robot, first, last)
+    inclusive seq ranges."""
+
+    kind: str
+    sender: int
+    target: int
+    ranges: tuple[tuple[int, int, int], ...]
+
+
+def encode_sync(message: SyncMessage) -> bytes:
+    """The bytes of a sync message (header 10 bytes, 10 bytes per range); WireFormatError if a
+    field does not fit."""
+    if message.kind not in SYNC_KINDS:
+        raise WireFormatError("unknown_kind", f"sync kind {message.kind!r} ({SYNC_KINDS})")
+    for value in (message.sender, message.target):
+        if not 0 <= int(value) <= _MAX_U16:
+            raise WireFormatError("bad_robot", f"robot {value} does not fit a u16")
+    if len(message.ranges) > _MAX_U16:
+        raise WireFormatError("bad_count", f"{len(message.ranges)} ranges (at most {_MAX_U16})")
+    parts = [
+        _SYNC_HEADER.pack(
+            SYNC_MAGIC,
+            SYNC_VERSION,
+            SYNC_KINDS.index(message.kind),
+            int(message.sender),
+            int(message.target),
+            len(message.ranges),
+        )
+    ]
+    for robot, first, last in message.ranges:
+        if not (0 <= robot <= _MAX_U16 and 0 <= first <= last <= _MAX_U32):
+            raise WireFormatError("bad_range", f"range (robot {robot}, {first} .. {last})")
+        parts.append(_RANGE.pack(int(robot), int(first), int(last)))
+    return b"".join(parts)
+
+
+def decode_sync(data: bytes | bytearray | memoryview) -> SyncMessage:
+    """The sync message of ``data``; WireFormatError (``truncated``, ``trailing_bytes``,
+    ``bad_magic``, ``bad_version``, ``unknown_kind``, ``bad_range``: first after last)."""
+    buf = bytes(data)
+    if len(buf) < _SYNC_HEADER.size:
+        raise WireFormatError("truncated", f"{len(buf)} bytes, shorter than the sync header")
+    magic, version, kind, sender, target, count = _SYNC_HEADER.unpack_from(buf, 0)
+    if magic != SYNC_MAGIC:
+        raise WireFormatError("bad_magic", f"magic {bytes(magic)!r}, expected {SYNC_MAGIC!r}")
+    if version != SYNC_VERSION:
+        raise WireFormatError("bad_version", f"sync version {version}, this reads {SYNC_VERSION}")
+    if kind >= len(SYNC_KINDS):
+        raise WireFormatError("unknown_kind", f"sync kind {kind} (0 or 1)")
+    end = _SYNC_HEADER.size + count * _RANGE.size
+    if len(buf) < end:
+        raise WireFormatError("truncated", f"{count} ranges need {end} bytes, got {len(buf)}")
+    if len(buf) > end:
+        raise WireFormatError("trailing_bytes", f"{len(buf) - end} bytes after the ranges")
+    ranges = tuple(
+        _RANGE.unpack_from(buf, _SYNC_HEADER.size + k * _RANGE.size) for k in range(count)
+    )
+    for robot, first, last in ranges:
+        if first > last:
+            raise WireFormatError("bad_range", f"robot {robot}: first {first} after last {last}")
+    return SyncMessage(SYNC_KINDS[kind], sender, target, ranges)
