@@ -151,9 +151,6 @@ def test_sparse_store_refuses_what_it_does_not_support_and_stays_unchanged(tmp_p
     for a, b, r in _events(2, seed=3, poses=6, beacons=1, outlier=False):
         sparse.add_relation(a, b, r)
     before = sparse.relation("x0", "x5")
-    with pytest.raises(ValueError, match="sparse back end"):
-        sparse.save(str(tmp_path / "m.db"))
-    assert not (tmp_path / "m.db").exists()
     with pytest.raises(ValueError, match="history"):
         SparseTransformStore(2, history=False)
     with pytest.raises(ValueError, match="window"):

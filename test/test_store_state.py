@@ -132,12 +132,15 @@ def test_from_state_refuses_an_inconsistent_state_and_names_the_defect():
         TransformStore.from_state(dataclasses.replace(state, frames=frames))
 
 
-def test_the_sparse_store_has_no_state_snapshot():
+def test_each_store_takes_only_its_own_kind_of_state():
     sparse = SparseTransformStore(2)
     sparse.add_relation("a", "b", UncertainTransform(SE2(1.0, 0.0, 0.0), C2))
-    with pytest.raises(ValueError, match="dense"):
-        sparse.state()
     dense = TransformStore(2)
     dense.add_relation("a", "b", UncertainTransform(SE2(1.0, 0.0, 0.0), C2))
-    with pytest.raises(ValueError, match="sparse back end"):
+    with pytest.raises(ValueError, match="not a TransformStore state"):
+        TransformStore.from_state(sparse.state())
+    with pytest.raises(ValueError, match="not a SparseTransformStore state"):
         SparseTransformStore.from_state(dense.state())
+    assert states_equal(
+        store_state(sparse), store_state(SparseTransformStore.from_state(sparse.state()))
+    )

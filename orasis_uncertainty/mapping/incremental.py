@@ -159,25 +159,9 @@ class LowRankUpdate:
         its tree ancestors (``a_parent += G_t^T a_t``), then onto the factorized roots, where
         ``H0^-1`` applies; down the tree: ``z_t = G_t z_parent + Ne_t a_t``."""
         r = Ha.shape[0]
-        acc: dict[int, np.ndarray] = {}
-        for s, H in ((sa, Ha), (sb, Hb)):
-            acc[s] = acc[s] + H.T if s in acc else H.T.copy()
-        up = set()
-        for s in (sa, sb):
-            while tree.parent(s) >= 0 and s not in up:
-                up.add(s)
-                s = tree.parent(s)
+        acc = self._accumulated(tree, sa, sb, Ha, Hb)
+        b = self._graph_rhs(tree, acc, r)
         parents, Gs, Nes = tree.parents, tree.G, tree.Ne
-        for s in sorted(up, reverse=True):  # children before parents
-            p = parents[s]
-            carried = Gs[s].T @ acc[s]
-            acc[p] = acc[p] + carried if p in acc else carried
-        b = np.zeros((tree.graph_size, r))
-        for s, a in acc.items():
-            if tree.parent(s) < 0:
-                off, w, E = tree.solved(s)
-                if w:
-                    b[off : off + w] += E.T @ a
         zg = tree.solve_information(b) if tree.graph_size else b
         zt: dict[int, np.ndarray] = {}
         for t in tree_slots:  # parents before children
@@ -191,6 +175,46 @@ class LowRankUpdate:
         for s in [s for s in zt if parents[s] < 0]:
             del zt[s]
         return zg, zt
+
+    @staticmethod
+    def _accumulated(
+        tree: TreeView, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray
+    ) -> dict[int, np.ndarray]:
+        """The Jacobians' transposes (D, r) on the touched frames, carried up the tree to
+        their ancestors and factorized roots (``a_parent += G_t^T a_t``)."""
+        acc: dict[int, np.ndarray] = {}
+        for s, H in ((sa, Ha), (sb, Hb)):
+            acc[s] = acc[s] + H.T if s in acc else H.T.copy()
+        up = set()
+        for s in (sa, sb):
+            while tree.parent(s) >= 0 and s not in up:
+                up.add(s)
+                s = tree.parent(s)
+        parents, Gs = tree.parents, tree.G
+        for s in sorted(up, reverse=True):  # children before parents
+            p = parents[s]
+            carried = Gs[s].T @ acc[s]
+            acc[p] = acc[p] + carried if p in acc else carried
+        return acc
+
+    @staticmethod
+    def _graph_rhs(tree: TreeView, acc: dict[int, np.ndarray], r: int) -> np.ndarray:
+        """The factorized frames' part of ``V_i^T`` (graph coordinates, (graph_size, r))."""
+        b = np.zeros((tree.graph_size, r))
+        for s, a in acc.items():
+            if tree.parent(s) < 0:
+                off, w, E = tree.solved(s)
+                if w:
+                    b[off : off + w] += E.T @ a
+        return b
+
+    def carried(
+        self, tree: TreeView, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray
+    ) -> np.ndarray:
+        """``V_i^T`` of a loop closure carried onto the factorized frames (graph
+        coordinates): ``H0 Z_i`` for its rows ``Z_i = H0^-1`` of it (what a map file's
+        check compares)."""
+        return self._graph_rhs(tree, self._accumulated(tree, sa, sb, Ha, Hb), Ha.shape[0])
 
     def candidate(
         self, tree: TreeView, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray,
@@ -270,6 +294,7 @@ class IncrementalComponent:
 
     g: Any
     graph: Any
+    factorized_count: int
     low: LowRankUpdate | None
     _T: list[np.ndarray]
     _point: list[bool]
@@ -314,6 +339,7 @@ class IncrementalComponent:
         )
         step = graph.gauss_newton_step()
         self.graph = graph
+        self.factorized_count = len(factors)
         self._no_tree()
         self.low = LowRankUpdate(self.g.dof, graph.size, rows, prior_step=step)
         self.converged = bool(step.size == 0 or float(np.abs(step).max()) < tolerance)

@@ -1,6 +1,13 @@
 """Saving and loading a :class:`~orasis_uncertainty.mapping.store.TransformStore` to SQLite.
 
-File format (``SCHEMA_VERSION`` = 1), tables:
+Two formats share ``SCHEMA_VERSION`` = 2 (``meta.format`` tells them apart; dense files of
+version 1 have the same tables and still load). A ``SparseTransformStore``'s file
+(:data:`SPARSE_FORMAT`) has the ``meta``, ``frames`` and ``factors`` tables below, plus
+``sparse_components(cid, anchor, dirty, converged, nodes, factors, factorized_frames,
+factorized_factors, low_capacity, priors)`` and ``sparse_arrays(cid, name, value)`` (the
+arrays of ``store_state.SparseComponentState``, one row each: nothing dense over the map; a
+load forms the factorizations again, ``mapping.sparse_snapshot``). :func:`load_store` builds
+whichever store a file holds. A dense store's file, tables:
 
 - ``meta(key, value)``: ``format`` = "orasis_uncertainty.TransformStore", ``schema_version``,
   the store's settings and counters (floats as ``float.hex`` text: exact);
@@ -36,6 +43,7 @@ values of ``store_state``). This module does not import the store (the store imp
 
 from __future__ import annotations
 
+import dataclasses
 import glob
 import io
 import json
@@ -51,12 +59,18 @@ from orasis_uncertainty.mapping.store_state import (
     ComponentState,
     FactorState,
     FrameState,
+    LowRankState,
+    SparseComponentState,
+    SparseFactorizationState,
+    SparsePriorState,
+    SparseStoreState,
     StoreSettings,
     StoreState,
 )
 
 __all__ = [
     "SCHEMA_VERSION",
+    "SPARSE_FORMAT",
     "load_store",
     "read_state",
     "register_store_class",
@@ -67,8 +81,12 @@ __all__ = [
     "write_state",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 _FORMAT = "orasis_uncertainty.TransformStore"
+#: format of a ``SparseTransformStore``'s file (schema 2 on)
+SPARSE_FORMAT = "orasis_uncertainty.SparseTransformStore"
+#: schema versions each format is read in (a dense file of version 1 has the same tables)
+_READABLE = {_FORMAT: (1, 2), SPARSE_FORMAT: (2,)}
 
 _SCHEMA = """
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -83,6 +101,35 @@ CREATE TABLE factors (fid INTEGER PRIMARY KEY, parent INTEGER NOT NULL, child IN
                       kind TEXT NOT NULL, Z BLOB NOT NULL, info BLOB NOT NULL, source TEXT,
                       stamp REAL);
 """
+
+_COMMON_SCHEMA = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE frames (ord INTEGER PRIMARY KEY, node INTEGER UNIQUE NOT NULL,
+                     name TEXT UNIQUE NOT NULL, cid INTEGER NOT NULL, slot INTEGER NOT NULL);
+CREATE TABLE factors (fid INTEGER PRIMARY KEY, parent INTEGER NOT NULL, child INTEGER NOT NULL,
+                      kind TEXT NOT NULL, Z BLOB NOT NULL, info BLOB NOT NULL, source TEXT,
+                      stamp REAL);
+"""
+
+_SPARSE_SCHEMA = (
+    _COMMON_SCHEMA
+    + """
+CREATE TABLE sparse_components (cid INTEGER PRIMARY KEY, anchor INTEGER NOT NULL,
+                                dirty INTEGER NOT NULL, converged INTEGER NOT NULL,
+                                nodes TEXT NOT NULL, factors TEXT NOT NULL,
+                                factorized_frames INTEGER, factorized_factors INTEGER,
+                                low_capacity INTEGER, priors INTEGER NOT NULL);
+CREATE TABLE sparse_arrays (cid INTEGER NOT NULL, name TEXT NOT NULL, value BLOB NOT NULL,
+                            PRIMARY KEY (cid, name));
+"""
+)
+
+#: the arrays of a sparse component (``SparseComponentState``), its factorization and its
+#: low-rank part (``LowRankState``) and of each prior (``SparsePriorState``), by file name
+_COMPONENT_ARRAYS = ("T", "point", "tree_parents", "tree_jacobians", "tree_noise")
+_LOW_ARRAYS = ("mu0", "Z", "z_slots", "tree_rows", "mu0_slots", "tree_mu0", "C", "Cinv", "y",
+               "rows", "ranks", "H")  # fmt: skip
+_PRIOR_ARRAYS = ("nodes", "T0", "point", "widths", "W", "y0")
 
 
 #: A strided array is encoded in row chunks of about this many bytes (np.save's own chunked
@@ -100,7 +147,9 @@ def _encode(a: np.ndarray | None) -> memoryview | None:
         np.save(buf, a, allow_pickle=False)
         return buf.getbuffer()
     fmt = np.lib.format
-    fmt.write_array_header_1_0(buf, fmt.header_data_from_array_1_0(a))
+    header = fmt.header_data_from_array_1_0(a)
+    header["fortran_order"] = False  # (the rows are written in C order below)
+    fmt.write_array_header_1_0(buf, header)
     rows = max(1, _CHUNK_BYTES // max(1, a[0].nbytes))
     for i in range(0, a.shape[0], rows):
         buf.write(np.ascontiguousarray(a[i : i + rows]).data)
@@ -113,17 +162,24 @@ def _decode(b: bytes | None) -> np.ndarray | None:
     return np.load(io.BytesIO(b), allow_pickle=False)
 
 
-def _component_row(c: ComponentState) -> dict:
-    return {f.name: getattr(c, f.name) for f in fields(c)}
+def _component_row(c: ComponentState | SparseComponentState) -> dict:
+    return {f.name: _plain(getattr(c, f.name)) for f in fields(c)}
 
 
 def _factor_row(f: FactorState) -> tuple:
     return (f.fid, f.parent, f.child, f.kind, f.Z, f.info, f.source, f.stamp)
 
 
-def _state_meta(state: StoreState) -> dict:
+def _state_meta(state: StoreState | SparseStoreState) -> dict:
     s = state.settings
+    extra = {}
+    if isinstance(state, SparseStoreState):
+        extra = {
+            "relinearize_every": state.relinearize_every,
+            "relinearize_threshold": state.relinearize_threshold,
+        }
     return {
+        **extra,
         "dim": state.dim,
         "fixed_dim": s.dim,
         "gate_probability": s.gate_probability,
@@ -150,6 +206,15 @@ def store_state(store: Any) -> dict:
         "components": [_component_row(c) for c in state.components],
         "factors": [_factor_row(f) for f in state.factors],
     }
+
+
+def _plain(value: Any) -> Any:
+    """A state value as dicts, lists and arrays (nested dataclasses opened up)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in fields(value)}
+    if isinstance(value, list):
+        return [_plain(v) for v in value]
+    return value
 
 
 def states_equal(a: dict, b: dict) -> bool:
@@ -218,8 +283,9 @@ def save_store(store: Any, path: str | os.PathLike) -> None:
     write_state(store.state(copy=False), path)
 
 
-def write_state(state: StoreState, path: str | os.PathLike) -> None:
+def write_state(state: StoreState | SparseStoreState, path: str | os.PathLike) -> None:
     """Write a store's state to ``path`` atomically (temp file in the same folder, then rename).
+    A ``SparseStoreState`` is written in the sparse format (:data:`SPARSE_FORMAT`).
 
     Raises ValueError for an empty path or a missing folder, OSError / sqlite3.Error when the
     folder cannot be written; the previous file at ``path`` is then unchanged.
@@ -235,42 +301,14 @@ def write_state(state: StoreState, path: str | os.PathLike) -> None:
     try:
         con = sqlite3.connect(tmp)
         try:
-            con.executescript(_SCHEMA)
-            with con:
-                meta = {"format": _FORMAT, "schema_version": SCHEMA_VERSION, **_state_meta(state)}
-                con.executemany(
-                    "INSERT INTO meta VALUES (?, ?)", [(k, _meta_text(v)) for k, v in meta.items()]
-                )
-                con.executemany(
-                    "INSERT INTO frames VALUES (?, ?, ?, ?, ?)",
-                    [(i, f.node, f.name, f.component, f.slot) for i, f in enumerate(state.frames)],
-                )
-                for cid, c in enumerate(map(_component_row, state.components)):
-                    con.execute(
-                        "INSERT INTO components VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                        (
-                            cid,
-                            c["anchor"],
-                            c["prior_mode"],
-                            int(c["dirty"]),
-                            c["updates"],
-                            json.dumps(c["nodes"]),
-                            _encode(c["T"]),
-                            _encode(c["P"]),
-                            _encode(c["point"]),
-                            json.dumps(c["prior_nodes"]),
-                            _encode(c["prior_T"]),
-                            _encode(c["prior_P"]),
-                            json.dumps(c["factors"]),
-                        ),
-                    )
-                for fid, parent, child, kind, Z, info, source, stamp in map(
-                    _factor_row, state.factors
-                ):
-                    con.execute(
-                        "INSERT INTO factors VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                        (fid, parent, child, kind, _encode(Z), _encode(info), source, stamp),
-                    )
+            if isinstance(state, SparseStoreState):
+                con.executescript(_SPARSE_SCHEMA)
+                with con:
+                    _write_sparse(con, state)
+            else:
+                con.executescript(_SCHEMA)
+                with con:
+                    _write_dense(con, state)
         finally:
             con.close()
         with open(tmp, "rb+") as fh:
@@ -288,6 +326,61 @@ def write_state(state: StoreState, path: str | os.PathLike) -> None:
             os.close(dfd)
     except OSError:
         pass
+
+
+def _write_common(con: sqlite3.Connection, state: StoreState | SparseStoreState, fmt: str) -> None:
+    """The meta, frames and factors tables (the same in both formats)."""
+    meta = {"format": fmt, "schema_version": SCHEMA_VERSION, **_state_meta(state)}
+    con.executemany("INSERT INTO meta VALUES (?, ?)", [(k, _meta_text(v)) for k, v in meta.items()])
+    con.executemany(
+        "INSERT INTO frames VALUES (?, ?, ?, ?, ?)",
+        [(i, f.node, f.name, f.component, f.slot) for i, f in enumerate(state.frames)],
+    )
+    for fid, parent, child, kind, Z, info, source, stamp in map(_factor_row, state.factors):
+        con.execute(
+            "INSERT INTO factors VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            (fid, parent, child, kind, _encode(Z), _encode(info), source, stamp),
+        )
+
+
+def _write_sparse(con: sqlite3.Connection, state: SparseStoreState) -> None:
+    """A sparse store's tables, one component (and one array) at a time."""
+    _write_common(con, state, SPARSE_FORMAT)
+    for cid, c in enumerate(state.components):
+        fz, low = c.factorization, c.low_rank
+        con.execute(
+            "INSERT INTO sparse_components VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                cid, c.anchor, int(c.dirty), int(c.converged), json.dumps(c.nodes),
+                json.dumps(c.factors), None if fz is None else fz.frames,
+                None if fz is None else fz.factors, None if low is None else low.capacity,
+                len(c.priors),
+            ),
+        )  # fmt: skip
+        arrays = [(k, getattr(c, k)) for k in _COMPONENT_ARRAYS]
+        if fz is not None:
+            arrays.append(("factorization_T", fz.T))
+        if low is not None:
+            arrays += [(f"low_{k}", getattr(low, k)) for k in _LOW_ARRAYS]
+        for i, p in enumerate(c.priors):
+            arrays += [(f"prior{i}_{k}", getattr(p, k)) for k in _PRIOR_ARRAYS]
+        for name, a in arrays:
+            con.execute("INSERT INTO sparse_arrays VALUES (?, ?, ?)", (cid, name, _encode(a)))
+
+
+def _write_dense(con: sqlite3.Connection, state: StoreState) -> None:
+    """A dense store's tables, one component at a time."""
+    _write_common(con, state, _FORMAT)
+    for cid, c in enumerate(map(_component_row, state.components)):
+        con.execute(
+            "INSERT INTO components VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                cid, c["anchor"], c["prior_mode"], int(c["dirty"]), c["updates"],
+                json.dumps(c["nodes"]), _encode(c["T"]), _encode(c["P"]), _encode(c["point"]),
+                json.dumps(c["prior_nodes"]), _encode(c["prior_T"]), _encode(c["prior_P"]),
+                json.dumps(c["factors"]),
+            ),
+        )  # fmt: skip
 
 
 class _Invalid(ValueError):
@@ -316,29 +409,48 @@ def _int_list(text: Any, what: str) -> list[int]:
     return v
 
 
-#: The class :func:`load_store` builds (``from_state``); ``mapping.store`` registers
-#: ``TransformStore`` when it is imported.
-_store_class: Any = None
+#: The class :func:`load_store` builds for each format (``from_state``); ``mapping.store``
+#: registers ``TransformStore`` when it is imported, ``mapping.sparse_store``
+#: ``SparseTransformStore``.
+_store_classes: dict[str, Any] = {}
+_CLASS_NAMES = {_FORMAT: "TransformStore", SPARSE_FORMAT: "SparseTransformStore"}
 
 
-def register_store_class(cls: Any) -> None:
-    """Make ``cls`` (a class with ``from_state(StoreState)``) the one :func:`load_store`
-    builds. The store module registers ``TransformStore`` when it is imported (importing this
-    package imports it)."""
-    global _store_class
-    _store_class = cls
+def register_store_class(cls: Any, file_format: str = _FORMAT) -> None:
+    """Make ``cls`` (a class with ``from_state``) the one :func:`load_store` builds from
+    files of ``file_format`` (the dense format by default; :data:`SPARSE_FORMAT`)."""
+    _store_classes[file_format] = cls
 
 
-def load_store(path: str | os.PathLike):
-    """Read a store written by :func:`save_store`; ValueError naming the file and the defect
-    if it is not one or does not pass the checks of the module docstring. The file is opened
-    as a path, for reading only, and left unchanged."""
-    if _store_class is None:
-        raise RuntimeError("load_store: no store class registered (import mapping.store)")
-    return _load(path, _store_class.from_state)
+def load_store(path: str | os.PathLike, kind: Any = None):
+    """Read a store written by :func:`save_store`: whichever store the file holds (a
+    ``TransformStore`` or a ``SparseTransformStore``), or, with ``kind`` (a registered
+    class), that kind only. ValueError naming the file and the defect if it is not one, is
+    of the other kind, or does not pass the checks of the module docstring. The file is
+    opened as a path, for reading only, and left unchanged."""
+
+    def build(state: Any) -> Any:
+        fmt = SPARSE_FORMAT if isinstance(state, SparseStoreState) else _FORMAT
+        cls = _store_classes.get(fmt)
+        if cls is None:
+            module = "sparse_store" if fmt == SPARSE_FORMAT else "store"
+            raise RuntimeError(
+                f"load_store: no class registered for {_CLASS_NAMES[fmt]} files "
+                f"(import orasis_uncertainty.mapping.{module})"
+            )
+        if kind is not None and cls is not kind:
+            want = next((f for f, c in _store_classes.items() if c is kind), None)
+            raise _Invalid(
+                f"it holds a {_CLASS_NAMES[fmt]}, not a "
+                f"{_CLASS_NAMES.get(want or '', getattr(kind, '__name__', kind))} "
+                f"(read it with {_CLASS_NAMES[fmt]}.load or persistence.load_store)"
+            )
+        return cls.from_state(state)
+
+    return _load(path, build)
 
 
-def read_state(path: str | os.PathLike) -> StoreState:
+def read_state(path: str | os.PathLike) -> StoreState | SparseStoreState:
     """The state a file written by :func:`write_state` holds, as read (ValueError naming the
     file if it is not one; the values themselves are checked by ``from_state``)."""
     return _load(path, lambda state: state)
@@ -376,16 +488,21 @@ def _load(path: str | os.PathLike, build: Any) -> Any:
         con.close()
 
 
-def _read_state(con: sqlite3.Connection) -> StoreState:
+def _read_state(con: sqlite3.Connection) -> StoreState | SparseStoreState:
     try:
         meta = {k: _meta_value(v) for k, v in con.execute("SELECT key, value FROM meta")}
     except (sqlite3.DatabaseError, ValueError, TypeError) as exc:
         raise _Invalid(f"no readable meta table ({exc})") from None
-    if meta.get("format") != _FORMAT:
-        raise _Invalid(f"format {meta.get('format')!r}")
+    fmt = meta.get("format")
+    if fmt not in _READABLE:
+        raise _Invalid(f"format {fmt!r} (this code reads {_FORMAT!r} and {SPARSE_FORMAT!r} files)")
     version = meta.get("schema_version")
-    if version != SCHEMA_VERSION:
-        raise _Invalid(f"schema version {version!r}; this code reads version {SCHEMA_VERSION}")
+    if version not in _READABLE[fmt]:
+        raise _Invalid(
+            f"schema version {version!r} of a {_CLASS_NAMES[fmt]} file; this code reads "
+            f"version{'s' * (len(_READABLE[fmt]) > 1)} "
+            f"{' and '.join(map(str, _READABLE[fmt]))}"
+        )
     settings = StoreSettings(
         dim=meta["fixed_dim"],
         gate_probability=meta["gate_probability"],
@@ -398,6 +515,19 @@ def _read_state(con: sqlite3.Connection) -> StoreState:
         max_iterations=meta["max_iterations"],
         tolerance=meta["tolerance"],
     )
+    frames, factors = _read_frames(con), _read_factors(con)
+    if fmt == SPARSE_FORMAT:
+        return SparseStoreState(
+            settings=settings,
+            relinearize_every=meta["relinearize_every"],
+            relinearize_threshold=meta["relinearize_threshold"],
+            dim=meta["dim"],
+            next_node=meta["next_node"],
+            next_factor=meta["next_factor"],
+            frames=frames,
+            components=_read_sparse_components(con),
+            factors=factors,
+        )
     components: list[ComponentState] = []
     index: dict[Any, int] = {}
     rows = con.execute(
@@ -423,13 +553,30 @@ def _read_state(con: sqlite3.Connection) -> StoreState:
                 factors=_int_list(fids, f"{what} factors"),
             )
         )
-    frames = [
-        FrameState(name, node, index.get(cid, -1), slot)
+    frames = [FrameState(fr.name, fr.node, index.get(fr.component, -1), fr.slot) for fr in frames]
+    return StoreState(
+        settings=settings,
+        dim=meta["dim"],
+        next_node=meta["next_node"],
+        next_factor=meta["next_factor"],
+        frames=frames,
+        components=components,
+        factors=factors,
+    )
+
+
+def _read_frames(con: sqlite3.Connection) -> list[FrameState]:
+    """The frames table (``component``: the ``cid`` as written)."""
+    return [
+        FrameState(name, node, cid, slot)
         for _ord, node, name, cid, slot in con.execute(
             "SELECT ord, node, name, cid, slot FROM frames ORDER BY ord"
         )
     ]
-    factors = [
+
+
+def _read_factors(con: sqlite3.Connection) -> list[FactorState]:
+    return [
         FactorState(
             fid,
             parent,
@@ -444,12 +591,56 @@ def _read_state(con: sqlite3.Connection) -> StoreState:
             "SELECT fid, parent, child, kind, Z, info, source, stamp FROM factors ORDER BY fid"
         )
     ]
-    return StoreState(
-        settings=settings,
-        dim=meta["dim"],
-        next_node=meta["next_node"],
-        next_factor=meta["next_factor"],
-        frames=frames,
-        components=components,
-        factors=factors,
-    )
+
+
+def _read_sparse_components(con: sqlite3.Connection) -> list[SparseComponentState]:
+    """The components of a sparse file (cid 0, 1, ... in order: the frames refer to them)."""
+    out: list[SparseComponentState] = []
+    rows = con.execute(
+        "SELECT cid, anchor, dirty, converged, nodes, factors, factorized_frames, "
+        "factorized_factors, low_capacity, priors FROM sparse_components ORDER BY cid"
+    ).fetchall()
+    for cid, anchor, dirty, converged, nodes, fids, ff, fk, cap, npriors in rows:
+        what = f"component {cid}"
+        if cid != len(out):
+            raise _Invalid(f"{what}: components are not numbered 0, 1, ...")
+        arrays = {
+            name: _blob(value, f"{what} array {name}")
+            for name, value in con.execute(
+                "SELECT name, value FROM sparse_arrays WHERE cid = ?", (cid,)
+            )
+        }
+
+        def array(name: str, arrays: dict = arrays, what: str = what) -> np.ndarray:
+            got = arrays.get(name)
+            if got is None:
+                raise _Invalid(f"{what}: no array {name!r}")
+            return got
+
+        fz = None
+        if ff is not None or fk is not None:
+            fz = SparseFactorizationState(ff, fk, array("factorization_T"))
+        low = None
+        if cap is not None:
+            low = LowRankState(cap, *(array(f"low_{k}") for k in _LOW_ARRAYS))
+        if type(npriors) is not int or npriors < 0:
+            raise _Invalid(f"{what}: prior count {npriors!r}")
+        priors = [
+            SparsePriorState(*(array(f"prior{i}_{k}") for k in _PRIOR_ARRAYS))
+            for i in range(npriors)
+        ]
+        comp_arrays = {k: array(k) for k in _COMPONENT_ARRAYS}
+        out.append(
+            SparseComponentState(
+                anchor=anchor,
+                dirty=bool(dirty),
+                converged=bool(converged),
+                nodes=_int_list(nodes, f"{what} nodes"),
+                factors=_int_list(fids, f"{what} factors"),
+                priors=priors,
+                factorization=fz,
+                low_rank=low,
+                **comp_arrays,
+            )
+        )
+    return out

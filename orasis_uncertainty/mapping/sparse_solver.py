@@ -97,6 +97,9 @@ class SparseGraph:
         self._slot: np.ndarray | None = None
         self._ldl: _Factor | None = None
         self._columns: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        #: the means at which the kept factorization was formed (None: none yet); after
+        #: :meth:`solve`, the point before the last step (a map file rebuilds the factor there)
+        self.T_linearized: np.ndarray | None = None
 
     @classmethod
     def from_factors(
@@ -363,6 +366,7 @@ class SparseGraph:
             H, grad, cost = self.linear_system()
             fac = self._factorize(H)
             self._factor = fac
+            self.T_linearized = self.T.copy()
             it += 1
             if self.size == 0:
                 converged = True
@@ -390,6 +394,7 @@ class SparseGraph:
         self._columns.clear()
         H, _grad, _cost = self.linear_system()
         self._factor = self._factorize(H)
+        self.T_linearized = self.T.copy()
 
     def gauss_newton_step(self) -> np.ndarray:
         """Factorize ``H`` at the current means and return the Gauss-Newton step
@@ -398,6 +403,7 @@ class SparseGraph:
         self._columns.clear()
         H, grad, _cost = self.linear_system()
         self._factor = self._factorize(H)
+        self.T_linearized = self.T.copy()
         if self.size == 0:
             return np.zeros(0)
         self._factors()  # positive definite, else ValueError

@@ -35,13 +35,20 @@ kept. Later solves relinearize every relation but those priors (the dense store 
 freezes the whole map as its prior: the two agree right after a marginalization and to first
 order in the later change of linearization point).
 
-Not supported on this back end yet (a ValueError naming the operation, the store unchanged):
-the sliding window, ``save``.
+Map files: ``save`` / ``load`` (``mapping.persistence``, its sparse format) and ``state`` /
+``from_state`` (``store_state.SparseStoreState``, ``mapping.sparse_snapshot``) keep the
+representation (linearization points, tree, priors, low-rank part, where the factorization
+was formed), never a covariance: a loaded store forms its factorizations again and answers
+and goes on bit for bit as the saved one.
+
+Not supported on this back end (a ValueError naming the operation, the store unchanged):
+the sliding window.
 """
 
 from __future__ import annotations
 
 import copy as _copy
+import dataclasses
 import math
 from typing import Any, cast
 
@@ -49,6 +56,7 @@ import numpy as np
 
 from orasis_uncertainty.errors import NotConnectedError
 from orasis_uncertainty.mapping import factors as fg
+from orasis_uncertainty.mapping import persistence
 from orasis_uncertainty.mapping import pose_graph as pg
 from orasis_uncertainty.mapping.incremental import (
     IncrementalComponent,
@@ -56,12 +64,20 @@ from orasis_uncertainty.mapping.incremental import (
     LowRankUpdate,
     TreeView,
 )
+from orasis_uncertainty.mapping.sparse_snapshot import component_state, restore_component
 from orasis_uncertainty.mapping.sparse_solver import SparseGraph
 from orasis_uncertainty.mapping.store import (
     RelationResult,
     TransformStore,
     joint_relation_errors,
     relation_result,
+)
+from orasis_uncertainty.mapping.store_state import (
+    FactorState,
+    FrameState,
+    SparseStoreState,
+    StoreSettings,
+    check_poses,
 )
 
 __all__ = ["SparseComponent", "SparseTransformStore"]
@@ -99,6 +115,7 @@ class SparseComponent(IncrementalComponent):
         self._depth: list[int] = []  # depth in the tree (0: solved)
         self._up: list[list[int]] = []  # binary lifting: the 2^k-th tree ancestors
         self.graph: SparseGraph | None = None  # last solve (slots = its nodes, then)
+        self.factorized_count = 0  # the first this many of ``factors`` are in ``graph``
         #: Gaussians left by marginalizations (nodes as node ids, graph conventions)
         self.priors: list[fg.PriorBlock] = []
         #: incremental mode: the loop closures folded in since the last factorization
@@ -296,6 +313,7 @@ class SparseComponent(IncrementalComponent):
         report = graph.solve(max_iterations=max_iterations, tolerance=tolerance)
         self._T = list(graph.T.copy())  # (a point's rotation is left as it was)
         self.graph = graph
+        self.factorized_count = len(factors)
         self.converged = report.converged
         self._no_tree()
         self.dirty = False
@@ -715,14 +733,7 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         Tr_inv = g.inv1(T[comp.slot[nr]])
         return {self._node_name[nd]: Tr_inv @ T[s] for s, nd in enumerate(comp.nodes)}
 
-    # -- not supported on this back end ----------------------------------------------------
-    @staticmethod
-    def _unsupported(what: str) -> ValueError:
-        return ValueError(
-            f"{what}: not supported by the sparse back end yet (for map files and state "
-            "snapshots use TransformStore)"
-        )
-
+    # -- moving and removing frames --------------------------------------------------------
     def advance(self, frame, motion, stamp=None, keep_as=None) -> None:
         """As ``TransformStore.advance``: the frame moves (new pose = old pose o motion); the
         old pose is kept as ``keep_as``, or marginalized (:meth:`marginalize`). The frame keeps
@@ -774,13 +785,124 @@ class SparseTransformStore(IncrementalStore, TransformStore):
     def flush_window(self) -> None:
         return None
 
-    def save(self, path: str) -> None:
-        raise self._unsupported("save")
+    # -- state and map files ----------------------------------------------------------------
+    def state(self, copy: bool = True) -> SparseStoreState:  # type: ignore[override]
+        """The complete state of the store (``store_state.SparseStoreState``: settings,
+        frames, factors and per component its linearization points, tree, priors, where its
+        factorization was formed and the low-rank part): :meth:`from_state` of it gives a
+        store that answers every query, and goes on, bit for bit as this one. ``copy=False``:
+        views of the arrays the store holds whole (for writing out; valid until the store
+        next changes). Cost O(frames + factors + low-rank rows), no covariance."""
+        comps = self._components()
+        cid = {id(c): i for i, c in enumerate(comps)}
+        own = (lambda a: a.copy()) if copy else (lambda a: a)
+        return SparseStoreState(
+            settings=StoreSettings(
+                dim=self._fixed_dim,
+                gate_probability=self.gate_probability,
+                auto_solve=self.auto_solve,
+                history=self.history,
+                window=self.window,
+                resolve_every=self.resolve_every,
+                window_step=self.window_step,
+                window_resolve_iterations=self.window_resolve_iterations,
+                max_iterations=self.max_iterations,
+                tolerance=self.tolerance,
+            ),
+            relinearize_every=self.relinearize_every,
+            relinearize_threshold=self.relinearize_threshold,
+            dim=self._dim,
+            next_node=self._next_node,
+            next_factor=self._next_factor,
+            frames=[
+                FrameState(
+                    name, node, cid[id(self._node_comp[node])], self._node_comp[node].slot[node]
+                )
+                for name, node in self._names.items()
+            ],
+            components=[component_state(c, copy) for c in comps],
+            factors=[
+                FactorState(
+                    f.fid, f.parent, f.child, f.kind, own(f.Z), own(f.info), f.source, f.stamp
+                )
+                for f in self._factors.values()
+            ],
+        )
 
     @classmethod
     def from_state(cls, state: Any) -> Any:
-        """Refused (ValueError): snapshots are the dense store's (``TransformStore.state``)."""
-        raise cls._unsupported("from_state")
+        """The store whose :meth:`state` is ``state`` (arrays copied in): its factorizations
+        formed again where they were. ValueError naming the first defect when ``state`` is
+        not one a sparse store can have (a dense ``StoreState`` included): settings, ids,
+        frame names, shapes, finite values, rigid poses, factors on their frames, the checks
+        of ``sparse_snapshot`` (positive definite information, consistent low-rank part)."""
+        if not isinstance(state, SparseStoreState):
+            raise ValueError(
+                "state: not a SparseTransformStore state (a TransformStore's state is read by "
+                "TransformStore.from_state)"
+            )
+        s = state.settings
+        dim = state.dim
+        if s.dim not in (None, 2, 3) or dim not in (None, 2, 3) or (s.dim and s.dim != dim):
+            raise ValueError(f"dimension {dim!r}")
+        try:
+            store = cls(
+                **dataclasses.asdict(s), relinearize_every=state.relinearize_every,
+                relinearize_threshold=state.relinearize_threshold,
+            )  # fmt: skip
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"settings: {exc}") from None
+        for key, value in (("next_node", state.next_node), ("next_factor", state.next_factor)):
+            if type(value) is not int or value < 0:
+                raise ValueError(f"{key} {value!r}")
+        store._dim = dim
+        store._g = pg.Group(dim) if dim else None
+        store._next_node = state.next_node
+        store._next_factor = state.next_factor
+        if state.components and store._g is None:
+            raise ValueError("components without a dimension")
+        store._restore_sparse(state)
+        return store
+
+    def _restore_sparse(self, state: SparseStoreState) -> None:
+        """The factors, components and frames of :meth:`from_state` (checked)."""
+        for f in state.factors:
+            if type(f.fid) is not int or not 0 <= f.fid < state.next_factor:
+                raise ValueError(f"factor id {f.fid!r}")
+            if f.fid in self._factors:
+                raise ValueError(f"factor {f.fid}: repeated")
+            self._restore_factor(f)
+            check_poses(self._factors[f.fid].Z[None], f"factor {f.fid} measurement")
+        g = self._g
+        comps: list[SparseComponent] = []
+        rows = self.relinearize_every * (g.dof if g is not None else 0)
+        owner: dict[int, int] = {}
+        for i, c in enumerate(state.components):
+            assert g is not None  # from_state refuses components without a dimension
+            comp = SparseComponent(g)
+            restore_component(comp, c, self._factors, rows, f"component {i}")
+            for fid in comp.factors:
+                if owner.setdefault(fid, i) != i:
+                    raise ValueError(f"factor {fid}: in two components")
+            comps.append(comp)
+        for fr in state.frames:
+            if not isinstance(fr.node, int) or not 0 <= fr.node < state.next_node:
+                raise ValueError(f"frame {fr.name!r}: node {fr.node!r}")
+        self._restore_frames(state.frames, cast(Any, comps))
+        if set(self._factors) != set(owner):
+            raise ValueError("factors that no component holds")
+
+    def save(self, path: str) -> None:
+        """Write the store to an SQLite map file (atomic, ``mapping.persistence``, from
+        :meth:`state`; no covariance is formed): :meth:`load` gives the same store back."""
+        persistence.save_store(self, path)
+
+    @classmethod
+    def load(cls, path: str) -> SparseTransformStore:
+        """Read a map file :meth:`save` wrote (ValueError naming the file and the defect for
+        anything else, a dense store's file included; ``persistence.load_store`` reads
+        either kind)."""
+        return persistence.load_store(path, kind=cls)
 
     def copy(self) -> SparseTransformStore:
         """An independent copy (frames, relations, map, the last solve's factorization)."""
@@ -788,3 +910,6 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         if self._g is not None:
             memo[id(self._g)] = self._g
         return _copy.deepcopy(self, memo)
+
+
+persistence.register_store_class(SparseTransformStore, persistence.SPARSE_FORMAT)

@@ -422,6 +422,9 @@ class StoreCore:
         frames and the unknown blocks between hidden keyframes excepted), informations
         symmetric positive semi-definite. For the dense store only (another back end's
         subclass does not take it)."""
+        if not isinstance(state, StoreState):
+            raise ValueError("state: not a TransformStore state (a SparseTransformStore's "
+                             "is read by SparseTransformStore.from_state)")  # fmt: skip
         s = state.settings
         dim = state.dim
         if s.dim not in (None, 2, 3) or dim not in (None, 2, 3):

@@ -24,6 +24,11 @@ __all__ = [
     "ComponentState",
     "FactorState",
     "FrameState",
+    "LowRankState",
+    "SparseComponentState",
+    "SparseFactorizationState",
+    "SparsePriorState",
+    "SparseStoreState",
     "StoreSettings",
     "StoreState",
     "check_array",
@@ -114,6 +119,105 @@ class StoreState:
     next_factor: int
     frames: list[FrameState]
     components: list[ComponentState]
+    factors: list[FactorState]
+
+
+@dataclass(frozen=True)
+class SparsePriorState:
+    """A Gaussian prior a marginalization left (``factors.PriorBlock``): its ``nodes`` (k,)
+    int64 node ids, their linearization points ``T0`` (k, d+1, d+1), point flags (k,),
+    column ``widths`` (k,) int64 (0: the anchor then), whitening ``W`` (r, sum widths) and
+    offset ``y0`` (r,)."""
+
+    nodes: np.ndarray
+    T0: np.ndarray
+    point: np.ndarray
+    widths: np.ndarray
+    W: np.ndarray
+    y0: np.ndarray
+
+
+@dataclass(frozen=True)
+class SparseFactorizationState:
+    """The kept sparse factorization of a component (its last solve or relinearization):
+    it covers the first ``frames`` slots and the first ``factors`` factor ids of the
+    component, with the component's priors, and was formed at the means ``T`` (frames,
+    d+1, d+1). A loaded store forms it again there (the same numbers: the assembly and the
+    LDL^T are deterministic)."""
+
+    frames: int
+    factors: int
+    T: np.ndarray
+
+
+@dataclass(frozen=True)
+class LowRankState:
+    """The loop closures folded into the factorization since it was formed
+    (``incremental.LowRankUpdate``, m rows in all, ``capacity`` at most): the factorized
+    frames' prior mean ``mu0`` (graph columns,) and ``Z = S0 V^T`` rows ``Z`` (graph
+    columns, m); the tree frames that have rows, ``z_slots`` (k,), with their rows
+    ``tree_rows`` (k, D, m), and those that have a prior mean, ``mu0_slots`` (j,), with it,
+    ``tree_mu0`` (j, D); ``C`` (m, m), its inverse ``Cinv``, ``y`` (m,);
+    the loop closures' slots ``rows`` (q, 2) int64, ranks (q,) int64 and Jacobians ``H``
+    (m, 2 D): ``[Ha | Hb]``, stacked in the order folded."""
+
+    capacity: int
+    mu0: np.ndarray
+    Z: np.ndarray
+    z_slots: np.ndarray
+    tree_rows: np.ndarray
+    mu0_slots: np.ndarray
+    tree_mu0: np.ndarray
+    C: np.ndarray
+    Cinv: np.ndarray
+    y: np.ndarray
+    rows: np.ndarray
+    ranks: np.ndarray
+    H: np.ndarray
+
+
+@dataclass(frozen=True)
+class SparseComponentState:
+    """One component of a ``SparseTransformStore``: ``nodes`` (slot -> node id), the
+    ``anchor`` slot, the linearization points ``T`` (n, d+1, d+1), point flags (n,), the
+    factor ids in the order added (``factors``), ``dirty`` / ``converged`` (the batch
+    flags), the frames added since the factorization (slots ``factorization.frames`` to
+    n - 1, a tree: ``tree_parents`` (k,) int64 slots, edge Jacobians ``tree_jacobians`` (k, D, D)
+    and noises ``tree_noise`` (k, D, D)), the marginalizations' ``priors``, the kept
+    ``factorization`` (None: never solved) and the incremental ``low_rank`` part (None:
+    nothing folded since)."""
+
+    anchor: int
+    dirty: bool
+    converged: bool
+    nodes: list[int]
+    T: np.ndarray
+    point: np.ndarray
+    factors: list[int]
+    tree_parents: np.ndarray
+    tree_jacobians: np.ndarray
+    tree_noise: np.ndarray
+    priors: list[SparsePriorState]
+    factorization: SparseFactorizationState | None
+    low_rank: LowRankState | None
+
+
+@dataclass(frozen=True)
+class SparseStoreState:
+    """Everything a ``SparseTransformStore`` holds: the settings (``window`` 0 and
+    ``history`` True always), ``relinearize_every`` / ``relinearize_threshold``, the
+    dimension, the next ids, the frames in insertion order, the components and the factors.
+    Two stores with equal states answer every query identically, bit for bit, and go on
+    identically."""
+
+    settings: StoreSettings
+    relinearize_every: int
+    relinearize_threshold: float
+    dim: int | None
+    next_node: int
+    next_factor: int
+    frames: list[FrameState]
+    components: list[SparseComponentState]
     factors: list[FactorState]
 
 
