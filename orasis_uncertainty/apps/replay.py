@@ -333,6 +333,14 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="also solve the same inputs as one full batch (diagnostic: the model's optimum)",
     )
+    parser.add_argument(
+        "--batch-range-bias",
+        type=float,
+        metavar="SIGMA",
+        help="with --robots and --offline: also solve the fleet's batch with one unknown range "
+        "bias per robot, prior sigma SIGMA m (a diagnostic of the reading model; the "
+        "estimator has no such state)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     args = parser.parse_args(argv)
     _apply_deprecated_flags(args)
@@ -341,6 +349,10 @@ def main(argv: list[str] | None = None) -> int:
     robots = _parse_robots(args)
     if isinstance(robots, str):
         print(f"replay: {robots}", file=sys.stderr)
+        return 2
+    refused = _refuse_range_bias(args, robots)
+    if refused:
+        print(f"replay: {refused}", file=sys.stderr)
         return 2
     try:
         options = ReplayOptions(
@@ -400,6 +412,18 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _refuse_range_bias(args: argparse.Namespace, robots: list[int] | None) -> str | None:
+    """Why ``--batch-range-bias`` cannot be used here (None: it can, or was not given)."""
+    sigma = args.batch_range_bias
+    if sigma is None:
+        return None
+    if robots is None or not args.offline:
+        return "--batch-range-bias needs --robots and --offline"
+    if not (math.isfinite(sigma) and sigma > 0.0):
+        return f"--batch-range-bias must be a positive number of metres, got {sigma}"
+    return None
+
+
 def _parse_robots(args: argparse.Namespace) -> list[int] | str | None:
     """The robots of ``--robots`` (None without it), or the message refusing them."""
     if args.robots is None:
@@ -414,7 +438,10 @@ def _cooperative(fleet: Any, args: argparse.Namespace) -> int:
     """The cooperative replay's output: table, JSON, figure."""
     if args.offline:
         summary = run_fleet_offline(
-            fleet, batch_reference=args.batch_reference, progress=not args.quiet
+            fleet,
+            batch_reference=args.batch_reference,
+            progress=not args.quiet,
+            range_bias_sigma=args.batch_range_bias,
         )
     else:
         from orasis_uncertainty.apps.replay_fleet_online import run_fleet_online

@@ -30,9 +30,14 @@ __all__ = ["fleet_summary_of", "format_fleet_summary", "run_fleet_offline"]
 
 
 def run_fleet_offline(
-    fs: FleetStream, batch_reference: bool = False, progress: bool = True
+    fs: FleetStream,
+    batch_reference: bool = False,
+    progress: bool = True,
+    range_bias_sigma: float | None = None,
 ) -> dict[str, Any]:
-    """Feed every measurement to one FleetEstimator and evaluate it; the summary (JSON)."""
+    """Feed every measurement to one FleetEstimator and evaluate it; the summary (JSON).
+    ``range_bias_sigma`` (m): also solve the fleet batch with a range bias per robot
+    (``fleet_batch_reference``; key ``batch_range_bias``)."""
     config = fleet_config(fs)
     est = FleetEstimator(config)
     started = time.monotonic()
@@ -49,11 +54,16 @@ def run_fleet_offline(
                 file=sys.stderr,
                 flush=True,
             )
-    return fleet_summary_of(fs, est, started, batch_reference, "offline")
+    return fleet_summary_of(fs, est, started, batch_reference, "offline", range_bias_sigma)
 
 
 def fleet_summary_of(
-    fs: FleetStream, est: FleetEstimator, started: float, batch_reference: bool, mode: str
+    fs: FleetStream,
+    est: FleetEstimator,
+    started: float,
+    batch_reference: bool,
+    mode: str,
+    range_bias_sigma: float | None = None,
 ) -> dict[str, Any]:
     """The replay's summary (JSON) of a fleet estimator that has taken ``fs``'s stream: the
     final map and trajectories (everything buffered applied), evaluated per robot; the run
@@ -69,7 +79,7 @@ def fleet_summary_of(
         (est.rejected_by_robot, est.accepted_by_robot),
         run_time,
     )
-    batch = None
+    batch = biased = None
     if names:
         # initial values: the estimator's solution (the same values a GTSAM comparison would
         # start from); from dead reckoning Gauss-Newton takes hundreds of iterations here
@@ -78,6 +88,10 @@ def fleet_summary_of(
             {n: means[k] for k, n in enumerate(names)},
         )
         batch = fleet_batch_reference(fs, config, initial=initial)
+        if range_bias_sigma is not None:
+            biased = fleet_batch_reference(
+                fs, config, initial=initial, range_bias_sigma=range_bias_sigma
+            )
     per_robot: dict[str, Any] = {}
     for r in fs.robots:
         rb = robot_batch(fs, batch, r) if batch is not None else None
@@ -110,6 +124,9 @@ def fleet_summary_of(
                 if n in names
             ]
             out["batch_reference"]["estimator_minus_batch_rms_m"] = ev.rmse(diff)
+    if biased is not None:
+        out["batch_range_bias"] = {"prior_sigma_m": range_bias_sigma}
+        out["batch_range_bias"].update(fleet_summary(biased, fs.truth))
     out["_results"] = results
     out["_trajectories"] = trajectories
     out["_map"] = (names, means, cov)
@@ -159,5 +176,13 @@ def format_fleet_summary(summary: dict[str, Any]) -> str:
             f"batch optimum: landmark RMSE {b.get('landmark_rmse_m', float('nan')):.3f} m, gated "
             f"{b.get('gated')}, estimator {b.get('estimator_minus_batch_rms_m', float('nan')):.3f}"
             " m RMS from it"
+        )
+    if "batch_range_bias" in summary:
+        b = summary["batch_range_bias"]
+        biases = ", ".join(f"{r}: {v:+.3f}" for r, v in b.get("range_bias_m", {}).items())
+        lines.append(
+            f"batch optimum with a range bias per robot (prior sigma {b['prior_sigma_m']} m): "
+            f"landmark RMSE {b.get('landmark_rmse_m', float('nan')):.3f} m, gated "
+            f"{b.get('gated')}, biases [m] {biases}"
         )
     return "\n".join(lines)

@@ -12,6 +12,13 @@ variance added: the mount point frame of the estimator, marginalized), their inf
 reading model at each iterate's predicted reading. Gated one reading at a time with the
 estimator's gate, as the single-robot reference. Cost: a sparse factorization per iteration.
 
+With ``range_bias_sigma`` (m), the batch also has one unknown range bias per robot, b_r, with
+a zero-mean prior of that sigma: robot r's camera reads a point at range d + b_r along the
+true direction, so a reading predicts ``local + b_r local / |local|``. It applies to both kinds
+of readings (the same camera). The fleet estimator has no such state: this is a diagnostic of
+the reading model (the slow part of MRCLAM's range errors is mostly a bias per robot,
+``datasets.mrclam_stream``), not a reference of the estimator.
+
 :func:`robot_results` turns the fleet's map and trajectories into one single-robot
 :class:`~orasis_uncertainty.evaluation.mrclam_evaluation.ReplayResult` per robot (the map in
 that robot's odometry frame, the landmarks that robot read), so that every single-robot figure
@@ -22,7 +29,7 @@ RMSE) is computed by the same code for the fleet.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -51,6 +58,8 @@ class FleetBatch:
     poses: dict[int, tuple[np.ndarray, np.ndarray]]
     gated: int
     iterations: int
+    #: per robot its estimated range bias (m), when the batch had that unknown
+    range_bias: dict[int, float] = field(default_factory=dict)
 
 
 def _rt(theta: np.ndarray) -> np.ndarray:
@@ -101,7 +110,9 @@ class _Assembly:
 class _FleetProblem:
     """The batch problem's variables, factors and initial values (see the module docstring)."""
 
-    def __init__(self, fs: FleetStream, config: FleetConfig) -> None:
+    def __init__(
+        self, fs: FleetStream, config: FleetConfig, range_bias_sigma: float | None = None
+    ) -> None:
         self.fs, self.config = fs, config
         robots = fs.robots
         # the pose variables: per robot, its first stamp and every reading stamp involving it
@@ -131,6 +142,16 @@ class _FleetProblem:
         self.rr_a = np.array([int(p[0]) for p in ab], dtype=int)
         self.rr_b = np.array([int(p[1]) for p in ab], dtype=int)
         self.lm = np.zeros((len(self.names), 2))
+        # the range biases (one per robot, after the poses and the landmarks), if any
+        self.bias_sigma = range_bias_sigma
+        self.bias = np.zeros(len(robots) if range_bias_sigma is not None else 0)
+        self.bias_col = self.nx
+        self.nx += self.bias.size
+        slot_of = {r: k for k, r in enumerate(robots)}
+        self.reader = np.concatenate(
+            [np.full(fs.streams[r].obs_stamp.size, slot_of[r], dtype=int) for r in robots]
+            + [np.array([slot_of[int(a)] for a in fs.rr_observer], dtype=int)]
+        )
         seen = np.zeros(len(self.names), dtype=bool)
         for k in range(self.lm_pose.size):
             j = self.lm_of[k]
@@ -180,8 +201,9 @@ class _FleetProblem:
         return np.linalg.inv(cov)
 
     def readings(self):
-        """(errors, Jacobians (N, 2, 5), columns (N, 5), information) of every reading:
-        the landmark readings, then the robot-robot ones."""
+        """(errors, Jacobians (N, 2, C), columns (N, C), information) of every reading:
+        the landmark readings, then the robot-robot ones; C = 5 (pose, point), 6 with the
+        reader's range bias."""
         x, lm, n_pose = self.x, self.lm, self.n_pose
         e1, loc1, ja1, rt1 = _position_terms(x[self.lm_pose], lm[self.lm_of], self.lm_z)
         e2, loc2, ja2, rt2 = _position_terms(x[self.rr_a], x[self.rr_b, :2], self.fs.rr_point)
@@ -203,7 +225,24 @@ class _FleetProblem:
             ]
         ).reshape(-1, 2, 2)
         cols = np.concatenate([c1, c2]).astype(int)
-        return np.concatenate([e1, e2]).reshape(-1, 2), jac.reshape(-1, 2, 5), cols, info
+        err = np.concatenate([e1, e2]).reshape(-1, 2)
+        jac = jac.reshape(-1, 2, 5)
+        if self.bias.size:
+            err, jac, cols = self._with_range_bias(np.concatenate([loc1, loc2]), err, jac, cols)
+        return err, jac, cols, info
+
+    def _with_range_bias(self, local: np.ndarray, err: np.ndarray, jac: np.ndarray, cols):
+        """The readings' residuals, Jacobians and columns with the reader's range bias b:
+        prediction local + b u, u = local / |local|, so d(pred)/d(local) = I + b (I - u u^T)
+        / |local| and d(pred)/db = u."""
+        d = np.linalg.norm(local, axis=1)
+        u = local / d[:, None]
+        b = self.bias[self.reader]
+        uu = u[:, :, None] * u[:, None, :]
+        dlocal = np.eye(2) + (b / d)[:, None, None] * (np.eye(2) - uu)
+        jac = np.concatenate([np.einsum("kij,kjl->kil", dlocal, jac), u[:, :, None]], 2)
+        cols = np.concatenate([cols, (self.bias_col + self.reader)[:, None]], 1)
+        return err + b[:, None] * u, jac, cols
 
     def step(self, sel: np.ndarray):
         """One Gauss-Newton step with the readings ``sel``; (largest |step|, factorization)."""
@@ -219,6 +258,15 @@ class _FleetProblem:
         asm.add(cols, jac, self.oinfo, err)
         err, jac, cols, info = self.readings()
         asm.add(cols[sel], jac[sel], info[sel], err[sel])
+        if self.bias.size:
+            assert self.bias_sigma is not None
+            nb = self.bias.size
+            asm.add(
+                (self.bias_col + np.arange(nb))[:, None],
+                np.ones((nb, 1, 1)),
+                np.full((nb, 1, 1), self.bias_sigma**-2),
+                self.bias[:, None],
+            )
         # H is symmetric positive definite: a symmetric fill-reducing ordering, no pivoting
         factor = spla.splu(
             asm.matrix().tocsc(),
@@ -230,7 +278,8 @@ class _FleetProblem:
         n = 3 * self.n_pose
         self.x += dx[:n].reshape(-1, 3)
         self.x[:, 2] = g.wrap_angle(self.x[:, 2])
-        self.lm += dx[n:].reshape(-1, 2)
+        self.lm += dx[n : self.bias_col].reshape(-1, 2)
+        self.bias += dx[self.bias_col :]
         return float(np.max(np.abs(dx))), factor
 
 
@@ -241,14 +290,24 @@ def fleet_batch_reference(
     iterations: int = 50,
     gate_rounds: int = 50,
     initial: tuple[dict[int, Any], dict[str, np.ndarray]] | None = None,
+    range_bias_sigma: float | None = None,
 ) -> FleetBatch:
     """The batch optimum of the fleet's measurements (see the module docstring).
+
+    ``range_bias_sigma`` (m, > 0): also estimate one range bias per robot with that prior
+    sigma (``FleetBatch.range_bias``); None: no bias (the estimator's model).
 
     ``initial``: initial values (per robot a function of stamps (K,) -> world poses (K, 3),
     landmark name -> world position), e.g. an estimator's solution; default: dead reckoning
     from the start poses and each landmark from its first reading (Gauss-Newton from there may
     need many iterations on long runs)."""
-    pb = _FleetProblem(fs, config)
+    if range_bias_sigma is not None and not (
+        math.isfinite(range_bias_sigma) and range_bias_sigma > 0.0
+    ):
+        raise ValueError(
+            f"range_bias_sigma must be a finite positive number (m), got {range_bias_sigma}"
+        )
+    pb = _FleetProblem(fs, config, range_bias_sigma)
     if initial is not None:
         pose_at, landmarks = initial
         for r in fs.robots:
@@ -284,7 +343,13 @@ def fleet_batch_reference(
         for r in fs.robots
     }
     return FleetBatch(
-        pb.names, pb.lm.copy(), 0.5 * (cov + cov.T), poses, int(np.count_nonzero(~active)), total
+        pb.names,
+        pb.lm.copy(),
+        0.5 * (cov + cov.T),
+        poses,
+        int(np.count_nonzero(~active)),
+        total,
+        {r: float(pb.bias[k]) for k, r in enumerate(fs.robots)} if pb.bias.size else {},
     )
 
 
@@ -356,8 +421,11 @@ def fleet_summary(batch: FleetBatch | None, truth: dict[str, np.ndarray]) -> dic
     if batch is None:
         return {}
     err = [float(np.hypot(*(batch.means[k] - truth[n]))) for k, n in enumerate(batch.names)]
-    return {
+    out: dict[str, Any] = {
         "landmark_rmse_m": float(np.sqrt(np.mean(np.square(err)))) if err else math.nan,
         "gated": batch.gated,
         "iterations": batch.iterations,
     }
+    if batch.range_bias:
+        out["range_bias_m"] = {str(r): b for r, b in batch.range_bias.items()}
+    return out
