@@ -162,11 +162,61 @@ def test_sparse_store_refuses_what_it_does_not_support_and_stays_unchanged(tmp_p
     with pytest.raises(ValueError, match="position-only"):
         sparse.advance("b0", motion)  # bad input: refused, as by the dense store
     assert "b0" in sparse
-    # a position-only relation to a full frame: the solver would take x5 for a point
+    # what the dense store refuses too: a position-only relation that would introduce its
+    # parent to a known frame, a pose relation to a point frame
     before = sparse.relation("x0", "x5")
-    with pytest.raises(ValueError, match="full frame 'x5'"):
-        sparse.add_relation("x0", "x5", _point(2, [5.0, 0.0], 0.01))
+    with pytest.raises(ValueError, match="cannot introduce its parent"):
+        sparse.add_relation("new", "x5", _point(2, [5.0, 0.0], 0.01))
+    with pytest.raises(ValueError, match="only position-only relations to it"):
+        sparse.add_relation("x0", "b0", _ut(2, np.eye(3), np.eye(3) * 0.01))
+    assert "new" not in sparse
     _close_ut(sparse.relation("x0", "x5"), before, 0.0)
+
+
+def _position_fixes(dense, dim, pairs, offset):
+    """Position-only relations between full frames, near the dense store's estimate moved
+    by ``offset`` (m; a large one is an outlier)."""
+    out = []
+    for a, b in pairs:
+        t = dense.relation(a, b).mean.matrix()[:dim, dim] + offset
+        out.append((a, b, _point(dim, t, 0.03**2)))
+    return out
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_position_only_relation_to_a_full_frame_is_a_loop_closure_as_in_the_dense_store(dim):
+    events = _events(dim, seed=17, outlier=False)
+    probe = TransformStore(dim)
+    for a, b, r in events:
+        probe.add_relation(a, b, r)
+    small = np.array([0.02, -0.01, 0.015][:dim])
+    fixes = _position_fixes(probe, dim, [("x2", "x9"), ("x0", "x11"), ("x10", "x4")], small)
+    fixes += _position_fixes(probe, dim, [("x1", "x8")], np.full(dim, 2.0))  # an outlier
+    dense, sparse = TransformStore(dim), SparseTransformStore(dim)
+    online = SparseTransformStore(dim, auto_solve=False)
+    cut = len(events) - 6  # frames and loop closures still come after the fixes
+    gated = []
+    for k, (a, b, r) in enumerate(events[:cut] + fixes + events[cut:]):
+        rd, rs, ro = (s.add_relation(a, b, r) for s in (dense, sparse, online))
+        gated += [(a, b)] if not (rd.accepted or rs.accepted or ro.accepted) else []
+        assert (rd.accepted, rd.kind, rd.reason) == (rs.accepted, rs.kind, rs.reason), (k, a, b)
+        assert (rd.accepted, rd.reason) == (ro.accepted, ro.reason), (k, a, b)
+        if rd.distance2 == rd.distance2:
+            assert rs.distance2 == pytest.approx(rd.distance2, rel=1e-7, abs=1e-9)
+    assert gated == [("x1", "x8")]  # the outlier, by all three
+    assert not dense.is_point("x9") and not sparse.is_point("x9")
+    online.solve()
+    for a, b in [("x0", "x9"), ("x2", "x12"), ("x4", "b1"), ("x13", "x0")]:
+        _close_ut(dense.relation(a, b), sparse.relation(a, b), 1e-8)
+        _close_ut(dense.relation(a, b), online.relation(a, b), 1e-8)
+    md, cd = dense.joint_positions(["x9", "b0", "x12"], "x2")
+    for s in (sparse, online):
+        ms, cs = s.joint_positions(["x9", "b0", "x12"], "x2")
+        np.testing.assert_allclose(ms, md, atol=1e-8)
+        np.testing.assert_allclose(cs, cd, atol=1e-10)
+    # the fixes moved the answer: without them it differs
+    _, c_without = probe.joint_positions(["x9"], "x2")
+    assert np.trace(cd[:dim, :dim]) < 0.9 * np.trace(c_without)
 
 
 def test_sparse_store_copy_is_independent():

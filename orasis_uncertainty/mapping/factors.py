@@ -148,12 +148,23 @@ class FactorBlock:
     def __post_init__(self) -> None:
         self.Zinv = _inverse(self.Z) if self.kind != "point" else None
 
-    def linearize(self, T: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def linearize(
+        self, T: np.ndarray, P: np.ndarray, point: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Whitened residuals (k, r) and Jacobians ``W J_a``, ``W J_b`` at poses ``T``
         (homogeneous, indexed by pose variable) and points ``P`` (indexed by point
-        variable; ``ib`` indexes them for a point block)."""
+        variable; ``ib`` indexes them for a point block). ``point`` (by variable): which
+        variables are points; a point block's ``b`` that is a pose (a position-only
+        relation to a full frame) is then perturbed on the right, its translation moving by
+        ``R_b rho`` (``J_b`` on its translation dims; None: every ``b`` a point)."""
         if self.kind == "point":
             r, Ja, Jb = point_terms(T[self.ia], P[self.ib], self.Z)
+            if point is not None:
+                poses = ~point[self.ib]
+                if poses.any():
+                    d = Jb.shape[-1]
+                    Jb = Jb.copy()
+                    Jb[poses] = Jb[poses] @ T[self.ib[poses], :d, :d]
         else:
             assert self.Zinv is not None
             r, Ja, Jb = between_terms(T[self.ia], T[self.ib], self.Zinv)

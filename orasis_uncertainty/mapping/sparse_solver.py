@@ -272,7 +272,7 @@ class SparseGraph:
         cost = 0.0
         live = self.dims > 0
         for blk in self.blocks:
-            y, A, B = blk.linearize(self.T, self.T[:, : self.d, self.d])
+            y, A, B = blk.linearize(self.T, self.T[:, : self.d, self.d], self.point)
             cost += 0.5 * float(np.einsum("ki,ki->", y, y))
             At = np.swapaxes(A, 1, 2)
             Bt = np.swapaxes(B, 1, 2)
@@ -386,7 +386,7 @@ class SparseGraph:
 
     def _linearized(self):
         for blk in self.blocks:
-            yield blk.linearize(self.T, self.T[:, : self.d, self.d])
+            yield blk.linearize(self.T, self.T[:, : self.d, self.d], self.point)
 
     def factorize(self) -> None:
         """Factorize ``H`` at the current means (no step): the covariances are then those of

@@ -550,21 +550,6 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         return self._g
 
     # -- adding ------------------------------------------------------------------------------
-    def _add(  # noqa: PLR0913, PLR0917 (TransformStore._add's signature, overridden)
-        self, parent, child, dim, Z, kind, info, source, stamp, prob, cov=None
-    ) -> RelationResult:
-        """As ``TransformStore._add``; a position-only relation to a known *full* frame is
-        refused (ValueError naming both frames, the store unchanged): the sparse solver takes
-        a position-only relation's child for a point frame."""
-        nchi = self._names.get(child)
-        if kind == "point" and nchi is not None and not self._is_point_node(nchi):
-            raise ValueError(
-                f"relation: a position-only relation to the full frame {child!r} (from "
-                f"{parent!r}) is not supported by the sparse back end yet; give it a point "
-                "frame of its own, tied to it by a relation, or use TransformStore"
-            )
-        return super()._add(parent, child, dim, Z, kind, info, source, stamp, prob, cov)
-
     def _augment_terms(self, g: pg.Group, factor: pg.Factor, new_is_child: bool):
         """As ``TransformStore._augment_terms`` (the same G, N, T_rel), with the single-element
         kernels and the relation's own covariance when it came with one."""
