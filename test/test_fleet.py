@@ -53,6 +53,29 @@ def test_fleet_inputs_are_robot_readings_and_the_map_has_every_landmark_seen():
     assert max(err) < 0.3
 
 
+def test_scene_at_scale_has_the_issue_rates_and_readings_within_range():
+    """The scale point: 10 robots at 10 Hz, 5 landmark readings a second each (one of those
+    in range every 0.2 s), robot readings at most once a second per pair, all in range."""
+    scene = simulate_fleet(FleetSceneConfig.at_scale(duration=20.0))
+    c = scene.config
+    assert len(scene.start_poses) == 10 and len(scene.landmarks) == 200
+    for r in range(1, 11):
+        mine = [m for m in scene.measurements if m.robot == r]
+        assert [m.seq for m in mine] == list(range(len(mine)))
+        odometry = [m for m in mine if isinstance(m, Odometry)]
+        readings = [m for m in mine if isinstance(m, LandmarkReading)]
+        assert len(odometry) == 201
+        assert len(readings) == 100  # every 0.2 s from 0.2 s on, one each
+        assert len({m.stamp for m in readings}) == 100
+        for m in readings:
+            k = round(m.stamp * c.rate)
+            local = g.transform_points(g.inverse(scene.truth[r][1][k]), scene.landmarks[m.landmark])
+            assert np.hypot(*local) <= c.max_range
+        robot_stamps = [m.stamp for m in mine if isinstance(m, RobotReading)]
+        assert all(math.isclose(t, round(t)) for t in robot_stamps)
+    assert any(isinstance(m, RobotReading) for m in scene.measurements)
+
+
 @pytest.mark.slow
 def test_shared_map_is_more_accurate_than_each_robot_alone_and_consistent():
     """Seeded Monte Carlo, 12 scenes (3 robots, 60 s): the pooled landmark error of the fleet

@@ -196,7 +196,7 @@ def _check_maps(beacons: _Beacons, offline: dict[float, tuple], stamps) -> None:
             for k, name in enumerate(names):
                 mean, c = node_map[name]
                 np.testing.assert_allclose(mean, means[k], rtol=0, atol=1e-9)
-                block = cov[2 * k : 2 * k + 2, 2 * k : 2 * k + 2]
+                block = cov[k]
                 np.testing.assert_allclose(c, block, rtol=1e-9, atol=1e-15)
 
 

@@ -134,8 +134,9 @@ class FleetConfig:
     gate_probability: float = 0.997
     keyframe_period: float = 10.0
     solve_period: float = 10.0
-    #: keep the landmark map of every periodic solve (``FleetEstimator.solved_map``): what a
-    #: node publishes without a solve of its own, which would change the store's iterates
+    #: keep the landmark map of every periodic solve (``FleetEstimator.solved_map``: means and
+    #: each landmark's marginal covariance): what a node publishes without a solve of its own,
+    #: which would change the store's iterates
     keep_solved_map: bool = False
     #: most measurements (of all robots) in the measurement log
     max_log: int = MAX_LOG
@@ -297,8 +298,8 @@ class FleetEstimator:
         #: the refusals by the robot whose measurement it was
         self.rejected_by_robot: dict[int, dict[str, int]] = {int(r): {} for r in config.robots}
         self.solves = 0
-        #: (stamp, names, means (L, 2), joint covariance (2L, 2L)) in ``world`` at the last
-        #: periodic solve, with ``keep_solved_map``; None before the first
+        #: (stamp, names, means (L, 2), covariances (L, 2, 2): each landmark's marginal) in
+        #: ``world`` at the last periodic solve, with ``keep_solved_map``; None before the first
         self.solved_map: tuple[float, list[str], np.ndarray, np.ndarray] | None = None
         for r in config.robots:
             pose = np.asarray(config.start_poses[r], dtype=float)
@@ -658,8 +659,12 @@ class FleetEstimator:
         self.solves += 1
         if self.config.keep_solved_map and self._landmarks:
             names = list(self._landmarks)
-            mean, cov = self.store.joint_positions(names, WORLD_FRAME)
-            self.solved_map = (stamp, names, np.asarray(mean), np.asarray(cov))
+            # each landmark's own 2 x 2 block: a sparse solve per landmark (cached for the
+            # gate's next use of it), where the joint (2L, 2L) would cost L^2 blocks
+            blocks = [self.store.joint_positions([n], WORLD_FRAME) for n in names]
+            lm_means = np.array([b[0][0] for b in blocks]).reshape(-1, 2)
+            covs = np.array([b[1] for b in blocks]).reshape(-1, 2, 2)
+            self.solved_map = (stamp, names, lm_means, covs)
         means = self.store.mean_poses(WORLD_FRAME)
         for name in self._landmarks:
             self._landmarks[name] = means[name][:2, 2].copy()

@@ -312,7 +312,7 @@ class FleetNode(Node):
         self._published_solve = stamp
         for k, name in enumerate(names):
             info = np.zeros((3, 3))
-            info[:2, :2] = np.linalg.inv(cov[2 * k : 2 * k + 2, 2 * k : 2 * k + 2])
+            info[:2, :2] = np.linalg.inv(cov[k])
             mean = SE2(float(means[k][0]), float(means[k][1]), 0.0)
             ut = UncertainTransform.from_information(mean, info)
             msg = OdometryMsg()

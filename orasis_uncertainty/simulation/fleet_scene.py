@@ -10,9 +10,14 @@ reported with the same model:
 - motion: each odometry step's true motion is the commanded arc times Exp(w), w ~ N(0,
   diag(``step_sigma``^2)); the odometry reports the commanded arcs integrated, with the
   first-order cumulative covariance (right perturbation, reported in the parent convention);
-- readings (every ``reading_period`` s, of each landmark and each other robot's base within
-  ``max_range``): the true position in the observer's base frame plus N(0, ``point_sigma``^2 I),
-  reported with that covariance.
+- readings (every ``reading_period`` s, of each landmark within ``max_range``, or of the
+  ``max_landmark_readings`` of them drawn at random; every ``robot_reading_period`` s, by default
+  ``reading_period``, of each other robot's base within ``max_range``): the true position in
+  the observer's base frame plus N(0, ``point_sigma``^2 I), reported with that covariance.
+
+``FleetSceneConfig.at_scale()`` is the scale point of issue 16: 10 robots, 200 landmarks,
+odometry at 10 Hz, 5 landmark readings a second per robot (one of those in range every 0.2 s)
+and robot readings once a second.
 
 Every robot's measurements are numbered ``(robot, 0, 1, ...)`` in stamp order.
 """
@@ -21,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -54,6 +60,30 @@ class FleetSceneConfig:
     step_sigma: tuple[float, float, float] = (0.004, 0.002, 0.004)  # per odometry step
     point_sigma: float = 0.05
     start_sigma: tuple[float, float, float] = (0.01, 0.01, 0.005)
+    #: read only so many of the landmarks in range at a reading stamp, drawn at random (None:
+    #: all)
+    max_landmark_readings: int | None = None
+    #: period of the robot-robot readings [s] (None: ``reading_period``)
+    robot_reading_period: float | None = None
+
+    @classmethod
+    def at_scale(cls, **overrides: Any) -> FleetSceneConfig:
+        """Issue 16's scale point: 10 robots among 200 landmarks on a 26 m square (robots on
+        circles of 3.5 m around a ring of 8 m, at 0.5 m/s), odometry at 10 Hz, one landmark in
+        range read every 0.2 s (5 readings/s), the robots in range read every second."""
+        values: dict[str, Any] = {
+            "robots": 10,
+            "landmarks": 200,
+            "area": 26.0,
+            "spread": 8.0,
+            "radius": 3.5,
+            "speed": 0.5,
+            "reading_period": 0.2,
+            "max_landmark_readings": 1,
+            "robot_reading_period": 1.0,
+        }
+        values.update(overrides)
+        return cls(**values)
 
 
 @dataclass
@@ -137,33 +167,7 @@ def simulate_fleet(config: FleetSceneConfig) -> FleetScene:
         stamps = np.arange(n_steps + 1) * dt
         odo[i] = (stamps, poses, covs)
         truth[i] = (stamps, true)
-    rows: list[tuple[float, int, int, Measurement]] = []
-    every = max(1, round(c.reading_period * c.rate))
-    for i, (stamps, poses, covs) in odo.items():
-        for k in range(n_steps + 1):
-            ct, st = math.cos(poses[k, 2]), math.sin(poses[k, 2])
-            b = np.array([[ct, st, 0.0], [-st, ct, 0.0], [0.0, 0.0, 1.0]])
-            parent = b.T @ covs[k] @ b
-            rows.append((stamps[k], 0, i, Odometry(i, 0, float(stamps[k]), poses[k], parent)))
-            if k == 0 or k % every:
-                continue
-            here = truth[i][1][k]
-            inv = g.inverse(here)
-            cov = np.eye(2) * c.point_sigma**2
-            for name, xy in landmarks.items():
-                local = g.transform_points(inv, xy)
-                if np.hypot(*local) <= c.max_range:
-                    z = local + rng.normal(0.0, c.point_sigma, 2)
-                    rows.append(
-                        (stamps[k], 1, i, LandmarkReading(i, 0, float(stamps[k]), name, z, cov))
-                    )
-            for j in odo:
-                if j == i:
-                    continue
-                local = g.transform_points(inv, truth[j][1][k, :2])
-                if np.hypot(*local) <= c.max_range:
-                    z = local + rng.normal(0.0, c.point_sigma, 2)
-                    rows.append((stamps[k], 2, i, RobotReading(i, 0, float(stamps[k]), j, z, cov)))
+    rows = _measurement_rows(c, rng, odo, truth, landmarks)
     rows.sort(key=lambda row: (row[0], row[1], row[2]))
     seq = dict.fromkeys(odo, 0)
     measurements = []
@@ -171,3 +175,51 @@ def simulate_fleet(config: FleetSceneConfig) -> FleetScene:
         measurements.append(_renumbered(m, seq[i]))
         seq[i] += 1
     return FleetScene(c, landmarks, starts, true_start, truth, measurements)
+
+
+def _measurement_rows(
+    c: FleetSceneConfig,
+    rng: np.random.Generator,
+    odo: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    truth: dict[int, tuple[np.ndarray, np.ndarray]],
+    landmarks: dict[str, np.ndarray],
+) -> list[tuple[float, int, int, Measurement]]:
+    """(stamp, kind, robot, measurement) of every robot's odometry and readings, unsorted and
+    not numbered yet (the readings' noise drawn from ``rng`` robot after robot)."""
+    n_steps = round(c.duration * c.rate)
+    rows: list[tuple[float, int, int, Measurement]] = []
+    every = max(1, round(c.reading_period * c.rate))
+    robot_period = c.reading_period if c.robot_reading_period is None else c.robot_reading_period
+    every_robot = max(1, round(robot_period * c.rate))
+    names = list(landmarks)
+    points = np.array([landmarks[n] for n in names]).reshape(-1, 2)
+    for i, (stamps, poses, covs) in odo.items():
+        for k in range(n_steps + 1):
+            ct, st = math.cos(poses[k, 2]), math.sin(poses[k, 2])
+            b = np.array([[ct, st, 0.0], [-st, ct, 0.0], [0.0, 0.0, 1.0]])
+            parent = b.T @ covs[k] @ b
+            rows.append((stamps[k], 0, i, Odometry(i, 0, float(stamps[k]), poses[k], parent)))
+            if k == 0:
+                continue
+            inv = g.inverse(truth[i][1][k])
+            cov = np.eye(2) * c.point_sigma**2
+            if k % every == 0:
+                local = g.transform_points(inv, points)
+                ranges = np.hypot(local[:, 0], local[:, 1])
+                seen = np.flatnonzero(ranges <= c.max_range)
+                if c.max_landmark_readings is not None and seen.size > c.max_landmark_readings:
+                    seen = np.sort(rng.choice(seen, c.max_landmark_readings, replace=False))
+                for n in seen:
+                    z = local[n] + rng.normal(0.0, c.point_sigma, 2)
+                    reading = LandmarkReading(i, 0, float(stamps[k]), names[n], z, cov)
+                    rows.append((stamps[k], 1, i, reading))
+            if k % every_robot:
+                continue
+            for j in odo:
+                if j == i:
+                    continue
+                local_j = g.transform_points(inv, truth[j][1][k, :2])
+                if np.hypot(*local_j) <= c.max_range:
+                    z = local_j + rng.normal(0.0, c.point_sigma, 2)
+                    rows.append((stamps[k], 2, i, RobotReading(i, 0, float(stamps[k]), j, z, cov)))
+    return rows
