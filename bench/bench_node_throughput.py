@@ -11,7 +11,7 @@ reliable, depth 100):
   ``ORASIS_EXECUTOR`` selects), so the executor's share can be told apart;
 - ``estimator``: the installed ``estimator`` (config/estimator.yaml, ``publish_rate`` from
   ``--publish-rate``, flood limits off): converts each observation, merges it into its store
-  (50 beacons tracked) and publishes the touched beacon's new estimate.
+  (``--beacons``, default 50, tracked) and publishes the touched beacon's new estimate.
 
 This process is the load generator and the receiver (per domain one rclpy context and node,
 its executor in a thread); a beacons message is matched to the observation that caused it by
@@ -62,7 +62,7 @@ import numpy as np
 from _common import node_env
 
 REPO = Path(__file__).resolve().parent.parent
-N_BEACONS = 50
+N_BEACONS = 50  # default of --beacons
 C_OBS = np.diag([0.04, 0.03, 0.01])
 VARIANTS = 20  # noisy observations per beacon, cycled
 SEED = 5
@@ -93,13 +93,15 @@ def _reliable(depth: int):
 # the relay peers (run as subprocesses: `bench_node_throughput.py --relay plain|events`)
 
 
-def _store_params(args) -> dict[str, int]:
+def _store_params(args) -> dict[str, int | str]:
     """The store parameters given on the command line (unset: config/estimator.yaml's)."""
     out = {}
     if args.window is not None:
         out["window"] = args.window
     if args.window_resolve_iterations is not None:
         out["window_resolve_iterations"] = args.window_resolve_iterations
+    if args.window_resolve is not None:
+        out["window_resolve"] = args.window_resolve
     return out
 
 
@@ -137,11 +139,12 @@ def relay_main(kind: str) -> int:
 # load generator and receiver
 
 
-def observation_messages() -> list:
-    """VARIANTS noisy nav_msgs/Odometry observations of each beacon (true poses on a 5 m
-    circle; x, y, yaw perturbed by seeded N(0, C_OBS) noise, covariance C_OBS), ordered so
-    that message k observes beacon k % N_BEACONS. With noise the store's iterated update
-    iterates as on real data (identical observations stop it after the first step)."""
+def observation_messages(n_beacons: int = N_BEACONS) -> list:
+    """VARIANTS noisy nav_msgs/Odometry observations of each of ``n_beacons`` beacons (true
+    poses on a 5 m circle; x, y, yaw perturbed by seeded N(0, C_OBS) noise, covariance
+    C_OBS), ordered so that message k observes beacon k % n_beacons. With noise the store's
+    iterated update iterates as on real data (identical observations stop it after the
+    first step)."""
     from nav_msgs.msg import Odometry
 
     from orasis_uncertainty.geometry.se2 import SE2
@@ -152,12 +155,12 @@ def observation_messages() -> list:
     cov[cv.FLAT_2D] = C_OBS.ravel()
     msgs = []
     for _ in range(VARIANTS):
-        noise = rng.multivariate_normal(np.zeros(3), C_OBS, size=N_BEACONS)
-        for b in range(N_BEACONS):
+        noise = rng.multivariate_normal(np.zeros(3), C_OBS, size=n_beacons)
+        for b in range(n_beacons):
             m = Odometry()
             m.header.frame_id = "base_link"
             m.child_frame_id = f"B{b:02d}"
-            ang = 2 * np.pi * b / N_BEACONS
+            ang = 2 * np.pi * b / n_beacons
             x, y, yaw = np.array([5 * np.cos(ang), 5 * np.sin(ang), ang]) + noise[b]
             cv.fill_pose(SE2(x, y, yaw), m.pose.pose)
             m.pose.covariance = cov
@@ -168,7 +171,7 @@ def observation_messages() -> list:
 class Load:
     """Publishes observations and matches the beacons messages they cause (by stamp)."""
 
-    def __init__(self, node, odometry_rate: float = 0.0) -> None:
+    def __init__(self, node, odometry_rate: float = 0.0, n_beacons: int = N_BEACONS) -> None:
         from geometry_msgs.msg import PoseWithCovarianceStamped
         from nav_msgs.msg import Odometry
 
@@ -195,7 +198,7 @@ class Load:
         self.answer_times: list[float] = []
         node.create_subscription(Odometry, "beacons", self._on_beacon, _reliable(1000))
         self.tick = 0
-        self.templates = observation_messages()
+        self.templates = observation_messages(n_beacons)
 
     def _on_beacon(self, msg) -> None:
         now = time.perf_counter()
@@ -275,7 +278,10 @@ class Peer:
         self.node = rclpy.create_node(f"bench_load_{kind}", context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self.load = Load(self.node, args.odometry_rate if kind == "estimator" else 0.0)
+        self.n_beacons = args.beacons
+        self.load = Load(
+            self.node, args.odometry_rate if kind == "estimator" else 0.0, args.beacons
+        )
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
         self.thread.start()
 
@@ -302,16 +308,17 @@ class Peer:
         return [sys.executable, str(Path(__file__).resolve()), "--relay", relay]
 
     def prepare(self) -> None:
-        """Wait for the match both ways, then seed the 50 beacons (one observation each)."""
+        """Wait for the match both ways, then seed the beacons (one observation each)."""
         load = self.load
         _wait(lambda: load.pub.get_subscription_count() > 0, 30.0, f"{self.kind} to subscribe")
         load.reset()
         _wait_prime(load, 20.0)
         load.reset()
-        for _ in range(N_BEACONS):
+        n = self.n_beacons
+        for _ in range(n):
             load.publish_one()
             time.sleep(0.005)
-        _wait(lambda: load.received >= N_BEACONS, 20.0, f"the 50 seed answers of {self.kind}")
+        _wait(lambda: load.received >= n, 20.0, f"the {n} seed answers of {self.kind}")
 
     def measure(self, args) -> dict[str, float]:
         """The latency phase, then the throughput phase (see the module docstring)."""
@@ -387,18 +394,19 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def in_process_cost() -> dict[str, float]:
+def in_process_cost(n_beacons: int = N_BEACONS) -> dict[str, float]:
     """Where the estimator's time goes: the same path as its observation callback, timed per
     step without rclpy (conversion, Estimator.observe = store update, estimate query, output
-    message), 50 beacons tracked; median over 5 x 200 observations, plus the p99 of the total
-    per observation (a preemption by another process on a loaded machine shows up there)."""
+    message), ``n_beacons`` beacons tracked; median over 5 x 200 observations, plus the p99
+    of the total per observation (a preemption by another process on a loaded machine shows
+    up there)."""
     from nav_msgs.msg import Odometry
 
     from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
     from orasis_uncertainty.ros import conversions as cv
 
     est = Estimator(EstimatorConfig(max_observation_rate=1e5, rate_burst=1.0))
-    msgs = observation_messages()
+    msgs = observation_messages(n_beacons)
     steps = {"conversion": [], "Estimator.observe (store update)": [], "estimate query": []}
     steps["output message"] = []
     totals: list[float] = []
@@ -429,7 +437,7 @@ def in_process_cost() -> dict[str, float]:
             n += 1
             if rep:
                 totals.append(t4 - t0)
-        if rep:  # the first round warms up (and seeds the 50 beacons)
+        if rep:  # the first round warms up (and seeds the beacons)
             for name in steps:
                 steps[name].append(acc[name] / n * 1e3)
     out = {name: float(np.median(v)) for name, v in steps.items()}
@@ -440,13 +448,16 @@ def in_process_cost() -> dict[str, float]:
 
 
 def in_process_keyframes(args) -> dict[str, float]:
-    """The estimator with odometry, no ROS graph: the bench's observation stream (50 beacons,
+    """The estimator with odometry, no ROS graph: the bench's observation stream (``--beacons``,
     ``--rate`` obs/s of stamps) with a standing robot's odometry at ``--odometry-rate`` (every
     message after observations is a keyframe of the store's window), for ``window + 20``
-    keyframes (at least 60), so every window size closes at least once. CPU time
+    keyframes (at least 60), so every window size closes at least once, paced in wall time at
+    ``--rate``. CPU time
     (``time.thread_time``) per odometry message (mean, p99, max: the worst is a window's
     closing solve) and per observation (mean over the stream, and over the last 25 % of it,
-    when the window holds the most keyframes)."""
+    when the window holds the most keyframes); the wall time of both on this thread (a wait
+    for a background re-solve included), and the process's CPU time per answer (the worker
+    thread's included)."""
     from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
     from orasis_uncertainty.geometry.se2 import SE2
     from orasis_uncertainty.ros import conversions as cv
@@ -457,9 +468,16 @@ def in_process_keyframes(args) -> dict[str, float]:
         store["window"] = args.window
     if args.window_resolve_iterations is not None:
         store["window_resolve_iterations"] = args.window_resolve_iterations or None
+    if args.window_resolve is not None:
+        store["window_resolve"] = args.window_resolve
     cfg = EstimatorConfig(max_observation_rate=1e5, max_odometry_rate=1e5, rate_burst=1.0, **store)
     est = Estimator(cfg)
-    msgs = observation_messages()
+    switch = sys.getswitchinterval()
+    if cfg.window_resolve == "background":  # as the node does
+        from orasis_uncertainty.ros.estimator_node import BACKGROUND_SWITCH_INTERVAL
+
+        sys.setswitchinterval(BACKGROUND_SWITCH_INTERVAL)
+    msgs = observation_messages(args.beacons)
     for m in msgs:
         m.header.stamp.sec = 1  # the stamp is the stream's (below), not the message's
     rels = [cv.odometry_to_relation(m, 2) for m in msgs]
@@ -468,23 +486,36 @@ def in_process_keyframes(args) -> dict[str, float]:
     odom = UncertainTransform(SE2.identity(), np.eye(3) * 1e-6)
     t_odom: list[float] = []
     t_obs: list[float] = []
+    w_odom: list[float] = []  # wall time (a wait for the worker included)
+    w_obs: list[float] = []
+    cpu0 = time.process_time()
     stamp = 1000.0
     est.odometry(odom, stamp)
     k = 0
+    start = time.perf_counter()
     for _ in range(n_keyframes):
         for _ in range(per_keyframe):
             k += 1
             stamp += 1.0 / args.rate
+            # paced at --rate, as in the node: the idle time between inputs is what a
+            # background re-solve runs in
+            while (idle := start + (stamp - 1000.0) - time.perf_counter()) > 0:
+                time.sleep(idle)
             rel = rels[k % len(rels)]
-            t0 = time.thread_time()
+            t0, w0 = time.thread_time(), time.perf_counter()
             out = est.observe(rel.parent, rel.child, rel.transform, stamp)
             if out.accepted:
                 est.estimate(out.beacon)
             t_obs.append(time.thread_time() - t0)
+            w_obs.append(time.perf_counter() - w0)
         stamp += 0.5 / args.rate
-        t0 = time.thread_time()
+        t0, w0 = time.thread_time(), time.perf_counter()
         est.odometry(odom, stamp)
         t_odom.append(time.thread_time() - t0)
+        w_odom.append(time.perf_counter() - w0)
+    est.store.settle()
+    cpu_all = time.process_time() - cpu0
+    sys.setswitchinterval(switch)
     odo = np.array(t_odom[1:]) * 1e3  # the first keyframe seeds the window
     obs = np.array(t_obs) * 1e3
     return {
@@ -499,8 +530,14 @@ def in_process_keyframes(args) -> dict[str, float]:
         "observation mean": float(obs.mean()),
         "observation mean, last 25 %": float(obs[3 * obs.size // 4 :].mean()),
         "observation p99": float(np.percentile(obs, 99)),
+        "odometry wall p99": float(np.percentile(np.array(w_odom[1:]) * 1e3, 99)),
+        "odometry wall max": float(np.max(np.array(w_odom[1:]) * 1e3)),
+        "observation wall p99": float(np.percentile(np.array(w_obs) * 1e3, 99)),
         "CPU per answer at --rate (observations + odometry)": float(
             (obs.sum() + odo.sum()) / obs.size
+        ),
+        "CPU per answer, all threads (with the background re-solves)": float(
+            1e3 * cpu_all / obs.size
         ),
     }
 
@@ -522,6 +559,12 @@ def main(argv: list[str] | None = None) -> int:
         "--offered", type=float, default=3000.0, help="offered observations/s in phase 2"
     )
     ap.add_argument("--rounds", type=int, default=3, help="rounds over all peers")
+    ap.add_argument(
+        "--beacons",
+        type=int,
+        default=N_BEACONS,
+        help=f"beacons observed in turn (default {N_BEACONS}; the issue's goal is at 100)",
+    )
     ap.add_argument(
         "--publish-rate", type=float, default=1.0, help="the estimator's publish_rate (Hz)"
     )
@@ -545,6 +588,12 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=None,
         help="the estimator's window (default: config/estimator.yaml's)",
+    )
+    ap.add_argument(
+        "--window-resolve",
+        choices=("inline", "deferred", "background"),
+        default=None,
+        help="the estimator's window_resolve (default: config/estimator.yaml's)",
     )
     ap.add_argument(
         "--window-resolve-iterations",
@@ -573,11 +622,11 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for peer in peers.values():
             peer.close()
-    inproc = in_process_cost()
+    inproc = in_process_cost(args.beacons)
     keyframes = in_process_keyframes(args) if args.odometry_rate > 0 else None
 
     print(
-        f"# bench_node_throughput: {N_BEACONS} beacons tracked, paced at {args.rate:g} obs/s "
+        f"# bench_node_throughput: {args.beacons} beacons tracked, paced at {args.rate:g} obs/s "
         f"for {args.seconds:g} s, then offered at {args.offered:g} obs/s for {args.seconds:g} s; "
         f"{args.rounds} round(s); estimator publish_rate {args.publish_rate:g} Hz; executor "
         f"{os.environ.get('ORASIS_EXECUTOR') or 'events'} (estimator, relay_events); odometry "

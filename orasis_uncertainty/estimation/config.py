@@ -13,6 +13,7 @@ import numpy as np
 
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.geometry.se3 import SE3
+from orasis_uncertainty.mapping.store_core import WINDOW_RESOLVE_MODES
 from orasis_uncertainty.models.reading_model import RangeBearingModel
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
@@ -71,7 +72,12 @@ class EstimatorConfig:
     either way). Defaults 50 and 1, the node's (docs/node.md says how they were chosen):
     with 50 beacons and odometry at 20 Hz the node is no slower than with window 10
     re-solved to convergence, and on MRCLAM dataset 6 the estimates end closer to the batch
-    optimum; the MRCLAM replay uses 200 and 1.
+    optimum; the MRCLAM replay uses 200 and 1. ``window_resolve``: where the window's
+    re-solves run (``TransformStore.window_resolve``): ``"inline"`` (default: in the
+    odometry call that makes the keyframe), ``"deferred"`` (on a copy, handed over with the
+    observations since replayed onto it at the next odometry) or ``"background"`` (the same
+    on a worker thread, so that observations are not held up by the re-solve; bitwise the
+    same answers as ``"deferred"``, whatever the timing).
 
     Time policy and limits (:mod:`.estimator` docstring): ``time_jump_threshold`` [s],
     ``time_jump_evidence``
@@ -115,6 +121,7 @@ class EstimatorConfig:
     method: str | None = None
     window: int = 50
     window_resolve_iterations: int | None = 1
+    window_resolve: str = "inline"
     recovery: bool = True
     recovery_probability: float = 0.997
     recovery_span: float = 5.0
@@ -160,6 +167,11 @@ class EstimatorConfig:
         k = self.window_resolve_iterations
         if k is not None and (not isinstance(k, int) or isinstance(k, bool) or k < 1):
             raise ValueError(f"window_resolve_iterations: must be an int >= 1 or None, got {k!r}")
+        if self.window_resolve not in WINDOW_RESOLVE_MODES:
+            raise ValueError(
+                f"window_resolve: must be one of {', '.join(WINDOW_RESOLVE_MODES)}, "
+                f"got {self.window_resolve!r}"
+            )
         if not self.gate_probability > 0.0:
             raise ValueError(f"gate_probability: must be > 0, got {self.gate_probability}")
         if not isinstance(self.recovery, bool):

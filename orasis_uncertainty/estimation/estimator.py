@@ -162,6 +162,7 @@ class Estimator(TimePolicy, Recovery):
                 window=self.config.window,
                 window_resolve_iterations=self.config.window_resolve_iterations,
             )
+        store.window_resolve = self.config.window_resolve  # not saved with a map file
         self.store = store
         self._beacons: dict[str, None] = {}  # ordered set
         for frame in self._store_frames():
@@ -200,12 +201,13 @@ class Estimator(TimePolicy, Recovery):
     def set_config(self, **changes) -> None:
         """Change settings at run time (validated first; the store is kept).
 
-        Frames, ``dim``, ``window`` and ``window_resolve_iterations`` (the store is built with
-        them) cannot change without a reset (ValueError).
+        Frames, ``dim``, ``window``, ``window_resolve_iterations`` and ``window_resolve`` (the
+        store is built with them) cannot change without a reset (ValueError).
         """
         new = replace(self.config, **changes)
         new.validate()
-        for name in ("dim", "base_frame", "odom_frame", "window", "window_resolve_iterations"):
+        fixed = ("dim", "base_frame", "odom_frame", "window", "window_resolve_iterations")
+        for name in (*fixed, "window_resolve"):
             if getattr(new, name) != getattr(self.config, name):
                 raise ValueError(f"{name}: cannot change at run time (reset the estimator)")
         self.config = new

@@ -8,12 +8,19 @@ frame; the rotation dims of a position-only frame are frozen at zero).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from orasis_uncertainty.mapping.dense_linalg import thin_product
 from orasis_uncertainty.mapping.group import Group
 
 __all__ = ["StochasticMap"]
+
+
+def _slack(frames: int) -> int:
+    """Spare frames of covariance room beyond ``frames`` (about 6 %, at least 4)."""
+    return max(4, frames // 16)
 
 
 class StochasticMap:
@@ -43,6 +50,23 @@ class StochasticMap:
         self.history_gen = 0  # +1 whenever ``factors`` restarts (snapshot_prior, collapse)
         self.dirty = False  # factors merged by EKF since the last batch solve
         self.updates_since_normalize = 0
+        #: A deferred batch solve (``component_deferred.PendingSolve``) or None; while one
+        #: is pending, the replayable operations are recorded for it.
+        self.pending: Any = None
+
+    # -- deferred solves ------------------------------------------------------------------
+    def settle(self) -> None:
+        """Join a pending deferred solve (``component_deferred``): afterwards the state is
+        the solved one with every operation since replayed on it. No-op without one. Every
+        operation that cannot be replayed calls it first."""
+        pending = self.pending
+        if pending is not None:
+            self.pending = None
+            pending.join(self)
+
+    def _record(self, op: tuple) -> None:
+        if self.pending is not None:
+            self.pending.ops.append(op)
 
     # -- bookkeeping --------------------------------------------------------------------
     @property
@@ -65,7 +89,11 @@ class StochasticMap:
         return mask.reshape(-1)
 
     def _grow(self, need: int) -> None:
-        """Room for ``need`` frames (capacity doubles: building a store stays O(n^2))."""
+        """Room for ``need`` frames. The pose arrays double; the covariance grows by a small
+        margin (``_slack``): it is rewritten in place by every update, which is as fast on a
+        view with a few spare rows as on a compact array, while doubling it cost an
+        allocation and a copy of 4 times the map at every new frame after ``_compact``
+        (6 ms at 150 frames). Building a store stays O(n^2)."""
         D = self.g.dof
         cap = self.T.shape[0]
         if need > cap:
@@ -76,18 +104,35 @@ class StochasticMap:
             point[: self.point.shape[0]] = self.point
             self.T, self.point = T, point
         if need * D > self.P.shape[0]:  # (also after _compact left no spare room)
-            P = np.zeros((cap * D, cap * D))
+            dim = (need + _slack(need)) * D
+            P = np.zeros((dim, dim))
             m = self.size * D
             P[:m, :m] = self.P[:m, :m]
             self.P = P
 
     def _compact(self) -> None:
-        """Make the covariance exactly the active block, one contiguous array: the filter
-        update's in-place rank-k update of a strided view is ~5x slower (156 x 156: 24 vs
-        4.7 us). O(m^2) once; the next frame added re-grows it."""
+        """Make the covariance one contiguous array close to the active block, when it has
+        much more room than that: the filter update's in-place rank-k update of a view with
+        many spare rows is several times slower (156 x 156 in 312 x 312: 24 vs 4.7 us), with
+        the few of ``_grow``'s margin about as fast (456 in 480: 0.40 vs 0.37 ms). O(m^2)
+        when it copies."""
         m = self.size * self.g.dof
-        if self.P.shape[0] != m:
+        if self.P.shape[0] > m + _slack(self.size) * self.g.dof:
             self.P = np.ascontiguousarray(self.P[:m, :m])
+
+    def augment(
+        self, node: int, sk: int, G: np.ndarray, N: np.ndarray, Trel: np.ndarray, point: bool
+    ) -> int:
+        """Append a frame whose perturbation is ``G delta_sk + noise(N)`` and whose mean is
+        ``T_sk @ Trel`` (a frame seen for the first time, from the known slot ``sk``), O(n).
+        Returns the slot."""
+        P = self.active_cov()
+        dk = self.dims(sk)
+        cross = G @ P[dk, :]
+        block = G @ P[dk, dk] @ G.T + N
+        s = self.add_slot(node, self.T[sk] @ Trel, point, cross, block)
+        self._record(("augment", node, sk, G, N, Trel, point))
+        return s
 
     def add_slot(self, node: int, T: np.ndarray, point: bool, cross: np.ndarray, block: np.ndarray):
         """Append a frame with mean T, covariance ``block`` (D, D) and ``cross`` (D, m) to
@@ -110,6 +155,7 @@ class StochasticMap:
 
         The last slot moves into the hole. The anchor must not be removed (re-anchor first).
         """
+        self.settle()
         if s == self.anchor:
             raise RuntimeError("remove_slot: re-anchor before removing the anchor")
         last = self.size - 1
@@ -145,6 +191,7 @@ class StochasticMap:
     def reanchor(self, k: int) -> None:
         """Make slot k the gauge frame: T_i <- T_k^-1 T_i, delta_i <- delta_i - A_i delta_k
         with A_i = Ad((T_k^-1 T_i)^-1). O(n^2)."""
+        self.settle()
         g = self.g
         n, D = self.size, g.dof
         Tk_inv = g.inv(self.T[k])
@@ -190,6 +237,7 @@ class StochasticMap:
         g = self.g
         ds = self.dims(s)
         if s == self.anchor:
+            self.settle()
             # hand the gauge to a frame that stays (O(n^2) once; later advances are O(n))
             others = [i for i in range(self.size) if i != s and not self.point[i]]
             if others:
@@ -207,10 +255,12 @@ class StochasticMap:
         blk = row[:, ds] @ A.T + Q
         self.P[ds, ds] = 0.5 * (blk + blk.T)
         self.T[s] = g.normalize(self.T[s] @ M)
+        self._record(("advance", s, M, Q))
 
     # -- batch history ------------------------------------------------------------------
     def snapshot_prior(self) -> None:
         """Freeze the current map as the marginal prior of later batch solves."""
+        self.settle()
         n, D = self.size, self.g.dof
         if self.unknown_blocks:
             raise RuntimeError("snapshot_prior: the map has unknown covariance blocks")
@@ -224,6 +274,7 @@ class StochasticMap:
     def collapse(self) -> None:
         """Forget the batch history: the current map becomes the prior (after a
         marginalization or a change of gauge, the old factors no longer apply)."""
+        self.settle()
         self.prior_mode = "map"
         self.prior_nodes = []
         self.prior_T = None

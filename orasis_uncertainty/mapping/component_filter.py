@@ -86,8 +86,18 @@ class FilterUpdates(StochasticMap):
         The iteration (Bell & Cathey 1993, on the manifold: the iterate is T (+) delta and
         the Jacobian includes Jr(delta)) only involves the joint of (a, b) restricted to
         their free dims (a point frame's frozen rotation is left out); the gain then spreads
-        the correction to every frame of the component as a rank-k update of P.
+        the correction to every frame of the component as a rank-k update of P. While a
+        deferred solve is pending, an applied update is recorded for it.
         """
+        out = self._filter_update(f, sa, sb, threshold, max_iter, tol)
+        if out[2]:
+            self._record(("update", f, sa, sb, max_iter, tol))
+        return out
+
+    def _filter_update(
+        self, f: Factor, sa: int, sb: int, threshold: float | None, max_iter: int, tol: float
+    ) -> tuple[float, int, bool]:
+        """:meth:`filter_update` without the recording."""
         g = self.g
         D, d = g.dof, g.dim
         pb = bool(self.point[sb])

@@ -51,6 +51,7 @@ class BatchSolver(StochasticMap):
         tol: float = 1e-11,
         capped: bool = False,
         hidden: list[int] | None = None,
+        gil_free: bool = False,
     ) -> SolveReport:
         """Gauss-Newton on the manifold over the component's factors and prior, then
         P = H^-1 at the optimum. Dense; O(n^3).
@@ -66,7 +67,9 @@ class BatchSolver(StochasticMap):
         those right-hand sides (O(n^2 m) after the factorization instead of the O(n^3)
         inverse; no Cholesky check of H there: a full solve makes it), and the hidden x
         hidden blocks are set to NaN (``unknown_blocks``), so that a read of them could not
-        go unnoticed; a full solve fills them again."""
+        go unnoticed; a full solve fills them again. ``gil_free``: the dense solves release
+        the GIL (``dense_linalg.spd_solve``), for a solve on a worker thread."""
+        self.settle()
         g = self.g
         n, D = self.size, g.dof
         free = ~self.frozen_mask()
@@ -93,9 +96,11 @@ class BatchSolver(StochasticMap):
                 if hidden:
                     cols = _visible_columns(free_idx, hidden, D)
                     if cols.size < free_idx.size:
-                        cols_cov = self._cols_step(Hf, gvec[free_idx], cols, step, free_idx)
+                        cols_cov = self._cols_step(
+                            Hf, gvec[free_idx], cols, step, free_idx, gil_free
+                        )
                 if cols_cov is None:
-                    cov = spd_inverse(Hf)
+                    cov = spd_inverse(Hf, gil_free)
                     step[free_idx] = -(cov @ gvec[free_idx])
                 alpha = 1.0
                 for _ in range(12):
@@ -109,7 +114,7 @@ class BatchSolver(StochasticMap):
                 cost = c_new
                 converged = max_step < tol
                 break
-            step[free_idx] = -spd_solve(Hf, gvec[free_idx])
+            step[free_idx] = -spd_solve(Hf, gvec[free_idx], gil_free)
             alpha = 1.0
             for _ in range(12):
                 Tn = T @ g.exp((alpha * step).reshape(n, D))
@@ -132,7 +137,7 @@ class BatchSolver(StochasticMap):
             self.dirty = False
             return SolveReport(iterations=it, cost=cost, converged=converged, max_step=max_step)
         if cov is None:
-            cov = spd_inverse(H[np.ix_(free_idx, free_idx)])
+            cov = spd_inverse(H[np.ix_(free_idx, free_idx)], gil_free)
         # cov is exactly symmetric (spd_inverse): written in place, no symmetrized copy
         self.P[: n * D, : n * D] = 0.0
         self.P[np.ix_(free_idx, free_idx)] = cov
@@ -141,14 +146,14 @@ class BatchSolver(StochasticMap):
         self.dirty = False
         return SolveReport(iterations=it, cost=cost, converged=converged, max_step=max_step)
 
-    def _cols_step(self, Hf, gf, cols, step, free_idx):
+    def _cols_step(self, Hf, gf, cols, step, free_idx, gil_free: bool = False):
         """One LU solve of Hf against [the unit columns ``cols``, gf]: writes the Gauss-Newton
         step into ``step`` and returns (cols, X) with X = Hf^-1[:, cols]."""
         k = cols.size
         rhs = np.zeros((free_idx.size, k + 1))
         rhs[cols, np.arange(k)] = 1.0
         rhs[:, k] = gf
-        X = spd_solve(Hf, rhs)
+        X = spd_solve(Hf, rhs, gil_free)
         step[free_idx] = -X[:, k]
         return cols, X[:, :k]
 
@@ -181,6 +186,7 @@ class BatchSolver(StochasticMap):
         loses the frames' rows and columns (the exact marginal of the map's Gaussian). Returns
         the fids of the factors kept. ValueError (nothing changed) if the new prior's
         information is not positive definite on the frames it involves."""
+        self.settle()
         g = self.g
         n, D = self.size, g.dof
         gone_nodes = set(nodes)

@@ -6,9 +6,14 @@ raise a ValueError naming a singular pose graph (a frame the relations do not de
 
 from __future__ import annotations
 
+import math
 import os
+import time
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf as _potrf  # type: ignore[import-untyped]
+from scipy.linalg.lapack import dpotri as _potri
+from scipy.linalg.lapack import dpotrs as _potrs
 
 __all__ = ["inv_small", "spd_inverse", "spd_solve", "thin_product"]
 
@@ -36,6 +41,34 @@ _BLAS_SINGLE_THREAD = (
 )
 
 
+#: How long the answer of :func:`blas_single_thread` is reused [s] (a threadpoolctl query
+#: costs 0.4-2 ms: too much per message, negligible once in that period).
+_POOL_CHECK_PERIOD = 2.0
+_pool_state = [-math.inf, False]  # [monotonic time of the last check, single-threaded]
+
+
+def blas_single_thread() -> bool:
+    """Whether numpy's BLAS runs on one thread: set by the environment before the start
+    (``OPENBLAS_NUM_THREADS=1``), or bounded at run time (``orasis_uncertainty.blas``,
+    threadpoolctl; checked at most once per ``_POOL_CHECK_PERIOD``)."""
+    if _BLAS_SINGLE_THREAD:
+        return True
+    now = time.monotonic()
+    if now - _pool_state[0] < _POOL_CHECK_PERIOD:
+        return bool(_pool_state[1])
+    try:
+        import threadpoolctl
+
+        counts = [
+            i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"
+        ]
+    except Exception:  # threadpoolctl missing or failing: keep the safe choice (einsum)
+        counts = []
+    _pool_state[0] = now
+    _pool_state[1] = bool(counts) and max(counts) == 1
+    return bool(_pool_state[1])
+
+
 def thin_product(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     """X @ Y for a thin inner dimension ((m, k) @ (k, n), k <= 12).
 
@@ -43,9 +76,11 @@ def thin_product(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     for m = n = 156); larger ones through einsum, because OpenBLAS turns multi-threaded
     there and on a shared 2-core machine that is 5-10x slower than einsum's loop
     (measured: m = n = 906, k = 3: 11.6 ms BLAS vs 1.4 ms einsum). With single-threaded
-    BLAS (OPENBLAS_NUM_THREADS=1) BLAS is used at every size (measured: m = n = 306, k = 6:
-    0.04 ms BLAS vs 0.43 ms einsum; m = n = 906, k = 3: 0.54 vs 3.4 ms)."""
-    if _BLAS_SINGLE_THREAD or X.shape[0] * Y.shape[-1] <= _BLAS_MAX_OUTPUT:
+    BLAS (``OPENBLAS_NUM_THREADS=1``, or the pool bounded at run time as every entry point
+    does: :func:`blas_single_thread`) BLAS is used at every size (measured: m = n = 306,
+    k = 6: 0.04 ms BLAS vs 0.43 ms einsum; m = n = 456, k = 3: 0.12 vs 1.4 ms on a loaded
+    machine)."""
+    if X.shape[0] * Y.shape[-1] <= _BLAS_MAX_OUTPUT or blas_single_thread():
         return X @ Y
     return np.einsum("ij,jk->ik", X, Y)
 
@@ -57,28 +92,50 @@ def _singular() -> ValueError:
     )
 
 
-def spd_solve(H: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve H x = b for the SPD information matrix H (one LU, 2/3 n^3)."""
+def spd_solve(H: np.ndarray, b: np.ndarray, gil_free: bool = False) -> np.ndarray:
+    """Solve H x = b for the SPD information matrix H: one Cholesky (1/3 n^3, LAPACK potrf /
+    potrs), or one LU (2/3 n^3) when round-off makes H not numerically positive definite.
+    ``gil_free``: always the LU of ``numpy.linalg``, which releases the GIL while it runs
+    (scipy's LAPACK wrappers hold it): for solves on a worker thread beside a thread that
+    answers messages."""
     if H.size == 0:
-        return np.zeros(0)
-    try:
-        x = np.linalg.solve(H, b)
-    except np.linalg.LinAlgError:
-        raise _singular() from None
+        return np.zeros(b.shape)
+    info = 1
+    if not gil_free:
+        c, info = _potrf(H, lower=False, clean=False, overwrite_a=False)
+        if info == 0:
+            x, info = _potrs(c, b, lower=False)
+    if info != 0:
+        try:
+            x = np.linalg.solve(H, b)
+        except np.linalg.LinAlgError:
+            raise _singular() from None
     if not np.isfinite(x).all():
         raise _singular()
     return x
 
 
-def spd_inverse(H: np.ndarray) -> np.ndarray:
-    """Inverse of the SPD information matrix H, symmetrized; ValueError if not SPD."""
+def spd_inverse(H: np.ndarray, gil_free: bool = False) -> np.ndarray:
+    """Inverse of the SPD information matrix H, exactly symmetric; ValueError if not SPD.
+    One Cholesky and its inverse (LAPACK potrf / potri: about n^3 in all, a third of an LU
+    inverse); ``gil_free`` (see :func:`spd_solve`): numpy's Cholesky as the check and its
+    LU inverse, both without the GIL."""
     if H.size == 0:
         return np.zeros((0, 0))
-    try:
-        np.linalg.cholesky(H)  # SPD check (cheap next to the inverse)
-        C = np.linalg.inv(H)
-    except np.linalg.LinAlgError:
-        raise _singular() from None
-    C += C.T
-    C *= 0.5
-    return C
+    if gil_free:
+        try:
+            np.linalg.cholesky(H)  # SPD check (cheap next to the inverse)
+            C = np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            raise _singular() from None
+        C += C.T
+        C *= 0.5
+        return C
+    c, info = _potrf(H, lower=False, clean=False, overwrite_a=False)
+    if info != 0:
+        raise _singular()
+    C, info = _potri(c, lower=False)
+    if info != 0 or not np.isfinite(np.diagonal(C)).all():
+        raise _singular()
+    upper = np.triu(C)
+    return upper + np.triu(C, 1).T

@@ -390,6 +390,7 @@ class TransformStore(StoreWindow):
         other."""
         import copy
 
+        self.settle()  # a pending re-solve (a worker's future) is not copied
         memo: dict[int, Any] = {}
         for g in [self._g, *(c.g for c in self._components())]:
             if g is not None:

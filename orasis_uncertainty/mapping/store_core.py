@@ -19,6 +19,7 @@ import numpy as np
 
 from orasis_uncertainty.errors import UnknownFrameError
 from orasis_uncertainty.mapping import pose_graph as pg
+from orasis_uncertainty.mapping.component_deferred import PendingSolve, clone_for_solve
 from orasis_uncertainty.mapping.frames import frame_name_error
 from orasis_uncertainty.mapping.store_conversions import parse_relation, ut_from
 from orasis_uncertainty.mapping.store_state import (
@@ -37,6 +38,7 @@ from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 __all__ = [
     "KEYFRAME_PREFIX",
     "ODOMETRY_SOURCE",
+    "WINDOW_RESOLVE_MODES",
     "RelationResult",
     "StoreCore",
     "check_name",
@@ -46,6 +48,13 @@ __all__ = [
 
 #: ``source`` of an odometry edge: not gated unless ``gate`` is given for that call.
 ODOMETRY_SOURCE = "odometry"
+
+#: Where the sliding window's re-solves run: ``inline`` (in the call that makes the keyframe),
+#: ``deferred`` (solved at once on a copy, handed over at the next ``advance``: the
+#: updates in between are replayed onto it) or ``background`` (the same, the solve and the
+#: replay on a worker thread; bitwise the same answers as ``deferred``). See
+#: ``component_deferred``.
+WINDOW_RESOLVE_MODES = ("inline", "deferred", "background")
 
 #: Name prefix of the sliding window's hidden keyframes (a NUL cannot occur in ROS names).
 KEYFRAME_PREFIX = "\x00keyframe:"
@@ -143,6 +152,7 @@ class StoreCore:
         resolve_every: int = 1,
         window_step: int | None = None,
         window_resolve_iterations: int | None = None,
+        window_resolve: str = "inline",
     ) -> None:
         if dim is not None and dim not in (2, 3):
             raise ValueError(f"dim: must be 2, 3 or None, got {dim!r}")
@@ -168,6 +178,14 @@ class StoreCore:
             raise ValueError("history: the sliding window (window > 0) needs the history")
         _check_window_options(window, resolve_every, window_step, window_resolve_iterations)
         self.window_resolve_iterations = window_resolve_iterations
+        if window_resolve not in WINDOW_RESOLVE_MODES:
+            raise ValueError(
+                f"window_resolve: must be one of {', '.join(WINDOW_RESOLVE_MODES)}, "
+                f"got {window_resolve!r}"
+            )
+        #: Where the window's re-solves run (``WINDOW_RESOLVE_MODES``; a setting of this
+        #: process, not saved with the store: set it again after ``load``).
+        self.window_resolve = window_resolve
         self.history = bool(history)
         self.window = window
         self.resolve_every = resolve_every
@@ -194,6 +212,8 @@ class StoreCore:
         self._next_node = 0
         self._next_factor = 0
         self._keyframes: list[str] = []  # hidden keyframes of the open window, oldest first
+        # deferred window close: the keyframes to marginalize once its solve is joined
+        self._closing: list[str] = []
         # window mode: (parent node, child node, kind) -> (component, its history_gen, fids
         # of the open window's factors of that pair); valid while both still match
         self._pair_fid: dict[tuple[int, int, str], tuple[pg.Component, int, list[int]]] = {}
@@ -326,8 +346,34 @@ class StoreCore:
         """Gauss-Newton on a dirty component (to ``tolerance``, at most ``iterations``
         iterations: a solve stopped by that cap leaves the component dirty, so that the next
         solve, e.g. the window's closing one, continues to convergence)."""
+        comp.settle()
         if not comp.dirty:
             return None
+        factors, tol, cap, hidden = self._solve_inputs(comp, tolerance, iterations)
+        report = comp.batch_solve(factors, cap, tol, capped=iterations is not None, hidden=hidden)
+        if iterations is not None and not report.converged:
+            comp.dirty = True
+        return report
+
+    def _defer_solve(
+        self, comp: pg.Component, tolerance: float | None = None, iterations: int | None = None
+    ) -> None:
+        """:meth:`_solve_component` launched as a deferred solve (``window_resolve``
+        ``deferred`` or ``background``; ``component_deferred``): the component goes on with
+        its filter updates, recorded, and takes the solved state with them replayed when it
+        is next settled."""
+        comp.settle()
+        if not comp.dirty:
+            return
+        factors, tol, cap, hidden = self._solve_inputs(comp, tolerance, iterations)
+        comp.pending = PendingSolve(
+            clone_for_solve(comp), factors, cap, tol, iterations is not None, hidden,
+            background=self.window_resolve == "background",
+        )  # fmt: skip
+        comp.dirty = False  # as after an inline solve; the updates since set it again
+
+    def _solve_inputs(self, comp: pg.Component, tolerance: float | None, iterations: int | None):
+        """(factors, tolerance, iteration cap, hidden slots) of a solve of ``comp``."""
         factors = [self._factors[f] for f in comp.factors]
         tol = self.tolerance if tolerance is None else max(tolerance, self.tolerance)
         cap = self.max_iterations if iterations is None else min(iterations, self.max_iterations)
@@ -335,16 +381,31 @@ class StoreCore:
         if iterations is not None and self._skip_keyframe_blocks:  # blocks nobody reads
             nodes = (self._names[k] for k in self._keyframes)
             hidden = [comp.slot[nd] for nd in nodes if self._node_comp[nd] is comp]
-        report = comp.batch_solve(factors, cap, tol, capped=iterations is not None, hidden=hidden)
-        if iterations is not None and not report.converged:
-            comp.dirty = True
-        return report
+        return factors, tol, cap, hidden
+
+    def settle(self) -> None:
+        """Join every deferred window re-solve (``window_resolve``) and finish a deferred
+        window close (its keyframes marginalized): afterwards the state is what the next
+        ``advance`` would see. No-op in ``inline`` mode. Cost: the wait for the worker, the
+        replay of the updates it has not replayed yet."""
+        for comp in self._components():
+            if isinstance(comp, pg.Component):
+                comp.settle()
+        closing, self._closing = self._closing, []
+        for kf in closing:
+            if kf in self._names:
+                self._marginalize_now(kf)
+
+    def _marginalize_now(self, frame: str) -> None:  # store_window's marginalize
+        raise NotImplementedError
 
     def _complete(self, comp: pg.Component) -> None:
         """Fill the covariance blocks a capped re-solve left unknown (keyframe x keyframe, see
         ``window_resolve_iterations``) by a full solve, before an operation that reads or keeps the
         whole covariance (a change of gauge, a join, a marginalization that restarts the
         history). No-op (an O(n) check) otherwise."""
+        if isinstance(comp, pg.Component):
+            comp.settle()
         if self.window_resolve_iterations is not None and comp.unknown_blocks:
             comp.dirty = True
             self._solve_component(comp)
@@ -355,7 +416,9 @@ class StoreCore:
         gives a store that answers every query identically. ``copy=False`` gives views of the
         store's arrays instead of copies (no memory beyond the lists; valid until the store
         next changes: for writing it out). ValueError for a store whose components are not
-        the dense ones (another back end). Cost O(frames + factors), plus the copies."""
+        the dense ones (another back end). Cost O(frames + factors), plus the copies. A
+        deferred re-solve is joined first (:meth:`settle`)."""
+        self.settle()
         comps = self._components()
         for comp in comps:
             if not isinstance(comp, pg.Component):

@@ -175,14 +175,9 @@ class StoreFusion(StoreCore):
         comp = self._node_comp[known]
         keep = self._history_ready(comp)
         G, N, Trel = self._augment_terms(g, factor, new_is_child)
-        sk = comp.slot[known]
-        P = comp.active_cov()
-        dk = comp.dims(sk)
-        cross = G @ P[dk, :]
-        block = G @ P[dk, dk] @ G.T + N
         name = child if new_is_child else parent
         node = self._register(name, comp)
-        comp.add_slot(node, comp.T[sk] @ Trel, factor.kind == "point", cross, block)
+        comp.augment(node, comp.slot[known], G, N, Trel, factor.kind == "point")
         if new_is_child:
             factor.parent, factor.child = known, node
         else:
@@ -194,6 +189,8 @@ class StoreFusion(StoreCore):
     def _join(self, parent, child, npar, nchi, factor) -> RelationResult:
         """Join the child's component into the parent's one through a full relation."""
         c1, c2 = self._node_comp[npar], self._node_comp[nchi]
+        c1.settle()
+        c2.settle()
         if self.auto_solve:
             self._solve_component(c1)
             self._solve_component(c2)

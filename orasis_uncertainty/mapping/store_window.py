@@ -44,6 +44,7 @@ class StoreWindow(StoreFusion):
         _dim, M, kind, info = self._parse_relation(motion, "motion")
         if kind != "full":
             raise ValueError("motion: must have a full-rank covariance")
+        self.settle()  # the join point of a deferred re-solve (window_resolve)
         if keep_as is not None:
             check_name("keep_as", keep_as)
             if keep_as in self._names:
@@ -105,14 +106,34 @@ class StoreWindow(StoreFusion):
         self._keep_old_pose(node, frame, kf, motion, stamp)
         self._fuse_node_pairs(node)
         self._keyframes.append(kf)
+        defer = self.window_resolve != "inline"
         if len(self._keyframes) >= self.window:
-            self._close_window()
+            if not (defer and self._defer_close()):
+                self._close_window()
         elif len(self._keyframes) % self.resolve_every == 0:
             # relinearize the open window; a step below 1e-8 (m, rad) is left to the next
             # solve (Gauss-Newton's next step would be ~1e-16: below round-off of the map)
-            self._solve_component(
-                self._node_comp[node], _RESOLVE_TOLERANCE, self.window_resolve_iterations
-            )
+            solve = self._defer_solve if defer else self._solve_component
+            solve(self._node_comp[node], _RESOLVE_TOLERANCE, self.window_resolve_iterations)
+
+    def _defer_close(self) -> bool:
+        """Deferred modes: launch the closing solve of the full window as a deferred solve;
+        its keyframes are marginalized when it is joined (:meth:`settle`, at the next
+        ``advance``). The updates in between are merged by the filter and, at the join,
+        replayed onto the optimum and folded into the next window's prior (the map at the
+        marginalization), not kept as its factors. False (nothing done) where the close
+        must run now: a sliding ``window_step``, keyframes in several components."""
+        if self.window_step is not None and self.window_step < len(self._keyframes):
+            return False
+        comps = {id(c): c for c in (self._node_comp[self._names[k]] for k in self._keyframes)}
+        if len(comps) != 1:
+            return False
+        (comp,) = comps.values()
+        if comp.unknown_blocks:  # capped re-solves left them: the closing solve fills them
+            comp.dirty = True
+        self._defer_solve(comp)
+        self._closing = list(self._keyframes)
+        return True
 
     def _close_window(self, everything: bool = False) -> None:
         """Gauss-Newton over the window (prior + relations since), then marginalize its
@@ -126,7 +147,7 @@ class StoreWindow(StoreFusion):
         for comp in comps.values():
             self._solve_component(comp)  # only if a relation closed a loop (dirty)
         for kf in list(self._keyframes):
-            self.marginalize(kf)  # (also drops it from self._keyframes)
+            self._marginalize_now(kf)  # (also drops it from self._keyframes)
         self._keyframes = []
 
     def _slide_window(self, step: int) -> bool:
@@ -157,11 +178,18 @@ class StoreWindow(StoreFusion):
     def flush_window(self) -> None:
         """Close the open sliding window now (solve + marginalize all its keyframes); no-op
         without a window or keyframes."""
+        self.settle()
         if self._keyframes:
             self._close_window(everything=True)
 
     def marginalize(self, frame: str) -> None:
         """Remove a frame, keeping what it told about the others (their joint covariance)."""
+        self._node(frame, "frame")
+        self.settle()
+        self._marginalize_now(frame)
+
+    def _marginalize_now(self, frame: str) -> None:
+        """:meth:`marginalize` without the join of deferred re-solves."""
         node = self._node(frame, "frame")
         comp = self._node_comp[node]
         if self.auto_solve:

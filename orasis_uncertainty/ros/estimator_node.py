@@ -129,6 +129,9 @@ __all__ = [
 
 NODE_NAME = "estimator"
 
+#: Python thread switch interval [s] with window_resolve = background (see there).
+BACKGROUND_SWITCH_INTERVAL = 5e-4
+
 
 # --------------------------------------------------------------------------------------------
 # the node
@@ -173,6 +176,10 @@ class EstimatorNode(EstimatorOutputs):
         self._throttle = float(self.param("log_throttle_period"))
         self._max_tilt = float(self.param("max_tilt"))
         self.estimator = Estimator(self._config())
+        if self.estimator.config.window_resolve == "background":
+            # the re-solve's thread holds the GIL in its Python steps: an observation waits
+            # at most this long for it (Python's default is 5 ms)
+            sys.setswitchinterval(min(sys.getswitchinterval(), BACKGROUND_SWITCH_INTERVAL))
         self.estimator.clock = self._clock_seconds
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
         self._jump_handle = self.get_clock().create_jump_callback(
@@ -395,6 +402,7 @@ class EstimatorNode(EstimatorOutputs):
             max_relation_pairs=int(get("max_relation_pairs")),
             window=int(self.param("window")),
             window_resolve_iterations=int(self.param("window_resolve_iterations")) or None,
+            window_resolve=str(self.param("window_resolve")),
             recovery=bool(get("recovery")),
             recovery_probability=float(get("recovery_probability")),
             recovery_span=float(get("recovery_span")),

@@ -376,6 +376,19 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         read_only=True,
     ),
     ParameterSpec(
+        "window_resolve",
+        "inline",
+        "Where the window's re-solves run: 'inline' (in the odometry callback that makes the "
+        "keyframe: observations queued behind it wait for the solve), 'background' (on a "
+        "worker thread, the observations since replayed onto its result, which is taken over "
+        "at the next odometry message; answers bitwise the same whatever the timing, so "
+        "lock-step runs stay reproducible; the node then shortens Python's thread switch "
+        "interval to 0.5 ms) or 'deferred' (the same schedule without a thread) (docs/node.md, "
+        "'Sliding window'; fixed at start)",
+        check=_choice("inline", "deferred", "background"),
+        read_only=True,
+    ),
+    ParameterSpec(
         "relations",
         [],
         "Relations to publish on `relations`, as 'A:B' pairs (D_AB, A = header.frame_id); "
