@@ -159,17 +159,23 @@ class BatchSolver(StochasticMap):
 
     def _write_columns(self, n: int, free_idx: np.ndarray, cols: np.ndarray, X: np.ndarray):
         """P over the free dims from the columns X = H^-1[:, cols] (symmetrized on the
-        cols x cols block); the other x other block is unknown (NaN)."""
+        cols x cols block); the other x other block is unknown (NaN). Assembled over the free
+        dims first (two strided writes), then written into P as one block when the free dims
+        are contiguous (the usual case: the anchor first, no position-only frame)."""
         m = n * self.g.dof
         P = self.P
-        P[:m, :m] = 0.0
-        rest = np.setdiff1d(np.arange(free_idx.size), cols)
-        fc, fr = free_idx[cols], free_idx[rest]
+        nf = free_idx.size
+        F = np.full((nf, nf), np.nan)
+        F[:, cols] = X
+        F[cols, :] = X.T
         S = X[cols]
-        P[np.ix_(fc, fc)] = 0.5 * (S + S.T)
-        P[np.ix_(fr, fc)] = X[rest]
-        P[np.ix_(fc, fr)] = X[rest].T
-        P[np.ix_(fr, fr)] = np.nan
+        F[np.ix_(cols, cols)] = 0.5 * (S + S.T)
+        P[:m, :m] = 0.0
+        if nf and free_idx[-1] - free_idx[0] + 1 == nf:
+            a = int(free_idx[0])
+            P[a : a + nf, a : a + nf] = F
+        else:
+            P[np.ix_(free_idx, free_idx)] = F
 
     def slide(self, nodes: list[int], factors: list[Factor]) -> list[int]:
         """Sliding-window marginalization of the frames ``nodes`` (not the anchor) at the
