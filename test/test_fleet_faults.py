@@ -243,6 +243,9 @@ def test_sync_messages_round_trip_and_bad_ones_are_refused_by_reason():
         "unknown_kind": data[:3] + b"\x05" + data[4:],
         "bad_range": data[:10] + struct.pack("<HII", 1, 9, 3) + data[20:],
     }
+    answer = SyncMessage("answer", 3, 2, (), b"batch bytes")
+    assert decode_sync(encode_sync(answer)) == answer
+    bad["bad_count"] = encode_sync(answer)[:8] + b"\x01\x00" + encode_sync(answer)[10:]
     for reason, raw in bad.items():
         with pytest.raises(WireFormatError) as info:
             decode_sync(raw)
@@ -260,8 +263,8 @@ def _sync_round(nodes: dict[int, FleetEstimator], planners: dict[int, SyncPlanne
             request = planners[r].wanted(other, heard, now)
             if request is None:
                 continue
-            for batch in planners[sender].answer(est, decode_sync(encode_sync(request))):
-                _robot, measurements = decode_batch(batch)
+            for answer in planners[sender].answer(est, decode_sync(encode_sync(request))):
+                _robot, measurements = decode_batch(decode_sync(encode_sync(answer)).batch)
                 for m in measurements:
                     other.add(m, apply=False)
             other.apply_due()
@@ -298,15 +301,17 @@ def test_a_request_is_not_repeated_within_its_retry_and_answers_are_bounded():
     empty = FleetEstimator(_config())
     planner = SyncPlanner(1, max_request=50, retry=5.0, max_batch=20)
     heard = announcement(full, 2)
-    first = planner.wanted(empty, heard, now=0.0)
+    assert planner.wanted(empty, heard, now=0.0) is None  # live batches may be on their way
+    first = planner.wanted(empty, heard, now=5.0)
     assert first is not None and range_count([(a, b) for _r, a, b in first.ranges]) == 50
-    second = planner.wanted(empty, heard, now=1.0)  # the next 50, not the first again
+    second = planner.wanted(empty, heard, now=6.0)  # the next 50, not the first again
     assert second is not None and second.ranges[0][1] == first.ranges[-1][2] + 1
     answerer = SyncPlanner(2, max_request=50, retry=5.0, max_batch=20)
     batches = answerer.answer(full, first)
-    assert [len(decode_batch(b)[1]) for b in batches] == [20, 20, 10]
+    assert [len(decode_batch(b.batch)[1]) for b in batches] == [20, 20, 10]
+    assert {(b.kind, b.sender, b.target) for b in batches} == {("answer", 2, 1)}
     assert answerer.answer(full, dataclasses.replace(first, target=3)) == []
-    again = planner.wanted(empty, heard, now=6.0)  # retry passed, nothing arrived
+    again = planner.wanted(empty, heard, now=11.0)  # retry passed, nothing arrived
     assert again is not None and again.ranges[0] == first.ranges[0]
 
 

@@ -88,7 +88,8 @@ def _offline_solves(streams: dict[int, list[Measurement]]) -> dict[float, tuple]
     return out
 
 
-def _node(ros, robot: int, **params):
+def _node(ros, robot: int, spin: bool = True, **params):
+    """A fleet node of ``robot`` (spun by the test's executor unless not ``spin``)."""
     from rclpy.parameter import Parameter
 
     from orasis_uncertainty.ros.fleet_node import FleetNode
@@ -103,37 +104,59 @@ def _node(ros, robot: int, **params):
         "batch_period": 0.05,
         "diagnostics_period": 0.2,
         "log_throttle_period": 60.0,
+        # every robot waited for always (the maps of every solve are compared with the
+        # offline run's); own measurements numbered soon (no earlier ids of the robot exist)
+        "silent_after": 0.0,
+        "join_wait": 0.2,
         **params,
     }
     overrides = [Parameter(k, value=v) for k, v in values.items()]
     node = FleetNode(context=ros.context, namespace=f"/robot{robot}", parameter_overrides=overrides)
-    return ros.add_node(node)
+    return ros.add_node(node) if spin else node
 
 
 def _feed(ros, node, stream: list[Measurement]) -> None:
     """Publish a robot's inputs to its node one at a time, each waited for."""
+    _feed_together(ros, {node.robot: (node, stream)})
+
+
+def _feed_together(ros, feeds: dict[int, tuple]) -> None:
+    """Publish the inputs of several robots to their nodes ({robot: (node, stream)}) one at a
+    time in stamp order (the robots' streams interleaved as in the field), each waited for."""
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from nav_msgs.msg import Odometry as OdometryMsg
 
-    ns = f"/robot{node.robot}"
-    pub_odo = ros.publisher(PoseWithCovarianceStamped, f"{ns}/odometry", 10)
-    pub_obs = ros.publisher(OdometryMsg, f"{ns}/observations", 10)
-    # handshake: a best-effort sample sent before the node's reader has matched the writer is
-    # lost, so messages of another frame (refused, unknown_frame) go first until one arrives
-    for pub, key, make in (
-        (pub_odo, "odometry_in", pose_stamped_msg),
-        (pub_obs, "observations_in", lambda *a: odometry_msg(HANDSHAKE, "x", *a[1:])),
-    ):
-        if node.traffic[key] == 0:
+    pubs = {}
+    for r, (node, _stream) in feeds.items():
+        ns = f"/robot{r}"
+        pub_odo = ros.publisher(PoseWithCovarianceStamped, f"{ns}/odometry", 10)
+        pub_obs = ros.publisher(OdometryMsg, f"{ns}/observations", 10)
+        pubs[r] = (pub_odo, pub_obs)
+        # handshake: a best-effort sample sent before the node's reader has matched the
+        # writer is lost, so messages of another frame (refused, unknown_frame) go first on
+        # every new publisher until one arrives
+        for pub, key, make in (
+            (pub_odo, "odometry_in", pose_stamped_msg),
+            (pub_obs, "observations_in", lambda *a: odometry_msg(HANDSHAKE, "x", *a[1:])),
+        ):
             msg = make(HANDSHAKE, 1.0, SE2(0.0, 0.0, 0.0), cov36_2d(np.eye(3)))
-            ros.publish_until(pub, msg, lambda key=key: node.traffic[key] > 0, TIMEOUT)
+            seen = node.traffic[key]
+            ros.publish_until(
+                pub, msg, lambda key=key, seen=seen, n=node: n.traffic[key] > seen, TIMEOUT
+            )
 
-    def taken() -> int:  # the stream's messages received (not the handshake's)
+    def taken(node) -> int:  # the stream's messages received (not the handshake's)
         t = node.traffic
         return t["odometry_in"] + t["observations_in"] - node.refused["unknown_frame"]
 
-    for m in stream:
-        before = taken()
+    merged = sorted(
+        ((m.stamp, r, k) for r, (_n, stream) in feeds.items() for k, m in enumerate(stream)),
+    )
+    for _stamp, r, k in merged:
+        node, stream = feeds[r]
+        m = stream[k]
+        pub_odo, pub_obs = pubs[r]
+        before = taken(node)
         if isinstance(m, Odometry):
             pub_odo.publish(pose_stamped_msg("odom", m.stamp, SE2(*m.pose), cov36_2d(m.cov)))
         else:
@@ -142,9 +165,14 @@ def _feed(ros, node, stream: list[Measurement]) -> None:
             cov[:2, :2] = m.cov
             msg = odometry_msg("base_link", child, m.stamp, SE2(*m.point, 0.0), cov36_2d(cov))
             pub_obs.publish(msg)
-        wait_until(lambda before=before: taken() > before, TIMEOUT, f"{ns} taking {m}")
-    ros.node.destroy_publisher(pub_odo)
-    ros.node.destroy_publisher(pub_obs)
+        wait_until(
+            lambda before=before, node=node: taken(node) > before,
+            TIMEOUT,
+            f"/robot{r} taking {m}",
+        )
+    for pub_odo, pub_obs in pubs.values():
+        ros.node.destroy_publisher(pub_odo)
+        ros.node.destroy_publisher(pub_obs)
 
 
 class _Beacons:

@@ -34,6 +34,8 @@ def test_online_cooperative_replay_gives_the_offline_figures(ros_domain, tmp_pat
     offline = json.loads((tmp_path / "offline.json").read_text())
     online = json.loads((tmp_path / "online.json").read_text())
     assert (offline["mode"], online["mode"]) == ("offline", "online")
+    # duplicates are counted, never applied: a sync answer may cross a live batch online
+    online["counts"].pop("duplicates"), offline["counts"].pop("duplicates")
     assert online["counts"] == offline["counts"]
     assert online["counts"]["accepted"]["robot"] > 0  # robot-robot readings crossed over
     a, b = _figures(offline), _figures(online)

@@ -83,6 +83,9 @@ def _node_parameters(fs: FleetStream, robot: int) -> list[Any]:
         "keyframe_period": float(config.keyframe_period),
         "solve_period": float(config.solve_period),
         "reorder_delay": REORDER_DELAY_S,
+        # the feeder paces every robot's stream, none drops out: wait for every robot always
+        # (no rebuild of the map on a robot the load left silent for a while)
+        "silent_after": 0.0,
         "odom_frame": "odom",
         "base_frame": "base_link",
     }

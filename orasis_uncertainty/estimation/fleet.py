@@ -275,6 +275,8 @@ class FleetEstimator:
         self.stale = False
         self.duplicates = 0
         self.rebuilds = 0
+        #: measurements that made the map stale (arrived after later ones were applied)
+        self.late_arrivals = 0
         self._reset_map()
 
     def _reset_map(self) -> None:
@@ -362,9 +364,11 @@ class FleetEstimator:
             robot.covs.insert(i, np.asarray(m.cov, dtype=float).copy())
             if stamp >= self._unplaced.get(r, math.inf):
                 self.stale = True
+                self.late_arrivals += 1
         order = (stamp, _KIND_ORDER[_kind(m)], r, seq)
         if self._last_applied is not None and order < self._last_applied:
             self.stale = True
+            self.late_arrivals += 1
         if not self.stale:
             heapq.heappush(self._pending, (*order, m))
         if apply:
@@ -723,6 +727,7 @@ class FleetEstimator:
             "solves": self.solves,
             "keyframes": {r: len(v.kf_stamps) for r, v in self._robots.items()},
             "pending": len(self._pending),
+            "log_size": self._log_size,
         }
 
 

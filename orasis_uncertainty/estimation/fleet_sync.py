@@ -4,10 +4,11 @@ Each node announces, every announce period, the ids it holds (per robot, inclusi
 ranges; :func:`announcement`). A node that reads an announcement asks its sender for the ids
 it lacks (:meth:`SyncPlanner.wanted`: the announced ranges minus those it holds and those it
 asked for within ``retry`` s, at most ``max_request`` ids); the sender answers with those
-measurements as ordinary batches (:meth:`SyncPlanner.answer`). Every node keeps every
+measurements, each answer one ordinary batch (:meth:`SyncPlanner.answer`). Every node keeps every
 measurement it holds (the estimator's log), so any node can answer for any robot, a robot's
 own earlier measurements included (a node that restarted without its log gets them back).
-A lost request or answer is asked for again after ``retry`` s, at the next announcement.
+Ids are asked for only ``retry`` s after they were first announced (the live batches have had
+that long to arrive), and a lost request or answer is asked for again ``retry`` s later.
 Duplicates are idempotent by id in the estimator, so an answer that crosses a live batch
 counts nothing twice.
 """
@@ -104,17 +105,29 @@ class SyncPlanner:
         self.retry = float(retry)
         self.max_batch = min(int(max_batch), MAX_RECORDS)
         self._asked: dict[int, list[tuple[float, int, int]]] = {}  # robot -> (time, first, last)
+        #: per announcer, its announcements (time, ranges by robot) of the last ``retry`` s
+        #: and the newest one before
+        self._heard: dict[int, list[tuple[float, dict[int, Ranges]]]] = {}
 
     def wanted(self, est: FleetEstimator, announced: SyncMessage, now: float) -> SyncMessage | None:
-        """The request to send to the announcer: the ids it holds that ``est`` lacks and that
-        were not asked for within ``retry`` s of ``now`` [s], at most ``max_request`` (lowest
-        ids first); None if there are none. The ids are noted as asked for at ``now``."""
+        """The request to send to the announcer: the ids it held ``retry`` s before ``now``
+        [s] (its newest announcement at least that old: what it sends live has had that long
+        to arrive) that ``est`` lacks and that were not asked for within ``retry`` s, at most
+        ``max_request`` (lowest ids first); None if there are none. The ids are noted as asked
+        for at ``now``."""
         if announced.kind != "announce" or announced.sender == self.robot:
             return None
-        by_robot: dict[int, Ranges] = {}
+        fresh: dict[int, Ranges] = {}
         for robot, first, last in announced.ranges:
             if robot in est.received_by_robot:  # ids of a robot outside the fleet are ignored
-                by_robot.setdefault(int(robot), []).append((int(first), int(last)))
+                fresh.setdefault(int(robot), []).append((int(first), int(last)))
+        history = self._heard.setdefault(int(announced.sender), [])
+        history.append((now, fresh))
+        old = [k for k, (t, _r) in enumerate(history) if now - t >= self.retry]
+        if not old:
+            return None
+        del history[: old[-1]]
+        by_robot = history[0][1]
         budget = self.max_request
         out: list[tuple[int, int, int]] = []
         for robot in sorted(by_robot):
@@ -135,19 +148,20 @@ class SyncPlanner:
             return None
         return SyncMessage("request", self.robot, int(announced.sender), tuple(out))
 
-    def answer(self, est: FleetEstimator, request: SyncMessage) -> list[bytes]:
-        """The batches that answer a request addressed to this node: the measurements it holds
-        of the ranges asked for (at most ``max_request``), in batches of ``max_batch``
-        records of one robot each; [] for a request to another node."""
+    def answer(self, est: FleetEstimator, request: SyncMessage) -> list[SyncMessage]:
+        """The answers to a request addressed to this node: the measurements it holds of the
+        ranges asked for (at most ``max_request``), in batches of ``max_batch`` records of
+        one robot each; [] for a request to another node."""
         if request.kind != "request" or request.target != self.robot:
             return []
         budget = self.max_request
-        batches: list[bytes] = []
+        batches: list[SyncMessage] = []
         for robot, first, last in request.ranges:
             if budget <= 0 or robot not in est.received_by_robot:
                 continue
             records = est.records(robot, first, min(last, first + budget - 1))
             budget -= len(records)
             for i in range(0, len(records), self.max_batch):
-                batches.append(encode_records(robot, records[i : i + self.max_batch]))
+                batch = encode_records(robot, records[i : i + self.max_batch])
+                batches.append(SyncMessage("answer", self.robot, request.sender, (), batch))
         return batches

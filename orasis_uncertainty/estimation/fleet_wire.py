@@ -290,26 +290,28 @@ SYNC_MAGIC = b"OS"
 SYNC_VERSION = 1
 #: The target of an announcement: every node.
 EVERY_NODE = 0xFFFF
-SYNC_KINDS = ("announce", "request")
+SYNC_KINDS = ("announce", "request", "answer")
 _SYNC_HEADER = struct.Struct("<2sBBHHH")
 _RANGE = struct.Struct("<HII")
 
 
 @dataclass(frozen=True)
 class SyncMessage:
-    """An announcement (``kind`` "announce": the ids ``sender`` holds) or a request (kind
-    "request": the ids ``sender`` asks ``target`` for); ``ranges`` are (robot, first, last)
-    inclusive seq ranges."""
+    """An announcement (``kind`` "announce": the ids ``sender`` holds), a request ("request":
+    the ids ``sender`` asks ``target`` for) or an answer ("answer": ``sender``'s reply to
+    ``target``, ``batch`` the bytes of one batch, :func:`decode_batch`); ``ranges`` are
+    (robot, first, last) inclusive seq ranges (none in an answer)."""
 
     kind: str
     sender: int
     target: int
-    ranges: tuple[tuple[int, int, int], ...]
+    ranges: tuple[tuple[int, int, int], ...] = ()
+    batch: bytes = b""
 
 
 def encode_sync(message: SyncMessage) -> bytes:
-    """The bytes of a sync message (header 10 bytes, 10 bytes per range); WireFormatError if a
-    field does not fit."""
+    """The bytes of a sync message (header 10 bytes, then 10 bytes per range, or an answer's
+    batch); WireFormatError if a field does not fit."""
     if message.kind not in SYNC_KINDS:
         raise WireFormatError("unknown_kind", f"sync kind {message.kind!r} ({SYNC_KINDS})")
     for value in (message.sender, message.target):
@@ -331,12 +333,17 @@ def encode_sync(message: SyncMessage) -> bytes:
         if not (0 <= robot <= _MAX_U16 and 0 <= first <= last <= _MAX_U32):
             raise WireFormatError("bad_range", f"range (robot {robot}, {first} .. {last})")
         parts.append(_RANGE.pack(int(robot), int(first), int(last)))
+    if message.kind == "answer":
+        if message.ranges:
+            raise WireFormatError("bad_count", "an answer holds a batch, not ranges")
+        parts.append(bytes(message.batch))
     return b"".join(parts)
 
 
 def decode_sync(data: bytes | bytearray | memoryview) -> SyncMessage:
     """The sync message of ``data``; WireFormatError (``truncated``, ``trailing_bytes``,
-    ``bad_magic``, ``bad_version``, ``unknown_kind``, ``bad_range``: first after last)."""
+    ``bad_magic``, ``bad_version``, ``unknown_kind``, ``bad_range``: first after last,
+    ``bad_count``: ranges in an answer). An answer's batch is not decoded here."""
     buf = bytes(data)
     if len(buf) < _SYNC_HEADER.size:
         raise WireFormatError("truncated", f"{len(buf)} bytes, shorter than the sync header")
@@ -346,7 +353,11 @@ def decode_sync(data: bytes | bytearray | memoryview) -> SyncMessage:
     if version != SYNC_VERSION:
         raise WireFormatError("bad_version", f"sync version {version}, this reads {SYNC_VERSION}")
     if kind >= len(SYNC_KINDS):
-        raise WireFormatError("unknown_kind", f"sync kind {kind} (0 or 1)")
+        raise WireFormatError("unknown_kind", f"sync kind {kind} (0, 1 or 2)")
+    if SYNC_KINDS[kind] == "answer":
+        if count:
+            raise WireFormatError("bad_count", f"an answer with {count} ranges")
+        return SyncMessage("answer", sender, target, (), buf[_SYNC_HEADER.size :])
     end = _SYNC_HEADER.size + count * _RANGE.size
     if len(buf) < end:
         raise WireFormatError("truncated", f"{count} ranges need {end} bytes, got {len(buf)}")

@@ -20,6 +20,13 @@ FleetEstimator`'s (docs/fleet.md):
   changes nothing; a batch that does not decode and a measurement the estimator refuses are
   refused: counted by reason in /diagnostics and logged at most once per
   ``log_throttle_period`` per reason);
+- syncs on ``sync_topic`` (reliable, volatile): announces every ``announce_period`` the ids
+  it holds, asks the announcer of ids it lacks for them, answers the requests addressed to
+  it (:mod:`~orasis_uncertainty.estimation.fleet_sync`); a robot with no new measurement for
+  ``silent_after`` s is not waited for, and a map made stale by what arrives late is rebuilt
+  from the log ``rebuild_delay`` s after the last late arrival;
+- keeps its measurement log in ``log_file`` (if set): loaded at start (a bad file: exit code
+  2, the file untouched), saved on shutdown and by the ``~/save`` service (std_srvs/Trigger);
 - publishes (reliable) ``beacons`` (nav_msgs/Odometry per landmark, in ``world``, the map of
   each periodic solve, stamped with its stamp) and ``/diagnostics`` every
   ``diagnostics_period``.
@@ -28,6 +35,7 @@ FleetEstimator`'s (docs/fleet.md):
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 import time
 from collections import Counter
@@ -44,23 +52,30 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import UInt8MultiArray
+from std_srvs.srv import Trigger
 
 from orasis_uncertainty.estimation.fleet import (
     WORLD_FRAME,
     FleetConfig,
     FleetEstimator,
     FleetInputError,
+    FleetLogFull,
     LandmarkReading,
     Measurement,
     Odometry,
     RobotReading,
 )
+from orasis_uncertainty.estimation.fleet_log import load_fleet_log, save_fleet_log
 from orasis_uncertainty.estimation.fleet_outbox import FleetOutbox
+from orasis_uncertainty.estimation.fleet_sync import SyncPlanner, announcement
 from orasis_uncertainty.estimation.fleet_wire import (
+    SyncMessage,
     WireFormatError,
     canonical,
     decode_batch,
+    decode_sync,
     encode_batch,
+    encode_sync,
 )
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.models.reading_model import RangeBearingModel
@@ -68,7 +83,7 @@ from orasis_uncertainty.ros import conversions as conv
 from orasis_uncertainty.ros.estimator_outputs import input_qos, reliable_qos
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
-__all__ = ["NODE_NAME", "PARAMETERS", "FleetNode", "fleet_qos", "main"]
+__all__ = ["NODE_NAME", "PARAMETERS", "FleetNode", "fleet_qos", "main", "sync_qos"]
 
 NODE_NAME = "fleet"
 
@@ -95,6 +110,23 @@ PARAMETERS: tuple[tuple[str, Any, str], ...] = (
     ("fleet_history", 2000, "batches kept per robot for late joiners (transient local)"),
     ("batch_period", 0.2, "wall time between this node's batches [s]"),
     ("max_batch", 500, "most measurements per batch"),
+    ("sync_topic", "/fleet/sync", "the shared topic of announcements, sync requests, answers"),
+    ("announce_period", 1.0, "wall time between announcements of the ids held [s]"),
+    ("sync_retry", 2.0, "ids asked for are not asked for again before this [s]"),
+    ("max_sync", 5000, "most ids in one sync request and in its answer"),
+    (
+        "silent_after",
+        10.0,
+        "a robot with no new measurement for this long [s] is not waited for; 0: always",
+    ),
+    ("rebuild_delay", 1.0, "a stale map is rebuilt this long [s] after the last late arrival"),
+    (
+        "join_wait",
+        2.0,
+        "own measurements are numbered from the first announcement heard this long [s] after "
+        "the start (it tells the ids of this robot the others hold), or alone after 10 times it",
+    ),
+    ("log_file", "", "the measurement log: loaded at start if it exists, saved on shutdown"),
     ("diagnostics_period", 1.0, "wall time between /diagnostics messages [s]"),
     ("log_throttle_period", 5.0, "at most one refusal log line per reason per period [s]"),
 )
@@ -107,6 +139,16 @@ def fleet_qos(history: int) -> QoSProfile:
         depth=int(history),
         reliability=ReliabilityPolicy.RELIABLE,
         durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
+
+
+def sync_qos() -> QoSProfile:
+    """QoS of the sync topic: reliable, volatile, keep last 200 messages."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=200,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
     )
 
 
@@ -140,26 +182,41 @@ class FleetNode(Node):
             model = RangeBearingModel(
                 float(p("range_sigma0")), float(p("range_sigma_slope")), float(p("bearing_sigma"))
             )
-        self.fleet = FleetEstimator(
-            FleetConfig(
-                robots=robots,
-                start_poses={r: starts[3 * i : 3 * i + 3] for i, r in enumerate(robots)},
-                start_cov=np.diag(np.asarray(p("start_variances"), dtype=float)),
-                reading_model=model,
-                gate_probability=float(p("gate_probability")),
-                keyframe_period=float(p("keyframe_period")),
-                solve_period=float(p("solve_period")),
-                keep_solved_map=True,
-            )
+        config = FleetConfig(
+            robots=robots,
+            start_poses={r: starts[3 * i : 3 * i + 3] for i, r in enumerate(robots)},
+            start_cov=np.diag(np.asarray(p("start_variances"), dtype=float)),
+            reading_model=model,
+            gate_probability=float(p("gate_probability")),
+            keyframe_period=float(p("keyframe_period")),
+            solve_period=float(p("solve_period")),
+            keep_solved_map=True,
         )
+        self.log_file = str(p("log_file"))
+        self.fleet = self._load_log(config)
         self.outbox = FleetOutbox(float(p("reorder_delay")))
         self.odom_frame = str(p("odom_frame"))
         self.base_frame = str(p("base_frame"))
         self._max_batch = int(p("max_batch"))
         self._throttle = float(p("log_throttle_period"))
-        self._next_seq = 0
+        self._next_seq = self.fleet.next_seq(self.robot)
+        last_own = self.fleet.measurement(self.robot, self._next_seq - 1)
+        if last_own is not None:  # restarted from the log: its stream goes on after that
+            self.outbox.released_until = float(last_own.stamp)
         self._unsent: list[Measurement] = []
-        self._published_solve: float | None = None
+        self._published_solve: tuple[int, float] | None = None
+        self._started = time.monotonic()
+        self._joined = False
+        self._join_wait = float(p("join_wait"))
+        self._heard_announcement = False
+        self._announced_next = 0  # one past the highest id of this robot others announced
+        self._silent_after = float(p("silent_after"))
+        self._rebuild_delay = float(p("rebuild_delay"))
+        self._last_heard = dict.fromkeys(robots, self._started)
+        self._last_late = self._started
+        self.sync = SyncPlanner(
+            self.robot, int(p("max_sync")), float(p("sync_retry")), self._max_batch
+        )
         self.refused: Counter[str] = Counter()
         self.traffic: Counter[str] = Counter()
         self._last_log: dict[str, float] = {}
@@ -174,10 +231,18 @@ class FleetNode(Node):
         topic = str(p("fleet_topic"))
         self._pub_fleet = self.create_publisher(UInt8MultiArray, topic, qos)
         self.create_subscription(UInt8MultiArray, topic, self._guard(self._on_batch), qos)
+        sync_topic = str(p("sync_topic"))
+        self._pub_sync = self.create_publisher(UInt8MultiArray, sync_topic, sync_qos())
+        self.create_subscription(
+            UInt8MultiArray, sync_topic, self._guard(self._on_sync), sync_qos()
+        )
+        self.create_service(Trigger, "~/save", self._on_save)
         self._pub_beacons = self.create_publisher(OdometryMsg, "beacons", reliable_qos(100))
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", reliable_qos(10))
         self.create_timer(float(p("batch_period")), self._guard(lambda: self._send()))
         self.create_timer(float(p("diagnostics_period")), self._publish_diagnostics)
+        self.create_timer(float(p("announce_period")), self._guard(self._announce))
+        self.create_timer(0.1, self._guard(self._housekeeping))
         self.get_logger().info(f"fleet node of robot {self.robot} ready, fleet {list(robots)}")
 
     @property
@@ -188,6 +253,59 @@ class FleetNode(Node):
 
     def param(self, name: str) -> Any:
         return self.get_parameter(name).value
+
+    # -- the log file ----------------------------------------------------------------------
+
+    def _load_log(self, config: FleetConfig) -> FleetEstimator:
+        """The estimator, from ``log_file`` if it exists (ValueError if it is refused or
+        cannot be read: the node does not start, the file is left as it is)."""
+        if not self.log_file:
+            return FleetEstimator(config)
+        tmp = self.log_file + ".tmp"
+        if os.path.isfile(tmp):  # a save cut short: the file itself is the last whole one
+            os.remove(tmp)
+        if not os.path.exists(self.log_file):
+            return FleetEstimator(config)
+        try:
+            est = load_fleet_log(self.log_file, config)
+        except OSError as exc:
+            raise ValueError(f"log_file {self.log_file}: {exc}") from None
+        self.get_logger().info(
+            f"loaded {est.log_size} measurements from {self.log_file} ({est.rebuilds} rebuilds)"
+        )
+        return est
+
+    def save_log(self) -> int:
+        """Write the measurement log to ``log_file``; the bytes written (OSError if it
+        cannot be written, ValueError without a log_file)."""
+        if not self.log_file:
+            raise ValueError("log_file is not set")
+        return save_fleet_log(self.log_file, self.fleet)
+
+    def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        try:
+            size = self.save_log()
+        except (OSError, ValueError) as exc:
+            response.success = False
+            response.message = f"save failed: {exc}"
+            return response
+        response.success = True
+        response.message = f"saved {self.fleet.log_size} measurements ({size} bytes)"
+        return response
+
+    def save_on_shutdown(self) -> bool:
+        """Release the held own inputs into the log and save it (if log_file is set); called
+        after the executor has stopped. False (and one line on stderr) if the save failed."""
+        if not self.log_file:
+            return True
+        self._join()
+        self._release(flush=True, send=False)
+        try:
+            self.save_log()
+        except OSError as exc:
+            print(f"fleet_node: saving {self.log_file} failed: {exc}", file=sys.stderr)
+            return False
+        return True
 
     # -- refusals --------------------------------------------------------------------------
 
@@ -251,23 +369,38 @@ class FleetNode(Node):
     def _own(self, m: Measurement) -> None:
         if not self.outbox.push(m):
             return self._refuse("late", f"stamp {m.stamp} is behind the released stream")
-        self._release(flush=False)
+        if self._joined:
+            self._release(flush=False)
 
-    def _release(self, flush: bool) -> None:
+    def _join(self) -> None:
+        """Start numbering own measurements: after the ids of this robot held here and those
+        the others announced (a node restarted without its whole log goes on after them)."""
+        if self._joined:
+            return
+        self._joined = True
+        self._next_seq = max(self._next_seq, self.fleet.next_seq(self.robot), self._announced_next)
+        self.get_logger().info(f"robot {self.robot} numbers its measurements from {self._next_seq}")
+
+    def _release(self, flush: bool, send: bool = True) -> None:
         """Number the due own measurements, apply the accepted ones, queue them to send."""
+        if not self._joined:
+            return
         for m in self.outbox.release(flush=flush):
             numbered = canonical(dataclasses.replace(m, seq=self._next_seq))
             try:
-                self.fleet.add(numbered)
+                self.fleet.add(numbered, apply=False)
             except FleetInputError as exc:
                 self._refuse("bad_input", str(exc))
                 continue
             self._next_seq += 1
-            self._unsent.append(numbered)
-        self._after_update()
+            if send:
+                self._unsent.append(numbered)
+        self._last_heard[self.robot] = time.monotonic()
+        self._apply()
 
     def flush(self) -> None:
         """Release every held own input and send it now (the end of a run)."""
+        self._join()
         self._release(flush=True)
         self._send()
 
@@ -294,22 +427,110 @@ class FleetNode(Node):
             return
         self.traffic["batches_received"] += 1
         self.traffic["bytes_received"] += len(data)
+        self._ingest(sender, measurements)
+
+    def _ingest(self, sender: int, measurements: Sequence[Measurement]) -> None:
+        """Give decoded measurements to the estimator, then apply what is due."""
+        late = self.fleet.late_arrivals
+        now = time.monotonic()
+        heard = set()
         for m in measurements:
             try:
-                self.fleet.add(m)
+                if self.fleet.add(m, apply=False):
+                    heard.add(int(m.robot))
+            except FleetLogFull as exc:
+                self._refuse("log_full", str(exc))
             except FleetInputError as exc:
                 self._refuse("bad_measurement", f"robot {sender}: {exc}")
+        for r in heard:
+            self._last_heard[r] = now
+        back = heard - self.fleet.waiting
+        if back and self._silent_after > 0:  # a silent robot is back: wait for it again
+            self.fleet.set_waiting(self.fleet.waiting | back)
+        if self.fleet.late_arrivals != late:
+            self._last_late = now
+        self._apply()
+
+    def _apply(self) -> None:
+        """Apply what the watermark allows (a stale map waits for its rebuild)."""
+        self.fleet.apply_due(rebuild=False)
         self._after_update()
+
+    # -- sync ------------------------------------------------------------------------------
+
+    def _publish_sync(self, message: SyncMessage) -> None:
+        msg = UInt8MultiArray()
+        msg.data = encode_sync(message)
+        self._pub_sync.publish(msg)
+        self.traffic[f"sync_{message.kind}s_sent"] += 1
+        self.traffic["sync_bytes_sent"] += len(msg.data)
+
+    def _announce(self) -> None:
+        self._publish_sync(announcement(self.fleet, self.robot))
+
+    def _on_sync(self, msg: UInt8MultiArray) -> None:
+        data = bytes(msg.data)
+        try:
+            message = decode_sync(data)
+            if message.kind == "answer":
+                if message.sender == self.robot:
+                    return  # our own answer coming back
+                sender, measurements = decode_batch(message.batch)
+        except WireFormatError as exc:
+            self.traffic["sync_refused"] += 1
+            return self._refuse(f"sync_{exc.reason}", exc.detail)
+        if message.sender == self.robot:
+            return  # our own announcement or request
+        self.traffic["sync_bytes_received"] += len(data)
+        if message.kind == "answer":
+            self.traffic["sync_answers_received"] += 1
+            return self._ingest(sender, measurements)
+        if message.kind == "announce":
+            self._heard_announcement = True
+            for robot, _first, last in message.ranges:
+                if robot == self.robot:
+                    self._announced_next = max(self._announced_next, last + 1)
+            request = self.sync.wanted(self.fleet, message, time.monotonic())
+            if request is not None:
+                self._publish_sync(request)
+            return
+        for answer in self.sync.answer(self.fleet, message):
+            self._publish_sync(answer)
+
+    def _housekeeping(self) -> None:
+        """Join (see join_wait); leave silent robots out of the watermark; rebuild a stale
+        map rebuild_delay after the last late arrival."""
+        now = time.monotonic()
+        waited = now - self._started
+        if not self._joined and (
+            (waited >= self._join_wait and self._heard_announcement)
+            or waited >= 10.0 * self._join_wait
+        ):
+            self._join()
+            self._release(flush=False)
+        if self._silent_after > 0:
+            waiting = {self.robot} | {
+                r for r, t in self._last_heard.items() if now - t < self._silent_after
+            }
+            if waiting != set(self.fleet.waiting):
+                gone = sorted(set(self.fleet.waiting) - waiting)
+                if gone:
+                    self.get_logger().info(f"not waiting for silent robots {gone}")
+                self.fleet.set_waiting(waiting)
+                self._apply()
+        if self.fleet.stale and now - self._last_late >= self._rebuild_delay:
+            self.fleet.rebuild()
+            self._after_update()
 
     # -- outputs ---------------------------------------------------------------------------
 
     def _after_update(self) -> None:
         """Publish the map of a periodic solve not published yet."""
         solved = self.fleet.solved_map
-        if solved is None or solved[0] == self._published_solve:
+        if solved is None or (self.fleet.rebuilds, solved[0]) == self._published_solve:
             return
         stamp, names, means, cov = solved
-        self._published_solve = stamp
+        self._published_solve = (self.fleet.rebuilds, stamp)
         for k, name in enumerate(names):
             info = np.zeros((3, 3))
             info[:2, :2] = np.linalg.inv(cov[k])
@@ -331,6 +552,11 @@ class FleetNode(Node):
         values["pending"] = str(counts["pending"])
         values["held"] = str(len(self.outbox))
         values["next_seq"] = str(self._next_seq)
+        values["log_size"] = str(self.fleet.log_size)
+        values["rebuilds"] = str(self.fleet.rebuilds)
+        values["late_arrivals"] = str(self.fleet.late_arrivals)
+        values["stale"] = str(self.fleet.stale).lower()
+        values["waiting_for"] = ",".join(str(r) for r in sorted(self.fleet.waiting))
         values["landmarks"] = str(len(self.fleet.landmarks))
         return values
 
@@ -348,7 +574,8 @@ class FleetNode(Node):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    """Run one fleet node until SIGINT/SIGTERM (exit 0); 2 for bad parameters."""
+    """Run one fleet node until SIGINT/SIGTERM (exit 0; 1 if saving the log failed); 2 for
+    bad parameters or a refused log file."""
     argv = list(args) if args is not None else list(sys.argv)
     if "-h" in argv or "--help" in argv:
         print(__doc__)
@@ -370,6 +597,8 @@ def main(args: Sequence[str] | None = None) -> int:
         code = 2
     finally:
         if node is not None:
+            if not node.save_on_shutdown():
+                code = 1
             node.destroy_node()
         rclpy.try_shutdown()
     return code

@@ -1,0 +1,180 @@
+"""Fleet node faults over DDS, launchless, in one ROS domain: a robot's node drops out mid-run
+(its transient-local history goes with it), the others' map goes on without it, it restarts
+from its log file and rejoins, gets its own measurements that the file lacks back from the
+others by sync, and every node ends with the offline map of all measurements; a bad log file
+stops the node with exit code 2 and is left as it is.
+
+Inputs are published one message at a time, each waited for; every wait has a deadline.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+from test_fleet_node import ROBOTS, TIMEOUT, _config, _feed, _feed_together, _node, _own_stream
+
+from orasis_uncertainty.estimation.fleet import FleetEstimator
+from ros_harness import wait_until
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+FAULT_PARAMS = {
+    "silent_after": 3.0,
+    "rebuild_delay": 0.3,
+    "announce_period": 0.3,
+    "sync_retry": 1.0,
+    "join_wait": 0.5,
+}
+
+
+def _in_node(node, fn, timeout: float = TIMEOUT):
+    """Run ``fn`` in the node's own executor thread (serialized with its callbacks)."""
+    done = threading.Event()
+    box: dict = {}
+
+    def run() -> None:
+        timer.cancel()
+        if done.is_set():
+            return
+        try:
+            box["value"] = fn()
+        except BaseException as exc:  # re-raised in the test thread
+            box["error"] = exc
+        done.set()
+
+    timer = node.create_timer(0.001, run)
+    if not done.wait(timeout):
+        raise TimeoutError(f"timed out after {timeout} s waiting for {fn} in {node}")
+    node.destroy_timer(timer)
+    if "error" in box:
+        raise box["error"]
+    return box.get("value")
+
+
+class _Spun:
+    """A node spun by an executor of its own in a thread, so that it can go away mid-test
+    (:meth:`drop`: its executor stops, then the node is destroyed, its writers and their
+    transient-local history with it)."""
+
+    def __init__(self, ros, node) -> None:
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.node = node
+        self.executor = SingleThreadedExecutor(context=ros.context)
+        self.executor.add_node(node)
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self) -> None:
+        from rclpy.executors import ExternalShutdownException
+
+        with contextlib.suppress(ExternalShutdownException):
+            self.executor.spin()
+
+    def drop(self) -> None:
+        self.executor.shutdown(timeout_sec=5.0)
+        self.thread.join(timeout=10.0)
+        assert not self.thread.is_alive()
+        self.node.destroy_node()
+
+
+def _before(stream, t):
+    return [m for m in stream if m.stamp < t]
+
+
+def _between(stream, t0, t1):
+    return [m for m in stream if t0 <= m.stamp < t1]
+
+
+def test_a_robot_drops_out_restarts_from_its_log_file_and_rejoins(ros, tmp_path):
+    streams = {r: _own_stream(r) for r in ROBOTS}
+    offline = FleetEstimator(_config())
+    for r in ROBOTS:
+        for m in streams[r]:
+            offline.add(m)
+    names, means, cov = offline.landmark_map()
+    log = tmp_path / "robot2.log"
+    n2 = len(streams[2])
+    saved, dropped = n2 // 3, n2 // 2
+    nodes = {r: _node(ros, r, **FAULT_PARAMS) for r in (1, 3)}
+    first_run = _Spun(ros, _node(ros, 2, spin=False, log_file=str(log), **FAULT_PARAMS))
+    nodes[2] = first_run.node
+    t_saved, t_dropped = streams[2][saved].stamp, streams[2][dropped].stamp
+    saved, dropped = len(_before(streams[2], t_saved)), len(_before(streams[2], t_dropped))
+    _feed_together(ros, {r: (nodes[r], _before(streams[r], t_saved)) for r in ROBOTS})
+    _in_node(nodes[2], lambda: (nodes[2].flush(), nodes[2].save_log()))
+    _feed_together(ros, {r: (nodes[r], _between(streams[r], t_saved, t_dropped)) for r in ROBOTS})
+    _in_node(nodes[2], nodes[2].flush)
+    for r in (1, 3):
+        wait_until(
+            lambda r=r: nodes[r].fleet.received_by_robot[2] == dropped,
+            TIMEOUT,
+            f"robot {r}'s node holding robot 2's first {dropped} measurements",
+        )
+    nodes.pop(2)
+    first_run.drop()
+    solves = nodes[1].fleet.solves
+    _feed_together(ros, {r: (nodes[r], _between(streams[r], t_dropped, 1e9)) for r in (1, 3)})
+    wait_until(
+        lambda: nodes[1].fleet.solves > solves and 2 not in nodes[1].fleet.waiting,
+        TIMEOUT,
+        "robot 1's map going on without robot 2",
+    )
+    # the restart: the file holds robot 2's first `saved` measurements, the others the rest
+    nodes[2] = _node(ros, 2, log_file=str(log), **FAULT_PARAMS)
+    assert nodes[2].fleet.held_ranges(2) == [(0, saved - 1)]
+    _feed(ros, nodes[2], streams[2][dropped:])  # the same as its stamps from t_dropped on
+    for node in nodes.values():
+        _in_node(node, node.flush)
+    assert nodes[2].next_seq == n2  # numbered on after the ids the others held
+
+    def complete() -> bool:
+        return all(
+            node.fleet.received_by_robot[r] == len(streams[r]) and not node.fleet.stale
+            for node in nodes.values()
+            for r in ROBOTS
+        )
+
+    try:
+        wait_until(complete, TIMEOUT, "every node holding every measurement, its map rebuilt")
+    except TimeoutError as exc:
+        state = {r: (n.fleet.received_by_robot, n.fleet.stale) for r, n in nodes.items()}
+        raise TimeoutError(f"{exc}; (held, stale) per node: {state}") from None
+    for r, node in nodes.items():
+        got_names, got_means, got_cov = _in_node(node, node.fleet.landmark_map)
+        assert got_names == names, r
+        np.testing.assert_allclose(got_means, means, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got_cov, cov, rtol=1e-9, atol=1e-15)
+        assert not {k for k in node.refused if k != "unknown_frame"}, (r, node.refused)
+    assert nodes[1].fleet.rebuilds >= 1  # robot 2's return made its map stale
+    assert nodes[2].fleet.received_by_robot[2] == n2  # its own measurements came back
+
+
+def test_a_bad_log_file_stops_the_node_with_exit_code_2_and_is_left_untouched(ros, tmp_path):
+    bad = tmp_path / "bad.log"
+    raw = b"OFLOG\x01\x01\x00\x01\x00" + b"not a batch"
+    bad.write_bytes(raw)
+    command = [
+        sys.executable,
+        "-m",
+        "orasis_uncertainty.ros.fleet_node",
+        "--ros-args",
+        "-p",
+        "robot:=1",
+        "-p",
+        "robots:=[1]",
+        "-p",
+        "start_poses:=[0.0, 0.0, 0.0]",
+        "-p",
+        f"log_file:={bad}",
+    ]
+    done = subprocess.run(command, env=ros.env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert f"fleet log {bad}" in done.stderr
+    assert "Traceback" not in done.stderr
+    assert bad.read_bytes() == raw
