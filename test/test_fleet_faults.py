@@ -358,3 +358,37 @@ def _log_with(est: FleetEstimator, extra) -> bytes:
 
     batch = encode_batch(extra.robot, [extra])
     return log_bytes(est) + struct.pack("<I", len(batch)) + batch
+
+
+def test_the_decoded_odometry_is_bounded_behind_the_application_front():
+    """Only the odometry from the last message at or before the last applied stamp on is
+    kept decoded (dropped in chunks of 256 messages; the rest is in the log), the trajectory
+    is read from the log, and a late arrival older than what was dropped still rebuilds to
+    the same map."""
+    from orasis_uncertainty.simulation.fleet_scene import FleetSceneConfig, simulate_fleet
+
+    scene = simulate_fleet(FleetSceneConfig(duration=45.0, landmarks=3))
+    config = scene.fleet_config(ROBOTS, solve_period=30.0)
+    ms = scene.measurements
+    whole = FleetEstimator(config)
+    for m in ms:
+        whole.add(m)
+    odometry = sum(isinstance(m, Odometry) and m.robot == 1 for m in ms)
+    kept = whole.decoded_odometry(1)
+    assert kept < 256 + 20 < odometry  # 451 messages of robot 1, the front near the end
+    held = [m for m in ms if not (m.robot == 3 and 100 <= m.seq < 110)]
+    late = FleetEstimator(config)
+    for m in held:
+        late.add(m)
+    late.flush()  # everything applied: robot 3's gap is far behind the front
+    for m in ms:
+        if m.robot == 3 and 100 <= m.seq < 110:
+            late.add(m)
+    assert late.rebuilds == 1
+    for r in ROBOTS:
+        for a, b in zip(whole.trajectory(r), late.trajectory(r), strict=True):
+            np.testing.assert_array_equal(a, b)
+    a, b = whole.landmark_map(), late.landmark_map()
+    assert a[0] == b[0]
+    np.testing.assert_array_equal(a[1], b[1])
+    np.testing.assert_array_equal(a[2], b[2])

@@ -107,7 +107,11 @@ def test_a_robot_drops_out_restarts_from_its_log_file_and_rejoins(ros, tmp_path)
     t_saved, t_dropped = streams[2][saved].stamp, streams[2][dropped].stamp
     saved, dropped = len(_before(streams[2], t_saved)), len(_before(streams[2], t_dropped))
     _feed_together(ros, {r: (nodes[r], _before(streams[r], t_saved)) for r in ROBOTS})
-    _in_node(nodes[2], lambda: (nodes[2].flush(), nodes[2].save_log()))
+    from std_srvs.srv import Trigger
+
+    _in_node(nodes[2], nodes[2].flush)
+    reply = ros.call_service(Trigger, "/robot2/fleet/save", timeout=TIMEOUT)
+    assert reply.success, reply.message
     _feed_together(ros, {r: (nodes[r], _between(streams[r], t_saved, t_dropped)) for r in ROBOTS})
     _in_node(nodes[2], nodes[2].flush)
     for r in (1, 3):

@@ -53,7 +53,9 @@ rebuild` then rebuilds the store from the log, applying it in order up to the wa
 reading left unplaced because its robot's odometry did not reach it yet marks the map stale
 when that odometry comes). The rebuilt map is the map of one estimator fed the whole log in
 order, bit for bit, whatever the arrival order: the same map on every node that holds the same
-log. A rebuild costs a replay of the whole log (the offline run's work).
+log. A rebuild costs a replay of the whole log (the offline run's work). A robot's odometry is
+kept decoded only from its last message at or before the last applied stamp on (dropped in
+chunks of 256 messages); the rest is read from the log (the trajectory, a rebuild).
 
 Bad input (a non-finite value, an unknown robot, a bad covariance, a conflicting reuse of an
 id) raises :class:`FleetInputError` (a ValueError) naming the problem; the estimator is then
@@ -66,6 +68,7 @@ from __future__ import annotations
 import bisect
 import heapq
 import math
+from array import array
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -78,7 +81,12 @@ from orasis_uncertainty.estimation.fleet_measurements import (
     Odometry,
     RobotReading,
 )
-from orasis_uncertainty.estimation.fleet_wire import decode_record, encode_record, record_head
+from orasis_uncertainty.estimation.fleet_wire import (
+    decode_record,
+    encode_record,
+    odometry_poses,
+    record_head,
+)
 from orasis_uncertainty.geometry import se2 as g
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.mapping.sparse_store import SparseTransformStore
@@ -222,10 +230,19 @@ def _point_relation(point: np.ndarray, cov: np.ndarray) -> UncertainTransform:
     return UncertainTransform.from_information(SE2(float(point[0]), float(point[1]), 0.0), info)
 
 
+#: Odometry messages of a robot before the application front, at least, before they are
+#: dropped from its decoded odometry (they stay in the log).
+_PRUNE_CHUNK = 256
+
+
 @dataclass
 class _Robot:
-    """One robot's received odometry (sorted by stamp) and its keyframes."""
+    """One robot's received odometry from the application front on (sorted by stamp; the
+    rest is in the log), the stamps of all of it, and its keyframes."""
 
+    #: every odometry stamp received, sorted (8 bytes each: the check for a second message
+    #: at one stamp)
+    all_stamps: array = field(default_factory=lambda: array("d"))
     stamps: list[float] = field(default_factory=list)
     poses: list[np.ndarray] = field(default_factory=list)
     covs: list[np.ndarray] = field(default_factory=list)
@@ -235,6 +252,16 @@ class _Robot:
     # prediction base: (world pose of a keyframe at the last solve, its odometry pose)
     predicted_world: np.ndarray | None = None
     predicted_odom: np.ndarray | None = None
+    #: odometry before the front was dropped from ``stamps``
+    pruned: bool = False
+
+    def prune(self, front: float) -> None:
+        """Drop the odometry before the last message at or before ``front`` (the stamp of
+        the last measurement applied: nothing is placed before it any more), in chunks."""
+        i = bisect.bisect_right(self.stamps, front) - 1
+        if i >= _PRUNE_CHUNK:
+            del self.stamps[:i], self.poses[:i], self.covs[:i]
+            self.pruned = True
 
     def reset_keyframes(self) -> None:
         """Forget the keyframes and predictions (the odometry stays)."""
@@ -350,8 +377,8 @@ class FleetEstimator:
                 )
         robot = self._robots[r]
         if isinstance(m, Odometry):
-            i = bisect.bisect_left(robot.stamps, stamp)
-            if i < len(robot.stamps) and robot.stamps[i] == stamp:
+            k = bisect.bisect_left(robot.all_stamps, stamp)
+            if k < len(robot.all_stamps) and robot.all_stamps[k] == stamp:
                 raise FleetInputError(f"odometry of robot {r}: a second message at stamp {stamp}")
         if self._log_size >= self.config.max_log:
             raise FleetLogFull(f"the measurement log holds max_log = {self.config.max_log}")
@@ -359,9 +386,12 @@ class FleetEstimator:
         self._log_size += 1
         self._advance_prefix(r, seq)
         if isinstance(m, Odometry):
-            robot.stamps.insert(i, stamp)
-            robot.poses.insert(i, np.asarray(m.pose, dtype=float).copy())
-            robot.covs.insert(i, np.asarray(m.cov, dtype=float).copy())
+            robot.all_stamps.insert(k, stamp)
+            if not robot.pruned or stamp > robot.stamps[0]:  # else older than the front: stale
+                i = bisect.bisect_left(robot.stamps, stamp)
+                robot.stamps.insert(i, stamp)
+                robot.poses.insert(i, np.asarray(m.pose, dtype=float).copy())
+                robot.covs.insert(i, np.asarray(m.cov, dtype=float).copy())
             if stamp >= self._unplaced.get(r, math.inf):
                 self.stale = True
                 self.late_arrivals += 1
@@ -413,9 +443,18 @@ class FleetEstimator:
         self._reset_map()
         pending = []
         for r, log in self._log.items():
+            odometry = []
             for seq, record in log.items():
                 m = decode_record(record, r)
                 pending.append((float(m.stamp), _KIND_ORDER[_kind(m)], r, seq, m))
+                if isinstance(m, Odometry):
+                    odometry.append(m)
+            odometry.sort(key=lambda o: o.stamp)
+            robot = self._robots[r]
+            robot.stamps = [float(o.stamp) for o in odometry]
+            robot.poses = [np.asarray(o.pose, dtype=float) for o in odometry]
+            robot.covs = [np.asarray(o.cov, dtype=float) for o in odometry]
+            robot.pruned = False
         heapq.heapify(pending)
         self._pending = pending
         self.stale = False
@@ -443,6 +482,10 @@ class FleetEstimator:
     def received_by_robot(self) -> dict[int, int]:
         """Distinct measurement ids held per robot (duplicates and refusals not counted)."""
         return {r: len(log) for r, log in self._log.items()}
+
+    def decoded_odometry(self, robot: int) -> int:
+        """Odometry messages of ``robot`` kept decoded (from the application front on)."""
+        return len(self._robots[int(robot)].stamps)
 
     @property
     def log_size(self) -> int:
@@ -535,6 +578,9 @@ class FleetEstimator:
             elif stamp >= self._next_solve:
                 self._next_solve = stamp + self.config.solve_period
                 self._solve(stamp)
+        if self._last_applied is not None:
+            for state in self._robots.values():
+                state.prune(self._last_applied[0])
 
     def _unplaced_reading(self, r: int, t: float, reader: int) -> None:
         """A reading of ``reader`` at ``t`` cannot be placed: robot r's odometry does not
@@ -707,12 +753,16 @@ class FleetEstimator:
         keyframe on: the latest keyframe at or before the stamp, moved by the odometry since."""
         kf_t, kf_pose = self.keyframes(robot)
         r = self._robots[int(robot)]
-        stamps = np.asarray(r.stamps)
         if kf_t.size == 0:
             return np.zeros(0), np.zeros((0, 3))
+        stamps, odom = odometry_poses(
+            [rec for rec in self._log[int(robot)].values() if rec[0] == 0]  # kind 0: odometry
+        )
+        order = np.argsort(stamps, kind="stable")
+        stamps, odom = stamps[order], odom[order]
         keep = stamps >= kf_t[0]
         stamps = stamps[keep]
-        odom = np.asarray(r.poses)[keep]
+        odom = odom[keep]
         k = np.searchsorted(kf_t, stamps, side="right") - 1
         kf_odom = np.asarray(r.kf_poses)[k]
         poses = g.compose(kf_pose[k], g.compose(g.inverse(kf_odom), odom))

@@ -74,6 +74,7 @@ __all__ = [
     "encode_record",
     "encode_records",
     "encode_sync",
+    "odometry_poses",
     "record_head",
     "record_size",
 ]
@@ -159,6 +160,18 @@ def record_head(record: bytes) -> tuple[int, int, float]:
     """(kind, seq, stamp) of a record written by :func:`encode_record` (not checked)."""
     kind, seq, stamp = _RECORD.unpack_from(record, 0)
     return int(kind), int(seq), float(stamp)
+
+
+_ODOMETRY_DTYPE = np.dtype([("kind", "u1"), ("seq", "<u4"), ("stamp", "<f8"), ("values", "<f8", 9)])
+
+
+def odometry_poses(records: Sequence[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps (N,), poses (N, 3)) of odometry records (each from :func:`encode_record`), in
+    the order given. Cost: one pass over the bytes."""
+    if not records:
+        return np.zeros(0), np.zeros((0, 3))
+    rows = np.frombuffer(b"".join(records), dtype=_ODOMETRY_DTYPE)
+    return rows["stamp"].astype(float), rows["values"][:, :3].astype(float)
 
 
 def encode_batch(robot: int, measurements: Sequence[Measurement]) -> bytes:
