@@ -473,7 +473,7 @@ def in_process_keyframes(args) -> dict[str, float]:
     cfg = EstimatorConfig(max_observation_rate=1e5, max_odometry_rate=1e5, rate_burst=1.0, **store)
     est = Estimator(cfg)
     switch = sys.getswitchinterval()
-    if cfg.window_resolve == "background":  # as the node does
+    if getattr(cfg, "window_resolve", "inline") == "background":  # as the node does
         from orasis_uncertainty.ros.estimator_node import BACKGROUND_SWITCH_INTERVAL
 
         sys.setswitchinterval(BACKGROUND_SWITCH_INTERVAL)
@@ -513,7 +513,8 @@ def in_process_keyframes(args) -> dict[str, float]:
         est.odometry(odom, stamp)
         t_odom.append(time.thread_time() - t0)
         w_odom.append(time.perf_counter() - w0)
-    est.store.settle()
+    if (settle := getattr(est.store, "settle", None)) is not None:  # (an older store: none)
+        settle()
     cpu_all = time.process_time() - cpu0
     sys.setswitchinterval(switch)
     odo = np.array(t_odom[1:]) * 1e3  # the first keyframe seeds the window
@@ -605,6 +606,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.relay:
         return relay_main(args.relay)
+    from orasis_uncertainty.blas import bound_blas_threads
+
+    bound_blas_threads()  # as the estimator executable does: the in-process costs are its
     for d in range(args.domain, args.domain + len(PEERS)):
         _lock_domain(d)
     os.environ.update(node_env(args.domain))
