@@ -102,6 +102,8 @@ def _store_params(args) -> dict[str, int | str]:
         out["window_resolve_iterations"] = args.window_resolve_iterations
     if args.window_resolve is not None:
         out["window_resolve"] = args.window_resolve
+    if args.window_resolve_every is not None:
+        out["window_resolve_every"] = args.window_resolve_every
     return out
 
 
@@ -470,6 +472,8 @@ def in_process_keyframes(args) -> dict[str, float]:
         store["window_resolve_iterations"] = args.window_resolve_iterations or None
     if args.window_resolve is not None:
         store["window_resolve"] = args.window_resolve
+    if args.window_resolve_every is not None:
+        store["window_resolve_every"] = args.window_resolve_every
     cfg = EstimatorConfig(max_observation_rate=1e5, max_odometry_rate=1e5, rate_burst=1.0, **store)
     est = Estimator(cfg)
     switch = sys.getswitchinterval()
@@ -595,6 +599,12 @@ def main(argv: list[str] | None = None) -> int:
         choices=("inline", "deferred", "background"),
         default=None,
         help="the estimator's window_resolve (default: config/estimator.yaml's)",
+    )
+    ap.add_argument(
+        "--window-resolve-every",
+        type=int,
+        default=None,
+        help="the estimator's window_resolve_every (default: config/estimator.yaml's)",
     )
     ap.add_argument(
         "--window-resolve-iterations",

@@ -31,13 +31,19 @@ def _point(x: float, y: float, var: float = 0.05**2) -> UncertainTransform:
     return UncertainTransform.from_information(SE2(x, y, 0.0), info)
 
 
-def _run(mode: str, steps: int = 26, seed: int = 3, check_every: bool = True):
+def _run(mode: str, steps: int = 26, seed: int = 3, check_every: bool = True, every: int = 1):
     """A robot on a circle seeing five beacons (three position-only, two full poses) from
     every pose, window 6 (so the window closes four times), one Gauss-Newton step per
-    keyframe. Returns the store and every answer given on the way."""
+    keyframe (or every ``every`` keyframes). Returns the store and every answer given on the
+    way."""
     rng = np.random.default_rng(seed)
     store = TransformStore(
-        dim=2, auto_solve=False, window=6, window_resolve_iterations=1, window_resolve=mode
+        dim=2,
+        auto_solve=False,
+        window=6,
+        window_resolve_iterations=1,
+        window_resolve=mode,
+        resolve_every=every,
     )
     store.add_relation("odom", "base", UncertainTransform(SE2(0.0, 0.0, 0.0), C_ODO))
     pose = np.zeros(3)
@@ -66,9 +72,10 @@ def _cov(ut: UncertainTransform) -> np.ndarray:
     return np.asarray(ut.cov if not ut.is_partial else ut.information, dtype=float).ravel()
 
 
-def test_background_is_bitwise_the_deferred_schedule():
-    deferred, a_def = _run("deferred")
-    background, a_bg = _run("background")
+@pytest.mark.parametrize("every", [1, 4])
+def test_background_is_bitwise_the_deferred_schedule(every):
+    deferred, a_def = _run("deferred", every=every)
+    background, a_bg = _run("background", every=every)
     assert np.array_equal(a_def, a_bg)
     assert states_equal(store_state(deferred), store_state(background))
 
@@ -125,3 +132,6 @@ def test_window_resolve_is_checked_and_fixed_at_start():
     assert est.store.window_resolve == "background"
     with pytest.raises(ValueError, match="window_resolve"):
         est.set_config(window_resolve="inline")
+    with pytest.raises(ValueError, match="window_resolve_every"):
+        Estimator(EstimatorConfig(window_resolve_every=0))
+    assert Estimator(EstimatorConfig(window_resolve_every=3)).store.resolve_every == 3

@@ -77,7 +77,10 @@ class EstimatorConfig:
     odometry call that makes the keyframe), ``"deferred"`` (on a copy, handed over with the
     observations since replayed onto it at the next odometry) or ``"background"`` (the same
     on a worker thread, so that observations are not held up by the re-solve; bitwise the
-    same answers as ``"deferred"``, whatever the timing).
+    same answers as ``"deferred"``, whatever the timing). ``window_resolve_every``: the
+    store's ``resolve_every``, keyframes between two re-solves of the open window (default
+    1: at every keyframe); in the deferred modes a re-solve is handed over when the next one
+    is launched, so it has that many odometry periods to run.
 
     Time policy and limits (:mod:`.estimator` docstring): ``time_jump_threshold`` [s],
     ``time_jump_evidence``
@@ -122,6 +125,7 @@ class EstimatorConfig:
     window: int = 50
     window_resolve_iterations: int | None = 1
     window_resolve: str = "inline"
+    window_resolve_every: int = 1
     recovery: bool = True
     recovery_probability: float = 0.997
     recovery_span: float = 5.0
@@ -167,6 +171,9 @@ class EstimatorConfig:
         k = self.window_resolve_iterations
         if k is not None and (not isinstance(k, int) or isinstance(k, bool) or k < 1):
             raise ValueError(f"window_resolve_iterations: must be an int >= 1 or None, got {k!r}")
+        e = self.window_resolve_every
+        if not isinstance(e, int) or isinstance(e, bool) or e < 1:
+            raise ValueError(f"window_resolve_every: must be an int >= 1, got {e!r}")
         if self.window_resolve not in WINDOW_RESOLVE_MODES:
             raise ValueError(
                 f"window_resolve: must be one of {', '.join(WINDOW_RESOLVE_MODES)}, "

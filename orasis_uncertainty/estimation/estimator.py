@@ -161,6 +161,7 @@ class Estimator(TimePolicy, Recovery):
                 auto_solve=False,
                 window=self.config.window,
                 window_resolve_iterations=self.config.window_resolve_iterations,
+                resolve_every=self.config.window_resolve_every,
             )
         store.window_resolve = self.config.window_resolve  # not saved with a map file
         self.store = store
@@ -201,13 +202,14 @@ class Estimator(TimePolicy, Recovery):
     def set_config(self, **changes) -> None:
         """Change settings at run time (validated first; the store is kept).
 
-        Frames, ``dim``, ``window``, ``window_resolve_iterations`` and ``window_resolve`` (the
-        store is built with them) cannot change without a reset (ValueError).
+        Frames, ``dim``, ``window``, ``window_resolve_iterations``, ``window_resolve`` and
+        ``window_resolve_every`` (the store is built with them) cannot change without a reset
+        (ValueError).
         """
         new = replace(self.config, **changes)
         new.validate()
         fixed = ("dim", "base_frame", "odom_frame", "window", "window_resolve_iterations")
-        for name in (*fixed, "window_resolve"):
+        for name in (*fixed, "window_resolve", "window_resolve_every"):
             if getattr(new, name) != getattr(self.config, name):
                 raise ValueError(f"{name}: cannot change at run time (reset the estimator)")
         self.config = new

@@ -6,9 +6,12 @@ Why: one Gauss-Newton re-solve of a sliding window costs O((frames + window)^3) 
 at 100 beacons) and blocked every observation queued behind the odometry message that made
 the keyframe. Deferred, the component keeps answering from its filter state (every update
 merged at once, as between re-solves) while the re-solve runs; at the join (the store's next
-odometry step, or anything that needs more than the filter updates: a marginalization, a
+re-solve, or anything that needs more than the filter updates: a marginalization, a
 join of components, a change of gauge, a snapshot, a copy) the component takes the solved
-copy with every update since replayed on it, in the same order.
+copy with every update since replayed on it, in the same order. The store joins at the
+next launch of a re-solve (``resolve_every`` keyframes later) or at the window's close, so a
+worker has that many odometry periods for the solve and the replay; a deferred close is
+finished (its keyframes marginalized) at the next ``advance``.
 
 Determinism: the result is the solve of the state at the launch followed by the recorded
 updates in order, whoever runs which part: the worker replays the updates recorded so far

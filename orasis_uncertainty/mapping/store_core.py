@@ -50,10 +50,10 @@ __all__ = [
 ODOMETRY_SOURCE = "odometry"
 
 #: Where the sliding window's re-solves run: ``inline`` (in the call that makes the keyframe),
-#: ``deferred`` (solved at once on a copy, handed over at the next ``advance``: the
-#: updates in between are replayed onto it) or ``background`` (the same, the solve and the
-#: replay on a worker thread; bitwise the same answers as ``deferred``). See
-#: ``component_deferred``.
+#: ``deferred`` (solved at once on a copy, handed over when the next re-solve is launched,
+#: ``resolve_every`` keyframes later, or the window closes: the updates and moves in between
+#: are replayed onto it) or ``background`` (the same, the solve and the replay on a worker
+#: thread; bitwise the same answers as ``deferred``). See ``component_deferred``.
 WINDOW_RESOLVE_MODES = ("inline", "deferred", "background")
 
 #: Name prefix of the sliding window's hidden keyframes (a NUL cannot occur in ROS names).

@@ -44,7 +44,8 @@ class StoreWindow(StoreFusion):
         _dim, M, kind, info = self._parse_relation(motion, "motion")
         if kind != "full":
             raise ValueError("motion: must have a full-rank covariance")
-        self.settle()  # the join point of a deferred re-solve (window_resolve)
+        if self._closing:  # a deferred window close is finished at the next move
+            self.settle()
         if keep_as is not None:
             check_name("keep_as", keep_as)
             if keep_as in self._names:
@@ -129,6 +130,7 @@ class StoreWindow(StoreFusion):
         if len(comps) != 1:
             return False
         (comp,) = comps.values()
+        comp.settle()
         if comp.unknown_blocks:  # capped re-solves left them: the closing solve fills them
             comp.dirty = True
         self._defer_solve(comp)

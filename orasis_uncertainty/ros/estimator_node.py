@@ -403,6 +403,7 @@ class EstimatorNode(EstimatorOutputs):
             window=int(self.param("window")),
             window_resolve_iterations=int(self.param("window_resolve_iterations")) or None,
             window_resolve=str(self.param("window_resolve")),
+            window_resolve_every=int(self.param("window_resolve_every")),
             recovery=bool(get("recovery")),
             recovery_probability=float(get("recovery_probability")),
             recovery_span=float(get("recovery_span")),

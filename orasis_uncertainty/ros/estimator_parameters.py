@@ -389,6 +389,17 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         read_only=True,
     ),
     ParameterSpec(
+        "window_resolve_every",
+        1,
+        "Keyframes between two re-solves of the open window (1: at every keyframe); with "
+        "window_resolve 'background' a re-solve is taken over when the next one starts, so "
+        "it has this many odometry periods to run (the window's close is not spaced out; "
+        "fixed at start)",
+        unit="keyframes",
+        value_range=(1, 1000),
+        read_only=True,
+    ),
+    ParameterSpec(
         "relations",
         [],
         "Relations to publish on `relations`, as 'A:B' pairs (D_AB, A = header.frame_id); "
