@@ -55,7 +55,7 @@ import numpy as np
 from _common import node_env
 from bench_fleet_bandwidth import _fleet_bytes
 
-from orasis_uncertainty.estimation.fleet import FleetEstimator, Measurement
+from orasis_uncertainty.estimation.fleet import WORLD_FRAME, FleetEstimator, Measurement
 from orasis_uncertainty.simulation.fleet_scene import FleetScene, FleetSceneConfig, simulate_fleet
 
 SCRIPT = Path(__file__).resolve()
@@ -130,6 +130,18 @@ def in_process(scene: FleetScene, solve_period: float) -> dict[str, Any]:
     wall = time.perf_counter() - t_start
     cpu = time.process_time() - cpu_start
     counts = fleet.counts()
+    # the landmark map's covariance after a solve: every landmark's 2 x 2 block (what the
+    # node publishes, kept as the solved map), against the joint (2L, 2L) of all of them
+    fleet.store.solve()
+    names = fleet.landmarks
+    t0 = time.perf_counter()
+    for n in names:
+        fleet.store.joint_positions([n], WORLD_FRAME)
+    marginals = time.perf_counter() - t0
+    fleet.store.solve()
+    t0 = time.perf_counter()
+    fleet.store.joint_positions(names, WORLD_FRAME)
+    joint = time.perf_counter() - t0
     return {
         "add_ms": _stats(adds),
         "solve_ms": _stats(solves),
@@ -137,6 +149,8 @@ def in_process(scene: FleetScene, solve_period: float) -> dict[str, Any]:
         "wall_s": wall,
         "cpu_s": cpu,
         "measurements": len(scene.measurements),
+        "marginals_s": marginals,
+        "joint_s": joint,
         "landmarks": len(fleet.landmarks),
         "keyframes": int(sum(counts["keyframes"].values())),
         "accepted": counts["accepted"],
@@ -169,6 +183,8 @@ def _fleet_parameters(scene: FleetScene, robot: int, args: argparse.Namespace) -
         "start_variances": [float(v) for v in np.diag(config.start_cov)],
         "solve_period": float(args.solve_period),
         "batch_period": float(args.batch_period),
+        # number its own measurements at once: the fleet's ids start at 0 in this run
+        "join_wait": 0.2,
     }
     return [Parameter(k, value=v) for k, v in values.items()]
 
@@ -514,7 +530,9 @@ def main(argv: Sequence[str] | None = None) -> int:  # noqa: PLR0915 (one table 
     )  # fmt: skip
     print(f"landmarks {ip['landmarks']}, keyframes {ip['keyframes']}, accepted {ip['accepted']}, "
           f"rejected {ip['rejected']}; last solve {_ms(ip['last_solve_ms'])} ms; "
-          f"{ip['wall_s']:.1f} s wall, {ip['cpu_s']:.1f} s CPU")  # fmt: skip
+          f"{ip['wall_s']:.1f} s wall, {ip['cpu_s']:.1f} s CPU; after a solve, the landmarks' "
+        f"covariance blocks {ip['marginals_s'] * 1e3:.0f} ms, their joint "
+        f"{ip['joint_s'] * 1e3:.0f} ms")  # fmt: skip
 
     print(f"\n2. bandwidth per robot on the fleet topic (a batch per {args.batch_period} s)")
     bw = bandwidth(scene, args.batch_period)
