@@ -274,10 +274,10 @@ def _batch_msg(data: bytes):
 
 
 def test_duplicated_and_reinterleaved_batches_give_the_same_map(ros):
-    """Robots 2 and 3 are played from the test, their batches interleaved at random (seed 5),
-    each robot's in its own order (as one reliable writer delivers), every batch sent twice
-    and the whole stream once more in other batch boundaries: robot 1's node has the offline
-    map and counts the duplicates."""
+    """Robots 2 and 3 are played from the test, every batch sent twice and the whole stream
+    once more in other batch boundaries, all of these batches in a random order (seed 5:
+    robots interleaved, each robot's batches out of its order): robot 1's node has the
+    offline map at every solve and counts the duplicates."""
     streams = {r: _own_stream(r) for r in ROBOTS}
     offline = _offline_solves(streams)
     stamps = _reachable(offline, streams)
@@ -291,10 +291,8 @@ def test_duplicated_and_reinterleaved_batches_give_the_same_map(ros):
         chunks = [streams[r][i : i + size] for i in range(0, len(streams[r]), size)]
         again = [streams[r][i : i + 7] for i in range(0, len(streams[r]), 7)]
         queues[r] = [c for c in chunks for _ in range(2)] + again
-    order = []
-    while any(queues.values()):
-        r = int(rng.choice([k for k, q in queues.items() if q]))
-        order.append(encode_batch(r, queues[r].pop(0)))
+    order = [encode_batch(r, chunk) for r, q in queues.items() for chunk in q]
+    order = [order[k] for k in rng.permutation(len(order))]  # each robot's out of its order too
     wait_until(lambda: pub.get_subscription_count() > 0, TIMEOUT, "robot 1's fleet subscription")
     for data in order:
         pub.publish(_batch_msg(data))

@@ -182,3 +182,36 @@ def test_a_bad_log_file_stops_the_node_with_exit_code_2_and_is_left_untouched(ro
     assert f"fleet log {bad}" in done.stderr
     assert "Traceback" not in done.stderr
     assert bad.read_bytes() == raw
+
+
+def test_a_node_started_after_the_history_is_gone_catches_up_by_sync(ros):
+    """The history keeps 2 batches per writer: robot 3's node, started after robots 1 and 2
+    have sent everything, gets almost nothing from it and the rest by sync requests; every
+    node ends with the offline map of all measurements."""
+    streams = {r: _own_stream(r) for r in ROBOTS}
+    offline = FleetEstimator(_config())
+    for r in ROBOTS:
+        for m in streams[r]:
+            offline.add(m)
+    names, means, _cov = offline.landmark_map()
+    params = {**FAULT_PARAMS, "fleet_history": 2, "silent_after": 0.0}
+    nodes = {r: _node(ros, r, **params) for r in (1, 2)}
+    _feed_together(ros, {r: (nodes[r], streams[r]) for r in (1, 2)})
+    for node in nodes.values():
+        _in_node(node, node.flush)
+    wait_until(lambda: all(not n._unsent for n in nodes.values()), TIMEOUT, "batches sent")
+    nodes[3] = _node(ros, 3, **params)
+    _feed(ros, nodes[3], streams[3])
+    _in_node(nodes[3], nodes[3].flush)
+    wait_until(
+        lambda: all(
+            n.fleet.received_by_robot[r] == len(streams[r]) for n in nodes.values() for r in ROBOTS
+        ),
+        TIMEOUT,
+        "every node holding every measurement",
+    )
+    assert nodes[3].traffic["sync_answers_received"] > 0
+    for r, node in nodes.items():
+        got_names, got_means, _ = _in_node(node, node.fleet.landmark_map)
+        assert got_names == names, r
+        np.testing.assert_allclose(got_means, means, rtol=0, atol=1e-9)
