@@ -117,7 +117,7 @@ _KIND_ORDER = {"odometry": 0, "landmark": 1, "robot": 2}
 #: (the sparse back end's position-only factors end at a point frame).
 MOUNT_VARIANCE = 1e-6
 #: Most measurements of all robots in the log (``FleetConfig.max_log``): 2 million, about
-#: 0.2 GB of wire records with their index.
+#: 0.4 GB of wire records with their index (about 200 bytes a measurement).
 MAX_LOG = 2_000_000
 #: Eigenvalue floor (m^2, rad^2) of a keyframe increment's covariance: a robot at rest has an
 #: increment of (numerically) zero covariance.
