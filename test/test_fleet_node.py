@@ -126,12 +126,18 @@ def _feed_together(ros, feeds: dict[int, tuple]) -> None:
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from nav_msgs.msg import Odometry as OdometryMsg
 
+    # one pair of publishers per robot for the whole test, never destroyed while the
+    # executor spins (a publisher destroyed then can break the executor's wait set)
+    cache = ros.__dict__.setdefault("fleet_input_publishers", {})
     pubs = {}
     for r, (node, _stream) in feeds.items():
         ns = f"/robot{r}"
-        pub_odo = ros.publisher(PoseWithCovarianceStamped, f"{ns}/odometry", 10)
-        pub_obs = ros.publisher(OdometryMsg, f"{ns}/observations", 10)
-        pubs[r] = (pub_odo, pub_obs)
+        if r not in cache:
+            cache[r] = (
+                ros.publisher(PoseWithCovarianceStamped, f"{ns}/odometry", 10),
+                ros.publisher(OdometryMsg, f"{ns}/observations", 10),
+            )
+        pubs[r] = pub_odo, pub_obs = cache[r]
         # handshake: a best-effort sample sent before the node's reader has matched the
         # writer is lost, so messages of another frame (refused, unknown_frame) go first on
         # every new publisher until one arrives
@@ -170,9 +176,6 @@ def _feed_together(ros, feeds: dict[int, tuple]) -> None:
             TIMEOUT,
             f"/robot{r} taking {m}",
         )
-    for pub_odo, pub_obs in pubs.values():
-        ros.node.destroy_publisher(pub_odo)
-        ros.node.destroy_publisher(pub_obs)
 
 
 class _Beacons:
