@@ -138,22 +138,29 @@ _CHUNK_BYTES = 1 << 20
 
 
 def _encode(a: np.ndarray | None) -> memoryview | None:
-    """An array as ``.npy`` bytes (what ``np.save`` writes; a view of one buffer): a strided
-    array (a block of a larger one) is written in row chunks, never copied whole first."""
+    """An array as ``.npy`` bytes (what ``np.save`` writes; a view of one buffer), copied row
+    chunk by row chunk into a buffer of the final size, strided or not: the peak is one copy
+    of the array (``np.save`` into a growing buffer holds about two)."""
     if a is None:
         return None
-    buf = io.BytesIO()
-    if a.ndim == 0 or a.flags.c_contiguous or a.dtype.hasobject:
+    if a.ndim == 0 or a.size == 0 or a.dtype.hasobject:
+        buf = io.BytesIO()
         np.save(buf, a, allow_pickle=False)
         return buf.getbuffer()
     fmt = np.lib.format
+    head = io.BytesIO()
     header = fmt.header_data_from_array_1_0(a)
     header["fortran_order"] = False  # (the rows are written in C order below)
-    fmt.write_array_header_1_0(buf, header)
+    fmt.write_array_header_1_0(head, header)
+    start = head.tell()
+    out = bytearray(start + a.nbytes)
+    out[:start] = head.getbuffer()
+    body = np.frombuffer(out, dtype=a.dtype, offset=start).reshape(a.shape)
     rows = max(1, _CHUNK_BYTES // max(1, a[0].nbytes))
     for i in range(0, a.shape[0], rows):
-        buf.write(np.ascontiguousarray(a[i : i + rows]).data)
-    return buf.getbuffer()
+        body[i : i + rows] = a[i : i + rows]
+    del body
+    return memoryview(out)
 
 
 def _decode(b: bytes | None) -> np.ndarray | None:
