@@ -130,8 +130,10 @@ def test_a_robot_drops_out_restarts_from_its_log_file_and_rejoins(ros, tmp_path)
         "robot 1's map going on without robot 2",
     )
     # the restart: the file holds robot 2's first `saved` measurements, the others the rest
-    nodes[2] = _node(ros, 2, log_file=str(log), **FAULT_PARAMS)
-    assert nodes[2].fleet.held_ranges(2) == [(0, saved - 1)]
+    # (read before the node spins: the others' history and sync answers then fill the rest)
+    restarted = _node(ros, 2, spin=False, log_file=str(log), **FAULT_PARAMS)
+    assert restarted.fleet.held_ranges(2) == [(0, saved - 1)]
+    nodes[2] = ros.add_node(restarted)
     _feed(ros, nodes[2], streams[2][dropped:])  # the same as its stamps from t_dropped on
     for node in nodes.values():
         _in_node(node, node.flush)
