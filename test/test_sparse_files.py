@@ -178,7 +178,7 @@ _DAMAGES = {
     "information": (_no_pose_information, "information matrix is not positive definite"),
     "C": (_scaled("low_C", (0, 1), 1.0), "C: not symmetric"),
     "Z": (_doubled("low_tree_rows"), "rows of Z do not fit C"),
-    "Z graph": (_doubled("low_Z"), "rows of Z do not fit"),
+    "Z graph": (_doubled("low_H"), "rows of Z do not fit C"),
     "format": (_meta("format", '"other"'), "format 'other'"),
     "version": (_meta("schema_version", "1"), "schema version 1 of a SparseTransformStore file"),
 }

@@ -53,7 +53,9 @@ class TreeView:
     """What the low-rank update reads of a component (lists indexed by frame slot, shared,
     not copied): ``parents`` (-1: factorized), the edge Jacobian ``G`` and edge noise ``Ne``
     of a tree frame; ``solved(s)``: a factorized slot's graph columns and embedding
-    ``(offset, width, E (D, width))``; ``solve_information(B)``: ``H0^-1 B``."""
+    ``(offset, width, E (D, width))``; ``solve_information(B)``: ``H0^-1 B``;
+    ``node_solution(s)``: ``(R, Y)`` of a factorized slot (``SparseGraph.node_solution``:
+    ``H0^-1[i, j] = Y_i^T D^-1 Y_j`` over common rows R) and ``pivots_inverse()``: ``D^-1``."""
 
     def __init__(
         self,
@@ -63,6 +65,8 @@ class TreeView:
         solved: Callable[[int], tuple[int, int, np.ndarray]],
         solve_information: Callable[[np.ndarray], np.ndarray],
         graph_size: int,
+        node_solution: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
+        pivots_inverse: Callable[[], np.ndarray] | None = None,
     ) -> None:
         self.parents = parents
         self.G = G
@@ -70,6 +74,8 @@ class TreeView:
         self.solved = solved
         self.solve_information = solve_information
         self.graph_size = graph_size
+        self.node_solution = node_solution
+        self.pivots_inverse = pivots_inverse
 
     def parent(self, s: int) -> int:
         return self.parents[s]
@@ -79,7 +85,15 @@ class LowRankUpdate:
     """``Z = S0 V^T``, ``C``, ``y`` and ``w = C^-1 y`` of the loop closures folded in since
     the last factorization (see the module docstring). ``capacity``: rows of V kept at most;
     ``prior_step``: the prior mean ``mu0`` of the factorized frames (graph coordinates: the
-    Gauss-Newton step of the last factorization, not taken; None: zero)."""
+    Gauss-Newton step of the last factorization, not taken; None: zero).
+
+    The factorized frames' rows of Z are not kept whole: with ``H0 = P (I + L) D (I + L)^T
+    P^T``, a loop closure keeps its forward half ``F_i = D^-1 (I + L)^-1 P^T V_i^T`` (nonzero
+    only on the elimination-tree paths of the two frames it reaches, from their cached
+    restricted solves ``Y``), and a frame's rows are ``Y_s^T F`` over its own path, computed
+    when first read and extended as loop closures arrive (``B = V^T`` on the factorized
+    frames is kept for the posterior mean of all of them, one sparse solve). A loop closure
+    then costs what its two frames' paths cost, not a solve over the whole map."""
 
     def __init__(
         self, dof: int, graph_size: int, capacity: int, prior_step: np.ndarray | None = None
@@ -89,7 +103,9 @@ class LowRankUpdate:
         self.mu0g = np.zeros(graph_size) if prior_step is None else prior_step
         self.mu0t: dict[int, np.ndarray] = {}  # tree slot -> its prior mean (D,)
         self.m = 0
-        self.Zg = np.zeros((graph_size, self.capacity))
+        self.F = np.zeros((graph_size, self.capacity))  # forward halves (eliminated order)
+        self.B = np.zeros((graph_size, self.capacity))  # V^T on the factorized frames
+        self._zg: dict[int, list] = {}  # factorized slot -> [columns done, Z rows (w, cap)]
         self.Zt: dict[int, np.ndarray] = {}  # tree slot -> (D, capacity)
         self.C = np.zeros((self.capacity, self.capacity))
         self.y = np.zeros(self.capacity)
@@ -105,10 +121,28 @@ class LowRankUpdate:
         if tree.parent(s) >= 0:
             z = self.Zt.get(s)
             return None if z is None else z[:, :m]
-        off, w, E = tree.solved(s)
+        _off, w, E = tree.solved(s)
         if not w:
             return None
-        return E @ self.Zg[off : off + w, :m]
+        return E @ self.graph_rows(tree, s)
+
+    def graph_rows(self, tree: TreeView, s: int) -> np.ndarray:
+        """Factorized slot s's rows of Z in graph coordinates (w, m): ``Y_s^T F`` over its
+        elimination-tree path, the columns not computed yet added to the cached ones."""
+        m = self.m
+        got = self._zg.get(s)
+        if got is None:
+            w = tree.solved(s)[1]
+            got = self._zg[s] = [0, np.zeros((w, self.capacity))]
+        done, rows = got
+        if done < m:
+            assert tree.node_solution is not None  # a factorized frame has a graph
+            R, Y = tree.node_solution(s)
+            # (einsum: each entry summed in the same order however the columns are chunked,
+            # so the rows do not depend on when they were read; a loaded map's are the same)
+            rows[:, done:m] = np.einsum("ki,kj->ij", Y, self.F[R, done:m])
+            got[0] = m
+        return rows[:, :m]
 
     def prior_delta(self, tree: TreeView, s: int) -> np.ndarray:
         """Frame s's prior mean ``mu0`` (D,): ``G_s`` times its parent's for a tree frame."""
@@ -151,9 +185,10 @@ class LowRankUpdate:
     def columns(
         self, tree: TreeView, tree_slots: list[int], sa: int, sb: int, Ha: np.ndarray,
         Hb: np.ndarray,
-    ) -> tuple[np.ndarray, dict[int, np.ndarray]]:  # fmt: skip
+    ) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:  # fmt: skip
         """``S0 V_i^T`` for a new loop closure on slots (sa, sb) with Jacobians (r, D): the
-        factorized frames' part (graph_size, r) and the tree frames' (D, r) each.
+        factorized frames' part as its forward half ``F_i`` and ``V_i^T`` there (both
+        (graph_size, r)), and the tree frames' rows (D, r) each.
 
         Up the tree: ``a_t`` = the Jacobians' transposes carried from each touched frame to
         its tree ancestors (``a_parent += G_t^T a_t``), then onto the factorized roots, where
@@ -161,20 +196,53 @@ class LowRankUpdate:
         r = Ha.shape[0]
         acc = self._accumulated(tree, sa, sb, Ha, Hb)
         b = self._graph_rhs(tree, acc, r)
+        f = self._forward(tree, acc, b)
         parents, Gs, Nes = tree.parents, tree.G, tree.Ne
-        zg = tree.solve_information(b) if tree.graph_size else b
         zt: dict[int, np.ndarray] = {}
         for t in tree_slots:  # parents before children
             p = parents[t]
             zp = zt.get(p)
             if zp is None:  # a factorized parent
-                off, w, E = tree.solved(p)
-                zp = zt[p] = E @ zg[off : off + w] if w else np.zeros((self.D, r))
+                zp = zt[p] = self._new_rows(tree, p, f, r)
             a = acc.get(t)
             zt[t] = Gs[t] @ zp if a is None else Gs[t] @ zp + Nes[t] @ a
         for s in [s for s in zt if parents[s] < 0]:
             del zt[s]
-        return zg, zt
+        return f, b, zt
+
+    def _forward(self, tree: TreeView, acc: dict[int, np.ndarray], b: np.ndarray) -> np.ndarray:
+        """``D^-1 (I + L)^-1 P^T b`` for ``b`` nonzero only on the factorized frames in
+        ``acc``: the sum of their restricted solves (in slot order)."""
+        f = np.zeros_like(b)
+        if not tree.graph_size:
+            return f
+        assert tree.node_solution is not None and tree.pivots_inverse is not None
+        for s in sorted(acc):
+            if tree.parent(s) < 0:
+                off, w, _E = tree.solved(s)
+                if w:
+                    R, Y = tree.node_solution(s)
+                    f[R] += Y @ b[off : off + w]
+        f *= tree.pivots_inverse()[:, None]
+        return f
+
+    def _new_rows(self, tree: TreeView, s: int, f: np.ndarray, r: int) -> np.ndarray:
+        """A factorized slot's rows (D, r) of the new loop closure's column ``Y_s^T f``."""
+        _off, w, E = tree.solved(s)
+        if not w:
+            return np.zeros((self.D, r))
+        assert tree.node_solution is not None
+        R, Y = tree.node_solution(s)
+        return E @ (Y.T @ f[R])
+
+    def replay_graph_columns(self, tree: TreeView) -> None:
+        """``B`` and ``F`` of the loop closures in ``rows`` formed again from the tree and the
+        factorization (the same numbers as when they were folded in: a map file's load)."""
+        for sa, sb, Ha, Hb, r0 in self.rows:
+            acc = self._accumulated(tree, sa, sb, Ha, Hb)
+            b = self._graph_rhs(tree, acc, Ha.shape[0])
+            self.B[:, r0 : r0 + Ha.shape[0]] = b
+            self.F[:, r0 : r0 + Ha.shape[0]] = self._forward(tree, acc, b)
 
     @staticmethod
     def _accumulated(
@@ -208,38 +276,27 @@ class LowRankUpdate:
                     b[off : off + w] += E.T @ a
         return b
 
-    def carried(
-        self, tree: TreeView, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray
-    ) -> np.ndarray:
-        """``V_i^T`` of a loop closure carried onto the factorized frames (graph
-        coordinates): ``H0 Z_i`` for its rows ``Z_i = H0^-1`` of it (what a map file's
-        check compares)."""
-        return self._graph_rhs(tree, self._accumulated(tree, sa, sb, Ha, Hb), Ha.shape[0])
-
     def candidate(
         self, tree: TreeView, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray,
-        cols: tuple[np.ndarray, dict[int, np.ndarray]],
+        cols: tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]],
     ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-        """``(V S0 V_i^T (m, r), V_i S0 V_i^T + I (r, r))`` for the new loop closure."""
-        zg, zt = cols
+        """``(V S0 V_i^T (m, r), V_i S0 V_i^T + I (r, r))`` for the new loop closure; the
+        first as ``(V_i Z)^T`` (S0 is symmetric): the two frames' rows of Z only."""
+        f, _b, zt = cols
         r = Ha.shape[0]
         parents = tree.parents
-        seen: dict[int, np.ndarray] = {}
 
         def new_rows(s: int) -> np.ndarray:
-            if parents[s] >= 0:
-                return zt[s]
-            z = seen.get(s)
-            if z is None:
-                off, w, E = tree.solved(s)
-                z = seen[s] = E @ zg[off : off + w] if w else np.zeros((self.D, r))
-            return z
+            return zt[s] if parents[s] >= 0 else self._new_rows(tree, s, f, r)
 
-        cross = np.zeros((self.m, r))
-        for pa, pb, Ja, Jb, row0 in self.rows:
-            cross[row0 : row0 + Ja.shape[0]] = Ja @ new_rows(pa) + Jb @ new_rows(pb)
+        cross = np.zeros((r, self.m))
+        if self.m:
+            for s, J in ((sa, Ha), (sb, Hb)):
+                u = self.u(tree, s)
+                if u is not None:
+                    cross += J @ u
         corner = Ha @ new_rows(sa) + Hb @ new_rows(sb) + np.eye(r)
-        return cross, 0.5 * (corner + corner.T)
+        return cross.T, 0.5 * (corner + corner.T)
 
     def innovation_cov(self, cross: np.ndarray, corner: np.ndarray) -> np.ndarray:
         """The new loop closure's whitened innovation covariance given the ones folded in:
@@ -251,13 +308,15 @@ class LowRankUpdate:
 
     def fold(
         self, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray, y: np.ndarray,
-        cols: tuple[np.ndarray, dict[int, np.ndarray]], cross: np.ndarray, corner: np.ndarray,
+        cols: tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]], cross: np.ndarray,
+        corner: np.ndarray,
     ) -> None:  # fmt: skip
         """Append the loop closure (``y``: its linearized residual at the prior mean, ``y0 +
         V_i mu0``); the caller checked ``m + r <= capacity``."""
-        zg, zt = cols
+        f, b, zt = cols
         m, r = self.m, Ha.shape[0]
-        self.Zg[:, m : m + r] = zg
+        self.F[:, m : m + r] = f
+        self.B[:, m : m + r] = b
         for t, z in zt.items():
             Z = self.Zt.get(t)
             if Z is None:
@@ -282,9 +341,12 @@ class LowRankUpdate:
         self.m = m + r
         self.w = self.Cinv @ self.y[: self.m]
 
-    def graph_step(self) -> np.ndarray:
-        """The factorized frames' posterior mean (graph coordinates): ``mu0 - Zg w``."""
-        return self.mu0g - self.Zg[:, : self.m] @ self.w if self.m else self.mu0g
+    def graph_step(self, tree: TreeView) -> np.ndarray:
+        """The factorized frames' posterior mean (graph coordinates): ``mu0 - Z w``, with
+        ``Z w = H0^-1 (B w)`` (one sparse solve)."""
+        if not self.m or not tree.graph_size:
+            return self.mu0g
+        return self.mu0g - tree.solve_information(self.B[:, : self.m] @ self.w).reshape(-1)
 
 
 class IncrementalComponent:
@@ -370,6 +432,8 @@ class IncrementalComponent:
         out = TreeView(
             self._tparent, self._G, self._Ne, solved, solve_information,
             0 if graph is None else graph.size,
+            None if graph is None else graph.node_solution,
+            None if graph is None else graph.pivots_inverse,
         )  # fmt: skip
         self._view = (graph, self._tparent, out)
         return out
@@ -412,7 +476,7 @@ class IncrementalComponent:
         out = list(self._T)
         graph = self.graph
         if graph is not None:
-            step = low.graph_step()
+            step = low.graph_step(view)
             n_solved = len(graph.dims)
             live = np.flatnonzero(graph.dims[:n_solved] > 0).tolist()
             poses = [s for s in live if not self._point[s]]

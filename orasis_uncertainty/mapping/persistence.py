@@ -127,7 +127,7 @@ CREATE TABLE sparse_arrays (cid INTEGER NOT NULL, name TEXT NOT NULL, value BLOB
 #: the arrays of a sparse component (``SparseComponentState``), its factorization and its
 #: low-rank part (``LowRankState``) and of each prior (``SparsePriorState``), by file name
 _COMPONENT_ARRAYS = ("T", "point", "tree_parents", "tree_jacobians", "tree_noise")
-_LOW_ARRAYS = ("mu0", "Z", "z_slots", "tree_rows", "mu0_slots", "tree_mu0", "C", "Cinv", "y",
+_LOW_ARRAYS = ("mu0", "z_slots", "tree_rows", "mu0_slots", "tree_mu0", "C", "Cinv", "y",
                "rows", "ranks", "H")  # fmt: skip
 _PRIOR_ARRAYS = ("nodes", "T0", "point", "widths", "W", "y0")
 

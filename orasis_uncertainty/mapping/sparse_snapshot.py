@@ -15,8 +15,9 @@ Checks (ValueError naming the part): array dtypes, shapes and finiteness, rigid 
 and node ids consistent, the tree's edge noise symmetric positive semi-definite, the
 information matrix positive definite (every pivot of its LDL^T), ``C`` symmetric positive
 definite with ``Cinv`` its inverse, and the low-rank rows consistent with the loop closures
-they record (``H0 Z = V^T`` carried up the tree and ``V Z + I = C``, to 1e-6 of their scale):
-the posterior covariance ``S0 - Z C^-1 Z^T = (S0^-1 + V^T V)^-1`` is then positive definite.
+they record (``V Z + I = C``, to 1e-6 of its scale; the factorized frames' rows of Z are
+formed from the factorization, not read): the posterior covariance
+``S0 - Z C^-1 Z^T = (S0^-1 + V^T V)^-1`` is then positive definite.
 """
 
 from __future__ import annotations
@@ -101,7 +102,6 @@ def _low_state(low: LowRankUpdate, D: int, copy: bool) -> LowRankState:
     return LowRankState(
         capacity=int(low.capacity),
         mu0=_own(low.mu0g, copy),
-        Z=np.array(low.Zg[:, :m]),
         z_slots=np.array(zs, dtype=np.int64),
         tree_rows=np.stack([low.Zt[s][:, :m] for s in zs]) if zs else np.zeros((0, D, m)),
         mu0_slots=np.array(ms, dtype=np.int64),
@@ -300,7 +300,6 @@ def _restore_low(comp: Any, ls: LowRankState, capacity: int, what: str) -> LowRa
         raise ValueError(f"{what}: rows")
     H = check_array(ls.H, f"{what} Jacobians", (m, 2 * D))
     mu0 = check_array(ls.mu0, f"{what} prior mean", (size,))
-    Z = check_array(ls.Z, f"{what} rows of Z", (size, m))
     tree = set(comp._tree)
     zs = _int_array(ls.z_slots, f"{what} tree slots", (None,))
     ms = _int_array(ls.mu0_slots, f"{what} prior-mean slots", (None,))
@@ -319,7 +318,6 @@ def _restore_low(comp: Any, ls: LowRankState, capacity: int, what: str) -> LowRa
 
     low = LowRankUpdate(D, size, capacity, prior_step=mu0.copy())
     low.m = m
-    low.Zg[:, :m] = Z
     for s, z in zip(zs.tolist(), tZ, strict=True):
         low.Zt[s] = np.zeros((D, capacity))
         low.Zt[s][:, :m] = z
@@ -334,13 +332,15 @@ def _restore_low(comp: Any, ls: LowRankState, capacity: int, what: str) -> LowRa
         r0 += r
     low.Cinv = np.array(Cinv)
     low.w = low.Cinv @ low.y[: low.m]
+    low.replay_graph_columns(comp.tree_view())
     _check_low_rank(comp, low, what)
     return low
 
 
 def _check_low_rank(comp: Any, low: LowRankUpdate, what: str) -> None:
-    """``V Z + I = C`` over the recorded loop closures and ``H0 Z = V^T`` (carried up the
-    tree) on the factorized frames, to ``_CONSISTENT`` of their scale."""
+    """``V Z + I = C`` over the recorded loop closures (the rows of Z at the frames they
+    touch: the kept tree rows, and the factorized frames' from the factorization), to
+    ``_CONSISTENT`` of its scale."""
     view = comp.tree_view()
     m = low.m
     VZ = np.zeros((m, m))
@@ -353,15 +353,3 @@ def _check_low_rank(comp: Any, low: LowRankUpdate, what: str) -> None:
     scale = max(1.0, float(np.abs(low.C[:m, :m]).max()))
     if float(np.abs(VZ + np.eye(m) - low.C[:m, :m]).max()) > _CONSISTENT * scale:
         raise ValueError(f"{what}: the rows of Z do not fit C")
-    graph = comp.graph
-    if graph is None or not graph.size:
-        return
-    B = np.zeros((graph.size, m))
-    for sa, sb, Ha, Hb, r0 in low.rows:
-        B[:, r0 : r0 + Ha.shape[0]] = low.carried(view, sa, sb, Ha, Hb)
-    Hu, _grad, _cost = graph.linear_system()
-    Z = low.Zg[:, :m]
-    HZ = Hu @ Z + Hu.T @ Z - Hu.diagonal()[:, None] * Z  # the full symmetric H times Z
-    scale = max(float(np.abs(B).max()), float(np.abs(Hu).max()) * float(np.abs(Z).max()))
-    if float(np.abs(HZ - B).max()) > _CONSISTENT * scale:
-        raise ValueError(f"{what}: the rows of Z do not fit the information matrix")

@@ -430,6 +430,16 @@ class SparseGraph:
             got = self._columns[nd] = self._factors().forward_unit(cols)
         return got
 
+    def node_solution(self, nd: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(R, Y)`` of a node (see :meth:`covariance_block`): ``Y = (I + L)^-1 P^T E`` for
+        its columns E, on the rows R (sorted, eliminated order) where it can be nonzero;
+        cached until the next factorization."""
+        return self._node_solution(nd)
+
+    def pivots_inverse(self) -> np.ndarray:
+        """``D^-1`` of the kept factorization (eliminated order)."""
+        return self._factors().dinv
+
     def covariance_block(self, a: int, b: int) -> np.ndarray:
         """``H^-1`` between the dims of nodes a and b, (dims(a), dims(b)); empty for the
         anchor."""

@@ -154,8 +154,9 @@ class SparseFactorizationState:
 class LowRankState:
     """The loop closures folded into the factorization since it was formed
     (``incremental.LowRankUpdate``, m rows in all, ``capacity`` at most): the factorized
-    frames' prior mean ``mu0`` (graph columns,) and ``Z = S0 V^T`` rows ``Z`` (graph
-    columns, m); the tree frames that have rows, ``z_slots`` (k,), with their rows
+    frames' prior mean ``mu0`` (graph columns,) (their rows of ``Z = S0 V^T`` follow from the
+    loop closures and the factorization); the tree frames that have rows, ``z_slots`` (k,),
+    with their rows
     ``tree_rows`` (k, D, m), and those that have a prior mean, ``mu0_slots`` (j,), with it,
     ``tree_mu0`` (j, D); ``C`` (m, m), its inverse ``Cinv``, ``y`` (m,);
     the loop closures' slots ``rows`` (q, 2) int64, ranks (q,) int64 and Jacobians ``H``
@@ -163,7 +164,6 @@ class LowRankState:
 
     capacity: int
     mu0: np.ndarray
-    Z: np.ndarray
     z_slots: np.ndarray
     tree_rows: np.ndarray
     mu0_slots: np.ndarray
