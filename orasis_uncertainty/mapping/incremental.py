@@ -103,8 +103,10 @@ class LowRankUpdate:
         self.mu0g = np.zeros(graph_size) if prior_step is None else prior_step
         self.mu0t: dict[int, np.ndarray] = {}  # tree slot -> its prior mean (D,)
         self.m = 0
-        self.F = np.zeros((graph_size, self.capacity))  # forward halves (eliminated order)
-        self.B = np.zeros((graph_size, self.capacity))  # V^T on the factorized frames
+        # one row per loop-closure row (contiguous writes): the forward halves F^T (eliminated
+        # order) and V on the factorized frames (graph coordinates)
+        self.Ft = np.zeros((self.capacity, graph_size))
+        self.Bt = np.zeros((self.capacity, graph_size))
         self._zg: dict[int, list] = {}  # factorized slot -> [columns done, Z rows (w, cap)]
         self.Zt: dict[int, np.ndarray] = {}  # tree slot -> (D, capacity)
         self.C = np.zeros((self.capacity, self.capacity))
@@ -140,7 +142,7 @@ class LowRankUpdate:
             R, Y = tree.node_solution(s)
             # (einsum: each entry summed in the same order however the columns are chunked,
             # so the rows do not depend on when they were read; a loaded map's are the same)
-            rows[:, done:m] = np.einsum("ki,kj->ij", Y, self.F[R, done:m])
+            rows[:, done:m] = np.einsum("ki,jk->ij", Y, self.Ft[done:m, R])
             got[0] = m
         return rows[:, :m]
 
@@ -241,8 +243,8 @@ class LowRankUpdate:
         for sa, sb, Ha, Hb, r0 in self.rows:
             acc = self._accumulated(tree, sa, sb, Ha, Hb)
             b = self._graph_rhs(tree, acc, Ha.shape[0])
-            self.B[:, r0 : r0 + Ha.shape[0]] = b
-            self.F[:, r0 : r0 + Ha.shape[0]] = self._forward(tree, acc, b)
+            self.Bt[r0 : r0 + Ha.shape[0]] = b.T
+            self.Ft[r0 : r0 + Ha.shape[0]] = self._forward(tree, acc, b).T
 
     @staticmethod
     def _accumulated(
@@ -315,8 +317,8 @@ class LowRankUpdate:
         V_i mu0``); the caller checked ``m + r <= capacity``."""
         f, b, zt = cols
         m, r = self.m, Ha.shape[0]
-        self.F[:, m : m + r] = f
-        self.B[:, m : m + r] = b
+        self.Ft[m : m + r] = f.T
+        self.Bt[m : m + r] = b.T
         for t, z in zt.items():
             Z = self.Zt.get(t)
             if Z is None:
@@ -346,7 +348,7 @@ class LowRankUpdate:
         ``Z w = H0^-1 (B w)`` (one sparse solve)."""
         if not self.m or not tree.graph_size:
             return self.mu0g
-        return self.mu0g - tree.solve_information(self.B[:, : self.m] @ self.w).reshape(-1)
+        return self.mu0g - tree.solve_information(self.w @ self.Bt[: self.m]).reshape(-1)
 
 
 class IncrementalComponent:
