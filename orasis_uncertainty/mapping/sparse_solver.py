@@ -451,7 +451,7 @@ class SparseGraph:
         dinv = self._factors().dinv
         if a == b:
             return (Ya.T * dinv[Ra]) @ Ya
-        _common, ia, ib = np.intersect1d(Ra, Rb, assume_unique=True, return_indices=True)
+        ia, ib = self._factors().common(Ra, Rb)
         return (Ya[ia].T * dinv[Ra[ia]]) @ Yb[ib]
 
     def joint_covariance(self, nodes: list[int]) -> np.ndarray:
@@ -511,6 +511,16 @@ class _Factor:
         out = np.empty_like(B)
         out[self.pinv.argsort()] = np.asarray(X).reshape(B.shape)
         return out
+
+    def common(self, Ra: np.ndarray, Rb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions in Ra and in Rb (sorted row sets) of their common rows, ascending:
+        O(|Ra| + |Rb|) with a scratch index over the rows."""
+        pos = self._pos
+        pos[Ra] = np.arange(len(Ra))
+        at = pos[Rb]
+        pos[Ra] = -1
+        keep = at >= 0
+        return at[keep], np.flatnonzero(keep)
 
     def _reach(self, starts: list[int]) -> np.ndarray:
         """Sorted union of the elimination-tree paths from ``starts`` to the root."""
