@@ -53,9 +53,10 @@ class TreeView:
     """What the low-rank update reads of a component (lists indexed by frame slot, shared,
     not copied): ``parents`` (-1: factorized), the edge Jacobian ``G`` and edge noise ``Ne``
     of a tree frame; ``solved(s)``: a factorized slot's graph columns and embedding
-    ``(offset, width, E (D, width))``; ``solve_information(B)``: ``H0^-1 B``;
-    ``node_solution(s)``: ``(R, Y)`` of a factorized slot (``SparseGraph.node_solution``:
-    ``H0^-1[i, j] = Y_i^T D^-1 Y_j`` over common rows R) and ``pivots_inverse()``: ``D^-1``."""
+    ``(offset, width, E (D, width))``; ``graph``: the kept ``SparseGraph`` (None: not
+    factorized yet), whose ``node_solution(s)`` gives ``(R, Y)`` of a factorized slot
+    (``H0^-1[i, j] = Y_i^T D^-1 Y_j`` over common rows R), ``pivots_inverse()`` ``D^-1`` and
+    ``back_substitute(f)`` ``H0^-1 b`` from its forward half f."""
 
     def __init__(
         self,
@@ -63,19 +64,14 @@ class TreeView:
         G: list,
         Ne: list,
         solved: Callable[[int], tuple[int, int, np.ndarray]],
-        solve_information: Callable[[np.ndarray], np.ndarray],
-        graph_size: int,
-        node_solution: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
-        pivots_inverse: Callable[[], np.ndarray] | None = None,
+        graph: SparseGraph | None,
     ) -> None:
         self.parents = parents
         self.G = G
         self.Ne = Ne
         self.solved = solved
-        self.solve_information = solve_information
-        self.graph_size = graph_size
-        self.node_solution = node_solution
-        self.pivots_inverse = pivots_inverse
+        self.graph = graph
+        self.graph_size = 0 if graph is None else graph.size
 
     def parent(self, s: int) -> int:
         return self.parents[s]
@@ -91,9 +87,9 @@ class LowRankUpdate:
     P^T``, a loop closure keeps its forward half ``F_i = D^-1 (I + L)^-1 P^T V_i^T`` (nonzero
     only on the elimination-tree paths of the two frames it reaches, from their cached
     restricted solves ``Y``), and a frame's rows are ``Y_s^T F`` over its own path, computed
-    when first read and extended as loop closures arrive (``B = V^T`` on the factorized
-    frames is kept for the posterior mean of all of them, one sparse solve). A loop closure
-    then costs what its two frames' paths cost, not a solve over the whole map."""
+    when first read and extended as loop closures arrive (the posterior mean of all of them,
+    ``Z w``, is one back substitution of ``F w``). A loop closure then costs what its two
+    frames' paths cost, not a solve over the whole map."""
 
     def __init__(
         self, dof: int, graph_size: int, capacity: int, prior_step: np.ndarray | None = None
@@ -103,10 +99,8 @@ class LowRankUpdate:
         self.mu0g = np.zeros(graph_size) if prior_step is None else prior_step
         self.mu0t: dict[int, np.ndarray] = {}  # tree slot -> its prior mean (D,)
         self.m = 0
-        # one row per loop-closure row (contiguous writes): the forward halves F^T (eliminated
-        # order) and V on the factorized frames (graph coordinates)
+        # the forward halves F^T (eliminated order), one row per loop-closure row
         self.Ft = np.zeros((self.capacity, graph_size))
-        self.Bt = np.zeros((self.capacity, graph_size))
         self._zg: dict[int, list] = {}  # factorized slot -> [columns done, Z rows (w, cap)]
         self.Zt: dict[int, np.ndarray] = {}  # tree slot -> (D, capacity)
         self.C = np.zeros((self.capacity, self.capacity))
@@ -138,8 +132,8 @@ class LowRankUpdate:
             got = self._zg[s] = [0, np.zeros((w, self.capacity))]
         done, rows = got
         if done < m:
-            assert tree.node_solution is not None  # a factorized frame has a graph
-            R, Y = tree.node_solution(s)
+            assert tree.graph is not None  # a factorized frame has a graph
+            R, Y = tree.graph.node_solution(s)
             # (einsum: each entry summed in the same order however the columns are chunked,
             # so the rows do not depend on when they were read; a loaded map's are the same)
             rows[:, done:m] = np.einsum("ki,jk->ij", Y, self.Ft[done:m, R])
@@ -218,14 +212,15 @@ class LowRankUpdate:
         f = np.zeros_like(b)
         if not tree.graph_size:
             return f
-        assert tree.node_solution is not None and tree.pivots_inverse is not None
+        graph = tree.graph
+        assert graph is not None  # graph_size > 0
         for s in sorted(acc):
             if tree.parent(s) < 0:
                 off, w, _E = tree.solved(s)
                 if w:
-                    R, Y = tree.node_solution(s)
+                    R, Y = graph.node_solution(s)
                     f[R] += Y @ b[off : off + w]
-        f *= tree.pivots_inverse()[:, None]
+        f *= graph.pivots_inverse()[:, None]
         return f
 
     def _new_rows(self, tree: TreeView, s: int, f: np.ndarray, r: int) -> np.ndarray:
@@ -233,17 +228,16 @@ class LowRankUpdate:
         _off, w, E = tree.solved(s)
         if not w:
             return np.zeros((self.D, r))
-        assert tree.node_solution is not None
-        R, Y = tree.node_solution(s)
+        assert tree.graph is not None  # a factorized slot
+        R, Y = tree.graph.node_solution(s)
         return E @ (Y.T @ f[R])
 
     def replay_graph_columns(self, tree: TreeView) -> None:
-        """``B`` and ``F`` of the loop closures in ``rows`` formed again from the tree and the
+        """``F`` of the loop closures in ``rows`` formed again from the tree and the
         factorization (the same numbers as when they were folded in: a map file's load)."""
         for sa, sb, Ha, Hb, r0 in self.rows:
             acc = self._accumulated(tree, sa, sb, Ha, Hb)
             b = self._graph_rhs(tree, acc, Ha.shape[0])
-            self.Bt[r0 : r0 + Ha.shape[0]] = b.T
             self.Ft[r0 : r0 + Ha.shape[0]] = self._forward(tree, acc, b).T
 
     @staticmethod
@@ -315,10 +309,9 @@ class LowRankUpdate:
     ) -> None:  # fmt: skip
         """Append the loop closure (``y``: its linearized residual at the prior mean, ``y0 +
         V_i mu0``); the caller checked ``m + r <= capacity``."""
-        f, b, zt = cols
+        f, _b, zt = cols
         m, r = self.m, Ha.shape[0]
         self.Ft[m : m + r] = f.T
-        self.Bt[m : m + r] = b.T
         for t, z in zt.items():
             Z = self.Zt.get(t)
             if Z is None:
@@ -345,10 +338,11 @@ class LowRankUpdate:
 
     def graph_step(self, tree: TreeView) -> np.ndarray:
         """The factorized frames' posterior mean (graph coordinates): ``mu0 - Z w``, with
-        ``Z w = H0^-1 (B w)`` (one sparse solve)."""
+        ``Z w`` the back substitution of ``F w`` (one sparse triangular solve)."""
         if not self.m or not tree.graph_size:
             return self.mu0g
-        return self.mu0g - tree.solve_information(self.w @ self.Bt[: self.m]).reshape(-1)
+        assert tree.graph is not None  # graph_size > 0
+        return self.mu0g - tree.graph.back_substitute(self.w @ self.Ft[: self.m])
 
 
 class IncrementalComponent:
@@ -427,16 +421,7 @@ class IncrementalComponent:
                 got = embedded[s] = (int(graph.offset[s]), int(graph.dims[s]), self._embed(s))
             return got
 
-        def solve_information(b: np.ndarray) -> np.ndarray:
-            assert graph is not None
-            return graph.solve_information(b)
-
-        out = TreeView(
-            self._tparent, self._G, self._Ne, solved, solve_information,
-            0 if graph is None else graph.size,
-            None if graph is None else graph.node_solution,
-            None if graph is None else graph.pivots_inverse,
-        )  # fmt: skip
+        out = TreeView(self._tparent, self._G, self._Ne, solved, graph)
         self._view = (graph, self._tparent, out)
         return out
 

@@ -436,6 +436,11 @@ class SparseGraph:
         cached until the next factorization."""
         return self._node_solution(nd)
 
+    def back_substitute(self, f: np.ndarray) -> np.ndarray:
+        """``H^-1 b`` (size,) from its forward half ``f = D^-1 (I + L)^-1 P^T b``
+        (eliminated order; see :meth:`node_solution`)."""
+        return self._factors().backward(f)
+
     def pivots_inverse(self) -> np.ndarray:
         """``D^-1`` of the kept factorization (eliminated order)."""
         return self._factors().dinv
@@ -495,6 +500,7 @@ class _Factor:
         self.parent = np.where(counts > 0, head, -1).tolist()
         self._pos = np.full(n, -1, dtype=np.int64)
         self._unit: sp.csr_matrix | None = None
+        self._unit_t: sp.csr_matrix | None = None
 
     def solve(self, B: np.ndarray) -> np.ndarray:
         """``H^-1 B`` for B (n, k), by triangular solves with ``I + L``."""
@@ -510,6 +516,18 @@ class _Factor:
         X = spla.spsolve_triangular(A.T.tocsr(), Y, lower=False, unit_diagonal=True)
         out = np.empty_like(B)
         out[self.pinv.argsort()] = np.asarray(X).reshape(B.shape)
+        return out
+
+    def backward(self, f: np.ndarray) -> np.ndarray:
+        """``P (I + L)^-T f`` for f (n,) in eliminated order: the second half of a solve,
+        ``H^-1 b`` for ``f = D^-1 (I + L)^-1 P^T b`` (one sparse triangular solve)."""
+        if self._unit_t is None:
+            n = len(self.dinv)
+            L = sp.csc_matrix((self.data, self.indices, self.indptr), shape=(n, n))
+            self._unit_t = sp.csr_matrix((L + sp.identity(n, format="csc")).T)
+        X = spla.spsolve_triangular(self._unit_t, f, lower=False, unit_diagonal=True)
+        out = np.empty_like(f)
+        out[self.pinv.argsort()] = np.asarray(X).reshape(f.shape)
         return out
 
     def common(self, Ra: np.ndarray, Rb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
