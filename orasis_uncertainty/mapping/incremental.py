@@ -20,10 +20,10 @@ loop closures folded in, at most ``capacity``), is exact for this model:
 - covariance ``S = S0 - (S0 V^T) C^-1 (S0 V^T)^T``.
 
 The state is ``Z = S0 V^T`` (one row block per frame; for the factorized frames the columns
-are ``H0^-1`` times the loop closures' Jacobians carried up the tree: r sparse solves per
-loop closure of rank r, O(nnz(L)) each), ``C`` and ``w = C^-1 (y + V mu0)``. A frame's mean
-and a
-pair's joint covariance are then O(m) from its rows of Z plus the prior's block (the
+are ``H0^-1`` times the loop closures' Jacobians carried up the tree, kept as their forward
+halves on the elimination-tree paths they reach, a frame's rows formed when read: see
+``LowRankUpdate``), ``C`` and ``w = C^-1 (y + V mu0)``. A frame's mean and a pair's joint
+covariance are then O(m) from its rows of Z plus the prior's block (the
 selected inverse of the sparse solver and the tree), never a dense N x N matrix. The
 component moves its linearization points to the current means and refactorizes there (its
 Gauss-Newton step the new ``mu0``) when the low-rank part is full or the linearization no

@@ -504,10 +504,11 @@ class SparseTransformStore(IncrementalStore, TransformStore):
       linearization point, the component is relinearized at its current means (one
       sparse factorization there; its Gauss-Newton step, not taken, becomes the linear
       model's prior mean, as iSAM2's delta); ``solve()`` runs Gauss-Newton to
-      ``tolerance``, the batch optimum. Cost of a loop closure of rank r: r sparse solves with
-      the kept factor, O(nnz(L)) each, plus O(m) per frame added or queried (m <=
-      ``relinearize_every`` * D rows of low-rank state); of a relinearization: one sparse
-      factorization. A new frame costs what batch mode's does.
+      ``tolerance``, the batch optimum. Cost of a loop closure: the elimination-tree paths of
+      the frames it touches (restricted solves, cached per factorization) times the low-rank
+      rows m (m <= ``relinearize_every`` * D), no solve over the whole map; of a frame added
+      or queried O(m) more; of a relinearization: one sparse factorization. A new frame
+      costs what batch mode's does.
     """
 
     def __init__(
