@@ -430,6 +430,25 @@ class SparseGraph:
             got = self._columns[nd] = self._factors().forward_unit(cols)
         return got
 
+    def solve_nodes(self, nodes: list[int]) -> None:
+        """Cache the ``(R, Y)`` of the nodes not cached yet by one restricted solve over the
+        union of their elimination-tree paths (their shared upper part is gathered once; each
+        node's rows are the same numbers as its own solve's: the other rows add zeros)."""
+        todo = [nd for nd in dict.fromkeys(nodes) if self.dims[nd] and nd not in self._columns]
+        if len(todo) < 2:
+            return
+        fac = self._factors()
+        cols = [self.offset[nd] + np.arange(int(self.dims[nd])) for nd in todo]
+        R, Y = fac.forward_unit(np.concatenate(cols))
+        c = 0
+        for nd, cl in zip(todo, cols, strict=True):
+            Ri = fac.reach(fac.pinv[cl].tolist())
+            self._columns[nd] = (
+                Ri,
+                np.ascontiguousarray(Y[np.searchsorted(R, Ri), c : c + len(cl)]),
+            )
+            c += len(cl)
+
     def node_solution(self, nd: int) -> tuple[np.ndarray, np.ndarray]:
         """``(R, Y)`` of a node (see :meth:`covariance_block`): ``Y = (I + L)^-1 P^T E`` for
         its columns E, on the rows R (sorted, eliminated order) where it can be nonzero;
@@ -466,6 +485,7 @@ class SparseGraph:
         (O(nnz of L in those columns)); per pair of nodes: a product over their common
         ancestors."""
         nodes = [int(nd) for nd in nodes]
+        self.solve_nodes(nodes)
         full = [self.d if self.point[nd] else self.D for nd in nodes]
         starts = np.concatenate([[0], np.cumsum(full)]).astype(int)
         out = np.zeros((starts[-1], starts[-1]))
@@ -540,7 +560,7 @@ class _Factor:
         keep = at >= 0
         return at[keep], np.flatnonzero(keep)
 
-    def _reach(self, starts: list[int]) -> np.ndarray:
+    def reach(self, starts: list[int]) -> np.ndarray:
         """Sorted union of the elimination-tree paths from ``starts`` to the root."""
         parent = self.parent
         seen: set[int] = set()
@@ -554,7 +574,7 @@ class _Factor:
         """``(R, Y)``: ``(I + L) y = P^T e_c`` solved for each original column c, on the
         rows R (sorted) where the solutions can be nonzero; Y is (|R|, len(cols))."""
         ks = self.pinv[cols]
-        R = self._reach(ks.tolist())
+        R = self.reach(ks.tolist())
         m = len(R)
         pos = self._pos
         pos[R] = np.arange(m)

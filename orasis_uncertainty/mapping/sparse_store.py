@@ -260,6 +260,8 @@ class SparseComponent(IncrementalComponent):
         """Joint covariance (k D, k D) of the slots, in the order given."""
         D = self.g.dof
         k = len(slots)
+        if self.graph is not None:  # the solved roots' restricted solves, in one
+            self.graph.solve_nodes([self._root[s] for s in slots])
         P = np.zeros((k * D, k * D))
         for i in range(k):
             for j in range(i, k):
