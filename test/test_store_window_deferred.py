@@ -135,3 +135,23 @@ def test_window_resolve_is_checked_and_fixed_at_start():
     with pytest.raises(ValueError, match="window_resolve_every"):
         Estimator(EstimatorConfig(window_resolve_every=0))
     assert Estimator(EstimatorConfig(window_resolve_every=3)).store.resolve_every == 3
+
+
+def test_a_failed_background_solve_leaves_the_filter_state(monkeypatch):
+    from orasis_uncertainty.mapping import component_deferred as cd
+
+    def failing_solve(self):
+        self._error = ValueError("the information matrix of the pose graph is singular")
+
+    store, _ = _run("deferred", steps=2, check_every=False)  # window 6: no close below
+    before = store.relation("odom", "b0")
+    monkeypatch.setattr(cd.PendingSolve, "_solve", failing_solve)
+    store.advance("base", UncertainTransform(SE2(0.25, 0.0, 0.2), C_ODO))
+    store.add_relation("base", "b0", _point(1.0, 1.0), gate=False)
+    store.advance("base", UncertainTransform(SE2(0.25, 0.0, 0.2), C_ODO))  # joins it
+    store.settle()
+    comp = store._node_comp[store._names["b0"]]
+    assert comp.pending is None and comp.dirty  # the next solve retries
+    after = store.relation("odom", "b0")
+    assert np.isfinite(np.asarray(after.mean.translation)).all()
+    assert not np.allclose(np.asarray(after.mean.translation), before.mean.translation)

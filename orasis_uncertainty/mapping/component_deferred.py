@@ -34,6 +34,8 @@ import threading
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
+import numpy as np
+
 __all__ = ["PendingSolve", "solve_executor"]
 
 _EXECUTOR: list[ThreadPoolExecutor] = []
@@ -104,21 +106,26 @@ class PendingSolve:
             self._report = self.clone.batch_solve(
                 factors, iterations, tolerance, capped=capped, hidden=hidden, gil_free=True
             )
-        except ValueError as exc:  # e.g. a singular window: the join keeps the filter state
-            self._error = exc
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+            self._error = exc  # e.g. a singular window: the join keeps the filter state
 
     def _run(self) -> None:
-        """The worker: solve, then replay what the component recorded until the join."""
+        """The worker: solve, then replay what the component recorded until the join. Any
+        failure is kept for the join, which then leaves the component's filter state as it
+        is (a worker never raises into the caller's thread)."""
         self._solve()
         if self._error is not None:
             return
-        while True:
-            with self._lock:
-                if self._joining or self._replayed >= len(self.ops):
-                    return
-                op = self.ops[self._replayed]
-            replay(self.clone, op)
-            self._replayed += 1
+        try:
+            while True:
+                with self._lock:
+                    if self._joining or self._replayed >= len(self.ops):
+                        return
+                    op = self.ops[self._replayed]
+                replay(self.clone, op)
+                self._replayed += 1
+        except Exception as exc:  # kept for the join (see the docstring)
+            self._error = exc
 
     def join(self, comp: Any) -> bool:
         """Wait for the solve, replay the rest of the operations onto the clone and hand its
