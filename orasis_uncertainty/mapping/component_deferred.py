@@ -11,7 +11,7 @@ join of components, a change of gauge, a snapshot, a copy) the component takes t
 copy with every update since replayed on it, in the same order. The store joins at the
 next launch of a re-solve (``resolve_every`` keyframes later) or at the window's close, so a
 worker has that many odometry periods for the solve and the replay; a deferred close is
-finished (its keyframes marginalized) at the next ``advance``.
+taken over (its keyframes marginalized) at the same point.
 
 Determinism: the result is the solve of the state at the launch followed by the recorded
 updates in order, whoever runs which part: the worker replays the updates recorded so far

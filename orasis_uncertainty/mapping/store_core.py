@@ -385,9 +385,9 @@ class StoreCore:
 
     def settle(self) -> None:
         """Join every deferred window re-solve (``window_resolve``) and finish a deferred
-        window close (its keyframes marginalized): afterwards the state is what the next
-        ``advance`` would see. No-op in ``inline`` mode. Cost: the wait for the worker, the
-        replay of the updates it has not replayed yet."""
+        window close (its keyframes marginalized): afterwards the state is that of a store
+        whose re-solves had all been handed over. No-op in ``inline`` mode. Cost: the wait
+        for the worker, the replay of the updates it has not replayed yet."""
         for comp in self._components():
             if isinstance(comp, pg.Component):
                 comp.settle()

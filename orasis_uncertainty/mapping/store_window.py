@@ -44,8 +44,6 @@ class StoreWindow(StoreFusion):
         _dim, M, kind, info = self._parse_relation(motion, "motion")
         if kind != "full":
             raise ValueError("motion: must have a full-rank covariance")
-        if self._closing:  # a deferred window close is finished at the next move
-            self.settle()
         if keep_as is not None:
             check_name("keep_as", keep_as)
             if keep_as in self._names:
@@ -108,22 +106,34 @@ class StoreWindow(StoreFusion):
         self._fuse_node_pairs(node)
         self._keyframes.append(kf)
         defer = self.window_resolve != "inline"
-        if len(self._keyframes) >= self.window:
+        open_keyframes = len(self._keyframes) - len(self._closing)
+        if open_keyframes >= self.window:
+            if defer:
+                self.settle()  # a close still pending is taken over first
             if not (defer and self._defer_close()):
                 self._close_window()
-        elif len(self._keyframes) % self.resolve_every == 0:
+        elif open_keyframes % self.resolve_every == 0:
             # relinearize the open window; a step below 1e-8 (m, rad) is left to the next
             # solve (Gauss-Newton's next step would be ~1e-16: below round-off of the map)
-            solve = self._defer_solve if defer else self._solve_component
-            solve(self._node_comp[node], _RESOLVE_TOLERANCE, self.window_resolve_iterations)
+            if defer:
+                self.settle()  # the previous re-solve (or close) is taken over here
+                self._defer_solve(
+                    self._node_comp[node], _RESOLVE_TOLERANCE, self.window_resolve_iterations
+                )
+            else:
+                self._solve_component(
+                    self._node_comp[node], _RESOLVE_TOLERANCE, self.window_resolve_iterations
+                )
 
     def _defer_close(self) -> bool:
         """Deferred modes: launch the closing solve of the full window as a deferred solve;
-        its keyframes are marginalized when it is joined (:meth:`settle`, at the next
-        ``advance``). The updates in between are merged by the filter and, at the join,
-        replayed onto the optimum and folded into the next window's prior (the map at the
-        marginalization), not kept as its factors. False (nothing done) where the close
-        must run now: a sliding ``window_step``, keyframes in several components."""
+        its keyframes are marginalized when it is joined (:meth:`settle`, when the next
+        re-solve is due, ``resolve_every`` keyframes later). The updates, moves and keyframes
+        in between are merged by the filter and, at the join, replayed onto the optimum and
+        folded into the next window's prior (the map at the marginalization), not kept as its
+        factors; those keyframes stay hidden frames until the next close. False (nothing
+        done) where the close must run now: a sliding ``window_step``, keyframes in several
+        components."""
         if self.window_step is not None and self.window_step < len(self._keyframes):
             return False
         comps = {id(c): c for c in (self._node_comp[self._names[k]] for k in self._keyframes)}
