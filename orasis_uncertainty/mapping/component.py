@@ -103,10 +103,7 @@ class StochasticMap:
             point = np.zeros(cap, dtype=bool)
             point[: self.point.shape[0]] = self.point
             self.T, self.point = T, point
-        # (also after _compact left no spare room); one spare frame is always kept, so that
-        # the active block is a view and a save writes it in chunks (persistence._encode
-        # copies a contiguous array whole first)
-        if (need + 1) * D > self.P.shape[0]:
+        if need * D > self.P.shape[0]:  # (also after _compact left no spare room)
             dim = (need + _slack(need)) * D
             P = np.zeros((dim, dim))
             m = self.size * D
