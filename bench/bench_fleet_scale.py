@@ -21,18 +21,26 @@ readings a second each among 200 landmarks, robot-robot readings once a second w
    topic with the fleet QoS, republishes each batch), fed the same fleet traffic in the same
    run, before the nodes.
 
-Latency (of a node, per measurement it receives from the fleet topic): wall time from the
-``publish`` of its batch (by the feeder or by another robot's node) to the end of the node's
-callback that gave the batch to its estimator (``FleetEstimator.add`` returned for each of the
-batch's measurements: what they release in stamp order applied, a periodic solve they trigger
-included). It contains the DDS transport and any wait behind the node's other callbacks (its
-own inputs, its batch timer, an earlier batch's solve). Also per node: the longest callbacks
-(every guarded callback: the two inputs, the fleet topic, the batch timer). The relay's latency
-is the same interval to the end of its callback; "added" is node minus relay. Clocks:
-``time.monotonic`` (CLOCK_MONOTONIC, one clock for every process of the machine).
+Latency (of a node, per measurement it receives from the fleet topic), from the ``publish``
+of its batch (by the feeder or by another robot's node), wall time to two ends:
+
+- **taken**: the end of the node's fleet-topic callback (the batch decoded, checked at the
+  wire level and queued for the estimator's worker thread; with ``--inline``, the node's
+  ``estimator_thread`` false, this callback also gives the batch to the estimator, and taken
+  is applied). It contains the DDS transport and any wait behind the node's other callbacks;
+- **applied**: the end of the estimator's work on the batch (``FleetEstimator.add`` returned
+  for each of its measurements and what they release in stamp order applied, a periodic
+  solve they trigger included), so it also contains the wait behind the estimator's earlier
+  jobs (a solve, a rebuild).
+
+The map then still waits, by design, for the watermark (not counted). Also per node: the
+longest callbacks (every guarded callback: the two inputs, the fleet topic, the batch timer).
+The relay's latency (publish to taken) is the same interval to the end of its callback;
+"added" is node minus relay. Clocks: ``time.monotonic`` (CLOCK_MONOTONIC, one clock for
+every process of the machine).
 
 Run: ``python bench/bench_fleet_scale.py [--seconds 60] [--seed 1] [--nodes 1]
-[--solve-period 10] [--skip-dds] [--json PATH]``. Long parts print progress lines.
+[--solve-period 10] [--inline] [--skip-dds] [--json PATH]``. Long parts print progress lines.
 """
 
 from __future__ import annotations
@@ -185,6 +193,7 @@ def _fleet_parameters(scene: FleetScene, robot: int, args: argparse.Namespace) -
         "batch_period": float(args.batch_period),
         # number its own measurements at once: the fleet's ids start at 0 in this run
         "join_wait": 0.2,
+        "estimator_thread": not args.inline,
     }
     return [Parameter(k, value=v) for k, v in values.items()]
 
@@ -198,6 +207,7 @@ def child_node(args: argparse.Namespace) -> int:
     from orasis_uncertainty.ros.fleet_node import FleetNode
 
     received: list[tuple[int, int, int, float]] = []  # sender, seq0, records, end
+    applied: list[tuple[int, int, int, float]] = []  # the same, when the estimator is done
     published: list[tuple[int, int, int, float]] = []
     callbacks: dict[str, list[float]] = {}
     slow: list[tuple[str, float, float, int]] = []  # callbacks over 20 ms: name, start, ms, solves
@@ -222,11 +232,17 @@ def child_node(args: argparse.Namespace) -> int:
                 t1 = time.monotonic()
                 callbacks.setdefault(name, []).append((t1 - t0) * 1e3)
                 if t1 - t0 > 0.02:
-                    slow.append((name, t0, (t1 - t0) * 1e3, self.fleet.solves))
+                    slow.append((name, t0, (t1 - t0) * 1e3, self._est.solves))
                 if name == "on_batch":
                     received.append((*_batch_key(bytes(cb_args[0].data[:13])), t1))
 
             return run
+
+        def _ingest(self, sender: int, measurements: Any) -> None:
+            super()._ingest(sender, measurements)
+            if measurements:
+                seq0 = int(measurements[0].seq)
+                applied.append((int(sender), seq0, len(measurements), time.monotonic()))
 
     scene = _scene(args)
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
@@ -249,6 +265,7 @@ def child_node(args: argparse.Namespace) -> int:
         "robot": args.robot,
         "received": received,
         "published": published,
+        "applied": applied,
         "callbacks": callbacks,
         "slow": slow,
         "traffic": dict(node.traffic),
@@ -385,6 +402,8 @@ def _child_argv(kind: str, args: argparse.Namespace, out: Path, **extra: Any) ->
     argv += ["--seconds", str(args.seconds), "--seed", str(args.seed)]
     argv += ["--nodes", str(args.nodes), "--batch-period", str(args.batch_period)]
     argv += ["--solve-period", str(args.solve_period)]
+    if args.inline:
+        argv.append("--inline")
     for k, v in extra.items():
         argv += [f"--{k.replace('_', '-')}", str(v)]
     return argv
@@ -461,18 +480,22 @@ def latencies(run: dict[str, Any]) -> list[dict[str, Any]]:
     out = []
     for log in run["logs"]:
         own = log.get("robot")
-        values, weights, unmatched = [], [], 0
-        for r, s, n, t_end in log["received"]:
-            if r == own:
-                continue  # its own batch coming back: skipped by the node
-            t_pub = sent.get((r, s))
-            if t_pub is None:
-                unmatched += 1
-                continue
-            values.append((t_end - t_pub) * 1e3)
-            weights.append(n)
+        stats = {}
+        for key in ("received", "applied"):
+            values, weights, unmatched = [], [], 0
+            for r, s, n, t_end in log.get(key, []):
+                if r == own:
+                    continue  # its own batch coming back: skipped by the node
+                t_pub = sent.get((r, s))
+                if t_pub is None:
+                    unmatched += 1  # a sync answer, say: not a batch of the fleet topic
+                    continue
+                values.append((t_end - t_pub) * 1e3)
+                weights.append(n)
+            stats[key] = (_stats(values, weights), unmatched)
         callbacks = {k: _stats(v) for k, v in log.get("callbacks", {}).items()}
-        out.append({"robot": own, "latency": _stats(values, weights), "unmatched": unmatched,
+        out.append({"robot": own, "latency": stats["received"][0],
+                    "unmatched": stats["received"][1], "applied": stats["applied"][0],
                     "callbacks": callbacks})  # fmt: skip
     return out
 
@@ -497,6 +520,9 @@ def main(argv: Sequence[str] | None = None) -> int:  # noqa: PLR0915 (one table 
     parser.add_argument("--batch-period", type=float, default=0.2, help="s of data a batch")
     parser.add_argument("--solve-period", type=float, default=10.0, help="s of data a solve")
     parser.add_argument("--domain", type=int, default=None, help="ROS domain (ROS_DOMAIN_ID)")
+    parser.add_argument(
+        "--inline", action="store_true", help="the nodes with estimator_thread false"
+    )
     parser.add_argument("--skip-dds", action="store_true", help="parts 1 and 2 only")
     parser.add_argument("--json", default=None, help="write every figure to this file")
     parser.add_argument("--child", choices=("node", "relay", "feeder"), help=argparse.SUPPRESS)
@@ -554,8 +580,10 @@ def main(argv: Sequence[str] | None = None) -> int:  # noqa: PLR0915 (one table 
 
     domain = args.domain if args.domain is not None else int(os.environ.get("ROS_DOMAIN_ID", 0))
     env = node_env(domain)
-    print(f"\n3. over DDS, domain {domain}: the relay, then {args.nodes} fleet node(s), "
-          f"each {args.seconds:.0f} s in real time")  # fmt: skip
+    mode = "inline" if args.inline else "on a worker thread"
+    print(f"\n3. over DDS, domain {domain}: the relay, then {args.nodes} fleet node(s) (the "
+          f"estimator {mode}), each {args.seconds:.0f} s in real time; latency to the "
+          f"batch taken by the node (and applied by its estimator)")  # fmt: skip
     runs = {}
     for peer in ("relay", "nodes"):
         print(f"  {peer}: starting", flush=True)
@@ -572,6 +600,10 @@ def main(argv: Sequence[str] | None = None) -> int:  # noqa: PLR0915 (one table 
             _ms(x["p99"]), _ms(x["max"]), _ms(x["p99"] - relay["p99"]),
             f"{x['p99'] / relay['p99']:.1f}", _ms(cb.get("max", float("nan"))),
         ])  # fmt: skip
+        a = lat["applied"]
+        if a["n"]:
+            rows.append([f"  robot {lat['robot']}: applied", "", a["n"], _ms(a["p50"]),
+                         _ms(a["p99"]), _ms(a["max"]), "", "", ""])  # fmt: skip
     _print_table(
         ["receiver", "CPU s", "measurements", "p50 ms", "p99 ms", "max ms", "p99 added ms",
          "p99 ratio", "longest callback ms"],

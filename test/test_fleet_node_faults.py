@@ -2,7 +2,8 @@
 (its transient-local history goes with it), the others' map goes on without it, it restarts
 from its log file and rejoins, gets its own measurements that the file lacks back from the
 others by sync, and every node ends with the offline map of all measurements; a bad log file
-stops the node with exit code 2 and is left as it is.
+stops the node with exit code 2 and is left as it is; SIGINT and SIGTERM stop it with its
+log saved and exit code 0.
 
 Inputs are published one message at a time, each waited for; every wait has a deadline.
 """
@@ -10,6 +11,7 @@ Inputs are published one message at a time, each waited for; every wait has a de
 from __future__ import annotations
 
 import contextlib
+import signal
 import subprocess
 import sys
 import threading
@@ -19,6 +21,7 @@ import pytest
 from test_fleet_node import ROBOTS, TIMEOUT, _config, _feed, _feed_together, _node, _own_stream
 
 from orasis_uncertainty.estimation.fleet import FleetEstimator
+from orasis_uncertainty.estimation.fleet_log import load_fleet_log
 from ros_harness import wait_until
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -217,3 +220,54 @@ def test_a_node_started_after_the_history_is_gone_catches_up_by_sync(ros):
         got_names, got_means, _ = _in_node(node, node.fleet.landmark_map)
         assert got_names == names, r
         np.testing.assert_allclose(got_means, means, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_the_node_and_its_worker_saves_the_log_and_exits_0(ros, tmp_path, signum):
+    """SIGINT / SIGTERM: the executor stops, the estimator's worker thread is joined, the log
+    is saved (save_on_shutdown) and loads, exit code 0."""
+    log = tmp_path / "robot1.log"
+    command = [
+        sys.executable,
+        "-m",
+        "orasis_uncertainty.ros.fleet_node",
+        "--ros-args",
+        "-p",
+        "robot:=1",
+        "-p",
+        "robots:=[1]",
+        "-p",
+        "start_poses:=[0.0, 0.0, 0.0]",
+        "-p",
+        "join_wait:=0.1",
+        "-p",
+        f"log_file:={log}",
+    ]
+    proc = subprocess.Popen(command, env=ros.env, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")))
+    reader.start()
+    try:
+        wait_until(
+            lambda: any("numbers its measurements" in line for line in lines) or proc.poll(),
+            TIMEOUT,
+            "the node running and numbering its measurements",
+        )
+        assert proc.poll() is None, "".join(lines)
+        proc.send_signal(signum)
+        code = proc.wait(timeout=TIMEOUT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        reader.join(timeout=10)
+    text = "".join(lines)
+    assert code == 0, text
+    assert "Traceback" not in text
+    assert load_fleet_log(str(log), _single_config()).log_size == 0
+
+
+def _single_config():
+    from orasis_uncertainty.estimation.fleet import FleetConfig
+
+    return FleetConfig(robots=(1,), start_poses={1: np.zeros(3)})

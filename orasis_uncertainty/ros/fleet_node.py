@@ -27,6 +27,12 @@ FleetEstimator`'s (docs/fleet.md):
   from the log ``rebuild_delay`` s after the last late arrival;
 - keeps its measurement log in ``log_file`` (if set): loaded at start (a bad file: exit code
   2, the file untouched), saved on shutdown and by the ``~/save`` service (std_srvs/Trigger);
+- with ``estimator_thread`` (the default), gives every estimator call (adding, applying, the
+  periodic solves, rebuilds, sync requests and answers, announcements, beacons) to one worker
+  thread, in the order the callbacks queue it: the executor thread only decodes, checks the
+  wire format, queues and publishes batches and /diagnostics (from a snapshot the worker
+  refreshes after each call), so a solve does not hold up the fleet topic; the map is the
+  same, a function of the measurements only;
 - publishes (reliable) ``beacons`` (nav_msgs/Odometry per landmark, in ``world``, the map of
   each periodic solve, stamped with its stamp) and ``/diagnostics`` every
   ``diagnostics_period``.
@@ -36,7 +42,9 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import queue
 import sys
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -87,6 +95,10 @@ __all__ = ["NODE_NAME", "PARAMETERS", "FleetNode", "fleet_qos", "main", "sync_qo
 
 NODE_NAME = "fleet"
 
+#: the GIL switch interval [s] with the worker thread: the executor thread waits at most about
+#: this long for the interpreter while the worker computes (Python's default is 5 ms)
+WORKER_SWITCH_INTERVAL = 5e-4
+
 #: (name, default, meaning): every parameter of the node.
 PARAMETERS: tuple[tuple[str, Any, str], ...] = (
     ("robot", 0, "this node's robot number (a member of robots)"),
@@ -129,6 +141,12 @@ PARAMETERS: tuple[tuple[str, Any, str], ...] = (
     ("log_file", "", "the measurement log: loaded at start if it exists, saved on shutdown"),
     ("diagnostics_period", 1.0, "wall time between /diagnostics messages [s]"),
     ("log_throttle_period", 5.0, "at most one refusal log line per reason per period [s]"),
+    (
+        "estimator_thread",
+        True,
+        "run the estimator (adding, solves, rebuilds, sync) on a worker thread; false: in the "
+        "executor's callbacks",
+    ),
 )
 
 
@@ -158,6 +176,28 @@ def _position_block(flat: Any) -> np.ndarray:
     if values.shape != (36,) or not np.isfinite(values).all():
         raise conv.InvalidMessage("non_finite", "covariance is not 36 finite values")
     return values[conv.FLAT_2D].reshape(3, 3)
+
+
+class _LockedEstimator:
+    """The node's estimator seen from other threads: every attribute read and every call
+    holds the node's estimator lock (so it waits for the worker's current job)."""
+
+    def __init__(self, est: FleetEstimator, lock: threading.RLock) -> None:
+        object.__setattr__(self, "_est", est)
+        object.__setattr__(self, "_lock", lock)
+
+    def __getattr__(self, name: str) -> Any:
+        est, lock = self._est, self._lock
+        with lock:
+            value = getattr(est, name)
+        if not callable(value):
+            return value
+
+        def call(*args: Any, **kwargs: Any) -> Any:
+            with lock:
+                return value(*args, **kwargs)
+
+        return call
 
 
 class FleetNode(Node):
@@ -193,14 +233,16 @@ class FleetNode(Node):
             keep_solved_map=True,
         )
         self.log_file = str(p("log_file"))
-        self.fleet = self._load_log(config)
+        #: the estimator: used only under ``_lock`` (by the worker's jobs, or inline)
+        self._est = self._load_log(config)
+        self._init_locks()
         self.outbox = FleetOutbox(float(p("reorder_delay")))
         self.odom_frame = str(p("odom_frame"))
         self.base_frame = str(p("base_frame"))
         self._max_batch = int(p("max_batch"))
         self._throttle = float(p("log_throttle_period"))
-        self._next_seq = self.fleet.next_seq(self.robot)
-        last_own = self.fleet.measurement(self.robot, self._next_seq - 1)
+        self._next_seq = self._est.next_seq(self.robot)
+        last_own = self._est.measurement(self.robot, self._next_seq - 1)
         if last_own is not None:  # restarted from the log: its stream goes on after that
             self.outbox.released_until = float(last_own.stamp)
         self._unsent: list[Measurement] = []
@@ -242,8 +284,22 @@ class FleetNode(Node):
         self.create_timer(float(p("batch_period")), self._guard(lambda: self._send()))
         self.create_timer(float(p("diagnostics_period")), self._publish_diagnostics)
         self.create_timer(float(p("announce_period")), self._guard(self._announce))
-        self.create_timer(0.1, self._guard(self._housekeeping))
+        self.create_timer(0.1, self._guard(self._queue_housekeeping))
+        self._start_worker(bool(p("estimator_thread")))
         self.get_logger().info(f"fleet node of robot {self.robot} ready, fleet {list(robots)}")
+
+    def _init_locks(self) -> None:
+        self._lock = threading.RLock()
+        #: the estimator for other threads (tests, tools): each access under the lock
+        locked: Any = _LockedEstimator(self._est, self._lock)
+        self.fleet: FleetEstimator = locked
+        self._outbox_lock = threading.Lock()
+        self._send_lock = threading.Lock()
+        self._refuse_lock = threading.Lock()
+        self._jobs: queue.SimpleQueue[Callable[[], None] | None] = queue.SimpleQueue()
+        self._housekeeping_queued = threading.Event()
+        self._worker: threading.Thread | None = None
+        self._fleet_values: dict[str, str] = {}
 
     @property
     def next_seq(self) -> int:
@@ -253,6 +309,76 @@ class FleetNode(Node):
 
     def param(self, name: str) -> Any:
         return self.get_parameter(name).value
+
+    # -- the estimator's thread ------------------------------------------------------------
+
+    def _submit(self, job: Callable[[], None]) -> None:
+        """Run ``job`` (estimator work) on the worker, after the jobs queued before it; inline
+        under the lock without a worker (``estimator_thread`` false, or after it stopped)."""
+        if self._worker is not None:
+            self._jobs.put(job)
+        else:
+            self._run(job)
+
+    def _run(self, job: Callable[[], None]) -> None:
+        """One job under the estimator lock; an exception is counted as internal_error; the
+        diagnostics snapshot is refreshed after it."""
+        with self._lock:
+            try:
+                job()
+            except Exception as exc:  # keep running; counted and logged
+                self._refuse("internal_error", f"{type(exc).__name__}: {exc}")
+            self._refresh_values()
+
+    def _work(self) -> None:
+        """The worker: run the queued jobs in order until the stop mark (None)."""
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            self._run(job)
+
+    def _call(self, job: Callable[[], Any]) -> Any:
+        """Run ``job`` after every job queued before it, and wait for it: its value (its
+        exception raised here)."""
+        box: dict[str, Any] = {}
+        done = threading.Event()
+
+        def run() -> None:
+            try:
+                box["value"] = job()
+            except BaseException as exc:  # raised in the caller's thread
+                box["error"] = exc
+            finally:
+                done.set()
+
+        self._submit(run)
+        done.wait()
+        if "error" in box:
+            raise box["error"]
+        return box.get("value")
+
+    def _start_worker(self, threaded: bool) -> None:
+        """The first diagnostics snapshot; the worker thread if ``threaded``."""
+        self._refresh_values()
+        if not threaded:
+            return
+        sys.setswitchinterval(min(sys.getswitchinterval(), WORKER_SWITCH_INTERVAL))
+        self._worker = threading.Thread(
+            target=self._work, name=f"fleet{self.robot}_estimator", daemon=True
+        )
+        self._worker.start()
+
+    def stop_worker(self) -> None:
+        """Run every queued job, then stop the worker (the estimator is used inline after)."""
+        worker, self._worker = self._worker, None
+        if worker is not None:
+            self._jobs.put(None)
+            worker.join()
+
+    def destroy_node(self) -> None:
+        self.stop_worker()
+        super().destroy_node()
 
     # -- the log file ----------------------------------------------------------------------
 
@@ -280,28 +406,37 @@ class FleetNode(Node):
         cannot be written, ValueError without a log_file)."""
         if not self.log_file:
             raise ValueError("log_file is not set")
-        return save_fleet_log(self.log_file, self.fleet)
+        return save_fleet_log(self.log_file, self._est)
 
     def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """Save the log as it is once the jobs queued before the request have run (the
+        executor waits for them: the one call that does)."""
+
+        def save() -> tuple[int, int]:
+            return self.save_log(), self._est.log_size
+
         try:
-            size = self.save_log()
+            size, held = self._call(save) if self._worker is not None else save()
         except (OSError, ValueError) as exc:
             response.success = False
             response.message = f"save failed: {exc}"
             return response
         response.success = True
-        response.message = f"saved {self.fleet.log_size} measurements ({size} bytes)"
+        response.message = f"saved {held} measurements ({size} bytes)"
         return response
 
     def save_on_shutdown(self) -> bool:
         """Release the held own inputs into the log and save it (if log_file is set); called
         after the executor has stopped. False (and one line on stderr) if the save failed."""
+        self.stop_worker()
         if not self.log_file:
             return True
-        self._join()
-        self._release(flush=True, send=False)
+        with self._lock:
+            self._join()
+            self._release(flush=True, send=False)
         try:
-            self.save_log()
+            with self._lock:
+                self.save_log()
         except OSError as exc:
             print(f"fleet_node: saving {self.log_file} failed: {exc}", file=sys.stderr)
             return False
@@ -311,14 +446,16 @@ class FleetNode(Node):
 
     def _refuse(self, reason: str, detail: str) -> None:
         """Count a refusal and log it, at most once per log_throttle_period per reason."""
-        self.refused[reason] += 1
-        now = time.monotonic()
-        last = self._last_log.get(reason)
-        if last is None or now - last >= self._throttle:
-            self._last_log[reason] = now
-            self.get_logger().warning(
-                f"refused: {reason}: {detail} ({self.refused[reason]} so far)"
-            )
+        with self._refuse_lock:
+            self.refused[reason] += 1
+            so_far = self.refused[reason]
+            now = time.monotonic()
+            last = self._last_log.get(reason)
+            log = last is None or now - last >= self._throttle
+            if log:
+                self._last_log[reason] = now
+        if log:
+            self.get_logger().warning(f"refused: {reason}: {detail} ({so_far} so far)")
 
     def _guard(self, callback: Callable[..., None]) -> Callable[..., None]:
         """A callback that cannot stop the node: an unexpected exception (a bug; bad input is
@@ -367,10 +504,12 @@ class FleetNode(Node):
         self._own(m)
 
     def _own(self, m: Measurement) -> None:
-        if not self.outbox.push(m):
+        with self._outbox_lock:
+            pushed = self.outbox.push(m)
+        if not pushed:
             return self._refuse("late", f"stamp {m.stamp} is behind the released stream")
         if self._joined:
-            self._release(flush=False)
+            self._submit(lambda: self._release(flush=False))
 
     def _join(self) -> None:
         """Start numbering own measurements: after the ids of this robot held here and those
@@ -378,35 +517,50 @@ class FleetNode(Node):
         if self._joined:
             return
         self._joined = True
-        self._next_seq = max(self._next_seq, self.fleet.next_seq(self.robot), self._announced_next)
+        self._next_seq = max(self._next_seq, self._est.next_seq(self.robot), self._announced_next)
         self.get_logger().info(f"robot {self.robot} numbers its measurements from {self._next_seq}")
 
     def _release(self, flush: bool, send: bool = True) -> None:
         """Number the due own measurements, apply the accepted ones, queue them to send."""
         if not self._joined:
             return
-        for m in self.outbox.release(flush=flush):
+        with self._outbox_lock:
+            due = self.outbox.release(flush=flush)
+        for m in due:
             numbered = canonical(dataclasses.replace(m, seq=self._next_seq))
             try:
-                self.fleet.add(numbered, apply=False)
+                self._est.add(numbered, apply=False)
             except FleetInputError as exc:
                 self._refuse("bad_input", str(exc))
                 continue
             self._next_seq += 1
             if send:
-                self._unsent.append(numbered)
+                with self._send_lock:
+                    self._unsent.append(numbered)
         self._last_heard[self.robot] = time.monotonic()
         self._apply()
 
     def flush(self) -> None:
-        """Release every held own input and send it now (the end of a run)."""
-        self._join()
-        self._release(flush=True)
+        """Release every held own input and send it now (the end of a run); returns once the
+        estimator has taken them (after every job queued before)."""
+
+        def release() -> None:
+            self._join()
+            self._release(flush=True)
+
+        if self._worker is not None:
+            self._call(release)
+        else:
+            self._run(release)
         self._send()
 
     def _send(self) -> None:
-        while self._unsent:
-            chunk, self._unsent = self._unsent[: self._max_batch], self._unsent[self._max_batch :]
+        while True:
+            with self._send_lock:
+                if not self._unsent:
+                    return
+                chunk = self._unsent[: self._max_batch]
+                self._unsent = self._unsent[self._max_batch :]
             msg = UInt8MultiArray()
             msg.data = encode_batch(self.robot, chunk)
             self._pub_fleet.publish(msg)
@@ -427,16 +581,16 @@ class FleetNode(Node):
             return
         self.traffic["batches_received"] += 1
         self.traffic["bytes_received"] += len(data)
-        self._ingest(sender, measurements)
+        self._submit(lambda: self._ingest(sender, measurements))
 
     def _ingest(self, sender: int, measurements: Sequence[Measurement]) -> None:
         """Give decoded measurements to the estimator, then apply what is due."""
-        late = self.fleet.late_arrivals
+        late = self._est.late_arrivals
         now = time.monotonic()
         heard = set()
         for m in measurements:
             try:
-                if self.fleet.add(m, apply=False):
+                if self._est.add(m, apply=False):
                     heard.add(int(m.robot))
             except FleetLogFull as exc:
                 self._refuse("log_full", str(exc))
@@ -444,16 +598,16 @@ class FleetNode(Node):
                 self._refuse("bad_measurement", f"robot {sender}: {exc}")
         for r in heard:
             self._last_heard[r] = now
-        back = heard - self.fleet.waiting
+        back = heard - self._est.waiting
         if back and self._silent_after > 0:  # a silent robot is back: wait for it again
-            self.fleet.set_waiting(self.fleet.waiting | back)
-        if self.fleet.late_arrivals != late:
+            self._est.set_waiting(self._est.waiting | back)
+        if self._est.late_arrivals != late:
             self._last_late = now
         self._apply()
 
     def _apply(self) -> None:
         """Apply what the watermark allows (a stale map waits for its rebuild)."""
-        self.fleet.apply_due(rebuild=False)
+        self._est.apply_due(rebuild=False)
         self._after_update()
 
     # -- sync ------------------------------------------------------------------------------
@@ -466,7 +620,7 @@ class FleetNode(Node):
         self.traffic["sync_bytes_sent"] += len(msg.data)
 
     def _announce(self) -> None:
-        self._publish_sync(announcement(self.fleet, self.robot))
+        self._submit(lambda: self._publish_sync(announcement(self._est, self.robot)))
 
     def _on_sync(self, msg: UInt8MultiArray) -> None:
         data = bytes(msg.data)
@@ -484,18 +638,40 @@ class FleetNode(Node):
         self.traffic["sync_bytes_received"] += len(data)
         if message.kind == "answer":
             self.traffic["sync_answers_received"] += 1
-            return self._ingest(sender, measurements)
+            return self._submit(lambda: self._ingest(sender, measurements))
         if message.kind == "announce":
             self._heard_announcement = True
             for robot, _first, last in message.ranges:
                 if robot == self.robot:
                     self._announced_next = max(self._announced_next, last + 1)
-            request = self.sync.wanted(self.fleet, message, time.monotonic())
-            if request is not None:
-                self._publish_sync(request)
+            self._submit(lambda: self._ask_for(message))
             return
-        for answer in self.sync.answer(self.fleet, message):
+        self._submit(lambda: self._answer(message))
+
+    def _ask_for(self, announced: SyncMessage) -> None:
+        """Request what an announcement tells that this node lacks (a worker job)."""
+        request = self.sync.wanted(self._est, announced, time.monotonic())
+        if request is not None:
+            self._publish_sync(request)
+
+    def _answer(self, request: SyncMessage) -> None:
+        """Answer a sync request addressed to this node (a worker job)."""
+        for answer in self.sync.answer(self._est, request):
             self._publish_sync(answer)
+
+    def _queue_housekeeping(self) -> None:
+        """Queue one housekeeping job (not another while one waits)."""
+        if self._worker is None:
+            return self._run(self._housekeeping)
+        if self._housekeeping_queued.is_set():
+            return
+        self._housekeeping_queued.set()
+
+        def run() -> None:
+            self._housekeeping_queued.clear()
+            self._housekeeping()
+
+        self._jobs.put(run)
 
     def _housekeeping(self) -> None:
         """Join (see join_wait); leave silent robots out of the watermark; rebuild a stale
@@ -512,25 +688,25 @@ class FleetNode(Node):
             waiting = {self.robot} | {
                 r for r, t in self._last_heard.items() if now - t < self._silent_after
             }
-            if waiting != set(self.fleet.waiting):
-                gone = sorted(set(self.fleet.waiting) - waiting)
+            if waiting != set(self._est.waiting):
+                gone = sorted(set(self._est.waiting) - waiting)
                 if gone:
                     self.get_logger().info(f"not waiting for silent robots {gone}")
-                self.fleet.set_waiting(waiting)
+                self._est.set_waiting(waiting)
                 self._apply()
-        if self.fleet.stale and now - self._last_late >= self._rebuild_delay:
-            self.fleet.rebuild()
+        if self._est.stale and now - self._last_late >= self._rebuild_delay:
+            self._est.rebuild()
             self._after_update()
 
     # -- outputs ---------------------------------------------------------------------------
 
     def _after_update(self) -> None:
         """Publish the map of a periodic solve not published yet."""
-        solved = self.fleet.solved_map
-        if solved is None or (self.fleet.rebuilds, solved[0]) == self._published_solve:
+        solved = self._est.solved_map
+        if solved is None or (self._est.rebuilds, solved[0]) == self._published_solve:
             return
         stamp, names, means, cov = solved
-        self._published_solve = (self.fleet.rebuilds, stamp)
+        self._published_solve = (self._est.rebuilds, stamp)
         for k, name in enumerate(names):
             info = np.zeros((3, 3))
             info[:2, :2] = np.linalg.inv(cov[k])
@@ -540,33 +716,48 @@ class FleetNode(Node):
             conv.fill_odometry(msg, WORLD_FRAME, name, stamp, ut)
             self._pub_beacons.publish(msg)
 
-    def diagnostics_values(self) -> dict[str, str]:
-        counts = self.fleet.counts()
+    def _refresh_values(self) -> None:
+        """Snapshot the estimator's diagnostics (under the lock, after each job)."""
+        counts = self._est.counts()
         values = {f"accepted_{k}": str(v) for k, v in counts["accepted"].items()}
         values.update({f"rejected_{k}": str(v) for k, v in counts["rejected"].items()})
-        values.update({f"refused_{k}": str(v) for k, v in sorted(self.refused.items())})
-        values.update({k: str(v) for k, v in sorted(self.traffic.items())})
-        values["refused_total"] = str(sum(self.refused.values()))
         values["duplicates"] = str(counts["duplicates"])
         values["solves"] = str(counts["solves"])
         values["pending"] = str(counts["pending"])
+        values["log_size"] = str(self._est.log_size)
+        values["rebuilds"] = str(self._est.rebuilds)
+        values["late_arrivals"] = str(self._est.late_arrivals)
+        values["stale"] = str(self._est.stale).lower()
+        values["waiting_for"] = ",".join(str(r) for r in sorted(self._est.waiting))
+        values["landmarks"] = str(len(self._est.landmarks))
+        self._fleet_values = values
+
+    def diagnostics_values(self) -> dict[str, str]:
+        """The /diagnostics values: the estimator's as of its last job, the node's now."""
+        with self._refuse_lock:
+            refused = dict(self.refused)
+        fleet = self._fleet_values
+        values = {k: v for k, v in fleet.items() if k.startswith(("accepted_", "rejected_"))}
+        values.update({f"refused_{k}": str(v) for k, v in sorted(refused.items())})
+        values.update({k: str(v) for k, v in sorted(self.traffic.items())})
+        values["refused_total"] = str(sum(refused.values()))
+        for key in ("duplicates", "solves", "pending"):
+            values[key] = fleet[key]
         values["held"] = str(len(self.outbox))
         values["next_seq"] = str(self._next_seq)
-        values["log_size"] = str(self.fleet.log_size)
-        values["rebuilds"] = str(self.fleet.rebuilds)
-        values["late_arrivals"] = str(self.fleet.late_arrivals)
-        values["stale"] = str(self.fleet.stale).lower()
-        values["waiting_for"] = ",".join(str(r) for r in sorted(self.fleet.waiting))
-        values["landmarks"] = str(len(self.fleet.landmarks))
+        for key in ("log_size", "rebuilds", "late_arrivals", "stale", "waiting_for", "landmarks"):
+            values[key] = fleet[key]
         return values
 
     def _publish_diagnostics(self) -> None:
         status = DiagnosticStatus()
         status.name = f"{self.get_fully_qualified_name()}: fleet robot {self.robot}"
         status.hardware_id = f"robot{self.robot}"
-        status.level = DiagnosticStatus.WARN if self.refused else DiagnosticStatus.OK
-        status.message = f"{sum(self.refused.values())} refused" if self.refused else "ok"
-        status.values = [KeyValue(key=k, value=v) for k, v in self.diagnostics_values().items()]
+        values = self.diagnostics_values()
+        refused = int(values["refused_total"])
+        status.level = DiagnosticStatus.WARN if refused else DiagnosticStatus.OK
+        status.message = f"{refused} refused" if refused else "ok"
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         msg = DiagnosticArray()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.status = [status]
