@@ -29,9 +29,10 @@ FleetEstimator`'s (docs/fleet.md):
   2, the file untouched), saved on shutdown and by the ``~/save`` service (std_srvs/Trigger);
 - with ``estimator_thread`` (the default), gives every estimator call (adding, applying, the
   periodic solves, rebuilds, sync requests and answers, announcements, beacons) to one worker
-  thread, in the order the callbacks queue it: the executor thread only decodes, checks the
-  wire format, queues and publishes batches and /diagnostics (from a snapshot the worker
-  refreshes after each call), so a solve does not hold up the fleet topic; the map is the
+  thread, in the order the callbacks queue it, the fleet topic's batches decoded there too:
+  the executor thread only parses its own inputs, reads a batch's header (its own batches
+  skipped), queues, and publishes batches and /diagnostics (from a snapshot the worker
+  refreshes after each job), so a solve does not hold up the fleet topic; the map is the
   same, a function of the measurements only;
 - publishes (reliable) ``beacons`` (nav_msgs/Odometry per landmark, in ``world``, the map of
   each periodic solve, stamped with its stamp) and ``/diagnostics`` every
@@ -43,6 +44,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import queue
+import struct
 import sys
 import threading
 import time
@@ -77,6 +79,9 @@ from orasis_uncertainty.estimation.fleet_log import load_fleet_log, save_fleet_l
 from orasis_uncertainty.estimation.fleet_outbox import FleetOutbox
 from orasis_uncertainty.estimation.fleet_sync import SyncPlanner, announcement
 from orasis_uncertainty.estimation.fleet_wire import (
+    HEADER_SIZE,
+    MAGIC,
+    WIRE_VERSION,
     SyncMessage,
     WireFormatError,
     canonical,
@@ -176,6 +181,14 @@ def _position_block(flat: Any) -> np.ndarray:
     if values.shape != (36,) or not np.isfinite(values).all():
         raise conv.InvalidMessage("non_finite", "covariance is not 36 finite values")
     return values[conv.FLAT_2D].reshape(3, 3)
+
+
+def _batch_sender(data: bytes) -> int | None:
+    """The sender of a batch by its header (magic and version checked), None if the header
+    is not one (the full check is the decoder's)."""
+    if len(data) < HEADER_SIZE or data[:2] != MAGIC or data[2] != WIRE_VERSION:
+        return None
+    return int(struct.unpack_from("<H", data, 4)[0])
 
 
 class _LockedEstimator:
@@ -570,18 +583,27 @@ class FleetNode(Node):
     # -- the others' batches ---------------------------------------------------------------
 
     def _on_batch(self, msg: UInt8MultiArray) -> None:
+        """Skip this node's own batches (by their header); queue the others' for the worker,
+        which decodes them (a decode costs about 0.4 ms of Python per batch)."""
         data = bytes(msg.data)
+        if _batch_sender(data) == self.robot:
+            self.traffic["own_batches"] += 1  # our own publication, already applied
+            return
+        self._submit(lambda: self._take_batch(data))
+
+    def _take_batch(self, data: bytes) -> None:
+        """Decode a batch of the fleet topic and ingest it (a worker job)."""
         try:
             sender, measurements = decode_batch(data)
         except WireFormatError as exc:
             self.traffic["batches_refused"] += 1
             return self._refuse(f"wire_{exc.reason}", exc.detail)
         if sender == self.robot:
-            self.traffic["own_batches"] += 1  # our own publication, already applied
+            self.traffic["own_batches"] += 1
             return
         self.traffic["batches_received"] += 1
         self.traffic["bytes_received"] += len(data)
-        self._submit(lambda: self._ingest(sender, measurements))
+        self._ingest(sender, measurements)
 
     def _ingest(self, sender: int, measurements: Sequence[Measurement]) -> None:
         """Give decoded measurements to the estimator, then apply what is due."""
