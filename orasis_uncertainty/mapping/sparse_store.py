@@ -76,7 +76,6 @@ from orasis_uncertainty.mapping.store_state import (
     FactorState,
     FrameState,
     SparseStoreState,
-    StoreSettings,
     check_poses,
 )
 
@@ -785,18 +784,7 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         cid = {id(c): i for i, c in enumerate(comps)}
         own = (lambda a: a.copy()) if copy else (lambda a: a)
         return SparseStoreState(
-            settings=StoreSettings(
-                dim=self._fixed_dim,
-                gate_probability=self.gate_probability,
-                auto_solve=self.auto_solve,
-                history=self.history,
-                window=self.window,
-                resolve_every=self.resolve_every,
-                window_step=self.window_step,
-                window_resolve_iterations=self.window_resolve_iterations,
-                max_iterations=self.max_iterations,
-                tolerance=self.tolerance,
-            ),
+            settings=self.settings(),
             relinearize_every=self.relinearize_every,
             relinearize_threshold=self.relinearize_threshold,
             dim=self._dim,

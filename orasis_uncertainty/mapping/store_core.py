@@ -411,6 +411,21 @@ class StoreCore:
             self._solve_component(comp)
 
     # ------------------------------------------------------------------ state snapshot
+    def settings(self) -> StoreSettings:
+        """The store's settings, as its state and its map files keep them."""
+        return StoreSettings(
+            dim=self._fixed_dim,
+            gate_probability=self.gate_probability,
+            auto_solve=self.auto_solve,
+            history=self.history,
+            window=self.window,
+            resolve_every=self.resolve_every,
+            window_step=self.window_step,
+            window_resolve_iterations=self.window_resolve_iterations,
+            max_iterations=self.max_iterations,
+            tolerance=self.tolerance,
+        )
+
     def state(self, copy: bool = True) -> StoreState:
         """The complete state of the store (``store_state.StoreState``): ``from_state`` of it
         gives a store that answers every query identically. ``copy=False`` gives views of the
@@ -430,18 +445,7 @@ class StoreCore:
 
         cid = {id(c): i for i, c in enumerate(comps)}
         return StoreState(
-            settings=StoreSettings(
-                dim=self._fixed_dim,
-                gate_probability=self.gate_probability,
-                auto_solve=self.auto_solve,
-                history=self.history,
-                window=self.window,
-                resolve_every=self.resolve_every,
-                window_step=self.window_step,
-                window_resolve_iterations=self.window_resolve_iterations,
-                max_iterations=self.max_iterations,
-                tolerance=self.tolerance,
-            ),
+            settings=self.settings(),
             dim=self._dim,
             next_node=self._next_node,
             next_factor=self._next_factor,
