@@ -101,8 +101,9 @@ __all__ = ["NODE_NAME", "PARAMETERS", "FleetNode", "fleet_qos", "main", "sync_qo
 NODE_NAME = "fleet"
 
 #: the GIL switch interval [s] with the worker thread: the executor thread waits at most about
-#: this long for the interpreter while the worker computes (Python's default is 5 ms)
-WORKER_SWITCH_INTERVAL = 5e-4
+#: this long for the interpreter while the worker computes (Python's default is 5 ms;
+#: bench/bench_fleet_scale.py: p99 26 ms at 0.5 ms, 16 ms at 0.1 ms, at other loads: docs/fleet.md)
+WORKER_SWITCH_INTERVAL = 1e-4
 
 #: (name, default, meaning): every parameter of the node.
 PARAMETERS: tuple[tuple[str, Any, str], ...] = (
