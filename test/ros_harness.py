@@ -45,6 +45,8 @@ DEFAULT_TIMEOUT = 10.0
 #: Fast DDS's default participant lease duration (20 s) plus a margin: the longest a
 #: participant that exited without its removal announcement arriving stays in the graph.
 PARTICIPANT_GONE_S = 30.0
+#: [s] the longest the harness waits, at close, for the callbacks still running to end.
+SHUTDOWN_WAIT_S = 60.0
 #: Re-send an idempotent service request (parameter get / set / describe) after this long
 #: without a reply [s] (see RosTestContext.call_service).
 PARAMETER_RESEND_S = 2.0
@@ -227,6 +229,7 @@ class RosTestContext:
             target=self._spin, name=f"ros-executor-{self.domain_id}", daemon=True
         )
         self._spin_error: BaseException | None = None
+        self._stopping = threading.Event()
         self._thread.start()
 
     @classmethod
@@ -242,7 +245,8 @@ class RosTestContext:
         from rclpy.executors import ExternalShutdownException
 
         try:
-            self.executor.spin()
+            while not self._stopping.is_set():
+                self.executor.spin_once(timeout_sec=0.05)
         except ExternalShutdownException:
             pass
         except BaseException as exc:  # surfaced by close()
@@ -254,11 +258,13 @@ class RosTestContext:
         import rclpy
 
         try:
-            self.executor.shutdown(timeout_sec=2.0)
-            # The spin thread must be out of its last spin_once before nodes go: destroying a
-            # node triggers the executor's guard condition, which on Kilted 9.1 a still
-            # running slice then used after shutdown had destroyed it (InvalidHandle).
-            self._thread.join(timeout=5.0)
+            # The spin loop ends before the executor shuts down: a slice still running after
+            # shutdown had destroyed the executor's guard conditions used them (InvalidHandle
+            # in the spin thread), and a fleet node's flush or save, which waits for its
+            # worker, can keep a slice running for seconds on a loaded machine.
+            self._stopping.set()
+            self._thread.join(timeout=SHUTDOWN_WAIT_S)
+            self.executor.shutdown(timeout_sec=SHUTDOWN_WAIT_S)
             for node in reversed(self._nodes):
                 node.destroy_node()
             self._nodes.clear()

@@ -271,3 +271,17 @@ def _single_config():
     from orasis_uncertainty.estimation.fleet import FleetConfig
 
     return FleetConfig(robots=(1,), start_poses={1: np.zeros(3)})
+
+
+def test_the_short_switch_interval_lasts_while_a_worker_runs(ros):
+    from orasis_uncertainty.ros.fleet_node import WORKER_SWITCH_INTERVAL
+
+    before = sys.getswitchinterval()
+    first, second = _node(ros, 1, spin=False), _node(ros, 2, spin=False)
+    try:
+        assert sys.getswitchinterval() <= WORKER_SWITCH_INTERVAL
+        first.destroy_node()
+        assert sys.getswitchinterval() <= WORKER_SWITCH_INTERVAL  # the second still runs
+    finally:
+        second.destroy_node()
+    assert sys.getswitchinterval() == before

@@ -105,6 +105,33 @@ NODE_NAME = "fleet"
 #: bench/bench_fleet_scale.py: p99 26 ms at 0.5 ms, 16 ms at 0.1 ms, at other loads: docs/fleet.md)
 WORKER_SWITCH_INTERVAL = 1e-4
 
+
+class _ShortSwitchInterval:
+    """Holds the process's GIL switch interval at most WORKER_SWITCH_INTERVAL while any fleet
+    node's worker runs, and gives the interval it found back when the last one stops (several
+    nodes may share a process: the online replay, the tests)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._users = 0
+        self._saved = 0.0
+
+    def acquire(self) -> None:
+        with self._lock:
+            if self._users == 0:
+                self._saved = sys.getswitchinterval()
+                sys.setswitchinterval(min(self._saved, WORKER_SWITCH_INTERVAL))
+            self._users += 1
+
+    def release(self) -> None:
+        with self._lock:
+            self._users -= 1
+            if self._users == 0:
+                sys.setswitchinterval(self._saved)
+
+
+_SWITCH_INTERVAL = _ShortSwitchInterval()
+
 #: (name, default, meaning): every parameter of the node.
 PARAMETERS: tuple[tuple[str, Any, str], ...] = (
     ("robot", 0, "this node's robot number (a member of robots)"),
@@ -377,7 +404,7 @@ class FleetNode(Node):
         self._refresh_values()
         if not threaded:
             return
-        sys.setswitchinterval(min(sys.getswitchinterval(), WORKER_SWITCH_INTERVAL))
+        _SWITCH_INTERVAL.acquire()
         self._worker = threading.Thread(
             target=self._work, name=f"fleet{self.robot}_estimator", daemon=True
         )
@@ -389,6 +416,7 @@ class FleetNode(Node):
         if worker is not None:
             self._jobs.put(None)
             worker.join()
+            _SWITCH_INTERVAL.release()
 
     def destroy_node(self) -> None:
         self.stop_worker()
