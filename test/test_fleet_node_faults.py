@@ -164,24 +164,20 @@ def test_a_robot_drops_out_restarts_from_its_log_file_and_rejoins(ros, tmp_path)
     assert nodes[2].fleet.received_by_robot[2] == n2  # its own measurements came back
 
 
+def _robot1_command(*params: str) -> list[str]:
+    """The fleet node of a one-robot fleet (robot 1 at the origin) as a process, with
+    ``params`` (``name:=value``) added."""
+    command = [sys.executable, "-m", "orasis_uncertainty.ros.fleet_node", "--ros-args"]
+    for p in ("robot:=1", "robots:=[1]", "start_poses:=[0.0, 0.0, 0.0]", *params):
+        command += ["-p", p]
+    return command
+
+
 def test_a_bad_log_file_stops_the_node_with_exit_code_2_and_is_left_untouched(ros, tmp_path):
     bad = tmp_path / "bad.log"
     raw = b"OFLOG\x01\x01\x00\x01\x00" + b"not a batch"
     bad.write_bytes(raw)
-    command = [
-        sys.executable,
-        "-m",
-        "orasis_uncertainty.ros.fleet_node",
-        "--ros-args",
-        "-p",
-        "robot:=1",
-        "-p",
-        "robots:=[1]",
-        "-p",
-        "start_poses:=[0.0, 0.0, 0.0]",
-        "-p",
-        f"log_file:={bad}",
-    ]
+    command = _robot1_command(f"log_file:={bad}")
     done = subprocess.run(command, env=ros.env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2, done.stderr
     assert f"fleet log {bad}" in done.stderr
@@ -227,22 +223,7 @@ def test_a_signal_stops_the_node_and_its_worker_saves_the_log_and_exits_0(ros, t
     """SIGINT / SIGTERM: the executor stops, the estimator's worker thread is joined, the log
     is saved (save_on_shutdown) and loads, exit code 0."""
     log = tmp_path / "robot1.log"
-    command = [
-        sys.executable,
-        "-m",
-        "orasis_uncertainty.ros.fleet_node",
-        "--ros-args",
-        "-p",
-        "robot:=1",
-        "-p",
-        "robots:=[1]",
-        "-p",
-        "start_poses:=[0.0, 0.0, 0.0]",
-        "-p",
-        "join_wait:=0.1",
-        "-p",
-        f"log_file:={log}",
-    ]
+    command = _robot1_command("join_wait:=0.1", f"log_file:={log}")
     proc = subprocess.Popen(command, env=ros.env, stderr=subprocess.PIPE, text=True)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")))

@@ -828,15 +828,7 @@ class SparseTransformStore(IncrementalStore, TransformStore):
             )  # fmt: skip
         except (ValueError, TypeError) as exc:
             raise ValueError(f"settings: {exc}") from None
-        for key, value in (("next_node", state.next_node), ("next_factor", state.next_factor)):
-            if type(value) is not int or value < 0:
-                raise ValueError(f"{key} {value!r}")
-        store._dim = dim
-        store._g = pg.Group(dim) if dim else None
-        store._next_node = state.next_node
-        store._next_factor = state.next_factor
-        if state.components and store._g is None:
-            raise ValueError("components without a dimension")
+        store._restore_counters(state, dim)
         store._restore_sparse(state)
         return store
 

@@ -411,6 +411,19 @@ class StoreCore:
             self._solve_component(comp)
 
     # ------------------------------------------------------------------ state snapshot
+    def _restore_counters(self, state: StoreState | Any, dim: int | None) -> None:
+        """Dimension, group and id counters of a state being restored (ValueError naming a
+        bad one); shared by the dense and the sparse ``from_state``."""
+        for key, value in (("next_node", state.next_node), ("next_factor", state.next_factor)):
+            if type(value) is not int or value < 0:
+                raise ValueError(f"{key} {value!r}")
+        self._dim = dim
+        self._g = pg.Group(dim) if dim else None
+        self._next_node = state.next_node
+        self._next_factor = state.next_factor
+        if state.components and self._g is None:
+            raise ValueError("components without a dimension")
+
     def settings(self) -> StoreSettings:
         """The store's settings, as its state and its map files keep them."""
         return StoreSettings(
@@ -500,15 +513,7 @@ class StoreCore:
             store = cls(**dataclasses.asdict(s))
         except ValueError as exc:
             raise ValueError(f"settings: {exc}") from None
-        for key, value in (("next_node", state.next_node), ("next_factor", state.next_factor)):
-            if type(value) is not int or value < 0:
-                raise ValueError(f"{key} {value!r}")
-        store._dim = dim
-        store._g = pg.Group(dim) if dim else None
-        store._next_node = state.next_node
-        store._next_factor = state.next_factor
-        if state.components and store._g is None:
-            raise ValueError("components without a dimension")
+        store._restore_counters(state, dim)
         comps = [
             store._restore_component(c, f"component {i}") for i, c in enumerate(state.components)
         ]
