@@ -12,7 +12,10 @@ rank-deficient information is handled by the same code):
   ``dr/d delta_a = -Jr^-1(r) Ad(T_ab^-1)``, ``dr/d delta_b = Jr^-1(r)`` (Sola et al. 2018,
   "A micro Lie theory", eqs. 41-44);
 - point (``"point"``): ``r = R_Z^T (R_a^T (p_b - t_a) - t_Z)``: the translation of
-  ``Z^-1 T_a^-1 T_b``, independent of any orientation of b.
+  ``Z^-1 T_a^-1 T_b``, independent of any orientation of b;
+- range-biased point (:class:`RangeBiasBlock`): a point factor whose reading also carries
+  an unknown range bias ``b`` (m, a scalar calibration parameter, additive perturbation):
+  the reading predicts ``t + b t / |t|`` for ``t = R_a^T (p_b - t_a)``.
 
 The group arithmetic is geometry's (``se2`` / ``se3`` kernels); this module only stacks it.
 Cost: O(k) numpy work per call, no Python loop over factors.
@@ -29,10 +32,12 @@ from orasis_uncertainty.geometry import se2, se3, so3
 __all__ = [
     "FactorBlock",
     "PriorBlock",
+    "RangeBiasBlock",
     "between_terms",
     "exp_retract",
     "log_error",
     "point_terms",
+    "range_bias_terms",
     "relative_positions",
     "whitening",
 ]
@@ -170,6 +175,61 @@ class FactorBlock:
             r, Ja, Jb = between_terms(T[self.ia], T[self.ib], self.Zinv)
         W = self.W
         return np.einsum("kij,kj->ki", W, r), W @ Ja, W @ Jb
+
+
+def range_bias_terms(
+    Ta: np.ndarray, pb: np.ndarray, Z: np.ndarray, bias: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Residual and Jacobians of range-biased point factors (k stacked).
+
+    The reading ``Z`` (its translation ``t_Z`` in a's axes, rotated by ``R_Z``) of the point
+    ``t = R_a^T (p_b - t_a)`` seen with a range bias ``bias`` (k,) [m] predicts
+    ``h = t + bias u``, ``u = t / |t|``; residual ``r = R_Z^T (h - t_Z)`` (k, d). Jacobians:
+    ``dh/dt = M = I + bias (I - u u^T) / |t|`` applied to those of ``t`` (in delta_a, right
+    perturbation of pose a, (k, d, D); in delta_b, additive on the point, (k, d, d)), and
+    ``dr/d bias = R_Z^T u`` (k, d, 1). ``|t|`` is floored at 1e-12 m."""
+    d = Z.shape[-1] - 1
+    k = Ta.shape[0]
+    eye = np.broadcast_to(np.eye(d + 1), (k, d + 1, d + 1))
+    t, Jt_a, Jt_b = point_terms(Ta, pb, eye)  # t itself and its Jacobians
+    rng = np.maximum(np.linalg.norm(t, axis=1), 1e-12)
+    u = t / rng[:, None]
+    bias = np.asarray(bias, dtype=float).reshape(k)
+    M = np.eye(d) + (bias / rng)[:, None, None] * (np.eye(d) - u[:, :, None] * u[:, None, :])
+    RZt = np.swapaxes(Z[:, :d, :d], 1, 2)
+    RZtM = RZt @ M
+    r = np.einsum("kij,kj->ki", RZt, t + bias[:, None] * u - Z[:, :d, d])
+    Jc = np.einsum("kij,kj->ki", RZt, u)[:, :, None]
+    return r, RZtM @ Jt_a, RZtM @ Jt_b, Jc
+
+
+@dataclass
+class RangeBiasBlock:
+    """Stacked range-biased point factors (:func:`range_bias_terms`): pose variables ``ia``,
+    point variables ``ib`` (a pose variable there: a position-only reading of a full frame,
+    see ``point`` below), calibration parameters ``ic`` (indices into the graph's parameter
+    vector), readings ``Z`` (k, n, n) and whitenings ``W`` (k, r, d)."""
+
+    ia: np.ndarray
+    ib: np.ndarray
+    ic: np.ndarray
+    Z: np.ndarray
+    W: np.ndarray
+
+    def linearize(
+        self, T: np.ndarray, P: np.ndarray, params: np.ndarray, point: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Whitened residuals (k, r) and Jacobians ``W J_a`` (k, r, D), ``W J_b`` (k, r, d:
+        on the translation dims of a pose ``b``, whose translation moves by ``R_b rho``),
+        ``W J_c`` (k, r, 1), at poses ``T``, points ``P`` and parameter values ``params``."""
+        r, Ja, Jb, Jc = range_bias_terms(T[self.ia], P[self.ib], self.Z, params[self.ic])
+        if point is not None:
+            poses = ~point[self.ib]
+            if poses.any():
+                d = Jb.shape[-1]
+                Jb[poses] = Jb[poses] @ T[self.ib[poses], :d, :d]
+        W = self.W
+        return np.einsum("kij,kj->ki", W, r), W @ Ja, W @ Jb, W @ Jc
 
 
 def relative_positions(

@@ -37,6 +37,8 @@ class Factor:
     computed on first use. ``cov`` (optional) is the residual's covariance ``info^-1`` when
     the caller already has it (full and position-only relations): the filter update then
     works with it directly (un-whitened form, the same update) and never needs ``W``.
+    ``bias`` (sparse store, position-only factors only): the id of the calibration parameter
+    read as this reading's range bias (``SparseTransformStore.add_calibration``), or None.
     """
 
     fid: int
@@ -48,6 +50,7 @@ class Factor:
     source: str | None = None
     stamp: float | None = None
     cov: np.ndarray | None = field(default=None, repr=False)
+    bias: int | None = None
     _W: np.ndarray | None = field(default=None, init=False, repr=False)
 
     @property

@@ -18,6 +18,10 @@ stacked factors (:class:`~orasis_uncertainty.mapping.factors.FactorBlock`).
   columns; each node's ``Y`` is one sparse triangular solve restricted to them, cached until
   the next factorization (a node asked for every message costs one solve per solve of the
   graph), and a pair is a product over their common ancestors.
+- Calibration parameters (optional): scalars appended after the nodes' columns (additive
+  perturbation, each with a Gaussian prior ``N(mean, sigma^2)``), read by range-biased point
+  factors (:class:`~orasis_uncertainty.mapping.factors.RangeBiasBlock`);
+  :meth:`SparseGraph.parameter_covariance` gives their joint covariance with nodes.
 
 The factorization kept is the one of the last Gauss-Newton iteration, i.e. ``H`` at the
 point before the last step (below ``tolerance`` at convergence).
@@ -35,6 +39,7 @@ import scipy.sparse.linalg as spla  # type: ignore[import-untyped]
 from orasis_uncertainty.mapping.factors import (
     FactorBlock,
     PriorBlock,
+    RangeBiasBlock,
     exp_retract,
     relative_positions,
     whitening,
@@ -65,7 +70,9 @@ class SparseGraph:
 
     ``T`` (N, n, n): node means (a point node's rotation block is ignored, its position is
     ``T[:, :d, d]``); ``point`` (N,) bool; ``blocks``: factor stacks indexing nodes; ``anchor``:
-    the node fixed as the gauge.
+    the node fixed as the gauge. Calibration parameters (optional): ``params`` (P,) their
+    values, ``param_prior`` (P, 2) each one's prior (mean, sigma > 0), ``bias_blocks`` the
+    range-biased factors reading them; their columns follow the nodes' (``param_offset``).
     """
 
     def __init__(
@@ -75,6 +82,9 @@ class SparseGraph:
         blocks: list[FactorBlock],
         anchor: int | None = 0,
         priors: list[PriorBlock] | None = None,
+        params: np.ndarray | None = None,
+        param_prior: np.ndarray | None = None,
+        bias_blocks: list[RangeBiasBlock] | None = None,
     ) -> None:
         self.T = np.array(T, dtype=np.float64)
         self.n = self.T.shape[-1]
@@ -91,7 +101,14 @@ class SparseGraph:
             dims[self.anchor] = 0  # fixed: no columns in the system
         self.dims = dims
         self.offset = np.concatenate([[0], np.cumsum(dims)[:-1]]).astype(np.int64)
-        self.size = int(dims.sum())
+        self.params = np.array(params if params is not None else [], dtype=np.float64).ravel()
+        self.param_prior = np.array(
+            param_prior if param_prior is not None else np.zeros((0, 2)), dtype=np.float64
+        ).reshape(len(self.params), 2)
+        self.bias_blocks = list(bias_blocks or [])
+        #: the first parameter's column (the parameters follow every node's columns)
+        self.param_offset = int(dims.sum())
+        self.size = self.param_offset + len(self.params)
         self._factor: qdldl.Solver | None = None
         self._factor_pattern: np.ndarray | None = None
         self._slot: np.ndarray | None = None
@@ -232,6 +249,11 @@ class SparseGraph:
             rows_a = np.concatenate([rows_a, *prow])
             cols_a = np.concatenate([cols_a, *pcol])
             ok_a = np.concatenate([ok_a, *pok])
+        if self.bias_blocks or len(self.params):
+            brow, bcol, bok = self._bias_pattern()
+            rows_a = np.concatenate([rows_a, brow])
+            cols_a = np.concatenate([cols_a, bcol])
+            ok_a = np.concatenate([ok_a, bok])
         n = self.size
         key = cols_a[ok_a] * n + rows_a[ok_a]
         uniq, inv = np.unique(key, return_inverse=True)
@@ -242,6 +264,42 @@ class SparseGraph:
         self._indptr = np.concatenate([[0], np.cumsum(np.bincount(ucol, minlength=n))])
         self._slot = slot
         self._nnz = len(uniq)
+
+    def _bias_columns(self, blk: RangeBiasBlock) -> list[np.ndarray]:
+        """Columns (k, w) of each range-biased factor's three variables: pose a (D), point b
+        (d), parameter c (1)."""
+        return [
+            self.offset[blk.ia][:, None] + np.arange(self.D),
+            self.offset[blk.ib][:, None] + np.arange(self.d),
+            (self.param_offset + blk.ic)[:, None],
+        ]
+
+    def _bias_pattern(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rows, cols, keep) of the Hessian entries the range-biased factors and the
+        parameter priors emit, in :meth:`linear_system`'s order: per block the pairs
+        (aa, bb, cc, ab, ac, bc), each (k, w1, w2) raveled, then one diagonal entry per
+        parameter. Kept: the upper triangle of live columns (an ``ab`` entry below the
+        diagonal is kept as its mirror; a diagonal block's lower part is dropped)."""
+        live = self.dims > 0
+        rows, cols, ok = [], [], []
+        for blk in self.bias_blocks:
+            cs = self._bias_columns(blk)
+            lv = [live[blk.ia], live[blk.ib], np.ones(len(blk.ic), dtype=bool)]
+            for i, j in _BIAS_PAIRS:
+                shape = (len(blk.ic), cs[i].shape[1], cs[j].shape[1])
+                r = np.broadcast_to(cs[i][:, :, None], shape)
+                c = np.broadcast_to(cs[j][:, None, :], r.shape)
+                keep = np.broadcast_to((lv[i] & lv[j])[:, None, None], r.shape)
+                if i == j:
+                    keep = keep & (r <= c)
+                rows.append(np.minimum(r, c).ravel())
+                cols.append(np.maximum(r, c).ravel())
+                ok.append(keep.ravel().copy())
+        pc = self.param_offset + np.arange(len(self.params), dtype=np.int64)
+        rows.append(pc)
+        cols.append(pc)
+        ok.append(np.ones(len(pc), dtype=bool))
+        return np.concatenate(rows), np.concatenate(cols), np.concatenate(ok)
 
     def _prior_columns(self, pr: PriorBlock) -> np.ndarray:
         """Global column of each of the prior's columns (-1 where the node is fixed now)."""
@@ -289,6 +347,7 @@ class SparseGraph:
             keep = idx >= 0
             gidx.append(idx[keep])
             gval.append((J.T @ y)[keep])
+        cost += self._bias_system(vals, gidx, gval)
         n = self.size
         assert self._slot is not None
         if vals:
@@ -298,6 +357,33 @@ class SparseGraph:
             data, grad = np.zeros(1), np.zeros(n)
         H = sp.csc_matrix((data[: self._nnz], self._indices, self._indptr), shape=(n, n))
         return H, grad, cost
+
+    def _bias_system(self, vals: list, gidx: list, gval: list) -> float:
+        """Append the Hessian values and gradient entries of the range-biased factors and the
+        parameter priors (in :meth:`_bias_pattern`'s order); their cost."""
+        cost = 0.0
+        live = self.dims > 0
+        P = self.T[:, : self.d, self.d]
+        for blk in self.bias_blocks:
+            y, A, B, C = blk.linearize(self.T, P, self.params, self.point)
+            cost += 0.5 * float(np.einsum("ki,ki->", y, y))
+            Js = (A, B, C)
+            Jt = [np.swapaxes(J, 1, 2) for J in Js]
+            for i, j in _BIAS_PAIRS:
+                vals.append((Jt[i] @ Js[j]).ravel())
+            cs = self._bias_columns(blk)
+            lv = [live[blk.ia], live[blk.ib], np.ones(len(blk.ic), dtype=bool)]
+            for J, c, m in zip(Jt, cs, lv, strict=True):
+                gidx.append(c[m].ravel())
+                gval.append(np.einsum("kij,kj->ki", J[m], y[m]).ravel())
+        if len(self.params):
+            mean, sigma = self.param_prior[:, 0], self.param_prior[:, 1]
+            y = (self.params - mean) / sigma
+            cost += 0.5 * float(y @ y)
+            vals.append(1.0 / sigma**2)
+            gidx.append(self.param_offset + np.arange(len(self.params), dtype=np.int64))
+            gval.append(y / sigma)
+        return cost
 
     def _factorize(self, H: sp.csc_matrix) -> qdldl.Solver | None:
         """LDL^T of the upper triangle H (AMD ordering; the symbolic analysis of the first
@@ -355,6 +441,8 @@ class SparseGraph:
         if pts.any():
             idx = np.flatnonzero(pts)
             self.T[idx, : self.d, self.d] += step[self.offset[idx][:, None] + np.arange(self.d)]
+        if len(self.params):
+            self.params = self.params + step[self.param_offset :]
 
     def solve(self, max_iterations: int = 100, tolerance: float = 1e-11) -> SolveReport:
         """Gauss-Newton until the largest step component is below ``tolerance`` (m, rad) or
@@ -382,7 +470,8 @@ class SparseGraph:
 
     def cost(self) -> float:
         """``0.5 sum |W r|^2`` over all factors at the current means."""
-        return float(sum(0.5 * np.einsum("ki,ki->", y, y) for y, _a, _b in self._linearized()))
+        total = sum(0.5 * float(np.einsum("ki,ki->", y, y)) for y, _a, _b in self._linearized())
+        return float(total + self._bias_system([], [], []))
 
     def _linearized(self):
         for blk in self.blocks:
@@ -426,7 +515,10 @@ class SparseGraph:
         ancestors), so that ``H^-1[i, j] = Y_i^T D^-1 Y_j`` over the common rows."""
         got: tuple[np.ndarray, np.ndarray] | None = self._columns.get(nd)
         if got is None:
-            cols = self.offset[nd] + np.arange(int(self.dims[nd]))
+            if nd < 0:  # parameter -1 - nd (see parameter_covariance)
+                cols = np.array([self.param_offset - 1 - nd], dtype=np.int64)
+            else:
+                cols = self.offset[nd] + np.arange(int(self.dims[nd]))
             got = self._columns[nd] = self._factors().forward_unit(cols)
         return got
 
@@ -466,8 +558,9 @@ class SparseGraph:
 
     def covariance_block(self, a: int, b: int) -> np.ndarray:
         """``H^-1`` between the dims of nodes a and b, (dims(a), dims(b)); empty for the
-        anchor."""
-        wa, wb = int(self.dims[a]), int(self.dims[b])
+        anchor. (A negative index -1 - p stands for parameter p, one dim.)"""
+        wa = 1 if a < 0 else int(self.dims[a])
+        wb = 1 if b < 0 else int(self.dims[b])
         if not (wa and wb):
             return np.zeros((wa, wb))
         Ra, Ya = self._node_solution(a)
@@ -477,6 +570,25 @@ class SparseGraph:
             return (Ya.T * dinv[Ra]) @ Ya
         ia, ib = self._factors().common(Ra, Rb)
         return (Ya[ia].T * dinv[Ra[ia]]) @ Yb[ib]
+
+    def parameter_covariance(
+        self, nodes: list[int], params: list[int]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(cross, P)``: the covariance of the nodes' perturbations (stacked as
+        :meth:`joint_covariance`) with the parameters ``params`` (indices into ``params``),
+        ``(sum of widths, len(params))``, and the parameters' joint covariance
+        ``(len(params), len(params))``. Cost: one restricted sparse solve per node and
+        parameter not cached, a product per pair."""
+        keys = [-1 - int(p) for p in params]
+        full = [self.d if self.point[nd] else self.D for nd in nodes]
+        starts = np.concatenate([[0], np.cumsum(full)]).astype(int)
+        cross = np.zeros((int(starts[-1]), len(keys)))
+        for i, nd in enumerate(nodes):
+            for j, kp in enumerate(keys):
+                B = self.covariance_block(int(nd), kp)
+                cross[starts[i] : starts[i] + B.shape[0], j] = B[:, 0]
+        P = np.array([[self.covariance_block(a, b)[0, 0] for b in keys] for a in keys])
+        return cross, 0.5 * (P + P.T)
 
     def joint_covariance(self, nodes: list[int]) -> np.ndarray:
         """Joint covariance of the nodes' perturbations, stacked in the order given (each
@@ -498,6 +610,11 @@ class SparseGraph:
         out += out.T
         out *= 0.5
         return out
+
+
+#: The variable pairs of a range-biased factor's Hessian blocks (0: pose a, 1: point b,
+#: 2: parameter), in assembly order.
+_BIAS_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 
 
 class _Factor:

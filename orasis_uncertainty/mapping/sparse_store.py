@@ -41,6 +41,20 @@ representation (linearization points, tree, priors, low-rank part, where the fac
 was formed), never a covariance: a loaded store forms its factorizations again and answers
 and goes on bit for bit as the saved one.
 
+Calibration parameters (batch mode): ``add_calibration(name, sigma, mean)`` makes a scalar
+parameter with a Gaussian prior ``N(mean, sigma^2)``; a position-only relation added with
+``range_bias=name`` is a reading whose range carries that bias (m): measuring the point
+``t = R_a^T (t_b - t_a)`` it predicts ``t + b t / |t|`` (``factors.range_bias_terms``; b
+perturbed additively). A batch solve estimates the parameters with the frames (their columns
+in the same sparse system), ``calibration(name)`` answers (mean, variance), and every
+covariance is marginal over them. A range-biased relation is gated with its predicted
+reading at the current bias and the bias's variance and correlations in the innovation
+covariance; a frame it introduces is placed at the current bias, the bias's variance added
+to its tree noise (its correlation with the bias counts from the next solve on). A
+calibration serves one connected group of frames. Not supported with calibrations (a
+ValueError, the store unchanged): incremental mode, marginalizing a frame that a
+range-biased relation touches, map files and ``state()`` (schema 2 has no place for them).
+
 Not supported on this back end (a ValueError naming the operation, the store unchanged):
 the sliding window.
 """
@@ -121,6 +135,10 @@ class SparseComponent(IncrementalComponent):
         self.low: LowRankUpdate | None = None
         self.converged = True  # the last solve ran to its tolerance
         self._stacked: tuple[int, int, dict] | None = None  # see _blocks
+        #: the store's calibration ids read by this component's range-biased factors, and
+        #: those of them in the last solve's ``graph`` (its parameters, in that order)
+        self.bias_params: list[int] = []
+        self.graph_params: list[int] = []
         self._view: tuple[Any, Any, TreeView] | None = None  # see tree_view
 
     # -- bookkeeping ----------------------------------------------------------------------
@@ -271,6 +289,51 @@ class SparseComponent(IncrementalComponent):
         P *= 0.5
         return P
 
+    def param_cross(self, s: int, pid: int) -> np.ndarray:
+        """(D,): the covariance of slot s's perturbation with calibration ``pid`` (zero
+        until a solve has both: a frame's tree path times its solved root's)."""
+        D = self.g.dof
+        r = self._root[s]
+        if self.graph is None or pid not in self.graph_params or r == self.anchor:
+            return np.zeros(D)
+        B = self.graph.covariance_block(r, -1 - self.graph_params.index(pid))
+        return (self._phi(s, r) @ self._embed(r) @ B)[:, 0]
+
+    def param_variance(self, pid: int, prior_variance: float) -> float:
+        """Calibration ``pid``'s variance: from the last solve, else its prior's."""
+        if self.graph is None or pid not in self.graph_params:
+            return float(prior_variance)
+        k = -1 - self.graph_params.index(pid)
+        return float(self.graph.covariance_block(k, k)[0, 0])
+
+    def biased_innovation(
+        self, f: pg.Factor, sa: int, sb: int, bias: float, prior_variance: float
+    ) -> tuple[float, int]:
+        """:meth:`innovation` of a range-biased factor at the bias ``bias``: the joint
+        covariance of (a, b, the bias) in the innovation's."""
+        assert f.bias is not None
+        y, Ha, Hb, Hc = self.bias_terms(f, self.mean(sa), self.mean(sb), bias)
+        D = self.g.dof
+        C = np.zeros((2 * D + 1, 2 * D + 1))
+        C[: 2 * D, : 2 * D] = self.joint_cov([sa, sb])
+        cross = np.concatenate([self.param_cross(sa, f.bias), self.param_cross(sb, f.bias)])
+        C[: 2 * D, -1] = cross
+        C[-1, : 2 * D] = cross
+        C[-1, -1] = self.param_variance(f.bias, prior_variance)
+        H = np.hstack([Ha, Hb, Hc])
+        S = H @ C @ H.T + np.eye(f.rank)
+        return float(y @ np.linalg.solve(S, y)), f.rank
+
+    def bias_terms(self, f: pg.Factor, Ta: np.ndarray, Tb: np.ndarray, bias: float):
+        """Whitened residual and Jacobians (store convention: D columns for a and b, one for
+        the bias) of a range-biased factor at poses Ta, Tb and the bias ``bias``."""
+        d, D = self.g.dim, self.g.dof
+        r, Ja, Jb, Jc = fg.range_bias_terms(Ta[None], Tb[None, :d, d], f.Z[None], np.array([bias]))
+        W = f.W
+        Hb = np.zeros((W.shape[0], D))
+        Hb[:, :d] = W @ Jb[0] @ Tb[:d, :d]  # the store's b perturbation is in b's axes
+        return W @ r[0], W @ Ja[0], Hb, W @ Jc[0]
+
     def innovation(self, f: pg.Factor, sa: int, sb: int) -> tuple[float, int]:
         """Mahalanobis d^2 of the factor's innovation against this map, and its dof."""
         y, Ha, Hb = self._terms(f, sa, sb, self.mean(sa), self.mean(sb))
@@ -303,15 +366,34 @@ class SparseComponent(IncrementalComponent):
         return W @ r, -(WJ @ g.adjoint1(g.inv1(Tab))), WJ
 
     # -- solving ----------------------------------------------------------------------------
-    def solve(self, factors: list[pg.Factor], max_iterations: int, tolerance: float):
+    def solve(
+        self,
+        factors: list[pg.Factor],
+        max_iterations: int,
+        tolerance: float,
+        calibrations: tuple[np.ndarray, np.ndarray] | None = None,
+    ):
         """Gauss-Newton over every factor of the component from the current means; then
-        every frame is solved (the tree is empty). ValueError if H is singular (nothing
-        changed then)."""
+        every frame is solved (the tree is empty). ``calibrations``: the values (P,) and
+        priors (P, 2: mean, sigma) of ``bias_params``, solved with the frames (read the
+        result from ``graph.params``). ValueError if H is singular (nothing changed then)."""
         priors = [p.remap(self.slot) for p in self.priors]
+        plain = [f for f in factors if f.bias is None]
+        biased = [f for f in factors if f.bias is not None]
+        extra: dict[str, Any] = {}
+        if self.bias_params:
+            assert calibrations is not None
+            extra = {
+                "params": calibrations[0],
+                "param_prior": calibrations[1],
+                "bias_blocks": self._bias_blocks(biased),
+            }
         graph = SparseGraph(
-            self.means(), self.point, self._blocks(factors), anchor=self.anchor, priors=priors
-        )
+            self.means(), self.point, self._blocks(plain), anchor=self.anchor, priors=priors,
+            **extra,
+        )  # fmt: skip
         report = graph.solve(max_iterations=max_iterations, tolerance=tolerance)
+        self.graph_params = list(self.bias_params)
         self._T = list(graph.T.copy())  # (a point's rotation is left as it was)
         self.graph = graph
         self.factorized_count = len(factors)
@@ -366,6 +448,24 @@ class SparseComponent(IncrementalComponent):
             fg.FactorBlock("point" if key[0] else "between", *arrays) for key, arrays in out.items()
         ]
 
+    def _bias_blocks(self, factors: list[pg.Factor]) -> list[fg.RangeBiasBlock]:
+        """The range-biased factors stacked by rank (``RangeBiasBlock`` per rank)."""
+        by_rank: dict[int, list[pg.Factor]] = {}
+        for f in factors:
+            by_rank.setdefault(f.W.shape[0], []).append(f)
+        index = {pid: i for i, pid in enumerate(self.bias_params)}
+        slot = self.slot
+        return [
+            fg.RangeBiasBlock(
+                np.array([slot[f.parent] for f in fs], dtype=np.int64),
+                np.array([slot[f.child] for f in fs], dtype=np.int64),
+                np.array([index[cast(int, f.bias)] for f in fs], dtype=np.int64),
+                np.stack([f.Z for f in fs]).astype(np.float64),
+                np.stack([f.W for f in fs]).astype(np.float64),
+            )
+            for fs in by_rank.values()
+        ]
+
     def absorb(self, other: SparseComponent, Tx: np.ndarray, sx: int) -> None:
         """Append ``other``'s frames, re-expressed so that its slot ``sx`` is at ``Tx``
         (the caller then solves the merged component: covariances are stale until then)."""
@@ -376,6 +476,8 @@ class SparseComponent(IncrementalComponent):
         # (stale until the caller's solve: every frame is marked solved, with no graph)
         self.factors = self.factors + other.factors
         self.priors = self.priors + other.priors
+        self.bias_params = self.bias_params + other.bias_params
+        self.graph_params = []
         self.graph = None
         self.low = None
         self.dirty = True
@@ -542,6 +644,101 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         super().__init__(dim, **kwargs)
         self.relinearize_every = relinearize_every
         self.relinearize_threshold = float(relinearize_threshold)
+        #: calibration parameters: name -> id; per id its value, prior (mean, sigma) and
+        #: the component its range-biased relations are in (None: none yet)
+        self._calib_ids: dict[str, int] = {}
+        self._calib_values: list[float] = []
+        self._calib_prior: list[tuple[float, float]] = []
+        self._calib_owner: list[SparseComponent | None] = []
+        self._range_bias_next: int | None = None  # the calibration of the relation being added
+
+    # -- calibration parameters ---------------------------------------------------------------
+    def add_calibration(self, name: str, sigma: float, mean: float = 0.0) -> None:
+        """A scalar calibration parameter ``name`` with the Gaussian prior N(mean, sigma^2)
+        (units those of its use: metres for a range bias; ``sigma`` > 0), read by the
+        relations added with ``range_bias=name`` (see the module docstring). ValueError for a
+        name in use or a bad value (the store unchanged)."""
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"name: a calibration needs a non-empty name, got {name!r}")
+        if name in self._calib_ids:
+            raise ValueError(f"name: calibration {name!r} exists already")
+        for what, v in (("sigma", sigma), ("mean", mean)):
+            if isinstance(v, bool) or not isinstance(v, float | int) or not math.isfinite(v):
+                raise ValueError(f"{what}: must be a finite number, got {v!r}")
+        if not sigma > 0:
+            raise ValueError(f"sigma: must be > 0, got {sigma!r}")
+        self._calib_ids[name] = len(self._calib_values)
+        self._calib_values.append(float(mean))
+        self._calib_prior.append((float(mean), float(sigma)))
+        self._calib_owner.append(None)
+
+    def calibrations(self) -> list[str]:
+        """The calibration parameters' names, in the order they were added."""
+        return list(self._calib_ids)
+
+    def calibration(self, name: str) -> tuple[float, float]:
+        """(mean, variance) of calibration ``name`` at the batch optimum of everything added
+        (its component re-solved first if relations were added since; the prior until a
+        relation reads it)."""
+        pid = self._calib_id(name, "name")
+        comp = self._calib_owner[pid]
+        if comp is None:
+            return self._calib_values[pid], self._calib_prior[pid][1] ** 2
+        self._solve_component(comp)
+        return self._calib_values[pid], comp.param_variance(pid, self._calib_prior[pid][1] ** 2)
+
+    def _calib_id(self, name: Any, what: str) -> int:
+        pid = self._calib_ids.get(name) if isinstance(name, str) else None
+        if pid is None:
+            raise ValueError(f"{what}: no calibration named {name!r} (add_calibration)")
+        return pid
+
+    def add_relation(
+        self,
+        parent: str,
+        child: str,
+        relation: Any,
+        source: str | None = None,
+        stamp: float | None = None,
+        gate: bool | float | None = None,
+        range_bias: str | None = None,
+    ) -> RelationResult:
+        """As ``TransformStore.add_relation``; ``range_bias``: the name of a calibration read
+        as the range bias of this reading (a position-only relation; batch mode; see the
+        module docstring)."""
+        if range_bias is None:
+            return super().add_relation(parent, child, relation, source, stamp, gate)
+        pid = self._calib_id(range_bias, "range_bias")
+        if not self.auto_solve:
+            raise ValueError("range_bias: calibrations are supported in batch mode only")
+        _dim, Z, kind, _info, _cov = self._parse_relation_cov(relation, "relation")
+        if kind != "point":
+            raise ValueError(
+                "range_bias: only a position-only relation (a reading of a point) has a range"
+            )
+        d = Z.shape[0] - 1
+        if not float(np.linalg.norm(Z[:d, d])) > 0.0:
+            raise ValueError("relation: a range-biased reading needs a non-zero range")
+        owner = self._calib_owner[pid]
+        known = self._names.get(parent)
+        if known is None:
+            known = self._names.get(child)
+        if owner is not None and (known is None or self._sparse(known) is not owner):
+            raise ValueError(
+                f"range_bias: calibration {range_bias!r} serves another connected group of frames"
+            )
+        self._range_bias_next = pid
+        try:
+            return super().add_relation(parent, child, relation, source, stamp, gate)
+        finally:
+            self._range_bias_next = None
+
+    def _bind_bias(self, comp: SparseComponent, factor: pg.Factor) -> None:
+        """Mark an accepted relation's calibration as read by ``comp``."""
+        pid = factor.bias
+        if pid is not None and self._calib_owner[pid] is None:
+            self._calib_owner[pid] = comp
+            comp.bias_params.append(pid)
 
     def _sparse(self, node: int) -> SparseComponent:
         """The component of a node (this store's components are all sparse)."""
@@ -555,6 +752,18 @@ class SparseTransformStore(IncrementalStore, TransformStore):
     def _augment_terms(self, g: pg.Group, factor: pg.Factor, new_is_child: bool):
         """As ``TransformStore._augment_terms`` (the same G, N, T_rel), with the single-element
         kernels and the relation's own covariance when it came with one."""
+        if factor.kind == "point" and factor.bias is not None:
+            # placed at the current bias: the measured point moved back along its ray
+            d = g.dim
+            Z = factor.Z.copy()
+            rng = float(np.linalg.norm(Z[:d, d]))
+            u = Z[:d, d] / rng
+            Z[:d, d] = u * max(rng - self._calib_values[factor.bias], 0.1 * rng)
+            G, N, Trel = super()._augment_terms(g, dataclasses.replace(factor, Z=Z), new_is_child)
+            v = Z[:d, :d].T @ u
+            N = N.copy()
+            N[:d, :d] += self._calib_prior_variance(factor.bias, factor) * np.outer(v, v)
+            return G, N, Trel
         if factor.kind == "point":
             return super()._augment_terms(g, factor, new_is_child)
         Z = factor.Z
@@ -565,7 +774,14 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         AdZ = g.adjoint1(Z)
         return AdZ, AdZ @ Sigma @ AdZ.T, Zinv
 
+    def _calib_prior_variance(self, pid: int, factor: pg.Factor) -> float:
+        """Calibration pid's current variance (its component's last solve, else its prior)."""
+        prior = self._calib_prior[pid][1] ** 2
+        owner = self._calib_owner[pid]
+        return prior if owner is None else owner.param_variance(pid, prior)
+
     def _new_component(self, g, parent, child, factor) -> RelationResult:
+        factor.bias = self._range_bias_next
         comp = SparseComponent(g)
         _G, N, Trel = self._augment_terms(g, factor, True)
         npar = self._register(parent, cast(Any, comp))
@@ -575,9 +791,11 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         comp.add_frame(nchi, Trel.copy(), factor.kind == "point", 0, G0, N)
         factor.parent, factor.child = npar, nchi
         comp.factors.append(factor.fid)
+        self._bind_bias(comp, factor)
         return RelationResult(True, "new_component", parent=parent, child=child)
 
     def _new_frame(self, g, parent, child, npar, nchi, factor) -> RelationResult:
+        factor.bias = self._range_bias_next
         new_is_child = nchi is None
         known = npar if new_is_child else nchi
         comp = self._sparse(known)
@@ -587,6 +805,7 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         comp.add_frame(node, comp._T[sk] @ Trel, factor.kind == "point", sk, G, N)
         factor.parent, factor.child = (known, node) if new_is_child else (node, known)
         comp.factors.append(factor.fid)
+        self._bind_bias(comp, factor)
         return RelationResult(True, "new_frame", parent=parent, child=child)
 
     def _join(self, parent, child, npar, nchi, factor) -> RelationResult:
@@ -601,6 +820,8 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         c1.absorb(c2, c1._T[sk] @ Trel, sx)
         for node in c2.nodes:
             self._node_comp[node] = cast(Any, c1)
+        for pid in c2.bias_params:
+            self._calib_owner[pid] = c1
         factor.parent, factor.child = npar, nchi
         c1.factors.append(factor.fid)
         self._factors[factor.fid] = factor  # the solve below reads it
@@ -617,7 +838,13 @@ class SparseTransformStore(IncrementalStore, TransformStore):
                 accepted, "update" if accepted else "rejected", None if accepted else "gate",
                 d2, factor.rank, thr, parent=parent, child=child,
             )  # fmt: skip
-        d2, dof = comp.innovation(factor, sa, sb)
+        factor.bias = pid = self._range_bias_next
+        if pid is None:
+            d2, dof = comp.innovation(factor, sa, sb)
+        else:
+            d2, dof = comp.biased_innovation(
+                factor, sa, sb, self._calib_values[pid], self._calib_prior[pid][1] ** 2
+            )
         if prob is not None and not d2 <= thr:
             return RelationResult(
                 False, "rejected", "gate", d2, dof, thr, parent=parent, child=child
@@ -625,6 +852,7 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         factor.parent, factor.child = npar, nchi
         comp.factors.append(factor.fid)
         comp.dirty = True
+        self._bind_bias(comp, factor)
         return RelationResult(True, "update", None, d2, dof, thr, parent=parent, child=child)
 
     # -- queries -----------------------------------------------------------------------------
@@ -634,7 +862,17 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         comp.fold_deltas()
         factors = [self._factors[f] for f in comp.factors]
         cap = self.max_iterations if iterations is None else iterations
-        return comp.solve(factors, cap, self.tolerance if tolerance is None else tolerance)
+        tol = self.tolerance if tolerance is None else tolerance
+        if not comp.bias_params:
+            return comp.solve(factors, cap, tol)
+        pids = comp.bias_params
+        values = np.array([self._calib_values[p] for p in pids])
+        prior = np.array([self._calib_prior[p] for p in pids])
+        report = comp.solve(factors, cap, tol, calibrations=(values, prior))
+        assert comp.graph is not None
+        for p, v in zip(pids, comp.graph.params, strict=True):
+            self._calib_values[p] = float(v)
+        return report
 
     def solve(self) -> list[pg.SolveReport]:
         """Batch Gauss-Newton to convergence on every component changed since its last solve
@@ -745,6 +983,15 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         relation but that prior (the dense store instead keeps the whole map as the prior)."""
         node = self._node(frame, "frame")
         comp = self._sparse(node)
+        if self._calib_ids and any(
+            self._factors[fid].bias is not None
+            and node in (self._factors[fid].parent, self._factors[fid].child)
+            for fid in comp.factors
+        ):
+            raise ValueError(
+                f"frame: {frame!r} is read by range-biased relations; marginalizing it is not "
+                "supported"
+            )
         if comp.size > 1:
             if comp.dirty or comp.has_tree() or comp.low is not None:
                 comp.dirty = True
@@ -779,7 +1026,13 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         factorization was formed and the low-rank part): :meth:`from_state` of it gives a
         store that answers every query, and goes on, bit for bit as this one. ``copy=False``:
         views of the arrays the store holds whole (for writing out; valid until the store
-        next changes). Cost O(frames + factors + low-rank rows), no covariance."""
+        next changes). Cost O(frames + factors + low-rank rows), no covariance. ValueError
+        for a store with calibration parameters (the state has no place for them)."""
+        if self._calib_ids:
+            raise ValueError(
+                "state: a store with calibration parameters (add_calibration) cannot be "
+                "saved: map files (schema 2) and SparseStoreState do not hold them"
+            )
         comps = self._components()
         cid = {id(c): i for i, c in enumerate(comps)}
         own = (lambda a: a.copy()) if copy else (lambda a: a)
