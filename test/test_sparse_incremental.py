@@ -85,6 +85,41 @@ def test_incremental_posterior_is_the_exact_one_of_the_linearized_model(dim, bet
 
 
 @pytest.mark.parametrize("dim", [2, 3])
+def test_answers_read_between_loop_closures_are_those_of_the_current_model(dim):
+    # every relation followed by the queries a node makes (the newest frame's relation and
+    # a beacon's joint positions), so that what the answers keep between loop closures is
+    # read before and after each one; at several points, the posterior of the linear model
+    events = _events(dim, seed=5, outlier=False)
+    store = SparseTransformStore(dim, auto_solve=False, relinearize_every=100,
+                                 relinearize_threshold=10.0)  # fmt: skip
+    _fed(store, events[:12])
+    store.solve()  # a factorization: later loop closures are folded into it
+    checked = 0
+    for k, (a, b, r) in enumerate(events[12:]):
+        store.add_relation(a, b, r, gate=False)
+        store.relation("x1", b)
+        if "b1" in store:
+            store.joint_positions(["b1", b], "x0")
+        if k % 5 == 4:
+            frames = list(dict.fromkeys(["x1", "b1", a, b]))
+            frames = [f for f in frames if f in store]
+            comp, mu, blocks = _linear_model_posterior(store, frames)
+            if comp.low is None or not comp.low.m:
+                continue
+            checked += 1
+            for fa in frames:
+                s = comp.slot[store._node(fa, "f")]
+                np.testing.assert_allclose(comp.delta(s), mu[fa], atol=1e-9)
+                P = comp.joint_cov([s] + [comp.slot[store._node(f, "f")] for f in frames])
+                D = store._group().dof
+                for j, fb in enumerate(frames):
+                    np.testing.assert_allclose(
+                        P[:D, (j + 1) * D : (j + 2) * D], blocks[(fa, fb)], atol=1e-11
+                    )
+    assert checked >= 3
+
+
+@pytest.mark.parametrize("dim", [2, 3])
 def test_incremental_solve_reaches_the_batch_optimum(dim):
     events = _events(dim, seed=7, outlier=False)
     online = SparseTransformStore(dim, auto_solve=False, relinearize_every=2)

@@ -118,6 +118,25 @@ def test_sparse_solve_equals_the_dense_batch_optimum_and_its_marginals(dim):
     np.testing.assert_allclose(cov_s, cov_d, atol=1e-9 * np.abs(cov_d).max())
 
 
+def test_covariance_blocks_follow_a_new_factorization_of_the_same_graph():
+    # blocks read after one factorization, then the graph factorized again at other means:
+    # the blocks are those of the new linearization (a dense inverse of its H)
+    _store, graph, _names = _random_problem(2, seed=8)
+    graph.solve()
+    pairs = [(1, 5), (5, 1), (3, 3), (12, 2), (13, 7)]
+    for a, b in pairs:
+        graph.covariance_block(a, b)
+    graph.T[1:, :2, 2] += np.random.default_rng(1).normal(size=(len(graph.T) - 1, 2)) * 0.3
+    graph.factorize()
+    Hu, _g, _c = graph.linear_system()
+    H = Hu.toarray()
+    cov = np.linalg.inv(H + np.triu(H, 1).T)
+    for a, b in pairs:
+        ra = slice(graph.offset[a], graph.offset[a] + graph.dims[a])
+        rb = slice(graph.offset[b], graph.offset[b] + graph.dims[b])
+        np.testing.assert_allclose(graph.covariance_block(a, b), cov[ra, rb], atol=1e-12)
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_joint_positions_of_two_full_frames_match_their_relation(dim):
     store, _graph, _names = _random_problem(dim, seed=5)

@@ -48,6 +48,13 @@ from orasis_uncertainty.mapping.sparse_solver import SparseGraph
 
 __all__ = ["IncrementalComponent", "IncrementalStore", "LowRankUpdate", "TreeView"]
 
+#: a loop closure's forward half on the factorized frames (see ``LowRankUpdate._forward``):
+#: ``(f (graph_size, r), the elimination-tree paths where it is nonzero)``
+Forward = tuple[np.ndarray, list[np.ndarray]]
+#: a new loop closure's column of ``S0 V^T``: its forward half, and the tree frames' rows
+#: (slot -> (D, r))
+Columns = tuple[Forward, dict[int, np.ndarray]]
+
 
 class TreeView:
     """What the low-rank update reads of a component (lists indexed by frame slot, shared,
@@ -108,19 +115,27 @@ class LowRankUpdate:
         self.w = np.zeros(0)
         self.rows: list[tuple[int, int, np.ndarray, np.ndarray, int]] = []  # (sa, sb, Ha, Hb, row0)
         self.Cinv = np.zeros((0, 0))  # C^-1, by block updates
+        # a frame's rows of Z and its posterior delta at the current m (slot -> (m, value))
+        self._rows_at: dict[int, tuple[int, np.ndarray | None]] = {}
+        self._delta_at: dict[int, tuple[int, np.ndarray]] = {}
 
     # -- rows of Z ------------------------------------------------------------------------
     def u(self, tree: TreeView, s: int) -> np.ndarray | None:
         """Frame s's rows of ``Z`` (D, m): ``S0[s, :] V^T``; None where they are zero (the
-        anchor)."""
+        anchor); kept until the next loop closure."""
         m = self.m
+        got = self._rows_at.get(s)
+        if got is not None and got[0] == m:
+            return got[1]
+        out: np.ndarray | None
         if tree.parent(s) >= 0:
             z = self.Zt.get(s)
-            return None if z is None else z[:, :m]
-        _off, w, E = tree.solved(s)
-        if not w:
-            return None
-        return E @ self.graph_rows(tree, s)
+            out = None if z is None else z[:, :m]
+        else:
+            _off, w, E = tree.solved(s)
+            out = E @ self.graph_rows(tree, s) if w else None
+        self._rows_at[s] = (m, out)
+        return out
 
     def graph_rows(self, tree: TreeView, s: int) -> np.ndarray:
         """Factorized slot s's rows of Z in graph coordinates (w, m): ``Y_s^T F`` over its
@@ -163,10 +178,16 @@ class LowRankUpdate:
 
     def delta(self, tree: TreeView, s: int) -> np.ndarray:
         """The posterior mean of frame s's perturbation from ``x_bar`` (D,):
-        ``mu0 - Z C^-1 (y + V mu0)``."""
-        u = self.u(tree, s) if self.m else None
+        ``mu0 - Z C^-1 (y + V mu0)``; kept until the next loop closure (read-only)."""
+        m = self.m
+        got = self._delta_at.get(s)
+        if got is not None and got[0] == m:
+            return got[1]
+        u = self.u(tree, s) if m else None
         mu0 = self.prior_delta(tree, s)
-        return mu0 if u is None else mu0 - u @ self.w
+        out = mu0 if u is None else mu0 - u @ self.w
+        self._delta_at[s] = (m, out)
+        return out
 
     def correction(self, tree: TreeView, a: int, b: int) -> np.ndarray:
         """``(S0 V^T)_a C^-1 (S0 V^T)_b^T`` (D, D): what the loop closures took from the
@@ -181,64 +202,76 @@ class LowRankUpdate:
     def columns(
         self, tree: TreeView, tree_slots: list[int], sa: int, sb: int, Ha: np.ndarray,
         Hb: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:  # fmt: skip
+    ) -> Columns:  # fmt: skip
         """``S0 V_i^T`` for a new loop closure on slots (sa, sb) with Jacobians (r, D): the
-        factorized frames' part as its forward half ``F_i`` and ``V_i^T`` there (both
-        (graph_size, r)), and the tree frames' rows (D, r) each.
+        factorized frames' part as its forward half ``F_i`` (eliminated order, nonzero only on
+        the elimination-tree paths of the factorized frames it reaches), and the tree frames'
+        rows (D, r) each.
 
         Up the tree: ``a_t`` = the Jacobians' transposes carried from each touched frame to
         its tree ancestors (``a_parent += G_t^T a_t``), then onto the factorized roots, where
-        ``H0^-1`` applies; down the tree: ``z_t = G_t z_parent + Ne_t a_t``."""
+        ``H0^-1`` applies; down the tree: ``z_t = G_t z_parent + Ne_t a_t``. Cost: the paths
+        of the factorized frames reached, plus one small product per tree frame."""
         r = Ha.shape[0]
         acc = self._accumulated(tree, sa, sb, Ha, Hb)
-        b = self._graph_rhs(tree, acc, r)
-        f = self._forward(tree, acc, b)
+        fwd = self._forward(tree, acc, r)
         parents, Gs, Nes = tree.parents, tree.G, tree.Ne
         zt: dict[int, np.ndarray] = {}
         for t in tree_slots:  # parents before children
             p = parents[t]
             zp = zt.get(p)
             if zp is None:  # a factorized parent
-                zp = zt[p] = self._new_rows(tree, p, f, r)
+                zp = zt[p] = self._new_rows(tree, p, fwd, r)
             a = acc.get(t)
             zt[t] = Gs[t] @ zp if a is None else Gs[t] @ zp + Nes[t] @ a
         for s in [s for s in zt if parents[s] < 0]:
             del zt[s]
-        return f, b, zt
+        return fwd, zt
 
-    def _forward(self, tree: TreeView, acc: dict[int, np.ndarray], b: np.ndarray) -> np.ndarray:
-        """``D^-1 (I + L)^-1 P^T b`` for ``b`` nonzero only on the factorized frames in
-        ``acc``: the sum of their restricted solves (in slot order)."""
-        f = np.zeros_like(b)
-        if not tree.graph_size:
-            return f
+    def _forward(self, tree: TreeView, acc: dict[int, np.ndarray], r: int) -> Forward:
+        """``D^-1 (I + L)^-1 P^T b`` for ``b = V_i^T`` on the factorized frames in ``acc``
+        (graph coordinates ``E^T a``): the sum of their restricted solves (in slot order),
+        each scaled by ``D^-1`` on its path. Returns ``(f (graph_size, r), paths)``: f is zero
+        off the paths (the rows R of each frame's solve)."""
         graph = tree.graph
-        assert graph is not None  # graph_size > 0
+        f = np.zeros((tree.graph_size, r))
+        paths: list[np.ndarray] = []
+        if graph is None:
+            return f, paths
+        dinv = graph.pivots_inverse()
         for s in sorted(acc):
             if tree.parent(s) < 0:
-                off, w, _E = tree.solved(s)
+                _off, w, E = tree.solved(s)
                 if w:
                     R, Y = graph.node_solution(s)
-                    f[R] += Y @ b[off : off + w]
-        f *= graph.pivots_inverse()[:, None]
-        return f
+                    v = Y @ (E.T @ acc[s])
+                    v *= dinv[R, None]
+                    f[R] += v
+                    paths.append(R)
+        return f, paths
 
-    def _new_rows(self, tree: TreeView, s: int, f: np.ndarray, r: int) -> np.ndarray:
+    def _new_rows(self, tree: TreeView, s: int, fwd: Forward, r: int) -> np.ndarray:
         """A factorized slot's rows (D, r) of the new loop closure's column ``Y_s^T f``."""
         _off, w, E = tree.solved(s)
-        if not w:
+        if not w or not fwd[1]:
             return np.zeros((self.D, r))
         assert tree.graph is not None  # a factorized slot
         R, Y = tree.graph.node_solution(s)
-        return E @ (Y.T @ f[R])
+        return E @ (Y.T @ fwd[0][R])
+
+    def _store_forward(self, row0: int, fwd: Forward) -> None:
+        """Write a forward half into ``Ft`` (rows from ``row0``, zero before) on its paths."""
+        f, paths = fwd
+        rows = slice(row0, row0 + f.shape[1])
+        for R in paths:  # (the paths overlap near the root: the same values there)
+            self.Ft[rows, R] = f[R].T
 
     def replay_graph_columns(self, tree: TreeView) -> None:
         """``F`` of the loop closures in ``rows`` formed again from the tree and the
         factorization (the same numbers as when they were folded in: a map file's load)."""
         for sa, sb, Ha, Hb, r0 in self.rows:
             acc = self._accumulated(tree, sa, sb, Ha, Hb)
-            b = self._graph_rhs(tree, acc, Ha.shape[0])
-            self.Ft[r0 : r0 + Ha.shape[0]] = self._forward(tree, acc, b).T
+            self._store_forward(r0, self._forward(tree, acc, Ha.shape[0]))
 
     @staticmethod
     def _accumulated(
@@ -261,29 +294,18 @@ class LowRankUpdate:
             acc[p] = acc[p] + carried if p in acc else carried
         return acc
 
-    @staticmethod
-    def _graph_rhs(tree: TreeView, acc: dict[int, np.ndarray], r: int) -> np.ndarray:
-        """The factorized frames' part of ``V_i^T`` (graph coordinates, (graph_size, r))."""
-        b = np.zeros((tree.graph_size, r))
-        for s, a in acc.items():
-            if tree.parent(s) < 0:
-                off, w, E = tree.solved(s)
-                if w:
-                    b[off : off + w] += E.T @ a
-        return b
-
     def candidate(
         self, tree: TreeView, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray,
-        cols: tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]],
+        cols: Columns,
     ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """``(V S0 V_i^T (m, r), V_i S0 V_i^T + I (r, r))`` for the new loop closure; the
         first as ``(V_i Z)^T`` (S0 is symmetric): the two frames' rows of Z only."""
-        f, _b, zt = cols
+        fwd, zt = cols
         r = Ha.shape[0]
         parents = tree.parents
 
         def new_rows(s: int) -> np.ndarray:
-            return zt[s] if parents[s] >= 0 else self._new_rows(tree, s, f, r)
+            return zt[s] if parents[s] >= 0 else self._new_rows(tree, s, fwd, r)
 
         cross = np.zeros((r, self.m))
         if self.m:
@@ -304,14 +326,15 @@ class LowRankUpdate:
 
     def fold(
         self, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray, y: np.ndarray,
-        cols: tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]], cross: np.ndarray,
-        corner: np.ndarray,
+        cols: Columns, cand: tuple[np.ndarray, np.ndarray, np.ndarray],
     ) -> None:  # fmt: skip
         """Append the loop closure (``y``: its linearized residual at the prior mean, ``y0 +
-        V_i mu0``); the caller checked ``m + r <= capacity``."""
-        f, _b, zt = cols
+        V_i mu0``; ``cand``: :meth:`candidate`'s ``(cross, corner)`` and their
+        :meth:`innovation_cov`); the caller checked ``m + r <= capacity``."""
+        cross, corner, S = cand
+        fwd, zt = cols
         m, r = self.m, Ha.shape[0]
-        self.Ft[m : m + r] = f.T
+        self._store_forward(m, fwd)
         for t, z in zt.items():
             Z = self.Zt.get(t)
             if Z is None:
@@ -322,17 +345,21 @@ class LowRankUpdate:
         self.C[m : m + r, m : m + r] = corner
         self.y[m : m + r] = y
         self.rows.append((sa, sb, Ha, Hb, m))
-        # C^-1 of the bordered matrix [[C, c], [c^T, k]]: with S = k - c^T C^-1 c and
-        # B = C^-1 c, [[C^-1 + B S^-1 B^T, -B S^-1], [-S^-1 B^T, S^-1]]
+        # C^-1 of the bordered matrix [[C, c], [c^T, k]]: with S = k - c^T C^-1 c = L L^T
+        # and B = C^-1 c, [[C^-1 + W W^T, -W L^-1], [-(W L^-1)^T, S^-1]], W = B L^-T (the
+        # update W W^T exactly symmetric, as C^-1 stays)
         B = self.Cinv @ cross
-        Sinv = np.linalg.inv(self.innovation_cov(cross, corner))
+        Li = np.linalg.inv(np.linalg.cholesky(S))
+        W = B @ Li.T
+        BS = W @ Li
+        Sinv = Li.T @ Li
         Cinv = np.empty((m + r, m + r))
-        BS = B @ Sinv
-        Cinv[:m, :m] = self.Cinv + BS @ B.T
+        Cinv[:m, :m] = self.Cinv
+        Cinv[:m, :m] += W @ W.T
         Cinv[:m, m:] = -BS
         Cinv[m:, :m] = -BS.T
-        Cinv[m:, m:] = Sinv
-        self.Cinv = 0.5 * (Cinv + Cinv.T)
+        Cinv[m:, m:] = 0.5 * (Sinv + Sinv.T)
+        self.Cinv = Cinv
         self.m = m + r
         self.w = self.Cinv @ self.y[: self.m]
 
@@ -517,7 +544,7 @@ class IncrementalComponent:
             return "rejected", d2
         if low.m + Ha.shape[0] > low.capacity:
             return "full", d2
-        low.fold(sa, sb, Ha, Hb, y_prior, cols, cross, corner)
+        low.fold(sa, sb, Ha, Hb, y_prior, cols, (cross, corner, S))
         self.low = low
         return "folded", d2
 

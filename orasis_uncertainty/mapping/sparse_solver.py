@@ -114,6 +114,7 @@ class SparseGraph:
         self._slot: np.ndarray | None = None
         self._ldl: _Factor | None = None
         self._columns: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._pairs: dict[tuple[int, int], np.ndarray] = {}  # covariance_block's, (a <= b)
         #: the means at which the kept factorization was formed (None: none yet); after
         #: :meth:`solve`, the point before the last step (a map file rebuilds the factor there)
         self.T_linearized: np.ndarray | None = None
@@ -449,6 +450,7 @@ class SparseGraph:
         ``max_iterations``; keeps the last iteration's factorization for the covariances.
         ValueError if the information matrix is singular."""
         self._columns.clear()
+        self._pairs.clear()
         it, converged, cost = 0, False, 0.0
         while it < max_iterations:
             H, grad, cost = self.linear_system()
@@ -481,6 +483,7 @@ class SparseGraph:
         """Factorize ``H`` at the current means (no step): the covariances are then those of
         the linearization at this point (GTSAM's ``Marginals`` of these values)."""
         self._columns.clear()
+        self._pairs.clear()
         H, _grad, _cost = self.linear_system()
         self._factor = self._factorize(H)
         self.T_linearized = self.T.copy()
@@ -490,6 +493,7 @@ class SparseGraph:
         ``-H^-1 g`` (size,) without taking it: the kept factorization is that of these means.
         ValueError if H is not positive definite."""
         self._columns.clear()
+        self._pairs.clear()
         H, grad, _cost = self.linear_system()
         self._factor = self._factorize(H)
         self.T_linearized = self.T.copy()
@@ -558,7 +562,13 @@ class SparseGraph:
 
     def covariance_block(self, a: int, b: int) -> np.ndarray:
         """``H^-1`` between the dims of nodes a and b, (dims(a), dims(b)); empty for the
-        anchor. (A negative index -1 - p stands for parameter p, one dim.)"""
+        anchor. (A negative index -1 - p stands for parameter p, one dim.) Cached until the
+        next factorization (read-only)."""
+        if a > b:
+            return self.covariance_block(b, a).T
+        got = self._pairs.get((a, b))
+        if got is not None:
+            return got
         wa = 1 if a < 0 else int(self.dims[a])
         wb = 1 if b < 0 else int(self.dims[b])
         if not (wa and wb):
@@ -567,9 +577,13 @@ class SparseGraph:
         Rb, Yb = self._node_solution(b)
         dinv = self._factors().dinv
         if a == b:
-            return (Ya.T * dinv[Ra]) @ Ya
-        ia, ib = self._factors().common(Ra, Rb)
-        return (Ya[ia].T * dinv[Ra[ia]]) @ Yb[ib]
+            out = (Ya.T * dinv[Ra]) @ Ya
+        else:
+            ia, ib = self._factors().common(Ra, Rb)
+            out = (Ya[ia].T * dinv[Ra[ia]]) @ Yb[ib]
+        out.flags.writeable = False
+        self._pairs[(a, b)] = out
+        return out
 
     def parameter_covariance(
         self, nodes: list[int], params: list[int]

@@ -257,34 +257,56 @@ class SparseComponent(IncrementalComponent):
         """Joint covariance block (D, D) of slots a and b (see the module docstring):
         ``Phi_a S(r_a, r_b) Phi_b^T``, plus the noise of the shared tree path from their
         lowest common ancestor c: ``Psi_a(c) N_c Psi_b(c)^T``."""
+        C = self._prior_block(sa, sb)
+        if self.low is not None and self.low.m:
+            C = C - self.low.correction(self.tree_view(), sa, sb)
+        return C
+
+    def _prior_block(
+        self, sa: int, sb: int, phi_a: np.ndarray | None = None, phi_b: np.ndarray | None = None
+    ) -> np.ndarray:
+        """:meth:`cov_block` without the loop closures folded in since the last
+        factorization (``phi_a``, ``phi_b``: ``_phi`` of each slot to its root, if known)."""
         ra, rb = self._root[sa], self._root[sb]
         D = self.g.dof
         if self.graph is None or self.anchor in (ra, rb):
             C = np.zeros((D, D))  # the anchor's covariance is zero
         else:
-            C = self._phi(sa, ra) @ self._solved_cov(ra, rb) @ self._phi(sb, rb).T
+            pa = self._phi(sa, ra) if phi_a is None else phi_a
+            pb = self._phi(sb, rb) if phi_b is None else phi_b
+            C = pa @ self._solved_cov(ra, rb) @ pb.T
         if sa == sb:
             C += self._N[sa]  # the frame's own tree noise
         elif ra == rb:
             c = self._lca(sa, sb)
             if c != ra:
                 C += self._phi(sa, c) @ self._N[c] @ self._phi(sb, c).T
-        if self.low is not None and self.low.m:
-            C = C - self.low.correction(self.tree_view(), sa, sb)
         return C
 
     def joint_cov(self, slots: list[int]) -> np.ndarray:
-        """Joint covariance (k D, k D) of the slots, in the order given."""
+        """Joint covariance (k D, k D) of the slots, in the order given: the prior's blocks,
+        less the loop closures' correction ``U C^-1 U^T`` over the slots' rows U of Z (one
+        product)."""
         D = self.g.dof
         k = len(slots)
         if self.graph is not None:  # the solved roots' restricted solves, in one
             self.graph.solve_nodes([self._root[s] for s in slots])
+        phis = [self._phi(s, self._root[s]) for s in slots]
         P = np.zeros((k * D, k * D))
         for i in range(k):
             for j in range(i, k):
-                B = self.cov_block(slots[i], slots[j])
+                B = self._prior_block(slots[i], slots[j], phis[i], phis[j])
                 P[i * D : (i + 1) * D, j * D : (j + 1) * D] = B
                 P[j * D : (j + 1) * D, i * D : (i + 1) * D] = B.T
+        low = self.low
+        if low is not None and low.m:
+            view = self.tree_view()
+            rows = [low.u(view, s) for s in slots]
+            U = np.zeros((k * D, low.m))
+            for i, u in enumerate(rows):
+                if u is not None:
+                    U[i * D : (i + 1) * D] = u
+            P -= U @ (low.Cinv @ U.T)
         P += P.T
         P *= 0.5
         return P
