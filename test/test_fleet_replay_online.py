@@ -1,5 +1,6 @@
 """The online cooperative replay (``replay DATASET --robots ...`` without --offline): one fleet
-node per robot over DDS in one domain gives the offline replay's figures."""
+node per robot over DDS in one domain gives the offline replay's figures, without and with
+the range-bias state (``--range-bias``, the nodes' ``range_bias_sigma``)."""
 
 from __future__ import annotations
 
@@ -20,15 +21,20 @@ def _figures(summary: dict) -> dict[str, float]:
     for r, s in summary["per_robot"].items():
         for key in ("landmark_rmse_m", "robot_rmse_m", "mean_nees"):
             out[f"{r}/{key}"] = s[key]
+    for r, b in summary.get("range_bias", {}).get("range_bias_m", {}).items():
+        out[f"{r}/range_bias_m"] = b
     return out
 
 
-def test_online_cooperative_replay_gives_the_offline_figures(ros_domain, tmp_path, monkeypatch):
+@pytest.mark.parametrize("bias", [[], ["--range-bias", "0.1"]], ids=["no_bias", "range_bias"])
+def test_online_cooperative_replay_gives_the_offline_figures(
+    ros_domain, tmp_path, monkeypatch, bias
+):
     from orasis_uncertainty.apps.replay import main
 
     monkeypatch.setenv("ROS_DOMAIN_ID", str(ros_domain.domain_id))
     dataset = str(dataset6_path())
-    common = [dataset, "--robots", ROBOTS, "--duration", DURATION, "--quiet"]
+    common = [dataset, "--robots", ROBOTS, "--duration", DURATION, "--quiet", *bias]
     assert main([*common, "--offline", "--json", str(tmp_path / "offline.json")]) == 0
     assert main([*common, "--json", str(tmp_path / "online.json")]) == 0
     offline = json.loads((tmp_path / "offline.json").read_text())
@@ -39,7 +45,7 @@ def test_online_cooperative_replay_gives_the_offline_figures(ros_domain, tmp_pat
     assert online["counts"] == offline["counts"]
     assert online["counts"]["accepted"]["robot"] > 0  # robot-robot readings crossed over
     a, b = _figures(offline), _figures(online)
-    assert set(a) == set(b) and len(a) == 10
+    assert set(a) == set(b) and len(a) == (13 if bias else 10)
     for key in a:
         assert math.isfinite(a[key])
         assert abs(a[key] - b[key]) <= 1e-6, (key, a[key], b[key])

@@ -333,14 +333,7 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="also solve the same inputs as one full batch (diagnostic: the model's optimum)",
     )
-    parser.add_argument(
-        "--batch-range-bias",
-        type=float,
-        metavar="SIGMA",
-        help="with --robots and --offline: also solve the fleet's batch with one unknown range "
-        "bias per robot, prior sigma SIGMA m (a diagnostic of the reading model; the "
-        "estimator has no such state)",
-    )
+    _add_range_bias_arguments(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     args = parser.parse_args(argv)
     _apply_deprecated_flags(args)
@@ -412,8 +405,33 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_range_bias_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--batch-range-bias`` and ``--range-bias`` (cooperative replay)."""
+    parser.add_argument(
+        "--batch-range-bias",
+        type=float,
+        metavar="SIGMA",
+        help="with --robots and --offline: also solve the fleet's batch with one unknown range "
+        "bias per robot, prior sigma SIGMA m (a diagnostic of the reading model)",
+    )
+    parser.add_argument(
+        "--range-bias",
+        type=float,
+        metavar="SIGMA",
+        help="with --robots: give each robot's camera a range-bias state, estimated with the "
+        "map, prior sigma SIGMA m (the fleet node's range_bias_sigma; default: no bias state)",
+    )
+
+
 def _refuse_range_bias(args: argparse.Namespace, robots: list[int] | None) -> str | None:
-    """Why ``--batch-range-bias`` cannot be used here (None: it can, or was not given)."""
+    """Why ``--range-bias`` or ``--batch-range-bias`` cannot be used here (None: they can, or
+    were not given)."""
+    state = args.range_bias
+    if state is not None:
+        if robots is None:
+            return "--range-bias needs --robots"
+        if not (math.isfinite(state) and state > 0.0):
+            return f"--range-bias must be a positive number of metres, got {state}"
     sigma = args.batch_range_bias
     if sigma is None:
         return None
@@ -441,13 +459,17 @@ def _cooperative(fleet: Any, args: argparse.Namespace) -> int:
             fleet,
             batch_reference=args.batch_reference,
             progress=not args.quiet,
-            range_bias_sigma=args.batch_range_bias,
+            batch_range_bias=args.batch_range_bias,
+            range_bias_sigma=args.range_bias,
         )
     else:
         from orasis_uncertainty.apps.replay_fleet_online import run_fleet_online
 
         summary = run_fleet_online(
-            fleet, batch_reference=args.batch_reference, progress=not args.quiet
+            fleet,
+            batch_reference=args.batch_reference,
+            progress=not args.quiet,
+            range_bias_sigma=args.range_bias,
         )
     print(format_fleet_summary(summary))
     public = {k: v for k, v in summary.items() if not k.startswith("_")}

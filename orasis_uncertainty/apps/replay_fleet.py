@@ -33,12 +33,14 @@ def run_fleet_offline(
     fs: FleetStream,
     batch_reference: bool = False,
     progress: bool = True,
+    batch_range_bias: float | None = None,
     range_bias_sigma: float | None = None,
 ) -> dict[str, Any]:
     """Feed every measurement to one FleetEstimator and evaluate it; the summary (JSON).
-    ``range_bias_sigma`` (m): also solve the fleet batch with a range bias per robot
-    (``fleet_batch_reference``; key ``batch_range_bias``)."""
-    config = fleet_config(fs)
+    ``range_bias_sigma`` (m): the estimator's range-bias state (``FleetConfig``; None: off).
+    ``batch_range_bias`` (m): also solve the fleet batch with a range bias per robot of that
+    prior sigma (``fleet_batch_reference``; key ``batch_range_bias``)."""
+    config = fleet_config(fs, range_bias_sigma=range_bias_sigma)
     est = FleetEstimator(config)
     started = time.monotonic()
     last = started
@@ -54,7 +56,7 @@ def run_fleet_offline(
                 file=sys.stderr,
                 flush=True,
             )
-    return fleet_summary_of(fs, est, started, batch_reference, "offline", range_bias_sigma)
+    return fleet_summary_of(fs, est, started, batch_reference, "offline", batch_range_bias)
 
 
 def fleet_summary_of(
@@ -63,12 +65,15 @@ def fleet_summary_of(
     started: float,
     batch_reference: bool,
     mode: str,
-    range_bias_sigma: float | None = None,
+    batch_range_bias: float | None = None,
 ) -> dict[str, Any]:
     """The replay's summary (JSON) of a fleet estimator that has taken ``fs``'s stream: the
     final map and trajectories (everything buffered applied), evaluated per robot; the run
-    time is from ``started`` (time.monotonic) to the final map and trajectories."""
+    time is from ``started`` (time.monotonic) to the final map and trajectories. The batch
+    reference is the optimum of the estimator's model: with its range-bias state, the batch
+    with a range bias per robot of the same prior."""
     config = est.config
+    biases = est.range_biases()
     names, means, cov = est.landmark_map()
     trajectories = {r: est.trajectory(r) for r in fs.robots}
     run_time = time.monotonic() - started
@@ -87,10 +92,12 @@ def fleet_summary_of(
             {r: _pose_lookup(*est.keyframes(r)) for r in fs.robots},
             {n: means[k] for k, n in enumerate(names)},
         )
-        batch = fleet_batch_reference(fs, config, initial=initial)
-        if range_bias_sigma is not None:
+        batch = fleet_batch_reference(
+            fs, config, initial=initial, range_bias_sigma=config.range_bias_sigma
+        )
+        if batch_range_bias is not None:
             biased = fleet_batch_reference(
-                fs, config, initial=initial, range_bias_sigma=range_bias_sigma
+                fs, config, initial=initial, range_bias_sigma=batch_range_bias
             )
     per_robot: dict[str, Any] = {}
     for r in fs.robots:
@@ -115,6 +122,12 @@ def fleet_summary_of(
         "counts": est.counts(),
         "per_robot": per_robot,
     }
+    if biases:
+        out["range_bias"] = {
+            "prior_sigma_m": config.range_bias_sigma,
+            "range_bias_m": {str(r): b for r, (b, _v) in biases.items()},
+            "range_bias_sd_m": {str(r): float(np.sqrt(v)) for r, (_b, v) in biases.items()},
+        }
     if batch_reference:
         out["batch_reference"] = fleet_summary(batch, fs.truth)
         if batch is not None:
@@ -125,7 +138,7 @@ def fleet_summary_of(
             ]
             out["batch_reference"]["estimator_minus_batch_rms_m"] = ev.rmse(diff)
     if biased is not None:
-        out["batch_range_bias"] = {"prior_sigma_m": range_bias_sigma}
+        out["batch_range_bias"] = {"prior_sigma_m": batch_range_bias}
         out["batch_range_bias"].update(fleet_summary(biased, fs.truth))
     out["_results"] = results
     out["_trajectories"] = trajectories
@@ -177,6 +190,12 @@ def format_fleet_summary(summary: dict[str, Any]) -> str:
             f"{b.get('gated')}, estimator {b.get('estimator_minus_batch_rms_m', float('nan')):.3f}"
             " m RMS from it"
         )
+    if "range_bias" in summary:
+        b = summary["range_bias"]
+        found = ", ".join(
+            f"{r}: {v:+.3f} +- {b['range_bias_sd_m'][r]:.3f}" for r, v in b["range_bias_m"].items()
+        )
+        lines.append(f"range bias per robot (prior sigma {b['prior_sigma_m']} m) [m]: {found}")
     if "batch_range_bias" in summary:
         b = summary["batch_range_bias"]
         biases = ", ".join(f"{r}: {v:+.3f}" for r, v in b.get("range_bias_m", {}).items())

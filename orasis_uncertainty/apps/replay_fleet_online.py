@@ -69,7 +69,9 @@ def _messages(m: Measurement, odom_frame: str, base_frame: str) -> tuple[str, An
     return "observations", obs
 
 
-def _node_parameters(fs: FleetStream, robot: int) -> list[Any]:
+def _node_parameters(
+    fs: FleetStream, robot: int, range_bias_sigma: float | None = None
+) -> list[Any]:
     from rclpy.parameter import Parameter
 
     config = fleet_config(fs)
@@ -88,6 +90,7 @@ def _node_parameters(fs: FleetStream, robot: int) -> list[Any]:
         "silent_after": 0.0,
         "odom_frame": "odom",
         "base_frame": "base_link",
+        "range_bias_sigma": 0.0 if range_bias_sigma is None else float(range_bias_sigma),
     }
     if model is not None:
         values["range_sigma0"] = float(model.range_sigma0)
@@ -97,10 +100,14 @@ def _node_parameters(fs: FleetStream, robot: int) -> list[Any]:
 
 
 def run_fleet_online(
-    fs: FleetStream, batch_reference: bool = False, progress: bool = True
+    fs: FleetStream,
+    batch_reference: bool = False,
+    progress: bool = True,
+    range_bias_sigma: float | None = None,
 ) -> dict[str, Any]:
     """Replay ``fs`` through one fleet node per robot over DDS; the summary (JSON), with
-    ``online_node_difference_m``: the largest landmark distance between two nodes' maps."""
+    ``online_node_difference_m``: the largest landmark distance between two nodes' maps.
+    ``range_bias_sigma`` (m): the nodes' ``range_bias_sigma`` (None: no bias state)."""
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -118,7 +125,7 @@ def run_fleet_online(
             nodes[r] = FleetNode(
                 context=context,
                 namespace=f"/robot{r}",
-                parameter_overrides=_node_parameters(fs, r),
+                parameter_overrides=_node_parameters(fs, r, range_bias_sigma),
             )
             executor.add_node(nodes[r])
         feeder = rclpy.create_node("fleet_replay_feeder", context=context)

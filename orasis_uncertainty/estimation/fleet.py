@@ -34,6 +34,13 @@ not known yet), as the single-robot estimator does; without one, the reading's o
 Re-observations and robot-robot readings are gated by the store (``gate_probability``); a
 gated reading is counted (``gate``, ``robot_reading_gate``), not kept.
 
+Range biases (``FleetConfig.range_bias_sigma``, metres; None: off): each robot's camera gets
+one unknown range bias ``b_r``, a calibration of the store (:func:`range_bias_name`, prior
+N(0, sigma^2)), estimated with the map: every reading robot r makes, of a landmark or of
+another robot, predicts ``t + b_r t / |t|`` for the point t in the base frame. The predicted
+reading (for the reading model's covariance) includes the bias of the last periodic solve,
+and the store's gate the bias's mean, variance and correlations.
+
 Order: measurements are buffered and applied in stamp order (odometry before readings at one
 stamp, then robot, then sequence) once every robot's odometry has passed their stamp (the
 watermark). A robot numbers its measurements in stamp order, so the watermark of a robot is
@@ -105,6 +112,7 @@ __all__ = [
     "RobotReading",
     "keyframe_name",
     "odom_name",
+    "range_bias_name",
 ]
 
 WORLD_FRAME = "world"
@@ -148,6 +156,9 @@ class FleetConfig:
     keep_solved_map: bool = False
     #: most measurements (of all robots) in the measurement log
     max_log: int = MAX_LOG
+    #: prior sigma [m] of each robot's camera range bias (a state estimated with the map,
+    #: see the module docstring); None: no bias state (the readings' model as it is)
+    range_bias_sigma: float | None = None
 
     def __post_init__(self) -> None:
         robots = tuple(self.robots)
@@ -167,6 +178,15 @@ class FleetConfig:
             )
         if isinstance(self.max_log, bool) or not int(self.max_log) >= 1:
             raise FleetInputError(f"max_log must be an int >= 1, got {self.max_log!r}")
+        sigma = self.range_bias_sigma
+        if sigma is not None and (
+            isinstance(sigma, bool)
+            or not isinstance(sigma, float | int)
+            or not (math.isfinite(sigma) and sigma > 0)
+        ):
+            raise FleetInputError(
+                f"range_bias_sigma must be None or a positive number of metres, got {sigma!r}"
+            )
         for name in ("keyframe_period", "solve_period"):
             if not getattr(self, name) > 0.0:
                 raise FleetInputError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -178,6 +198,11 @@ def odom_name(robot: int) -> str:
 
 def keyframe_name(robot: int, k: int) -> str:
     return f"robot{int(robot)}/kf{int(k)}"
+
+
+def range_bias_name(robot: int) -> str:
+    """The store's calibration of robot N's camera range bias (``range_bias_sigma``)."""
+    return f"robot{int(robot)}/range_bias"
 
 
 def _vector(v: Any, n: int, what: str) -> np.ndarray:
@@ -330,6 +355,12 @@ class FleetEstimator:
         #: (stamp, names, means (L, 2), covariances (L, 2, 2): each landmark's marginal) in
         #: ``world`` at the last periodic solve, with ``keep_solved_map``; None before the first
         self.solved_map: tuple[float, list[str], np.ndarray, np.ndarray] | None = None
+        #: each robot's range bias [m] at the last periodic solve (with range_bias_sigma)
+        self._bias: dict[int, float] = {}
+        if config.range_bias_sigma is not None:
+            for r in config.robots:
+                self.store.add_calibration(range_bias_name(r), float(config.range_bias_sigma))
+                self._bias[int(r)] = 0.0
         for r in config.robots:
             pose = np.asarray(config.start_poses[r], dtype=float)
             self.store.add_relation(
@@ -641,13 +672,28 @@ class FleetEstimator:
     def _reading_cov(
         self, m: LandmarkReading | RobotReading, predicted: np.ndarray | None
     ) -> np.ndarray:
-        """The reading's covariance: the reading model at the predicted point (at the measured
-        one without a prediction), or the reading's own covariance without a model."""
+        """The reading's covariance: the reading model at the predicted point (with the
+        observer's range bias, if any; at the measured one without a prediction), or the
+        reading's own covariance without a model."""
         model = self.config.reading_model
         if model is None:
             return np.asarray(m.cov, dtype=float)
-        at = np.asarray(m.point, dtype=float) if predicted is None else predicted
+        if predicted is None:
+            at = np.asarray(m.point, dtype=float)
+        else:
+            b = self._bias.get(int(m.robot), 0.0)
+            at = predicted * (1.0 + b / max(float(np.linalg.norm(predicted)), 1e-12))
         return model.planar_covariances(at[None, :])[0]
+
+    def _unbiased(self, m: LandmarkReading | RobotReading) -> np.ndarray:
+        """The reading's point with the observer's current range bias taken off."""
+        p = np.asarray(m.point, dtype=float)
+        b = self._bias.get(int(m.robot), 0.0)
+        rng = float(np.linalg.norm(p))
+        return p * (max(rng - b, 0.1 * rng) / rng) if b and rng > 0 else p
+
+    def _range_bias(self, robot: int) -> str | None:
+        return None if self.config.range_bias_sigma is None else range_bias_name(robot)
 
     def _apply_landmark(self, m: LandmarkReading) -> None:
         kf = self._keyframe(m.robot, float(m.stamp))
@@ -661,13 +707,17 @@ class FleetEstimator:
             predicted = g.transform_points(g.inverse(pose), known[None, :])[0]
         cov = self._reading_cov(m, predicted)
         result = self.store.add_relation(
-            kf, m.landmark, _point_relation(np.asarray(m.point), cov), stamp=float(m.stamp)
+            kf,
+            m.landmark,
+            _point_relation(np.asarray(m.point), cov),
+            stamp=float(m.stamp),
+            range_bias=self._range_bias(m.robot),
         )
         if not result.accepted:
             self._count(str(result.reason or "gate"), m.robot)
             return
         if known is None and pose is not None:
-            self._landmarks[m.landmark] = g.transform_points(pose, np.asarray(m.point)[None, :])[0]
+            self._landmarks[m.landmark] = g.transform_points(pose, self._unbiased(m)[None, :])[0]
         self.accepted["landmark"] += 1
         self.accepted_by_robot[m.robot]["landmark"] += 1
 
@@ -694,7 +744,11 @@ class FleetEstimator:
             mount = _point_relation(np.zeros(2), np.eye(2) * MOUNT_VARIANCE)
             self.store.add_relation(kf_b, target, mount, stamp=t)
         result = self.store.add_relation(
-            kf_a, target, _point_relation(np.asarray(m.point), cov), stamp=t
+            kf_a,
+            target,
+            _point_relation(np.asarray(m.point), cov),
+            stamp=t,
+            range_bias=self._range_bias(m.robot),
         )
         if not result.accepted:
             self._count(f"robot_reading_{result.reason or 'gate'}", m.robot)
@@ -718,6 +772,8 @@ class FleetEstimator:
         means = self.store.mean_poses(WORLD_FRAME)
         for name in self._landmarks:
             self._landmarks[name] = means[name][:2, 2].copy()
+        for r in self._bias:
+            self._bias[r] = self.store.calibration(range_bias_name(r))[0]
         for r, robot in self._robots.items():
             if robot.kf_stamps:
                 k = len(robot.kf_stamps) - 1
@@ -739,6 +795,13 @@ class FleetEstimator:
             return [], np.zeros((0, 2)), np.zeros((0, 0))
         mean, cov = self.store.joint_positions(names, WORLD_FRAME)
         return names, np.asarray(mean), np.asarray(cov)
+
+    def range_biases(self) -> dict[int, tuple[float, float]]:
+        """Each robot's camera range bias [m], (mean, variance), at the batch optimum of
+        everything applied (buffered measurements are applied first); empty without
+        ``range_bias_sigma``."""
+        self.flush()
+        return {r: self.store.calibration(range_bias_name(r)) for r in self._bias}
 
     def keyframes(self, robot: int) -> tuple[np.ndarray, np.ndarray]:
         """(stamps (K,), world poses (K, 3)) of a robot's keyframes at the batch optimum."""

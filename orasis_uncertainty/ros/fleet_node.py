@@ -147,6 +147,12 @@ PARAMETERS: tuple[tuple[str, Any, str], ...] = (
     ("range_sigma0", 0.0, "reading model: range sigma at 0 m [m]; 0: the readings' covariance"),
     ("range_sigma_slope", 0.0, "reading model: range sigma per m of range"),
     ("bearing_sigma", 0.0, "reading model: bearing sigma [rad]"),
+    (
+        "range_bias_sigma",
+        0.0,
+        "prior sigma [m] of each robot's camera range bias, a state estimated with the map; "
+        "0: no bias state",
+    ),
     ("gate_probability", 0.997, "the store's gate on re-observations and robot readings"),
     ("keyframe_period", 10.0, "longest stamp interval between keyframes [s]"),
     ("solve_period", 10.0, "stamp interval between map solves (and beacon publishing) [s]"),
@@ -272,6 +278,7 @@ class FleetNode(Node):
             keyframe_period=float(p("keyframe_period")),
             solve_period=float(p("solve_period")),
             keep_solved_map=True,
+            range_bias_sigma=float(p("range_bias_sigma")) or None,
         )
         self.log_file = str(p("log_file"))
         #: the estimator: used only under ``_lock`` (by the worker's jobs, or inline)
