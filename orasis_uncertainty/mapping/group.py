@@ -188,6 +188,73 @@ class Group:
             [ia, ib, -(ia * m0 + ib * m1), -ib, ia, -(-ib * m0 + ia * m1), 0.0, 0.0, 1.0]
         ).reshape(3, 3)
 
+    def relative_adjoint1(self, Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
+        """``Ad(T_a^-1 T_b)`` of two homogeneous matrices (2D in scalar float arithmetic)."""
+        if self.dim == 3:
+            return self.adjoint1(self.inv1(Ta) @ Tb)
+        (ca, _, xa), (sa, _, ya), _ = Ta.tolist()
+        (cb, _, xb), (sb, _, yb), _ = Tb.tolist()
+        c = ca * cb + sa * sb
+        s = ca * sb - sa * cb
+        dx, dy = xb - xa, yb - ya
+        x = ca * dx + sa * dy
+        y = -sa * dx + ca * dy
+        return np.array([c, -s, y, s, c, -x, 0.0, 0.0, 1.0]).reshape(3, 3)
+
+    def inverse_adjoint1(self, M: np.ndarray) -> np.ndarray:
+        """``Ad(M^-1)`` of one homogeneous matrix."""
+        if self.dim == 3:
+            return se3.inverse_adjoint(M[:3, :3], M[:3, 3])
+        (c, _, x), (s, _, y), _ = M.tolist()
+        # M^-1 = (R^T, -R^T t): Ad = [[c, s, py], [-s, c, -px]], p = -R^T t
+        px = -(c * x + s * y)
+        py = s * x - c * y
+        return np.array([c, s, py, -s, c, -px, 0.0, 0.0, 1.0]).reshape(3, 3)
+
+    def between1(
+        self, Ta: np.ndarray, Tb: np.ndarray, Z: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(r, Ja, Jb) of one between factor: ``r = Log(Z^-1 T_a^-1 T_b)``, ``Ja = dr/d
+        delta_a = -Jr^-1(r) Ad(T_ab^-1)``, ``Jb = dr/d delta_b = Jr^-1(r)`` (right
+        perturbations; unwhitened). 2D in scalar float arithmetic."""
+        if self.dim == 3:
+            Tab = self.inv1(Ta) @ Tb
+            r = self.log1(self.inv1(Z) @ Tab)
+            Jb = self.jr_inv1(r)
+            Rab, tab = Tab[:3, :3], Tab[:3, 3]
+            return r, -(Jb @ se3.inverse_adjoint(Rab, tab)), Jb
+        (ca, _, xa), (sa, _, ya), _ = Ta.tolist()
+        (cb, _, xb), (sb, _, yb), _ = Tb.tolist()
+        (cz, _, xz), (sz, _, yz), _ = Z.tolist()
+        cab = ca * cb + sa * sb  # R_ab = R_a^T R_b (columns (c, s) of unit rotations)
+        sab = ca * sb - sa * cb
+        dx, dy = xb - xa, yb - ya
+        tx = ca * dx + sa * dy  # t_ab = R_a^T (t_b - t_a)
+        ty = -sa * dx + ca * dy
+        ce = cz * cab + sz * sab  # Z^-1 T_ab
+        se = cz * sab - sz * cab
+        ex, ey = tx - xz, ty - yz
+        r0, r1, w = se2.log_float(ce, se, cz * ex + sz * ey, -sz * ex + cz * ey)
+        a, b, c, d = se2.jacobian_coeffs_float(w)
+        m0, m1 = d * r0 - c * r1, c * r0 + d * r1
+        den = a * a + b * b
+        ia, ib = a / den, -b / den
+        j02, j12 = -(ia * m0 + ib * m1), -(-ib * m0 + ia * m1)
+        # Ad(T_ab^-1) = [[cab, sab, ux], [-sab, cab, uy], [0, 0, 1]], u = (-ty', tx') of
+        # t' = -R_ab^T t_ab
+        px = -(cab * tx + sab * ty)
+        py = sab * tx - cab * ty
+        ux, uy = py, -px
+        Jb = np.array([ia, ib, j02, -ib, ia, j12, 0.0, 0.0, 1.0]).reshape(3, 3)
+        Ja = np.array(
+            [
+                -(ia * cab - ib * sab), -(ia * sab + ib * cab), -(ia * ux + ib * uy + j02),
+                -(-ib * cab - ia * sab), -(-ib * sab + ia * cab), -(-ib * ux + ia * uy + j12),
+                0.0, 0.0, -1.0,
+            ]
+        ).reshape(3, 3)  # fmt: skip
+        return np.array([r0, r1, w]), Ja, Jb
+
     def rot_derivative(self, t: np.ndarray) -> np.ndarray:
         """d/dphi of Exp(-phi) t at phi = 0, (..., d) -> (..., d, rot_dof)."""
         if self.dim == 2:

@@ -251,7 +251,7 @@ class SparseComponent(IncrementalComponent):
         if self._point[s]:  # a leaf: its G, then its parent's full-frame path
             p = self._tparent[s]
             return self._G[s] @ self._phi(p, c)
-        return g.adjoint1(g.inv1(self._T[s]) @ self._T[c])
+        return g.relative_adjoint1(self._T[s], self._T[c])
 
     def cov_block(self, sa: int, sb: int) -> np.ndarray:
         """Joint covariance block (D, D) of slots a and b (see the module docstring):
@@ -356,12 +356,50 @@ class SparseComponent(IncrementalComponent):
         Hb[:, :d] = W @ Jb[0] @ Tb[:d, :d]  # the store's b perturbation is in b's axes
         return W @ r[0], W @ Ja[0], Hb, W @ Jc[0]
 
+    def pair_cov(self, sa: int, sb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(P_aa, P_ab, P_bb): the blocks of :meth:`joint_cov` ``([sa, sb])`` (sa != sb),
+        without forming it."""
+        if self.graph is not None:
+            self.graph.solve_nodes([self._root[sa], self._root[sb]])
+        Paa = self.cov_block(sa, sa)
+        Pbb = self.cov_block(sb, sb)
+        Paa = 0.5 * (Paa + Paa.T)
+        Pbb = 0.5 * (Pbb + Pbb.T)
+        return Paa, self.cov_block(sa, sb), Pbb
+
     def innovation(self, f: pg.Factor, sa: int, sb: int) -> tuple[float, int]:
-        """Mahalanobis d^2 of the factor's innovation against this map, and its dof."""
-        y, Ha, Hb = self._terms(f, sa, sb, self.mean(sa), self.mean(sb))
-        H = np.hstack([Ha, Hb])
-        S = H @ self.joint_cov([sa, sb]) @ H.T + np.eye(f.rank)
-        return float(y @ np.linalg.solve(S, y)), f.rank
+        """Mahalanobis d^2 of the factor's innovation against this map, and its dof:
+        ``r^T (J P J^T + Sigma)^-1 r`` with the relation's own covariance Sigma when it came
+        with one (then no whitening is formed), else the whitened ``y^T (H P H^T + I)^-1 y``
+        (the same value to round-off). Cost: the two frames' tree paths, a few (D, D)
+        products."""
+        Paa, Pab, Pbb = self.pair_cov(sa, sb)
+        r, Ja, Jb = self._raw_terms(f, self.mean(sa), self.mean(sb))
+        noise = f.cov
+        if noise is None:
+            W = f.W
+            r, Ja, Jb = W @ r, W @ Ja, W @ Jb
+            noise = np.eye(W.shape[0])
+        cross = Ja @ Pab @ Jb.T
+        S = Ja @ Paa @ Ja.T + Jb @ Pbb @ Jb.T + cross + cross.T + noise
+        return float(r @ np.linalg.solve(S, r)), int(r.shape[0])
+
+    def _raw_terms(self, f: pg.Factor, Ta: np.ndarray, Tb: np.ndarray):
+        """Unwhitened residual and Jacobians (r, D) of one factor at poses Ta, Tb (those of
+        :meth:`_terms` before the whitening W)."""
+        g = self.g
+        if f.kind != "point":
+            return g.between1(Ta, Tb, f.Z)
+        d, D = g.dim, g.dof
+        Rat = Ta[:d, :d].T
+        t = Rat @ (Tb[:d, d] - Ta[:d, d])
+        RZt = f.Z[:d, :d].T
+        Ja = np.empty((d, D))
+        Ja[:, :d] = -RZt
+        Ja[:, d:] = RZt @ g.rot_derivative(t)
+        Jb = np.zeros((d, D))
+        Jb[:, :d] = RZt @ (Rat @ Tb[:d, :d])
+        return RZt @ (t - f.Z[:d, d]), Ja, Jb
 
     def _terms(self, f: pg.Factor, sa: int, sb: int, Ta=None, Tb=None):
         """Whitened residual and Jacobians (rank, D) of one factor at poses Ta, Tb (default:
@@ -450,6 +488,7 @@ class SparseComponent(IncrementalComponent):
         ):
             done = cache[0]
         groups = {} if done == 0 or cache is None else cache[2]
+        _whiten_stacked(factors[done:])
         fresh: dict[tuple[bool, int], list[pg.Factor]] = {}
         for f in factors[done:]:
             fresh.setdefault((f.kind == "point", f.W.shape[0]), []).append(f)
@@ -611,6 +650,24 @@ class SparseComponent(IncrementalComponent):
         for k, v in self.__dict__.items():
             out.__dict__[k] = v if k == "g" else None if k == "_view" else _copy.deepcopy(v, memo)
         return out
+
+
+def _whiten_stacked(factors: list[pg.Factor]) -> None:
+    """Form the whitening W (``Factor.W``: the transposed Cholesky factor of the information)
+    of the factors that came with a covariance and have none yet, one stacked Cholesky per
+    shape (the same LAPACK factorization per matrix as ``whitening``: the same W); a stack
+    that is not numerically positive definite is left to ``whitening`` one by one."""
+    todo: dict[int, list[pg.Factor]] = {}
+    for f in factors:
+        if f._W is None and f.cov is not None:
+            todo.setdefault(f.info.shape[0], []).append(f)
+    for fs in todo.values():
+        try:
+            L = np.linalg.cholesky(np.stack([f.info for f in fs]))
+        except np.linalg.LinAlgError:
+            continue
+        for f, Lk in zip(fs, L, strict=True):
+            f._W = Lk.T
 
 
 class SparseTransformStore(IncrementalStore, TransformStore):
@@ -790,11 +847,10 @@ class SparseTransformStore(IncrementalStore, TransformStore):
             return super()._augment_terms(g, factor, new_is_child)
         Z = factor.Z
         Sigma = factor.cov if factor.cov is not None else np.linalg.inv(factor.info)
-        Zinv = g.inv1(Z)
         if new_is_child:
-            return g.adjoint1(Zinv), Sigma, Z
+            return g.inverse_adjoint1(Z), Sigma, Z
         AdZ = g.adjoint1(Z)
-        return AdZ, AdZ @ Sigma @ AdZ.T, Zinv
+        return AdZ, AdZ @ Sigma @ AdZ.T, g.inv1(Z)
 
     def _calib_prior_variance(self, pid: int, factor: pg.Factor) -> float:
         """Calibration pid's current variance (its component's last solve, else its prior)."""

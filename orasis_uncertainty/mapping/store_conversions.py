@@ -24,6 +24,7 @@ __all__ = [
     "clearly_full_rank",
     "parse_relation",
     "parse_se2",
+    "parse_se3",
     "relation_result",
     "relation_se2",
     "ut_cov",
@@ -50,6 +51,10 @@ def parse_relation(relation: Any, what: str, store_dim: int | None, fast: bool =
         raise ValueError(f"{what}: expected an UncertainTransform, got {type(relation).__name__}")
     if fast and type(relation._mean) is _SE2 and store_dim != 3:
         fast = parse_se2(relation)
+        if fast is not None:
+            return fast
+    elif fast and type(relation._mean) is _SE3 and store_dim != 2:
+        fast = parse_se3(relation)
         if fast is not None:
             return fast
     dim, Z, info = ut_parts(relation)
@@ -199,6 +204,42 @@ def parse_se2(ut: Any):
         return None  # not clearly full rank: the general path decides
     info = np.array([f00, f01, f02, f01, f11, f12, f02, f12, f22]).reshape(3, 3)
     return 2, Z, "full", info, C
+
+
+def parse_se3(ut: Any):
+    """``parse_relation`` of an SE(3) relation given by a covariance (the same results), or
+    None to use the general path (information form, a singular covariance, anything not
+    finite, no rotation information: the general path judges and raises). The same
+    information (``ut_info``'s arithmetic), kind and covariance, with fewer checks: the
+    covariance is finite, symmetric and PSD by construction of the UncertainTransform. A
+    clearly full-rank information (``clearly_full_rank``) is recognized from the Cholesky
+    factor of the covariance (``det(info) = prod(diag L)^-2``, with a margin of 2 for the
+    round-off of either determinant; it has a rotation block far from zero, so the relation
+    is not position-only); otherwise the general path's tests run here."""
+    C = ut._cov
+    if C is None:
+        return None
+    mean = ut._mean
+    Z = np.eye(4)
+    Z[:3, :3] = mean._R
+    Z[:3, 3] = mean._t
+    try:
+        L = np.linalg.cholesky(C)
+    except np.linalg.LinAlgError:
+        return None
+    Linv = np.linalg.inv(L)
+    info = Linv.T @ Linv
+    top = max(sum(map(abs, row)) for row in info.tolist())
+    if not (math.isfinite(top) and top > 0.0 and math.isfinite(sum(mean._t.tolist()))):
+        return None
+    det_inv = float(L.diagonal().prod()) ** 2  # 1 / det(info)
+    if 2.0 * CLEAR_RTOL * top**6 * det_inv < 1.0 or clearly_full_rank(info):
+        return 3, Z, "full", info, C
+    scale = float(np.abs(info).max())
+    if float(np.abs(info[3:, :]).max()) <= ZERO_INFO_RTOL * scale:
+        return None  # position-only, or refused: the general path
+    w = np.linalg.eigvalsh(info)
+    return 3, Z, "full" if w[0] > ZERO_INFO_RTOL * float(w[-1]) else "partial", info, None
 
 
 def ut_info(ut: Any) -> np.ndarray:
