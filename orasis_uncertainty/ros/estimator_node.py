@@ -37,9 +37,10 @@ packs (the message ``conv.fill_odometry`` would fill): rclpy's Python message co
 both directions cost more per observation than the rest of the node's own glue.
 
 Portability (rclpy 7.1 on Jazzy and 9.1 on Kilted): no context-manager init, no Duration
-arithmetic, no MessageInfo imports; SIGINT and SIGTERM both end in a clean shutdown with exit
-code 0 (rclpy's signal handlers shut the context down, the spin loop returns, the map is
-saved and the node destroyed before ``rclpy.try_shutdown()``).
+arithmetic, no MessageInfo imports; SIGINT and SIGTERM, at any moment once ``main`` runs, end
+in a clean shutdown with exit code 0 (:mod:`.stop_signals`: rclpy's signal handler shuts the
+context down, the spin loop returns, the map is saved and the node destroyed before
+``rclpy.try_shutdown()``).
 """
 
 from __future__ import annotations
@@ -60,7 +61,6 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import JumpThreshold, TimeJump
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
@@ -77,11 +77,8 @@ from orasis_uncertainty.ros.estimator_executor import (
     EXECUTOR_ENV,
     EXECUTORS,
     SPIN_SLICE_S,
-    ignore_further_signals,
-    install_signal_handlers,
     make_executor,
     spin,
-    stop_requested,
 )
 from orasis_uncertainty.ros.estimator_outputs import (
     INPUT_DEPTH,
@@ -105,6 +102,13 @@ from orasis_uncertainty.ros.estimator_parameters import (
     parse_relation_pairs,
 )
 from orasis_uncertainty.ros.odometry_cdr import read_odometry
+from orasis_uncertainty.ros.stop_signals import (
+    begin_shutdown,
+    end_shutdown,
+    install_stop_handlers,
+    stop_requested,
+    stopped,
+)
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 __all__ = [
@@ -621,17 +625,18 @@ def main(args: Sequence[str] | None = None) -> int:
     """Entry point of the ``estimator`` executable. Returns 0 on SIGINT/SIGTERM (and for
     ``--help``), 1 when the map could not be saved at shutdown, 2 for a bad params file, bad
     parameters or an unreadable map_file."""
+    install_stop_handlers()
     argv = list(args) if args is not None else list(sys.argv)
     if (code := cli.early_exit("estimator", argv, USAGE, help_rows)) is not None:
         return code
     # One BLAS thread unless the user set a count: the store's matrices are small, and
     # threaded BLAS made its keyframe update 2-5x slower on a 2-core machine.
     bound_blas_threads()
-    install_signal_handlers()
     try:
         rclpy.init(args=argv)
     except Exception as exc:  # rcl refused the ROS arguments (it logs its own line too)
         print(f"estimator: bad ROS arguments: {str(exc).splitlines()[0]}", file=sys.stderr)
+        end_shutdown()
         return 2
     node: EstimatorNode | None = None
     executor = None
@@ -650,10 +655,8 @@ def main(args: Sequence[str] | None = None) -> int:
             executor.add_node(node)
             node.get_logger().info(f"spinning on {type(executor).__name__}")
             spin(executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
     except Exception as exc:
-        if not rclpy.ok():
+        if stopped():
             # A signal shut the context down while the node was being built (rcl then refuses
             # to create its services): that is a requested shutdown, not a failure.
             pass
@@ -665,15 +668,14 @@ def main(args: Sequence[str] | None = None) -> int:
         else:
             raise
     finally:
-        ignore_further_signals()  # a second signal must not cut the save short
+        begin_shutdown()  # a second signal must not cut the save short
         if executor is not None:
             executor.shutdown(timeout_sec=1.0)
         if node is not None:
             if not node.save_on_shutdown() and code == 0:
                 code = 1
             node.destroy_node()
-        rclpy.try_shutdown()
-        ignore_further_signals()
+        end_shutdown()
     return code
 
 

@@ -58,7 +58,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry as OdometryMsg
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import UInt8MultiArray
@@ -94,6 +94,14 @@ from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.models.reading_model import RangeBearingModel
 from orasis_uncertainty.ros import conversions as conv
 from orasis_uncertainty.ros.estimator_outputs import input_qos, reliable_qos
+from orasis_uncertainty.ros.stop_signals import (
+    begin_shutdown,
+    end_shutdown,
+    install_stop_handlers,
+    spin_until_stopped,
+    stop_requested,
+    stopped,
+)
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 __all__ = ["NODE_NAME", "PARAMETERS", "FleetNode", "fleet_qos", "main", "sync_qos"]
@@ -823,33 +831,48 @@ class FleetNode(Node):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    """Run one fleet node until SIGINT/SIGTERM (exit 0; 1 if saving the log failed); 2 for
-    bad parameters or a refused log file."""
+    """Run one fleet node until SIGINT/SIGTERM (at any moment, :mod:`.stop_signals`: exit 0;
+    1 if saving the log failed); 2 for bad parameters or a refused log file."""
+    install_stop_handlers()
     argv = list(args) if args is not None else list(sys.argv)
     if "-h" in argv or "--help" in argv:
         print(__doc__)
         for name, default, meaning in PARAMETERS:
             print(f"  {name} (default {default!r}): {meaning}")
         return 0
-    rclpy.init(args=argv)
+    try:
+        rclpy.init(args=argv)
+    except Exception as exc:  # rcl refused the ROS arguments (it logs its own line too)
+        print(f"fleet_node: bad ROS arguments: {str(exc).splitlines()[0]}", file=sys.stderr)
+        end_shutdown()
+        return 2
     node = None
+    executor = None
     code = 0
     try:
-        node = FleetNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        if not stop_requested():
+            # The executor first: a signal that lands while the node is being built then
+            # only interrupts the node's construction (handled below as a clean stop).
+            executor = SingleThreadedExecutor()
+            node = FleetNode()
+            executor.add_node(node)
+            spin_until_stopped(executor)
     except ValueError as exc:
-        print(f"fleet_node: {exc}", file=sys.stderr)
-        code = 2
+        if not stopped():
+            print(f"fleet_node: {exc}", file=sys.stderr)
+            code = 2
+    except Exception:
+        if not stopped():  # else the context went away under the node's construction
+            raise
     finally:
+        begin_shutdown()  # a second signal must not cut the save short
+        if executor is not None:
+            executor.shutdown(timeout_sec=1.0)
         if node is not None:
             if not node.save_on_shutdown():
                 code = 1
             node.destroy_node()
-        rclpy.try_shutdown()
+        end_shutdown()
     return code
 
 

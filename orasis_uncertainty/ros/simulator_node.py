@@ -19,13 +19,15 @@ Stamps are simulated time: ``start_stamp`` + steps / ``rate``; the node publishe
 ``time_scale`` times faster than real time and, with ``duration`` > 0, shuts down cleanly
 (exit code 0) once that much simulated time has been published. With
 ``wait_for_subscribers`` = n it starts driving only once n subscribers listen to
-``odometry``. SIGINT / SIGTERM exit 0.
+``odometry``. SIGINT / SIGTERM, at any moment once ``main`` runs, exit 0
+(:mod:`orasis_uncertainty.ros.stop_signals`).
 """
 
 from __future__ import annotations
 
 import sys
 from dataclasses import fields
+from typing import Any
 
 import numpy as np
 
@@ -104,9 +106,18 @@ def simulator_help_rows() -> list[tuple[str, str, str, str, str]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``simulator`` executable."""
+    """Entry point of the ``simulator`` executable: 0 at the end of ``duration`` or after
+    SIGINT / SIGTERM (at any moment, :mod:`orasis_uncertainty.ros.stop_signals`), 2 for a bad
+    params file or bad parameters."""
     from orasis_uncertainty.ros import cli
+    from orasis_uncertainty.ros.stop_signals import (
+        begin_shutdown,
+        end_shutdown,
+        install_stop_handlers,
+        stop_requested,
+    )
 
+    install_stop_handlers()
     argv = list(argv) if argv is not None else list(sys.argv)
     if (
         code := cli.early_exit("simulator", argv, SIMULATOR_USAGE, simulator_help_rows)
@@ -114,119 +125,140 @@ def main(argv: list[str] | None = None) -> int:
         return code
 
     import rclpy
-    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
-    from nav_msgs.msg import Odometry
-    from rcl_interfaces.msg import ParameterDescriptor
-    from rclpy.duration import Duration
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-
-    from orasis_uncertainty.ros import conversions as conv
 
     try:
         rclpy.init(args=argv)
     except Exception as exc:  # rcl refused the ROS arguments (it logs its own line too)
         print(f"simulator: bad ROS arguments: {str(exc).splitlines()[0]}", file=sys.stderr)
+        end_shutdown()
         return 2
-    node = rclpy.create_node("simulator")
-    defaults = SimConfig()
     try:
-        for f in fields(SimConfig):
-            node.declare_parameter(
-                f.name,
-                getattr(defaults, f.name),
-                ParameterDescriptor(description=_DESCRIPTIONS[f.name]),
+        return 0 if stop_requested() else _run(rclpy, argv)
+    finally:
+        begin_shutdown()
+        end_shutdown()
+
+
+def _run(rclpy: Any, argv: list[str]) -> int:
+    """Build the node and publish until ``duration`` is done or a stop signal; the exit code.
+    An error raised because a signal shut the context down (a publish or the node's
+    construction on the shut-down context) is the requested stop."""
+    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+    from nav_msgs.msg import Odometry
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.duration import Duration
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    from orasis_uncertainty.ros import cli
+    from orasis_uncertainty.ros import conversions as conv
+    from orasis_uncertainty.ros.stop_signals import begin_shutdown, spin_until_stopped, stopped
+
+    node = None
+    executor = None
+    try:
+        # The executor first: a signal that lands while the node is being built then only
+        # interrupts the node's construction (handled below as a clean stop).
+        executor = SingleThreadedExecutor()
+        node = rclpy.create_node("simulator")
+        defaults = SimConfig()
+        try:
+            for f in fields(SimConfig):
+                node.declare_parameter(
+                    f.name,
+                    getattr(defaults, f.name),
+                    ParameterDescriptor(description=_DESCRIPTIONS[f.name]),
+                )
+        except Exception as exc:  # a value of the wrong type (rclpy's parameter exceptions)
+            if stopped():
+                return 0
+            print(f"simulator: {type(exc).__name__}: {exc}", file=sys.stderr)
+            return 2
+        problems = cli.override_warnings(argv, node.get_fully_qualified_name(), node.has_parameter)
+        if problems:
+            node.get_logger().warning("; ".join(problems))
+        try:
+            sim = Simulation(_config_from_node(node))
+        except ValueError as exc:
+            node.get_logger().error(f"invalid parameter: {exc}")
+            return 2
+        c = sim.config
+        reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(
+            depth=max(10, c.num_beacons),
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
+        pub_odom = node.create_publisher(PoseWithCovarianceStamped, "odometry", reliable)
+        pub_obs = node.create_publisher(Odometry, "observations", reliable)
+        pub_truth = node.create_publisher(PoseStamped, "ground_truth/pose", reliable)
+        pub_truth_odom = node.create_publisher(Odometry, "ground_truth/odom", latched)
+        pub_truth_beacons = node.create_publisher(Odometry, "ground_truth/beacons", latched)
+
+        def exact(pose: np.ndarray) -> UncertainTransform:
+            return UncertainTransform(SE2(*(float(v) for v in pose)), np.eye(3) * 1e-12)
+
+        def publish_truth_static() -> None:
+            msg = Odometry()
+            conv.fill_odometry(
+                msg, c.world_frame, c.odom_frame, c.start_stamp, exact(sim.world_odom)
             )
-    except Exception as exc:  # a value of the wrong type (rclpy's parameter exceptions)
-        print(f"simulator: {type(exc).__name__}: {exc}", file=sys.stderr)
-        node.destroy_node()
-        rclpy.try_shutdown()
-        return 2
-    problems = cli.override_warnings(argv, node.get_fully_qualified_name(), node.has_parameter)
-    if problems:
-        node.get_logger().warning("; ".join(problems))
-    try:
-        sim = Simulation(_config_from_node(node))
-    except ValueError as exc:
-        node.get_logger().error(f"invalid parameter: {exc}")
-        node.destroy_node()
-        rclpy.try_shutdown()
-        return 2
-    c = sim.config
-    reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-    latched = QoSProfile(
-        depth=max(10, c.num_beacons),
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL,
-    )
-    pub_odom = node.create_publisher(PoseWithCovarianceStamped, "odometry", reliable)
-    pub_obs = node.create_publisher(Odometry, "observations", reliable)
-    pub_truth = node.create_publisher(PoseStamped, "ground_truth/pose", reliable)
-    pub_truth_odom = node.create_publisher(Odometry, "ground_truth/odom", latched)
-    pub_truth_beacons = node.create_publisher(Odometry, "ground_truth/beacons", latched)
+            pub_truth_odom.publish(msg)
+            for name, pose in zip(sim.beacon_names, sim.beacon_poses, strict=True):
+                msg = Odometry()
+                conv.fill_odometry(msg, c.world_frame, name, c.start_stamp, exact(pose))
+                pub_truth_beacons.publish(msg)
 
-    def exact(pose: np.ndarray) -> UncertainTransform:
-        return UncertainTransform(SE2(*(float(v) for v in pose)), np.eye(3) * 1e-12)
+        publish_truth_static()
+        done = {"flag": False}
 
-    def publish_truth_static() -> None:
-        msg = Odometry()
-        conv.fill_odometry(msg, c.world_frame, c.odom_frame, c.start_stamp, exact(sim.world_odom))
-        pub_truth_odom.publish(msg)
-        for name, pose in zip(sim.beacon_names, sim.beacon_poses, strict=True):
-            msg = Odometry()
-            conv.fill_odometry(msg, c.world_frame, name, c.start_stamp, exact(pose))
-            pub_truth_beacons.publish(msg)
+        def tick() -> None:
+            if done["flag"]:
+                return
+            if sim.steps == 0 and pub_odom.get_subscription_count() < c.wait_for_subscribers:
+                return
+            step = sim.step()
+            odom = PoseWithCovarianceStamped()
+            odom.header.frame_id = c.odom_frame
+            conv.seconds_to_stamp(step.stamp, odom.header.stamp)
+            conv.fill_pose(SE2(*(float(v) for v in step.odometry)), odom.pose.pose)
+            cov = np.zeros(36)
+            cov[conv.FLAT_2D] = step.odometry_parent_cov.ravel()
+            odom.pose.covariance = cov.tolist()
+            pub_odom.publish(odom)
+            truth = PoseStamped()
+            truth.header.frame_id = c.world_frame
+            conv.seconds_to_stamp(step.stamp, truth.header.stamp)
+            conv.fill_pose(SE2(*(float(v) for v in step.truth)), truth.pose)
+            pub_truth.publish(truth)
+            for ob in step.observations:
+                msg = Odometry()
+                conv.fill_odometry(msg, c.base_frame, ob.beacon, step.stamp, ob.transform())
+                pub_obs.publish(msg)
+            if c.duration > 0.0 and step.stamp - c.start_stamp >= c.duration - 1e-9:
+                done["flag"] = True
+                node.get_logger().info(f"simulated {c.duration:g} s: done")
 
-    publish_truth_static()
-    done = {"flag": False}
-
-    def tick() -> None:
-        if done["flag"]:
-            return
-        if sim.steps == 0 and pub_odom.get_subscription_count() < c.wait_for_subscribers:
-            return
-        step = sim.step()
-        odom = PoseWithCovarianceStamped()
-        odom.header.frame_id = c.odom_frame
-        conv.seconds_to_stamp(step.stamp, odom.header.stamp)
-        conv.fill_pose(SE2(*(float(v) for v in step.odometry)), odom.pose.pose)
-        cov = np.zeros(36)
-        cov[conv.FLAT_2D] = step.odometry_parent_cov.ravel()
-        odom.pose.covariance = cov.tolist()
-        pub_odom.publish(odom)
-        truth = PoseStamped()
-        truth.header.frame_id = c.world_frame
-        conv.seconds_to_stamp(step.stamp, truth.header.stamp)
-        conv.fill_pose(SE2(*(float(v) for v in step.truth)), truth.pose)
-        pub_truth.publish(truth)
-        for ob in step.observations:
-            msg = Odometry()
-            conv.fill_odometry(msg, c.base_frame, ob.beacon, step.stamp, ob.transform())
-            pub_obs.publish(msg)
-        if c.duration > 0.0 and step.stamp - c.start_stamp >= c.duration - 1e-9:
-            done["flag"] = True
-            node.get_logger().info(f"simulated {c.duration:g} s: done")
-
-    node.create_timer(1.0 / (c.rate * c.time_scale), tick)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    node.get_logger().info(
-        f"simulator: {c.num_beacons} beacons (seed {c.seed}), {c.rate:g} Hz odometry, "
-        f"x{c.time_scale:g} real time"
-    )
-    try:
-        while rclpy.ok() and not done["flag"]:
-            executor.spin_once(timeout_sec=0.1)
-        if done["flag"]:
+        node.create_timer(1.0 / (c.rate * c.time_scale), tick)
+        executor.add_node(node)
+        node.get_logger().info(
+            f"simulator: {c.num_beacons} beacons (seed {c.seed}), {c.rate:g} Hz odometry, "
+            f"x{c.time_scale:g} real time"
+        )
+        spin_until_stopped(executor, 0.1, keep_going=lambda: not done["flag"])
+        if done["flag"] and not stopped():
             # the reliable subscribers have every message before the process exits (bounded)
             for pub in (pub_odom, pub_obs, pub_truth):
                 pub.wait_for_all_acked(Duration(seconds=2.0))
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+    except Exception:
+        if not stopped():
+            raise
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+        begin_shutdown()
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            node.destroy_node()
     return 0
 
 
