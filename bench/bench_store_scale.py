@@ -11,10 +11,11 @@ gauge (pose 0: fixed in ours, a 1e-6 prior in GTSAM):
   ``Marginals`` and the first ``jointMarginalCovariance``.
 
 Then ``--queries`` random pairs (seeded, the same in both) are asked of each. The table gives
-times (best of ``--repeats`` runs inside each child), the peak resident memory of each child
-(``ru_maxrss``) and its growth over the child's baseline after imports and reading the file,
-the largest pose difference (m) and the largest difference of the first pair's joint
-covariance (relative to its largest entry), and the ratios ours / GTSAM.
+CPU times (``time.process_time`` of each child; best of ``--repeats`` runs inside each
+child), the peak resident memory of each child (``ru_maxrss``) and its growth over the
+child's baseline after imports and reading the file, the largest pose difference (m) and
+the largest difference of the first pair's joint covariance (relative to its largest entry),
+and the ratios ours / GTSAM.
 
 Graphs: ``manhattan`` (manhattanOlson3500, 2D), ``sphere`` (sphere400, 3D), ``grid2d:N`` /
 ``grid3d:N`` (simulated lattice walks of N poses with loop closures to every earlier visit of a
@@ -118,6 +119,13 @@ def load_graph(spec: str) -> PoseGraphFile:
     return g.prefix(int(prefix)) if prefix else g
 
 
+def _cpu() -> float:
+    """CPU seconds of this process (all its threads): the times of ours, the store and
+    GTSAM (single-threaded here: ``OPENBLAS_NUM_THREADS=1``, a GTSAM wheel without TBB),
+    which depend less than wall time on the other jobs of a shared machine."""
+    return time.process_time()
+
+
 def _maxrss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -139,21 +147,21 @@ def run_ours(g: PoseGraphFile, queries: int, repeats: int) -> dict:
     base = _maxrss_mb()
     best = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = _cpu()
         blk = FactorBlock("between", g.i, g.j, g.Z, g.sqrt_info)
         graph = SparseGraph(g.initial, np.zeros(n, bool), [blk], anchor=0)
         report = graph.solve(tolerance=1e-9)
-        t1 = time.perf_counter()
+        t1 = _cpu()
         first = graph.joint_covariance([int(pairs[0, 0]), int(pairs[0, 1])])
-        t2 = time.perf_counter()
+        t2 = _cpu()
         if best is None or t2 - t0 < best[0] + best[1]:
             best = (t1 - t0, t2 - t1, graph, first, report)
     solve_s, first_s, graph, first, report = best
-    t0 = time.perf_counter()
+    t0 = _cpu()
     for a, b in pairs[1:]:
         graph._columns.clear()  # random pairs: nothing cached
         graph.joint_covariance([int(a), int(b)])
-    query_s = (time.perf_counter() - t0) / max(queries, 1)
+    query_s = (_cpu() - t0) / max(queries, 1)
     return {
         "solve_s": solve_s, "first_s": first_s, "query_s": query_s,
         "iterations": report.iterations, "peak_mb": _maxrss_mb(), "base_mb": base,
@@ -162,10 +170,13 @@ def run_ours(g: PoseGraphFile, queries: int, repeats: int) -> dict:
     }  # fmt: skip
 
 
-def run_store(g: PoseGraphFile, queries: int, repeats: int, gate: bool = False) -> dict:
+def run_store(
+    g: PoseGraphFile, queries: int, repeats: int, gate: bool = False, bulk: bool = False
+) -> dict:
     """The store itself (``SparseTransformStore``): every edge through ``add_relation``
     (``gate=False``: the same factors as GTSAM; with ``gate``: the default gate, and the
-    rejected count), then the first ``relation`` (the batch solve included)."""
+    rejected count; ``bulk``: one ``add_relations`` of all edges, ungated), then the first
+    ``relation`` (the batch solve included)."""
     from orasis_uncertainty.mapping.sparse_store import SparseTransformStore
     from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
@@ -181,21 +192,24 @@ def run_store(g: PoseGraphFile, queries: int, repeats: int, gate: bool = False) 
     base = _maxrss_mb()
     best = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = _cpu()
         store = SparseTransformStore(g.dim)
         rejected = 0
-        for a, b, r in rels:
-            rejected += not store.add_relation(a, b, r, gate=None if gate else False).accepted
-        t1 = time.perf_counter()
+        if bulk:
+            rejected = sum(not res.accepted for res in store.add_relations(rels, gate=False))
+        else:
+            for a, b, r in rels:
+                rejected += not store.add_relation(a, b, r, gate=None if gate else False).accepted
+        t1 = _cpu()
         first = store.relation(f"x{pairs[0, 0]}", f"x{pairs[0, 1]}")
-        t2 = time.perf_counter()
+        t2 = _cpu()
         if best is None or t2 - t0 < best[0] + best[1]:
             best = (t1 - t0, t2 - t1, store, first, rejected)
     add_s, first_s, store, first, rejected = best
-    t0 = time.perf_counter()
+    t0 = _cpu()
     for a, b in pairs[1:]:
         store.relation(f"x{a}", f"x{b}")
-    query_s = (time.perf_counter() - t0) / max(queries, 1)
+    query_s = (_cpu() - t0) / max(queries, 1)
     poses = [store.relation("x0", f"x{k}").mean.matrix()[: g.dim, g.dim].tolist() for k in range(n)]
     return {
         "solve_s": add_s, "first_s": first_s, "query_s": query_s, "iterations": 0,
@@ -222,7 +236,7 @@ def run_gtsam(g: PoseGraphFile, queries: int, repeats: int) -> dict:
 
     best = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = _cpu()
         graph = gtsam.NonlinearFactorGraph()
         init = gtsam.Values()
         for k in range(len(g.i)):
@@ -241,23 +255,23 @@ def run_gtsam(g: PoseGraphFile, queries: int, repeats: int) -> dict:
         params.setMaxIterations(100)
         opt = gtsam.GaussNewtonOptimizer(graph, init, params)
         result = opt.optimize()
-        t1 = time.perf_counter()
+        t1 = _cpu()
         marginals = gtsam.Marginals(graph, result)
         keys = gtsam.KeyVector()
         keys.append(int(pairs[0, 0]))
         keys.append(int(pairs[0, 1]))
         first = marginals.jointMarginalCovariance(keys).fullMatrix()
-        t2 = time.perf_counter()
+        t2 = _cpu()
         if best is None or t2 - t0 < best[0] + best[1]:
             best = (t1 - t0, t2 - t1, result, marginals, first, opt.iterations(), graph)
     solve_s, first_s, result, marginals, first, iterations, result_graph = best
-    t0 = time.perf_counter()
+    t0 = _cpu()
     for a, b in pairs[1:]:
         keys = gtsam.KeyVector()
         keys.append(int(a))
         keys.append(int(b))
         marginals.jointMarginalCovariance(keys)
-    query_s = (time.perf_counter() - t0) / max(queries, 1)
+    query_s = (_cpu() - t0) / max(queries, 1)
     # in pose 0's frame (the gauge of ours: GTSAM's prior lets pose 0 move by ~1e-9)
     if g.dim == 2:
         x0 = result.atPose2(0)
@@ -308,6 +322,8 @@ def _child(args: argparse.Namespace) -> None:
     g = load_graph(args.graph)
     if args.child == "store-gated":
         out = run_store(g, args.queries, args.repeats, gate=True)
+    elif args.child == "store-bulk":
+        out = run_store(g, args.queries, args.repeats, bulk=True)
     else:
         fn = {"ours": run_ours, "store": run_store, "gtsam": run_gtsam}[args.child]
         out = fn(g, args.queries, args.repeats)
@@ -330,11 +346,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="solves per child (best is kept)")
     ap.add_argument("--store", action="store_true",
                     help="also run the store itself (SparseTransformStore: add_relation of "
-                    "every edge, ungated and gated, then relation)")  # fmt: skip
+                    "every edge, ungated, gated, and by add_relations; then relation)")  # fmt: skip
     ap.add_argument("--online", nargs="*", default=None, metavar="GRAPH",
                     help="instead: feed these graphs edge by edge to the store, one "
                     "relation(x0, newest) after each edge (e.g. manhattan@1000)")  # fmt: skip
-    ap.add_argument("--child", choices=["ours", "store", "store-gated", "gtsam"],
+    ap.add_argument("--child", choices=["ours", "store", "store-gated", "store-bulk", "gtsam"],
                     help=argparse.SUPPRESS)  # fmt: skip
     ap.add_argument("--graph", help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
@@ -356,7 +372,7 @@ def main(argv: list[str] | None = None) -> int:
         dc = float(np.abs(Co - Cg).max() / np.abs(Cg).max())
         rows.append((spec, ours, peer, dp, dc))
         if args.store:
-            for kind in ("store", "store-gated"):
+            for kind in ("store", "store-gated", "store-bulk"):
                 st = _run_child(kind, spec, args.queries, args.repeats)
                 dps = float(np.max(np.linalg.norm(np.subtract(st["poses"], peer["poses"]), axis=1)))
                 store_rows.append((spec, kind, st, peer, dps))
@@ -405,8 +421,9 @@ def main(argv: list[str] | None = None) -> int:
             )  # fmt: skip
         print(
             "add s: every edge through add_relation (store: gate=False, the same factors as "
-            "GTSAM; store-gated: the default gate 0.997); first s: the first relation (the "
-            "batch solve); pose m: against GTSAM; q: relation(a, b) of a random pair."
+            "GTSAM; store-gated: the default gate 0.997; store-bulk: one add_relations of "
+            "every edge, gate=False); first s: the first relation (the batch solve); pose m: "
+            "against GTSAM; q: relation(a, b) of a random pair; times are CPU seconds."
         )
     return 0
 

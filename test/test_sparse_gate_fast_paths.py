@@ -200,3 +200,19 @@ def test_stacked_whitening_equals_the_per_factor_whitening():
     for f in factors:
         assert f._W is not None
         assert np.array_equal(f._W, whitening(f.info))
+
+
+def test_an_anisotropic_covariance_is_clearly_full_rank_by_the_norm_bound():
+    """sphere400's relations: eigenvalue ratio 1e-2, beyond the determinant bound's reach
+    (det / rowsum^6 = 6e-8); the norm bound 1 / (|info|_inf |cov|_inf) = 1e-2 decides."""
+    from orasis_uncertainty.mapping.store_conversions import clearly_full_rank
+
+    cov = np.diag([0.01, 0.01, 0.01, 1e-4, 1e-4, 1.6e-3])
+    info = np.linalg.inv(cov)
+    assert not clearly_full_rank(info)
+    assert clearly_full_rank(info, cov)
+    assert not clearly_full_rank(np.diag([1.0] * 5 + [1e-7]), np.diag([1.0] * 5 + [1e7]))
+    rel = UncertainTransform(SE3.exp(np.full(6, 0.3)), cov)
+    fast = parse_se3(rel)
+    assert fast is not None and fast[2] == "full" and fast[4] is rel._cov
+    _same_parse(fast, parse_relation(rel, "relation", 3, fast=False))

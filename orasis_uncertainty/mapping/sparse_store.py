@@ -167,8 +167,11 @@ class SparseComponent(IncrementalComponent):
     ) -> None:
         """A frame entering through one relation to slot ``known``:
         ``delta_new = G delta_known + noise(N)``."""
-        cum = G @ self._N[known] @ G.T + N
-        self._append(node, T, point, known, G, 0.5 * (cum + cum.T), self._root[known])
+        cum = G @ self._N[known] @ G.T
+        cum += N
+        cum += cum.T
+        cum *= 0.5
+        self._append(node, T, point, known, G, cum, self._root[known])
         self._Ne[-1] = N
         self._tree.append(len(self.nodes) - 1)
         if self.low is not None:
@@ -359,13 +362,24 @@ class SparseComponent(IncrementalComponent):
     def pair_cov(self, sa: int, sb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(P_aa, P_ab, P_bb): the blocks of :meth:`joint_cov` ``([sa, sb])`` (sa != sb),
         without forming it."""
+        pa = pb = None
         if self.graph is not None:
-            self.graph.solve_nodes([self._root[sa], self._root[sb]])
-        Paa = self.cov_block(sa, sa)
-        Pbb = self.cov_block(sb, sb)
-        Paa = 0.5 * (Paa + Paa.T)
-        Pbb = 0.5 * (Pbb + Pbb.T)
-        return Paa, self.cov_block(sa, sb), Pbb
+            ra, rb = self._root[sa], self._root[sb]
+            self.graph.solve_nodes([ra, rb])
+            pa, pb = self._phi(sa, ra), self._phi(sb, rb)
+        Paa = self._prior_block(sa, sa, pa, pa)
+        Pab = self._prior_block(sa, sb, pa, pb)
+        Pbb = self._prior_block(sb, sb, pb, pb)
+        if self.low is not None and self.low.m:
+            view = self.tree_view()
+            Paa = Paa - self.low.correction(view, sa, sa)
+            Pab = Pab - self.low.correction(view, sa, sb)
+            Pbb = Pbb - self.low.correction(view, sb, sb)
+        Paa += Paa.T
+        Paa *= 0.5
+        Pbb += Pbb.T
+        Pbb *= 0.5
+        return Paa, Pab, Pbb
 
     def innovation(self, f: pg.Factor, sa: int, sb: int) -> tuple[float, int]:
         """Mahalanobis d^2 of the factor's innovation against this map, and its dof:

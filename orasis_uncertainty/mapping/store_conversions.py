@@ -25,6 +25,7 @@ __all__ = [
     "parse_relation",
     "parse_se2",
     "parse_se3",
+    "parse_se3_many",
     "relation_result",
     "relation_se2",
     "ut_cov",
@@ -83,7 +84,7 @@ def parse_relation(relation: Any, what: str, store_dim: int | None, fast: bool =
                 "information is not supported"
             )
         return dim, Z, "point", tt.copy(), None
-    if dim == 3 and relation._cov is not None and clearly_full_rank(info):
+    if dim == 3 and relation._cov is not None and clearly_full_rank(info, relation._cov):
         return dim, Z, "full", info.copy(), relation._cov
     w = np.linalg.eigvalsh(info)
     kind = "full" if w[0] > ZERO_INFO_RTOL * float(w[-1]) else "partial"
@@ -124,17 +125,26 @@ def ut_parts(ut: Any) -> tuple[int, np.ndarray, np.ndarray]:
 CLEAR_RTOL = 1e-6
 
 
-def clearly_full_rank(info: np.ndarray) -> bool:
+def clearly_full_rank(info: np.ndarray, cov: np.ndarray | None = None) -> bool:
     """True if the SPD ``info`` certainly has eigenvalue ratio min/max >= ``CLEAR_RTOL``.
 
     With eigenvalues l_1 <= ... <= l_k: det <= l_1 l_k^(k-1), and l_k <= the largest
-    absolute row sum (Gershgorin), so l_1 / l_k >= det / l_k^k >= det / rowsum^k. This
-    decides "full" (the kind the eigen-decomposition would give) without one; otherwise the
-    caller decides with one."""
-    top = float(np.abs(info).sum(axis=1).max())
+    absolute row sum (Gershgorin), so l_1 / l_k >= det / l_k^k >= det / rowsum^k. Given
+    ``cov = info^-1`` as well, also l_1 / l_k = 1 / (|info|_2 |cov|_2) >= 1 / (rowsum(info)
+    rowsum(cov)) (tight for nearly diagonal matrices of any anisotropy). This decides
+    "full" (the kind the eigen-decomposition would give) without one; otherwise the caller
+    decides with one."""
+    top = _max_row_sum(info)
     if not top > 0.0:
         return False
+    if cov is not None and top * _max_row_sum(cov) * CLEAR_RTOL <= 1.0:
+        return True
     return float(np.linalg.det(info)) > CLEAR_RTOL * top ** info.shape[0]
+
+
+def _max_row_sum(A: np.ndarray) -> float:
+    """The largest absolute row sum of a small matrix (its infinity norm), NaN-propagating."""
+    return max(sum(map(abs, row)) for row in A.tolist())
 
 
 def parse_se2(ut: Any):
@@ -212,10 +222,11 @@ def parse_se3(ut: Any):
     finite, no rotation information: the general path judges and raises). The same
     information (``ut_info``'s arithmetic), kind and covariance, with fewer checks: the
     covariance is finite, symmetric and PSD by construction of the UncertainTransform. A
-    clearly full-rank information (``clearly_full_rank``) is recognized from the Cholesky
-    factor of the covariance (``det(info) = prod(diag L)^-2``, with a margin of 2 for the
-    round-off of either determinant; it has a rotation block far from zero, so the relation
-    is not position-only); otherwise the general path's tests run here."""
+    clearly full-rank information (``clearly_full_rank``: its norm bound, or its determinant
+    bound read off the Cholesky factor of the covariance, ``det(info) = prod(diag L)^-2``,
+    with a margin of 2 for the round-off of either determinant) has a rotation block far
+    from zero, so the relation is not position-only; otherwise the general path's tests
+    run here."""
     C = ut._cov
     if C is None:
         return None
@@ -229,17 +240,54 @@ def parse_se3(ut: Any):
         return None
     Linv = np.linalg.inv(L)
     info = Linv.T @ Linv
-    top = max(sum(map(abs, row)) for row in info.tolist())
+    top = _max_row_sum(info)
     if not (math.isfinite(top) and top > 0.0 and math.isfinite(sum(mean._t.tolist()))):
         return None
+    if top * _max_row_sum(C) * CLEAR_RTOL <= 1.0:  # clearly full rank, the norm bound
+        return 3, Z, "full", info, C
     det_inv = float(L.diagonal().prod()) ** 2  # 1 / det(info)
-    if 2.0 * CLEAR_RTOL * top**6 * det_inv < 1.0 or clearly_full_rank(info):
+    if 2.0 * CLEAR_RTOL * top**6 * det_inv < 1.0 or clearly_full_rank(info, C):
         return 3, Z, "full", info, C
     scale = float(np.abs(info).max())
     if float(np.abs(info[3:, :]).max()) <= ZERO_INFO_RTOL * scale:
         return None  # position-only, or refused: the general path
     w = np.linalg.eigvalsh(info)
     return 3, Z, "full" if w[0] > ZERO_INFO_RTOL * float(w[-1]) else "partial", info, None
+
+
+def parse_se3_many(relations: list[Any]) -> list[Any]:
+    """:func:`parse_se3` of many relations at once: per relation its result, or None where
+    the single-relation parser is to judge (anything but an UncertainTransform of SE(3)
+    given by a covariance clearly full rank by the norm bound, or a stack with a singular
+    covariance). The same arithmetic per relation (stacked Cholesky, inverse and product:
+    LAPACK per matrix)."""
+    out: list[Any] = [None] * len(relations)
+    idx = [
+        k
+        for k, rel in enumerate(relations)
+        if type(rel) is UncertainTransform and type(rel._mean) is _SE3 and rel._cov is not None
+    ]
+    if not idx:
+        return out
+    C = np.stack([relations[k]._cov for k in idx])
+    try:
+        L = np.linalg.cholesky(C)
+    except np.linalg.LinAlgError:
+        return out
+    Linv = np.linalg.inv(L)
+    info = np.swapaxes(Linv, 1, 2) @ Linv
+    Z = np.zeros((len(idx), 4, 4))
+    Z[:, :3, :3] = np.stack([relations[k]._mean._R for k in idx])
+    Z[:, :3, 3] = np.stack([relations[k]._mean._t for k in idx])
+    Z[:, 3, 3] = 1.0
+    top = np.abs(info).sum(axis=2).max(axis=1)
+    top_c = np.abs(C).sum(axis=2).max(axis=1)
+    ok = np.isfinite(top) & (top > 0.0) & np.isfinite(Z).all(axis=(1, 2))
+    ok &= top * top_c * CLEAR_RTOL <= 1.0
+    for j in np.flatnonzero(ok).tolist():
+        k = idx[j]
+        out[k] = (3, Z[j], "full", info[j], relations[k]._cov)
+    return out
 
 
 def ut_info(ut: Any) -> np.ndarray:

@@ -9,11 +9,13 @@ Costs in the frames n of the component: a new frame O(n), a join or an update O(
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
 
 from orasis_uncertainty.mapping import pose_graph as pg
+from orasis_uncertainty.mapping.store_conversions import parse_se3_many
 from orasis_uncertainty.mapping.store_core import (
     ODOMETRY_SOURCE,
     RelationResult,
@@ -52,6 +54,51 @@ class StoreFusion(StoreCore):
         is the probability for this call. Returns a :class:`RelationResult`; a gating
         rejection returns ``accepted=False`` and leaves the store unchanged.
         """
+        stamp_v, prob = self._relation_args(parent, child, source, stamp, gate)
+        dim, Z, kind, info, cov = self._parse_relation_cov(relation, "relation")
+        return self._add(parent, child, dim, Z, kind, info, source, stamp_v, prob, cov)
+
+    def add_relations(
+        self,
+        relations: Iterable[tuple[Any, ...]],
+        source: str | None = None,
+        stamp: float | None = None,
+        gate: bool | float | None = None,
+    ) -> list[RelationResult]:
+        """:meth:`add_relation` of each item of ``relations``, in order: the same results and
+        the same store as that loop, faster (SE(3) relations given by a covariance are
+        parsed in one stacked batch; the rest one by one). An item is ``(parent, child,
+        relation)``, optionally followed by its own ``source``, ``stamp`` and ``gate``
+        (else the arguments given here). A refused item raises the ValueError
+        :meth:`add_relation` raises, prefixed with ``relations[k]: ``; the items before it
+        stay added (the store is that of the loop stopped there)."""
+        items = list(relations)
+        rels = [it[2] if isinstance(it, tuple) and len(it) >= 3 else None for it in items]
+        parsed = parse_se3_many(rels) if self._dim != 2 else [None] * len(items)
+        results = []
+        for k, item in enumerate(items):
+            try:
+                if not isinstance(item, tuple) or not 3 <= len(item) <= 6:
+                    raise ValueError(
+                        "expected a tuple (parent, child, relation[, source[, stamp[, gate]]])"
+                    )
+                parent, child, relation = item[:3]
+                opts: list[Any] = [source, stamp, gate]
+                opts[: len(item) - 3] = item[3:]
+                src, stp, gt = opts
+                stamp_v, prob = self._relation_args(parent, child, src, stp, gt)
+                got = parsed[k]
+                if got is None or (self._dim is not None and got[0] != self._dim):
+                    got = self._parse_relation_cov(relation, "relation")
+                dim, Z, kind, info, cov = got
+                result = self._add(parent, child, dim, Z, kind, info, src, stamp_v, prob, cov)
+                results.append(result)
+            except ValueError as exc:
+                raise type(exc)(f"relations[{k}]: {exc}") from None
+        return results
+
+    def _relation_args(self, parent: Any, child: Any, source: Any, stamp: Any, gate: Any):
+        """(stamp, gate probability or None) of :meth:`add_relation`'s arguments, checked."""
         check_name("parent", parent)
         check_name("child", child)
         if parent == child:
@@ -60,8 +107,7 @@ class StoreFusion(StoreCore):
             raise ValueError(f"source: must be a string or None, got {source!r}")
         stamp_v = check_stamp(stamp)
         prob = None if gate is None and source == ODOMETRY_SOURCE else self._gate_probability(gate)
-        dim, Z, kind, info, cov = self._parse_relation_cov(relation, "relation")
-        return self._add(parent, child, dim, Z, kind, info, source, stamp_v, prob, cov)
+        return stamp_v, prob
 
     def _gate_probability(self, gate: Any) -> float | None:
         if gate is None or gate is True:
