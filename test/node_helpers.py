@@ -184,24 +184,27 @@ class EstimatorClient:
         """A `beacons` message for ``name`` published after everything the node has reported
         in /diagnostics so far.
 
-        Two conditions, each necessary and together sufficient on a loaded machine: it is
-        not the first message received from now on (that one may have been in flight,
-        published before; topics are not ordered with each other), and its stamp reaches the
-        ``last_update_stamp`` of the newest diagnostics (the node stamps an estimate with its
-        newest accepted input stamp, so an older stamp was published before that input).
+        The newest status counts the messages the node had sent on `beacons`
+        (``beacons_published``, N); the message returned is one this subscription received as
+        number N or later. One reliable writer's messages arrive in order and may be lost but
+        never repeated, so the k-th received was the k-th sent or a later one: sent after that
+        status, however far behind the test's own executor runs (a bound on how late an older
+        message can arrive, such as "the first one from now on may still be in flight", does
+        not hold on a loaded machine).
         """
-        newest = self.values().get("last_update_stamp", "")
-        need = float(newest) - 1e-9 if newest else -math.inf  # the text has 9 decimals
-        first = self.next_beacon(name, timeout)
-        start = next(i for i, m in enumerate(self.beacons.messages) if m is first) + 1
+        values = self.values()
+        if "beacons_published" not in values:
+            raise AssertionError(f"no beacons_published in the diagnostics: {values}")
+        start = int(values["beacons_published"])
 
         def find():
             for m in self.beacons.messages[start:]:
-                if m.child_frame_id == name and cv.stamp_to_seconds(m.header.stamp) >= need:
+                if m.child_frame_id == name:
                     return (m,)
             return None
 
-        return wait_until(find, timeout, f"a beacons message for {name!r} stamped {newest}")[0]
+        what = f"a beacons message for {name!r} sent after message {start}"
+        return wait_until(find, timeout, what)[0]
 
     def log_lines(self, needle: str) -> list[str]:
         return [ln for ln in self.proc.stderr.splitlines() if needle in ln]

@@ -4,12 +4,45 @@ table with its verdict, a PNG, and the same table on every run of one seed."""
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 from pathlib import Path
 
 import pytest
 
 from ros_harness import find_executable, ros_environment
+
+#: [s] deadline of one demo run (a few seconds when the machine is idle): only against a hang
+DEMO_TIMEOUT_S = 300.0
+
+
+def _run_demo(args: list[str], domain_id: int) -> subprocess.CompletedProcess:
+    """Run ``orasis-demo args`` in a session of its own. Past DEMO_TIMEOUT_S the whole
+    session is killed, the estimator the demo started with it: a SIGKILL of the demo alone
+    leaves that estimator running in the domain, where it answers the next test given the
+    same domain id."""
+    proc = subprocess.Popen(
+        [str(find_executable("orasis-demo")), *args],
+        env=ros_environment(domain_id),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        out, err = proc.communicate(timeout=DEMO_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+        raise AssertionError(
+            f"orasis-demo still running after {DEMO_TIMEOUT_S} s:\n{out}{err}"
+        ) from None
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
 def _has_matplotlib() -> bool:
@@ -25,19 +58,12 @@ def _has_matplotlib() -> bool:
 def test_short_demo_prints_the_beacon_table_and_writes_a_png(ros_domain, tmp_path: Path):
     figure = tmp_path / "demo.png"
     summary = tmp_path / "demo.json"
-    cmd = [
-        str(find_executable("orasis-demo")),
+    args = [
         "--duration", "16", "--time-scale", "4", "--seed", "3", "--beacons", "5",
         "--domain-id", str(ros_domain.domain_id),
         "--figure", str(figure), "--json", str(summary), "--quiet",
     ]  # fmt: skip
-    done = subprocess.run(
-        cmd,
-        env=ros_environment(ros_domain.domain_id),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    done = _run_demo(args, ros_domain.domain_id)
     assert done.returncode == 0, done.stdout + done.stderr
     out = done.stdout
     assert "beacon" in out and "3-sigma" in out and "NEES" in out
@@ -87,7 +113,6 @@ def test_map_figure_draws_ellipses_and_nees_band(tmp_path: Path):
 @pytest.mark.slow
 @pytest.mark.ros
 def test_ctrl_c_stops_the_demo_and_its_children_and_still_prints_the_table(ros_domain):
-    import signal
     import threading
 
     seen = threading.Event()
@@ -104,6 +129,7 @@ def test_ctrl_c_stops_the_demo_and_its_children_and_still_prints_the_table(ros_d
         stderr=subprocess.PIPE,
         text=True,
         preexec_fn=restore_signals,
+        start_new_session=True,  # killed as a session below if it hangs
     )  # fmt: skip
 
     def pump() -> None:
@@ -116,31 +142,31 @@ def test_ctrl_c_stops_the_demo_and_its_children_and_still_prints_the_table(ros_d
     reader.start()
     try:
         assert seen.wait(60.0), "".join(lines)
+        children = subprocess.run(
+            ["ps", "-o", "pid=", "--ppid", str(proc.pid)], capture_output=True, text=True
+        ).stdout.split()
+        assert children, "the demo runs no estimator"
         proc.send_signal(signal.SIGINT)
         out = proc.stdout.read()
         assert proc.wait(timeout=30.0) == 130
         reader.join(timeout=10.0)  # the stderr pump reads until EOF
     finally:
         if proc.poll() is None:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
     assert "interrupted" in "".join(lines)
     assert "3-sigma" in out
-    # the estimator it started is gone too
-    listing = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
-    assert f"--domain-id {ros_domain.domain_id}" not in listing
-    assert not [ln for ln in listing.splitlines() if "orasis-demo-" in ln and "estimator" in ln]
+    # the estimator it started is gone too (this demo's children only: other runs on the
+    # machine may have demos of their own)
+    for pid in children:
+        with pytest.raises(ProcessLookupError):
+            os.kill(int(pid), 0)
 
 
 def _demo_table(domain_id: int, tmp_path: Path, name: str) -> str:
     args = ["--duration", "12", "--time-scale", "8", "--seed", "5", "--beacons", "4"]
     args += ["--no-figure", "--quiet", "--domain-id", str(domain_id)]
-    done = subprocess.run(
-        [str(find_executable("orasis-demo")), *args, "--output", str(tmp_path / name)],
-        env=ros_environment(domain_id),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    done = _run_demo([*args, "--output", str(tmp_path / name)], domain_id)
     assert done.returncode == 0, done.stdout + done.stderr
     return done.stdout
 

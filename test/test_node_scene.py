@@ -67,7 +67,6 @@ def test_known_scene_estimates_within_3_sigma_and_covariance_shrinks(ros, estima
         odo_ut = UncertainTransform(odo, C)
         node.pub_odometry.publish(pose_stamped_msg("odom", t, odo, cov36_2d(odo_ut.parent_cov())))
         node.wait_count("accepted.odometry", k + 1)
-        mark = len(node.beacons)
         for name, B in beacons.items():
             z = (truth.inverse() @ B) @ SE2.exp(rng.multivariate_normal(np.zeros(3), R))
             cov = UncertainTransform(z, R).parent_cov()
@@ -80,8 +79,8 @@ def test_known_scene_estimates_within_3_sigma_and_covariance_shrinks(ros, estima
             odometry_msg("base_link", point[0], t, SE2(p_base[0], p_base[1], 0.0), cov36_2d(cp))
         )
         node.wait_count("accepted.observation", 3 * (k + 1), timeout=15.0)
-        for name in traces:
-            msg = node.beacon_after(name, mark)
+        for name in traces:  # the estimate after this step's inputs, before the next step's
+            msg = node.fresh_beacon(name)
             assert msg.header.frame_id == "odom"
             traces[name].append(float(np.trace(msg_cov2(msg)[:2, :2])))
     # covariance shrinks with repeated observations: in the odom frame it never grows, up to

@@ -224,6 +224,7 @@ class EstimatorNode(EstimatorOutputs):
         self._last_log: dict[str, float] = {}
         self._suppressed: Counter[str] = Counter()
         self._last_pub_stamp = 0.0
+        self._beacons_published = 0  # messages on `beacons` so far (diagnostics)
         # periodic publishing in slices (see _publish_tick)
         self._periodic: dict[str, tuple[tuple, bytes, UncertainTransform]] = {}
         self._queue: deque[str] = deque()  # beacons still to publish in this round

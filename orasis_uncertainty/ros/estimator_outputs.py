@@ -87,6 +87,7 @@ class EstimatorOutputs(Node):
     _last_accept_wall: float | None
     _rejected_prev: int
     _last_pub_stamp: float
+    _beacons_published: int
     _periodic: dict[str, tuple[tuple, bytes, UncertainTransform]]
     _queue: deque[str]
     _ticks_left: int
@@ -122,6 +123,7 @@ class EstimatorOutputs(Node):
         # serialized here (the message conv.fill_odometry would fill, see odometry_bytes)
         frame = self.estimator.config.publish_frame
         self._pub_beacons.publish(odometry_bytes(frame, beacon, self._out_stamp(), ut))
+        self._beacons_published += 1
 
     def _plan_round(self) -> None:
         """Plan the next round of periodic publishing (one 1 / publish_rate period): every
@@ -172,6 +174,7 @@ class EstimatorOutputs(Node):
                 cached = (key, odometry_bytes(frame, beacon, stamp, ut), ut)
                 self._periodic[beacon] = cached  # unchanged since: republish this one
             self._pub_beacons.publish(cached[1])
+            self._beacons_published += 1
             if self._round_markers:
                 self._round_estimates.append((beacon, cached[2]))
         if n:
@@ -213,6 +216,7 @@ class EstimatorOutputs(Node):
             values[f"warnings.{name}"] = str(n)
         values["beacons_tracked"] = str(len(est.beacons))
         values["beacons"] = ",".join(est.beacons)
+        values["beacons_published"] = str(self._beacons_published)
         age = -1.0 if self._last_accept_wall is None else now - self._last_accept_wall
         values["last_update_age_s"] = f"{age:.3f}"
         values["last_update_stamp"] = "" if est.stamp is None else f"{est.stamp:.9f}"
