@@ -270,3 +270,25 @@ def test_incremental_online_manhattan_prefix_stays_near_the_batch_optimum():
     assert mine.keys() == best.keys()
     worst = max(np.linalg.norm(mine[f][:2, 2] - best[f][:2, 2]) for f in best)
     assert worst < 0.01  # m: the online estimate, no solve after the last edge
+
+
+def test_a_loop_closure_that_bends_the_map_between_its_ends_relinearizes_it():
+    # a straight chain closed by a relation that puts its end 4 m to the side with the same
+    # heading: the ends keep their rotations, the middle turns by about 0.15 rad (more than
+    # relinearize_threshold): the map is relinearized, so the means are near the optimum
+    C = np.diag([0.01**2, 0.01**2, 0.01**2])
+
+    def chain(auto_solve):
+        store = SparseTransformStore(2, auto_solve=auto_solve)
+        for k in range(40):
+            store.add_relation(f"x{k}", f"x{k + 1}", _ut(2, SE2(1.0, 0.0, 0.0).matrix(), C))
+        store.relation("x0", "x40")
+        store.add_relation("x0", "x40", _ut(2, SE2(40.0, 4.0, 0.0).matrix(), C * 0.01),
+                           gate=False)  # fmt: skip
+        return store
+
+    online, batch = chain(False), chain(True)
+    for f in ("x10", "x20", "x30", "x40"):
+        a = online.relation("x0", f).mean.matrix()[:2, 2]
+        b = batch.relation("x0", f).mean.matrix()[:2, 2]
+        assert np.linalg.norm(a - b) < 0.02  # (0.16 m when only the ends are checked)

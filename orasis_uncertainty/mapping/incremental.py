@@ -45,8 +45,16 @@ import numpy as np
 
 from orasis_uncertainty.mapping import factors as fg
 from orasis_uncertainty.mapping.sparse_solver import SparseGraph
+from orasis_uncertainty.mapping.store_core import chi2_threshold
 
 __all__ = ["IncrementalComponent", "IncrementalStore", "LowRankUpdate", "TreeView"]
+
+#: a loop closure that turns a frame it touches by more than this fraction of
+#: ``relinearize_threshold``, or whose innovation is outside this probability of its
+#: chi-square distribution, has every frame's rotation checked against the threshold (the
+#: frames between the ends of a loop move most, and their moves add up over loop closures)
+MOVED_FRACTION = 0.1
+SURPRISE_PROBABILITY = 0.95
 
 #: a loop closure's forward half on the factorized frames (see ``LowRankUpdate._forward``):
 #: ``(f (graph_size, r), the elimination-tree paths where it is nonzero)``
@@ -515,11 +523,34 @@ class IncrementalComponent:
         self._T = self.current_means()
         self.low = None
 
-    def turned(self, sa: int, sb: int) -> float:
-        """The larger rotation (rad, largest component) of two slots' current means from
-        their linearization points."""
+    def rotations(self, sa: int, sb: int) -> np.ndarray:
+        """The rotation parts (rad) of two slots' current means' perturbations from their
+        linearization points, stacked (zero for a point frame)."""
         rot = slice(self.g.dim, self.g.dof)
-        return max(float(np.abs(self.delta(s)[rot]).max()) for s in (sa, sb))
+        return np.concatenate([self.delta(sa)[rot], self.delta(sb)[rot]])
+
+    def largest_turn(self) -> float:
+        """The largest rotation (rad, largest component) of any frame's current mean from its
+        linearization point: O(map) (the factorized frames' posterior mean is one back
+        substitution; a tree frame's O(m))."""
+        low = self.low
+        if low is None:
+            return 0.0
+        d, D = self.g.dim, self.g.dof
+        view = self.tree_view()
+        graph = self.graph
+        out = 0.0
+        if graph is not None and graph.size:
+            step = low.graph_step(view)
+            n = len(graph.dims)
+            poses = (graph.dims > 0) & ~np.asarray(self._point[:n], dtype=bool)
+            idx = graph.offset[poses][:, None] + np.arange(d, D)
+            if idx.size:
+                out = float(np.abs(step[idx]).max())
+        for t in self._tree:
+            if not self._point[t]:
+                out = max(out, float(np.abs(low.delta(view, t)[d:]).max()))
+        return out
 
     def fold_relation(
         self, f: Any, sa: int, sb: int, threshold2: float, rows: int
@@ -563,21 +594,30 @@ class IncrementalStore:
 
     def _fold(self, comp: Any, npar: int, nchi: int, factor: Any, thr: float) -> tuple[bool, float]:
         """Gate a loop closure against the current posterior, then fold it into the low-rank
-        part (relinearizing first when that is full, and after it when a frame it touches
-        turned by more than ``relinearize_threshold``). Returns (accepted, d2)."""
+        part (relinearizing first when that is full, and after it when a frame turned by more
+        than ``relinearize_threshold``: a frame it touches, or, after a loop closure that
+        moved the map noticeably (see ``MOVED_FRACTION``), any frame). Returns (accepted,
+        d2)."""
         if comp.dirty:
             self._relinearize(comp)
         sa, sb = comp.slot[npar], comp.slot[nchi]
         rows = self.relinearize_every * self._group().dof
+        before = comp.rotations(sa, sb)
         outcome, d2 = comp.fold_relation(factor, sa, sb, thr, rows)
         if outcome == "rejected":
             return False, d2
         if outcome == "full":
             self._relinearize(comp)
+            before = comp.rotations(sa, sb)
             comp.fold_relation(factor, sa, sb, math.nan, rows)
         factor.parent, factor.child = npar, nchi
         comp.factors.append(factor.fid)
-        if comp.turned(sa, sb) > self.relinearize_threshold:
+        after = comp.rotations(sa, sb)
+        limit = self.relinearize_threshold
+        moved = float(np.abs(after - before).max()) > MOVED_FRACTION * limit or not (
+            d2 <= chi2_threshold(SURPRISE_PROBABILITY, factor.rank)
+        )
+        if float(np.abs(after).max()) > limit or (moved and comp.largest_turn() > limit):
             self._factors[factor.fid] = factor  # the relinearization reads it
             self._relinearize(comp)
         return True, d2
