@@ -114,8 +114,8 @@ class LowRankUpdate:
         self.mu0g = np.zeros(graph_size) if prior_step is None else prior_step
         self.mu0t: dict[int, np.ndarray] = {}  # tree slot -> its prior mean (D,)
         self.m = 0
-        # the forward halves F^T (eliminated order), one row per loop-closure row
-        self.Ft = np.zeros((self.capacity, graph_size))
+        # the forward halves F (eliminated order), one column per loop-closure row
+        self.F = np.zeros((graph_size, self.capacity))
         self._zg: dict[int, list] = {}  # factorized slot -> [columns done, Z rows (w, cap)]
         self.Zt: dict[int, np.ndarray] = {}  # tree slot -> (D, capacity)
         self.C = np.zeros((self.capacity, self.capacity))
@@ -159,7 +159,7 @@ class LowRankUpdate:
             R, Y = tree.graph.node_solution(s)
             # (einsum: each entry summed in the same order however the columns are chunked,
             # so the rows do not depend on when they were read; a loaded map's are the same)
-            rows[:, done:m] = np.einsum("ki,jk->ij", Y, self.Ft[done:m, R])
+            rows[:, done:m] = np.einsum("ki,kj->ij", Y, self.F[R, done:m])
             got[0] = m
         return rows[:, :m]
 
@@ -268,11 +268,11 @@ class LowRankUpdate:
         return E @ (Y.T @ fwd[0][R])
 
     def _store_forward(self, row0: int, fwd: Forward) -> None:
-        """Write a forward half into ``Ft`` (rows from ``row0``, zero before) on its paths."""
+        """Write a forward half into ``F`` (columns from ``row0``, zero before) on its paths."""
         f, paths = fwd
-        rows = slice(row0, row0 + f.shape[1])
+        cols = slice(row0, row0 + f.shape[1])
         for R in paths:  # (the paths overlap near the root: the same values there)
-            self.Ft[rows, R] = f[R].T
+            self.F[R, cols] = f[R]
 
     def replay_graph_columns(self, tree: TreeView) -> None:
         """``F`` of the loop closures in ``rows`` formed again from the tree and the
@@ -377,7 +377,7 @@ class LowRankUpdate:
         if not self.m or not tree.graph_size:
             return self.mu0g
         assert tree.graph is not None  # graph_size > 0
-        return self.mu0g - tree.graph.back_substitute(self.w @ self.Ft[: self.m])
+        return self.mu0g - tree.graph.back_substitute(self.F[:, : self.m] @ self.w)
 
 
 class IncrementalComponent:
