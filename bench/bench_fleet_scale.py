@@ -14,12 +14,12 @@ readings a second each among 200 landmarks, robot-robot readings once a second w
    nodes actually sent in part 3.
 3. **Over DDS** (loopback, the domain of ``ROS_DOMAIN_ID`` or ``--domain``; every ROS process
    a child of its own): ``--nodes K`` fleet nodes (robots 1..K, ``ros.fleet_node.FleetNode``,
-   each in its own process with a SingleThreadedExecutor), fed in real time by a feeder
-   process: robots 1..K's inputs on their ``odometry`` / ``observations`` topics, and the
-   other robots' batches on the fleet topic, pre-encoded as their nodes would send them (one
-   per ``--batch-period``). The peer: the plain rclpy relay (one process: subscribes the fleet
-   topic with the fleet QoS, republishes each batch), fed the same fleet traffic in the same
-   run, before the nodes.
+   each in its own process with a SingleThreadedExecutor, or ``--executor events``), fed in
+   real time by a feeder process: robots 1..K's inputs on their ``odometry`` /
+   ``observations`` topics, and the other robots' batches on the fleet topic, pre-encoded as
+   their nodes would send them (one per ``--batch-period``). The peer: the plain rclpy relay
+   (one process: subscribes the fleet topic with the fleet QoS, republishes each batch), fed
+   the same fleet traffic in the same run, before the nodes.
 
 Latency (of a node, per measurement it receives from the fleet topic), from the ``publish``
 of its batch (by the feeder or by another robot's node), wall time to two ends:
@@ -40,7 +40,9 @@ The relay's latency (publish to taken) is the same interval to the end of its ca
 every process of the machine).
 
 Run: ``python bench/bench_fleet_scale.py [--seconds 60] [--seed 1] [--nodes 1]
-[--solve-period 10] [--inline] [--skip-dds] [--json PATH]``. Long parts print progress lines.
+[--solve-period 10] [--inline] [--executor single_threaded|events] [--skip-dds] [--json PATH]``
+(``--executor events``: the nodes on rclpy's EventsExecutor, as the estimator node runs).
+Long parts print progress lines.
 """
 
 from __future__ import annotations
@@ -201,9 +203,10 @@ def _fleet_parameters(scene: FleetScene, robot: int, args: argparse.Namespace) -
 def child_node(args: argparse.Namespace) -> int:
     """A fleet node of robot ``--robot``, its callbacks and fleet publications timed."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
 
+    from orasis_uncertainty.ros.estimator_executor import make_executor
     from orasis_uncertainty.ros.fleet_node import FleetNode
 
     received: list[tuple[int, int, int, float]] = []  # sender, seq0, records, end
@@ -253,7 +256,7 @@ def child_node(args: argparse.Namespace) -> int:
         parameter_overrides=_fleet_parameters(scene, args.robot, args),
     )
     node._pub_fleet = TimedPublisher(node._pub_fleet)  # type: ignore[assignment]
-    executor = SingleThreadedExecutor()
+    executor = make_executor(args.executor)
     executor.add_node(node)
     print("READY", flush=True)
     cpu0 = time.process_time()
@@ -401,7 +404,7 @@ def _child_argv(kind: str, args: argparse.Namespace, out: Path, **extra: Any) ->
     argv = [sys.executable, str(SCRIPT), "--child", kind, "--out", str(out)]
     argv += ["--seconds", str(args.seconds), "--seed", str(args.seed)]
     argv += ["--nodes", str(args.nodes), "--batch-period", str(args.batch_period)]
-    argv += ["--solve-period", str(args.solve_period)]
+    argv += ["--solve-period", str(args.solve_period), "--executor", args.executor]
     if args.inline:
         argv.append("--inline")
     for k, v in extra.items():
@@ -522,6 +525,12 @@ def main(argv: Sequence[str] | None = None) -> int:  # noqa: PLR0915 (one table 
     parser.add_argument("--domain", type=int, default=None, help="ROS domain (ROS_DOMAIN_ID)")
     parser.add_argument(
         "--inline", action="store_true", help="the nodes with estimator_thread false"
+    )
+    parser.add_argument(
+        "--executor",
+        choices=("events", "single_threaded"),
+        default="single_threaded",
+        help="the fleet nodes' executor (default single_threaded, the fleet node's own)",
     )
     parser.add_argument("--skip-dds", action="store_true", help="parts 1 and 2 only")
     parser.add_argument("--json", default=None, help="write every figure to this file")
