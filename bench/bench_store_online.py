@@ -53,11 +53,14 @@ def _maxrss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _summary(times: list[float]) -> dict:
+def _summary(times: list[float], cpu: list[float]) -> dict:
+    """Wall-clock figures of the per-step times (s), and the median CPU time of the process
+    per step (what the machine's load does not inflate)."""
     t = np.array(times) * 1e3
     return {
         "median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99)),
         "max_ms": float(t.max()), "total_s": float(t.sum() / 1e3),
+        "cpu_median_ms": float(np.median(np.array(cpu) * 1e3)),
     }  # fmt: skip
 
 
@@ -75,18 +78,19 @@ def run_ours(g: PoseGraphFile, args: argparse.Namespace) -> dict:
         g.dim, auto_solve=False, relinearize_every=args.relinearize_every,
         relinearize_threshold=args.relinearize_threshold,
     )  # fmt: skip
-    times, newest = [], 0
+    times, cpu, newest = [], [], 0
     for k, rel in enumerate(rels):
         a, b = int(g.i[k]), int(g.j[k])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         store.add_relation(f"x{a}", f"x{b}", rel, gate=False)
         newest = max(newest, a, b)
         store.relation("x0", f"x{newest}")
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     poses = store.mean_poses("x0")
     n = g.initial.shape[0]
     final = [poses[f"x{k}"][: g.dim, g.dim].tolist() for k in range(n)]
-    return {**_summary(times), "peak_mb": _maxrss_mb(), "base_mb": base, "poses": final}
+    return {**_summary(times, cpu), "peak_mb": _maxrss_mb(), "base_mb": base, "poses": final}
 
 
 def run_isam2(g: PoseGraphFile, args: argparse.Namespace) -> dict:
@@ -116,10 +120,10 @@ def run_isam2(g: PoseGraphFile, args: argparse.Namespace) -> dict:
     isam = gtsam.ISAM2(params)
     estimate = getattr(isam, "calculateEstimatePose2" if g.dim == 2 else "calculateEstimatePose3")
     known: set[int] = set()
-    times, newest = [], 0
+    times, cpu, newest = [], [], 0
     for k, f in enumerate(factors):
         a, b = int(g.i[k]), int(g.j[k])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         if not known:
@@ -144,6 +148,7 @@ def run_isam2(g: PoseGraphFile, args: argparse.Namespace) -> dict:
         keys.append(newest)
         isam.jointMarginalCovariance(keys)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     result = isam.calculateEstimate()
     n = g.initial.shape[0]
     x0 = getattr(result, at)(0)
@@ -151,7 +156,7 @@ def run_isam2(g: PoseGraphFile, args: argparse.Namespace) -> dict:
     for k in range(n):
         rel = x0.between(getattr(result, at)(k))
         final.append([rel.x(), rel.y()] if g.dim == 2 else list(rel.translation()))
-    return {**_summary(times), "peak_mb": _maxrss_mb(), "base_mb": base, "poses": final}
+    return {**_summary(times, cpu), "peak_mb": _maxrss_mb(), "base_mb": base, "poses": final}
 
 
 def run_batch(g: PoseGraphFile, args: argparse.Namespace) -> dict:
@@ -207,9 +212,9 @@ def run_beacons_ours(args: argparse.Namespace) -> dict:
     info = np.zeros((3, 3))
     info[:2, :2] = np.eye(2) / 0.05**2
     store = SparseTransformStore(2, auto_solve=False)
-    times = []
+    times, cpu = [], []
     for n, ev in enumerate(events):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         if ev[0] == "odo":
             store.add_relation(
                 f"x{ev[1] - 1}", f"x{ev[1]}", UncertainTransform(se2.SE2.from_matrix(ev[2]), C)
@@ -222,7 +227,8 @@ def run_beacons_ours(args: argparse.Namespace) -> dict:
             store.relation(f"x{ev[1]}", f"b{ev[2]}")
             if n >= timed_from:
                 times.append(time.perf_counter() - t0)
-    return {**_summary(times), "peak_mb": _maxrss_mb(), "observations": len(times)}
+                cpu.append(time.process_time() - c0)
+    return {**_summary(times, cpu), "peak_mb": _maxrss_mb(), "observations": len(times)}
 
 
 def run_beacons_isam2(args: argparse.Namespace) -> dict:
@@ -234,7 +240,7 @@ def run_beacons_isam2(args: argparse.Namespace) -> dict:
     X = lambda k: gtsam.symbol("x", k)  # noqa: E731
     L = lambda j: gtsam.symbol("l", j)  # noqa: E731
     seen: set[int] = set()
-    times = []
+    times, cpu = [], []
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     graph.add(
         gtsam.PriorFactorPose2(X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6))
@@ -242,7 +248,7 @@ def run_beacons_isam2(args: argparse.Namespace) -> dict:
     values.insert(X(0), gtsam.Pose2())
     isam.update(graph, values)
     for n, ev in enumerate(events):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         if ev[0] == "odo":
             Z = ev[2]
@@ -270,7 +276,8 @@ def run_beacons_isam2(args: argparse.Namespace) -> dict:
         isam.jointMarginalCovariance(keys)
         if n >= timed_from:
             times.append(time.perf_counter() - t0)
-    return {**_summary(times), "peak_mb": _maxrss_mb(), "observations": len(times)}
+            cpu.append(time.process_time() - c0)
+    return {**_summary(times, cpu), "peak_mb": _maxrss_mb(), "observations": len(times)}
 
 
 def _child(args: argparse.Namespace) -> None:
@@ -329,15 +336,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.beacons} position-only beacons: per observation of a known beacon, "
               "answer included (ours: add_relation + relation(pose, beacon); ISAM2: update + "
               "calculateEstimatePoint2 + jointMarginalCovariance)")  # fmt: skip
+        got = {}
         for engine in ("beacons-ours", "beacons-isam2"):
-            r = _run_child(engine, args, "")
+            r = got[engine] = _run_child(engine, args, "")
             print(f"{engine[8:]:<6} {r['observations']} observations: median "
-                  f"{r['median_ms']:.2f} ms, p99 {r['p99_ms']:.1f} ms, max {r['max_ms']:.0f} "
-                  f"ms, peak {r['peak_mb']:.0f} MB", flush=True)  # fmt: skip
+                  f"{r['median_ms']:.2f} ms (CPU {r['cpu_median_ms']:.2f} ms), p99 "
+                  f"{r['p99_ms']:.1f} ms, max {r['max_ms']:.0f} ms, peak {r['peak_mb']:.0f} MB",
+                  flush=True)  # fmt: skip
+        o, p = got["beacons-ours"], got["beacons-isam2"]
+        print(f"ratio  median {o['median_ms'] / p['median_ms']:.2f} (CPU "
+              f"{o['cpu_median_ms'] / p['cpu_median_ms']:.2f}), p99 "
+              f"{o['p99_ms'] / p['p99_ms']:.2f}, max {o['max_ms'] / p['max_ms']:.2f}, peak "
+              f"{o['peak_mb'] / p['peak_mb']:.2f}")  # fmt: skip
         return 0
     print("The sparse store online (incremental mode) vs GTSAM 4.3 ISAM2, same edges, same run")
-    head = (f"{'graph':<16}{'poses':>6}{'edges':>7} | {'engine':<6}{'median ms':>10}{'p99 ms':>8}"
-            f"{'max ms':>8}{'total s':>8}{'MB':>6} | {'final m':>8}")  # fmt: skip
+    head = (f"{'graph':<16}{'poses':>6}{'edges':>7} | {'engine':<6}{'median ms':>10}{'CPU ms':>8}"
+            f"{'p99 ms':>8}{'max ms':>8}{'total s':>8}{'MB':>6} | {'final m':>8}")  # fmt: skip
     print(head)
     print("-" * len(head))
     for spec in args.graphs:
@@ -348,18 +362,21 @@ def main(argv: list[str] | None = None) -> int:
             dist = float(np.max(np.linalg.norm(np.subtract(r["poses"], batch["poses"]), axis=1)))
             print(
                 f"{spec:<16}{r['poses_n']:>6}{r['edges']:>7} | {engine:<6}{r['median_ms']:>10.2f}"
-                f"{r['p99_ms']:>8.1f}{r['max_ms']:>8.0f}{r['total_s']:>8.1f}{r['peak_mb']:>6.0f}"
+                f"{r['cpu_median_ms']:>8.2f}{r['p99_ms']:>8.1f}{r['max_ms']:>8.0f}{r['total_s']:>8.1f}{r['peak_mb']:>6.0f}"
                 f" | {dist:>8.1e}", flush=True,
             )  # fmt: skip
         o, p = rows["ours"], rows["isam2"]
         print(
             f"{'':<16}{'':>6}{'':>7} | {'ratio':<6}{o['median_ms'] / p['median_ms']:>10.2f}"
-            f"{o['p99_ms'] / p['p99_ms']:>8.2f}{o['max_ms'] / p['max_ms']:>8.2f}"
+            f"{o['cpu_median_ms'] / p['cpu_median_ms']:>8.2f}{o['p99_ms'] / p['p99_ms']:>8.2f}"
+            f"{o['max_ms'] / p['max_ms']:>8.2f}"
             f"{o['total_s'] / p['total_s']:>8.2f}{o['peak_mb'] / p['peak_mb']:>6.2f} |"
         )  # fmt: skip
     print(
         "per edge: add_relation + relation(x0, newest) (ISAM2: update + "
-        "calculateEstimatePose(newest) + jointMarginalCovariance); MB: peak RSS of each child; "
+        "calculateEstimatePose(newest) + jointMarginalCovariance); CPU ms: median CPU time of "
+        "the process per edge (what the machine's load does not inflate); MB: peak RSS of each "
+        "child; "
         "final m: largest distance of a final pose from the batch optimum (no solve after the "
         "last edge); ratio: ours / ISAM2."
     )
