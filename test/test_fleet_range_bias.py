@@ -156,3 +156,19 @@ def test_the_replay_refuses_a_bad_range_bias(capsys):
     for bad in ("0", "-0.1", "nan"):
         assert replay.main([data, "--robots", "1,2", "--range-bias", bad, "--quiet"]) == 2
         assert "--range-bias must be a positive number" in capsys.readouterr().err
+
+
+def test_garbage_is_refused_with_the_bias_state_unchanged():
+    from test_fleet import _garbage
+
+    scene = simulate_fleet(FleetSceneConfig(duration=20.0))
+    est = _run(scene, scene.measurements_of(ROBOTS), SIGMA)
+    names, mean, cov = est.landmark_map()
+    biases, counts = est.range_biases(), est.counts()
+    for bad in _garbage(scene):
+        with pytest.raises(FleetInputError):
+            est.add(bad)  # type: ignore[arg-type]
+    names2, mean2, cov2 = est.landmark_map()
+    assert names2 == names and est.counts() == counts and est.range_biases() == biases
+    np.testing.assert_array_equal(mean2, mean)
+    np.testing.assert_array_equal(cov2, cov)

@@ -775,10 +775,9 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         relation reads it)."""
         pid = self._calib_id(name, "name")
         comp = self._calib_owner[pid]
-        if comp is None:
-            return self._calib_values[pid], self._calib_prior[pid][1] ** 2
-        self._solve_component(comp)
-        return self._calib_values[pid], comp.param_variance(pid, self._calib_prior[pid][1] ** 2)
+        if comp is not None:
+            self._solve_component(comp)
+        return self._calib_values[pid], self._calib_variance(pid)
 
     def _calib_id(self, name: Any, what: str) -> int:
         pid = self._calib_ids.get(name) if isinstance(name, str) else None
@@ -855,7 +854,7 @@ class SparseTransformStore(IncrementalStore, TransformStore):
             G, N, Trel = super()._augment_terms(g, dataclasses.replace(factor, Z=Z), new_is_child)
             v = Z[:d, :d].T @ u
             N = N.copy()
-            N[:d, :d] += self._calib_prior_variance(factor.bias, factor) * np.outer(v, v)
+            N[:d, :d] += self._calib_variance(factor.bias) * np.outer(v, v)
             return G, N, Trel
         if factor.kind == "point":
             return super()._augment_terms(g, factor, new_is_child)
@@ -866,7 +865,7 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         AdZ = g.adjoint1(Z)
         return AdZ, AdZ @ Sigma @ AdZ.T, g.inv1(Z)
 
-    def _calib_prior_variance(self, pid: int, factor: pg.Factor) -> float:
+    def _calib_variance(self, pid: int) -> float:
         """Calibration pid's current variance (its component's last solve, else its prior)."""
         prior = self._calib_prior[pid][1] ** 2
         owner = self._calib_owner[pid]
