@@ -15,9 +15,10 @@ estimator's gate, as the single-robot reference. Cost: a sparse factorization pe
 With ``range_bias_sigma`` (m), the batch also has one unknown range bias per robot, b_r, with
 a zero-mean prior of that sigma: robot r's camera reads a point at range d + b_r along the
 true direction, so a reading predicts ``local + b_r local / |local|``. It applies to both kinds
-of readings (the same camera). The fleet estimator has no such state: this is a diagnostic of
-the reading model (the slow part of MRCLAM's range errors is mostly a bias per robot,
-``datasets.mrclam_stream``), not a reference of the estimator.
+of readings (the same camera): the model of the fleet estimator with its range-bias state
+(``FleetConfig.range_bias_sigma``), whose reference it is then; without the state, a
+diagnostic of the reading model (the slow part of MRCLAM's range errors is mostly a bias per
+robot, ``datasets.mrclam_stream``).
 
 :func:`robot_results` turns the fleet's map and trajectories into one single-robot
 :class:`~orasis_uncertainty.evaluation.mrclam_evaluation.ReplayResult` per robot (the map in
