@@ -130,16 +130,23 @@ def clearly_full_rank(info: np.ndarray, cov: np.ndarray | None = None) -> bool:
 
     With eigenvalues l_1 <= ... <= l_k: det <= l_1 l_k^(k-1), and l_k <= the largest
     absolute row sum (Gershgorin), so l_1 / l_k >= det / l_k^k >= det / rowsum^k. Given
-    ``cov = info^-1`` as well, also l_1 / l_k = 1 / (|info|_2 |cov|_2) >= 1 / (rowsum(info)
-    rowsum(cov)) (tight for nearly diagonal matrices of any anisotropy). This decides
-    "full" (the kind the eigen-decomposition would give) without one; otherwise the caller
-    decides with one."""
+    ``cov = info^-1`` as well, also l_1 / l_k = 1 / (|info|_2 |cov|_2), at least 1 / (|info|_F
+    |cov|_F) and 1 / (rowsum(info) rowsum(cov)) (within a factor k of the truth for nearly
+    diagonal matrices of any anisotropy). This decides "full" (the kind the
+    eigen-decomposition would give) without one; otherwise the caller decides with one."""
+    if cov is not None and _frobenius_bound(info, cov):
+        return True
     top = _max_row_sum(info)
     if not top > 0.0:
         return False
     if cov is not None and top * _max_row_sum(cov) * CLEAR_RTOL <= 1.0:
         return True
     return float(np.linalg.det(info)) > CLEAR_RTOL * top ** info.shape[0]
+
+
+def _frobenius_bound(info: np.ndarray, cov: np.ndarray) -> bool:
+    """True if ``|info|_F |cov|_F <= 1 / CLEAR_RTOL`` (False for anything not finite)."""
+    return bool(float(np.vdot(info, info)) * float(np.vdot(cov, cov)) * CLEAR_RTOL**2 <= 1.0)
 
 
 def _max_row_sum(A: np.ndarray) -> float:
@@ -240,10 +247,14 @@ def parse_se3(ut: Any):
         return None
     Linv = np.linalg.inv(L)
     info = Linv.T @ Linv
-    top = _max_row_sum(info)
-    if not (math.isfinite(top) and top > 0.0 and math.isfinite(sum(mean._t.tolist()))):
+    if not math.isfinite(sum(mean._t.tolist())):
         return None
-    if top * _max_row_sum(C) * CLEAR_RTOL <= 1.0:  # clearly full rank, the norm bound
+    if _frobenius_bound(info, C):  # clearly full rank (info finite, nonzero)
+        return 3, Z, "full", info, C
+    top = _max_row_sum(info)
+    if not (math.isfinite(top) and top > 0.0):
+        return None
+    if top * _max_row_sum(C) * CLEAR_RTOL <= 1.0:  # clearly full rank, the row-sum bound
         return 3, Z, "full", info, C
     det_inv = float(L.diagonal().prod()) ** 2  # 1 / det(info)
     if 2.0 * CLEAR_RTOL * top**6 * det_inv < 1.0 or clearly_full_rank(info, C):
@@ -283,7 +294,8 @@ def parse_se3_many(relations: list[Any]) -> list[Any]:
     top = np.abs(info).sum(axis=2).max(axis=1)
     top_c = np.abs(C).sum(axis=2).max(axis=1)
     ok = np.isfinite(top) & (top > 0.0) & np.isfinite(Z).all(axis=(1, 2))
-    ok &= top * top_c * CLEAR_RTOL <= 1.0
+    fro = np.array([_frobenius_bound(a, c) for a, c in zip(info, C, strict=True)], dtype=bool)
+    ok &= fro | (top * top_c * CLEAR_RTOL <= 1.0)
     for j in np.flatnonzero(ok).tolist():
         k = idx[j]
         out[k] = (3, Z[j], "full", info[j], relations[k]._cov)
