@@ -96,7 +96,7 @@ class EstimatorClient:
         self.pub_odometry = ros.publisher(PoseWithCovarianceStamped, "odometry", reliable(100))
         self.pub_obs = ros.publisher(Odometry, "observations", reliable(100))
         self.pub_rel = ros.publisher(Odometry, "relations_in", reliable(100))
-        self.beacons = ros.collector(Odometry, "beacons", reliable())
+        self.beacons = ros.collector(Odometry, "beacons", reliable(), with_info=True)
         self.relations = ros.collector(Odometry, "relations", reliable())
         self.diag = ros.collector(DiagnosticArray, "/diagnostics", reliable(100))
         for pub in (self.pub_odometry, self.pub_obs, self.pub_rel):
@@ -185,25 +185,30 @@ class EstimatorClient:
         in /diagnostics so far.
 
         The newest status counts the messages the node had sent on `beacons`
-        (``beacons_published``, N); the message returned is one this subscription received as
-        number N or later. One reliable writer's messages arrive in order and may be lost but
-        never repeated, so the k-th received was the k-th sent or a later one: sent after that
-        status, however far behind the test's own executor runs (a bound on how late an older
-        message can arrive, such as "the first one from now on may still be in flight", does
-        not hold on a loaded machine).
+        (``beacons_published``, N); the message returned is one whose publication sequence
+        number (the node's writer numbers its messages 1, 2, ...) is above N: sent after that
+        status, however far behind the test's own executor runs and whatever was lost on the
+        way (a bound on how late an older message can arrive, such as "the first one from now
+        on may still be in flight", does not hold on a loaded machine). Each poll reads only
+        the messages received since the previous one.
         """
         values = self.values()
         if "beacons_published" not in values:
             raise AssertionError(f"no beacons_published in the diagnostics: {values}")
-        start = int(values["beacons_published"])
+        sent = int(values["beacons_published"])
+        scanned = [0]
 
         def find():
-            for m in self.beacons.messages[start:]:
-                if m.child_frame_id == name:
+            new = self.beacons.numbered_from(scanned[0])
+            scanned[0] += len(new)
+            for m, number in new:
+                if number is None:
+                    raise AssertionError("the middleware gives no publication sequence number")
+                if number > sent and m.child_frame_id == name:
                     return (m,)
             return None
 
-        what = f"a beacons message for {name!r} sent after message {start}"
+        what = f"a beacons message for {name!r} published after the first {sent}"
         return wait_until(find, timeout, what)[0]
 
     def log_lines(self, needle: str) -> list[str]:

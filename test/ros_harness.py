@@ -149,19 +149,37 @@ def ros_environment(domain_id: int, base: Mapping[str, str] | None = None) -> di
 
 
 class MessageCollector:
-    """Subscription that stores every message; thread-safe waits with deadlines."""
+    """Subscription that stores every message; thread-safe waits with deadlines. With
+    ``with_info`` it also keeps each message's publication sequence number (rclpy's
+    MessageInfo: the writer numbers its publications 1, 2, ...), see :meth:`numbered_from`."""
 
-    def __init__(self, node: Any, msg_type: type, topic: str, qos: Any = 10) -> None:
+    def __init__(
+        self, node: Any, msg_type: type, topic: str, qos: Any = 10, with_info: bool = False
+    ) -> None:
         self.topic = topic
         self._lock = threading.Lock()
         self._messages: list[Any] = []
+        self._numbers: list[int | None] = []
         self._arrived = threading.Event()
-        self.subscription = node.create_subscription(msg_type, topic, self._on_message, qos)
+        callback = self._on_message_info if with_info else self._on_message
+        self.subscription = node.create_subscription(msg_type, topic, callback, qos)
 
     def _on_message(self, msg: Any) -> None:
         with self._lock:
             self._messages.append(msg)
         self._arrived.set()
+
+    def _on_message_info(self, msg: Any, info: Any) -> None:
+        with self._lock:
+            self._messages.append(msg)
+            self._numbers.append(info.get("publication_sequence_number"))
+        self._arrived.set()
+
+    def numbered_from(self, index: int) -> list[tuple[Any, int | None]]:
+        """(message, publication sequence number) of the messages received as number
+        ``index`` and later (None where the middleware gives no number); ``with_info`` only."""
+        with self._lock:
+            return list(zip(self._messages[index:], self._numbers[index:], strict=True))
 
     @property
     def messages(self) -> list[Any]:
@@ -355,9 +373,11 @@ class RosTestContext:
     def publisher(self, msg_type: type, topic: str, qos: Any = 10) -> Any:
         return self.node.create_publisher(msg_type, topic, qos)
 
-    def collector(self, msg_type: type, topic: str, qos: Any = 10) -> MessageCollector:
+    def collector(
+        self, msg_type: type, topic: str, qos: Any = 10, with_info: bool = False
+    ) -> MessageCollector:
         """Start collecting ``topic``; see :class:`MessageCollector`."""
-        return MessageCollector(self.node, msg_type, topic, qos)
+        return MessageCollector(self.node, msg_type, topic, qos, with_info)
 
     def collect(
         self,

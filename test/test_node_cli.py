@@ -101,7 +101,7 @@ def test_unknown_parameters_are_named_in_one_warning_and_the_node_runs(
         assert named in line, line
     assert f"{executable}x" in line and "no entry" in line
     assert proc.running(), proc.output
-    assert proc.stop(signal.SIGINT) == 0
+    assert proc.stop(signal.SIGINT) == 0, proc.output
 
 
 @pytest.mark.ros
@@ -121,7 +121,7 @@ def test_a_deprecated_parameter_name_still_applies_with_a_warning(
     assert f"{old} is deprecated" in proc.stderr
     assert runs_with in proc.stderr  # the value the node runs with
     assert "unknown parameters" not in proc.stderr
-    assert proc.stop(signal.SIGINT) == 0
+    assert proc.stop(signal.SIGINT) == 0, proc.output
 
 
 def test_override_warnings_read_node_keys_with_namespaces_and_wildcards(tmp_path):
