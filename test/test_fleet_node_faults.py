@@ -10,7 +10,6 @@ Inputs are published one message at a time, each waited for; every wait has a de
 
 from __future__ import annotations
 
-import contextlib
 import signal
 import subprocess
 import sys
@@ -22,7 +21,7 @@ from test_fleet_node import ROBOTS, TIMEOUT, _config, _feed, _feed_together, _no
 
 from orasis_uncertainty.estimation.fleet import FleetEstimator
 from orasis_uncertainty.estimation.fleet_log import load_fleet_log
-from ros_harness import wait_until
+from ros_harness import SHUTDOWN_WAIT_S, wait_until
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -70,20 +69,32 @@ class _Spun:
         self.node = node
         self.executor = SingleThreadedExecutor(context=ros.context)
         self.executor.add_node(node)
+        self._stopping = threading.Event()
+        self._error: BaseException | None = None
         self.thread = threading.Thread(target=self._spin, daemon=True)
         self.thread.start()
 
     def _spin(self) -> None:
         from rclpy.executors import ExternalShutdownException
 
-        with contextlib.suppress(ExternalShutdownException):
-            self.executor.spin()
+        try:
+            while not self._stopping.is_set():
+                self.executor.spin_once(timeout_sec=0.05)
+        except ExternalShutdownException:
+            pass
+        except BaseException as exc:  # surfaced by drop()
+            self._error = exc
 
     def drop(self) -> None:
-        self.executor.shutdown(timeout_sec=5.0)
-        self.thread.join(timeout=10.0)
+        # The spin loop ends before the executor shuts down (as in ros_harness): a slice
+        # still running after shutdown would use the executor's destroyed guard conditions.
+        self._stopping.set()
+        self.thread.join(timeout=SHUTDOWN_WAIT_S)
         assert not self.thread.is_alive()
+        self.executor.shutdown(timeout_sec=5.0)
         self.node.destroy_node()
+        if self._error is not None:
+            raise RuntimeError("the node's executor thread failed") from self._error
 
 
 def _before(stream, t):
