@@ -72,6 +72,7 @@ from orasis_uncertainty.errors import NotConnectedError
 from orasis_uncertainty.mapping import factors as fg
 from orasis_uncertainty.mapping import persistence
 from orasis_uncertainty.mapping import pose_graph as pg
+from orasis_uncertainty.mapping.graph_factors import whiten_stacked
 from orasis_uncertainty.mapping.incremental import (
     IncrementalComponent,
     IncrementalStore,
@@ -676,12 +677,7 @@ def _whiten_stacked(factors: list[pg.Factor]) -> None:
         if f._W is None and f.cov is not None:
             todo.setdefault(f.info.shape[0], []).append(f)
     for fs in todo.values():
-        try:
-            L = np.linalg.cholesky(np.stack([f.info for f in fs]))
-        except np.linalg.LinAlgError:
-            continue
-        for f, Lk in zip(fs, L, strict=True):
-            f._W = Lk.T
+        whiten_stacked(fs)
 
 
 class SparseTransformStore(IncrementalStore, TransformStore):
