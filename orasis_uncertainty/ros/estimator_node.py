@@ -54,7 +54,6 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
@@ -105,6 +104,7 @@ from orasis_uncertainty.ros.odometry_cdr import read_odometry
 from orasis_uncertainty.ros.stop_signals import (
     begin_shutdown,
     end_shutdown,
+    init_ros,
     install_stop_handlers,
     stop_requested,
     stopped,
@@ -633,11 +633,7 @@ def main(args: Sequence[str] | None = None) -> int:
     # One BLAS thread unless the user set a count: the store's matrices are small, and
     # threaded BLAS made its keyframe update 2-5x slower on a 2-core machine.
     bound_blas_threads()
-    try:
-        rclpy.init(args=argv)
-    except Exception as exc:  # rcl refused the ROS arguments (it logs its own line too)
-        print(f"estimator: bad ROS arguments: {str(exc).splitlines()[0]}", file=sys.stderr)
-        end_shutdown()
+    if not init_ros("estimator", argv):
         return 2
     node: EstimatorNode | None = None
     executor = None

@@ -53,7 +53,6 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry as OdometryMsg
@@ -97,6 +96,7 @@ from orasis_uncertainty.ros.estimator_outputs import input_qos, reliable_qos
 from orasis_uncertainty.ros.stop_signals import (
     begin_shutdown,
     end_shutdown,
+    init_ros,
     install_stop_handlers,
     spin_until_stopped,
     stop_requested,
@@ -840,11 +840,7 @@ def main(args: Sequence[str] | None = None) -> int:
         for name, default, meaning in PARAMETERS:
             print(f"  {name} (default {default!r}): {meaning}")
         return 0
-    try:
-        rclpy.init(args=argv)
-    except Exception as exc:  # rcl refused the ROS arguments (it logs its own line too)
-        print(f"fleet_node: bad ROS arguments: {str(exc).splitlines()[0]}", file=sys.stderr)
-        end_shutdown()
+    if not init_ros("fleet_node", argv):
         return 2
     node = None
     executor = None

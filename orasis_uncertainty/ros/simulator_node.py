@@ -113,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     from orasis_uncertainty.ros.stop_signals import (
         begin_shutdown,
         end_shutdown,
+        init_ros,
         install_stop_handlers,
         stop_requested,
     )
@@ -126,11 +127,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import rclpy
 
-    try:
-        rclpy.init(args=argv)
-    except Exception as exc:  # rcl refused the ROS arguments (it logs its own line too)
-        print(f"simulator: bad ROS arguments: {str(exc).splitlines()[0]}", file=sys.stderr)
-        end_shutdown()
+    if not init_ros("simulator", argv):
         return 2
     try:
         return 0 if stop_requested() else _run(rclpy, argv)

@@ -30,6 +30,7 @@ from typing import Any
 __all__ = [
     "begin_shutdown",
     "end_shutdown",
+    "init_ros",
     "install_stop_handlers",
     "spin_until_stopped",
     "stop_requested",
@@ -100,3 +101,17 @@ def end_shutdown() -> None:
     if rclpy is not None:
         rclpy.try_shutdown()
     begin_shutdown()
+
+
+def init_ros(program: str, argv: list[str]) -> bool:
+    """``rclpy.init(args=argv)``; False (after one line on stderr naming ``program`` and the
+    shutdown of :func:`end_shutdown`) if rcl refused the ROS arguments: the caller exits 2."""
+    import rclpy
+
+    try:
+        rclpy.init(args=argv)
+    except Exception as exc:  # rcl refused the ROS arguments (it logs its own line too)
+        print(f"{program}: bad ROS arguments: {str(exc).splitlines()[0]}", file=sys.stderr)
+        end_shutdown()
+        return False
+    return True
