@@ -222,6 +222,23 @@ class MessageCollector:
         return found[0]
 
 
+def spin_until(executor: Any, stopping: threading.Event) -> BaseException | None:
+    """Spin ``executor`` in short slices until ``stopping`` is set (or the context shuts
+    down); return the error that ended the loop, None if none did. Set ``stopping`` and join
+    the spinning thread before the executor shuts down: a slice still running after shutdown
+    would use the executor's destroyed guard conditions."""
+    from rclpy.executors import ExternalShutdownException
+
+    try:
+        while not stopping.is_set():
+            executor.spin_once(timeout_sec=0.05)
+    except ExternalShutdownException:
+        pass
+    except BaseException as exc:
+        return exc
+    return None
+
+
 class RosTestContext:
     """One test's ROS world: domain, Context, probe node, executor in a daemon thread.
 
@@ -260,15 +277,7 @@ class RosTestContext:
             raise
 
     def _spin(self) -> None:
-        from rclpy.executors import ExternalShutdownException
-
-        try:
-            while not self._stopping.is_set():
-                self.executor.spin_once(timeout_sec=0.05)
-        except ExternalShutdownException:
-            pass
-        except BaseException as exc:  # surfaced by close()
-            self._spin_error = exc
+        self._spin_error = spin_until(self.executor, self._stopping)  # surfaced by close()
 
     def close(self) -> None:
         """Stop the executor and its thread, destroy nodes, shut the context down, release the

@@ -21,7 +21,7 @@ from test_fleet_node import ROBOTS, TIMEOUT, _config, _feed, _feed_together, _no
 
 from orasis_uncertainty.estimation.fleet import FleetEstimator
 from orasis_uncertainty.estimation.fleet_log import load_fleet_log
-from ros_harness import SHUTDOWN_WAIT_S, wait_until
+from ros_harness import SHUTDOWN_WAIT_S, spin_until, wait_until
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -75,15 +75,7 @@ class _Spun:
         self.thread.start()
 
     def _spin(self) -> None:
-        from rclpy.executors import ExternalShutdownException
-
-        try:
-            while not self._stopping.is_set():
-                self.executor.spin_once(timeout_sec=0.05)
-        except ExternalShutdownException:
-            pass
-        except BaseException as exc:  # surfaced by drop()
-            self._error = exc
+        self._error = spin_until(self.executor, self._stopping)  # surfaced by drop()
 
     def drop(self) -> None:
         # The spin loop ends before the executor shuts down (as in ros_harness): a slice
@@ -105,12 +97,18 @@ def _between(stream, t0, t1):
     return [m for m in stream if t0 <= m.stamp < t1]
 
 
-def test_a_robot_drops_out_restarts_from_its_log_file_and_rejoins(ros, tmp_path):
-    streams = {r: _own_stream(r) for r in ROBOTS}
+def _offline(streams) -> FleetEstimator:
+    """One estimator fed every robot's whole stream (the map every node must end with)."""
     offline = FleetEstimator(_config())
     for r in ROBOTS:
         for m in streams[r]:
             offline.add(m)
+    return offline
+
+
+def test_a_robot_drops_out_restarts_from_its_log_file_and_rejoins(ros, tmp_path):
+    streams = {r: _own_stream(r) for r in ROBOTS}
+    offline = _offline(streams)
     names, means, cov = offline.landmark_map()
     log = tmp_path / "robot2.log"
     n2 = len(streams[2])
@@ -201,10 +199,7 @@ def test_a_node_started_after_the_history_is_gone_catches_up_by_sync(ros):
     have sent everything, gets almost nothing from it and the rest by sync requests; every
     node ends with the offline map of all measurements."""
     streams = {r: _own_stream(r) for r in ROBOTS}
-    offline = FleetEstimator(_config())
-    for r in ROBOTS:
-        for m in streams[r]:
-            offline.add(m)
+    offline = _offline(streams)
     names, means, _cov = offline.landmark_map()
     params = {**FAULT_PARAMS, "fleet_history": 2, "silent_after": 0.0}
     nodes = {r: _node(ros, r, **params) for r in (1, 2)}
