@@ -2,7 +2,7 @@
 <?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
 <package format="3">
   <name>orasis_uncertainty</name>
-  <version>0.4.0</version>
+  <version>0.5.0</version>
   <description>Uncertain relative transforms on SE(2) and SE(3): compounding, reversal and merging
     of spatial relations with full covariances (after Smith and Cheeseman, and Schott), a store of
     relative transforms and an estimator node.</description>

@@ -17,8 +17,8 @@ def _requirements(name: str) -> list[str]:
 
 # The executables named in the README; tests and the demo start them by these names.
 CONSOLE_SCRIPTS = [
-    "estimator = orasis_uncertainty.ros.estimator_node:main",
-    "simulator = orasis_uncertainty.ros.simulator_node:main",
+    "estimator = orasis_uncertainty.ros.executables:estimator",
+    "simulator = orasis_uncertainty.ros.executables:simulator",
     "replay = orasis_uncertainty.apps.replay:main",
     "orasis-report = orasis_uncertainty.analysis.chain_report:main",
     "orasis-demo = orasis_uncertainty.apps.demo:main",
@@ -26,7 +26,7 @@ CONSOLE_SCRIPTS = [
 
 setup(
     name=PACKAGE,
-    version="0.4.0",
+    version="0.5.0",
     packages=find_packages(exclude=["test", "test.*", "bench", "bench.*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),

@@ -17,14 +17,39 @@ The names below are the library's public entry points.
 
 from __future__ import annotations
 
-from orasis_uncertainty.geometry.se2 import SE2, SE2Batch
-from orasis_uncertainty.geometry.se3 import SE3, SE3Batch
-from orasis_uncertainty.mapping.store import RelationResult, TransformStore
-from orasis_uncertainty.uncertainty.chain import chain_moments, compound_chain, compound_prefixes
-from orasis_uncertainty.uncertainty.uncertain_transform import (
-    UncertainTransform,
-    UncertainTransformBatch,
-)
+from importlib import import_module
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from orasis_uncertainty.geometry.se2 import SE2, SE2Batch
+    from orasis_uncertainty.geometry.se3 import SE3, SE3Batch
+    from orasis_uncertainty.mapping.store import RelationResult, TransformStore
+    from orasis_uncertainty.uncertainty.chain import (
+        chain_moments,
+        compound_chain,
+        compound_prefixes,
+    )
+    from orasis_uncertainty.uncertainty.uncertain_transform import (
+        UncertainTransform,
+        UncertainTransformBatch,
+    )
+
+#: each public name and the module that defines it, imported on first use (PEP 562), so that
+#: importing a light submodule (e.g. ``ros.stop_signals``, first in every executable) does not
+#: load numpy and the whole library first
+_PUBLIC = {
+    "SE2": "orasis_uncertainty.geometry.se2",
+    "SE2Batch": "orasis_uncertainty.geometry.se2",
+    "SE3": "orasis_uncertainty.geometry.se3",
+    "SE3Batch": "orasis_uncertainty.geometry.se3",
+    "RelationResult": "orasis_uncertainty.mapping.store",
+    "TransformStore": "orasis_uncertainty.mapping.store",
+    "UncertainTransform": "orasis_uncertainty.uncertainty.uncertain_transform",
+    "UncertainTransformBatch": "orasis_uncertainty.uncertainty.uncertain_transform",
+    "chain_moments": "orasis_uncertainty.uncertainty.chain",
+    "compound_chain": "orasis_uncertainty.uncertainty.chain",
+    "compound_prefixes": "orasis_uncertainty.uncertainty.chain",
+}
 
 __all__ = [
     "SE2",
@@ -39,3 +64,16 @@ __all__ = [
     "compound_chain",
     "compound_prefixes",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _PUBLIC.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_PUBLIC))

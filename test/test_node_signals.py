@@ -2,7 +2,9 @@
 the ``simulator`` and the fleet node each exit with code 0 and no traceback, whether the signal
 lands before ``rclpy.init``, while the node is being built, or right after the node has logged
 that it started and then again during the cleanup (the second is ignored: the fleet node's log
-is still saved).
+is still saved). The ``estimator`` and ``simulator`` console scripts
+(:mod:`orasis_uncertainty.ros.executables`) stop as cleanly on a signal during the imports of
+their node's module, before its ``main`` runs.
 
 The moment is made exact, not left to the scheduler: the node's ``main`` runs in a child
 process in which the rclpy call that marks the moment (``rclpy.init``, the end of
@@ -118,3 +120,56 @@ def test_a_signal_at_any_moment_of_main_exits_0_without_a_traceback(
     if executable == "fleet_node" and phase == "cleanup":  # built, so saved at shutdown
         config = FleetConfig(robots=(1,), start_poses={1: np.zeros(3)})
         assert load_fleet_log(str(log), config).log_size == 0
+
+
+#: the child: the console script's function, with a signal to its own process when the node's
+#: module first imports numpy (the library and rclpy are not loaded yet at that moment)
+IMPORT_CHILD = r"""
+import importlib.abc, os, sys
+
+executable, signum = sys.argv[1], int(sys.argv[2])
+ros_args = sys.argv[3:]
+
+
+class SignalAtNumpy(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "numpy":
+            sys.meta_path.remove(self)
+            os.kill(os.getpid(), signum)
+        return None
+
+
+assert "numpy" not in sys.modules
+sys.meta_path.insert(0, SignalAtNumpy())
+from orasis_uncertainty.ros import executables
+
+assert "numpy" not in sys.modules, "importing the console scripts' module loaded numpy"
+sys.exit(getattr(executables, executable)([executable, "--ros-args", *ros_args]))
+"""
+
+IMPORT_CASES = [
+    (executable, signum)
+    for executable in ("estimator", "simulator")
+    for signum in (signal.SIGINT, signal.SIGTERM)
+]
+
+
+@pytest.mark.parametrize(
+    ("executable", "signum"), IMPORT_CASES, ids=[f"{e}-{s.name}" for e, s in IMPORT_CASES]
+)
+def test_a_signal_during_the_node_module_imports_exits_0_without_a_traceback(
+    ros_domain, tmp_path, executable, signum
+):
+    env = ros_environment(ros_domain.domain_id)
+    env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
+    done = subprocess.run(
+        [sys.executable, "-c", IMPORT_CHILD, executable, str(int(signum))],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    output = done.stdout + done.stderr
+    assert done.returncode == 0, output
+    assert "Traceback" not in output, output

@@ -26,8 +26,8 @@ PACKAGE = "orasis_uncertainty"
 
 # The entry points: fixed names the other modules rely on.
 ENTRY_POINTS = {
-    "estimator": "orasis_uncertainty.ros.estimator_node:main",
-    "simulator": "orasis_uncertainty.ros.simulator_node:main",
+    "estimator": "orasis_uncertainty.ros.executables:estimator",
+    "simulator": "orasis_uncertainty.ros.executables:simulator",
     "replay": "orasis_uncertainty.apps.replay:main",
     "orasis-report": "orasis_uncertainty.analysis.chain_report:main",
     "orasis-demo": "orasis_uncertainty.apps.demo:main",
@@ -245,6 +245,22 @@ for name in pkg.__all__:
 report["loaded ROS modules"] = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
 print(json.dumps(report))
 """
+
+
+def test_package_import_is_lazy_and_resolves_every_public_name():
+    # Importing the package (first step of every executable) loads no numpy; each public name
+    # is then the object its defining module holds.
+    script = (
+        "import sys, orasis_uncertainty as pkg\n"
+        "assert 'numpy' not in sys.modules, 'numpy loaded by the package import'\n"
+        "import importlib\n"
+        "for name in pkg.__all__:\n"
+        "    owner = importlib.import_module(pkg._PUBLIC[name])\n"
+        "    assert getattr(pkg, name) is getattr(owner, name), name\n"
+        "assert sorted(pkg.__all__) == sorted(pkg._PUBLIC)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
 
 
 def test_math_core_imports_without_rclpy():

@@ -15,8 +15,11 @@ save at shutdown failed): never a KeyboardInterrupt traceback, never death by th
   cannot cut a save short; :func:`end_shutdown` shuts rclpy down and ignores them again (rclpy
   restores, at shutdown, the handlers it found at init).
 
-A signal during the interpreter's start, before ``main`` runs (the imports), ends the process
-by that signal, as for any program (exit status 130 / 143 in a shell).
+The ``estimator`` and ``simulator`` console scripts (:mod:`~orasis_uncertainty.ros.executables`)
+install the handlers before they import their node's module, so a signal during those imports
+is a clean stop too. A signal during the interpreter's own start, before that (and, for the
+fleet node run with ``python -m``, during its module's imports), ends the process by that
+signal, as for any program (exit status 130 / 143 in a shell).
 """
 
 from __future__ import annotations
