@@ -200,3 +200,38 @@ def test_sparse_solver_reads_and_solves_sphere400_to_a_stationary_point():
     assert report.converged
     _H, grad, _cost = graph.linear_system()
     assert np.abs(grad).max() < 1e-6
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_chord_steps_reach_the_optimum_and_marginals_of_a_factorization_per_step(dim):
+    # far initial values (a 0.4 rad twist on every pose), so that full steps come first and
+    # chord steps (the last factorization reused) after; the result against one
+    # factorization per step, and the kept factorization is H at the final means
+    _store, graph, _names = _random_problem(dim, seed=4, poses=30)
+    D = 3 if dim == 2 else 6
+    rng = np.random.default_rng(2)
+    twist = np.zeros((len(graph.T) - 1, D))
+    twist[:, D - 1] = rng.normal(size=len(twist)) * 0.4
+    T0 = graph.T.copy()
+    T0[1:] = [M @ (SE2.exp(x).matrix() if dim == 2 else SE3.exp(x).matrix()) for M, x in
+              zip(T0[1:], twist, strict=True)]  # fmt: skip
+    graph.T = T0.copy()
+    plain = SparseGraph(T0, graph.point, graph.blocks, anchor=0)
+    plain.CHORD_BELOW = 0.0  # a factorization per step
+    got, ref = graph.solve(), plain.solve()
+    assert got.converged and ref.converged
+    assert ref.factorizations == ref.iterations
+    assert got.factorizations < got.iterations  # chord steps were taken
+    np.testing.assert_allclose(graph.T, plain.T, atol=1e-10)
+    assert graph.T_linearized is not None
+    np.testing.assert_array_equal(graph.T_linearized, graph.T)
+    Hu, _g, _c = graph.linear_system()
+    H = Hu.toarray()
+    cov = np.linalg.inv(H + np.triu(H, 1).T)
+    for a, b in [(1, 5), (3, 3), (29, 2), (31, 7)]:
+        ra = slice(graph.offset[a], graph.offset[a] + graph.dims[a])
+        rb = slice(graph.offset[b], graph.offset[b] + graph.dims[b])
+        np.testing.assert_allclose(graph.covariance_block(a, b), cov[ra, rb], atol=1e-12)
+        np.testing.assert_allclose(
+            graph.covariance_block(a, b), plain.covariance_block(a, b), atol=1e-9
+        )

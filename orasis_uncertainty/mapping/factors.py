@@ -79,13 +79,19 @@ def log_error(E: np.ndarray) -> np.ndarray:
 
 def exp_retract(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
     """``T Exp(delta)`` for poses (k, n, n) and tangents (k, dof); rotations re-orthonormalized
-    (2D: exactly, through the heading; 3D: by the polar factor)."""
+    (2D: exactly, through the heading; 3D: one Newton step towards the polar factor,
+    ``R (3 I - R^T R) / 2``, which squares the departure from orthonormality: a product of
+    two rotations departs by round-off, so the result is the polar factor to round-off, at
+    a tenth of an SVD's cost)."""
     if T.shape[-1] == 3:
         return se2.to_matrix(se2.compose(se2.from_matrix(T), se2.exp(delta)))
     out = T @ se3.to_matrix(*se3.exp(delta))
-    u, _, vt = np.linalg.svd(out[..., :3, :3])
-    out[..., :3, :3] = u @ vt
+    R = out[..., :3, :3]
+    out[..., :3, :3] = R @ (_HALF_3I - 0.5 * (np.swapaxes(R, -1, -2) @ R))
     return out
+
+
+_HALF_3I = 1.5 * np.eye(3)
 
 
 def _inv_jr(r: np.ndarray) -> np.ndarray:

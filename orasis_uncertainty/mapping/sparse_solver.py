@@ -29,6 +29,7 @@ point before the last step (below ``tolerance`` at convergence).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,11 +52,13 @@ __all__ = ["SolveReport", "SparseGraph"]
 @dataclass(frozen=True)
 class SolveReport:
     """Outcome of :meth:`SparseGraph.solve`: iterations run, whether the last step was below
-    the tolerance, the cost ``0.5 |y|^2`` at the linearization point of the last iteration."""
+    the tolerance, the cost ``0.5 |y|^2`` at the linearization point of the last iteration,
+    and the numeric factorizations formed (the kept one included)."""
 
     iterations: int
     converged: bool
     cost: float
+    factorizations: int = 0
 
 
 def _singular() -> ValueError:
@@ -74,6 +77,14 @@ class SparseGraph:
     values, ``param_prior`` (P, 2) each one's prior (mean, sigma > 0), ``bias_blocks`` the
     range-biased factors reading them; their columns follow the nodes' (``param_offset``).
     """
+
+    #: :meth:`solve` reuses its last factorization after a step whose largest component is
+    #: below this (m, rad): H then moves by about that much relative, and the chord steps
+    #: contract at Gauss-Newton's own rate. Measured (tolerance 1e-11): the same iteration
+    #: counts as a factorization per step on sphere400, grid3d:2000, manhattanOlson3500 and
+    #: grid2d:10000 (11 / 9 / 10 / 9), with 6 / 5 / 6 / 6 factorizations instead of
+    #: 11 / 9 / 10 / 9; from 0.1 up, one or two more iterations.
+    CHORD_BELOW = 1e-2
 
     def __init__(
         self,
@@ -447,28 +458,80 @@ class SparseGraph:
 
     def solve(self, max_iterations: int = 100, tolerance: float = 1e-11) -> SolveReport:
         """Gauss-Newton until the largest step component is below ``tolerance`` (m, rad) or
-        ``max_iterations``; keeps the last iteration's factorization for the covariances.
-        ValueError if the information matrix is singular."""
+        ``max_iterations``; keeps a factorization for the covariances. ValueError if the
+        information matrix is singular.
+
+        Once a step is below ``CHORD_BELOW`` (the iterate then changes H by that little), the
+        next steps reuse the last factorization with the gradient at the current means (chord
+        steps: the same fixed point, the gradient's zero; Gauss-Newton's own linear rate
+        here, since H barely moves); a chord step that does not halve the previous one
+        factorizes again. The factorization kept is then formed once more at the final
+        means; without chord steps it is the last iteration's (at the point before the last
+        step, below ``tolerance`` at convergence)."""
         self._columns.clear()
         self._pairs.clear()
         it, converged, cost = 0, False, 0.0
+        last = math.inf  # the largest component of the previous step
+        chord = False  # the last step reused an older factorization
+        formed = 0
         while it < max_iterations:
-            H, grad, cost = self.linear_system()
-            fac = self._factorize(H)
-            self._factor = fac
-            self.T_linearized = self.T.copy()
             it += 1
+            if last < self.CHORD_BELOW and self._factor is not None:
+                grad, cost = self.gradient()
+                fac = self._factor
+                chord = True
+            else:
+                H, grad, cost = self.linear_system()
+                fac = self._factorize(H)
+                self._factor = fac
+                self.T_linearized = self.T.copy()
+                chord = False
+                formed += 1
             if self.size == 0:
                 converged = True
                 break
             step = -self._solve_with(fac, grad)
             self._retract(step)
-            if float(np.max(np.abs(step))) < tolerance:
+            size = float(np.max(np.abs(step)))
+            if size < tolerance:
                 converged = True
                 break
+            # a chord step that does not halve the previous one: factorize again
+            last = math.inf if chord and size > 0.5 * last else size
+        if chord:
+            self.factorize()  # at the final means
+            formed += 1
         if self.size:
             self._factors()  # positive definite, else ValueError
-        return SolveReport(it, converged, cost)
+        return SolveReport(it, converged, cost, formed)
+
+    def gradient(self) -> tuple[np.ndarray, float]:
+        """(gradient ``J^T y`` (size,), cost ``0.5 |y|^2``) at the current means, without the
+        information matrix (:meth:`linear_system`'s gradient and cost)."""
+        gidx: list[np.ndarray] = []
+        gval: list[np.ndarray] = []
+        cost = 0.0
+        live = self.dims > 0
+        for blk in self.blocks:
+            y, A, B = blk.linearize(self.T, self.T[:, : self.d, self.d], self.point)
+            cost += 0.5 * float(np.einsum("ki,ki->", y, y))
+            for J, nodes in ((A, blk.ia), (B, blk.ib)):
+                m = live[nodes]
+                gidx.append((self.offset[nodes[m]][:, None] + np.arange(J.shape[2])).ravel())
+                gval.append(np.einsum("kji,kj->ki", J[m], y[m]).ravel())
+        for pr in self.priors:
+            y, J = pr.linearize(self.T)
+            cost += 0.5 * float(y @ y)
+            idx = self._prior_columns(pr)
+            keep = idx >= 0
+            gidx.append(idx[keep])
+            gval.append((J.T @ y)[keep])
+        cost += self._bias_system([], gidx, gval)
+        if gidx:
+            grad = np.bincount(np.concatenate(gidx), np.concatenate(gval), minlength=self.size)
+        else:
+            grad = np.zeros(self.size)
+        return grad, cost
 
     def cost(self) -> float:
         """``0.5 sum |W r|^2`` over all factors at the current means."""
