@@ -82,6 +82,24 @@ else:
 sys.exit(main([executable, "--ros-args", *ros_args]))
 """
 
+
+def _exits_0_without_a_traceback(ros_domain, tmp_path, child: list[str]) -> None:
+    """``python -c *child`` in the test's domain exits with 0 and prints no traceback."""
+    env = ros_environment(ros_domain.domain_id)
+    env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
+    done = subprocess.run(
+        [sys.executable, "-c", *child],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    output = done.stdout + done.stderr
+    assert done.returncode == 0, output
+    assert "Traceback" not in output, output
+
+
 CASES = [
     (executable, phase, signum)
     for executable in ("estimator", "simulator", "fleet_node")
@@ -104,19 +122,9 @@ def test_a_signal_at_any_moment_of_main_exits_0_without_a_traceback(
     if executable == "fleet_node":
         for p in ("robot:=1", "robots:=[1]", "start_poses:=[0.0,0.0,0.0]", f"log_file:={log}"):
             params += ["-p", p]
-    env = ros_environment(ros_domain.domain_id)
-    env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
-    done = subprocess.run(
-        [sys.executable, "-c", CHILD, executable, phase, str(int(signum)), *params],
-        env=env,
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=120,
+    _exits_0_without_a_traceback(
+        ros_domain, tmp_path, [CHILD, executable, phase, str(int(signum)), *params]
     )
-    output = done.stdout + done.stderr
-    assert done.returncode == 0, output
-    assert "Traceback" not in output, output
     if executable == "fleet_node" and phase == "cleanup":  # built, so saved at shutdown
         config = FleetConfig(robots=(1,), start_poses={1: np.zeros(3)})
         assert load_fleet_log(str(log), config).log_size == 0
@@ -160,16 +168,4 @@ IMPORT_CASES = [
 def test_a_signal_during_the_node_module_imports_exits_0_without_a_traceback(
     ros_domain, tmp_path, executable, signum
 ):
-    env = ros_environment(ros_domain.domain_id)
-    env["ROS_LOG_DIR"] = str(tmp_path / "ros_log")
-    done = subprocess.run(
-        [sys.executable, "-c", IMPORT_CHILD, executable, str(int(signum))],
-        env=env,
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    output = done.stdout + done.stderr
-    assert done.returncode == 0, output
-    assert "Traceback" not in output, output
+    _exits_0_without_a_traceback(ros_domain, tmp_path, [IMPORT_CHILD, executable, str(int(signum))])
