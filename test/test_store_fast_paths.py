@@ -267,3 +267,22 @@ def test_3d_message_fast_path_equals_from_parent_cov_and_information():
         out = cv.transform_to_covariance(ut)
         np.testing.assert_allclose(out, _general_36_3d(ref), rtol=1e-12, atol=1e-15)
         assert (out.reshape(6, 6).diagonal()[3:] == cv.NOT_MEASURED_VARIANCE).all()
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-3, 0.3, 3.0])
+def test_se3_single_between_terms_equal_the_stacked_factor_kernel(scale):
+    # the gate's scalar kernel against factors.between_terms (stacked se3 arithmetic), for
+    # residuals from zero to near pi
+    from orasis_uncertainty.geometry import se3
+    from orasis_uncertainty.mapping.factors import between_terms
+
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        Ta, Tb = (se3.to_matrix(*se3.exp(rng.normal(0.0, 2.0, 6))) for _ in range(2))
+        E = se3.to_matrix(*se3.exp(rng.normal(0.0, scale, 6)))
+        Z = np.linalg.inv(Ta) @ Tb @ np.linalg.inv(E)  # a residual Log(E)
+        r, Ja, Jb = se3.between_terms_float(Ta, Tb, Z)
+        r0, Ja0, Jb0 = between_terms(Ta[None], Tb[None], np.linalg.inv(Z)[None])
+        np.testing.assert_allclose(r, r0[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Ja, Ja0[0], rtol=0, atol=1e-11)
+        np.testing.assert_allclose(Jb, Jb0[0], rtol=0, atol=1e-11)

@@ -48,6 +48,7 @@ __all__ = [
     "ad",
     "adjoint",
     "between",
+    "between_terms_float",
     "compose",
     "exp",
     "from_matrix",
@@ -123,7 +124,7 @@ def _exp_single(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _log_single(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Scalar-code :func:`log` of one pose."""
-    phi = tuple(so3.log_one(R).tolist())
+    phi = so3.log_float(R.ravel().tolist())
     D = so3.log_coeff_float(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
     tt = tuple(t.tolist())
     pt = _cross3(phi, tt)
@@ -345,11 +346,38 @@ def right_jacobian_float(xi: np.ndarray, inverse: bool = False) -> np.ndarray:
     [a]x [b]x = b a^T - (a . b) I (s = phi . rho, u = phi x rho, t2 = |phi|^2):
     Q(r, f) = P/2 + c1 (r f^T + f r^T - 2 s I - s F) + c2 (u f^T - f u^T + s F)
     - 2 c3 s (f f^T - t2 I), with P = [r]x, F = [f]x and se3's coefficients c1, c2, c3."""
-    x, y, z, wx, wy, wz = xi.tolist()
+    Dm, Q = _jacobian_blocks(xi.tolist(), inverse)
+    d0, d1, d2, d3, d4, d5, d6, d7, d8 = Dm
+    q0, q1, q2, q3, q4, q5, q6, q7, q8 = Q
+    return np.array(
+        [
+            d0, d1, d2, q0, q1, q2, d3, d4, d5, q3, q4, q5, d6, d7, d8, q6, q7, q8,
+            0.0, 0.0, 0.0, d0, d1, d2, 0.0, 0.0, 0.0, d3, d4, d5, 0.0, 0.0, 0.0, d6, d7, d8,
+        ]
+    ).reshape(6, 6)  # fmt: skip
+
+
+def _q_coeffs_float(t2: float) -> tuple[float, float, float]:
+    """:func:`q_coeffs` of a Python float, as Python floats (the same arithmetic)."""
+    t = math.sqrt(t2)
+    if t < _SERIES_T:
+        return so3.series_c(t2), _series_q2(t2), _series_q3(t2)
+    s, c = math.sin(t), math.cos(t)
+    return (
+        (t - s) / (t2 * t),
+        (t2 + 2.0 * c - 2.0) / (2.0 * t2 * t2),
+        (2.0 * t - 3.0 * s + t * c) / (2.0 * t2 * t2 * t),
+    )
+
+
+def _jacobian_blocks(xi: Sequence[float], inverse: bool) -> tuple[tuple, tuple]:
+    """The blocks ``(D, Q)`` (flat row-major 3x3 tuples) of :func:`right_jacobian_float`,
+    ``[[D, Q], [0, D]]``, of the tangent ``xi`` (6 floats)."""
+    x, y, z, wx, wy, wz = xi
     r = (-x, -y, -z)
     f = (-wx, -wy, -wz)
     t2 = f[0] * f[0] + f[1] * f[1] + f[2] * f[2]
-    c1, c2, c3 = (float(c) for c in q_coeffs(t2))
+    c1, c2, c3 = _q_coeffs_float(t2)
     sdot = f[0] * r[0] + f[1] * r[1] + f[2] * r[2]
     u = (f[1] * r[2] - f[2] * r[1], f[2] * r[0] - f[0] * r[2], f[0] * r[1] - f[1] * r[0])
     P = _hat_tuple(r)
@@ -373,15 +401,58 @@ def right_jacobian_float(xi: np.ndarray, inverse: bool = False) -> np.ndarray:
         _, a, b = so3.exp_coeffs_float(t2)
     Dm = tuple((1.0 if k in (0, 4, 8) else 0.0) + a * F[k] + b * FF[k] for k in range(9))
     if inverse:
-        Q = [-q for q in _matmul3_tuple(_matmul3_tuple(Dm, tuple(Q)), Dm)]
+        return Dm, tuple(-q for q in _matmul3_tuple(_matmul3_tuple(Dm, tuple(Q)), Dm))
+    return Dm, tuple(Q)
+
+
+def between_terms_float(
+    Ta: np.ndarray, Tb: np.ndarray, Z: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(r, Ja, Jb)`` of one between factor, homogeneous (4, 4) inputs, in scalar float
+    arithmetic: ``r = Log(Z^-1 T_a^-1 T_b)`` (6,), ``Jb = Jr^-1(r)`` and ``Ja = -Jr^-1(r)
+    Ad(T_ab^-1)`` (6, 6), right perturbations (the per-relation hot path of the store's
+    gate). With ``Jr^-1 = [[D, Q], [0, D]]``: ``Ja = -[[D R^T, Q R^T - D R^T [t]x],
+    [0, D R^T]]`` for ``T_ab = (R, t)``."""
+    (a0, a1, a2, ax), (a3, a4, a5, ay), (a6, a7, a8, az), _ = Ta.tolist()
+    (b0, b1, b2, bx), (b3, b4, b5, by), (b6, b7, b8, bz), _ = Tb.tolist()
+    (z0, z1, z2, zx), (z3, z4, z5, zy), (z6, z7, z8, zz), _ = Z.tolist()
+    # T_ab = T_a^-1 T_b: R = Ra^T Rb, t = Ra^T (tb - ta)
+    R = _matmul3_tuple((a0, a3, a6, a1, a4, a7, a2, a5, a8), (b0, b1, b2, b3, b4, b5, b6, b7, b8))
+    dx, dy, dz = bx - ax, by - ay, bz - az
+    t = (a0 * dx + a3 * dy + a6 * dz, a1 * dx + a4 * dy + a7 * dz, a2 * dx + a5 * dy + a8 * dz)
+    # E = Z^-1 T_ab: Rz^T R, Rz^T (t - tz)
+    E = _matmul3_tuple((z0, z3, z6, z1, z4, z7, z2, z5, z8), R)
+    ex, ey, ez = t[0] - zx, t[1] - zy, t[2] - zz
+    te = (z0 * ex + z3 * ey + z6 * ez, z1 * ex + z4 * ey + z7 * ez, z2 * ex + z5 * ey + z8 * ez)
+    phi = so3.log_float(E)
+    Dl = so3.log_coeff_float(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
+    pt = _cross3(phi, te)
+    ppt = _cross3(phi, pt)
+    rho = [te[i] - 0.5 * pt[i] + Dl * ppt[i] for i in range(3)]
+    Dm, Q = _jacobian_blocks((*rho, *phi), True)
+    Rt = (R[0], R[3], R[6], R[1], R[4], R[7], R[2], R[5], R[8])
+    DR = _matmul3_tuple(Dm, Rt)
+    QR = _matmul3_tuple(Q, Rt)
+    DRt = _matmul3_tuple(DR, _hat_tuple(t))
+    u = [DRt[k] - QR[k] for k in range(9)]  # -(Q R^T - D R^T [t]x)
+    v = [-x for x in DR]
     d0, d1, d2, d3, d4, d5, d6, d7, d8 = Dm
     q0, q1, q2, q3, q4, q5, q6, q7, q8 = Q
-    return np.array(
+    Jb = np.array(
         [
             d0, d1, d2, q0, q1, q2, d3, d4, d5, q3, q4, q5, d6, d7, d8, q6, q7, q8,
             0.0, 0.0, 0.0, d0, d1, d2, 0.0, 0.0, 0.0, d3, d4, d5, 0.0, 0.0, 0.0, d6, d7, d8,
         ]
     ).reshape(6, 6)  # fmt: skip
+    Ja = np.array(
+        [
+            v[0], v[1], v[2], u[0], u[1], u[2], v[3], v[4], v[5], u[3], u[4], u[5],
+            v[6], v[7], v[8], u[6], u[7], u[8],
+            0.0, 0.0, 0.0, v[0], v[1], v[2], 0.0, 0.0, 0.0, v[3], v[4], v[5],
+            0.0, 0.0, 0.0, v[6], v[7], v[8],
+        ]
+    ).reshape(6, 6)  # fmt: skip
+    return np.array([*rho, *phi]), Ja, Jb
 
 
 def to_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -194,14 +194,19 @@ def log(R: np.ndarray) -> np.ndarray:
 
 def log_one(R: np.ndarray) -> np.ndarray:
     """Scalar-code version of :func:`log` for one (3, 3) matrix (same algorithm)."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    return np.array(log_float(R.ravel().tolist()))
+
+
+def log_float(R: tuple[float, ...] | list[float]) -> tuple[float, float, float]:
+    """:func:`log_one` of a rotation given by its 9 entries (row-major), as Python floats."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
     ax, ay, az = 0.5 * (r21 - r12), 0.5 * (r02 - r20), 0.5 * (r10 - r01)
     s = math.sqrt(ax * ax + ay * ay + az * az)
     c = 0.5 * (r00 + r11 + r22 - 1.0)
     t = math.atan2(s, c)
     if c >= -0.9:
         ratio = 1.0 + s * s / 6.0 if s < 1e-6 else t / s
-        return np.array([ax * ratio, ay * ratio, az * ratio])
+        return (ax * ratio, ay * ratio, az * ratio)
     # near pi: axis from the symmetric part (1 - cos t) n n^T
     d = (r00 - c, r11 - c, r22 - c)
     k = max(range(3), key=d.__getitem__)
@@ -213,7 +218,7 @@ def log_one(R: np.ndarray) -> np.ndarray:
     nx, ny, nz = S[k]
     norm = math.sqrt(nx * nx + ny * ny + nz * nz)
     f = (-t if nx * ax + ny * ay + nz * az < 0.0 else t) / norm
-    return np.array([nx * f, ny * f, nz * f])
+    return (nx * f, ny * f, nz * f)
 
 
 def right_jacobian(w: np.ndarray) -> np.ndarray:

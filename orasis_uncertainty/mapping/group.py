@@ -216,13 +216,9 @@ class Group:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(r, Ja, Jb) of one between factor: ``r = Log(Z^-1 T_a^-1 T_b)``, ``Ja = dr/d
         delta_a = -Jr^-1(r) Ad(T_ab^-1)``, ``Jb = dr/d delta_b = Jr^-1(r)`` (right
-        perturbations; unwhitened). 2D in scalar float arithmetic."""
+        perturbations; unwhitened). In scalar float arithmetic."""
         if self.dim == 3:
-            Tab = self.inv1(Ta) @ Tb
-            r = self.log1(self.inv1(Z) @ Tab)
-            Jb = self.jr_inv1(r)
-            Rab, tab = Tab[:3, :3], Tab[:3, 3]
-            return r, -(Jb @ se3.inverse_adjoint(Rab, tab)), Jb
+            return se3.between_terms_float(Ta, Tb, Z)
         (ca, _, xa), (sa, _, ya), _ = Ta.tolist()
         (cb, _, xb), (sb, _, yb), _ = Tb.tolist()
         (cz, _, xz), (sz, _, yz), _ = Z.tolist()
