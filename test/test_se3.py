@@ -317,3 +317,18 @@ def test_inverse_adjoint_equals_adjoint_of_inverse():
     for i in (0, 5):
         assert_close(b[i].inverse_adjoint(), ref[i], atol=1e-13)
         assert_close(b[i].inverse_adjoint() @ b[i].adjoint(), np.eye(6), atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-3, 0.1, 1.0, 3.0])
+def test_inverse_right_jacobian_stacked_equals_the_block_form(scale):
+    # the pose graph's expanded form against Jl(-xi)^-1 by blocks, rotations below pi
+    rng = np.random.default_rng(6)
+    xi = rng.normal(0.0, scale, (300, 6))
+    if scale == 0.0:
+        xi[:, :3] = rng.normal(size=(300, 3))
+    xi = xi[np.linalg.norm(xi[:, 3:], axis=1) < 3.1]
+    got = se3.inverse_right_jacobian_stacked(xi)
+    np.testing.assert_allclose(got, se3.inverse_right_jacobian(xi), rtol=0, atol=1e-13)
+    # and it inverts the right Jacobian
+    eye = np.broadcast_to(np.eye(6), got.shape)
+    np.testing.assert_allclose(got @ se3.right_jacobian(xi), eye, rtol=0, atol=1e-11)

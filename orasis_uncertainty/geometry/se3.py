@@ -57,6 +57,7 @@ __all__ = [
     "inverse_adjoint",
     "inverse_left_jacobian",
     "inverse_right_jacobian",
+    "inverse_right_jacobian_stacked",
     "left_jacobian",
     "log",
     "right_jacobian",
@@ -320,6 +321,39 @@ def inverse_right_jacobian(xi: np.ndarray) -> np.ndarray:
     """``Jr(xi)^-1 = Jl(-xi)^-1`` (valid for ``|phi| < 2 pi``)."""
     xi = np.asarray(xi, dtype=np.float64)
     return inverse_left_jacobian(-xi)
+
+
+def inverse_right_jacobian_stacked(xi: np.ndarray) -> np.ndarray:
+    """:func:`inverse_right_jacobian` of tangents (k, 6), from the expanded Q of
+    :func:`right_jacobian_float` (element-wise on the stack, two stacked 3x3 products: the
+    pose graph's per-factor linearization). ``Jr^-1 = [[D, -D Q D], [0, D]]`` with
+    ``D = Jl(-phi)^-1`` and ``Q = Q(-rho, -phi)``."""
+    xi = np.asarray(xi, dtype=np.float64)
+    r, f = -xi[:, :3], -xi[:, 3:]
+    t2 = np.einsum("ki,ki->k", f, f)
+    c1, c2, c3 = q_coeffs(t2)
+    sdot = np.einsum("ki,ki->k", f, r)
+    u = _cross(f, r)
+    e = (slice(None), None, None)
+    rf = r[:, :, None] * f[:, None, :]
+    uf = u[:, :, None] * f[:, None, :]
+    ff = f[:, :, None] * f[:, None, :]
+    F = so3.hat(f)
+    Q = 0.5 * so3.hat(r)
+    Q += ((c2 - c1) * sdot)[e] * F
+    Q += c1[e] * (rf + np.swapaxes(rf, 1, 2))
+    Q += c2[e] * (uf - np.swapaxes(uf, 1, 2))
+    Q += (-2.0 * c3 * sdot)[e] * ff
+    Q += ((-2.0 * c1 + 2.0 * c3 * t2) * sdot)[e] * _EYE3
+    b = so3.log_coeff(t2, np.sqrt(t2))[e]
+    D = b * ff
+    D -= 0.5 * F
+    D += _EYE3 - b * t2[e] * _EYE3
+    out = np.zeros((len(xi), 6, 6))
+    out[:, :3, :3] = D
+    out[:, 3:, 3:] = D
+    out[:, :3, 3:] = -(D @ Q @ D)
+    return out
 
 
 def _hat_tuple(v: tuple) -> tuple:

@@ -97,7 +97,7 @@ _HALF_3I = 1.5 * np.eye(3)
 def _inv_jr(r: np.ndarray) -> np.ndarray:
     if r.shape[-1] == 3:
         return se2.inverse_right_jacobian(r)
-    return se3.inverse_right_jacobian(r)
+    return se3.inverse_right_jacobian_stacked(r)
 
 
 def _inv_adjoint(T: np.ndarray) -> np.ndarray:
