@@ -332,3 +332,15 @@ def test_inverse_right_jacobian_stacked_equals_the_block_form(scale):
     # and it inverts the right Jacobian
     eye = np.broadcast_to(np.eye(6), got.shape)
     np.testing.assert_allclose(got @ se3.right_jacobian(xi), eye, rtol=0, atol=1e-11)
+
+
+def test_inverse_adjoint_float_equals_the_stacked_form():
+    rng = np.random.default_rng(9)
+    for _ in range(20):
+        M = se3.to_matrix(*se3.exp(rng.normal(0.0, 2.0, 6)))
+        np.testing.assert_allclose(
+            se3.inverse_adjoint_float(M), se3.inverse_adjoint(M[:3, :3], M[:3, 3]), atol=1e-14
+        )
+        np.testing.assert_allclose(
+            se3.inverse_adjoint_float(M) @ se3.adjoint(M[:3, :3], M[:3, 3]), np.eye(6), atol=1e-12
+        )

@@ -235,3 +235,28 @@ def test_chord_steps_reach_the_optimum_and_marginals_of_a_factorization_per_step
         np.testing.assert_allclose(
             graph.covariance_block(a, b), plain.covariance_block(a, b), atol=1e-9
         )
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_solve_ends_within_tolerance_of_the_optimum(dim):
+    # the stopping rule (the last step, or the contraction's geometric bound on what is
+    # left) against the optimum solved far tighter, for loose and tight tolerances
+    _store, graph, _names = _random_problem(dim, seed=6, poses=30)
+    T0 = graph.T.copy()
+    T0[1:, :dim, dim] += np.random.default_rng(3).normal(size=(len(T0) - 1, dim)) * 0.3
+    ref = SparseGraph(T0, graph.point, graph.blocks, anchor=0)
+    assert ref.solve(tolerance=1e-14, max_iterations=200).converged
+    for tol in (1e-3, 1e-5, 1e-7, 1e-9):
+        g = SparseGraph(T0, graph.point, graph.blocks, anchor=0)
+        assert g.solve(tolerance=tol).converged
+        assert np.abs(g.T - ref.T).max() < tol
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_gradient_without_the_information_matrix_equals_the_linear_systems(dim):
+    _store, graph, _names = _random_problem(dim, seed=12)
+    graph.T[1:, :dim, dim] += np.random.default_rng(5).normal(size=(len(graph.T) - 1, dim)) * 0.1
+    _H, grad, cost = graph.linear_system()
+    got, got_cost = graph.gradient()
+    np.testing.assert_allclose(got, grad, rtol=0, atol=1e-12 * np.abs(grad).max())
+    assert got_cost == pytest.approx(cost, rel=1e-14)

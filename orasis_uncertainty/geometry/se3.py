@@ -55,6 +55,7 @@ __all__ = [
     "hat",
     "inverse",
     "inverse_adjoint",
+    "inverse_adjoint_float",
     "inverse_left_jacobian",
     "inverse_right_jacobian",
     "inverse_right_jacobian_stacked",
@@ -437,6 +438,20 @@ def _jacobian_blocks(xi: Sequence[float], inverse: bool) -> tuple[tuple, tuple]:
     if inverse:
         return Dm, tuple(-q for q in _matmul3_tuple(_matmul3_tuple(Dm, tuple(Q)), Dm))
     return Dm, tuple(Q)
+
+
+def inverse_adjoint_float(M: np.ndarray) -> np.ndarray:
+    """:func:`inverse_adjoint` of one homogeneous matrix (4, 4), in scalar float code:
+    ``[[R^T, -R^T [t]x], [0, R^T]]`` (6, 6)."""
+    (r0, r1, r2, tx), (r3, r4, r5, ty), (r6, r7, r8, tz), _ = M.tolist()
+    Rt = (r0, r3, r6, r1, r4, r7, r2, r5, r8)
+    u0, u1, u2, u3, u4, u5, u6, u7, u8 = _matmul3_tuple(Rt, _hat_tuple((tx, ty, tz)))
+    return np.array(
+        [
+            r0, r3, r6, -u0, -u1, -u2, r1, r4, r7, -u3, -u4, -u5, r2, r5, r8, -u6, -u7, -u8,
+            0.0, 0.0, 0.0, r0, r3, r6, 0.0, 0.0, 0.0, r1, r4, r7, 0.0, 0.0, 0.0, r2, r5, r8,
+        ]
+    ).reshape(6, 6)  # fmt: skip
 
 
 def between_terms_float(

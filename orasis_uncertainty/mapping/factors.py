@@ -111,11 +111,17 @@ def between_terms(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Residual ``Log(Z^-1 T_a^-1 T_b)`` (k, D) and its Jacobians (k, D, D) in delta_a and
     delta_b (right perturbations). ``Zinv`` is the stack of ``Z^-1``."""
+    r, Jinv, Adinv = _between_parts(Ta, Tb, Zinv)
+    return r, -Jinv @ Adinv, Jinv
+
+
+def _between_parts(
+    Ta: np.ndarray, Tb: np.ndarray, Zinv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(r, Jr^-1(r), Ad(T_ab^-1))`` of stacked between factors (``J_a = -Jr^-1 Ad``)."""
     Tab = _inverse(Ta) @ Tb
     r = log_error(Zinv @ Tab)
-    Jinv = _inv_jr(r)
-    Ja = -Jinv @ _inv_adjoint(Tab)
-    return r, Ja, Jinv
+    return r, _inv_jr(r), _inv_adjoint(Tab)
 
 
 def point_terms(
@@ -181,6 +187,23 @@ class FactorBlock:
             r, Ja, Jb = between_terms(T[self.ia], T[self.ib], self.Zinv)
         W = self.W
         return np.einsum("kij,kj->ki", W, r), W @ Ja, W @ Jb
+
+    def gradient_terms(
+        self, T: np.ndarray, P: np.ndarray, point: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(y, J_a^T y, J_b^T y)``: the whitened residuals (k, r) and each factor's
+        gradient in its two variables ((k, D); a point block's b (k, d)), as
+        :meth:`linearize` gives them; a between block without forming ``W J``:
+        ``J_b^T y = Jr^-T W^T y``, ``J_a^T y = -Ad(T_ab^-1)^T J_b^T y``."""
+        if self.kind == "point":
+            y, A, B = self.linearize(T, P, point)
+            return y, np.einsum("kji,kj->ki", A, y), np.einsum("kji,kj->ki", B, y)
+        assert self.Zinv is not None
+        r, Jinv, Adinv = _between_parts(T[self.ia], T[self.ib], self.Zinv)
+        W = self.W
+        y = np.einsum("kij,kj->ki", W, r)
+        gb = np.einsum("kji,kj->ki", Jinv, np.einsum("kji,kj->ki", W, y))
+        return y, -np.einsum("kji,kj->ki", Adinv, gb), gb
 
 
 def range_bias_terms(

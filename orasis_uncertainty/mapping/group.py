@@ -202,9 +202,9 @@ class Group:
         return np.array([c, -s, y, s, c, -x, 0.0, 0.0, 1.0]).reshape(3, 3)
 
     def inverse_adjoint1(self, M: np.ndarray) -> np.ndarray:
-        """``Ad(M^-1)`` of one homogeneous matrix."""
+        """``Ad(M^-1)`` of one homogeneous matrix (scalar float code)."""
         if self.dim == 3:
-            return se3.inverse_adjoint(M[:3, :3], M[:3, 3])
+            return se3.inverse_adjoint_float(M)
         (c, _, x), (s, _, y), _ = M.tolist()
         # M^-1 = (R^T, -R^T t): Ad = [[c, s, py], [-s, c, -px]], p = -R^T t
         px = -(c * x + s * y)

@@ -457,9 +457,14 @@ class SparseGraph:
             self.params = self.params + step[self.param_offset :]
 
     def solve(self, max_iterations: int = 100, tolerance: float = 1e-11) -> SolveReport:
-        """Gauss-Newton until the largest step component is below ``tolerance`` (m, rad) or
-        ``max_iterations``; keeps a factorization for the covariances. ValueError if the
-        information matrix is singular.
+        """Gauss-Newton until the means are within ``tolerance`` (m, rad, largest component)
+        of the optimum, or ``max_iterations``; keeps a factorization for the covariances.
+        ValueError if the information matrix is singular.
+
+        Within tolerance: the last step is below it, or the iteration contracts (rate
+        ``q < 0.5``, the larger of the last two ratios of successive steps) and the geometric
+        bound on what is left after the last step, ``|s| q / (1 - q)``, is below it (which
+        saves the last, smallest step where the contraction is fast).
 
         Once a step is below ``CHORD_BELOW`` (the iterate then changes H by that little), the
         next steps reuse the last factorization with the gradient at the current means (chord
@@ -472,6 +477,8 @@ class SparseGraph:
         self._pairs.clear()
         it, converged, cost = 0, False, 0.0
         last = math.inf  # the largest component of the previous step
+        previous = math.inf  # the same, kept through a factorization
+        ratio = math.inf  # the previous step's size over the one before it
         chord = False  # the last step reused an older factorization
         formed = 0
         while it < max_iterations:
@@ -493,11 +500,14 @@ class SparseGraph:
             step = -self._solve_with(fac, grad)
             self._retract(step)
             size = float(np.max(np.abs(step)))
-            if size < tolerance:
+            rate = max(size / previous, ratio)  # (inf until two ratios are known)
+            if size < tolerance or (rate < 0.5 and size * rate < tolerance * (1.0 - rate)):
                 converged = True
                 break
+            ratio = size / previous if previous < math.inf else math.inf
             # a chord step that does not halve the previous one: factorize again
             last = math.inf if chord and size > 0.5 * last else size
+            previous = size
         if chord:
             self.factorize()  # at the final means
             formed += 1
@@ -513,12 +523,12 @@ class SparseGraph:
         cost = 0.0
         live = self.dims > 0
         for blk in self.blocks:
-            y, A, B = blk.linearize(self.T, self.T[:, : self.d, self.d], self.point)
+            y, ga, gb = blk.gradient_terms(self.T, self.T[:, : self.d, self.d], self.point)
             cost += 0.5 * float(np.einsum("ki,ki->", y, y))
-            for J, nodes in ((A, blk.ia), (B, blk.ib)):
+            for g, nodes in ((ga, blk.ia), (gb, blk.ib)):
                 m = live[nodes]
-                gidx.append((self.offset[nodes[m]][:, None] + np.arange(J.shape[2])).ravel())
-                gval.append(np.einsum("kji,kj->ki", J[m], y[m]).ravel())
+                gidx.append((self.offset[nodes[m]][:, None] + np.arange(g.shape[1])).ravel())
+                gval.append(g[m].ravel())
         for pr in self.priors:
             y, J = pr.linearize(self.T)
             cost += 0.5 * float(y @ y)
