@@ -15,7 +15,7 @@ import numpy as np
 
 from orasis_uncertainty.geometry import se2
 from orasis_uncertainty.mapping.component import StochasticMap
-from orasis_uncertainty.mapping.dense_linalg import inv_small, thin_product
+from orasis_uncertainty.mapping.dense_linalg import inv_small, subtract_low_rank
 from orasis_uncertainty.mapping.graph_factors import Factor, residuals
 
 __all__ = ["FilterUpdates", "index_pair"]
@@ -150,8 +150,8 @@ class FilterUpdates(StochasticMap):
         PH = Pcols @ H.T  # (m, k)
         K = PH @ Sinv
         full_delta = K @ v
-        P -= thin_product(K, PH.T)
         n = self.size
+        subtract_low_rank(self.P, n * D, K, PH)  # P -= K PH^T, in place
         self.T[:n] = g.retract(self.T[:n], full_delta.reshape(n, D))
         self.T[self.anchor] = np.eye(g.n)
         self._count_update(n)
@@ -223,8 +223,8 @@ class FilterUpdates(StochasticMap):
         PH = Pcols @ Hn.T  # (m, k)
         K = PH @ Sn
         full_delta = K @ np.array(v)
-        P -= thin_product(K, PH.T)
         n = self.size
+        subtract_low_rank(self.P, 3 * n, K, PH)  # P -= K PH^T, in place
         g = self.g
         g.retract_inplace(self.T[:n], full_delta.reshape(n, 3))
         self.T[self.anchor] = _EYE3
