@@ -14,7 +14,9 @@ readings a second each among 200 landmarks, robot-robot readings once a second w
    nodes actually sent in part 3.
 3. **Over DDS** (loopback, the domain of ``ROS_DOMAIN_ID`` or ``--domain``; every ROS process
    a child of its own): ``--nodes K`` fleet nodes (robots 1..K, ``ros.fleet_node.FleetNode``,
-   each in its own process with a SingleThreadedExecutor, or ``--executor events``), fed in
+   each in its own process with a SingleThreadedExecutor, or ``--executor events``; its
+   estimator in a child process of its own, ``--estimator process``, the node's default, or on
+   a worker thread, ``--estimator thread``), fed in
    real time by a feeder process: robots 1..K's inputs on their ``odometry`` /
    ``observations`` topics, and the other robots' batches on the fleet topic, pre-encoded as
    their nodes would send them (one per ``--batch-period``). The peer: the plain rclpy relay
@@ -24,8 +26,8 @@ readings a second each among 200 landmarks, robot-robot readings once a second w
 Latency (of a node, per measurement it receives from the fleet topic), from the ``publish``
 of its batch (by the feeder or by another robot's node), wall time to two ends:
 
-- **taken**: the end of the node's fleet-topic callback (the batch decoded, checked at the
-  wire level and queued for the estimator's worker thread; with ``--inline``, the node's
+- **taken**: the end of the node's fleet-topic callback (the batch's header read and the
+  batch queued for the estimator's process or worker thread; with ``--inline``, the node's
   ``estimator_thread`` false, this callback also gives the batch to the estimator, and taken
   is applied). It contains the DDS transport and any wait behind the node's other callbacks;
 - **applied**: the end of the estimator's work on the batch (``FleetEstimator.add`` returned
@@ -40,7 +42,8 @@ The relay's latency (publish to taken) is the same interval to the end of its ca
 every process of the machine).
 
 Run: ``python bench/bench_fleet_scale.py [--seconds 60] [--seed 1] [--nodes 1]
-[--solve-period 10] [--inline] [--executor single_threaded|events] [--skip-dds] [--json PATH]``
+[--solve-period 10] [--estimator process|thread] [--inline] [--executor single_threaded|events]
+[--skip-dds] [--json PATH]``
 (``--executor events``: the nodes on rclpy's EventsExecutor, as the estimator node runs).
 Long parts print progress lines.
 """
@@ -196,6 +199,7 @@ def _fleet_parameters(scene: FleetScene, robot: int, args: argparse.Namespace) -
         # number its own measurements at once: the fleet's ids start at 0 in this run
         "join_wait": 0.2,
         "estimator_thread": not args.inline,
+        "estimator_process": args.estimator == "process" and not args.inline,
     }
     return [Parameter(k, value=v) for k, v in values.items()]
 
@@ -235,23 +239,19 @@ def child_node(args: argparse.Namespace) -> int:
                 t1 = time.monotonic()
                 callbacks.setdefault(name, []).append((t1 - t0) * 1e3)
                 if t1 - t0 > 0.02:
-                    slow.append((name, t0, (t1 - t0) * 1e3, self._est.solves))
+                    solves = int(self.diagnostics_values()["solves"])
+                    slow.append((name, t0, (t1 - t0) * 1e3, solves))
                 if name == "on_batch":
                     received.append((*_batch_key(bytes(cb_args[0].data[:13])), t1))
 
             return run
-
-        def _ingest(self, sender: int, measurements: Any) -> None:
-            super()._ingest(sender, measurements)
-            if measurements:
-                seq0 = int(measurements[0].seq)
-                applied.append((int(sender), seq0, len(measurements), time.monotonic()))
 
     scene = _scene(args)
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     stop: list[int] = []
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
     node = TimedFleetNode(
+        record_applied=True,
         namespace=f"/robot{args.robot}",
         parameter_overrides=_fleet_parameters(scene, args.robot, args),
     )
@@ -264,6 +264,8 @@ def child_node(args: argparse.Namespace) -> int:
         while not stop:
             executor.spin_once(timeout_sec=0.1)
     cpu = time.process_time() - cpu0
+    applied = node.applied_times()
+    child_cpu = _child_cpu(node)
     out = {
         "robot": args.robot,
         "received": received,
@@ -276,11 +278,22 @@ def child_node(args: argparse.Namespace) -> int:
         "counts": {k: v for k, v in node.fleet.counts().items() if k != "keyframes"},
         "landmarks": len(node.fleet.landmarks),
         "cpu_s": cpu,
+        "child_cpu_s": child_cpu,
     }
     Path(args.out).write_text(json.dumps(out))
     node.destroy_node()
     rclpy.try_shutdown()
     return 0
+
+
+def _child_cpu(node: Any) -> float:
+    """CPU time [s] of the node's estimator process so far (0 without one; Linux /proc)."""
+    proc = getattr(node, "_backend", None)
+    pid = getattr(getattr(proc, "process", None), "pid", None)
+    if pid is None:
+        return 0.0
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def child_relay(args: argparse.Namespace) -> int:
@@ -405,6 +418,7 @@ def _child_argv(kind: str, args: argparse.Namespace, out: Path, **extra: Any) ->
     argv += ["--seconds", str(args.seconds), "--seed", str(args.seed)]
     argv += ["--nodes", str(args.nodes), "--batch-period", str(args.batch_period)]
     argv += ["--solve-period", str(args.solve_period), "--executor", args.executor]
+    argv += ["--estimator", args.estimator]
     if args.inline:
         argv.append("--inline")
     for k, v in extra.items():
@@ -511,6 +525,11 @@ def _print_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
         print("| " + " | ".join(str(c) for c in row) + " |")
 
 
+def _cpu(log: dict[str, Any]) -> str:
+    child = log.get("child_cpu_s", 0.0)
+    return f"{log['cpu_s']:.1f}" + (f" + {child:.1f}" if child else "")
+
+
 def _ms(x: float) -> str:
     return f"{x:.2f}" if x < 100 else f"{x:.0f}"
 
@@ -531,6 +550,12 @@ def main(argv: Sequence[str] | None = None) -> int:  # noqa: PLR0915 (one table 
         choices=("events", "single_threaded"),
         default="single_threaded",
         help="the fleet nodes' executor (default single_threaded, the fleet node's own)",
+    )
+    parser.add_argument(
+        "--estimator",
+        choices=("process", "thread"),
+        default="process",
+        help="where the nodes' estimator runs (estimator_process true / false; default process)",
     )
     parser.add_argument("--skip-dds", action="store_true", help="parts 1 and 2 only")
     parser.add_argument("--json", default=None, help="write every figure to this file")
@@ -589,7 +614,13 @@ def main(argv: Sequence[str] | None = None) -> int:  # noqa: PLR0915 (one table 
 
     domain = args.domain if args.domain is not None else int(os.environ.get("ROS_DOMAIN_ID", 0))
     env = node_env(domain)
-    mode = "inline" if args.inline else "on a worker thread"
+    mode = (
+        "inline"
+        if args.inline
+        else "in a child process"
+        if args.estimator == "process"
+        else "on a worker thread"
+    )
     print(f"\n3. over DDS, domain {domain}: the relay, then {args.nodes} fleet node(s) (the "
           f"estimator {mode}), each {args.seconds:.0f} s in real time; latency to the "
           f"batch taken by the node (and applied by its estimator)")  # fmt: skip
@@ -605,7 +636,8 @@ def main(argv: Sequence[str] | None = None) -> int:  # noqa: PLR0915 (one table 
         x = lat["latency"]
         cb = max(lat["callbacks"].values(), key=lambda s: s["max"]) if lat["callbacks"] else {}
         rows.append([
-            f"fleet node, robot {lat['robot']}", f"{log['cpu_s']:.1f}", x["n"], _ms(x["p50"]),
+            f"fleet node, robot {lat['robot']}",
+            _cpu(log), x["n"], _ms(x["p50"]),
             _ms(x["p99"]), _ms(x["max"]), _ms(x["p99"] - relay["p99"]),
             f"{x['p99'] / relay['p99']:.1f}", _ms(cb.get("max", float("nan"))),
         ])  # fmt: skip
@@ -614,7 +646,8 @@ def main(argv: Sequence[str] | None = None) -> int:  # noqa: PLR0915 (one table 
             rows.append([f"  robot {lat['robot']}: applied", "", a["n"], _ms(a["p50"]),
                          _ms(a["p99"]), _ms(a["max"]), "", "", ""])  # fmt: skip
     _print_table(
-        ["receiver", "CPU s", "measurements", "p50 ms", "p99 ms", "max ms", "p99 added ms",
+        ["receiver", "CPU s (+ estimator process)", "measurements", "p50 ms", "p99 ms",
+         "max ms", "p99 added ms",
          "p99 ratio", "longest callback ms"],
         rows,
     )  # fmt: skip

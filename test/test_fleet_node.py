@@ -276,16 +276,18 @@ def _batch_msg(data: bytes):
     return msg
 
 
-def test_duplicated_and_reinterleaved_batches_give_the_same_map(ros):
+@pytest.mark.parametrize("estimator_process", [True, False], ids=["process", "thread"])
+def test_duplicated_and_reinterleaved_batches_give_the_same_map(ros, estimator_process):
     """Robots 2 and 3 are played from the test, every batch sent twice and the whole stream
     once more in other batch boundaries, all of these batches in a random order (seed 5:
     robots interleaved, each robot's batches out of its order): robot 1's node has the
-    offline map at every solve and counts the duplicates."""
+    offline map at every solve and counts the duplicates; with its estimator in a child
+    process and on a worker thread."""
     streams = {r: _own_stream(r) for r in ROBOTS}
     offline = _offline_solves(streams)
     stamps = _reachable(offline, streams)
     beacons = _Beacons(ros)
-    node = _node(ros, 1)
+    node = _node(ros, 1, estimator_process=estimator_process)
     pub = _probe_publisher(ros)
     rng = np.random.default_rng(5)
     queues = {}

@@ -264,7 +264,8 @@ def test_the_short_switch_interval_lasts_while_a_worker_runs(ros):
     from orasis_uncertainty.ros.fleet_node import WORKER_SWITCH_INTERVAL
 
     before = sys.getswitchinterval()
-    first, second = _node(ros, 1, spin=False), _node(ros, 2, spin=False)
+    threaded = {"estimator_process": False}  # the worker thread of the node's own process
+    first, second = _node(ros, 1, spin=False, **threaded), _node(ros, 2, spin=False, **threaded)
     try:
         assert sys.getswitchinterval() <= WORKER_SWITCH_INTERVAL
         first.destroy_node()

@@ -27,13 +27,17 @@ FleetEstimator`'s (docs/fleet.md):
   from the log ``rebuild_delay`` s after the last late arrival;
 - keeps its measurement log in ``log_file`` (if set): loaded at start (a bad file: exit code
   2, the file untouched), saved on shutdown and by the ``~/save`` service (std_srvs/Trigger);
-- with ``estimator_thread`` (the default), gives every estimator call (adding, applying, the
-  periodic solves, rebuilds, sync requests and answers, announcements, beacons) to one worker
-  thread, in the order the callbacks queue it, the fleet topic's batches decoded there too:
-  the executor thread only parses its own inputs, reads a batch's header (its own batches
-  skipped), queues, and publishes batches and /diagnostics (from a snapshot the worker
-  refreshes after each job), so a solve does not hold up the fleet topic; the map is the
-  same, a function of the measurements only;
+- with ``estimator_process`` (the default), runs its estimator
+  (:class:`~orasis_uncertainty.estimation.fleet_engine.FleetEngine`: adding, applying, the
+  periodic solves, rebuilds, sync, announcements, the decoding of batches) in a child process
+  (spawn), fed over a pipe in the order the callbacks queue: the executor's process only
+  parses its own inputs, reads a batch's header (its own batches skipped), forwards, and
+  publishes what the child hands back (batches, sync messages, beacons, /diagnostics from the
+  child's snapshot), so it never waits for the estimator's interpreter. The child ignores
+  SIGINT and SIGTERM (the node saves through it, then stops it) and ends when its pipe closes
+  (the node gone); if it ends on its own, the node logs it and exits with code 3. Without it,
+  ``estimator_thread`` (true) runs the same engine on a worker thread, false in the callbacks;
+  the map is the same in every mode, a function of the measurements only;
 - publishes (reliable) ``beacons`` (nav_msgs/Odometry per landmark, in ``world``, the map of
   each periodic solve, stamped with its stamp) and ``/diagnostics`` every
   ``diagnostics_period``.
@@ -41,13 +45,17 @@ FleetEstimator`'s (docs/fleet.md):
 
 from __future__ import annotations
 
-import dataclasses
-import os
+import atexit
+import contextlib
+import itertools
+import multiprocessing
 import queue
+import signal
 import struct
 import sys
 import threading
 import time
+import weakref
 from collections import Counter
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -67,27 +75,23 @@ from orasis_uncertainty.estimation.fleet import (
     WORLD_FRAME,
     FleetConfig,
     FleetEstimator,
-    FleetInputError,
-    FleetLogFull,
     LandmarkReading,
     Measurement,
     Odometry,
     RobotReading,
 )
-from orasis_uncertainty.estimation.fleet_log import load_fleet_log, save_fleet_log
-from orasis_uncertainty.estimation.fleet_outbox import FleetOutbox
-from orasis_uncertainty.estimation.fleet_sync import SyncPlanner, announcement
+from orasis_uncertainty.estimation.fleet_engine import (
+    HOUSEKEEPING_PERIOD,
+    EngineSettings,
+    FleetEngine,
+    batch_scheduling,
+    serve,
+)
 from orasis_uncertainty.estimation.fleet_wire import (
     HEADER_SIZE,
     MAGIC,
     WIRE_VERSION,
-    SyncMessage,
-    WireFormatError,
-    canonical,
-    decode_batch,
-    decode_sync,
-    encode_batch,
-    encode_sync,
+    encode_records,
 )
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.models.reading_model import RangeBearingModel
@@ -104,9 +108,25 @@ from orasis_uncertainty.ros.stop_signals import (
 )
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
-__all__ = ["NODE_NAME", "PARAMETERS", "FleetNode", "fleet_qos", "main", "sync_qos"]
+__all__ = [
+    "ESTIMATOR_DIED",
+    "NODE_NAME",
+    "PARAMETERS",
+    "EstimatorGone",
+    "FleetNode",
+    "fleet_qos",
+    "main",
+    "sync_qos",
+]
 
 NODE_NAME = "fleet"
+
+#: the exit code of a node whose estimator process ended on its own (the log file keeps its
+#: last save; the node is restarted from it by whoever runs it)
+ESTIMATOR_DIED = 3
+
+#: the longest wait [s] for the estimator process to start and load the log file
+PROCESS_START_TIMEOUT = 300.0
 
 #: the GIL switch interval [s] with the worker thread: the executor thread waits at most about
 #: this long for the interpreter while the worker computes (Python's default is 5 ms;
@@ -189,9 +209,15 @@ PARAMETERS: tuple[tuple[str, Any, str], ...] = (
     ("diagnostics_period", 1.0, "wall time between /diagnostics messages [s]"),
     ("log_throttle_period", 5.0, "at most one refusal log line per reason per period [s]"),
     (
+        "estimator_process",
+        True,
+        "run the estimator (decoding, adding, solves, rebuilds, sync) in a child process, so "
+        "the executor never waits for its interpreter; false: see estimator_thread",
+    ),
+    (
         "estimator_thread",
         True,
-        "run the estimator (adding, solves, rebuilds, sync) on a worker thread; false: in the "
+        "without estimator_process: run the estimator on a worker thread; false: in the "
         "executor's callbacks",
     ),
 )
@@ -255,10 +281,320 @@ class _LockedEstimator:
         return call
 
 
-class FleetNode(Node):
-    """Translates one robot's topics and the fleet topic into FleetEstimator calls."""
+class EstimatorGone(RuntimeError):
+    """The estimator's process ended (or was stopped): nothing more can be asked of it."""
 
-    def __init__(self, **kwargs: Any) -> None:
+
+class _LocalBackend:
+    """The engine in this process: in the callbacks (``threaded`` false) or on one worker
+    thread that runs the queued operations in order, each under the estimator lock."""
+
+    def __init__(
+        self, engine: FleetEngine, on_values: Callable[[dict[str, Any]], None], threaded: bool,
+        on_error: Callable[[Exception], None],
+    ) -> None:  # fmt: skip
+        self.engine = engine
+        self._on_values = on_values
+        self._on_error = on_error
+        self.lock = threading.RLock()
+        self.fleet: Any = _LockedEstimator(engine.est, self.lock)
+        self._jobs: queue.SimpleQueue[Callable[[], None] | None] = queue.SimpleQueue()
+        self._worker: threading.Thread | None = None
+        on_values(engine.values())
+        if threaded:
+            _SWITCH_INTERVAL.acquire()
+            self._worker = threading.Thread(
+                target=self._work, name=f"fleet{engine.robot}_estimator", daemon=True
+            )
+            self._worker.start()
+
+    def _run(self, op: str, args: tuple[Any, ...]) -> Any:
+        """One operation under the lock, the values refreshed after it (errors raised)."""
+        with self.lock:
+            try:
+                return getattr(self.engine, op)(*args)
+            finally:
+                self._on_values(self.engine.values())
+
+    def _job(self, op: str, args: tuple[Any, ...]) -> None:
+        try:
+            self._run(op, args)
+        except Exception as exc:  # keep running; counted and logged
+            self._on_error(exc)
+
+    def _work(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            job()
+
+    def submit(self, op: str, *args: Any) -> None:
+        """Run ``op`` on the worker after the operations queued before it (inline without a
+        worker); an error is counted, not raised."""
+        if self._worker is None:
+            return self._job(op, args)
+        self._jobs.put(lambda: self._job(op, args))
+
+    def call_async(self, op: str, started: Callable[[], None]) -> None:
+        """Queue ``op`` (no arguments); ``started()`` is called when it begins."""
+
+        def run() -> None:
+            started()
+            self._job(op, ())
+
+        if self._worker is None:
+            return run()
+        self._jobs.put(run)
+
+    def call(self, op: str, *args: Any) -> Any:
+        """Run ``op`` after every operation queued before it and wait for it: its value (its
+        exception raised here)."""
+        if self._worker is None:
+            return self._run(op, args)
+        box: dict[str, Any] = {}
+        done = threading.Event()
+
+        def run() -> None:
+            try:
+                box["value"] = self._run(op, args)
+            except BaseException as exc:  # raised in the caller's thread
+                box["error"] = exc
+            finally:
+                done.set()
+
+        self._jobs.put(run)
+        done.wait()
+        if "error" in box:
+            raise box["error"]
+        return box.get("value")
+
+    def stop(self) -> None:
+        """Run every queued operation, then stop the worker (operations run inline after)."""
+        worker, self._worker = self._worker, None
+        if worker is not None:
+            self._jobs.put(None)
+            worker.join()
+            _SWITCH_INTERVAL.release()
+
+
+class _RemoteEstimator:
+    """The estimator of a child process seen from the node's process: an attribute read or
+    a call is an operation queued after those before it, answered over the pipe."""
+
+    def __init__(self, backend: _ProcessBackend) -> None:
+        object.__setattr__(self, "_backend", backend)
+
+    def __getattr__(self, name: str) -> Any:
+        backend = self._backend
+        is_callable, value = backend.call("est_get", name)
+        if not is_callable:
+            return value
+
+        def call(*args: Any, **kwargs: Any) -> Any:
+            return backend.call("est_call", name, args, kwargs)
+
+        return call
+
+
+#: the live process backends, stopped at interpreter exit before multiprocessing's own exit
+#: handler joins its children (which would wait for a child that waits for its pipe)
+_LIVE_PROCESSES: weakref.WeakSet[_ProcessBackend] = weakref.WeakSet()
+_EXIT_HOOK = threading.Lock()
+_exit_hook_installed = False
+
+
+def _stop_live_processes() -> None:
+    for backend in list(_LIVE_PROCESSES):
+        backend.stop(timeout=5.0)
+
+
+def _install_exit_hook() -> None:
+    global _exit_hook_installed
+    with _EXIT_HOOK:
+        if not _exit_hook_installed:
+            import multiprocessing.util  # noqa: F401 (its exit handler first: ours runs before it)
+
+            atexit.register(_stop_live_processes)
+            _exit_hook_installed = True
+
+
+class _ProcessBackend:
+    """The engine in a child process (spawn context; :func:`~orasis_uncertainty.estimation.
+    fleet_engine.serve`), fed over a pipe; a reader thread here dispatches its outputs in
+    order. The child ignores SIGINT and SIGTERM and ends when the pipe closes."""
+
+    def __init__(
+        self,
+        settings: EngineSettings,
+        on_output: Callable[..., None],
+        on_death: Callable[[int | None], None],
+        start_timeout: float,
+    ) -> None:
+        _SWITCH_INTERVAL.acquire()  # the reader thread beside the executor's
+        self._switch_held = True
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child_conn = ctx.Pipe(duplex=True)
+        self._on_output = on_output
+        self._on_death = on_death
+        self._send_lock = threading.Lock()
+        #: the calls waiting for their reply: (done, box, called with the reply or None)
+        self._pending: dict[int, tuple[threading.Event, dict[str, Any], Any]] = {}
+        self._pending_lock = threading.Lock()
+        self._ids = itertools.count(1)
+        self._stopping = False
+        self._gone = False
+        self.fleet: Any = _RemoteEstimator(self)
+        self.process = ctx.Process(
+            target=serve,
+            args=(child_conn, settings),
+            name=f"fleet{settings.robot}_estimator",
+            daemon=True,
+        )
+        _install_exit_hook()
+        # the child starts with SIGINT and SIGTERM blocked (a Ctrl-C to the process group
+        # before it ignores them must not stop it; serve() unblocks them once ignored)
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            self.process.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        child_conn.close()
+        _LIVE_PROCESSES.add(self)
+        try:
+            first = self._first_message(start_timeout)
+        except BaseException:
+            self.stop(timeout=5.0)
+            raise
+        if first[0] == "error":
+            self.stop(timeout=5.0)
+            raise ValueError(first[1])
+        self._reader = threading.Thread(
+            target=self._read, name=f"fleet{settings.robot}_estimator_pipe", daemon=True
+        )
+        self._reader.start()
+
+    def _first_message(self, timeout: float) -> tuple[Any, ...]:
+        if not self._conn.poll(timeout):
+            raise RuntimeError(f"the estimator process did not start in {timeout} s")
+        try:
+            outputs = self._conn.recv()
+        except (EOFError, OSError):
+            self.process.join(timeout=5.0)
+            raise RuntimeError(
+                f"the estimator process ended at its start (exit code {self.process.exitcode})"
+            ) from None
+        for output in outputs[:-1]:  # the log lines of the start
+            self._on_output(*output)
+        first = outputs[-1]  # ("ready", values) or ("error", message)
+        if first[0] == "ready":
+            self._on_output("values", first[1])
+        return first
+
+    def _read(self) -> None:
+        """Dispatch the child's outputs until its pipe closes; then fail the calls still
+        waiting and, unless stopped, report the child's death."""
+        batch_scheduling()  # this thread's wake-ups do not preempt the executor's thread
+        while True:
+            try:
+                outputs = self._conn.recv()
+            except (EOFError, OSError):
+                break
+            for output in outputs:
+                if output[0] == "reply":
+                    _kind, call_id, ok, value = output
+                    with self._pending_lock:
+                        done, box, then = self._pending.pop(call_id)
+                    box["value" if ok else "error"] = value
+                    done.set()
+                    if then is not None:
+                        then()
+                        if not ok:  # nobody waits for it: counted as the jobs' errors are
+                            self._on_output(
+                                "refuse", "internal_error", f"{type(value).__name__}: {value}"
+                            )
+                    continue
+                try:
+                    self._on_output(*output)
+                except Exception as exc:  # keep dispatching; counted and logged
+                    self._on_output("refuse", "internal_error", f"{type(exc).__name__}: {exc}")
+        self._gone = True
+        with self._pending_lock:
+            waiting, self._pending = list(self._pending.values()), {}
+        for done, box, _then in waiting:
+            box["error"] = EstimatorGone("the estimator process ended")
+            done.set()
+        if not self._stopping:
+            self.process.join(timeout=5.0)
+            self._on_death(self.process.exitcode)
+
+    def _send(self, message: tuple[Any, ...]) -> bool:
+        if self._gone:
+            return False
+        try:
+            with self._send_lock:
+                self._conn.send(message)
+        except (OSError, ValueError):  # the pipe closed: the reader reports the death
+            return False
+        return True
+
+    def submit(self, op: str, *args: Any) -> None:
+        """Queue ``op`` in the child (after those sent before); its errors are counted there."""
+        self._send((op, None, args))
+
+    def _post(self, op: str, args: tuple[Any, ...], then: Any) -> tuple[threading.Event, dict]:
+        call_id = next(self._ids)
+        done = threading.Event()
+        box: dict[str, Any] = {}
+        with self._pending_lock:
+            if self._gone:
+                raise EstimatorGone("the estimator process ended")
+            self._pending[call_id] = (done, box, then)
+        if not self._send((op, call_id, args)):
+            with self._pending_lock:
+                self._pending.pop(call_id, None)
+            raise EstimatorGone("the estimator process ended")
+        return done, box
+
+    def call(self, op: str, *args: Any) -> Any:
+        """Run ``op`` in the child after those sent before and wait for it: its value (its
+        exception raised here; EstimatorGone if the child ended)."""
+        done, box = self._post(op, args, None)
+        done.wait()
+        if "error" in box:
+            raise box["error"]
+        return box.get("value")
+
+    def stop(self, timeout: float = 60.0) -> None:
+        """Stop the child after the operations sent before (killed if it does not end within
+        ``timeout`` s), and the reader."""
+        if self._stopping:
+            return
+        self._stopping = True
+        _LIVE_PROCESSES.discard(self)
+        if self._switch_held:
+            self._switch_held = False
+            _SWITCH_INTERVAL.release()
+        reader = getattr(self, "_reader", None)
+        if reader is not None and self.process.is_alive() and not self._gone:
+            with contextlib.suppress(EstimatorGone, OSError):
+                self.call("stop")
+        else:  # not started (no reader): the closed pipe ends it
+            self._conn.close()
+        self.process.join(timeout=timeout)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join(timeout=5.0)
+        if reader is not None and reader is not threading.current_thread():
+            reader.join(timeout=5.0)
+        self._conn.close()
+
+
+class FleetNode(Node):
+    """Translates one robot's topics and the fleet topic into FleetEngine operations
+    (``record_applied=True``: the engine keeps when each batch was applied, for benches)."""
+
+    def __init__(self, record_applied: bool = False, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
         for name, default, meaning in PARAMETERS:
             self.declare_parameter(
@@ -289,35 +625,33 @@ class FleetNode(Node):
             range_bias_sigma=float(p("range_bias_sigma")) or None,
         )
         self.log_file = str(p("log_file"))
-        #: the estimator: used only under ``_lock`` (by the worker's jobs, or inline)
-        self._est = self._load_log(config)
-        self._init_locks()
-        self.outbox = FleetOutbox(float(p("reorder_delay")))
+        settings = EngineSettings(
+            robot=self.robot,
+            config=config,
+            log_file=self.log_file,
+            reorder_delay=float(p("reorder_delay")),
+            max_batch=int(p("max_batch")),
+            max_sync=int(p("max_sync")),
+            sync_retry=float(p("sync_retry")),
+            silent_after=float(p("silent_after")),
+            rebuild_delay=float(p("rebuild_delay")),
+            join_wait=float(p("join_wait")),
+            announce_period=float(p("announce_period")),
+            record_applied=record_applied,
+        )
         self.odom_frame = str(p("odom_frame"))
         self.base_frame = str(p("base_frame"))
         self._max_batch = int(p("max_batch"))
         self._throttle = float(p("log_throttle_period"))
-        self._next_seq = self._est.next_seq(self.robot)
-        last_own = self._est.measurement(self.robot, self._next_seq - 1)
-        if last_own is not None:  # restarted from the log: its stream goes on after that
-            self.outbox.released_until = float(last_own.stamp)
-        self._unsent: list[Measurement] = []
-        self._published_solve: tuple[int, float] | None = None
-        self._started = time.monotonic()
-        self._joined = False
-        self._join_wait = float(p("join_wait"))
-        self._heard_announcement = False
-        self._announced_next = 0  # one past the highest id of this robot others announced
-        self._silent_after = float(p("silent_after"))
-        self._rebuild_delay = float(p("rebuild_delay"))
-        self._last_heard = dict.fromkeys(robots, self._started)
-        self._last_late = self._started
-        self.sync = SyncPlanner(
-            self.robot, int(p("max_sync")), float(p("sync_retry")), self._max_batch
-        )
+        self._unsent: list[bytes] = []
+        self._send_lock = threading.Lock()
+        self._refuse_lock = threading.Lock()
         self.refused: Counter[str] = Counter()
-        self.traffic: Counter[str] = Counter()
+        self._traffic: Counter[str] = Counter()
         self._last_log: dict[str, float] = {}
+        self._fleet_values: dict[str, Any] = {}
+        #: set if the estimator's process ended on its own: main stops the node (exit code 3)
+        self.estimator_failed = False
         sensor = input_qos()
         self.create_subscription(
             PoseWithCovarianceStamped, "odometry", self._guard(self._on_odometry), sensor
@@ -328,153 +662,138 @@ class FleetNode(Node):
         qos = fleet_qos(int(p("fleet_history")))
         topic = str(p("fleet_topic"))
         self._pub_fleet = self.create_publisher(UInt8MultiArray, topic, qos)
-        self.create_subscription(UInt8MultiArray, topic, self._guard(self._on_batch), qos)
         sync_topic = str(p("sync_topic"))
         self._pub_sync = self.create_publisher(UInt8MultiArray, sync_topic, sync_qos())
+        self._pub_beacons = self.create_publisher(OdometryMsg, "beacons", reliable_qos(100))
+        self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", reliable_qos(10))
+        # the estimator (its log file loaded) before any subscription of the fleet: a refused
+        # log file stops the node before it takes anything
+        self._backend: _LocalBackend | _ProcessBackend
+        self.estimator_process = bool(p("estimator_process"))
+        if self.estimator_process:
+            self._backend = _ProcessBackend(
+                settings, self._on_output, self._on_estimator_death, PROCESS_START_TIMEOUT
+            )
+        else:
+            engine = FleetEngine(settings, self._on_output)
+            self._backend = _LocalBackend(
+                engine, self._set_values, bool(p("estimator_thread")), self._on_job_error
+            )
+        #: the estimator for other threads (tests, tools): each access after the operations
+        #: queued before it (a child's estimator: its values copied over the pipe)
+        self.fleet: FleetEstimator = self._backend.fleet
+        self.create_subscription(UInt8MultiArray, topic, self._guard(self._on_batch), qos)
         self.create_subscription(
             UInt8MultiArray, sync_topic, self._guard(self._on_sync), sync_qos()
         )
         self.create_service(Trigger, "~/save", self._on_save)
-        self._pub_beacons = self.create_publisher(OdometryMsg, "beacons", reliable_qos(100))
-        self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", reliable_qos(10))
         self.create_timer(float(p("batch_period")), self._guard(lambda: self._send()))
         self.create_timer(float(p("diagnostics_period")), self._publish_diagnostics)
-        self.create_timer(float(p("announce_period")), self._guard(self._announce))
-        self.create_timer(0.1, self._guard(self._queue_housekeeping))
-        self._start_worker(bool(p("estimator_thread")))
-        self.get_logger().info(f"fleet node of robot {self.robot} ready, fleet {list(robots)}")
-
-    def _init_locks(self) -> None:
-        self._lock = threading.RLock()
-        #: the estimator for other threads (tests, tools): each access under the lock
-        locked: Any = _LockedEstimator(self._est, self._lock)
-        self.fleet: FleetEstimator = locked
-        self._outbox_lock = threading.Lock()
-        self._send_lock = threading.Lock()
-        self._refuse_lock = threading.Lock()
-        self._jobs: queue.SimpleQueue[Callable[[], None] | None] = queue.SimpleQueue()
         self._housekeeping_queued = threading.Event()
-        self._worker: threading.Thread | None = None
-        self._fleet_values: dict[str, str] = {}
+        if not self.estimator_process:  # the child process keeps these times itself
+            self.create_timer(float(p("announce_period")), self._guard(self._announce))
+            self.create_timer(HOUSEKEEPING_PERIOD, self._guard(self._queue_housekeeping))
+        where = (
+            f"in a child process (pid {self.estimator_pid})"
+            if self.estimator_process
+            else "on a worker thread"
+            if p("estimator_thread")
+            else "in the callbacks"
+        )
+        self.get_logger().info(
+            f"fleet node of robot {self.robot} ready, fleet {list(robots)}, estimator {where}"
+        )
+
+    @property
+    def estimator_pid(self) -> int | None:
+        """The process id of the estimator's child process (None without one)."""
+        if isinstance(self._backend, _ProcessBackend):
+            return self._backend.process.pid
+        return None
 
     @property
     def next_seq(self) -> int:
         """The sequence number of this robot's next measurement (so many have been sent or
-        are queued to be)."""
-        return self._next_seq
+        are queued to be), as of the estimator's last operation."""
+        return int(self._fleet_values.get("next_seq", 0))
+
+    @property
+    def traffic(self) -> Counter[str]:
+        """Messages and bytes in and out (a copy): the node's and the estimator's counts."""
+        with self._refuse_lock:
+            out = Counter(self._traffic)
+        out.update(self._fleet_values.get("traffic", {}))
+        return out
+
+    def _count(self, key: str, n: int = 1) -> None:
+        with self._refuse_lock:
+            self._traffic[key] += n
 
     def param(self, name: str) -> Any:
         return self.get_parameter(name).value
 
-    # -- the estimator's thread ------------------------------------------------------------
+    # -- the estimator's side --------------------------------------------------------------
 
-    def _submit(self, job: Callable[[], None]) -> None:
-        """Run ``job`` (estimator work) on the worker, after the jobs queued before it; inline
-        under the lock without a worker (``estimator_thread`` false, or after it stopped)."""
-        if self._worker is not None:
-            self._jobs.put(job)
-        else:
-            self._run(job)
+    def _set_values(self, values: dict[str, Any]) -> None:
+        self._fleet_values = values
 
-    def _run(self, job: Callable[[], None]) -> None:
-        """One job under the estimator lock; an exception is counted as internal_error; the
-        diagnostics snapshot is refreshed after it."""
-        with self._lock:
-            try:
-                job()
-            except Exception as exc:  # keep running; counted and logged
-                self._refuse("internal_error", f"{type(exc).__name__}: {exc}")
-            self._refresh_values()
+    def _on_job_error(self, exc: Exception) -> None:
+        self._refuse("internal_error", f"{type(exc).__name__}: {exc}")
 
-    def _work(self) -> None:
-        """The worker: run the queued jobs in order until the stop mark (None)."""
-        while True:
-            job = self._jobs.get()
-            if job is None:
-                return
-            self._run(job)
+    def _on_output(self, kind: str, *payload: Any) -> None:
+        """One output of the engine (:mod:`~orasis_uncertainty.estimation.fleet_engine`)."""
+        if kind == "own":
+            with self._send_lock:
+                self._unsent.append(payload[0])
+        elif kind == "sync":
+            sync_kind, data = payload
+            msg = UInt8MultiArray()
+            msg.data = data
+            self._pub_sync.publish(msg)
+            self._count(f"sync_{sync_kind}s_sent")
+            self._count("sync_bytes_sent", len(data))
+        elif kind == "beacons":
+            self._publish_beacons(*payload)
+        elif kind == "refuse":
+            self._refuse(*payload)
+        elif kind == "log":
+            self.get_logger().info(payload[0])
+        elif kind == "values":
+            self._fleet_values = payload[0]
 
-    def _call(self, job: Callable[[], Any]) -> Any:
-        """Run ``job`` after every job queued before it, and wait for it: its value (its
-        exception raised here)."""
-        box: dict[str, Any] = {}
-        done = threading.Event()
-
-        def run() -> None:
-            try:
-                box["value"] = job()
-            except BaseException as exc:  # raised in the caller's thread
-                box["error"] = exc
-            finally:
-                done.set()
-
-        self._submit(run)
-        done.wait()
-        if "error" in box:
-            raise box["error"]
-        return box.get("value")
-
-    def _start_worker(self, threaded: bool) -> None:
-        """The first diagnostics snapshot; the worker thread if ``threaded``."""
-        self._refresh_values()
-        if not threaded:
-            return
-        _SWITCH_INTERVAL.acquire()
-        self._worker = threading.Thread(
-            target=self._work, name=f"fleet{self.robot}_estimator", daemon=True
+    def _on_estimator_death(self, exitcode: int | None) -> None:
+        self.estimator_failed = True
+        self.get_logger().error(
+            f"the estimator process ended unexpectedly (exit code {exitcode}): the node stops"
         )
-        self._worker.start()
 
     def stop_worker(self) -> None:
-        """Run every queued job, then stop the worker (the estimator is used inline after)."""
-        worker, self._worker = self._worker, None
-        if worker is not None:
-            self._jobs.put(None)
-            worker.join()
-            _SWITCH_INTERVAL.release()
+        """Run every queued operation, then stop the estimator's worker thread or process
+        (without a process, the estimator is used inline after)."""
+        self._backend.stop()
 
     def destroy_node(self) -> None:
         self.stop_worker()
         super().destroy_node()
 
+    def applied_times(self) -> list[tuple[int, int, int, float]]:
+        """(sender, first seq, records, time.monotonic()) of every batch the estimator
+        ingested, if the node was made with ``record_applied``."""
+        return list(self._backend.call("applied_times"))
+
     # -- the log file ----------------------------------------------------------------------
 
-    def _load_log(self, config: FleetConfig) -> FleetEstimator:
-        """The estimator, from ``log_file`` if it exists (ValueError if it is refused or
-        cannot be read: the node does not start, the file is left as it is)."""
-        if not self.log_file:
-            return FleetEstimator(config)
-        tmp = self.log_file + ".tmp"
-        if os.path.isfile(tmp):  # a save cut short: the file itself is the last whole one
-            os.remove(tmp)
-        if not os.path.exists(self.log_file):
-            return FleetEstimator(config)
-        try:
-            est = load_fleet_log(self.log_file, config)
-        except OSError as exc:
-            raise ValueError(f"log_file {self.log_file}: {exc}") from None
-        self.get_logger().info(
-            f"loaded {est.log_size} measurements from {self.log_file} ({est.rebuilds} rebuilds)"
-        )
-        return est
-
     def save_log(self) -> int:
-        """Write the measurement log to ``log_file``; the bytes written (OSError if it
-        cannot be written, ValueError without a log_file)."""
-        if not self.log_file:
-            raise ValueError("log_file is not set")
-        return save_fleet_log(self.log_file, self._est)
+        """Write the measurement log to ``log_file`` after the operations queued before; the
+        bytes written (OSError if it cannot be written, ValueError without a log_file)."""
+        return int(self._backend.call("save")[0])
 
     def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        """Save the log as it is once the jobs queued before the request have run (the
+        """Save the log as it is once the operations queued before the request have run (the
         executor waits for them: the one call that does)."""
-
-        def save() -> tuple[int, int]:
-            return self.save_log(), self._est.log_size
-
         try:
-            size, held = self._call(save) if self._worker is not None else save()
-        except (OSError, ValueError) as exc:
+            size, held = self._backend.call("save")
+        except (OSError, ValueError, EstimatorGone) as exc:
             response.success = False
             response.message = f"save failed: {exc}"
             return response
@@ -483,21 +802,17 @@ class FleetNode(Node):
         return response
 
     def save_on_shutdown(self) -> bool:
-        """Release the held own inputs into the log and save it (if log_file is set); called
-        after the executor has stopped. False (and one line on stderr) if the save failed."""
-        self.stop_worker()
-        if not self.log_file:
-            return True
-        with self._lock:
-            self._join()
-            self._release(flush=True, send=False)
+        """Release the held own inputs into the log and save it (if log_file is set), then
+        stop the estimator's worker or process; called after the executor has stopped. False
+        (and one line on stderr) if the save failed."""
+        ok = True
         try:
-            with self._lock:
-                self.save_log()
-        except OSError as exc:
+            self._backend.call("shutdown_save")
+        except (OSError, EstimatorGone) as exc:
             print(f"fleet_node: saving {self.log_file} failed: {exc}", file=sys.stderr)
-            return False
-        return True
+            ok = False
+        self.stop_worker()
+        return ok
 
     # -- refusals --------------------------------------------------------------------------
 
@@ -529,7 +844,7 @@ class FleetNode(Node):
     # -- own inputs ------------------------------------------------------------------------
 
     def _on_odometry(self, msg: PoseWithCovarianceStamped) -> None:
-        self.traffic["odometry_in"] += 1
+        self._count("odometry_in")
         if msg.header.frame_id != self.odom_frame:
             return self._refuse("unknown_frame", f"odometry in {msg.header.frame_id!r}")
         try:
@@ -538,10 +853,12 @@ class FleetNode(Node):
             cov = _position_block(msg.pose.covariance)
         except conv.InvalidMessage as exc:
             return self._refuse(exc.reason, exc.detail)
-        self._own(Odometry(self.robot, 0, stamp, np.array([pose.x, pose.y, pose.theta]), cov))
+        self._backend.submit(
+            "own", Odometry(self.robot, 0, stamp, np.array([pose.x, pose.y, pose.theta]), cov)
+        )
 
     def _on_observation(self, msg: OdometryMsg) -> None:
-        self.traffic["observations_in"] += 1
+        self._count("observations_in")
         if msg.header.frame_id != self.base_frame:
             return self._refuse("unknown_frame", f"observation from {msg.header.frame_id!r}")
         try:
@@ -558,57 +875,12 @@ class FleetNode(Node):
             m = RobotReading(self.robot, 0, stamp, int(number), xy, cov)
         else:
             m = LandmarkReading(self.robot, 0, stamp, child, xy, cov)
-        self._own(m)
-
-    def _own(self, m: Measurement) -> None:
-        with self._outbox_lock:
-            pushed = self.outbox.push(m)
-        if not pushed:
-            return self._refuse("late", f"stamp {m.stamp} is behind the released stream")
-        if self._joined:
-            self._submit(lambda: self._release(flush=False))
-
-    def _join(self) -> None:
-        """Start numbering own measurements: after the ids of this robot held here and those
-        the others announced (a node restarted without its whole log goes on after them)."""
-        if self._joined:
-            return
-        self._joined = True
-        self._next_seq = max(self._next_seq, self._est.next_seq(self.robot), self._announced_next)
-        self.get_logger().info(f"robot {self.robot} numbers its measurements from {self._next_seq}")
-
-    def _release(self, flush: bool, send: bool = True) -> None:
-        """Number the due own measurements, apply the accepted ones, queue them to send."""
-        if not self._joined:
-            return
-        with self._outbox_lock:
-            due = self.outbox.release(flush=flush)
-        for m in due:
-            numbered = canonical(dataclasses.replace(m, seq=self._next_seq))
-            try:
-                self._est.add(numbered, apply=False)
-            except FleetInputError as exc:
-                self._refuse("bad_input", str(exc))
-                continue
-            self._next_seq += 1
-            if send:
-                with self._send_lock:
-                    self._unsent.append(numbered)
-        self._last_heard[self.robot] = time.monotonic()
-        self._apply()
+        self._backend.submit("own", m)
 
     def flush(self) -> None:
         """Release every held own input and send it now (the end of a run); returns once the
-        estimator has taken them (after every job queued before)."""
-
-        def release() -> None:
-            self._join()
-            self._release(flush=True)
-
-        if self._worker is not None:
-            self._call(release)
-        else:
-            self._run(release)
+        estimator has taken them (after every operation queued before)."""
+        self._backend.call("flush")
         self._send()
 
     def _send(self) -> None:
@@ -619,160 +891,40 @@ class FleetNode(Node):
                 chunk = self._unsent[: self._max_batch]
                 self._unsent = self._unsent[self._max_batch :]
             msg = UInt8MultiArray()
-            msg.data = encode_batch(self.robot, chunk)
+            msg.data = encode_records(self.robot, chunk)
             self._pub_fleet.publish(msg)
-            self.traffic["batches_sent"] += 1
-            self.traffic["bytes_sent"] += len(msg.data)
+            self._count("batches_sent")
+            self._count("bytes_sent", len(msg.data))
 
-    # -- the others' batches ---------------------------------------------------------------
+    # -- the fleet's messages --------------------------------------------------------------
 
     def _on_batch(self, msg: UInt8MultiArray) -> None:
-        """Skip this node's own batches (by their header); queue the others' for the worker,
-        which decodes them (a decode costs about 0.4 ms of Python per batch)."""
+        """Skip this node's own batches (by their header); give the others' to the
+        estimator, which decodes them (a decode costs about 0.4 ms of Python per batch)."""
         data = bytes(msg.data)
         if _batch_sender(data) == self.robot:
-            self.traffic["own_batches"] += 1  # our own publication, already applied
+            self._count("own_batches")  # our own publication, already applied
             return
-        self._submit(lambda: self._take_batch(data))
-
-    def _take_batch(self, data: bytes) -> None:
-        """Decode a batch of the fleet topic and ingest it (a worker job)."""
-        try:
-            sender, measurements = decode_batch(data)
-        except WireFormatError as exc:
-            self.traffic["batches_refused"] += 1
-            return self._refuse(f"wire_{exc.reason}", exc.detail)
-        if sender == self.robot:
-            self.traffic["own_batches"] += 1
-            return
-        self.traffic["batches_received"] += 1
-        self.traffic["bytes_received"] += len(data)
-        self._ingest(sender, measurements)
-
-    def _ingest(self, sender: int, measurements: Sequence[Measurement]) -> None:
-        """Give decoded measurements to the estimator, then apply what is due."""
-        late = self._est.late_arrivals
-        now = time.monotonic()
-        heard = set()
-        for m in measurements:
-            try:
-                if self._est.add(m, apply=False):
-                    heard.add(int(m.robot))
-            except FleetLogFull as exc:
-                self._refuse("log_full", str(exc))
-            except FleetInputError as exc:
-                self._refuse("bad_measurement", f"robot {sender}: {exc}")
-        for r in heard:
-            self._last_heard[r] = now
-        back = heard - self._est.waiting
-        if back and self._silent_after > 0:  # a silent robot is back: wait for it again
-            self._est.set_waiting(self._est.waiting | back)
-        if self._est.late_arrivals != late:
-            self._last_late = now
-        self._apply()
-
-    def _apply(self) -> None:
-        """Apply what the watermark allows (a stale map waits for its rebuild)."""
-        self._est.apply_due(rebuild=False)
-        self._after_update()
-
-    # -- sync ------------------------------------------------------------------------------
-
-    def _publish_sync(self, message: SyncMessage) -> None:
-        msg = UInt8MultiArray()
-        msg.data = encode_sync(message)
-        self._pub_sync.publish(msg)
-        self.traffic[f"sync_{message.kind}s_sent"] += 1
-        self.traffic["sync_bytes_sent"] += len(msg.data)
-
-    def _announce(self) -> None:
-        self._submit(lambda: self._publish_sync(announcement(self._est, self.robot)))
+        self._backend.submit("batch", data)
 
     def _on_sync(self, msg: UInt8MultiArray) -> None:
-        data = bytes(msg.data)
-        try:
-            message = decode_sync(data)
-            if message.kind == "answer":
-                if message.sender == self.robot:
-                    return  # our own answer coming back
-                sender, measurements = decode_batch(message.batch)
-        except WireFormatError as exc:
-            self.traffic["sync_refused"] += 1
-            return self._refuse(f"sync_{exc.reason}", exc.detail)
-        if message.sender == self.robot:
-            return  # our own announcement or request
-        self.traffic["sync_bytes_received"] += len(data)
-        if message.kind == "answer":
-            self.traffic["sync_answers_received"] += 1
-            return self._submit(lambda: self._ingest(sender, measurements))
-        if message.kind == "announce":
-            self._heard_announcement = True
-            for robot, _first, last in message.ranges:
-                if robot == self.robot:
-                    self._announced_next = max(self._announced_next, last + 1)
-            self._submit(lambda: self._ask_for(message))
-            return
-        self._submit(lambda: self._answer(message))
+        self._backend.submit("sync", bytes(msg.data))
 
-    def _ask_for(self, announced: SyncMessage) -> None:
-        """Request what an announcement tells that this node lacks (a worker job)."""
-        request = self.sync.wanted(self._est, announced, time.monotonic())
-        if request is not None:
-            self._publish_sync(request)
-
-    def _answer(self, request: SyncMessage) -> None:
-        """Answer a sync request addressed to this node (a worker job)."""
-        for answer in self.sync.answer(self._est, request):
-            self._publish_sync(answer)
+    def _announce(self) -> None:
+        self._backend.submit("announce")
 
     def _queue_housekeeping(self) -> None:
-        """Queue one housekeeping job (not another while one waits)."""
-        if self._worker is None:
-            return self._run(self._housekeeping)
-        if self._housekeeping_queued.is_set():
+        """Queue one housekeeping operation (not another while one waits; without the
+        child process, which runs its own)."""
+        if self._housekeeping_queued.is_set() or not isinstance(self._backend, _LocalBackend):
             return
         self._housekeeping_queued.set()
-
-        def run() -> None:
-            self._housekeeping_queued.clear()
-            self._housekeeping()
-
-        self._jobs.put(run)
-
-    def _housekeeping(self) -> None:
-        """Join (see join_wait); leave silent robots out of the watermark; rebuild a stale
-        map rebuild_delay after the last late arrival."""
-        now = time.monotonic()
-        waited = now - self._started
-        if not self._joined and (
-            (waited >= self._join_wait and self._heard_announcement)
-            or waited >= 10.0 * self._join_wait
-        ):
-            self._join()
-            self._release(flush=False)
-        if self._silent_after > 0:
-            waiting = {self.robot} | {
-                r for r, t in self._last_heard.items() if now - t < self._silent_after
-            }
-            if waiting != set(self._est.waiting):
-                gone = sorted(set(self._est.waiting) - waiting)
-                if gone:
-                    self.get_logger().info(f"not waiting for silent robots {gone}")
-                self._est.set_waiting(waiting)
-                self._apply()
-        if self._est.stale and now - self._last_late >= self._rebuild_delay:
-            self._est.rebuild()
-            self._after_update()
+        self._backend.call_async("housekeeping", self._housekeeping_queued.clear)
 
     # -- outputs ---------------------------------------------------------------------------
 
-    def _after_update(self) -> None:
-        """Publish the map of a periodic solve not published yet."""
-        solved = self._est.solved_map
-        if solved is None or (self._est.rebuilds, solved[0]) == self._published_solve:
-            return
-        stamp, names, means, cov = solved
-        self._published_solve = (self._est.rebuilds, stamp)
+    def _publish_beacons(self, stamp: float, names: Sequence[str], means: Any, cov: Any) -> None:
+        """Publish the map of a periodic solve: each landmark in the world frame."""
         for k, name in enumerate(names):
             info = np.zeros((3, 3))
             info[:2, :2] = np.linalg.inv(cov[k])
@@ -782,24 +934,8 @@ class FleetNode(Node):
             conv.fill_odometry(msg, WORLD_FRAME, name, stamp, ut)
             self._pub_beacons.publish(msg)
 
-    def _refresh_values(self) -> None:
-        """Snapshot the estimator's diagnostics (under the lock, after each job)."""
-        counts = self._est.counts()
-        values = {f"accepted_{k}": str(v) for k, v in counts["accepted"].items()}
-        values.update({f"rejected_{k}": str(v) for k, v in counts["rejected"].items()})
-        values["duplicates"] = str(counts["duplicates"])
-        values["solves"] = str(counts["solves"])
-        values["pending"] = str(counts["pending"])
-        values["log_size"] = str(self._est.log_size)
-        values["rebuilds"] = str(self._est.rebuilds)
-        values["late_arrivals"] = str(self._est.late_arrivals)
-        values["stale"] = str(self._est.stale).lower()
-        values["waiting_for"] = ",".join(str(r) for r in sorted(self._est.waiting))
-        values["landmarks"] = str(len(self._est.landmarks))
-        self._fleet_values = values
-
     def diagnostics_values(self) -> dict[str, str]:
-        """The /diagnostics values: the estimator's as of its last job, the node's now."""
+        """The /diagnostics values: the estimator's as of its last operation, the node's now."""
         with self._refuse_lock:
             refused = dict(self.refused)
         fleet = self._fleet_values
@@ -807,10 +943,8 @@ class FleetNode(Node):
         values.update({f"refused_{k}": str(v) for k, v in sorted(refused.items())})
         values.update({k: str(v) for k, v in sorted(self.traffic.items())})
         values["refused_total"] = str(sum(refused.values()))
-        for key in ("duplicates", "solves", "pending"):
+        for key in ("duplicates", "solves", "pending", "held", "next_seq"):
             values[key] = fleet[key]
-        values["held"] = str(len(self.outbox))
-        values["next_seq"] = str(self._next_seq)
         for key in ("log_size", "rebuilds", "late_arrivals", "stale", "waiting_for", "landmarks"):
             values[key] = fleet[key]
         return values
@@ -832,7 +966,8 @@ class FleetNode(Node):
 
 def main(args: Sequence[str] | None = None) -> int:
     """Run one fleet node until SIGINT/SIGTERM (at any moment, :mod:`.stop_signals`: exit 0;
-    1 if saving the log failed); 2 for bad parameters or a refused log file."""
+    1 if saving the log failed); 2 for bad parameters or a refused log file; 3
+    (ESTIMATOR_DIED) if the estimator's process ended on its own (logged; no save)."""
     install_stop_handlers()
     argv = list(args) if args is not None else list(sys.argv)
     if "-h" in argv or "--help" in argv:
@@ -852,7 +987,8 @@ def main(args: Sequence[str] | None = None) -> int:
             executor = SingleThreadedExecutor()
             node = FleetNode()
             executor.add_node(node)
-            spin_until_stopped(executor)
+            alive = node
+            spin_until_stopped(executor, keep_going=lambda: not alive.estimator_failed)
     except ValueError as exc:
         if not stopped():
             print(f"fleet_node: {exc}", file=sys.stderr)
@@ -865,7 +1001,10 @@ def main(args: Sequence[str] | None = None) -> int:
         if executor is not None:
             executor.shutdown(timeout_sec=1.0)
         if node is not None:
-            if not node.save_on_shutdown():
+            if node.estimator_failed:
+                node.stop_worker()
+                code = ESTIMATOR_DIED
+            elif not node.save_on_shutdown():
                 code = 1
             node.destroy_node()
         end_shutdown()
