@@ -679,6 +679,18 @@ class FleetNode(Node):
             self._backend = _LocalBackend(
                 engine, self._set_values, bool(p("estimator_thread")), self._on_job_error
             )
+        try:
+            self._finish_construction(p, topic, qos, sync_topic, robots)
+        except BaseException:  # the context went away under the construction, say
+            self.stop_worker()
+            raise
+
+    def _finish_construction(
+        self, p: Callable[[str], Any], topic: str, qos: QoSProfile, sync_topic: str,
+        robots: tuple[int, ...],
+    ) -> None:  # fmt: skip
+        """The rest of the construction, once the estimator runs: the fleet's subscriptions,
+        the save service, the timers."""
         #: the estimator for other threads (tests, tools): each access after the operations
         #: queued before it (a child's estimator: its values copied over the pipe)
         self.fleet: FleetEstimator = self._backend.fleet
