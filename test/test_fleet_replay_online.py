@@ -1,6 +1,7 @@
 """The online cooperative replay (``replay DATASET --robots ...`` without --offline): one fleet
 node per robot over DDS in one domain gives the offline replay's figures, without and with
-the range-bias state (``--range-bias``, the nodes' ``range_bias_sigma``)."""
+the calibration states (``--range-bias``, the nodes' ``range_bias_sigma``, with
+``--odometry-gain``, the nodes' ``odometry_gain_sigma``)."""
 
 from __future__ import annotations
 
@@ -23,10 +24,18 @@ def _figures(summary: dict) -> dict[str, float]:
             out[f"{r}/{key}"] = s[key]
     for r, b in summary.get("range_bias", {}).get("range_bias_m", {}).items():
         out[f"{r}/range_bias_m"] = b
+    gains = summary.get("odometry_gain", {})
+    for key in ("yaw_rate_gain", "speed_gain"):
+        for r, v in gains.get(key, {}).items():
+            out[f"{r}/{key}"] = v
     return out
 
 
-@pytest.mark.parametrize("bias", [[], ["--range-bias", "0.1"]], ids=["no_bias", "range_bias"])
+@pytest.mark.parametrize(
+    "bias",
+    [[], ["--range-bias", "0.1", "--odometry-gain", "0.1"]],
+    ids=["no_calibration", "range_bias_and_odometry_gains"],
+)
 def test_online_cooperative_replay_gives_the_offline_figures(
     ros_domain, tmp_path, monkeypatch, bias
 ):
@@ -45,7 +54,7 @@ def test_online_cooperative_replay_gives_the_offline_figures(
     assert online["counts"] == offline["counts"]
     assert online["counts"]["accepted"]["robot"] > 0  # robot-robot readings crossed over
     a, b = _figures(offline), _figures(online)
-    assert set(a) == set(b) and len(a) == (13 if bias else 10)
+    assert set(a) == set(b) and len(a) == (19 if bias else 10)
     for key in a:
         assert math.isfinite(a[key])
         assert abs(a[key] - b[key]) <= 1e-6, (key, a[key], b[key])

@@ -421,24 +421,51 @@ def _add_range_bias_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --robots: give each robot's camera a range-bias state, estimated with the "
         "map, prior sigma SIGMA m (the fleet node's range_bias_sigma; default: no bias state)",
     )
+    parser.add_argument(
+        "--odometry-gain",
+        type=float,
+        metavar="SIGMA",
+        help="with --robots: give each robot a yaw-rate gain and a speed gain state, "
+        "estimated with the map, prior sigma SIGMA (dimensionless; the fleet node's "
+        "odometry_gain_sigma; default: no gain states)",
+    )
+    parser.add_argument(
+        "--batch-odometry-gain",
+        type=float,
+        metavar="SIGMA",
+        help="with --batch-range-bias: that batch also has each robot's yaw-rate gain and speed "
+        "gain as unknowns, prior sigma SIGMA (dimensionless; a diagnostic of the motion model)",
+    )
 
 
 def _refuse_range_bias(args: argparse.Namespace, robots: list[int] | None) -> str | None:
-    """Why ``--range-bias`` or ``--batch-range-bias`` cannot be used here (None: they can, or
-    were not given)."""
-    state = args.range_bias
-    if state is not None:
-        if robots is None:
-            return "--range-bias needs --robots"
-        if not (math.isfinite(state) and state > 0.0):
-            return f"--range-bias must be a positive number of metres, got {state}"
-    sigma = args.batch_range_bias
-    if sigma is None:
-        return None
-    if robots is None or not args.offline:
-        return "--batch-range-bias needs --robots and --offline"
-    if not (math.isfinite(sigma) and sigma > 0.0):
-        return f"--batch-range-bias must be a positive number of metres, got {sigma}"
+    """Why ``--range-bias``, ``--odometry-gain``, ``--batch-range-bias`` or
+    ``--batch-odometry-gain`` cannot be used here (None: they can, or were not given)."""
+    checks = (
+        ("--range-bias", args.range_bias, " of metres", robots is None, "--robots"),
+        ("--odometry-gain", args.odometry_gain, "", robots is None, "--robots"),
+        (
+            "--batch-range-bias",
+            args.batch_range_bias,
+            " of metres",
+            robots is None or not args.offline,
+            "--robots and --offline",
+        ),
+        (
+            "--batch-odometry-gain",
+            args.batch_odometry_gain,
+            "",
+            args.batch_range_bias is None,
+            "--batch-range-bias",
+        ),
+    )
+    for flag, value, unit, missing, needs in checks:
+        if value is None:
+            continue
+        if missing:
+            return f"{flag} needs {needs}"
+        if not (math.isfinite(value) and value > 0.0):
+            return f"{flag} must be a positive number{unit}, got {value}"
     return None
 
 
@@ -461,6 +488,8 @@ def _cooperative(fleet: Any, args: argparse.Namespace) -> int:
             progress=not args.quiet,
             batch_range_bias=args.batch_range_bias,
             range_bias_sigma=args.range_bias,
+            batch_odometry_gain=args.batch_odometry_gain,
+            odometry_gain_sigma=args.odometry_gain,
         )
     else:
         from orasis_uncertainty.apps.replay_fleet_online import run_fleet_online
@@ -470,6 +499,7 @@ def _cooperative(fleet: Any, args: argparse.Namespace) -> int:
             batch_reference=args.batch_reference,
             progress=not args.quiet,
             range_bias_sigma=args.range_bias,
+            odometry_gain_sigma=args.odometry_gain,
         )
     print(format_fleet_summary(summary))
     public = {k: v for k, v in summary.items() if not k.startswith("_")}

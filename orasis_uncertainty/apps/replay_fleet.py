@@ -35,12 +35,18 @@ def run_fleet_offline(
     progress: bool = True,
     batch_range_bias: float | None = None,
     range_bias_sigma: float | None = None,
+    batch_odometry_gain: float | None = None,
+    odometry_gain_sigma: float | None = None,
 ) -> dict[str, Any]:
     """Feed every measurement to one FleetEstimator and evaluate it; the summary (JSON).
+    ``odometry_gain_sigma``: the estimator's odometry gain states (``FleetConfig``; None: off).
     ``range_bias_sigma`` (m): the estimator's range-bias state (``FleetConfig``; None: off).
     ``batch_range_bias`` (m): also solve the fleet batch with a range bias per robot of that
-    prior sigma (``fleet_batch_reference``; key ``batch_range_bias``)."""
-    config = fleet_config(fs, range_bias_sigma=range_bias_sigma)
+    prior sigma (``fleet_batch_reference``; key ``batch_range_bias``), with
+    ``batch_odometry_gain`` also each robot's yaw-rate and speed gains of that prior sigma."""
+    config = fleet_config(
+        fs, range_bias_sigma=range_bias_sigma, odometry_gain_sigma=odometry_gain_sigma
+    )
     est = FleetEstimator(config)
     started = time.monotonic()
     last = started
@@ -56,7 +62,9 @@ def run_fleet_offline(
                 file=sys.stderr,
                 flush=True,
             )
-    return fleet_summary_of(fs, est, started, batch_reference, "offline", batch_range_bias)
+    return fleet_summary_of(
+        fs, est, started, batch_reference, "offline", batch_range_bias, batch_odometry_gain
+    )
 
 
 def fleet_summary_of(
@@ -66,14 +74,17 @@ def fleet_summary_of(
     batch_reference: bool,
     mode: str,
     batch_range_bias: float | None = None,
+    batch_odometry_gain: float | None = None,
 ) -> dict[str, Any]:
     """The replay's summary (JSON) of a fleet estimator that has taken ``fs``'s stream: the
     final map and trajectories (everything buffered applied), evaluated per robot; the run
     time is from ``started`` (time.monotonic) to the final map and trajectories. The batch
     reference is the optimum of the estimator's model: with its range-bias state, the batch
-    with a range bias per robot of the same prior."""
+    with a range bias per robot of the same prior, with its odometry gain states the same
+    gains."""
     config = est.config
     biases = est.range_biases()
+    gains = est.odometry_gains()
     names, means, cov = est.landmark_map()
     trajectories = {r: est.trajectory(r) for r in fs.robots}
     run_time = time.monotonic() - started
@@ -93,11 +104,19 @@ def fleet_summary_of(
             {n: means[k] for k, n in enumerate(names)},
         )
         batch = fleet_batch_reference(
-            fs, config, initial=initial, range_bias_sigma=config.range_bias_sigma
+            fs,
+            config,
+            initial=initial,
+            range_bias_sigma=config.range_bias_sigma,
+            odometry_gain_sigma=config.odometry_gain_sigma,
         )
         if batch_range_bias is not None:
             biased = fleet_batch_reference(
-                fs, config, initial=initial, range_bias_sigma=batch_range_bias
+                fs,
+                config,
+                initial=initial,
+                range_bias_sigma=batch_range_bias,
+                odometry_gain_sigma=batch_odometry_gain,
             )
     per_robot: dict[str, Any] = {}
     for r in fs.robots:
@@ -128,6 +147,14 @@ def fleet_summary_of(
             "range_bias_m": {str(r): b for r, (b, _v) in biases.items()},
             "range_bias_sd_m": {str(r): float(np.sqrt(v)) for r, (_b, v) in biases.items()},
         }
+    if gains:
+        out["odometry_gain"] = {
+            "prior_sigma": config.odometry_gain_sigma,
+            "yaw_rate_gain": {str(r): a[0] for r, (a, _b) in gains.items()},
+            "yaw_rate_gain_sd": {str(r): float(np.sqrt(a[1])) for r, (a, _b) in gains.items()},
+            "speed_gain": {str(r): b[0] for r, (_a, b) in gains.items()},
+            "speed_gain_sd": {str(r): float(np.sqrt(b[1])) for r, (_a, b) in gains.items()},
+        }
     if batch_reference:
         out["batch_reference"] = fleet_summary(batch, fs.truth)
         if batch is not None:
@@ -139,6 +166,8 @@ def fleet_summary_of(
             out["batch_reference"]["estimator_minus_batch_rms_m"] = ev.rmse(diff)
     if biased is not None:
         out["batch_range_bias"] = {"prior_sigma_m": batch_range_bias}
+        if batch_odometry_gain is not None:
+            out["batch_range_bias"]["odometry_gain_prior_sigma"] = batch_odometry_gain
         out["batch_range_bias"].update(fleet_summary(biased, fs.truth))
     out["_results"] = results
     out["_trajectories"] = trajectories
@@ -196,6 +225,14 @@ def format_fleet_summary(summary: dict[str, Any]) -> str:
             f"{r}: {v:+.3f} +- {b['range_bias_sd_m'][r]:.3f}" for r, v in b["range_bias_m"].items()
         )
         lines.append(f"range bias per robot (prior sigma {b['prior_sigma_m']} m) [m]: {found}")
+    if "odometry_gain" in summary:
+        b = summary["odometry_gain"]
+        found = ", ".join(
+            f"{r}: {v:+.3f} +- {b['yaw_rate_gain_sd'][r]:.3f} / {b['speed_gain'][r]:+.3f} +- "
+            f"{b['speed_gain_sd'][r]:.3f}"
+            for r, v in b["yaw_rate_gain"].items()
+        )
+        lines.append(f"yaw-rate / speed gain per robot (prior sigma {b['prior_sigma']}): {found}")
     if "batch_range_bias" in summary:
         b = summary["batch_range_bias"]
         biases = ", ".join(f"{r}: {v:+.3f}" for r, v in b.get("range_bias_m", {}).items())
@@ -204,4 +241,12 @@ def format_fleet_summary(summary: dict[str, Any]) -> str:
             f"landmark RMSE {b.get('landmark_rmse_m', float('nan')):.3f} m, gated "
             f"{b.get('gated')}, biases [m] {biases}"
         )
+        if "yaw_rate_gain" in b:
+            gains = ", ".join(
+                f"{r}: {v:+.3f} / {b['speed_gain'][r]:+.3f}" for r, v in b["yaw_rate_gain"].items()
+            )
+            lines.append(
+                "  with odometry gains (prior sigma "
+                f"{b['odometry_gain_prior_sigma']}), yaw-rate / speed gain per robot: {gains}"
+            )
     return "\n".join(lines)

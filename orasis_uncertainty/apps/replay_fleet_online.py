@@ -70,7 +70,10 @@ def _messages(m: Measurement, odom_frame: str, base_frame: str) -> tuple[str, An
 
 
 def _node_parameters(
-    fs: FleetStream, robot: int, range_bias_sigma: float | None = None
+    fs: FleetStream,
+    robot: int,
+    range_bias_sigma: float | None = None,
+    odometry_gain_sigma: float | None = None,
 ) -> list[Any]:
     from rclpy.parameter import Parameter
 
@@ -91,6 +94,7 @@ def _node_parameters(
         "odom_frame": "odom",
         "base_frame": "base_link",
         "range_bias_sigma": 0.0 if range_bias_sigma is None else float(range_bias_sigma),
+        "odometry_gain_sigma": 0.0 if odometry_gain_sigma is None else float(odometry_gain_sigma),
     }
     if model is not None:
         values["range_sigma0"] = float(model.range_sigma0)
@@ -104,10 +108,12 @@ def run_fleet_online(
     batch_reference: bool = False,
     progress: bool = True,
     range_bias_sigma: float | None = None,
+    odometry_gain_sigma: float | None = None,
 ) -> dict[str, Any]:
     """Replay ``fs`` through one fleet node per robot over DDS; the summary (JSON), with
     ``online_node_difference_m``: the largest landmark distance between two nodes' maps.
-    ``range_bias_sigma`` (m): the nodes' ``range_bias_sigma`` (None: no bias state)."""
+    ``range_bias_sigma`` (m): the nodes' ``range_bias_sigma`` (None: no bias state);
+    ``odometry_gain_sigma``: the nodes' ``odometry_gain_sigma`` (None: no gain states)."""
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -125,7 +131,7 @@ def run_fleet_online(
             nodes[r] = FleetNode(
                 context=context,
                 namespace=f"/robot{r}",
-                parameter_overrides=_node_parameters(fs, r, range_bias_sigma),
+                parameter_overrides=_node_parameters(fs, r, range_bias_sigma, odometry_gain_sigma),
             )
             executor.add_node(nodes[r])
         feeder = rclpy.create_node("fleet_replay_feeder", context=context)

@@ -41,6 +41,15 @@ another robot, predicts ``t + b_r t / |t|`` for the point t in the base frame. T
 reading (for the reading model's covariance) includes the bias of the last periodic solve,
 and the store's gate the bias's mean, variance and correlations.
 
+Odometry gains (``FleetConfig.odometry_gain_sigma``, dimensionless; None: off): each robot
+gets a yaw-rate gain g_r and a speed gain k_r, calibrations of the store
+(:func:`yaw_rate_gain_name`, :func:`speed_gain_name`, priors N(0, sigma^2)): the robot
+executes its odometry as (1 + k_r) times the speed and (1 + g_r) times the yaw rate, so the
+increment ``(t, theta)`` between two keyframes predicts ``((1 + k_r) R(g_r theta / 2) t,
+(1 + g_r) theta)`` (``mapping.factors.odometry_gain_terms``; theta the increment's wrapped
+angle: consecutive keyframes must turn less than pi). The predicted poses and the
+trajectory between keyframes apply the gains of the last periodic solve.
+
 Order: measurements are buffered and applied in stamp order (odometry before readings at one
 stamp, then robot, then sequence) once every robot's odometry has passed their stamp (the
 watermark). A robot numbers its measurements in stamp order, so the watermark of a robot is
@@ -96,6 +105,7 @@ from orasis_uncertainty.estimation.fleet_wire import (
 )
 from orasis_uncertainty.geometry import se2 as g
 from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.mapping.factors import gained_increment
 from orasis_uncertainty.mapping.sparse_store import SparseTransformStore
 from orasis_uncertainty.models.reading_model import RangeBearingModel
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
@@ -113,6 +123,8 @@ __all__ = [
     "keyframe_name",
     "odom_name",
     "range_bias_name",
+    "speed_gain_name",
+    "yaw_rate_gain_name",
 ]
 
 WORLD_FRAME = "world"
@@ -159,6 +171,9 @@ class FleetConfig:
     #: prior sigma [m] of each robot's camera range bias (a state estimated with the map,
     #: see the module docstring); None: no bias state (the readings' model as it is)
     range_bias_sigma: float | None = None
+    #: prior sigma (dimensionless) of each robot's yaw-rate gain and speed gain (states
+    #: estimated with the map, see the module docstring); None: no gain states
+    odometry_gain_sigma: float | None = None
 
     def __post_init__(self) -> None:
         robots = tuple(self.robots)
@@ -178,15 +193,16 @@ class FleetConfig:
             )
         if isinstance(self.max_log, bool) or not int(self.max_log) >= 1:
             raise FleetInputError(f"max_log must be an int >= 1, got {self.max_log!r}")
-        sigma = self.range_bias_sigma
-        if sigma is not None and (
-            isinstance(sigma, bool)
-            or not isinstance(sigma, float | int)
-            or not (math.isfinite(sigma) and sigma > 0)
-        ):
-            raise FleetInputError(
-                f"range_bias_sigma must be None or a positive number of metres, got {sigma!r}"
-            )
+        for name, unit in (("range_bias_sigma", " of metres"), ("odometry_gain_sigma", "")):
+            sigma = getattr(self, name)
+            if sigma is not None and (
+                isinstance(sigma, bool)
+                or not isinstance(sigma, float | int)
+                or not (math.isfinite(sigma) and sigma > 0)
+            ):
+                raise FleetInputError(
+                    f"{name} must be None or a positive number{unit}, got {sigma!r}"
+                )
         for name in ("keyframe_period", "solve_period"):
             if not getattr(self, name) > 0.0:
                 raise FleetInputError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -203,6 +219,16 @@ def keyframe_name(robot: int, k: int) -> str:
 def range_bias_name(robot: int) -> str:
     """The store's calibration of robot N's camera range bias (``range_bias_sigma``)."""
     return f"robot{int(robot)}/range_bias"
+
+
+def yaw_rate_gain_name(robot: int) -> str:
+    """The store's calibration of robot N's yaw-rate gain (``odometry_gain_sigma``)."""
+    return f"robot{int(robot)}/yaw_rate_gain"
+
+
+def speed_gain_name(robot: int) -> str:
+    """The store's calibration of robot N's speed gain (``odometry_gain_sigma``)."""
+    return f"robot{int(robot)}/speed_gain"
 
 
 def _vector(v: Any, n: int, what: str) -> np.ndarray:
@@ -361,6 +387,14 @@ class FleetEstimator:
             for r in config.robots:
                 self.store.add_calibration(range_bias_name(r), float(config.range_bias_sigma))
                 self._bias[int(r)] = 0.0
+        #: each robot's (yaw-rate gain, speed gain) at the last periodic solve (with
+        #: odometry_gain_sigma)
+        self._gains: dict[int, tuple[float, float]] = {}
+        if config.odometry_gain_sigma is not None:
+            for r in config.robots:
+                for name in (yaw_rate_gain_name(r), speed_gain_name(r)):
+                    self.store.add_calibration(name, float(config.odometry_gain_sigma))
+                self._gains[int(r)] = (0.0, 0.0)
         for r in config.robots:
             pose = np.asarray(config.start_poses[r], dtype=float)
             self.store.add_relation(
@@ -655,7 +689,12 @@ class FleetEstimator:
             ad = g.adjoint(g.inverse(inc))
             cov = _floored(right - ad @ ca @ ad.T)
             rel = UncertainTransform(SE2(*inc), cov)
-            self.store.add_relation(keyframe_name(r, n - 1), name, rel, source="odometry", stamp=t)
+            gains = None
+            if self._gains:
+                gains = (yaw_rate_gain_name(r), speed_gain_name(r))
+            self.store.add_relation(
+                keyframe_name(r, n - 1), name, rel, source="odometry", stamp=t, odometry_gains=gains
+            )
         robot.kf_stamps.append(t)
         robot.kf_poses.append(pose)
         robot.kf_covs.append(right)
@@ -667,7 +706,18 @@ class FleetEstimator:
         at = robot.odometry_at(t)
         if at is None or robot.predicted_world is None or robot.predicted_odom is None:
             return None
-        return g.compose(robot.predicted_world, g.compose(g.inverse(robot.predicted_odom), at[0]))
+        inc = self._executed(r, g.compose(g.inverse(robot.predicted_odom), at[0]))
+        return g.compose(robot.predicted_world, inc)
+
+    def _executed(self, r: int, inc: np.ndarray) -> np.ndarray:
+        """Odometry increments (..., 3) of robot r as executed with its gains of the last
+        periodic solve (unchanged without ``odometry_gain_sigma``)."""
+        gains = self._gains.get(int(r))
+        if gains is None:
+            return inc
+        flat = np.asarray(inc, dtype=float).reshape(-1, 3)
+        out, _jac = gained_increment(g.to_matrix(flat), np.tile(gains, (flat.shape[0], 1)))
+        return g.from_matrix(out).reshape(np.shape(inc))
 
     def _reading_cov(
         self, m: LandmarkReading | RobotReading, predicted: np.ndarray | None
@@ -774,6 +824,11 @@ class FleetEstimator:
             self._landmarks[name] = means[name][:2, 2].copy()
         for r in self._bias:
             self._bias[r] = self.store.calibration(range_bias_name(r))[0]
+        for r in self._gains:
+            self._gains[r] = (
+                self.store.calibration(yaw_rate_gain_name(r))[0],
+                self.store.calibration(speed_gain_name(r))[0],
+            )
         for r, robot in self._robots.items():
             if robot.kf_stamps:
                 k = len(robot.kf_stamps) - 1
@@ -803,6 +858,19 @@ class FleetEstimator:
         self.flush()
         return {r: self.store.calibration(range_bias_name(r)) for r in self._bias}
 
+    def odometry_gains(self) -> dict[int, tuple[tuple[float, float], tuple[float, float]]]:
+        """Each robot's ((yaw-rate gain, variance), (speed gain, variance)) at the batch
+        optimum of everything applied (buffered measurements are applied first); empty
+        without ``odometry_gain_sigma``."""
+        self.flush()
+        return {
+            r: (
+                self.store.calibration(yaw_rate_gain_name(r)),
+                self.store.calibration(speed_gain_name(r)),
+            )
+            for r in self._gains
+        }
+
     def keyframes(self, robot: int) -> tuple[np.ndarray, np.ndarray]:
         """(stamps (K,), world poses (K, 3)) of a robot's keyframes at the batch optimum."""
         self.flush()
@@ -828,7 +896,7 @@ class FleetEstimator:
         odom = odom[keep]
         k = np.searchsorted(kf_t, stamps, side="right") - 1
         kf_odom = np.asarray(r.kf_poses)[k]
-        poses = g.compose(kf_pose[k], g.compose(g.inverse(kf_odom), odom))
+        poses = g.compose(kf_pose[k], self._executed(robot, g.compose(g.inverse(kf_odom), odom)))
         return stamps, poses
 
     def counts(self) -> dict[str, Any]:

@@ -20,6 +20,14 @@ of readings (the same camera): the model of the fleet estimator with its range-b
 diagnostic of the reading model (the slow part of MRCLAM's range errors is mostly a bias per
 robot, ``datasets.mrclam_stream``).
 
+With ``odometry_gain_sigma`` (dimensionless), the batch also has two unknown odometry gains per
+robot, a yaw-rate gain g_r and a speed gain k_r, each with a zero-mean prior of that sigma: the
+robot executes its velocity commands as (1 + k_r) v and (1 + g_r) omega, so an odometry
+increment Z = (t, theta) between two poses predicts ``((1 + k_r) R(g_r theta / 2) t,
+(1 + g_r) theta)`` (:func:`calibrated_increment`: exact for the speed gain, and for the yaw
+gain to first order along an arc of constant curvature; theta is the increment's wrapped
+angle, so two consecutive poses must be less than pi apart in heading).
+
 :func:`robot_results` turns the fleet's map and trajectories into one single-robot
 :class:`~orasis_uncertainty.evaluation.mrclam_evaluation.ReplayResult` per robot (the map in
 that robot's odometry frame, the landmarks that robot read), so that every single-robot figure
@@ -45,7 +53,14 @@ from orasis_uncertainty.evaluation.mrclam_evaluation import ReplayResult
 from orasis_uncertainty.geometry import se2 as g
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 
-__all__ = ["FleetBatch", "fleet_batch_reference", "in_odometry_frame", "robot_results"]
+__all__ = [
+    "FleetBatch",
+    "calibrated_increment",
+    "calibrated_odometry_residual",
+    "fleet_batch_reference",
+    "in_odometry_frame",
+    "robot_results",
+]
 
 
 @dataclass
@@ -61,6 +76,8 @@ class FleetBatch:
     iterations: int
     #: per robot its estimated range bias (m), when the batch had that unknown
     range_bias: dict[int, float] = field(default_factory=dict)
+    #: per robot its estimated (yaw-rate gain, speed gain), when the batch had those unknowns
+    odometry_gains: dict[int, tuple[float, float]] = field(default_factory=dict)
 
 
 def _rt(theta: np.ndarray) -> np.ndarray:
@@ -81,6 +98,54 @@ def _position_terms(xa: np.ndarray, pb: np.ndarray, z: np.ndarray):
     ja[:, 0, 2] = -s * d[:, 0] + c * d[:, 1]
     ja[:, 1, 2] = -c * d[:, 0] - s * d[:, 1]
     return local - z, local, ja, rt
+
+
+def calibrated_increment(z: np.ndarray, gains: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Odometry increments ``z`` (N, 3: x, y, theta) as executed with gains (N, 2: yaw-rate
+    gain g, speed gain k): ``((1 + k) R(g theta / 2) t, (1 + g) theta)`` (N, 3), and its
+    derivative in (g, k) (N, 3, 2), additive (x, y, theta) coordinates."""
+    z = np.asarray(z, dtype=float)
+    gg, kk = gains[:, 0], gains[:, 1]
+    th = z[:, 2]
+    half = 0.5 * gg * th
+    c, s = np.cos(half), np.sin(half)
+    rot = np.stack([c * z[:, 0] - s * z[:, 1], s * z[:, 0] + c * z[:, 1]], axis=1)
+    out = np.column_stack([(1.0 + kk)[:, None] * rot, (1.0 + gg) * th])
+    jac = np.zeros((z.shape[0], 3, 2))
+    jac[:, 0, 0] = -(1.0 + kk) * 0.5 * th * rot[:, 1]
+    jac[:, 1, 0] = (1.0 + kk) * 0.5 * th * rot[:, 0]
+    jac[:, 2, 0] = th
+    jac[:, :2, 1] = rot
+    return out, jac
+
+
+def calibrated_odometry_residual(
+    xa: np.ndarray, xb: np.ndarray, z: np.ndarray, gains: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The between residual ``Log(Z(gains)^-1 T_a^-1 T_b)`` (N, 3) of increments executed with
+    ``gains`` (N, 2: yaw-rate, speed; :func:`calibrated_increment`), its Jacobian in the poses
+    (N, 3, 6: additive (x_a, x_b)) and in the gains (N, 3, 2). With M = Z^-1 D, an additive
+    change dZ moves M by [[-R_Z^T, (M_y, -M_x)], [0, 0, -1]] dZ, and de = Jr^-1(e)
+    blockdiag(R_M^T, 1) dM (as ``odometry_residual``)."""
+    zc, dz = calibrated_increment(z, gains)
+    err, jac = odometry_residual(xa, xb, zc)
+    ca, sa = np.cos(xa[:, 2]), np.sin(xa[:, 2])
+    dp = xb[:, :2] - xa[:, :2]
+    d_rel = np.stack(
+        [ca * dp[:, 0] + sa * dp[:, 1], -sa * dp[:, 0] + ca * dp[:, 1], xb[:, 2] - xa[:, 2]],
+        axis=1,
+    )
+    m_rel = g.compose(g.inverse(zc), d_rel)
+    dm = np.zeros((z.shape[0], 3, 3))
+    dm[:, :2, :2] = -_rt(zc[:, 2])
+    dm[:, 0, 2] = m_rel[:, 1]
+    dm[:, 1, 2] = -m_rel[:, 0]
+    dm[:, 2, 2] = -1.0
+    rm = np.zeros((z.shape[0], 3, 3))
+    rm[:, :2, :2] = _rt(m_rel[:, 2])
+    rm[:, 2, 2] = 1.0
+    jac_c = g.inverse_right_jacobian(err) @ rm @ dm @ dz
+    return err, jac, jac_c
 
 
 class _Assembly:
@@ -112,7 +177,11 @@ class _FleetProblem:
     """The batch problem's variables, factors and initial values (see the module docstring)."""
 
     def __init__(
-        self, fs: FleetStream, config: FleetConfig, range_bias_sigma: float | None = None
+        self,
+        fs: FleetStream,
+        config: FleetConfig,
+        range_bias_sigma: float | None = None,
+        odometry_gain_sigma: float | None = None,
     ) -> None:
         self.fs, self.config = fs, config
         robots = fs.robots
@@ -148,7 +217,16 @@ class _FleetProblem:
         self.bias = np.zeros(len(robots) if range_bias_sigma is not None else 0)
         self.bias_col = self.nx
         self.nx += self.bias.size
+        # the odometry gains (yaw-rate, speed) per robot, after the biases, if any
+        self.gain_sigma = odometry_gain_sigma
+        self.gains = np.zeros((len(robots) if odometry_gain_sigma is not None else 0, 2))
+        self.gain_col = self.nx
+        self.nx += self.gains.size
         slot_of = {r: k for k, r in enumerate(robots)}
+        #: the robot (slot) of each odometry factor
+        self.odo_robot = np.concatenate(
+            [np.full(self.var_t[r].size - 1, slot_of[r], dtype=int) for r in robots]
+        )
         self.reader = np.concatenate(
             [np.full(fs.streams[r].obs_stamp.size, slot_of[r], dtype=int) for r in robots]
             + [np.array([slot_of[int(a)] for a in fs.rr_observer], dtype=int)]
@@ -252,10 +330,17 @@ class _FleetProblem:
         e0[:, 2] = g.wrap_angle(e0[:, 2])
         eye = np.broadcast_to(np.eye(3), (self.p_idx.size, 3, 3))
         asm.add(3 * self.p_idx[:, None] + np.arange(3), eye, self.p_info, e0)
-        err, jac = odometry_residual(self.x[self.oa], self.x[self.ob], self.oz)
         cols = np.concatenate(
             [3 * self.oa[:, None] + np.arange(3), 3 * self.ob[:, None] + np.arange(3)], 1
         )
+        if self.gains.size:
+            xa, xb, gains = self.x[self.oa], self.x[self.ob], self.gains[self.odo_robot]
+            err, jac, jac_c = calibrated_odometry_residual(xa, xb, self.oz, gains)
+            jac = np.concatenate([jac, jac_c], 2)
+            gcols = self.gain_col + 2 * self.odo_robot[:, None] + np.arange(2)
+            cols = np.concatenate([cols, gcols], 1)
+        else:
+            err, jac = odometry_residual(self.x[self.oa], self.x[self.ob], self.oz)
         asm.add(cols, jac, self.oinfo, err)
         err, jac, cols, info = self.readings()
         asm.add(cols[sel], jac[sel], info[sel], err[sel])
@@ -267,6 +352,15 @@ class _FleetProblem:
                 np.ones((nb, 1, 1)),
                 np.full((nb, 1, 1), self.bias_sigma**-2),
                 self.bias[:, None],
+            )
+        if self.gains.size:
+            assert self.gain_sigma is not None
+            ng = self.gains.size
+            asm.add(
+                (self.gain_col + np.arange(ng))[:, None],
+                np.ones((ng, 1, 1)),
+                np.full((ng, 1, 1), self.gain_sigma**-2),
+                self.gains.reshape(-1, 1),
             )
         # H is symmetric positive definite: a symmetric fill-reducing ordering, no pivoting
         factor = spla.splu(
@@ -280,7 +374,8 @@ class _FleetProblem:
         self.x += dx[:n].reshape(-1, 3)
         self.x[:, 2] = g.wrap_angle(self.x[:, 2])
         self.lm += dx[n : self.bias_col].reshape(-1, 2)
-        self.bias += dx[self.bias_col :]
+        self.bias += dx[self.bias_col : self.gain_col]
+        self.gains += dx[self.gain_col :].reshape(-1, 2)
         return float(np.max(np.abs(dx))), factor
 
 
@@ -292,11 +387,14 @@ def fleet_batch_reference(
     gate_rounds: int = 50,
     initial: tuple[dict[int, Any], dict[str, np.ndarray]] | None = None,
     range_bias_sigma: float | None = None,
+    odometry_gain_sigma: float | None = None,
 ) -> FleetBatch:
     """The batch optimum of the fleet's measurements (see the module docstring).
 
     ``range_bias_sigma`` (m, > 0): also estimate one range bias per robot with that prior
     sigma (``FleetBatch.range_bias``); None: no bias (the estimator's model).
+    ``odometry_gain_sigma`` (> 0): also estimate each robot's yaw-rate and speed gains with
+    that prior sigma (``FleetBatch.odometry_gains``); None: none.
 
     ``initial``: initial values (per robot a function of stamps (K,) -> world poses (K, 3),
     landmark name -> world position), e.g. an estimator's solution; default: dead reckoning
@@ -308,7 +406,13 @@ def fleet_batch_reference(
         raise ValueError(
             f"range_bias_sigma must be a finite positive number (m), got {range_bias_sigma}"
         )
-    pb = _FleetProblem(fs, config, range_bias_sigma)
+    if odometry_gain_sigma is not None and not (
+        math.isfinite(odometry_gain_sigma) and odometry_gain_sigma > 0.0
+    ):
+        raise ValueError(
+            f"odometry_gain_sigma must be a finite positive number, got {odometry_gain_sigma}"
+        )
+    pb = _FleetProblem(fs, config, range_bias_sigma, odometry_gain_sigma)
     if initial is not None:
         pose_at, landmarks = initial
         for r in fs.robots:
@@ -351,6 +455,9 @@ def fleet_batch_reference(
         int(np.count_nonzero(~active)),
         total,
         {r: float(pb.bias[k]) for k, r in enumerate(fs.robots)} if pb.bias.size else {},
+        {r: (float(pb.gains[k, 0]), float(pb.gains[k, 1])) for k, r in enumerate(fs.robots)}
+        if pb.gains.size
+        else {},
     )
 
 
@@ -429,4 +536,7 @@ def fleet_summary(batch: FleetBatch | None, truth: dict[str, np.ndarray]) -> dic
     }
     if batch.range_bias:
         out["range_bias_m"] = {str(r): b for r, b in batch.range_bias.items()}
+    if batch.odometry_gains:
+        out["yaw_rate_gain"] = {str(r): v[0] for r, v in batch.odometry_gains.items()}
+        out["speed_gain"] = {str(r): v[1] for r, v in batch.odometry_gains.items()}
     return out

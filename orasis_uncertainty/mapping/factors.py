@@ -15,7 +15,11 @@ rank-deficient information is handled by the same code):
   ``Z^-1 T_a^-1 T_b``, independent of any orientation of b;
 - range-biased point (:class:`RangeBiasBlock`): a point factor whose reading also carries
   an unknown range bias ``b`` (m, a scalar calibration parameter, additive perturbation):
-  the reading predicts ``t + b t / |t|`` for ``t = R_a^T (p_b - t_a)``.
+  the reading predicts ``t + b t / |t|`` for ``t = R_a^T (p_b - t_a)``;
+- odometry with gains (:class:`OdometryGainBlock`, SE(2)): a between factor whose increment
+  ``Z = (t, theta)`` was executed with a yaw-rate gain ``g`` and a speed gain ``k`` (two
+  calibration parameters, additive): it predicts ``Z(g, k) = ((1 + k) R(g theta / 2) t,
+  (1 + g) theta)``, residual ``Log(Z(g, k)^-1 T_a^-1 T_b)``.
 
 The group arithmetic is geometry's (``se2`` / ``se3`` kernels); this module only stacks it.
 Cost: O(k) numpy work per call, no Python loop over factors.
@@ -31,11 +35,14 @@ from orasis_uncertainty.geometry import se2, se3, so3
 
 __all__ = [
     "FactorBlock",
+    "OdometryGainBlock",
     "PriorBlock",
     "RangeBiasBlock",
     "between_terms",
     "exp_retract",
+    "gained_increment",
     "log_error",
+    "odometry_gain_terms",
     "point_terms",
     "range_bias_terms",
     "relative_positions",
@@ -244,6 +251,7 @@ class RangeBiasBlock:
     ic: np.ndarray
     Z: np.ndarray
     W: np.ndarray
+    b_pose = False  # variable b: its translation columns only
 
     def linearize(
         self, T: np.ndarray, P: np.ndarray, params: np.ndarray, point: np.ndarray | None = None
@@ -257,6 +265,68 @@ class RangeBiasBlock:
             if poses.any():
                 d = Jb.shape[-1]
                 Jb[poses] = Jb[poses] @ T[self.ib[poses], :d, :d]
+        W = self.W
+        return np.einsum("kij,kj->ki", W, r), W @ Ja, W @ Jb, W @ Jc
+
+
+def gained_increment(Z: np.ndarray, gains: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """SE(2) increments ``Z`` (k, 3, 3) as executed with ``gains`` (k, 2: yaw-rate gain g,
+    speed gain k): ``Z(g, k) = ((1 + k) R(g theta / 2) t, (1 + g) theta)`` (k, 3, 3), theta
+    the increment's (wrapped) angle; exact for the speed gain, for the yaw-rate gain to first
+    order along an arc of constant curvature. Also its right-perturbation derivative in
+    (g, k), (k, 3, 2): ``Z(c + dc) = Z(c) Exp(J dc)`` to first order."""
+    x = se2.from_matrix(Z)
+    gg, kk = gains[:, 0], gains[:, 1]
+    th = x[:, 2]
+    half = 0.5 * gg * th
+    c, s = np.cos(half), np.sin(half)
+    rot = np.stack([c * x[:, 0] - s * x[:, 1], s * x[:, 0] + c * x[:, 1]], axis=1)
+    xc = np.column_stack([(1.0 + kk)[:, None] * rot, (1.0 + gg) * th])
+    dp = np.zeros((Z.shape[0], 3, 2))  # additive (x, y, theta) derivative
+    dp[:, 0, 0] = -(1.0 + kk) * 0.5 * th * rot[:, 1]
+    dp[:, 1, 0] = (1.0 + kk) * 0.5 * th * rot[:, 0]
+    dp[:, 2, 0] = th
+    dp[:, :2, 1] = rot
+    cc, sc = np.cos(xc[:, 2]), np.sin(xc[:, 2])
+    J = dp.copy()
+    J[:, 0] = cc[:, None] * dp[:, 0] + sc[:, None] * dp[:, 1]
+    J[:, 1] = -sc[:, None] * dp[:, 0] + cc[:, None] * dp[:, 1]
+    return se2.to_matrix(xc), J
+
+
+def odometry_gain_terms(
+    Ta: np.ndarray, Tb: np.ndarray, Z: np.ndarray, gains: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Residual ``Log(Z(g, k)^-1 T_a^-1 T_b)`` (k, 3) of SE(2) odometry increments ``Z``
+    executed with ``gains`` (k, 2; :func:`gained_increment`) and its Jacobians in delta_a,
+    delta_b (right perturbations, (k, 3, 3)) and in the gains (k, 3, 2): with
+    ``Z(c + dc) = Z(c) Exp(J dc)``, ``dr/dc = -Jl^-1(r) J``, ``Jl^-1(r) = Jr^-1(-r)``."""
+    Zc, J = gained_increment(Z, gains)
+    r, Ja, Jb = between_terms(Ta, Tb, _inverse(Zc))
+    Jc = -se2.inverse_right_jacobian(-r) @ J
+    return r, Ja, Jb, Jc
+
+
+@dataclass
+class OdometryGainBlock:
+    """Stacked SE(2) odometry factors with gains (:func:`odometry_gain_terms`): pose
+    variables ``ia``, ``ib``, the calibration parameters ``ic`` (k, 2: the yaw-rate gain's and
+    the speed gain's indices into the graph's parameter vector), increments ``Z`` (k, 3, 3)
+    and whitenings ``W`` (k, r, 3). ``b_pose``: variable b is a pose (all its columns)."""
+
+    ia: np.ndarray
+    ib: np.ndarray
+    ic: np.ndarray
+    Z: np.ndarray
+    W: np.ndarray
+    b_pose = True
+
+    def linearize(
+        self, T: np.ndarray, P: np.ndarray, params: np.ndarray, point: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Whitened residuals (k, r) and Jacobians ``W J_a``, ``W J_b`` (k, r, 3), ``W J_c``
+        (k, r, 2) at poses ``T`` and parameter values ``params`` (``P``, ``point``: unused)."""
+        r, Ja, Jb, Jc = odometry_gain_terms(T[self.ia], T[self.ib], self.Z, params[self.ic])
         W = self.W
         return np.einsum("kij,kj->ki", W, r), W @ Ja, W @ Jb, W @ Jc
 

@@ -39,6 +39,8 @@ class Factor:
     works with it directly (un-whitened form, the same update) and never needs ``W``.
     ``bias`` (sparse store, position-only factors only): the id of the calibration parameter
     read as this reading's range bias (``SparseTransformStore.add_calibration``), or None.
+    ``gains`` (sparse store, SE(2) between factors only): the ids of the calibration
+    parameters read as this odometry increment's yaw-rate gain and speed gain, or None.
     """
 
     fid: int
@@ -51,6 +53,7 @@ class Factor:
     stamp: float | None = None
     cov: np.ndarray | None = field(default=None, repr=False)
     bias: int | None = None
+    gains: tuple[int, int] | None = None
     _W: np.ndarray | None = field(default=None, init=False, repr=False)
 
     @property

@@ -20,7 +20,8 @@ stacked factors (:class:`~orasis_uncertainty.mapping.factors.FactorBlock`).
   graph), and a pair is a product over their common ancestors.
 - Calibration parameters (optional): scalars appended after the nodes' columns (additive
   perturbation, each with a Gaussian prior ``N(mean, sigma^2)``), read by range-biased point
-  factors (:class:`~orasis_uncertainty.mapping.factors.RangeBiasBlock`);
+  factors (:class:`~orasis_uncertainty.mapping.factors.RangeBiasBlock`) and by SE(2)
+  odometry factors with gains (:class:`~orasis_uncertainty.mapping.factors.OdometryGainBlock`);
   :meth:`SparseGraph.parameter_covariance` gives their joint covariance with nodes.
 
 The factorization kept is the one of the last Gauss-Newton iteration, i.e. ``H`` at the
@@ -39,6 +40,7 @@ import scipy.sparse.linalg as spla  # type: ignore[import-untyped]
 
 from orasis_uncertainty.mapping.factors import (
     FactorBlock,
+    OdometryGainBlock,
     PriorBlock,
     RangeBiasBlock,
     exp_retract,
@@ -95,7 +97,7 @@ class SparseGraph:
         priors: list[PriorBlock] | None = None,
         params: np.ndarray | None = None,
         param_prior: np.ndarray | None = None,
-        bias_blocks: list[RangeBiasBlock] | None = None,
+        bias_blocks: list[RangeBiasBlock | OdometryGainBlock] | None = None,
     ) -> None:
         self.T = np.array(T, dtype=np.float64)
         self.n = self.T.shape[-1]
@@ -277,13 +279,15 @@ class SparseGraph:
         self._slot = slot
         self._nnz = len(uniq)
 
-    def _bias_columns(self, blk: RangeBiasBlock) -> list[np.ndarray]:
-        """Columns (k, w) of each range-biased factor's three variables: pose a (D), point b
-        (d), parameter c (1)."""
+    def _bias_columns(self, blk: RangeBiasBlock | OdometryGainBlock) -> list[np.ndarray]:
+        """Columns (k, w) of each calibrated factor's three variables: pose a (D), b (a
+        range-biased factor's point: d; an odometry factor's pose: D) and its parameters (a
+        range bias: 1; odometry gains: 2)."""
+        k = len(blk.ia)
         return [
             self.offset[blk.ia][:, None] + np.arange(self.D),
-            self.offset[blk.ib][:, None] + np.arange(self.d),
-            (self.param_offset + blk.ic)[:, None],
+            self.offset[blk.ib][:, None] + np.arange(self.D if blk.b_pose else self.d),
+            self.param_offset + np.asarray(blk.ic).reshape(k, -1),
         ]
 
     def _bias_pattern(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -296,9 +300,9 @@ class SparseGraph:
         rows, cols, ok = [], [], []
         for blk in self.bias_blocks:
             cs = self._bias_columns(blk)
-            lv = [live[blk.ia], live[blk.ib], np.ones(len(blk.ic), dtype=bool)]
+            lv = [live[blk.ia], live[blk.ib], np.ones(len(blk.ia), dtype=bool)]
             for i, j in _BIAS_PAIRS:
-                shape = (len(blk.ic), cs[i].shape[1], cs[j].shape[1])
+                shape = (len(blk.ia), cs[i].shape[1], cs[j].shape[1])
                 r = np.broadcast_to(cs[i][:, :, None], shape)
                 c = np.broadcast_to(cs[j][:, None, :], r.shape)
                 keep = np.broadcast_to((lv[i] & lv[j])[:, None, None], r.shape)
@@ -384,7 +388,7 @@ class SparseGraph:
             for i, j in _BIAS_PAIRS:
                 vals.append((Jt[i] @ Js[j]).ravel())
             cs = self._bias_columns(blk)
-            lv = [live[blk.ia], live[blk.ib], np.ones(len(blk.ic), dtype=bool)]
+            lv = [live[blk.ia], live[blk.ib], np.ones(len(blk.ia), dtype=bool)]
             for J, c, m in zip(Jt, cs, lv, strict=True):
                 gidx.append(c[m].ravel())
                 gval.append(np.einsum("kij,kj->ki", J[m], y[m]).ravel())

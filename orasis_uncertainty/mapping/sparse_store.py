@@ -51,9 +51,14 @@ covariance is marginal over them. A range-biased relation is gated with its pred
 reading at the current bias and the bias's variance and correlations in the innovation
 covariance; a frame it introduces is placed at the current bias, the bias's variance added
 to its tree noise (its correlation with the bias counts from the next solve on). A
-calibration serves one connected group of frames. Not supported with calibrations (a
-ValueError, the store unchanged): incremental mode, marginalizing a frame that a
-range-biased relation touches, map files and ``state()`` (schema 2 has no place for them).
+calibration serves one connected group of frames. An SE(2) odometry step added with
+``odometry_gains=(yaw_name, speed_name)`` (a full relation from a known frame to a new one)
+is an increment ``Z = (t, theta)`` executed with a yaw-rate gain g and a speed gain k: it
+predicts ``((1 + k) R(g theta / 2) t, (1 + g) theta)`` (``factors.odometry_gain_terms``);
+the new frame is placed at the current gains, their variances added to its tree noise. Not
+supported with calibrations (a ValueError, the store unchanged): incremental mode,
+marginalizing a frame that a calibrated relation touches, map files and ``state()``
+(schema 2 has no place for them).
 
 Not supported on this back end (a ValueError naming the operation, the store unchanged):
 the sliding window.
@@ -453,20 +458,27 @@ class SparseComponent(IncrementalComponent):
         priors (P, 2: mean, sigma) of ``bias_params``, solved with the frames (read the
         result from ``graph.params``). ValueError if H is singular (nothing changed then)."""
         priors = [p.remap(self.slot) for p in self.priors]
-        plain = [f for f in factors if f.bias is None]
+        plain = [f for f in factors if f.bias is None and f.gains is None]
         biased = [f for f in factors if f.bias is not None]
+        gained = [f for f in factors if f.gains is not None]
         extra: dict[str, Any] = {}
         if self.bias_params:
             assert calibrations is not None
             extra = {
                 "params": calibrations[0],
                 "param_prior": calibrations[1],
-                "bias_blocks": self._bias_blocks(biased),
+                "bias_blocks": [*self._bias_blocks(biased), *self._gain_blocks(gained)],
             }
         graph = SparseGraph(
             self.means(), self.point, self._blocks(plain), anchor=self.anchor, priors=priors,
             **extra,
         )  # fmt: skip
+        if gained:
+            # no chord steps: an odometry step with gains moves its Jacobians in the gains'
+            # columns with the gains, and a stiff step (a floored covariance, information up
+            # to 1e12) then changes H by far more than its smallest eigenvalue between two
+            # iterates; a chord step with the older factorization can leave the optimum
+            graph.CHORD_BELOW = 0.0
         report = graph.solve(max_iterations=max_iterations, tolerance=tolerance)
         self.graph_params = list(self.bias_params)
         self._T = list(graph.T.copy())  # (a point's rotation is left as it was)
@@ -522,6 +534,24 @@ class SparseComponent(IncrementalComponent):
         self._stacked = (len(factors), factors[-1].fid if factors else -1, out)
         return [
             fg.FactorBlock("point" if key[0] else "between", *arrays) for key, arrays in out.items()
+        ]
+
+    def _gain_blocks(self, factors: list[pg.Factor]) -> list[fg.OdometryGainBlock]:
+        """The odometry factors with gains stacked by rank (``OdometryGainBlock`` per rank)."""
+        by_rank: dict[int, list[pg.Factor]] = {}
+        for f in factors:
+            by_rank.setdefault(f.W.shape[0], []).append(f)
+        index = {pid: i for i, pid in enumerate(self.bias_params)}
+        slot = self.slot
+        return [
+            fg.OdometryGainBlock(
+                np.array([slot[f.parent] for f in fs], dtype=np.int64),
+                np.array([slot[f.child] for f in fs], dtype=np.int64),
+                np.array([[index[p] for p in cast(tuple, f.gains)] for f in fs], dtype=np.int64),
+                np.stack([f.Z for f in fs]).astype(np.float64),
+                np.stack([f.W for f in fs]).astype(np.float64),
+            )
+            for fs in by_rank.values()
         ]
 
     def _bias_blocks(self, factors: list[pg.Factor]) -> list[fg.RangeBiasBlock]:
@@ -740,6 +770,7 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         self._calib_prior: list[tuple[float, float]] = []
         self._calib_owner: list[SparseComponent | None] = []
         self._range_bias_next: int | None = None  # the calibration of the relation being added
+        self._gains_next: tuple[int, int] | None = None  # its odometry gains' calibrations
 
     # -- calibration parameters ---------------------------------------------------------------
     def add_calibration(self, name: str, sigma: float, mean: float = 0.0) -> None:
@@ -790,10 +821,17 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         stamp: float | None = None,
         gate: bool | float | None = None,
         range_bias: str | None = None,
+        odometry_gains: tuple[str, str] | None = None,
     ) -> RelationResult:
         """As ``TransformStore.add_relation``; ``range_bias``: the name of a calibration read
         as the range bias of this reading (a position-only relation; batch mode; see the
-        module docstring)."""
+        module docstring); ``odometry_gains``: the names of the calibrations read as the
+        yaw-rate gain and the speed gain of this odometry step (an SE(2) relation with full
+        information from a known frame to a new one; batch mode)."""
+        if odometry_gains is not None:
+            if range_bias is not None:
+                raise ValueError("odometry_gains: a relation has a range bias or gains, not both")
+            return self._add_gained(parent, child, relation, source, stamp, odometry_gains)
         if range_bias is None:
             return super().add_relation(parent, child, relation, source, stamp, gate)
         pid = self._calib_id(range_bias, "range_bias")
@@ -821,12 +859,52 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         finally:
             self._range_bias_next = None
 
+    def _add_gained(self, parent, child, relation, source, stamp, names) -> RelationResult:
+        """``add_relation`` of an odometry step with gains (see :meth:`add_relation`)."""
+        if not (isinstance(names, tuple | list) and len(names) == 2):
+            raise ValueError(
+                f"odometry_gains: need (yaw-rate gain, speed gain) calibration names, got {names!r}"
+            )
+        pids = (
+            self._calib_id(names[0], "odometry_gains"),
+            self._calib_id(names[1], "odometry_gains"),
+        )
+        if pids[0] == pids[1]:
+            raise ValueError("odometry_gains: the yaw-rate and the speed gain must differ")
+        if not self.auto_solve:
+            raise ValueError("odometry_gains: calibrations are supported in batch mode only")
+        _dim, Z, kind, _info, _cov = self._parse_relation_cov(relation, "relation")
+        if Z.shape[0] != 3 or kind != "full":
+            raise ValueError(
+                "odometry_gains: only an SE(2) relation with full information (an odometry "
+                "step) has gains"
+            )
+        known = self._names.get(parent)
+        if known is None or self._names.get(child) is not None:
+            raise ValueError(
+                "odometry_gains: the relation must go from a known frame to a new one "
+                f"(parent {parent!r} known, child {child!r} new)"
+            )
+        comp = self._sparse(known)
+        for name, pid in zip(names, pids, strict=True):
+            owner = self._calib_owner[pid]
+            if owner is not None and owner is not comp:
+                raise ValueError(
+                    f"odometry_gains: calibration {name!r} serves another connected group of frames"
+                )
+        self._gains_next = pids
+        try:
+            return super().add_relation(parent, child, relation, source, stamp)
+        finally:
+            self._gains_next = None
+
     def _bind_bias(self, comp: SparseComponent, factor: pg.Factor) -> None:
-        """Mark an accepted relation's calibration as read by ``comp``."""
-        pid = factor.bias
-        if pid is not None and self._calib_owner[pid] is None:
-            self._calib_owner[pid] = comp
-            comp.bias_params.append(pid)
+        """Mark an accepted relation's calibrations as read by ``comp``."""
+        pids = [factor.bias] if factor.bias is not None else list(factor.gains or ())
+        for pid in pids:
+            if self._calib_owner[pid] is None:
+                self._calib_owner[pid] = comp
+                comp.bias_params.append(pid)
 
     def _sparse(self, node: int) -> SparseComponent:
         """The component of a node (this store's components are all sparse)."""
@@ -854,6 +932,15 @@ class SparseTransformStore(IncrementalStore, TransformStore):
             return G, N, Trel
         if factor.kind == "point":
             return super()._augment_terms(g, factor, new_is_child)
+        if factor.gains is not None:
+            # placed at the current gains, their variances in the edge's noise
+            pg_, pk = factor.gains
+            gains = np.array([[self._calib_values[pg_], self._calib_values[pk]]])
+            Zc, J = fg.gained_increment(factor.Z[None], gains)
+            var = np.diag([self._calib_variance(pg_), self._calib_variance(pk)])
+            Sigma = factor.cov if factor.cov is not None else np.linalg.inv(factor.info)
+            assert new_is_child
+            return g.inverse_adjoint1(Zc[0]), Sigma + J[0] @ var @ J[0].T, Zc[0]
         Z = factor.Z
         Sigma = factor.cov if factor.cov is not None else np.linalg.inv(factor.info)
         if new_is_child:
@@ -883,6 +970,7 @@ class SparseTransformStore(IncrementalStore, TransformStore):
 
     def _new_frame(self, g, parent, child, npar, nchi, factor) -> RelationResult:
         factor.bias = self._range_bias_next
+        factor.gains = self._gains_next
         new_is_child = nchi is None
         known = npar if new_is_child else nchi
         comp = self._sparse(known)
@@ -1071,13 +1159,13 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         node = self._node(frame, "frame")
         comp = self._sparse(node)
         if self._calib_ids and any(
-            self._factors[fid].bias is not None
+            (self._factors[fid].bias is not None or self._factors[fid].gains is not None)
             and node in (self._factors[fid].parent, self._factors[fid].child)
             for fid in comp.factors
         ):
             raise ValueError(
-                f"frame: {frame!r} is read by range-biased relations; marginalizing it is not "
-                "supported"
+                f"frame: {frame!r} is read by calibrated (range-biased or odometry-gain) "
+                "relations; marginalizing it is not supported"
             )
         if comp.size > 1:
             if comp.dirty or comp.has_tree() or comp.low is not None:

@@ -181,6 +181,12 @@ PARAMETERS: tuple[tuple[str, Any, str], ...] = (
         "prior sigma [m] of each robot's camera range bias, a state estimated with the map; "
         "0: no bias state",
     ),
+    (
+        "odometry_gain_sigma",
+        0.0,
+        "prior sigma (dimensionless) of each robot's yaw-rate gain and speed gain, states "
+        "estimated with the map; 0: no gain states",
+    ),
     ("gate_probability", 0.997, "the store's gate on re-observations and robot readings"),
     ("keyframe_period", 10.0, "longest stamp interval between keyframes [s]"),
     ("solve_period", 10.0, "stamp interval between map solves (and beacon publishing) [s]"),
@@ -623,6 +629,7 @@ class FleetNode(Node):
             solve_period=float(p("solve_period")),
             keep_solved_map=True,
             range_bias_sigma=float(p("range_bias_sigma")) or None,
+            odometry_gain_sigma=float(p("odometry_gain_sigma")) or None,
         )
         self.log_file = str(p("log_file"))
         settings = EngineSettings(
