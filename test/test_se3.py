@@ -344,3 +344,13 @@ def test_inverse_adjoint_float_equals_the_stacked_form():
         np.testing.assert_allclose(
             se3.inverse_adjoint_float(M) @ se3.adjoint(M[:3, :3], M[:3, 3]), np.eye(6), atol=1e-12
         )
+
+
+def test_relative_adjoint_float_equals_the_adjoint_of_the_relative_pose():
+    rng = np.random.default_rng(10)
+    for _ in range(20):
+        Ta, Tb = (se3.to_matrix(*se3.exp(rng.normal(0.0, 2.0, 6))) for _ in range(2))
+        M = np.linalg.inv(Ta) @ Tb
+        np.testing.assert_allclose(
+            se3.relative_adjoint_float(Ta, Tb), se3.adjoint(M[:3, :3], M[:3, 3]), atol=1e-13
+        )

@@ -61,6 +61,7 @@ __all__ = [
     "inverse_right_jacobian_stacked",
     "left_jacobian",
     "log",
+    "relative_adjoint_float",
     "right_jacobian",
     "right_jacobian_float",
     "to_matrix",
@@ -450,6 +451,24 @@ def inverse_adjoint_float(M: np.ndarray) -> np.ndarray:
         [
             r0, r3, r6, -u0, -u1, -u2, r1, r4, r7, -u3, -u4, -u5, r2, r5, r8, -u6, -u7, -u8,
             0.0, 0.0, 0.0, r0, r3, r6, 0.0, 0.0, 0.0, r1, r4, r7, 0.0, 0.0, 0.0, r2, r5, r8,
+        ]
+    ).reshape(6, 6)  # fmt: skip
+
+
+def relative_adjoint_float(Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
+    """``Ad(T_a^-1 T_b)`` (6, 6) of two homogeneous matrices (4, 4), in scalar float code:
+    ``[[R, [t]x R], [0, R]]`` for ``R = R_a^T R_b``, ``t = R_a^T (t_b - t_a)``."""
+    (a0, a1, a2, ax), (a3, a4, a5, ay), (a6, a7, a8, az), _ = Ta.tolist()
+    (b0, b1, b2, bx), (b3, b4, b5, by), (b6, b7, b8, bz), _ = Tb.tolist()
+    R = _matmul3_tuple((a0, a3, a6, a1, a4, a7, a2, a5, a8), (b0, b1, b2, b3, b4, b5, b6, b7, b8))
+    dx, dy, dz = bx - ax, by - ay, bz - az
+    t = (a0 * dx + a3 * dy + a6 * dz, a1 * dx + a4 * dy + a7 * dz, a2 * dx + a5 * dy + a8 * dz)
+    r0, r1, r2, r3, r4, r5, r6, r7, r8 = R
+    u0, u1, u2, u3, u4, u5, u6, u7, u8 = _matmul3_tuple(_hat_tuple(t), R)
+    return np.array(
+        [
+            r0, r1, r2, u0, u1, u2, r3, r4, r5, u3, u4, u5, r6, r7, r8, u6, u7, u8,
+            0.0, 0.0, 0.0, r0, r1, r2, 0.0, 0.0, 0.0, r3, r4, r5, 0.0, 0.0, 0.0, r6, r7, r8,
         ]
     ).reshape(6, 6)  # fmt: skip
 

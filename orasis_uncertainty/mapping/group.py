@@ -189,9 +189,9 @@ class Group:
         ).reshape(3, 3)
 
     def relative_adjoint1(self, Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
-        """``Ad(T_a^-1 T_b)`` of two homogeneous matrices (2D in scalar float arithmetic)."""
+        """``Ad(T_a^-1 T_b)`` of two homogeneous matrices (scalar float arithmetic)."""
         if self.dim == 3:
-            return self.adjoint1(self.inv1(Ta) @ Tb)
+            return se3.relative_adjoint_float(Ta, Tb)
         (ca, _, xa), (sa, _, ya), _ = Ta.tolist()
         (cb, _, xb), (sb, _, yb), _ = Tb.tolist()
         c = ca * cb + sa * sb

@@ -72,6 +72,7 @@ import math
 from typing import Any, cast
 
 import numpy as np
+from scipy.linalg.lapack import dgesv as _gesv  # type: ignore[import-untyped]
 
 from orasis_uncertainty.errors import NotConnectedError
 from orasis_uncertainty.mapping import factors as fg
@@ -400,9 +401,21 @@ class SparseComponent(IncrementalComponent):
             W = f.W
             r, Ja, Jb = W @ r, W @ Ja, W @ Jb
             noise = np.eye(W.shape[0])
-        cross = Ja @ Pab @ Jb.T
-        S = Ja @ Paa @ Ja.T + Jb @ Pbb @ Jb.T + cross + cross.T + noise
-        return float(r @ np.linalg.solve(S, r)), int(r.shape[0])
+        m = Ja.shape[1]  # S = J P J^T + noise over the stacked pair, J = [Ja Jb]
+        P = np.empty((2 * m, 2 * m))
+        P[:m, :m] = Paa
+        P[:m, m:] = Pab
+        P[m:, :m] = Pab.T
+        P[m:, m:] = Pbb
+        J = np.empty((Ja.shape[0], 2 * m))
+        J[:, :m] = Ja
+        J[:, m:] = Jb
+        S = J @ P @ J.T
+        S += noise
+        _lu, _piv, x, info = _gesv(S, r)  # LAPACK's LU solve, without numpy's wrapping
+        if info != 0:  # singular: numpy's error, as before
+            x = np.linalg.solve(S, r)
+        return float(r @ x), int(r.shape[0])
 
     def _raw_terms(self, f: pg.Factor, Ta: np.ndarray, Tb: np.ndarray):
         """Unwhitened residual and Jacobians (r, D) of one factor at poses Ta, Tb (those of
