@@ -260,3 +260,24 @@ def test_gradient_without_the_information_matrix_equals_the_linear_systems(dim):
     got, got_cost = graph.gradient()
     np.testing.assert_allclose(got, grad, rtol=0, atol=1e-12 * np.abs(grad).max())
     assert got_cost == pytest.approx(cost, rel=1e-14)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("anchor", [0, 5])
+def test_node_block_pattern_equals_the_pattern_of_every_entry(dim, anchor):
+    # factors in both directions (parent after child too), point nodes, the anchor's dims
+    # dropped: the same CSC pattern and slots as the pattern formed from every scalar entry
+    _store, graph, _names = _random_problem(dim, seed=13)
+    flipped = [
+        FactorBlock(b.kind, b.ib, b.ia, b.Z, b.W) if b.kind != "point" else b for b in graph.blocks
+    ]
+    for blocks in (graph.blocks, flipped + graph.blocks[:1]):
+        fast = SparseGraph(graph.T, graph.point, blocks, anchor=anchor)
+        slow = SparseGraph(graph.T, graph.point, blocks, anchor=anchor)
+        slow._node_block_pattern = lambda: False  # type: ignore[method-assign]
+        fast._pattern()
+        slow._pattern()
+        assert fast._nnz == slow._nnz
+        np.testing.assert_array_equal(fast._indptr, slow._indptr)
+        np.testing.assert_array_equal(fast._indices, slow._indices)
+        np.testing.assert_array_equal(fast._slot, slow._slot)

@@ -229,7 +229,10 @@ class SparseGraph:
     def _pattern(self) -> None:
         """The upper triangle of H in CSC form (indptr, indices) and, for every entry the
         assembly emits, its slot in the CSC data (or the dummy slot nnz for the entries of
-        the anchor and of the lower triangle). Computed once per graph structure."""
+        the anchor and of the lower triangle). Computed once per graph structure (by node
+        blocks when the graph has factor blocks only: :meth:`_node_block_pattern`)."""
+        if self._node_block_pattern():
+            return
         live = self.dims > 0
         rows, cols, ok = [], [], []
         for blk in self.blocks:
@@ -278,6 +281,110 @@ class SparseGraph:
         self._indptr = np.concatenate([[0], np.cumsum(np.bincount(ucol, minlength=n))])
         self._slot = slot
         self._nnz = len(uniq)
+
+    def _node_block_pattern(self) -> bool:
+        """:meth:`_pattern` of a graph of factor blocks only (no priors, no parameters),
+        formed from the pairs of nodes the factors join rather than from every scalar entry
+        (one sort of the node pairs instead of one of the entries: the same indptr, indices,
+        slots). A node's columns are contiguous, so a column's rows are the row nodes of its
+        node, each a run of rows (the diagonal node's run ending at the column). False (nothing
+        done) for the other graphs."""
+        if self.priors or self.bias_blocks or len(self.params) or not self.blocks:
+            return False
+        if any(bool(np.any(blk.ia == blk.ib)) for blk in self.blocks):
+            return False
+        N = len(self.dims)
+        live = self.dims > 0
+        off, w = self.offset, self.dims
+        # node pairs (row node <= column node) of every factor block: aa, bb, ab
+        pa = np.concatenate([blk.ia for blk in self.blocks])
+        pb = np.concatenate([blk.ib for blk in self.blocks])
+        lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
+        ends = np.concatenate([pa, pb])
+        cand_r = np.concatenate([ends, lo])
+        cand_c = np.concatenate([ends, hi])
+        keep = live[cand_r] & live[cand_c]
+        keys, inv = np.unique(cand_c[keep] * N + cand_r[keep], return_inverse=True)
+        kc, kr = keys // N, keys % N
+        # a column node's row runs, in row order: start of each run within the column
+        wr = w[kr]
+        wr_off = np.where(kr == kc, 0, wr)  # the diagonal run is the last one
+        first = np.concatenate([[True], kc[1:] != kc[:-1]])
+        group_start = np.flatnonzero(first)
+        csum = np.cumsum(wr_off) - wr_off
+        start = csum - np.repeat(csum[group_start], np.diff(np.append(group_start, len(kc))))
+        above = np.zeros(N, dtype=np.int64)  # rows above the diagonal run, per column node
+        np.add.at(above, kc, wr_off)
+        # column counts: node J's column q holds above[J] + q + 1 rows
+        col_node = np.repeat(np.arange(N), w)
+        q = np.arange(self.size) - off[col_node]
+        counts = above[col_node] + q + 1
+        counts[~live[col_node]] = 0
+        indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        nnz = int(indptr[-1])
+        indices = np.empty(nnz, dtype=np.int64)
+        # fill each run: pair u's rows off[kr] + p at the columns off[kc] + q (p <= q on the
+        # diagonal), grouped by the two widths
+        for diagonal in (False, True):
+            runs = np.flatnonzero((kr == kc) == diagonal)
+            widths = w[kc[runs]] * 16 + w[kr[runs]]
+            for key in np.unique(widths).tolist():
+                sel = runs[widths == key]
+                qq = np.arange(key // 16)[None, :, None]
+                pp = np.arange(key % 16)[None, None, :]
+                pos = indptr[off[kc[sel]][:, None, None] + qq] + start[sel][:, None, None] + pp
+                rows = np.broadcast_to(off[kr[sel]][:, None, None] + pp, pos.shape)
+                if diagonal:
+                    ok = np.broadcast_to(pp <= qq, pos.shape)
+                    indices[pos[ok]] = rows[ok]
+                else:
+                    indices[pos] = rows
+        slot_of = np.full(len(cand_r), -1, dtype=np.int64)  # each candidate's pair
+        slot_of[np.flatnonzero(keep)] = inv
+        slots = self._node_block_slots(slot_of, indptr, start, nnz)
+        self._indices = indices
+        self._indptr = indptr
+        self._slot = slots
+        self._nnz = nnz
+        return True
+
+    def _node_block_slots(
+        self, slot_of: np.ndarray, indptr: np.ndarray, start: np.ndarray, nnz: int
+    ) -> np.ndarray:
+        """The CSC slot of every entry :meth:`linear_system` emits (per block: aa, bb, ab),
+        nnz for those not kept (a fixed node's, a diagonal block's lower part); ``slot_of``:
+        each factor end's / pair's node-pair index (-1: not live), in
+        :meth:`_node_block_pattern`'s candidate order."""
+        off = self.offset
+        slots = []
+        k_all = 0
+        n_ends = sum(len(blk.ia) for blk in self.blocks)
+        for blk in self.blocks:
+            k = len(blk.ia)
+            da = self.D
+            db = self.d if blk.kind == "point" else self.D
+            u_a = slot_of[k_all : k_all + k]
+            u_b = slot_of[n_ends + k_all : n_ends + k_all + k]
+            u_ab = slot_of[2 * n_ends + k_all : 2 * n_ends + k_all + k]
+            for u, w1, w2, node_r, node_c in (
+                (u_a, da, da, blk.ia, blk.ia),
+                (u_b, db, db, blk.ib, blk.ib),
+                (u_ab, da, db, blk.ia, blk.ib),
+            ):
+                p = np.arange(w1)[None, :, None]
+                qd = np.arange(w2)[None, None, :]
+                swap = (off[node_r] > off[node_c])[:, None, None]
+                # the kept entry (row, column) of H's upper triangle, local to its run
+                pr = np.where(swap, qd, p)
+                qc = np.where(swap, p, qd)
+                cnode = np.where(swap[:, 0, 0], node_r, node_c)
+                col = off[cnode][:, None, None] + qc
+                valid = (u >= 0)[:, None, None] & (pr <= qc if node_r is node_c else True)
+                us = np.maximum(u, 0)
+                pos = indptr[np.minimum(col, self.size - 1)] + start[us][:, None, None] + pr
+                slots.append(np.where(valid, pos, nnz).ravel())
+            k_all += k
+        return np.concatenate(slots)
 
     def _bias_columns(self, blk: RangeBiasBlock | OdometryGainBlock) -> list[np.ndarray]:
         """Columns (k, w) of each calibrated factor's three variables: pose a (D), b (a
