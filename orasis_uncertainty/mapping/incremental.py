@@ -57,8 +57,8 @@ MOVED_FRACTION = 0.1
 SURPRISE_PROBABILITY = 0.95
 
 #: a loop closure's forward half on the factorized frames (see ``LowRankUpdate._forward``):
-#: ``(f (graph_size, r), the elimination-tree paths where it is nonzero)``
-Forward = tuple[np.ndarray, list[np.ndarray]]
+#: ``(its first column in F, its width r, the elimination-tree paths where it is nonzero)``
+Forward = tuple[int, int, list[np.ndarray]]
 #: a new loop closure's column of ``S0 V^T``: its forward half, and the tree frames' rows
 #: (slot -> (D, r))
 Columns = tuple[Forward, dict[int, np.ndarray]]
@@ -114,18 +114,31 @@ class LowRankUpdate:
         self.mu0g = np.zeros(graph_size) if prior_step is None else prior_step
         self.mu0t: dict[int, np.ndarray] = {}  # tree slot -> its prior mean (D,)
         self.m = 0
-        # the forward halves F (eliminated order), one column per loop-closure row
-        self.F = np.zeros((graph_size, self.capacity))
+        # the forward halves F (eliminated order), one column per loop-closure row; the
+        # columns past m are zero (a new loop closure's are formed there before it is folded
+        # in; the last dof columns hold one that does not fit, until the relinearization)
+        self.F = np.zeros((graph_size, self.capacity + dof))
         self._zg: dict[int, list] = {}  # factorized slot -> [columns done, Z rows (w, cap)]
         self.Zt: dict[int, np.ndarray] = {}  # tree slot -> (D, capacity)
         self.C = np.zeros((self.capacity, self.capacity))
         self.y = np.zeros(self.capacity)
         self.w = np.zeros(0)
         self.rows: list[tuple[int, int, np.ndarray, np.ndarray, int]] = []  # (sa, sb, Ha, Hb, row0)
-        self.Cinv = np.zeros((0, 0))  # C^-1, by block updates
+        self._cinv = np.zeros((self.capacity, self.capacity))  # C^-1 in [:m, :m]
         # a frame's rows of Z and its posterior delta at the current m (slot -> (m, value))
         self._rows_at: dict[int, tuple[int, np.ndarray | None]] = {}
         self._delta_at: dict[int, tuple[int, np.ndarray]] = {}
+
+    @property
+    def Cinv(self) -> np.ndarray:  # noqa: N802 (C^-1, named as in the docs)
+        """``C^-1`` (m, m), kept by bordered updates as loop closures arrive (a view: it
+        changes with the next loop closure)."""
+        return self._cinv[: self.m, : self.m]
+
+    @Cinv.setter
+    def Cinv(self, value: np.ndarray) -> None:  # noqa: N802
+        k = value.shape[0]
+        self._cinv[:k, :k] = value
 
     # -- rows of Z ------------------------------------------------------------------------
     def u(self, tree: TreeView, s: int) -> np.ndarray | None:
@@ -214,7 +227,9 @@ class LowRankUpdate:
         """``S0 V_i^T`` for a new loop closure on slots (sa, sb) with Jacobians (r, D): the
         factorized frames' part as its forward half ``F_i`` (eliminated order, nonzero only on
         the elimination-tree paths of the factorized frames it reaches), and the tree frames'
-        rows (D, r) each.
+        rows (D, r) each. The forward half is formed in F's zero columns past m (the last
+        ``dof`` ones if it does not fit): :meth:`fold` keeps it there, :meth:`discard` drops
+        it.
 
         Up the tree: ``a_t`` = the Jacobians' transposes carried from each touched frame to
         its tree ancestors (``a_parent += G_t^T a_t``), then onto the factorized roots, where
@@ -222,64 +237,90 @@ class LowRankUpdate:
         of the factorized frames reached, plus one small product per tree frame."""
         r = Ha.shape[0]
         acc = self._accumulated(tree, sa, sb, Ha, Hb)
-        fwd = self._forward(tree, acc, r)
+        col0 = self.m if self.m + r <= self.capacity else self.capacity
+        fwd = self._forward(tree, acc, r, col0)
         parents, Gs, Nes = tree.parents, tree.G, tree.Ne
         zt: dict[int, np.ndarray] = {}
-        for t in tree_slots:  # parents before children
-            p = parents[t]
-            zp = zt.get(p)
-            if zp is None:  # a factorized parent
-                zp = zt[p] = self._new_rows(tree, p, fwd, r)
-            a = acc.get(t)
-            zt[t] = Gs[t] @ zp if a is None else Gs[t] @ zp + Nes[t] @ a
+        try:
+            for t in tree_slots:  # parents before children
+                p = parents[t]
+                zp = zt.get(p)
+                if zp is None:  # a factorized parent
+                    zp = zt[p] = self._new_rows(tree, p, fwd, r)
+                a = acc.get(t)
+                zt[t] = Gs[t] @ zp if a is None else Gs[t] @ zp + Nes[t] @ a
+        except BaseException:
+            self.discard(fwd)
+            raise
         for s in [s for s in zt if parents[s] < 0]:
             del zt[s]
         return fwd, zt
 
-    def _forward(self, tree: TreeView, acc: dict[int, np.ndarray], r: int) -> Forward:
+    def _forward(self, tree: TreeView, acc: dict[int, np.ndarray], r: int, col0: int) -> Forward:
         """``D^-1 (I + L)^-1 P^T b`` for ``b = V_i^T`` on the factorized frames in ``acc``
         (graph coordinates ``E^T a``): the sum of their restricted solves (in slot order),
-        each scaled by ``D^-1`` on its path. Returns ``(f (graph_size, r), paths)``: f is zero
-        off the paths (the rows R of each frame's solve)."""
+        each scaled by ``D^-1`` on its path, written into the zero columns ``col0 : col0 + r``
+        of F on those paths (the rows R of each frame's solve): O(paths), nothing over the
+        map. Returns ``(col0, r, paths)``; :meth:`discard` zeroes them again."""
         graph = tree.graph
-        f = np.zeros((tree.graph_size, r))
         paths: list[np.ndarray] = []
         if graph is None:
-            return f, paths
+            return col0, r, paths
         dinv = graph.pivots_inverse()
+        flat = self._flat_forward()
         for s in sorted(acc):
-            if tree.parent(s) < 0:
+            if tree.parents[s] < 0:
                 _off, w, E = tree.solved(s)
                 if w:
                     R, Y = graph.node_solution(s)
-                    v = Y @ (E.T @ acc[s])
-                    v *= dinv[R, None]
-                    f[R] += v
+                    # (transposed, (r, |R|): numpy's fast layout for these steps)
+                    vt = (E.T @ acc[s]).T @ Y.T
+                    vt *= np.take(dinv, R)
+                    at = self._positions(R, col0, r)
+                    if paths:  # (the paths overlap near the root: there the values add)
+                        vt += np.take(flat, at)
+                    flat[at] = vt
                     paths.append(R)
-        return f, paths
+        return col0, r, paths
+
+    def _flat_forward(self) -> np.ndarray:
+        """F as a flat view (np.take and flat positions: faster than fancy indexing)."""
+        F = self.F
+        assert F.flags.c_contiguous  # a view: writes through it change F
+        return F.reshape(-1)
+
+    def _positions(self, R: np.ndarray, col0: int, r: int) -> np.ndarray:
+        """Flat positions (r, |R|) in F of the rows R, columns ``col0 : col0 + r``."""
+        return (col0 + np.arange(r))[:, None] + R * self.F.shape[1]
+
+    def _on_path(self, fwd: Forward, R: np.ndarray) -> np.ndarray:
+        """A forward half's rows R, transposed (r, |R|)."""
+        col0, r, _paths = fwd
+        return np.take(self._flat_forward(), self._positions(R, col0, r))
+
+    def discard(self, fwd: Forward) -> None:
+        """Zero a forward half formed by :meth:`columns` and not folded in (F's columns
+        past m stay zero)."""
+        col0, r, paths = fwd
+        flat = self._flat_forward()
+        for R in paths:
+            flat[self._positions(R, col0, r)] = 0.0
 
     def _new_rows(self, tree: TreeView, s: int, fwd: Forward, r: int) -> np.ndarray:
         """A factorized slot's rows (D, r) of the new loop closure's column ``Y_s^T f``."""
         _off, w, E = tree.solved(s)
-        if not w or not fwd[1]:
+        if not w or not fwd[2]:
             return np.zeros((self.D, r))
         assert tree.graph is not None  # a factorized slot
         R, Y = tree.graph.node_solution(s)
-        return E @ (Y.T @ fwd[0][R])
-
-    def _store_forward(self, row0: int, fwd: Forward) -> None:
-        """Write a forward half into ``F`` (columns from ``row0``, zero before) on its paths."""
-        f, paths = fwd
-        cols = slice(row0, row0 + f.shape[1])
-        for R in paths:  # (the paths overlap near the root: the same values there)
-            self.F[R, cols] = f[R]
+        return E @ (Y.T @ self._on_path(fwd, R).T)
 
     def replay_graph_columns(self, tree: TreeView) -> None:
         """``F`` of the loop closures in ``rows`` formed again from the tree and the
         factorization (the same numbers as when they were folded in: a map file's load)."""
         for sa, sb, Ha, Hb, r0 in self.rows:
             acc = self._accumulated(tree, sa, sb, Ha, Hb)
-            self._store_forward(r0, self._forward(tree, acc, Ha.shape[0]))
+            self._forward(tree, acc, Ha.shape[0], r0)
 
     @staticmethod
     def _accumulated(
@@ -342,7 +383,17 @@ class LowRankUpdate:
         cross, corner, S = cand
         fwd, zt = cols
         m, r = self.m, Ha.shape[0]
-        self._store_forward(m, fwd)
+        assert fwd[0] == m  # formed in place (see columns)
+        # C^-1 of the bordered matrix [[C, c], [c^T, k]], updated in place: with S = k -
+        # c^T C^-1 c = L L^T and B = C^-1 c, [[C^-1 + W W^T, -W L^-1], [-(W L^-1)^T, S^-1]],
+        # W = B L^-T (the update W W^T exactly symmetric, as C^-1 stays); formed before
+        # anything changes
+        Cinv = self._cinv
+        B = Cinv[:m, :m] @ cross
+        Li = np.linalg.inv(np.linalg.cholesky(S))
+        W = B @ Li.T
+        BS = W @ Li
+        Sinv = Li.T @ Li
         for t, z in zt.items():
             Z = self.Zt.get(t)
             if Z is None:
@@ -353,21 +404,11 @@ class LowRankUpdate:
         self.C[m : m + r, m : m + r] = corner
         self.y[m : m + r] = y
         self.rows.append((sa, sb, Ha, Hb, m))
-        # C^-1 of the bordered matrix [[C, c], [c^T, k]]: with S = k - c^T C^-1 c = L L^T
-        # and B = C^-1 c, [[C^-1 + W W^T, -W L^-1], [-(W L^-1)^T, S^-1]], W = B L^-T (the
-        # update W W^T exactly symmetric, as C^-1 stays)
-        B = self.Cinv @ cross
-        Li = np.linalg.inv(np.linalg.cholesky(S))
-        W = B @ Li.T
-        BS = W @ Li
-        Sinv = Li.T @ Li
-        Cinv = np.empty((m + r, m + r))
-        Cinv[:m, :m] = self.Cinv
-        Cinv[:m, :m] += W @ W.T
-        Cinv[:m, m:] = -BS
-        Cinv[m:, :m] = -BS.T
-        Cinv[m:, m:] = 0.5 * (Sinv + Sinv.T)
-        self.Cinv = Cinv
+        if m:
+            Cinv[:m, :m] += W @ W.T
+        Cinv[:m, m : m + r] = -BS
+        Cinv[m : m + r, :m] = -BS.T
+        Cinv[m : m + r, m : m + r] = 0.5 * (Sinv + Sinv.T)
         self.m = m + r
         self.w = self.Cinv @ self.y[: self.m]
 
@@ -568,14 +609,21 @@ class IncrementalComponent:
         pred = y0 + Ha @ self.delta(sa) + Hb @ self.delta(sb)  # at the current means
         y_prior = y0 + Ha @ low.prior_delta(view, sa) + Hb @ low.prior_delta(view, sb)
         cols = low.columns(view, self._tree, sa, sb, Ha, Hb)
-        cross, corner = low.candidate(view, sa, sb, Ha, Hb, cols)
-        S = low.innovation_cov(cross, corner)
-        d2 = float(pred @ np.linalg.solve(S, pred))
-        if not math.isnan(threshold2) and not d2 <= threshold2:
-            return "rejected", d2
-        if low.m + Ha.shape[0] > low.capacity:
-            return "full", d2
-        low.fold(sa, sb, Ha, Hb, y_prior, cols, (cross, corner, S))
+        try:
+            cross, corner = low.candidate(view, sa, sb, Ha, Hb, cols)
+            S = low.innovation_cov(cross, corner)
+            d2 = float(pred @ np.linalg.solve(S, pred))
+            if not math.isnan(threshold2) and not d2 <= threshold2:
+                low.discard(cols[0])
+                return "rejected", d2
+            if low.m + Ha.shape[0] > low.capacity:
+                low.discard(cols[0])
+                return "full", d2
+            low.fold(sa, sb, Ha, Hb, y_prior, cols, (cross, corner, S))
+        except BaseException:
+            if cols[0][0] == low.m:  # not folded in
+                low.discard(cols[0])
+            raise
         self.low = low
         return "folded", d2
 

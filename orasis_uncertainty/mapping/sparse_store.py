@@ -93,6 +93,11 @@ from orasis_uncertainty.mapping.store import (
     joint_relation_errors,
     relation_result,
 )
+from orasis_uncertainty.mapping.store_conversions import (
+    se2_point_result,
+    se2_relative,
+    ut_internal,
+)
 from orasis_uncertainty.mapping.store_state import (
     FactorState,
     FrameState,
@@ -211,6 +216,9 @@ class SparseComponent(IncrementalComponent):
         if self.graph is None:  # never solved: the only solved slot is the anchor
             return np.zeros((D, D))
         S = self.graph.covariance_block(sa, sb)
+        if self.low is not None:  # incremental mode: the embeddings the low-rank part reads
+            solved = self.tree_view().solved
+            return solved(sa)[2] @ S @ solved(sb)[2].T
         return self._embed(sa) @ S @ self._embed(sb).T
 
     def _embed(self, s: int) -> np.ndarray:
@@ -387,6 +395,34 @@ class SparseComponent(IncrementalComponent):
         Pbb += Pbb.T
         Pbb *= 0.5
         return Paa, Pab, Pbb
+
+    def relative_cov(self, sa: int, sb: int, A: np.ndarray) -> np.ndarray:
+        """Covariance (D, D) of ``A delta_a - delta_b`` (sa != sb; with ``A = Ad(T_ab^-1)``
+        the relation (a, b)'s right perturbation, up to its sign): ``M P M^T`` for the pair's
+        joint covariance P and ``M = [A, -I]``, the loop closures' correction as one product
+        ``K C^-1 K^T`` with ``K = A U_a - U_b`` (D, m) from the two frames' rows of Z."""
+        pa = pb = None
+        if self.graph is not None:
+            ra, rb = self._root[sa], self._root[sb]
+            self.graph.solve_nodes([ra, rb])
+            pa, pb = self._phi(sa, ra), self._phi(sb, rb)
+        APab = A @ self._prior_block(sa, sb, pa, pb)
+        C = A @ self._prior_block(sa, sa, pa, pa) @ A.T
+        C -= APab
+        C -= APab.T
+        C += self._prior_block(sb, sb, pb, pb)
+        low = self.low
+        if low is not None and low.m:
+            view = self.tree_view()
+            ua, ub = low.u(view, sa), low.u(view, sb)
+            K = None if ua is None else A @ ua
+            if ub is not None:
+                K = -ub if K is None else K - ub
+            if K is not None:
+                C -= K @ (low.Cinv @ K.T)
+        C += C.T
+        C *= 0.5
+        return C
 
     def innovation(self, f: pg.Factor, sa: int, sb: int) -> tuple[float, int]:
         """Mahalanobis d^2 of the factor's innovation against this map, and its dof:
@@ -1090,13 +1126,17 @@ class SparseTransformStore(IncrementalStore, TransformStore):
             )
         self._solve_component(comp)
         Ta, Tb = comp.mean(sa), comp.mean(sb)
+        if g.dim == 2:  # scalar code for the mean, A and a point's information
+            mean, A, (c, s, tx, ty) = se2_relative(Ta, Tb)
+            C = comp.relative_cov(sa, sb, A)
+            if not comp._point[sb]:
+                return ut_internal(2, None, C, mean=mean)
+            got = se2_point_result(C, c, s, tx, ty)
+            if got is not None:
+                return got
         Tab = g.inv1(Ta) @ Tb
         A = g.adjoint1(g.inv1(Tab))
-        P = comp.joint_cov([sa, sb])
-        D = g.dof
-        APab = A @ P[:D, D:]
-        C = A @ P[:D, :D] @ A.T - APab - APab.T + P[D:, D:]
-        return relation_result(g.dim, g, Tab, 0.5 * (C + C.T), comp._point[sb])
+        return relation_result(g.dim, g, Tab, comp.relative_cov(sa, sb, A), comp._point[sb])
 
     def joint_relations(self, a: str, frames: list[str]) -> tuple[list[Any], np.ndarray]:
         """As ``TransformStore.joint_relations`` (the same errors and stacking), from this

@@ -349,9 +349,36 @@ def relation_se2(comp: pg.Component, sa: int, sb: int):
         C += C.T
         C *= 0.5
         return ut_internal(2, None, C, mean=mean)
-    # translation block R C_t R^T (R = R_ab), its inverse as the information
+    return se2_point_result(C, r00, r10, tx, ty)
+
+
+def se2_relative(Ta: np.ndarray, Tb: np.ndarray) -> tuple[Any, np.ndarray, tuple[float, ...]]:
+    """``(mean, A, (c, s, tx, ty))`` of the SE(2) relation ``T_a^-1 T_b`` in float
+    arithmetic: its mean (an SE2), ``A = Ad(T_ab^-1)`` (3, 3) and the first column (c, s) of
+    its rotation with its translation, for :func:`se2_point_result`."""
+    (a00, a01, ax), (a10, a11, ay), _ = Ta.tolist()
+    (b00, b01, bx), (b10, b11, by), _ = Tb.tolist()
+    r00 = a00 * b00 + a10 * b10
+    r10 = a01 * b00 + a11 * b10
+    dx, dy = bx - ax, by - ay
+    tx = a00 * dx + a10 * dy
+    ty = a01 * dx + a11 * dy
+    th = math.atan2(r10, r00)
+    mean = _SE2.unchecked(tx, ty, math.pi if th == -math.pi else th)
+    r01 = a00 * b01 + a10 * b11
+    r11 = a01 * b01 + a11 * b11
+    mx = -(r00 * tx + r10 * ty)
+    my = -(r01 * tx + r11 * ty)
+    A = np.array([r00, -r01, my, r01, r00, -mx, 0.0, 0.0, 1.0]).reshape(3, 3)
+    return mean, A, (r00, r10, tx, ty)
+
+
+def se2_point_result(C: np.ndarray, c: float, s: float, tx: float, ty: float):
+    """The position-only relation to a point at ``(tx, ty)`` whose relative pose has the
+    right-perturbation covariance C (3, 3) and rotation first column (c, s): the information
+    of the position, ``inv(R C_t R^T)``, zero on the rotation (None if that covariance is not
+    positive definite)."""
     (c00, c01, _), (c10, c11, _), _ = C.tolist()
-    c, s = r00, r10
     b = 0.5 * (c01 + c10)
     cs = c * s
     v00 = c00 * c * c - 2.0 * b * cs + c11 * s * s

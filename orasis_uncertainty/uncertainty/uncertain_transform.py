@@ -101,9 +101,10 @@ def _split_rank(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Eigen-split of a PSD matrix: (eigenvalues above the rank threshold, their vectors,
     the vectors of the numerically null eigenvalues)."""
     w, U = _eigh_sym(M)
-    top = max(float(w[-1]), 0.0)
-    keep = w > RANK_RTOL * top if top > 0.0 else np.zeros(w.shape, dtype=bool)
-    return w[keep], U[:, keep], U[:, ~keep]
+    top = float(w[-1])
+    # eigh's eigenvalues ascend, so those kept (w > RANK_RTOL * top) are a suffix
+    k = int(np.searchsorted(w, RANK_RTOL * top, side="right")) if top > 0.0 else len(w)
+    return w[k:], U[:, k:], U[:, :k]
 
 
 def _inv_checked(name: str, M: np.ndarray, what: str) -> np.ndarray:
