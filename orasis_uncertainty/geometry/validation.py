@@ -151,6 +151,37 @@ def check_covariance(
     return arr
 
 
+def check_covariance_eigh(
+    name: str,
+    cov: object,
+    dim: int,
+    *,
+    sym_rtol: float = 1e-9,
+    psd_rtol: float = 1e-9,
+    atol: float = 1e-12,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`check_covariance` of one ``(dim, dim)`` matrix, with its eigen-decomposition:
+    returns ``(C, w, U)``, C as given (not symmetrized) and ``w`` (ascending), ``U`` those of
+    its symmetric part ``0.5 (C + C^T)``, whose smallest eigenvalue the positive
+    semi-definite rule reads (the same rule and messages; one decomposition serves the
+    check and the caller)."""
+    arr = check_shape(name, cov, (dim, dim))
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name}: covariance contains non-finite values")
+    scale = float(np.abs(arr).max()) if arr.size else 0.0
+    asym = float(np.abs(arr - arr.T).max()) if arr.size else 0.0
+    if asym > sym_rtol * scale + atol:
+        raise ValueError(f"{name}: covariance is not symmetric (max |C - C^T| = {asym:.3g})")
+    w, U = np.linalg.eigh(0.5 * (arr + arr.T))
+    if arr.size:
+        lo, hi = float(w[0]), float(w[-1])
+        if lo < -(psd_rtol * max(-lo, hi) + atol):
+            raise ValueError(
+                f"{name}: covariance is not positive semi-definite (smallest eigenvalue {lo:.3g})"
+            )
+    return arr, w, U
+
+
 def check_rotation(name: str, R: object, *, tol: float = ROTATION_TOL) -> np.ndarray:
     """Validate a rotation matrix (2x2 or 3x3, or a stack ``(..., n, n)``) and return it.
 
@@ -164,6 +195,18 @@ def check_rotation(name: str, R: object, *, tol: float = ROTATION_TOL) -> np.nda
         bad = ~np.isfinite(arr).all(axis=(-2, -1))
         raise ValueError(f"{name}: rotation contains non-finite values{_where(bad)}")
     n = arr.shape[-1]
+    if arr.ndim == 2 and n == 2:  # scalar code: the entries of R^T R - I, and det R
+        (a, b), (c, d) = arr.tolist()
+        err1 = max(abs(a * a + c * c - 1.0), abs(a * b + c * d), abs(b * b + d * d - 1.0))
+        if err1 > tol:
+            raise ValueError(
+                f"{name}: rotation is not orthonormal (max |R^T R - I| = {err1:.3g}, "
+                f"tolerance {tol:g})"
+            )
+        det1 = a * d - b * c
+        if abs(det1 - 1.0) > tol:
+            raise ValueError(f"{name}: rotation has det {det1:.6g}, expected +1 (a reflection)")
+        return arr
     if arr.ndim == 2:
         err1 = float(np.abs(arr.T @ arr - _EYE[n]).max())
         if err1 > tol:

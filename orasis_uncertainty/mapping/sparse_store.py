@@ -479,6 +479,8 @@ class SparseComponent(IncrementalComponent):
         Ta = self._T[sa] if Ta is None else Ta
         Tb = self._T[sb] if Tb is None else Tb
         W = f.W
+        if f.kind == "point" and d == 2 and W.shape[0] == 2:
+            return _point_terms_se2(Ta, Tb, f.Z, W)
         if f.kind == "point":
             Rat = Ta[:d, :d].T
             t = Rat @ (Tb[:d, d] - Ta[:d, d])
@@ -744,6 +746,33 @@ class SparseComponent(IncrementalComponent):
         for k, v in self.__dict__.items():
             out.__dict__[k] = v if k == "g" else None if k == "_view" else _copy.deepcopy(v, memo)
         return out
+
+
+def _point_terms_se2(Ta: np.ndarray, Tb: np.ndarray, Z: np.ndarray, W: np.ndarray):
+    """``SparseComponent._terms`` of an SE(2) position-only factor with a (2, 2) whitening W,
+    in scalar code: the residual ``W R_Z^T (t - t_Z)`` of the point ``t = R_a^T (t_b - t_a)``
+    and its Jacobians (2, 3) in a's right perturbation and b's frozen axes."""
+    (a00, a01, ax), (a10, a11, ay), _ = Ta.tolist()
+    (b00, b01, bx), (b10, b11, by), _ = Tb.tolist()
+    (z00, z01, zx), (z10, z11, zy), _ = Z.tolist()
+    (w00, w01), (w10, w11) = W.tolist()
+    dx, dy = bx - ax, by - ay
+    t0 = a00 * dx + a10 * dy
+    t1 = a01 * dx + a11 * dy
+    # WR = W R_Z^T
+    p00, p01 = w00 * z00 + w01 * z01, w00 * z10 + w01 * z11
+    p10, p11 = w10 * z00 + w11 * z01, w10 * z10 + w11 * z11
+    # R_a^T R_b
+    q00, q01 = a00 * b00 + a10 * b10, a00 * b01 + a10 * b11
+    q10, q11 = a01 * b00 + a11 * b10, a01 * b01 + a11 * b11
+    e0, e1 = t0 - zx, t1 - zy
+    y = np.array([p00 * e0 + p01 * e1, p10 * e0 + p11 * e1])
+    Ha = np.array([[-p00, -p01, p00 * t1 - p01 * t0], [-p10, -p11, p10 * t1 - p11 * t0]])
+    Hb = np.array(
+        [[p00 * q00 + p01 * q10, p00 * q01 + p01 * q11, 0.0],
+         [p10 * q00 + p11 * q10, p10 * q01 + p11 * q11, 0.0]]
+    )  # fmt: skip
+    return y, Ha, Hb
 
 
 def _whiten_stacked(factors: list[pg.Factor]) -> None:

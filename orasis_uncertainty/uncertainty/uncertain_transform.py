@@ -37,7 +37,7 @@ from orasis_uncertainty.geometry import se3 as _se3
 from orasis_uncertainty.geometry.pairs import SE2_PAIRS, SE3_PAIRS, PairGroup
 from orasis_uncertainty.geometry.se2 import SE2, SE2Batch
 from orasis_uncertainty.geometry.se3 import SE3, SE3Batch
-from orasis_uncertainty.geometry.validation import check_covariance
+from orasis_uncertainty.geometry.validation import check_covariance, check_covariance_eigh
 from orasis_uncertainty.uncertainty import propagation as _prop
 from orasis_uncertainty.uncertainty.propagation import Method
 
@@ -100,7 +100,11 @@ def _eigh_sym(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _split_rank(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Eigen-split of a PSD matrix: (eigenvalues above the rank threshold, their vectors,
     the vectors of the numerically null eigenvalues)."""
-    w, U = _eigh_sym(M)
+    return _split_eig(*_eigh_sym(M))
+
+
+def _split_eig(w: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_split_rank` from the eigen-decomposition (ascending) of the matrix."""
     top = float(w[-1])
     # eigh's eigenvalues ascend, so those kept (w > RANK_RTOL * top) are a suffix
     k = int(np.searchsorted(w, RANK_RTOL * top, side="right")) if top > 0.0 else len(w)
@@ -209,8 +213,9 @@ class UncertainTransform:
         a partial transform with :attr:`unknown_basis` = its null space.
         """
         _check_mean(mean)
-        L = check_covariance("info", info, mean.dof).copy()
-        w, U, N = _split_rank(L)
+        L, w, U = check_covariance_eigh("info", info, mean.dof)
+        L = L.copy()
+        w, U, N = _split_eig(w, U)
         L.flags.writeable = False
         if N.shape[1] == 0:
             C = (U / w) @ U.T
