@@ -330,3 +330,19 @@ def test_pose_with_covariance_type_is_accepted_directly():
     ut, kind = cv.pose_with_covariance_to_transform(pwc, 2)
     assert kind == "full"
     np.testing.assert_allclose(ut.parent_cov(), COV2, atol=1e-12)
+
+
+def test_position_covariances_36_are_those_of_position_only_beacons():
+    """The vectorized 36-vectors of position-only 2D beacons (the fleet node's beacons) are
+    transform_to_covariance's of each beacon as an information form, to round-off."""
+    from orasis_uncertainty.ros.conversions import position_covariances_36, transform_to_covariance
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(20, 2, 2))
+    cov = a @ np.transpose(a, (0, 2, 1)) + 1e-3 * np.eye(2)
+    flat = position_covariances_36(cov)
+    for k in range(len(cov)):
+        info = np.zeros((3, 3))
+        info[:2, :2] = np.linalg.inv(cov[k])
+        ut = UncertainTransform.from_information(SE2(*rng.normal(size=2), 0.0), info)
+        np.testing.assert_allclose(flat[k], transform_to_covariance(ut), rtol=1e-9, atol=1e-15)

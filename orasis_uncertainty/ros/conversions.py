@@ -59,6 +59,7 @@ __all__ = [
     "parse_pose",
     "pose_stamped_to_relation",
     "pose_with_covariance_to_transform",
+    "position_covariances_36",
     "position_ellipse",
     "seconds_to_stamp",
     "stamp_to_seconds",
@@ -650,6 +651,20 @@ def transform_to_covariance(ut: UncertainTransform) -> np.ndarray:
         out[FLAT_2D] = cov.ravel()
     else:
         out[:] = cov.ravel()
+    return out
+
+
+def position_covariances_36(cov: np.ndarray) -> np.ndarray:
+    """The ROS 36-vectors (L, 36) of L position-only 2D beacons with position covariances
+    ``cov`` (L, 2, 2) [m^2] in the parent frame (symmetrized) and yaw 0: what
+    :func:`transform_to_covariance` writes for each (the position block, the yaw
+    :data:`NOT_MEASURED_VARIANCE`), to round-off, vectorized."""
+    c = np.asarray(cov, dtype=float)
+    out = np.zeros((c.shape[0], 36))
+    out[:, 0] = c[:, 0, 0]
+    out[:, 1] = out[:, 6] = 0.5 * (c[:, 0, 1] + c[:, 1, 0])
+    out[:, 7] = c[:, 1, 1]
+    out[:, 35] = NOT_MEASURED_VARIANCE
     return out
 
 

@@ -93,7 +93,6 @@ from orasis_uncertainty.estimation.fleet_wire import (
     WIRE_VERSION,
     encode_records,
 )
-from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.models.reading_model import RangeBearingModel
 from orasis_uncertainty.ros import conversions as conv
 from orasis_uncertainty.ros.estimator_outputs import input_qos, reliable_qos
@@ -106,7 +105,6 @@ from orasis_uncertainty.ros.stop_signals import (
     stop_requested,
     stopped,
 )
-from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
 __all__ = [
     "ESTIMATOR_DIED",
@@ -943,14 +941,18 @@ class FleetNode(Node):
     # -- outputs ---------------------------------------------------------------------------
 
     def _publish_beacons(self, stamp: float, names: Sequence[str], means: Any, cov: Any) -> None:
-        """Publish the map of a periodic solve: each landmark in the world frame."""
+        """Publish the map of a periodic solve: each landmark a position-only beacon in the
+        world frame (yaw 0, not measured), its position covariance the solved map's block."""
+        flat = conv.position_covariances_36(cov)
         for k, name in enumerate(names):
-            info = np.zeros((3, 3))
-            info[:2, :2] = np.linalg.inv(cov[k])
-            mean = SE2(float(means[k][0]), float(means[k][1]), 0.0)
-            ut = UncertainTransform.from_information(mean, info)
             msg = OdometryMsg()
-            conv.fill_odometry(msg, WORLD_FRAME, name, stamp, ut)
+            msg.header.frame_id = WORLD_FRAME
+            conv.seconds_to_stamp(stamp, msg.header.stamp)
+            msg.child_frame_id = name
+            msg.pose.pose.position.x = float(means[k][0])
+            msg.pose.pose.position.y = float(means[k][1])
+            msg.pose.pose.orientation.w = 1.0
+            msg.pose.covariance = flat[k]
             self._pub_beacons.publish(msg)
 
     def diagnostics_values(self) -> dict[str, str]:
