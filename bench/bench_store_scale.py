@@ -4,7 +4,7 @@ For each graph, two child processes (so that each one's peak memory is its own) 
 factors from the same initial values (chained from the edges in file order) with the same
 gauge (pose 0: fixed in ours, a 1e-6 prior in GTSAM):
 
-- ours: ``mapping.sparse_solver.SparseGraph`` (Gauss-Newton to a step below 1e-9, sparse
+- ours: ``mapping.sparse_solver.SparseGraph`` (Gauss-Newton to within 1e-9 of the optimum, sparse
   LDL^T), then the first
   joint marginal of a pair (selected columns of H^-1);
 - GTSAM: ``GaussNewtonOptimizer`` (relative and absolute error decrease tolerance 1e-14), then
