@@ -49,6 +49,7 @@ import atexit
 import contextlib
 import itertools
 import multiprocessing
+import pickle
 import queue
 import signal
 import struct
@@ -425,8 +426,9 @@ def _install_exit_hook() -> None:
 
 class _ProcessBackend:
     """The engine in a child process (spawn context; :func:`~orasis_uncertainty.estimation.
-    fleet_engine.serve`), fed over a pipe; a reader thread here dispatches its outputs in
-    order. The child ignores SIGINT and SIGTERM and ends when the pipe closes."""
+    fleet_engine.serve`), fed over a pipe by a writer thread (so no callback waits for a full
+    pipe); a reader thread here dispatches its outputs in order. The child ignores SIGINT and
+    SIGTERM and ends when the pipe closes."""
 
     def __init__(
         self,
@@ -441,7 +443,8 @@ class _ProcessBackend:
         self._conn, child_conn = ctx.Pipe(duplex=True)
         self._on_output = on_output
         self._on_death = on_death
-        self._send_lock = threading.Lock()
+        #: the pickled messages to the child, written by the writer thread
+        self._outbox: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
         #: the calls waiting for their reply: (done, box, called with the reply or None)
         self._pending: dict[int, tuple[threading.Event, dict[str, Any], Any]] = {}
         self._pending_lock = threading.Lock()
@@ -474,9 +477,13 @@ class _ProcessBackend:
             self.stop(timeout=5.0)
             raise ValueError(first[1])
         self._reader = threading.Thread(
-            target=self._read, name=f"fleet{settings.robot}_estimator_pipe", daemon=True
+            target=self._read, name=f"fleet{settings.robot}_estimator_in", daemon=True
         )
         self._reader.start()
+        self._writer = threading.Thread(
+            target=self._write, name=f"fleet{settings.robot}_estimator_out", daemon=True
+        )
+        self._writer.start()
 
     def _first_message(self, timeout: float) -> tuple[Any, ...]:
         if not self._conn.poll(timeout):
@@ -533,14 +540,25 @@ class _ProcessBackend:
             self._on_death(self.process.exitcode)
 
     def _send(self, message: tuple[Any, ...]) -> bool:
+        """Queue ``message`` for the writer thread (pickled here; never blocks on the pipe,
+        however far behind the child is); False if the child is gone."""
         if self._gone:
             return False
-        try:
-            with self._send_lock:
-                self._conn.send(message)
-        except (OSError, ValueError):  # the pipe closed: the reader reports the death
-            return False
+        self._outbox.put(pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL))
         return True
+
+    def _write(self) -> None:
+        """The writer thread: the queued messages to the pipe, in order, until the stop mark
+        (None) or the pipe closes (the reader reports the death)."""
+        batch_scheduling()  # this thread's wake-ups do not preempt the executor's thread
+        while True:
+            data = self._outbox.get()
+            if data is None:
+                return
+            try:
+                self._conn.send_bytes(data)
+            except (OSError, ValueError):
+                return
 
     def submit(self, op: str, *args: Any) -> None:
         """Queue ``op`` in the child (after those sent before); its errors are counted there."""
@@ -591,6 +609,10 @@ class _ProcessBackend:
             self.process.join(timeout=5.0)
         if reader is not None and reader is not threading.current_thread():
             reader.join(timeout=5.0)
+        writer = getattr(self, "_writer", None)
+        if writer is not None:
+            self._outbox.put(None)
+            writer.join(timeout=5.0)
         self._conn.close()
 
 
