@@ -292,3 +292,65 @@ def test_a_loop_closure_that_bends_the_map_between_its_ends_relinearizes_it():
         a = online.relation("x0", f).mean.matrix()[:2, 2]
         b = batch.relation("x0", f).mean.matrix()[:2, 2]
         assert np.linalg.norm(a - b) < 0.02  # (0.16 m when only the ends are checked)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_loop_closure_touching_one_tree_frame_gives_the_exact_posterior(dim, monkeypatch):
+    # after a factorization, new poses hang from the map as a tree (with a branch and a new
+    # beacon on it): loop closures from a tree pose to a factorized beacon, from a factorized
+    # pose to the tree's beacon (one tree frame each: its path in one batch) and between two
+    # tree frames (down the tree), each checked against a dense inverse, the tree frames off
+    # the touched path included
+    from orasis_uncertainty.mapping import incremental
+
+    batched = []
+    real = incremental.LowRankUpdate._columns_one
+
+    def counted(self, *args):
+        batched.append(args[2][0])
+        return real(self, *args)
+
+    monkeypatch.setattr(incremental.LowRankUpdate, "_columns_one", counted)
+    rng = np.random.default_rng(3)
+    D = 3 if dim == 2 else 6
+    cov = np.diag([0.02**2] * dim + [0.01**2] * (D - dim))
+
+    def step(k):
+        if dim == 2:
+            return SE2(1.0, 0.1 * rng.normal(), 0.3 + 0.1 * rng.normal()).matrix()
+        from orasis_uncertainty.geometry.se3 import SE3
+
+        return SE3.from_xyz_rpy(1.0, 0.1 * rng.normal(), 0.1 * rng.normal(),
+                                0.05 * rng.normal(), 0.05 * rng.normal(), 0.3).matrix()  # fmt: skip
+
+    store = SparseTransformStore(dim, auto_solve=False, relinearize_every=100,
+                                 relinearize_threshold=10.0)  # fmt: skip
+    for k in range(6):
+        store.add_relation(f"x{k}", f"x{k + 1}", _ut(dim, step(k), cov))
+    store.add_relation("x2", "b0", _point(dim, rng.normal(size=dim), 0.05**2))
+    store.add_relation("x5", "b0", _point(dim, rng.normal(size=dim), 0.05**2), gate=False)
+    store.solve()  # x0..x6 and b0 factorized; what follows hangs from them as a tree
+    for k in range(6, 10):
+        store.add_relation(f"x{k}", f"x{k + 1}", _ut(dim, step(k), cov))
+    store.add_relation("x8", "y0", _ut(dim, step(0), cov))  # a branch off the path
+    store.add_relation("x9", "b1", _point(dim, rng.normal(size=dim), 0.05**2))  # a tree point
+    closures = [
+        ("x10", "b0", _point(dim, rng.normal(size=dim), 0.05**2)),  # tree pose, known beacon
+        ("x3", "b1", _point(dim, rng.normal(size=dim), 0.05**2)),  # known pose, tree point
+        ("x1", "x10", _ut(dim, step(0), cov)),  # known pose, tree pose
+        ("x10", "b1", _point(dim, rng.normal(size=dim), 0.05**2)),  # two tree frames
+    ]
+    frames = ["x1", "x3", "x6", "x8", "x10", "y0", "b0", "b1"]
+    for a, b, r in closures:
+        assert store.add_relation(a, b, r, gate=False).accepted
+        comp, mu, blocks = _linear_model_posterior(store, frames)
+        for fa in frames:
+            s = comp.slot[store._node(fa, "f")]
+            np.testing.assert_allclose(comp.delta(s), mu[fa], atol=1e-9)
+            for fb in frames:
+                sb = comp.slot[store._node(fb, "f")]
+                np.testing.assert_allclose(comp.cov_block(s, sb), blocks[(fa, fb)], atol=1e-11)
+    comp = store._sparse(store._node("x1", "f"))
+    assert comp.has_tree() and comp.low is not None and comp.low.m > 0
+    tree_frames = {comp.slot[store._node(f, "f")] for f in ("x10", "b1")}
+    assert set(batched) == tree_frames and len(batched) == 3  # the fourth: down the tree

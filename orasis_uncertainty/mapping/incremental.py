@@ -71,7 +71,13 @@ class TreeView:
     ``(offset, width, E (D, width))``; ``graph``: the kept ``SparseGraph`` (None: not
     factorized yet), whose ``node_solution(s)`` gives ``(R, Y)`` of a factorized slot
     (``H0^-1[i, j] = Y_i^T D^-1 Y_j`` over common rows R), ``pivots_inverse()`` ``D^-1`` and
-    ``back_substitute(f)`` ``H0^-1 b`` from its forward half f."""
+    ``back_substitute(f)`` ``H0^-1 b`` from its forward half f; ``path_maps(x, path,
+    maps)`` (None: not available): for a tree frame x and its tree ancestors ``path`` (x
+    first, up to its factorized root r, excluded), ``(Phi, M, point)``: the stacks (k, D, D)
+    of the maps ``Phi_t`` from r's perturbation to t's, and of ``M_t`` with S0's tree part of
+    (t, x) ``= M_t Phi_x^T`` (``point``: x is a point frame, whose M is its own tree noise:
+    that part is ``M_x`` itself); ``maps`` keeps each frame's until the next
+    factorization."""
 
     def __init__(
         self,
@@ -80,6 +86,8 @@ class TreeView:
         Ne: list,
         solved: Callable[[int], tuple[int, int, np.ndarray]],
         graph: SparseGraph | None,
+        path_maps: Callable[[int, list[int], dict], tuple[np.ndarray, np.ndarray, bool]]
+        | None = None,
     ) -> None:
         self.parents = parents
         self.G = G
@@ -87,6 +95,18 @@ class TreeView:
         self.solved = solved
         self.graph = graph
         self.graph_size = 0 if graph is None else graph.size
+        self.path_maps = path_maps
+        self.maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def tree_path(self, x: int) -> tuple[list[int], int]:
+        """Tree frame x and its tree ancestors (x first), and their factorized root."""
+        parents = self.parents
+        path = [x]
+        r = parents[x]
+        while parents[r] >= 0:
+            path.append(r)
+            r = parents[r]
+        return path, r
 
     def parent(self, s: int) -> int:
         return self.parents[s]
@@ -236,8 +256,11 @@ class LowRankUpdate:
         ``H0^-1`` applies; down the tree: ``z_t = G_t z_parent + Ne_t a_t``. Cost: the paths
         of the factorized frames reached, plus one small product per tree frame."""
         r = Ha.shape[0]
-        acc = self._accumulated(tree, sa, sb, Ha, Hb)
         col0 = self.m if self.m + r <= self.capacity else self.capacity
+        one = self._one_tree_frame(tree, sa, sb, Ha, Hb)
+        if one is not None:
+            return self._columns_one(tree, tree_slots, one, r, col0)
+        acc = self._accumulated(tree, sa, sb, Ha, Hb)
         fwd = self._forward(tree, acc, r, col0)
         parents, Gs, Nes = tree.parents, tree.G, tree.Ne
         zt: dict[int, np.ndarray] = {}
@@ -255,6 +278,72 @@ class LowRankUpdate:
         for s in [s for s in zt if parents[s] < 0]:
             del zt[s]
         return fwd, zt
+
+    @staticmethod
+    def _one_tree_frame(
+        tree: TreeView, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray
+    ) -> tuple[int, np.ndarray, list[int], np.ndarray, np.ndarray, dict[int, np.ndarray]] | None:
+        """For a loop closure that touches one tree frame x (the other frame factorized):
+        ``(x, H_x, path, Phi, tree part, acc)`` (see ``TreeView.path_maps``; Phi over the
+        path, the tree part ``M_t Phi_x^T H_x^T`` (k, D, r) of S0's rows of the path times
+        ``H_x^T``, acc the Jacobians' transposes on the factorized frames, x's carried to its
+        root as ``Phi_x^T H_x^T``); None otherwise (or without ``path_maps``)."""
+        if tree.path_maps is None:
+            return None
+        ta, tb = tree.parents[sa] >= 0, tree.parents[sb] >= 0
+        if ta == tb:
+            return None
+        x, Hx, y, Hy = (sa, Ha, sb, Hb) if ta else (sb, Hb, sa, Ha)
+        path, root = tree.tree_path(x)
+        Phi, M, point = tree.path_maps(x, path, tree.maps)
+        Ht = Hx.T
+        carried = Phi[0].T @ Ht
+        noise = M @ carried  # (k, D, r)
+        if point:
+            noise[0] = M[0] @ Ht
+        acc = {y: Hy.T.copy()}
+        acc[root] = acc[root] + carried if root in acc else carried
+        return x, Hx, path, Phi, noise, acc
+
+    def _columns_one(
+        self, tree: TreeView, tree_slots: list[int], one: tuple, r: int, col0: int
+    ) -> Columns:
+        """:meth:`columns` of a loop closure that touches one tree frame x: the frames on
+        x's tree path in one batch, ``z_t = Phi_t z_root + M_t Phi_x^T H_x^T`` (S0's block of
+        t and x, the root's rows from the forward half), the other tree frames down the tree
+        (``z_t = G_t z_parent``: no Jacobian reaches them)."""
+        _x, _Hx, path, Phi, noise, acc = one
+        fwd = self._forward(tree, acc, r, col0)
+        try:
+            root = tree.parents[path[-1]]
+            zr = self._new_rows(tree, root, fwd, r)
+            Zp = Phi @ zr
+            Zp += noise
+            zt: dict[int, np.ndarray] = dict(zip(path, Zp, strict=True))
+            parents, Gs = tree.parents, tree.G
+            roots: dict[int, np.ndarray] = {root: zr}
+            for t in tree_slots:  # parents before children
+                if t in zt:
+                    continue
+                p = parents[t]
+                zp = zt.get(p)
+                if zp is None:
+                    zp = roots.get(p)
+                    if zp is None:  # another factorized parent
+                        zp = roots[p] = self._new_rows(tree, p, fwd, r)
+                zt[t] = Gs[t] @ zp
+        except BaseException:
+            self.discard(fwd)
+            raise
+        return fwd, zt
+
+    def _carried(
+        self, tree: TreeView, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray
+    ) -> dict[int, np.ndarray]:
+        """The Jacobians' transposes on the factorized frames, as :meth:`columns` forms
+        them (the same numbers: a map file's load forms the forward halves again)."""
+        one = self._one_tree_frame(tree, sa, sb, Ha, Hb)
+        return one[5] if one is not None else self._accumulated(tree, sa, sb, Ha, Hb)
 
     def _forward(self, tree: TreeView, acc: dict[int, np.ndarray], r: int, col0: int) -> Forward:
         """``D^-1 (I + L)^-1 P^T b`` for ``b = V_i^T`` on the factorized frames in ``acc``
@@ -319,7 +408,7 @@ class LowRankUpdate:
         """``F`` of the loop closures in ``rows`` formed again from the tree and the
         factorization (the same numbers as when they were folded in: a map file's load)."""
         for sa, sb, Ha, Hb, r0 in self.rows:
-            acc = self._accumulated(tree, sa, sb, Ha, Hb)
+            acc = self._carried(tree, sa, sb, Ha, Hb)
             self._forward(tree, acc, Ha.shape[0], r0)
 
     @staticmethod
@@ -453,6 +542,11 @@ class IncrementalComponent:
     def _embed(self, s: int) -> np.ndarray:
         raise NotImplementedError
 
+    def _path_maps(
+        self, x: int, path: list[int], cache: dict
+    ) -> tuple[np.ndarray, np.ndarray, bool]:  # see TreeView
+        raise NotImplementedError
+
     def _terms(self, f: Any, sa: int, sb: int, Ta: Any = None, Tb: Any = None) -> Any:
         raise NotImplementedError
 
@@ -497,7 +591,7 @@ class IncrementalComponent:
                 got = embedded[s] = (int(graph.offset[s]), int(graph.dims[s]), self._embed(s))
             return got
 
-        out = TreeView(self._tparent, self._G, self._Ne, solved, graph)
+        out = TreeView(self._tparent, self._G, self._Ne, solved, graph, self._path_maps)
         self._view = (graph, self._tparent, out)
         return out
 

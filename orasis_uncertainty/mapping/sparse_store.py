@@ -271,6 +271,31 @@ class SparseComponent(IncrementalComponent):
             return self._G[s] @ self._phi(p, c)
         return g.relative_adjoint1(self._T[s], self._T[c])
 
+    def _path_maps(
+        self, x: int, path: list[int], cache: dict[int, tuple[np.ndarray, np.ndarray]]
+    ) -> tuple[np.ndarray, np.ndarray, bool]:
+        """``TreeView.path_maps``: for tree frame x and its tree path (x first, up to its
+        factorized root r, excluded), the stacks (k, D, D) of ``Phi_t = _phi(t, r)`` and of
+        ``M_t = N_t Phi_t^-T`` (``Phi_t^-1 = Ad(T_r^-1 T_t)``), so that S0's tree part of
+        (t, x) is ``M_t Phi_x^T``; a point frame is a leaf (only x can be one: then its M is
+        its own noise N_x, and the flag is True). Each frame's maps are kept in ``cache``
+        (the view's, until the next factorization)."""
+        g = self.g
+        root = self._tparent[path[-1]]
+        for t in path:
+            if t not in cache:
+                if self._point[t]:
+                    Gt = self._G[t]
+                    assert Gt is not None  # a tree frame
+                    cache[t] = (Gt @ self._phi(self._tparent[t], root), self._N[t])
+                else:
+                    Tt, Tr = self._T[t], self._T[root]
+                    inverse = g.relative_adjoint1(Tr, Tt)
+                    cache[t] = (g.relative_adjoint1(Tt, Tr), self._N[t] @ inverse.T)
+        Phi = np.stack([cache[t][0] for t in path])
+        M = np.stack([cache[t][1] for t in path])
+        return Phi, M, self._point[x]
+
     def cov_block(self, sa: int, sb: int) -> np.ndarray:
         """Joint covariance block (D, D) of slots a and b (see the module docstring):
         ``Phi_a S(r_a, r_b) Phi_b^T``, plus the noise of the shared tree path from their
