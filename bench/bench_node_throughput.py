@@ -472,8 +472,15 @@ def in_process_keyframes(args) -> dict[str, float]:
         store["window_resolve_iterations"] = args.window_resolve_iterations or None
     if args.window_resolve is not None:
         store["window_resolve"] = args.window_resolve
-    if args.window_resolve_every is not None:
-        store["window_resolve_every"] = args.window_resolve_every
+    from orasis_uncertainty.ros.estimator_parameters import SPECS
+
+    # unset: the node's defaults (config/estimator.yaml's), as the node bench above runs
+    store.setdefault("window_resolve", SPECS["window_resolve"].default)
+    store["window_resolve_every"] = (
+        args.window_resolve_every
+        if args.window_resolve_every is not None
+        else SPECS["window_resolve_every"].default
+    )
     cfg = EstimatorConfig(max_observation_rate=1e5, max_odometry_rate=1e5, rate_burst=1.0, **store)
     est = Estimator(cfg)
     switch = sys.getswitchinterval()

@@ -29,7 +29,7 @@ estimator:
     window: 50                # keyframes of the store's sliding-window smoothing; 0: EKF (fixed)
     window_resolve_iterations: 1  # Gauss-Newton steps per keyframe re-solve; 0: to convergence (fixed)
     window_resolve: inline    # where re-solves run: inline, background (worker thread), deferred (fixed)
-    window_resolve_every: 1   # keyframes between two re-solves of the open window (fixed)
+    window_resolve_every: 5   # keyframes between two re-solves of the open window (fixed)
     # -- odometry -----------------------------------------------------------------------------
     use_odom_topic: false     # also subscribe nav_msgs/Odometry on `odom` (fixed)
     odometry_covariance: "difference"   # or "motion_model"

@@ -130,6 +130,9 @@ def node_parameters(options: ReplayOptions) -> dict[str, Any]:
         params["window"] = int(options.window)
     # the node's 0 means "to convergence" (None in EstimatorConfig)
     params["window_resolve_iterations"] = int(options.window_resolve_iterations or 0)
+    # the offline estimator's schedule (EstimatorConfig's, not the node's default), so that
+    # both modes make the same re-solves
+    params["window_resolve_every"] = int(estimator_config(options).window_resolve_every)
     return params
 
 

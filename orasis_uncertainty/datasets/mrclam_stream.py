@@ -329,4 +329,5 @@ def estimator_config(options: ReplayOptions) -> EstimatorConfig:
     # gets 0 for it, node_parameters)
     k = options.window_resolve_iterations
     config = dataclasses.replace(config, window_resolve_iterations=None if k is None else int(k))
-    return config
+    # a re-solve at every keyframe: the schedule docs/mrclam.md's results were measured with
+    return dataclasses.replace(config, window_resolve_every=1)

@@ -79,8 +79,11 @@ class EstimatorConfig:
     on a worker thread, so that observations are not held up by the re-solve; bitwise the
     same answers as ``"deferred"``, whatever the timing). ``window_resolve_every``: the
     store's ``resolve_every``, keyframes between two re-solves of the open window (default
-    1: at every keyframe); in the deferred modes a re-solve is handed over when the next one
-    is launched, so it has that many odometry periods to run.
+    5, the node's: at 500 observations/s with odometry at 50 Hz and 100 beacons it halves the
+    CPU per observation against 1, every keyframe, and on MRCLAM dataset 6 with window 50 the
+    landmarks end as close to the batch optimum, docs/node.md; the MRCLAM replay keeps 1);
+    in the deferred modes a re-solve is handed over when the next one is launched, so it
+    has that many odometry periods to run.
 
     Time policy and limits (:mod:`.estimator` docstring): ``time_jump_threshold`` [s],
     ``time_jump_evidence``
@@ -125,7 +128,7 @@ class EstimatorConfig:
     window: int = 50
     window_resolve_iterations: int | None = 1
     window_resolve: str = "inline"
-    window_resolve_every: int = 1
+    window_resolve_every: int = 5
     recovery: bool = True
     recovery_probability: float = 0.997
     recovery_span: float = 5.0
