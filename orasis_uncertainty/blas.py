@@ -40,10 +40,14 @@ def _user_chose() -> bool:
 
 
 def _threadpoolctl() -> Any:
+    """threadpoolctl with numpy's BLAS loaded (threadpoolctl sees only loaded libraries), or
+    None without threadpoolctl."""
     try:
         import threadpoolctl
     except ImportError:
         return None
+    import numpy  # noqa: F401  (loads the BLAS that threadpoolctl reads and adjusts)
+
     return threadpoolctl
 
 
@@ -60,16 +64,14 @@ def bound_blas_threads(limit: int = SMALL_MATRIX_THREADS) -> bool:
     """Bound the BLAS pool to ``limit`` threads for the rest of the process.
 
     Returns whether a limit was applied (False when the user set one of
-    :data:`USER_LIMIT_VARIABLES` or threadpoolctl is missing). Imports numpy (its BLAS must be
-    loaded for threadpoolctl to find it). Idempotent."""
+    :data:`USER_LIMIT_VARIABLES` or threadpoolctl is missing). Imports numpy, as every helper
+    here does (its BLAS must be loaded for threadpoolctl to find it). Idempotent."""
     global _process_limit
     if limit < 1:
         raise ValueError(f"limit must be >= 1, got {limit}")
     tpc = _threadpoolctl()
     if tpc is None or _user_chose():
         return False
-    import numpy  # noqa: F401  (loads the BLAS that threadpoolctl adjusts)
-
     _process_limit = tpc.threadpool_limits(limits=limit, user_api="blas")
     return True
 
