@@ -97,6 +97,8 @@ class TreeView:
         self.graph_size = 0 if graph is None else graph.size
         self.path_maps = path_maps
         self.maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        #: a frame's prior covariance block (D, D) (S0's, the store keeps it here)
+        self.diag: dict[int, np.ndarray] = {}
 
     def tree_path(self, x: int) -> tuple[list[int], int]:
         """Tree frame x and its tree ancestors (x first), and their factorized root."""

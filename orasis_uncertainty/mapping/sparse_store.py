@@ -431,12 +431,22 @@ class SparseComponent(IncrementalComponent):
             ra, rb = self._root[sa], self._root[sb]
             self.graph.solve_nodes([ra, rb])
             pa, pb = self._phi(sa, ra), self._phi(sb, rb)
+        low = self.low
+        if low is not None:  # incremental mode: a frame's own prior block kept in the view
+            diag = self.tree_view().diag
+            Paa, Pbb = diag.get(sa), diag.get(sb)
+            if Paa is None:
+                Paa = diag[sa] = self._prior_block(sa, sa, pa, pa)
+            if Pbb is None:
+                Pbb = diag[sb] = self._prior_block(sb, sb, pb, pb)
+        else:
+            Paa = self._prior_block(sa, sa, pa, pa)
+            Pbb = self._prior_block(sb, sb, pb, pb)
         APab = A @ self._prior_block(sa, sb, pa, pb)
-        C = A @ self._prior_block(sa, sa, pa, pa) @ A.T
+        C = A @ Paa @ A.T
         C -= APab
         C -= APab.T
-        C += self._prior_block(sb, sb, pb, pb)
-        low = self.low
+        C += Pbb
         if low is not None and low.m:
             view = self.tree_view()
             ua, ub = low.u(view, sa), low.u(view, sb)
