@@ -354,3 +354,17 @@ def test_a_loop_closure_touching_one_tree_frame_gives_the_exact_posterior(dim, m
     assert comp.has_tree() and comp.low is not None and comp.low.m > 0
     tree_frames = {comp.slot[store._node(f, "f")] for f in ("x10", "b1")}
     assert set(batched) == tree_frames and len(batched) == 3  # the fourth: down the tree
+
+
+def test_the_scalar_inverse_cholesky_factor_is_numpys_and_refuses_an_indefinite_matrix():
+    from orasis_uncertainty.mapping.incremental import inverse_cholesky
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        A = rng.normal(size=(2, 2))
+        S = A @ A.T + 0.1 * np.eye(2)
+        ref = np.linalg.inv(np.linalg.cholesky(S))
+        np.testing.assert_allclose(inverse_cholesky(S), ref, rtol=1e-12, atol=1e-12)
+    for S in (np.array([[1.0, 2.0], [2.0, 1.0]]), np.array([[0.0, 0.0], [0.0, 1.0]])):
+        with pytest.raises(np.linalg.LinAlgError):
+            inverse_cholesky(S)

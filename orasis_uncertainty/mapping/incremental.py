@@ -47,7 +47,13 @@ from orasis_uncertainty.mapping import factors as fg
 from orasis_uncertainty.mapping.sparse_solver import SparseGraph
 from orasis_uncertainty.mapping.store_core import chi2_threshold
 
-__all__ = ["IncrementalComponent", "IncrementalStore", "LowRankUpdate", "TreeView"]
+__all__ = [
+    "IncrementalComponent",
+    "IncrementalStore",
+    "LowRankUpdate",
+    "TreeView",
+    "inverse_cholesky",
+]
 
 #: a loop closure that turns a frame it touches by more than this fraction of
 #: ``relinearize_threshold``, or whose innovation is outside this probability of its
@@ -62,6 +68,23 @@ Forward = tuple[int, int, list[np.ndarray]]
 #: a new loop closure's column of ``S0 V^T``: its forward half, and the tree frames' rows
 #: (slot -> (D, r))
 Columns = tuple[Forward, dict[int, np.ndarray]]
+
+
+def inverse_cholesky(S: np.ndarray) -> np.ndarray:
+    """``L^-1`` for the Cholesky factor L of a symmetric positive definite S (lower
+    triangular; (2, 2) in scalar code); LinAlgError if S is not positive definite."""
+    if S.shape[0] != 2:
+        return np.linalg.inv(np.linalg.cholesky(S))
+    (s00, s01), (_s10, s11) = S.tolist()
+    if not s00 > 0.0:
+        raise np.linalg.LinAlgError("Matrix is not positive definite")
+    l00 = math.sqrt(s00)
+    l10 = s01 / l00
+    d = s11 - l10 * l10
+    if not d > 0.0:
+        raise np.linalg.LinAlgError("Matrix is not positive definite")
+    l11 = math.sqrt(d)
+    return np.array([[1.0 / l00, 0.0], [-l10 / (l00 * l11), 1.0 / l11]])
 
 
 class TreeView:
@@ -469,9 +492,10 @@ class LowRankUpdate:
         cols: Columns, cand: tuple[np.ndarray, np.ndarray, np.ndarray],
     ) -> None:  # fmt: skip
         """Append the loop closure (``y``: its linearized residual at the prior mean, ``y0 +
-        V_i mu0``; ``cand``: :meth:`candidate`'s ``(cross, corner)`` and their
-        :meth:`innovation_cov`); the caller checked ``m + r <= capacity``."""
-        cross, corner, S = cand
+        V_i mu0``; ``cand``: :meth:`candidate`'s ``(cross, corner)`` and the inverse Cholesky
+        factor of their :meth:`innovation_cov` S, :func:`inverse_cholesky`); the caller
+        checked ``m + r <= capacity``."""
+        cross, corner, Li = cand
         fwd, zt = cols
         m, r = self.m, Ha.shape[0]
         assert fwd[0] == m  # formed in place (see columns)
@@ -481,7 +505,6 @@ class LowRankUpdate:
         # anything changes
         Cinv = self._cinv
         B = Cinv[:m, :m] @ cross
-        Li = np.linalg.inv(np.linalg.cholesky(S))
         W = B @ Li.T
         BS = W @ Li
         Sinv = Li.T @ Li
@@ -708,14 +731,16 @@ class IncrementalComponent:
         try:
             cross, corner = low.candidate(view, sa, sb, Ha, Hb, cols)
             S = low.innovation_cov(cross, corner)
-            d2 = float(pred @ np.linalg.solve(S, pred))
+            Li = inverse_cholesky(S)
+            e = Li @ pred
+            d2 = float(e @ e)
             if not math.isnan(threshold2) and not d2 <= threshold2:
                 low.discard(cols[0])
                 return "rejected", d2
             if low.m + Ha.shape[0] > low.capacity:
                 low.discard(cols[0])
                 return "full", d2
-            low.fold(sa, sb, Ha, Hb, y_prior, cols, (cross, corner, S))
+            low.fold(sa, sb, Ha, Hb, y_prior, cols, (cross, corner, Li))
         except BaseException:
             if cols[0][0] == low.m:  # not folded in
                 low.discard(cols[0])
