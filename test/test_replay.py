@@ -354,3 +354,38 @@ def test_batch_reference_recovers_a_consistent_map_and_gates_a_gross_error(strea
     summary = replay.batch_summary(clean, other)
     assert summary["estimator_minus_batch_rms_m"] == pytest.approx(0.5, abs=1e-6)
     assert summary["covariance_trace_ratio"] == pytest.approx(4.0, rel=1e-6)
+
+
+def test_the_online_replay_waits_as_long_as_the_nodes_make_progress(monkeypatch):
+    # The final wait gives up only after STALL_TIMEOUT_S without progress, however long the
+    # nodes take in all (a loaded machine's estimator processes applying their backlog).
+    from orasis_uncertainty.apps import replay_fleet_online as online
+
+    monkeypatch.setattr(online, "STALL_TIMEOUT_S", 0.2)
+    clock = {"t": 0.0}
+    monkeypatch.setattr(online.time, "monotonic", lambda: clock["t"])
+
+    class Executor:
+        def spin_once(self, timeout_sec: float) -> None:
+            clock["t"] += 0.05
+
+    held = {"n": 0}
+
+    def progress() -> int:  # grows for 3 s of the fake clock, then stops
+        if clock["t"] < 3.0:
+            held["n"] += 1
+        return held["n"]
+
+    def done() -> bool:
+        return held["n"] >= 55  # reached at 2.7 s: well past the 0.2 s timeout
+
+    online._spin_until(Executor(), done, "everything", progress)
+    assert held["n"] >= 55
+
+    def never() -> bool:
+        return False
+
+    clock["t"] = 0.0
+    with pytest.raises(RuntimeError, match="no everything after 0 s without progress"):
+        online._spin_until(Executor(), never, "everything", progress)
+    assert clock["t"] > 3.0  # it waited through the progress, then gave up

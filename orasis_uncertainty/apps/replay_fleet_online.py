@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -161,7 +162,10 @@ def run_fleet_online(
                 for r in fs.robots
             )
 
-        _spin_until(executor, complete, "every node holding every robot's measurements")
+        def held() -> int:
+            return sum(n.fleet.received_by_robot[r] for n in nodes.values() for r in fs.robots)
+
+        _spin_until(executor, complete, "every node holding every robot's measurements", held)
         maps = {r: n.fleet.landmark_map() for r, n in nodes.items()}
         first = nodes[fs.robots[0]].fleet
         summary = fleet_summary_of(fs, first, started, batch_reference, "online")
@@ -207,12 +211,20 @@ def _handshake(executor: Any, nodes: dict[int, Any], pubs: dict[int, dict[str, A
                     executor.spin_once(timeout_sec=0.01)
 
 
-def _spin_until(executor: Any, done: Any, what: str) -> None:
-    """Spin until ``done()``; RuntimeError after STALL_TIMEOUT_S without it."""
+def _spin_until(
+    executor: Any, done: Callable[[], bool], what: str, progress: Callable[[], int]
+) -> None:
+    """Spin until ``done()``; RuntimeError after STALL_TIMEOUT_S in which ``progress()`` (a
+    count that grows while the nodes work towards ``done``) did not grow."""
+    last = progress()
     deadline = time.monotonic() + STALL_TIMEOUT_S
     while not done():
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"online replay: no {what} after {STALL_TIMEOUT_S:.0f} s")
+        if (now := progress()) > last:
+            last, deadline = now, time.monotonic() + STALL_TIMEOUT_S
+        elif time.monotonic() > deadline:
+            raise RuntimeError(
+                f"online replay: no {what} after {STALL_TIMEOUT_S:.0f} s without progress"
+            )
         executor.spin_once(timeout_sec=0.01)
 
 
