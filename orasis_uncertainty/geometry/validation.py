@@ -95,20 +95,31 @@ def _check_one_covariance(
     name: str, arr: np.ndarray, sym_rtol: float, psd_rtol: float, atol: float
 ) -> np.ndarray:
     """Single-matrix version of :func:`check_covariance` (same rules, fewer numpy calls)."""
+    _check_finite_symmetric(name, arr, sym_rtol, atol)
+    if arr.size:
+        eig = np.linalg.eigvalsh(arr)
+        _check_smallest_eigenvalue(name, float(eig[0]), float(eig[-1]), psd_rtol, atol)
+    return arr
+
+
+def _check_finite_symmetric(name: str, arr: np.ndarray, sym_rtol: float, atol: float) -> None:
+    """One matrix: finite, and ``|C - C^T| <= sym_rtol * max|C| + atol``; else ValueError."""
     if not np.isfinite(arr).all():
         raise ValueError(f"{name}: covariance contains non-finite values")
     scale = float(np.abs(arr).max()) if arr.size else 0.0
     asym = float(np.abs(arr - arr.T).max()) if arr.size else 0.0
     if asym > sym_rtol * scale + atol:
         raise ValueError(f"{name}: covariance is not symmetric (max |C - C^T| = {asym:.3g})")
-    if arr.size:
-        eig = np.linalg.eigvalsh(arr)
-        lo, hi = float(eig[0]), float(eig[-1])
-        if lo < -(psd_rtol * max(-lo, hi) + atol):
-            raise ValueError(
-                f"{name}: covariance is not positive semi-definite (smallest eigenvalue {lo:.3g})"
-            )
-    return arr
+
+
+def _check_smallest_eigenvalue(
+    name: str, lo: float, hi: float, psd_rtol: float, atol: float
+) -> None:
+    """The positive semi-definite rule on the extreme eigenvalues ``lo <= hi``."""
+    if lo < -(psd_rtol * max(-lo, hi) + atol):
+        raise ValueError(
+            f"{name}: covariance is not positive semi-definite (smallest eigenvalue {lo:.3g})"
+        )
 
 
 def check_covariance(
@@ -166,19 +177,10 @@ def check_covariance_eigh(
     semi-definite rule reads (the same rule and messages; one decomposition serves the
     check and the caller)."""
     arr = check_shape(name, cov, (dim, dim))
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name}: covariance contains non-finite values")
-    scale = float(np.abs(arr).max()) if arr.size else 0.0
-    asym = float(np.abs(arr - arr.T).max()) if arr.size else 0.0
-    if asym > sym_rtol * scale + atol:
-        raise ValueError(f"{name}: covariance is not symmetric (max |C - C^T| = {asym:.3g})")
+    _check_finite_symmetric(name, arr, sym_rtol, atol)
     w, U = np.linalg.eigh(0.5 * (arr + arr.T))
     if arr.size:
-        lo, hi = float(w[0]), float(w[-1])
-        if lo < -(psd_rtol * max(-lo, hi) + atol):
-            raise ValueError(
-                f"{name}: covariance is not positive semi-definite (smallest eigenvalue {lo:.3g})"
-            )
+        _check_smallest_eigenvalue(name, float(w[0]), float(w[-1]), psd_rtol, atol)
     return arr, w, U
 
 

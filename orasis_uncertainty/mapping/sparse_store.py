@@ -111,6 +111,14 @@ __all__ = ["SparseComponent", "SparseTransformStore"]
 _MOVED_PREFIX = "\x00moved:"
 
 
+def _by_rank(factors: list[pg.Factor]) -> dict[int, list[pg.Factor]]:
+    """``factors`` grouped by the rank of their whitening (rows of ``W``), in order."""
+    by_rank: dict[int, list[pg.Factor]] = {}
+    for f in factors:
+        by_rank.setdefault(f.W.shape[0], []).append(f)
+    return by_rank
+
+
 class SparseComponent(IncrementalComponent):
     """One connected group of frames on the sparse back end (see the module docstring).
 
@@ -624,9 +632,7 @@ class SparseComponent(IncrementalComponent):
 
     def _gain_blocks(self, factors: list[pg.Factor]) -> list[fg.OdometryGainBlock]:
         """The odometry factors with gains stacked by rank (``OdometryGainBlock`` per rank)."""
-        by_rank: dict[int, list[pg.Factor]] = {}
-        for f in factors:
-            by_rank.setdefault(f.W.shape[0], []).append(f)
+        by_rank = _by_rank(factors)
         index = {pid: i for i, pid in enumerate(self.bias_params)}
         slot = self.slot
         return [
@@ -642,9 +648,7 @@ class SparseComponent(IncrementalComponent):
 
     def _bias_blocks(self, factors: list[pg.Factor]) -> list[fg.RangeBiasBlock]:
         """The range-biased factors stacked by rank (``RangeBiasBlock`` per rank)."""
-        by_rank: dict[int, list[pg.Factor]] = {}
-        for f in factors:
-            by_rank.setdefault(f.W.shape[0], []).append(f)
+        by_rank = _by_rank(factors)
         index = {pid: i for i, pid in enumerate(self.bias_params)}
         slot = self.slot
         return [

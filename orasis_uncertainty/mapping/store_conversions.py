@@ -325,23 +325,8 @@ def relation_se2(comp: pg.Component, sa: int, sb: int):
     J [S_aa S_ab; S_ba S_bb] J^T, J = [-Ad(T_ab^-1), I] (as Component.relative); for a point
     child the information of its position, inv(R C_t R^T), zero on the rotation (None if
     that covariance is not positive definite: the general code handles it)."""
-    (a00, a01, ax), (a10, a11, ay), _ = comp.T[sa].tolist()
-    (b00, b01, bx), (b10, b11, by), _ = comp.T[sb].tolist()
-    r00 = a00 * b00 + a10 * b10
-    r10 = a01 * b00 + a11 * b10
-    dx, dy = bx - ax, by - ay
-    tx = a00 * dx + a10 * dy
-    ty = a01 * dx + a11 * dy
-    th = math.atan2(r10, r00)
-    mean = _SE2.unchecked(tx, ty, math.pi if th == -math.pi else th)
-    # Ad(T_ab^-1) = [[c, -s, my], [s, c, -mx], [0, 0, 1]] with (c, s) = (r00, r01), the
-    # first column of R_ab^T (as Group.adjoint1 reads it), m = -R_ab^T t_ab
-    r01 = a00 * b01 + a10 * b11
-    r11 = a01 * b01 + a11 * b11
-    mx = -(r00 * tx + r10 * ty)
-    my = -(r01 * tx + r11 * ty)
-    J = np.array([-r00, r01, -my, 1.0, 0.0, 0.0, -r01, -r00, mx, 0.0, 1.0, 0.0,
-                  0.0, 0.0, -1.0, 0.0, 0.0, 1.0]).reshape(3, 6)  # fmt: skip
+    mean, A, (r00, r10, tx, ty) = se2_relative(comp.T[sa], comp.T[sb])
+    J = np.hstack((-A, _EYE3))
     idx = pg.index_pair(3 * sa, 3 * sb, 3)
     Pj = comp.P[idx][:, idx]
     C = J @ Pj @ J.T
@@ -350,6 +335,9 @@ def relation_se2(comp: pg.Component, sa: int, sb: int):
         C *= 0.5
         return ut_internal(2, None, C, mean=mean)
     return se2_point_result(C, r00, r10, tx, ty)
+
+
+_EYE3 = np.eye(3)
 
 
 def se2_relative(Ta: np.ndarray, Tb: np.ndarray) -> tuple[Any, np.ndarray, tuple[float, ...]]:
