@@ -11,15 +11,14 @@ import math
 
 import numpy as np
 import pytest
+from fleet_helpers import add_map_and_pose_nees, landmark_rmse
 
 from orasis_uncertainty.estimation.fleet import (
-    WORLD_FRAME,
     FleetConfig,
     FleetEstimator,
     FleetInputError,
     Measurement,
     Odometry,
-    keyframe_name,
     speed_gain_name,
     yaw_rate_gain_name,
 )
@@ -64,12 +63,6 @@ def _run(scene, measurements, sigma: float | None) -> FleetEstimator:
     for m in measurements:
         est.add(m)
     return est
-
-
-def _rmse(scene, est: FleetEstimator) -> float:
-    names, mean, _cov = est.landmark_map()
-    truth = np.array([scene.landmarks[n] for n in names])
-    return float(np.sqrt(np.mean(np.sum((mean - truth) ** 2, axis=1))))
 
 
 def test_the_jacobians_match_finite_differences():
@@ -122,7 +115,7 @@ def test_one_robots_gains_are_found_and_do_not_pull_the_map():
     for r in (1, 3):
         for mean, var in gains[r]:
             assert abs(mean) < 3 * math.sqrt(var)
-    assert _rmse(scene, est) < 1.5 * _rmse(scene, _run(scene, clean, None))
+    assert landmark_rmse(scene, est) < 1.5 * landmark_rmse(scene, _run(scene, clean, None))
     assert est.store.calibrations() == [
         n for r in ROBOTS for n in (yaw_rate_gain_name(r), speed_gain_name(r))
     ]
@@ -151,19 +144,7 @@ def test_the_fleet_map_stays_consistent_with_the_gain_states():
     for seed in range(runs):
         scene = simulate_fleet(FleetSceneConfig(seed=100 + seed))
         est = _run(scene, scene.measurements_of(ROBOTS), SIGMA)
-        names, mean, cov = est.landmark_map()
-        e = (mean - np.array([scene.landmarks[n] for n in names])).ravel()
-        totals["landmarks"][0] += float(e @ np.linalg.solve(cov, e))
-        totals["landmarks"][1] += e.size
-        for r in ROBOTS:
-            stamps_kf = est.keyframes(r)[0]
-            ut = est.store.relation(WORLD_FRAME, keyframe_name(r, len(stamps_kf) - 1))
-            m = ut.mean
-            stamps, true = scene.truth[r]
-            true_pose = true[int(np.searchsorted(stamps, stamps_kf[-1]))]
-            xi = g.log(g.compose(g.inverse(np.array([m.x, m.y, m.theta])), true_pose))
-            totals["poses"][0] += float(xi @ np.linalg.solve(ut.cov, xi))
-            totals["poses"][1] += 3
+        add_map_and_pose_nees(scene, est, ROBOTS, totals)
         for pair in est.odometry_gains().values():
             for value, var in pair:
                 totals["gains"][0] += value * value / var

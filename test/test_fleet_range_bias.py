@@ -10,19 +10,17 @@ import math
 
 import numpy as np
 import pytest
+from fleet_helpers import add_map_and_pose_nees, landmark_rmse
 
 from orasis_uncertainty.estimation.fleet import (
-    WORLD_FRAME,
     FleetConfig,
     FleetEstimator,
     FleetInputError,
     LandmarkReading,
     Measurement,
     RobotReading,
-    keyframe_name,
     range_bias_name,
 )
-from orasis_uncertainty.geometry import se2 as g
 from orasis_uncertainty.simulation.fleet_scene import FleetSceneConfig, simulate_fleet
 from orasis_uncertainty.uncertainty.statistics import chi2_quantile
 
@@ -48,12 +46,6 @@ def _run(scene, measurements, sigma: float | None) -> FleetEstimator:
     return est
 
 
-def _rmse(scene, est: FleetEstimator) -> float:
-    names, mean, _cov = est.landmark_map()
-    truth = np.array([scene.landmarks[n] for n in names])
-    return float(np.sqrt(np.mean(np.sum((mean - truth) ** 2, axis=1))))
-
-
 def test_a_range_offset_of_one_robot_is_found_and_does_not_pull_the_map():
     scene = simulate_fleet(FleetSceneConfig(seed=100))
     clean = scene.measurements_of(ROBOTS)
@@ -65,9 +57,9 @@ def test_a_range_offset_of_one_robot_is_found_and_does_not_pull_the_map():
     assert abs(mean - offset) < 3 * math.sqrt(var) and math.sqrt(var) < 0.03
     for r in (1, 3):
         assert abs(biases[r][0]) < 3 * math.sqrt(biases[r][1])
-    plain_clean = _rmse(scene, _run(scene, clean, None))
-    assert _rmse(scene, with_bias) < 1.2 * plain_clean
-    assert _rmse(scene, _run(scene, shifted, None)) > _rmse(scene, with_bias)
+    plain_clean = landmark_rmse(scene, _run(scene, clean, None))
+    assert landmark_rmse(scene, with_bias) < 1.2 * plain_clean
+    assert landmark_rmse(scene, _run(scene, shifted, None)) > landmark_rmse(scene, with_bias)
 
 
 def test_without_offsets_the_biases_stay_near_zero_and_a_rebuild_gives_the_same_map():
@@ -97,19 +89,7 @@ def test_the_fleet_map_stays_consistent_with_the_bias_state():
     for seed in range(runs):
         scene = simulate_fleet(FleetSceneConfig(seed=100 + seed))
         est = _run(scene, scene.measurements_of(ROBOTS), SIGMA)
-        names, mean, cov = est.landmark_map()
-        e = (mean - np.array([scene.landmarks[n] for n in names])).ravel()
-        totals["landmarks"][0] += float(e @ np.linalg.solve(cov, e))
-        totals["landmarks"][1] += e.size
-        for r in ROBOTS:
-            stamps_kf = est.keyframes(r)[0]
-            ut = est.store.relation(WORLD_FRAME, keyframe_name(r, len(stamps_kf) - 1))
-            m = ut.mean
-            stamps, true = scene.truth[r]
-            true_pose = true[int(np.searchsorted(stamps, stamps_kf[-1]))]
-            xi = g.log(g.compose(g.inverse(np.array([m.x, m.y, m.theta])), true_pose))
-            totals["poses"][0] += float(xi @ np.linalg.solve(ut.cov, xi))
-            totals["poses"][1] += 3
+        add_map_and_pose_nees(scene, est, ROBOTS, totals)
         for b, var in est.range_biases().values():
             totals["biases"][0] += b * b / var
             totals["biases"][1] += 1
