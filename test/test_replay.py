@@ -376,16 +376,17 @@ def test_the_online_replay_waits_as_long_as_the_nodes_make_progress(monkeypatch)
             held["n"] += 1
         return held["n"]
 
-    def done() -> bool:
-        return held["n"] >= 55  # reached at 2.7 s: well past the 0.2 s timeout
+    def reached() -> tuple[bool, int]:
+        n = progress()
+        return n >= 55, n  # reached at 2.7 s: well past the 0.2 s timeout
 
-    online._spin_until(Executor(), done, "everything", progress)
+    online._spin_until(Executor(), reached, "everything")
     assert held["n"] >= 55
 
-    def never() -> bool:
-        return False
+    def never() -> tuple[bool, int]:
+        return False, progress()
 
     clock["t"] = 0.0
     with pytest.raises(RuntimeError, match="no everything after 0 s without progress"):
-        online._spin_until(Executor(), never, "everything", progress)
+        online._spin_until(Executor(), never, "everything")
     assert clock["t"] > 3.0  # it waited through the progress, then gave up

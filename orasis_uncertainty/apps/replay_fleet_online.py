@@ -155,17 +155,12 @@ def run_fleet_online(
         for node in nodes.values():
             node.flush()
 
-        def complete() -> bool:
-            return all(
-                n.fleet.received_by_robot[r] == nodes[r].next_seq
-                for n in nodes.values()
-                for r in fs.robots
-            )
+        def holding() -> tuple[bool, int]:  # one read of each node's counts
+            counts = [n.fleet.received_by_robot for n in nodes.values()]
+            complete = all(c[r] == nodes[r].next_seq for c in counts for r in fs.robots)
+            return complete, sum(c[r] for c in counts for r in fs.robots)
 
-        def held() -> int:
-            return sum(n.fleet.received_by_robot[r] for n in nodes.values() for r in fs.robots)
-
-        _spin_until(executor, complete, "every node holding every robot's measurements", held)
+        _spin_until(executor, holding, "every node holding every robot's measurements")
         maps = {r: n.fleet.landmark_map() for r, n in nodes.items()}
         first = nodes[fs.robots[0]].fleet
         summary = fleet_summary_of(fs, first, started, batch_reference, "online")
@@ -211,21 +206,21 @@ def _handshake(executor: Any, nodes: dict[int, Any], pubs: dict[int, dict[str, A
                     executor.spin_once(timeout_sec=0.01)
 
 
-def _spin_until(
-    executor: Any, done: Callable[[], bool], what: str, progress: Callable[[], int]
-) -> None:
-    """Spin until ``done()``; RuntimeError after STALL_TIMEOUT_S in which ``progress()`` (a
-    count that grows while the nodes work towards ``done``) did not grow."""
-    last = progress()
+def _spin_until(executor: Any, state: Callable[[], tuple[bool, int]], what: str) -> None:
+    """Spin until ``state()`` (``(done, progress)``: progress a count that grows while the
+    nodes work towards done) says done; RuntimeError after STALL_TIMEOUT_S in which the
+    count did not grow."""
+    done, last = state()
     deadline = time.monotonic() + STALL_TIMEOUT_S
-    while not done():
-        if (now := progress()) > last:
+    while not done:
+        executor.spin_once(timeout_sec=0.01)
+        done, now = state()
+        if now > last:
             last, deadline = now, time.monotonic() + STALL_TIMEOUT_S
-        elif time.monotonic() > deadline:
+        elif not done and time.monotonic() > deadline:
             raise RuntimeError(
                 f"online replay: no {what} after {STALL_TIMEOUT_S:.0f} s without progress"
             )
-        executor.spin_once(timeout_sec=0.01)
 
 
 def _feed(executor, fs, nodes, streams, pubs, started: float, progress: bool) -> None:
