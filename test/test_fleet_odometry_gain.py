@@ -195,9 +195,10 @@ def test_the_replay_refuses_a_bad_odometry_gain(capsys):
     data = str(dataset6_path())
     assert replay.main([data, "--robot", "1", "--odometry-gain", "0.1", "--quiet"]) == 2
     assert "--odometry-gain needs --robots" in capsys.readouterr().err
-    for bad in ("0", "-0.1", "nan"):
+    for bad in ("-0.1", "nan", "inf"):
         assert replay.main([data, "--robots", "1,2", "--odometry-gain", bad, "--quiet"]) == 2
-        assert "--odometry-gain must be a positive number" in capsys.readouterr().err
+        err = capsys.readouterr().err
+        assert "--odometry-gain must be 0 (no state) or a positive number" in err
     args = [data, "--robots", "1,2", "--offline", "--batch-odometry-gain", "0.1", "--quiet"]
     assert replay.main(args) == 2
     assert "--batch-odometry-gain needs --batch-range-bias" in capsys.readouterr().err

@@ -133,9 +133,9 @@ def test_the_replay_refuses_a_bad_range_bias(capsys):
     data = str(dataset6_path())
     assert replay.main([data, "--robot", "1", "--range-bias", "0.1", "--quiet"]) == 2
     assert "--range-bias needs --robots" in capsys.readouterr().err
-    for bad in ("0", "-0.1", "nan"):
+    for bad in ("-0.1", "nan", "inf"):
         assert replay.main([data, "--robots", "1,2", "--range-bias", bad, "--quiet"]) == 2
-        assert "--range-bias must be a positive number" in capsys.readouterr().err
+        assert "--range-bias must be 0 (no state) or a positive number" in capsys.readouterr().err
 
 
 def test_garbage_is_refused_with_the_bias_state_unchanged():

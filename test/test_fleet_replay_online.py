@@ -1,7 +1,7 @@
 """The online cooperative replay (``replay DATASET --robots ...`` without --offline): one fleet
 node per robot over DDS in one domain gives the offline replay's figures, without and with
-the calibration states (``--range-bias``, the nodes' ``range_bias_sigma``, with
-``--odometry-gain``, the nodes' ``odometry_gain_sigma``)."""
+the calibration states (on by default: ``--range-bias``, the nodes' ``range_bias_sigma``,
+with ``--odometry-gain``, the nodes' ``odometry_gain_sigma``; 0 turns them off)."""
 
 from __future__ import annotations
 
@@ -32,12 +32,12 @@ def _figures(summary: dict) -> dict[str, float]:
 
 
 @pytest.mark.parametrize(
-    "bias",
-    [[], ["--range-bias", "0.1", "--odometry-gain", "0.1"]],
-    ids=["no_calibration", "range_bias_and_odometry_gains"],
+    ("bias", "figures"),
+    [(["--range-bias", "0", "--odometry-gain", "0"], 10), ([], 19)],
+    ids=["no_calibration", "range_bias_and_odometry_gains_by_default"],
 )
 def test_online_cooperative_replay_gives_the_offline_figures(
-    ros_domain, tmp_path, monkeypatch, bias
+    ros_domain, tmp_path, monkeypatch, bias, figures
 ):
     from orasis_uncertainty.apps.replay import main
 
@@ -54,7 +54,7 @@ def test_online_cooperative_replay_gives_the_offline_figures(
     assert online["counts"] == offline["counts"]
     assert online["counts"]["accepted"]["robot"] > 0  # robot-robot readings crossed over
     a, b = _figures(offline), _figures(online)
-    assert set(a) == set(b) and len(a) == (19 if bias else 10)
+    assert set(a) == set(b) and len(a) == figures
     for key in a:
         assert math.isfinite(a[key])
         assert abs(a[key] - b[key]) <= 1e-6, (key, a[key], b[key])

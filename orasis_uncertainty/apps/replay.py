@@ -3,8 +3,11 @@
 ``replay DATASET_DIR --robot N [--offline] [--rate R] [--json PATH] [--figure PATH]``
 
 ``replay DATASET_DIR --robots 1,2,3,4,5 --offline [--json PATH] [--figure PATH]
-[--batch-reference]``: the cooperative replay (``apps.replay_fleet``): every robot's stream,
-robot-robot readings included, in stamp order into one fleet estimator; the JSON keeps the
+[--batch-reference] [--range-bias SIGMA] [--odometry-gain SIGMA]``: the cooperative replay
+(``apps.replay_fleet``): every robot's stream, robot-robot readings included, in stamp order
+into one fleet estimator, which by default also estimates each robot's camera range bias and
+odometry gains (``DEFAULT_FLEET_RANGE_BIAS_SIGMA``, ``DEFAULT_FLEET_ODOMETRY_GAIN_SIGMA``;
+0 turns a state off); the JSON keeps the
 single-robot keys per robot (``per_robot``) and adds ``robot_rmse_m`` and ``cooperative``.
 Without ``--offline`` (``apps.replay_fleet_online``): one fleet node per robot
 (``ros.fleet_node``) in this process, exchanging the measurements over DDS in the domain of
@@ -63,6 +66,8 @@ import numpy as np
 
 from orasis_uncertainty.apps.cli import HelpFormatter, description
 from orasis_uncertainty.apps.replay_fleet import (
+    DEFAULT_FLEET_ODOMETRY_GAIN_SIGMA,
+    DEFAULT_FLEET_RANGE_BIAS_SIGMA,
     format_fleet_summary,
     run_fleet_offline,
 )
@@ -418,16 +423,17 @@ def _add_range_bias_arguments(parser: argparse.ArgumentParser) -> None:
         "--range-bias",
         type=float,
         metavar="SIGMA",
-        help="with --robots: give each robot's camera a range-bias state, estimated with the "
-        "map, prior sigma SIGMA m (the fleet node's range_bias_sigma; default: no bias state)",
+        help="with --robots: each robot's camera has a range-bias state, estimated with the "
+        "map, prior sigma SIGMA m (the fleet node's range_bias_sigma; default "
+        f"{DEFAULT_FLEET_RANGE_BIAS_SIGMA}; 0: no bias state)",
     )
     parser.add_argument(
         "--odometry-gain",
         type=float,
         metavar="SIGMA",
-        help="with --robots: give each robot a yaw-rate gain and a speed gain state, "
+        help="with --robots: each robot has a yaw-rate gain and a speed gain state, "
         "estimated with the map, prior sigma SIGMA (dimensionless; the fleet node's "
-        "odometry_gain_sigma; default: no gain states)",
+        f"odometry_gain_sigma; default {DEFAULT_FLEET_ODOMETRY_GAIN_SIGMA}; 0: no gain states)",
     )
     parser.add_argument(
         "--batch-odometry-gain",
@@ -440,10 +446,19 @@ def _add_range_bias_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _refuse_range_bias(args: argparse.Namespace, robots: list[int] | None) -> str | None:
     """Why ``--range-bias``, ``--odometry-gain``, ``--batch-range-bias`` or
-    ``--batch-odometry-gain`` cannot be used here (None: they can, or were not given)."""
+    ``--batch-odometry-gain`` cannot be used here (None: they can, or were not given).
+    ``--range-bias`` and ``--odometry-gain`` take 0 for "no state"."""
+    for flag, value, unit in (
+        ("--range-bias", args.range_bias, " of metres"),
+        ("--odometry-gain", args.odometry_gain, ""),
+    ):
+        if value is None:
+            continue
+        if robots is None:
+            return f"{flag} needs --robots"
+        if not (math.isfinite(value) and value >= 0.0):
+            return f"{flag} must be 0 (no state) or a positive number{unit}, got {value}"
     checks = (
-        ("--range-bias", args.range_bias, " of metres", robots is None, "--robots"),
-        ("--odometry-gain", args.odometry_gain, "", robots is None, "--robots"),
         (
             "--batch-range-bias",
             args.batch_range_bias,
@@ -469,6 +484,14 @@ def _refuse_range_bias(args: argparse.Namespace, robots: list[int] | None) -> st
     return None
 
 
+def _state_sigma(given: float | None, default: float) -> float | None:
+    """A calibration state's prior sigma from its flag: the default when not given, None
+    (no state) for 0."""
+    if given is None:
+        return default
+    return given if given > 0.0 else None
+
+
 def _parse_robots(args: argparse.Namespace) -> list[int] | str | None:
     """The robots of ``--robots`` (None without it), or the message refusing them."""
     if args.robots is None:
@@ -481,15 +504,17 @@ def _parse_robots(args: argparse.Namespace) -> list[int] | str | None:
 
 def _cooperative(fleet: Any, args: argparse.Namespace) -> int:
     """The cooperative replay's output: table, JSON, figure."""
+    range_bias = _state_sigma(args.range_bias, DEFAULT_FLEET_RANGE_BIAS_SIGMA)
+    odometry_gain = _state_sigma(args.odometry_gain, DEFAULT_FLEET_ODOMETRY_GAIN_SIGMA)
     if args.offline:
         summary = run_fleet_offline(
             fleet,
             batch_reference=args.batch_reference,
             progress=not args.quiet,
             batch_range_bias=args.batch_range_bias,
-            range_bias_sigma=args.range_bias,
+            range_bias_sigma=range_bias,
             batch_odometry_gain=args.batch_odometry_gain,
-            odometry_gain_sigma=args.odometry_gain,
+            odometry_gain_sigma=odometry_gain,
         )
     else:
         from orasis_uncertainty.apps.replay_fleet_online import run_fleet_online
@@ -498,8 +523,8 @@ def _cooperative(fleet: Any, args: argparse.Namespace) -> int:
             fleet,
             batch_reference=args.batch_reference,
             progress=not args.quiet,
-            range_bias_sigma=args.range_bias,
-            odometry_gain_sigma=args.odometry_gain,
+            range_bias_sigma=range_bias,
+            odometry_gain_sigma=odometry_gain,
         )
     print(format_fleet_summary(summary))
     public = {k: v for k, v in summary.items() if not k.startswith("_")}

@@ -26,7 +26,23 @@ from orasis_uncertainty.evaluation.mrclam_fleet import (
     robot_results,
 )
 
-__all__ = ["fleet_summary_of", "format_fleet_summary", "run_fleet_offline"]
+__all__ = [
+    "DEFAULT_FLEET_ODOMETRY_GAIN_SIGMA",
+    "DEFAULT_FLEET_RANGE_BIAS_SIGMA",
+    "fleet_summary_of",
+    "format_fleet_summary",
+    "run_fleet_offline",
+]
+
+#: The cooperative replay's default prior sigma [m] of each robot's camera range bias
+#: (``replay --range-bias``; 0 turns the state off). MRCLAM's range errors have a slow part
+#: that is mostly a bias per robot (``datasets.mrclam_stream``); 0.1 m is wide against the
+#: few centimetres the readings determine, and 0.05 or 0.2 m give the same map (docs/fleet.md).
+DEFAULT_FLEET_RANGE_BIAS_SIGMA = 0.1
+#: The cooperative replay's default prior sigma (dimensionless) of each robot's yaw-rate and
+#: speed gains (``replay --odometry-gain``; 0: off): a drive executes its commands up to about
+#: 20 % off (two sigma); 0.05 and 0.2 give the same map to 1 mm (docs/fleet.md).
+DEFAULT_FLEET_ODOMETRY_GAIN_SIGMA = 0.1
 
 
 def run_fleet_offline(
