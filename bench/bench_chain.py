@@ -2,7 +2,7 @@
 
 Run: ``PYTHONPATH=. .venv/bin/python bench/bench_chain.py`` (or ``python bench/bench_chain.py``
 after ``pip install -e .``). Prints one table; times are the median of repeated runs.
-The issue's target: chain_moments for n = 1e6 in at most 1 ms.
+The goal: chain_moments for n = 1e6 in at most 1 ms.
 
 ``--long-mc`` additionally runs the heavy validation the tests cannot afford: 1e5 seeded
 chains to n = 1e4 (about 1e9 sampled steps per heading std; minutes), printing the

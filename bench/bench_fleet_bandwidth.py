@@ -1,4 +1,4 @@
-"""Bandwidth of the fleet topic per robot (issue 16), against one nav_msgs/Odometry per
+"""Bandwidth of the fleet topic per robot, against one nav_msgs/Odometry per
 measurement (the plain ROS layout), on the same measurements.
 
 For each robot of a stream, the fleet node's bytes are the wire batches
@@ -13,7 +13,7 @@ data: the robot's bytes over its stamp span.
 Streams: ``mrclam`` (dataset 6, the cooperative replay's measurements of ``--robots``; from
 ``$ORASIS_MRCLAM_DATASET`` or ``../shared/data/mrclam/MRCLAM_Dataset6`` next to the repository)
 and ``nominal`` (a robot at 10 Hz odometry and 5 landmark readings a second, named
-``landmark_<k>`` with k < 200, with 1 robot reading a second: the issue's scale point; the
+``landmark_<k>`` with k < 200, with 1 robot reading a second: the fleet scale goal's point; the
 bytes do not depend on the values).
 
 Run: ``python bench/bench_fleet_bandwidth.py [--robots 1,2,3,4,5] [--batch-period 0.2]``.

@@ -1,4 +1,4 @@
-"""What a rebuild of the fleet map from its measurement log costs (issue 16), against the run
+"""What a rebuild of the fleet map from its measurement log costs, against the run
 that built the map by feeding the measurements (the peer: the offline cooperative replay's
 estimator), on the same measurements, in the same run.
 

@@ -1,4 +1,4 @@
-"""The fleet at issue 16's scale: latency per node and bandwidth per robot, beside the plain
+"""The fleet at its scale goal's point: latency per node and bandwidth per robot, beside the plain
 rclpy relay of the same batches.
 
 The scene (``FleetSceneConfig.at_scale``, seeded): 10 robots at 10 Hz odometry with 5 landmark

@@ -12,7 +12,7 @@ Prints one table: operations per second and nanoseconds per operation for
   ``SE2Batch @ SE2Batch``, compose plus the ``N`` Jacobians; the same for SE(3);
 
 and the ratio of each row's throughput to GTSAM's per-call ``compose`` with Jacobians of the
-same group (the issue's peer). Both sides run in the same process, interleaved; each figure
+same group (the peer). Both sides run in the same process, interleaved; each figure
 is the best of ``--repeats`` runs (the machine is shared, the best run is the least
 disturbed). A last table gives the peak traced memory of a batched composition.
 

@@ -1,4 +1,4 @@
-"""Throughput and latency of the ``estimator`` node beside plain rclpy relays (issue 5).
+"""Throughput and latency of the ``estimator`` node beside plain rclpy relays.
 
 Peers, each a subprocess in a ROS domain of its own (``--domain`` D, D + 1, D + 2), all with
 the same message types and QoS: they subscribe ``observations`` (nav_msgs/Odometry, the
@@ -31,7 +31,7 @@ shared 2-core machine the wall-clock figures swing with the other processes' loa
 cost per message much less, and relay CPU / estimator CPU per answer is what the throughput
 ratio would be if each peer had a core of its own (a CPU-bound estimate, printed beside it).
 
-Goal (issue 5): estimator throughput >= 80 % of the relay's, and p99 added latency (estimator
+Goal: estimator throughput >= 80 % of the relay's, and p99 added latency (estimator
 p99 - relay p99) <= 2 ms at 500 observations/s; printed against both relays (medians over the
 rounds). ``--odometry-rate`` adds odometry to the estimator's load (a robot standing still;
 each odometry message after observations makes a keyframe of the store's sliding window);
@@ -575,7 +575,7 @@ def main(argv: list[str] | None = None) -> int:
         "--beacons",
         type=int,
         default=N_BEACONS,
-        help=f"beacons observed in turn (default {N_BEACONS}; the issue's goal is at 100)",
+        help=f"beacons observed in turn (default {N_BEACONS}; the goal is at 100)",
     )
     ap.add_argument(
         "--publish-rate", type=float, default=1.0, help="the estimator's publish_rate (Hz)"

@@ -1,4 +1,4 @@
-"""Benchmark of the relative-transform store (issue 4).
+"""Benchmark of the relative-transform store.
 
 Prints:
 1. relation(a, b) query time in a store of 1,000 frames and 3,000 relations (2D, after the

@@ -1,4 +1,4 @@
-"""The sparse back end at SLAM scale, against GTSAM 4.3 on the same factors (issue 12).
+"""The sparse back end at SLAM scale, against GTSAM 4.3 on the same factors.
 
 For each graph, two child processes (so that each one's peak memory is its own) solve the same
 factors from the same initial values (chained from the edges in file order) with the same

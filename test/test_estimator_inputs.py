@@ -1,4 +1,4 @@
-"""The estimator's time policy, name rules and limits (issue 13): no single input can reset the
+"""The estimator's time policy, name rules and limits: no single input can reset the
 store or move its time, hostile names never reach the store, and refused inputs leave nothing
 behind."""
 

@@ -1,4 +1,4 @@
-"""Fuzz suite (issue 13): the CDR reader, the conversions and the estimator under generated
+"""Fuzz suite: the CDR reader, the conversions and the estimator under generated
 hostile input. Properties:
 
 - no exception escapes but the documented refusal (``InvalidMessage`` from the reader and

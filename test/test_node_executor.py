@@ -1,4 +1,4 @@
-"""The installed ``estimator`` on its executors, and its sliced periodic publishing (issue 5).
+"""The installed ``estimator`` on its executors, and its sliced periodic publishing.
 
 - Default executor: rclpy's EventsExecutor, spun in short slices; a SIGINT or SIGTERM in the
   middle of a flood of observations still ends in a saved map and exit code 0.

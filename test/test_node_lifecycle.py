@@ -1,7 +1,7 @@
 """The installed ``estimator`` executable: graph presence, clean stop, parameter checks.
 
 Each test runs the node as a subprocess in a ROS domain of its own (test/ros_harness.py).
-Issue 2: exit code 0 within 2 s on SIGINT and on SIGTERM; invalid parameters are refused.
+Contract: exit code 0 within 2 s on SIGINT and on SIGTERM; invalid parameters are refused.
 """
 
 from __future__ import annotations

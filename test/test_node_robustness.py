@@ -1,4 +1,4 @@
-"""The installed ``estimator`` under bad input (issue 5, "Robustness"): each case is a test.
+"""The installed ``estimator`` under bad input: each case is a test.
 
 For every case the node keeps running, logs one throttled line naming the reason, counts it
 in /diagnostics (``rejected.<reason>``) and the store is unchanged: the periodic `beacons`

@@ -1,4 +1,4 @@
-"""The installed ``estimator`` on known scenes (issue 5, "Integration tests").
+"""The installed ``estimator`` on known scenes (integration tests).
 
 - a seeded simulated drive with honest odometry and observation noise: the published beacon
   estimates are within 3 sigma of the truth and their covariance shrinks with repeated

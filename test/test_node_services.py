@@ -1,4 +1,4 @@
-"""The installed ``estimator``: ~/save, ~/reset and map_file (issue 5).
+"""The installed ``estimator``: ~/save, ~/reset and map_file.
 
 With ``map_file`` set the store is loaded at start, saved on ``~/save`` and on shutdown
 (SIGINT and SIGTERM, exit code 0); a restart with the same file continues with the same

@@ -1,4 +1,4 @@
-"""The installed ``estimator`` keeps its map under hostile input (issue 13, "the map
+"""The installed ``estimator`` keeps its map under hostile input ("the map
 survives"): each finding is a case. A refused message is counted under its own reason (never
 ``internal_error``), the store is unchanged (the beacon list and an existing beacon's estimate
 are the same before and after), and nothing non-finite is published.

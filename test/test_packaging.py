@@ -33,7 +33,7 @@ ENTRY_POINTS = {
     "orasis-demo": "orasis_uncertainty.apps.demo:main",
 }
 
-# Issue 2: exec_depend / test_depend of package.xml.
+# The exec_depend / test_depend of package.xml.
 EXEC_DEPENDS = {
     "rclpy",
     "geometry_msgs",

@@ -1,4 +1,4 @@
-"""Map files as files (issue 13): paths opened as paths, interrupted saves cleaned up, a save
+"""Map files as files: paths opened as paths, interrupted saves cleaned up, a save
 that needs no more memory than about one copy of the largest covariance block."""
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ reported with the same model:
   ``reading_period``, of each other robot's base within ``max_range``): the true position in
   the observer's base frame plus N(0, ``point_sigma``^2 I), reported with that covariance.
 
-``FleetSceneConfig.at_scale()`` is the scale point of issue 16: 10 robots, 200 landmarks,
+``FleetSceneConfig.at_scale()`` is the fleet scale goal's point: 10 robots, 200 landmarks,
 odometry at 10 Hz, 5 landmark readings a second per robot (one of those in range every 0.2 s)
 and robot readings once a second.
 
@@ -68,7 +68,7 @@ class FleetSceneConfig:
 
     @classmethod
     def at_scale(cls, **overrides: Any) -> FleetSceneConfig:
-        """Issue 16's scale point: 10 robots among 200 landmarks on a 26 m square (robots on
+        """The fleet scale goal's point: 10 robots among 200 landmarks on a 26 m square (robots on
         circles of 3.5 m around a ring of 8 m, at 0.5 m/s), odometry at 10 Hz, one landmark in
         range read every 0.2 s (5 readings/s), the robots in range read every second."""
         values: dict[str, Any] = {
