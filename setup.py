@@ -19,6 +19,7 @@ def _requirements(name: str) -> list[str]:
 CONSOLE_SCRIPTS = [
     "estimator = orasis_uncertainty.ros.executables:estimator",
     "simulator = orasis_uncertainty.ros.executables:simulator",
+    "fleet_node = orasis_uncertainty.ros.executables:fleet_node",
     "replay = orasis_uncertainty.apps.replay:main",
     "orasis-report = orasis_uncertainty.analysis.chain_report:main",
     "orasis-demo = orasis_uncertainty.apps.demo:main",

@@ -157,7 +157,7 @@ sys.exit(getattr(executables, executable)([executable, "--ros-args", *ros_args])
 
 IMPORT_CASES = [
     (executable, signum)
-    for executable in ("estimator", "simulator")
+    for executable in ("estimator", "simulator", "fleet_node")
     for signum in (signal.SIGINT, signal.SIGTERM)
 ]
 

@@ -28,6 +28,7 @@ PACKAGE = "orasis_uncertainty"
 ENTRY_POINTS = {
     "estimator": "orasis_uncertainty.ros.executables:estimator",
     "simulator": "orasis_uncertainty.ros.executables:simulator",
+    "fleet_node": "orasis_uncertainty.ros.executables:fleet_node",
     "replay": "orasis_uncertainty.apps.replay:main",
     "orasis-report": "orasis_uncertainty.analysis.chain_report:main",
     "orasis-demo": "orasis_uncertainty.apps.demo:main",

@@ -1,4 +1,4 @@
-"""The fleet node (``python -m orasis_uncertainty.ros.fleet_node --ros-args -r __ns:=/robot1
+"""The fleet node (``ros2 run orasis_uncertainty fleet_node --ros-args -r __ns:=/robot1
 -p robot:=1 -p robots:=[1,2] -p start_poses:=[...]``): one per robot, each in its own
 namespace, all sharing one relative map over one fleet topic.
 
