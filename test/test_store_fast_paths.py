@@ -286,3 +286,36 @@ def test_se3_single_between_terms_equal_the_stacked_factor_kernel(scale):
         np.testing.assert_allclose(r, r0[0], rtol=0, atol=1e-12)
         np.testing.assert_allclose(Ja, Ja0[0], rtol=0, atol=1e-11)
         np.testing.assert_allclose(Jb, Jb0[0], rtol=0, atol=1e-11)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-3, 0.3, 3.0])
+def test_se2_stacked_between_terms_equal_the_matrix_formulas(scale):
+    # the batch solve's SE(2) residuals and Jacobians (element-wise on the entries) against
+    # the group's stacked 3 x 3 matrix products, for residuals from zero to near pi, stacked
+    # and for one factor (3 x 3 inputs)
+    from orasis_uncertainty.geometry import se2
+    from orasis_uncertainty.mapping.graph_factors import residuals
+    from orasis_uncertainty.mapping.group import Group
+
+    g = Group(2)
+    rng = np.random.default_rng(12)
+    K = 50
+    Ta, Tb = (
+        se2.to_matrix(np.column_stack([rng.normal(0, 3, (K, 2)), rng.uniform(-3.1, 3.1, K)]))
+        for _ in range(2)
+    )
+    E = se2.to_matrix(rng.normal(0.0, scale, (K, 3)))
+    Z = g.inv(Ta) @ Tb @ g.inv(E)  # a residual Log(E)
+    Tab = g.inv(Ta) @ Tb
+    r0 = g.log(g.inv(Z) @ Tab)
+    Jb0 = g.jr_inv(r0)
+    Ja0 = -Jb0 @ g.adjoint(g.inv(Tab))
+    for kind in ("full", "partial"):
+        r, Ja, Jb = residuals(g, kind, Z, Ta, Tb)
+        np.testing.assert_allclose(r, r0, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Ja, Ja0, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(Jb, Jb0, rtol=0, atol=1e-11)
+    r, Ja, Jb = residuals(g, "full", Z[0], Ta[0], Tb[0])
+    assert r.shape == (3,) and Ja.shape == Jb.shape == (3, 3)
+    np.testing.assert_allclose(r, r0[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(Ja, Ja0[0], rtol=0, atol=1e-11)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from orasis_uncertainty.geometry import se2
 from orasis_uncertainty.mapping.factors import whitening
 from orasis_uncertainty.mapping.group import Group
 
@@ -68,6 +69,68 @@ class Factor:
         if self._W is None and self.cov is not None:
             return int(self.cov.shape[0])  # a covariance is given only for full-rank info
         return int(self.W.shape[0])
+
+
+def _between_terms_se2(Z: np.ndarray, Ta: np.ndarray, Tb: np.ndarray):
+    """:func:`residuals` of stacked SE(2) between factors (Z, Ta, Tb: (K, 3, 3)), element-wise
+    on the matrix entries: ``r = Log(Z^-1 T_a^-1 T_b)``, ``Ja = -Jr^-1(r) Ad(T_ab^-1)``,
+    ``Jb = Jr^-1(r)`` (the formulas of the filter's scalar kernel, one array operation per
+    entry instead of stacked 3 x 3 products). O(K)."""
+    a00, a01, ax = Ta[..., 0, 0], Ta[..., 0, 1], Ta[..., 0, 2]
+    a10, a11, ay = Ta[..., 1, 0], Ta[..., 1, 1], Ta[..., 1, 2]
+    b00, b01, bx = Tb[..., 0, 0], Tb[..., 0, 1], Tb[..., 0, 2]
+    b10, b11, by = Tb[..., 1, 0], Tb[..., 1, 1], Tb[..., 1, 2]
+    z00, z01, zx = Z[..., 0, 0], Z[..., 0, 1], Z[..., 0, 2]
+    z10, z11, zy = Z[..., 1, 0], Z[..., 1, 1], Z[..., 1, 2]
+    # T_ab = T_a^-1 T_b: rotation (r00, r01; r10, r11), translation (tx, ty)
+    r00 = a00 * b00 + a10 * b10
+    r01 = a00 * b01 + a10 * b11
+    r10 = a01 * b00 + a11 * b10
+    r11 = a01 * b01 + a11 * b11
+    dx, dy = bx - ax, by - ay
+    tx = a00 * dx + a10 * dy
+    ty = a01 * dx + a11 * dy
+    # E = Z^-1 T_ab: first rotation column (e00, e10), translation (ex, ey); Log of E
+    e00 = z00 * r00 + z10 * r10
+    e10 = z01 * r00 + z11 * r10
+    ux, uy = tx - zx, ty - zy
+    ex = z00 * ux + z10 * uy
+    ey = z01 * ux + z11 * uy
+    w = np.arctan2(e10, e00)
+    w = np.where(w == -np.pi, np.pi, w)  # keep (-pi, pi], as se2.log
+    half = 0.5 * w
+    al = se2.half_angle_cot(w)
+    px = al * ex + half * ey
+    py = al * ey - half * ex
+    # Jr^-1(r) = [[ia, ib, j02], [-ib, ia, j12], [0, 0, 1]] (the inverse of Jr's top rows
+    # [[a, b, m0], [-b, a, m1]])
+    a, b, c2, dd = se2.jacobian_coeffs(w)
+    m0 = dd * px - c2 * py
+    m1 = c2 * px + dd * py
+    den = a * a + b * b
+    ia = a / den
+    ib = -b / den
+    j02 = -(ia * m0 + ib * m1)
+    j12 = ib * m0 - ia * m1
+    K = w.shape
+    r = np.empty((*K, 3))
+    r[..., 0], r[..., 1], r[..., 2] = px, py, w
+    Jb = np.zeros((*K, 3, 3))
+    Jb[..., 0, 0], Jb[..., 0, 1], Jb[..., 0, 2] = ia, ib, j02
+    Jb[..., 1, 0], Jb[..., 1, 1], Jb[..., 1, 2] = -ib, ia, j12
+    Jb[..., 2, 2] = 1.0
+    # Ad(T_ab^-1) = [[c, -s, my], [s, c, -mx], [0, 0, 1]], (c, s) = (r00, r01)
+    mx = -(r00 * tx + r10 * ty)
+    my = -(r01 * tx + r11 * ty)
+    Ja = np.zeros((*K, 3, 3))
+    Ja[..., 0, 0] = -(ia * r00 + ib * r01)
+    Ja[..., 0, 1] = ia * r01 - ib * r00
+    Ja[..., 0, 2] = ib * mx - ia * my - j02
+    Ja[..., 1, 0] = ib * r00 - ia * r01
+    Ja[..., 1, 1] = -(ib * r01 + ia * r00)
+    Ja[..., 1, 2] = ia * mx + ib * my - j12
+    Ja[..., 2, 2] = -1.0
+    return r, Ja, Jb
 
 
 def fuse_between(
@@ -197,6 +260,8 @@ def whiten_stacked(factors: list[Factor]) -> None:
 def residuals(g: Group, kind: str, Z: np.ndarray, Ta: np.ndarray, Tb: np.ndarray):
     """Residuals and Jacobians of stacked factors of one kind: r (K, m), Ja, Jb (K, m, D)."""
     d, D = g.dim, g.dof
+    if d == 2 and kind != "point":
+        return _between_terms_se2(Z, Ta, Tb)
     Tab = g.inv(Ta) @ Tb
     if kind == "point":
         RZt = np.swapaxes(Z[..., :d, :d], -1, -2)
