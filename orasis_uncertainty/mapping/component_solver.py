@@ -27,6 +27,20 @@ def _visible_columns(free_idx: np.ndarray, hidden: list[int], D: int) -> np.ndar
     return np.flatnonzero(~hid[free_idx])
 
 
+def _is_run(idx: np.ndarray) -> bool:
+    """Whether the sorted distinct indices ``idx`` are one run a, a + 1, ..., b (not empty)."""
+    return bool(idx.size) and int(idx[-1]) - int(idx[0]) + 1 == idx.size
+
+
+def _free_block(H: np.ndarray, free_idx: np.ndarray) -> np.ndarray:
+    """``H[free_idx][:, free_idx]``: a view when the free dims are one run (the usual case:
+    the anchor first, no position-only frame), else a copy."""
+    if _is_run(free_idx):
+        a, b = int(free_idx[0]), int(free_idx[-1]) + 1
+        return H[a:b, a:b]
+    return H[np.ix_(free_idx, free_idx)]
+
+
 @dataclass
 class SolveReport:
     iterations: int
@@ -90,7 +104,7 @@ class BatchSolver(StochasticMap):
         cov = cols_cov = None
         for _ in range(max_iter):
             it += 1
-            Hf = H[np.ix_(free_idx, free_idx)]
+            Hf = _free_block(H, free_idx)
             step = np.zeros(n * D)
             if capped and it == max_iter:
                 if hidden:
@@ -137,10 +151,14 @@ class BatchSolver(StochasticMap):
             self.dirty = False
             return SolveReport(iterations=it, cost=cost, converged=converged, max_step=max_step)
         if cov is None:
-            cov = spd_inverse(H[np.ix_(free_idx, free_idx)], gil_free)
+            cov = spd_inverse(_free_block(H, free_idx), gil_free)
         # cov is exactly symmetric (spd_inverse): written in place, no symmetrized copy
         self.P[: n * D, : n * D] = 0.0
-        self.P[np.ix_(free_idx, free_idx)] = cov
+        if _is_run(free_idx):
+            a = int(free_idx[0])
+            self.P[a : a + free_idx.size, a : a + free_idx.size] = cov
+        else:
+            self.P[np.ix_(free_idx, free_idx)] = cov
         self.T[:n] = g.normalize(T)
         self.T[self.anchor] = np.eye(g.n)
         self.dirty = False
@@ -171,7 +189,7 @@ class BatchSolver(StochasticMap):
         S = X[cols]
         F[np.ix_(cols, cols)] = 0.5 * (S + S.T)
         P[:m, :m] = 0.0
-        if nf and free_idx[-1] - free_idx[0] + 1 == nf:
+        if _is_run(free_idx):
             a = int(free_idx[0])
             P[a : a + nf, a : a + nf] = F
         else:

@@ -127,6 +127,14 @@ def _singular() -> ValueError:
     )
 
 
+def _lapack_order(H: np.ndarray) -> np.ndarray:
+    """The symmetric H as LAPACK reads it best: its transpose (the same matrix, column-major)
+    when H is stored row by row, so that the wrapper's column-major copy is a plain copy
+    rather than a transposition (0.8 ms less at 456 x 456). The factorization then reads
+    H's lower triangle instead of its upper one: the same values for a symmetric H."""
+    return H.T if H.ndim == 2 and H.strides[1] == H.itemsize else H
+
+
 def spd_solve(H: np.ndarray, b: np.ndarray, gil_free: bool = False) -> np.ndarray:
     """Solve H x = b for the SPD information matrix H: one Cholesky (1/3 n^3, LAPACK potrf /
     potrs), or one LU (2/3 n^3) when round-off makes H not numerically positive definite.
@@ -137,7 +145,7 @@ def spd_solve(H: np.ndarray, b: np.ndarray, gil_free: bool = False) -> np.ndarra
         return np.zeros(b.shape)
     info = 1
     if not gil_free:
-        c, info = _potrf(H, lower=False, clean=False, overwrite_a=False)
+        c, info = _potrf(_lapack_order(H), lower=False, clean=False, overwrite_a=False)
         if info == 0:
             x, info = _potrs(c, b, lower=False)
     if info != 0:
@@ -166,7 +174,7 @@ def spd_inverse(H: np.ndarray, gil_free: bool = False) -> np.ndarray:
         C += C.T
         C *= 0.5
         return C
-    c, info = _potrf(H, lower=False, clean=False, overwrite_a=False)
+    c, info = _potrf(_lapack_order(H), lower=False, clean=False, overwrite_a=False)
     if info != 0:
         raise _singular()
     C, info = _potri(c, lower=False)
