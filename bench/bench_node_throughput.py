@@ -623,9 +623,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.relay:
         return relay_main(args.relay)
+    from orasis_uncertainty.allocator import retain_freed_memory
     from orasis_uncertainty.blas import bound_blas_threads
 
     bound_blas_threads()  # as the estimator executable does: the in-process costs are its
+    retain_freed_memory()  # (likewise)
     for d in range(args.domain, args.domain + len(PEERS)):
         _lock_domain(d)
     os.environ.update(node_env(args.domain))

@@ -64,6 +64,7 @@ from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
+from orasis_uncertainty.allocator import retain_freed_memory
 from orasis_uncertainty.blas import bound_blas_threads
 from orasis_uncertainty.estimation.estimator import Estimator, EstimatorConfig
 from orasis_uncertainty.geometry.se2 import SE2
@@ -633,6 +634,9 @@ def main(args: Sequence[str] | None = None) -> int:
     # One BLAS thread unless the user set a count: the store's matrices are small, and
     # threaded BLAS made its keyframe update 2-5x slower on a 2-core machine.
     bound_blas_threads()
+    # The window's dense solves allocate megabyte temporaries: keep freed ones in the heap
+    # rather than paying fresh pages (page faults) at every solve (orasis_uncertainty.allocator).
+    retain_freed_memory()
     if not init_ros("estimator", argv):
         return 2
     node: EstimatorNode | None = None
