@@ -319,3 +319,50 @@ def test_se2_stacked_between_terms_equal_the_matrix_formulas(scale):
     assert r.shape == (3,) and Ja.shape == Jb.shape == (3, 3)
     np.testing.assert_allclose(r, r0[0], rtol=0, atol=1e-12)
     np.testing.assert_allclose(Ja, Ja0[0], rtol=0, atol=1e-11)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_pending_low_rank_updates_equal_updates_applied_at_once(seed, monkeypatch):
+    # the filter's updates held as a low-rank correction of P (component.LOW_RANK_COLUMNS)
+    # against each applied to the matrix at once: the same answers after every update (the
+    # relation query reads the pending ones), the same matrix once they are applied, and
+    # the same store after a deep copy, a gated observation and a new frame in between
+    from orasis_uncertainty.mapping import component
+
+    rng = np.random.default_rng(seed)
+    base = _random_store(rng, n_full=6, n_points=3)
+    stores = {"pending": copy.deepcopy(base), "at once": copy.deepcopy(base)}
+    steps = []
+    for k in range(40):
+        child = f"f{k % 6}" if k % 5 else f"p{k % 3}"
+        m = base.relation("base", child).mean
+        if child.startswith("p"):
+            steps.append((child, _pos_only(m.x + 0.05, m.y, 0.0, 40 * _spd(rng, 2))))
+        else:
+            noisy = m @ SE2(*rng.normal(0, 0.05, 2), rng.normal(0, 0.02))
+            steps.append((child, UncertainTransform(noisy, 0.02 * _spd(rng, 3))))
+    outlier = UncertainTransform(SE2(40.0, 40.0, 0.0), 1e-4 * np.eye(3))
+    answers = {}
+    for name, st in stores.items():
+        monkeypatch.setattr(component, "LOW_RANK_COLUMNS", 24 if name == "pending" else 0)
+        got = []
+        for k, (child, rel) in enumerate(steps):
+            if k == 17:
+                st = copy.deepcopy(st)
+            if k == 23:
+                assert not st.add_relation("base", "f1", outlier).accepted  # gated
+            if k == 29:
+                st.add_relation("base", "new", UncertainTransform(SE2(1, 2, 0.3), 0.1 * np.eye(3)))
+            assert st.add_relation("base", child, rel).accepted
+            ut = st.relation("base", child)
+            mat = ut.information if ut.is_partial else ut.cov
+            got.append(np.concatenate([[ut.mean.x, ut.mean.y, ut.mean.theta], mat.ravel()]))
+        comp = st._node_comp[st._names["base"]]
+        if name == "pending":
+            assert comp._lr_cols > 0  # some are still pending here
+        m = comp.size * 3
+        got.append(comp.P[:m, :m].ravel())
+        assert comp._lr_cols == 0
+        answers[name] = got
+    for a, b in zip(answers["pending"], answers["at once"], strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12)

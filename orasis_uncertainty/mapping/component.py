@@ -12,10 +12,17 @@ from typing import Any
 
 import numpy as np
 
-from orasis_uncertainty.mapping.dense_linalg import thin_product
+from orasis_uncertainty.mapping.dense_linalg import subtract_low_rank, thin_product
 from orasis_uncertainty.mapping.group import Group
 
-__all__ = ["StochasticMap"]
+__all__ = ["LOW_RANK_COLUMNS", "StochasticMap"]
+
+#: Columns of filter updates (3 per SE(2) observation) held as a low-rank correction of the
+#: covariance before it is rewritten (see :attr:`StochasticMap.P`): one rank-24 pass over the
+#: 456 x 456 matrix of 100 beacons for 8 observations instead of 8 rank-3 passes (each pass
+#: reads and writes the whole matrix: the filter update's main cost at message rate, when
+#: the matrix is no longer in cache).
+LOW_RANK_COLUMNS = 24
 
 
 def _slack(frames: int) -> int:
@@ -38,6 +45,10 @@ class StochasticMap:
         self.point = np.zeros(capacity, dtype=bool)  # slot -> position-only frame
         self.T = np.zeros((capacity, n, n))
         self.P = np.zeros((capacity * D, capacity * D))
+        # pending filter updates: P = _P - _lr_U[:, :c] _lr_V[:, :c]^T, c = _lr_cols
+        self._lr_U = np.zeros((0, 0))
+        self._lr_V = np.zeros((0, 0))
+        self._lr_m = 0  # the active dimension they apply to
         self.anchor = 0  # slot of the gauge frame (zero covariance)
         # batch history: factors since the last marginalization, and the marginal prior
         # it left: "none" (factors are the whole history), "map" (the current map is the
@@ -67,6 +78,77 @@ class StochasticMap:
     def _record(self, op: tuple) -> None:
         if self.pending is not None:
             self.pending.ops.append(op)
+
+    # -- the covariance and its pending low-rank updates ---------------------------------
+    @property
+    def P(self) -> np.ndarray:  # noqa: N802 (the covariance, named as in the docs)
+        """The joint covariance buffer (the active block is ``[:m, :m]``, m = size * dof),
+        with the pending filter updates applied first (:meth:`_subtract_pending`). Every
+        read or in-place write goes through here, so none sees the stored matrix without
+        them; setting it drops them (the new matrix is the whole state)."""
+        if self._lr_cols:
+            self._apply_pending()
+        return self._P
+
+    @P.setter
+    def P(self, value: np.ndarray) -> None:  # noqa: N802
+        self._P = value
+        self._lr_cols = 0
+
+    def _apply_pending(self) -> None:
+        """Rewrite the stored matrix with the pending updates (one rank-c product), O(m^2 c)."""
+        c, m = self._lr_cols, self._lr_m
+        self._lr_cols = 0
+        subtract_low_rank(self._P, m, self._lr_U[:m, :c], self._lr_V[:m, :c])
+
+    def _cov_rows(self, idx: np.ndarray) -> np.ndarray:
+        """Rows ``idx`` of the active covariance (m columns), pending updates included,
+        without rewriting the matrix: O(m (len(idx) + c)). The rows of the symmetric
+        matrix are its columns; rows are read contiguously."""
+        m = self.size * self.g.dof
+        rows = self._P[idx, :m]
+        c = self._lr_cols
+        if c:
+            if self._lr_m != m:
+                self._apply_pending()
+                return self._P[idx, :m]
+            # (P0 - U V^T)[idx, :] with the product's exact transpose (V U^T)[idx, :] = the
+            # rows of the rewritten matrix's columns, as the update writes them
+            rows -= self._lr_V[idx, :c] @ self._lr_U[:m, :c].T
+        return rows
+
+    def _cov_block(self, idx: np.ndarray) -> np.ndarray:
+        """The block ``P[idx][:, idx]`` of the active covariance, pending updates included,
+        without rewriting the matrix: O(len(idx)^2 c)."""
+        c = self._lr_cols
+        if c and self._lr_m != self.size * self.g.dof:
+            self._apply_pending()
+            c = 0
+        block = self._P[idx][:, idx]
+        if c:
+            block -= self._lr_V[idx, :c] @ self._lr_U[idx, :c].T
+        return block
+
+    def _subtract_pending(self, m: int, X: np.ndarray, Y: np.ndarray) -> None:
+        """``P[:m, :m] -= X Y^T`` (X, Y of shape (m, k)), held as a pending low-rank update
+        while there is room for its k columns in :data:`LOW_RANK_COLUMNS` (then applied
+        together with the earlier ones by the next read of :attr:`P`); at once otherwise."""
+        k = X.shape[1]
+        c = self._lr_cols
+        if c and (self._lr_m != m or c + k > LOW_RANK_COLUMNS):
+            self._apply_pending()
+            c = 0
+        if k > LOW_RANK_COLUMNS:
+            subtract_low_rank(self._P, m, X, Y)
+            return
+        if self._lr_U.shape[0] < m:
+            rows = self._P.shape[0]
+            self._lr_U = np.zeros((rows, LOW_RANK_COLUMNS), order="F")
+            self._lr_V = np.zeros((rows, LOW_RANK_COLUMNS), order="F")
+        self._lr_U[:m, c : c + k] = X
+        self._lr_V[:m, c : c + k] = Y
+        self._lr_cols = c + k
+        self._lr_m = m
 
     # -- bookkeeping --------------------------------------------------------------------
     @property
@@ -117,7 +199,7 @@ class StochasticMap:
         the few of ``_grow``'s margin about as fast (456 in 480: 0.40 vs 0.37 ms). O(m^2)
         when it copies."""
         m = self.size * self.g.dof
-        if self.P.shape[0] > m + _slack(self.size) * self.g.dof:
+        if self._P.shape[0] > m + _slack(self.size) * self.g.dof:
             self.P = np.ascontiguousarray(self.P[:m, :m])
 
     def augment(

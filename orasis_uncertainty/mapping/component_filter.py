@@ -171,8 +171,7 @@ class FilterUpdates(StochasticMap):
         oa, ob = 3 * sa, 3 * sb
         idx = index_pair(oa, ob, nb)
         self._compact()
-        P = self.active_cov()
-        Pcols = P[:, idx]  # (m, 3 + nb)
+        Pcols = self._cov_rows(idx).T  # (m, 3 + nb): the columns of the symmetric P
         Pab = Pcols[idx, :]
         (a00, a01, ax), (a10, a11, ay), _ = self.T[sa].tolist()
         (b00, b01, bx), (b10, b11, by), _ = self.T[sb].tolist()
@@ -224,7 +223,7 @@ class FilterUpdates(StochasticMap):
         K = PH @ Sn
         full_delta = K @ np.array(v)
         n = self.size
-        subtract_low_rank(self.P, 3 * n, K, PH)  # P -= K PH^T, in place
+        self._subtract_pending(3 * n, K, PH)  # P -= K PH^T (applied with the next ones)
         g = self.g
         g.retract_inplace(self.T[:n], full_delta.reshape(n, 3))
         self.T[self.anchor] = _EYE3

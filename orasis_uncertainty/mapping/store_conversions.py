@@ -328,7 +328,7 @@ def relation_se2(comp: pg.Component, sa: int, sb: int):
     mean, A, (r00, r10, tx, ty) = se2_relative(comp.T[sa], comp.T[sb])
     J = np.hstack((-A, _EYE3))
     idx = pg.index_pair(3 * sa, 3 * sb, 3)
-    Pj = comp.P[idx][:, idx]
+    Pj = comp._cov_block(idx)  # (pending filter updates included, not applied)
     C = J @ Pj @ J.T
     if not comp.point[sb]:
         C += C.T
