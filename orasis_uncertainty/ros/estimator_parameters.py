@@ -391,9 +391,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec(
         "window_resolve_every",
         5,
-        "Keyframes between two re-solves of the open window (1: at every keyframe; 5 halves "
-        "the node's CPU per observation at 500 observations/s with odometry at 50 Hz and 100 "
-        "beacons, docs/node.md, 'Sliding window'); with window_resolve 'background' a "
+        "Keyframes between two re-solves of the open window (1: at every keyframe; 5 cuts "
+        "the node's CPU per observation by about 40 % at 500 observations/s with odometry at "
+        "50 Hz and 100 beacons, docs/node.md, 'Sliding window'); with window_resolve "
+        "'background' a "
         "re-solve is taken over when the next one starts, so it has this many odometry "
         "periods to run (the window's close is not spaced out; fixed at start)",
         unit="keyframes",
