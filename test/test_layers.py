@@ -30,6 +30,7 @@ PACKAGE_DIR = Path(__file__).resolve().parent.parent / PACKAGE
 LAYER_RANK = {
     "errors": 0,
     "blas": 0,  # the BLAS thread-pool bound, imports nothing of the package
+    "allocator": 0,  # glibc's malloc thresholds, imports nothing of the package
     "geometry": 1,
     "uncertainty": 2,
     "models": 3,
