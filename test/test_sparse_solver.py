@@ -8,18 +8,21 @@ with a dense inverse, sparse Gauss-Newton with selected columns of the inverse) 
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.linalg as sla
+import scipy.sparse as sp
 
 from orasis_uncertainty.datasets.isam import read_isam
 from orasis_uncertainty.errors import NotConnectedError, UnknownFrameError
 from orasis_uncertainty.geometry.se2 import SE2
 from orasis_uncertainty.geometry.se3 import SE3
 from orasis_uncertainty.mapping.factors import FactorBlock
-from orasis_uncertainty.mapping.sparse_solver import SparseGraph
+from orasis_uncertainty.mapping.sparse_solver import SparseGraph, _Factor
 from orasis_uncertainty.mapping.store import TransformStore
 from orasis_uncertainty.uncertainty.uncertain_transform import UncertainTransform
 
@@ -281,3 +284,49 @@ def test_node_block_pattern_equals_the_pattern_of_every_entry(dim, anchor):
         np.testing.assert_array_equal(fast._indptr, slow._indptr)
         np.testing.assert_array_equal(fast._indices, slow._indices)
         np.testing.assert_array_equal(fast._slot, slow._slot)
+
+
+def _check_forward_unit(fac: _Factor, L: np.ndarray, column_sets: list[np.ndarray]) -> None:
+    """``forward_unit`` against a dense forward substitution with ``I + L``: the same numbers
+    on its rows R (to round-off), exact zeros on the other rows."""
+    n = L.shape[0]
+    for cols in column_sets:
+        E = np.zeros((n, len(cols)))
+        E[fac.pinv[cols], np.arange(len(cols))] = 1.0
+        full = sla.solve_triangular(np.eye(n) + L, E, lower=True, unit_diagonal=True)
+        R, Y = fac.forward_unit(cols)
+        assert np.all(np.diff(R) > 0)
+        assert not np.any(np.delete(full, R, axis=0))
+        np.testing.assert_allclose(Y, full[R], rtol=0, atol=1e-13 * np.abs(full).max())
+
+
+@pytest.mark.parametrize(
+    ("width", "fill"), [(1, 1.0), (2, 1.5), (5, 2.0), (128, 2.0), (10**6, math.inf)]
+)
+def test_restricted_solves_equal_dense_forward_substitution_for_any_segments(
+    monkeypatch, width, fill
+):
+    # a 3D chain of 40 poses with loop closures and beacons: long chains of the elimination
+    # tree with sparse columns, cut into segments of every size (one column each up to
+    # whole chains); every column alone, a node's columns, columns from far apart
+    _store, graph, _names = _random_problem(3, seed=7, poses=40)
+    graph.solve()
+    monkeypatch.setattr(_Factor, "SEGMENT_WIDTH", width)
+    monkeypatch.setattr(_Factor, "SEGMENT_FILL", fill)
+    L, d, perm = graph._factor.factors()
+    fac = _Factor(L, d, perm)
+    n = graph.size
+    sets = [np.array([c]) for c in range(n)] + [np.arange(6, 12), np.array([0, n // 2, n - 1])]
+    _check_forward_unit(fac, L.toarray(), sets)
+    _check_forward_unit(fac, L.toarray(), sets)  # again, with every block formed
+
+
+def test_restricted_solves_hold_when_a_column_has_rows_its_successor_lacks(monkeypatch):
+    # column 0 reaches row 3, column 1 (its parent) does not: a segment's rows below are then
+    # the union of its columns' rows, not its last column's
+    monkeypatch.setattr(_Factor, "SEGMENT_WIDTH", 2)
+    dense = np.zeros((4, 4))
+    dense[1, 0], dense[3, 0], dense[2, 1], dense[3, 2] = 0.5, -0.25, 0.75, 0.4
+    L = sp.csc_matrix(dense)
+    fac = _Factor(L, np.ones(4), np.array([2, 0, 3, 1]))
+    _check_forward_unit(fac, dense, [np.array([c]) for c in range(4)] + [np.arange(4)])

@@ -15,9 +15,10 @@ stacked factors (:class:`~orasis_uncertainty.mapping.factors.FactorBlock`).
   correlations included (the blocks of ``H^-1``), never a dense inverse: with
   ``H = P (I + L) D (I + L)^T P^T``, ``H^-1[i, j] = Y_i^T D^-1 Y_j`` where
   ``Y_i = (I + L)^-1 P^T E_i`` is nonzero only on the elimination-tree ancestors of node i's
-  columns; each node's ``Y`` is one sparse triangular solve restricted to them, cached until
-  the next factorization (a node asked for every message costs one solve per solve of the
-  graph), and a pair is a product over their common ancestors.
+  columns; each node's ``Y`` is one triangular solve restricted to them (a product with a
+  dense block per segment of the path: ``_Factor``), cached until the next factorization (a
+  node asked for every message costs one solve per solve of the graph), and a pair is a
+  product over their common ancestors.
 - Calibration parameters (optional): scalars appended after the nodes' columns (additive
   perturbation, each with a Gaussian prior ``N(mean, sigma^2)``), read by range-biased point
   factors (:class:`~orasis_uncertainty.mapping.factors.RangeBiasBlock`) and by SE(2)
@@ -30,6 +31,7 @@ point before the last step (below ``tolerance`` at convergence).
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -37,6 +39,7 @@ import numpy as np
 import qdldl  # type: ignore[import-not-found]
 import scipy.sparse as sp  # type: ignore[import-untyped]
 import scipy.sparse.linalg as spla  # type: ignore[import-untyped]
+from scipy.linalg import blas  # type: ignore[import-untyped]
 
 from orasis_uncertainty.mapping.factors import (
     FactorBlock,
@@ -711,23 +714,12 @@ class SparseGraph:
         return got
 
     def solve_nodes(self, nodes: list[int]) -> None:
-        """Cache the ``(R, Y)`` of the nodes not cached yet by one restricted solve over the
-        union of their elimination-tree paths (their shared upper part is gathered once; each
-        node's rows are the same numbers as its own solve's: the other rows add zeros)."""
-        todo = [nd for nd in dict.fromkeys(nodes) if self.dims[nd] and nd not in self._columns]
-        if len(todo) < 2:
-            return
-        fac = self._factors()
-        cols = [self.offset[nd] + np.arange(int(self.dims[nd])) for nd in todo]
-        R, Y = fac.forward_unit(np.concatenate(cols))
-        c = 0
-        for nd, cl in zip(todo, cols, strict=True):
-            Ri = fac.reach(fac.pinv[cl].tolist())
-            self._columns[nd] = (
-                Ri,
-                np.ascontiguousarray(Y[np.searchsorted(R, Ri), c : c + len(cl)]),
-            )
-            c += len(cl)
+        """Cache the ``(R, Y)`` of the nodes not cached yet: one restricted solve per node, so
+        that a node's numbers, bit for bit, do not depend on the nodes asked with it nor on
+        what was cached before (a store and its reloaded copy answer alike)."""
+        for nd in dict.fromkeys(nodes):
+            if self.dims[nd]:
+                self._node_solution(nd)
 
     def node_solution(self, nd: int) -> tuple[np.ndarray, np.ndarray]:
         """``(R, Y)`` of a node (see :meth:`covariance_block`): ``Y = (I + L)^-1 P^T E`` for
@@ -775,7 +767,7 @@ class SparseGraph:
         """``(cross, P)``: the covariance of the nodes' perturbations (stacked as
         :meth:`joint_covariance`) with the parameters ``params`` (indices into ``params``),
         ``(sum of widths, len(params))``, and the parameters' joint covariance
-        ``(len(params), len(params))``. Cost: one restricted sparse solve per node and
+        ``(len(params), len(params))``. Cost: one restricted solve per node and
         parameter not cached, a product per pair."""
         keys = [-1 - int(p) for p in params]
         full = [self.d if self.point[nd] else self.D for nd in nodes]
@@ -791,9 +783,9 @@ class SparseGraph:
     def joint_covariance(self, nodes: list[int]) -> np.ndarray:
         """Joint covariance of the nodes' perturbations, stacked in the order given (each
         node D dims, a point d, the anchor D zeros), correlations included. Per node not
-        cached: one sparse triangular solve restricted to its elimination-tree ancestors
-        (O(nnz of L in those columns)); per pair of nodes: a product over their common
-        ancestors."""
+        cached: one triangular solve restricted to its elimination-tree ancestors (a product
+        per segment of the path, about the entries of L in those columns); per pair of
+        nodes: a product over their common ancestors."""
         nodes = [int(nd) for nd in nodes]
         self.solve_nodes(nodes)
         full = [self.d if self.point[nd] else self.D for nd in nodes]
@@ -817,7 +809,21 @@ _BIAS_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 
 class _Factor:
     """``H = P (I + L) D (I + L)^T P^T`` (QDLDL's factors: ``L`` strictly lower CSC, ``P``
-    with ``P[perm[k], k] = 1``), with its elimination tree for restricted solves."""
+    with ``P[perm[k], k] = 1``), with its elimination tree for restricted solves.
+
+    A restricted solve (:meth:`forward_unit`) walks the tree by chains, the runs of columns
+    ``k, k + 1, ...`` with ``parent[k] == k + 1`` (a node's columns, most of the dense top of
+    the factor): a path is a few column ranges. Each chain is cut into segments (fundamental
+    supernodes of at most ``SEGMENT_WIDTH`` columns, merged while their dense blocks hold at
+    most ``SEGMENT_FILL`` times the entries of ``I + L`` in their columns); a segment's block
+    ``[T^-1; B T^-1]`` (``T`` its unit lower triangle, ``B`` its rows below, over the rows its
+    columns reach) is formed the first time a solve reaches it and kept with the
+    factorization, so that a path's solve is one matrix product per segment."""
+
+    #: the largest ratio of a segment's dense block to the entries of ``I + L`` in its columns
+    SEGMENT_FILL = 2.0
+    #: the most columns of a segment (the cost of forming its block grows as its cube)
+    SEGMENT_WIDTH = 128
 
     def __init__(self, L: sp.csc_matrix, d: np.ndarray, perm: np.ndarray) -> None:
         L = sp.csc_matrix(L)
@@ -830,9 +836,21 @@ class _Factor:
         self.indices = L.indices.astype(np.int64)
         self.data = L.data
         counts = np.diff(self.indptr)
+        self._counts = counts
         head = self.indices[np.minimum(self.indptr[:-1], max(L.nnz - 1, 0))] if L.nnz else 0
         # the elimination tree: the parent of column j is its first subdiagonal row
-        self.parent = np.where(counts > 0, head, -1).tolist()
+        parent = np.where(counts > 0, head, -1).astype(np.int64)
+        # its chains: column ranges [start, end) linked by parent[k] == k + 1
+        last = np.ones(n, dtype=bool)
+        last[:-1] = parent[:-1] != np.arange(1, n)
+        ends = np.flatnonzero(last) + 1
+        starts = np.concatenate([[0], ends[:-1]]).astype(np.int64) if n else ends
+        self._chain = np.repeat(np.arange(len(ends)), ends - starts).tolist()
+        self._chain_start = starts.tolist()
+        self._chain_end = ends.tolist()
+        self._chain_up = parent[ends - 1].tolist()  # the parent of a chain's last column
+        self._bounds: dict[int, list[int]] = {}  # chain -> its segments' bounds
+        self._blocks: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # segment start -> block
         self._pos = np.full(n, -1, dtype=np.int64)
         self._unit: sp.csr_matrix | None = None
         self._unit_t: sp.csr_matrix | None = None
@@ -875,45 +893,114 @@ class _Factor:
         keep = at >= 0
         return at[keep], np.flatnonzero(keep)
 
-    def reach(self, starts: list[int]) -> np.ndarray:
-        """Sorted union of the elimination-tree paths from ``starts`` to the root."""
-        parent = self.parent
-        seen: set[int] = set()
+    def _entries(self, starts: list[int]) -> dict[int, int]:
+        """The union of the elimination-tree paths from ``starts`` to the root, as the lowest
+        column at which it enters each chain (the path holds that column to the chain's end):
+        O(chains on the paths)."""
+        chain, up = self._chain, self._chain_up
+        entry: dict[int, int] = {}
         for k in starts:
-            while k >= 0 and k not in seen:
-                seen.add(k)
-                k = parent[k]
-        return np.fromiter(sorted(seen), dtype=np.int64, count=len(seen))
+            while k >= 0:
+                c = chain[k]
+                got = entry.get(c)
+                if got is not None:  # the rest of the path is there already
+                    if k < got:
+                        entry[c] = k
+                    break
+                entry[c] = k
+                k = up[c]
+        return entry
+
+    def _rows(self, entry: dict[int, int]) -> tuple[list[int], np.ndarray]:
+        """(chains in ascending order, the sorted rows R of the paths ``entry`` describes)."""
+        order = sorted(entry)
+        end = self._chain_end
+        if not order:
+            return order, np.zeros(0, dtype=np.int64)
+        R = np.concatenate([np.arange(entry[c], end[c], dtype=np.int64) for c in order])
+        return order, R
+
+    def _segment_bounds(self, c: int) -> list[int]:
+        """Bounds ``[s0, s1, ..., end]`` of chain c's segments (formed once): its fundamental
+        supernodes (column j + 1 holds j's rows below j + 1), cut to at most
+        ``SEGMENT_WIDTH`` columns, merged bottom up while the merged block stays within
+        ``SEGMENT_WIDTH`` columns and ``SEGMENT_FILL`` times the entries."""
+        got = self._bounds.get(c)
+        if got is None:
+            s, e = self._chain_start[c], self._chain_end[c]
+            cnt, ip, wmax = self._counts, self.indptr, self.SEGMENT_WIDTH
+            cuts = s + 1 + np.flatnonzero(cnt[s : e - 1] != cnt[s + 1 : e] + 1)
+            edges = np.concatenate([[s], cuts, [e]])
+            pieces = -(-np.diff(edges) // wmax)  # a supernode wider than wmax: in pieces
+            firsts = (
+                np.repeat(edges[:-1], pieces)
+                + (np.arange(pieces.sum()) - np.repeat(np.cumsum(pieces) - pieces, pieces)) * wmax
+            ).tolist()
+            got = [s]
+            for b0, b in zip(firsts[1:], [*firsts[1:], e][1:], strict=True):
+                width = b - got[-1]
+                dense = width * (width + 1) // 2 + width * int(cnt[b - 1])
+                if width > wmax or dense > self.SEGMENT_FILL * (int(ip[b] - ip[got[-1]]) + width):
+                    got.append(b0)  # merging [b0, b) into the segment would exceed a bound
+            got.append(e)
+            self._bounds[c] = got
+        return got
+
+    def _block(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(G, below)`` of the segment of columns [a, b): ``G = [T^-1; B T^-1]``
+        (b - a + len(below), b - a), ``T`` the segment's rows and columns of ``I + L``, ``B``
+        its rows ``below`` (sorted, all past b: ancestors of the segment); kept. One
+        triangular solve ``G T = [I; B]``."""
+        got = self._blocks.get(a)
+        if got is None:
+            width = b - a
+            lo, last, hi = int(self.indptr[a]), int(self.indptr[b - 1]), int(self.indptr[b])
+            rows = self.indices[lo:hi]
+            # the rows below a segment are those of its last column (each column's rows
+            # below its parent are the parent's); any other rows: their union
+            below = self.indices[last:hi]
+            every = np.concatenate([np.arange(a, b), below])
+            at = np.searchsorted(every, rows)
+            if not np.array_equal(every[np.minimum(at, len(every) - 1)], rows):
+                below = np.unique(rows[rows >= b])
+                every = np.concatenate([np.arange(a, b), below])
+                at = np.searchsorted(every, rows)
+            # [T; I; B] (T's unit diagonal implied)
+            at += width * (at >= width)
+            M = np.zeros((2 * width + len(below), width))
+            M.ravel()[at * width + np.repeat(np.arange(width), self._counts[a:b])] = self.data[
+                lo:hi
+            ]
+            diag = np.arange(width)
+            M[width + diag, diag] = 1.0
+            G = blas.dtrsm(1.0, M[:width], M[width:], side=1, lower=1, diag=1)
+            got = self._blocks[a] = (G, below)
+        return got
 
     def forward_unit(self, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(R, Y)``: ``(I + L) y = P^T e_c`` solved for each original column c, on the
-        rows R (sorted) where the solutions can be nonzero; Y is (|R|, len(cols))."""
+        rows R (sorted) where the solutions can be nonzero; Y is (|R|, len(cols)). Cost: per
+        segment on the paths one product with its block (formed on first use)."""
         ks = self.pinv[cols]
-        R = self.reach(ks.tolist())
-        m = len(R)
+        entry = self._entries(ks.tolist())
+        order, R = self._rows(entry)
+        m, k = len(R), len(cols)
         pos = self._pos
         pos[R] = np.arange(m)
-        start = self.indptr[R]
-        cnt = self.indptr[R + 1] - start
-        total = int(cnt.sum())
-        # the columns R of L (their rows are ancestors, so all in R), renumbered into R,
-        # each led by its unit diagonal entry
-        colptr = np.concatenate([[0], np.cumsum(cnt + 1)])
-        src = np.repeat(start - colptr[:-1] - 1, cnt + 1) + np.arange(total + m)
-        lead = colptr[:-1]
-        body = np.ones(total + m, dtype=bool)
-        body[lead] = False
-        rows = np.empty(total + m, dtype=np.int64)
-        vals = np.empty(total + m)
-        rows[lead] = np.arange(m)
-        vals[lead] = 1.0
-        rows[body] = pos[self.indices[src[body]]]
-        vals[body] = self.data[src[body]]
+        Y = np.zeros((m, k))
+        Y[pos[ks], np.arange(k)] = 1.0
+        for c in order:
+            p = entry[c]
+            shift = int(pos[p]) - p  # the chain's rows from p on are R's from p + shift on
+            bounds = self._segment_bounds(c)
+            i = bisect.bisect_right(bounds, p) - 1
+            for a, b in zip(bounds[i:-1], bounds[i + 1 :], strict=True):
+                G, below = self._block(a, b)
+                q = max(p - a, 0)
+                lo, hi = a + q + shift, b + shift
+                out = G[q:, q:] @ Y[lo:hi]
+                Y[lo:hi] = out[: hi - lo]
+                if len(below):
+                    Y[pos[below]] -= out[hi - lo :]
         pos[R] = -1
-        A = sp.csc_matrix((vals, rows, colptr), shape=(m, m))
-        E = np.zeros((m, len(cols)))
-        E[np.searchsorted(R, ks), np.arange(len(cols))] = 1.0
-        Y = spla.spsolve_triangular(
-            A, E, lower=True, unit_diagonal=True, overwrite_A=True, overwrite_b=True
-        )
-        return R, np.asarray(Y).reshape(m, len(cols))
+        return R, Y
