@@ -58,7 +58,8 @@ def _summary(times: list[float], cpu: list[float]) -> dict:
     per step (what the machine's load does not inflate)."""
     t = np.array(times) * 1e3
     return {
-        "median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99)),
+        "median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90)),
+        "p99_ms": float(np.percentile(t, 99)),
         "max_ms": float(t.max()), "total_s": float(t.sum() / 1e3),
         "cpu_median_ms": float(np.median(np.array(cpu) * 1e3)),
     }  # fmt: skip
@@ -340,12 +341,14 @@ def main(argv: list[str] | None = None) -> int:
         for engine in ("beacons-ours", "beacons-isam2"):
             r = got[engine] = _run_child(engine, args, "")
             print(f"{engine[8:]:<6} {r['observations']} observations: median "
-                  f"{r['median_ms']:.2f} ms (CPU {r['cpu_median_ms']:.2f} ms), p99 "
+                  f"{r['median_ms']:.2f} ms (CPU {r['cpu_median_ms']:.2f} ms), p90 "
+                  f"{r['p90_ms']:.2f} ms, p99 "
                   f"{r['p99_ms']:.1f} ms, max {r['max_ms']:.0f} ms, peak {r['peak_mb']:.0f} MB",
                   flush=True)  # fmt: skip
         o, p = got["beacons-ours"], got["beacons-isam2"]
         print(f"ratio  median {o['median_ms'] / p['median_ms']:.2f} (CPU "
-              f"{o['cpu_median_ms'] / p['cpu_median_ms']:.2f}), p99 "
+              f"{o['cpu_median_ms'] / p['cpu_median_ms']:.2f}), p90 "
+              f"{o['p90_ms'] / p['p90_ms']:.2f}, p99 "
               f"{o['p99_ms'] / p['p99_ms']:.2f}, max {o['max_ms'] / p['max_ms']:.2f}, peak "
               f"{o['peak_mb'] / p['peak_mb']:.2f}")  # fmt: skip
         return 0
