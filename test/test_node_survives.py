@@ -182,7 +182,12 @@ def test_an_odd_name_is_refused_and_reaches_nothing(node, name, reason):
         node.wait_count("observations_received", n + 1)
     assert node.count("rejected.internal_error") == 0
     after = state(node, "name_B")
-    assert after[:2] == before[:2]
+    if reason is not None:  # refused: the store is untouched, so the same numbers
+        assert after[:2] == before[:2]
+    else:  # a new beacon "nul" joined the store, which first applies the filter's pending
+        # low-rank corrections: name_B's estimate is the same to round-off
+        for got, was in zip(after[:2], before[:2], strict=True):
+            assert np.allclose(got, was, rtol=1e-12, atol=1e-15)
     names = after[2].split(",")
     assert all(b and "\x00" not in b and len(b) < 300 for b in names), names
     assert name not in names
