@@ -12,6 +12,8 @@ import math
 from typing import Any
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf as _potrf  # type: ignore[import-untyped]
+from scipy.linalg.lapack import dtrtri as _trtri
 
 from orasis_uncertainty.geometry.se2 import SE2 as _SE2
 from orasis_uncertainty.geometry.se3 import SE3 as _SE3
@@ -238,17 +240,17 @@ def parse_se3(ut: Any):
     if C is None:
         return None
     mean = ut._mean
-    Z = np.eye(4)
+    t = mean._t
+    if not math.isfinite(sum(t.tolist())):
+        return None
+    got = cov_information(C)
+    if got is None:
+        return None
+    L, info = got
+    Z = np.empty((4, 4))
     Z[:3, :3] = mean._R
-    Z[:3, 3] = mean._t
-    try:
-        L = np.linalg.cholesky(C)
-    except np.linalg.LinAlgError:
-        return None
-    Linv = np.linalg.inv(L)
-    info = Linv.T @ Linv
-    if not math.isfinite(sum(mean._t.tolist())):
-        return None
+    Z[:3, 3] = t
+    Z[3] = _HOMOGENEOUS_ROW
     if _frobenius_bound(info, C):  # clearly full rank (info finite, nonzero)
         return 3, Z, "full", info, C
     top = _max_row_sum(info)
@@ -302,18 +304,35 @@ def parse_se3_many(relations: list[Any]) -> list[Any]:
     return out
 
 
+_HOMOGENEOUS_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def cov_information(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(L, info)`` of a symmetric covariance: its lower Cholesky factor (``cov = L L^T``)
+    and the information ``L^-T L^-1``, by LAPACK's ``potrf`` and triangular inverse called
+    directly (no numpy.linalg wrapping: a few microseconds for 6 x 6); None if ``cov`` is not
+    positive definite (a pivot not > 0, or not finite)."""
+    L, fail = _potrf(cov, lower=1, clean=1)
+    if fail:
+        return None
+    Linv, fail = _trtri(L, lower=1)
+    if fail:
+        return None
+    return L, Linv.T @ Linv
+
+
 def ut_info(ut: Any) -> np.ndarray:
+    """The right-perturbation information of an UncertainTransform (its own for an
+    information-form one, else :func:`cov_information`'s; ValueError if the covariance is
+    singular)."""
     if getattr(ut, "is_partial", False):
         return np.array(ut.information, dtype=np.float64)
-    cov = np.asarray(ut.cov, dtype=np.float64)
-    try:
-        L = np.linalg.cholesky(cov)
-    except np.linalg.LinAlgError:
+    got = cov_information(np.asarray(ut.cov, dtype=np.float64))
+    if got is None:
         raise ValueError(
             "relation: the covariance is singular; give partial relations in information form"
-        ) from None
-    Linv = np.linalg.inv(L)
-    return Linv.T @ Linv
+        )
+    return got[1]
 
 
 def ut_cov(ut: Any) -> np.ndarray:
