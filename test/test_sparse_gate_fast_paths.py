@@ -182,6 +182,43 @@ def test_the_gate_innovation_equals_the_whitened_form_on_tree_and_solved_frames(
     assert {"full", "partial", "point"} <= set(seen)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_gate_innovation_on_a_branching_tree_before_any_solve(dim):
+    """A tree never solved (frames entered as children and as parents of known ones, loop
+    closures kept for the solve): every ordered pair of frames (the anchor, ancestors either
+    way, siblings, cousins) gives the gate distance of a full relation as the whitened
+    formula does."""
+    rng = np.random.default_rng(5 + dim)
+    store = SparseTransformStore(dim)
+    store.add_relation("x0", "x1", _ut(dim, rng, 0.5))
+    n = 12
+    for i in range(2, n):
+        known = f"x{int(rng.integers(0, i))}"
+        if i % 3 == 0:
+            store.add_relation(f"x{i}", known, _ut(dim, rng, 0.5))
+        else:
+            store.add_relation(known, f"x{i}", _ut(dim, rng, 0.5))
+        if i % 4 == 0:
+            store.add_relation(f"x{i - 2}", f"x{i}", _ut(dim, rng, 0.5), gate=False)
+    comp = store._sparse(store._names["x0"])
+    assert comp.graph is None
+    kinds = set()
+    for a in range(n):
+        for b in range(n):
+            if a == b:
+                continue
+            na, nb = store._names[f"x{a}"], store._names[f"x{b}"]
+            _dim, Z, kind, info, cov = store._parse_relation_cov(_ut(dim, rng, 0.5), "relation")
+            f = pg.Factor(fid=-1, parent=na, child=nb, kind=kind, Z=Z, info=info, cov=cov)
+            sa, sb = comp.slot[na], comp.slot[nb]
+            d2, dof = comp.innovation(f, sa, sb)
+            assert dof == f.rank
+            assert d2 == pytest.approx(_whitened_innovation(comp, f, sa, sb), rel=1e-9)
+            c = comp._lca(sa, sb)
+            kinds.add("anchor" if c == 0 else "a" if c == sa else "b" if c == sb else "other")
+    assert kinds == {"anchor", "a", "b", "other"}
+
+
 def test_stacked_whitening_equals_the_per_factor_whitening():
     rng = np.random.default_rng(2)
     factors = []

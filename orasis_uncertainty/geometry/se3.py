@@ -48,6 +48,7 @@ __all__ = [
     "ad",
     "adjoint",
     "between",
+    "between_adjoint_float",
     "between_terms_float",
     "compose",
     "exp",
@@ -408,37 +409,45 @@ def _q_coeffs_float(t2: float) -> tuple[float, float, float]:
 
 def _jacobian_blocks(xi: Sequence[float], inverse: bool) -> tuple[tuple, tuple]:
     """The blocks ``(D, Q)`` (flat row-major 3x3 tuples) of :func:`right_jacobian_float`,
-    ``[[D, Q], [0, D]]``, of the tangent ``xi`` (6 floats)."""
+    ``[[D, Q], [0, D]]``, of the tangent ``xi`` (6 floats), written out: with r = -rho,
+    f = -phi, s = f . r, t2 = |f|^2, Q's antisymmetric part c1-free terms are one skew
+    matrix, ``P/2 + kF F + c2 (u f^T - f u^T) = [w]x`` with ``u f^T - f u^T = [f x u]x`` and
+    ``f x u = s f - t2 r``: ``w = (1/2 - c2 t2) r + (c2 - c1 + c2) s f``; its symmetric part
+    is ``c1 (r f^T + f r^T) - 2 c3 s f f^T + kd I``."""
     x, y, z, wx, wy, wz = xi
-    r = (-x, -y, -z)
-    f = (-wx, -wy, -wz)
-    t2 = f[0] * f[0] + f[1] * f[1] + f[2] * f[2]
+    r0, r1, r2 = -x, -y, -z
+    f0, f1, f2 = -wx, -wy, -wz
+    t2 = f0 * f0 + f1 * f1 + f2 * f2
     c1, c2, c3 = _q_coeffs_float(t2)
-    sdot = f[0] * r[0] + f[1] * r[1] + f[2] * r[2]
-    u = (f[1] * r[2] - f[2] * r[1], f[2] * r[0] - f[0] * r[2], f[0] * r[1] - f[1] * r[0])
-    P = _hat_tuple(r)
-    F = _hat_tuple(f)
-    kF = (c2 - c1) * sdot
+    sdot = f0 * r0 + f1 * r1 + f2 * r2
     kd = -2.0 * c1 * sdot + 2.0 * c3 * sdot * t2
     kff = -2.0 * c3 * sdot
-    Q = []
-    for i in range(3):
-        for j in range(3):
-            v = (
-                0.5 * P[3 * i + j] + kF * F[3 * i + j]
-                + c1 * (r[i] * f[j] + f[i] * r[j]) + c2 * (u[i] * f[j] - f[i] * u[j])
-                + kff * f[i] * f[j]
-            )  # fmt: skip
-            Q.append(v + kd if i == j else v)
-    FF = tuple(f[i] * f[j] - (t2 if i == j else 0.0) for i in range(3) for j in range(3))
+    kr = 0.5 - c2 * t2
+    kf = (c2 - c1 + c2) * sdot
+    w0, w1, w2 = kr * r0 + kf * f0, kr * r1 + kf * f1, kr * r2 + kf * f2
+    g0, g1, g2 = c1 * r0 + kff * f0, c1 * r1 + kff * f1, c1 * r2 + kff * f2  # S = g f^T + c1 f r^T
+    s00 = g0 * f0 + c1 * f0 * r0 + kd
+    s11 = g1 * f1 + c1 * f1 * r1 + kd
+    s22 = g2 * f2 + c1 * f2 * r2 + kd
+    s01 = g0 * f1 + c1 * f0 * r1
+    s02 = g0 * f2 + c1 * f0 * r2
+    s12 = g1 * f2 + c1 * f1 * r2
+    Q = (s00, s01 - w2, s02 + w1, s01 + w2, s11, s12 - w0, s02 - w1, s12 + w0, s22)
     if inverse:
         a, b = -0.5, so3.log_coeff_float(t2)
     else:
         _, a, b = so3.exp_coeffs_float(t2)
-    Dm = tuple((1.0 if k in (0, 4, 8) else 0.0) + a * F[k] + b * FF[k] for k in range(9))
+    bf0, bf1 = b * f0, b * f1
+    p01, p02, p12 = bf0 * f1, bf0 * f2, bf1 * f2
+    af0, af1, af2 = a * f0, a * f1, a * f2
+    Dm = (
+        1.0 + b * (f0 * f0 - t2), p01 - af2, p02 + af1,
+        p01 + af2, 1.0 + b * (f1 * f1 - t2), p12 - af0,
+        p02 - af1, p12 + af0, 1.0 + b * (f2 * f2 - t2),
+    )  # fmt: skip
     if inverse:
-        return Dm, tuple(-q for q in _matmul3_tuple(_matmul3_tuple(Dm, tuple(Q)), Dm))
-    return Dm, tuple(Q)
+        return Dm, tuple(-q for q in _matmul3_tuple(_matmul3_tuple(Dm, Q), Dm))
+    return Dm, Q
 
 
 def inverse_adjoint_float(M: np.ndarray) -> np.ndarray:
@@ -473,14 +482,10 @@ def relative_adjoint_float(Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
     ).reshape(6, 6)  # fmt: skip
 
 
-def between_terms_float(
-    Ta: np.ndarray, Tb: np.ndarray, Z: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(r, Ja, Jb)`` of one between factor, homogeneous (4, 4) inputs, in scalar float
-    arithmetic: ``r = Log(Z^-1 T_a^-1 T_b)`` (6,), ``Jb = Jr^-1(r)`` and ``Ja = -Jr^-1(r)
-    Ad(T_ab^-1)`` (6, 6), right perturbations (the per-relation hot path of the store's
-    gate). With ``Jr^-1 = [[D, Q], [0, D]]``: ``Ja = -[[D R^T, Q R^T - D R^T [t]x],
-    [0, D R^T]]`` for ``T_ab = (R, t)``."""
+def _between_parts(Ta: np.ndarray, Tb: np.ndarray, Z: np.ndarray):
+    """``(R, t, rho, phi, Dm, Q)`` of one between factor in scalar float code: ``T_ab = (R,
+    t)`` (flat tuples), ``r = (rho, phi) = Log(Z^-1 T_ab)`` and the blocks of ``Jr^-1(r) =
+    [[Dm, Q], [0, Dm]]`` (flat row-major 3x3 tuples)."""
     (a0, a1, a2, ax), (a3, a4, a5, ay), (a6, a7, a8, az), _ = Ta.tolist()
     (b0, b1, b2, bx), (b3, b4, b5, by), (b6, b7, b8, bz), _ = Tb.tolist()
     (z0, z1, z2, zx), (z3, z4, z5, zy), (z6, z7, z8, zz), _ = Z.tolist()
@@ -496,22 +501,42 @@ def between_terms_float(
     Dl = so3.log_coeff_float(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2])
     pt = _cross3(phi, te)
     ppt = _cross3(phi, pt)
-    rho = [te[i] - 0.5 * pt[i] + Dl * ppt[i] for i in range(3)]
+    rho = (
+        te[0] - 0.5 * pt[0] + Dl * ppt[0],
+        te[1] - 0.5 * pt[1] + Dl * ppt[1],
+        te[2] - 0.5 * pt[2] + Dl * ppt[2],
+    )
     Dm, Q = _jacobian_blocks((*rho, *phi), True)
+    return R, t, rho, phi, Dm, Q
+
+
+def _jr_array(Dm: tuple, Q: tuple) -> np.ndarray:
+    """``[[Dm, Q], [0, Dm]]`` (6, 6) of two flat row-major 3x3 tuples."""
+    d0, d1, d2, d3, d4, d5, d6, d7, d8 = Dm
+    q0, q1, q2, q3, q4, q5, q6, q7, q8 = Q
+    return np.array(
+        [
+            d0, d1, d2, q0, q1, q2, d3, d4, d5, q3, q4, q5, d6, d7, d8, q6, q7, q8,
+            0.0, 0.0, 0.0, d0, d1, d2, 0.0, 0.0, 0.0, d3, d4, d5, 0.0, 0.0, 0.0, d6, d7, d8,
+        ]
+    ).reshape(6, 6)  # fmt: skip
+
+
+def between_terms_float(
+    Ta: np.ndarray, Tb: np.ndarray, Z: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(r, Ja, Jb)`` of one between factor, homogeneous (4, 4) inputs, in scalar float
+    arithmetic: ``r = Log(Z^-1 T_a^-1 T_b)`` (6,), ``Jb = Jr^-1(r)`` and ``Ja = -Jr^-1(r)
+    Ad(T_ab^-1)`` (6, 6), right perturbations (the per-relation hot path of the store's
+    gate). With ``Jr^-1 = [[D, Q], [0, D]]``: ``Ja = -[[D R^T, Q R^T - D R^T [t]x],
+    [0, D R^T]]`` for ``T_ab = (R, t)``."""
+    R, t, rho, phi, Dm, Q = _between_parts(Ta, Tb, Z)
     Rt = (R[0], R[3], R[6], R[1], R[4], R[7], R[2], R[5], R[8])
     DR = _matmul3_tuple(Dm, Rt)
     QR = _matmul3_tuple(Q, Rt)
     DRt = _matmul3_tuple(DR, _hat_tuple(t))
     u = [DRt[k] - QR[k] for k in range(9)]  # -(Q R^T - D R^T [t]x)
     v = [-x for x in DR]
-    d0, d1, d2, d3, d4, d5, d6, d7, d8 = Dm
-    q0, q1, q2, q3, q4, q5, q6, q7, q8 = Q
-    Jb = np.array(
-        [
-            d0, d1, d2, q0, q1, q2, d3, d4, d5, q3, q4, q5, d6, d7, d8, q6, q7, q8,
-            0.0, 0.0, 0.0, d0, d1, d2, 0.0, 0.0, 0.0, d3, d4, d5, 0.0, 0.0, 0.0, d6, d7, d8,
-        ]
-    ).reshape(6, 6)  # fmt: skip
     Ja = np.array(
         [
             v[0], v[1], v[2], u[0], u[1], u[2], v[3], v[4], v[5], u[3], u[4], u[5],
@@ -520,7 +545,28 @@ def between_terms_float(
             0.0, 0.0, 0.0, v[6], v[7], v[8],
         ]
     ).reshape(6, 6)  # fmt: skip
-    return np.array([*rho, *phi]), Ja, Jb
+    return np.array([*rho, *phi]), Ja, _jr_array(Dm, Q)
+
+
+def between_adjoint_float(
+    Ta: np.ndarray, Tb: np.ndarray, Z: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(r, Jb, A)`` of one between factor in scalar float code: ``r`` and ``Jb =
+    Jr^-1(r)`` as :func:`between_terms_float`, and ``A = Ad(T_ab^-1) = [[R^T, -R^T [t]x],
+    [0, R^T]]`` (6, 6), so that its ``Ja = -Jb A`` (the innovation's covariance is then ``Jb
+    Cov(delta_b - A delta_a) Jb^T``, without forming Ja)."""
+    R, t, rho, phi, Dm, Q = _between_parts(Ta, Tb, Z)
+    r0, r3, r6, r1, r4, r7, r2, r5, r8 = R  # R^T = (r0, r1, ..., r8) row-major
+    u0, u1, u2, u3, u4, u5, u6, u7, u8 = _matmul3_tuple(
+        (r0, r1, r2, r3, r4, r5, r6, r7, r8), _hat_tuple(t)
+    )
+    A = np.array(
+        [
+            r0, r1, r2, -u0, -u1, -u2, r3, r4, r5, -u3, -u4, -u5, r6, r7, r8, -u6, -u7, -u8,
+            0.0, 0.0, 0.0, r0, r1, r2, 0.0, 0.0, 0.0, r3, r4, r5, 0.0, 0.0, 0.0, r6, r7, r8,
+        ]
+    ).reshape(6, 6)  # fmt: skip
+    return np.array([*rho, *phi]), _jr_array(Dm, Q), A
 
 
 def to_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:

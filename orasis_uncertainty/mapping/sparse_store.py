@@ -75,6 +75,7 @@ import numpy as np
 from scipy.linalg.lapack import dgesv as _gesv  # type: ignore[import-untyped]
 
 from orasis_uncertainty.errors import NotConnectedError
+from orasis_uncertainty.geometry import se3
 from orasis_uncertainty.mapping import factors as fg
 from orasis_uncertainty.mapping import persistence
 from orasis_uncertainty.mapping import pose_graph as pg
@@ -429,6 +430,31 @@ class SparseComponent(IncrementalComponent):
         Pbb *= 0.5
         return Paa, Pab, Pbb
 
+    def _tree_relative_cov(self, sa: int, sb: int, A: np.ndarray) -> np.ndarray:
+        """:meth:`relative_cov` of two full frames of a component never solved (batch mode
+        before its first solve: the anchor's covariance is zero, the blocks are the tree's
+        noises): ``A N_a A^T - A P_ab - P_ab^T A^T + N_b`` with ``P_ab = Psi_a(c) N_c
+        Psi_b(c)^T`` for their lowest common ancestor c (zero if c is the anchor). When a is
+        b's tree ancestor, ``Psi_b(a) = Ad(T_b^-1 T_a) = A`` and the sum is ``N_b - A N_a
+        A^T``; when b is a's, ``Psi_a(b) = A^-1`` and it is ``A N_a A^T - N_b``."""
+        N = self._N
+        C = A @ N[sa] @ A.T
+        c = self._lca(sa, sb) if self._root[sa] == self._root[sb] else self._root[sa]
+        if c == self._root[sa]:  # no shared unsolved path
+            C += N[sb]
+        elif c == sa:
+            C = N[sb] - C
+        elif c == sb:
+            C -= N[sb]
+        else:
+            APab = A @ self._phi(sa, c) @ N[c] @ self._phi(sb, c).T
+            C -= APab
+            C -= APab.T
+            C += N[sb]
+        C += C.T
+        C *= 0.5
+        return C
+
     def relative_cov(self, sa: int, sb: int, A: np.ndarray) -> np.ndarray:
         """Covariance (D, D) of ``A delta_a - delta_b`` (sa != sb; with ``A = Ad(T_ab^-1)``
         the relation (a, b)'s right perturbation, up to its sign): ``M P M^T`` for the pair's
@@ -473,23 +499,36 @@ class SparseComponent(IncrementalComponent):
         with one (then no whitening is formed), else the whitened ``y^T (H P H^T + I)^-1 y``
         (the same value to round-off). Cost: the two frames' tree paths, a few (D, D)
         products."""
-        Paa, Pab, Pbb = self.pair_cov(sa, sb)
-        r, Ja, Jb = self._raw_terms(f, self.mean(sa), self.mean(sb))
         noise = f.cov
-        if noise is None:
-            W = f.W
-            r, Ja, Jb = W @ r, W @ Ja, W @ Jb
-            noise = np.eye(W.shape[0])
-        m = Ja.shape[1]  # S = J P J^T + noise over the stacked pair, J = [Ja Jb]
-        P = np.empty((2 * m, 2 * m))
-        P[:m, :m] = Paa
-        P[:m, m:] = Pab
-        P[m:, :m] = Pab.T
-        P[m:, m:] = Pbb
-        J = np.empty((Ja.shape[0], 2 * m))
-        J[:, :m] = Ja
-        J[:, m:] = Jb
-        S = J @ P @ J.T
+        if self.g.dim == 3 and f.kind != "point":
+            # Ja = -Jb A: S = Jb C Jb^T + noise, C = Cov(A delta_a - delta_b) (D, D)
+            r, Jb, A = se3.between_adjoint_float(self.mean(sa), self.mean(sb), f.Z)
+            if self.graph is None and self.low is None:
+                C = self._tree_relative_cov(sa, sb, A)
+            else:
+                C = self.relative_cov(sa, sb, A)
+            if noise is None:
+                W = f.W
+                r, Jb = W @ r, W @ Jb
+                noise = np.eye(W.shape[0])
+            S = Jb @ C @ Jb.T
+        else:
+            Paa, Pab, Pbb = self.pair_cov(sa, sb)
+            r, Ja, Jb = self._raw_terms(f, self.mean(sa), self.mean(sb))
+            if noise is None:
+                W = f.W
+                r, Ja, Jb = W @ r, W @ Ja, W @ Jb
+                noise = np.eye(W.shape[0])
+            m = Ja.shape[1]  # S = J P J^T + noise over the stacked pair, J = [Ja Jb]
+            P = np.empty((2 * m, 2 * m))
+            P[:m, :m] = Paa
+            P[:m, m:] = Pab
+            P[m:, :m] = Pab.T
+            P[m:, m:] = Pbb
+            J = np.empty((Ja.shape[0], 2 * m))
+            J[:, :m] = Ja
+            J[:, m:] = Jb
+            S = J @ P @ J.T
         S += noise
         _lu, _piv, x, info = _gesv(S, r)  # LAPACK's LU solve, without numpy's wrapping
         if info != 0:  # singular: numpy's error, as before
