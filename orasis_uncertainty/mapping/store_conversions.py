@@ -240,17 +240,16 @@ def parse_se3(ut: Any):
     if C is None:
         return None
     mean = ut._mean
-    t = mean._t
-    if not math.isfinite(sum(t.tolist())):
+    tx, ty, tz = mean._t.tolist()
+    if not math.isfinite(tx + ty + tz):
         return None
     got = cov_information(C)
     if got is None:
         return None
     L, info = got
-    Z = np.empty((4, 4))
-    Z[:3, :3] = mean._R
-    Z[:3, 3] = t
-    Z[3] = _HOMOGENEOUS_ROW
+    (r0, r1, r2), (r3, r4, r5), (r6, r7, r8) = mean._R.tolist()
+    Z = np.array([r0, r1, r2, tx, r3, r4, r5, ty, r6, r7, r8, tz, 0.0, 0.0, 0.0, 1.0])
+    Z = Z.reshape(4, 4)
     if _frobenius_bound(info, C):  # clearly full rank (info finite, nonzero)
         return 3, Z, "full", info, C
     top = _max_row_sum(info)
@@ -302,9 +301,6 @@ def parse_se3_many(relations: list[Any]) -> list[Any]:
         k = idx[j]
         out[k] = (3, Z[j], "full", info[j], relations[k]._cov)
     return out
-
-
-_HOMOGENEOUS_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 
 
 def cov_information(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
