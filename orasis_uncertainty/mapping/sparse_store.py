@@ -453,9 +453,7 @@ class SparseComponent(IncrementalComponent):
             C -= APab
             C -= APab.T
             C += N[sb]
-        C += C.T
-        C *= 0.5
-        return C
+        return C  # symmetric to round-off (the innovation's LU solve needs no more)
 
     def relative_cov(self, sa: int, sb: int, A: np.ndarray) -> np.ndarray:
         """Covariance (D, D) of ``A delta_a - delta_b`` (sa != sb; with ``A = Ad(T_ab^-1)``
@@ -1063,6 +1061,10 @@ class SparseTransformStore(IncrementalStore, TransformStore):
             if self._calib_owner[pid] is None:
                 self._calib_owner[pid] = comp
                 comp.bias_params.append(pid)
+
+    def _is_point_node(self, node: int) -> bool:
+        comp = self._node_comp[node]
+        return cast(SparseComponent, comp)._point[comp.slot[node]]
 
     def _sparse(self, node: int) -> SparseComponent:
         """The component of a node (this store's components are all sparse)."""
