@@ -164,6 +164,7 @@ class LowRankUpdate:
         # in; the last dof columns hold one that does not fit, until the relinearization)
         self.F = np.zeros((graph_size, self.capacity + dof))
         self._zg: dict[int, list] = {}  # factorized slot -> [columns done, Z rows (w, cap)]
+        self._seeded: list[int] = []  # slots whose rows of the column being formed are kept
         self.Zt: dict[int, np.ndarray] = {}  # tree slot -> (D, capacity)
         self.C = np.zeros((self.capacity, self.capacity))
         self.y = np.zeros(self.capacity)
@@ -282,6 +283,7 @@ class LowRankUpdate:
         of the factorized frames reached, plus one small product per tree frame."""
         r = Ha.shape[0]
         col0 = self.m if self.m + r <= self.capacity else self.capacity
+        self._seeded = []
         one = self._one_tree_frame(tree, sa, sb, Ha, Hb)
         if one is not None:
             return self._columns_one(tree, tree_slots, one, r, col0)
@@ -420,14 +422,28 @@ class LowRankUpdate:
         for R in paths:
             flat[self._positions(R, col0, r)] = 0.0
 
-    def _new_rows(self, tree: TreeView, s: int, fwd: Forward, r: int) -> np.ndarray:
-        """A factorized slot's rows (D, r) of the new loop closure's column ``Y_s^T f``."""
+    def _new_rows(
+        self, tree: TreeView, s: int, fwd: Forward, r: int, own: bool = False
+    ) -> np.ndarray:
+        """A factorized slot's rows (D, r) of the new loop closure's column ``Y_s^T f``.
+        ``own``: s is one of the loop closure's frames, whose rows are formed as
+        :meth:`graph_rows` forms them (the same numbers, whatever was read before) and kept
+        past m when its rows of Z are current (:meth:`fold` counts them done: the next read
+        of s needs no product)."""
         _off, w, E = tree.solved(s)
         if not w or not fwd[2]:
             return np.zeros((self.D, r))
         assert tree.graph is not None  # a factorized slot
         R, Y = tree.graph.node_solution(s)
-        return E @ (Y.T @ self._on_path(fwd, R).T)
+        if not own:
+            return E @ (Y.T @ self._on_path(fwd, R).T)
+        col0 = fwd[0]
+        g = np.einsum("ki,kj->ij", Y, self.F[R, col0 : col0 + r])
+        got = self._zg.get(s)
+        if got is not None and got[0] == self.m == col0 and col0 + r <= self.capacity:
+            got[1][:, col0 : col0 + r] = g
+            self._seeded.append(s)
+        return E @ g
 
     def replay_graph_columns(self, tree: TreeView) -> None:
         """``F`` of the loop closures in ``rows`` formed again from the tree and the
@@ -468,7 +484,7 @@ class LowRankUpdate:
         parents = tree.parents
 
         def new_rows(s: int) -> np.ndarray:
-            return zt[s] if parents[s] >= 0 else self._new_rows(tree, s, fwd, r)
+            return zt[s] if parents[s] >= 0 else self._new_rows(tree, s, fwd, r, own=True)
 
         cross = np.zeros((r, self.m))
         if self.m:
@@ -476,26 +492,36 @@ class LowRankUpdate:
                 u = self.u(tree, s)
                 if u is not None:
                     cross += J @ u
-        corner = Ha @ new_rows(sa) + Hb @ new_rows(sb) + np.eye(r)
-        return cross.T, 0.5 * (corner + corner.T)
+        corner = Ha @ new_rows(sa)
+        corner += Hb @ new_rows(sb)
+        corner.flat[:: r + 1] += 1.0  # + I
+        corner += corner.T
+        corner *= 0.5
+        return cross.T, corner
 
-    def innovation_cov(self, cross: np.ndarray, corner: np.ndarray) -> np.ndarray:
+    def innovation_cov(
+        self, cross: np.ndarray, corner: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The new loop closure's whitened innovation covariance given the ones folded in:
-        the Schur complement ``corner - cross^T C^-1 cross``."""
+        the Schur complement ``S = corner - cross^T C^-1 cross``, and ``B = C^-1 cross`` (m,
+        r) that :meth:`fold` reuses."""
+        B = self.Cinv @ cross
         if self.m == 0:
-            return corner
-        S = corner - cross.T @ (self.Cinv @ cross)
-        return 0.5 * (S + S.T)
+            return corner, B
+        S = corner - cross.T @ B
+        S += S.T
+        S *= 0.5
+        return S, B
 
     def fold(
         self, sa: int, sb: int, Ha: np.ndarray, Hb: np.ndarray, y: np.ndarray,
-        cols: Columns, cand: tuple[np.ndarray, np.ndarray, np.ndarray],
+        cols: Columns, cand: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     ) -> None:  # fmt: skip
         """Append the loop closure (``y``: its linearized residual at the prior mean, ``y0 +
-        V_i mu0``; ``cand``: :meth:`candidate`'s ``(cross, corner)`` and the inverse Cholesky
-        factor of their :meth:`innovation_cov` S, :func:`inverse_cholesky`); the caller
-        checked ``m + r <= capacity``."""
-        cross, corner, Li = cand
+        V_i mu0``; ``cand``: :meth:`candidate`'s ``(cross, corner)``, the inverse Cholesky
+        factor of their :meth:`innovation_cov` S (:func:`inverse_cholesky`) and its ``B =
+        C^-1 cross``); the caller checked ``m + r <= capacity``."""
+        cross, corner, Li, B = cand
         fwd, zt = cols
         m, r = self.m, Ha.shape[0]
         assert fwd[0] == m  # formed in place (see columns)
@@ -504,7 +530,6 @@ class LowRankUpdate:
         # W = B L^-T (the update W W^T exactly symmetric, as C^-1 stays); formed before
         # anything changes
         Cinv = self._cinv
-        B = Cinv[:m, :m] @ cross
         W = B @ Li.T
         BS = W @ Li
         Sinv = Li.T @ Li
@@ -518,6 +543,11 @@ class LowRankUpdate:
         self.C[m : m + r, m : m + r] = corner
         self.y[m : m + r] = y
         self.rows.append((sa, sb, Ha, Hb, m))
+        for s in self._seeded:  # their rows of this column, formed by _new_rows
+            got = self._zg[s]
+            if got[0] == m:
+                got[0] = m + r
+        self._seeded = []
         if m:
             Cinv[:m, :m] += W @ W.T
         Cinv[:m, m : m + r] = -BS
@@ -730,7 +760,7 @@ class IncrementalComponent:
         cols = low.columns(view, self._tree, sa, sb, Ha, Hb)
         try:
             cross, corner = low.candidate(view, sa, sb, Ha, Hb, cols)
-            S = low.innovation_cov(cross, corner)
+            S, B = low.innovation_cov(cross, corner)
             Li = inverse_cholesky(S)
             e = Li @ pred
             d2 = float(e @ e)
@@ -740,7 +770,7 @@ class IncrementalComponent:
             if low.m + Ha.shape[0] > low.capacity:
                 low.discard(cols[0])
                 return "full", d2
-            low.fold(sa, sb, Ha, Hb, y_prior, cols, (cross, corner, Li))
+            low.fold(sa, sb, Ha, Hb, y_prior, cols, (cross, corner, Li, B))
         except BaseException:
             if cols[0][0] == low.m:  # not folded in
                 low.discard(cols[0])
