@@ -120,6 +120,8 @@ class TreeView:
         self.graph_size = 0 if graph is None else graph.size
         self.path_maps = path_maps
         self.maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        #: a tree frame's path, root and ``path_maps`` (kept as ``maps``)
+        self.paths: dict[int, tuple[list[int], int, np.ndarray, np.ndarray, bool]] = {}
         #: a frame's prior covariance block (D, D) (S0's, the store keeps it here)
         self.diag: dict[int, np.ndarray] = {}
 
@@ -321,8 +323,11 @@ class LowRankUpdate:
         if ta == tb:
             return None
         x, Hx, y, Hy = (sa, Ha, sb, Hb) if ta else (sb, Hb, sa, Ha)
-        path, root = tree.tree_path(x)
-        Phi, M, point = tree.path_maps(x, path, tree.maps)
+        got = tree.paths.get(x)
+        if got is None:
+            path, root = tree.tree_path(x)
+            got = tree.paths[x] = (path, root, *tree.path_maps(x, path, tree.maps))
+        path, root, Phi, M, point = got
         Ht = Hx.T
         carried = Phi[0].T @ Ht
         noise = M @ carried  # (k, D, r)
