@@ -450,3 +450,27 @@ def test_cos_sin_half_angle_form_matches_numpy():
     c1, s1 = se2.cos_sin(th[:10])  # small input: numpy's own cos/sin
     assert_close(c1, np.cos(th[:10]), atol=0)
     assert_close(s1, np.sin(th[:10]), atol=0)
+
+
+def test_from_matrix_of_a_float64_array_is_that_of_the_checked_path():
+    # a float64 (3, 3) array takes scalar code: the same pose, and every refusal the same
+    # error as for the same matrix given as nested lists (the checked path)
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        p = SE2(*rng.normal(size=2), rng.uniform(-np.pi, np.pi))
+        M = p.matrix()
+        a, b = SE2.from_matrix(M), SE2.from_matrix(M.tolist())
+        assert (a.x, a.y, a.theta) == (b.x, b.y, b.theta)
+    bad = []
+    for i, j, v in ((0, 0, 1.0 + 2e-6), (1, 0, float("nan")), (0, 2, float("inf")),
+                    (2, 1, 2e-9), (2, 2, 1.0 + 2e-9)):  # fmt: skip
+        m = np.eye(3)
+        m[i, j] = v
+        bad.append(m)
+    bad.append(np.diag([1.0, -1.0, 1.0]))
+    for m in bad:
+        with pytest.raises(ValueError) as fast:
+            SE2.from_matrix(m)
+        with pytest.raises(ValueError) as checked:
+            SE2.from_matrix(m.tolist())
+        assert str(fast.value) == str(checked.value)

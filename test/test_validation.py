@@ -8,6 +8,7 @@ import pytest
 
 from orasis_uncertainty.geometry.validation import (
     check_covariance,
+    check_covariance_eigh,
     check_finite,
     check_quaternion,
     check_rotation,
@@ -154,3 +155,29 @@ def test_single_and_stacked_checks_agree_on_the_same_defects():
         single = _defect(check_quaternion, "q", q)
         stacked = _defect(check_quaternion, "q", [q])
         assert single == stacked, (q, single, stacked)
+
+
+def test_check_covariance_eigh_of_an_exactly_symmetric_array_is_that_of_the_checked_path():
+    # an exactly symmetric float64 array skips the symmetrization: the same decomposition,
+    # bit for bit, as for the same matrix given as nested lists; refusals the same error
+    rng = np.random.default_rng(5)
+    for dim in (2, 3, 6):
+        A = rng.normal(size=(dim, dim))
+        C = A @ A.T
+        C = 0.5 * (C + C.T)
+        for got, want in zip(
+            check_covariance_eigh("c", C, dim),
+            check_covariance_eigh("c", C.tolist(), dim),
+            strict=True,
+        ):
+            assert np.array_equal(got, want)
+    bad = [np.diag([1.0, -1.0, 1.0]), np.diag([1.0, np.nan, 1.0]), np.diag([np.inf, 1.0, 1.0])]
+    asym = np.eye(3)
+    asym[0, 1] = 0.5
+    bad.append(asym)
+    for m in bad:
+        with pytest.raises(ValueError) as fast:
+            check_covariance_eigh("c", m, 3)
+        with pytest.raises(ValueError) as checked:
+            check_covariance_eigh("c", m.tolist(), 3)
+        assert str(fast.value) == str(checked.value)

@@ -50,7 +50,12 @@ from orasis_uncertainty.geometry.se2_arrays import (
     wrap_angle,
 )
 from orasis_uncertainty.geometry.transform import RigidTransform
-from orasis_uncertainty.geometry.validation import check_finite, check_rotation, check_shape
+from orasis_uncertainty.geometry.validation import (
+    ROTATION_TOL,
+    check_finite,
+    check_rotation,
+    check_shape,
+)
 
 __all__ = ["SE2", "SE2Batch"]
 __all__ += se2_arrays.__all__
@@ -109,6 +114,22 @@ class SE2(RigidTransform):
     @classmethod
     def from_matrix(cls, M: Any) -> SE2:
         """From a 3x3 homogeneous matrix; the rotation block must be orthonormal (1e-6)."""
+        if type(M) is np.ndarray and M.dtype == np.float64 and M.shape == (3, 3):
+            # scalar code for a float64 matrix that passes every check below (the same
+            # rules; anything else goes through them and their errors)
+            (a, b, x), (c, d, y), (z0, z1, z2) = M.tolist()
+            tol = ROTATION_TOL
+            if (
+                all(math.isfinite(v) for v in (a, b, x, c, d, y, z0, z1, z2))
+                and max(abs(a * a + c * c - 1.0), abs(a * b + c * d), abs(b * b + d * d - 1.0))
+                <= tol
+                and abs(a * d - b * c - 1.0) <= tol
+                and abs(z0) <= 1e-9
+                and abs(z1) <= 1e-9
+                and abs(z2 - 1.0) <= 1e-9
+            ):
+                th = math.atan2(c, a)
+                return cls.unchecked(x, y, _PI if th == -_PI else th)
         M = check_finite("M", check_shape("M", M, (3, 3)))
         check_rotation("M[:2, :2]", M[:2, :2])
         if abs(M[2, 0]) > 1e-9 or abs(M[2, 1]) > 1e-9 or abs(M[2, 2] - 1.0) > 1e-9:

@@ -162,6 +162,22 @@ def check_covariance(
     return arr
 
 
+def _exactly_symmetric(cov: object, dim: int) -> bool:
+    """Whether ``cov`` is a float64 ndarray of shape (dim, dim), dim <= 6, finite, exactly
+    symmetric and below 1e300 in magnitude (so ``0.5 (C + C^T)`` is C itself, bit for bit);
+    scalar code, a fast path of the checks that accept it (False: the full checks decide)."""
+    if type(cov) is not np.ndarray or cov.dtype != np.float64 or cov.shape != (dim, dim):
+        return False
+    if dim > 6:
+        return False
+    rows = cov.tolist()
+    for i, row in enumerate(rows):
+        for j, v in enumerate(row):
+            if not abs(v) < 1e300 or v != rows[j][i]:  # (NaN fails both)
+                return False
+    return True
+
+
 def check_covariance_eigh(
     name: str,
     cov: object,
@@ -176,9 +192,13 @@ def check_covariance_eigh(
     its symmetric part ``0.5 (C + C^T)``, whose smallest eigenvalue the positive
     semi-definite rule reads (the same rule and messages; one decomposition serves the
     check and the caller)."""
-    arr = check_shape(name, cov, (dim, dim))
-    _check_finite_symmetric(name, arr, sym_rtol, atol)
-    w, U = np.linalg.eigh(0.5 * (arr + arr.T))
+    if _exactly_symmetric(cov, dim):  # its symmetric part is itself: no temporaries
+        arr = cov
+        w, U = np.linalg.eigh(arr)
+    else:
+        arr = check_shape(name, cov, (dim, dim))
+        _check_finite_symmetric(name, arr, sym_rtol, atol)
+        w, U = np.linalg.eigh(0.5 * (arr + arr.T))
     if arr.size:
         _check_smallest_eigenvalue(name, float(w[0]), float(w[-1]), psd_rtol, atol)
     return arr, w, U
