@@ -167,6 +167,7 @@ class LowRankUpdate:
         self.F = np.zeros((graph_size, self.capacity + dof))
         self._zg: dict[int, list] = {}  # factorized slot -> [columns done, Z rows (w, cap)]
         self._seeded: list[int] = []  # slots whose rows of the column being formed are kept
+        self._path_at: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self.Zt: dict[int, np.ndarray] = {}  # tree slot -> (D, capacity)
         self.C = np.zeros((self.capacity, self.capacity))
         self.y = np.zeros(self.capacity)
@@ -396,8 +397,9 @@ class LowRankUpdate:
                     R, Y = graph.node_solution(s)
                     # (transposed, (r, |R|): numpy's fast layout for these steps)
                     vt = (E.T @ acc[s]).T @ Y.T
-                    vt *= np.take(dinv, R)
-                    at = self._positions(R, col0, r)
+                    dr, base = self._path_terms(s, R, dinv)
+                    vt *= dr
+                    at = (col0 + np.arange(r))[:, None] + base
                     if paths:  # (the paths overlap near the root: there the values add)
                         vt += np.take(flat, at)
                     flat[at] = vt
@@ -409,6 +411,14 @@ class LowRankUpdate:
         F = self.F
         assert F.flags.c_contiguous  # a view: writes through it change F
         return F.reshape(-1)
+
+    def _path_terms(self, s: int, R: np.ndarray, dinv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A factorized slot's ``D^-1`` on its path R and the flat offsets of those rows in F
+        (``R * F.shape[1]``), kept until the next factorization (as R is)."""
+        got = self._path_at.get(s)
+        if got is None or got[0] is not R:
+            got = self._path_at[s] = (R, np.take(dinv, R), R * self.F.shape[1])
+        return got[1], got[2]
 
     def _positions(self, R: np.ndarray, col0: int, r: int) -> np.ndarray:
         """Flat positions (r, |R|) in F of the rows R, columns ``col0 : col0 + r``."""

@@ -488,7 +488,7 @@ class SparseComponent(IncrementalComponent):
             if ub is not None:
                 K = -ub if K is None else K - ub
             if K is not None:
-                C -= K @ (low.Cinv @ K.T)
+                C -= (K @ low.Cinv) @ K.T  # ((D, m) @ (m, m): the faster product)
         C += C.T
         C *= 0.5
         return C
