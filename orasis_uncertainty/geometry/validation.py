@@ -162,7 +162,7 @@ def check_covariance(
     return arr
 
 
-def _exactly_symmetric(cov: object, dim: int) -> bool:
+def _exactly_symmetric(cov: np.ndarray, dim: int) -> bool:
     """Whether ``cov`` is a float64 ndarray of shape (dim, dim), dim <= 6, finite, exactly
     symmetric and below 1e300 in magnitude (so ``0.5 (C + C^T)`` is C itself, bit for bit);
     scalar code, a fast path of the checks that accept it (False: the full checks decide)."""
@@ -192,7 +192,8 @@ def check_covariance_eigh(
     its symmetric part ``0.5 (C + C^T)``, whose smallest eigenvalue the positive
     semi-definite rule reads (the same rule and messages; one decomposition serves the
     check and the caller)."""
-    if _exactly_symmetric(cov, dim):  # its symmetric part is itself: no temporaries
+    arr: np.ndarray
+    if isinstance(cov, np.ndarray) and _exactly_symmetric(cov, dim):  # (no temporaries)
         arr = cov
         w, U = np.linalg.eigh(arr)
     else:
