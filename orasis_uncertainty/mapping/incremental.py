@@ -42,6 +42,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from scipy.linalg.blas import dger as _ger  # type: ignore[import-untyped]
 
 from orasis_uncertainty.mapping import factors as fg
 from orasis_uncertainty.mapping.sparse_solver import SparseGraph
@@ -564,12 +565,26 @@ class LowRankUpdate:
                 got[0] = m + r
         self._seeded = []
         if m:
-            Cinv[:m, :m] += W @ W.T
+            self._add_outer(W)
         Cinv[:m, m : m + r] = -BS
         Cinv[m : m + r, :m] = -BS.T
         Cinv[m : m + r, m : m + r] = 0.5 * (Sinv + Sinv.T)
         self.m = m + r
         self.w = self.Cinv @ self.y[: self.m]
+
+    def _add_outer(self, W: np.ndarray) -> None:
+        """``C^-1[:m, :m] += W W^T`` (W (m, r)) in place: one BLAS rank-one update per
+        column on the first m columns of the kept buffer's transpose (contiguous; C^-1 is
+        symmetric, and each entry gets the same products as its mirror, so it stays exactly
+        symmetric), no (m, m) temporary."""
+        m = W.shape[0]
+        Ct = self._cinv.T[:, :m]  # (capacity, m), Fortran-contiguous: updated in place
+        x = np.zeros(self.capacity)  # rows past m get zero
+        for k in range(W.shape[1]):
+            x[:m] = W[:, k]
+            out = _ger(1.0, x, x[:m], a=Ct, overwrite_a=1)
+            if not np.may_share_memory(out, Ct):  # (not expected: BLAS copied the buffer)
+                Ct[...] = out
 
     def graph_step(self, tree: TreeView) -> np.ndarray:
         """The factorized frames' posterior mean (graph coordinates): ``mu0 - Z w``, with
