@@ -18,6 +18,13 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+# One BLAS thread per process, set before anything loads numpy: the suite's matrices are small
+# and it runs on ORASIS_TEST_WORKERS processes (plus the nodes they start) on a few cores, where
+# OpenBLAS's own threads mostly wait for each other (several times slower on a loaded 2-core
+# machine). The nodes and tools a test starts inherit it, so a test that compares a child's
+# numbers with its own compares one thread count with itself; a value set outside wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
