@@ -1,21 +1,52 @@
 """The installed ``estimator`` executable: graph presence, clean stop, parameter checks.
 
-Each test runs the node as a subprocess in a ROS domain of its own (test/ros_harness.py).
+Each test runs the node as a subprocess in a ROS domain of its own (test/ros_harness.py), except
+the tests that only describe parameters or have a value refused: they share one node of the
+module (``shared_estimator``; a refused value leaves it as it was, and each test checks that).
 Contract: exit code 0 within 2 s on SIGINT and on SIGTERM; invalid parameters are refused.
 """
 
 from __future__ import annotations
 
 import signal
+from collections.abc import Iterator
 
 import pytest
 
 from orasis_uncertainty.ros.estimator_node import PARAMETERS
-from ros_harness import PARAMETER_RESEND_S, RosTestContext
+from ros_harness import (
+    DEFAULT_PARAMS_FILE,
+    PARAMETER_RESEND_S,
+    NodeProcess,
+    ProcessFactory,
+    RosTestContext,
+    allocate_domain_id,
+)
 
 pytestmark = pytest.mark.ros
 
 STOP_LIMIT_S = 2.0
+
+
+@pytest.fixture(scope="module")
+def shared_estimator(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> Iterator[tuple[RosTestContext, NodeProcess]]:
+    """One ``estimator`` (config/estimator.yaml) and a probe, in a domain of this module's own:
+    (ros, process) for the tests that leave the node's parameters as they found them."""
+    lease = allocate_domain_id()
+    try:
+        ctx = RosTestContext(lease)
+        try:
+            factory = ProcessFactory(lease.domain_id, tmp_path_factory.mktemp("estimator"))
+            try:
+                yield ctx, factory("estimator", params_file=DEFAULT_PARAMS_FILE)
+            finally:
+                factory.close()
+        finally:
+            ctx.close()
+    finally:
+        lease.release()
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
@@ -31,10 +62,11 @@ def test_estimator_appears_on_graph_and_exits_zero_on_signal(ros, estimator_proc
     ros.wait_for_node_gone("estimator")
 
 
-def test_estimator_declares_every_parameter_with_description_and_range(ros, estimator_process):
+def test_estimator_declares_every_parameter_with_description_and_range(shared_estimator):
     from rcl_interfaces.srv import DescribeParameters
 
-    estimator_process()
+    ros, proc = shared_estimator
+    assert proc.running(), proc.output
     names = [spec.name for spec in PARAMETERS]
     req = DescribeParameters.Request(names=names)
     res = ros.call_service(
@@ -76,8 +108,9 @@ def _set_one(ros: RosTestContext, name: str, value) -> tuple[bool, str]:
         ("relations", ["ok", ""]),
     ],
 )
-def test_estimator_refuses_invalid_parameter_value(ros, estimator_process, name, value):
-    estimator_process()
+def test_estimator_refuses_invalid_parameter_value(shared_estimator, name, value):
+    ros, proc = shared_estimator
+    assert proc.running(), proc.output
     before = ros.get_parameters("estimator", [name], timeout=15.0)[name]
     ok, reason = _set_one(ros, name, value)
     assert not ok, f"{name}={value!r} was accepted"
