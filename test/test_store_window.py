@@ -170,9 +170,13 @@ def _joint_beacon_nees(est: Estimator, sim: Simulation) -> tuple[float, int]:
     return float(e @ np.linalg.solve(comp.P[np.ix_(idx, idx)], e)), e.size
 
 
-def _mc_nees(window: int, runs: int, seconds: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per run: joint beacon NEES and its dof."""
-    nees, dofs = [], []
+def _mc_nees(
+    windows: tuple[int, ...], runs: int, seconds: float
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per window: (per run joint beacon NEES, its dof); every window's estimator gets the same
+    steps of each seeded run (one simulation per run, fed to all of them)."""
+    nees: list[list[float]] = [[] for _ in windows]
+    dofs: list[list[int]] = [[] for _ in windows]
     for seed in range(runs):
         # the simulator's honest noise model (seeded MC checks in test_simulator.py), its
         # motion noise doubled so that the heading is uncertain by ~0.2 rad within 20 s
@@ -181,17 +185,20 @@ def _mc_nees(window: int, runs: int, seconds: float) -> tuple[np.ndarray, np.nda
             k_along=0.008, k_lateral=0.002, k_turn=0.01, k_drift=0.004,
         )  # fmt: skip
         sim = Simulation(cfg)
-        est = Estimator(EstimatorConfig(dim=2, output_frame="odom", window=window))
+        ests = [Estimator(EstimatorConfig(dim=2, output_frame="odom", window=w)) for w in windows]
         for _ in range(int(seconds * cfg.rate)):
             st = sim.step()
             pose = UncertainTransform.from_parent_cov(SE2(*st.odometry), st.odometry_parent_cov)
-            est.odometry(pose, st.stamp)
-            for ob in st.observations:
-                est.observe("base_link", ob.beacon, ob.transform(), st.stamp)
-        n, d = _joint_beacon_nees(est, sim)
-        nees.append(n)
-        dofs.append(d)
-    return np.array(nees), np.array(dofs)
+            readings = [(ob.beacon, ob.transform()) for ob in st.observations]
+            for est in ests:
+                est.odometry(pose, st.stamp)
+                for beacon, reading in readings:
+                    est.observe("base_link", beacon, reading, st.stamp)
+        for i, est in enumerate(ests):
+            n, d = _joint_beacon_nees(est, sim)
+            nees[i].append(n)
+            dofs[i].append(d)
+    return [(np.array(n), np.array(d)) for n, d in zip(nees, dofs, strict=True)]
 
 
 @pytest.mark.slow
@@ -201,8 +208,7 @@ def test_window_reduces_the_filter_overconfidence_on_simulated_runs():
     # Measured when this test was written (one run): plain EKF 1.127 per dof (at the upper
     # edge of the band [0.877, 1.130]), window 1.018.
     runs, seconds = 40, 20.0
-    ekf, dof = _mc_nees(0, runs, seconds)
-    win, dof_w = _mc_nees(10, runs, seconds)
+    (ekf, dof), (win, dof_w) = _mc_nees((0, 10), runs, seconds)
     assert (dof == dof_w).all()
     n = int(dof.sum())
     lo, hi = chi2_quantile(0.025, n), chi2_quantile(0.975, n)

@@ -280,7 +280,7 @@ def test_capped_long_window_is_consistent_on_simulated_runs(monkeypatch):
     monkeypatch.setattr(est, "TransformStore", Spy)
     capped = functools.partial(est.EstimatorConfig, window_resolve_iterations=1)
     monkeypatch.setattr(test_store_window, "EstimatorConfig", capped)
-    nees, dof = _mc_nees(30, 24, 20.0)
+    [(nees, dof)] = _mc_nees((30,), 24, 20.0)
     assert len(made) == 24 and set(made) == {1}  # the option reached every run's store
     n = int(dof.sum())
     print(f"capped window 30: normalized NEES {nees.sum() / n:.3f} (dof {n})")
