@@ -199,11 +199,11 @@ class SparseComponent(IncrementalComponent):
             self.low.new_frame(self.tree_view(), len(self.nodes) - 1)
 
     def _append(self, node, T, point, tparent, G, N, root) -> None:
-        """Record a frame; ``T`` (float64, n x n) passes to the component (callers pass a
-        fresh array)."""
+        """Record a frame with its own copy of the pose ``T`` (n x n): a caller's array may be
+        a view of, or shared with, another frame's pose or be written to later."""
         self.slot[node] = len(self.nodes)
         self.nodes.append(node)
-        self._T.append(T)
+        self._T.append(np.array(T, dtype=np.float64))
         self._point.append(bool(point))
         n = len(self._point)
         if n > len(self._point_arr):
