@@ -474,3 +474,19 @@ def test_from_matrix_of_a_float64_array_is_that_of_the_checked_path():
         with pytest.raises(ValueError) as checked:
             SE2.from_matrix(m.tolist())
         assert str(fast.value) == str(checked.value)
+
+
+def test_between_entries_equal_the_matrix_product_for_floats_and_arrays():
+    rng = np.random.default_rng(3)
+    Ta = se2.to_matrix(rng.normal(size=(5, 3)))
+    Tb = se2.to_matrix(rng.normal(size=(5, 3)))
+    want = np.linalg.inv(Ta) @ Tb
+
+    def entries(T):
+        return tuple(T[..., i, j] for i in (0, 1) for j in (0, 1, 2))
+
+    got = np.stack(se2.between_entries(entries(Ta), entries(Tb)), axis=-1)
+    np.testing.assert_allclose(got, want[:, :2, :].reshape(5, 6), atol=1e-12)
+    one = se2.between_entries(tuple(map(float, entries(Ta[0]))), tuple(map(float, entries(Tb[0]))))
+    assert all(isinstance(v, float) for v in one)
+    np.testing.assert_allclose(one, got[0], atol=1e-15)

@@ -23,6 +23,7 @@ __all__ = [
     "ad",
     "adjoint",
     "between",
+    "between_entries",
     "compose",
     "cos_sin",
     "exp",
@@ -165,6 +166,24 @@ def inverse(a: np.ndarray) -> np.ndarray:
 def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Relative pose ``a^-1 b`` of poses (..., 3)."""
     return compose(inverse(a), b)
+
+
+def between_entries(a: tuple, b: tuple) -> tuple:
+    """``T_a^-1 T_b`` on homogeneous-matrix entries: ``a`` and ``b`` are ``(r00, r01, x, r10,
+    r11, y)`` (the top two rows of each matrix), floats or arrays of one shape alike; returns
+    the same six entries of the relative pose. Plain arithmetic, so one formula serves the
+    scalar per-factor kernels and the stacked ones."""
+    a00, a01, ax, a10, a11, ay = a
+    b00, b01, bx, b10, b11, by = b
+    dx, dy = bx - ax, by - ay
+    return (
+        a00 * b00 + a10 * b10,
+        a00 * b01 + a10 * b11,
+        a00 * dx + a10 * dy,
+        a01 * b00 + a11 * b10,
+        a01 * b01 + a11 * b11,
+        a01 * dx + a11 * dy,
+    )
 
 
 def jacobian_coeffs_float(w: float) -> tuple[float, float, float, float]:

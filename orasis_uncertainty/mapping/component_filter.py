@@ -262,22 +262,10 @@ def index_pair(oa: int, ob: int, nb: int) -> np.ndarray:
 def _full_terms_se2(A, B, Zs):
     """Residual Log(Z^-1 T_a^-1 T_b) (3,) and its Jacobian [-Jr^-1 Ad(T_ab^-1), Jr^-1] as a
     flat row-major (3 x 6) list; poses as (r00, r01, x, r10, r11, y)."""
-    a00, a01, ax, a10, a11, ay = A
-    b00, b01, bx, b10, b11, by = B
-    z00, z01, zx, z10, z11, zy = Zs
-    # T_ab = T_a^-1 T_b
-    r00 = a00 * b00 + a10 * b10
-    r01 = a00 * b01 + a10 * b11
-    r10 = a01 * b00 + a11 * b10
-    r11 = a01 * b01 + a11 * b11
-    dx, dy = bx - ax, by - ay
-    tx = a00 * dx + a10 * dy
-    ty = a01 * dx + a11 * dy
-    # E = Z^-1 T_ab
-    e00 = z00 * r00 + z10 * r10
-    e10 = z01 * r00 + z11 * r10
-    ux, uy = tx - zx, ty - zy
-    px, py, w = se2.log_float(e00, e10, z00 * ux + z10 * uy, z01 * ux + z11 * uy)
+    Tab = se2.between_entries(A, B)  # T_ab = T_a^-1 T_b
+    r00, r01, tx, r10, r11, ty = Tab
+    e00, _e01, ex, e10, _e11, ey = se2.between_entries(Zs, Tab)  # E = Z^-1 T_ab
+    px, py, w = se2.log_float(e00, e10, ex, ey)
     # Jr^-1(r), as Group.jr_inv1
     a, b, c2, dd = se2.jacobian_coeffs_float(w)
     m0, m1 = dd * px - c2 * py, c2 * px + dd * py

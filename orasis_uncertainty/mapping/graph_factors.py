@@ -74,28 +74,17 @@ class Factor:
 def _between_terms_se2(Z: np.ndarray, Ta: np.ndarray, Tb: np.ndarray):
     """:func:`residuals` of stacked SE(2) between factors (Z, Ta, Tb: (K, 3, 3)), element-wise
     on the matrix entries: ``r = Log(Z^-1 T_a^-1 T_b)``, ``Ja = -Jr^-1(r) Ad(T_ab^-1)``,
-    ``Jb = Jr^-1(r)`` (the formulas of the filter's scalar kernel, one array operation per
-    entry instead of stacked 3 x 3 products). O(K)."""
-    a00, a01, ax = Ta[..., 0, 0], Ta[..., 0, 1], Ta[..., 0, 2]
-    a10, a11, ay = Ta[..., 1, 0], Ta[..., 1, 1], Ta[..., 1, 2]
-    b00, b01, bx = Tb[..., 0, 0], Tb[..., 0, 1], Tb[..., 0, 2]
-    b10, b11, by = Tb[..., 1, 0], Tb[..., 1, 1], Tb[..., 1, 2]
-    z00, z01, zx = Z[..., 0, 0], Z[..., 0, 1], Z[..., 0, 2]
-    z10, z11, zy = Z[..., 1, 0], Z[..., 1, 1], Z[..., 1, 2]
+    ``Jb = Jr^-1(r)`` (the filter's scalar kernel's formulas, :func:`se2.between_entries`
+    included, one array operation per entry instead of stacked 3 x 3 products). O(K)."""
+
+    def entries(T: np.ndarray) -> tuple:
+        return T[..., 0, 0], T[..., 0, 1], T[..., 0, 2], T[..., 1, 0], T[..., 1, 1], T[..., 1, 2]
+
     # T_ab = T_a^-1 T_b: rotation (r00, r01; r10, r11), translation (tx, ty)
-    r00 = a00 * b00 + a10 * b10
-    r01 = a00 * b01 + a10 * b11
-    r10 = a01 * b00 + a11 * b10
-    r11 = a01 * b01 + a11 * b11
-    dx, dy = bx - ax, by - ay
-    tx = a00 * dx + a10 * dy
-    ty = a01 * dx + a11 * dy
+    Tab = se2.between_entries(entries(Ta), entries(Tb))
+    r00, r01, tx, r10, r11, ty = Tab
     # E = Z^-1 T_ab: first rotation column (e00, e10), translation (ex, ey); Log of E
-    e00 = z00 * r00 + z10 * r10
-    e10 = z01 * r00 + z11 * r10
-    ux, uy = tx - zx, ty - zy
-    ex = z00 * ux + z10 * uy
-    ey = z01 * ux + z11 * uy
+    e00, _e01, ex, e10, _e11, ey = se2.between_entries(entries(Z), Tab)
     w = np.arctan2(e10, e00)
     w = np.where(w == -np.pi, np.pi, w)  # keep (-pi, pi], as se2.log
     half = 0.5 * w

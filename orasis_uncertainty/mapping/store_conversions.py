@@ -15,6 +15,7 @@ import numpy as np
 from scipy.linalg.lapack import dpotrf as _potrf  # type: ignore[import-untyped]
 from scipy.linalg.lapack import dtrtri as _trtri
 
+from orasis_uncertainty.geometry import se2_arrays
 from orasis_uncertainty.geometry.se2 import SE2 as _SE2
 from orasis_uncertainty.geometry.se3 import SE3 as _SE3
 from orasis_uncertainty.mapping import pose_graph as pg
@@ -359,17 +360,11 @@ def se2_relative(Ta: np.ndarray, Tb: np.ndarray) -> tuple[Any, np.ndarray, tuple
     """``(mean, A, (c, s, tx, ty))`` of the SE(2) relation ``T_a^-1 T_b`` in float
     arithmetic: its mean (an SE2), ``A = Ad(T_ab^-1)`` (3, 3) and the first column (c, s) of
     its rotation with its translation, for :func:`se2_point_result`."""
-    (a00, a01, ax), (a10, a11, ay), _ = Ta.tolist()
-    (b00, b01, bx), (b10, b11, by), _ = Tb.tolist()
-    r00 = a00 * b00 + a10 * b10
-    r10 = a01 * b00 + a11 * b10
-    dx, dy = bx - ax, by - ay
-    tx = a00 * dx + a10 * dy
-    ty = a01 * dx + a11 * dy
+    a0, a1, _ = Ta.tolist()
+    b0, b1, _ = Tb.tolist()
+    r00, r01, tx, r10, r11, ty = se2_arrays.between_entries((*a0, *a1), (*b0, *b1))
     th = math.atan2(r10, r00)
     mean = _SE2.unchecked(tx, ty, math.pi if th == -math.pi else th)
-    r01 = a00 * b01 + a10 * b11
-    r11 = a01 * b01 + a11 * b11
     mx = -(r00 * tx + r10 * ty)
     my = -(r01 * tx + r11 * ty)
     A = np.array([r00, -r01, my, r01, r00, -mx, 0.0, 0.0, 1.0]).reshape(3, 3)
