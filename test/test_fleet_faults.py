@@ -137,6 +137,109 @@ def test_a_flush_before_a_partition_heals_is_rebuilt_to_the_same_map():
     _assert_same(_state(est), _reference())
 
 
+def _solves_one_at_a_time() -> dict[float, tuple]:
+    """The map of every periodic solve of an estimator fed the scene one measurement at a
+    time (each solve taken as it is made), then flushed."""
+    est = FleetEstimator(_config())
+    out: dict[float, tuple] = {}
+    for m in [*_scene().measurements, None]:
+        if m is None:
+            est.flush()
+        else:
+            est.add(m)
+        for stamp, *solved in est.take_solved_maps():
+            assert stamp not in out
+            out[stamp] = tuple(solved)
+    return out
+
+
+def _assert_same_solves(got: list[tuple], want: dict[float, tuple]) -> None:
+    assert [m[0] for m in got] == sorted(want)
+    for stamp, names, means, covs in got:
+        assert names == want[stamp][0]
+        np.testing.assert_array_equal(means, want[stamp][1])
+        np.testing.assert_array_equal(covs, want[stamp][2])
+
+
+def test_a_backlog_applied_at_once_gives_the_map_of_every_solve_none_skipped():
+    """Everything buffered first, then applied in one go (a node joining late, a worker
+    catching up): one map per periodic solve, the same as when fed one at a time."""
+    want = _solves_one_at_a_time()
+    assert len(want) >= 3
+    est = _fed(_scene().measurements, apply=False)
+    assert est.take_solved_maps() == []
+    est.flush()
+    _assert_same_solves(est.take_solved_maps(), want)
+    assert est.take_solved_maps() == []
+
+
+def test_a_rebuild_gives_the_solves_not_taken_yet_or_else_its_latest_again():
+    ms = _scene().measurements
+    three = [m for m in ms if m.robot == 3]
+    cut = {(m.robot, m.seq) for m in three[len(three) // 2 :]}
+    est = _fed([m for m in ms if (m.robot, m.seq) not in cut])
+    est.landmark_map()  # a flush past robot 3's odometry
+    taken = est.take_solved_maps()
+    assert taken
+    for m in three[len(three) // 2 :]:
+        est.add(m, apply=False)
+    est.apply_due()  # the rebuild: its replay solves at every period again
+    assert est.rebuilds == 1
+    again = est.take_solved_maps()
+    # nothing newer than what was taken: the rebuilt map's latest solve, once
+    assert len(again) == 1 and again[0][0] <= taken[-1][0]
+    want = _solves_one_at_a_time()
+    _assert_same_solves(again, {again[0][0]: want[again[0][0]]})
+    # a rebuild that reaches solves never taken gives each of them once: robot 3 left out
+    # after a third of its stream while robots 1 and 2 go on to 12.5 s, then the rest of all
+    later = {(m.robot, m.seq) for m in ms if m.stamp >= (6.5 if m.robot == 3 else 12.5)}
+    est = FleetEstimator(_config())
+    est.set_waiting({1, 2})
+    for m in ms:
+        if (m.robot, m.seq) not in later:
+            est.add(m)
+    first = est.take_solved_maps()
+    assert [m[0] for m in first] == [t for t in sorted(want) if t < 12.5]
+    est.set_waiting(ROBOTS)
+    for m in ms:
+        if (m.robot, m.seq) in later:
+            est.add(m, apply=False)
+    assert est.stale
+    est.apply_due()
+    assert est.rebuilds == 1
+    rest = est.take_solved_maps()
+    assert rest and rest[0][0] > first[-1][0]
+    est.flush()
+    rest += est.take_solved_maps()
+    _assert_same_solves(rest, {t: want[t] for t in want if t > first[-1][0]})
+
+
+def test_an_engine_joining_after_several_solve_periods_publishes_every_solve():
+    """A fleet node's engine holds its own inputs until it joins; the others' batches and its
+    own backlog then cover several solve periods in one application: it emits one beacons
+    map per solve, oldest first."""
+    from orasis_uncertainty.estimation.fleet_engine import EngineSettings, FleetEngine
+    from orasis_uncertainty.estimation.fleet_wire import encode_batch
+
+    emitted: list[tuple] = []
+    settings = EngineSettings(robot=1, config=_config(), reorder_delay=0.0, join_wait=1e9)
+    engine = FleetEngine(settings, lambda *out: emitted.append(out))
+    for r in (2, 3):
+        mine = [m for m in _scene().measurements if m.robot == r]
+        for i in range(0, len(mine), 50):
+            engine.batch(encode_batch(r, mine[i : i + 50]))
+    for m in _scene().measurements:
+        if m.robot == 1:
+            engine.own(dataclasses.replace(m, seq=0))
+    assert not [e for e in emitted if e[0] == "beacons"]  # not joined: nothing applied
+    engine.flush()
+    beacons = [e[1:] for e in emitted if e[0] == "beacons"]
+    want = _solves_one_at_a_time()
+    del want[max(want)]  # made by the estimator's end-of-run flush only (past the watermark)
+    assert len(want) >= 3
+    _assert_same_solves(beacons, want)
+
+
 def test_a_silent_robot_left_out_then_back_ends_in_the_same_map():
     """Robot 2 drops out after a third of its stream: the watermark is set to wait for robots
     1 and 3 only, so their map goes on (solves made); robot 2 comes back with the rest of its

@@ -162,9 +162,10 @@ class FleetConfig:
     gate_probability: float = 0.997
     keyframe_period: float = 10.0
     solve_period: float = 10.0
-    #: keep the landmark map of every periodic solve (``FleetEstimator.solved_map``: means and
-    #: each landmark's marginal covariance): what a node publishes without a solve of its own,
-    #: which would change the store's iterates
+    #: keep the landmark map of every periodic solve (``FleetEstimator.solved_map`` and
+    #: ``take_solved_maps``: means and each landmark's marginal covariance, kept until
+    #: taken): what a node publishes without a solve of its own, which would change the
+    #: store's iterates
     keep_solved_map: bool = False
     #: most measurements (of all robots) in the measurement log
     max_log: int = MAX_LOG
@@ -355,6 +356,9 @@ class FleetEstimator:
         self.rebuilds = 0
         #: measurements that made the map stale (arrived after later ones were applied)
         self.late_arrivals = 0
+        #: the maps of the periodic solves not taken yet (take_solved_maps), oldest first
+        self._untaken_maps: list[tuple[float, list[str], np.ndarray, np.ndarray]] = []
+        self._last_taken_stamp = -math.inf
         self._reset_map()
 
     def _reset_map(self) -> None:
@@ -524,7 +528,12 @@ class FleetEstimator:
         self._pending = pending
         self.stale = False
         self.rebuilds += 1
+        self._untaken_maps.clear()
         self._apply(self._watermark(), strict=True)
+        # the replay solves again at every period: keep the maps of the solves not taken
+        # before, or else the rebuilt map's latest (so it is published again)
+        newer = [m for m in self._untaken_maps if m[0] > self._last_taken_stamp]
+        self._untaken_maps[:] = newer or self._untaken_maps[-1:]
 
     def set_waiting(self, robots: Any) -> None:
         """The robots the watermark waits for (all by default): measurements are applied
@@ -819,6 +828,7 @@ class FleetEstimator:
             lm_means = np.array([b[0][0] for b in blocks]).reshape(-1, 2)
             covs = np.array([b[1] for b in blocks]).reshape(-1, 2, 2)
             self.solved_map = (stamp, names, lm_means, covs)
+            self._untaken_maps.append(self.solved_map)
         means = self.store.mean_poses(WORLD_FRAME)
         for name in self._landmarks:
             self._landmarks[name] = means[name][:2, 2].copy()
@@ -834,6 +844,16 @@ class FleetEstimator:
                 k = len(robot.kf_stamps) - 1
                 robot.predicted_world = _pose_of(means[keyframe_name(r, k)])
                 robot.predicted_odom = robot.kf_poses[k]
+
+    def take_solved_maps(self) -> list[tuple[float, list[str], np.ndarray, np.ndarray]]:
+        """The maps of the periodic solves since the last call, oldest first (each as
+        ``solved_map``; with ``keep_solved_map``). After a rebuild: the rebuilt map's solves
+        past the last one taken, or else its latest solve again. Applying many periods at
+        once (a backlog, a rebuild) gives one map per solve, none skipped."""
+        maps, self._untaken_maps = self._untaken_maps, []
+        if maps:
+            self._last_taken_stamp = max(self._last_taken_stamp, maps[-1][0])
+        return maps
 
     # ------------------------------------------------------------------ queries
     @property

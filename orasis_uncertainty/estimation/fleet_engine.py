@@ -112,7 +112,6 @@ class FleetEngine:
         last_own = self.est.measurement(self.robot, self.next_seq - 1)
         if last_own is not None:  # restarted from the log: its stream goes on after that
             self.outbox.released_until = float(last_own.stamp)
-        self._published_solve: tuple[int, float] | None = None
         self._started = time.monotonic()
         self._joined = False
         self._heard_announcement = False
@@ -299,13 +298,9 @@ class FleetEngine:
     # -- outputs ---------------------------------------------------------------------------
 
     def _after_update(self) -> None:
-        """Emit the map of a periodic solve not published yet."""
-        solved = self.est.solved_map
-        if solved is None or (self.est.rebuilds, solved[0]) == self._published_solve:
-            return
-        stamp, names, means, cov = solved
-        self._published_solve = (self.est.rebuilds, stamp)
-        self._emit("beacons", stamp, list(names), means, cov)
+        """Emit the map of every periodic solve not published yet, oldest first."""
+        for stamp, names, means, cov in self.est.take_solved_maps():
+            self._emit("beacons", stamp, list(names), means, cov)
 
     def values(self) -> dict[str, Any]:
         """The diagnostics of the estimator and the engine: counts as strings, ``traffic``
