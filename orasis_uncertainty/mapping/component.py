@@ -77,7 +77,7 @@ class StochasticMap:
 
     def _record(self, op: tuple) -> None:
         if self.pending is not None:
-            self.pending.ops.append(op)
+            self.pending.record(op)
 
     # -- the covariance and its pending low-rank updates ---------------------------------
     @property

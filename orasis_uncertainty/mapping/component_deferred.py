@@ -38,6 +38,10 @@ import numpy as np
 
 __all__ = ["PendingSolve", "solve_executor"]
 
+#: s a background worker waits for the next recorded operation before it leaves the rest to
+#: the join (so that a solve never joined, its component dropped, frees the one thread)
+IDLE_RETURN = 0.5
+
 _EXECUTOR: list[ThreadPoolExecutor] = []
 _EXECUTOR_LOCK = threading.Lock()
 
@@ -90,6 +94,7 @@ class PendingSolve:
         self.capped = capped
         self._args = (factors, iterations, tolerance, capped, hidden)
         self._lock = threading.Lock()
+        self._recorded = threading.Condition(self._lock)  # an op recorded, or the join
         self._joining = False
         self._replayed = 0  # ops already replayed onto the clone
         self._future: Future | None = None
@@ -109,18 +114,28 @@ class PendingSolve:
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
             self._error = exc  # e.g. a singular window: the join keeps the filter state
 
+    def record(self, op: tuple) -> None:
+        """Note one operation of the component (replayed onto the clone in this order)."""
+        with self._recorded:
+            self.ops.append(op)
+            self._recorded.notify()
+
     def _run(self) -> None:
-        """The worker: solve, then replay what the component recorded until the join. Any
-        failure is kept for the join, which then leaves the component's filter state as it
-        is (a worker never raises into the caller's thread)."""
+        """The worker: solve, then replay each operation as the component records it, until
+        the join (which then has only the last few left to replay on the caller's thread) or
+        until none came for ``IDLE_RETURN`` s.
+        Any failure is kept for the join, which then leaves the component's filter state as
+        it is (a worker never raises into the caller's thread)."""
         self._solve()
         if self._error is not None:
             return
         try:
             while True:
-                with self._lock:
+                with self._recorded:
+                    if not self._joining and self._replayed >= len(self.ops):
+                        self._recorded.wait(IDLE_RETURN)
                     if self._joining or self._replayed >= len(self.ops):
-                        return
+                        return  # joining, or idle (a solve never joined frees the thread)
                     op = self.ops[self._replayed]
                 replay(self.clone, op)
                 self._replayed += 1
@@ -131,8 +146,9 @@ class PendingSolve:
         """Wait for the solve, replay the rest of the operations onto the clone and hand its
         state to ``comp``. False (``comp`` left as it is: its filter state) when the solve
         failed."""
-        with self._lock:
+        with self._recorded:
             self._joining = True
+            self._recorded.notify()
         if self._future is not None:
             self._future.result()
         if self._error is not None:
