@@ -79,9 +79,10 @@ class EstimatorConfig:
     on a worker thread, so that observations are not held up by the re-solve; bitwise the
     same answers as ``"deferred"``, whatever the timing). ``window_resolve_every``: the
     store's ``resolve_every``, keyframes between two re-solves of the open window (default
-    5, the node's: at 500 observations/s with odometry at 50 Hz and 100 beacons it halves the
-    CPU per observation against 1, every keyframe, and on MRCLAM dataset 6 with window 50 the
-    landmarks end as close to the batch optimum, docs/node.md; the MRCLAM replay keeps 1);
+    5, the node's: at 500 observations/s with odometry at 50 Hz and 100 beacons it cuts a
+    third of the CPU per observation against 1, every keyframe, and on MRCLAM dataset 6
+    with window 50 the landmarks end as close to the batch optimum, docs/node.md; the
+    MRCLAM replay keeps 1);
     in the deferred modes a re-solve is handed over when the next one is launched, so it
     has that many odometry periods to run.
 

@@ -392,7 +392,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
         "window_resolve_every",
         5,
         "Keyframes between two re-solves of the open window (1: at every keyframe; 5 cuts "
-        "the node's CPU per observation by about 40 % at 500 observations/s with odometry at "
+        "the node's CPU per observation by about a third at 500 observations/s with odometry at "
         "50 Hz and 100 beacons, docs/node.md, 'Sliding window'); with window_resolve "
         "'background' a "
         "re-solve is taken over when the next one starts, so it has this many odometry "
