@@ -266,6 +266,48 @@ def test_a_silent_robot_left_out_then_back_ends_in_the_same_map():
     _assert_same(_state(est), _reference())
 
 
+def test_a_rebuild_starts_from_the_newest_checkpoint_before_the_late_arrival_bit_for_bit():
+    """Checkpoints every 4 s of data (4 kept): robot 3 left out after 6.5 s while the others
+    go on; its rest then arrives late. The rebuild starts from the newest checkpoint before
+    6.5 s, drops those after it, and ends in the map of everything fed in order, bit for
+    bit, as a replay of the whole log does; a late arrival before every checkpoint kept
+    replays the whole log."""
+    ms = _scene().measurements
+    config = dataclasses.replace(_config(), checkpoint_period=4.0, max_checkpoints=4)
+    later = {(m.robot, m.seq) for m in ms if m.robot == 3 and m.stamp >= 6.5}
+    est = FleetEstimator(config)
+    est.set_waiting({1, 2})
+    for m in ms:
+        if (m.robot, m.seq) not in later:
+            est.add(m)
+    kept = est.checkpoint_stamps
+    assert len(kept) == 4 and kept[0] < 6.5 < kept[-1]
+    est.set_waiting(ROBOTS)
+    for m in ms:
+        if (m.robot, m.seq) in later:
+            est.add(m, apply=False)
+    assert est.stale and all(t < 6.5 for t in est.checkpoint_stamps)
+    est.apply_due()
+    assert est.last_rebuild_from is not None and est.last_rebuild_from < 6.5
+    reference = FleetEstimator(config)
+    for m in ms:
+        reference.add(m)
+    _assert_same(_state(est), _state(reference))
+    est.rebuild(full=True)
+    assert est.last_rebuild_from is None
+    _assert_same(_state(est), _state(reference))
+    # every checkpoint is after this one's stamp: a full replay
+    first = next(m for m in ms if m.robot == 1 and m.stamp > 1.0)
+    est = FleetEstimator(config)
+    for m in ms:
+        if m is not first:
+            est.add(m)
+    est.landmark_map()
+    est.add(first)
+    assert est.rebuilds == 1 and est.last_rebuild_from is None
+    _assert_same(_state(est), _state(reference))
+
+
 def test_a_reading_beyond_its_robots_odometry_is_placed_once_the_odometry_comes():
     """Robot 1's readings of robot 2 after robot 2's odometry stops are counted late at a
     flush; robot 2's later odometry, newer than anything applied, still marks the map stale,

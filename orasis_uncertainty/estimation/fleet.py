@@ -69,7 +69,11 @@ rebuild` then rebuilds the store from the log, applying it in order up to the wa
 reading left unplaced because its robot's odometry did not reach it yet marks the map stale
 when that odometry comes). The rebuilt map is the map of one estimator fed the whole log in
 order, bit for bit, whatever the arrival order: the same map on every node that holds the same
-log. A rebuild costs a replay of the whole log (the offline run's work). A robot's odometry is
+log. Checkpoints (``FleetConfig.checkpoint_period``): at a periodic solve every that many s
+of data, a copy of the map is kept (``max_checkpoints`` of them); a late arrival drops those
+at or after its place in the order, and a rebuild starts from the newest one left, so it
+replays what follows it (about the partition's length plus a period), not the whole log;
+without one it replays the whole log (the offline run's work). A robot's odometry is
 kept decoded only from its last message at or before the last applied stamp on (dropped in
 chunks of 256 messages); the rest is read from the log (the trajectory, a rebuild).
 
@@ -82,6 +86,7 @@ the whole graph; a measurement between solves costs what it touches.
 from __future__ import annotations
 
 import bisect
+import copy as _copy
 import heapq
 import math
 from array import array
@@ -98,6 +103,9 @@ from orasis_uncertainty.estimation.fleet_measurements import (
     RobotReading,
 )
 from orasis_uncertainty.estimation.fleet_wire import (
+    KIND_LANDMARK,
+    KIND_ODOMETRY,
+    KIND_ROBOT,
     decode_record,
     encode_record,
     odometry_poses,
@@ -131,6 +139,8 @@ WORLD_FRAME = "world"
 #: Order of the measurement kinds at one stamp (odometry first: a reading is applied after the
 #: motion up to its own time).
 _KIND_ORDER = {"odometry": 0, "landmark": 1, "robot": 2}
+#: the same order by the wire's kind codes
+_WIRE_KIND_ORDER = {KIND_ODOMETRY: 0, KIND_LANDMARK: 1, KIND_ROBOT: 2}
 #: Variance (m^2, per axis) of the position of a robot's reading target (its barcode) in its
 #: base frame, taken at the base origin: a robot-robot reading is a position-only relation to
 #: a point frame ``<keyframe>/base`` that this near-rigid mount ties to the observed keyframe
@@ -169,6 +179,12 @@ class FleetConfig:
     keep_solved_map: bool = False
     #: most measurements (of all robots) in the measurement log
     max_log: int = MAX_LOG
+    #: s of data between two checkpoints of the map (taken at a periodic solve): a rebuild
+    #: starts from the newest one before its earliest late arrival instead of replaying the
+    #: whole log; 0: none
+    checkpoint_period: float = 60.0
+    #: checkpoints kept (each a copy of the map: the store, the keyframes, the counts)
+    max_checkpoints: int = 3
     #: prior sigma [m] of each robot's camera range bias (a state estimated with the map,
     #: see the module docstring); None: no bias state (the readings' model as it is)
     range_bias_sigma: float | None = None
@@ -207,6 +223,16 @@ class FleetConfig:
         for name in ("keyframe_period", "solve_period"):
             if not getattr(self, name) > 0.0:
                 raise FleetInputError(f"{name} must be > 0, got {getattr(self, name)}")
+        period = self.checkpoint_period
+        if (
+            isinstance(period, bool)
+            or not isinstance(period, float | int)
+            or not (math.isfinite(period) and period >= 0.0)
+        ):
+            raise FleetInputError(f"checkpoint_period must be a number >= 0, got {period!r}")
+        kept = self.max_checkpoints
+        if isinstance(kept, bool) or not isinstance(kept, int) or kept < 1:
+            raise FleetInputError(f"max_checkpoints must be an int >= 1, got {kept!r}")
 
 
 def odom_name(robot: int) -> str:
@@ -315,6 +341,15 @@ class _Robot:
             del self.stamps[:i], self.poses[:i], self.covs[:i]
             self.pruned = True
 
+    def keyframe_state(self) -> tuple:
+        """The keyframes and the prediction base (what a checkpoint keeps of a robot)."""
+        return (self.kf_stamps, self.kf_poses, self.kf_covs, self.predicted_world,
+                self.predicted_odom)  # fmt: skip
+
+    def set_keyframe_state(self, state: tuple) -> None:
+        (self.kf_stamps, self.kf_poses, self.kf_covs, self.predicted_world,
+         self.predicted_odom) = state  # fmt: skip
+
     def reset_keyframes(self) -> None:
         """Forget the keyframes and predictions (the odometry stays)."""
         self.kf_stamps, self.kf_poses, self.kf_covs = [], [], []
@@ -334,6 +369,25 @@ class _Robot:
         step = g.log(g.compose(g.inverse(p0), p1))
         pose = g.compose(p0, g.exp(a * step))
         return pose, (1.0 - a) * self.covs[i - 1] + a * self.covs[i]
+
+
+#: The estimator's attributes derived from the log that a checkpoint copies (besides the
+#: store and each robot's keyframes; the decoded odometry and the pending measurements are
+#: read from the log again at a restore).
+_MAP_FIELDS = ("_landmarks", "_last_applied", "_unplaced", "_next_solve", "_next_checkpoint",
+               "accepted", "rejected", "accepted_by_robot", "rejected_by_robot", "solves",
+               "solved_map", "_bias", "_gains")  # fmt: skip
+
+
+@dataclass
+class _Checkpoint:
+    """The map of the log's measurements up to ``key`` (the order key of the last one
+    applied), as an in-order run left it after a periodic solve."""
+
+    key: tuple[float, int, int, int]
+    fields: dict[str, Any]
+    store: SparseTransformStore
+    keyframes: dict[int, tuple]
 
 
 class FleetEstimator:
@@ -356,6 +410,14 @@ class FleetEstimator:
         self.rebuilds = 0
         #: measurements that made the map stale (arrived after later ones were applied)
         self.late_arrivals = 0
+        #: the stamp of the checkpoint the last rebuild started from (None: a replay of the
+        #: whole log, or no rebuild yet)
+        self.last_rebuild_from: float | None = None
+        #: the checkpoints of the map, oldest first (see FleetConfig.checkpoint_period); only
+        #: those before every late arrival since are kept
+        self._checkpoints: list[_Checkpoint] = []
+        #: the order key of the earliest late arrival since the last rebuild (None: none)
+        self._stale_from: tuple | None = None
         #: the maps of the periodic solves not taken yet (take_solved_maps), oldest first
         self._untaken_maps: list[tuple[float, list[str], np.ndarray, np.ndarray]] = []
         self._last_taken_stamp = -math.inf
@@ -374,6 +436,7 @@ class FleetEstimator:
         #: reach that stamp when it was applied
         self._unplaced: dict[int, float] = {}
         self._next_solve: float | None = None
+        self._next_checkpoint: float | None = None
         self.accepted: dict[str, int] = {"odometry": 0, "landmark": 0, "robot": 0}
         self.rejected: dict[str, int] = {}
         self.accepted_by_robot: dict[int, dict[str, int]] = {
@@ -462,17 +525,24 @@ class FleetEstimator:
                 robot.poses.insert(i, np.asarray(m.pose, dtype=float).copy())
                 robot.covs.insert(i, np.asarray(m.cov, dtype=float).copy())
             if stamp >= self._unplaced.get(r, math.inf):
-                self.stale = True
-                self.late_arrivals += 1
+                self._mark_stale((self._unplaced[r],))  # before the reading left unplaced
         order = (stamp, _KIND_ORDER[_kind(m)], r, seq)
         if self._last_applied is not None and order < self._last_applied:
-            self.stale = True
-            self.late_arrivals += 1
+            self._mark_stale(order)
         if not self.stale:
             heapq.heappush(self._pending, (*order, m))
         if apply:
             self.apply_due()
         return True
+
+    def _mark_stale(self, key: tuple) -> None:
+        """A measurement the applied map lacks, at order ``key``: the map is stale, and the
+        checkpoints at or after ``key`` are dropped (they lack it too)."""
+        self.stale = True
+        self.late_arrivals += 1
+        if self._stale_from is None or key < self._stale_from:
+            self._stale_from = key
+        self._checkpoints = [c for c in self._checkpoints if c.key < key]
 
     def _advance_prefix(self, r: int, seq: int) -> None:
         """Note that robot r's ``seq`` is held; move its contiguous prefix on."""
@@ -506,27 +576,48 @@ class FleetEstimator:
             self.rebuild()
         self._apply(math.inf)
 
-    def rebuild(self) -> None:
-        """Rebuild the map from the log: a fresh store, every logged measurement applied in
-        order up to the watermark (the rest buffered). Cost: the whole log's replay."""
-        self._reset_map()
+    def rebuild(self, full: bool = False) -> None:
+        """Rebuild the map from the log: from the newest checkpoint (every one kept is before
+        every late arrival), or from a fresh store without one or with ``full``; then every
+        logged measurement after that applied in order up to the watermark (the rest
+        buffered). The map is bit for bit the one a full replay gives. Cost: the copy of the
+        checkpoint, one pass over the log's record heads, the replay of what follows the
+        checkpoint (of the whole log without one)."""
+        if full:
+            self._checkpoints = []
+        start = self._checkpoints[-1] if self._checkpoints else None
+        if start is None:
+            self._reset_map()
+        else:
+            self._restore(start)
+        self.last_rebuild_from = None if start is None else start.key[0]
+        front = self._last_applied
         pending = []
         for r, log in self._log.items():
-            odometry = []
+            odometry: list[tuple[float, bytes]] = []
             for seq, record in log.items():
-                m = decode_record(record, r)
-                pending.append((float(m.stamp), _KIND_ORDER[_kind(m)], r, seq, m))
-                if isinstance(m, Odometry):
-                    odometry.append(m)
-            odometry.sort(key=lambda o: o.stamp)
+                kind, _seq, stamp = record_head(record)
+                key = (stamp, _WIRE_KIND_ORDER[kind], r, seq)
+                if kind == KIND_ODOMETRY:
+                    odometry.append((stamp, record))
+                if front is None or key > front:
+                    pending.append((*key, decode_record(record, r)))
+            odometry.sort(key=lambda o: o[0])
+            # decoded from the last message at or before the front on (none is placed before)
+            first = 0
+            if front is not None:
+                first = max(0, bisect.bisect_right([o[0] for o in odometry], front[0]) - 1)
+            decoded = [decode_record(rec, r) for _stamp, rec in odometry[first:]]
+            decoded = [o for o in decoded if isinstance(o, Odometry)]  # (all are)
             robot = self._robots[r]
-            robot.stamps = [float(o.stamp) for o in odometry]
-            robot.poses = [np.asarray(o.pose, dtype=float) for o in odometry]
-            robot.covs = [np.asarray(o.cov, dtype=float) for o in odometry]
-            robot.pruned = False
+            robot.stamps = [float(o.stamp) for o in decoded]
+            robot.poses = [np.asarray(o.pose, dtype=float) for o in decoded]
+            robot.covs = [np.asarray(o.cov, dtype=float) for o in decoded]
+            robot.pruned = first > 0
         heapq.heapify(pending)
         self._pending = pending
         self.stale = False
+        self._stale_from = None
         self.rebuilds += 1
         self._untaken_maps.clear()
         self._apply(self._watermark(), strict=True)
@@ -534,6 +625,32 @@ class FleetEstimator:
         # before, or else the rebuilt map's latest (so it is published again)
         newer = [m for m in self._untaken_maps if m[0] > self._last_taken_stamp]
         self._untaken_maps[:] = newer or self._untaken_maps[-1:]
+
+    @property
+    def checkpoint_stamps(self) -> list[float]:
+        """The stamps of the checkpoints kept, oldest first (FleetConfig.checkpoint_period)."""
+        return [c.key[0] for c in self._checkpoints]
+
+    def _take_checkpoint(self) -> None:
+        """Keep a copy of the map as it is now (after a periodic solve of an in-order run)."""
+        assert self._last_applied is not None
+        self._checkpoints.append(
+            _Checkpoint(
+                self._last_applied,
+                _copy.deepcopy({name: getattr(self, name) for name in _MAP_FIELDS}),
+                self.store.copy(),
+                {r: _copy.deepcopy(robot.keyframe_state()) for r, robot in self._robots.items()},
+            )
+        )
+        del self._checkpoints[: -self.config.max_checkpoints]
+
+    def _restore(self, cp: _Checkpoint) -> None:
+        """The map of checkpoint ``cp`` (copied: it stays for later rebuilds)."""
+        for name, value in _copy.deepcopy(cp.fields).items():
+            setattr(self, name, value)
+        self.store = cp.store.copy()
+        for r, state in cp.keyframes.items():
+            self._robots[r].set_keyframe_state(_copy.deepcopy(state))
 
     def set_waiting(self, robots: Any) -> None:
         """The robots the watermark waits for (all by default): measurements are applied
@@ -652,6 +769,10 @@ class FleetEstimator:
             elif stamp >= self._next_solve:
                 self._next_solve = stamp + self.config.solve_period
                 self._solve(stamp)
+                period = self.config.checkpoint_period
+                if period > 0 and (self._next_checkpoint is None or stamp >= self._next_checkpoint):
+                    self._next_checkpoint = stamp + period
+                    self._take_checkpoint()
         if self._last_applied is not None:
             for state in self._robots.values():
                 state.prune(self._last_applied[0])

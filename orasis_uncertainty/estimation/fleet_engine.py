@@ -314,6 +314,9 @@ class FleetEngine:
         values["pending"] = str(counts["pending"])
         values["log_size"] = str(est.log_size)
         values["rebuilds"] = str(est.rebuilds)
+        values["checkpoints"] = str(len(est.checkpoint_stamps))
+        start = est.last_rebuild_from
+        values["last_rebuild_from"] = "log start" if start is None else f"{start:.3f}"
         values["late_arrivals"] = str(est.late_arrivals)
         values["stale"] = str(est.stale).lower()
         values["waiting_for"] = ",".join(str(r) for r in sorted(est.waiting))

@@ -205,6 +205,13 @@ PARAMETERS: tuple[tuple[str, Any, str], ...] = (
     ),
     ("rebuild_delay", 1.0, "a stale map is rebuilt this long [s] after the last late arrival"),
     (
+        "checkpoint_period",
+        60.0,
+        "stamp interval [s] between checkpoints of the map, from which a rebuild starts "
+        "(the newest before its late arrivals); 0: none, a rebuild replays the whole log",
+    ),
+    ("max_checkpoints", 3, "checkpoints kept (each a copy of the map)"),
+    (
         "join_wait",
         2.0,
         "own measurements are numbered from the first announcement heard this long [s] after "
@@ -650,6 +657,8 @@ class FleetNode(Node):
             keep_solved_map=True,
             range_bias_sigma=float(p("range_bias_sigma")) or None,
             odometry_gain_sigma=float(p("odometry_gain_sigma")) or None,
+            checkpoint_period=float(p("checkpoint_period")),
+            max_checkpoints=int(p("max_checkpoints")),
         )
         self.log_file = str(p("log_file"))
         settings = EngineSettings(
