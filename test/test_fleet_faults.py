@@ -240,6 +240,31 @@ def test_an_engine_joining_after_several_solve_periods_publishes_every_solve():
     _assert_same_solves(beacons, want)
 
 
+def test_an_engine_warns_once_as_the_log_fills_and_refuses_past_the_cap_as_log_full():
+    """max_log 100: one log line when 90 measurements are held, then the others' and the
+    node's own measurements past the cap are refused, reason log_full, the log at 100."""
+    from orasis_uncertainty.estimation.fleet_engine import EngineSettings, FleetEngine
+    from orasis_uncertainty.estimation.fleet_wire import encode_batch
+
+    emitted: list[tuple] = []
+    config = dataclasses.replace(_config(), max_log=100)
+    settings = EngineSettings(robot=1, config=config, reorder_delay=0.0, join_wait=1e9)
+    engine = FleetEngine(settings, lambda *out: emitted.append(out))
+    two = [m for m in _scene().measurements if m.robot == 2]
+    for i in range(0, 95, 5):
+        engine.batch(encode_batch(2, two[i : i + 5]))
+    warnings = [e for e in emitted if e[0] == "log" and "max_log" in e[1]]
+    assert len(warnings) == 1 and "90 of max_log = 100" in warnings[0][1]  # at batch 18
+    engine.batch(encode_batch(2, two[95:110]))
+    for m in [m for m in _scene().measurements if m.robot == 1][:3]:
+        engine.own(dataclasses.replace(m, seq=0))
+    engine.flush()
+    assert engine.est.log_size == 100
+    refused = [e[1] for e in emitted if e[0] == "refuse"]
+    assert refused and set(refused) == {"log_full"}
+    assert len([e for e in emitted if e[0] == "log" and "max_log" in e[1]]) == 1
+
+
 def test_a_silent_robot_left_out_then_back_ends_in_the_same_map():
     """Robot 2 drops out after a third of its stream: the watermark is set to wait for robots
     1 and 3 only, so their map goes on (solves made); robot 2 comes back with the rest of its

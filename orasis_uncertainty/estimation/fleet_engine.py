@@ -73,6 +73,9 @@ OUTPUT_PERIOD = 0.05
 #: the period [s] of the engine's housekeeping in the child (the node's timer's, otherwise)
 HOUSEKEEPING_PERIOD = 0.1
 
+#: the share of ``max_log`` at which the engine logs that the log is filling up (once)
+LOG_FILL_WARNING = 0.9
+
 Emit = Callable[..., None]
 
 
@@ -115,6 +118,7 @@ class FleetEngine:
         self._started = time.monotonic()
         self._joined = False
         self._heard_announcement = False
+        self._warned_log_fill = False
         self._announced_next = 0  # one past the highest id of this robot others announced
         self._last_heard = dict.fromkeys(s.config.robots, self._started)
         self._last_late = self._started
@@ -170,6 +174,9 @@ class FleetEngine:
             numbered = canonical(dataclasses.replace(m, seq=self.next_seq))
             try:
                 self.est.add(numbered, apply=False)
+            except FleetLogFull as exc:
+                self._refuse("log_full", str(exc))
+                continue
             except FleetInputError as exc:
                 self._refuse("bad_input", str(exc))
                 continue
@@ -177,6 +184,7 @@ class FleetEngine:
             if send:
                 self._emit("own", encode_record(numbered))
         self._last_heard[self.robot] = time.monotonic()
+        self._warn_log_fill()
         self._apply()
 
     def flush(self) -> None:
@@ -216,6 +224,7 @@ class FleetEngine:
                 self._refuse("bad_measurement", f"robot {sender}: {exc}")
         for r in heard:
             self._last_heard[r] = now
+        self._warn_log_fill()
         back = heard - est.waiting
         if back and self.settings.silent_after > 0:  # a silent robot is back: wait for it
             est.set_waiting(est.waiting | back)
@@ -225,6 +234,18 @@ class FleetEngine:
         if self.applied is not None and measurements:
             seq0 = int(measurements[0].seq)
             self.applied.append((int(sender), seq0, len(measurements), time.monotonic()))
+
+    def _warn_log_fill(self) -> None:
+        """Log once when the measurement log passes LOG_FILL_WARNING of ``max_log`` (at the
+        cap new measurements are refused, ``log_full``)."""
+        cap = self.est.config.max_log
+        if not self._warned_log_fill and self.est.log_size >= LOG_FILL_WARNING * cap:
+            self._warned_log_fill = True
+            self._emit(
+                "log",
+                f"the measurement log holds {self.est.log_size} of max_log = {cap} "
+                "measurements; at the cap new ones are refused (log_full)",
+            )
 
     def _apply(self) -> None:
         """Apply what the watermark allows (a stale map waits for its rebuild)."""
