@@ -126,11 +126,16 @@ def test_a_rebuild_gives_the_same_map_and_gains():
     est = _run(scene, scene.measurements_of(ROBOTS), SIGMA)
     names, mean, cov = est.landmark_map()
     gains = est.odometry_gains()
+    assert est.checkpoint_stamps  # the rebuild starts from a checkpoint; then a full replay
     est.rebuild()
     names2, mean2, cov2 = est.landmark_map()
     assert names2 == names and est.odometry_gains() == gains
     np.testing.assert_array_equal(mean2, mean)
     np.testing.assert_array_equal(cov2, cov)
+    est.rebuild(full=True)
+    assert est.last_rebuild_from is None
+    np.testing.assert_array_equal(est.landmark_map()[1], mean)
+    assert est.odometry_gains() == gains
 
 
 @pytest.mark.slow

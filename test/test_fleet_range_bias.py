@@ -69,6 +69,7 @@ def test_without_offsets_the_biases_stay_near_zero_and_a_rebuild_gives_the_same_
         assert abs(mean) < 3 * math.sqrt(var)
     names, mean, cov = est.landmark_map()
     biases = est.range_biases()
+    assert est.checkpoint_stamps  # the rebuild starts from a checkpoint; then a full replay
     est.rebuild()
     names2, mean2, cov2 = est.landmark_map()
     assert names2 == names
@@ -76,6 +77,10 @@ def test_without_offsets_the_biases_stay_near_zero_and_a_rebuild_gives_the_same_
     np.testing.assert_array_equal(cov2, cov)
     assert est.range_biases() == biases
     assert est.store.calibrations() == [range_bias_name(r) for r in ROBOTS]
+    est.rebuild(full=True)
+    assert est.last_rebuild_from is None
+    np.testing.assert_array_equal(est.landmark_map()[1], mean)
+    assert est.range_biases() == biases
 
 
 @pytest.mark.slow
