@@ -73,6 +73,7 @@ from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 
 from orasis_uncertainty.estimation.fleet import (
+    MAX_LOG,
     WORLD_FRAME,
     FleetConfig,
     FleetEstimator,
@@ -211,6 +212,12 @@ PARAMETERS: tuple[tuple[str, Any, str], ...] = (
         "(the newest before its late arrivals); 0: none, a rebuild replays the whole log",
     ),
     ("max_checkpoints", 3, "checkpoints kept (each a copy of the map)"),
+    (
+        "max_log",
+        MAX_LOG,
+        "most measurements of all robots in the measurement log (about 200 bytes each); at "
+        "it new ones are refused (log_full), with one log line at 90 %",
+    ),
     (
         "join_wait",
         2.0,
@@ -659,6 +666,7 @@ class FleetNode(Node):
             odometry_gain_sigma=float(p("odometry_gain_sigma")) or None,
             checkpoint_period=float(p("checkpoint_period")),
             max_checkpoints=int(p("max_checkpoints")),
+            max_log=int(p("max_log")),
         )
         self.log_file = str(p("log_file"))
         settings = EngineSettings(
