@@ -416,8 +416,6 @@ class FleetEstimator:
         #: the checkpoints of the map, oldest first (see FleetConfig.checkpoint_period); only
         #: those before every late arrival since are kept
         self._checkpoints: list[_Checkpoint] = []
-        #: the order key of the earliest late arrival since the last rebuild (None: none)
-        self._stale_from: tuple | None = None
         #: the maps of the periodic solves not taken yet (take_solved_maps), oldest first
         self._untaken_maps: list[tuple[float, list[str], np.ndarray, np.ndarray]] = []
         self._last_taken_stamp = -math.inf
@@ -540,8 +538,6 @@ class FleetEstimator:
         checkpoints at or after ``key`` are dropped (they lack it too)."""
         self.stale = True
         self.late_arrivals += 1
-        if self._stale_from is None or key < self._stale_from:
-            self._stale_from = key
         self._checkpoints = [c for c in self._checkpoints if c.key < key]
 
     def _advance_prefix(self, r: int, seq: int) -> None:
@@ -617,7 +613,6 @@ class FleetEstimator:
         heapq.heapify(pending)
         self._pending = pending
         self.stale = False
-        self._stale_from = None
         self.rebuilds += 1
         self._untaken_maps.clear()
         self._apply(self._watermark(), strict=True)
