@@ -173,7 +173,7 @@ def test_a_new_point_is_placed_at_the_current_bias() -> None:
     np.testing.assert_allclose(means["new"][:2, 2], expected, atol=1e-12)
 
 
-def test_bad_input_is_refused_with_the_store_unchanged(tmp_path) -> None:
+def test_bad_input_is_refused_with_the_store_unchanged() -> None:
     store = _store(_readings(0.1, seed=6))
     before = (store.frames(), store.calibration("camera"), store.mean_poses("world")["l0"])
 
@@ -195,11 +195,6 @@ def test_bad_input_is_refused_with_the_store_unchanged(tmp_path) -> None:
         store.add_relation("a", "b", _point(z, np.eye(2) * 1e-4), range_bias="camera")
     with pytest.raises(ValueError, match="marginalizing it is not supported"):
         store.marginalize("l0")
-    with pytest.raises(ValueError, match="calibration parameters"):
-        store.state()
-    with pytest.raises(ValueError, match="calibration parameters"):
-        store.save(str(tmp_path / "map.db"))
-    assert not (tmp_path / "map.db").exists()
     for bad in (
         {"name": "camera", "sigma": 0.1},
         {"name": "c2", "sigma": 0.0},

@@ -1,13 +1,28 @@
 """Saving and loading a :class:`~orasis_uncertainty.mapping.store.TransformStore` to SQLite.
 
-Two formats share ``SCHEMA_VERSION`` = 2 (``meta.format`` tells them apart; dense files of
-version 1 have the same tables and still load). A ``SparseTransformStore``'s file
-(:data:`SPARSE_FORMAT`) has the ``meta``, ``frames`` and ``factors`` tables below, plus
-``sparse_components(cid, anchor, dirty, converged, nodes, factors, factorized_frames,
-factorized_factors, low_capacity, priors)`` and ``sparse_arrays(cid, name, value)`` (the
-arrays of ``store_state.SparseComponentState``, one row each: nothing dense over the map; a
-load forms the factorizations again, ``mapping.sparse_snapshot``). :func:`load_store` builds
-whichever store a file holds. A dense store's file, tables:
+Two formats (``meta.format`` tells them apart), each with its schema version
+(``meta.schema_version``): a dense store's file is of ``SCHEMA_VERSION`` = 2 (files of
+version 1 have the same tables and still load), a ``SparseTransformStore``'s
+(:data:`SPARSE_FORMAT`) of ``SPARSE_SCHEMA_VERSION`` = 3. A sparse file has the ``meta``,
+``frames`` and ``factors`` tables below, plus ``sparse_components(cid, anchor, dirty,
+converged, nodes, factors, factorized_frames, factorized_factors, low_capacity, priors)`` and
+``sparse_arrays(cid, name, value)`` (the arrays of ``store_state.SparseComponentState``, one
+row each, the values of the calibrations a factorization solved as ``factorization_params``:
+nothing dense over the map; a load forms the factorizations again, ``mapping.sparse_snapshot``)
+and, from version 3 on, the calibration parameters (``store_state.CalibrationState``):
+
+- ``calibrations(pid, name, value, prior_mean, prior_sigma, cid)``: each parameter by id
+  (0, 1, ... in the order added), its current value and prior (REAL: exact doubles), the
+  component that reads it (NULL: none);
+- ``factor_calibrations(fid, range_bias, yaw_gain, speed_gain)``: the calibration ids a
+  calibrated relation reads (a row per calibrated relation; NULL where it reads none);
+- ``sparse_component_calibrations(cid, calibrations, factorized_calibrations)``: per component
+  that reads calibrations, their ids (JSON lists) in the order it first read them, and those
+  its kept factorization solved.
+
+A sparse file of version 2 (no calibration tables) loads as a store without calibrations; a
+file of a version this code does not know is refused naming its version and the ones read.
+:func:`load_store` builds whichever store a file holds. A dense store's file, tables:
 
 - ``meta(key, value)``: ``format`` = "orasis_uncertainty.TransformStore", ``schema_version``,
   the store's settings and counters (floats as ``float.hex`` text: exact);
@@ -56,6 +71,7 @@ from typing import Any
 import numpy as np
 
 from orasis_uncertainty.mapping.store_state import (
+    CalibrationState,
     ComponentState,
     FactorState,
     FrameState,
@@ -71,6 +87,7 @@ from orasis_uncertainty.mapping.store_state import (
 __all__ = [
     "SCHEMA_VERSION",
     "SPARSE_FORMAT",
+    "SPARSE_SCHEMA_VERSION",
     "load_store",
     "read_state",
     "register_store_class",
@@ -81,12 +98,17 @@ __all__ = [
     "write_state",
 ]
 
+#: the schema version of a dense store's file
 SCHEMA_VERSION = 2
 _FORMAT = "orasis_uncertainty.TransformStore"
 #: format of a ``SparseTransformStore``'s file (schema 2 on)
 SPARSE_FORMAT = "orasis_uncertainty.SparseTransformStore"
-#: schema versions each format is read in (a dense file of version 1 has the same tables)
-_READABLE = {_FORMAT: (1, 2), SPARSE_FORMAT: (2,)}
+#: the schema version of a sparse store's file (3: the calibration tables)
+SPARSE_SCHEMA_VERSION = 3
+#: schema versions each format is read in (a dense file of version 1 has the same tables; a
+#: sparse file of version 2 has no calibration tables)
+_READABLE = {_FORMAT: (1, 2), SPARSE_FORMAT: (2, 3)}
+_WRITTEN = {_FORMAT: SCHEMA_VERSION, SPARSE_FORMAT: SPARSE_SCHEMA_VERSION}
 
 _SCHEMA = """
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -121,6 +143,13 @@ CREATE TABLE sparse_components (cid INTEGER PRIMARY KEY, anchor INTEGER NOT NULL
                                 low_capacity INTEGER, priors INTEGER NOT NULL);
 CREATE TABLE sparse_arrays (cid INTEGER NOT NULL, name TEXT NOT NULL, value BLOB NOT NULL,
                             PRIMARY KEY (cid, name));
+CREATE TABLE calibrations (pid INTEGER PRIMARY KEY, name TEXT NOT NULL, value REAL NOT NULL,
+                           prior_mean REAL NOT NULL, prior_sigma REAL NOT NULL, cid INTEGER);
+CREATE TABLE factor_calibrations (fid INTEGER PRIMARY KEY, range_bias INTEGER,
+                                  yaw_gain INTEGER, speed_gain INTEGER);
+CREATE TABLE sparse_component_calibrations (cid INTEGER PRIMARY KEY,
+                                            calibrations TEXT NOT NULL,
+                                            factorized_calibrations TEXT NOT NULL);
 """
 )
 
@@ -207,12 +236,15 @@ def store_state(store: Any) -> dict:
     """The complete state of a store (``store.state()``) as plain Python / numpy values: what
     ``save`` writes; two stores with equal states answer every query identically."""
     state = store.state()
-    return {
+    out = {
         "meta": _state_meta(state),
         "frames": [(f.name, f.node, f.component, f.slot) for f in state.frames],
         "components": [_component_row(c) for c in state.components],
-        "factors": [_factor_row(f) for f in state.factors],
+        "factors": [(*_factor_row(f), f.bias, f.gains) for f in state.factors],
     }
+    if isinstance(state, SparseStoreState):
+        out["calibrations"] = [_plain(c) for c in state.calibrations]
+    return out
 
 
 def _plain(value: Any) -> Any:
@@ -337,7 +369,7 @@ def write_state(state: StoreState | SparseStoreState, path: str | os.PathLike) -
 
 def _write_common(con: sqlite3.Connection, state: StoreState | SparseStoreState, fmt: str) -> None:
     """The meta, frames and factors tables (the same in both formats)."""
-    meta = {"format": fmt, "schema_version": SCHEMA_VERSION, **_state_meta(state)}
+    meta = {"format": fmt, "schema_version": _WRITTEN[fmt], **_state_meta(state)}
     con.executemany("INSERT INTO meta VALUES (?, ?)", [(k, _meta_text(v)) for k, v in meta.items()])
     con.executemany(
         "INSERT INTO frames VALUES (?, ?, ?, ?, ?)",
@@ -369,10 +401,32 @@ def _write_sparse(con: sqlite3.Connection, state: SparseStoreState) -> None:
             arrays.append(("factorization_T", fz.T))
         if low is not None:
             arrays += [(f"low_{k}", getattr(low, k)) for k in _LOW_ARRAYS]
+        if fz is not None and fz.params is not None:
+            arrays.append(("factorization_params", fz.params))
         for i, p in enumerate(c.priors):
             arrays += [(f"prior{i}_{k}", getattr(p, k)) for k in _PRIOR_ARRAYS]
         for name, a in arrays:
             con.execute("INSERT INTO sparse_arrays VALUES (?, ?, ?)", (cid, name, _encode(a)))
+        if c.calibrations or c.factorized_calibrations:
+            con.execute(
+                "INSERT INTO sparse_component_calibrations VALUES (?, ?, ?)",
+                (cid, json.dumps(c.calibrations), json.dumps(c.factorized_calibrations)),
+            )
+    con.executemany(
+        "INSERT INTO calibrations VALUES (?, ?, ?, ?, ?, ?)",
+        [
+            (pid, c.name, c.value, c.prior_mean, c.prior_sigma, c.component)
+            for pid, c in enumerate(state.calibrations)
+        ],
+    )
+    con.executemany(
+        "INSERT INTO factor_calibrations VALUES (?, ?, ?, ?)",
+        [
+            (f.fid, f.bias, *(f.gains if f.gains is not None else (None, None)))
+            for f in state.factors
+            if f.bias is not None or f.gains is not None
+        ],
+    )
 
 
 def _write_dense(con: sqlite3.Connection, state: StoreState) -> None:
@@ -524,6 +578,9 @@ def _read_state(con: sqlite3.Connection) -> StoreState | SparseStoreState:
     )
     frames, factors = _read_frames(con), _read_factors(con)
     if fmt == SPARSE_FORMAT:
+        calibrated = version >= 3
+        if calibrated:
+            factors = _read_factor_calibrations(con, factors)
         return SparseStoreState(
             settings=settings,
             relinearize_every=meta["relinearize_every"],
@@ -532,8 +589,9 @@ def _read_state(con: sqlite3.Connection) -> StoreState | SparseStoreState:
             next_node=meta["next_node"],
             next_factor=meta["next_factor"],
             frames=frames,
-            components=_read_sparse_components(con),
+            components=_read_sparse_components(con, calibrated),
             factors=factors,
+            calibrations=_read_calibrations(con) if calibrated else [],
         )
     components: list[ComponentState] = []
     index: dict[Any, int] = {}
@@ -600,9 +658,61 @@ def _read_factors(con: sqlite3.Connection) -> list[FactorState]:
     ]
 
 
-def _read_sparse_components(con: sqlite3.Connection) -> list[SparseComponentState]:
-    """The components of a sparse file (cid 0, 1, ... in order: the frames refer to them)."""
+def _read_calibrations(con: sqlite3.Connection) -> list[CalibrationState]:
+    """The calibrations table (pid 0, 1, ... in order: the factors and components refer to
+    them; the values are checked by ``from_state``)."""
+    out: list[CalibrationState] = []
+    rows = con.execute(
+        "SELECT pid, name, value, prior_mean, prior_sigma, cid FROM calibrations ORDER BY pid"
+    ).fetchall()
+    for pid, name, value, mean, sigma, cid in rows:
+        if pid != len(out):
+            raise _Invalid(f"calibration {pid!r}: calibrations are not numbered 0, 1, ...")
+        out.append(CalibrationState(name, value, mean, sigma, cid))
+    return out
+
+
+def _read_factor_calibrations(
+    con: sqlite3.Connection, factors: list[FactorState]
+) -> list[FactorState]:
+    """``factors`` with the calibration ids the factor_calibrations table gives them."""
+    bound: dict[Any, tuple[Any, Any]] = {}
+    for fid, bias, yaw, speed in con.execute(
+        "SELECT fid, range_bias, yaw_gain, speed_gain FROM factor_calibrations"
+    ):
+        if yaw is None and speed is None:
+            gains = None
+        elif yaw is None or speed is None:
+            raise _Invalid(f"factor {fid!r}: odometry gains ({yaw!r}, {speed!r}): one missing")
+        else:
+            gains = (yaw, speed)
+        if bias is None and gains is None:
+            raise _Invalid(f"factor {fid!r}: a calibration row that names no calibration")
+        bound[fid] = (bias, gains)
+    known = {f.fid for f in factors}
+    if not set(bound) <= known:
+        raise _Invalid(f"calibrations of unknown factors {sorted(set(bound) - known, key=repr)!r}")
+    return [
+        dataclasses.replace(f, bias=bound[f.fid][0], gains=bound[f.fid][1]) if f.fid in bound else f
+        for f in factors
+    ]
+
+
+def _read_sparse_components(
+    con: sqlite3.Connection, calibrated: bool = True
+) -> list[SparseComponentState]:
+    """The components of a sparse file (cid 0, 1, ... in order: the frames refer to them);
+    ``calibrated``: the file has the calibration tables (version 3 on)."""
     out: list[SparseComponentState] = []
+    calibrations: dict[Any, tuple[Any, Any]] = {}
+    if calibrated:
+        calibrations = {
+            cid: (ids, solved)
+            for cid, ids, solved in con.execute(
+                "SELECT cid, calibrations, factorized_calibrations "
+                "FROM sparse_component_calibrations"
+            )
+        }
     rows = con.execute(
         "SELECT cid, anchor, dirty, converged, nodes, factors, factorized_frames, "
         "factorized_factors, low_capacity, priors FROM sparse_components ORDER BY cid"
@@ -626,7 +736,10 @@ def _read_sparse_components(con: sqlite3.Connection) -> list[SparseComponentStat
 
         fz = None
         if ff is not None or fk is not None:
-            fz = SparseFactorizationState(ff, fk, array("factorization_T"))
+            fz = SparseFactorizationState(
+                ff, fk, array("factorization_T"), arrays.get("factorization_params")
+            )
+        ids, solved = calibrations.pop(cid, ("[]", "[]"))
         low = None
         if cap is not None:
             low = LowRankState(cap, *(array(f"low_{k}") for k in _LOW_ARRAYS))
@@ -647,7 +760,11 @@ def _read_sparse_components(con: sqlite3.Connection) -> list[SparseComponentStat
                 priors=priors,
                 factorization=fz,
                 low_rank=low,
+                calibrations=_int_list(ids, f"{what} calibrations"),
+                factorized_calibrations=_int_list(solved, f"{what} factorized calibrations"),
                 **comp_arrays,
             )
         )
+    if calibrations:
+        raise _Invalid(f"calibrations of unknown components {sorted(calibrations, key=repr)!r}")
     return out

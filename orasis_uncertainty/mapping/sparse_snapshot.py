@@ -5,18 +5,20 @@ component passes before a store is built from it.
 What is kept is the component's representation, not a derived covariance: the linearization
 points, the tree of frames added since the last factorization, the marginalizations' priors,
 the low-rank part of the loop closures folded in since, and where the kept factorization was
-formed (its means, frames and factor count). Restoring forms that factorization again from the
+formed (its means, frames and factor count, and the values of the calibration parameters it
+solved with them). Restoring forms that factorization again from the
 same factors at the same means: assembly, AMD ordering and LDL^T are deterministic, so the
 restored component answers and goes on bit for bit as the saved one. Nothing dense over the
 map is formed (the low-rank rows are m <= ``relinearize_every`` D columns over it, as in
 memory).
 
-Checks (ValueError naming the part): array dtypes, shapes and finiteness, rigid poses, slots
-and node ids consistent, the tree's edge noise symmetric positive semi-definite, the
-information matrix positive definite (every pivot of its LDL^T), ``C`` symmetric positive
-definite with ``Cinv`` its inverse, and the low-rank rows consistent with the loop closures
-they record (``V Z + I = C``, to 1e-6 of its scale; the factorized frames' rows of Z are
-formed from the factorization, not read): the posterior covariance
+Checks (ValueError naming the part): the calibration ids (known, not repeated, those the
+component's relations read, the factorization's the first of them), array dtypes, shapes and
+finiteness, rigid poses, slots and node ids consistent, the tree's edge noise symmetric
+positive semi-definite, the information matrix positive definite (every pivot of its LDL^T),
+``C`` symmetric positive definite with ``Cinv`` its inverse, and the low-rank rows consistent
+with the loop closures they record (``V Z + I = C``, to 1e-6 of its scale; the factorized
+frames' rows of Z are formed from the factorization, not read): the posterior covariance
 ``S0 - Z C^-1 Z^T = (S0^-1 + V^T V)^-1`` is then positive definite.
 """
 
@@ -64,8 +66,15 @@ def component_state(comp: Any, copy: bool = True) -> SparseComponentState:
     fz = None
     if graph is not None:
         assert graph.T_linearized is not None  # a kept graph was factorized
+        params = None
+        if comp.graph_params:
+            assert graph.params_linearized is not None  # formed with its parameters
+            params = np.array(graph.params_linearized)
         fz = SparseFactorizationState(
-            frames=first, factors=int(comp.factorized_count), T=_own(graph.T_linearized, copy)
+            frames=first,
+            factors=int(comp.factorized_count),
+            T=_own(graph.T_linearized, copy),
+            params=params,
         )
     return SparseComponentState(
         anchor=int(comp.anchor),
@@ -91,6 +100,8 @@ def component_state(comp: Any, copy: bool = True) -> SparseComponentState:
         ],
         factorization=fz,
         low_rank=None if comp.low is None else _low_state(comp.low, D, copy),
+        calibrations=list(comp.bias_params),
+        factorized_calibrations=list(comp.graph_params) if graph is not None else [],
     )
 
 
@@ -136,12 +147,20 @@ def _check_pd(A: np.ndarray, what: str) -> None:
 
 
 def restore_component(
-    comp: Any, cs: SparseComponentState, factors: dict[int, Any], capacity: int, what: str
+    comp: Any,
+    cs: SparseComponentState,
+    factors: dict[int, Any],
+    capacity: int,
+    what: str,
+    calibration_priors: list[tuple[float, float]] | None = None,
 ) -> None:
     """Fill the empty ``SparseComponent`` ``comp`` (its group set) from ``cs``, checking it
     (see the module docstring); ``factors``: the store's restored factors by id (each
-    already checked), ``capacity`` the low-rank rows the store's settings give. The
-    component is linked to frames by the caller."""
+    already checked, their calibration ids among the store's), ``capacity`` the low-rank
+    rows the store's settings give, ``calibration_priors`` the store's calibrations' priors
+    (mean, sigma) by id. The component is linked to frames (and calibrations) by the
+    caller."""
+    priors_of = list(calibration_priors or [])
     g = comp.g
     D, m = g.dof, g.n
     nodes = list(cs.nodes)
@@ -169,6 +188,7 @@ def restore_component(
     _check_psd(Nes, f"{what} tree noise")
     slot = {nd: s for s, nd in enumerate(nodes)}
     fids = _checked_factors(cs.factors, factors, slot, point, what)
+    pids, graph_pids = _checked_calibrations(cs, fids, factors, len(priors_of), what)
     priors = [_restore_prior(p, slot, point, m, f"{what} prior {i}") for i, p in
               enumerate(cs.priors)]  # fmt: skip
 
@@ -182,11 +202,13 @@ def restore_component(
     comp.dirty = bool(cs.dirty)
     comp.converged = bool(cs.converged)
     comp.priors = priors
+    comp.bias_params = pids
+    comp.graph_params = graph_pids
     comp.graph = None
     comp.factorized_count = 0
     comp._no_tree()
     if fz is not None:
-        _restore_graph(comp, fz, factors, first, what)
+        _restore_graph(comp, fz, factors, first, what, [priors_of[p] for p in graph_pids])
     _restore_tree(comp, first, parents, Gs, Nes)
     if cs.low_rank is not None:
         comp.low = _restore_low(comp, cs.low_rank, capacity, what)
@@ -206,6 +228,43 @@ def _checked_factors(
     if len(set(fids)) != len(fids):
         raise ValueError(f"{what}: factors repeated")
     return fids
+
+
+def _bound(f: Any) -> list[int]:
+    """The calibration ids a restored factor reads."""
+    return [f.bias] if f.bias is not None else list(f.gains or ())
+
+
+def _checked_calibrations(
+    cs: SparseComponentState, fids: list[int], factors: dict[int, Any], count: int, what: str
+) -> tuple[list[int], list[int]]:
+    """The component's calibration ids and those of its factorization: known (``count``
+    calibrations in the store), not repeated, every one its factors read among them, the
+    factorization's the first of them and covering the factors it solved."""
+    lists = []
+    for name, ids in (("calibrations", cs.calibrations), ("factorized calibrations",
+                      cs.factorized_calibrations)):  # fmt: skip
+        ids = list(ids)
+        if not all(type(p) is int and 0 <= p < count for p in ids):
+            raise ValueError(f"{what}: {name} {ids!r}: unknown calibration id")
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"{what}: {name} repeated")
+        lists.append(ids)
+    pids, graph_pids = lists
+    read = {p for fid in fids for p in _bound(factors[fid])}
+    if set(pids) != read:
+        raise ValueError(f"{what}: calibrations {pids!r}, its relations read {sorted(read)!r}")
+    fz = cs.factorization
+    if graph_pids and (fz is None or pids[: len(graph_pids)] != graph_pids):
+        raise ValueError(f"{what}: factorized calibrations {graph_pids!r} do not fit")
+    if fz is not None and type(fz.factors) is int and 0 <= fz.factors <= len(fids):
+        solved = {p for fid in fids[: fz.factors] for p in _bound(factors[fid])}
+        if not solved <= set(graph_pids):
+            raise ValueError(
+                f"{what}: its factorization solved relations reading calibrations "
+                f"{sorted(solved - set(graph_pids))!r} it does not hold"
+            )
+    return pids, graph_pids
 
 
 def _restore_tree(
@@ -251,10 +310,16 @@ def _restore_prior(
 
 
 def _restore_graph(
-    comp: Any, fz: SparseFactorizationState, factors: dict[int, Any], first: int, what: str
+    comp: Any,
+    fz: SparseFactorizationState,
+    factors: dict[int, Any],
+    first: int,
+    what: str,
+    param_prior: list[tuple[float, float]],
 ) -> None:
-    """The kept factorization, formed again where it was (ValueError if H is not positive
-    definite there)."""
+    """The kept factorization, formed again where it was, with the calibrations
+    ``comp.graph_params`` (their priors ``param_prior``) at ``fz.params`` (ValueError if H is
+    not positive definite there)."""
     m = comp.g.n
     count = fz.factors
     if type(count) is not int or not 0 <= count <= len(comp.factors):
@@ -268,10 +333,27 @@ def _restore_graph(
     for i, p in enumerate(comp.priors):
         if any(comp.slot[int(nd)] >= first for nd in p.nodes):
             raise ValueError(f"{what} prior {i}: not on factorized frames")
+    k = len(comp.graph_params)
+    extra: dict[str, Any] = {}
+    if fz.params is not None and not k:
+        raise ValueError(f"{what}: calibration values of a factorization that solved none")
+    if k:
+        params = check_array(fz.params, f"{what} factorization calibration values", (k,))
+        extra = {
+            "params": params.copy(),
+            "param_prior": np.array(param_prior, dtype=np.float64).reshape(k, 2),
+            "bias_blocks": [
+                *comp._bias_blocks([f for f in kept if f.bias is not None]),
+                *comp._gain_blocks([f for f in kept if f.gains is not None]),
+            ],
+        }
+    plain = [f for f in kept if f.bias is None and f.gains is None]
     graph = SparseGraph(
-        Tf, comp.point[:first], comp._blocks(kept), anchor=comp.anchor,
-        priors=[p.remap(comp.slot) for p in comp.priors],
+        Tf, comp.point[:first], comp._blocks(plain), anchor=comp.anchor,
+        priors=[p.remap(comp.slot) for p in comp.priors], **extra,
     )  # fmt: skip
+    if any(f.gains is not None for f in kept):
+        graph.CHORD_BELOW = 0.0  # as the solve that formed it
     try:
         graph.factorize()
         if graph.size:

@@ -134,6 +134,8 @@ class SparseGraph:
         #: the means at which the kept factorization was formed (None: none yet); after
         #: :meth:`solve`, the point before the last step (a map file rebuilds the factor there)
         self.T_linearized: np.ndarray | None = None
+        #: the parameters' values where the kept factorization was formed (as ``T_linearized``)
+        self.params_linearized: np.ndarray | None = None
 
     @classmethod
     def from_factors(
@@ -606,6 +608,7 @@ class SparseGraph:
                 fac = self._factorize(H)
                 self._factor = fac
                 self.T_linearized = self.T.copy()
+                self.params_linearized = self.params.copy()
                 chord = False
                 formed += 1
             if self.size == 0:
@@ -674,6 +677,7 @@ class SparseGraph:
         H, _grad, _cost = self.linear_system()
         self._factor = self._factorize(H)
         self.T_linearized = self.T.copy()
+        self.params_linearized = self.params.copy()
 
     def gauss_newton_step(self) -> np.ndarray:
         """Factorize ``H`` at the current means and return the Gauss-Newton step
@@ -684,6 +688,7 @@ class SparseGraph:
         H, grad, _cost = self.linear_system()
         self._factor = self._factorize(H)
         self.T_linearized = self.T.copy()
+        self.params_linearized = self.params.copy()
         if self.size == 0:
             return np.zeros(0)
         self._factors()  # positive definite, else ValueError

@@ -38,7 +38,7 @@ order in the later change of linearization point).
 Map files: ``save`` / ``load`` (``mapping.persistence``, its sparse format) and ``state`` /
 ``from_state`` (``store_state.SparseStoreState``, ``mapping.sparse_snapshot``) keep the
 representation (linearization points, tree, priors, low-rank part, where the factorization
-was formed), never a covariance: a loaded store forms its factorizations again and answers
+was formed, the calibration parameters), never a covariance: a loaded store forms its factorizations again and answers
 and goes on bit for bit as the saved one.
 
 Calibration parameters (batch mode): ``add_calibration(name, sigma, mean)`` makes a scalar
@@ -55,10 +55,12 @@ calibration serves one connected group of frames. An SE(2) odometry step added w
 ``odometry_gains=(yaw_name, speed_name)`` (a full relation from a known frame to a new one)
 is an increment ``Z = (t, theta)`` executed with a yaw-rate gain g and a speed gain k: it
 predicts ``((1 + k) R(g theta / 2) t, (1 + g) theta)`` (``factors.odometry_gain_terms``);
-the new frame is placed at the current gains, their variances added to its tree noise. Not
-supported with calibrations (a ValueError, the store unchanged): incremental mode,
-marginalizing a frame that a calibrated relation touches, map files and ``state()``
-(schema 2 has no place for them).
+the new frame is placed at the current gains, their variances added to its tree noise. Map
+files (sparse schema 3) and ``state()`` keep the calibrations (values, priors, the component
+that reads each, the ids each calibrated relation reads, the values a kept factorization
+was formed at): a loaded store answers ``calibration(name)`` and goes on bit for bit as the
+saved one. Not supported with calibrations (a ValueError, the store unchanged): incremental
+mode, marginalizing a frame that a calibrated relation touches.
 
 Not supported on this back end (a ValueError naming the operation, the store unchanged):
 the sliding window.
@@ -100,6 +102,7 @@ from orasis_uncertainty.mapping.store_conversions import (
     ut_internal,
 )
 from orasis_uncertainty.mapping.store_state import (
+    CalibrationState,
     FactorState,
     FrameState,
     SparseStoreState,
@@ -1365,13 +1368,9 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         factorization was formed and the low-rank part): :meth:`from_state` of it gives a
         store that answers every query, and goes on, bit for bit as this one. ``copy=False``:
         views of the arrays the store holds whole (for writing out; valid until the store
-        next changes). Cost O(frames + factors + low-rank rows), no covariance. ValueError
-        for a store with calibration parameters (the state has no place for them)."""
-        if self._calib_ids:
-            raise ValueError(
-                "state: a store with calibration parameters (add_calibration) cannot be "
-                "saved: map files (schema 2) and SparseStoreState do not hold them"
-            )
+        next changes). Cost O(frames + factors + low-rank rows + calibrations), no
+        covariance. Calibration parameters are kept with their values, priors and the
+        component that reads them, each calibrated relation with the ids it reads."""
         comps = self._components()
         cid = {id(c): i for i, c in enumerate(comps)}
         own = (lambda a: a.copy()) if copy else (lambda a: a)
@@ -1391,9 +1390,27 @@ class SparseTransformStore(IncrementalStore, TransformStore):
             components=[component_state(c, copy) for c in comps],
             factors=[
                 FactorState(
-                    f.fid, f.parent, f.child, f.kind, own(f.Z), own(f.info), f.source, f.stamp
+                    f.fid,
+                    f.parent,
+                    f.child,
+                    f.kind,
+                    own(f.Z),
+                    own(f.info),
+                    f.source,
+                    f.stamp,
+                    f.bias,
+                    f.gains,
                 )
                 for f in self._factors.values()
+            ],
+            calibrations=[
+                CalibrationState(
+                    name,
+                    self._calib_values[pid],
+                    *self._calib_prior[pid],
+                    None if (o := self._calib_owner[pid]) is None else cid[id(o)],
+                )
+                for name, pid in self._calib_ids.items()
             ],
         )
 
@@ -1402,8 +1419,10 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         """The store whose :meth:`state` is ``state`` (arrays copied in): its factorizations
         formed again where they were. ValueError naming the first defect when ``state`` is
         not one a sparse store can have (a dense ``StoreState`` included): settings, ids,
-        frame names, shapes, finite values, rigid poses, factors on their frames, the checks
-        of ``sparse_snapshot`` (positive definite information, consistent low-rank part)."""
+        frame names, shapes, finite values, rigid poses, factors on their frames, the
+        calibrations (names, finite values, positive prior sigmas, ids the relations and
+        components name, the component that reads each), the checks of ``sparse_snapshot``
+        (positive definite information, consistent low-rank part)."""
         if not isinstance(state, SparseStoreState):
             raise ValueError(
                 "state: not a SparseTransformStore state (a TransformStore's state is read by "
@@ -1424,8 +1443,56 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         store._restore_sparse(state)
         return store
 
+    def _restore_calibrations(self, calibrations: list[CalibrationState]) -> None:
+        """The calibration parameters of :meth:`from_state` (checked; owners set later)."""
+        for pid, c in enumerate(calibrations):
+            what = f"calibration {pid}"
+            if not isinstance(c, CalibrationState):
+                raise ValueError(f"{what}: not a CalibrationState")
+            if not isinstance(c.name, str) or not c.name:
+                raise ValueError(f"{what}: name {c.name!r}")
+            if c.name in self._calib_ids:
+                raise ValueError(f"{what}: name {c.name!r} repeated")
+            for key in ("value", "prior_mean", "prior_sigma"):
+                v = getattr(c, key)
+                if type(v) is not float or not math.isfinite(v):
+                    raise ValueError(f"{what} ({c.name!r}): {key} {v!r} is not a finite number")
+            if not c.prior_sigma > 0:
+                raise ValueError(f"{what} ({c.name!r}): prior_sigma {c.prior_sigma!r} is not > 0")
+            self._calib_ids[c.name] = pid
+            self._calib_values.append(c.value)
+            self._calib_prior.append((c.prior_mean, c.prior_sigma))
+            self._calib_owner.append(None)
+
+    def _restore_binding(self, f: FactorState) -> None:
+        """A restored factor's calibration ids (checked against the calibrations)."""
+        what = f"factor {f.fid}"
+        count = len(self._calib_values)
+        factor = self._factors[f.fid]
+        if f.bias is not None:
+            if type(f.bias) is not int or not 0 <= f.bias < count:
+                raise ValueError(f"{what}: range bias {f.bias!r}: unknown calibration id")
+            if f.kind != "point" or f.gains is not None:
+                raise ValueError(f"{what}: a range bias on a relation that is not a reading")
+            factor.bias = f.bias
+        if f.gains is not None:
+            gains = f.gains
+            if not (
+                isinstance(gains, tuple)
+                and len(gains) == 2
+                and all(type(p) is int and 0 <= p < count for p in gains)
+            ):
+                raise ValueError(f"{what}: odometry gains {gains!r}: unknown calibration ids")
+            if gains[0] == gains[1]:
+                raise ValueError(f"{what}: odometry gains {gains!r}: the same calibration twice")
+            if f.kind != "full" or self._dim != 2:
+                raise ValueError(f"{what}: odometry gains on a relation that is not an SE(2) step")
+            factor.gains = (gains[0], gains[1])
+
     def _restore_sparse(self, state: SparseStoreState) -> None:
-        """The factors, components and frames of :meth:`from_state` (checked)."""
+        """The calibrations, factors, components and frames of :meth:`from_state`
+        (checked)."""
+        self._restore_calibrations(list(state.calibrations))
         for f in state.factors:
             if type(f.fid) is not int or not 0 <= f.fid < state.next_factor:
                 raise ValueError(f"factor id {f.fid!r}")
@@ -1433,6 +1500,7 @@ class SparseTransformStore(IncrementalStore, TransformStore):
                 raise ValueError(f"factor {f.fid}: repeated")
             self._restore_factor(f)
             check_poses(self._factors[f.fid].Z[None], f"factor {f.fid} measurement")
+            self._restore_binding(f)
         g = self._g
         comps: list[SparseComponent] = []
         rows = self.relinearize_every * (g.dof if g is not None else 0)
@@ -1440,7 +1508,7 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         for i, c in enumerate(state.components):
             assert g is not None  # from_state refuses components without a dimension
             comp = SparseComponent(g)
-            restore_component(comp, c, self._factors, rows, f"component {i}")
+            restore_component(comp, c, self._factors, rows, f"component {i}", self._calib_prior)
             for fid in comp.factors:
                 if owner.setdefault(fid, i) != i:
                     raise ValueError(f"factor {fid}: in two components")
@@ -1451,6 +1519,17 @@ class SparseTransformStore(IncrementalStore, TransformStore):
         self._restore_frames(state.frames, cast(Any, comps))
         if set(self._factors) != set(owner):
             raise ValueError("factors that no component holds")
+        for pid, c in enumerate(state.calibrations):
+            k = c.component
+            holder = next((i for i, comp in enumerate(comps) if pid in comp.bias_params), None)
+            if k is not None and (type(k) is not int or not 0 <= k < len(comps)):
+                raise ValueError(f"calibration {pid} ({c.name!r}): component {k!r}")
+            if k != holder:
+                raise ValueError(
+                    f"calibration {pid} ({c.name!r}): component {k!r}, but "
+                    + ("no component reads it" if holder is None else f"component {holder} does")
+                )
+            self._calib_owner[pid] = None if k is None else comps[k]
 
     def save(self, path: str) -> None:
         """Write the store to an SQLite map file (atomic, ``mapping.persistence``, from

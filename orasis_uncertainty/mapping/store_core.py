@@ -524,6 +524,8 @@ class StoreCore:
             P = c.P[: n * c.g.dof, : n * c.g.dof]
             check_component_covariance(P, c.point[:n], c.anchor, hidden, c.g.dim, f"component {i}")
         for f in state.factors:
+            if f.bias is not None or f.gains is not None:
+                raise ValueError(f"factor {f.fid}: a calibration binding (a sparse store's only)")
             store._restore_factor(f)
         # hidden keyframes of an open sliding window, oldest first (insertion order kept)
         store._keyframes = [n for n in store._names if n.startswith(KEYFRAME_PREFIX)]

@@ -15,12 +15,13 @@ The checks raise ValueError naming the defect (``what`` names the part checked).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 __all__ = [
+    "CalibrationState",
     "ComponentState",
     "FactorState",
     "FrameState",
@@ -95,7 +96,10 @@ class ComponentState:
 class FactorState:
     """A relation kept for batch solves: measurement ``Z`` (homogeneous) between nodes
     ``parent`` and ``child``, ``kind`` ("full", "partial", "point") and the information of its
-    residual (D x D, or d x d for "point")."""
+    residual (D x D, or d x d for "point"). A sparse store's calibrated relations name the
+    calibration ids they read (indices into ``SparseStoreState.calibrations``): ``bias`` the
+    range bias of a position-only reading, ``gains`` the (yaw-rate, speed) gains of an SE(2)
+    odometry step; None for every other relation (and always in a dense store's state)."""
 
     fid: int
     parent: int
@@ -105,6 +109,8 @@ class FactorState:
     info: np.ndarray
     source: str | None
     stamp: float | None
+    bias: int | None = None
+    gains: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -143,11 +149,14 @@ class SparseFactorizationState:
     it covers the first ``frames`` slots and the first ``factors`` factor ids of the
     component, with the component's priors, and was formed at the means ``T`` (frames,
     d+1, d+1). A loaded store forms it again there (the same numbers: the assembly and the
-    LDL^T are deterministic)."""
+    LDL^T are deterministic). ``params``: the values (P,) of the calibrations it solved
+    (``SparseComponentState.factorized_calibrations``, in that order) where it was formed;
+    None when it solved none."""
 
     frames: int
     factors: int
     T: np.ndarray
+    params: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -184,8 +193,11 @@ class SparseComponentState:
     flags), the frames added since the factorization (slots ``factorization.frames`` to
     n - 1, a tree: ``tree_parents`` (k,) int64 slots, edge Jacobians ``tree_jacobians`` (k, D, D)
     and noises ``tree_noise`` (k, D, D)), the marginalizations' ``priors``, the kept
-    ``factorization`` (None: never solved) and the incremental ``low_rank`` part (None:
-    nothing folded since)."""
+    ``factorization`` (None: never solved), the incremental ``low_rank`` part (None:
+    nothing folded since), the calibration ids its calibrated relations read, in the order
+    they were first read (``calibrations``), and those of them the kept factorization solved
+    (``factorized_calibrations``: the first of ``calibrations`` at its solve; the columns of
+    its parameters, in that order)."""
 
     anchor: int
     dirty: bool
@@ -200,15 +212,32 @@ class SparseComponentState:
     priors: list[SparsePriorState]
     factorization: SparseFactorizationState | None
     low_rank: LowRankState | None
+    calibrations: list[int] = field(default_factory=list)
+    factorized_calibrations: list[int] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class CalibrationState:
+    """A calibration parameter of a sparse store (``add_calibration``), numbered by its
+    place in ``SparseStoreState.calibrations`` (its id): ``name``, its current ``value`` (the
+    last solve's estimate; the prior mean until a solve reads it), its Gaussian prior
+    (``prior_mean``, ``prior_sigma`` > 0; units those of its use) and the index of the
+    component whose relations read it (None: none yet)."""
+
+    name: str
+    value: float
+    prior_mean: float
+    prior_sigma: float
+    component: int | None
 
 
 @dataclass(frozen=True)
 class SparseStoreState:
     """Everything a ``SparseTransformStore`` holds: the settings (``window`` 0 and
     ``history`` True always), ``relinearize_every`` / ``relinearize_threshold``, the
-    dimension, the next ids, the frames in insertion order, the components and the factors.
-    Two stores with equal states answer every query identically, bit for bit, and go on
-    identically."""
+    dimension, the next ids, the frames in insertion order, the components, the factors and
+    the calibration parameters in the order added (their ids). Two stores with equal states
+    answer every query identically, bit for bit, and go on identically."""
 
     settings: StoreSettings
     relinearize_every: int
@@ -219,6 +248,7 @@ class SparseStoreState:
     frames: list[FrameState]
     components: list[SparseComponentState]
     factors: list[FactorState]
+    calibrations: list[CalibrationState] = field(default_factory=list)
 
 
 def check_array(
