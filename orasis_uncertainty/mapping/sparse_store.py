@@ -38,8 +38,8 @@ order in the later change of linearization point).
 Map files: ``save`` / ``load`` (``mapping.persistence``, its sparse format) and ``state`` /
 ``from_state`` (``store_state.SparseStoreState``, ``mapping.sparse_snapshot``) keep the
 representation (linearization points, tree, priors, low-rank part, where the factorization
-was formed, the calibration parameters), never a covariance: a loaded store forms its factorizations again and answers
-and goes on bit for bit as the saved one.
+was formed, the calibration parameters), never a covariance: a loaded store forms its
+factorizations again and answers and goes on bit for bit as the saved one.
 
 Calibration parameters (batch mode): ``add_calibration(name, sigma, mean)`` makes a scalar
 parameter with a Gaussian prior ``N(mean, sigma^2)``; a position-only relation added with
