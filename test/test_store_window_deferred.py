@@ -155,3 +155,45 @@ def test_a_failed_background_solve_leaves_the_filter_state(monkeypatch):
     after = store.relation("odom", "b0")
     assert np.isfinite(np.asarray(after.mean.translation)).all()
     assert not np.allclose(np.asarray(after.mean.translation), before.mean.translation)
+
+
+def test_the_background_worker_replays_each_relation_as_it_comes_until_the_join():
+    """After its solve the worker waits for the component's next updates and replays them at
+    once, so the join has none left to replay on the caller's thread (waited for with a
+    deadline: no timing is assumed)."""
+    import time
+
+    store, _ = _run("background", steps=9, check_every=False)
+    comp = next(c for c in store._components() if c.pending is not None)
+    pending = comp.pending
+    for k in range(4):
+        store.add_relation("base", f"b{k % 3}", _point(1.0 + 0.01 * k, 1.0), gate=False)
+    deadline = time.monotonic() + 60.0
+    while pending._replayed < len(pending.ops) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert pending._error is None
+    assert len(pending.ops) >= 4 and pending._replayed == len(pending.ops)
+    store.settle()
+    assert comp.pending is None
+
+
+def test_a_background_solve_whose_store_is_dropped_frees_the_worker(monkeypatch):
+    """A store dropped with a re-solve in flight (never joined): the worker sees its
+    component gone and stops waiting for updates (the idle bound made endless here), so the
+    next store's re-solves get the one worker thread."""
+    import gc
+    import time
+
+    from orasis_uncertainty.mapping import component_deferred as cd
+
+    monkeypatch.setattr(cd, "IDLE_RETURN", 1e9)
+    store, _ = _run("background", steps=9, check_every=False)
+    pending = next(c.pending for c in store._components() if c.pending is not None)
+    del store
+    gc.collect()
+    deadline = time.monotonic() + 60.0
+    while not pending._future.done() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert pending._future.done()
+    _, answers = _run("background", steps=9)  # its solves join: the worker is free
+    assert np.isfinite(answers).all()

@@ -31,6 +31,7 @@ first (``StochasticMap.settle``).
 from __future__ import annotations
 
 import threading
+import weakref
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
@@ -39,8 +40,11 @@ import numpy as np
 __all__ = ["PendingSolve", "solve_executor"]
 
 #: s a background worker waits for the next recorded operation before it leaves the rest to
-#: the join (so that a solve never joined, its component dropped, frees the one thread)
-IDLE_RETURN = 0.5
+#: the join (a bound on the wait at interpreter exit for a solve never joined)
+IDLE_RETURN = 5.0
+#: s between a waiting worker's checks that its component still exists (a solve whose
+#: component was dropped unjoined frees the one thread this soon)
+OWNER_CHECK = 0.1
 
 _EXECUTOR: list[ThreadPoolExecutor] = []
 _EXECUTOR_LOCK = threading.Lock()
@@ -88,8 +92,11 @@ class PendingSolve:
         capped: bool,
         hidden: list[int] | None,
         background: bool,
+        owner: Any = None,
     ) -> None:
         self.clone = clone
+        #: the component the solve is for (weakly: a worker whose component is gone stops)
+        self._owner = weakref.ref(owner) if owner is not None else None
         self.ops: list[tuple] = []
         self.capped = capped
         self._args = (factors, iterations, tolerance, capped, hidden)
@@ -122,8 +129,8 @@ class PendingSolve:
 
     def _run(self) -> None:
         """The worker: solve, then replay each operation as the component records it, until
-        the join (which then has only the last few left to replay on the caller's thread) or
-        until none came for ``IDLE_RETURN`` s.
+        the join (which then has only the last few left to replay on the caller's thread),
+        until none came for ``IDLE_RETURN`` s, or until its component is gone.
         Any failure is kept for the join, which then leaves the component's filter state as
         it is (a worker never raises into the caller's thread)."""
         self._solve()
@@ -132,15 +139,25 @@ class PendingSolve:
         try:
             while True:
                 with self._recorded:
-                    if not self._joining and self._replayed >= len(self.ops):
-                        self._recorded.wait(IDLE_RETURN)
-                    if self._joining or self._replayed >= len(self.ops):
-                        return  # joining, or idle (a solve never joined frees the thread)
+                    waited = 0.0
+                    while not self._joining and self._replayed >= len(self.ops):
+                        if waited >= IDLE_RETURN or self._abandoned():
+                            return  # the join (if any) replays the rest
+                        self._recorded.wait(OWNER_CHECK)
+                        waited += OWNER_CHECK
+                    if self._joining:
+                        return
                     op = self.ops[self._replayed]
                 replay(self.clone, op)
                 self._replayed += 1
         except Exception as exc:  # kept for the join (see the docstring)
             self._error = exc
+
+    def _abandoned(self) -> bool:
+        """The component is gone (dropped unjoined), or the interpreter is shutting down."""
+        if self._owner is not None and self._owner() is None:
+            return True
+        return bool(getattr(threading, "_SHUTTING_DOWN", False))
 
     def join(self, comp: Any) -> bool:
         """Wait for the solve, replay the rest of the operations onto the clone and hand its

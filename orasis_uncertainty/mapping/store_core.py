@@ -368,7 +368,7 @@ class StoreCore:
         factors, tol, cap, hidden = self._solve_inputs(comp, tolerance, iterations)
         comp.pending = PendingSolve(
             clone_for_solve(comp), factors, cap, tol, iterations is not None, hidden,
-            background=self.window_resolve == "background",
+            background=self.window_resolve == "background", owner=comp,
         )  # fmt: skip
         comp.dirty = False  # as after an inline solve; the updates since set it again
 
