@@ -12,6 +12,7 @@ import sqlite3
 
 import numpy as np
 import pytest
+from map_file_helpers import assert_refused_unchanged
 
 from orasis_uncertainty.geometry import se2 as g
 from orasis_uncertainty.geometry.se2 import SE2
@@ -332,13 +333,7 @@ def test_damaged_calibration_rows_are_refused_naming_the_defect_and_the_file_is_
     store.save(path)
     damage, message = _DAMAGES[kind]
     damage(path)
-    content = path.read_bytes()
-    with pytest.raises(ValueError, match="is not a saved TransformStore") as info:
-        SparseTransformStore.load(path)
-    assert message in str(info.value)
-    with pytest.raises(ValueError, match="is not a saved TransformStore"):
-        load_store(path)
-    assert path.read_bytes() == content
+    assert_refused_unchanged(path, message)
 
 
 def test_a_damaged_gain_row_is_refused(tmp_path):
@@ -362,11 +357,7 @@ def test_a_damaged_gain_row_is_refused(tmp_path):
         copy = tmp_path / "damaged.db"
         copy.write_bytes(path.read_bytes())
         _sql(sql)(copy)
-        content = copy.read_bytes()
-        with pytest.raises(ValueError, match="is not a saved TransformStore") as info:
-            SparseTransformStore.load(copy)
-        assert message in str(info.value), sql
-        assert copy.read_bytes() == content
+        assert_refused_unchanged(copy, message, also_load_store=False)
 
 
 def _with(state, **changes):

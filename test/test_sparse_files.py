@@ -11,6 +11,7 @@ import tracemalloc
 
 import numpy as np
 import pytest
+from map_file_helpers import assert_refused_unchanged
 from test_sparse_store import _events, _point, _ut
 
 from orasis_uncertainty.geometry.se2 import SE2
@@ -193,13 +194,7 @@ def test_a_damaged_sparse_map_file_is_refused_naming_the_defect_and_left_unchang
     store.save(path)
     damage, message = _DAMAGES[kind]
     damage(path)
-    content = path.read_bytes()
-    with pytest.raises(ValueError, match="is not a saved TransformStore") as info:
-        SparseTransformStore.load(path)
-    assert message in str(info.value)
-    with pytest.raises(ValueError, match="is not a saved TransformStore"):
-        load_store(path)
-    assert path.read_bytes() == content
+    assert_refused_unchanged(path, message)
 
 
 def test_a_failed_sparse_save_changes_neither_the_store_nor_the_previous_file(
