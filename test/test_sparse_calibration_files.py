@@ -16,6 +16,7 @@ from map_file_helpers import assert_refused_unchanged
 
 from orasis_uncertainty.geometry import se2 as g
 from orasis_uncertainty.geometry.se2 import SE2
+from orasis_uncertainty.geometry.se3 import SE3
 from orasis_uncertainty.mapping import factors as fg
 from orasis_uncertainty.mapping import persistence
 from orasis_uncertainty.mapping.persistence import load_store, states_equal, store_state
@@ -188,6 +189,43 @@ def test_a_store_with_odometry_gains_round_trips_bit_for_bit_and_goes_on_the_sam
         return s.add_relation(a, b, r, odometry_gains=names)
 
     _round_trip_goes_on(tmp_path, store, rest, add)
+
+
+def _point_3d(z: np.ndarray, sigma: float = SIGMA) -> UncertainTransform:
+    info = np.zeros((6, 6))
+    info[:3, :3] = np.eye(3) / sigma**2
+    M = np.eye(4)
+    M[:3, 3] = z
+    return UncertainTransform.from_information(SE3.from_matrix(M), info)
+
+
+def test_a_3d_range_biased_store_round_trips_bit_for_bit_and_goes_on_the_same(tmp_path):
+    """SE(3): four poses, five landmarks read with a 0.1 m range bias (seed 4); the first
+    three poses' readings before the save (and a solve), the last pose's after it."""
+    rng = np.random.default_rng(4)
+    cov = np.diag([1e-4] * 3 + [1e-5] * 3)
+    store = SparseTransformStore(3)
+    store.add_calibration("camera", 0.2)
+    marks = rng.normal(0.0, 3.0, (5, 3))
+    events = []
+    for i in range(4):
+        M = np.eye(4)
+        M[:3, 3] = [1.0 * i, 0.5 * i, 0.1 * i]
+        store.add_relation("world", f"p{i}", UncertainTransform(SE3.from_matrix(M), cov))
+        for j, m in enumerate(marks):
+            t = m - M[:3, 3]
+            z = t + 0.1 * t / np.linalg.norm(t) + rng.normal(0.0, SIGMA, 3)
+            events.append((f"p{i}", f"l{j}", _point_3d(z), "camera"))
+    for a, b, r, bias in events[:15]:
+        store.add_relation(a, b, r, range_bias=bias)
+    store.calibration("camera")  # a solve
+
+    def add(s, event):
+        a, b, r, bias = event
+        return s.add_relation(a, b, r, range_bias=bias)
+
+    _round_trip_goes_on(tmp_path, store, events[15:], add)
+    assert store.calibration("camera")[0] > 0.05  # (the camera's bias is 0.1 m)
 
 
 def _read_after_solve() -> SparseTransformStore:
