@@ -91,7 +91,7 @@ import heapq
 import math
 from array import array
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -149,6 +149,10 @@ MOUNT_VARIANCE = 1e-6
 #: Most measurements of all robots in the log (``FleetConfig.max_log``): 2 million, about
 #: 0.4 GB of wire records with their index (about 200 bytes a measurement).
 MAX_LOG = 2_000_000
+#: s of data between two checkpoints of the map (``FleetConfig.checkpoint_period``)
+CHECKPOINT_PERIOD = 60.0
+#: checkpoints kept (``FleetConfig.max_checkpoints``)
+MAX_CHECKPOINTS = 3
 #: Eigenvalue floor (m^2, rad^2) of a keyframe increment's covariance: a robot at rest has an
 #: increment of (numerically) zero covariance.
 _INCREMENT_VARIANCE_FLOOR = 1e-12
@@ -182,9 +186,9 @@ class FleetConfig:
     #: s of data between two checkpoints of the map (taken at a periodic solve): a rebuild
     #: starts from the newest one before its earliest late arrival instead of replaying the
     #: whole log; 0: none
-    checkpoint_period: float = 60.0
+    checkpoint_period: float = CHECKPOINT_PERIOD
     #: checkpoints kept (each a copy of the map: the store, the keyframes, the counts)
-    max_checkpoints: int = 3
+    max_checkpoints: int = MAX_CHECKPOINTS
     #: prior sigma [m] of each robot's camera range bias (a state estimated with the map,
     #: see the module docstring); None: no bias state (the readings' model as it is)
     range_bias_sigma: float | None = None
@@ -590,21 +594,25 @@ class FleetEstimator:
         front = self._last_applied
         pending = []
         for r, log in self._log.items():
-            odometry: list[tuple[float, bytes]] = []
+            odometry: list[tuple[float, int, bytes]] = []  # (stamp, seq, record)
+            after: dict[int, Measurement] = {}  # those after the front, decoded once
             for seq, record in log.items():
                 kind, _seq, stamp = record_head(record)
                 key = (stamp, _WIRE_KIND_ORDER[kind], r, seq)
                 if kind == KIND_ODOMETRY:
-                    odometry.append((stamp, record))
+                    odometry.append((stamp, seq, record))
                 if front is None or key > front:
-                    pending.append((*key, decode_record(record, r)))
+                    m = after[seq] = decode_record(record, r)
+                    pending.append((*key, m))
             odometry.sort(key=lambda o: o[0])
             # decoded from the last message at or before the front on (none is placed before)
             first = 0
             if front is not None:
                 first = max(0, bisect.bisect_right([o[0] for o in odometry], front[0]) - 1)
-            decoded = [decode_record(rec, r) for _stamp, rec in odometry[first:]]
-            decoded = [o for o in decoded if isinstance(o, Odometry)]  # (all are)
+            decoded = [
+                cast(Odometry, after.get(seq) or decode_record(rec, r))
+                for _stamp, seq, rec in odometry[first:]
+            ]
             robot = self._robots[r]
             robot.stamps = [float(o.stamp) for o in decoded]
             robot.poses = [np.asarray(o.pose, dtype=float) for o in decoded]
