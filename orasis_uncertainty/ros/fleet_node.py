@@ -73,6 +73,8 @@ from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import Trigger
 
 from orasis_uncertainty.estimation.fleet import (
+    CHECKPOINT_PERIOD,
+    MAX_CHECKPOINTS,
     MAX_LOG,
     WORLD_FRAME,
     FleetConfig,
@@ -207,11 +209,11 @@ PARAMETERS: tuple[tuple[str, Any, str], ...] = (
     ("rebuild_delay", 1.0, "a stale map is rebuilt this long [s] after the last late arrival"),
     (
         "checkpoint_period",
-        60.0,
+        CHECKPOINT_PERIOD,
         "stamp interval [s] between checkpoints of the map, from which a rebuild starts "
         "(the newest before its late arrivals); 0: none, a rebuild replays the whole log",
     ),
-    ("max_checkpoints", 3, "checkpoints kept (each a copy of the map)"),
+    ("max_checkpoints", MAX_CHECKPOINTS, "checkpoints kept (each a copy of the map)"),
     (
         "max_log",
         MAX_LOG,
